@@ -1,0 +1,3449 @@
+/* shapeflow.h - learning on 3D shapes, in one header.              public domain / MIT, see LICENSE
+
+   WHAT
+     A tensor core with reverse-mode autodiff, optimizers and safetensors checkpoints, growing into
+     the two systems of SPEC.md: semantic deformation flows (3D CNN + free-form deformation) and
+     deformation-guided shape matching (geodesic patches + FeaStConv). libc and libm only.
+
+   HOW TO USE
+     In exactly one C or C++ file:
+         #define SHAPEFLOW_IMPLEMENTATION
+         #include "shapeflow.h"
+     Everywhere else just #include "shapeflow.h". Compile with -lm (and -lpthread with SF_THREADS).
+
+   CONFIGURATION (define before the implementation include)
+     SHAPEFLOW_STATIC   all public functions become static (SFDEF), for a private copy per file
+     SF_MALLOC(n), SF_REALLOC(p, n), SF_FREE(p)   allocator hooks (default: malloc/realloc/free)
+     SF_ASSERT(x)       internal invariants (default: assert); never used for bad input
+     SF_NO_STDIO        no file I/O; every reader still reads memory, every writer a callback
+     SF_NO_SIMD         scalar code only (the SIMD paths give the same results within rounding)
+     SF_THREADS         a built-in pthread pool (sf_thread_pool) that plugs into the context
+     SF_NO_TRAINING     drop optimizers and the gradient checker (inference-only builds)
+
+   CONVENTIONS
+     * Every fallible function returns sf_result (SF_OK == 0) or NULL, and leaves a one-line
+       message in the caller-owned sf_context: `sf_context ctx = {0};` is a valid context.
+     * Options structs are valid when zeroed: a field left at 0 takes its documented default.
+     * No global or static mutable state: one context per thread, as many as you like.
+     * Tensors are float32, contiguous row-major, up to 5 dimensions. Shapes are written in
+       comments the way llm.c does: (N, C, D, H, W).
+     * Random numbers come from sf_rng (PCG32, XSH-RR 64/32, O'Neill 2014): the same seed gives
+       the same integer stream on every platform.
+
+   A TOUR
+     sf_context ctx = {0};
+     sf_params params = {0};                        // named, persistent leaf tensors with grads
+     int ws[2] = {1, 2}; int bs[1] = {1};
+     sf_tensor *w = sf_params_add(&ctx, &params, "w", 2, ws);
+     sf_tensor *b = sf_params_add(&ctx, &params, "b", 1, bs);
+     sf_optimizer opt; sf_adam_options ao = {0}; ao.lr = 1e-2f;
+     sf_optimizer_init_adam(&ctx, &opt, &params, &ao);
+     sf_tape tape; sf_tape_init(&tape, &ctx);     // activations live in the tape's arena
+     for (step = 0; step < 100; step++) {
+         sf_tape_reset(&tape);                      // no malloc once warmed up
+         sf_tensor *x = sf_tape_from(&tape, 2, xshape, xdata);     // (N, 2)
+         sf_tensor *y = sf_linear(&tape, x, w, b);                 // (N, 1)
+         sf_tensor *loss = sf_mse(&tape, y, target);
+         sf_params_zero_grad(&params);
+         if (sf_backward(&tape, loss) != SF_OK) puts(ctx.message);
+         sf_optimizer_step(&opt);
+     }
+     sf_checkpoint_save(&ctx, "model.safetensors", &params, &opt, NULL, 0);
+
+   SECTIONS (search for the banner "=== name ===")
+     base (results, allocation, RNG, threads) -> tensor & autograd -> layers -> optimizers &
+     checkpoints. Later modules (mesh, geodesics, voxels/FFD, networks, training, visualization)
+     follow in the order of SPEC.md.
+*/
+#ifndef SHAPEFLOW_H
+#define SHAPEFLOW_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#ifdef SHAPEFLOW_STATIC
+#if defined(__GNUC__) || defined(__clang__)
+#define SFDEF static __attribute__((unused))
+#else
+#define SFDEF static
+#endif
+#else
+#ifdef __cplusplus
+#define SFDEF extern "C"
+#else
+#define SFDEF extern
+#endif
+#endif
+
+#define SF_VERSION "0.1.0"
+
+/* ============================================================================================== */
+/* === base: results, allocation, RNG, threads ================================================== */
+/* ============================================================================================== */
+
+typedef enum sf_result {
+    SF_OK = 0,
+    SF_ERR_INVALID,     /* a bad argument: NULL where a value is needed, negative size, ... */
+    SF_ERR_NOMEM,       /* allocation failed, or a size computation would overflow */
+    SF_ERR_IO,          /* a file could not be opened, read or written */
+    SF_ERR_FORMAT,      /* malformed input data (file contents, JSON header, ...) */
+    SF_ERR_SHAPE,       /* tensor shapes that do not fit together */
+    SF_ERR_RANGE,       /* an index or value outside its allowed range */
+    SF_ERR_UNSUPPORTED  /* well-formed but not supported (a dtype, a size limit) */
+} sf_result;
+
+SFDEF const char *sf_result_name(sf_result r); /* "SF_ERR_FORMAT", ... */
+
+/* Work splitting. The library cuts work into n_tasks independent tasks (the cut depends on the
+   problem size only, never on the number of threads, so results are the same for any thread
+   count) and hands them to parallel_for, which must call fn(arg, i) once for every i in
+   [0, n_tasks), in any order, on any threads, and return when all are done. */
+typedef void (*sf_task_fn)(void *arg, int task);
+typedef void (*sf_parallel_for_fn)(void *user, int n_tasks, sf_task_fn fn, void *arg);
+
+/* Caller-owned context: error reporting, threading hook and a reusable scratch buffer.
+   `sf_context ctx = {0};` is valid (serial). Use one context per thread; release it at the end. */
+typedef struct sf_context {
+    sf_result result;                /* code of the last error (SF_OK if none) */
+    char message[256];               /* one line describing the last error */
+    sf_parallel_for_fn parallel_for; /* NULL: run tasks serially in the calling thread */
+    void *parallel_user;             /* first argument of parallel_for */
+    void *scratch;                   /* internal work buffer, grown on demand, kept until release */
+    size_t scratch_size;
+} sf_context;
+
+SFDEF void sf_context_release(sf_context *ctx);    /* frees the scratch buffer */
+SFDEF void sf_clear_error(sf_context *ctx);
+/* Records an error (printf-style message) and returns r, so `return sf_error(ctx, ...)` reads well. */
+SFDEF sf_result sf_error(sf_context *ctx, sf_result r, const char *fmt, ...)
+#if defined(__GNUC__) || defined(__clang__)
+    __attribute__((format(printf, 3, 4)))
+#endif
+    ;
+/* Runs fn over n_tasks through the context's hook (serially when there is none). */
+SFDEF void sf_parallel_run(sf_context *ctx, int n_tasks, sf_task_fn fn, void *arg);
+
+/* Random numbers: PCG32 (64-bit LCG state, XSH-RR output), as in M. E. O'Neill's reference
+   pcg32_srandom_r / pcg32_random_r, so streams are reproducible everywhere. */
+typedef struct sf_rng { uint64_t state, inc; } sf_rng;
+SFDEF void sf_rng_seed(sf_rng *rng, uint64_t seed, uint64_t stream);
+SFDEF uint32_t sf_rng_u32(sf_rng *rng);
+SFDEF uint32_t sf_rng_below(sf_rng *rng, uint32_t n); /* uniform in [0, n), unbiased; n > 0 */
+SFDEF float sf_rng_uniform(sf_rng *rng);    /* [0, 1), 24 random bits */
+SFDEF double sf_rng_uniform_double(sf_rng *rng); /* [0, 1), 53 random bits */
+SFDEF float sf_rng_normal(sf_rng *rng);     /* N(0, 1), Box-Muller in double precision */
+
+#ifdef SF_THREADS
+/* A small pthread pool. n_threads counts the calling thread, so 2 means one extra worker. */
+typedef struct sf_thread_pool sf_thread_pool;
+SFDEF sf_thread_pool *sf_thread_pool_create(int n_threads);
+SFDEF void sf_thread_pool_destroy(sf_thread_pool *pool);
+SFDEF int sf_thread_pool_size(const sf_thread_pool *pool);
+SFDEF void sf_thread_pool_parallel_for(void *pool, int n_tasks, sf_task_fn fn, void *arg);
+/* Plugs the pool into a context (NULL unplugs it). */
+SFDEF void sf_context_set_thread_pool(sf_context *ctx, sf_thread_pool *pool);
+#endif
+
+/* Writers never need stdio: they emit bytes through this callback (stb's _to_func style).
+   Return 0 on success, non-zero to abort the write (the writer then fails with SF_ERR_IO). */
+typedef int (*sf_write_fn)(void *user, const void *data, size_t size);
+
+/* ============================================================================================== */
+/* === tensor & autograd ======================================================================== */
+/* ============================================================================================== */
+
+#define SF_MAX_DIMS 5
+
+typedef struct sf_tensor {
+    float *data;                 /* size floats, contiguous row-major */
+    float *grad;                 /* same size, or NULL (allocated on demand during backward) */
+    int ndim;                    /* 0 (a scalar) .. SF_MAX_DIMS */
+    int shape[SF_MAX_DIMS];
+    size_t size;                 /* number of elements (1 for a scalar) */
+    int requires_grad;           /* gradients flow into this tensor */
+    int owned;                   /* internal: 1 if created by sf_tensor_create (heap) */
+} sf_tensor;
+
+/* Heap tensors (leaves). data is zeroed; grad is allocated (zeroed) when requires_grad. */
+SFDEF sf_tensor *sf_tensor_create(sf_context *ctx, int ndim, const int *shape, int requires_grad);
+SFDEF void sf_tensor_destroy(sf_tensor *t);
+SFDEF void sf_tensor_fill(sf_tensor *t, float value);
+SFDEF void sf_tensor_zero_grad(sf_tensor *t);
+SFDEF int sf_tensor_same_shape(const sf_tensor *a, const sf_tensor *b);
+/* "(2, 3, 4)" into buf; returns buf. */
+SFDEF const char *sf_tensor_shape_str(const sf_tensor *t, char *buf, size_t cap);
+
+/* Bump allocator with 64-byte alignment. Reset keeps the memory, so a training loop touches each
+   page once: after a reset that had to grow, the blocks are merged into one big block. */
+typedef struct sf_arena {
+    struct sf__arena_block *blocks; /* current block first */
+    size_t used;                    /* bytes handed out since the last reset */
+    size_t peak;                    /* largest `used` seen */
+} sf_arena;
+SFDEF void *sf_arena_alloc(sf_arena *arena, size_t bytes); /* NULL when out of memory */
+SFDEF void sf_arena_reset(sf_arena *arena);
+SFDEF void sf_arena_release(sf_arena *arena);
+
+/* The tape records ops for reverse-mode autodiff. Tensors made by ops live in its arena until
+   sf_tape_reset. An op returns NULL on error (message in the context) and every later op given a
+   NULL input returns NULL too, so one check at the end of a forward pass is enough. An op whose
+   inputs need no gradient records nothing, and `no_grad` turns recording off altogether. */
+typedef struct sf_tape {
+    sf_context *ctx;
+    sf_arena arena;
+    struct sf__node *last;   /* most recent recorded op */
+    int n_nodes;
+    int no_grad;             /* 1: do not record (inference) */
+    sf_result error;         /* first error since the last reset */
+} sf_tape;
+
+SFDEF void sf_tape_init(sf_tape *tape, sf_context *ctx);
+SFDEF void sf_tape_reset(sf_tape *tape);
+SFDEF void sf_tape_release(sf_tape *tape);
+/* Back-propagates from a one-element tensor (d loss = 1), accumulating into the .grad of every
+   tensor that requires it (leaf gradients accumulate across calls: zero them between steps). */
+SFDEF sf_result sf_backward(sf_tape *tape, sf_tensor *loss);
+/* Same from any tensor y with a given upstream gradient dy (y->size floats). */
+SFDEF sf_result sf_backward_from(sf_tape *tape, sf_tensor *y, const float *dy);
+
+/* Arena tensors: uninitialized, zeroed, or a copy of data. They never require grad. */
+SFDEF sf_tensor *sf_tape_tensor(sf_tape *tape, int ndim, const int *shape);
+SFDEF sf_tensor *sf_tape_zeros(sf_tape *tape, int ndim, const int *shape);
+SFDEF sf_tensor *sf_tape_from(sf_tape *tape, int ndim, const int *shape, const float *data);
+/* Arena index arrays (for gather/scatter/segment ops built on the fly). */
+SFDEF int32_t *sf_tape_ints(sf_tape *tape, size_t count);
+
+/* Elementwise arithmetic. Shapes: equal, or the smaller operand broadcasts when its shape is a
+   trailing part of the larger one's (a scalar, a row vector (C) against (N, C), (H, W) against
+   (N, C, H, W), ...). The result has the larger shape. */
+SFDEF sf_tensor *sf_add(sf_tape *t, sf_tensor *a, sf_tensor *b);
+SFDEF sf_tensor *sf_sub(sf_tape *t, sf_tensor *a, sf_tensor *b);
+SFDEF sf_tensor *sf_mul(sf_tape *t, sf_tensor *a, sf_tensor *b);
+SFDEF sf_tensor *sf_div(sf_tape *t, sf_tensor *a, sf_tensor *b);
+SFDEF sf_tensor *sf_scale(sf_tape *t, sf_tensor *x, float s);
+
+/* C = op(A) op(B) for 2-D tensors; op transposes when the flag is set. (M, K) x (K, N) -> (M, N) */
+SFDEF sf_tensor *sf_matmul(sf_tape *t, sf_tensor *a, sf_tensor *b, int trans_a, int trans_b);
+
+/* Reductions. Along an axis the axis is removed: (A, B, C) summed over axis 1 is (A, C). */
+SFDEF sf_tensor *sf_sum(sf_tape *t, sf_tensor *x);              /* -> scalar */
+SFDEF sf_tensor *sf_mean(sf_tape *t, sf_tensor *x);             /* -> scalar */
+SFDEF sf_tensor *sf_sum_axis(sf_tape *t, sf_tensor *x, int axis);
+SFDEF sf_tensor *sf_mean_axis(sf_tape *t, sf_tensor *x, int axis);
+
+/* Shape ops. reshape shares the data (one entry of shape may be -1: inferred). slice takes
+   [start, start + length) along axis. concat joins n tensors that agree except along axis. */
+SFDEF sf_tensor *sf_reshape(sf_tape *t, sf_tensor *x, int ndim, const int *shape);
+SFDEF sf_tensor *sf_transpose(sf_tape *t, sf_tensor *x);        /* (M, N) -> (N, M) */
+SFDEF sf_tensor *sf_concat(sf_tape *t, sf_tensor **xs, int n, int axis);
+SFDEF sf_tensor *sf_slice(sf_tape *t, sf_tensor *x, int axis, int start, int length);
+
+/* Row ops: a "row" is everything after the first dimension, so (N, C) has N rows of C values and
+   (N, C, D) N rows of C*D. Index arrays are copied, the caller may free them at once.
+   gather:      out[i] = x[idx[i]]                      (N, ...) -> (n_idx, ...)
+   scatter_add: out[idx[i]] += x[i], out starts at 0    (n_idx, ...) -> (n_out, ...)
+   segment_max / segment_mean: rows grouped by seg[i] in [0, n_seg); an empty segment gives 0.
+   segment_max keeps the argmax for backward (ties: the first row). (N, ...) -> (n_seg, ...) */
+SFDEF sf_tensor *sf_gather_rows(sf_tape *t, sf_tensor *x, const int32_t *idx, int n_idx);
+SFDEF sf_tensor *sf_scatter_add_rows(sf_tape *t, sf_tensor *x, const int32_t *idx, int n_out);
+SFDEF sf_tensor *sf_segment_max(sf_tape *t, sf_tensor *x, const int32_t *seg, int n_seg);
+SFDEF sf_tensor *sf_segment_mean(sf_tape *t, sf_tensor *x, const int32_t *seg, int n_seg);
+
+/* Matrix multiply on raw row-major buffers, BLAS semantics:
+   C = alpha op(A) op(B) + beta C, op(A) (M, K), op(B) (K, N), C (M, N). With beta == 0, C is
+   not read (it may hold NaN). Blocked and packed, AVX-512 / AVX2 micro-kernels with a scalar
+   path, parallel through the context; every element of C is summed in the same order whatever
+   the thread count. Needs scratch memory from the context (SF_ERR_NOMEM if it cannot grow). */
+SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n, int k,
+                         float alpha, const float *a, int lda, const float *b, int ldb,
+                         float beta, float *c, int ldc);
+
+/* ============================================================================================== */
+/* === layers: linear, activations, softmax, losses ============================================= */
+/* ============================================================================================== */
+
+/* y = x W^T + b: x (N, in), W (out, in) as in PyTorch, b (out) or NULL -> (N, out) */
+SFDEF sf_tensor *sf_linear(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor *b);
+
+SFDEF sf_tensor *sf_relu(sf_tape *t, sf_tensor *x);
+SFDEF sf_tensor *sf_leaky_relu(sf_tape *t, sf_tensor *x, float negative_slope);
+SFDEF sf_tensor *sf_elu(sf_tape *t, sf_tensor *x, float alpha);
+SFDEF sf_tensor *sf_tanh(sf_tape *t, sf_tensor *x);
+SFDEF sf_tensor *sf_sigmoid(sf_tape *t, sf_tensor *x);
+SFDEF sf_tensor *sf_exp(sf_tape *t, sf_tensor *x);
+SFDEF sf_tensor *sf_log(sf_tape *t, sf_tensor *x);
+SFDEF sf_tensor *sf_sqrt(sf_tape *t, sf_tensor *x);
+SFDEF sf_tensor *sf_square(sf_tape *t, sf_tensor *x);
+
+/* softmax(x / temperature) along axis (temperature 0 means 1). */
+SFDEF sf_tensor *sf_softmax(sf_tape *t, sf_tensor *x, int axis, float temperature);
+SFDEF sf_tensor *sf_log_softmax(sf_tape *t, sf_tensor *x, int axis, float temperature);
+/* Each row (last axis) divided by max(||row||_2, eps), as torch.nn.functional.normalize;
+   eps 0 means 1e-12. */
+SFDEF sf_tensor *sf_l2_normalize_rows(sf_tape *t, sf_tensor *x, float eps);
+
+/* Losses, means over all elements -> scalar. */
+SFDEF sf_tensor *sf_mse(sf_tape *t, sf_tensor *a, sf_tensor *b);
+/* Binary cross-entropy on logits x against targets z in [0, 1], computed stably. */
+SFDEF sf_tensor *sf_bce_with_logits(sf_tape *t, sf_tensor *x, sf_tensor *z);
+
+/* ============================================================================================== */
+/* === optimizers & checkpoints ================================================================= */
+/* ============================================================================================== */
+
+/* A named set of persistent tensors (parameters, or anything to checkpoint). Zero-initialize. */
+typedef struct sf_params {
+    int count, cap;
+    char **names;
+    sf_tensor **tensors;
+} sf_params;
+/* Creates a zeroed parameter with a gradient buffer; names must be unique. */
+SFDEF sf_tensor *sf_params_add(sf_context *ctx, sf_params *ps, const char *name, int ndim,
+                               const int *shape);
+SFDEF sf_tensor *sf_params_find(const sf_params *ps, const char *name);
+SFDEF void sf_params_zero_grad(sf_params *ps);
+SFDEF size_t sf_params_num_values(const sf_params *ps);
+SFDEF void sf_params_free(sf_params *ps);
+
+/* Initializers. Fans follow PyTorch: for a shape (out, in, k...) fan_in = in*prod(k),
+   fan_out = out*prod(k); a 1-D tensor has fan_in = fan_out = its size. */
+SFDEF void sf_tensor_fans(const sf_tensor *t, int *fan_in, int *fan_out);
+SFDEF void sf_init_constant(sf_tensor *t, float value);
+SFDEF void sf_init_uniform(sf_tensor *t, sf_rng *rng, float lo, float hi);
+SFDEF void sf_init_normal(sf_tensor *t, sf_rng *rng, float mean, float stddev);
+SFDEF void sf_init_xavier_uniform(sf_tensor *t, sf_rng *rng); /* U(+-sqrt(6/(fan_in+fan_out))) */
+SFDEF void sf_init_xavier_normal(sf_tensor *t, sf_rng *rng);  /* N(0, 2/(fan_in+fan_out)) */
+SFDEF void sf_init_he_uniform(sf_tensor *t, sf_rng *rng);     /* U(+-sqrt(6/fan_in)) */
+SFDEF void sf_init_he_normal(sf_tensor *t, sf_rng *rng);      /* N(0, 2/fan_in) */
+
+/* Options: a field left at 0 takes its default; a negative value means an explicit 0 (so
+   beta1 = -1 gives beta1 = 0). */
+typedef struct sf_adam_options {
+    float lr;            /* default 1e-3 */
+    float beta1;         /* default 0.9 */
+    float beta2;         /* default 0.999 */
+    float eps;           /* default 1e-8 */
+    float weight_decay;  /* default 0 */
+    int decoupled;       /* 1: AdamW (p -= lr*wd*p), 0: L2 added to the gradient (torch.optim.Adam) */
+} sf_adam_options;
+typedef struct sf_sgd_options {
+    float lr;            /* default 1e-2 */
+    float momentum;      /* default 0 */
+    float weight_decay;  /* default 0, L2 added to the gradient */
+    int nesterov;
+} sf_sgd_options;
+
+typedef enum sf_optimizer_kind { SF_OPTIM_ADAM = 1, SF_OPTIM_SGD = 2 } sf_optimizer_kind;
+
+/* Update rules as torch.optim.Adam / AdamW / SGD (dampening 0). State tensors are kept per
+   parameter (Adam: m, v; SGD: momentum buffer) and checkpointed with the parameters. */
+typedef struct sf_optimizer {
+    sf_optimizer_kind kind;
+    float lr, beta1, beta2, eps, weight_decay, momentum;
+    int decoupled, nesterov;
+    int64_t step;          /* steps taken */
+    sf_params *params;
+    sf_params state;       /* "adam.m.NAME", "adam.v.NAME" or "sgd.momentum.NAME" */
+} sf_optimizer;
+
+#ifndef SF_NO_TRAINING
+SFDEF sf_result sf_optimizer_init_adam(sf_context *ctx, sf_optimizer *opt, sf_params *ps,
+                                       const sf_adam_options *options);
+SFDEF sf_result sf_optimizer_init_sgd(sf_context *ctx, sf_optimizer *opt, sf_params *ps,
+                                      const sf_sgd_options *options);
+SFDEF void sf_optimizer_step(sf_optimizer *opt);   /* uses opt->lr, which a schedule may set */
+SFDEF void sf_optimizer_release(sf_optimizer *opt);
+/* Scales all gradients so their global L2 norm is at most max_norm (as
+   torch.nn.utils.clip_grad_norm_, factor max_norm / (norm + 1e-6)); returns the norm before. */
+SFDEF float sf_clip_grad_norm(sf_params *ps, float max_norm);
+#endif
+
+/* Piecewise-constant learning rate by epoch: pieces sorted by start epoch; the rate of an epoch
+   is that of the last piece starting at or before it (the first piece before it starts). */
+#define SF_MAX_LR_PIECES 16
+typedef struct sf_lr_schedule {
+    int n;
+    int start_epoch[SF_MAX_LR_PIECES];
+    float lr[SF_MAX_LR_PIECES];
+} sf_lr_schedule;
+SFDEF sf_result sf_lr_schedule_add(sf_context *ctx, sf_lr_schedule *s, int start_epoch, float lr);
+SFDEF float sf_lr_schedule_at(const sf_lr_schedule *s, int epoch);
+
+/* --- safetensors ------------------------------------------------------------------------------
+   File: 8-byte little-endian header length N, N bytes of JSON
+   {"NAME": {"dtype": "F32", "shape": [2, 3], "data_offsets": [begin, end]}, ...,
+    "__metadata__": {"key": "value", ...}}, then the data buffer; offsets are relative to the
+   buffer, little-endian, row-major. The reader is strict: header at most 100 MB and inside the
+   file, every tensor's bytes equal to its shape x dtype size, inside the buffer, no overlaps and
+   no holes, unique names, at most 8 dimensions, sizes that cannot overflow. */
+typedef enum sf_dtype {
+    SF_DTYPE_F32 = 0, SF_DTYPE_F64, SF_DTYPE_F16, SF_DTYPE_BF16,
+    SF_DTYPE_I64, SF_DTYPE_I32, SF_DTYPE_I16, SF_DTYPE_I8, SF_DTYPE_U8, SF_DTYPE_BOOL,
+    SF_DTYPE_U16, SF_DTYPE_U32, SF_DTYPE_U64, SF_DTYPE_COUNT
+} sf_dtype;
+SFDEF const char *sf_dtype_name(sf_dtype d);   /* "F32", ... as in the safetensors header */
+SFDEF size_t sf_dtype_size(sf_dtype d);
+
+#define SF_ST_MAX_DIMS 8
+typedef struct sf_st_tensor {
+    const char *name;
+    sf_dtype dtype;
+    int ndim;
+    int64_t shape[SF_ST_MAX_DIMS];
+    uint64_t numel;
+    const unsigned char *data;   /* points into the file buffer */
+    size_t nbytes;
+} sf_st_tensor;
+
+typedef struct sf_safetensors {
+    int n_tensors;
+    sf_st_tensor *tensors;       /* in header order */
+    int n_meta;
+    const char **meta_keys, **meta_values;
+    /* internal */
+    char *strings;               /* decoded names and metadata */
+    unsigned char *owned;        /* the file buffer when loaded from a file */
+} sf_safetensors;
+
+/* Parses a safetensors image in memory; the result points into buf (keep it alive). */
+SFDEF sf_result sf_safetensors_parse(sf_context *ctx, const void *buf, size_t size,
+                                     sf_safetensors *out);
+SFDEF void sf_safetensors_free(sf_safetensors *st);
+SFDEF const sf_st_tensor *sf_safetensors_find(const sf_safetensors *st, const char *name);
+SFDEF const char *sf_safetensors_meta(const sf_safetensors *st, const char *key);
+/* Converts any floating or integer dtype into float32 (count must equal numel). */
+SFDEF sf_result sf_safetensors_read_f32(sf_context *ctx, const sf_st_tensor *t, float *dst,
+                                        size_t count);
+
+/* One float32 tensor to write. */
+typedef struct sf_st_write_item {
+    const char *name;
+    const float *data;
+    int ndim;
+    const int *shape;
+} sf_st_write_item;
+/* meta: n_meta key/value pairs laid out as {key0, value0, key1, value1, ...}. */
+SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, void *user,
+                                             const sf_st_write_item *items, int n_items,
+                                             const char *const *meta, int n_meta);
+
+/* Checkpoints: the params by name, the optimizer state (if opt) and metadata strings, with
+   "shapeflow.version", "optim.kind", "optim.step" and the optimizer's hyper-parameters. Loading
+   requires every parameter with the same shape (float dtypes are converted), so a model trained
+   elsewhere loads if its names match. */
+SFDEF sf_result sf_checkpoint_save_to_func(sf_context *ctx, sf_write_fn fn, void *user,
+                                           const sf_params *ps, const sf_optimizer *opt,
+                                           const char *const *meta, int n_meta);
+SFDEF sf_result sf_checkpoint_load_memory(sf_context *ctx, const void *buf, size_t size,
+                                          sf_params *ps, sf_optimizer *opt);
+
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_safetensors_load_file(sf_context *ctx, const char *path, sf_safetensors *out);
+/* Written to a temporary file next to path, then renamed over it: a reader never sees a half
+   file and a failed write leaves the old file intact. */
+SFDEF sf_result sf_safetensors_write_file(sf_context *ctx, const char *path,
+                                          const sf_st_write_item *items, int n_items,
+                                          const char *const *meta, int n_meta);
+SFDEF sf_result sf_checkpoint_save(sf_context *ctx, const char *path, const sf_params *ps,
+                                   const sf_optimizer *opt, const char *const *meta, int n_meta);
+SFDEF sf_result sf_checkpoint_load(sf_context *ctx, const char *path, sf_params *ps,
+                                   sf_optimizer *opt);
+/* Reads a whole file into memory (SF_FREE it); the building block of every file loader. */
+SFDEF sf_result sf_read_file(sf_context *ctx, const char *path, unsigned char **data, size_t *size);
+/* Atomic write: produce(fn, user) writes through the callback into a temp file that is renamed
+   over path only if everything succeeded. */
+typedef sf_result (*sf_produce_fn)(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user);
+SFDEF sf_result sf_write_file_atomic(sf_context *ctx, const char *path, sf_produce_fn produce,
+                                     void *user);
+#endif
+
+/* --- gradient checking ------------------------------------------------------------------------
+   Compares the tape's gradients with central differences. fn builds an output from the inputs
+   (which must require grad); the checker reduces it to L = sum(r * y) with a fixed random r,
+   evaluated in double precision from the float outputs, so the only error is the op's own float
+   rounding. An element passes when |analytic - numeric| <= atol + rtol * max(|a|, |n|). */
+#ifndef SF_NO_TRAINING
+typedef sf_tensor *(*sf_gradcheck_fn)(sf_tape *t, sf_tensor **inputs, void *user);
+typedef struct sf_gradcheck_options {
+    double step;          /* default 1e-3 */
+    double atol;          /* default 1e-3 */
+    double rtol;          /* default 1e-2 */
+    int max_per_input;    /* elements checked per input, sampled when larger; default 64 */
+    uint64_t seed;        /* for r and the sample */
+} sf_gradcheck_options;
+typedef struct sf_gradcheck_report {
+    int checked, failed;
+    double max_abs_err;
+    int worst_input;      /* where the largest error was */
+    size_t worst_index;
+    double worst_analytic, worst_numeric;
+} sf_gradcheck_report;
+SFDEF sf_result sf_gradcheck(sf_context *ctx, sf_gradcheck_fn fn, void *user, sf_tensor **inputs,
+                             int n_inputs, const sf_gradcheck_options *options,
+                             sf_gradcheck_report *report);
+#endif
+
+#endif /* SHAPEFLOW_H */
+
+/* ============================================================================================== */
+/* ============================== IMPLEMENTATION ================================================ */
+/* ============================================================================================== */
+#ifdef SHAPEFLOW_IMPLEMENTATION
+#ifndef SHAPEFLOW_IMPLEMENTATION_DONE
+#define SHAPEFLOW_IMPLEMENTATION_DONE
+
+#include <math.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <string.h>
+#include <float.h>
+#include <limits.h>
+
+#include <stdlib.h> /* qsort, strtoll; malloc unless overridden */
+#ifndef SF_MALLOC
+#define SF_MALLOC(n) malloc(n)
+#endif
+#ifndef SF_REALLOC
+#define SF_REALLOC(p, n) realloc(p, n)
+#endif
+#ifndef SF_FREE
+#define SF_FREE(p) free(p)
+#endif
+#ifndef SF_ASSERT
+#include <assert.h>
+#define SF_ASSERT(x) assert(x)
+#endif
+
+#if !defined(SF_NO_SIMD) && defined(__AVX512F__)
+#define SF__AVX512 1
+#include <immintrin.h>
+#elif !defined(SF_NO_SIMD) && defined(__AVX2__) && defined(__FMA__)
+#define SF__AVX2 1
+#include <immintrin.h>
+#endif
+
+/* ============================================================================================== */
+/* === base: results, allocation, RNG, threads ================================================== */
+/* ============================================================================================== */
+
+SFDEF const char *sf_result_name(sf_result r)
+{
+    switch (r) {
+    case SF_OK: return "SF_OK";
+    case SF_ERR_INVALID: return "SF_ERR_INVALID";
+    case SF_ERR_NOMEM: return "SF_ERR_NOMEM";
+    case SF_ERR_IO: return "SF_ERR_IO";
+    case SF_ERR_FORMAT: return "SF_ERR_FORMAT";
+    case SF_ERR_SHAPE: return "SF_ERR_SHAPE";
+    case SF_ERR_RANGE: return "SF_ERR_RANGE";
+    case SF_ERR_UNSUPPORTED: return "SF_ERR_UNSUPPORTED";
+    }
+    return "SF_ERR_UNKNOWN";
+}
+
+SFDEF sf_result sf_error(sf_context *ctx, sf_result r, const char *fmt, ...)
+{
+    if (ctx) {
+        va_list ap;
+        ctx->result = r;
+        va_start(ap, fmt);
+        vsnprintf(ctx->message, sizeof ctx->message, fmt, ap);
+        va_end(ap);
+    }
+    return r;
+}
+
+SFDEF void sf_clear_error(sf_context *ctx)
+{
+    ctx->result = SF_OK;
+    ctx->message[0] = 0;
+}
+
+SFDEF void sf_context_release(sf_context *ctx)
+{
+    SF_FREE(ctx->scratch);
+    ctx->scratch = NULL;
+    ctx->scratch_size = 0;
+}
+
+/* Overflow-checked size arithmetic: every allocation size computed from outside data goes
+   through these, so an absurd count becomes SF_ERR_NOMEM instead of a short buffer. */
+static int sf__mul_size(size_t a, size_t b, size_t *out)
+{
+    if (a != 0 && b > SIZE_MAX / a) return 0;
+    *out = a * b;
+    return 1;
+}
+static int sf__add_size(size_t a, size_t b, size_t *out)
+{
+    if (b > SIZE_MAX - a) return 0;
+    *out = a + b;
+    return 1;
+}
+
+static void *sf__alloc(sf_context *ctx, size_t count, size_t elem)
+{
+    size_t bytes;
+    void *p;
+    if (!sf__mul_size(count, elem, &bytes)) {
+        sf_error(ctx, SF_ERR_NOMEM, "allocation size overflows (%lu x %lu bytes)",
+                 (unsigned long)count, (unsigned long)elem);
+        return NULL;
+    }
+    p = SF_MALLOC(bytes ? bytes : 1);
+    if (!p) sf_error(ctx, SF_ERR_NOMEM, "out of memory allocating %lu bytes", (unsigned long)bytes);
+    return p;
+}
+static void *sf__calloc(sf_context *ctx, size_t count, size_t elem)
+{
+    void *p = sf__alloc(ctx, count, elem);
+    if (p) memset(p, 0, count * elem);
+    return p;
+}
+static char *sf__strdup(sf_context *ctx, const char *s)
+{
+    size_t n = strlen(s) + 1;
+    char *d = (char *)sf__alloc(ctx, n, 1);
+    if (d) memcpy(d, s, n);
+    return d;
+}
+
+/* The context's scratch buffer, 64-byte aligned, grown (never shrunk) on demand. */
+static float *sf__scratch(sf_context *ctx, size_t floats)
+{
+    size_t bytes;
+    if (!sf__mul_size(floats, sizeof(float), &bytes) || !sf__add_size(bytes, 64, &bytes)) {
+        sf_error(ctx, SF_ERR_NOMEM, "scratch size overflows");
+        return NULL;
+    }
+    if (bytes > ctx->scratch_size) {
+        void *p;
+        SF_FREE(ctx->scratch);
+        p = SF_MALLOC(bytes);
+        ctx->scratch = p;
+        ctx->scratch_size = p ? bytes : 0;
+        if (!p) {
+            sf_error(ctx, SF_ERR_NOMEM, "out of memory for %lu bytes of scratch", (unsigned long)bytes);
+            return NULL;
+        }
+    }
+    return (float *)(((uintptr_t)ctx->scratch + 63) & ~(uintptr_t)63);
+}
+
+SFDEF void sf_parallel_run(sf_context *ctx, int n_tasks, sf_task_fn fn, void *arg)
+{
+    int i;
+    if (n_tasks <= 0) return;
+    if (ctx && ctx->parallel_for && n_tasks > 1) {
+        ctx->parallel_for(ctx->parallel_user, n_tasks, fn, arg);
+        return;
+    }
+    for (i = 0; i < n_tasks; i++) fn(arg, i);
+}
+
+/* --- RNG: PCG32 ------------------------------------------------------------------------------ */
+SFDEF uint32_t sf_rng_u32(sf_rng *rng)
+{
+    uint64_t old = rng->state;
+    uint32_t xorshifted, rot;
+    rng->state = old * 6364136223846793005ULL + rng->inc;
+    xorshifted = (uint32_t)(((old >> 18) ^ old) >> 27);
+    rot = (uint32_t)(old >> 59);
+    return (xorshifted >> rot) | (xorshifted << ((32u - rot) & 31u));
+}
+
+SFDEF void sf_rng_seed(sf_rng *rng, uint64_t seed, uint64_t stream)
+{
+    rng->state = 0;
+    rng->inc = (stream << 1) | 1u;
+    sf_rng_u32(rng);
+    rng->state += seed;
+    sf_rng_u32(rng);
+}
+
+SFDEF uint32_t sf_rng_below(sf_rng *rng, uint32_t n)
+{
+    /* rejection of the low tail keeps every residue equally likely */
+    uint32_t threshold = (uint32_t)(-n) % n, r;
+    do r = sf_rng_u32(rng); while (r < threshold);
+    return r % n;
+}
+
+SFDEF float sf_rng_uniform(sf_rng *rng) { return (float)(sf_rng_u32(rng) >> 8) * (1.0f / 16777216.0f); }
+
+SFDEF double sf_rng_uniform_double(sf_rng *rng)
+{
+    uint64_t hi = sf_rng_u32(rng) >> 5, lo = sf_rng_u32(rng) >> 6;
+    return (double)(hi * 67108864u + lo) * (1.0 / 9007199254740992.0);
+}
+
+SFDEF float sf_rng_normal(sf_rng *rng)
+{
+    /* Box-Muller with u1 in (0, 1]; one of the pair is dropped so the stream stays stateless. */
+    double u1 = 1.0 - sf_rng_uniform_double(rng), u2 = sf_rng_uniform_double(rng);
+    return (float)(sqrt(-2.0 * log(u1)) * cos(6.283185307179586 * u2));
+}
+
+/* --- threads ---------------------------------------------------------------------------------- */
+#ifdef SF_THREADS
+#include <pthread.h>
+struct sf_thread_pool {
+    int n_threads;             /* including the caller */
+    pthread_t *workers;
+    pthread_mutex_t lock;
+    pthread_cond_t work_ready, work_done;
+    sf_task_fn fn;
+    void *arg;
+    int n_tasks, next_task, tasks_done;
+    unsigned generation;
+    int quit;
+};
+
+/* Takes tasks until none is left; called with the lock held, returns with it held. */
+static void sf__pool_drain(sf_thread_pool *p)
+{
+    while (p->next_task < p->n_tasks) {
+        int task = p->next_task++;
+        sf_task_fn fn = p->fn;
+        void *arg = p->arg;
+        pthread_mutex_unlock(&p->lock);
+        fn(arg, task);
+        pthread_mutex_lock(&p->lock);
+        if (++p->tasks_done == p->n_tasks) pthread_cond_broadcast(&p->work_done);
+    }
+}
+
+static void *sf__pool_worker(void *user)
+{
+    sf_thread_pool *p = (sf_thread_pool *)user;
+    unsigned seen = 0;
+    pthread_mutex_lock(&p->lock);
+    for (;;) {
+        while (!p->quit && p->generation == seen) pthread_cond_wait(&p->work_ready, &p->lock);
+        if (p->quit) break;
+        seen = p->generation;
+        sf__pool_drain(p);
+    }
+    pthread_mutex_unlock(&p->lock);
+    return NULL;
+}
+
+SFDEF sf_thread_pool *sf_thread_pool_create(int n_threads)
+{
+    sf_thread_pool *p;
+    int i;
+    if (n_threads < 1) n_threads = 1;
+    p = (sf_thread_pool *)SF_MALLOC(sizeof *p);
+    if (!p) return NULL;
+    memset(p, 0, sizeof *p);
+    p->n_threads = n_threads;
+    pthread_mutex_init(&p->lock, NULL);
+    pthread_cond_init(&p->work_ready, NULL);
+    pthread_cond_init(&p->work_done, NULL);
+    if (n_threads > 1) {
+        p->workers = (pthread_t *)SF_MALLOC(sizeof(pthread_t) * (size_t)(n_threads - 1));
+        if (!p->workers) { p->n_threads = 1; return p; }
+        for (i = 0; i < n_threads - 1; i++)
+            if (pthread_create(&p->workers[i], NULL, sf__pool_worker, p) != 0) break;
+        p->n_threads = i + 1; /* fewer workers if the system refused some */
+    }
+    return p;
+}
+
+SFDEF void sf_thread_pool_destroy(sf_thread_pool *p)
+{
+    int i;
+    if (!p) return;
+    pthread_mutex_lock(&p->lock);
+    p->quit = 1;
+    pthread_cond_broadcast(&p->work_ready);
+    pthread_mutex_unlock(&p->lock);
+    for (i = 0; i < p->n_threads - 1; i++) pthread_join(p->workers[i], NULL);
+    pthread_mutex_destroy(&p->lock);
+    pthread_cond_destroy(&p->work_ready);
+    pthread_cond_destroy(&p->work_done);
+    SF_FREE(p->workers);
+    SF_FREE(p);
+}
+
+SFDEF int sf_thread_pool_size(const sf_thread_pool *p) { return p ? p->n_threads : 1; }
+
+SFDEF void sf_thread_pool_parallel_for(void *user, int n_tasks, sf_task_fn fn, void *arg)
+{
+    sf_thread_pool *p = (sf_thread_pool *)user;
+    int i;
+    if (!p || p->n_threads <= 1 || n_tasks <= 1) {
+        for (i = 0; i < n_tasks; i++) fn(arg, i);
+        return;
+    }
+    pthread_mutex_lock(&p->lock);
+    p->fn = fn;
+    p->arg = arg;
+    p->n_tasks = n_tasks;
+    p->next_task = 0;
+    p->tasks_done = 0;
+    p->generation++;
+    pthread_cond_broadcast(&p->work_ready);
+    sf__pool_drain(p);
+    while (p->tasks_done < p->n_tasks) pthread_cond_wait(&p->work_done, &p->lock);
+    p->n_tasks = 0;
+    pthread_mutex_unlock(&p->lock);
+}
+
+SFDEF void sf_context_set_thread_pool(sf_context *ctx, sf_thread_pool *pool)
+{
+    ctx->parallel_for = pool ? sf_thread_pool_parallel_for : NULL;
+    ctx->parallel_user = pool;
+}
+#endif /* SF_THREADS */
+
+/* ============================================================================================== */
+/* === tensor & autograd ======================================================================== */
+/* ============================================================================================== */
+
+static size_t sf__shape_size(int ndim, const int *shape)
+{
+    size_t n = 1;
+    int i;
+    for (i = 0; i < ndim; i++) n *= (size_t)shape[i];
+    return n;
+}
+
+/* Validates a shape given by a caller: rank, non-negative dims, no size overflow. */
+static sf_result sf__check_shape(sf_context *ctx, const char *who, int ndim, const int *shape)
+{
+    size_t n = 1;
+    int i;
+    if (ndim < 0 || ndim > SF_MAX_DIMS)
+        return sf_error(ctx, SF_ERR_SHAPE, "%s: %d dimensions (at most %d)", who, ndim, SF_MAX_DIMS);
+    if (ndim > 0 && !shape) return sf_error(ctx, SF_ERR_INVALID, "%s: shape is NULL", who);
+    for (i = 0; i < ndim; i++) {
+        if (shape[i] < 0) return sf_error(ctx, SF_ERR_SHAPE, "%s: dimension %d is negative (%d)", who, i, shape[i]);
+        if (!sf__mul_size(n, (size_t)shape[i], &n) || n > SIZE_MAX / 8)
+            return sf_error(ctx, SF_ERR_NOMEM, "%s: shape is too large", who);
+    }
+    return SF_OK;
+}
+
+SFDEF const char *sf_tensor_shape_str(const sf_tensor *t, char *buf, size_t cap)
+{
+    size_t len = 0;
+    int i;
+    if (!cap) return buf;
+    buf[0] = 0;
+    len += (size_t)snprintf(buf + len, cap - len, "(");
+    for (i = 0; t && i < t->ndim && len < cap; i++)
+        len += (size_t)snprintf(buf + len, cap - len, i ? ", %d" : "%d", t->shape[i]);
+    if (len < cap) snprintf(buf + len, cap - len, ")");
+    return buf;
+}
+
+SFDEF sf_tensor *sf_tensor_create(sf_context *ctx, int ndim, const int *shape, int requires_grad)
+{
+    sf_tensor *t;
+    size_t n;
+    if (sf__check_shape(ctx, "sf_tensor_create", ndim, shape) != SF_OK) return NULL;
+    n = sf__shape_size(ndim, shape);
+    t = (sf_tensor *)sf__calloc(ctx, 1, sizeof *t);
+    if (!t) return NULL;
+    t->ndim = ndim;
+    if (ndim) memcpy(t->shape, shape, sizeof(int) * (size_t)ndim);
+    t->size = n;
+    t->owned = 1;
+    t->requires_grad = requires_grad != 0;
+    t->data = (float *)sf__calloc(ctx, n, sizeof(float));
+    if (t->data && requires_grad) t->grad = (float *)sf__calloc(ctx, n, sizeof(float));
+    if (!t->data || (requires_grad && !t->grad)) {
+        sf_tensor_destroy(t);
+        return NULL;
+    }
+    return t;
+}
+
+SFDEF void sf_tensor_destroy(sf_tensor *t)
+{
+    if (!t || !t->owned) return;
+    SF_FREE(t->data);
+    SF_FREE(t->grad);
+    SF_FREE(t);
+}
+
+SFDEF void sf_tensor_fill(sf_tensor *t, float value)
+{
+    size_t i;
+    for (i = 0; i < t->size; i++) t->data[i] = value;
+}
+
+SFDEF void sf_tensor_zero_grad(sf_tensor *t)
+{
+    if (t && t->grad) memset(t->grad, 0, t->size * sizeof(float));
+}
+
+SFDEF int sf_tensor_same_shape(const sf_tensor *a, const sf_tensor *b)
+{
+    int i;
+    if (a->ndim != b->ndim) return 0;
+    for (i = 0; i < a->ndim; i++)
+        if (a->shape[i] != b->shape[i]) return 0;
+    return 1;
+}
+
+/* --- arena ------------------------------------------------------------------------------------ */
+typedef struct sf__arena_block {
+    struct sf__arena_block *next;
+    size_t size, used;
+    unsigned char *base;        /* 64-byte aligned start */
+} sf__arena_block;
+
+#define SF__ARENA_MIN_BLOCK ((size_t)1 << 20)
+
+static sf__arena_block *sf__arena_block_new(size_t size)
+{
+    size_t total;
+    sf__arena_block *b;
+    if (!sf__add_size(size, sizeof(sf__arena_block) + 64, &total)) return NULL;
+    b = (sf__arena_block *)SF_MALLOC(total);
+    if (!b) return NULL;
+    b->next = NULL;
+    b->size = size;
+    b->used = 0;
+    b->base = (unsigned char *)(((uintptr_t)(b + 1) + 63) & ~(uintptr_t)63);
+    return b;
+}
+
+SFDEF void *sf_arena_alloc(sf_arena *a, size_t bytes)
+{
+    sf__arena_block *b = a->blocks;
+    size_t need;
+    if (!sf__add_size(bytes, 63, &need)) return NULL;
+    need &= ~(size_t)63;
+    if (!b || b->size - b->used < need) {
+        size_t size = b ? b->size * 2 : SF__ARENA_MIN_BLOCK;
+        if (size < need) size = need;
+        b = sf__arena_block_new(size);
+        if (!b) return NULL;
+        b->next = a->blocks;
+        a->blocks = b;
+    }
+    b->used += need;
+    a->used += need;
+    if (a->used > a->peak) a->peak = a->used;
+    return b->base + b->used - need;
+}
+
+SFDEF void sf_arena_reset(sf_arena *a)
+{
+    sf__arena_block *b = a->blocks;
+    if (b && b->next) {
+        /* several blocks: replace them by one that holds everything, so the next step runs
+           without allocating (and touches the same pages again) */
+        size_t total = 0;
+        while (b) {
+            sf__arena_block *next = b->next;
+            total += b->size;
+            SF_FREE(b);
+            b = next;
+        }
+        a->blocks = sf__arena_block_new(total); /* NULL is fine: allocation retries later */
+    } else if (b) {
+        b->used = 0;
+    }
+    a->used = 0;
+}
+
+SFDEF void sf_arena_release(sf_arena *a)
+{
+    sf__arena_block *b = a->blocks;
+    while (b) {
+        sf__arena_block *next = b->next;
+        SF_FREE(b);
+        b = next;
+    }
+    a->blocks = NULL;
+    a->used = a->peak = 0;
+}
+
+/* --- tape ------------------------------------------------------------------------------------- */
+typedef struct sf__node sf__node;
+typedef void (*sf__backward_fn)(sf_tape *t, sf__node *n);
+struct sf__node {
+    sf__node *prev;
+    sf__backward_fn backward;
+    sf_tensor *out;
+    sf_tensor *in[3];
+    float f[2];        /* op parameters (slope, temperature, ...) */
+    int i[4];          /* op parameters (axis, flags, counts) */
+    void *aux;         /* saved data (indices, argmax, norms, input lists) */
+};
+
+SFDEF void sf_tape_init(sf_tape *t, sf_context *ctx)
+{
+    memset(t, 0, sizeof *t);
+    t->ctx = ctx;
+}
+
+SFDEF void sf_tape_reset(sf_tape *t)
+{
+    sf_arena_reset(&t->arena);
+    t->last = NULL;
+    t->n_nodes = 0;
+    t->error = SF_OK;
+}
+
+SFDEF void sf_tape_release(sf_tape *t)
+{
+    sf_arena_release(&t->arena);
+    t->last = NULL;
+    t->n_nodes = 0;
+}
+
+/* Records the first error of the tape (the context keeps the message). */
+static void *sf__fail(sf_tape *t, sf_result r, const char *fmt, ...)
+{
+    if (t->error == SF_OK) {
+        va_list ap;
+        t->error = r;
+        t->ctx->result = r;
+        va_start(ap, fmt);
+        vsnprintf(t->ctx->message, sizeof t->ctx->message, fmt, ap);
+        va_end(ap);
+    }
+    return NULL;
+}
+
+static void *sf__talloc(sf_tape *t, size_t count, size_t elem)
+{
+    size_t bytes;
+    void *p = NULL;
+    if (sf__mul_size(count, elem, &bytes)) p = sf_arena_alloc(&t->arena, bytes);
+    if (!p) sf__fail(t, SF_ERR_NOMEM, "tape arena: out of memory for %lu x %lu bytes",
+                     (unsigned long)count, (unsigned long)elem);
+    return p;
+}
+
+static sf_tensor *sf__new(sf_tape *t, int ndim, const int *shape)
+{
+    sf_tensor *x;
+    size_t n;
+    if (sf__check_shape(t->ctx, "tensor", ndim, shape) != SF_OK)
+        return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
+    n = sf__shape_size(ndim, shape);
+    x = (sf_tensor *)sf__talloc(t, 1, sizeof *x);
+    if (!x) return NULL;
+    memset(x, 0, sizeof *x);
+    x->data = (float *)sf__talloc(t, n ? n : 1, sizeof(float));
+    if (!x->data) return NULL;
+    x->ndim = ndim;
+    if (ndim) memcpy(x->shape, shape, sizeof(int) * (size_t)ndim);
+    x->size = n;
+    return x;
+}
+
+static sf_tensor *sf__new_like(sf_tape *t, const sf_tensor *x) { return sf__new(t, x->ndim, x->shape); }
+
+SFDEF sf_tensor *sf_tape_tensor(sf_tape *t, int ndim, const int *shape) { return sf__new(t, ndim, shape); }
+
+SFDEF sf_tensor *sf_tape_zeros(sf_tape *t, int ndim, const int *shape)
+{
+    sf_tensor *x = sf__new(t, ndim, shape);
+    if (x) memset(x->data, 0, x->size * sizeof(float));
+    return x;
+}
+
+SFDEF sf_tensor *sf_tape_from(sf_tape *t, int ndim, const int *shape, const float *data)
+{
+    sf_tensor *x = sf__new(t, ndim, shape);
+    if (x && data) memcpy(x->data, data, x->size * sizeof(float));
+    return x;
+}
+
+SFDEF int32_t *sf_tape_ints(sf_tape *t, size_t count)
+{
+    return (int32_t *)sf__talloc(t, count ? count : 1, sizeof(int32_t));
+}
+
+/* Adds a node for out when an input needs a gradient; returns it (NULL: nothing recorded, or
+   an allocation failure, which sets the tape's error). */
+static sf__node *sf__record(sf_tape *t, sf_tensor *out, sf__backward_fn bw, sf_tensor *a,
+                            sf_tensor *b, sf_tensor *c)
+{
+    sf__node *n;
+    int need = (a && a->requires_grad) || (b && b->requires_grad) || (c && c->requires_grad);
+    if (t->no_grad || !need) return NULL;
+    n = (sf__node *)sf__talloc(t, 1, sizeof *n);
+    if (!n) return NULL;
+    memset(n, 0, sizeof *n);
+    n->prev = t->last;
+    n->backward = bw;
+    n->out = out;
+    n->in[0] = a;
+    n->in[1] = b;
+    n->in[2] = c;
+    out->requires_grad = 1;
+    t->last = n;
+    t->n_nodes++;
+    return n;
+}
+
+/* Gradient buffer of x during backward (NULL when x needs none); zeroed on first use. */
+static float *sf__grad(sf_tape *t, sf_tensor *x)
+{
+    if (!x || !x->requires_grad) return NULL;
+    if (!x->grad) {
+        x->grad = (float *)sf__talloc(t, x->size ? x->size : 1, sizeof(float));
+        if (x->grad) memset(x->grad, 0, x->size * sizeof(float));
+    }
+    return x->grad;
+}
+
+SFDEF sf_result sf_backward_from(sf_tape *t, sf_tensor *y, const float *dy)
+{
+    sf__node *n;
+    float *g;
+    size_t i;
+    if (t->error != SF_OK) return t->error;
+    if (!y) return sf_error(t->ctx, SF_ERR_INVALID, "sf_backward: the output is NULL (an earlier op failed?)");
+    if (!y->requires_grad)
+        return sf_error(t->ctx, SF_ERR_INVALID, "sf_backward: the output does not depend on anything that requires grad");
+    g = sf__grad(t, y);
+    if (!g) return t->error;
+    for (i = 0; i < y->size; i++) g[i] += dy ? dy[i] : 1.0f;
+    for (n = t->last; n && t->error == SF_OK; n = n->prev)
+        if (n->out->grad) n->backward(t, n);
+    return t->error;
+}
+
+SFDEF sf_result sf_backward(sf_tape *t, sf_tensor *loss)
+{
+    if (loss && loss->size != 1) {
+        char s[64];
+        return sf_error(t->ctx, SF_ERR_SHAPE, "sf_backward: the loss must have one element, not %s",
+                        sf_tensor_shape_str(loss, s, sizeof s));
+    }
+    return sf_backward_from(t, loss, NULL);
+}
+
+/* --- elementwise arithmetic ------------------------------------------------------------------- */
+/* A broadcast pairing of a (na values) and b (nb values) over an output of n values: the output
+   is `outer` blocks of `inner` values; operand x reads block o, element j at
+   o * block_x + j * elem_x (strides 0 where it repeats). */
+typedef struct sf__bcast { size_t outer, inner, block_a, elem_a, block_b, elem_b; } sf__bcast;
+
+static int sf__is_trailing(const sf_tensor *small, const sf_tensor *big)
+{
+    int i, lead = 0;
+    while (lead < small->ndim && small->shape[lead] == 1) lead++;
+    if (small->ndim - lead > big->ndim) return 0;
+    for (i = lead; i < small->ndim; i++)
+        if (small->shape[i] != big->shape[big->ndim - small->ndim + i]) return 0;
+    return 1;
+}
+
+static sf__bcast sf__bcast_make(size_t na, size_t nb)
+{
+    sf__bcast c;
+    size_t n = na > nb ? na : nb, small = na < nb ? na : nb;
+    if (small == 1 || na == nb) {
+        c.outer = 1; c.inner = n;
+        c.block_a = c.block_b = 0;
+        c.elem_a = na == 1 && n != 1 ? 0 : 1;
+        c.elem_b = nb == 1 && n != 1 ? 0 : 1;
+    } else {
+        c.outer = small ? n / small : 0; c.inner = small;
+        c.block_a = na == n ? small : 0; c.elem_a = 1;
+        c.block_b = nb == n ? small : 0; c.elem_b = 1;
+    }
+    return c;
+}
+
+enum { SF__ADD, SF__SUB, SF__MUL, SF__DIV };
+
+static void sf__binary_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *a = nd->in[0], *b = nd->in[1], *y = nd->out;
+    float *ga = sf__grad(t, a), *gb = sf__grad(t, b);
+    const float *dy = y->grad;
+    sf__bcast c = sf__bcast_make(a->size, b->size);
+    int op = nd->i[0];
+    size_t o, j;
+    for (o = 0; o < c.outer; o++) {
+        const float *pa = a->data + o * c.block_a, *pb = b->data + o * c.block_b, *py = dy + o * c.inner;
+        float *qa = ga ? ga + o * c.block_a : NULL, *qb = gb ? gb + o * c.block_b : NULL;
+        for (j = 0; j < c.inner; j++) {
+            float av = pa[j * c.elem_a], bv = pb[j * c.elem_b], g = py[j];
+            float da, db;
+            switch (op) {
+            case SF__ADD: da = g; db = g; break;
+            case SF__SUB: da = g; db = -g; break;
+            case SF__MUL: da = g * bv; db = g * av; break;
+            default: da = g / bv; db = -g * av / (bv * bv); break;
+            }
+            if (qa) qa[j * c.elem_a] += da;
+            if (qb) qb[j * c.elem_b] += db;
+        }
+    }
+}
+
+static sf_tensor *sf__binary(sf_tape *t, sf_tensor *a, sf_tensor *b, int op, const char *who)
+{
+    sf_tensor *big, *y;
+    sf__node *nd;
+    sf__bcast c;
+    size_t o, j;
+    if (!a || !b) return NULL;
+    big = a->size >= b->size ? a : b;
+    if (!sf__is_trailing(big == a ? b : a, big)) {
+        char sa[64], sb[64];
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "%s: shapes %s and %s do not broadcast", who,
+                                     sf_tensor_shape_str(a, sa, sizeof sa), sf_tensor_shape_str(b, sb, sizeof sb));
+    }
+    y = sf__new_like(t, big);
+    if (!y) return NULL;
+    c = sf__bcast_make(a->size, b->size);
+    for (o = 0; o < c.outer; o++) {
+        const float *pa = a->data + o * c.block_a, *pb = b->data + o * c.block_b;
+        float *py = y->data + o * c.inner;
+        switch (op) {
+        case SF__ADD: for (j = 0; j < c.inner; j++) py[j] = pa[j * c.elem_a] + pb[j * c.elem_b]; break;
+        case SF__SUB: for (j = 0; j < c.inner; j++) py[j] = pa[j * c.elem_a] - pb[j * c.elem_b]; break;
+        case SF__MUL: for (j = 0; j < c.inner; j++) py[j] = pa[j * c.elem_a] * pb[j * c.elem_b]; break;
+        default: for (j = 0; j < c.inner; j++) py[j] = pa[j * c.elem_a] / pb[j * c.elem_b]; break;
+        }
+    }
+    nd = sf__record(t, y, sf__binary_backward, a, b, NULL);
+    if (nd) nd->i[0] = op;
+    return t->error ? NULL : y;
+}
+
+SFDEF sf_tensor *sf_add(sf_tape *t, sf_tensor *a, sf_tensor *b) { return sf__binary(t, a, b, SF__ADD, "sf_add"); }
+SFDEF sf_tensor *sf_sub(sf_tape *t, sf_tensor *a, sf_tensor *b) { return sf__binary(t, a, b, SF__SUB, "sf_sub"); }
+SFDEF sf_tensor *sf_mul(sf_tape *t, sf_tensor *a, sf_tensor *b) { return sf__binary(t, a, b, SF__MUL, "sf_mul"); }
+SFDEF sf_tensor *sf_div(sf_tape *t, sf_tensor *a, sf_tensor *b) { return sf__binary(t, a, b, SF__DIV, "sf_div"); }
+
+/* --- unary elementwise (also the activations of the layers section) --------------------------- */
+enum { SF__SCALE, SF__RELU, SF__LEAKY, SF__ELU, SF__TANH, SF__SIGMOID, SF__EXP, SF__LOG, SF__SQRT, SF__SQUARE };
+
+static float sf__sigmoidf(float x)
+{
+    if (x >= 0) return 1.0f / (1.0f + expf(-x));
+    else { float e = expf(x); return e / (1.0f + e); }
+}
+
+static void sf__unary_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0], *y = nd->out;
+    float *gx = sf__grad(t, x), p = nd->f[0];
+    const float *dy = y->grad, *xv = x->data, *yv = y->data;
+    size_t i, n = x->size;
+    if (!gx) return;
+    switch (nd->i[0]) {
+    case SF__SCALE: for (i = 0; i < n; i++) gx[i] += dy[i] * p; break;
+    case SF__RELU: for (i = 0; i < n; i++) gx[i] += xv[i] > 0 ? dy[i] : 0.0f; break;
+    case SF__LEAKY: for (i = 0; i < n; i++) gx[i] += xv[i] > 0 ? dy[i] : dy[i] * p; break;
+    case SF__ELU: for (i = 0; i < n; i++) gx[i] += xv[i] > 0 ? dy[i] : dy[i] * (yv[i] + p); break;
+    case SF__TANH: for (i = 0; i < n; i++) gx[i] += dy[i] * (1.0f - yv[i] * yv[i]); break;
+    case SF__SIGMOID: for (i = 0; i < n; i++) gx[i] += dy[i] * yv[i] * (1.0f - yv[i]); break;
+    case SF__EXP: for (i = 0; i < n; i++) gx[i] += dy[i] * yv[i]; break;
+    case SF__LOG: for (i = 0; i < n; i++) gx[i] += dy[i] / xv[i]; break;
+    case SF__SQRT: for (i = 0; i < n; i++) gx[i] += dy[i] * 0.5f / yv[i]; break;
+    default: for (i = 0; i < n; i++) gx[i] += dy[i] * 2.0f * xv[i]; break;
+    }
+}
+
+static sf_tensor *sf__unary(sf_tape *t, sf_tensor *x, int op, float p)
+{
+    sf_tensor *y;
+    sf__node *nd;
+    const float *xv;
+    float *yv;
+    size_t i, n;
+    if (!x) return NULL;
+    y = sf__new_like(t, x);
+    if (!y) return NULL;
+    xv = x->data; yv = y->data; n = x->size;
+    switch (op) {
+    case SF__SCALE: for (i = 0; i < n; i++) yv[i] = xv[i] * p; break;
+    case SF__RELU: for (i = 0; i < n; i++) yv[i] = xv[i] > 0 ? xv[i] : 0.0f; break;
+    case SF__LEAKY: for (i = 0; i < n; i++) yv[i] = xv[i] > 0 ? xv[i] : xv[i] * p; break;
+    case SF__ELU: for (i = 0; i < n; i++) yv[i] = xv[i] > 0 ? xv[i] : p * expm1f(xv[i]); break;
+    case SF__TANH: for (i = 0; i < n; i++) yv[i] = tanhf(xv[i]); break;
+    case SF__SIGMOID: for (i = 0; i < n; i++) yv[i] = sf__sigmoidf(xv[i]); break;
+    case SF__EXP: for (i = 0; i < n; i++) yv[i] = expf(xv[i]); break;
+    case SF__LOG: for (i = 0; i < n; i++) yv[i] = logf(xv[i]); break;
+    case SF__SQRT: for (i = 0; i < n; i++) yv[i] = sqrtf(xv[i]); break;
+    default: for (i = 0; i < n; i++) yv[i] = xv[i] * xv[i]; break;
+    }
+    nd = sf__record(t, y, sf__unary_backward, x, NULL, NULL);
+    if (nd) { nd->i[0] = op; nd->f[0] = p; }
+    return t->error ? NULL : y;
+}
+
+SFDEF sf_tensor *sf_scale(sf_tape *t, sf_tensor *x, float s) { return sf__unary(t, x, SF__SCALE, s); }
+
+/* --- matrix multiply -------------------------------------------------------------------------- */
+/* Goto/BLIS-style blocking: op(B) is packed in KC x NR panels, op(A) in MR x KC micro-panels, and
+   a register-blocked MR x NR micro-kernel runs over them. The k loop order is fixed, so results do
+   not depend on the task split. */
+#if SF__AVX512
+#define SF__MR 14
+#define SF__NR 32
+#elif SF__AVX2
+#define SF__MR 6
+#define SF__NR 16
+#else
+#define SF__MR 4
+#define SF__NR 16
+#endif
+#define SF__KC 384
+#define SF__MC 168          /* a multiple of every MR above */
+#define SF__NC 3072         /* a multiple of every NR above */
+#define SF__MCHUNK 12       /* MC blocks handled per compute phase (bounds the A-pack scratch) */
+#define SF__MIN_TASKS 16    /* split columns too when there are fewer row blocks than this */
+
+/* tile (MR x NR, row-major) = sum over kc of a[k][0..MR) (outer) b[k][0..NR) */
+static void sf__gemm_kernel(int kc, const float *a, const float *b, float *tile)
+{
+#if SF__AVX512
+#define SF__K_DECL(i) __m512 c##i##0 = _mm512_setzero_ps(), c##i##1 = _mm512_setzero_ps();
+#define SF__K_STEP(i) { __m512 ai = _mm512_set1_ps(a[i]); c##i##0 = _mm512_fmadd_ps(ai, b0, c##i##0); \
+                        c##i##1 = _mm512_fmadd_ps(ai, b1, c##i##1); }
+#define SF__K_STORE(i) { _mm512_storeu_ps(tile + (i) * 32, c##i##0); _mm512_storeu_ps(tile + (i) * 32 + 16, c##i##1); }
+    int k;
+    SF__K_DECL(0) SF__K_DECL(1) SF__K_DECL(2) SF__K_DECL(3) SF__K_DECL(4) SF__K_DECL(5) SF__K_DECL(6)
+    SF__K_DECL(7) SF__K_DECL(8) SF__K_DECL(9) SF__K_DECL(10) SF__K_DECL(11) SF__K_DECL(12) SF__K_DECL(13)
+    for (k = 0; k < kc; k++) {
+        __m512 b0 = _mm512_loadu_ps(b), b1 = _mm512_loadu_ps(b + 16);
+        SF__K_STEP(0) SF__K_STEP(1) SF__K_STEP(2) SF__K_STEP(3) SF__K_STEP(4) SF__K_STEP(5) SF__K_STEP(6)
+        SF__K_STEP(7) SF__K_STEP(8) SF__K_STEP(9) SF__K_STEP(10) SF__K_STEP(11) SF__K_STEP(12) SF__K_STEP(13)
+        a += 14;
+        b += 32;
+    }
+    SF__K_STORE(0) SF__K_STORE(1) SF__K_STORE(2) SF__K_STORE(3) SF__K_STORE(4) SF__K_STORE(5) SF__K_STORE(6)
+    SF__K_STORE(7) SF__K_STORE(8) SF__K_STORE(9) SF__K_STORE(10) SF__K_STORE(11) SF__K_STORE(12) SF__K_STORE(13)
+#undef SF__K_DECL
+#undef SF__K_STEP
+#undef SF__K_STORE
+#elif SF__AVX2
+#define SF__K_DECL(i) __m256 c##i##0 = _mm256_setzero_ps(), c##i##1 = _mm256_setzero_ps();
+#define SF__K_STEP(i) { __m256 ai = _mm256_broadcast_ss(a + i); c##i##0 = _mm256_fmadd_ps(ai, b0, c##i##0); \
+                        c##i##1 = _mm256_fmadd_ps(ai, b1, c##i##1); }
+#define SF__K_STORE(i) { _mm256_storeu_ps(tile + (i) * 16, c##i##0); _mm256_storeu_ps(tile + (i) * 16 + 8, c##i##1); }
+    int k;
+    SF__K_DECL(0) SF__K_DECL(1) SF__K_DECL(2) SF__K_DECL(3) SF__K_DECL(4) SF__K_DECL(5)
+    for (k = 0; k < kc; k++) {
+        __m256 b0 = _mm256_loadu_ps(b), b1 = _mm256_loadu_ps(b + 8);
+        SF__K_STEP(0) SF__K_STEP(1) SF__K_STEP(2) SF__K_STEP(3) SF__K_STEP(4) SF__K_STEP(5)
+        a += 6;
+        b += 16;
+    }
+    SF__K_STORE(0) SF__K_STORE(1) SF__K_STORE(2) SF__K_STORE(3) SF__K_STORE(4) SF__K_STORE(5)
+#undef SF__K_DECL
+#undef SF__K_STEP
+#undef SF__K_STORE
+#else
+    float acc[SF__MR][SF__NR];
+    int k, i, j;
+    memset(acc, 0, sizeof acc);
+    for (k = 0; k < kc; k++, a += SF__MR, b += SF__NR)
+        for (i = 0; i < SF__MR; i++)
+            for (j = 0; j < SF__NR; j++) acc[i][j] += a[i] * b[j];
+    memcpy(tile, acc, sizeof acc);
+#endif
+}
+
+typedef struct sf__gemm_job {
+    int trans_a, trans_b, m, n, k, lda, ldb, ldc;
+    const float *a, *b;
+    float *c, alpha, beta;
+    float *bpack, *apack;        /* apack: one MC x KC slot per task */
+    int jc, nc, pc, kc, first;   /* current column block and k block */
+    int ic0, n_ic, n_jg, panels_per_group;
+} sf__gemm_job;
+
+/* Packs op(B)[pc.., jc..] into NR-wide panels; task = one group of 8 panels. */
+static void sf__gemm_pack_b(void *arg, int task)
+{
+    sf__gemm_job *g = (sf__gemm_job *)arg;
+    int n_panels = (g->nc + SF__NR - 1) / SF__NR, p0 = task * 8, p1 = p0 + 8, p, k, j;
+    if (p1 > n_panels) p1 = n_panels;
+    for (p = p0; p < p1; p++) {
+        float *dst = g->bpack + (size_t)p * SF__NR * g->kc;
+        int j0 = g->jc + p * SF__NR, w = g->nc - p * SF__NR < SF__NR ? g->nc - p * SF__NR : SF__NR;
+        for (k = 0; k < g->kc; k++, dst += SF__NR) {
+            if (!g->trans_b) {
+                memcpy(dst, g->b + (size_t)(g->pc + k) * g->ldb + j0, sizeof(float) * (size_t)w);
+            } else {
+                const float *src = g->b + (size_t)j0 * g->ldb + g->pc + k;
+                for (j = 0; j < w; j++) dst[j] = src[(size_t)j * g->ldb];
+            }
+            for (j = w; j < SF__NR; j++) dst[j] = 0.0f;
+        }
+    }
+}
+
+/* One task: rows [i0, i0 + mc) of a row block, columns of one panel group. */
+static void sf__gemm_compute(void *arg, int task)
+{
+    sf__gemm_job *g = (sf__gemm_job *)arg;
+    int ib = task / g->n_jg, jg = task % g->n_jg;
+    int i0 = (g->ic0 + ib) * SF__MC, mc = g->m - i0 < SF__MC ? g->m - i0 : SF__MC;
+    int n_panels = (g->nc + SF__NR - 1) / SF__NR;
+    int p0 = jg * g->panels_per_group, p1 = p0 + g->panels_per_group;
+    float *apack = g->apack + (size_t)task * SF__MC * SF__KC;
+    float tile[SF__MR * SF__NR];
+    int ir, p, k, i, j;
+    if (p1 > n_panels) p1 = n_panels;
+    if (p0 >= p1) return;
+    /* pack A rows i0..i0+mc, k pc..pc+kc into MR-row micro-panels (zero padded) */
+    for (ir = 0; ir < mc; ir += SF__MR) {
+        float *dst = apack + (size_t)ir * g->kc;
+        int h = mc - ir < SF__MR ? mc - ir : SF__MR;
+        for (k = 0; k < g->kc; k++, dst += SF__MR) {
+            if (!g->trans_a) {
+                const float *src = g->a + (size_t)(i0 + ir) * g->lda + g->pc + k;
+                for (i = 0; i < h; i++) dst[i] = src[(size_t)i * g->lda];
+            } else {
+                memcpy(dst, g->a + (size_t)(g->pc + k) * g->lda + i0 + ir, sizeof(float) * (size_t)h);
+            }
+            for (i = h; i < SF__MR; i++) dst[i] = 0.0f;
+        }
+    }
+    for (p = p0; p < p1; p++) {
+        const float *bp = g->bpack + (size_t)p * SF__NR * g->kc;
+        int j0 = g->jc + p * SF__NR, w = g->nc - p * SF__NR < SF__NR ? g->nc - p * SF__NR : SF__NR;
+        for (ir = 0; ir < mc; ir += SF__MR) {
+            int h = mc - ir < SF__MR ? mc - ir : SF__MR;
+            float *crow = g->c + (size_t)(i0 + ir) * g->ldc + j0;
+            sf__gemm_kernel(g->kc, apack + (size_t)ir * g->kc, bp, tile);
+            for (i = 0; i < h; i++) {
+                float *cr = crow + (size_t)i * g->ldc;
+                const float *tr = tile + i * SF__NR;
+                if (!g->first) for (j = 0; j < w; j++) cr[j] += g->alpha * tr[j];
+                else if (g->beta == 0.0f) for (j = 0; j < w; j++) cr[j] = g->alpha * tr[j];
+                else for (j = 0; j < w; j++) cr[j] = g->alpha * tr[j] + g->beta * cr[j];
+            }
+        }
+    }
+}
+
+SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n, int k,
+                         float alpha, const float *a, int lda, const float *b, int ldb,
+                         float beta, float *c, int ldc)
+{
+    sf__gemm_job g;
+    int n_panels_max, max_tasks, i, j;
+    size_t bfloats;
+    float *scratch;
+    if (m < 0 || n < 0 || k < 0) return sf_error(ctx, SF_ERR_INVALID, "sf_sgemm: negative size");
+    if (m == 0 || n == 0) return SF_OK;
+    if (ldc < n || lda < (trans_a ? m : k) || ldb < (trans_b ? k : n))
+        return sf_error(ctx, SF_ERR_INVALID, "sf_sgemm: leading dimension too small");
+    if (k == 0 || alpha == 0.0f) {
+        for (i = 0; i < m; i++)
+            for (j = 0; j < n; j++) c[(size_t)i * ldc + j] = beta == 0.0f ? 0.0f : beta * c[(size_t)i * ldc + j];
+        return SF_OK;
+    }
+    memset(&g, 0, sizeof g);
+    g.trans_a = trans_a; g.trans_b = trans_b; g.m = m; g.n = n; g.k = k;
+    g.a = a; g.b = b; g.c = c; g.lda = lda; g.ldb = ldb; g.ldc = ldc; g.alpha = alpha; g.beta = beta;
+    /* scratch: B pack for one (KC x NC) block, then one A slot per task */
+    n_panels_max = ((n < SF__NC ? n : SF__NC) + SF__NR - 1) / SF__NR;
+    max_tasks = 2 * SF__MIN_TASKS; /* n_ic * n_jg never exceeds this (n_ic <= 12) */
+    if (max_tasks > SF__MCHUNK * n_panels_max) max_tasks = SF__MCHUNK * n_panels_max;
+    bfloats = (size_t)n_panels_max * SF__NR * SF__KC;
+    scratch = sf__scratch(ctx, bfloats + (size_t)max_tasks * SF__MC * SF__KC + 16);
+    if (!scratch) return SF_ERR_NOMEM;
+    g.bpack = scratch;
+    g.apack = scratch + ((bfloats + 15) & ~(size_t)15);
+    for (g.jc = 0; g.jc < n; g.jc += SF__NC) {
+        int n_panels;
+        g.nc = n - g.jc < SF__NC ? n - g.jc : SF__NC;
+        n_panels = (g.nc + SF__NR - 1) / SF__NR;
+        for (g.pc = 0; g.pc < k; g.pc += SF__KC) {
+            int n_ib_total = (m + SF__MC - 1) / SF__MC;
+            g.kc = k - g.pc < SF__KC ? k - g.pc : SF__KC;
+            g.first = g.pc == 0;
+            sf_parallel_run(ctx, (n_panels + 7) / 8, sf__gemm_pack_b, &g);
+            for (g.ic0 = 0; g.ic0 < n_ib_total; g.ic0 += SF__MCHUNK) {
+                g.n_ic = n_ib_total - g.ic0 < SF__MCHUNK ? n_ib_total - g.ic0 : SF__MCHUNK;
+                g.n_jg = (SF__MIN_TASKS + g.n_ic - 1) / g.n_ic;
+                if (g.n_jg > n_panels) g.n_jg = n_panels;
+                if (g.n_ic * g.n_jg > max_tasks) g.n_jg = max_tasks / g.n_ic;
+                if (g.n_jg < 1) g.n_jg = 1;
+                g.panels_per_group = (n_panels + g.n_jg - 1) / g.n_jg;
+                sf_parallel_run(ctx, g.n_ic * g.n_jg, sf__gemm_compute, &g);
+            }
+        }
+    }
+    return SF_OK;
+}
+
+static void sf__matmul_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *a = nd->in[0], *b = nd->in[1], *y = nd->out;
+    int ta = nd->i[0], tb = nd->i[1], m = y->shape[0], n = y->shape[1], k = nd->i[2];
+    float *ga = sf__grad(t, a), *gb = sf__grad(t, b);
+    sf_result r = SF_OK;
+    /* C = op(A) op(B): dop(A) = dC op(B)^T, dop(B) = op(A)^T dC, transposed back when stored so */
+    if (ga && r == SF_OK) {
+        if (!ta) r = sf_sgemm(t->ctx, 0, !tb, m, k, n, 1.0f, y->grad, n, b->data, b->shape[1], 1.0f, ga, k);
+        else r = sf_sgemm(t->ctx, tb, 1, k, m, n, 1.0f, b->data, b->shape[1], y->grad, n, 1.0f, ga, m);
+    }
+    if (gb && r == SF_OK) {
+        if (!tb) r = sf_sgemm(t->ctx, !ta, 0, k, n, m, 1.0f, a->data, a->shape[1], y->grad, n, 1.0f, gb, n);
+        else r = sf_sgemm(t->ctx, 1, ta, n, k, m, 1.0f, y->grad, n, a->data, a->shape[1], 1.0f, gb, k);
+    }
+    if (r != SF_OK) sf__fail(t, r, "%s", t->ctx->message);
+}
+
+SFDEF sf_tensor *sf_matmul(sf_tape *t, sf_tensor *a, sf_tensor *b, int trans_a, int trans_b)
+{
+    int m, k, k2, n, shape[2];
+    sf_tensor *y;
+    sf__node *nd;
+    if (!a || !b) return NULL;
+    if (a->ndim != 2 || b->ndim != 2) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_matmul: operands must be 2-D");
+    m = trans_a ? a->shape[1] : a->shape[0];
+    k = trans_a ? a->shape[0] : a->shape[1];
+    k2 = trans_b ? b->shape[1] : b->shape[0];
+    n = trans_b ? b->shape[0] : b->shape[1];
+    if (k != k2) {
+        char sa[64], sb[64];
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_matmul: %s%s x %s%s: inner sizes %d and %d differ",
+                                     sf_tensor_shape_str(a, sa, sizeof sa), trans_a ? "^T" : "",
+                                     sf_tensor_shape_str(b, sb, sizeof sb), trans_b ? "^T" : "", k, k2);
+    }
+    shape[0] = m; shape[1] = n;
+    y = sf__new(t, 2, shape);
+    if (!y) return NULL;
+    if (sf_sgemm(t->ctx, trans_a, trans_b, m, n, k, 1.0f, a->data, a->shape[1], b->data, b->shape[1],
+                 0.0f, y->data, n) != SF_OK)
+        return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
+    nd = sf__record(t, y, sf__matmul_backward, a, b, NULL);
+    if (nd) { nd->i[0] = trans_a != 0; nd->i[1] = trans_b != 0; nd->i[2] = k; }
+    return t->error ? NULL : y;
+}
+
+/* --- reductions ------------------------------------------------------------------------------- */
+/* Views x as (outer, len, inner) around axis. */
+static int sf__axis_split(sf_tape *t, const sf_tensor *x, int axis, const char *who, size_t *outer,
+                          size_t *len, size_t *inner)
+{
+    int i;
+    if (axis < 0) axis += x->ndim;
+    if (axis < 0 || axis >= x->ndim) {
+        sf__fail(t, SF_ERR_RANGE, "%s: axis out of range for a %d-D tensor", who, x->ndim);
+        return -1;
+    }
+    *outer = 1; *inner = 1;
+    for (i = 0; i < axis; i++) *outer *= (size_t)x->shape[i];
+    for (i = axis + 1; i < x->ndim; i++) *inner *= (size_t)x->shape[i];
+    *len = (size_t)x->shape[axis];
+    return axis;
+}
+
+static void sf__sum_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0];
+    float *gx = sf__grad(t, x), g = nd->out->grad[0] * nd->f[0];
+    size_t i;
+    if (gx) for (i = 0; i < x->size; i++) gx[i] += g;
+}
+
+static sf_tensor *sf__sum_all(sf_tape *t, sf_tensor *x, int mean)
+{
+    sf_tensor *y;
+    sf__node *nd;
+    double s = 0;
+    size_t i;
+    if (!x) return NULL;
+    y = sf__new(t, 0, NULL);
+    if (!y) return NULL;
+    for (i = 0; i < x->size; i++) s += x->data[i];
+    if (mean) s = x->size ? s / (double)x->size : 0.0;
+    y->data[0] = (float)s;
+    nd = sf__record(t, y, sf__sum_backward, x, NULL, NULL);
+    if (nd) nd->f[0] = mean ? (x->size ? 1.0f / (float)x->size : 0.0f) : 1.0f;
+    return t->error ? NULL : y;
+}
+
+SFDEF sf_tensor *sf_sum(sf_tape *t, sf_tensor *x) { return sf__sum_all(t, x, 0); }
+SFDEF sf_tensor *sf_mean(sf_tape *t, sf_tensor *x) { return sf__sum_all(t, x, 1); }
+
+static void sf__sum_axis_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0];
+    float *gx = sf__grad(t, x), f = nd->f[0];
+    const float *dy = nd->out->grad;
+    size_t outer, len, inner, o, l, j;
+    if (!gx) return;
+    sf__axis_split(t, x, nd->i[0], "sum_axis", &outer, &len, &inner);
+    for (o = 0; o < outer; o++)
+        for (l = 0; l < len; l++)
+            for (j = 0; j < inner; j++) gx[(o * len + l) * inner + j] += dy[o * inner + j] * f;
+}
+
+static sf_tensor *sf__sum_axis(sf_tape *t, sf_tensor *x, int axis, int mean, const char *who)
+{
+    int shape[SF_MAX_DIMS], i, nd_out = 0;
+    size_t outer, len, inner, o, l, j;
+    sf_tensor *y;
+    sf__node *nd;
+    float f;
+    if (!x) return NULL;
+    axis = sf__axis_split(t, x, axis, who, &outer, &len, &inner);
+    if (axis < 0) return NULL;
+    for (i = 0; i < x->ndim; i++)
+        if (i != axis) shape[nd_out++] = x->shape[i];
+    y = sf__new(t, nd_out, shape);
+    if (!y) return NULL;
+    f = mean ? (len ? 1.0f / (float)len : 0.0f) : 1.0f;
+    for (o = 0; o < outer; o++) {
+        float *py = y->data + o * inner;
+        for (j = 0; j < inner; j++) py[j] = 0.0f;
+        for (l = 0; l < len; l++) {
+            const float *px = x->data + (o * len + l) * inner;
+            for (j = 0; j < inner; j++) py[j] += px[j];
+        }
+        for (j = 0; j < inner; j++) py[j] *= f;
+    }
+    nd = sf__record(t, y, sf__sum_axis_backward, x, NULL, NULL);
+    if (nd) { nd->i[0] = axis; nd->f[0] = f; }
+    return t->error ? NULL : y;
+}
+
+SFDEF sf_tensor *sf_sum_axis(sf_tape *t, sf_tensor *x, int axis) { return sf__sum_axis(t, x, axis, 0, "sf_sum_axis"); }
+SFDEF sf_tensor *sf_mean_axis(sf_tape *t, sf_tensor *x, int axis) { return sf__sum_axis(t, x, axis, 1, "sf_mean_axis"); }
+
+/* --- shape ops -------------------------------------------------------------------------------- */
+static void sf__accumulate_backward(sf_tape *t, sf__node *nd)
+{
+    /* reshape: same values, other shape */
+    float *gx = sf__grad(t, nd->in[0]);
+    const float *dy = nd->out->grad;
+    size_t i;
+    if (gx) for (i = 0; i < nd->out->size; i++) gx[i] += dy[i];
+}
+
+SFDEF sf_tensor *sf_reshape(sf_tape *t, sf_tensor *x, int ndim, const int *shape)
+{
+    int s[SF_MAX_DIMS], i, infer = -1;
+    size_t known = 1;
+    sf_tensor *y;
+    if (!x) return NULL;
+    if (ndim < 0 || ndim > SF_MAX_DIMS || (ndim && !shape))
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_reshape: bad rank %d", ndim);
+    for (i = 0; i < ndim; i++) {
+        s[i] = shape[i];
+        if (s[i] == -1 && infer < 0) infer = i;
+        else if (s[i] < 0) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_reshape: bad dimension %d", s[i]);
+        else known *= (size_t)s[i];
+    }
+    if (infer >= 0) {
+        if (known == 0 || x->size % known) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_reshape: cannot infer dimension");
+        s[infer] = (int)(x->size / known);
+        known *= (size_t)s[infer];
+    }
+    if (known != x->size) {
+        char sx[64];
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_reshape: %s has %lu values, the new shape %lu",
+                                     sf_tensor_shape_str(x, sx, sizeof sx), (unsigned long)x->size, (unsigned long)known);
+    }
+    y = (sf_tensor *)sf__talloc(t, 1, sizeof *y);
+    if (!y) return NULL;
+    memset(y, 0, sizeof *y);
+    y->data = x->data; /* a view: no op writes into its inputs */
+    y->ndim = ndim;
+    for (i = 0; i < ndim; i++) y->shape[i] = s[i];
+    y->size = x->size;
+    sf__record(t, y, sf__accumulate_backward, x, NULL, NULL);
+    return t->error ? NULL : y;
+}
+
+static void sf__transpose_into(const float *x, float *y, int m, int n, int accumulate)
+{
+    /* y (n, m) = x (m, n)^T, in 32 x 32 tiles to stay in cache */
+    int i0, j0, i, j;
+    for (i0 = 0; i0 < m; i0 += 32)
+        for (j0 = 0; j0 < n; j0 += 32) {
+            int i1 = i0 + 32 < m ? i0 + 32 : m, j1 = j0 + 32 < n ? j0 + 32 : n;
+            for (i = i0; i < i1; i++)
+                for (j = j0; j < j1; j++) {
+                    if (accumulate) y[(size_t)j * m + i] += x[(size_t)i * n + j];
+                    else y[(size_t)j * m + i] = x[(size_t)i * n + j];
+                }
+        }
+}
+
+static void sf__transpose_backward(sf_tape *t, sf__node *nd)
+{
+    float *gx = sf__grad(t, nd->in[0]);
+    if (gx) sf__transpose_into(nd->out->grad, gx, nd->out->shape[0], nd->out->shape[1], 1);
+}
+
+SFDEF sf_tensor *sf_transpose(sf_tape *t, sf_tensor *x)
+{
+    int shape[2];
+    sf_tensor *y;
+    if (!x) return NULL;
+    if (x->ndim != 2) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_transpose: needs a 2-D tensor, got %d-D", x->ndim);
+    shape[0] = x->shape[1]; shape[1] = x->shape[0];
+    y = sf__new(t, 2, shape);
+    if (!y) return NULL;
+    sf__transpose_into(x->data, y->data, x->shape[0], x->shape[1], 0);
+    sf__record(t, y, sf__transpose_backward, x, NULL, NULL);
+    return t->error ? NULL : y;
+}
+
+/* Copies the (outer, len, inner) block of src into dst's (outer, dlen, inner) at offset, or the
+   other way round (gather = 1), accumulating when asked. Serves concat, slice and both backwards. */
+static void sf__block_copy(float *dst, const float *src, size_t outer, size_t len, size_t inner,
+                           size_t big_len, size_t offset, int into_big, int accumulate)
+{
+    size_t o, j, row = len * inner;
+    for (o = 0; o < outer; o++) {
+        float *d;
+        const float *s;
+        if (into_big) { d = dst + (o * big_len + offset) * inner; s = src + o * row; }
+        else { d = dst + o * row; s = src + (o * big_len + offset) * inner; }
+        if (accumulate) for (j = 0; j < row; j++) d[j] += s[j];
+        else memcpy(d, s, row * sizeof(float));
+    }
+}
+
+static void sf__concat_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor **xs = (sf_tensor **)nd->aux, *y = nd->out;
+    int n = nd->i[1], axis = nd->i[0], i;
+    size_t outer, len, inner, offset = 0;
+    sf__axis_split(t, y, axis, "concat", &outer, &len, &inner);
+    for (i = 0; i < n; i++) {
+        float *g = sf__grad(t, xs[i]);
+        size_t li = (size_t)xs[i]->shape[axis];
+        if (g) sf__block_copy(g, y->grad, outer, li, inner, len, offset, 0, 1);
+        offset += li;
+    }
+}
+
+SFDEF sf_tensor *sf_concat(sf_tape *t, sf_tensor **xs, int n, int axis)
+{
+    int shape[SF_MAX_DIMS], i, d, any_grad = 0;
+    size_t outer, len, inner, offset = 0;
+    sf_tensor *y, **saved;
+    sf__node *nd;
+    if (!xs || n < 1) return (sf_tensor *)sf__fail(t, SF_ERR_INVALID, "sf_concat: no inputs");
+    for (i = 0; i < n; i++)
+        if (!xs[i]) return NULL;
+    if (axis < 0) axis += xs[0]->ndim;
+    if (axis < 0 || axis >= xs[0]->ndim) return (sf_tensor *)sf__fail(t, SF_ERR_RANGE, "sf_concat: axis out of range");
+    memcpy(shape, xs[0]->shape, sizeof shape);
+    shape[axis] = 0;
+    for (i = 0; i < n; i++) {
+        if (xs[i]->ndim != xs[0]->ndim) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_concat: input %d has another rank", i);
+        for (d = 0; d < xs[0]->ndim; d++)
+            if (d != axis && xs[i]->shape[d] != xs[0]->shape[d]) {
+                char s0[64], si[64];
+                return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_concat: %s and %s differ outside axis %d",
+                                             sf_tensor_shape_str(xs[0], s0, sizeof s0), sf_tensor_shape_str(xs[i], si, sizeof si), axis);
+            }
+        shape[axis] += xs[i]->shape[axis];
+        any_grad |= xs[i]->requires_grad;
+    }
+    y = sf__new(t, xs[0]->ndim, shape);
+    if (!y) return NULL;
+    sf__axis_split(t, y, axis, "sf_concat", &outer, &len, &inner);
+    for (i = 0; i < n; i++) {
+        size_t li = (size_t)xs[i]->shape[axis];
+        sf__block_copy(y->data, xs[i]->data, outer, li, inner, len, offset, 1, 0);
+        offset += li;
+    }
+    if (!any_grad || t->no_grad) return y;
+    saved = (sf_tensor **)sf__talloc(t, (size_t)n, sizeof *saved);
+    if (!saved) return NULL;
+    memcpy(saved, xs, sizeof *saved * (size_t)n);
+    for (i = 0; i < n && !xs[i]->requires_grad; i++) {}
+    nd = sf__record(t, y, sf__concat_backward, xs[i], NULL, NULL);
+    if (nd) { nd->aux = saved; nd->i[0] = axis; nd->i[1] = n; }
+    return t->error ? NULL : y;
+}
+
+static void sf__slice_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0];
+    float *gx = sf__grad(t, x);
+    size_t outer, len, inner;
+    if (!gx) return;
+    sf__axis_split(t, x, nd->i[0], "slice", &outer, &len, &inner);
+    sf__block_copy(gx, nd->out->grad, outer, (size_t)nd->i[2], inner, len, (size_t)nd->i[1], 1, 1);
+}
+
+SFDEF sf_tensor *sf_slice(sf_tape *t, sf_tensor *x, int axis, int start, int length)
+{
+    int shape[SF_MAX_DIMS];
+    size_t outer, len, inner;
+    sf_tensor *y;
+    sf__node *nd;
+    if (!x) return NULL;
+    axis = sf__axis_split(t, x, axis, "sf_slice", &outer, &len, &inner);
+    if (axis < 0) return NULL;
+    if (start < 0 || length < 0 || (size_t)start + (size_t)length > len)
+        return (sf_tensor *)sf__fail(t, SF_ERR_RANGE, "sf_slice: [%d, %d) outside axis %d of length %lu",
+                                     start, start + length, axis, (unsigned long)len);
+    memcpy(shape, x->shape, sizeof shape);
+    shape[axis] = length;
+    y = sf__new(t, x->ndim, shape);
+    if (!y) return NULL;
+    sf__block_copy(y->data, x->data, outer, (size_t)length, inner, len, (size_t)start, 0, 0);
+    nd = sf__record(t, y, sf__slice_backward, x, NULL, NULL);
+    if (nd) { nd->i[0] = axis; nd->i[1] = start; nd->i[2] = length; }
+    return t->error ? NULL : y;
+}
+
+/* --- row ops: gather, scatter-add, segment max / mean ----------------------------------------- */
+static size_t sf__row_size(const sf_tensor *x) { return x->ndim ? x->size / (x->shape[0] ? (size_t)x->shape[0] : 1) : 1; }
+
+/* Copies an index array into the arena after checking every entry is in [0, limit). */
+static int32_t *sf__copy_indices(sf_tape *t, const int32_t *idx, int n, int limit, const char *who)
+{
+    int32_t *c;
+    int i;
+    if (n < 0 || (n > 0 && !idx)) return (int32_t *)sf__fail(t, SF_ERR_INVALID, "%s: bad index array", who);
+    for (i = 0; i < n; i++)
+        if (idx[i] < 0 || idx[i] >= limit)
+            return (int32_t *)sf__fail(t, SF_ERR_RANGE, "%s: index %d at position %d is outside [0, %d)", who, idx[i], i, limit);
+    c = sf_tape_ints(t, (size_t)n);
+    if (c && n) memcpy(c, idx, sizeof(int32_t) * (size_t)n);
+    return c;
+}
+
+static sf_tensor *sf__rows_like(sf_tape *t, const sf_tensor *x, int rows)
+{
+    int shape[SF_MAX_DIMS];
+    memcpy(shape, x->shape, sizeof shape);
+    shape[0] = rows;
+    return sf__new(t, x->ndim, shape);
+}
+
+/* dst[map[i]] += src[i] over n rows (map NULL: identity), or dst[i] += src[map[i]] when gather. */
+static void sf__rows_add(float *dst, const float *src, const int32_t *map, int n, size_t row, int gather)
+{
+    int i;
+    size_t j;
+    for (i = 0; i < n; i++) {
+        float *d = dst + (size_t)(gather ? i : map[i]) * row;
+        const float *s = src + (size_t)(gather ? map[i] : i) * row;
+        for (j = 0; j < row; j++) d[j] += s[j];
+    }
+}
+
+static void sf__gather_backward(sf_tape *t, sf__node *nd)
+{
+    float *gx = sf__grad(t, nd->in[0]);
+    if (gx) sf__rows_add(gx, nd->out->grad, (const int32_t *)nd->aux, nd->i[0], sf__row_size(nd->in[0]), 0);
+}
+
+SFDEF sf_tensor *sf_gather_rows(sf_tape *t, sf_tensor *x, const int32_t *idx, int n_idx)
+{
+    sf_tensor *y;
+    int32_t *ci;
+    sf__node *nd;
+    size_t row;
+    int i;
+    if (!x) return NULL;
+    if (x->ndim < 1) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_gather_rows: needs at least 1-D");
+    ci = sf__copy_indices(t, idx, n_idx, x->shape[0], "sf_gather_rows");
+    if (!ci) return NULL;
+    y = sf__rows_like(t, x, n_idx);
+    if (!y) return NULL;
+    row = sf__row_size(x);
+    for (i = 0; i < n_idx; i++) memcpy(y->data + (size_t)i * row, x->data + (size_t)ci[i] * row, row * sizeof(float));
+    nd = sf__record(t, y, sf__gather_backward, x, NULL, NULL);
+    if (nd) { nd->aux = ci; nd->i[0] = n_idx; }
+    return t->error ? NULL : y;
+}
+
+static void sf__scatter_backward(sf_tape *t, sf__node *nd)
+{
+    float *gx = sf__grad(t, nd->in[0]);
+    if (gx) sf__rows_add(gx, nd->out->grad, (const int32_t *)nd->aux, nd->in[0]->shape[0], sf__row_size(nd->in[0]), 1);
+}
+
+SFDEF sf_tensor *sf_scatter_add_rows(sf_tape *t, sf_tensor *x, const int32_t *idx, int n_out)
+{
+    sf_tensor *y;
+    int32_t *ci;
+    sf__node *nd;
+    if (!x) return NULL;
+    if (x->ndim < 1 || n_out < 0) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_scatter_add_rows: bad shape");
+    ci = sf__copy_indices(t, idx, x->shape[0], n_out, "sf_scatter_add_rows");
+    if (!ci) return NULL;
+    y = sf__rows_like(t, x, n_out);
+    if (!y) return NULL;
+    memset(y->data, 0, y->size * sizeof(float));
+    sf__rows_add(y->data, x->data, ci, x->shape[0], sf__row_size(x), 0);
+    nd = sf__record(t, y, sf__scatter_backward, x, NULL, NULL);
+    if (nd) nd->aux = ci;
+    return t->error ? NULL : y;
+}
+
+static void sf__segment_max_backward(sf_tape *t, sf__node *nd)
+{
+    float *gx = sf__grad(t, nd->in[0]);
+    const int32_t *arg = (const int32_t *)nd->aux;
+    const float *dy = nd->out->grad;
+    size_t row = sf__row_size(nd->in[0]), i, n = nd->out->size;
+    if (!gx) return;
+    for (i = 0; i < n; i++)
+        if (arg[i] >= 0) gx[(size_t)arg[i] * row + i % row] += dy[i];
+}
+
+SFDEF sf_tensor *sf_segment_max(sf_tape *t, sf_tensor *x, const int32_t *seg, int n_seg)
+{
+    sf_tensor *y;
+    int32_t *ci, *arg;
+    sf__node *nd;
+    size_t row, j;
+    int i;
+    if (!x) return NULL;
+    if (x->ndim < 1 || n_seg < 0) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_segment_max: bad shape");
+    ci = sf__copy_indices(t, seg, x->shape[0], n_seg, "sf_segment_max");
+    if (!ci) return NULL;
+    y = sf__rows_like(t, x, n_seg);
+    if (!y) return NULL;
+    arg = sf_tape_ints(t, y->size);
+    if (!arg) return NULL;
+    row = sf__row_size(x);
+    for (j = 0; j < y->size; j++) arg[j] = -1;
+    for (i = 0; i < x->shape[0]; i++) {
+        const float *px = x->data + (size_t)i * row;
+        float *py = y->data + (size_t)ci[i] * row;
+        int32_t *pa = arg + (size_t)ci[i] * row;
+        for (j = 0; j < row; j++)
+            if (pa[j] < 0 || px[j] > py[j]) { py[j] = px[j]; pa[j] = i; }
+    }
+    for (j = 0; j < y->size; j++)
+        if (arg[j] < 0) y->data[j] = 0.0f;
+    nd = sf__record(t, y, sf__segment_max_backward, x, NULL, NULL);
+    if (nd) nd->aux = arg;
+    return t->error ? NULL : y;
+}
+
+static void sf__segment_mean_backward(sf_tape *t, sf__node *nd)
+{
+    float *gx = sf__grad(t, nd->in[0]);
+    const int32_t *seg = (const int32_t *)nd->aux;
+    const float *inv = (const float *)(seg + nd->in[0]->shape[0]), *dy = nd->out->grad;
+    size_t row = sf__row_size(nd->in[0]), j;
+    int i;
+    if (!gx) return;
+    for (i = 0; i < nd->in[0]->shape[0]; i++) {
+        float *g = gx + (size_t)i * row, w = inv[seg[i]];
+        const float *d = dy + (size_t)seg[i] * row;
+        for (j = 0; j < row; j++) g[j] += d[j] * w;
+    }
+}
+
+SFDEF sf_tensor *sf_segment_mean(sf_tape *t, sf_tensor *x, const int32_t *seg, int n_seg)
+{
+    sf_tensor *y;
+    int32_t *ci;
+    float *inv;
+    sf__node *nd;
+    size_t row, j;
+    int i, n;
+    if (!x) return NULL;
+    if (x->ndim < 1 || n_seg < 0) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_segment_mean: bad shape");
+    n = x->shape[0];
+    for (i = 0; i < n; i++)
+        if (!seg || seg[i] < 0 || seg[i] >= n_seg)
+            return (sf_tensor *)sf__fail(t, SF_ERR_RANGE, "sf_segment_mean: segment of row %d is outside [0, %d)", i, n_seg);
+    /* indices and the inverse counts in one arena block */
+    ci = (int32_t *)sf__talloc(t, (size_t)n + (size_t)n_seg + 1, 4);
+    if (!ci) return NULL;
+    memcpy(ci, seg, sizeof(int32_t) * (size_t)n);
+    inv = (float *)(ci + n);
+    y = sf__rows_like(t, x, n_seg);
+    if (!y) return NULL;
+    memset(y->data, 0, y->size * sizeof(float));
+    for (i = 0; i < n_seg; i++) inv[i] = 0.0f;
+    for (i = 0; i < n; i++) inv[ci[i]] += 1.0f;
+    for (i = 0; i < n_seg; i++) inv[i] = inv[i] > 0 ? 1.0f / inv[i] : 0.0f;
+    row = sf__row_size(x);
+    sf__rows_add(y->data, x->data, ci, n, row, 0);
+    for (i = 0; i < n_seg; i++)
+        for (j = 0; j < row; j++) y->data[(size_t)i * row + j] *= inv[i];
+    nd = sf__record(t, y, sf__segment_mean_backward, x, NULL, NULL);
+    if (nd) nd->aux = ci;
+    return t->error ? NULL : y;
+}
+
+/* ============================================================================================== */
+/* === layers: linear, activations, softmax, losses ============================================= */
+/* ============================================================================================== */
+
+static void sf__linear_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0], *w = nd->in[1], *b = nd->in[2], *y = nd->out;
+    int rows = (int)(x->size / (size_t)w->shape[1]), in = w->shape[1], out = w->shape[0], i, j;
+    float *gx = sf__grad(t, x), *gw = sf__grad(t, w), *gb = sf__grad(t, b);
+    const float *dy = y->grad;
+    sf_result r = SF_OK;
+    if (gx) r = sf_sgemm(t->ctx, 0, 0, rows, in, out, 1.0f, dy, out, w->data, in, 1.0f, gx, in);      /* dx += dy W */
+    if (gw && r == SF_OK) r = sf_sgemm(t->ctx, 1, 0, out, in, rows, 1.0f, dy, out, x->data, in, 1.0f, gw, in); /* dW += dy^T x */
+    if (gb)
+        for (i = 0; i < rows; i++)
+            for (j = 0; j < out; j++) gb[j] += dy[(size_t)i * out + j];
+    if (r != SF_OK) sf__fail(t, r, "%s", t->ctx->message);
+}
+
+SFDEF sf_tensor *sf_linear(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor *b)
+{
+    int shape[SF_MAX_DIMS], rows, in, out, i;
+    sf_tensor *y;
+    if (!x || !w) return NULL;
+    if (w->ndim != 2 || x->ndim < 1 || x->shape[x->ndim - 1] != w->shape[1] ||
+        (b && (b->size != (size_t)w->shape[0]))) {
+        char sx[64], sw[64];
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_linear: input %s does not fit weight %s (out, in)%s",
+                                     sf_tensor_shape_str(x, sx, sizeof sx), sf_tensor_shape_str(w, sw, sizeof sw),
+                                     b && b->size != (size_t)w->shape[0] ? " or the bias" : "");
+    }
+    in = w->shape[1]; out = w->shape[0];
+    rows = in ? (int)(x->size / (size_t)in) : 0;
+    memcpy(shape, x->shape, sizeof shape);
+    shape[x->ndim - 1] = out;
+    y = sf__new(t, x->ndim, shape);
+    if (!y) return NULL;
+    if (sf_sgemm(t->ctx, 0, 1, rows, out, in, 1.0f, x->data, in, w->data, in, 0.0f, y->data, out) != SF_OK)
+        return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
+    if (b)
+        for (i = 0; i < rows; i++) {
+            float *py = y->data + (size_t)i * out;
+            int j;
+            for (j = 0; j < out; j++) py[j] += b->data[j];
+        }
+    sf__record(t, y, sf__linear_backward, x, w, b);
+    return t->error ? NULL : y;
+}
+
+SFDEF sf_tensor *sf_relu(sf_tape *t, sf_tensor *x) { return sf__unary(t, x, SF__RELU, 0.0f); }
+SFDEF sf_tensor *sf_leaky_relu(sf_tape *t, sf_tensor *x, float slope) { return sf__unary(t, x, SF__LEAKY, slope); }
+SFDEF sf_tensor *sf_elu(sf_tape *t, sf_tensor *x, float alpha) { return sf__unary(t, x, SF__ELU, alpha); }
+SFDEF sf_tensor *sf_tanh(sf_tape *t, sf_tensor *x) { return sf__unary(t, x, SF__TANH, 0.0f); }
+SFDEF sf_tensor *sf_sigmoid(sf_tape *t, sf_tensor *x) { return sf__unary(t, x, SF__SIGMOID, 0.0f); }
+SFDEF sf_tensor *sf_exp(sf_tape *t, sf_tensor *x) { return sf__unary(t, x, SF__EXP, 0.0f); }
+SFDEF sf_tensor *sf_log(sf_tape *t, sf_tensor *x) { return sf__unary(t, x, SF__LOG, 0.0f); }
+SFDEF sf_tensor *sf_sqrt(sf_tape *t, sf_tensor *x) { return sf__unary(t, x, SF__SQRT, 0.0f); }
+SFDEF sf_tensor *sf_square(sf_tape *t, sf_tensor *x) { return sf__unary(t, x, SF__SQUARE, 0.0f); }
+
+/* softmax / log_softmax over axis of (outer, len, inner); i[1] = 1 for log_softmax. */
+static void sf__softmax_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0], *y = nd->out;
+    float *gx = sf__grad(t, x), inv_t = nd->f[0];
+    int is_log = nd->i[1];
+    size_t outer, len, inner, o, l, j;
+    if (!gx) return;
+    sf__axis_split(t, x, nd->i[0], "softmax", &outer, &len, &inner);
+    for (o = 0; o < outer; o++)
+        for (j = 0; j < inner; j++) {
+            const float *py = y->data + o * len * inner + j, *pd = y->grad + o * len * inner + j;
+            float *pg = gx + o * len * inner + j;
+            double s = 0;
+            if (is_log) {
+                /* dx = (dy - softmax * sum(dy)) / T */
+                for (l = 0; l < len; l++) s += pd[l * inner];
+                for (l = 0; l < len; l++) pg[l * inner] += (pd[l * inner] - expf(py[l * inner]) * (float)s) * inv_t;
+            } else {
+                /* dx = y * (dy - sum(dy * y)) / T */
+                for (l = 0; l < len; l++) s += (double)pd[l * inner] * py[l * inner];
+                for (l = 0; l < len; l++) pg[l * inner] += py[l * inner] * (pd[l * inner] - (float)s) * inv_t;
+            }
+        }
+}
+
+static sf_tensor *sf__softmax(sf_tape *t, sf_tensor *x, int axis, float temperature, int is_log, const char *who)
+{
+    sf_tensor *y;
+    sf__node *nd;
+    size_t outer, len, inner, o, l, j;
+    float inv_t;
+    if (!x) return NULL;
+    if (temperature == 0.0f) temperature = 1.0f;
+    if (!(temperature > 0.0f) || temperature > FLT_MAX)
+        return (sf_tensor *)sf__fail(t, SF_ERR_RANGE, "%s: temperature must be positive and finite", who);
+    inv_t = 1.0f / temperature;
+    axis = sf__axis_split(t, x, axis, who, &outer, &len, &inner);
+    if (axis < 0) return NULL;
+    y = sf__new_like(t, x);
+    if (!y) return NULL;
+    for (o = 0; o < outer; o++)
+        for (j = 0; j < inner; j++) {
+            const float *px = x->data + o * len * inner + j;
+            float *py = y->data + o * len * inner + j, mx = -FLT_MAX;
+            double s = 0;
+            for (l = 0; l < len; l++) if (px[l * inner] > mx) mx = px[l * inner];
+            for (l = 0; l < len; l++) {
+                float z = (px[l * inner] - mx) * inv_t;
+                py[l * inner] = is_log ? z : expf(z);
+                s += expf(z);
+            }
+            if (is_log) { float ls = (float)log(s); for (l = 0; l < len; l++) py[l * inner] -= ls; }
+            else { float is = (float)(1.0 / s); for (l = 0; l < len; l++) py[l * inner] *= is; }
+        }
+    nd = sf__record(t, y, sf__softmax_backward, x, NULL, NULL);
+    if (nd) { nd->i[0] = axis; nd->i[1] = is_log; nd->f[0] = inv_t; }
+    return t->error ? NULL : y;
+}
+
+SFDEF sf_tensor *sf_softmax(sf_tape *t, sf_tensor *x, int axis, float temperature)
+{ return sf__softmax(t, x, axis, temperature, 0, "sf_softmax"); }
+SFDEF sf_tensor *sf_log_softmax(sf_tape *t, sf_tensor *x, int axis, float temperature)
+{ return sf__softmax(t, x, axis, temperature, 1, "sf_log_softmax"); }
+
+static void sf__l2n_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0], *y = nd->out;
+    float *gx = sf__grad(t, x), eps = nd->f[0];
+    const float *norms = (const float *)nd->aux;
+    size_t d = x->ndim ? (size_t)x->shape[x->ndim - 1] : 1, rows = d ? x->size / d : 0, r, j;
+    if (!gx) return;
+    for (r = 0; r < rows; r++) {
+        const float *py = y->data + r * d, *pd = y->grad + r * d;
+        float *pg = gx + r * d;
+        if (norms[r] > eps) {
+            /* y = x / |x|: dx = (dy - y (y . dy)) / |x| */
+            double s = 0;
+            float inv = 1.0f / norms[r];
+            for (j = 0; j < d; j++) s += (double)py[j] * pd[j];
+            for (j = 0; j < d; j++) pg[j] += (pd[j] - py[j] * (float)s) * inv;
+        } else {
+            for (j = 0; j < d; j++) pg[j] += pd[j] / eps;
+        }
+    }
+}
+
+SFDEF sf_tensor *sf_l2_normalize_rows(sf_tape *t, sf_tensor *x, float eps)
+{
+    sf_tensor *y;
+    sf__node *nd;
+    float *norms;
+    size_t d, rows, r, j;
+    if (!x) return NULL;
+    if (eps == 0.0f) eps = 1e-12f;
+    d = x->ndim ? (size_t)x->shape[x->ndim - 1] : 1;
+    rows = d ? x->size / d : 0;
+    y = sf__new_like(t, x);
+    norms = (float *)sf__talloc(t, rows ? rows : 1, sizeof(float));
+    if (!y || !norms) return NULL;
+    for (r = 0; r < rows; r++) {
+        const float *px = x->data + r * d;
+        double s = 0;
+        float den;
+        for (j = 0; j < d; j++) s += (double)px[j] * px[j];
+        norms[r] = (float)sqrt(s);
+        den = norms[r] > eps ? norms[r] : eps;
+        for (j = 0; j < d; j++) y->data[r * d + j] = px[j] / den;
+    }
+    nd = sf__record(t, y, sf__l2n_backward, x, NULL, NULL);
+    if (nd) { nd->aux = norms; nd->f[0] = eps; }
+    return t->error ? NULL : y;
+}
+
+static sf_tensor *sf__check_same(sf_tape *t, sf_tensor *a, sf_tensor *b, const char *who)
+{
+    if (!a || !b) return NULL;
+    if (!sf_tensor_same_shape(a, b)) {
+        char sa[64], sb[64];
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "%s: shapes %s and %s differ", who,
+                                     sf_tensor_shape_str(a, sa, sizeof sa), sf_tensor_shape_str(b, sb, sizeof sb));
+    }
+    return a;
+}
+
+static void sf__mse_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *a = nd->in[0], *b = nd->in[1];
+    float *ga = sf__grad(t, a), *gb = sf__grad(t, b), g = nd->out->grad[0] * nd->f[0];
+    size_t i;
+    for (i = 0; i < a->size; i++) {
+        float d = 2.0f * g * (a->data[i] - b->data[i]);
+        if (ga) ga[i] += d;
+        if (gb) gb[i] -= d;
+    }
+}
+
+SFDEF sf_tensor *sf_mse(sf_tape *t, sf_tensor *a, sf_tensor *b)
+{
+    sf_tensor *y;
+    sf__node *nd;
+    double s = 0;
+    size_t i;
+    if (!sf__check_same(t, a, b, "sf_mse")) return NULL;
+    y = sf__new(t, 0, NULL);
+    if (!y) return NULL;
+    for (i = 0; i < a->size; i++) { double d = (double)a->data[i] - b->data[i]; s += d * d; }
+    y->data[0] = a->size ? (float)(s / (double)a->size) : 0.0f;
+    nd = sf__record(t, y, sf__mse_backward, a, b, NULL);
+    if (nd) nd->f[0] = a->size ? 1.0f / (float)a->size : 0.0f;
+    return t->error ? NULL : y;
+}
+
+static void sf__bce_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0], *z = nd->in[1];
+    float *gx = sf__grad(t, x), *gz = sf__grad(t, z), g = nd->out->grad[0] * nd->f[0];
+    size_t i;
+    for (i = 0; i < x->size; i++) {
+        if (gx) gx[i] += g * (sf__sigmoidf(x->data[i]) - z->data[i]);
+        if (gz) gz[i] -= g * x->data[i];
+    }
+}
+
+SFDEF sf_tensor *sf_bce_with_logits(sf_tape *t, sf_tensor *x, sf_tensor *z)
+{
+    sf_tensor *y;
+    sf__node *nd;
+    double s = 0;
+    size_t i;
+    if (!sf__check_same(t, x, z, "sf_bce_with_logits")) return NULL;
+    y = sf__new(t, 0, NULL);
+    if (!y) return NULL;
+    for (i = 0; i < x->size; i++) {
+        /* max(x, 0) - x z + log(1 + exp(-|x|)): no overflow for any x */
+        double xv = x->data[i];
+        s += (xv > 0 ? xv : 0) - xv * z->data[i] + log1p(exp(-fabs(xv)));
+    }
+    y->data[0] = x->size ? (float)(s / (double)x->size) : 0.0f;
+    nd = sf__record(t, y, sf__bce_backward, x, z, NULL);
+    if (nd) nd->f[0] = x->size ? 1.0f / (float)x->size : 0.0f;
+    return t->error ? NULL : y;
+}
+
+/* ============================================================================================== */
+/* === optimizers & checkpoints ================================================================= */
+/* ============================================================================================== */
+
+SFDEF sf_tensor *sf_params_add(sf_context *ctx, sf_params *ps, const char *name, int ndim, const int *shape)
+{
+    sf_tensor *t;
+    char *nm;
+    if (!name || !name[0]) { sf_error(ctx, SF_ERR_INVALID, "sf_params_add: empty name"); return NULL; }
+    if (sf_params_find(ps, name)) { sf_error(ctx, SF_ERR_INVALID, "sf_params_add: '%s' already exists", name); return NULL; }
+    if (ps->count == ps->cap) {
+        int cap = ps->cap ? ps->cap * 2 : 16;
+        char **names = (char **)SF_REALLOC(ps->names, sizeof(char *) * (size_t)cap);
+        sf_tensor **ts;
+        if (!names) { sf_error(ctx, SF_ERR_NOMEM, "sf_params_add: out of memory"); return NULL; }
+        ps->names = names;
+        ts = (sf_tensor **)SF_REALLOC(ps->tensors, sizeof(sf_tensor *) * (size_t)cap);
+        if (!ts) { sf_error(ctx, SF_ERR_NOMEM, "sf_params_add: out of memory"); return NULL; }
+        ps->tensors = ts;
+        ps->cap = cap;
+    }
+    nm = sf__strdup(ctx, name);
+    if (!nm) return NULL;
+    t = sf_tensor_create(ctx, ndim, shape, 1);
+    if (!t) { SF_FREE(nm); return NULL; }
+    ps->names[ps->count] = nm;
+    ps->tensors[ps->count] = t;
+    ps->count++;
+    return t;
+}
+
+SFDEF sf_tensor *sf_params_find(const sf_params *ps, const char *name)
+{
+    int i;
+    for (i = 0; i < ps->count; i++)
+        if (strcmp(ps->names[i], name) == 0) return ps->tensors[i];
+    return NULL;
+}
+
+SFDEF void sf_params_zero_grad(sf_params *ps)
+{
+    int i;
+    for (i = 0; i < ps->count; i++) sf_tensor_zero_grad(ps->tensors[i]);
+}
+
+SFDEF size_t sf_params_num_values(const sf_params *ps)
+{
+    size_t n = 0;
+    int i;
+    for (i = 0; i < ps->count; i++) n += ps->tensors[i]->size;
+    return n;
+}
+
+SFDEF void sf_params_free(sf_params *ps)
+{
+    int i;
+    for (i = 0; i < ps->count; i++) { SF_FREE(ps->names[i]); sf_tensor_destroy(ps->tensors[i]); }
+    SF_FREE(ps->names);
+    SF_FREE(ps->tensors);
+    memset(ps, 0, sizeof *ps);
+}
+
+/* --- initializers ----------------------------------------------------------------------------- */
+SFDEF void sf_tensor_fans(const sf_tensor *t, int *fan_in, int *fan_out)
+{
+    int i, rec = 1;
+    if (t->ndim < 2) { *fan_in = *fan_out = (int)t->size; return; }
+    for (i = 2; i < t->ndim; i++) rec *= t->shape[i];
+    *fan_in = t->shape[1] * rec;
+    *fan_out = t->shape[0] * rec;
+}
+
+SFDEF void sf_init_constant(sf_tensor *t, float value) { sf_tensor_fill(t, value); }
+
+SFDEF void sf_init_uniform(sf_tensor *t, sf_rng *rng, float lo, float hi)
+{
+    size_t i;
+    for (i = 0; i < t->size; i++) t->data[i] = lo + (hi - lo) * sf_rng_uniform(rng);
+}
+
+SFDEF void sf_init_normal(sf_tensor *t, sf_rng *rng, float mean, float stddev)
+{
+    size_t i;
+    for (i = 0; i < t->size; i++) t->data[i] = mean + stddev * sf_rng_normal(rng);
+}
+
+SFDEF void sf_init_xavier_uniform(sf_tensor *t, sf_rng *rng)
+{
+    int fi, fo;
+    float a;
+    sf_tensor_fans(t, &fi, &fo);
+    a = fi + fo > 0 ? sqrtf(6.0f / (float)(fi + fo)) : 0.0f;
+    sf_init_uniform(t, rng, -a, a);
+}
+
+SFDEF void sf_init_xavier_normal(sf_tensor *t, sf_rng *rng)
+{
+    int fi, fo;
+    sf_tensor_fans(t, &fi, &fo);
+    sf_init_normal(t, rng, 0.0f, fi + fo > 0 ? sqrtf(2.0f / (float)(fi + fo)) : 0.0f);
+}
+
+SFDEF void sf_init_he_uniform(sf_tensor *t, sf_rng *rng)
+{
+    int fi, fo;
+    float a;
+    sf_tensor_fans(t, &fi, &fo);
+    a = fi > 0 ? sqrtf(6.0f / (float)fi) : 0.0f;
+    sf_init_uniform(t, rng, -a, a);
+}
+
+SFDEF void sf_init_he_normal(sf_tensor *t, sf_rng *rng)
+{
+    int fi, fo;
+    sf_tensor_fans(t, &fi, &fo);
+    sf_init_normal(t, rng, 0.0f, fi > 0 ? sqrtf(2.0f / (float)fi) : 0.0f);
+}
+
+/* --- optimizers ------------------------------------------------------------------------------- */
+#ifndef SF_NO_TRAINING
+static float sf__opt_default(float v, float def) { return v == 0.0f ? def : (v < 0.0f ? 0.0f : v); }
+
+/* One zeroed state tensor per parameter, named prefix + parameter name. */
+static sf_result sf__optimizer_state(sf_context *ctx, sf_optimizer *opt, const char *prefix)
+{
+    int i;
+    char name[512];
+    for (i = 0; i < opt->params->count; i++) {
+        sf_tensor *p = opt->params->tensors[i], *s;
+        if (strlen(prefix) + strlen(opt->params->names[i]) >= sizeof name)
+            return sf_error(ctx, SF_ERR_INVALID, "optimizer: parameter name too long");
+        strcpy(name, prefix);
+        strcat(name, opt->params->names[i]);
+        s = sf_params_add(ctx, &opt->state, name, p->ndim, p->shape);
+        if (!s) return ctx->result;
+        s->requires_grad = 0;
+        SF_FREE(s->grad);
+        s->grad = NULL;
+    }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_optimizer_init_adam(sf_context *ctx, sf_optimizer *opt, sf_params *ps, const sf_adam_options *o)
+{
+    sf_adam_options z;
+    sf_result r;
+    memset(&z, 0, sizeof z);
+    if (!o) o = &z;
+    memset(opt, 0, sizeof *opt);
+    opt->kind = SF_OPTIM_ADAM;
+    opt->lr = sf__opt_default(o->lr, 1e-3f);
+    opt->beta1 = sf__opt_default(o->beta1, 0.9f);
+    opt->beta2 = sf__opt_default(o->beta2, 0.999f);
+    opt->eps = sf__opt_default(o->eps, 1e-8f);
+    opt->weight_decay = sf__opt_default(o->weight_decay, 0.0f);
+    opt->decoupled = o->decoupled;
+    opt->params = ps;
+    if (opt->beta1 >= 1.0f || opt->beta2 >= 1.0f)
+        return sf_error(ctx, SF_ERR_RANGE, "sf_optimizer_init_adam: betas must be below 1");
+    if ((r = sf__optimizer_state(ctx, opt, "adam.m.")) != SF_OK || (r = sf__optimizer_state(ctx, opt, "adam.v.")) != SF_OK) {
+        sf_optimizer_release(opt);
+        return r;
+    }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_optimizer_init_sgd(sf_context *ctx, sf_optimizer *opt, sf_params *ps, const sf_sgd_options *o)
+{
+    sf_sgd_options z;
+    sf_result r;
+    memset(&z, 0, sizeof z);
+    if (!o) o = &z;
+    memset(opt, 0, sizeof *opt);
+    opt->kind = SF_OPTIM_SGD;
+    opt->lr = sf__opt_default(o->lr, 1e-2f);
+    opt->momentum = sf__opt_default(o->momentum, 0.0f);
+    opt->weight_decay = sf__opt_default(o->weight_decay, 0.0f);
+    opt->nesterov = o->nesterov;
+    opt->params = ps;
+    if ((r = sf__optimizer_state(ctx, opt, "sgd.momentum.")) != SF_OK) {
+        sf_optimizer_release(opt);
+        return r;
+    }
+    return SF_OK;
+}
+
+SFDEF void sf_optimizer_step(sf_optimizer *opt)
+{
+    int i, n = opt->params->count;
+    size_t j;
+    float lr = opt->lr, wd = opt->weight_decay;
+    opt->step++;
+    for (i = 0; i < n; i++) {
+        sf_tensor *p = opt->params->tensors[i];
+        float *w = p->data;
+        const float *g = p->grad;
+        if (!g) continue;
+        if (opt->kind == SF_OPTIM_ADAM) {
+            float *m = opt->state.tensors[i]->data, *v = opt->state.tensors[n + i]->data;
+            float b1 = opt->beta1, b2 = opt->beta2, eps = opt->eps;
+            double bc1 = 1.0 - pow(b1, (double)opt->step), bc2 = 1.0 - pow(b2, (double)opt->step);
+            float step_size = (float)(lr / bc1), inv_sqrt_bc2 = (float)(1.0 / sqrt(bc2));
+            for (j = 0; j < p->size; j++) {
+                float gj = g[j];
+                if (wd != 0.0f) {
+                    if (opt->decoupled) w[j] -= lr * wd * w[j];
+                    else gj += wd * w[j];
+                }
+                m[j] = b1 * m[j] + (1.0f - b1) * gj;
+                v[j] = b2 * v[j] + (1.0f - b2) * gj * gj;
+                w[j] -= step_size * m[j] / (sqrtf(v[j]) * inv_sqrt_bc2 + eps);
+            }
+        } else {
+            float *buf = opt->state.tensors[i]->data, mu = opt->momentum;
+            for (j = 0; j < p->size; j++) {
+                float gj = g[j] + wd * w[j];
+                if (mu != 0.0f) {
+                    buf[j] = mu * buf[j] + gj;
+                    gj = opt->nesterov ? gj + mu * buf[j] : buf[j];
+                }
+                w[j] -= lr * gj;
+            }
+        }
+    }
+}
+
+SFDEF void sf_optimizer_release(sf_optimizer *opt)
+{
+    sf_params_free(&opt->state);
+    opt->params = NULL;
+}
+
+SFDEF float sf_clip_grad_norm(sf_params *ps, float max_norm)
+{
+    double s = 0;
+    float norm, coef;
+    int i;
+    size_t j;
+    for (i = 0; i < ps->count; i++) {
+        const sf_tensor *p = ps->tensors[i];
+        if (p->grad) for (j = 0; j < p->size; j++) s += (double)p->grad[j] * p->grad[j];
+    }
+    norm = (float)sqrt(s);
+    coef = max_norm / (norm + 1e-6f);
+    if (coef < 1.0f)
+        for (i = 0; i < ps->count; i++) {
+            sf_tensor *p = ps->tensors[i];
+            if (p->grad) for (j = 0; j < p->size; j++) p->grad[j] *= coef;
+        }
+    return norm;
+}
+#endif /* SF_NO_TRAINING */
+
+SFDEF sf_result sf_lr_schedule_add(sf_context *ctx, sf_lr_schedule *s, int start_epoch, float lr)
+{
+    if (s->n >= SF_MAX_LR_PIECES) return sf_error(ctx, SF_ERR_RANGE, "sf_lr_schedule_add: at most %d pieces", SF_MAX_LR_PIECES);
+    if (s->n && start_epoch <= s->start_epoch[s->n - 1])
+        return sf_error(ctx, SF_ERR_INVALID, "sf_lr_schedule_add: start epochs must increase (%d after %d)",
+                        start_epoch, s->start_epoch[s->n - 1]);
+    s->start_epoch[s->n] = start_epoch;
+    s->lr[s->n] = lr;
+    s->n++;
+    return SF_OK;
+}
+
+SFDEF float sf_lr_schedule_at(const sf_lr_schedule *s, int epoch)
+{
+    int i;
+    float lr;
+    if (s->n == 0) return 0.0f;
+    lr = s->lr[0];
+    for (i = 1; i < s->n; i++)
+        if (epoch >= s->start_epoch[i]) lr = s->lr[i];
+    return lr;
+}
+
+/* --- safetensors ------------------------------------------------------------------------------ */
+/* switches rather than tables: a table of string pointers would be relocatable data */
+SFDEF const char *sf_dtype_name(sf_dtype d)
+{
+    switch (d) {
+    case SF_DTYPE_F32: return "F32";
+    case SF_DTYPE_F64: return "F64";
+    case SF_DTYPE_F16: return "F16";
+    case SF_DTYPE_BF16: return "BF16";
+    case SF_DTYPE_I64: return "I64";
+    case SF_DTYPE_I32: return "I32";
+    case SF_DTYPE_I16: return "I16";
+    case SF_DTYPE_I8: return "I8";
+    case SF_DTYPE_U8: return "U8";
+    case SF_DTYPE_BOOL: return "BOOL";
+    case SF_DTYPE_U16: return "U16";
+    case SF_DTYPE_U32: return "U32";
+    case SF_DTYPE_U64: return "U64";
+    default: return "?";
+    }
+}
+
+SFDEF size_t sf_dtype_size(sf_dtype d)
+{
+    switch (d) {
+    case SF_DTYPE_F64: case SF_DTYPE_I64: case SF_DTYPE_U64: return 8;
+    case SF_DTYPE_F32: case SF_DTYPE_I32: case SF_DTYPE_U32: return 4;
+    case SF_DTYPE_F16: case SF_DTYPE_BF16: case SF_DTYPE_I16: case SF_DTYPE_U16: return 2;
+    case SF_DTYPE_I8: case SF_DTYPE_U8: case SF_DTYPE_BOOL: return 1;
+    default: return 0;
+    }
+}
+
+#define SF__ST_MAX_HEADER ((uint64_t)100 * 1000 * 1000)
+
+/* A strict reader for the JSON subset safetensors headers use. It never recurses: the two
+   levels of objects are walked by hand and unknown values are skipped with a bounded stack. */
+typedef struct sf__json {
+    const char *p, *begin, *end;
+    sf_context *ctx;
+    sf_result err;
+} sf__json;
+
+static int sf__json_fail(sf__json *j, const char *what)
+{
+    if (j->err == SF_OK) {
+        j->err = SF_ERR_FORMAT;
+        sf_error(j->ctx, SF_ERR_FORMAT, "safetensors: bad JSON header at byte %lu: %s",
+                 (unsigned long)(8 + (j->p - j->begin)), what);
+    }
+    return 0;
+}
+
+static void sf__json_ws(sf__json *j)
+{
+    while (j->p < j->end && (*j->p == ' ' || *j->p == '\t' || *j->p == '\n' || *j->p == '\r')) j->p++;
+}
+
+static int sf__json_peek(sf__json *j, char c)
+{
+    sf__json_ws(j);
+    return j->p < j->end && *j->p == c;
+}
+
+static int sf__json_expect(sf__json *j, char c)
+{
+    char msg[32];
+    if (sf__json_peek(j, c)) { j->p++; return 1; }
+    snprintf(msg, sizeof msg, "expected '%c'", c);
+    return sf__json_fail(j, msg);
+}
+
+static int sf__hex4(const char *p, unsigned *v)
+{
+    int i;
+    *v = 0;
+    for (i = 0; i < 4; i++) {
+        char c = p[i];
+        *v <<= 4;
+        if (c >= '0' && c <= '9') *v |= (unsigned)(c - '0');
+        else if (c >= 'a' && c <= 'f') *v |= (unsigned)(c - 'a' + 10);
+        else if (c >= 'A' && c <= 'F') *v |= (unsigned)(c - 'A' + 10);
+        else return 0;
+    }
+    return 1;
+}
+
+/* Decodes a string into out (which has room for the raw length: decoding never grows it);
+   out NULL just skips. Stores the NUL-terminated result and returns its length + 1, or 0. */
+static size_t sf__json_string(sf__json *j, char *out)
+{
+    size_t n = 0;
+    if (!sf__json_expect(j, '"')) return 0;
+    while (j->p < j->end && *j->p != '"') {
+        unsigned char c = (unsigned char)*j->p++;
+        if (c < 0x20) return sf__json_fail(j, "control character in a string");
+        if (c == '\\') {
+            unsigned u, u2;
+            if (j->p >= j->end) break;
+            c = (unsigned char)*j->p++;
+            switch (c) {
+            case '"': case '\\': case '/': break;
+            case 'b': c = '\b'; break;
+            case 'f': c = '\f'; break;
+            case 'n': c = '\n'; break;
+            case 'r': c = '\r'; break;
+            case 't': c = '\t'; break;
+            case 'u':
+                if (j->end - j->p < 4 || !sf__hex4(j->p, &u)) return sf__json_fail(j, "bad \\u escape");
+                j->p += 4;
+                if (u >= 0xD800 && u < 0xDC00) {
+                    if (j->end - j->p < 6 || j->p[0] != '\\' || j->p[1] != 'u' || !sf__hex4(j->p + 2, &u2) ||
+                        u2 < 0xDC00 || u2 >= 0xE000)
+                        return sf__json_fail(j, "unpaired surrogate");
+                    j->p += 6;
+                    u = 0x10000 + ((u - 0xD800) << 10) + (u2 - 0xDC00);
+                } else if (u >= 0xDC00 && u < 0xE000) {
+                    return sf__json_fail(j, "unpaired surrogate");
+                }
+                if (u == 0) return sf__json_fail(j, "NUL in a string");
+                if (out) {
+                    if (u < 0x80) out[n++] = (char)u;
+                    else if (u < 0x800) { out[n++] = (char)(0xC0 | (u >> 6)); out[n++] = (char)(0x80 | (u & 63)); }
+                    else if (u < 0x10000) {
+                        out[n++] = (char)(0xE0 | (u >> 12)); out[n++] = (char)(0x80 | ((u >> 6) & 63));
+                        out[n++] = (char)(0x80 | (u & 63));
+                    } else {
+                        out[n++] = (char)(0xF0 | (u >> 18)); out[n++] = (char)(0x80 | ((u >> 12) & 63));
+                        out[n++] = (char)(0x80 | ((u >> 6) & 63)); out[n++] = (char)(0x80 | (u & 63));
+                    }
+                } else n++;
+                continue;
+            default: return sf__json_fail(j, "bad escape");
+            }
+        }
+        if (out) out[n] = (char)c;
+        n++;
+    }
+    if (j->p >= j->end) return sf__json_fail(j, "unterminated string");
+    j->p++;
+    if (out) out[n] = 0;
+    return n + 1;
+}
+
+static int sf__json_uint(sf__json *j, uint64_t *v)
+{
+    uint64_t x = 0;
+    const char *start;
+    sf__json_ws(j);
+    start = j->p;
+    while (j->p < j->end && *j->p >= '0' && *j->p <= '9') {
+        unsigned d = (unsigned)(*j->p - '0');
+        if (x > (UINT64_MAX - d) / 10) return sf__json_fail(j, "integer too large");
+        x = x * 10 + d;
+        j->p++;
+    }
+    if (j->p == start) return sf__json_fail(j, "expected a non-negative integer");
+    if (j->p - start > 1 && *start == '0') return sf__json_fail(j, "leading zero");
+    if (j->p < j->end && (*j->p == '.' || *j->p == 'e' || *j->p == 'E')) return sf__json_fail(j, "expected an integer");
+    *v = x;
+    return 1;
+}
+
+/* Skips any JSON value (for keys we do not know), nesting at most 64 deep, without recursion. */
+static int sf__json_skip(sf__json *j)
+{
+    char stack[64];
+    int depth = 0;
+    for (;;) {
+        sf__json_ws(j);
+        if (j->p >= j->end) return sf__json_fail(j, "unexpected end");
+        if (*j->p == '{' || *j->p == '[') {
+            char open = *j->p++;
+            if (depth == (int)sizeof stack) return sf__json_fail(j, "nesting too deep");
+            stack[depth++] = open == '{' ? '}' : ']';
+            if (sf__json_peek(j, stack[depth - 1])) { j->p++; depth--; goto value_done; }
+            if (open == '{' && (!sf__json_string(j, NULL) || !sf__json_expect(j, ':'))) return 0;
+            continue;
+        } else if (*j->p == '"') {
+            if (!sf__json_string(j, NULL)) return 0;
+        } else {
+            const char *s = j->p;
+            while (j->p < j->end && (strchr("+-.0123456789eE", *j->p) || (*j->p >= 'a' && *j->p <= 'z'))) j->p++;
+            if (j->p == s) return sf__json_fail(j, "unexpected character");
+        }
+    value_done:
+        if (depth == 0) return 1;
+        if (sf__json_peek(j, ',')) {
+            j->p++;
+            if (stack[depth - 1] == '}' && (!sf__json_string(j, NULL) || !sf__json_expect(j, ':'))) return 0;
+            continue;
+        }
+        if (sf__json_peek(j, stack[depth - 1])) { j->p++; depth--; goto value_done; }
+        return sf__json_fail(j, "expected ',' or a closing bracket");
+    }
+}
+
+static int sf__dtype_from_name(const char *s)
+{
+    int i;
+    for (i = 0; i < SF_DTYPE_COUNT; i++)
+        if (strcmp(s, sf_dtype_name((sf_dtype)i)) == 0) return i;
+    return -1;
+}
+
+typedef struct sf__st_span { uint64_t begin, end; int index; } sf__st_span;
+
+static int sf__span_cmp(const void *a, const void *b)
+{
+    const sf__st_span *x = (const sf__st_span *)a, *y = (const sf__st_span *)b;
+    if (x->begin != y->begin) return x->begin < y->begin ? -1 : 1;
+    if (x->end != y->end) return x->end < y->end ? -1 : 1;
+    return x->index - y->index;
+}
+
+static int sf__name_cmp(const void *a, const void *b)
+{
+    return strcmp((*(const sf_st_tensor *const *)a)->name, (*(const sf_st_tensor *const *)b)->name);
+}
+
+/* Parses one tensor entry {"dtype": .., "shape": [..], "data_offsets": [b, e]} into t. */
+static int sf__st_entry(sf__json *j, sf_st_tensor *t, uint64_t *begin, uint64_t *end, char *scratch)
+{
+    int have_dtype = 0, have_shape = 0, have_offsets = 0;
+    if (!sf__json_expect(j, '{')) return 0;
+    if (!sf__json_peek(j, '}'))
+        for (;;) {
+            if (!sf__json_string(j, scratch) || !sf__json_expect(j, ':')) return 0;
+            if (strcmp(scratch, "dtype") == 0) {
+                int d;
+                if (!sf__json_string(j, scratch)) return 0;
+                d = sf__dtype_from_name(scratch);
+                if (d < 0) {
+                    sf_error(j->ctx, SF_ERR_UNSUPPORTED, "safetensors: tensor '%s' has unsupported dtype '%.32s'", t->name, scratch);
+                    j->err = SF_ERR_UNSUPPORTED;
+                    return 0;
+                }
+                t->dtype = (sf_dtype)d;
+                have_dtype = 1;
+            } else if (strcmp(scratch, "shape") == 0) {
+                uint64_t numel = 1;
+                if (!sf__json_expect(j, '[')) return 0;
+                t->ndim = 0;
+                if (!sf__json_peek(j, ']'))
+                    for (;;) {
+                        uint64_t d;
+                        if (t->ndim == SF_ST_MAX_DIMS) return sf__json_fail(j, "more than 8 dimensions");
+                        if (!sf__json_uint(j, &d)) return 0;
+                        if (d > ((uint64_t)1 << 62) || (d && numel > ((uint64_t)1 << 62) / d))
+                            return sf__json_fail(j, "shape too large");
+                        numel *= d;
+                        t->shape[t->ndim++] = (int64_t)d;
+                        if (sf__json_peek(j, ',')) { j->p++; continue; }
+                        break;
+                    }
+                if (!sf__json_expect(j, ']')) return 0;
+                t->numel = numel;
+                have_shape = 1;
+            } else if (strcmp(scratch, "data_offsets") == 0) {
+                if (!sf__json_expect(j, '[') || !sf__json_uint(j, begin) || !sf__json_expect(j, ',') ||
+                    !sf__json_uint(j, end) || !sf__json_expect(j, ']'))
+                    return 0;
+                have_offsets = 1;
+            } else if (!sf__json_skip(j)) {
+                return 0;
+            }
+            if (sf__json_peek(j, ',')) { j->p++; continue; }
+            break;
+        }
+    if (!sf__json_expect(j, '}')) return 0;
+    if (!have_dtype || !have_shape || !have_offsets) {
+        sf_error(j->ctx, SF_ERR_FORMAT, "safetensors: tensor '%s' lacks %s", t->name,
+                 !have_dtype ? "\"dtype\"" : !have_shape ? "\"shape\"" : "\"data_offsets\"");
+        j->err = SF_ERR_FORMAT;
+        return 0;
+    }
+    return 1;
+}
+
+SFDEF sf_result sf_safetensors_parse(sf_context *ctx, const void *buf, size_t size, sf_safetensors *out)
+{
+    const unsigned char *b = (const unsigned char *)buf;
+    uint64_t hlen = 0, data_size;
+    sf__json j;
+    char *strings = NULL, *sp, *scratch = NULL;
+    sf_st_tensor *ts = NULL;
+    sf__st_span *spans = NULL;
+    const char **mk = NULL, **mv = NULL;
+    int n = 0, cap = 0, nm = 0, mcap = 0, i;
+    const unsigned char *data;
+    memset(out, 0, sizeof *out);
+    if (size < 8) return sf_error(ctx, SF_ERR_FORMAT, "safetensors: %lu bytes, too short for the 8-byte header length", (unsigned long)size);
+    for (i = 7; i >= 0; i--) hlen = (hlen << 8) | b[i];
+    if (hlen > SF__ST_MAX_HEADER) return sf_error(ctx, SF_ERR_FORMAT, "safetensors: header length %llu exceeds 100 MB", (unsigned long long)hlen);
+    if (hlen > size - 8) return sf_error(ctx, SF_ERR_FORMAT, "safetensors: header length %llu runs past the end of the %lu-byte file",
+                                         (unsigned long long)hlen, (unsigned long)size);
+    data = b + 8 + hlen;
+    data_size = size - 8 - hlen;
+    /* decoded strings never exceed the header, so one block of hlen + 1 bytes holds them all */
+    strings = (char *)sf__alloc(ctx, (size_t)hlen + 1, 1);
+    scratch = (char *)sf__alloc(ctx, (size_t)hlen + 1, 1);
+    if (!strings || !scratch) goto fail_nomem;
+    sp = strings;
+    j.begin = j.p = (const char *)b + 8;
+    j.end = j.begin + hlen;
+    j.ctx = ctx;
+    j.err = SF_OK;
+    if (!sf__json_expect(&j, '{')) goto fail;
+    if (!sf__json_peek(&j, '}'))
+        for (;;) {
+            size_t klen = sf__json_string(&j, sp);
+            if (!klen || !sf__json_expect(&j, ':')) goto fail;
+            if (strcmp(sp, "__metadata__") == 0) {
+                if (!sf__json_expect(&j, '{')) goto fail;
+                if (!sf__json_peek(&j, '}'))
+                    for (;;) {
+                        size_t l1, l2;
+                        char *key = sp;
+                        if (nm == mcap) {
+                            int c2 = mcap ? mcap * 2 : 8;
+                            const char **k2 = (const char **)SF_REALLOC((void *)mk, sizeof(char *) * (size_t)c2), **v2;
+                            if (!k2) goto fail_nomem;
+                            mk = k2;
+                            v2 = (const char **)SF_REALLOC((void *)mv, sizeof(char *) * (size_t)c2);
+                            if (!v2) goto fail_nomem;
+                            mv = v2;
+                            mcap = c2;
+                        }
+                        l1 = sf__json_string(&j, key);
+                        if (!l1 || !sf__json_expect(&j, ':')) goto fail;
+                        if (!sf__json_peek(&j, '"')) { sf__json_fail(&j, "metadata values must be strings"); goto fail; }
+                        l2 = sf__json_string(&j, key + l1);
+                        if (!l2) goto fail;
+                        mk[nm] = key;
+                        mv[nm] = key + l1;
+                        nm++;
+                        sp += l1 + l2;
+                        if (sf__json_peek(&j, ',')) { j.p++; continue; }
+                        break;
+                    }
+                if (!sf__json_expect(&j, '}')) goto fail;
+            } else {
+                uint64_t begin = 0, end = 0;
+                if (n == cap) {
+                    int c2 = cap ? cap * 2 : 16;
+                    sf_st_tensor *t2 = (sf_st_tensor *)SF_REALLOC(ts, sizeof(sf_st_tensor) * (size_t)c2);
+                    sf__st_span *s2;
+                    if (!t2) goto fail_nomem;
+                    ts = t2;
+                    s2 = (sf__st_span *)SF_REALLOC(spans, sizeof(sf__st_span) * (size_t)c2);
+                    if (!s2) goto fail_nomem;
+                    spans = s2;
+                    cap = c2;
+                }
+                memset(&ts[n], 0, sizeof ts[n]);
+                ts[n].name = sp;
+                sp += klen;
+                if (!sf__st_entry(&j, &ts[n], &begin, &end, scratch)) goto fail;
+                if (begin > end || end > data_size) {
+                    sf_error(ctx, SF_ERR_FORMAT, "safetensors: tensor '%s' has data_offsets [%llu, %llu] outside the %llu-byte buffer",
+                             ts[n].name, (unsigned long long)begin, (unsigned long long)end, (unsigned long long)data_size);
+                    goto fail_keep;
+                }
+                if (ts[n].numel > UINT64_MAX / 8 || end - begin != ts[n].numel * sf_dtype_size(ts[n].dtype)) {
+                    sf_error(ctx, SF_ERR_FORMAT, "safetensors: tensor '%s' has %llu bytes, its shape and dtype need %llu",
+                             ts[n].name, (unsigned long long)(end - begin), (unsigned long long)(ts[n].numel * sf_dtype_size(ts[n].dtype)));
+                    goto fail_keep;
+                }
+                ts[n].data = data + begin;
+                ts[n].nbytes = (size_t)(end - begin);
+                spans[n].begin = begin;
+                spans[n].end = end;
+                spans[n].index = n;
+                n++;
+            }
+            if (sf__json_peek(&j, ',')) { j.p++; continue; }
+            break;
+        }
+    if (!sf__json_expect(&j, '}')) goto fail;
+    sf__json_ws(&j);
+    if (j.p != j.end) { sf__json_fail(&j, "trailing bytes after the header object"); goto fail; }
+    /* the buffer must be covered exactly: sorted spans touch end to begin */
+    if (n) {
+        uint64_t at = 0;
+        qsort(spans, (size_t)n, sizeof *spans, sf__span_cmp);
+        for (i = 0; i < n; i++) {
+            if (spans[i].begin != at) {
+                sf_error(ctx, SF_ERR_FORMAT, "safetensors: tensor '%s' %s at byte %llu of the buffer",
+                         ts[spans[i].index].name, spans[i].begin < at ? "overlaps another" : "leaves a hole before it",
+                         (unsigned long long)spans[i].begin);
+                goto fail_keep;
+            }
+            at = spans[i].end;
+        }
+        if (at != data_size) {
+            sf_error(ctx, SF_ERR_FORMAT, "safetensors: %llu bytes after the last tensor", (unsigned long long)(data_size - at));
+            goto fail_keep;
+        }
+        /* unique names (reuse the span array's memory for the sort by name) */
+        {
+            const sf_st_tensor **by_name = (const sf_st_tensor **)SF_MALLOC(sizeof(void *) * (size_t)n);
+            if (!by_name) goto fail_nomem;
+            for (i = 0; i < n; i++) by_name[i] = &ts[i];
+            qsort((void *)by_name, (size_t)n, sizeof *by_name, sf__name_cmp);
+            for (i = 1; i < n; i++)
+                if (strcmp(by_name[i]->name, by_name[i - 1]->name) == 0) {
+                    sf_error(ctx, SF_ERR_FORMAT, "safetensors: tensor '%s' appears twice", by_name[i]->name);
+                    SF_FREE((void *)by_name);
+                    goto fail_keep;
+                }
+            SF_FREE((void *)by_name);
+        }
+    } else if (data_size != 0) {
+        sf_error(ctx, SF_ERR_FORMAT, "safetensors: %llu data bytes but no tensors", (unsigned long long)data_size);
+        goto fail_keep;
+    }
+    SF_FREE(spans);
+    SF_FREE(scratch);
+    out->n_tensors = n;
+    out->tensors = ts;
+    out->n_meta = nm;
+    out->meta_keys = mk;
+    out->meta_values = mv;
+    out->strings = strings;
+    return SF_OK;
+fail_nomem:
+    sf_error(ctx, SF_ERR_NOMEM, "safetensors: out of memory");
+    goto fail_keep;
+fail:
+    if (j.err == SF_OK) sf_error(ctx, SF_ERR_FORMAT, "safetensors: bad header");
+fail_keep:
+    SF_FREE(strings);
+    SF_FREE(scratch);
+    SF_FREE(ts);
+    SF_FREE(spans);
+    SF_FREE((void *)mk);
+    SF_FREE((void *)mv);
+    return ctx->result != SF_OK ? ctx->result : SF_ERR_FORMAT;
+}
+
+SFDEF void sf_safetensors_free(sf_safetensors *st)
+{
+    SF_FREE(st->tensors);
+    SF_FREE((void *)st->meta_keys);
+    SF_FREE((void *)st->meta_values);
+    SF_FREE(st->strings);
+    SF_FREE(st->owned);
+    memset(st, 0, sizeof *st);
+}
+
+SFDEF const sf_st_tensor *sf_safetensors_find(const sf_safetensors *st, const char *name)
+{
+    int i;
+    for (i = 0; i < st->n_tensors; i++)
+        if (strcmp(st->tensors[i].name, name) == 0) return &st->tensors[i];
+    return NULL;
+}
+
+SFDEF const char *sf_safetensors_meta(const sf_safetensors *st, const char *key)
+{
+    int i;
+    for (i = 0; i < st->n_meta; i++)
+        if (strcmp(st->meta_keys[i], key) == 0) return st->meta_values[i];
+    return NULL;
+}
+
+static uint64_t sf__le(const unsigned char *p, int bytes)
+{
+    uint64_t v = 0;
+    int i;
+    for (i = bytes - 1; i >= 0; i--) v = (v << 8) | p[i];
+    return v;
+}
+
+static float sf__half_to_float(unsigned h)
+{
+    unsigned sign = (h >> 15) & 1, e = (h >> 10) & 31, m = h & 1023;
+    float v;
+    if (e == 0) v = ldexpf((float)m, -24);
+    else if (e == 31) v = m ? NAN : INFINITY;
+    else v = ldexpf((float)(m | 1024), (int)e - 25);
+    return sign ? -v : v;
+}
+
+static float sf__bits_to_float(uint32_t u)
+{
+    float f;
+    memcpy(&f, &u, 4);
+    return f;
+}
+
+SFDEF sf_result sf_safetensors_read_f32(sf_context *ctx, const sf_st_tensor *t, float *dst, size_t count)
+{
+    size_t i, es = sf_dtype_size(t->dtype);
+    const unsigned char *p = t->data;
+    if (count != t->numel)
+        return sf_error(ctx, SF_ERR_SHAPE, "safetensors: tensor '%s' has %llu values, %lu requested",
+                        t->name, (unsigned long long)t->numel, (unsigned long)count);
+    for (i = 0; i < count; i++, p += es) {
+        uint64_t u = sf__le(p, (int)es);
+        float v;
+        switch (t->dtype) {
+        case SF_DTYPE_F32: v = sf__bits_to_float((uint32_t)u); break;
+        case SF_DTYPE_F64: { double d; memcpy(&d, &u, 8); v = (float)d; break; }
+        case SF_DTYPE_F16: v = sf__half_to_float((unsigned)u); break;
+        case SF_DTYPE_BF16: v = sf__bits_to_float((uint32_t)u << 16); break;
+        case SF_DTYPE_I64: v = (float)(int64_t)u; break;
+        case SF_DTYPE_I32: v = (float)(int32_t)(uint32_t)u; break;
+        case SF_DTYPE_I16: v = (float)(int16_t)(uint16_t)u; break;
+        case SF_DTYPE_I8: v = (float)(int8_t)(uint8_t)u; break;
+        default: v = (float)u; break; /* unsigned and bool */
+        }
+        dst[i] = v;
+    }
+    return SF_OK;
+}
+
+/* A growable byte string for building headers. */
+typedef struct sf__str { char *s; size_t len, cap; int failed; } sf__str;
+
+static void sf__str_put(sf__str *b, const char *s, size_t n)
+{
+    if (b->failed) return;
+    if (b->len + n + 1 > b->cap) {
+        size_t cap = b->cap ? b->cap : 256;
+        char *p;
+        while (cap < b->len + n + 1) cap *= 2;
+        p = (char *)SF_REALLOC(b->s, cap);
+        if (!p) { b->failed = 1; return; }
+        b->s = p;
+        b->cap = cap;
+    }
+    memcpy(b->s + b->len, s, n);
+    b->len += n;
+    b->s[b->len] = 0;
+}
+static void sf__str_cat(sf__str *b, const char *s) { sf__str_put(b, s, strlen(s)); }
+static void sf__str_json(sf__str *b, const char *s)
+{
+    sf__str_put(b, "\"", 1);
+    for (; *s; s++) {
+        unsigned char c = (unsigned char)*s;
+        char esc[8];
+        if (c == '"' || c == '\\') { esc[0] = '\\'; esc[1] = (char)c; sf__str_put(b, esc, 2); }
+        else if (c < 0x20) { snprintf(esc, sizeof esc, "\\u%04x", c); sf__str_put(b, esc, 6); }
+        else sf__str_put(b, (const char *)&c, 1);
+    }
+    sf__str_put(b, "\"", 1);
+}
+
+static int sf__is_little_endian(void)
+{
+    uint32_t one = 1;
+    unsigned char c;
+    memcpy(&c, &one, 1);
+    return c == 1;
+}
+
+SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, void *user,
+                                             const sf_st_write_item *items, int n_items,
+                                             const char *const *meta, int n_meta)
+{
+    sf__str h;
+    uint64_t offset = 0, hlen;
+    unsigned char len8[8];
+    char num[64];
+    int i, d;
+    memset(&h, 0, sizeof h);
+    sf__str_cat(&h, "{");
+    if (n_meta > 0) {
+        sf__str_cat(&h, "\"__metadata__\":{");
+        for (i = 0; i < n_meta; i++) {
+            if (i) sf__str_cat(&h, ",");
+            sf__str_json(&h, meta[2 * i]);
+            sf__str_cat(&h, ":");
+            sf__str_json(&h, meta[2 * i + 1]);
+        }
+        sf__str_cat(&h, "}");
+    }
+    for (i = 0; i < n_items; i++) {
+        const sf_st_write_item *it = &items[i];
+        uint64_t numel = 1;
+        if (!it->name || strcmp(it->name, "__metadata__") == 0 || it->ndim < 0 || it->ndim > SF_ST_MAX_DIMS) {
+            SF_FREE(h.s);
+            return sf_error(ctx, SF_ERR_INVALID, "safetensors: item %d has a bad name or rank", i);
+        }
+        if (n_meta > 0 || i) sf__str_cat(&h, ",");
+        sf__str_json(&h, it->name);
+        sf__str_cat(&h, ":{\"dtype\":\"F32\",\"shape\":[");
+        for (d = 0; d < it->ndim; d++) {
+            snprintf(num, sizeof num, d ? ",%d" : "%d", it->shape[d]);
+            sf__str_cat(&h, num);
+            numel *= (uint64_t)it->shape[d];
+        }
+        snprintf(num, sizeof num, "],\"data_offsets\":[%llu,%llu]}", (unsigned long long)offset,
+                 (unsigned long long)(offset + numel * 4));
+        sf__str_cat(&h, num);
+        offset += numel * 4;
+    }
+    sf__str_cat(&h, "}");
+    while (!h.failed && h.len % 8) sf__str_cat(&h, " "); /* data starts 8-byte aligned */
+    if (h.failed) { SF_FREE(h.s); return sf_error(ctx, SF_ERR_NOMEM, "safetensors: out of memory for the header"); }
+    hlen = h.len;
+    for (i = 0; i < 8; i++) len8[i] = (unsigned char)(hlen >> (8 * i));
+    if (fn(user, len8, 8) || fn(user, h.s, h.len)) { SF_FREE(h.s); return sf_error(ctx, SF_ERR_IO, "safetensors: write failed"); }
+    SF_FREE(h.s);
+    for (i = 0; i < n_items; i++) {
+        const sf_st_write_item *it = &items[i];
+        size_t numel = 1, done = 0;
+        for (d = 0; d < it->ndim; d++) numel *= (size_t)it->shape[d];
+        if (sf__is_little_endian()) {
+            if (numel && fn(user, it->data, numel * 4)) return sf_error(ctx, SF_ERR_IO, "safetensors: write failed");
+        } else {
+            unsigned char chunk[4096];
+            while (done < numel) {
+                size_t m = numel - done < 1024 ? numel - done : 1024, q;
+                for (q = 0; q < m; q++) {
+                    uint32_t u;
+                    memcpy(&u, it->data + done + q, 4);
+                    chunk[4 * q] = (unsigned char)u; chunk[4 * q + 1] = (unsigned char)(u >> 8);
+                    chunk[4 * q + 2] = (unsigned char)(u >> 16); chunk[4 * q + 3] = (unsigned char)(u >> 24);
+                }
+                if (fn(user, chunk, 4 * m)) return sf_error(ctx, SF_ERR_IO, "safetensors: write failed");
+                done += m;
+            }
+        }
+    }
+    return SF_OK;
+}
+
+/* --- checkpoints ------------------------------------------------------------------------------ */
+static const char *sf__optim_kind_name(sf_optimizer_kind k) { return k == SF_OPTIM_ADAM ? "adam" : "sgd"; }
+
+SFDEF sf_result sf_checkpoint_save_to_func(sf_context *ctx, sf_write_fn fn, void *user, const sf_params *ps,
+                                           const sf_optimizer *opt, const char *const *meta, int n_meta)
+{
+    int n_state = opt ? opt->state.count : 0, n_items = ps->count + n_state, i, nm = 0;
+    sf_st_write_item *items;
+    const char **kv;
+    char vals[9][40];
+    sf_result r;
+    if (n_meta < 0 || (n_meta && !meta)) return sf_error(ctx, SF_ERR_INVALID, "sf_checkpoint_save: bad metadata");
+    items = (sf_st_write_item *)sf__alloc(ctx, (size_t)n_items + 1, sizeof *items);
+    kv = (const char **)sf__alloc(ctx, 2 * ((size_t)n_meta + 16), sizeof(char *));
+    if (!items || !kv) { SF_FREE(items); SF_FREE((void *)kv); return SF_ERR_NOMEM; }
+    for (i = 0; i < n_items; i++) {
+        const sf_params *src = i < ps->count ? ps : &opt->state;
+        int k = i < ps->count ? i : i - ps->count;
+        items[i].name = src->names[k];
+        items[i].data = src->tensors[k]->data;
+        items[i].ndim = src->tensors[k]->ndim;
+        items[i].shape = src->tensors[k]->shape;
+    }
+    for (i = 0; i < n_meta; i++) { kv[2 * nm] = meta[2 * i]; kv[2 * nm + 1] = meta[2 * i + 1]; nm++; }
+    kv[2 * nm] = "shapeflow.version"; kv[2 * nm + 1] = SF_VERSION; nm++;
+    if (opt) {
+        const char *keys[8] = {"optim.step", "optim.lr", "optim.beta1", "optim.beta2", "optim.eps",
+                               "optim.weight_decay", "optim.momentum", "optim.flags"};
+        snprintf(vals[0], sizeof vals[0], "%lld", (long long)opt->step);
+        snprintf(vals[1], sizeof vals[1], "%.9g", opt->lr);
+        snprintf(vals[2], sizeof vals[2], "%.9g", opt->beta1);
+        snprintf(vals[3], sizeof vals[3], "%.9g", opt->beta2);
+        snprintf(vals[4], sizeof vals[4], "%.9g", opt->eps);
+        snprintf(vals[5], sizeof vals[5], "%.9g", opt->weight_decay);
+        snprintf(vals[6], sizeof vals[6], "%.9g", opt->momentum);
+        snprintf(vals[7], sizeof vals[7], "%s%s", opt->decoupled ? "decoupled" : "", opt->nesterov ? "nesterov" : "");
+        kv[2 * nm] = "optim.kind"; kv[2 * nm + 1] = sf__optim_kind_name(opt->kind); nm++;
+        for (i = 0; i < 8; i++) { kv[2 * nm] = keys[i]; kv[2 * nm + 1] = vals[i]; nm++; }
+    }
+    r = sf_safetensors_write_to_func(ctx, fn, user, items, n_items, kv, nm);
+    SF_FREE(items);
+    SF_FREE((void *)kv);
+    return r;
+}
+
+/* Checks that every tensor of ps is in st with its shape; copies them only if all are. */
+static sf_result sf__load_params(sf_context *ctx, const sf_safetensors *st, sf_params *ps, const char *what)
+{
+    int i, pass, d;
+    for (pass = 0; pass < 2; pass++)
+        for (i = 0; i < ps->count; i++) {
+            sf_tensor *p = ps->tensors[i];
+            const sf_st_tensor *e = sf_safetensors_find(st, ps->names[i]);
+            int same = e && e->ndim == p->ndim;
+            for (d = 0; same && d < p->ndim; d++) same = e->shape[d] == p->shape[d];
+            if (pass == 0) {
+                char s[64];
+                if (!e) return sf_error(ctx, SF_ERR_FORMAT, "checkpoint: %s tensor '%s' is missing", what, ps->names[i]);
+                if (!same) return sf_error(ctx, SF_ERR_SHAPE, "checkpoint: %s tensor '%s' has another shape than %s",
+                                           what, ps->names[i], sf_tensor_shape_str(p, s, sizeof s));
+                if (e->dtype != SF_DTYPE_F32 && e->dtype != SF_DTYPE_F64 && e->dtype != SF_DTYPE_F16 && e->dtype != SF_DTYPE_BF16)
+                    return sf_error(ctx, SF_ERR_UNSUPPORTED, "checkpoint: %s tensor '%s' has dtype %s, not a float type",
+                                    what, ps->names[i], sf_dtype_name(e->dtype));
+            } else {
+                sf_safetensors_read_f32(ctx, e, p->data, p->size);
+            }
+        }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_checkpoint_load_memory(sf_context *ctx, const void *buf, size_t size, sf_params *ps, sf_optimizer *opt)
+{
+    sf_safetensors st;
+    sf_result r = sf_safetensors_parse(ctx, buf, size, &st);
+    if (r != SF_OK) return r;
+    if (opt) {
+        const char *kind = sf_safetensors_meta(&st, "optim.kind"), *step = sf_safetensors_meta(&st, "optim.step");
+        char *end = NULL;
+        long long s = step ? strtoll(step, &end, 10) : -1;
+        if (!kind || strcmp(kind, sf__optim_kind_name(opt->kind)) != 0)
+            r = sf_error(ctx, SF_ERR_FORMAT, "checkpoint: no %s optimizer state (optim.kind is %s)",
+                         sf__optim_kind_name(opt->kind), kind ? kind : "missing");
+        else if (!step || !end || *end || s < 0)
+            r = sf_error(ctx, SF_ERR_FORMAT, "checkpoint: bad optim.step '%s'", step ? step : "(missing)");
+        /* validate everything before changing anything */
+        if (r == SF_OK) {
+            r = sf__load_params(ctx, &st, ps, "parameter");
+            if (r == SF_OK) r = sf__load_params(ctx, &st, &opt->state, "optimizer");
+            if (r == SF_OK) opt->step = s;
+        }
+    } else {
+        r = sf__load_params(ctx, &st, ps, "parameter");
+    }
+    sf_safetensors_free(&st);
+    return r;
+}
+
+/* --- files ------------------------------------------------------------------------------------ */
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_read_file(sf_context *ctx, const char *path, unsigned char **data, size_t *size)
+{
+    FILE *f = fopen(path, "rb");
+    unsigned char *buf = NULL;
+    size_t len = 0, cap = 0;
+    *data = NULL;
+    *size = 0;
+    if (!f) return sf_error(ctx, SF_ERR_IO, "%s: cannot open for reading", path);
+    for (;;) {
+        size_t got;
+        if (len == cap) {
+            size_t nc = cap ? cap * 2 : 65536;
+            unsigned char *nb;
+            if (nc < cap) { fclose(f); SF_FREE(buf); return sf_error(ctx, SF_ERR_NOMEM, "%s: file too large", path); }
+            nb = (unsigned char *)SF_REALLOC(buf, nc);
+            if (!nb) { fclose(f); SF_FREE(buf); return sf_error(ctx, SF_ERR_NOMEM, "%s: out of memory reading the file", path); }
+            buf = nb;
+            cap = nc;
+        }
+        got = fread(buf + len, 1, cap - len, f);
+        len += got;
+        if (got == 0) break;
+    }
+    if (ferror(f)) { fclose(f); SF_FREE(buf); return sf_error(ctx, SF_ERR_IO, "%s: read error", path); }
+    fclose(f);
+    *data = buf;
+    *size = len;
+    return SF_OK;
+}
+
+static int sf__file_write(void *user, const void *data, size_t size)
+{
+    return fwrite(data, 1, size, (FILE *)user) != size;
+}
+
+SFDEF sf_result sf_write_file_atomic(sf_context *ctx, const char *path, sf_produce_fn produce, void *user)
+{
+    char tmp[4096];
+    FILE *f = NULL;
+    int attempt;
+    sf_result r;
+    size_t plen = strlen(path);
+    if (plen + 32 > sizeof tmp) return sf_error(ctx, SF_ERR_INVALID, "%s: path too long", path);
+    /* a fresh temp name next to the target (same file system, so rename is atomic); "x" never
+       opens an existing file, so no file of the user's is clobbered */
+    for (attempt = 0; attempt < 100 && !f; attempt++) {
+        snprintf(tmp, sizeof tmp, "%s.sf-partial-%d", path, attempt);
+        f = fopen(tmp, "wbx");
+    }
+    if (!f) return sf_error(ctx, SF_ERR_IO, "%s: cannot create a temporary file next to it", path);
+    r = produce(ctx, sf__file_write, f, user);
+    if (fflush(f) != 0 || ferror(f)) {
+        if (r == SF_OK) r = sf_error(ctx, SF_ERR_IO, "%s: write failed (disk full?)", path);
+    }
+    if (fclose(f) != 0 && r == SF_OK) r = sf_error(ctx, SF_ERR_IO, "%s: write failed on close", path);
+    if (r != SF_OK) { remove(tmp); return r; }
+#ifdef _WIN32
+    remove(path); /* Windows rename does not replace */
+#endif
+    if (rename(tmp, path) != 0) {
+        remove(tmp);
+        return sf_error(ctx, SF_ERR_IO, "%s: cannot rename the temporary file into place", path);
+    }
+    return SF_OK;
+}
+
+typedef struct sf__st_write_args { const sf_st_write_item *items; int n_items; const char *const *meta; int n_meta; } sf__st_write_args;
+static sf_result sf__produce_st(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    sf__st_write_args *a = (sf__st_write_args *)user;
+    return sf_safetensors_write_to_func(ctx, fn, fn_user, a->items, a->n_items, a->meta, a->n_meta);
+}
+
+SFDEF sf_result sf_safetensors_write_file(sf_context *ctx, const char *path, const sf_st_write_item *items,
+                                          int n_items, const char *const *meta, int n_meta)
+{
+    sf__st_write_args a;
+    a.items = items; a.n_items = n_items; a.meta = meta; a.n_meta = n_meta;
+    return sf_write_file_atomic(ctx, path, sf__produce_st, &a);
+}
+
+SFDEF sf_result sf_safetensors_load_file(sf_context *ctx, const char *path, sf_safetensors *out)
+{
+    unsigned char *buf;
+    size_t size;
+    sf_result r = sf_read_file(ctx, path, &buf, &size);
+    memset(out, 0, sizeof *out);
+    if (r != SF_OK) return r;
+    r = sf_safetensors_parse(ctx, buf, size, out);
+    if (r != SF_OK) {
+        char msg[sizeof ctx->message];
+        memcpy(msg, ctx->message, sizeof msg);
+        SF_FREE(buf);
+        return sf_error(ctx, r, "%s: %s", path, msg);
+    }
+    out->owned = buf;
+    return SF_OK;
+}
+
+typedef struct sf__ckpt_args { const sf_params *ps; const sf_optimizer *opt; const char *const *meta; int n_meta; } sf__ckpt_args;
+static sf_result sf__produce_ckpt(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    sf__ckpt_args *a = (sf__ckpt_args *)user;
+    return sf_checkpoint_save_to_func(ctx, fn, fn_user, a->ps, a->opt, a->meta, a->n_meta);
+}
+
+SFDEF sf_result sf_checkpoint_save(sf_context *ctx, const char *path, const sf_params *ps, const sf_optimizer *opt,
+                                   const char *const *meta, int n_meta)
+{
+    sf__ckpt_args a;
+    a.ps = ps; a.opt = opt; a.meta = meta; a.n_meta = n_meta;
+    return sf_write_file_atomic(ctx, path, sf__produce_ckpt, &a);
+}
+
+SFDEF sf_result sf_checkpoint_load(sf_context *ctx, const char *path, sf_params *ps, sf_optimizer *opt)
+{
+    unsigned char *buf;
+    size_t size;
+    sf_result r = sf_read_file(ctx, path, &buf, &size);
+    if (r != SF_OK) return r;
+    r = sf_checkpoint_load_memory(ctx, buf, size, ps, opt);
+    SF_FREE(buf);
+    if (r != SF_OK) {
+        char msg[sizeof ctx->message];
+        memcpy(msg, ctx->message, sizeof msg);
+        return sf_error(ctx, r, "%s: %s", path, msg);
+    }
+    return SF_OK;
+}
+#endif /* SF_NO_STDIO */
+
+/* --- gradient checking ------------------------------------------------------------------------ */
+#ifndef SF_NO_TRAINING
+static double sf__gc_eval(sf_tape *t, sf_gradcheck_fn fn, void *user, sf_tensor **inputs, const float *r, size_t n, int *ok)
+{
+    sf_tensor *y;
+    double s = 0;
+    size_t i;
+    sf_tape_reset(t);
+    t->no_grad = 1;
+    y = fn(t, inputs, user);
+    t->no_grad = 0;
+    if (!y || y->size != n) { *ok = 0; return 0; }
+    for (i = 0; i < n; i++) s += (double)r[i] * y->data[i];
+    return s;
+}
+
+SFDEF sf_result sf_gradcheck(sf_context *ctx, sf_gradcheck_fn fn, void *user, sf_tensor **inputs, int n_inputs,
+                             const sf_gradcheck_options *o, sf_gradcheck_report *rep)
+{
+    sf_gradcheck_options z;
+    sf_tape t;
+    sf_tensor *y;
+    sf_rng rng;
+    float *r = NULL, **analytic;
+    double h, atol, rtol;
+    int i, max_per, ok = 1;
+    size_t n, q;
+    sf_result res = SF_OK;
+    memset(&z, 0, sizeof z);
+    if (!o) o = &z;
+    memset(rep, 0, sizeof *rep);
+    h = o->step > 0 ? o->step : 1e-3;
+    atol = o->atol > 0 ? o->atol : 1e-3;
+    rtol = o->rtol > 0 ? o->rtol : 1e-2;
+    max_per = o->max_per_input > 0 ? o->max_per_input : 64;
+    sf_rng_seed(&rng, o->seed, 7);
+    analytic = (float **)sf__calloc(ctx, (size_t)n_inputs + 1, sizeof(float *));
+    if (!analytic) return SF_ERR_NOMEM;
+    sf_tape_init(&t, ctx);
+    y = fn(&t, inputs, user);
+    if (!y) { res = ctx->result ? ctx->result : SF_ERR_INVALID; goto done; }
+    n = y->size;
+    r = (float *)sf__alloc(ctx, n ? n : 1, sizeof(float));
+    if (!r) { res = SF_ERR_NOMEM; goto done; }
+    for (q = 0; q < n; q++) r[q] = 2.0f * sf_rng_uniform(&rng) - 1.0f;
+    for (i = 0; i < n_inputs; i++) sf_tensor_zero_grad(inputs[i]);
+    if ((res = sf_backward_from(&t, y, r)) != SF_OK) goto done;
+    for (i = 0; i < n_inputs; i++) {
+        analytic[i] = (float *)sf__alloc(ctx, inputs[i]->size ? inputs[i]->size : 1, sizeof(float));
+        if (!analytic[i]) { res = SF_ERR_NOMEM; goto done; }
+        if (inputs[i]->grad) memcpy(analytic[i], inputs[i]->grad, inputs[i]->size * sizeof(float));
+        else memset(analytic[i], 0, inputs[i]->size * sizeof(float));
+    }
+    for (i = 0; i < n_inputs && ok; i++) {
+        sf_tensor *x = inputs[i];
+        size_t count = x->size <= (size_t)max_per ? x->size : (size_t)max_per, c;
+        for (c = 0; c < count && ok; c++) {
+            size_t idx = x->size <= (size_t)max_per ? c : sf_rng_below(&rng, (uint32_t)(x->size > 0xffffffffu ? 0xffffffffu : x->size));
+            float orig = x->data[idx], xp = (float)(orig + h), xm = (float)(orig - h);
+            double lp, lm, num, ana = analytic[i][idx], err;
+            x->data[idx] = xp;
+            lp = sf__gc_eval(&t, fn, user, inputs, r, n, &ok);
+            x->data[idx] = xm;
+            lm = sf__gc_eval(&t, fn, user, inputs, r, n, &ok);
+            x->data[idx] = orig;
+            /* the float perturbation actually applied, not the nominal 2h */
+            num = (lp - lm) / ((double)xp - (double)xm);
+            err = fabs(num - ana);
+            rep->checked++;
+            if (err > atol + rtol * (fabs(num) > fabs(ana) ? fabs(num) : fabs(ana))) rep->failed++;
+            if (err > rep->max_abs_err || rep->checked == 1) {
+                rep->max_abs_err = err;
+                rep->worst_input = i;
+                rep->worst_index = idx;
+                rep->worst_analytic = ana;
+                rep->worst_numeric = num;
+            }
+        }
+    }
+    if (!ok) res = sf_error(ctx, SF_ERR_INVALID, "sf_gradcheck: the function failed on a perturbed input");
+done:
+    for (i = 0; i < n_inputs; i++) SF_FREE(analytic[i]);
+    SF_FREE((void *)analytic);
+    SF_FREE(r);
+    sf_tape_release(&t);
+    return res;
+}
+#endif /* SF_NO_TRAINING */
+
+#endif /* SHAPEFLOW_IMPLEMENTATION_DONE */
+#endif /* SHAPEFLOW_IMPLEMENTATION */

@@ -1,0 +1,54 @@
+/* A minimal test harness: each RUN prints "PASS name" or "FAIL name"; tests/run.sh counts them.
+   Mutable statics are fine here: this is a test program, not the library. */
+#ifndef SF_TEST_H
+#define SF_TEST_H
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+
+static int sft_failed_cases, sft_passed_cases, sft_case_failed;
+
+#define CHECK(cond)                                                                          \
+    do {                                                                                     \
+        if (!(cond)) {                                                                       \
+            printf("  check failed at %s:%d: %s\n", __FILE__, __LINE__, #cond);              \
+            sft_case_failed = 1;                                                             \
+        }                                                                                    \
+    } while (0)
+
+#define CHECK_NEAR(a, b, tol)                                                                \
+    do {                                                                                     \
+        double sft_a = (double)(a), sft_b = (double)(b);                                     \
+        if (!(fabs(sft_a - sft_b) <= (tol))) {                                               \
+            printf("  check failed at %s:%d: %s = %.9g, %s = %.9g (tolerance %g)\n",         \
+                   __FILE__, __LINE__, #a, sft_a, #b, sft_b, (double)(tol));                 \
+            sft_case_failed = 1;                                                             \
+        }                                                                                    \
+    } while (0)
+
+#define RUN(fn)                                                                              \
+    do {                                                                                     \
+        sft_case_failed = 0;                                                                 \
+        fn();                                                                                \
+        printf("%s %s\n", sft_case_failed ? "FAIL" : "PASS", #fn);                           \
+        fflush(stdout);                                                                      \
+        if (sft_case_failed) sft_failed_cases++; else sft_passed_cases++;                    \
+    } while (0)
+
+#define TEST_MAIN_END() return sft_failed_cases ? 1 : 0
+
+/* Largest |a - b| over n values. */
+#if defined(__GNUC__) || defined(__clang__)
+__attribute__((unused))
+#endif
+static double sft_max_diff(const float *a, const float *b, size_t n)
+{
+    double m = 0;
+    size_t i;
+    for (i = 0; i < n; i++) {
+        double d = fabs((double)a[i] - (double)b[i]);
+        if (d > m || d != d) m = d != d ? 1e30 : d;
+    }
+    return m;
+}
+#endif
