@@ -1287,16 +1287,25 @@ SFDEF sf_tensor *sf_scale(sf_tape *t, sf_tensor *x, float s) { return sf__unary(
 #if SF__AVX512
 #define SF__MR 14
 #define SF__NR 32
+#define SF__MC_DEFAULT 56
 #elif SF__AVX2
 #define SF__MR 6
 #define SF__NR 16
+#define SF__MC_DEFAULT 60
 #else
 #define SF__MR 4
 #define SF__NR 16
+#define SF__MC_DEFAULT 56
 #endif
-#define SF__KC 384
-#define SF__MC 168          /* a multiple of every MR above */
-#define SF__NC 3072         /* a multiple of every NR above */
+/* Block sizes measured on Zen 5 (bench matmul at 1024 and 2048): a long KC amortizes the C
+   updates, a short MC keeps each task's A block in L2. Overridable for other machines. */
+#ifndef SF__KC
+#define SF__KC 1024
+#endif
+#ifndef SF__MC
+#define SF__MC SF__MC_DEFAULT   /* a multiple of MR */
+#endif
+#define SF__NC 2048         /* a multiple of every NR above */
 #define SF__MCHUNK 12       /* MC blocks handled per compute phase (bounds the A-pack scratch) */
 #define SF__MIN_TASKS 16    /* split columns too when there are fewer row blocks than this */
 
@@ -1389,7 +1398,7 @@ static void sf__gemm_compute(void *arg, int task)
     int i0 = (g->ic0 + ib) * SF__MC, mc = g->m - i0 < SF__MC ? g->m - i0 : SF__MC;
     int n_panels = (g->nc + SF__NR - 1) / SF__NR;
     int p0 = jg * g->panels_per_group, p1 = p0 + g->panels_per_group;
-    float *apack = g->apack + (size_t)task * SF__MC * SF__KC;
+    float *apack = g->apack + (size_t)task * SF__MC * (size_t)g->kc;
     float tile[SF__MR * SF__NR];
     int ir, p, k, i, j;
     if (p1 > n_panels) p1 = n_panels;
@@ -1431,7 +1440,7 @@ SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n
                          float beta, float *c, int ldc)
 {
     sf__gemm_job g;
-    int n_panels_max, max_tasks, i, j;
+    int n_panels_max, max_tasks, kc_max, i, j;
     size_t bfloats;
     float *scratch;
     if (m < 0 || n < 0 || k < 0) return sf_error(ctx, SF_ERR_INVALID, "sf_sgemm: negative size");
@@ -1448,10 +1457,11 @@ SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n
     g.a = a; g.b = b; g.c = c; g.lda = lda; g.ldb = ldb; g.ldc = ldc; g.alpha = alpha; g.beta = beta;
     /* scratch: B pack for one (KC x NC) block, then one A slot per task */
     n_panels_max = ((n < SF__NC ? n : SF__NC) + SF__NR - 1) / SF__NR;
-    max_tasks = 2 * SF__MIN_TASKS; /* n_ic * n_jg never exceeds this (n_ic <= 12) */
+    kc_max = k < SF__KC ? k : SF__KC;
+    max_tasks = ctx->parallel_for ? 2 * SF__MIN_TASKS : SF__MCHUNK; /* n_ic * n_jg never exceeds this */
     if (max_tasks > SF__MCHUNK * n_panels_max) max_tasks = SF__MCHUNK * n_panels_max;
-    bfloats = (size_t)n_panels_max * SF__NR * SF__KC;
-    scratch = sf__scratch(ctx, bfloats + (size_t)max_tasks * SF__MC * SF__KC + 16);
+    bfloats = (size_t)n_panels_max * SF__NR * (size_t)kc_max;
+    scratch = sf__scratch(ctx, bfloats + (size_t)max_tasks * SF__MC * (size_t)kc_max + 16);
     if (!scratch) return SF_ERR_NOMEM;
     g.bpack = scratch;
     g.apack = scratch + ((bfloats + 15) & ~(size_t)15);
@@ -1466,7 +1476,10 @@ SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n
             sf_parallel_run(ctx, (n_panels + 7) / 8, sf__gemm_pack_b, &g);
             for (g.ic0 = 0; g.ic0 < n_ib_total; g.ic0 += SF__MCHUNK) {
                 g.n_ic = n_ib_total - g.ic0 < SF__MCHUNK ? n_ib_total - g.ic0 : SF__MCHUNK;
-                g.n_jg = (SF__MIN_TASKS + g.n_ic - 1) / g.n_ic;
+                /* The split never changes the arithmetic (every C tile sums its k blocks in
+                   the same order), so it may follow the threading: serially one task per row
+                   block, in parallel enough tasks to balance the load. */
+                g.n_jg = ctx->parallel_for ? (SF__MIN_TASKS + g.n_ic - 1) / g.n_ic : 1;
                 if (g.n_jg > n_panels) g.n_jg = n_panels;
                 if (g.n_ic * g.n_jg > max_tasks) g.n_jg = max_tasks / g.n_ic;
                 if (g.n_jg < 1) g.n_jg = 1;

@@ -1,0 +1,65 @@
+# shapeflow: `make` builds the CLI, the examples and the tests; `make test` runs them all.
+CC      ?= gcc
+ifeq ($(origin CC),default)
+CC      = gcc
+endif
+OPT     ?= -O2 -march=native
+WARN    = -std=c99 -Wall -Wextra -Wpedantic -Werror
+CFLAGS  ?= $(OPT) -g
+SAN     =
+BUILD   ?= build
+LIBS    = -lm -lpthread
+
+TESTS    = test_base test_tensor test_layers test_optim
+EXAMPLES = 01_autograd_mlp
+# the tensor tests again on the other kernels: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
+VARIANTS = test_tensor_avx2 test_tensor_scalar
+
+BINS = $(BUILD)/shapeflow $(TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/tests/%) $(EXAMPLES:%=$(BUILD)/examples/%)
+
+.PHONY: all test demo bench sanitize clean fixtures
+all: $(BINS)
+
+$(BUILD)/shapeflow: tools/shapeflow.c shapeflow.h
+	@mkdir -p $(dir $@)
+	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $< $(LIBS)
+
+$(BUILD)/tests/%: tests/%.c shapeflow.h tests/sf_test.h
+	@mkdir -p $(dir $@)
+	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $< $(LIBS)
+
+$(BUILD)/tests/test_tensor_avx2: tests/test_tensor.c shapeflow.h tests/sf_test.h
+	@mkdir -p $(dir $@)
+	$(CC) $(WARN) $(CFLAGS) -mno-avx512f $(SAN) -o $@ $< $(LIBS)
+
+$(BUILD)/tests/test_tensor_scalar: tests/test_tensor.c shapeflow.h tests/sf_test.h
+	@mkdir -p $(dir $@)
+	$(CC) $(WARN) $(CFLAGS) -DSF_NO_SIMD $(SAN) -o $@ $< $(LIBS)
+
+$(BUILD)/examples/%: examples/%.c shapeflow.h
+	@mkdir -p $(dir $@)
+	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $< $(LIBS)
+
+# Runs every test and example and the compiler checks; ends with "N passed, N failed".
+test: all
+	@sh tests/run.sh $(BUILD) "$(TESTS) $(VARIANTS)" "$(EXAMPLES)"
+
+# The whole suite again under AddressSanitizer + UndefinedBehaviorSanitizer.
+sanitize:
+	@$(MAKE) --no-print-directory BUILD=build/sanitize OPT="-O1 -march=native -fno-omit-frame-pointer" \
+	  SAN="-fsanitize=address,undefined -fno-sanitize-recover=all" test
+
+demo: all
+	@sh tests/run.sh $(BUILD) "" "$(EXAMPLES)" demo
+
+# Benchmarks with their peers side by side (peers are built only when their library exists).
+bench: $(BUILD)/shapeflow
+	@sh tools/bench.sh $(BUILD)
+
+# Regenerates the fixtures (needs /usr/bin/python3 with torch; the tests never do).
+fixtures:
+	/usr/bin/python3 tools/gen_torch_fixtures.py
+	python3 tools/gen_safetensors_fixture.py
+
+clean:
+	rm -rf build

@@ -1,0 +1,113 @@
+/* 01_autograd_mlp: a small MLP learns f(x, y) = sin(pi x) cos(pi y) on [-1, 1]^2 with Adam.
+   It prints the loss curve, writes the learned function next to the target as a PGM picture
+   (build/01_autograd_mlp.pgm), and fails unless the held-out error is small.
+       cc -std=c99 -O2 examples/01_autograd_mlp.c -lm -o mlp && ./mlp                          */
+#define SHAPEFLOW_IMPLEMENTATION
+#include "../shapeflow.h"
+#include <stdio.h>
+
+#define N_TRAIN 512
+#define HIDDEN 64
+#define STEPS 2000
+#define GRID 64
+/* The target has variance 0.25; an MSE below 0.004 means the net explains over 98% of it. */
+#define MAX_TEST_MSE 0.004f
+
+static float target(float x, float y) { return sinf(3.14159265f * x) * cosf(3.14159265f * y); }
+
+/* (N, 2) -> (N, HIDDEN) -> (N, HIDDEN) -> (N, 1) */
+static sf_tensor *mlp_forward(sf_tape *t, sf_params *ps, sf_tensor *x)
+{
+    sf_tensor *h = sf_tanh(t, sf_linear(t, x, sf_params_find(ps, "l1.weight"), sf_params_find(ps, "l1.bias")));
+    h = sf_tanh(t, sf_linear(t, h, sf_params_find(ps, "l2.weight"), sf_params_find(ps, "l2.bias")));
+    return sf_linear(t, h, sf_params_find(ps, "l3.weight"), sf_params_find(ps, "l3.bias"));
+}
+
+int main(void)
+{
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_params ps = {0, 0, NULL, NULL};
+    sf_optimizer opt;
+    sf_adam_options ao;
+    sf_tape tape;
+    sf_rng rng;
+    static float xs[N_TRAIN * 2], ys[N_TRAIN], grid_x[GRID * GRID * 2], grid_y[GRID * GRID];
+    int s_w1[2] = {HIDDEN, 2}, s_b1[1] = {HIDDEN}, s_w2[2] = {HIDDEN, HIDDEN}, s_w3[2] = {1, HIDDEN}, s_b3[1] = {1};
+    int s_x[2] = {N_TRAIN, 2}, s_y[2] = {N_TRAIN, 1}, s_gx[2] = {GRID * GRID, 2}, s_gy[2] = {GRID * GRID, 1};
+    int i, step, px, py;
+    float test_mse = 1e9f;
+    FILE *f;
+
+    sf_rng_seed(&rng, 2024, 0);
+    for (i = 0; i < N_TRAIN; i++) {
+        xs[2 * i] = 2 * sf_rng_uniform(&rng) - 1;
+        xs[2 * i + 1] = 2 * sf_rng_uniform(&rng) - 1;
+        ys[i] = target(xs[2 * i], xs[2 * i + 1]);
+    }
+    for (py = 0; py < GRID; py++)       /* held-out test points: a regular grid */
+        for (px = 0; px < GRID; px++) {
+            i = py * GRID + px;
+            grid_x[2 * i] = -1 + 2 * (px + 0.5f) / GRID;
+            grid_x[2 * i + 1] = -1 + 2 * (py + 0.5f) / GRID;
+            grid_y[i] = target(grid_x[2 * i], grid_x[2 * i + 1]);
+        }
+
+    sf_init_xavier_uniform(sf_params_add(&ctx, &ps, "l1.weight", 2, s_w1), &rng);
+    sf_params_add(&ctx, &ps, "l1.bias", 1, s_b1);
+    sf_init_xavier_uniform(sf_params_add(&ctx, &ps, "l2.weight", 2, s_w2), &rng);
+    sf_params_add(&ctx, &ps, "l2.bias", 1, s_b1);
+    sf_init_xavier_uniform(sf_params_add(&ctx, &ps, "l3.weight", 2, s_w3), &rng);
+    sf_params_add(&ctx, &ps, "l3.bias", 1, s_b3);
+    if (ctx.result != SF_OK) { fprintf(stderr, "setup failed: %s\n", ctx.message); return 1; }
+    memset(&ao, 0, sizeof ao);
+    ao.lr = 3e-3f;
+    sf_optimizer_init_adam(&ctx, &opt, &ps, &ao);
+    sf_tape_init(&tape, &ctx);
+
+    printf("01_autograd_mlp: an MLP 2-%d-%d-1 (tanh) fits sin(pi x) cos(pi y) from %d samples, Adam lr %g\n",
+           HIDDEN, HIDDEN, N_TRAIN, ao.lr);
+    for (step = 1; step <= STEPS; step++) {
+        sf_tensor *pred, *loss;
+        sf_tape_reset(&tape);       /* activations from the arena: no malloc per step */
+        pred = mlp_forward(&tape, &ps, sf_tape_from(&tape, 2, s_x, xs));
+        loss = sf_mse(&tape, pred, sf_tape_from(&tape, 2, s_y, ys));
+        sf_params_zero_grad(&ps);
+        if (sf_backward(&tape, loss) != SF_OK) { fprintf(stderr, "backward failed: %s\n", ctx.message); return 1; }
+        sf_optimizer_step(&opt);
+        if (step == 1 || step % 200 == 0) {
+            int bar = (int)(60 * loss->data[0] / 0.3f);
+            printf("  step %4d  train loss %.5f  %.*s\n", step, loss->data[0], bar > 60 ? 60 : bar < 0 ? 0 : bar,
+                   "############################################################");
+        }
+    }
+
+    tape.no_grad = 1;               /* inference: nothing is recorded */
+    sf_tape_reset(&tape);
+    {
+        sf_tensor *pred = mlp_forward(&tape, &ps, sf_tape_from(&tape, 2, s_gx, grid_x));
+        sf_tensor *mse = sf_mse(&tape, pred, sf_tape_from(&tape, 2, s_gy, grid_y));
+        if (!mse) { fprintf(stderr, "evaluation failed: %s\n", ctx.message); return 1; }
+        test_mse = mse->data[0];
+        /* left: learned, right: target; gray levels map [-1, 1] to [0, 255] */
+        f = fopen("build/01_autograd_mlp.pgm", "wb");
+        if (f) {
+            fprintf(f, "P5\n%d %d\n255\n", 2 * GRID, GRID);
+            for (py = GRID - 1; py >= 0; py--)
+                for (px = 0; px < 2 * GRID; px++) {
+                    float v = px < GRID ? pred->data[py * GRID + px] : grid_y[py * GRID + px - GRID];
+                    int g = (int)(127.5f * (v + 1));
+                    fputc(g < 0 ? 0 : g > 255 ? 255 : g, f);
+                }
+            fclose(f);
+            printf("  wrote build/01_autograd_mlp.pgm (learned | target)\n");
+        }
+    }
+    printf("  held-out MSE on a %dx%d grid: %.5f (must be below %.3f)\n", GRID, GRID, test_mse, MAX_TEST_MSE);
+    sf_tape_release(&tape);
+    sf_optimizer_release(&opt);
+    sf_params_free(&ps);
+    sf_context_release(&ctx);
+    if (!(test_mse < MAX_TEST_MSE)) { printf("FAILED: the MLP did not learn the function\n"); return 1; }
+    printf("ok\n");
+    return 0;
+}

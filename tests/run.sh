@@ -1,0 +1,38 @@
+#!/bin/sh
+# Runs the test programs and examples built in $1, plus the compiler checks, and prints one
+# closing line "N passed, N failed". Usage: tests/run.sh BUILD "TESTS" "EXAMPLES" [demo]
+build=$1; tests=$2; examples=$3; mode=${4:-test}
+passed=0; failed=0
+pass() { passed=$((passed + 1)); }
+fail() { failed=$((failed + 1)); echo "FAIL $1"; }
+log=$(mktemp); trap 'rm -f "$log"' EXIT
+
+if [ "$mode" = test ]; then
+  # The header must build cleanly as C99 (gcc, clang) and as C++, in every configuration.
+  tu=$(mktemp --suffix=.c)
+  printf '#define SHAPEFLOW_IMPLEMENTATION\n#include "shapeflow.h"\nint main(void) { return 0; }\n' > "$tu"
+  for cc in "gcc -std=c99" "clang -std=c99" "g++ -x c++ -std=c++11"; do
+    set -- $cc
+    if ! command -v "$1" >/dev/null 2>&1; then fail "compile[$cc]: $1 is not installed"; continue; fi
+    for cfg in "-DSF_THREADS" "-DSHAPEFLOW_STATIC" "-DSF_NO_SIMD -DSF_NO_STDIO -DSF_NO_TRAINING" "-march=native"; do
+      if $cc -I. -Wall -Wextra -Wpedantic -Werror $cfg -fsyntax-only "$tu" > "$log" 2>&1; then
+        pass; echo "PASS compile[$cc $cfg]"
+      else fail "compile[$cc $cfg]"; head -20 "$log"; fi
+    done
+  done
+  rm -f "$tu"
+  for t in $tests; do
+    echo "== $t"
+    "$build/tests/$t" > "$log" 2>&1; rc=$?
+    cat "$log"
+    p=$(grep -c '^PASS ' "$log"); f=$(grep -c '^FAIL ' "$log")
+    passed=$((passed + p)); failed=$((failed + f))
+    if [ "$rc" -ne 0 ] && [ "$f" -eq 0 ]; then fail "$t exited with status $rc"; fi
+  done
+fi
+for e in $examples; do
+  echo "== example $e"
+  if "$build/examples/$e"; then pass; echo "PASS example $e"; else fail "example $e"; fi
+done
+echo "$passed passed, $failed failed"
+[ "$failed" -eq 0 ]
