@@ -687,6 +687,25 @@ SFDEF float sf_rng_normal(sf_rng *rng)
 /* --- threads ---------------------------------------------------------------------------------- */
 #ifdef SF_THREADS
 #include <pthread.h>
+/* All pool state is guarded by the mutex. The waiting sides first spin for a while on atomic
+   reads of `generation` / `tasks_done` (hints only, written under the lock), because waking a
+   sleeping thread costs tens of microseconds: more than a small matmul. */
+#if defined(__GNUC__) || defined(__clang__)
+#define SF__ALOAD(p) __atomic_load_n(p, __ATOMIC_ACQUIRE)
+#define SF__ASTORE(p, v) __atomic_store_n(p, v, __ATOMIC_RELEASE)
+#define SF__POOL_SPIN 20000
+#if defined(__x86_64__) || defined(__i386__)
+#define SF__PAUSE() __builtin_ia32_pause()
+#else
+#define SF__PAUSE() ((void)0)
+#endif
+#else
+#define SF__ALOAD(p) (*(p))
+#define SF__ASTORE(p, v) (*(p) = (v))
+#define SF__POOL_SPIN 0
+#define SF__PAUSE() ((void)0)
+#endif
+
 struct sf_thread_pool {
     int n_threads;             /* including the caller */
     pthread_t *workers;
@@ -696,7 +715,7 @@ struct sf_thread_pool {
     void *arg;
     int n_tasks, next_task, tasks_done;
     unsigned generation;
-    int quit;
+    int quit, sleepers, caller_waiting;
 };
 
 /* Takes tasks until none is left; called with the lock held, returns with it held. */
@@ -709,7 +728,8 @@ static void sf__pool_drain(sf_thread_pool *p)
         pthread_mutex_unlock(&p->lock);
         fn(arg, task);
         pthread_mutex_lock(&p->lock);
-        if (++p->tasks_done == p->n_tasks) pthread_cond_broadcast(&p->work_done);
+        SF__ASTORE(&p->tasks_done, p->tasks_done + 1);
+        if (p->tasks_done == p->n_tasks && p->caller_waiting) pthread_cond_signal(&p->work_done);
     }
 }
 
@@ -717,9 +737,18 @@ static void *sf__pool_worker(void *user)
 {
     sf_thread_pool *p = (sf_thread_pool *)user;
     unsigned seen = 0;
+    int spin;
     pthread_mutex_lock(&p->lock);
     for (;;) {
-        while (!p->quit && p->generation == seen) pthread_cond_wait(&p->work_ready, &p->lock);
+        while (!p->quit && p->generation == seen) {
+            pthread_mutex_unlock(&p->lock);
+            for (spin = 0; spin < SF__POOL_SPIN && SF__ALOAD(&p->generation) == seen && !SF__ALOAD(&p->quit); spin++) SF__PAUSE();
+            pthread_mutex_lock(&p->lock);
+            if (p->quit || p->generation != seen) break;
+            p->sleepers++;
+            pthread_cond_wait(&p->work_ready, &p->lock);
+            p->sleepers--;
+        }
         if (p->quit) break;
         seen = p->generation;
         sf__pool_drain(p);
@@ -755,7 +784,7 @@ SFDEF void sf_thread_pool_destroy(sf_thread_pool *p)
     int i;
     if (!p) return;
     pthread_mutex_lock(&p->lock);
-    p->quit = 1;
+    SF__ASTORE(&p->quit, 1);
     pthread_cond_broadcast(&p->work_ready);
     pthread_mutex_unlock(&p->lock);
     for (i = 0; i < p->n_threads - 1; i++) pthread_join(p->workers[i], NULL);
@@ -771,7 +800,7 @@ SFDEF int sf_thread_pool_size(const sf_thread_pool *p) { return p ? p->n_threads
 SFDEF void sf_thread_pool_parallel_for(void *user, int n_tasks, sf_task_fn fn, void *arg)
 {
     sf_thread_pool *p = (sf_thread_pool *)user;
-    int i;
+    int i, spin;
     if (!p || p->n_threads <= 1 || n_tasks <= 1) {
         for (i = 0; i < n_tasks; i++) fn(arg, i);
         return;
@@ -781,11 +810,19 @@ SFDEF void sf_thread_pool_parallel_for(void *user, int n_tasks, sf_task_fn fn, v
     p->arg = arg;
     p->n_tasks = n_tasks;
     p->next_task = 0;
-    p->tasks_done = 0;
-    p->generation++;
-    pthread_cond_broadcast(&p->work_ready);
+    SF__ASTORE(&p->tasks_done, 0);
+    SF__ASTORE(&p->generation, p->generation + 1);
+    if (p->sleepers) pthread_cond_broadcast(&p->work_ready);
     sf__pool_drain(p);
-    while (p->tasks_done < p->n_tasks) pthread_cond_wait(&p->work_done, &p->lock);
+    while (p->tasks_done < p->n_tasks) {
+        pthread_mutex_unlock(&p->lock);
+        for (spin = 0; spin < SF__POOL_SPIN && SF__ALOAD(&p->tasks_done) < n_tasks; spin++) SF__PAUSE();
+        pthread_mutex_lock(&p->lock);
+        if (p->tasks_done >= p->n_tasks) break;
+        p->caller_waiting = 1;
+        pthread_cond_wait(&p->work_done, &p->lock);
+        p->caller_waiting = 0;
+    }
     p->n_tasks = 0;
     pthread_mutex_unlock(&p->lock);
 }
@@ -1307,7 +1344,7 @@ SFDEF sf_tensor *sf_scale(sf_tape *t, sf_tensor *x, float s) { return sf__unary(
 #endif
 #define SF__NC 2048         /* a multiple of every NR above */
 #define SF__MCHUNK 12       /* MC blocks handled per compute phase (bounds the A-pack scratch) */
-#define SF__MIN_TASKS 16    /* split columns too when there are fewer row blocks than this */
+#define SF__MIN_TASKS 8     /* in parallel, split columns too when there are fewer row blocks */
 
 /* tile (MR x NR, row-major) = sum over kc of a[k][0..MR) (outer) b[k][0..NR) */
 static void sf__gemm_kernel(int kc, const float *a, const float *b, float *tile)
@@ -1458,8 +1495,8 @@ SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n
     /* scratch: B pack for one (KC x NC) block, then one A slot per task */
     n_panels_max = ((n < SF__NC ? n : SF__NC) + SF__NR - 1) / SF__NR;
     kc_max = k < SF__KC ? k : SF__KC;
-    max_tasks = ctx->parallel_for ? 2 * SF__MIN_TASKS : SF__MCHUNK; /* n_ic * n_jg never exceeds this */
-    if (max_tasks > SF__MCHUNK * n_panels_max) max_tasks = SF__MCHUNK * n_panels_max;
+    /* A slots: one per task, and n_ic <= SF__MCHUNK <= max_tasks always */
+    max_tasks = ctx->parallel_for ? SF__MCHUNK + 2 * SF__MIN_TASKS : SF__MCHUNK;
     bfloats = (size_t)n_panels_max * SF__NR * (size_t)kc_max;
     scratch = sf__scratch(ctx, bfloats + (size_t)max_tasks * SF__MC * (size_t)kc_max + 16);
     if (!scratch) return SF_ERR_NOMEM;
@@ -1483,6 +1520,7 @@ SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n
                 if (g.n_jg > n_panels) g.n_jg = n_panels;
                 if (g.n_ic * g.n_jg > max_tasks) g.n_jg = max_tasks / g.n_ic;
                 if (g.n_jg < 1) g.n_jg = 1;
+                SF_ASSERT(g.n_ic * g.n_jg <= max_tasks);
                 g.panels_per_group = (n_panels + g.n_jg - 1) / g.n_jg;
                 sf_parallel_run(ctx, g.n_ic * g.n_jg, sf__gemm_compute, &g);
             }

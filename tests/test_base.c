@@ -126,6 +126,38 @@ static void test_results_independent_of_threads(void)
     free(a); free(b); free(c1); free(c2); free(c3);
 }
 
+/* Many shapes (one row block, more row blocks than a chunk holds, several column blocks) and
+   pools of 2, 3 and 4 threads: always the serial result, bit for bit. */
+static void test_gemm_shapes_and_pool_sizes(void)
+{
+    int shapes[5][3] = {{1, 1, 1}, {2100, 20, 5}, {5, 3100, 9}, {57, 33, 1500}, {300, 130, 64}};
+    int s, th, bad = 0;
+    for (s = 0; s < 5; s++) {
+        int m = shapes[s][0], n = shapes[s][1], k = shapes[s][2];
+        size_t i;
+        float *a = (float *)malloc(sizeof(float) * (size_t)m * k), *b = (float *)malloc(sizeof(float) * (size_t)n * k);
+        float *c1 = (float *)malloc(sizeof(float) * (size_t)m * n), *c2 = (float *)malloc(sizeof(float) * (size_t)m * n);
+        sf_context serial = {SF_OK, {0}, NULL, NULL, NULL, 0};
+        sf_rng rng;
+        sf_rng_seed(&rng, (uint64_t)s, 0);
+        for (i = 0; i < (size_t)m * k; i++) a[i] = sf_rng_normal(&rng);
+        for (i = 0; i < (size_t)n * k; i++) b[i] = sf_rng_normal(&rng);
+        gemm_with(&serial, c1, a, b, m, n, k);
+        for (th = 2; th <= 4; th++) {
+            sf_context pooled = {SF_OK, {0}, NULL, NULL, NULL, 0};
+            sf_thread_pool *pool = sf_thread_pool_create(th);
+            sf_context_set_thread_pool(&pooled, pool);
+            gemm_with(&pooled, c2, a, b, m, n, k);
+            bad |= memcmp(c1, c2, sizeof(float) * (size_t)m * n) != 0;
+            sf_thread_pool_destroy(pool);
+            sf_context_release(&pooled);
+        }
+        sf_context_release(&serial);
+        free(a); free(b); free(c1); free(c2);
+    }
+    CHECK(!bad);
+}
+
 /* Every task runs exactly once, also when there are far more tasks than threads. */
 static void count_task(void *arg, int task) { ((int *)arg)[task]++; }
 static void test_pool_runs_each_task_once(void)
@@ -198,6 +230,7 @@ int main(void)
     RUN(test_arena);
     RUN(test_size_overflow_checks);
     RUN(test_results_independent_of_threads);
+    RUN(test_gemm_shapes_and_pool_sizes);
     RUN(test_pool_runs_each_task_once);
     RUN(test_training_step_independent_of_threads);
     sf_context_release(&ctx);
