@@ -3212,7 +3212,7 @@ SFDEF sf_result sf_checkpoint_save_to_func(sf_context *ctx, sf_write_fn fn, void
         snprintf(vals[4], sizeof vals[4], "%.9g", opt->eps);
         snprintf(vals[5], sizeof vals[5], "%.9g", opt->weight_decay);
         snprintf(vals[6], sizeof vals[6], "%.9g", opt->momentum);
-        snprintf(vals[7], sizeof vals[7], "%s%s", opt->decoupled ? "decoupled" : "", opt->nesterov ? "nesterov" : "");
+        snprintf(vals[7], sizeof vals[7], "%s", opt->decoupled ? "decoupled" : opt->nesterov ? "nesterov" : "none");
         kv[2 * nm] = "optim.kind"; kv[2 * nm + 1] = sf__optim_kind_name(opt->kind); nm++;
         for (i = 0; i < 8; i++) { kv[2 * nm] = keys[i]; kv[2 * nm + 1] = vals[i]; nm++; }
     }
