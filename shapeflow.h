@@ -483,6 +483,167 @@ SFDEF sf_result sf_gradcheck(sf_context *ctx, sf_gradcheck_fn fn, void *user, sf
                              sf_gradcheck_report *report);
 #endif
 
+/* ============================================================================================== */
+/* === mesh: types, I/O, normals, adjacency, sampling =========================================== */
+/* ============================================================================================== */
+
+/* A triangle mesh (or, with n_faces = 0, a point set). Arrays are SF_MALLOC'ed; sf_mesh_free. */
+typedef struct sf_mesh {
+    int n_vertices, n_faces;
+    float *positions;          /* (V, 3) */
+    int32_t *faces;            /* (F, 3) vertex indices, counter-clockwise seen from outside */
+    float *normals;            /* (V, 3) or NULL */
+    unsigned char *colors;     /* (V, 4) RGBA or NULL */
+} sf_mesh;
+
+typedef enum sf_mesh_format { SF_MESH_AUTO = 0, SF_MESH_OBJ, SF_MESH_OFF, SF_MESH_PLY } sf_mesh_format;
+
+/* Hard limit on element counts, whatever a header says (counts are also bounded by file size). */
+#define SF_MESH_MAX_ELEMENTS (1 << 28)
+
+typedef struct sf_mesh_load_options {
+    sf_mesh_format format;     /* SF_MESH_AUTO: from the file name's extension, else the contents */
+    int drop_invalid_faces;    /* 1: skip faces with out-of-range indices (counted in the report)
+                                  instead of failing */
+} sf_mesh_load_options;
+
+typedef struct sf_mesh_load_report {
+    int polygons_triangulated; /* faces with more than 3 corners, split as fans */
+    int faces_dropped;         /* invalid faces skipped (drop_invalid_faces) */
+} sf_mesh_load_report;
+
+typedef struct sf_mesh_save_options {
+    sf_mesh_format format;     /* SF_MESH_AUTO: from the file name's extension */
+    int ascii;                 /* PLY: ASCII instead of binary little-endian */
+    int big_endian;            /* PLY: binary big-endian */
+} sf_mesh_save_options;
+
+/* Allocates V vertices and F faces (zeroed), with normals/colors when asked. */
+SFDEF sf_result sf_mesh_alloc(sf_context *ctx, sf_mesh *m, int n_vertices, int n_faces, int with_normals, int with_colors);
+SFDEF void sf_mesh_free(sf_mesh *m);
+/* Reads OBJ / OFF (OFF, COFF, NOFF, CNOFF, STOFF) / PLY (ascii, binary little/big endian) from
+   memory; `name` is used in error messages (file name, line or byte offset, what is wrong).
+   NaN or infinite coordinates, out-of-range indices, absurd counts and truncated data are
+   errors; polygons become triangle fans. */
+SFDEF sf_result sf_mesh_load_memory(sf_context *ctx, const void *data, size_t size, const char *name,
+                                    const sf_mesh_load_options *opts, sf_mesh *out, sf_mesh_load_report *report);
+SFDEF sf_result sf_mesh_save_to_func(sf_context *ctx, const sf_mesh *m, const sf_mesh_save_options *opts,
+                                     sf_write_fn fn, void *user);
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_mesh_load(sf_context *ctx, const char *path, const sf_mesh_load_options *opts, sf_mesh *out,
+                             sf_mesh_load_report *report);
+SFDEF sf_result sf_mesh_save(sf_context *ctx, const char *path, const sf_mesh *m, const sf_mesh_save_options *opts);
+#endif
+SFDEF sf_mesh_format sf_mesh_format_from_name(const char *name);
+
+/* Cleaning: drops faces with out-of-range indices, degenerate faces (a repeated vertex, or zero
+   area) and then vertices no face uses (renumbering the rest; a mesh without faces keeps its
+   vertices). vertex_map (V entries, may be NULL) receives each old vertex's new index or -1.
+   With dry_run the mesh is left alone and only the report is filled. */
+typedef struct sf_mesh_clean_report {
+    int faces_out_of_range, faces_repeated_vertex, faces_zero_area, vertices_unreferenced;
+} sf_mesh_clean_report;
+SFDEF sf_result sf_mesh_clean(sf_context *ctx, sf_mesh *m, int dry_run, int32_t *vertex_map, sf_mesh_clean_report *report);
+/* Checks indices in range and coordinates finite (for meshes built in code). */
+SFDEF sf_result sf_mesh_validate(sf_context *ctx, const sf_mesh *m);
+
+/* Area-weighted vertex normals (unit length; an isolated vertex gets 0); allocates m->normals. */
+SFDEF sf_result sf_mesh_compute_normals(sf_context *ctx, sf_mesh *m);
+SFDEF void sf_mesh_bounds(const sf_mesh *m, float lo[3], float hi[3]);
+SFDEF double sf_mesh_area(const sf_mesh *m);
+/* Moves the area-weighted surface centroid to the origin and scales to unit area; returns the
+   applied center and scale (p' = (p - center) * scale). Needs a positive area. */
+SFDEF sf_result sf_mesh_normalize(sf_context *ctx, sf_mesh *m, float center[3], float *scale);
+
+/* Unique undirected edges (u < v, sorted) with the number of faces using each. */
+typedef struct sf_mesh_edges {
+    int n_edges;
+    int32_t *vertices;         /* (E, 2) */
+    int32_t *face_count;       /* (E) 1 = boundary, 2 = manifold interior, > 2 = non-manifold */
+} sf_mesh_edges;
+SFDEF sf_result sf_mesh_edges_build(sf_context *ctx, const sf_mesh *m, sf_mesh_edges *out);
+SFDEF void sf_mesh_edges_free(sf_mesh_edges *e);
+
+/* A graph in CSR form: the neighbors of v are adj[offsets[v] .. offsets[v+1]), sorted, with edge
+   lengths in weights (NULL for unweighted graphs such as patch graphs). */
+typedef struct sf_graph {
+    int n_nodes;
+    int32_t *offsets;          /* (n + 1) */
+    int32_t *adj;              /* (offsets[n]) */
+    double *weights;           /* (offsets[n]) or NULL */
+} sf_graph;
+/* The mesh edge graph with Euclidean edge lengths. */
+SFDEF sf_result sf_mesh_graph(sf_context *ctx, const sf_mesh *m, sf_graph *out);
+SFDEF void sf_graph_free(sf_graph *g);
+/* Connected components: comp[v] in [0, n), numbered in order of their smallest vertex. */
+SFDEF sf_result sf_graph_components(sf_context *ctx, const sf_graph *g, int32_t *comp, int *n_components);
+SFDEF double sf_mesh_mean_edge_length(sf_context *ctx, const sf_mesh *m);
+
+/* Area-weighted uniform surface samples: the triangle, barycentric coordinates (weights of its
+   corners 0, 1, 2) and the point. Deterministic for a given rng state. */
+typedef struct sf_surface_sample { int32_t face; float bary[3]; float point[3]; } sf_surface_sample;
+SFDEF sf_result sf_mesh_sample_surface(sf_context *ctx, const sf_mesh *m, int n, sf_rng *rng, sf_surface_sample *out);
+
+/* ============================================================================================== */
+/* === geodesics & patches ====================================================================== */
+/* ============================================================================================== */
+
+/* Dijkstra (binary heap) from one or many sources over a weighted graph. dist (n) gets the
+   distance to the nearest source (INFINITY where unreachable); nearest (n, may be NULL) gets the
+   index into `sources` of that source, ties going to the earlier source, -1 where unreachable. */
+SFDEF sf_result sf_dijkstra(sf_context *ctx, const sf_graph *g, const int32_t *sources, int n_sources,
+                            double *dist, int32_t *nearest);
+
+/* Farthest point sampling: centers[0] = start, then each next center is the vertex farthest from
+   all previous ones (largest distance, smallest index among equals; an unreachable vertex has
+   infinite distance and is taken first, so every connected component gets a center). Each new
+   center's front is propagated only where it improves the distance map. dist (n, may be NULL)
+   receives the final distance map, nearest (n, may be NULL) the index of each vertex's nearest
+   center (its Voronoi cell, ties to the earlier center). */
+SFDEF sf_result sf_farthest_point_sampling(sf_context *ctx, const sf_graph *g, int n_centers, int start,
+                                           int32_t *centers, double *dist, int32_t *nearest);
+
+#define SF_MAX_PATCH_LEVELS 8
+
+typedef struct sf_patch_options {
+    int n_levels;                        /* coarse levels; 0: 3 */
+    int counts[SF_MAX_PATCH_LEVELS];     /* patches per level, non-increasing; 0: 800, 200, 50 */
+    int use_start_vertex;                /* 1: start FPS at start_vertex, 0: seeded random vertex */
+    int start_vertex;
+    uint64_t seed;
+    int skip_center_distances;           /* 1: leave the center distance matrices out */
+} sf_patch_options;
+
+/* Level 0 is the vertices themselves; level l >= 1 has the first n FPS centers and their Voronoi
+   cells. overlap pairs are the unique (level l-1 patch, level l patch) pairs sharing a vertex,
+   sorted by coarse patch then fine patch: pooling l-1 -> l is a segment max over them grouped by
+   coarse patch, unpooling a segment max grouped by fine patch. */
+typedef struct sf_patch_level {
+    int n_patches;
+    int requested;                       /* the count asked for (before clamping) */
+    int32_t *centers;                    /* (n) center vertex of each patch, FPS order */
+    int32_t *patch_of_vertex;            /* (V) */
+    sf_graph graph;                      /* patch adjacency (unweighted): a mesh edge joins them */
+    int n_overlap;
+    int32_t *overlap_fine, *overlap_coarse;   /* (n_overlap) each; level 0 has none */
+    double *center_dist;                 /* (n, n) geodesic distances between centers; NULL at level 0 */
+} sf_patch_level;
+
+typedef struct sf_patch_hierarchy {
+    int n_vertices;
+    int n_levels;                        /* levels including level 0 */
+    sf_patch_level levels[SF_MAX_PATCH_LEVELS + 1];
+    int n_components;
+    int clamped;                         /* 1 if some level got another count than requested */
+} sf_patch_hierarchy;
+
+SFDEF sf_result sf_patch_hierarchy_build(sf_context *ctx, const sf_graph *g, const sf_patch_options *opts,
+                                         sf_patch_hierarchy *out);
+/* Fills center_dist of every level >= 1 (done by build unless skip_center_distances). Parallel
+   through the context; the matrices are exactly symmetric. */
+SFDEF sf_result sf_patch_hierarchy_center_distances(sf_context *ctx, const sf_graph *g, sf_patch_hierarchy *h);
+SFDEF void sf_patch_hierarchy_free(sf_patch_hierarchy *h);
+
 #endif /* SHAPEFLOW_H */
 
 /* ============================================================================================== */
@@ -3495,6 +3656,1780 @@ done:
     return res;
 }
 #endif /* SF_NO_TRAINING */
+
+/* ============================================================================================== */
+/* === mesh: types, I/O, normals, adjacency, sampling =========================================== */
+/* ============================================================================================== */
+
+SFDEF void sf_mesh_free(sf_mesh *m)
+{
+    SF_FREE(m->positions);
+    SF_FREE(m->faces);
+    SF_FREE(m->normals);
+    SF_FREE(m->colors);
+    memset(m, 0, sizeof *m);
+}
+
+SFDEF sf_result sf_mesh_alloc(sf_context *ctx, sf_mesh *m, int nv, int nf, int with_normals, int with_colors)
+{
+    memset(m, 0, sizeof *m);
+    if (nv < 0 || nf < 0 || nv > SF_MESH_MAX_ELEMENTS || nf > SF_MESH_MAX_ELEMENTS)
+        return sf_error(ctx, SF_ERR_RANGE, "sf_mesh_alloc: %d vertices, %d faces is out of range", nv, nf);
+    m->positions = (float *)sf__calloc(ctx, (size_t)nv * 3 + 1, sizeof(float));
+    m->faces = (int32_t *)sf__calloc(ctx, (size_t)nf * 3 + 1, sizeof(int32_t));
+    if (with_normals) m->normals = (float *)sf__calloc(ctx, (size_t)nv * 3 + 1, sizeof(float));
+    if (with_colors) m->colors = (unsigned char *)sf__calloc(ctx, (size_t)nv * 4 + 1, 1);
+    if (!m->positions || !m->faces || (with_normals && !m->normals) || (with_colors && !m->colors)) {
+        sf_mesh_free(m);
+        return SF_ERR_NOMEM;
+    }
+    m->n_vertices = nv;
+    m->n_faces = nf;
+    return SF_OK;
+}
+
+/* --- number parsing: locale-independent (an engine may run under any locale) ----------------- */
+static int sf__is_digit(char c) { return c >= '0' && c <= '9'; }
+
+/* Parses a decimal number at s; returns 0 if there is none. Up to 19 significant digits are
+   exact; one multiplication by an exact power of ten rounds once for typical inputs. */
+static int sf__parse_double(const char *s, const char **end, double *out)
+{
+    static const double p10[23] = {1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11,
+                                   1e12, 1e13, 1e14, 1e15, 1e16, 1e17, 1e18, 1e19, 1e20, 1e21, 1e22};
+    const char *p = s;
+    uint64_t m = 0;
+    int neg = 0, digits = 0, any = 0;
+    long e10 = 0;
+    double v;
+    if (*p == '+' || *p == '-') neg = *p++ == '-';
+    for (; sf__is_digit(*p); p++) {
+        any = 1;
+        if (digits < 19) { m = m * 10 + (uint64_t)(*p - '0'); if (m) digits++; }
+        else e10++;
+    }
+    if (*p == '.') {
+        for (p++; sf__is_digit(*p); p++) {
+            any = 1;
+            if (digits < 19) { m = m * 10 + (uint64_t)(*p - '0'); if (m) digits++; e10--; }
+        }
+    }
+    if (!any) return 0;
+    if (*p == 'e' || *p == 'E') {
+        const char *q = p + 1;
+        int eneg = 0;
+        long e = 0;
+        if (*q == '+' || *q == '-') eneg = *q++ == '-';
+        if (sf__is_digit(*q)) {
+            for (; sf__is_digit(*q); q++) if (e < 100000) e = e * 10 + (*q - '0');
+            e10 += eneg ? -e : e;
+            p = q;
+        }
+    }
+    v = (double)m;
+    if (m == 0 || e10 < -400) v = 0.0;
+    else if (e10 > 400) v = HUGE_VAL;
+    else {
+        while (e10 > 22) { v *= 1e22; e10 -= 22; }
+        while (e10 < -22) { v /= 1e22; e10 += 22; }
+        v = e10 >= 0 ? v * p10[e10] : v / p10[-e10];
+    }
+    *out = neg ? -v : v;
+    *end = p;
+    return 1;
+}
+
+static int sf__parse_long(const char *s, const char **end, long long *out)
+{
+    const char *p = s;
+    long long v = 0;
+    int neg = 0;
+    if (*p == '+' || *p == '-') neg = *p++ == '-';
+    if (!sf__is_digit(*p)) return 0;
+    for (; sf__is_digit(*p); p++) {
+        if (v > 100000000000LL) return 0; /* far beyond any index or count we accept */
+        v = v * 10 + (*p - '0');
+    }
+    *out = neg ? -v : v;
+    *end = p;
+    return 1;
+}
+
+/* Shortest of %.6g .. %.9g that reads back as the same float; '.' whatever the locale. */
+static int sf__format_float(char *buf, size_t cap, float f)
+{
+    int prec, n = 0;
+    for (prec = 6; prec <= 9; prec++) {
+        double back;
+        const char *end;
+        char *c;
+        n = snprintf(buf, cap, "%.*g", prec, (double)f);
+        for (c = buf; *c; c++) if (*c == ',') *c = '.';
+        if (sf__parse_double(buf, &end, &back) && (float)back == f) break;
+    }
+    return n;
+}
+
+/* --- growable arrays and a buffered writer ---------------------------------------------------- */
+typedef struct sf__vec { void *p; size_t n, cap, elem; } sf__vec;
+
+static void *sf__vec_push(sf__vec *v, size_t count)
+{
+    if (v->n + count > v->cap) {
+        size_t cap = v->cap ? v->cap : 256, bytes;
+        void *np;
+        while (cap < v->n + count) cap *= 2;
+        if (cap > (size_t)SF_MESH_MAX_ELEMENTS * 4 || !sf__mul_size(cap, v->elem, &bytes)) return NULL;
+        np = SF_REALLOC(v->p, bytes);
+        if (!np) return NULL;
+        v->p = np;
+        v->cap = cap;
+    }
+    v->n += count;
+    return (char *)v->p + (v->n - count) * v->elem;
+}
+
+typedef struct sf__out { sf_write_fn fn; void *user; char buf[8192]; size_t len; int failed; } sf__out;
+
+static void sf__out_flush(sf__out *o)
+{
+    if (o->len && !o->failed && o->fn(o->user, o->buf, o->len)) o->failed = 1;
+    o->len = 0;
+}
+static void sf__out_bytes(sf__out *o, const void *data, size_t n)
+{
+    const char *d = (const char *)data;
+    while (n) {
+        size_t k = sizeof o->buf - o->len < n ? sizeof o->buf - o->len : n;
+        memcpy(o->buf + o->len, d, k);
+        o->len += k; d += k; n -= k;
+        if (o->len == sizeof o->buf) sf__out_flush(o);
+    }
+}
+static void sf__out_str(sf__out *o, const char *s) { sf__out_bytes(o, s, strlen(s)); }
+static void sf__out_float(sf__out *o, float f)
+{
+    char b[32];
+    sf__format_float(b, sizeof b, f);
+    sf__out_str(o, b);
+}
+static void sf__out_int(sf__out *o, long long v)
+{
+    char b[32];
+    snprintf(b, sizeof b, "%lld", v);
+    sf__out_str(o, b);
+}
+
+/* --- text scanning ---------------------------------------------------------------------------- */
+typedef struct sf__scan {
+    const char *p;            /* NUL-terminated copy of the input */
+    const char *base;         /* its first byte (offsets into the original bytes) */
+    int line;
+    const char *name;
+    sf_context *ctx;
+    int hash_comments;        /* '#' starts a comment (OBJ, OFF) */
+} sf__scan;
+
+static sf_result sf__scan_fail(sf__scan *s, const char *fmt, ...)
+#if defined(__GNUC__) || defined(__clang__)
+    __attribute__((format(printf, 2, 3)))
+#endif
+    ;
+static sf_result sf__scan_fail(sf__scan *s, const char *fmt, ...)
+{
+    char msg[200];
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(msg, sizeof msg, fmt, ap);
+    va_end(ap);
+    return sf_error(s->ctx, SF_ERR_FORMAT, "%s:%d: %s", s->name, s->line, msg);
+}
+
+/* Skips blanks (and a comment) on the current line. */
+static void sf__scan_blank(sf__scan *s)
+{
+    while (*s->p == ' ' || *s->p == '\t' || *s->p == '\r' || *s->p == '\v' || *s->p == '\f') s->p++;
+    if (s->hash_comments && *s->p == '#')
+        while (*s->p && *s->p != '\n') s->p++;
+}
+static int sf__scan_eol(sf__scan *s) { sf__scan_blank(s); return *s->p == '\n' || *s->p == 0; }
+static void sf__scan_next_line(sf__scan *s)
+{
+    while (*s->p && *s->p != '\n') s->p++;
+    if (*s->p == '\n') { s->p++; s->line++; }
+}
+/* Skips whitespace, newlines and comments. */
+static void sf__scan_space(sf__scan *s)
+{
+    for (;;) {
+        sf__scan_blank(s);
+        if (*s->p != '\n') return;
+        s->p++;
+        s->line++;
+    }
+}
+static int sf__scan_double(sf__scan *s, double *v, int cross_lines)
+{
+    const char *end;
+    if (cross_lines) sf__scan_space(s); else sf__scan_blank(s);
+    if (!sf__parse_double(s->p, &end, v)) return 0;
+    if (*end && *end != ' ' && *end != '\t' && *end != '\r' && *end != '\n' && !(s->hash_comments && *end == '#')) return 0;
+    s->p = end;
+    return 1;
+}
+static int sf__scan_long(sf__scan *s, long long *v, int cross_lines)
+{
+    const char *end;
+    if (cross_lines) sf__scan_space(s); else sf__scan_blank(s);
+    if (!sf__parse_long(s->p, &end, v)) return 0;
+    if (*end && *end != ' ' && *end != '\t' && *end != '\r' && *end != '\n' && !(s->hash_comments && *end == '#')) return 0;
+    s->p = end;
+    return 1;
+}
+
+/* --- the mesh under construction -------------------------------------------------------------- */
+typedef struct sf__mb {
+    sf__vec pos, faces, normals, colors, poly;
+    int n_vertices;            /* vertices known up front (OFF, PLY) or counted (OBJ) */
+    int want_normals, want_colors;
+    int drop_invalid;
+    sf_mesh_load_report rep;
+} sf__mb;
+
+static void sf__mb_init(sf__mb *b)
+{
+    memset(b, 0, sizeof *b);
+    b->pos.elem = sizeof(float);
+    b->faces.elem = sizeof(int32_t);
+    b->normals.elem = sizeof(float);
+    b->colors.elem = 1;
+    b->poly.elem = sizeof(int32_t);
+}
+static void sf__mb_free(sf__mb *b)
+{
+    SF_FREE(b->pos.p); SF_FREE(b->faces.p); SF_FREE(b->normals.p); SF_FREE(b->colors.p); SF_FREE(b->poly.p);
+}
+
+static sf_result sf__mb_vertex(sf__scan *s, sf__mb *b, const double *xyz)
+{
+    float *p;
+    int i;
+    for (i = 0; i < 3; i++)
+        if (!(fabs(xyz[i]) <= FLT_MAX))
+            return sf__scan_fail(s, "vertex %lu has a NaN, infinite or out-of-float-range coordinate",
+                                 (unsigned long)(b->pos.n / 3));
+    p = (float *)sf__vec_push(&b->pos, 3);
+    if (!p) return sf_error(s->ctx, SF_ERR_NOMEM, "%s: out of memory for vertices", s->name);
+    for (i = 0; i < 3; i++) p[i] = (float)xyz[i];
+    return SF_OK;
+}
+
+static unsigned char sf__color_byte(double v, int is_float)
+{
+    if (is_float) v *= 255.0;
+    if (!(v > 0)) return 0;
+    if (v >= 255) return 255;
+    return (unsigned char)(v + 0.5);
+}
+
+/* Sets vertex i's color (RGBA; the colors array is created on first use, white before). */
+static sf_result sf__mb_color(sf__scan *s, sf__mb *b, size_t i, const double *rgba, int n, int is_float)
+{
+    unsigned char *c;
+    int k;
+    while (b->colors.n < (i + 1) * 4) {
+        unsigned char *w = (unsigned char *)sf__vec_push(&b->colors, 4);
+        if (!w) return sf_error(s->ctx, SF_ERR_NOMEM, "%s: out of memory for colors", s->name);
+        w[0] = w[1] = w[2] = w[3] = 255;
+    }
+    c = (unsigned char *)b->colors.p + i * 4;
+    for (k = 0; k < n && k < 4; k++) c[k] = sf__color_byte(rgba[k], is_float);
+    return SF_OK;
+}
+
+/* Adds the polygon in b->poly as a triangle fan after checking its indices. */
+static sf_result sf__mb_polygon(sf__scan *s, sf__mb *b)
+{
+    const int32_t *ix = (const int32_t *)b->poly.p;
+    int n = (int)b->poly.n, i;
+    int32_t *t;
+    for (i = 0; i < n; i++)
+        if (ix[i] < 0 || ix[i] >= b->n_vertices) {
+            if (b->drop_invalid) { b->rep.faces_dropped++; return SF_OK; }
+            return sf__scan_fail(s, "face %lu uses vertex %d, outside [0, %d)", (unsigned long)(b->faces.n / 3), ix[i], b->n_vertices);
+        }
+    if (n < 3) {
+        if (b->drop_invalid) { b->rep.faces_dropped++; return SF_OK; }
+        return sf__scan_fail(s, "face %lu has %d corners, a face needs at least 3", (unsigned long)(b->faces.n / 3), n);
+    }
+    if (n > 3) b->rep.polygons_triangulated++;
+    t = (int32_t *)sf__vec_push(&b->faces, (size_t)(n - 2) * 3);
+    if (!t) return sf_error(s->ctx, SF_ERR_NOMEM, "%s: out of memory for faces", s->name);
+    for (i = 1; i + 1 < n; i++) { t[0] = ix[0]; t[1] = ix[i]; t[2] = ix[i + 1]; t += 3; }
+    return SF_OK;
+}
+
+static sf_result sf__mb_poly_add(sf__scan *s, sf__mb *b, long long index)
+{
+    int32_t *p;
+    if (index < INT32_MIN || index > INT32_MAX) index = -1;
+    p = (int32_t *)sf__vec_push(&b->poly, 1);
+    if (!p) return sf_error(s->ctx, SF_ERR_NOMEM, "%s: out of memory for a polygon", s->name);
+    *p = (int32_t)index;
+    return SF_OK;
+}
+
+/* Moves the built arrays into a mesh. */
+static sf_result sf__mb_finish(sf_context *ctx, sf__mb *b, sf_mesh *out)
+{
+    size_t nv = b->pos.n / 3;
+    memset(out, 0, sizeof *out);
+    if (b->colors.p && b->colors.n < nv * 4) {
+        /* pad: vertices after the last colored one are white */
+        unsigned char *w = (unsigned char *)sf__vec_push(&b->colors, nv * 4 - b->colors.n);
+        if (!w) return sf_error(ctx, SF_ERR_NOMEM, "out of memory for colors");
+        memset(w, 255, (size_t)((unsigned char *)b->colors.p + b->colors.n - w));
+    }
+    if (!b->pos.p) b->pos.p = SF_MALLOC(sizeof(float));
+    if (!b->faces.p) b->faces.p = SF_MALLOC(sizeof(int32_t));
+    if (!b->pos.p || !b->faces.p) return sf_error(ctx, SF_ERR_NOMEM, "out of memory");
+    out->n_vertices = (int)nv;
+    out->n_faces = (int)(b->faces.n / 3);
+    out->positions = (float *)b->pos.p;
+    out->faces = (int32_t *)b->faces.p;
+    out->normals = b->normals.n == nv * 3 && nv ? (float *)b->normals.p : NULL;
+    out->colors = (unsigned char *)b->colors.p;
+    if (!out->normals) SF_FREE(b->normals.p);
+    SF_FREE(b->poly.p);
+    memset(b, 0, sizeof *b);
+    return SF_OK;
+}
+
+/* --- OBJ -------------------------------------------------------------------------------------- */
+static sf_result sf__load_obj(sf__scan *s, sf__mb *b)
+{
+    const char *start = s->p;
+    int nv = 0, line0 = s->line;
+    sf_result r;
+    /* pass 1: count vertices so positive indices can be checked as they are read */
+    while (*s->p) {
+        sf__scan_blank(s);
+        if (s->p[0] == 'v' && (s->p[1] == ' ' || s->p[1] == '\t')) {
+            if (nv == SF_MESH_MAX_ELEMENTS) return sf__scan_fail(s, "more than %d vertices", SF_MESH_MAX_ELEMENTS);
+            nv++;
+        }
+        sf__scan_next_line(s);
+    }
+    b->n_vertices = nv;
+    s->p = start;
+    s->line = line0;
+    nv = 0;
+    while (*s->p) {
+        sf__scan_blank(s);
+        if (s->p[0] == 'v' && (s->p[1] == ' ' || s->p[1] == '\t')) {
+            double v[7];
+            int n = 0;
+            s->p++;
+            while (n < 7 && sf__scan_double(s, &v[n], 0)) n++;
+            if (n < 3) return sf__scan_fail(s, "a vertex needs 3 coordinates, found %d", n);
+            if (!sf__scan_eol(s)) return sf__scan_fail(s, "unexpected text after the vertex coordinates");
+            if ((r = sf__mb_vertex(s, b, v)) != SF_OK) return r;
+            if (n >= 6 && (r = sf__mb_color(s, b, (size_t)nv, v + 3, 3, 1)) != SF_OK) return r;
+            nv++;
+        } else if (s->p[0] == 'f' && (s->p[1] == ' ' || s->p[1] == '\t')) {
+            s->p++;
+            b->poly.n = 0;
+            while (!sf__scan_eol(s)) {
+                long long ix;
+                const char *end;
+                if (!sf__parse_long(s->p, &end, &ix)) return sf__scan_fail(s, "bad face corner (expected an index)");
+                if (ix == 0) return sf__scan_fail(s, "face index 0 (OBJ indices start at 1)");
+                ix = ix > 0 ? ix - 1 : nv + ix;      /* negative: relative to the vertices so far */
+                s->p = end;
+                while (*s->p && *s->p != ' ' && *s->p != '\t' && *s->p != '\r' && *s->p != '\n') {
+                    if (*s->p != '/' && *s->p != '-' && !sf__is_digit(*s->p)) return sf__scan_fail(s, "bad face corner");
+                    s->p++;                        /* the /vt/vn part */
+                }
+                if ((r = sf__mb_poly_add(s, b, ix)) != SF_OK) return r;
+            }
+            if ((r = sf__mb_polygon(s, b)) != SF_OK) return r;
+        }
+        sf__scan_next_line(s);
+    }
+    return SF_OK;
+}
+
+/* --- OFF -------------------------------------------------------------------------------------- */
+static sf_result sf__load_off(sf__scan *s, sf__mb *b, size_t size)
+{
+    char word[16];
+    int n = 0, has_c = 0, has_n = 0, has_st = 0, i;
+    long long nv, nf, ne;
+    const char *w;
+    sf_result r;
+    sf__scan_space(s);
+    while (n < 15 && ((*s->p >= 'A' && *s->p <= 'Z') || (*s->p >= 'a' && *s->p <= 'z') || sf__is_digit(*s->p))) word[n++] = *s->p++;
+    word[n] = 0;
+    if (n < 3 || strcmp(word + n - 3, "OFF") != 0) return sf__scan_fail(s, "not an OFF file (header '%s')", word);
+    for (w = word; w < word + n - 3; w++) {
+        if (w[0] == 'S' && w[1] == 'T') { has_st = 1; w++; }
+        else if (*w == 'C') has_c = 1;
+        else if (*w == 'N') has_n = 1;
+        else return sf_error(s->ctx, SF_ERR_UNSUPPORTED, "%s:%d: OFF variant '%s' is not supported", s->name, s->line, word);
+    }
+    (void)has_c; /* colors are read wherever a vertex line has them */
+    if (!sf__scan_long(s, &nv, 1) || !sf__scan_long(s, &nf, 1) || !sf__scan_long(s, &ne, 1))
+        return sf__scan_fail(s, "expected the counts 'vertices faces edges'");
+    /* a vertex takes at least 6 bytes ("0 0 0\n"), a face at least 8 ("3 0 1 2\n") */
+    if (nv < 0 || nf < 0 || ne < 0 || nv > SF_MESH_MAX_ELEMENTS || nf > SF_MESH_MAX_ELEMENTS ||
+        (unsigned long long)nv > size / 6 || (unsigned long long)nf > size / 8)
+        return sf__scan_fail(s, "counts %lld vertices, %lld faces do not fit a %lu-byte file", nv, nf, (unsigned long)size);
+    b->n_vertices = (int)nv;
+    sf__scan_next_line(s);
+    for (i = 0; i < nv; i++) {
+        double v[3], extra[8];
+        int k, ne2 = 0, is_float = 0, skip = has_n * 3 + has_st * 2;
+        for (k = 0; k < 3; k++)
+            if (!sf__scan_double(s, &v[k], 1)) return sf__scan_fail(s, "vertex %d: expected 3 coordinates", i);
+        if ((r = sf__mb_vertex(s, b, v)) != SF_OK) return r;
+        if (has_n) {
+            float *nn = (float *)sf__vec_push(&b->normals, 3);
+            if (!nn) return sf_error(s->ctx, SF_ERR_NOMEM, "%s: out of memory", s->name);
+            for (k = 0; k < 3; k++) {
+                if (!sf__scan_double(s, &extra[0], 0)) return sf__scan_fail(s, "vertex %d: expected a normal", i);
+                nn[k] = (float)extra[0];
+            }
+            skip -= 3;
+        }
+        /* the rest of the line: colors (3 or 4 numbers, 0..255 or 0..1), texture coordinates */
+        while (ne2 < 8 && !sf__scan_eol(s)) {
+            const char *t0 = s->p;
+            if (!sf__scan_double(s, &extra[ne2], 0)) return sf__scan_fail(s, "vertex %d: unexpected text", i);
+            for (; t0 < s->p; t0++) if (*t0 == '.' || *t0 == 'e' || *t0 == 'E') is_float = 1;
+            ne2++;
+        }
+        if (ne2 - skip >= 3 && (r = sf__mb_color(s, b, (size_t)i, extra, ne2 - skip, is_float)) != SF_OK) return r;
+        sf__scan_next_line(s);
+    }
+    for (i = 0; i < nf; i++) {
+        long long c, ix;
+        int k;
+        if (!sf__scan_long(s, &c, 1)) return sf__scan_fail(s, "face %d: expected its corner count", i);
+        if (c < 0 || c > 1000000) return sf__scan_fail(s, "face %d: corner count %lld", i, c);
+        b->poly.n = 0;
+        for (k = 0; k < c; k++) {
+            if (!sf__scan_long(s, &ix, 0)) return sf__scan_fail(s, "face %d: expected %lld indices", i, c);
+            if ((r = sf__mb_poly_add(s, b, ix)) != SF_OK) return r;
+        }
+        if ((r = sf__mb_polygon(s, b)) != SF_OK) return r;
+        sf__scan_next_line(s);             /* a face color may follow */
+    }
+    return SF_OK;
+}
+
+/* --- PLY -------------------------------------------------------------------------------------- */
+enum { SF__PLY_NONE = 0, SF__PLY_I8, SF__PLY_U8, SF__PLY_I16, SF__PLY_U16, SF__PLY_I32, SF__PLY_U32, SF__PLY_F32, SF__PLY_F64 };
+#define SF__PLY_MAX_ELEMENTS 16
+#define SF__PLY_MAX_PROPS 64
+
+typedef struct sf__ply_prop { int type, count_type; char name[32]; } sf__ply_prop;
+typedef struct sf__ply_elem { char name[32]; long long count; int n_props; sf__ply_prop props[SF__PLY_MAX_PROPS]; } sf__ply_elem;
+
+static int sf__ply_type(const char *s)
+{
+    static const char names[][8] = {"", "char", "uchar", "short", "ushort", "int", "uint", "float", "double"};
+    static const char names2[][8] = {"", "int8", "uint8", "int16", "uint16", "int32", "uint32", "float32", "float64"};
+    int i;
+    for (i = 1; i <= SF__PLY_F64; i++)
+        if (strcmp(s, names[i]) == 0 || strcmp(s, names2[i]) == 0) return i;
+    return SF__PLY_NONE;
+}
+static int sf__ply_size(int t) { return t == SF__PLY_I8 || t == SF__PLY_U8 ? 1 : t == SF__PLY_I16 || t == SF__PLY_U16 ? 2 : t == SF__PLY_F64 ? 8 : 4; }
+
+/* Reads one header word into w (at most cap-1 chars); 0 at the end of the line. */
+static int sf__ply_word(sf__scan *s, char *w, size_t cap)
+{
+    size_t n = 0;
+    sf__scan_blank(s);
+    while (*s->p && *s->p != ' ' && *s->p != '\t' && *s->p != '\r' && *s->p != '\n') {
+        if (n + 1 < cap) w[n++] = *s->p;
+        s->p++;
+    }
+    w[n] = 0;
+    return n > 0;
+}
+
+typedef struct sf__ply_reader {
+    int format;                /* 0 ascii, 1 binary little endian, 2 binary big endian */
+    const unsigned char *p, *end;
+    sf__scan *s;               /* ascii */
+    size_t base;               /* byte offset of the data, for messages */
+    const unsigned char *data;
+} sf__ply_reader;
+
+static int sf__ply_read(sf__ply_reader *r, int type, double *v)
+{
+    if (r->format == 0) return sf__scan_double(r->s, v, 1);
+    {
+        int n = sf__ply_size(type), i;
+        uint64_t u = 0;
+        if (r->end - r->p < n) return 0;
+        for (i = 0; i < n; i++) u |= (uint64_t)r->p[r->format == 1 ? i : n - 1 - i] << (8 * i);
+        r->p += n;
+        switch (type) {
+        case SF__PLY_I8: *v = (double)(int8_t)(uint8_t)u; break;
+        case SF__PLY_U8: *v = (double)(uint8_t)u; break;
+        case SF__PLY_I16: *v = (double)(int16_t)(uint16_t)u; break;
+        case SF__PLY_U16: *v = (double)(uint16_t)u; break;
+        case SF__PLY_I32: *v = (double)(int32_t)(uint32_t)u; break;
+        case SF__PLY_U32: *v = (double)(uint32_t)u; break;
+        case SF__PLY_F32: *v = (double)sf__bits_to_float((uint32_t)u); break;
+        default: { double d; memcpy(&d, &u, 8); *v = d; break; }
+        }
+        return 1;
+    }
+}
+
+static sf_result sf__ply_fail(sf__ply_reader *r, const char *what, const char *elem, long long i)
+{
+    if (r->format == 0) return sf__scan_fail(r->s, "%s in %s %lld", what, elem, i);
+    return sf_error(r->s->ctx, SF_ERR_FORMAT, "%s: byte %lu: %s in %s %lld", r->s->name,
+                    (unsigned long)(r->p - r->data), what, elem, i);
+}
+
+static sf_result sf__load_ply(sf__scan *s, const unsigned char *data, size_t size, sf__mb *b)
+{
+    sf__ply_elem el[SF__PLY_MAX_ELEMENTS];
+    int n_el = 0, format = -1, e, k;
+    char w[64];
+    sf__ply_reader rd;
+    sf_result r;
+    memset(el, 0, sizeof el);
+    if (!sf__ply_word(s, w, sizeof w) || strcmp(w, "ply") != 0) return sf__scan_fail(s, "not a PLY file (no 'ply' line)");
+    sf__scan_next_line(s);
+    for (;;) {
+        if (!*s->p) return sf__scan_fail(s, "the header has no end_header");
+        if (!sf__ply_word(s, w, sizeof w)) { sf__scan_next_line(s); continue; }
+        if (strcmp(w, "end_header") == 0) break;
+        if (strcmp(w, "format") == 0) {
+            sf__ply_word(s, w, sizeof w);
+            if (strcmp(w, "ascii") == 0) format = 0;
+            else if (strcmp(w, "binary_little_endian") == 0) format = 1;
+            else if (strcmp(w, "binary_big_endian") == 0) format = 2;
+            else return sf__scan_fail(s, "unknown PLY format '%s'", w);
+        } else if (strcmp(w, "element") == 0) {
+            long long c;
+            if (n_el == SF__PLY_MAX_ELEMENTS) return sf__scan_fail(s, "more than %d elements", SF__PLY_MAX_ELEMENTS);
+            if (!sf__ply_word(s, el[n_el].name, sizeof el[n_el].name) || !sf__scan_long(s, &c, 0) || c < 0 ||
+                c > SF_MESH_MAX_ELEMENTS)
+                return sf__scan_fail(s, "bad element line (name and a count from 0 to %d)", SF_MESH_MAX_ELEMENTS);
+            el[n_el++].count = c;
+        } else if (strcmp(w, "property") == 0) {
+            sf__ply_elem *cur = n_el ? &el[n_el - 1] : NULL;
+            sf__ply_prop *pr;
+            if (!cur) return sf__scan_fail(s, "property before any element");
+            if (cur->n_props == SF__PLY_MAX_PROPS) return sf__scan_fail(s, "more than %d properties", SF__PLY_MAX_PROPS);
+            pr = &cur->props[cur->n_props];
+            sf__ply_word(s, w, sizeof w);
+            if (strcmp(w, "list") == 0) {
+                sf__ply_word(s, w, sizeof w);
+                pr->count_type = sf__ply_type(w);
+                if (!pr->count_type || pr->count_type == SF__PLY_F32 || pr->count_type == SF__PLY_F64)
+                    return sf__scan_fail(s, "list count type '%s' must be an integer type", w);
+                sf__ply_word(s, w, sizeof w);
+            }
+            pr->type = sf__ply_type(w);
+            if (!pr->type) return sf__scan_fail(s, "unknown property type '%s'", w);
+            if (!sf__ply_word(s, pr->name, sizeof pr->name)) return sf__scan_fail(s, "property without a name");
+            cur->n_props++;
+        } else if (strcmp(w, "comment") != 0 && strcmp(w, "obj_info") != 0) {
+            return sf__scan_fail(s, "unknown header line '%s'", w);
+        }
+        sf__scan_next_line(s);
+    }
+    if (format < 0) return sf__scan_fail(s, "the header has no format line");
+    sf__scan_next_line(s);
+    memset(&rd, 0, sizeof rd);
+    rd.format = format;
+    rd.s = s;
+    rd.data = data;
+    rd.p = data + (s->p - s->base);    /* the scanner reads a copy with the same offsets */
+    rd.end = data + size;
+    for (e = 0; e < n_el; e++)
+        if (strcmp(el[e].name, "vertex") == 0) b->n_vertices = (int)el[e].count;
+    for (e = 0; e < n_el; e++) {
+        sf__ply_elem *E = &el[e];
+        int is_vertex = strcmp(E->name, "vertex") == 0, is_face = strcmp(E->name, "face") == 0;
+        int role[SF__PLY_MAX_PROPS], has[11], iface = -1, want_n, want_c;
+        size_t min_size = 0;
+        long long i;
+        /* roles: 0-2 x y z, 3-5 nx ny nz, 6-9 r g b a, 10 the face's index list, -1 none */
+        static const char role_names[][16] = {"x", "y", "z", "nx", "ny", "nz", "red", "green", "blue", "alpha"};
+        memset(has, 0, sizeof has);
+        for (k = 0; k < E->n_props; k++) {
+            const char *nm = E->props[k].name;
+            int q;
+            role[k] = -1;
+            min_size += (size_t)sf__ply_size(E->props[k].count_type ? E->props[k].count_type : E->props[k].type);
+            if (is_vertex && !E->props[k].count_type) {
+                for (q = 0; q < 10; q++)
+                    if (strcmp(nm, role_names[q]) == 0) role[k] = q;
+                if (strcmp(nm, "r") == 0 || strcmp(nm, "diffuse_red") == 0) role[k] = 6;
+                if (strcmp(nm, "g") == 0 || strcmp(nm, "diffuse_green") == 0) role[k] = 7;
+                if (strcmp(nm, "b") == 0 || strcmp(nm, "diffuse_blue") == 0) role[k] = 8;
+                if (strcmp(nm, "a") == 0 || strcmp(nm, "diffuse_alpha") == 0) role[k] = 9;
+            }
+            if (is_face && E->props[k].count_type && iface < 0 &&
+                (strcmp(nm, "vertex_indices") == 0 || strcmp(nm, "vertex_index") == 0)) {
+                if (E->props[k].type == SF__PLY_F32 || E->props[k].type == SF__PLY_F64)
+                    return sf__scan_fail(s, "face indices must have an integer type");
+                iface = k;
+                role[k] = 10;
+            }
+            if (role[k] >= 0) has[role[k]] = 1;
+        }
+        if (is_vertex && E->count > 0 && !(has[0] && has[1] && has[2]))
+            return sf__scan_fail(s, "the vertex element lacks x, y or z");
+        if (is_face && E->count > 0 && iface < 0) return sf__scan_fail(s, "the face element has no vertex_indices list");
+        /* the counts must fit the bytes that are left */
+        if (format && min_size && (unsigned long long)E->count > (unsigned long long)(rd.end - rd.p) / min_size)
+            return sf_error(s->ctx, SF_ERR_FORMAT, "%s: %lld %s elements need at least %llu bytes, the file has %lu left",
+                            s->name, E->count, E->name, (unsigned long long)E->count * min_size, (unsigned long)(rd.end - rd.p));
+        if (!format && (unsigned long long)E->count > (unsigned long long)(size - (size_t)(s->p - s->base)) / 2)
+            return sf__scan_fail(s, "%lld %s elements cannot fit the rest of the file", E->count, E->name);
+        want_n = is_vertex && has[3] && has[4] && has[5];
+        want_c = is_vertex && has[6] && has[7] && has[8];
+        for (i = 0; i < E->count; i++) {
+            double val[10], v;
+            int col_float = 0;
+            val[9] = 255;
+            for (k = 0; k < E->n_props; k++) {
+                const sf__ply_prop *P = &E->props[k];
+                if (P->count_type) {
+                    double cnt;
+                    long long j;
+                    if (!sf__ply_read(&rd, P->count_type, &cnt)) return sf__ply_fail(&rd, "truncated data", E->name, i);
+                    if (cnt < 0 || cnt > 1000000 ||
+                        (format && cnt * sf__ply_size(P->type) > (double)(rd.end - rd.p)))
+                        return sf__ply_fail(&rd, "bad list length", E->name, i);
+                    if (k == iface) b->poly.n = 0;
+                    for (j = 0; j < (long long)cnt; j++) {
+                        if (!sf__ply_read(&rd, P->type, &v)) return sf__ply_fail(&rd, "truncated data", E->name, i);
+                        if (k == iface && (r = sf__mb_poly_add(s, b, v == floor(v) ? (long long)v : -1)) != SF_OK) return r;
+                    }
+                    if (k == iface && (r = sf__mb_polygon(s, b)) != SF_OK) return r;
+                } else {
+                    if (!sf__ply_read(&rd, P->type, &v)) return sf__ply_fail(&rd, "truncated or non-numeric data", E->name, i);
+                    if (role[k] >= 0 && role[k] < 10) {
+                        val[role[k]] = v;
+                        if (role[k] >= 6) col_float = P->type == SF__PLY_F32 || P->type == SF__PLY_F64;
+                    }
+                }
+            }
+            if (is_vertex) {
+                if ((r = sf__mb_vertex(s, b, val)) != SF_OK) return r;
+                if (want_n) {
+                    float *nn = (float *)sf__vec_push(&b->normals, 3);
+                    if (!nn) return sf_error(s->ctx, SF_ERR_NOMEM, "%s: out of memory", s->name);
+                    nn[0] = (float)val[3]; nn[1] = (float)val[4]; nn[2] = (float)val[5];
+                }
+                if (want_c && (r = sf__mb_color(s, b, (size_t)i, val + 6, 4, col_float)) != SF_OK) return r;
+            }
+        }
+    }
+    return SF_OK;
+}
+
+/* --- loading and saving ----------------------------------------------------------------------- */
+static int sf__ends_with_ci(const char *s, const char *suffix)
+{
+    size_t n = strlen(s), k = strlen(suffix), i;
+    if (n < k) return 0;
+    for (i = 0; i < k; i++) {
+        char a = s[n - k + i], c = suffix[i];
+        if (a >= 'A' && a <= 'Z') a = (char)(a - 'A' + 'a');
+        if (a != c) return 0;
+    }
+    return 1;
+}
+
+SFDEF sf_mesh_format sf_mesh_format_from_name(const char *name)
+{
+    if (!name) return SF_MESH_AUTO;
+    if (sf__ends_with_ci(name, ".obj")) return SF_MESH_OBJ;
+    if (sf__ends_with_ci(name, ".off")) return SF_MESH_OFF;
+    if (sf__ends_with_ci(name, ".ply")) return SF_MESH_PLY;
+    return SF_MESH_AUTO;
+}
+
+static sf_mesh_format sf__sniff_format(const char *text)
+{
+    const char *p = text;
+    size_t n = 0;
+    for (;;) {
+        while (*p == ' ' || *p == '\t' || *p == '\r' || *p == '\n') p++;
+        if (*p != '#') break;
+        while (*p && *p != '\n') p++;
+    }
+    if (strncmp(p, "ply", 3) == 0 && (p[3] == '\n' || p[3] == '\r')) return SF_MESH_PLY;
+    while ((p[n] >= 'A' && p[n] <= 'Z') || sf__is_digit(p[n])) n++;
+    if (n >= 3 && strncmp(p + n - 3, "OFF", 3) == 0) return SF_MESH_OFF;
+    return SF_MESH_OBJ;
+}
+
+SFDEF sf_result sf_mesh_load_memory(sf_context *ctx, const void *data, size_t size, const char *name,
+                                    const sf_mesh_load_options *opts, sf_mesh *out, sf_mesh_load_report *report)
+{
+    sf_mesh_load_options z;
+    sf_mesh_format fmt;
+    sf__scan s;
+    sf__mb b;
+    char *copy;
+    sf_result r;
+    memset(&z, 0, sizeof z);
+    if (!opts) opts = &z;
+    if (!name) name = "(memory)";
+    memset(out, 0, sizeof *out);
+    if (report) memset(report, 0, sizeof *report);
+    if (!data && size) return sf_error(ctx, SF_ERR_INVALID, "%s: no data", name);
+    /* the text scanner works on a NUL-terminated copy, so no read can run past the end */
+    copy = (char *)sf__alloc(ctx, size + 1, 1);
+    if (!copy) return SF_ERR_NOMEM;
+    if (size) memcpy(copy, data, size);
+    copy[size] = 0;
+    fmt = opts->format != SF_MESH_AUTO ? opts->format : sf_mesh_format_from_name(name);
+    if (fmt == SF_MESH_AUTO) fmt = sf__sniff_format(copy);
+    if (fmt != SF_MESH_PLY && memchr(copy, 0, size)) {
+        unsigned long at = (unsigned long)((const char *)memchr(copy, 0, size) - copy);
+        SF_FREE(copy);
+        return sf_error(ctx, SF_ERR_FORMAT, "%s: byte %lu: a NUL byte in a text file", name, at);
+    }
+    memset(&s, 0, sizeof s);
+    s.p = s.base = copy;
+    s.line = 1;
+    s.name = name;
+    s.ctx = ctx;
+    s.hash_comments = fmt != SF_MESH_PLY;
+    sf__mb_init(&b);
+    b.drop_invalid = opts->drop_invalid_faces;
+    if (fmt == SF_MESH_OBJ) r = sf__load_obj(&s, &b);
+    else if (fmt == SF_MESH_OFF) r = sf__load_off(&s, &b, size);
+    else if (fmt == SF_MESH_PLY) r = sf__load_ply(&s, (const unsigned char *)data, size, &b);
+    else r = sf_error(ctx, SF_ERR_INVALID, "%s: unknown mesh format", name);
+    if (r == SF_OK) {
+        if (report) *report = b.rep;
+        r = sf__mb_finish(ctx, &b, out);
+    }
+    sf__mb_free(&b);
+    SF_FREE(copy);
+    return r;
+}
+
+SFDEF sf_result sf_mesh_validate(sf_context *ctx, const sf_mesh *m)
+{
+    int i;
+    if (m->n_vertices < 0 || m->n_faces < 0 || (m->n_vertices && !m->positions) || (m->n_faces && !m->faces))
+        return sf_error(ctx, SF_ERR_INVALID, "mesh: bad counts or missing arrays");
+    for (i = 0; i < 3 * m->n_vertices; i++)
+        if (!(fabsf(m->positions[i]) <= FLT_MAX))
+            return sf_error(ctx, SF_ERR_RANGE, "mesh: vertex %d has a NaN or infinite coordinate", i / 3);
+    for (i = 0; i < 3 * m->n_faces; i++)
+        if (m->faces[i] < 0 || m->faces[i] >= m->n_vertices)
+            return sf_error(ctx, SF_ERR_RANGE, "mesh: face %d uses vertex %d, outside [0, %d)", i / 3, m->faces[i], m->n_vertices);
+    return SF_OK;
+}
+
+static void sf__out_u32(sf__out *o, uint32_t u, int big)
+{
+    unsigned char b[4];
+    int i;
+    for (i = 0; i < 4; i++) b[big ? 3 - i : i] = (unsigned char)(u >> (8 * i));
+    sf__out_bytes(o, b, 4);
+}
+
+static void sf__out_f32(sf__out *o, float f, int big)
+{
+    uint32_t u;
+    memcpy(&u, &f, 4);
+    sf__out_u32(o, u, big);
+}
+
+SFDEF sf_result sf_mesh_save_to_func(sf_context *ctx, const sf_mesh *m, const sf_mesh_save_options *opts,
+                                     sf_write_fn fn, void *user)
+{
+    sf_mesh_save_options z;
+    sf__out *o;
+    sf_result r;
+    int i, k, failed;
+    memset(&z, 0, sizeof z);
+    if (!opts) opts = &z;
+    if ((r = sf_mesh_validate(ctx, m)) != SF_OK) return r;
+    if (opts->format == SF_MESH_AUTO) return sf_error(ctx, SF_ERR_INVALID, "sf_mesh_save_to_func: no format given");
+    o = (sf__out *)sf__alloc(ctx, 1, sizeof *o);
+    if (!o) return SF_ERR_NOMEM;
+    o->fn = fn; o->user = user; o->len = 0; o->failed = 0;
+    if (opts->format == SF_MESH_OBJ) {
+        sf__out_str(o, "# written by shapeflow " SF_VERSION "\n");
+        for (i = 0; i < m->n_vertices; i++) {
+            sf__out_str(o, "v");
+            for (k = 0; k < 3; k++) { sf__out_str(o, " "); sf__out_float(o, m->positions[3 * i + k]); }
+            if (m->colors)
+                for (k = 0; k < 3; k++) { sf__out_str(o, " "); sf__out_float(o, m->colors[4 * i + k] / 255.0f); }
+            sf__out_str(o, "\n");
+        }
+        for (i = 0; m->normals && i < m->n_vertices; i++) {
+            sf__out_str(o, "vn");
+            for (k = 0; k < 3; k++) { sf__out_str(o, " "); sf__out_float(o, m->normals[3 * i + k]); }
+            sf__out_str(o, "\n");
+        }
+        for (i = 0; i < m->n_faces; i++) {
+            sf__out_str(o, "f");
+            for (k = 0; k < 3; k++) {
+                sf__out_str(o, " ");
+                sf__out_int(o, m->faces[3 * i + k] + 1);
+                if (m->normals) { sf__out_str(o, "//"); sf__out_int(o, m->faces[3 * i + k] + 1); }
+            }
+            sf__out_str(o, "\n");
+        }
+    } else if (opts->format == SF_MESH_OFF) {
+        sf__out_str(o, m->colors && m->normals ? "CNOFF\n" : m->colors ? "COFF\n" : m->normals ? "NOFF\n" : "OFF\n");
+        sf__out_int(o, m->n_vertices); sf__out_str(o, " "); sf__out_int(o, m->n_faces); sf__out_str(o, " 0\n");
+        for (i = 0; i < m->n_vertices; i++) {
+            for (k = 0; k < 3; k++) { if (k) sf__out_str(o, " "); sf__out_float(o, m->positions[3 * i + k]); }
+            for (k = 0; m->normals && k < 3; k++) { sf__out_str(o, " "); sf__out_float(o, m->normals[3 * i + k]); }
+            for (k = 0; m->colors && k < 4; k++) { sf__out_str(o, " "); sf__out_int(o, m->colors[4 * i + k]); }
+            sf__out_str(o, "\n");
+        }
+        for (i = 0; i < m->n_faces; i++) {
+            sf__out_str(o, "3");
+            for (k = 0; k < 3; k++) { sf__out_str(o, " "); sf__out_int(o, m->faces[3 * i + k]); }
+            sf__out_str(o, "\n");
+        }
+    } else if (opts->format == SF_MESH_PLY) {
+        int bin = !opts->ascii, big = opts->big_endian;
+        sf__out_str(o, "ply\nformat ");
+        sf__out_str(o, !bin ? "ascii 1.0\n" : big ? "binary_big_endian 1.0\n" : "binary_little_endian 1.0\n");
+        sf__out_str(o, "comment written by shapeflow " SF_VERSION "\nelement vertex ");
+        sf__out_int(o, m->n_vertices);
+        sf__out_str(o, "\nproperty float x\nproperty float y\nproperty float z\n");
+        if (m->normals) sf__out_str(o, "property float nx\nproperty float ny\nproperty float nz\n");
+        if (m->colors) sf__out_str(o, "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty uchar alpha\n");
+        sf__out_str(o, "element face ");
+        sf__out_int(o, m->n_faces);
+        sf__out_str(o, "\nproperty list uchar int vertex_indices\nend_header\n");
+        for (i = 0; i < m->n_vertices; i++) {
+            if (bin) {
+                for (k = 0; k < 3; k++) sf__out_f32(o, m->positions[3 * i + k], big);
+                for (k = 0; m->normals && k < 3; k++) sf__out_f32(o, m->normals[3 * i + k], big);
+                if (m->colors) sf__out_bytes(o, m->colors + 4 * i, 4);
+            } else {
+                for (k = 0; k < 3; k++) { if (k) sf__out_str(o, " "); sf__out_float(o, m->positions[3 * i + k]); }
+                for (k = 0; m->normals && k < 3; k++) { sf__out_str(o, " "); sf__out_float(o, m->normals[3 * i + k]); }
+                for (k = 0; m->colors && k < 4; k++) { sf__out_str(o, " "); sf__out_int(o, m->colors[4 * i + k]); }
+                sf__out_str(o, "\n");
+            }
+        }
+        for (i = 0; i < m->n_faces; i++) {
+            if (bin) {
+                unsigned char three = 3;
+                sf__out_bytes(o, &three, 1);
+                for (k = 0; k < 3; k++) sf__out_u32(o, (uint32_t)m->faces[3 * i + k], big);
+            } else {
+                sf__out_str(o, "3");
+                for (k = 0; k < 3; k++) { sf__out_str(o, " "); sf__out_int(o, m->faces[3 * i + k]); }
+                sf__out_str(o, "\n");
+            }
+        }
+    } else {
+        SF_FREE(o);
+        return sf_error(ctx, SF_ERR_INVALID, "sf_mesh_save: unknown format");
+    }
+    sf__out_flush(o);
+    failed = o->failed;
+    SF_FREE(o);
+    return failed ? sf_error(ctx, SF_ERR_IO, "mesh: write failed") : SF_OK;
+}
+
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_mesh_load(sf_context *ctx, const char *path, const sf_mesh_load_options *opts, sf_mesh *out,
+                             sf_mesh_load_report *report)
+{
+    unsigned char *buf;
+    size_t size;
+    sf_result r = sf_read_file(ctx, path, &buf, &size);
+    memset(out, 0, sizeof *out);
+    if (r != SF_OK) return r;
+    r = sf_mesh_load_memory(ctx, buf, size, path, opts, out, report);
+    SF_FREE(buf);
+    return r;
+}
+
+typedef struct sf__mesh_save_args { const sf_mesh *m; sf_mesh_save_options opts; } sf__mesh_save_args;
+static sf_result sf__produce_mesh(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    sf__mesh_save_args *a = (sf__mesh_save_args *)user;
+    return sf_mesh_save_to_func(ctx, a->m, &a->opts, fn, fn_user);
+}
+
+SFDEF sf_result sf_mesh_save(sf_context *ctx, const char *path, const sf_mesh *m, const sf_mesh_save_options *opts)
+{
+    sf__mesh_save_args a;
+    memset(&a, 0, sizeof a);
+    if (opts) a.opts = *opts;
+    a.m = m;
+    if (a.opts.format == SF_MESH_AUTO) a.opts.format = sf_mesh_format_from_name(path);
+    if (a.opts.format == SF_MESH_AUTO) return sf_error(ctx, SF_ERR_INVALID, "%s: cannot tell the mesh format from the name (.obj, .off, .ply)", path);
+    return sf_write_file_atomic(ctx, path, sf__produce_mesh, &a);
+}
+#endif
+
+/* --- cleaning and geometry -------------------------------------------------------------------- */
+static double sf__tri_cross(const float *pos, const int32_t *f, double n[3])
+{
+    const float *a = pos + 3 * f[0], *b = pos + 3 * f[1], *c = pos + 3 * f[2];
+    double u[3], v[3];
+    int k;
+    for (k = 0; k < 3; k++) { u[k] = (double)b[k] - a[k]; v[k] = (double)c[k] - a[k]; }
+    n[0] = u[1] * v[2] - u[2] * v[1];
+    n[1] = u[2] * v[0] - u[0] * v[2];
+    n[2] = u[0] * v[1] - u[1] * v[0];
+    return sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]); /* twice the area */
+}
+
+SFDEF sf_result sf_mesh_clean(sf_context *ctx, sf_mesh *m, int dry_run, int32_t *vertex_map, sf_mesh_clean_report *rep)
+{
+    sf_mesh_clean_report z;
+    int32_t *map;
+    int i, nf = 0, nv = 0, had_faces = m->n_faces > 0, old_nv = m->n_vertices;
+    if (!rep) rep = &z;
+    memset(rep, 0, sizeof *rep);
+    map = (int32_t *)sf__alloc(ctx, (size_t)m->n_vertices + 1, sizeof(int32_t));
+    if (!map) return SF_ERR_NOMEM;
+    for (i = 0; i < m->n_vertices; i++) map[i] = had_faces ? -1 : i;
+    for (i = 0; i < m->n_faces; i++) {
+        const int32_t *f = m->faces + 3 * i;
+        double n[3];
+        int k, bad = 0;
+        for (k = 0; k < 3; k++) bad |= f[k] < 0 || f[k] >= m->n_vertices;
+        if (bad) { rep->faces_out_of_range++; continue; }
+        if (f[0] == f[1] || f[1] == f[2] || f[0] == f[2]) { rep->faces_repeated_vertex++; continue; }
+        if (sf__tri_cross(m->positions, f, n) == 0.0) { rep->faces_zero_area++; continue; }
+        for (k = 0; k < 3; k++) map[f[k]] = 0; /* referenced */
+        if (!dry_run) memmove(m->faces + 3 * nf, f, 3 * sizeof(int32_t));
+        nf++;
+    }
+    for (i = 0; i < m->n_vertices; i++) {
+        if (map[i] < 0) { rep->vertices_unreferenced++; continue; }
+        map[i] = nv++;
+    }
+    if (!dry_run) {
+        for (i = 0; i < m->n_vertices; i++) {
+            int j = map[i];
+            if (j < 0 || j == i) continue;
+            memcpy(m->positions + 3 * j, m->positions + 3 * i, 3 * sizeof(float));
+            if (m->normals) memcpy(m->normals + 3 * j, m->normals + 3 * i, 3 * sizeof(float));
+            if (m->colors) memcpy(m->colors + 4 * j, m->colors + 4 * i, 4);
+        }
+        for (i = 0; i < 3 * nf; i++) m->faces[i] = map[m->faces[i]];
+        m->n_faces = nf;
+        m->n_vertices = nv;
+    }
+    if (vertex_map) memcpy(vertex_map, map, sizeof(int32_t) * (size_t)old_nv);
+    SF_FREE(map);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_mesh_compute_normals(sf_context *ctx, sf_mesh *m)
+{
+    double *acc;
+    int i, k;
+    sf_result r = sf_mesh_validate(ctx, m);
+    if (r != SF_OK) return r;
+    acc = (double *)sf__calloc(ctx, (size_t)m->n_vertices * 3 + 1, sizeof(double));
+    if (!acc) return SF_ERR_NOMEM;
+    if (!m->normals) m->normals = (float *)sf__alloc(ctx, (size_t)m->n_vertices * 3 + 1, sizeof(float));
+    if (!m->normals) { SF_FREE(acc); return SF_ERR_NOMEM; }
+    for (i = 0; i < m->n_faces; i++) {
+        double n[3];
+        sf__tri_cross(m->positions, m->faces + 3 * i, n); /* length = 2 area: area weighting */
+        for (k = 0; k < 3; k++) {
+            double *a = acc + 3 * m->faces[3 * i + k];
+            a[0] += n[0]; a[1] += n[1]; a[2] += n[2];
+        }
+    }
+    for (i = 0; i < m->n_vertices; i++) {
+        double *a = acc + 3 * i, l = sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]);
+        for (k = 0; k < 3; k++) m->normals[3 * i + k] = l > 0 ? (float)(a[k] / l) : 0.0f;
+    }
+    SF_FREE(acc);
+    return SF_OK;
+}
+
+SFDEF void sf_mesh_bounds(const sf_mesh *m, float lo[3], float hi[3])
+{
+    int i, k;
+    for (k = 0; k < 3; k++) { lo[k] = m->n_vertices ? FLT_MAX : 0; hi[k] = m->n_vertices ? -FLT_MAX : 0; }
+    for (i = 0; i < m->n_vertices; i++)
+        for (k = 0; k < 3; k++) {
+            float v = m->positions[3 * i + k];
+            if (v < lo[k]) lo[k] = v;
+            if (v > hi[k]) hi[k] = v;
+        }
+}
+
+SFDEF double sf_mesh_area(const sf_mesh *m)
+{
+    double a = 0, n[3];
+    int i;
+    for (i = 0; i < m->n_faces; i++) a += 0.5 * sf__tri_cross(m->positions, m->faces + 3 * i, n);
+    return a;
+}
+
+SFDEF sf_result sf_mesh_normalize(sf_context *ctx, sf_mesh *m, float center[3], float *scale)
+{
+    double c[3] = {0, 0, 0}, area = 0, n[3], s;
+    int i, k;
+    sf_result r = sf_mesh_validate(ctx, m);
+    if (r != SF_OK) return r;
+    for (i = 0; i < m->n_faces; i++) {
+        const int32_t *f = m->faces + 3 * i;
+        double a = 0.5 * sf__tri_cross(m->positions, f, n);
+        area += a;
+        for (k = 0; k < 3; k++)
+            c[k] += a * ((double)m->positions[3 * f[0] + k] + m->positions[3 * f[1] + k] + m->positions[3 * f[2] + k]) / 3.0;
+    }
+    if (!(area > 0)) return sf_error(ctx, SF_ERR_RANGE, "sf_mesh_normalize: the mesh has no area");
+    s = 1.0 / sqrt(area);
+    for (k = 0; k < 3; k++) c[k] /= area;
+    for (i = 0; i < m->n_vertices; i++)
+        for (k = 0; k < 3; k++) m->positions[3 * i + k] = (float)(((double)m->positions[3 * i + k] - c[k]) * s);
+    if (center) for (k = 0; k < 3; k++) center[k] = (float)c[k];
+    if (scale) *scale = (float)s;
+    return SF_OK;
+}
+
+static int sf__cmp_i32(const void *a, const void *b)
+{
+    int32_t x = *(const int32_t *)a, y = *(const int32_t *)b;
+    return x < y ? -1 : x > y;
+}
+
+/* Directed adjacency with multiplicity: every face side (a, b) appears in rows a and b. Rows
+   are sorted, so a neighbor repeated k times is an edge shared by k faces. */
+static sf_result sf__mesh_half_edges(sf_context *ctx, const sf_mesh *m, int32_t **offsets, int32_t **adj)
+{
+    int32_t *off, *nb, *fill;
+    int i, k, nv = m->n_vertices;
+    sf_result r = sf_mesh_validate(ctx, m);
+    *offsets = *adj = NULL;
+    if (r != SF_OK) return r;
+    off = (int32_t *)sf__calloc(ctx, (size_t)nv + 1, sizeof(int32_t));
+    nb = (int32_t *)sf__alloc(ctx, (size_t)m->n_faces * 6 + 1, sizeof(int32_t));
+    fill = (int32_t *)sf__alloc(ctx, (size_t)nv + 1, sizeof(int32_t));
+    if (!off || !nb || !fill) { SF_FREE(off); SF_FREE(nb); SF_FREE(fill); return SF_ERR_NOMEM; }
+    for (i = 0; i < m->n_faces; i++)
+        for (k = 0; k < 3; k++) off[m->faces[3 * i + k] + 1] += 2;
+    for (i = 0; i < nv; i++) off[i + 1] += off[i];
+    memcpy(fill, off, sizeof(int32_t) * (size_t)nv);
+    for (i = 0; i < m->n_faces; i++)
+        for (k = 0; k < 3; k++) {
+            int32_t a = m->faces[3 * i + k], b = m->faces[3 * i + (k + 1) % 3];
+            nb[fill[a]++] = b;
+            nb[fill[b]++] = a;
+        }
+    for (i = 0; i < nv; i++) qsort(nb + off[i], (size_t)(off[i + 1] - off[i]), sizeof(int32_t), sf__cmp_i32);
+    SF_FREE(fill);
+    *offsets = off;
+    *adj = nb;
+    return SF_OK;
+}
+
+SFDEF sf_result sf_mesh_edges_build(sf_context *ctx, const sf_mesh *m, sf_mesh_edges *out)
+{
+    int32_t *off, *nb;
+    int i, j, ne = 0;
+    sf_result r = sf__mesh_half_edges(ctx, m, &off, &nb);
+    memset(out, 0, sizeof *out);
+    if (r != SF_OK) return r;
+    for (i = 0; i < m->n_vertices; i++)
+        for (j = off[i]; j < off[i + 1]; j++)
+            if (nb[j] > i && nb[j] != i && (j == off[i] || nb[j] != nb[j - 1])) ne++;
+    out->vertices = (int32_t *)sf__alloc(ctx, (size_t)ne * 2 + 1, sizeof(int32_t));
+    out->face_count = (int32_t *)sf__alloc(ctx, (size_t)ne + 1, sizeof(int32_t));
+    if (!out->vertices || !out->face_count) { SF_FREE(off); SF_FREE(nb); sf_mesh_edges_free(out); return SF_ERR_NOMEM; }
+    for (i = 0; i < m->n_vertices; i++)
+        for (j = off[i]; j < off[i + 1]; j++)
+            if (nb[j] > i && (j == off[i] || nb[j] != nb[j - 1])) {
+                int c = 1;
+                while (j + c < off[i + 1] && nb[j + c] == nb[j]) c++;
+                out->vertices[2 * out->n_edges] = i;
+                out->vertices[2 * out->n_edges + 1] = nb[j];
+                out->face_count[out->n_edges++] = c;
+            }
+    SF_FREE(off);
+    SF_FREE(nb);
+    return SF_OK;
+}
+
+SFDEF void sf_mesh_edges_free(sf_mesh_edges *e)
+{
+    SF_FREE(e->vertices);
+    SF_FREE(e->face_count);
+    memset(e, 0, sizeof *e);
+}
+
+SFDEF sf_result sf_mesh_graph(sf_context *ctx, const sf_mesh *m, sf_graph *g)
+{
+    int32_t *off, *nb;
+    int i, j, n = 0;
+    sf_result r = sf__mesh_half_edges(ctx, m, &off, &nb);
+    memset(g, 0, sizeof *g);
+    if (r != SF_OK) return r;
+    /* compact each row to unique neighbors (self loops of degenerate faces dropped) */
+    for (i = 0; i < m->n_vertices; i++) {
+        int start = n;
+        for (j = off[i]; j < off[i + 1]; j++)
+            if (nb[j] != i && (n == start || nb[n - 1] != nb[j])) nb[n++] = nb[j];
+        off[i] = start;
+    }
+    off[m->n_vertices] = n;
+    g->n_nodes = m->n_vertices;
+    g->offsets = off;
+    g->adj = nb;
+    g->weights = (double *)sf__alloc(ctx, (size_t)n + 1, sizeof(double));
+    if (!g->weights) { sf_graph_free(g); return SF_ERR_NOMEM; }
+    for (i = 0; i < m->n_vertices; i++)
+        for (j = off[i]; j < off[i + 1]; j++) {
+            const float *a = m->positions + 3 * i, *b = m->positions + 3 * nb[j];
+            double dx = (double)a[0] - b[0], dy = (double)a[1] - b[1], dz = (double)a[2] - b[2];
+            g->weights[j] = sqrt(dx * dx + dy * dy + dz * dz);
+        }
+    return SF_OK;
+}
+
+SFDEF void sf_graph_free(sf_graph *g)
+{
+    SF_FREE(g->offsets);
+    SF_FREE(g->adj);
+    SF_FREE(g->weights);
+    memset(g, 0, sizeof *g);
+}
+
+SFDEF sf_result sf_graph_components(sf_context *ctx, const sf_graph *g, int32_t *comp, int *n_components)
+{
+    int32_t *queue = (int32_t *)sf__alloc(ctx, (size_t)g->n_nodes + 1, sizeof(int32_t));
+    int v, nc = 0;
+    if (!queue) return SF_ERR_NOMEM;
+    for (v = 0; v < g->n_nodes; v++) comp[v] = -1;
+    for (v = 0; v < g->n_nodes; v++) {
+        int head = 0, tail = 0;
+        if (comp[v] >= 0) continue;
+        comp[v] = nc;
+        queue[tail++] = v;
+        while (head < tail) {
+            int u = queue[head++], j;
+            for (j = g->offsets[u]; j < g->offsets[u + 1]; j++)
+                if (comp[g->adj[j]] < 0) { comp[g->adj[j]] = nc; queue[tail++] = g->adj[j]; }
+        }
+        nc++;
+    }
+    SF_FREE(queue);
+    *n_components = nc;
+    return SF_OK;
+}
+
+SFDEF double sf_mesh_mean_edge_length(sf_context *ctx, const sf_mesh *m)
+{
+    sf_graph g;
+    double s = 0;
+    int j;
+    if (sf_mesh_graph(ctx, m, &g) != SF_OK) return 0.0;
+    for (j = 0; j < g.offsets[g.n_nodes]; j++) s += g.weights[j];
+    s = g.offsets[g.n_nodes] ? s / g.offsets[g.n_nodes] : 0.0; /* each edge counted twice: same mean */
+    sf_graph_free(&g);
+    return s;
+}
+
+SFDEF sf_result sf_mesh_sample_surface(sf_context *ctx, const sf_mesh *m, int n, sf_rng *rng, sf_surface_sample *out)
+{
+    double *cdf, total = 0, nrm[3];
+    int i, k;
+    sf_result r = sf_mesh_validate(ctx, m);
+    if (r != SF_OK) return r;
+    if (n < 0) return sf_error(ctx, SF_ERR_INVALID, "sf_mesh_sample_surface: negative count");
+    cdf = (double *)sf__alloc(ctx, (size_t)m->n_faces + 1, sizeof(double));
+    if (!cdf) return SF_ERR_NOMEM;
+    for (i = 0; i < m->n_faces; i++) { total += sf__tri_cross(m->positions, m->faces + 3 * i, nrm); cdf[i] = total; }
+    if (!(total > 0)) { SF_FREE(cdf); return sf_error(ctx, SF_ERR_RANGE, "sf_mesh_sample_surface: the mesh has no area"); }
+    for (i = 0; i < n; i++) {
+        double u = sf_rng_uniform_double(rng) * total, r1, r2;
+        int lo = 0, hi = m->n_faces - 1;
+        const int32_t *f;
+        while (lo < hi) { int mid = (lo + hi) / 2; if (cdf[mid] > u) hi = mid; else lo = mid + 1; }
+        /* cdf[lo - 1] <= u < cdf[lo]: face lo has positive area */
+        f = m->faces + 3 * lo;
+        /* uniform on the triangle: sqrt warp of the unit square */
+        r1 = sqrt(sf_rng_uniform_double(rng));
+        r2 = sf_rng_uniform_double(rng);
+        out[i].face = lo;
+        out[i].bary[0] = (float)(1 - r1);
+        out[i].bary[1] = (float)(r1 * (1 - r2));
+        out[i].bary[2] = (float)(r1 * r2);
+        for (k = 0; k < 3; k++)
+            out[i].point[k] = out[i].bary[0] * m->positions[3 * f[0] + k] + out[i].bary[1] * m->positions[3 * f[1] + k] +
+                              out[i].bary[2] * m->positions[3 * f[2] + k];
+    }
+    SF_FREE(cdf);
+    return SF_OK;
+}
+
+/* ============================================================================================== */
+/* === geodesics & patches ====================================================================== */
+/* ============================================================================================== */
+
+/* An indexed binary min-heap of graph nodes keyed by key[v], then lab[v] (if given), then v:
+   one entry per node, decrease-key in place. */
+typedef struct sf__heap {
+    int32_t *items;            /* (n) nodes */
+    int32_t *pos;              /* (n) position in items, -1 when not in the heap */
+    int size;
+    const double *key;
+    const int32_t *lab;
+} sf__heap;
+
+static int sf__heap_less(const sf__heap *h, int32_t a, int32_t b)
+{
+    if (h->key[a] != h->key[b]) return h->key[a] < h->key[b];
+    if (h->lab && h->lab[a] != h->lab[b]) return h->lab[a] < h->lab[b];
+    return a < b;
+}
+
+static void sf__heap_up(sf__heap *h, int i)
+{
+    int32_t v = h->items[i];
+    while (i > 0) {
+        int parent = (i - 1) >> 1;
+        int32_t pv = h->items[parent];
+        if (!sf__heap_less(h, v, pv)) break;
+        h->items[i] = pv;
+        h->pos[pv] = i;
+        i = parent;
+    }
+    h->items[i] = v;
+    h->pos[v] = i;
+}
+
+static void sf__heap_down(sf__heap *h, int i)
+{
+    int32_t v = h->items[i];
+    for (;;) {
+        int c = 2 * i + 1;
+        if (c >= h->size) break;
+        if (c + 1 < h->size && sf__heap_less(h, h->items[c + 1], h->items[c])) c++;
+        if (!sf__heap_less(h, h->items[c], v)) break;
+        h->items[i] = h->items[c];
+        h->pos[h->items[i]] = i;
+        i = c;
+    }
+    h->items[i] = v;
+    h->pos[v] = i;
+}
+
+/* Inserts v or moves it up after its key decreased. */
+static void sf__heap_update(sf__heap *h, int32_t v)
+{
+    if (h->pos[v] < 0) {
+        h->items[h->size] = v;
+        h->pos[v] = h->size++;
+    }
+    sf__heap_up(h, h->pos[v]);
+}
+
+static int32_t sf__heap_pop(sf__heap *h)
+{
+    int32_t top = h->items[0];
+    h->pos[top] = -1;
+    if (--h->size > 0) {
+        h->items[0] = h->items[h->size];
+        sf__heap_down(h, 0);
+    }
+    return top;
+}
+
+/* A lazy min-heap of (distance, node) entries for the single-label searches (FPS fronts,
+   center distances): no position array, a node may sit in it several times and stale entries
+   are skipped when popped. Keys live in the entries, so sifting never chases pointers. */
+typedef struct sf__lheap_entry { double key; int32_t v; } sf__lheap_entry;
+typedef struct sf__lheap { sf__lheap_entry *e; size_t size, cap; } sf__lheap;
+
+static int sf__lheap_push(sf__lheap *h, double key, int32_t v)
+{
+    size_t i;
+    if (h->size == h->cap) {
+        size_t cap = h->cap ? h->cap * 2 : 1024;
+        sf__lheap_entry *e = (sf__lheap_entry *)SF_REALLOC(h->e, cap * sizeof *e);
+        if (!e) return 0;
+        h->e = e;
+        h->cap = cap;
+    }
+    i = h->size++;
+    while (i > 0) {
+        size_t parent = (i - 1) >> 1;
+        if (h->e[parent].key <= key) break;
+        h->e[i] = h->e[parent];
+        i = parent;
+    }
+    h->e[i].key = key;
+    h->e[i].v = v;
+    return 1;
+}
+
+static sf__lheap_entry sf__lheap_pop(sf__lheap *h)
+{
+    sf__lheap_entry top = h->e[0], last = h->e[--h->size];
+    size_t i = 0, n = h->size;
+    for (;;) {
+        size_t c = 2 * i + 1;
+        if (c >= n) break;
+        if (c + 1 < n && h->e[c + 1].key < h->e[c].key) c++;
+        if (h->e[c].key >= last.key) break;
+        h->e[i] = h->e[c];
+        i = c;
+    }
+    if (n) h->e[i] = last;
+    return top;
+}
+
+static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_weights)
+{
+    int v;
+    if (!g || g->n_nodes < 0 || !g->offsets || (g->n_nodes && !g->adj) || (need_weights && !g->weights))
+        return sf_error(ctx, SF_ERR_INVALID, "graph: missing arrays%s", need_weights ? " (or weights)" : "");
+    if (g->offsets[0] != 0) return sf_error(ctx, SF_ERR_INVALID, "graph: offsets[0] must be 0");
+    for (v = 0; v < g->n_nodes; v++) {
+        int j;
+        if (g->offsets[v + 1] < g->offsets[v]) return sf_error(ctx, SF_ERR_INVALID, "graph: offsets decrease at node %d", v);
+        for (j = g->offsets[v]; j < g->offsets[v + 1]; j++) {
+            if (g->adj[j] < 0 || g->adj[j] >= g->n_nodes) return sf_error(ctx, SF_ERR_RANGE, "graph: node %d has neighbor %d, outside [0, %d)", v, g->adj[j], g->n_nodes);
+            if (need_weights && !(g->weights[j] >= 0 && g->weights[j] <= DBL_MAX))
+                return sf_error(ctx, SF_ERR_RANGE, "graph: edge %d-%d has a negative or non-finite length", v, g->adj[j]);
+        }
+    }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_dijkstra(sf_context *ctx, const sf_graph *g, const int32_t *sources, int n_sources, double *dist, int32_t *nearest)
+{
+    sf__heap h;
+    int32_t *lab, *mem;
+    int i, n;
+    sf_result r = sf__check_graph(ctx, g, 1);
+    if (r != SF_OK) return r;
+    n = g->n_nodes;
+    if (n_sources < 0 || (n_sources && !sources)) return sf_error(ctx, SF_ERR_INVALID, "sf_dijkstra: bad sources");
+    for (i = 0; i < n_sources; i++)
+        if (sources[i] < 0 || sources[i] >= n) return sf_error(ctx, SF_ERR_RANGE, "sf_dijkstra: source %d is not a node (0..%d)", sources[i], n - 1);
+    mem = (int32_t *)sf__alloc(ctx, (size_t)n * 3 + 1, sizeof(int32_t));
+    if (!mem) return SF_ERR_NOMEM;
+    h.items = mem; h.pos = mem + n; lab = mem + 2 * (size_t)n;
+    h.size = 0; h.key = dist; h.lab = lab;
+    for (i = 0; i < n; i++) { dist[i] = INFINITY; lab[i] = -1; h.pos[i] = -1; }
+    for (i = 0; i < n_sources; i++)
+        if (lab[sources[i]] < 0) { dist[sources[i]] = 0; lab[sources[i]] = i; sf__heap_update(&h, sources[i]); }
+    /* keys are (distance, source index): the pair order makes ties go to the earlier source,
+       also across zero-length edges */
+    while (h.size) {
+        int32_t u = sf__heap_pop(&h);
+        int j;
+        double du = dist[u];
+        for (j = g->offsets[u]; j < g->offsets[u + 1]; j++) {
+            int32_t v = g->adj[j];
+            double nd = du + g->weights[j];
+            if (nd < dist[v] || (nd == dist[v] && lab[u] < lab[v])) {
+                dist[v] = nd;
+                lab[v] = lab[u];
+                sf__heap_update(&h, v);
+            }
+        }
+    }
+    if (nearest) memcpy(nearest, lab, sizeof(int32_t) * (size_t)n);
+    SF_FREE(mem);
+    return SF_OK;
+}
+
+/* Argmax tree over U for farthest point sampling: node i holds the best leaf of its subtree,
+   best = larger U, then smaller index. */
+typedef struct sf__maxtree { int32_t *t; int leaves; const double *u; } sf__maxtree;
+
+static int32_t sf__maxtree_pick(const sf__maxtree *m, int32_t a, int32_t b)
+{
+    if (a < 0) return b;
+    if (b < 0) return a;
+    if (m->u[a] != m->u[b]) return m->u[a] > m->u[b] ? a : b;
+    return a < b ? a : b;
+}
+
+/* After u[v] decreased: only the nodes v was winning can change, so the walk stops at the
+   first node whose winner is another leaf and stays the same. */
+static void sf__maxtree_update(sf__maxtree *m, int32_t v)
+{
+    int i = (m->leaves + v) >> 1;
+    for (; i >= 1; i >>= 1) {
+        int32_t old = m->t[i], w = sf__maxtree_pick(m, m->t[2 * i], m->t[2 * i + 1]);
+        if (w == old && old != v) break;
+        m->t[i] = w;
+    }
+}
+
+/* One FPS run over g. Snapshots of the nearest-center labels are taken when the center count
+   reaches snap_counts[s] (non-increasing order is not required). */
+static sf_result sf__fps(sf_context *ctx, const sf_graph *g, int n_centers, int start, int32_t *centers, double *dist,
+                         int32_t *nearest, const int *snap_counts, int n_snaps, int32_t **snaps)
+{
+    int n = g->n_nodes, i, k, s, leaves = 1, n_changed;
+    double *u = dist;
+    int32_t *lab = nearest, *mem, *changed;
+    unsigned char *mark;
+    sf__lheap h;
+    sf__maxtree mt;
+    sf_result r = SF_OK;
+    if (n_centers < 1 || n_centers > n) return sf_error(ctx, SF_ERR_RANGE, "farthest point sampling: %d centers for %d vertices", n_centers, n);
+    if (start < 0 || start >= n) return sf_error(ctx, SF_ERR_RANGE, "farthest point sampling: start vertex %d is not in [0, %d)", start, n);
+    while (leaves < n) leaves <<= 1;
+    mem = (int32_t *)sf__alloc(ctx, (size_t)n + 2 * (size_t)leaves + 1, sizeof(int32_t));
+    mark = (unsigned char *)sf__calloc(ctx, (size_t)n + 1, 1);
+    memset(&h, 0, sizeof h);
+    if (!mem || !mark) { SF_FREE(mem); SF_FREE(mark); return SF_ERR_NOMEM; }
+    changed = mem;
+    mt.t = mem + n; mt.leaves = leaves; mt.u = u;
+    for (i = 0; i < n; i++) { u[i] = INFINITY; lab[i] = -1; }
+    for (i = 0; i < leaves; i++) mt.t[leaves + i] = i < n ? i : -1;
+    for (i = leaves - 1; i >= 1; i--) mt.t[i] = sf__maxtree_pick(&mt, mt.t[2 * i], mt.t[2 * i + 1]);
+    for (k = 0; k < n_centers && r == SF_OK; k++) {
+        int32_t c = k == 0 ? start : mt.t[1];
+        centers[k] = c;
+        u[c] = 0;
+        lab[c] = k;
+        n_changed = 0;
+        changed[n_changed++] = c;
+        mark[c] = 1;
+        if (!sf__lheap_push(&h, 0.0, c)) r = SF_ERR_NOMEM;
+        /* the new center's front moves only where it improves the map: the old map stops it */
+        while (h.size && r == SF_OK) {
+            sf__lheap_entry top = sf__lheap_pop(&h);
+            int32_t a = top.v;
+            int j;
+            if (top.key != u[a]) continue;   /* stale: improved again since it was pushed */
+            for (j = g->offsets[a]; j < g->offsets[a + 1]; j++) {
+                int32_t b = g->adj[j];
+                double nd = top.key + g->weights[j];
+                if (nd < u[b]) {
+                    u[b] = nd;
+                    lab[b] = k;
+                    if (!mark[b]) { mark[b] = 1; changed[n_changed++] = b; }
+                    if (!sf__lheap_push(&h, nd, b)) { r = SF_ERR_NOMEM; break; }
+                }
+            }
+        }
+        for (i = 0; i < n_changed; i++) { mark[changed[i]] = 0; sf__maxtree_update(&mt, changed[i]); }
+        for (s = 0; s < n_snaps; s++)
+            if (snap_counts[s] == k + 1) memcpy(snaps[s], lab, sizeof(int32_t) * (size_t)n);
+    }
+    SF_FREE(h.e);
+    SF_FREE(mem);
+    SF_FREE(mark);
+    if (r != SF_OK) return sf_error(ctx, r, "farthest point sampling: out of memory");
+    return SF_OK;
+}
+
+SFDEF sf_result sf_farthest_point_sampling(sf_context *ctx, const sf_graph *g, int n_centers, int start,
+                                           int32_t *centers, double *dist, int32_t *nearest)
+{
+    double *d = dist;
+    int32_t *lab = nearest;
+    sf_result r = sf__check_graph(ctx, g, 1);
+    if (r != SF_OK) return r;
+    if (!d) d = (double *)sf__alloc(ctx, (size_t)g->n_nodes + 1, sizeof(double));
+    if (!lab) lab = (int32_t *)sf__alloc(ctx, (size_t)g->n_nodes + 1, sizeof(int32_t));
+    if (!d || !lab) r = SF_ERR_NOMEM;
+    else r = sf__fps(ctx, g, n_centers, start, centers, d, lab, NULL, 0, NULL);
+    if (!dist) SF_FREE(d);
+    if (!nearest) SF_FREE(lab);
+    return r;
+}
+
+/* Vertices grouped by label (counting sort, vertex order kept inside a group). */
+static sf_result sf__group_by(sf_context *ctx, const int32_t *label, int n, int n_groups, int32_t **offsets, int32_t **members)
+{
+    int32_t *off = (int32_t *)sf__calloc(ctx, (size_t)n_groups + 2, sizeof(int32_t));
+    int32_t *mem = (int32_t *)sf__alloc(ctx, (size_t)n + 1, sizeof(int32_t));
+    int i;
+    if (!off || !mem) { SF_FREE(off); SF_FREE(mem); return SF_ERR_NOMEM; }
+    for (i = 0; i < n; i++) off[label[i] + 1]++;
+    for (i = 0; i < n_groups; i++) off[i + 1] += off[i];
+    for (i = 0; i < n; i++) mem[off[label[i]]++] = i;
+    for (i = n_groups; i > 0; i--) off[i] = off[i - 1];
+    off[0] = 0;
+    *offsets = off;
+    *members = mem;
+    return SF_OK;
+}
+
+/* For each group q (vertices members[off[q]..off[q+1])), the sorted unique values of
+   value_of(neighbors or the vertices themselves), skipping q itself when skip_self. Used for
+   the patch graphs (values of the neighbors) and the overlap pairs (values of the members). */
+static sf_result sf__group_values(sf_context *ctx, const sf_graph *g, const int32_t *off, const int32_t *members, int n_groups,
+                                  const int32_t *value_of, int n_values, int use_neighbors, int skip_self,
+                                  int32_t **out_off, int32_t **out_vals)
+{
+    int32_t *stamp = (int32_t *)sf__alloc(ctx, (size_t)n_values + 1, sizeof(int32_t));
+    int32_t *ro = (int32_t *)sf__calloc(ctx, (size_t)n_groups + 1, sizeof(int32_t)), *vals = NULL;
+    int pass, q, i, j, total = 0;
+    if (!stamp || !ro) { SF_FREE(stamp); SF_FREE(ro); return SF_ERR_NOMEM; }
+    for (pass = 0; pass < 2; pass++) {
+        for (i = 0; i < n_values; i++) stamp[i] = -1;
+        for (q = 0; q < n_groups; q++) {
+            int at = pass ? ro[q] : 0, cnt = 0;
+            for (i = off[q]; i < off[q + 1]; i++) {
+                int v = members[i];
+                int j0 = use_neighbors ? g->offsets[v] : 0, j1 = use_neighbors ? g->offsets[v + 1] : 1;
+                for (j = j0; j < j1; j++) {
+                    int32_t val = value_of[use_neighbors ? g->adj[j] : v];
+                    if ((skip_self && val == q) || stamp[val] == q) continue;
+                    stamp[val] = q;
+                    if (pass) vals[at + cnt] = val;
+                    cnt++;
+                }
+            }
+            if (!pass) ro[q + 1] = cnt;
+            else qsort(vals + at, (size_t)cnt, sizeof(int32_t), sf__cmp_i32);
+        }
+        if (!pass) {
+            for (q = 0; q < n_groups; q++) ro[q + 1] += ro[q];
+            total = ro[n_groups];
+            vals = (int32_t *)sf__alloc(ctx, (size_t)total + 1, sizeof(int32_t));
+            if (!vals) { SF_FREE(stamp); SF_FREE(ro); return SF_ERR_NOMEM; }
+        }
+    }
+    SF_FREE(stamp);
+    *out_off = ro;
+    *out_vals = vals;
+    return SF_OK;
+}
+
+SFDEF void sf_patch_hierarchy_free(sf_patch_hierarchy *h)
+{
+    int l;
+    for (l = 0; l < h->n_levels; l++) {
+        sf_patch_level *L = &h->levels[l];
+        SF_FREE(L->centers);
+        SF_FREE(L->patch_of_vertex);
+        sf_graph_free(&L->graph);
+        SF_FREE(L->overlap_fine);
+        SF_FREE(L->overlap_coarse);
+        SF_FREE(L->center_dist);
+    }
+    memset(h, 0, sizeof *h);
+}
+
+SFDEF sf_result sf_patch_hierarchy_build(sf_context *ctx, const sf_graph *g, const sf_patch_options *opts, sf_patch_hierarchy *h)
+{
+    sf_patch_options z;
+    int counts[SF_MAX_PATCH_LEVELS], n_levels, l, i, n, start, nc;
+    int32_t *comp = NULL, *snaps[SF_MAX_PATCH_LEVELS], *all_centers = NULL;
+    double *dist = NULL;
+    sf_result r = sf__check_graph(ctx, g, 1);
+    memset(h, 0, sizeof *h);
+    if (r != SF_OK) return r;
+    memset(&z, 0, sizeof z);
+    if (!opts) opts = &z;
+    n = g->n_nodes;
+    if (n < 1) return sf_error(ctx, SF_ERR_INVALID, "patches: the mesh has no vertices");
+    n_levels = opts->n_levels ? opts->n_levels : 3;
+    if (n_levels < 1 || n_levels > SF_MAX_PATCH_LEVELS)
+        return sf_error(ctx, SF_ERR_RANGE, "patches: %d levels (1 to %d)", n_levels, SF_MAX_PATCH_LEVELS);
+    for (l = 0; l < n_levels; l++) {
+        static const int defaults[3] = {800, 200, 50};
+        counts[l] = opts->counts[l] ? opts->counts[l] : (opts->n_levels == 0 ? defaults[l] : 0);
+        if (counts[l] < 1) return sf_error(ctx, SF_ERR_RANGE, "patches: level %d asks for %d patches", l + 1, counts[l]);
+        if (l && counts[l] > counts[l - 1])
+            return sf_error(ctx, SF_ERR_RANGE, "patches: level %d asks for more patches (%d) than level %d (%d)", l + 1, counts[l], l, counts[l - 1]);
+    }
+    if (opts->use_start_vertex && (opts->start_vertex < 0 || opts->start_vertex >= n))
+        return sf_error(ctx, SF_ERR_RANGE, "patches: start vertex %d is not in [0, %d)", opts->start_vertex, n);
+    comp = (int32_t *)sf__alloc(ctx, (size_t)n, sizeof(int32_t));
+    if (!comp) return SF_ERR_NOMEM;
+    r = sf_graph_components(ctx, g, comp, &nc);
+    SF_FREE(comp);
+    if (r != SF_OK) return r;
+    h->n_vertices = n;
+    h->n_components = nc;
+    h->n_levels = n_levels + 1;
+    for (l = 0; l < n_levels; l++) {
+        /* at most one patch per vertex, at least one per connected component */
+        int want = counts[l];
+        counts[l] = want > n ? n : want;
+        if (counts[l] < nc) counts[l] = nc;
+        h->levels[l + 1].requested = want;
+        h->levels[l + 1].n_patches = counts[l];
+        if (counts[l] != want) h->clamped = 1;
+    }
+    if (opts->use_start_vertex) start = opts->start_vertex;
+    else { sf_rng rng; sf_rng_seed(&rng, opts->seed, 0x5eed); start = (int)sf_rng_below(&rng, (uint32_t)n); }
+    /* level 0: the vertices themselves */
+    h->levels[0].n_patches = h->levels[0].requested = n;
+    h->levels[0].centers = (int32_t *)sf__alloc(ctx, (size_t)n, sizeof(int32_t));
+    h->levels[0].patch_of_vertex = (int32_t *)sf__alloc(ctx, (size_t)n, sizeof(int32_t));
+    h->levels[0].graph.offsets = (int32_t *)sf__alloc(ctx, (size_t)n + 1, sizeof(int32_t));
+    h->levels[0].graph.adj = (int32_t *)sf__alloc(ctx, (size_t)g->offsets[n] + 1, sizeof(int32_t));
+    for (l = 1; l <= n_levels; l++) {
+        h->levels[l].centers = (int32_t *)sf__alloc(ctx, (size_t)counts[l - 1], sizeof(int32_t));
+        snaps[l - 1] = h->levels[l].patch_of_vertex = (int32_t *)sf__alloc(ctx, (size_t)n, sizeof(int32_t));
+        if (!h->levels[l].centers || !h->levels[l].patch_of_vertex) r = SF_ERR_NOMEM;
+    }
+    all_centers = (int32_t *)sf__alloc(ctx, (size_t)counts[0], sizeof(int32_t));
+    dist = (double *)sf__alloc(ctx, (size_t)n, sizeof(double));
+    comp = (int32_t *)sf__alloc(ctx, (size_t)n, sizeof(int32_t));
+    if (r != SF_OK || !all_centers || !dist || !comp || !h->levels[0].centers || !h->levels[0].patch_of_vertex ||
+        !h->levels[0].graph.offsets || !h->levels[0].graph.adj) { r = SF_ERR_NOMEM; goto done; }
+    for (i = 0; i < n; i++) h->levels[0].centers[i] = h->levels[0].patch_of_vertex[i] = i;
+    h->levels[0].graph.n_nodes = n;
+    memcpy(h->levels[0].graph.offsets, g->offsets, sizeof(int32_t) * (size_t)(n + 1));
+    memcpy(h->levels[0].graph.adj, g->adj, sizeof(int32_t) * (size_t)g->offsets[n]);
+    /* one FPS run; each level's Voronoi cells are the nearest-center labels at its count */
+    r = sf__fps(ctx, g, counts[0], start, all_centers, dist, comp, counts, n_levels, snaps);
+    if (r != SF_OK) goto done;
+    for (l = 1; l <= n_levels; l++) {
+        sf_patch_level *L = &h->levels[l], *F = &h->levels[l - 1];
+        int32_t *goff = NULL, *gmem = NULL;
+        int q;
+        memcpy(L->centers, all_centers, sizeof(int32_t) * (size_t)L->n_patches);
+        if ((r = sf__group_by(ctx, L->patch_of_vertex, n, L->n_patches, &goff, &gmem)) != SF_OK) goto done;
+        /* patch graph: neighbors' patches of each patch's vertices */
+        L->graph.n_nodes = L->n_patches;
+        r = sf__group_values(ctx, g, goff, gmem, L->n_patches, L->patch_of_vertex, L->n_patches, 1, 1,
+                             &L->graph.offsets, &L->graph.adj);
+        /* overlap pairs: the fine patches of each coarse patch's vertices */
+        if (r == SF_OK) {
+            int32_t *ooff = NULL, *ovals = NULL;
+            r = sf__group_values(ctx, g, goff, gmem, L->n_patches, F->patch_of_vertex, F->n_patches, 0, 0, &ooff, &ovals);
+            if (r == SF_OK) {
+                L->n_overlap = ooff[L->n_patches];
+                L->overlap_fine = ovals;
+                L->overlap_coarse = (int32_t *)sf__alloc(ctx, (size_t)L->n_overlap + 1, sizeof(int32_t));
+                if (!L->overlap_coarse) r = SF_ERR_NOMEM;
+                for (q = 0; r == SF_OK && q < L->n_patches; q++)
+                    for (i = ooff[q]; i < ooff[q + 1]; i++) L->overlap_coarse[i] = q;
+            }
+            SF_FREE(ooff);
+        }
+        SF_FREE(goff);
+        SF_FREE(gmem);
+        if (r != SF_OK) goto done;
+    }
+    if (!opts->skip_center_distances) r = sf_patch_hierarchy_center_distances(ctx, g, h);
+done:
+    SF_FREE(all_centers);
+    SF_FREE(dist);
+    SF_FREE(comp);
+    if (r != SF_OK) sf_patch_hierarchy_free(h);
+    return r;
+}
+
+/* Center distances: one Dijkstra per center of the finest coarse level, stopped once every
+   center is settled; coarser levels reuse the top-left block (their centers are a prefix). */
+typedef struct sf__cd_job {
+    const sf_graph *g;
+    const int32_t *centers;
+    const int32_t *slot;       /* (V) center index of a vertex, or -1 */
+    int n_centers, n_chunks;
+    double *out;               /* (n_centers, n_centers) */
+    int failed;
+} sf__cd_job;
+
+static void sf__cd_task(void *arg, int task)
+{
+    sf__cd_job *J = (sf__cd_job *)arg;
+    int n = J->g->n_nodes, c0 = (int)((long long)J->n_centers * task / J->n_chunks),
+        c1 = (int)((long long)J->n_centers * (task + 1) / J->n_chunks), c, i;
+    double *dist = (double *)SF_MALLOC(sizeof(double) * (size_t)n);
+    int32_t *touched = (int32_t *)SF_MALLOC(sizeof(int32_t) * (size_t)n);
+    sf__lheap h;
+    memset(&h, 0, sizeof h);
+    if (!dist || !touched) { J->failed = 1; SF_FREE(dist); SF_FREE(touched); return; }
+    for (i = 0; i < n; i++) dist[i] = INFINITY;
+    for (c = c0; c < c1 && !J->failed; c++) {
+        double *row = J->out + (size_t)c * J->n_centers;
+        int settled = 0, n_touched = 0;
+        for (i = 0; i < J->n_centers; i++) row[i] = INFINITY;
+        h.size = 0;
+        dist[J->centers[c]] = 0;
+        touched[n_touched++] = J->centers[c];
+        if (!sf__lheap_push(&h, 0.0, J->centers[c])) { J->failed = 1; break; }
+        while (h.size) {
+            sf__lheap_entry top = sf__lheap_pop(&h);
+            int32_t u = top.v;
+            int j;
+            if (top.key != dist[u]) continue;     /* stale */
+            if (J->slot[u] >= 0 && row[J->slot[u]] == INFINITY) {
+                row[J->slot[u]] = top.key;
+                if (++settled == J->n_centers) break;
+            }
+            for (j = J->g->offsets[u]; j < J->g->offsets[u + 1]; j++) {
+                int32_t v = J->g->adj[j];
+                double nd = top.key + J->g->weights[j];
+                if (nd < dist[v]) {
+                    if (dist[v] == INFINITY) touched[n_touched++] = v;
+                    dist[v] = nd;
+                    if (!sf__lheap_push(&h, nd, v)) { J->failed = 1; h.size = 0; break; }
+                }
+            }
+        }
+        for (i = 0; i < n_touched; i++) dist[touched[i]] = INFINITY;
+    }
+    SF_FREE(h.e);
+    SF_FREE(dist);
+    SF_FREE(touched);
+}
+
+SFDEF sf_result sf_patch_hierarchy_center_distances(sf_context *ctx, const sf_graph *g, sf_patch_hierarchy *h)
+{
+    sf__cd_job J;
+    int32_t *slot;
+    int l, i, j, nc;
+    sf_result r = sf__check_graph(ctx, g, 1);
+    if (r != SF_OK) return r;
+    if (h->n_levels < 2) return SF_OK;
+    if (g->n_nodes != h->n_vertices) return sf_error(ctx, SF_ERR_INVALID, "center distances: the graph is not the hierarchy's");
+    nc = h->levels[1].n_patches;
+    for (l = 1; l < h->n_levels; l++) {
+        SF_FREE(h->levels[l].center_dist);
+        h->levels[l].center_dist = (double *)sf__alloc(ctx, (size_t)h->levels[l].n_patches * h->levels[l].n_patches + 1, sizeof(double));
+        if (!h->levels[l].center_dist) return SF_ERR_NOMEM;
+    }
+    slot = (int32_t *)sf__alloc(ctx, (size_t)g->n_nodes + 1, sizeof(int32_t));
+    if (!slot) return SF_ERR_NOMEM;
+    for (i = 0; i < g->n_nodes; i++) slot[i] = -1;
+    for (i = 0; i < nc; i++) slot[h->levels[1].centers[i]] = i;
+    J.g = g; J.centers = h->levels[1].centers; J.slot = slot; J.n_centers = nc;
+    J.n_chunks = nc < 32 ? nc : 32;     /* fixed split: the same results for any thread count */
+    J.out = h->levels[1].center_dist;
+    J.failed = 0;
+    sf_parallel_run(ctx, J.n_chunks, sf__cd_task, &J);
+    SF_FREE(slot);
+    if (J.failed) return sf_error(ctx, SF_ERR_NOMEM, "center distances: out of memory");
+    /* the two runs of a pair may differ in the last bit: keep the smaller, exactly symmetric */
+    for (i = 0; i < nc; i++)
+        for (j = i + 1; j < nc; j++) {
+            double *a = &J.out[(size_t)i * nc + j], *b = &J.out[(size_t)j * nc + i];
+            if (*b < *a) *a = *b; else *b = *a;
+        }
+    for (l = 2; l < h->n_levels; l++) {
+        int m = h->levels[l].n_patches;
+        for (i = 0; i < m; i++) memcpy(h->levels[l].center_dist + (size_t)i * m, J.out + (size_t)i * nc, sizeof(double) * (size_t)m);
+    }
+    return SF_OK;
+}
 
 #endif /* SHAPEFLOW_IMPLEMENTATION_DONE */
 #endif /* SHAPEFLOW_IMPLEMENTATION */
