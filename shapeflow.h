@@ -496,7 +496,8 @@ typedef struct sf_mesh {
     unsigned char *colors;     /* (V, 4) RGBA or NULL */
 } sf_mesh;
 
-typedef enum sf_mesh_format { SF_MESH_AUTO = 0, SF_MESH_OBJ, SF_MESH_OFF, SF_MESH_PLY } sf_mesh_format;
+/* XYZ: a point set, one "x y z [nx ny nz]" per line. */
+typedef enum sf_mesh_format { SF_MESH_AUTO = 0, SF_MESH_OBJ, SF_MESH_OFF, SF_MESH_PLY, SF_MESH_XYZ } sf_mesh_format;
 
 /* Hard limit on element counts, whatever a header says (counts are also bounded by file size). */
 #define SF_MESH_MAX_ELEMENTS (1 << 28)
@@ -521,10 +522,10 @@ typedef struct sf_mesh_save_options {
 /* Allocates V vertices and F faces (zeroed), with normals/colors when asked. */
 SFDEF sf_result sf_mesh_alloc(sf_context *ctx, sf_mesh *m, int n_vertices, int n_faces, int with_normals, int with_colors);
 SFDEF void sf_mesh_free(sf_mesh *m);
-/* Reads OBJ / OFF (OFF, COFF, NOFF, CNOFF, STOFF) / PLY (ascii, binary little/big endian) from
-   memory; `name` is used in error messages (file name, line or byte offset, what is wrong).
-   NaN or infinite coordinates, out-of-range indices, absurd counts and truncated data are
-   errors; polygons become triangle fans. */
+/* Reads OBJ / OFF (OFF, COFF, NOFF, CNOFF, STOFF) / PLY (ascii, binary little/big endian) /
+   XYZ from memory; `name` is used in error messages (file name, line or byte offset, what is
+   wrong). NaN or infinite coordinates, out-of-range indices, absurd counts, truncated data and
+   files without any vertex are errors; polygons become triangle fans. */
 SFDEF sf_result sf_mesh_load_memory(sf_context *ctx, const void *data, size_t size, const char *name,
                                     const sf_mesh_load_options *opts, sf_mesh *out, sf_mesh_load_report *report);
 SFDEF sf_result sf_mesh_save_to_func(sf_context *ctx, const sf_mesh *m, const sf_mesh_save_options *opts,
@@ -4340,6 +4341,28 @@ static sf_result sf__load_ply(sf__scan *s, const unsigned char *data, size_t siz
     return SF_OK;
 }
 
+/* --- XYZ point sets -------------------------------------------------------------------------- */
+static sf_result sf__load_xyz(sf__scan *s, sf__mb *b)
+{
+    sf_result r;
+    while (*s->p) {
+        double v[6];
+        int n = 0;
+        if (!sf__scan_eol(s)) {
+            while (n < 6 && sf__scan_double(s, &v[n], 0)) n++;
+            if (n < 3) return sf__scan_fail(s, "a point needs 3 coordinates, found %d", n);
+            if ((r = sf__mb_vertex(s, b, v)) != SF_OK) return r;
+            if (n == 6 || b->normals.n) {
+                float *nn = (float *)sf__vec_push(&b->normals, 3);
+                if (!nn) return sf_error(s->ctx, SF_ERR_NOMEM, "%s: out of memory", s->name);
+                nn[0] = n == 6 ? (float)v[3] : 0.0f; nn[1] = n == 6 ? (float)v[4] : 0.0f; nn[2] = n == 6 ? (float)v[5] : 0.0f;
+            }
+        }
+        sf__scan_next_line(s);
+    }
+    return SF_OK;
+}
+
 /* --- loading and saving ----------------------------------------------------------------------- */
 static int sf__ends_with_ci(const char *s, const char *suffix)
 {
@@ -4359,6 +4382,7 @@ SFDEF sf_mesh_format sf_mesh_format_from_name(const char *name)
     if (sf__ends_with_ci(name, ".obj")) return SF_MESH_OBJ;
     if (sf__ends_with_ci(name, ".off")) return SF_MESH_OFF;
     if (sf__ends_with_ci(name, ".ply")) return SF_MESH_PLY;
+    if (sf__ends_with_ci(name, ".xyz")) return SF_MESH_XYZ;
     return SF_MESH_AUTO;
 }
 
@@ -4415,7 +4439,9 @@ SFDEF sf_result sf_mesh_load_memory(sf_context *ctx, const void *data, size_t si
     if (fmt == SF_MESH_OBJ) r = sf__load_obj(&s, &b);
     else if (fmt == SF_MESH_OFF) r = sf__load_off(&s, &b, size);
     else if (fmt == SF_MESH_PLY) r = sf__load_ply(&s, (const unsigned char *)data, size, &b);
+    else if (fmt == SF_MESH_XYZ) r = sf__load_xyz(&s, &b);
     else r = sf_error(ctx, SF_ERR_INVALID, "%s: unknown mesh format", name);
+    if (r == SF_OK && b.pos.n == 0) r = sf_error(ctx, SF_ERR_FORMAT, "%s: no vertices", name);
     if (r == SF_OK) {
         if (report) *report = b.rep;
         r = sf__mb_finish(ctx, &b, out);
@@ -4540,6 +4566,12 @@ SFDEF sf_result sf_mesh_save_to_func(sf_context *ctx, const sf_mesh *m, const sf
                 sf__out_str(o, "\n");
             }
         }
+    } else if (opts->format == SF_MESH_XYZ) {
+        for (i = 0; i < m->n_vertices; i++) {
+            for (k = 0; k < 3; k++) { if (k) sf__out_str(o, " "); sf__out_float(o, m->positions[3 * i + k]); }
+            for (k = 0; m->normals && k < 3; k++) { sf__out_str(o, " "); sf__out_float(o, m->normals[3 * i + k]); }
+            sf__out_str(o, "\n");
+        }
     } else {
         SF_FREE(o);
         return sf_error(ctx, SF_ERR_INVALID, "sf_mesh_save: unknown format");
@@ -4578,7 +4610,7 @@ SFDEF sf_result sf_mesh_save(sf_context *ctx, const char *path, const sf_mesh *m
     if (opts) a.opts = *opts;
     a.m = m;
     if (a.opts.format == SF_MESH_AUTO) a.opts.format = sf_mesh_format_from_name(path);
-    if (a.opts.format == SF_MESH_AUTO) return sf_error(ctx, SF_ERR_INVALID, "%s: cannot tell the mesh format from the name (.obj, .off, .ply)", path);
+    if (a.opts.format == SF_MESH_AUTO) return sf_error(ctx, SF_ERR_INVALID, "%s: cannot tell the mesh format from the name (.obj, .off, .ply, .xyz)", path);
     return sf_write_file_atomic(ctx, path, sf__produce_mesh, &a);
 }
 #endif
