@@ -10,8 +10,8 @@ SAN     =
 BUILD   ?= build
 LIBS    = -lm -lpthread
 
-TESTS    = test_base test_tensor test_layers test_optim
-EXAMPLES = 01_autograd_mlp
+TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic
+EXAMPLES = 01_autograd_mlp 02_geodesic_patches
 # the tensor tests again on the other kernels: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
 VARIANTS = test_tensor_avx2 test_tensor_scalar
 
@@ -24,7 +24,7 @@ $(BUILD)/shapeflow: tools/shapeflow.c shapeflow.h
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $< $(LIBS)
 
-$(BUILD)/tests/%: tests/%.c shapeflow.h tests/sf_test.h
+$(BUILD)/tests/%: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $< $(LIBS)
 

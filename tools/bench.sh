@@ -1,22 +1,55 @@
 #!/bin/sh
-# make bench: the library's benchmarks next to their peers, for 1 and 2 threads.
+# make bench: the library's benchmarks next to their peers, same machine, same run.
+#   matmul:  shapeflow vs OpenBLAS cblas_sgemm (libopenblas-dev), 1 and 2 threads
+#   patches: shapeflow vs SciPy's csgraph (python3-scipy) on a real ~13k-vertex mesh
 build=$1
 out=$(mktemp); trap 'rm -f "$out"' EXIT
+# the peers get the same malloc settings the shapeflow benchmarks set for themselves
+export MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=1000000000000
+
 peer=""
-if [ -f /usr/include/x86_64-linux-gnu/cblas.h ] || [ -f /usr/include/cblas.h ] || [ -f /usr/include/openblas/cblas.h ]; then
-  cc -std=c99 -O2 -I/usr/include/openblas tools/bench_matmul_openblas.c -o "$build/bench_matmul_openblas" -lopenblas 2>/dev/null && peer="$build/bench_matmul_openblas"
-fi
+for inc in /usr/include/x86_64-linux-gnu /usr/include /usr/include/openblas; do
+  if [ -f "$inc/cblas.h" ]; then
+    cc -std=c99 -O2 -I"$inc" tools/bench_matmul_openblas.c -o "$build/bench_matmul_openblas" -lopenblas 2>/dev/null && peer="$build/bench_matmul_openblas"
+    break
+  fi
+done
 [ -n "$peer" ] || echo "(OpenBLAS not found: apt-get install libopenblas-dev for the peer column)"
 for t in 1 2; do
   "$build/shapeflow" bench matmul --threads $t --json | tee -a "$out"
   [ -n "$peer" ] && OPENBLAS_NUM_THREADS=$t "$peer" --threads $t | tee -a "$out"
 done
+
+# the mesh: mannequin-devil.off (12,977 vertices) from Debian's libcgal-demo data, else a smaller one
+mesh="$build/data/mannequin-devil.off"
+if [ ! -f "$mesh" ] && [ -f /usr/share/doc/libcgal-demo/data.tar.gz ]; then
+  mkdir -p "$build/data"
+  tar -xzf /usr/share/doc/libcgal-demo/data.tar.gz -C "$build/data" --strip-components=2 data/meshes/mannequin-devil.off 2>/dev/null
+fi
+[ -f "$mesh" ] || { echo "(libcgal-demo not installed: using bull.off; apt-get install libcgal-demo for the 13k-vertex mesh)"; mesh=../shared/data/meshes/bull.off; }
+if [ -f "$mesh" ]; then
+  "$build/shapeflow" bench patches --mesh "$mesh" --json | tee -a "$out"
+  if /usr/bin/python3 -c "import scipy" 2>/dev/null; then
+    OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 /usr/bin/python3 tools/bench_patches_scipy.py "$mesh" | tee -a "$out"
+  else
+    echo "(SciPy not found: apt-get install python3-scipy for the peer column)"
+  fi
+fi
+
 echo
-echo "matmul (median GFLOP/s)        shapeflow   openblas   ratio"
 awk -F'[:,"]+' '
-  { peer = ($0 ~ /"peer"/); c = ""; t = ""; g = "";
-    for (i = 1; i <= NF; i++) { if ($i == "case") c = $(i+1); if ($i == "threads") t = $(i+1); if ($i == "gflops") g = $(i+1) + 0 }
-    k = c " x" t; if (peer) o[k] = g; else { s[k] = g; keys[++n] = k } }
-  END { for (i = 1; i <= n; i++) { k = keys[i]; split(k, p, " ");
-          if (k in o) printf "  %5s^2, %s thread(s)      %8.1f   %8.1f   %5.2fx\n", p[1], substr(p[2], 2), s[k], o[k], s[k] / o[k];
-          else printf "  %5s^2, %s thread(s)      %8.1f          -\n", p[1], substr(p[2], 2), s[k] } }' "$out"
+  { peer = ($0 ~ /"peer"/); b = ""; c = ""; t = ""; g = ""; ms = "";
+    for (i = 1; i <= NF; i++) { if ($i == "bench") b = $(i+1); if ($i == "case") c = $(i+1); if ($i == "threads") t = $(i+1);
+                                if ($i == "gflops") g = $(i+1) + 0; if ($i == "median_ms") ms = $(i+1) + 0 }
+    k = b " " c " x" t;
+    if (peer) { og[k] = g; oms[k] = ms } else { sg[k] = g; sms[k] = ms; keys[++n] = k } }
+  END {
+    printf "%-34s %12s %12s %8s\n", "benchmark", "shapeflow", "peer", "ratio";
+    for (i = 1; i <= n; i++) { k = keys[i]; split(k, p, " ");
+      name = p[1] " " p[2] ", " substr(p[3], 2) " thread(s)";
+      if (p[1] == "matmul") {
+        if (k in og) printf "%-34s %8.1f GF/s %8.1f GF/s %7.2fx\n", name, sg[k], og[k], sg[k] / og[k];
+        else printf "%-34s %8.1f GF/s %12s\n", name, sg[k], "-" }
+      else {
+        if (k in oms) printf "%-34s %9.2f ms %9.2f ms %7.2fx\n", name, sms[k], oms[k], oms[k] / sms[k];
+        else printf "%-34s %9.2f ms %12s\n", name, sms[k], "-" } } }' "$out"

@@ -97,7 +97,7 @@ def main():
     med = float(np.median(times[1:]))
     name = os.path.basename(path)
     print(json.dumps({"bench": "patches", "peer": "scipy", "case": "hierarchy", "mesh": name,
-                      "vertices": len(v), "threads": 1, "median_ms": round(med * 1e3, 3)}))
+                      "vertices": len(v), "threads": 1, "median_ms": round(med * 1e3, 3)}, separators=(",", ":")))
     times = []
     for _ in range(max(3, repeat // 2) + 1):
         t0 = time.perf_counter()
@@ -105,7 +105,7 @@ def main():
         times.append(time.perf_counter() - t0)
     med = float(np.median(times[1:]))
     print(json.dumps({"bench": "patches", "peer": "scipy", "case": "center-distances", "mesh": name,
-                      "vertices": len(v), "threads": 1, "median_ms": round(med * 1e3, 3)}))
+                      "vertices": len(v), "threads": 1, "median_ms": round(med * 1e3, 3)}, separators=(",", ":")))
 
 
 if __name__ == "__main__":

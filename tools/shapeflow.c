@@ -7,6 +7,9 @@
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
+#ifdef __GLIBC__
+#include <malloc.h>
+#endif
 
 #define EXIT_OK 0
 #define EXIT_FAILED 1
@@ -112,6 +115,349 @@ static int cmd_ckpt(int argc, char **argv)
     return EXIT_OK;
 }
 
+
+/* ------------------------------------------------------------------------------ meshes */
+static int load_mesh_or_fail(sf_context *ctx, const char *path, sf_mesh *m, sf_mesh_load_report *rep)
+{
+    if (sf_mesh_load(ctx, path, NULL, m, rep) != SF_OK) {
+        fprintf(stderr, "shapeflow: %s\n", ctx->message);
+        return 0;
+    }
+    return 1;
+}
+
+static const char *format_name(sf_mesh_format f)
+{
+    return f == SF_MESH_OBJ ? "obj" : f == SF_MESH_OFF ? "off" : f == SF_MESH_PLY ? "ply" : f == SF_MESH_XYZ ? "xyz" : "?";
+}
+
+static const char *info_help =
+    "usage: shapeflow info MESH [--json]\n"
+    "\n"
+    "Reads a mesh or point set (OBJ, OFF, PLY, XYZ) and reports its vertices, faces, connected\n"
+    "components, bounding box, surface area, mean edge length, boundary and non-manifold edges,\n"
+    "and what cleaning (--clean elsewhere) would remove. Nothing is changed.\n";
+
+static int cmd_info(int argc, char **argv)
+{
+    const char *path = NULL;
+    int json = 0, i, nc = 0, boundary = 0, nonmanifold = 0, isolated = 0;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_mesh m;
+    sf_mesh_load_report rep;
+    sf_mesh_clean_report cr;
+    sf_mesh_edges e;
+    sf_graph g;
+    float lo[3], hi[3];
+    double area, mel = 0;
+    int32_t *comp;
+    for (i = 1; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(info_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
+        else if (argv[i][0] == '-') return usage_error("info: unknown option '%s'", argv[i]);
+        else if (!path) path = argv[i];
+        else return usage_error("info: more than one file ('%s')", argv[i]);
+    }
+    if (!path) return usage_error("info: %s", "no MESH given");
+    if (!load_mesh_or_fail(&ctx, path, &m, &rep)) return EXIT_FAILED;
+    memset(&e, 0, sizeof e);
+    sf_mesh_bounds(&m, lo, hi);
+    area = sf_mesh_area(&m);
+    sf_mesh_clean(&ctx, &m, 1, NULL, &cr);
+    comp = (int32_t *)malloc(sizeof(int32_t) * (size_t)m.n_vertices + 1);
+    if (!comp || sf_mesh_edges_build(&ctx, &m, &e) != SF_OK || sf_mesh_graph(&ctx, &m, &g) != SF_OK ||
+        sf_graph_components(&ctx, &g, comp, &nc) != SF_OK) {
+        fprintf(stderr, "shapeflow: %s: %s\n", path, ctx.message);
+        return EXIT_FAILED;
+    }
+    for (i = 0; i < e.n_edges; i++) { boundary += e.face_count[i] == 1; nonmanifold += e.face_count[i] > 2; mel += 0; }
+    for (i = 0; i < g.n_nodes; i++) isolated += g.offsets[i + 1] == g.offsets[i];
+    mel = sf_mesh_mean_edge_length(&ctx, &m);
+    if (json) {
+        printf("{\"file\":"); json_string(stdout, path);
+        printf(",\"format\":\"%s\",\"vertices\":%d,\"faces\":%d,\"normals\":%s,\"colors\":%s,\"polygons_triangulated\":%d,"
+               "\"components\":%d,\"isolated_vertices\":%d,\"bbox_min\":[%.9g,%.9g,%.9g],\"bbox_max\":[%.9g,%.9g,%.9g],"
+               "\"area\":%.9g,\"edges\":%d,\"mean_edge_length\":%.9g,\"boundary_edges\":%d,\"nonmanifold_edges\":%d,"
+               "\"clean\":{\"faces_out_of_range\":%d,\"faces_repeated_vertex\":%d,\"faces_zero_area\":%d,\"vertices_unreferenced\":%d}}\n",
+               format_name(sf_mesh_format_from_name(path)), m.n_vertices, m.n_faces, m.normals ? "true" : "false",
+               m.colors ? "true" : "false", rep.polygons_triangulated, nc, isolated, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2],
+               area, e.n_edges, mel, boundary, nonmanifold, cr.faces_out_of_range, cr.faces_repeated_vertex, cr.faces_zero_area,
+               cr.vertices_unreferenced);
+    } else {
+        printf("%s\n", path);
+        printf("  vertices            %d%s%s\n", m.n_vertices, m.normals ? " (with normals)" : "", m.colors ? " (with colors)" : "");
+        printf("  faces               %d triangles%s", m.n_faces, rep.polygons_triangulated ? "" : "\n");
+        if (rep.polygons_triangulated) printf(" (%d polygons split as fans)\n", rep.polygons_triangulated);
+        printf("  components          %d (%d isolated vertices)\n", nc, isolated);
+        printf("  bounding box        [%g, %g, %g] .. [%g, %g, %g]\n", lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]);
+        printf("  surface area        %.9g\n", area);
+        printf("  edges               %d, mean length %.6g\n", e.n_edges, mel);
+        printf("  boundary edges      %d\n", boundary);
+        printf("  non-manifold edges  %d\n", nonmanifold);
+        printf("  cleaning would drop %d faces (%d degenerate: %d repeated vertex, %d zero area; %d out of range) and %d unreferenced vertices\n",
+               cr.faces_out_of_range + cr.faces_repeated_vertex + cr.faces_zero_area, cr.faces_repeated_vertex + cr.faces_zero_area,
+               cr.faces_repeated_vertex, cr.faces_zero_area, cr.faces_out_of_range, cr.vertices_unreferenced);
+    }
+    free(comp);
+    sf_graph_free(&g);
+    sf_mesh_edges_free(&e);
+    sf_mesh_free(&m);
+    sf_context_release(&ctx);
+    return EXIT_OK;
+}
+
+/* Writes text through the library's atomic writer: a user's file is replaced only when whole. */
+typedef struct text_out { const char *(*next)(void *state, char *buf, size_t cap); void *state; } text_out;
+static sf_result produce_text(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    text_out *t = (text_out *)user;
+    char buf[65536];
+    const char *chunk;
+    while ((chunk = t->next(t->state, buf, sizeof buf)) != NULL)
+        if (fn(fn_user, chunk, strlen(chunk))) return sf_error(ctx, SF_ERR_IO, "write failed");
+    return SF_OK;
+}
+
+typedef struct dist_state { const double *d; int n, at; } dist_state;
+static const char *next_distances(void *state, char *buf, size_t cap)
+{
+    dist_state *s = (dist_state *)state;
+    size_t len = 0;
+    if (s->at >= s->n) return NULL;
+    buf[0] = 0;
+    while (s->at < s->n && len + 40 < cap) {
+        double v = s->d[s->at++];
+        len += (size_t)(isinf(v) ? snprintf(buf + len, cap - len, "inf\n") : snprintf(buf + len, cap - len, "%.9g\n", v));
+    }
+    return buf;
+}
+
+static const char *geodesic_help =
+    "usage: shapeflow geodesic MESH --source V [-o FILE]\n"
+    "\n"
+    "Geodesic distances along the mesh edges (Dijkstra) from vertex V (0-based, as in the file),\n"
+    "one per vertex and line, 'inf' where unreachable; to FILE (written atomically) or stdout.\n";
+
+static int cmd_geodesic(int argc, char **argv)
+{
+    const char *path = NULL, *out = NULL;
+    long source = -1;
+    int i;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_mesh m;
+    sf_graph g;
+    double *d;
+    int32_t src;
+    for (i = 1; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(geodesic_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--source") == 0 && i + 1 < argc) {
+            char *end;
+            source = strtol(argv[++i], &end, 10);
+            if (*end || source < 0) return usage_error("geodesic: bad --source '%s'", argv[i]);
+        } else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out = argv[++i];
+        else if (argv[i][0] == '-') return usage_error("geodesic: unknown option '%s'", argv[i]);
+        else if (!path) path = argv[i];
+        else return usage_error("geodesic: more than one file ('%s')", argv[i]);
+    }
+    if (!path) return usage_error("geodesic: %s", "no MESH given");
+    if (source < 0) return usage_error("geodesic: %s", "--source V is required");
+    if (!load_mesh_or_fail(&ctx, path, &m, NULL)) return EXIT_FAILED;
+    if (source >= m.n_vertices) {
+        fprintf(stderr, "shapeflow: %s: --source %ld is not a vertex (the mesh has %d)\n", path, source, m.n_vertices);
+        return EXIT_FAILED;
+    }
+    src = (int32_t)source;
+    d = (double *)malloc(sizeof(double) * (size_t)m.n_vertices);
+    if (!d || sf_mesh_graph(&ctx, &m, &g) != SF_OK || sf_dijkstra(&ctx, &g, &src, 1, d, NULL) != SF_OK) {
+        fprintf(stderr, "shapeflow: %s: %s\n", path, ctx.message);
+        return EXIT_FAILED;
+    }
+    {
+        dist_state st;
+        text_out t;
+        st.d = d; st.n = m.n_vertices; st.at = 0;
+        t.next = next_distances; t.state = &st;
+        if (out) {
+            if (sf_write_file_atomic(&ctx, out, produce_text, &t) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+        } else {
+            char buf[65536];
+            const char *c;
+            while ((c = next_distances(&st, buf, sizeof buf)) != NULL) fputs(c, stdout);
+        }
+    }
+    free(d);
+    sf_graph_free(&g);
+    sf_mesh_free(&m);
+    return EXIT_OK;
+}
+
+/* A color per patch: golden-ratio hues, so neighbors rarely look alike. */
+static void patch_color(int p, unsigned char *rgba)
+{
+    double h = fmod(p * 0.6180339887498949, 1.0) * 6.0, s = 0.65, v = 0.95, f = h - floor(h);
+    double q[6][3] = {{1, f, 0}, {1 - f, 1, 0}, {0, 1, f}, {0, 1 - f, 1}, {f, 0, 1}, {1, 0, 1 - f}};
+    int k, i = (int)h % 6;
+    for (k = 0; k < 3; k++) rgba[k] = (unsigned char)(255.0 * v * (1 - s + s * q[i][k]) + 0.5);
+    rgba[3] = 255;
+}
+
+typedef struct json_state { const sf_patch_hierarchy *h; const char *mesh; int level, part, at, row, wrote; } json_state;
+/* The patches JSON, produced in pieces: for each level its centers, patch of each vertex and
+   patch-graph edges (p < q). */
+static const char *next_json(void *state, char *buf, size_t cap)
+{
+    json_state *s = (json_state *)state;
+    size_t len = 0;
+    buf[0] = 0;
+    while (len + 200 < cap) {
+        const sf_patch_level *L;
+        if (s->level == 0) {
+            len += (size_t)snprintf(buf + len, cap - len, "{\"mesh\":\"%s\",\"vertices\":%d,\"components\":%d,\"clamped\":%s,\"levels\":[",
+                                    s->mesh, s->h->n_vertices, s->h->n_components, s->h->clamped ? "true" : "false");
+            s->level = 1;
+            continue;
+        }
+        if (s->level >= s->h->n_levels) {
+            if (s->level == s->h->n_levels) { len += (size_t)snprintf(buf + len, cap - len, "]}\n"); s->level++; }
+            break;
+        }
+        L = &s->h->levels[s->level];
+        if (s->part == 0) {
+            len += (size_t)snprintf(buf + len, cap - len, "%s{\"level\":%d,\"patches\":%d,\"requested\":%d,\"centers\":[",
+                                    s->level > 1 ? "," : "", s->level, L->n_patches, L->requested);
+            s->part = 1; s->at = 0;
+        } else if (s->part == 1) {
+            if (s->at < L->n_patches) { len += (size_t)snprintf(buf + len, cap - len, s->at ? ",%d" : "%d", L->centers[s->at]); s->at++; }
+            else { len += (size_t)snprintf(buf + len, cap - len, "],\"patch_of_vertex\":["); s->part = 2; s->at = 0; }
+        } else if (s->part == 2) {
+            if (s->at < s->h->n_vertices) { len += (size_t)snprintf(buf + len, cap - len, s->at ? ",%d" : "%d", L->patch_of_vertex[s->at]); s->at++; }
+            else { len += (size_t)snprintf(buf + len, cap - len, "],\"edges\":["); s->part = 3; s->at = 0; }
+        } else {
+            int n_adj = L->graph.offsets[L->n_patches];
+            if (s->at < n_adj) {
+                while (L->graph.offsets[s->row + 1] <= s->at) s->row++;
+                if (s->row < L->graph.adj[s->at]) {        /* each undirected edge once, p < q */
+                    len += (size_t)snprintf(buf + len, cap - len, "%s[%d,%d]", s->wrote ? "," : "", s->row, L->graph.adj[s->at]);
+                    s->wrote = 1;
+                }
+                s->at++;
+            } else {
+                len += (size_t)snprintf(buf + len, cap - len, "]}");
+                s->part = 0; s->row = 0; s->wrote = 0;
+                s->level++;
+            }
+        }
+    }
+    return len ? buf : NULL;
+}
+
+static int parse_levels(const char *arg, sf_patch_options *o)
+{
+    const char *p = arg;
+    char *end;
+    o->n_levels = 0;
+    while (*p) {
+        long v = strtol(p, &end, 10);
+        if (end == p || v < 1 || v > 100000000 || o->n_levels == SF_MAX_PATCH_LEVELS) return 0;
+        o->counts[o->n_levels++] = (int)v;
+        if (*end == ',') end++;
+        else if (*end) return 0;
+        p = end;
+    }
+    return o->n_levels > 0;
+}
+
+static const char *patches_help =
+    "usage: shapeflow patches MESH [--levels 800,200,50] [--start V | --seed S] [--clean]\n"
+    "                           [-o OUT.ply] [--show-level L] [--json OUT.json]\n"
+    "\n"
+    "The geodesic patch hierarchy of the matching system: one farthest point sampling run\n"
+    "(Dijkstra over the mesh edges), each level's first n centers and their Voronoi cells, the\n"
+    "patch graphs. -o writes the mesh as PLY with each vertex colored by its patch at the\n"
+    "coarsest level (or --show-level L); --json writes, per level, the centers (vertex indices\n"
+    "in FPS order), the patch of every vertex and the patch-graph edges. Vertex indices are the\n"
+    "file's unless --clean (drop degenerate faces and unreferenced vertices) renumbers them.\n";
+
+static int cmd_patches(int argc, char **argv)
+{
+    const char *path = NULL, *out_ply = NULL, *out_json = NULL;
+    int i, show = -1, clean = 0;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_patch_options o;
+    sf_mesh m;
+    sf_graph g;
+    sf_patch_hierarchy h;
+    memset(&o, 0, sizeof o);
+    for (i = 1; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(patches_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--levels") == 0 && i + 1 < argc) { if (!parse_levels(argv[++i], &o)) return usage_error("patches: bad --levels '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--start") == 0 && i + 1 < argc) {
+            char *end;
+            long v = strtol(argv[++i], &end, 10);
+            if (*end || v < 0 || v > 2000000000L) return usage_error("patches: bad --start '%s'", argv[i]);
+            o.use_start_vertex = 1; o.start_vertex = (int)v;
+        } else if (strcmp(argv[i], "--seed") == 0 && i + 1 < argc) {
+            char *end;
+            o.seed = strtoull(argv[++i], &end, 10);
+            if (*end) return usage_error("patches: bad --seed '%s'", argv[i]);
+        } else if (strcmp(argv[i], "--show-level") == 0 && i + 1 < argc) {
+            char *end;
+            show = (int)strtol(argv[++i], &end, 10);
+            if (*end || show < 0) return usage_error("patches: bad --show-level '%s'", argv[i]);
+        } else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out_ply = argv[++i];
+        else if (strcmp(argv[i], "--json") == 0 && i + 1 < argc) out_json = argv[++i];
+        else if (strcmp(argv[i], "--clean") == 0) clean = 1;
+        else if (argv[i][0] == '-') return usage_error("patches: unknown option '%s'", argv[i]);
+        else if (!path) path = argv[i];
+        else return usage_error("patches: more than one file ('%s')", argv[i]);
+    }
+    if (!path) return usage_error("patches: %s", "no MESH given");
+    if (!load_mesh_or_fail(&ctx, path, &m, NULL)) return EXIT_FAILED;
+    if (clean) {
+        sf_mesh_clean_report cr;
+        sf_mesh_clean(&ctx, &m, 0, NULL, &cr);
+        printf("cleaned: dropped %d faces and %d vertices\n", cr.faces_out_of_range + cr.faces_repeated_vertex + cr.faces_zero_area,
+               cr.vertices_unreferenced);
+    }
+    o.skip_center_distances = 1;
+    if (sf_mesh_graph(&ctx, &m, &g) != SF_OK || sf_patch_hierarchy_build(&ctx, &g, &o, &h) != SF_OK) {
+        fprintf(stderr, "shapeflow: %s: %s\n", path, ctx.message);
+        return EXIT_FAILED;
+    }
+    if (show < 0) show = h.n_levels - 1;
+    if (show >= h.n_levels) { fprintf(stderr, "shapeflow: --show-level %d: the hierarchy has levels 0..%d\n", show, h.n_levels - 1); return EXIT_USAGE; }
+    printf("%s: %d vertices, %d components\n", path, h.n_vertices, h.n_components);
+    for (i = 1; i < h.n_levels; i++)
+        printf("  level %d: %d patches%s, %d patch-graph edges\n", i, h.levels[i].n_patches,
+               h.levels[i].n_patches != h.levels[i].requested ? " (clamped)" : "", h.levels[i].graph.offsets[h.levels[i].n_patches] / 2);
+    if (out_ply) {
+        sf_mesh_save_options so;
+        memset(&so, 0, sizeof so);
+        so.format = SF_MESH_PLY;
+        free(m.colors);
+        m.colors = (unsigned char *)malloc(4 * (size_t)m.n_vertices);
+        if (!m.colors) { fprintf(stderr, "shapeflow: out of memory\n"); return EXIT_FAILED; }
+        for (i = 0; i < m.n_vertices; i++) patch_color(h.levels[show].patch_of_vertex[i], m.colors + 4 * i);
+        if (sf_mesh_save(&ctx, out_ply, &m, &so) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+        printf("  wrote %s (colored by the patches of level %d)\n", out_ply, show);
+    }
+    if (out_json) {
+        json_state st;
+        text_out t;
+        const char *base = strrchr(path, '/');
+        memset(&st, 0, sizeof st);
+        st.h = &h; st.mesh = base ? base + 1 : path;
+        t.next = next_json; t.state = &st;
+        if (strchr(st.mesh, '"') || strchr(st.mesh, '\\')) st.mesh = "mesh";
+        if (sf_write_file_atomic(&ctx, out_json, produce_text, &t) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+        printf("  wrote %s\n", out_json);
+    }
+    sf_patch_hierarchy_free(&h);
+    sf_graph_free(&g);
+    sf_mesh_free(&m);
+    return EXIT_OK;
+}
+
 /* ------------------------------------------------------------------------------ bench */
 static double now_seconds(void)
 {
@@ -128,10 +474,85 @@ static int cmp_double(const void *a, const void *b)
 
 static const char *bench_help =
     "usage: shapeflow bench matmul [--threads T] [--sizes 256,512,1024,2048] [--repeat N] [--json]\n"
+    "       shapeflow bench patches --mesh FILE [--threads T] [--repeat N] [--json]\n"
     "\n"
-    "Times C = A B for square float32 matrices with sf_sgemm: one warm-up run, then the median of\n"
-    "N runs (default 7, at least 5). --threads uses the built-in pool (default 1).\n"
-    "  --json   one line per size: {\"bench\":\"matmul\",\"case\":\"1024\",\"threads\":1,\"median_ms\":..,\"gflops\":..}\n";
+    "matmul:  C = A B for square float32 matrices with sf_sgemm.\n"
+    "         --json: {\"bench\":\"matmul\",\"case\":\"1024\",\"threads\":1,\"median_ms\":..,\"gflops\":..}\n"
+    "patches: case hierarchy (FPS to 800 centers, Voronoi cells of 800/200/50, patch graphs, overlap\n"
+    "         pairs) and case center-distances (the geodesic matrices between the centers of every level).\n"
+    "         --json: {\"bench\":\"patches\",\"case\":..,\"mesh\":..,\"vertices\":..,\"threads\":..,\"median_ms\":..}\n"
+    "Each figure is the median of N runs (default 7, at least 5) after a warm-up run. --threads\n"
+    "uses the built-in pool (default 1). Freed memory is kept by malloc between runs (glibc\n"
+    "mallopt), as a program that reuses its buffers would have it.\n";
+
+static double median_of(double *t, int n)
+{
+    qsort(t, (size_t)n, sizeof *t, cmp_double);
+    return n % 2 ? t[n / 2] : 0.5 * (t[n / 2 - 1] + t[n / 2]);
+}
+
+static int bench_patches(int argc, char **argv)
+{
+    const char *path = NULL, *base;
+    int threads = 1, repeat = 7, json = 0, i, r, c;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_thread_pool *pool = NULL;
+    sf_mesh m;
+    sf_graph g;
+    sf_patch_hierarchy h;
+    sf_patch_options o;
+    double times[64];
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
+        else if (strcmp(argv[i], "--mesh") == 0 && i + 1 < argc) path = argv[++i];
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
+            if ((threads = parse_count(argv[++i])) < 0 || threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
+        } else if (strcmp(argv[i], "--repeat") == 0 && i + 1 < argc) {
+            if ((repeat = parse_count(argv[++i])) < 0 || repeat > 63) return usage_error("bench: bad --repeat '%s'", argv[i]);
+            if (repeat < 5) repeat = 5;
+        } else return usage_error("bench patches: unknown option '%s'", argv[i]);
+    }
+    if (!path) return usage_error("bench patches: %s", "--mesh FILE is required");
+    if (!load_mesh_or_fail(&ctx, path, &m, NULL)) return EXIT_FAILED;
+    if (sf_mesh_graph(&ctx, &m, &g) != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", path, ctx.message); return EXIT_FAILED; }
+    if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
+    base = strrchr(path, '/');
+    base = base ? base + 1 : path;
+    memset(&o, 0, sizeof o);
+    o.use_start_vertex = 1;
+    o.skip_center_distances = 1;
+    if (!json) printf("%-18s %-24s %9s %8s %12s\n", "case", "mesh", "vertices", "threads", "median ms");
+    for (c = 0; c < 2; c++) {
+        const char *name = c == 0 ? "hierarchy" : "center-distances";
+        for (r = 0; r <= repeat; r++) {
+            double t0 = now_seconds(), t;
+            sf_result res;
+            if (c == 0) {
+                res = sf_patch_hierarchy_build(&ctx, &g, &o, &h);
+                t = now_seconds() - t0;
+                if (res == SF_OK) sf_patch_hierarchy_free(&h);
+            } else {
+                if (r == 0 && sf_patch_hierarchy_build(&ctx, &g, &o, &h) != SF_OK) break;
+                t0 = now_seconds();
+                res = sf_patch_hierarchy_center_distances(&ctx, &g, &h);
+                t = now_seconds() - t0;
+                if (r == repeat) sf_patch_hierarchy_free(&h);
+            }
+            if (res != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", path, ctx.message); return EXIT_FAILED; }
+            if (r > 0) times[r - 1] = t;   /* run 0 is the warm-up */
+        }
+        if (json) printf("{\"bench\":\"patches\",\"case\":\"%s\",\"mesh\":\"%s\",\"vertices\":%d,\"threads\":%d,\"median_ms\":%.4f}\n",
+                         name, base, m.n_vertices, threads, median_of(times, repeat) * 1e3);
+        else printf("%-18s %-24s %9d %8d %12.3f\n", name, base, m.n_vertices, threads, median_of(times, repeat) * 1e3);
+        fflush(stdout);
+    }
+    sf_graph_free(&g);
+    sf_mesh_free(&m);
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&ctx);
+    return EXIT_OK;
+}
 
 static int cmd_bench(int argc, char **argv)
 {
@@ -140,7 +561,12 @@ static int cmd_bench(int argc, char **argv)
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
     sf_thread_pool *pool = NULL;
     if (argc < 2 || is_help(argv[1])) { fputs(bench_help, argc < 2 ? stderr : stdout); return argc < 2 ? EXIT_USAGE : EXIT_OK; }
-    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul)", argv[1]);
+#ifdef __GLIBC__
+    mallopt(M_MMAP_MAX, 0);                  /* keep freed memory: no page faults between runs */
+    mallopt(M_TRIM_THRESHOLD, 1 << 30);
+#endif
+    if (strcmp(argv[1], "patches") == 0) return bench_patches(argc, argv);
+    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches)", argv[1]);
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--json") == 0) json = 1;
@@ -204,8 +630,12 @@ static const char *main_help =
     "shapeflow " SF_VERSION " - learning on 3D shapes (deformation flows, deformation-guided matching).\n"
     "\n"
     "commands:\n"
+    "  info MESH          counts, components, bounding box, area, edges, what cleaning would do\n"
+    "  geodesic MESH      geodesic distances from a vertex (Dijkstra over the edges)\n"
+    "  patches MESH       the geodesic patch hierarchy (FPS + Voronoi cells), as PLY and JSON\n"
     "  ckpt info FILE     list the tensors and metadata of a safetensors checkpoint\n"
     "  bench matmul       time the library's matrix multiply\n"
+    "  bench patches      time the patch hierarchy and the center distances\n"
     "\n"
     "'shapeflow COMMAND --help' explains a command. Exit codes: 0 ok, 1 failed, 2 bad usage.\n";
 
@@ -215,6 +645,9 @@ int main(int argc, char **argv)
     if (is_help(argv[1])) { fputs(main_help, stdout); return EXIT_OK; }
     if (strcmp(argv[1], "--version") == 0) { printf("shapeflow %s\n", SF_VERSION); return EXIT_OK; }
     if (strcmp(argv[1], "ckpt") == 0) return cmd_ckpt(argc - 1, argv + 1);
+    if (strcmp(argv[1], "info") == 0) return cmd_info(argc - 1, argv + 1);
+    if (strcmp(argv[1], "geodesic") == 0) return cmd_geodesic(argc - 1, argv + 1);
+    if (strcmp(argv[1], "patches") == 0) return cmd_patches(argc - 1, argv + 1);
     if (strcmp(argv[1], "bench") == 0) return cmd_bench(argc - 1, argv + 1);
     return usage_error("unknown command '%s'", argv[1]);
 }
