@@ -5209,43 +5209,45 @@ static sf_result sf__group_by(sf_context *ctx, const int32_t *label, int n, int 
 
 /* For each group q (vertices members[off[q]..off[q+1])), the sorted unique values of
    value_of(neighbors or the vertices themselves), skipping q itself when skip_self. Used for
-   the patch graphs (values of the neighbors) and the overlap pairs (values of the members). */
+   the patch graphs (values of the neighbors) and the overlap pairs (values of the members).
+   One pass into a buffer as large as the visits, deduplicated by a stamp per value. */
 static sf_result sf__group_values(sf_context *ctx, const sf_graph *g, const int32_t *off, const int32_t *members, int n_groups,
                                   const int32_t *value_of, int n_values, int use_neighbors, int skip_self,
                                   int32_t **out_off, int32_t **out_vals)
 {
+    size_t visits = use_neighbors ? (size_t)g->offsets[g->n_nodes] : (size_t)off[n_groups];
     int32_t *stamp = (int32_t *)sf__alloc(ctx, (size_t)n_values + 1, sizeof(int32_t));
-    int32_t *ro = (int32_t *)sf__calloc(ctx, (size_t)n_groups + 1, sizeof(int32_t)), *vals = NULL;
-    int pass, q, i, j, total = 0;
-    if (!stamp || !ro) { SF_FREE(stamp); SF_FREE(ro); return SF_ERR_NOMEM; }
-    for (pass = 0; pass < 2; pass++) {
-        for (i = 0; i < n_values; i++) stamp[i] = -1;
-        for (q = 0; q < n_groups; q++) {
-            int at = pass ? ro[q] : 0, cnt = 0;
-            for (i = off[q]; i < off[q + 1]; i++) {
-                int v = members[i];
-                int j0 = use_neighbors ? g->offsets[v] : 0, j1 = use_neighbors ? g->offsets[v + 1] : 1;
-                for (j = j0; j < j1; j++) {
-                    int32_t val = value_of[use_neighbors ? g->adj[j] : v];
+    int32_t *ro = (int32_t *)sf__alloc(ctx, (size_t)n_groups + 1, sizeof(int32_t));
+    int32_t *vals = (int32_t *)sf__alloc(ctx, visits + 1, sizeof(int32_t)), *shrunk;
+    int q, i, j, at = 0;
+    if (!stamp || !ro || !vals) { SF_FREE(stamp); SF_FREE(ro); SF_FREE(vals); return SF_ERR_NOMEM; }
+    for (i = 0; i < n_values; i++) stamp[i] = -1;
+    for (q = 0; q < n_groups; q++) {
+        int start = at;
+        ro[q] = at;
+        for (i = off[q]; i < off[q + 1]; i++) {
+            int v = members[i];
+            if (use_neighbors) {
+                for (j = g->offsets[v]; j < g->offsets[v + 1]; j++) {
+                    int32_t val = value_of[g->adj[j]];
                     if ((skip_self && val == q) || stamp[val] == q) continue;
                     stamp[val] = q;
-                    if (pass) vals[at + cnt] = val;
-                    cnt++;
+                    vals[at++] = val;
                 }
+            } else {
+                int32_t val = value_of[v];
+                if ((skip_self && val == q) || stamp[val] == q) continue;
+                stamp[val] = q;
+                vals[at++] = val;
             }
-            if (!pass) ro[q + 1] = cnt;
-            else qsort(vals + at, (size_t)cnt, sizeof(int32_t), sf__cmp_i32);
         }
-        if (!pass) {
-            for (q = 0; q < n_groups; q++) ro[q + 1] += ro[q];
-            total = ro[n_groups];
-            vals = (int32_t *)sf__alloc(ctx, (size_t)total + 1, sizeof(int32_t));
-            if (!vals) { SF_FREE(stamp); SF_FREE(ro); return SF_ERR_NOMEM; }
-        }
+        if (at - start > 1) qsort(vals + start, (size_t)(at - start), sizeof(int32_t), sf__cmp_i32);
     }
+    ro[n_groups] = at;
     SF_FREE(stamp);
+    shrunk = (int32_t *)SF_REALLOC(vals, sizeof(int32_t) * ((size_t)at + 1));
     *out_off = ro;
-    *out_vals = vals;
+    *out_vals = shrunk ? shrunk : vals;
     return SF_OK;
 }
 
