@@ -220,6 +220,37 @@ static void test_malformed_inputs(void)
     }
 }
 
+/* Every prefix of a binary PLY is refused (its counts no longer fit); every prefix of the text
+   formats either loads or is refused, never read out of bounds (this runs under ASan). */
+static void test_truncated_files(void)
+{
+    sf_mesh m, back;
+    sf_mesh_save_options so;
+    int k, bad = 0;
+    sf_mesh_format fmts[3] = {SF_MESH_PLY, SF_MESH_OFF, SF_MESH_OBJ};
+    const char *names[3] = {"t.ply", "t.off", "t.obj"};
+    make_test_mesh(&m);
+    for (k = 0; k < 3; k++) {
+        membuf b = {NULL, 0, 0};
+        size_t cut;
+        memset(&so, 0, sizeof so);
+        so.format = fmts[k];
+        sf_mesh_save_to_func(&ctx, &m, &so, mem_write, &b);
+        for (cut = 0; cut < b.len; cut += (k == 0 ? 1 : 7)) {
+            unsigned char *copy = (unsigned char *)malloc(cut + 1);
+            sf_result r;
+            memcpy(copy, b.p, cut);
+            r = sf_mesh_load_memory(&ctx, copy, cut, names[k], NULL, &back, NULL);
+            if (r == SF_OK) { bad |= k == 0; sf_mesh_free(&back); }
+            else bad |= strstr(ctx.message, names[k]) == NULL;   /* the message names the file */
+            free(copy);
+        }
+        free(b.p);
+    }
+    CHECK(!bad);
+    sf_mesh_free(&m);
+}
+
 static void test_drop_invalid_faces_option(void)
 {
     sf_mesh m;
@@ -375,6 +406,7 @@ int main(void)
     RUN(test_off_features);
     RUN(test_ply_features);
     RUN(test_malformed_inputs);
+    RUN(test_truncated_files);
     RUN(test_drop_invalid_faces_option);
     RUN(test_clean);
     RUN(test_geometry);
