@@ -10,7 +10,7 @@ SAN     =
 BUILD   ?= build
 LIBS    = -lm -lpthread
 
-TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic
+TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv
 EXAMPLES = 01_autograd_mlp 02_geodesic_patches
 # the tensor tests again on the other kernels: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
 VARIANTS = test_tensor_avx2 test_tensor_scalar
@@ -59,6 +59,7 @@ bench: $(BUILD)/shapeflow
 # Regenerates the fixtures (needs /usr/bin/python3 with torch; the tests never do).
 fixtures:
 	/usr/bin/python3 tools/gen_torch_fixtures.py
+	/usr/bin/python3 tools/gen_feastconv_fixtures.py
 	python3 tools/gen_safetensors_fixture.py
 
 clean:

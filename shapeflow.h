@@ -258,6 +258,10 @@ SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n
                          float alpha, const float *a, int lda, const float *b, int ldb,
                          float beta, float *c, int ldc);
 
+/* Graph and patch types are defined with the meshes below; the graph layers only take them. */
+typedef struct sf_graph sf_graph;
+typedef struct sf_patch_hierarchy sf_patch_hierarchy;
+
 /* ============================================================================================== */
 /* === layers: linear, activations, softmax, losses ============================================= */
 /* ============================================================================================== */
@@ -286,6 +290,35 @@ SFDEF sf_tensor *sf_l2_normalize_rows(sf_tape *t, sf_tensor *x, float eps);
 SFDEF sf_tensor *sf_mse(sf_tape *t, sf_tensor *a, sf_tensor *b);
 /* Binary cross-entropy on logits x against targets z in [0, 1], computed stably. */
 SFDEF sf_tensor *sf_bce_with_logits(sf_tape *t, sf_tensor *x, sf_tensor *z);
+
+/* ============================================================================================== */
+/* === layers: FeaStConv, patch pooling ========================================================= */
+/* ============================================================================================== */
+
+/* FeaStConv (Verma et al. 2018) as PyTorch Geometric's FeaStConv(in, out, heads=M, t_inv=True):
+       q_ij = softmax_m(u_m . (x_j - x_i) + c_m)
+       y_i  = b + 1/|N(i) + {i}| * sum_{j in N(i) + {i}} sum_m q_ij,m W_m x_j
+   over the CSR graph g (row i lists the nodes j sending to i; self-loops in g are ignored and
+   one is added, as PyG does). Parameters in PyG's layout: w (M*out, in) = lin.weight, u (M, in)
+   = u.weight, c (M), b (out) or NULL. x (N, in) -> (N, out). Fused: the per-node maps x W^T
+   and x u^T are matrix products; edges only combine them, so no per-edge (M, out) tensor
+   exists. Parallel over nodes through the context, deterministic for any thread count. The
+   graph must outlive the tape's backward pass. */
+SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_tensor *w, sf_tensor *u,
+                              sf_tensor *c, sf_tensor *b);
+
+/* out[d] = max over the pairs k with dst[k] == d of x[src[k]] (channel-wise, argmax kept for
+   backward; a destination without pairs gets 0). (n_src, C) -> (n_out, C). Patch pooling
+   l-1 -> l is sf_pair_max(x, overlap_fine, overlap_coarse), unpooling l -> l-1 is
+   sf_pair_max(x, overlap_coarse, overlap_fine); index arrays are copied. */
+SFDEF sf_tensor *sf_pair_max(sf_tape *t, sf_tensor *x, const int32_t *src, const int32_t *dst, int n_pairs, int n_out);
+/* Pooling between the levels of a patch hierarchy (max over overlapping patches, see above). */
+SFDEF sf_tensor *sf_patch_pool(sf_tape *t, sf_tensor *x, const sf_patch_hierarchy *h, int coarse_level);
+SFDEF sf_tensor *sf_patch_unpool(sf_tape *t, sf_tensor *x, const sf_patch_hierarchy *h, int coarse_level);
+/* Vertices -> level l: max over each patch's vertices; level l -> vertices: each vertex takes
+   its patch's row. */
+SFDEF sf_tensor *sf_pool_vertices(sf_tape *t, sf_tensor *x, const sf_patch_hierarchy *h, int level);
+SFDEF sf_tensor *sf_unpool_vertices(sf_tape *t, sf_tensor *x, const sf_patch_hierarchy *h, int level);
 
 /* ============================================================================================== */
 /* === optimizers & checkpoints ================================================================= */
@@ -567,12 +600,12 @@ SFDEF void sf_mesh_edges_free(sf_mesh_edges *e);
 
 /* A graph in CSR form: the neighbors of v are adj[offsets[v] .. offsets[v+1]), sorted, with edge
    lengths in weights (NULL for unweighted graphs such as patch graphs). */
-typedef struct sf_graph {
+struct sf_graph {
     int n_nodes;
     int32_t *offsets;          /* (n + 1) */
     int32_t *adj;              /* (offsets[n]) */
     double *weights;           /* (offsets[n]) or NULL */
-} sf_graph;
+};
 /* The mesh edge graph with Euclidean edge lengths. */
 SFDEF sf_result sf_mesh_graph(sf_context *ctx, const sf_mesh *m, sf_graph *out);
 SFDEF void sf_graph_free(sf_graph *g);
@@ -630,13 +663,13 @@ typedef struct sf_patch_level {
     double *center_dist;                 /* (n, n) geodesic distances between centers; NULL at level 0 */
 } sf_patch_level;
 
-typedef struct sf_patch_hierarchy {
+struct sf_patch_hierarchy {
     int n_vertices;
     int n_levels;                        /* levels including level 0 */
     sf_patch_level levels[SF_MAX_PATCH_LEVELS + 1];
     int n_components;
     int clamped;                         /* 1 if some level got another count than requested */
-} sf_patch_hierarchy;
+};
 
 SFDEF sf_result sf_patch_hierarchy_build(sf_context *ctx, const sf_graph *g, const sf_patch_options *opts,
                                          sf_patch_hierarchy *out);
@@ -2099,46 +2132,13 @@ SFDEF sf_tensor *sf_scatter_add_rows(sf_tape *t, sf_tensor *x, const int32_t *id
     return t->error ? NULL : y;
 }
 
-static void sf__segment_max_backward(sf_tape *t, sf__node *nd)
-{
-    float *gx = sf__grad(t, nd->in[0]);
-    const int32_t *arg = (const int32_t *)nd->aux;
-    const float *dy = nd->out->grad;
-    size_t row = sf__row_size(nd->in[0]), i, n = nd->out->size;
-    if (!gx) return;
-    for (i = 0; i < n; i++)
-        if (arg[i] >= 0) gx[(size_t)arg[i] * row + i % row] += dy[i];
-}
+static sf_tensor *sf__pair_max(sf_tape *t, sf_tensor *x, const int32_t *src, const int32_t *dst, int n_pairs, int n_out, const char *who);
 
 SFDEF sf_tensor *sf_segment_max(sf_tape *t, sf_tensor *x, const int32_t *seg, int n_seg)
 {
-    sf_tensor *y;
-    int32_t *ci, *arg;
-    sf__node *nd;
-    size_t row, j;
-    int i;
     if (!x) return NULL;
-    if (x->ndim < 1 || n_seg < 0) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_segment_max: bad shape");
-    ci = sf__copy_indices(t, seg, x->shape[0], n_seg, "sf_segment_max");
-    if (!ci) return NULL;
-    y = sf__rows_like(t, x, n_seg);
-    if (!y) return NULL;
-    arg = sf_tape_ints(t, y->size);
-    if (!arg) return NULL;
-    row = sf__row_size(x);
-    for (j = 0; j < y->size; j++) arg[j] = -1;
-    for (i = 0; i < x->shape[0]; i++) {
-        const float *px = x->data + (size_t)i * row;
-        float *py = y->data + (size_t)ci[i] * row;
-        int32_t *pa = arg + (size_t)ci[i] * row;
-        for (j = 0; j < row; j++)
-            if (pa[j] < 0 || px[j] > py[j]) { py[j] = px[j]; pa[j] = i; }
-    }
-    for (j = 0; j < y->size; j++)
-        if (arg[j] < 0) y->data[j] = 0.0f;
-    nd = sf__record(t, y, sf__segment_max_backward, x, NULL, NULL);
-    if (nd) nd->aux = arg;
-    return t->error ? NULL : y;
+    if (x->ndim < 1) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_segment_max: bad shape");
+    return sf__pair_max(t, x, NULL, seg, x->shape[0], n_seg, "sf_segment_max");
 }
 
 static void sf__segment_mean_backward(sf_tape *t, sf__node *nd)
@@ -2431,6 +2431,323 @@ SFDEF sf_tensor *sf_bce_with_logits(sf_tape *t, sf_tensor *x, sf_tensor *z)
     nd = sf__record(t, y, sf__bce_backward, x, z, NULL);
     if (nd) nd->f[0] = x->size ? 1.0f / (float)x->size : 0.0f;
     return t->error ? NULL : y;
+}
+
+/* ============================================================================================== */
+/* === layers: FeaStConv, patch pooling ========================================================= */
+/* ============================================================================================== */
+
+static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_weights); /* geodesics section */
+
+#define SF__FEAST_MAX_HEADS 64
+#define SF__FEAST_CHUNKS 64      /* fixed split over nodes: results independent of threads */
+
+typedef struct sf__feast {
+    int n, in, out, heads, mo;   /* mo = heads * out */
+    const int32_t *eoff, *src;   /* extended rows (self-loop first): slots eoff[i]..eoff[i+1] */
+    const float *z, *a, *c, *b;  /* z = x W^T (N, M*out), a = x u^T (N, M) */
+    float *y;
+    /* backward */
+    const float *dy;
+    float *dz, *da, *q, *dl, *dc_part;
+    const int32_t *toff, *tdst, *teid;   /* transposed rows: for source j, (destination, slot) */
+} sf__feast;
+
+/* q (M) = softmax(a_j - a_i + c) */
+static void sf__feast_attention(const sf__feast *F, int i, int j, float *q)
+{
+    const float *ai = F->a + (size_t)i * F->heads, *aj = F->a + (size_t)j * F->heads;
+    float mx = -FLT_MAX, s = 0;
+    int m;
+    for (m = 0; m < F->heads; m++) { q[m] = aj[m] - ai[m] + F->c[m]; if (q[m] > mx) mx = q[m]; }
+    for (m = 0; m < F->heads; m++) { q[m] = expf(q[m] - mx); s += q[m]; }
+    s = 1.0f / s;
+    for (m = 0; m < F->heads; m++) q[m] *= s;
+}
+
+static void sf__feast_forward_task(void *arg, int task)
+{
+    const sf__feast *F = (const sf__feast *)arg;
+    int i0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), i1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), i;
+    float q[SF__FEAST_MAX_HEADS];
+    for (i = i0; i < i1; i++) {
+        float *y = F->y + (size_t)i * F->out, inv;
+        int e, m, o;
+        for (o = 0; o < F->out; o++) y[o] = 0.0f;
+        for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
+            int j = F->src[e];
+            const float *zj = F->z + (size_t)j * F->mo;
+            sf__feast_attention(F, i, j, q);
+            for (m = 0; m < F->heads; m++) {
+                const float *zm = zj + (size_t)m * F->out;
+                float qm = q[m];
+                for (o = 0; o < F->out; o++) y[o] += qm * zm[o];
+            }
+        }
+        inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
+        for (o = 0; o < F->out; o++) y[o] = y[o] * inv + (F->b ? F->b[o] : 0.0f);
+    }
+}
+
+/* Backward pass A, per destination i: attention gradients of its slots. */
+static void sf__feast_backward_dst(void *arg, int task)
+{
+    sf__feast *F = (sf__feast *)arg;
+    int i0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), i1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), i, m;
+    float *dc = F->dc_part + (size_t)task * F->heads;
+    for (m = 0; m < F->heads; m++) dc[m] = 0.0f;
+    for (i = i0; i < i1; i++) {
+        const float *dy = F->dy + (size_t)i * F->out;
+        float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), *dai = F->da + (size_t)i * F->heads;
+        int e, o;
+        for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
+            int j = F->src[e];
+            float *q = F->q + (size_t)e * F->heads, *dl = F->dl + (size_t)e * F->heads, s = 0;
+            const float *zj = F->z + (size_t)j * F->mo;
+            sf__feast_attention(F, i, j, q);
+            for (m = 0; m < F->heads; m++) {
+                const float *zm = zj + (size_t)m * F->out;
+                float d = 0;
+                for (o = 0; o < F->out; o++) d += dy[o] * zm[o];
+                dl[m] = d * inv;                   /* dq_m for now */
+                s += q[m] * dl[m];
+            }
+            for (m = 0; m < F->heads; m++) {
+                dl[m] = q[m] * (dl[m] - s);        /* through the softmax */
+                dai[m] -= dl[m];
+                dc[m] += dl[m];
+            }
+        }
+    }
+}
+
+/* Backward pass B, per source j: gradients of its z row and the + side of its a row. */
+static void sf__feast_backward_src(void *arg, int task)
+{
+    sf__feast *F = (sf__feast *)arg;
+    int j0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), j1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), j;
+    for (j = j0; j < j1; j++) {
+        float *dzj = F->dz + (size_t)j * F->mo, *daj = F->da + (size_t)j * F->heads;
+        int k, m, o;
+        for (k = F->toff[j]; k < F->toff[j + 1]; k++) {
+            int i = F->tdst[k], e = F->teid[k];
+            const float *dy = F->dy + (size_t)i * F->out, *q = F->q + (size_t)e * F->heads, *dl = F->dl + (size_t)e * F->heads;
+            float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
+            for (m = 0; m < F->heads; m++) {
+                float w = q[m] * inv, *dzm = dzj + (size_t)m * F->out;
+                for (o = 0; o < F->out; o++) dzm[o] += w * dy[o];
+                daj[m] += dl[m];
+            }
+        }
+    }
+}
+
+static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0], *w = nd->in[1], *u = nd->in[2], *y = nd->out;
+    sf_tensor **extra = (sf_tensor **)nd->aux;
+    sf_tensor *c = extra[0], *b = extra[1];
+    sf__feast F = *(const sf__feast *)(extra + 2);
+    int n = F.n, e_total = F.eoff[n], i, k, m;
+    float *gx = sf__grad(t, x), *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b);
+    int32_t *tcount;
+    sf_result r = SF_OK;
+    F.dy = y->grad;
+    F.dz = (float *)sf__talloc(t, (size_t)n * F.mo + 1, sizeof(float));
+    F.da = (float *)sf__talloc(t, (size_t)n * F.heads + 1, sizeof(float));
+    F.q = (float *)sf__talloc(t, (size_t)e_total * F.heads + 1, sizeof(float));
+    F.dl = (float *)sf__talloc(t, (size_t)e_total * F.heads + 1, sizeof(float));
+    F.dc_part = (float *)sf__talloc(t, (size_t)SF__FEAST_CHUNKS * F.heads, sizeof(float));
+    tcount = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
+    F.toff = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
+    F.tdst = (int32_t *)sf__talloc(t, (size_t)e_total + 1, sizeof(int32_t));
+    F.teid = (int32_t *)sf__talloc(t, (size_t)e_total + 1, sizeof(int32_t));
+    if (t->error) return;
+    memset(F.dz, 0, sizeof(float) * (size_t)n * F.mo);
+    memset(F.da, 0, sizeof(float) * (size_t)n * F.heads);
+    /* transposed slots, in increasing destination order for every source */
+    {
+        int32_t *toff = (int32_t *)F.toff, *tdst = (int32_t *)F.tdst, *teid = (int32_t *)F.teid;
+        memset(tcount, 0, sizeof(int32_t) * ((size_t)n + 1));
+        for (k = 0; k < e_total; k++) tcount[F.src[k]]++;
+        toff[0] = 0;
+        for (i = 0; i < n; i++) toff[i + 1] = toff[i] + tcount[i];
+        memcpy(tcount, toff, sizeof(int32_t) * (size_t)n);
+        for (i = 0; i < n; i++)
+            for (k = F.eoff[i]; k < F.eoff[i + 1]; k++) { int j = F.src[k]; tdst[tcount[j]] = i; teid[tcount[j]++] = k; }
+    }
+    sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_backward_dst, &F);
+    sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_backward_src, &F);
+    if (gc)
+        for (k = 0; k < SF__FEAST_CHUNKS; k++)
+            for (m = 0; m < F.heads; m++) gc[m] += F.dc_part[(size_t)k * F.heads + m];
+    if (gb)
+        for (i = 0; i < n; i++)
+            for (k = 0; k < F.out; k++) gb[k] += F.dy[(size_t)i * F.out + k];
+    /* through the per-node maps z = x W^T and a = x u^T */
+    if (gx) r = sf_sgemm(t->ctx, 0, 0, n, F.in, F.mo, 1.0f, F.dz, F.mo, w->data, F.in, 1.0f, gx, F.in);
+    if (gx && r == SF_OK) r = sf_sgemm(t->ctx, 0, 0, n, F.in, F.heads, 1.0f, F.da, F.heads, u->data, F.in, 1.0f, gx, F.in);
+    if (gw && r == SF_OK) r = sf_sgemm(t->ctx, 1, 0, F.mo, F.in, n, 1.0f, F.dz, F.mo, x->data, F.in, 1.0f, gw, F.in);
+    if (gu && r == SF_OK) r = sf_sgemm(t->ctx, 1, 0, F.heads, F.in, n, 1.0f, F.da, F.heads, x->data, F.in, 1.0f, gu, F.in);
+    if (r != SF_OK) sf__fail(t, r, "%s", t->ctx->message);
+}
+
+SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_tensor *w, sf_tensor *u, sf_tensor *c, sf_tensor *b)
+{
+    sf__feast F;
+    sf_tensor *y, *z, *a, **extra;
+    int32_t *eoff, *src;
+    int i, j, shape[2], heads, out, n, in, at = 0;
+    sf__node *nd;
+    char sx[64], sw[64];
+    if (!x || !w || !u || !c) return NULL;
+    if (x->ndim != 2 || w->ndim != 2 || u->ndim != 2 || c->size != (size_t)u->shape[0])
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_feastconv: needs x (N, in), w (M*out, in), u (M, in), c (M)");
+    n = x->shape[0]; in = x->shape[1]; heads = u->shape[0];
+    if (heads < 1 || heads > SF__FEAST_MAX_HEADS || w->shape[1] != in || u->shape[1] != in || w->shape[0] % heads)
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_feastconv: x %s, w %s, %d heads (1 to %d) do not fit",
+                                     sf_tensor_shape_str(x, sx, sizeof sx), sf_tensor_shape_str(w, sw, sizeof sw), heads, SF__FEAST_MAX_HEADS);
+    out = w->shape[0] / heads;
+    if (b && b->size != (size_t)out) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_feastconv: the bias needs %d values", out);
+    if (!g || g->n_nodes != n) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_feastconv: the graph has %d nodes, x has %d rows", g ? g->n_nodes : -1, n);
+    if (sf__check_graph(t->ctx, g, 0) != SF_OK) return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
+    /* extended rows: the self-loop first, then the neighbors without self-loops */
+    eoff = sf_tape_ints(t, (size_t)n + 1);
+    src = sf_tape_ints(t, (size_t)g->offsets[n] + (size_t)n);
+    shape[0] = n; shape[1] = w->shape[0];
+    z = sf__new(t, 2, shape);
+    shape[1] = heads;
+    a = sf__new(t, 2, shape);
+    shape[1] = out;
+    y = sf__new(t, 2, shape);
+    if (!eoff || !src || !z || !a || !y) return NULL;
+    for (i = 0; i < n; i++) {
+        eoff[i] = at;
+        src[at++] = i;
+        for (j = g->offsets[i]; j < g->offsets[i + 1]; j++)
+            if (g->adj[j] != i) src[at++] = g->adj[j];
+    }
+    eoff[n] = at;
+    if (sf_sgemm(t->ctx, 0, 1, n, w->shape[0], in, 1.0f, x->data, in, w->data, in, 0.0f, z->data, w->shape[0]) != SF_OK ||
+        sf_sgemm(t->ctx, 0, 1, n, heads, in, 1.0f, x->data, in, u->data, in, 0.0f, a->data, heads) != SF_OK)
+        return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
+    memset(&F, 0, sizeof F);
+    F.n = n; F.in = in; F.out = out; F.heads = heads; F.mo = w->shape[0];
+    F.eoff = eoff; F.src = src; F.z = z->data; F.a = a->data; F.c = c->data; F.b = b ? b->data : NULL; F.y = y->data;
+    sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_forward_task, &F);
+    if (t->no_grad || !(x->requires_grad || w->requires_grad || u->requires_grad || c->requires_grad || (b && b->requires_grad)))
+        return y;
+    /* saved for backward: c, b and the job description (pointers into the arena) */
+    extra = (sf_tensor **)sf__talloc(t, 2 + (sizeof(sf__feast) + sizeof(sf_tensor *) - 1) / sizeof(sf_tensor *), sizeof(sf_tensor *));
+    if (!extra) return NULL;
+    extra[0] = c;
+    extra[1] = b;
+    memcpy(extra + 2, &F, sizeof F);
+    nd = sf__record(t, y, sf__feastconv_backward, x, w, u);
+    if (nd) nd->aux = extra;
+    /* c and b take part too: make y require grad when only they do */
+    if (!nd && (c->requires_grad || (b && b->requires_grad))) {
+        nd = sf__record(t, y, sf__feastconv_backward, c, b, NULL);
+        if (nd) { nd->in[0] = x; nd->in[1] = w; nd->in[2] = u; nd->aux = extra; }
+    }
+    return t->error ? NULL : y;
+}
+
+/* --- pair max (pooling) ----------------------------------------------------------------------- */
+static void sf__pair_max_backward(sf_tape *t, sf__node *nd)
+{
+    float *gx = sf__grad(t, nd->in[0]);
+    const int32_t *arg = (const int32_t *)nd->aux;
+    const float *dy = nd->out->grad;
+    size_t row = sf__row_size(nd->in[0]), i, n = nd->out->size;
+    if (!gx) return;
+    for (i = 0; i < n; i++)
+        if (arg[i] >= 0) gx[(size_t)arg[i] * row + i % row] += dy[i];
+}
+
+/* out[dst[k]] = max of x[src[k]] (src NULL: k itself), argmax kept; shared by segment max. */
+static sf_tensor *sf__pair_max(sf_tape *t, sf_tensor *x, const int32_t *src, const int32_t *dst, int n_pairs, int n_out, const char *who)
+{
+    sf_tensor *y;
+    int32_t *arg;
+    sf__node *nd;
+    size_t row, j;
+    int k;
+    if (!x) return NULL;
+    if (x->ndim < 1 || n_out < 0 || n_pairs < 0 || (n_pairs && !dst)) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "%s: bad shape or index arrays", who);
+    if (!src && n_pairs != x->shape[0]) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "%s: %d segment ids for %d rows", who, n_pairs, x->shape[0]);
+    for (k = 0; k < n_pairs; k++) {
+        if (dst[k] < 0 || dst[k] >= n_out)
+            return (sf_tensor *)sf__fail(t, SF_ERR_RANGE, "%s: destination %d at position %d is outside [0, %d)", who, dst[k], k, n_out);
+        if (src && (src[k] < 0 || src[k] >= x->shape[0]))
+            return (sf_tensor *)sf__fail(t, SF_ERR_RANGE, "%s: source %d at position %d is outside [0, %d)", who, src[k], k, x->shape[0]);
+    }
+    y = sf__rows_like(t, x, n_out);
+    if (!y) return NULL;
+    arg = sf_tape_ints(t, y->size);
+    if (!arg) return NULL;
+    row = sf__row_size(x);
+    for (j = 0; j < y->size; j++) arg[j] = -1;
+    for (k = 0; k < n_pairs; k++) {
+        int s = src ? src[k] : k;
+        const float *px = x->data + (size_t)s * row;
+        float *py = y->data + (size_t)dst[k] * row;
+        int32_t *pa = arg + (size_t)dst[k] * row;
+        for (j = 0; j < row; j++)
+            if (pa[j] < 0 || px[j] > py[j]) { py[j] = px[j]; pa[j] = s; }
+    }
+    for (j = 0; j < y->size; j++)
+        if (arg[j] < 0) y->data[j] = 0.0f;
+    nd = sf__record(t, y, sf__pair_max_backward, x, NULL, NULL);
+    if (nd) nd->aux = arg;
+    return t->error ? NULL : y;
+}
+
+SFDEF sf_tensor *sf_pair_max(sf_tape *t, sf_tensor *x, const int32_t *src, const int32_t *dst, int n_pairs, int n_out)
+{
+    if (!src && n_pairs) return (sf_tensor *)sf__fail(t, SF_ERR_INVALID, "sf_pair_max: no source indices");
+    return sf__pair_max(t, x, src, dst, n_pairs, n_out, "sf_pair_max");
+}
+
+static int sf__level_ok(sf_tape *t, const sf_patch_hierarchy *h, int level, int min_level, const char *who)
+{
+    if (!h || level < min_level || level >= h->n_levels) {
+        sf__fail(t, SF_ERR_RANGE, "%s: level %d is not in [%d, %d)", who, level, min_level, h ? h->n_levels : 0);
+        return 0;
+    }
+    return 1;
+}
+
+SFDEF sf_tensor *sf_patch_pool(sf_tape *t, sf_tensor *x, const sf_patch_hierarchy *h, int l)
+{
+    if (!x || !sf__level_ok(t, h, l, 1, "sf_patch_pool")) return NULL;
+    if (x->ndim < 1 || x->shape[0] != h->levels[l - 1].n_patches)
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_patch_pool: x has %d rows, level %d has %d patches", x->ndim ? x->shape[0] : 0, l - 1, h->levels[l - 1].n_patches);
+    return sf__pair_max(t, x, h->levels[l].overlap_fine, h->levels[l].overlap_coarse, h->levels[l].n_overlap, h->levels[l].n_patches, "sf_patch_pool");
+}
+
+SFDEF sf_tensor *sf_patch_unpool(sf_tape *t, sf_tensor *x, const sf_patch_hierarchy *h, int l)
+{
+    if (!x || !sf__level_ok(t, h, l, 1, "sf_patch_unpool")) return NULL;
+    if (x->ndim < 1 || x->shape[0] != h->levels[l].n_patches)
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_patch_unpool: x has %d rows, level %d has %d patches", x->ndim ? x->shape[0] : 0, l, h->levels[l].n_patches);
+    return sf__pair_max(t, x, h->levels[l].overlap_coarse, h->levels[l].overlap_fine, h->levels[l].n_overlap, h->levels[l - 1].n_patches, "sf_patch_unpool");
+}
+
+SFDEF sf_tensor *sf_pool_vertices(sf_tape *t, sf_tensor *x, const sf_patch_hierarchy *h, int l)
+{
+    if (!x || !sf__level_ok(t, h, l, 0, "sf_pool_vertices")) return NULL;
+    if (x->ndim < 1 || x->shape[0] != h->n_vertices)
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_pool_vertices: x has %d rows for %d vertices", x->ndim ? x->shape[0] : 0, h->n_vertices);
+    return sf__pair_max(t, x, NULL, h->levels[l].patch_of_vertex, h->n_vertices, h->levels[l].n_patches, "sf_pool_vertices");
+}
+
+SFDEF sf_tensor *sf_unpool_vertices(sf_tape *t, sf_tensor *x, const sf_patch_hierarchy *h, int l)
+{
+    if (!x || !sf__level_ok(t, h, l, 0, "sf_unpool_vertices")) return NULL;
+    if (x->ndim < 1 || x->shape[0] != h->levels[l].n_patches)
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_unpool_vertices: x has %d rows, level %d has %d patches", x->ndim ? x->shape[0] : 0, l, h->levels[l].n_patches);
+    return sf_gather_rows(t, x, h->levels[l].patch_of_vertex, h->n_vertices);
 }
 
 /* ============================================================================================== */

@@ -1,9 +1,14 @@
 /* Shapes built in code for the tests and examples (no files needed). */
 #ifndef SF_TEST_MESH_SHAPES_H
 #define SF_TEST_MESH_SHAPES_H
+#if defined(__GNUC__) || defined(__clang__)
+#define SFT_UNUSED __attribute__((unused))
+#else
+#define SFT_UNUSED
+#endif
 
 /* A UV sphere of radius r around c: (rings - 1) * segs + 2 vertices, closed and manifold. */
-static int make_sphere(sf_context *ctx, sf_mesh *m, int rings, int segs, float r, const float *c)
+SFT_UNUSED static int make_sphere(sf_context *ctx, sf_mesh *m, int rings, int segs, float r, const float *c)
 {
     int nv = (rings - 1) * segs + 2, nf = 2 * segs * (rings - 1), i, j, f = 0;
     if (sf_mesh_alloc(ctx, m, nv, nf, 0, 0) != SF_OK) return 0;
@@ -37,7 +42,7 @@ static int make_sphere(sf_context *ctx, sf_mesh *m, int rings, int segs, float r
 }
 
 /* Appends mesh b to mesh a (a new disconnected component). */
-static int mesh_append(sf_context *ctx, sf_mesh *a, const sf_mesh *b)
+SFT_UNUSED static int mesh_append(sf_context *ctx, sf_mesh *a, const sf_mesh *b)
 {
     sf_mesh m;
     int i;

@@ -1,0 +1,251 @@
+/* FeaStConv and patch pooling: PyTorch references (PyG semantics) on a random graph with
+   isolated vertices and on the bunny's edge graph, finite differences, thread determinism,
+   pooling against brute force. */
+#define SF_THREADS
+#define SHAPEFLOW_IMPLEMENTATION
+#include "../shapeflow.h"
+#include "sf_test.h"
+#include "mesh_shapes.h"
+#include <stdlib.h>
+
+static sf_context ctx;
+static sf_safetensors fx;
+
+static sf_tensor *fixture(const char *prefix, const char *name, int rg)
+{
+    char key[64];
+    const sf_st_tensor *e;
+    int shape[SF_MAX_DIMS], d;
+    sf_tensor *t;
+    snprintf(key, sizeof key, "%s.%s", prefix, name);
+    e = sf_safetensors_find(&fx, key);
+    if (!e) { printf("  fixture %s missing\n", key); return NULL; }
+    for (d = 0; d < e->ndim; d++) shape[d] = (int)e->shape[d];
+    t = sf_tensor_create(&ctx, e->ndim, shape, rg);
+    sf_safetensors_read_f32(&ctx, e, t->data, t->size);
+    return t;
+}
+
+static int fixture_graph(const char *prefix, sf_graph *g)
+{
+    sf_tensor *off = fixture(prefix, "offsets", 0), *adj = fixture(prefix, "adj", 0);
+    size_t i;
+    if (!off || !adj) return 0;
+    g->n_nodes = (int)off->size - 1;
+    g->offsets = (int32_t *)malloc(sizeof(int32_t) * off->size);
+    g->adj = (int32_t *)malloc(sizeof(int32_t) * (adj->size + 1));
+    g->weights = NULL;
+    for (i = 0; i < off->size; i++) g->offsets[i] = (int32_t)off->data[i];
+    for (i = 0; i < adj->size; i++) g->adj[i] = (int32_t)adj->data[i];
+    sf_tensor_destroy(off);
+    sf_tensor_destroy(adj);
+    return 1;
+}
+
+/* Both sides compute in float32 and sum up to ~2000 terms (dW over all nodes) in other orders:
+   relative differences stay below 2000 * 6e-8 ~ 1e-4, so |a - b| <= 2e-4 (1 + |b|) holds with
+   room, while a wrong formula is off by O(1). */
+static int close_all(const char *what, const float *a, const float *b, size_t n)
+{
+    size_t i;
+    for (i = 0; i < n; i++)
+        if (!(fabs(a[i] - b[i]) <= 2e-4 * (1 + fabs(b[i])))) {
+            printf("  %s[%lu] = %.7g, PyTorch %.7g\n", what, (unsigned long)i, a[i], b[i]);
+            return 0;
+        }
+    return 1;
+}
+
+static int compare_with_torch(const char *prefix, sf_context *c)
+{
+    sf_graph g;
+    sf_tensor *x, *w, *u, *cc, *b, *dy, *y_ref, *y;
+    const char *names[5] = {"dx", "dw", "du", "dc", "db"};
+    sf_tensor *ins[5];
+    sf_tape t;
+    int k, ok = 1;
+    if (!fixture_graph(prefix, &g)) return 0;
+    x = fixture(prefix, "x", 1); w = fixture(prefix, "w", 1); u = fixture(prefix, "u", 1);
+    cc = fixture(prefix, "c", 1); b = fixture(prefix, "b", 1);
+    dy = fixture(prefix, "dy", 0); y_ref = fixture(prefix, "y", 0);
+    ins[0] = x; ins[1] = w; ins[2] = u; ins[3] = cc; ins[4] = b;
+    sf_tape_init(&t, c);
+    y = sf_feastconv(&t, x, &g, w, u, cc, b);
+    if (!y || sf_backward_from(&t, y, dy->data) != SF_OK) { printf("  %s: %s\n", prefix, c->message); ok = 0; }
+    ok = ok && close_all("y", y->data, y_ref->data, y->size);
+    for (k = 0; ok && k < 5; k++) {
+        sf_tensor *ref = fixture(prefix, names[k], 0);
+        ok = close_all(names[k], ins[k]->grad, ref->data, ref->size);
+        sf_tensor_destroy(ref);
+    }
+    sf_tape_release(&t);
+    for (k = 0; k < 5; k++) sf_tensor_destroy(ins[k]);
+    sf_tensor_destroy(dy); sf_tensor_destroy(y_ref);
+    free(g.offsets); free(g.adj);
+    return ok;
+}
+
+static void test_feastconv_vs_torch_random_graph(void) { CHECK(compare_with_torch("random", &ctx)); CHECK(compare_with_torch("random9", &ctx)); }
+static void test_feastconv_vs_torch_bunny(void) { CHECK(compare_with_torch("bunny", &ctx)); }
+
+static void test_feastconv_vs_torch_two_threads(void)
+{
+    sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_thread_pool *pool = sf_thread_pool_create(2);
+    sf_context_set_thread_pool(&c, pool);
+    CHECK(compare_with_torch("bunny", &c));
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&c);
+}
+
+/* finite differences on a small graph with an isolated node and a self-loop in the CSR */
+static sf_graph small_graph;
+static sf_tensor *build_feast(sf_tape *t, sf_tensor **in, void *user)
+{
+    (void)user;
+    return sf_feastconv(t, in[0], &small_graph, in[1], in[2], in[3], in[4]);
+}
+
+static void test_feastconv_gradients(void)
+{
+    /* 6 nodes: 0-1-2-3 path, 3-4, node 5 isolated, and a self-loop 2-2 that must be ignored */
+    int32_t off[7] = {0, 1, 3, 6, 8, 9, 9}, adj[9] = {1, 0, 2, 1, 2, 3, 2, 4, 3};
+    int sx[2] = {6, 4}, sw[2] = {3 * 5, 4}, su[2] = {3, 4}, sc[1] = {3}, sb[1] = {5};
+    sf_tensor *in[5];
+    sf_rng rng;
+    sf_gradcheck_report rep;
+    sf_gradcheck_options o;
+    int i;
+    small_graph.n_nodes = 6; small_graph.offsets = off; small_graph.adj = adj; small_graph.weights = NULL;
+    sf_rng_seed(&rng, 4, 4);
+    in[0] = sf_tensor_create(&ctx, 2, sx, 1); in[1] = sf_tensor_create(&ctx, 2, sw, 1);
+    in[2] = sf_tensor_create(&ctx, 2, su, 1); in[3] = sf_tensor_create(&ctx, 1, sc, 1); in[4] = sf_tensor_create(&ctx, 1, sb, 1);
+    for (i = 0; i < 5; i++) sf_init_uniform(in[i], &rng, -1, 1);
+    memset(&o, 0, sizeof o);
+    o.max_per_input = 100;
+    /* tolerances as in test_tensor.c: smooth function, O(1) values */
+    CHECK(sf_gradcheck(&ctx, build_feast, NULL, in, 5, &o, &rep) == SF_OK);
+    if (rep.failed) printf("  %d of %d failed: input %d [%lu] analytic %g numeric %g\n", rep.failed, rep.checked, rep.worst_input,
+                           (unsigned long)rep.worst_index, rep.worst_analytic, rep.worst_numeric);
+    CHECK(rep.failed == 0 && rep.checked > 100);
+    for (i = 0; i < 5; i++) sf_tensor_destroy(in[i]);
+}
+
+static void test_feastconv_rejects_bad_shapes(void)
+{
+    sf_graph g;
+    int32_t off[3] = {0, 1, 2}, adj[2] = {1, 0};
+    int sx[2] = {3, 4}, sw[2] = {10, 4}, su[2] = {3, 4}, sc[1] = {3};
+    sf_tape t;
+    sf_tensor *x, *w, *u, *c;
+    g.n_nodes = 2; g.offsets = off; g.adj = adj; g.weights = NULL;
+    sf_tape_init(&t, &ctx);
+    x = sf_tape_zeros(&t, 2, sx); w = sf_tape_zeros(&t, 2, sw); u = sf_tape_zeros(&t, 2, su); c = sf_tape_zeros(&t, 1, sc);
+    CHECK(sf_feastconv(&t, x, &g, w, u, c, NULL) == NULL && t.error == SF_ERR_SHAPE);   /* 10 % 3 != 0 */
+    sf_tape_reset(&t);
+    sw[0] = 9;
+    x = sf_tape_zeros(&t, 2, sx); w = sf_tape_zeros(&t, 2, sw); u = sf_tape_zeros(&t, 2, su); c = sf_tape_zeros(&t, 1, sc);
+    CHECK(sf_feastconv(&t, x, &g, w, u, c, NULL) == NULL && strstr(ctx.message, "the graph has 2 nodes, x has 3 rows"));
+    sf_tape_release(&t);
+}
+
+/* ---------------------------------------------------------------------- pooling */
+static sf_patch_hierarchy hier;
+
+static void make_hierarchy(void)
+{
+    sf_mesh m;
+    sf_graph g;
+    sf_patch_options o;
+    const float c0[3] = {0, 0, 0};
+    make_sphere(&ctx, &m, 10, 12, 1.0f, c0);
+    sf_mesh_graph(&ctx, &m, &g);
+    memset(&o, 0, sizeof o);
+    o.n_levels = 2; o.counts[0] = 30; o.counts[1] = 8; o.skip_center_distances = 1;
+    sf_patch_hierarchy_build(&ctx, &g, &o, &hier);
+    sf_graph_free(&g);
+    sf_mesh_free(&m);
+}
+
+static void test_pooling_against_brute_force(void)
+{
+    sf_tape t;
+    sf_rng rng;
+    int l, bad = 0, n0 = hier.n_vertices, C = 3, s[2];
+    sf_tape_init(&t, &ctx);
+    sf_rng_seed(&rng, 2, 2);
+    for (l = 0; l < hier.n_levels; l++) {
+        int n = hier.levels[l].n_patches, p, v, ch;
+        sf_tensor *xv, *pooled, *back;
+        s[0] = n0; s[1] = C;
+        xv = sf_tape_tensor(&t, 2, s);
+        sf_init_normal(xv, &rng, 0, 1);
+        pooled = sf_pool_vertices(&t, xv, &hier, l);
+        back = sf_unpool_vertices(&t, pooled, &hier, l);
+        for (p = 0; pooled && p < n; p++)
+            for (ch = 0; ch < C; ch++) {
+                float mx = -FLT_MAX;
+                for (v = 0; v < n0; v++) if (hier.levels[l].patch_of_vertex[v] == p && xv->data[v * C + ch] > mx) mx = xv->data[v * C + ch];
+                bad |= pooled->data[p * C + ch] != mx;
+            }
+        for (v = 0; back && v < n0; v++) bad |= back->data[v * C] != pooled->data[hier.levels[l].patch_of_vertex[v] * C];
+        if (l >= 1) {
+            /* level l-1 -> l: max over the fine patches overlapping each coarse patch, which is
+               the same as unpooling to the vertices and taking the max over the coarse patch */
+            int nf = hier.levels[l - 1].n_patches;
+            sf_tensor *xf, *pc, *ref, *uf, *ref2;
+            s[0] = nf;
+            xf = sf_tape_tensor(&t, 2, s);
+            sf_init_normal(xf, &rng, 0, 1);
+            pc = sf_patch_pool(&t, xf, &hier, l);
+            ref = sf_pool_vertices(&t, sf_unpool_vertices(&t, xf, &hier, l - 1), &hier, l);
+            bad |= !pc || !ref || memcmp(pc->data, ref->data, sizeof(float) * pc->size) != 0;
+            uf = sf_patch_unpool(&t, pc, &hier, l);
+            ref2 = sf_pool_vertices(&t, sf_unpool_vertices(&t, pc, &hier, l), &hier, l - 1);
+            bad |= !uf || !ref2 || memcmp(uf->data, ref2->data, sizeof(float) * uf->size) != 0;
+        }
+    }
+    CHECK(!bad && t.error == SF_OK);
+    CHECK(sf_patch_pool(&t, sf_tape_zeros(&t, 2, s), &hier, 0) == NULL && t.error == SF_ERR_RANGE);
+    sf_tape_release(&t);
+}
+
+static sf_tensor *build_pool(sf_tape *t, sf_tensor **in, void *user)
+{
+    (void)user;
+    return sf_patch_unpool(t, sf_patch_pool(t, in[0], &hier, 2), &hier, 2);
+}
+
+static void test_pooling_gradients(void)
+{
+    int s[2];
+    sf_tensor *x;
+    sf_gradcheck_report rep;
+    size_t i;
+    s[0] = hier.levels[1].n_patches; s[1] = 2;
+    x = sf_tensor_create(&ctx, 2, s, 1);
+    /* distinct values 0.05 apart so the max never switches under a 1e-3 step */
+    for (i = 0; i < x->size; i++) x->data[i] = 0.05f * (float)((i * 37) % x->size);
+    CHECK(sf_gradcheck(&ctx, build_pool, NULL, &x, 1, NULL, &rep) == SF_OK && rep.failed == 0 && rep.checked > 0);
+    sf_tensor_destroy(x);
+}
+
+int main(void)
+{
+    if (sf_safetensors_load_file(&ctx, "tests/fixtures/feastconv.safetensors", &fx) != SF_OK) {
+        printf("FAIL load_fixtures: %s\n", ctx.message);
+        return 1;
+    }
+    make_hierarchy();
+    RUN(test_feastconv_vs_torch_random_graph);
+    RUN(test_feastconv_vs_torch_bunny);
+    RUN(test_feastconv_vs_torch_two_threads);
+    RUN(test_feastconv_gradients);
+    RUN(test_feastconv_rejects_bad_shapes);
+    RUN(test_pooling_against_brute_force);
+    RUN(test_pooling_gradients);
+    sf_patch_hierarchy_free(&hier);
+    sf_safetensors_free(&fx);
+    sf_context_release(&ctx);
+    TEST_MAIN_END();
+}
