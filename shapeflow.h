@@ -300,9 +300,10 @@ SFDEF sf_tensor *sf_bce_with_logits(sf_tape *t, sf_tensor *x, sf_tensor *z);
        y_i  = b + 1/|N(i) + {i}| * sum_{j in N(i) + {i}} sum_m q_ij,m W_m x_j
    over the CSR graph g (row i lists the nodes j sending to i; self-loops in g are ignored and
    one is added, as PyG does). Parameters in PyG's layout: w (M*out, in) = lin.weight, u (M, in)
-   = u.weight, c (M), b (out) or NULL. x (N, in) -> (N, out). Fused: the per-node maps x W^T
-   and x u^T are matrix products; edges only combine them, so no per-edge (M, out) tensor
-   exists. Parallel over nodes through the context, deterministic for any thread count. The
+   = u.weight, c (M), b (out) or NULL. x (N, in) -> (N, out). Fused: per node the attention-
+   weighted means of the neighbors' x (M, in) are formed first, then one matrix multiply
+   applies W to all nodes; no per-edge tensor of M x out values exists, and the edges only read
+   rows of x. Parallel over nodes through the context, deterministic for any thread count. The
    graph must outlive the tape's backward pass. */
 SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_tensor *w, sf_tensor *u,
                               sf_tensor *c, sf_tensor *b);
@@ -1512,6 +1513,84 @@ static sf_tensor *sf__unary(sf_tape *t, sf_tensor *x, int op, float p)
 
 SFDEF sf_tensor *sf_scale(sf_tape *t, sf_tensor *x, float s) { return sf__unary(t, x, SF__SCALE, s); }
 
+/* --- vector kernels --------------------------------------------------------------------------- */
+/* y += a x and the dot product, explicitly vectorized: compilers at -O2 often leave such loops
+   scalar (unknown lengths, possible aliasing). The scalar path sums in another order, so
+   results agree within float rounding. */
+static void sf__axpy(float *y, float a, const float *x, int n)
+{
+    int k = 0;
+#if SF__AVX512
+    __m512 va = _mm512_set1_ps(a);
+    for (; k + 16 <= n; k += 16) _mm512_storeu_ps(y + k, _mm512_fmadd_ps(va, _mm512_loadu_ps(x + k), _mm512_loadu_ps(y + k)));
+    if (k < n) {
+        __mmask16 mk = (__mmask16)((1u << (n - k)) - 1);
+        _mm512_mask_storeu_ps(y + k, mk, _mm512_fmadd_ps(va, _mm512_maskz_loadu_ps(mk, x + k), _mm512_maskz_loadu_ps(mk, y + k)));
+    }
+    return;
+#elif SF__AVX2
+    __m256 va = _mm256_set1_ps(a);
+    for (; k + 8 <= n; k += 8) _mm256_storeu_ps(y + k, _mm256_fmadd_ps(va, _mm256_loadu_ps(x + k), _mm256_loadu_ps(y + k)));
+#endif
+    for (; k < n; k++) y[k] += a * x[k];
+}
+
+static float sf__dot(const float *a, const float *b, int n)
+{
+    int k = 0;
+#if SF__AVX512
+    __m512 acc = _mm512_setzero_ps();
+    for (; k + 16 <= n; k += 16) acc = _mm512_fmadd_ps(_mm512_loadu_ps(a + k), _mm512_loadu_ps(b + k), acc);
+    if (k < n) {
+        __mmask16 mk = (__mmask16)((1u << (n - k)) - 1);
+        acc = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, a + k), _mm512_maskz_loadu_ps(mk, b + k), acc);
+    }
+    {
+        /* a fixed-order reduction (and no _mm512_reduce_add_ps: GCC 12 warns inside it) */
+        float lanes[16], s = 0;
+        int l;
+        _mm512_storeu_ps(lanes, acc);
+        for (l = 0; l < 16; l++) s += lanes[l];
+        return s;
+    }
+#else
+    float s = 0;
+#if SF__AVX2
+    __m256 acc = _mm256_setzero_ps();
+    float lanes[8];
+    int l;
+    for (; k + 8 <= n; k += 8) acc = _mm256_fmadd_ps(_mm256_loadu_ps(a + k), _mm256_loadu_ps(b + k), acc);
+    _mm256_storeu_ps(lanes, acc);
+    for (l = 0; l < 8; l++) s += lanes[l];
+#endif
+    for (; k < n; k++) s += a[k] * b[k];
+    return s;
+#endif
+}
+
+/* e^x for the attention softmaxes: Cody-Waite reduction x = n ln2 + r, |r| <= ln2/2, and a
+   degree-6 polynomial for e^r (relative error below 2e-7 for x in [-87, 88]; 0 below). Pure
+   float arithmetic, so every platform gives the same bits, faster than libm's expf. */
+static float sf__expf(float x)
+{
+    float n, r, p;
+    int32_t i;
+    uint32_t bits;
+    if (x < -87.0f) return 0.0f;
+    if (x > 88.0f) x = 88.0f;
+    n = floorf(x * 1.44269504f + 0.5f);
+    r = x - n * 0.693359375f;            /* ln2 split in two parts for an exact product */
+    r = r + n * 2.12194440e-4f;
+    p = 1.0f + r * (1.0f + r * (0.5f + r * (0.166666672f + r * (0.0416666418f + r * (0.00833345205f + r * 0.00138888136f)))));
+    i = (int32_t)n + 127;
+    bits = (uint32_t)i << 23;
+    {
+        float scale;
+        memcpy(&scale, &bits, 4);
+        return p * scale;
+    }
+}
+
 /* --- matrix multiply -------------------------------------------------------------------------- */
 /* Goto/BLIS-style blocking: op(B) is packed in KC x NR panels, op(A) in MR x KC micro-panels, and
    a register-blocked MR x NR micro-kernel runs over them. The k loop order is fixed, so results do
@@ -2443,14 +2522,14 @@ static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_we
 #define SF__FEAST_CHUNKS 64      /* fixed split over nodes: results independent of threads */
 
 typedef struct sf__feast {
-    int n, in, out, heads, mo;   /* mo = heads * out */
+    int n, in, out, heads, mi;   /* mi = heads * in */
     const int32_t *eoff, *src;   /* extended rows (self-loop first): slots eoff[i]..eoff[i+1] */
-    const float *z, *a, *c, *b;  /* z = x W^T (N, M*out), a = x u^T (N, M) */
-    float *y;
+    const float *x, *a, *c;      /* a = x u^T (N, M) */
+    float *s;                    /* (N, M*in): s_i,m = mean over slots of q_ij,m x_j */
     /* backward */
-    const float *dy;
-    float *dz, *da, *q, *dl, *dc_part;
-    const int32_t *toff, *tdst, *teid;   /* transposed rows: for source j, (destination, slot) */
+    const float *ds;             /* (N, M*in) */
+    float *da, *dl, *v, *dc_part, *gx;   /* dl (slots, M); v (slots, in): a slot's share of dx */
+    const int32_t *toff, *teid;  /* transposed: the slots whose source is j */
 } sf__feast;
 
 /* q (M) = softmax(a_j - a_i + c) */
@@ -2460,56 +2539,49 @@ static void sf__feast_attention(const sf__feast *F, int i, int j, float *q)
     float mx = -FLT_MAX, s = 0;
     int m;
     for (m = 0; m < F->heads; m++) { q[m] = aj[m] - ai[m] + F->c[m]; if (q[m] > mx) mx = q[m]; }
-    for (m = 0; m < F->heads; m++) { q[m] = expf(q[m] - mx); s += q[m]; }
+    for (m = 0; m < F->heads; m++) { q[m] = sf__expf(q[m] - mx); s += q[m]; }
     s = 1.0f / s;
     for (m = 0; m < F->heads; m++) q[m] *= s;
 }
 
+/* Aggregation first: y_i = b + sum_m W_m s_i,m with s_i,m the attention-weighted mean of the
+   neighbors' x_j, so an edge reads x_j (in values) instead of W_m x_j (M * out values), and
+   the product with W runs once over all nodes as one matrix multiply. */
 static void sf__feast_forward_task(void *arg, int task)
 {
     const sf__feast *F = (const sf__feast *)arg;
     int i0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), i1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), i;
     float q[SF__FEAST_MAX_HEADS];
     for (i = i0; i < i1; i++) {
-        float *y = F->y + (size_t)i * F->out, inv;
-        int e, m, o;
-        for (o = 0; o < F->out; o++) y[o] = 0.0f;
+        float *si = F->s + (size_t)i * F->mi, inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
+        int e, m, k;
+        for (k = 0; k < F->mi; k++) si[k] = 0.0f;
         for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
-            int j = F->src[e];
-            const float *zj = F->z + (size_t)j * F->mo;
-            sf__feast_attention(F, i, j, q);
-            for (m = 0; m < F->heads; m++) {
-                const float *zm = zj + (size_t)m * F->out;
-                float qm = q[m];
-                for (o = 0; o < F->out; o++) y[o] += qm * zm[o];
-            }
+            const float *xj = F->x + (size_t)F->src[e] * F->in;
+            sf__feast_attention(F, i, F->src[e], q);
+            for (m = 0; m < F->heads; m++) sf__axpy(si + (size_t)m * F->in, q[m] * inv, xj, F->in);
         }
-        inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
-        for (o = 0; o < F->out; o++) y[o] = y[o] * inv + (F->b ? F->b[o] : 0.0f);
     }
 }
 
-/* Backward pass A, per destination i: attention gradients of its slots. */
+/* Backward pass A, per destination i: the attention gradients of its slots and each slot's
+   share of dx of its source, v = sum_m q_m ds_i,m / deg_i. */
 static void sf__feast_backward_dst(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
     int i0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), i1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), i, m;
-    float *dc = F->dc_part + (size_t)task * F->heads;
+    float *dc = F->dc_part + (size_t)task * F->heads, q[SF__FEAST_MAX_HEADS];
     for (m = 0; m < F->heads; m++) dc[m] = 0.0f;
     for (i = i0; i < i1; i++) {
-        const float *dy = F->dy + (size_t)i * F->out;
+        const float *dsi = F->ds + (size_t)i * F->mi;
         float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), *dai = F->da + (size_t)i * F->heads;
-        int e, o;
+        int e, k;
         for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
-            int j = F->src[e];
-            float *q = F->q + (size_t)e * F->heads, *dl = F->dl + (size_t)e * F->heads, s = 0;
-            const float *zj = F->z + (size_t)j * F->mo;
-            sf__feast_attention(F, i, j, q);
+            const float *xj = F->x + (size_t)F->src[e] * F->in;
+            float *dl = F->dl + (size_t)e * F->heads, s = 0;
+            sf__feast_attention(F, i, F->src[e], q);
             for (m = 0; m < F->heads; m++) {
-                const float *zm = zj + (size_t)m * F->out;
-                float d = 0;
-                for (o = 0; o < F->out; o++) d += dy[o] * zm[o];
-                dl[m] = d * inv;                   /* dq_m for now */
+                dl[m] = sf__dot(dsi + (size_t)m * F->in, xj, F->in) * inv;   /* dq_m for now */
                 s += q[m] * dl[m];
             }
             for (m = 0; m < F->heads; m++) {
@@ -2517,27 +2589,28 @@ static void sf__feast_backward_dst(void *arg, int task)
                 dai[m] -= dl[m];
                 dc[m] += dl[m];
             }
+            if (F->gx) {
+                float *v = F->v + (size_t)e * F->in;
+                for (k = 0; k < F->in; k++) v[k] = 0.0f;
+                for (m = 0; m < F->heads; m++) sf__axpy(v, q[m] * inv, dsi + (size_t)m * F->in, F->in);
+            }
         }
     }
 }
 
-/* Backward pass B, per source j: gradients of its z row and the + side of its a row. */
+/* Backward pass B, per source j: sums over the slots j sends to (fixed order: deterministic). */
 static void sf__feast_backward_src(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
     int j0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), j1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), j;
     for (j = j0; j < j1; j++) {
-        float *dzj = F->dz + (size_t)j * F->mo, *daj = F->da + (size_t)j * F->heads;
-        int k, m, o;
+        float *daj = F->da + (size_t)j * F->heads, *gxj = F->gx ? F->gx + (size_t)j * F->in : NULL;
+        int k, m;
         for (k = F->toff[j]; k < F->toff[j + 1]; k++) {
-            int i = F->tdst[k], e = F->teid[k];
-            const float *dy = F->dy + (size_t)i * F->out, *q = F->q + (size_t)e * F->heads, *dl = F->dl + (size_t)e * F->heads;
-            float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
-            for (m = 0; m < F->heads; m++) {
-                float w = q[m] * inv, *dzm = dzj + (size_t)m * F->out;
-                for (o = 0; o < F->out; o++) dzm[o] += w * dy[o];
-                daj[m] += dl[m];
-            }
+            int e = F->teid[k];
+            const float *dl = F->dl + (size_t)e * F->heads;
+            for (m = 0; m < F->heads; m++) daj[m] += dl[m];
+            if (gxj) sf__axpy(gxj, 1.0f, F->v + (size_t)e * F->in, F->in);
         }
     }
 }
@@ -2547,47 +2620,51 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     sf_tensor *x = nd->in[0], *w = nd->in[1], *u = nd->in[2], *y = nd->out;
     sf_tensor **extra = (sf_tensor **)nd->aux;
     sf_tensor *c = extra[0], *b = extra[1];
-    sf__feast F = *(const sf__feast *)(extra + 2);
-    int n = F.n, e_total = F.eoff[n], i, k, m;
-    float *gx = sf__grad(t, x), *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b);
-    int32_t *tcount;
+    const float *w2 = (const float *)extra[2];
+    sf__feast F = *(const sf__feast *)(extra + 3);
+    int n = F.n, e_total = F.eoff[n], i, k, m, o;
+    float *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b), *ds, *dw2 = NULL;
+    int32_t *fill, *toff, *teid;
     sf_result r = SF_OK;
-    F.dy = y->grad;
-    F.dz = (float *)sf__talloc(t, (size_t)n * F.mo + 1, sizeof(float));
+    F.gx = sf__grad(t, x);
+    ds = (float *)sf__talloc(t, (size_t)n * F.mi + 1, sizeof(float));
     F.da = (float *)sf__talloc(t, (size_t)n * F.heads + 1, sizeof(float));
-    F.q = (float *)sf__talloc(t, (size_t)e_total * F.heads + 1, sizeof(float));
     F.dl = (float *)sf__talloc(t, (size_t)e_total * F.heads + 1, sizeof(float));
+    F.v = F.gx ? (float *)sf__talloc(t, (size_t)e_total * F.in + 1, sizeof(float)) : NULL;
     F.dc_part = (float *)sf__talloc(t, (size_t)SF__FEAST_CHUNKS * F.heads, sizeof(float));
-    tcount = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
-    F.toff = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
-    F.tdst = (int32_t *)sf__talloc(t, (size_t)e_total + 1, sizeof(int32_t));
-    F.teid = (int32_t *)sf__talloc(t, (size_t)e_total + 1, sizeof(int32_t));
+    fill = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
+    toff = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
+    teid = (int32_t *)sf__talloc(t, (size_t)e_total + 1, sizeof(int32_t));
+    if (gw) dw2 = (float *)sf__talloc(t, (size_t)F.mi * F.out + 1, sizeof(float));
     if (t->error) return;
-    memset(F.dz, 0, sizeof(float) * (size_t)n * F.mo);
+    F.ds = ds; F.toff = toff; F.teid = teid;
     memset(F.da, 0, sizeof(float) * (size_t)n * F.heads);
-    /* transposed slots, in increasing destination order for every source */
-    {
-        int32_t *toff = (int32_t *)F.toff, *tdst = (int32_t *)F.tdst, *teid = (int32_t *)F.teid;
-        memset(tcount, 0, sizeof(int32_t) * ((size_t)n + 1));
-        for (k = 0; k < e_total; k++) tcount[F.src[k]]++;
-        toff[0] = 0;
-        for (i = 0; i < n; i++) toff[i + 1] = toff[i] + tcount[i];
-        memcpy(tcount, toff, sizeof(int32_t) * (size_t)n);
-        for (i = 0; i < n; i++)
-            for (k = F.eoff[i]; k < F.eoff[i + 1]; k++) { int j = F.src[k]; tdst[tcount[j]] = i; teid[tcount[j]++] = k; }
+    /* y = s W2 + b: ds = dy W2^T, dW2 = s^T dy */
+    r = sf_sgemm(t->ctx, 0, 1, n, F.mi, F.out, 1.0f, y->grad, F.out, w2, F.out, 0.0f, ds, F.mi);
+    if (gw && r == SF_OK) {
+        r = sf_sgemm(t->ctx, 1, 0, F.mi, F.out, n, 1.0f, F.s, F.mi, y->grad, F.out, 0.0f, dw2, F.out);
+        for (m = 0; m < F.heads; m++)            /* W2[m*in + k][o] = W[m*out + o][k] */
+            for (o = 0; o < F.out; o++)
+                for (k = 0; k < F.in; k++) gw[((size_t)m * F.out + o) * F.in + k] += dw2[((size_t)m * F.in + k) * F.out + o];
     }
+    if (gb)
+        for (i = 0; i < n; i++)
+            for (k = 0; k < F.out; k++) gb[k] += y->grad[(size_t)i * F.out + k];
+    if (r != SF_OK) { sf__fail(t, r, "%s", t->ctx->message); return; }
+    /* the slots of every source, in increasing destination order */
+    memset(fill, 0, sizeof(int32_t) * ((size_t)n + 1));
+    for (k = 0; k < e_total; k++) fill[F.src[k]]++;
+    toff[0] = 0;
+    for (i = 0; i < n; i++) toff[i + 1] = toff[i] + fill[i];
+    memcpy(fill, toff, sizeof(int32_t) * (size_t)n);
+    for (k = 0; k < e_total; k++) teid[fill[F.src[k]]++] = k;
     sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_backward_dst, &F);
     sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_backward_src, &F);
     if (gc)
         for (k = 0; k < SF__FEAST_CHUNKS; k++)
             for (m = 0; m < F.heads; m++) gc[m] += F.dc_part[(size_t)k * F.heads + m];
-    if (gb)
-        for (i = 0; i < n; i++)
-            for (k = 0; k < F.out; k++) gb[k] += F.dy[(size_t)i * F.out + k];
-    /* through the per-node maps z = x W^T and a = x u^T */
-    if (gx) r = sf_sgemm(t->ctx, 0, 0, n, F.in, F.mo, 1.0f, F.dz, F.mo, w->data, F.in, 1.0f, gx, F.in);
-    if (gx && r == SF_OK) r = sf_sgemm(t->ctx, 0, 0, n, F.in, F.heads, 1.0f, F.da, F.heads, u->data, F.in, 1.0f, gx, F.in);
-    if (gw && r == SF_OK) r = sf_sgemm(t->ctx, 1, 0, F.mo, F.in, n, 1.0f, F.dz, F.mo, x->data, F.in, 1.0f, gw, F.in);
+    /* through a = x u^T */
+    if (F.gx) r = sf_sgemm(t->ctx, 0, 0, n, F.in, F.heads, 1.0f, F.da, F.heads, u->data, F.in, 1.0f, F.gx, F.in);
     if (gu && r == SF_OK) r = sf_sgemm(t->ctx, 1, 0, F.heads, F.in, n, 1.0f, F.da, F.heads, x->data, F.in, 1.0f, gu, F.in);
     if (r != SF_OK) sf__fail(t, r, "%s", t->ctx->message);
 }
@@ -2595,9 +2672,10 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
 SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_tensor *w, sf_tensor *u, sf_tensor *c, sf_tensor *b)
 {
     sf__feast F;
-    sf_tensor *y, *z, *a, **extra;
+    sf_tensor *y, *a, **extra;
+    float *s, *w2;
     int32_t *eoff, *src;
-    int i, j, shape[2], heads, out, n, in, at = 0;
+    int i, j, k, m, o, shape[2], heads, out, n, in, at = 0, need;
     sf__node *nd;
     char sx[64], sw[64];
     if (!x || !w || !u || !c) return NULL;
@@ -2614,13 +2692,13 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     /* extended rows: the self-loop first, then the neighbors without self-loops */
     eoff = sf_tape_ints(t, (size_t)n + 1);
     src = sf_tape_ints(t, (size_t)g->offsets[n] + (size_t)n);
-    shape[0] = n; shape[1] = w->shape[0];
-    z = sf__new(t, 2, shape);
-    shape[1] = heads;
+    shape[0] = n; shape[1] = heads;
     a = sf__new(t, 2, shape);
     shape[1] = out;
     y = sf__new(t, 2, shape);
-    if (!eoff || !src || !z || !a || !y) return NULL;
+    s = (float *)sf__talloc(t, (size_t)n * heads * in + 1, sizeof(float));
+    w2 = (float *)sf__talloc(t, (size_t)heads * in * out + 1, sizeof(float));
+    if (!eoff || !src || !a || !y || !s || !w2) return NULL;
     for (i = 0; i < n; i++) {
         eoff[i] = at;
         src[at++] = i;
@@ -2628,28 +2706,36 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
             if (g->adj[j] != i) src[at++] = g->adj[j];
     }
     eoff[n] = at;
-    if (sf_sgemm(t->ctx, 0, 1, n, w->shape[0], in, 1.0f, x->data, in, w->data, in, 0.0f, z->data, w->shape[0]) != SF_OK ||
-        sf_sgemm(t->ctx, 0, 1, n, heads, in, 1.0f, x->data, in, u->data, in, 0.0f, a->data, heads) != SF_OK)
+    for (m = 0; m < heads; m++)                   /* W2 (M*in, out): W2[m*in + k][o] = W[m*out + o][k] */
+        for (o = 0; o < out; o++)
+            for (k = 0; k < in; k++) w2[((size_t)m * in + k) * out + o] = w->data[((size_t)m * out + o) * in + k];
+    if (sf_sgemm(t->ctx, 0, 1, n, heads, in, 1.0f, x->data, in, u->data, in, 0.0f, a->data, heads) != SF_OK)
         return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
     memset(&F, 0, sizeof F);
-    F.n = n; F.in = in; F.out = out; F.heads = heads; F.mo = w->shape[0];
-    F.eoff = eoff; F.src = src; F.z = z->data; F.a = a->data; F.c = c->data; F.b = b ? b->data : NULL; F.y = y->data;
+    F.n = n; F.in = in; F.out = out; F.heads = heads; F.mi = heads * in;
+    F.eoff = eoff; F.src = src; F.x = x->data; F.a = a->data; F.c = c->data; F.s = s;
     sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_forward_task, &F);
-    if (t->no_grad || !(x->requires_grad || w->requires_grad || u->requires_grad || c->requires_grad || (b && b->requires_grad)))
-        return y;
-    /* saved for backward: c, b and the job description (pointers into the arena) */
-    extra = (sf_tensor **)sf__talloc(t, 2 + (sizeof(sf__feast) + sizeof(sf_tensor *) - 1) / sizeof(sf_tensor *), sizeof(sf_tensor *));
+    if (sf_sgemm(t->ctx, 0, 0, n, out, F.mi, 1.0f, s, F.mi, w2, out, 0.0f, y->data, out) != SF_OK)
+        return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
+    if (b)
+        for (i = 0; i < n; i++)
+            for (o = 0; o < out; o++) y->data[(size_t)i * out + o] += b->data[o];
+    need = x->requires_grad || w->requires_grad || u->requires_grad || c->requires_grad || (b && b->requires_grad);
+    if (t->no_grad || !need) return y;
+    /* saved for backward: c, b, W2 and the job (its pointers are into the arena) */
+    extra = (sf_tensor **)sf__talloc(t, 3 + (sizeof(sf__feast) + sizeof(sf_tensor *) - 1) / sizeof(sf_tensor *), sizeof(sf_tensor *));
     if (!extra) return NULL;
     extra[0] = c;
     extra[1] = b;
-    memcpy(extra + 2, &F, sizeof F);
+    extra[2] = (sf_tensor *)(void *)w2;
+    memcpy(extra + 3, &F, sizeof F);
     nd = sf__record(t, y, sf__feastconv_backward, x, w, u);
-    if (nd) nd->aux = extra;
-    /* c and b take part too: make y require grad when only they do */
     if (!nd && (c->requires_grad || (b && b->requires_grad))) {
+        /* only c or b need a gradient: record on them, keep x, w, u in their slots */
         nd = sf__record(t, y, sf__feastconv_backward, c, b, NULL);
-        if (nd) { nd->in[0] = x; nd->in[1] = w; nd->in[2] = u; nd->aux = extra; }
+        if (nd) { nd->in[0] = x; nd->in[1] = w; nd->in[2] = u; }
     }
+    if (nd) nd->aux = extra;
     return t->error ? NULL : y;
 }
 

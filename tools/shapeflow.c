@@ -475,12 +475,16 @@ static int cmp_double(const void *a, const void *b)
 static const char *bench_help =
     "usage: shapeflow bench matmul [--threads T] [--sizes 256,512,1024,2048] [--repeat N] [--json]\n"
     "       shapeflow bench patches --mesh FILE [--threads T] [--repeat N] [--json]\n"
+    "       shapeflow bench feastconv --mesh FILE [--threads T] [--repeat N] [--json]\n"
     "\n"
     "matmul:  C = A B for square float32 matrices with sf_sgemm.\n"
     "         --json: {\"bench\":\"matmul\",\"case\":\"1024\",\"threads\":1,\"median_ms\":..,\"gflops\":..}\n"
     "patches: case hierarchy (FPS to 800 centers, Voronoi cells of 800/200/50, patch graphs, overlap\n"
     "         pairs) and case center-distances (the geodesic matrices between the centers of every level).\n"
     "         --json: {\"bench\":\"patches\",\"case\":..,\"mesh\":..,\"vertices\":..,\"threads\":..,\"median_ms\":..}\n"
+    "feastconv: FeaStConv with 9 heads on the mesh's vertex graph, cases 6-32, 32-64, 64-64, 128-128\n"
+    "         (in-out channels), passes fwd and fwd+bwd; peak_mb is the tape arena plus scratch.\n"
+    "         --json: {\"bench\":\"feastconv\",\"case\":\"64-64\",\"pass\":\"fwd+bwd\",\"threads\":1,\"median_ms\":..}\n"
     "Each figure is the median of N runs (default 7, at least 5) after a warm-up run. --threads\n"
     "uses the built-in pool (default 1). Freed memory is kept by malloc between runs (glibc\n"
     "mallopt), as a program that reuses its buffers would have it.\n";
@@ -554,6 +558,90 @@ static int bench_patches(int argc, char **argv)
     return EXIT_OK;
 }
 
+
+static int bench_feastconv(int argc, char **argv)
+{
+    const char *path = NULL, *base;
+    int threads = 1, repeat = 7, json = 0, i, r, cs, pass;
+    int cases[4][2] = {{6, 32}, {32, 64}, {64, 64}, {128, 128}}, heads = 9;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_thread_pool *pool = NULL;
+    sf_mesh m;
+    sf_graph g;
+    double times[64];
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
+        else if (strcmp(argv[i], "--mesh") == 0 && i + 1 < argc) path = argv[++i];
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
+            if ((threads = parse_count(argv[++i])) < 0 || threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
+        } else if (strcmp(argv[i], "--repeat") == 0 && i + 1 < argc) {
+            if ((repeat = parse_count(argv[++i])) < 0 || repeat > 63) return usage_error("bench: bad --repeat '%s'", argv[i]);
+            if (repeat < 5) repeat = 5;
+        } else return usage_error("bench feastconv: unknown option '%s'", argv[i]);
+    }
+    if (!path) return usage_error("bench feastconv: %s", "--mesh FILE is required");
+    if (!load_mesh_or_fail(&ctx, path, &m, NULL)) return EXIT_FAILED;
+    if (sf_mesh_graph(&ctx, &m, &g) != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", path, ctx.message); return EXIT_FAILED; }
+    if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
+    base = strrchr(path, '/');
+    base = base ? base + 1 : path;
+    if (!json) printf("%-8s %-8s %8s %12s %10s\n", "case", "pass", "threads", "median ms", "peak MB");
+    for (cs = 0; cs < 4; cs++) {
+        int cin = cases[cs][0], cout = cases[cs][1], n = m.n_vertices;
+        int sx[2], sw[2], su[2], sc[1], sb[1];
+        sf_params ps;
+        sf_tensor *x, *w, *u, *c, *b;
+        sf_tape t;
+        sf_rng rng;
+        float *dy = (float *)malloc(sizeof(float) * (size_t)n * cout);
+        memset(&ps, 0, sizeof ps);
+        sx[0] = n; sx[1] = cin; sw[0] = heads * cout; sw[1] = cin; su[0] = heads; su[1] = cin; sc[0] = heads; sb[0] = cout;
+        sf_rng_seed(&rng, (uint64_t)cs, 0);
+        x = sf_params_add(&ctx, &ps, "x", 2, sx);
+        w = sf_params_add(&ctx, &ps, "w", 2, sw);
+        u = sf_params_add(&ctx, &ps, "u", 2, su);
+        c = sf_params_add(&ctx, &ps, "c", 1, sc);
+        b = sf_params_add(&ctx, &ps, "b", 1, sb);
+        if (!x || !w || !u || !c || !b || !dy) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+        sf_init_normal(x, &rng, 0, 1); sf_init_xavier_uniform(w, &rng); sf_init_xavier_uniform(u, &rng);
+        for (i = 0; i < n * cout; i++) dy[i] = sf_rng_uniform(&rng) - 0.5f;
+        sf_tape_init(&t, &ctx);
+        for (pass = 0; pass < 2; pass++) {
+            for (r = 0; r <= repeat; r++) {
+                double t0 = now_seconds();
+                sf_tensor *y;
+                sf_tape_reset(&t);
+                t.no_grad = pass == 0;
+                y = sf_feastconv(&t, x, &g, w, u, c, b);
+                if (y && pass == 1) sf_backward_from(&t, y, dy);
+                if (!y || t.error) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+                if (r > 0) times[r - 1] = now_seconds() - t0;
+            }
+            {
+                /* peak: the tape's arena (activations, saved tensors, gradients) plus the
+                   context's scratch; parameters and their gradients are the same for any
+                   implementation and left out */
+                double peak = (double)(t.arena.peak + ctx.scratch_size) / (1024.0 * 1024.0);
+                char name[16];
+                snprintf(name, sizeof name, "%d-%d", cin, cout);
+                if (json) printf("{\"bench\":\"feastconv\",\"case\":\"%s\",\"pass\":\"%s\",\"mesh\":\"%s\",\"vertices\":%d,\"heads\":%d,\"threads\":%d,\"median_ms\":%.4f,\"peak_mb\":%.2f}\n",
+                                 name, pass ? "fwd+bwd" : "fwd", base, n, heads, threads, median_of(times, repeat) * 1e3, peak);
+                else printf("%-8s %-8s %8d %12.3f %10.1f\n", name, pass ? "fwd+bwd" : "fwd", threads, median_of(times, repeat) * 1e3, peak);
+                fflush(stdout);
+            }
+        }
+        sf_tape_release(&t);
+        sf_params_free(&ps);
+        free(dy);
+    }
+    sf_graph_free(&g);
+    sf_mesh_free(&m);
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&ctx);
+    return EXIT_OK;
+}
+
 static int cmd_bench(int argc, char **argv)
 {
     int threads = 1, repeat = 7, json = 0, i, n_sizes = 4, s;
@@ -566,7 +654,8 @@ static int cmd_bench(int argc, char **argv)
     mallopt(M_TRIM_THRESHOLD, 1 << 30);
 #endif
     if (strcmp(argv[1], "patches") == 0) return bench_patches(argc, argv);
-    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches)", argv[1]);
+    if (strcmp(argv[1], "feastconv") == 0) return bench_feastconv(argc, argv);
+    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv)", argv[1]);
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--json") == 0) json = 1;
@@ -636,6 +725,7 @@ static const char *main_help =
     "  ckpt info FILE     list the tensors and metadata of a safetensors checkpoint\n"
     "  bench matmul       time the library's matrix multiply\n"
     "  bench patches      time the patch hierarchy and the center distances\n"
+    "  bench feastconv    time the FeaStConv layer forward and backward\n"
     "\n"
     "'shapeflow COMMAND --help' explains a command. Exit codes: 0 ok, 1 failed, 2 bad usage.\n";
 
