@@ -11,7 +11,7 @@ BUILD   ?= build
 LIBS    = -lm -lpthread
 
 TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv
-EXAMPLES = 01_autograd_mlp 02_geodesic_patches
+EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv
 # the tensor tests again on the other kernels: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
 VARIANTS = test_tensor_avx2 test_tensor_scalar
 
