@@ -2532,12 +2532,43 @@ typedef struct sf__feast {
     const int32_t *toff, *teid;  /* transposed: the slots whose source is j */
 } sf__feast;
 
-/* q (M) = softmax(a_j - a_i + c) */
+/* q (M) = softmax(a_j - a_i + c); with AVX-512 all heads (up to 16) at once, with the same
+   polynomial as sf__expf */
 static void sf__feast_attention(const sf__feast *F, int i, int j, float *q)
 {
     const float *ai = F->a + (size_t)i * F->heads, *aj = F->a + (size_t)j * F->heads;
     float mx = -FLT_MAX, s = 0;
     int m;
+#if SF__AVX512
+    if (F->heads <= 16) {
+        __mmask16 mk = (__mmask16)((1u << F->heads) - 1);
+        __m512 l = _mm512_add_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(mk, aj), _mm512_maskz_loadu_ps(mk, ai)),
+                                 _mm512_maskz_loadu_ps(mk, F->c));
+        __m512 x, n, r, p, zero = _mm512_setzero_ps();
+        const __mmask16 all = (__mmask16)0xFFFF;
+        float lanes[16];
+        l = _mm512_mask_blend_ps(mk, _mm512_set1_ps(-FLT_MAX), l);
+        _mm512_storeu_ps(lanes, l);
+        for (m = 0; m < F->heads; m++) if (lanes[m] > mx) mx = lanes[m];
+        /* the _mask_ forms with a defined source: the plain ones trip GCC 12's -Wmaybe-uninitialized */
+        x = _mm512_mask_max_ps(zero, all, _mm512_sub_ps(l, _mm512_set1_ps(mx)), _mm512_set1_ps(-87.0f));
+        n = _mm512_mask_roundscale_ps(zero, all, _mm512_fmadd_ps(x, _mm512_set1_ps(1.44269504f), _mm512_set1_ps(0.5f)),
+                                      _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+        r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
+        r = _mm512_fmadd_ps(n, _mm512_set1_ps(2.12194440e-4f), r);
+        p = _mm512_fmadd_ps(r, _mm512_set1_ps(0.00138888136f), _mm512_set1_ps(0.00833345205f));
+        p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(0.0416666418f));
+        p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(0.166666672f));
+        p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(0.5f));
+        p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(1.0f));
+        p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(1.0f));
+        p = _mm512_mask_scalef_ps(zero, mk, p, n);
+        _mm512_storeu_ps(lanes, p);
+        for (m = 0; m < F->heads; m++) s += lanes[m];
+        _mm512_mask_storeu_ps(q, mk, _mm512_mul_ps(p, _mm512_set1_ps(1.0f / s)));
+        return;
+    }
+#endif
     for (m = 0; m < F->heads; m++) { q[m] = aj[m] - ai[m] + F->c[m]; if (q[m] > mx) mx = q[m]; }
     for (m = 0; m < F->heads; m++) { q[m] = sf__expf(q[m] - mx); s += q[m]; }
     s = 1.0f / s;
