@@ -1546,12 +1546,14 @@ static float sf__dot(const float *a, const float *b, int n)
         acc = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, a + k), _mm512_maskz_loadu_ps(mk, b + k), acc);
     }
     {
-        /* a fixed-order reduction (and no _mm512_reduce_add_ps: GCC 12 warns inside it) */
-        float lanes[16], s = 0;
-        int l;
-        _mm512_storeu_ps(lanes, acc);
-        for (l = 0; l < 16; l++) s += lanes[l];
-        return s;
+        /* a horizontal sum in four shuffles; the _mask_ forms with a defined source because
+           the plain ones (and _mm512_reduce_add_ps) trip GCC 12's -Wmaybe-uninitialized */
+        const __mmask16 all = (__mmask16)0xFFFF;
+        __m512 t = _mm512_add_ps(acc, _mm512_mask_shuffle_f32x4(acc, all, acc, acc, _MM_SHUFFLE(1, 0, 3, 2)));
+        t = _mm512_add_ps(t, _mm512_mask_shuffle_f32x4(t, all, t, t, _MM_SHUFFLE(2, 3, 0, 1)));
+        t = _mm512_add_ps(t, _mm512_mask_permute_ps(t, all, t, _MM_SHUFFLE(1, 0, 3, 2)));
+        t = _mm512_add_ps(t, _mm512_mask_permute_ps(t, all, t, _MM_SHUFFLE(2, 3, 0, 1)));
+        return _mm512_cvtss_f32(t);
     }
 #else
     float s = 0;
@@ -1590,6 +1592,47 @@ static float sf__expf(float x)
         return p * scale;
     }
 }
+
+#if SF__AVX512
+/* Butterfly reductions: every lane ends up holding the sum (max) of all 16 lanes, so results
+   stay in registers (a store followed by scalar loads of its lanes stalls store forwarding).
+   The _mask_ forms with a defined source avoid GCC 12's -Wmaybe-uninitialized. */
+static __m512 sf__v_allsum(__m512 t)
+{
+    const __mmask16 all = (__mmask16)0xFFFF;
+    t = _mm512_add_ps(t, _mm512_mask_shuffle_f32x4(t, all, t, t, _MM_SHUFFLE(1, 0, 3, 2)));
+    t = _mm512_add_ps(t, _mm512_mask_shuffle_f32x4(t, all, t, t, _MM_SHUFFLE(2, 3, 0, 1)));
+    t = _mm512_add_ps(t, _mm512_mask_permute_ps(t, all, t, _MM_SHUFFLE(1, 0, 3, 2)));
+    return _mm512_add_ps(t, _mm512_mask_permute_ps(t, all, t, _MM_SHUFFLE(2, 3, 0, 1)));
+}
+static __m512 sf__v_allmax(__m512 t)
+{
+    const __mmask16 all = (__mmask16)0xFFFF;
+    t = _mm512_mask_max_ps(t, all, t, _mm512_mask_shuffle_f32x4(t, all, t, t, _MM_SHUFFLE(1, 0, 3, 2)));
+    t = _mm512_mask_max_ps(t, all, t, _mm512_mask_shuffle_f32x4(t, all, t, t, _MM_SHUFFLE(2, 3, 0, 1)));
+    t = _mm512_mask_max_ps(t, all, t, _mm512_mask_permute_ps(t, all, t, _MM_SHUFFLE(1, 0, 3, 2)));
+    return _mm512_mask_max_ps(t, all, t, _mm512_mask_permute_ps(t, all, t, _MM_SHUFFLE(2, 3, 0, 1)));
+}
+/* e^x lane-wise, the polynomial of sf__expf */
+static __m512 sf__v_exp(__m512 x)
+{
+    const __mmask16 all = (__mmask16)0xFFFF;
+    __m512 zero = _mm512_setzero_ps(), n, r, p;
+    x = _mm512_mask_max_ps(zero, all, x, _mm512_set1_ps(-87.0f));
+    x = _mm512_mask_min_ps(zero, all, x, _mm512_set1_ps(88.0f));
+    n = _mm512_mask_roundscale_ps(zero, all, _mm512_fmadd_ps(x, _mm512_set1_ps(1.44269504f), _mm512_set1_ps(0.5f)),
+                                  _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+    r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
+    r = _mm512_fmadd_ps(n, _mm512_set1_ps(2.12194440e-4f), r);
+    p = _mm512_fmadd_ps(r, _mm512_set1_ps(0.00138888136f), _mm512_set1_ps(0.00833345205f));
+    p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(0.0416666418f));
+    p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(0.166666672f));
+    p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(0.5f));
+    p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(1.0f));
+    p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(1.0f));
+    return _mm512_mask_scalef_ps(zero, all, p, n);
+}
+#endif
 
 /* --- matrix multiply -------------------------------------------------------------------------- */
 /* Goto/BLIS-style blocking: op(B) is packed in KC x NR panels, op(A) in MR x KC micro-panels, and
@@ -2532,8 +2575,22 @@ typedef struct sf__feast {
     const int32_t *toff, *teid;  /* transposed: the slots whose source is j */
 } sf__feast;
 
-/* q (M) = softmax(a_j - a_i + c); with AVX-512 all heads (up to 16) at once, with the same
-   polynomial as sf__expf */
+#if SF__AVX512
+/* q = softmax(a_j - a_i + c) for up to 16 heads in one vector (zero beyond the heads) */
+static __m512 sf__feast_attention_v(const sf__feast *F, int i, int j)
+{
+    __mmask16 mk = (__mmask16)((1u << F->heads) - 1);
+    __m512 l = _mm512_add_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(mk, F->a + (size_t)j * F->heads),
+                                           _mm512_maskz_loadu_ps(mk, F->a + (size_t)i * F->heads)),
+                             _mm512_maskz_loadu_ps(mk, F->c));
+    __m512 p;
+    l = _mm512_mask_blend_ps(mk, _mm512_set1_ps(-FLT_MAX), l);
+    p = _mm512_maskz_mov_ps(mk, sf__v_exp(_mm512_sub_ps(l, sf__v_allmax(l))));
+    return _mm512_div_ps(p, sf__v_allsum(p));
+}
+#endif
+
+/* q (M) = softmax(a_j - a_i + c) */
 static void sf__feast_attention(const sf__feast *F, int i, int j, float *q)
 {
     const float *ai = F->a + (size_t)i * F->heads, *aj = F->a + (size_t)j * F->heads;
@@ -2541,31 +2598,7 @@ static void sf__feast_attention(const sf__feast *F, int i, int j, float *q)
     int m;
 #if SF__AVX512
     if (F->heads <= 16) {
-        __mmask16 mk = (__mmask16)((1u << F->heads) - 1);
-        __m512 l = _mm512_add_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(mk, aj), _mm512_maskz_loadu_ps(mk, ai)),
-                                 _mm512_maskz_loadu_ps(mk, F->c));
-        __m512 x, n, r, p, zero = _mm512_setzero_ps();
-        const __mmask16 all = (__mmask16)0xFFFF;
-        float lanes[16];
-        l = _mm512_mask_blend_ps(mk, _mm512_set1_ps(-FLT_MAX), l);
-        _mm512_storeu_ps(lanes, l);
-        for (m = 0; m < F->heads; m++) if (lanes[m] > mx) mx = lanes[m];
-        /* the _mask_ forms with a defined source: the plain ones trip GCC 12's -Wmaybe-uninitialized */
-        x = _mm512_mask_max_ps(zero, all, _mm512_sub_ps(l, _mm512_set1_ps(mx)), _mm512_set1_ps(-87.0f));
-        n = _mm512_mask_roundscale_ps(zero, all, _mm512_fmadd_ps(x, _mm512_set1_ps(1.44269504f), _mm512_set1_ps(0.5f)),
-                                      _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
-        r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
-        r = _mm512_fmadd_ps(n, _mm512_set1_ps(2.12194440e-4f), r);
-        p = _mm512_fmadd_ps(r, _mm512_set1_ps(0.00138888136f), _mm512_set1_ps(0.00833345205f));
-        p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(0.0416666418f));
-        p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(0.166666672f));
-        p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(0.5f));
-        p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(1.0f));
-        p = _mm512_fmadd_ps(r, p, _mm512_set1_ps(1.0f));
-        p = _mm512_mask_scalef_ps(zero, mk, p, n);
-        _mm512_storeu_ps(lanes, p);
-        for (m = 0; m < F->heads; m++) s += lanes[m];
-        _mm512_mask_storeu_ps(q, mk, _mm512_mul_ps(p, _mm512_set1_ps(1.0f / s)));
+        _mm512_mask_storeu_ps(q, (__mmask16)((1u << F->heads) - 1), sf__feast_attention_v(F, i, j));
         return;
     }
 #endif
@@ -2573,6 +2606,30 @@ static void sf__feast_attention(const sf__feast *F, int i, int j, float *q)
     for (m = 0; m < F->heads; m++) { q[m] = sf__expf(q[m] - mx); s += q[m]; }
     s = 1.0f / s;
     for (m = 0; m < F->heads; m++) q[m] *= s;
+}
+
+/* s[m*n .. m*n+n) += w[m] x for every head m; for n <= 16 x is loaded once and each head is
+   one masked multiply-add (the per-head rows of s are contiguous and short). */
+static void sf__axpy_heads(float *s, const float *w, const float *x, int heads, int n)
+{
+    int m;
+#if SF__AVX512
+    if (n <= 16) {
+        __mmask16 mk = (__mmask16)((1u << n) - 1);
+        __m512 xv = _mm512_maskz_loadu_ps(mk, x);
+        for (m = 0; m < heads; m++, s += n)
+            _mm512_mask_storeu_ps(s, mk, _mm512_fmadd_ps(_mm512_set1_ps(w[m]), xv, _mm512_maskz_loadu_ps(mk, s)));
+        return;
+    }
+#endif
+    for (m = 0; m < heads; m++) sf__axpy(s + (size_t)m * n, w[m], x, n);
+}
+
+/* d[m] = s[m*n .. m*n+n) . x for every head m */
+static void sf__dot_heads(const float *s, const float *x, int heads, int n, float *d)
+{
+    int m;
+    for (m = 0; m < heads; m++) d[m] = sf__dot(s + (size_t)m * n, x, n);
 }
 
 /* Aggregation first: y_i = b + sum_m W_m s_i,m with s_i,m the attention-weighted mean of the
@@ -2587,10 +2644,29 @@ static void sf__feast_forward_task(void *arg, int task)
         float *si = F->s + (size_t)i * F->mi, inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
         int e, m, k;
         for (k = 0; k < F->mi; k++) si[k] = 0.0f;
+#if SF__AVX512
+        if (F->heads <= 16 && F->in <= 16) {
+            /* small inputs: q stays a vector and each head accumulates in its own register;
+               the short rows of s are written once at the end (updating them in place would
+               load what a masked store just wrote, which stalls store forwarding) */
+            __mmask16 mk = (__mmask16)((1u << F->in) - 1);
+            __m512 vinv = _mm512_set1_ps(inv), acc[16];
+            for (m = 0; m < F->heads; m++) acc[m] = _mm512_setzero_ps();
+            for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
+                __m512 qv = _mm512_mul_ps(sf__feast_attention_v(F, i, F->src[e]), vinv);
+                __m512 xv = _mm512_maskz_loadu_ps(mk, F->x + (size_t)F->src[e] * F->in);
+                for (m = 0; m < F->heads; m++)
+                    acc[m] = _mm512_fmadd_ps(_mm512_mask_permutexvar_ps(qv, (__mmask16)0xFFFF, _mm512_set1_epi32(m), qv), xv, acc[m]);
+            }
+            for (m = 0; m < F->heads; m++) _mm512_mask_storeu_ps(si + (size_t)m * F->in, mk, acc[m]);
+            continue;
+        }
+#endif
         for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
             const float *xj = F->x + (size_t)F->src[e] * F->in;
             sf__feast_attention(F, i, F->src[e], q);
-            for (m = 0; m < F->heads; m++) sf__axpy(si + (size_t)m * F->in, q[m] * inv, xj, F->in);
+            for (m = 0; m < F->heads; m++) q[m] *= inv;
+            sf__axpy_heads(si, q, xj, F->heads, F->in);
         }
     }
 }
@@ -2603,6 +2679,40 @@ static void sf__feast_backward_dst(void *arg, int task)
     int i0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), i1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), i, m;
     float *dc = F->dc_part + (size_t)task * F->heads, q[SF__FEAST_MAX_HEADS];
     for (m = 0; m < F->heads; m++) dc[m] = 0.0f;
+#if SF__AVX512
+    if (F->heads <= 16 && F->in <= 16) {
+        /* small inputs: everything of a slot in registers (see the forward) */
+        const __mmask16 all = (__mmask16)0xFFFF, mh = (__mmask16)((1u << F->heads) - 1), mk = (__mmask16)((1u << F->in) - 1);
+        __m512 dcv = _mm512_setzero_ps();
+        for (i = i0; i < i1; i++) {
+            const float *dsi = F->ds + (size_t)i * F->mi;
+            float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
+            __m512 vinv = _mm512_set1_ps(inv), dav = _mm512_setzero_ps(), dsr[16];
+            int e;
+            for (m = 0; m < F->heads; m++) dsr[m] = _mm512_maskz_loadu_ps(mk, dsi + (size_t)m * F->in);
+            for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
+                __m512 qv = sf__feast_attention_v(F, i, F->src[e]);
+                __m512 xv = _mm512_maskz_loadu_ps(mk, F->x + (size_t)F->src[e] * F->in), dqv = _mm512_setzero_ps(), dlv;
+                for (m = 0; m < F->heads; m++)
+                    dqv = _mm512_mask_mov_ps(dqv, (__mmask16)(1u << m), sf__v_allsum(_mm512_mul_ps(dsr[m], xv)));
+                dqv = _mm512_mul_ps(dqv, vinv);
+                dlv = _mm512_maskz_mov_ps(mh, _mm512_mul_ps(qv, _mm512_sub_ps(dqv, sf__v_allsum(_mm512_mul_ps(qv, dqv)))));
+                _mm512_mask_storeu_ps(F->dl + (size_t)e * F->heads, mh, dlv);
+                dav = _mm512_sub_ps(dav, dlv);
+                dcv = _mm512_add_ps(dcv, dlv);
+                if (F->gx) {
+                    __m512 qs = _mm512_mul_ps(qv, vinv), v = _mm512_setzero_ps();
+                    for (m = 0; m < F->heads; m++)
+                        v = _mm512_fmadd_ps(_mm512_mask_permutexvar_ps(qs, all, _mm512_set1_epi32(m), qs), dsr[m], v);
+                    _mm512_mask_storeu_ps(F->v + (size_t)e * F->in, mk, v);
+                }
+            }
+            _mm512_mask_storeu_ps(F->da + (size_t)i * F->heads, mh, _mm512_add_ps(dav, _mm512_maskz_loadu_ps(mh, F->da + (size_t)i * F->heads)));
+        }
+        _mm512_mask_storeu_ps(dc, mh, dcv);
+        return;
+    }
+#endif
     for (i = i0; i < i1; i++) {
         const float *dsi = F->ds + (size_t)i * F->mi;
         float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), *dai = F->da + (size_t)i * F->heads;
@@ -2611,8 +2721,9 @@ static void sf__feast_backward_dst(void *arg, int task)
             const float *xj = F->x + (size_t)F->src[e] * F->in;
             float *dl = F->dl + (size_t)e * F->heads, s = 0;
             sf__feast_attention(F, i, F->src[e], q);
+            sf__dot_heads(dsi, xj, F->heads, F->in, dl);
             for (m = 0; m < F->heads; m++) {
-                dl[m] = sf__dot(dsi + (size_t)m * F->in, xj, F->in) * inv;   /* dq_m for now */
+                dl[m] *= inv;                      /* dq_m for now */
                 s += q[m] * dl[m];
             }
             for (m = 0; m < F->heads; m++) {
@@ -2634,6 +2745,26 @@ static void sf__feast_backward_src(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
     int j0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), j1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), j;
+#if SF__AVX512
+    if (F->heads <= 16 && F->in <= 16) {
+        const __mmask16 mh = (__mmask16)((1u << F->heads) - 1), mk = (__mmask16)((1u << F->in) - 1);
+        for (j = j0; j < j1; j++) {
+            __m512 dav = _mm512_setzero_ps(), gv = _mm512_setzero_ps();
+            float *daj = F->da + (size_t)j * F->heads;
+            int k;
+            for (k = F->toff[j]; k < F->toff[j + 1]; k++) {
+                dav = _mm512_add_ps(dav, _mm512_maskz_loadu_ps(mh, F->dl + (size_t)F->teid[k] * F->heads));
+                if (F->gx) gv = _mm512_add_ps(gv, _mm512_maskz_loadu_ps(mk, F->v + (size_t)F->teid[k] * F->in));
+            }
+            _mm512_mask_storeu_ps(daj, mh, _mm512_add_ps(dav, _mm512_maskz_loadu_ps(mh, daj)));
+            if (F->gx) {
+                float *gxj = F->gx + (size_t)j * F->in;
+                _mm512_mask_storeu_ps(gxj, mk, _mm512_add_ps(gv, _mm512_maskz_loadu_ps(mk, gxj)));
+            }
+        }
+        return;
+    }
+#endif
     for (j = j0; j < j1; j++) {
         float *daj = F->da + (size_t)j * F->heads, *gxj = F->gx ? F->gx + (size_t)j * F->in : NULL;
         int k, m;

@@ -2,6 +2,8 @@
 # make bench: the library's benchmarks next to their peers, same machine, same run.
 #   matmul:  shapeflow vs OpenBLAS cblas_sgemm (libopenblas-dev), 1 and 2 threads
 #   patches: shapeflow vs SciPy's csgraph (python3-scipy) on a real ~13k-vertex mesh
+#   feastconv: shapeflow vs plain PyTorch in PyG's two usual forms (python3-torch), the faster
+#            of the two in the ratio column, 1 and 2 threads
 build=$1
 out=$(mktemp); trap 'rm -f "$out"' EXIT
 # the peers get the same malloc settings the shapeflow benchmarks set for themselves
@@ -36,13 +38,25 @@ if [ -f "$mesh" ]; then
   fi
 fi
 
+if [ -f "$mesh" ]; then
+  for t in 1 2; do
+    "$build/shapeflow" bench feastconv --mesh "$mesh" --threads $t --json | tee -a "$out"
+    if /usr/bin/python3 -c "import torch" 2>/dev/null; then
+      /usr/bin/python3 tools/bench_feastconv_torch.py "$mesh" --threads $t | tee -a "$out"
+    else
+      echo "(PyTorch not found: apt-get install python3-torch for the peer columns)"
+    fi
+  done
+fi
+
 echo
 awk -F'[:,"]+' '
   { peer = ($0 ~ /"peer"/); b = ""; c = ""; t = ""; g = ""; ms = "";
     for (i = 1; i <= NF; i++) { if ($i == "bench") b = $(i+1); if ($i == "case") c = $(i+1); if ($i == "threads") t = $(i+1);
                                 if ($i == "gflops") g = $(i+1) + 0; if ($i == "median_ms") ms = $(i+1) + 0 }
-    k = b " " c " x" t;
-    if (peer) { og[k] = g; oms[k] = ms } else { sg[k] = g; sms[k] = ms; keys[++n] = k } }
+    ps = ""; for (i = 1; i <= NF; i++) if ($i == "pass") ps = "/" $(i+1);
+    k = b " " c ps " x" t;
+    if (peer) { og[k] = g; if (!(k in oms) || ms < oms[k]) oms[k] = ms } else { sg[k] = g; sms[k] = ms; keys[++n] = k } }
   END {
     printf "%-34s %12s %12s %8s\n", "benchmark", "shapeflow", "peer", "ratio";
     for (i = 1; i <= n; i++) { k = keys[i]; split(k, p, " ");
