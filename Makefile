@@ -12,8 +12,8 @@ LIBS    = -lm -lpthread
 
 TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv
 EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv
-# the tensor tests again on the other kernels: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
-VARIANTS = test_tensor_avx2 test_tensor_scalar
+# the kernel-heavy tests again on the other code paths: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
+VARIANTS = test_tensor_avx2 test_tensor_scalar test_feastconv_avx2 test_feastconv_scalar
 
 BINS = $(BUILD)/shapeflow $(TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/tests/%) $(EXAMPLES:%=$(BUILD)/examples/%)
 
@@ -28,11 +28,11 @@ $(BUILD)/tests/%: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $< $(LIBS)
 
-$(BUILD)/tests/test_tensor_avx2: tests/test_tensor.c shapeflow.h tests/sf_test.h
+$(BUILD)/tests/%_avx2: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) -mno-avx512f $(SAN) -o $@ $< $(LIBS)
 
-$(BUILD)/tests/test_tensor_scalar: tests/test_tensor.c shapeflow.h tests/sf_test.h
+$(BUILD)/tests/%_scalar: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) -DSF_NO_SIMD $(SAN) -o $@ $< $(LIBS)
 

@@ -85,7 +85,13 @@ static int compare_with_torch(const char *prefix, sf_context *c)
     return ok;
 }
 
-static void test_feastconv_vs_torch_random_graph(void) { CHECK(compare_with_torch("random", &ctx)); CHECK(compare_with_torch("random9", &ctx)); }
+static void test_feastconv_vs_torch_random_graph(void)
+{
+    CHECK(compare_with_torch("random", &ctx));
+    CHECK(compare_with_torch("random9", &ctx));
+    CHECK(compare_with_torch("wide", &ctx));      /* > 16 input channels */
+    CHECK(compare_with_torch("heads20", &ctx));   /* > 16 heads */
+}
 static void test_feastconv_vs_torch_bunny(void) { CHECK(compare_with_torch("bunny", &ctx)); }
 
 static void test_feastconv_vs_torch_two_threads(void)

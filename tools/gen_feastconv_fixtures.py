@@ -73,6 +73,8 @@ for _ in range(90):
         edges.add((min(a, b), max(a, b)))
 case("random", 40, edges, 5, 7, 3)
 case("random9", 40, edges, 4, 6, 9)
+case("wide", 40, edges, 20, 5, 9)        # more than 16 input channels: the general code path
+case("heads20", 40, edges, 3, 4, 20)     # more than 16 heads: the scalar attention
 
 # the bunny's edge graph
 verts, faces = 0, []
