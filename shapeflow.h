@@ -1714,6 +1714,32 @@ static void sf__gemm_kernel(int kc, const float *a, const float *b, float *tile)
 #endif
 }
 
+#if SF__AVX512
+/* The same tile reading 14 rows of a row-major A directly (no packing): for narrow products
+   packing A costs as much as the arithmetic. */
+static void sf__gemm_kernel_rows(int kc, const float *a, size_t lda, const float *b, float *tile)
+{
+#define SF__K_DECL(i) __m512 c##i##0 = _mm512_setzero_ps(), c##i##1 = _mm512_setzero_ps(); const float *a##i = a + (i) * lda;
+#define SF__K_STEP(i) { __m512 ai = _mm512_set1_ps(a##i[k]); c##i##0 = _mm512_fmadd_ps(ai, b0, c##i##0); \
+                        c##i##1 = _mm512_fmadd_ps(ai, b1, c##i##1); }
+#define SF__K_STORE(i) { _mm512_storeu_ps(tile + (i) * 32, c##i##0); _mm512_storeu_ps(tile + (i) * 32 + 16, c##i##1); }
+    int k;
+    SF__K_DECL(0) SF__K_DECL(1) SF__K_DECL(2) SF__K_DECL(3) SF__K_DECL(4) SF__K_DECL(5) SF__K_DECL(6)
+    SF__K_DECL(7) SF__K_DECL(8) SF__K_DECL(9) SF__K_DECL(10) SF__K_DECL(11) SF__K_DECL(12) SF__K_DECL(13)
+    for (k = 0; k < kc; k++) {
+        __m512 b0 = _mm512_loadu_ps(b), b1 = _mm512_loadu_ps(b + 16);
+        SF__K_STEP(0) SF__K_STEP(1) SF__K_STEP(2) SF__K_STEP(3) SF__K_STEP(4) SF__K_STEP(5) SF__K_STEP(6)
+        SF__K_STEP(7) SF__K_STEP(8) SF__K_STEP(9) SF__K_STEP(10) SF__K_STEP(11) SF__K_STEP(12) SF__K_STEP(13)
+        b += 32;
+    }
+    SF__K_STORE(0) SF__K_STORE(1) SF__K_STORE(2) SF__K_STORE(3) SF__K_STORE(4) SF__K_STORE(5) SF__K_STORE(6)
+    SF__K_STORE(7) SF__K_STORE(8) SF__K_STORE(9) SF__K_STORE(10) SF__K_STORE(11) SF__K_STORE(12) SF__K_STORE(13)
+#undef SF__K_DECL
+#undef SF__K_STEP
+#undef SF__K_STORE
+}
+#endif
+
 typedef struct sf__gemm_job {
     int trans_a, trans_b, m, n, k, lda, ldb, ldc;
     const float *a, *b;
@@ -1734,7 +1760,16 @@ static void sf__gemm_pack_b(void *arg, int task)
         int j0 = g->jc + p * SF__NR, w = g->nc - p * SF__NR < SF__NR ? g->nc - p * SF__NR : SF__NR;
         for (k = 0; k < g->kc; k++, dst += SF__NR) {
             if (!g->trans_b) {
-                memcpy(dst, g->b + (size_t)(g->pc + k) * g->ldb + j0, sizeof(float) * (size_t)w);
+                const float *src = g->b + (size_t)(g->pc + k) * g->ldb + j0;
+#if SF__AVX512
+                /* NR = 32: two masked vector copies (zero padded), no memcpy call per row */
+                __mmask16 m0 = (__mmask16)(w >= 16 ? 0xFFFF : (1u << w) - 1), m1 = (__mmask16)(w >= 32 ? 0xFFFF : w > 16 ? (1u << (w - 16)) - 1 : 0);
+                _mm512_storeu_ps(dst, _mm512_maskz_loadu_ps(m0, src));
+                _mm512_storeu_ps(dst + 16, _mm512_maskz_loadu_ps(m1, src + 16));
+                continue;
+#else
+                for (j = 0; j < w; j++) dst[j] = src[j];
+#endif
             } else {
                 const float *src = g->b + (size_t)j0 * g->ldb + g->pc + k;
                 for (j = 0; j < w; j++) dst[j] = src[(size_t)j * g->ldb];
@@ -1754,11 +1789,19 @@ static void sf__gemm_compute(void *arg, int task)
     int p0 = jg * g->panels_per_group, p1 = p0 + g->panels_per_group;
     float *apack = g->apack + (size_t)task * SF__MC * (size_t)g->kc;
     float tile[SF__MR * SF__NR];
-    int ir, p, k, i, j;
+    int ir, p, k, i, j, direct = 0;
+    (void)direct;
     if (p1 > n_panels) p1 = n_panels;
     if (p0 >= p1) return;
-    /* pack A rows i0..i0+mc, k pc..pc+kc into MR-row micro-panels (zero padded) */
+    /* pack A rows i0..i0+mc, k pc..pc+kc into MR-row micro-panels (zero padded); a narrow
+       product (at most 4 column panels) reads full micro-panels of a row-major A in place */
+#if SF__AVX512
+    direct = !g->trans_a && p1 - p0 <= 4;
+#endif
     for (ir = 0; ir < mc; ir += SF__MR) {
+#if SF__AVX512
+        if (direct && mc - ir >= SF__MR) continue;
+#endif
         float *dst = apack + (size_t)ir * g->kc;
         int h = mc - ir < SF__MR ? mc - ir : SF__MR;
         for (k = 0; k < g->kc; k++, dst += SF__MR) {
@@ -1766,7 +1809,15 @@ static void sf__gemm_compute(void *arg, int task)
                 const float *src = g->a + (size_t)(i0 + ir) * g->lda + g->pc + k;
                 for (i = 0; i < h; i++) dst[i] = src[(size_t)i * g->lda];
             } else {
-                memcpy(dst, g->a + (size_t)(g->pc + k) * g->lda + i0 + ir, sizeof(float) * (size_t)h);
+                /* a short contiguous run per k: a masked vector copy, not a memcpy call */
+                const float *src = g->a + (size_t)(g->pc + k) * g->lda + i0 + ir;
+#if SF__AVX512
+                __mmask16 mk = (__mmask16)((1u << h) - 1);
+                _mm512_mask_storeu_ps(dst, (__mmask16)((1u << SF__MR) - 1), _mm512_maskz_loadu_ps(mk, src));
+                continue;
+#else
+                for (i = 0; i < h; i++) dst[i] = src[i];
+#endif
             }
             for (i = h; i < SF__MR; i++) dst[i] = 0.0f;
         }
@@ -1777,6 +1828,11 @@ static void sf__gemm_compute(void *arg, int task)
         for (ir = 0; ir < mc; ir += SF__MR) {
             int h = mc - ir < SF__MR ? mc - ir : SF__MR;
             float *crow = g->c + (size_t)(i0 + ir) * g->ldc + j0;
+#if SF__AVX512
+            if (direct && h == SF__MR)
+                sf__gemm_kernel_rows(g->kc, g->a + (size_t)(i0 + ir) * g->lda + g->pc, (size_t)g->lda, bp, tile);
+            else
+#endif
             sf__gemm_kernel(g->kc, apack + (size_t)ir * g->kc, bp, tile);
             for (i = 0; i < h; i++) {
                 float *cr = crow + (size_t)i * g->ldc;
