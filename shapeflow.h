@@ -1794,9 +1794,10 @@ static void sf__gemm_compute(void *arg, int task)
     if (p1 > n_panels) p1 = n_panels;
     if (p0 >= p1) return;
     /* pack A rows i0..i0+mc, k pc..pc+kc into MR-row micro-panels (zero padded); a narrow
-       product (at most 4 column panels) reads full micro-panels of a row-major A in place */
+       product (at most 4 column panels) or a short one (k <= 128) reads full micro-panels of a
+       row-major A in place */
 #if SF__AVX512
-    direct = !g->trans_a && p1 - p0 <= 4;
+    direct = !g->trans_a && (p1 - p0 <= 4 || g->kc <= 128);
 #endif
     for (ir = 0; ir < mc; ir += SF__MR) {
 #if SF__AVX512
@@ -2860,10 +2861,11 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     /* y = s W2 + b: ds = dy W2^T, dW2 = s^T dy */
     r = sf_sgemm(t->ctx, 0, 1, n, F.mi, F.out, 1.0f, y->grad, F.out, w2, F.out, 0.0f, ds, F.mi);
     if (gw && r == SF_OK) {
-        r = sf_sgemm(t->ctx, 1, 0, F.mi, F.out, n, 1.0f, F.s, F.mi, y->grad, F.out, 0.0f, dw2, F.out);
+        /* dW2^T = dy^T s (out, M*in): the long dimension N is the sum, the wide one the columns */
+        r = sf_sgemm(t->ctx, 1, 0, F.out, F.mi, n, 1.0f, y->grad, F.out, F.s, F.mi, 0.0f, dw2, F.mi);
         for (m = 0; m < F.heads; m++)            /* W2[m*in + k][o] = W[m*out + o][k] */
             for (o = 0; o < F.out; o++)
-                for (k = 0; k < F.in; k++) gw[((size_t)m * F.out + o) * F.in + k] += dw2[((size_t)m * F.in + k) * F.out + o];
+                for (k = 0; k < F.in; k++) gw[((size_t)m * F.out + o) * F.in + k] += dw2[(size_t)o * F.mi + (size_t)m * F.in + k];
     }
     if (gb)
         for (i = 0; i < n; i++)
