@@ -56,7 +56,8 @@ awk -F'[:,"]+' '
                                 if ($i == "gflops") g = $(i+1) + 0; if ($i == "median_ms") ms = $(i+1) + 0 }
     ps = ""; for (i = 1; i <= NF; i++) if ($i == "pass") ps = "/" $(i+1);
     k = b " " c ps " x" t;
-    if (peer) { og[k] = g; if (!(k in oms) || ms < oms[k]) oms[k] = ms } else { sg[k] = g; sms[k] = ms; keys[++n] = k } }
+    if (peer) { og[k] = g; if (!(k in oms) || ms < oms[k]) oms[k] = ms }
+    else { sg[k] = g; sms[k] = ms; if (!(k in seen)) { seen[k] = 1; keys[++n] = k } } }
   END {
     printf "%-34s %12s %12s %8s\n", "benchmark", "shapeflow", "peer", "ratio";
     for (i = 1; i <= n; i++) { k = keys[i]; split(k, p, " ");
