@@ -495,100 +495,107 @@ static double median_of(double *t, int n)
     return n % 2 ? t[n / 2] : 0.5 * (t[n / 2 - 1] + t[n / 2]);
 }
 
-static int bench_patches(int argc, char **argv)
-{
-    const char *path = NULL, *base;
-    int threads = 1, repeat = 7, json = 0, i, r, c;
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
-    sf_thread_pool *pool = NULL;
+/* What the mesh benchmarks share: options, the mesh and its graph, the thread pool. */
+typedef struct mesh_bench {
+    const char *path, *base;
+    int threads, repeat, json;
+    sf_context ctx;
+    sf_thread_pool *pool;
     sf_mesh m;
     sf_graph g;
+} mesh_bench;
+
+/* Returns -1 when set up, else the exit code. */
+static int mesh_bench_setup(mesh_bench *b, int argc, char **argv, const char *who)
+{
+    int i;
+    memset(b, 0, sizeof *b);
+    b->threads = 1;
+    b->repeat = 7;
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--json") == 0) b->json = 1;
+        else if (strcmp(argv[i], "--mesh") == 0 && i + 1 < argc) b->path = argv[++i];
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
+            if ((b->threads = parse_count(argv[++i])) < 0 || b->threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
+        } else if (strcmp(argv[i], "--repeat") == 0 && i + 1 < argc) {
+            if ((b->repeat = parse_count(argv[++i])) < 0 || b->repeat > 63) return usage_error("bench: bad --repeat '%s'", argv[i]);
+            if (b->repeat < 5) b->repeat = 5;
+        } else {
+            fprintf(stderr, "shapeflow: bench %s: unknown option '%s' (see --help)\n", who, argv[i]);
+            return EXIT_USAGE;
+        }
+    }
+    if (!b->path) { fprintf(stderr, "shapeflow: bench %s: --mesh FILE is required (see --help)\n", who); return EXIT_USAGE; }
+    if (!load_mesh_or_fail(&b->ctx, b->path, &b->m, NULL)) return EXIT_FAILED;
+    if (sf_mesh_graph(&b->ctx, &b->m, &b->g) != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", b->path, b->ctx.message); return EXIT_FAILED; }
+    if (b->threads > 1) { b->pool = sf_thread_pool_create(b->threads); sf_context_set_thread_pool(&b->ctx, b->pool); }
+    b->base = strrchr(b->path, '/');
+    b->base = b->base ? b->base + 1 : b->path;
+    return -1;
+}
+
+static void mesh_bench_release(mesh_bench *b)
+{
+    sf_graph_free(&b->g);
+    sf_mesh_free(&b->m);
+    sf_thread_pool_destroy(b->pool);
+    sf_context_release(&b->ctx);
+}
+
+static int bench_patches(int argc, char **argv)
+{
+    mesh_bench B;
+    int r, c, rc = mesh_bench_setup(&B, argc, argv, "patches"), repeat = B.repeat;
+    sf_context *ctxp = &B.ctx;
     sf_patch_hierarchy h;
     sf_patch_options o;
     double times[64];
-    for (i = 2; i < argc; i++) {
-        if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
-        else if (strcmp(argv[i], "--json") == 0) json = 1;
-        else if (strcmp(argv[i], "--mesh") == 0 && i + 1 < argc) path = argv[++i];
-        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
-            if ((threads = parse_count(argv[++i])) < 0 || threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
-        } else if (strcmp(argv[i], "--repeat") == 0 && i + 1 < argc) {
-            if ((repeat = parse_count(argv[++i])) < 0 || repeat > 63) return usage_error("bench: bad --repeat '%s'", argv[i]);
-            if (repeat < 5) repeat = 5;
-        } else return usage_error("bench patches: unknown option '%s'", argv[i]);
-    }
-    if (!path) return usage_error("bench patches: %s", "--mesh FILE is required");
-    if (!load_mesh_or_fail(&ctx, path, &m, NULL)) return EXIT_FAILED;
-    if (sf_mesh_graph(&ctx, &m, &g) != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", path, ctx.message); return EXIT_FAILED; }
-    if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
-    base = strrchr(path, '/');
-    base = base ? base + 1 : path;
+    if (rc >= 0) return rc;
     memset(&o, 0, sizeof o);
     o.use_start_vertex = 1;
     o.skip_center_distances = 1;
-    if (!json) printf("%-18s %-24s %9s %8s %12s\n", "case", "mesh", "vertices", "threads", "median ms");
+    if (!B.json) printf("%-18s %-24s %9s %8s %12s\n", "case", "mesh", "vertices", "threads", "median ms");
     for (c = 0; c < 2; c++) {
         const char *name = c == 0 ? "hierarchy" : "center-distances";
         for (r = 0; r <= repeat; r++) {
             double t0 = now_seconds(), t;
             sf_result res;
             if (c == 0) {
-                res = sf_patch_hierarchy_build(&ctx, &g, &o, &h);
+                res = sf_patch_hierarchy_build(ctxp, &B.g, &o, &h);
                 t = now_seconds() - t0;
                 if (res == SF_OK) sf_patch_hierarchy_free(&h);
             } else {
-                if (r == 0 && sf_patch_hierarchy_build(&ctx, &g, &o, &h) != SF_OK) break;
+                if (r == 0 && sf_patch_hierarchy_build(ctxp, &B.g, &o, &h) != SF_OK) break;
                 t0 = now_seconds();
-                res = sf_patch_hierarchy_center_distances(&ctx, &g, &h);
+                res = sf_patch_hierarchy_center_distances(ctxp, &B.g, &h);
                 t = now_seconds() - t0;
                 if (r == repeat) sf_patch_hierarchy_free(&h);
             }
-            if (res != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", path, ctx.message); return EXIT_FAILED; }
+            if (res != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", B.path, B.ctx.message); return EXIT_FAILED; }
             if (r > 0) times[r - 1] = t;   /* run 0 is the warm-up */
         }
-        if (json) printf("{\"bench\":\"patches\",\"case\":\"%s\",\"mesh\":\"%s\",\"vertices\":%d,\"threads\":%d,\"median_ms\":%.4f}\n",
-                         name, base, m.n_vertices, threads, median_of(times, repeat) * 1e3);
-        else printf("%-18s %-24s %9d %8d %12.3f\n", name, base, m.n_vertices, threads, median_of(times, repeat) * 1e3);
+        if (B.json) printf("{\"bench\":\"patches\",\"case\":\"%s\",\"mesh\":\"%s\",\"vertices\":%d,\"threads\":%d,\"median_ms\":%.4f}\n",
+                         name, B.base, B.m.n_vertices, B.threads, median_of(times, repeat) * 1e3);
+        else printf("%-18s %-24s %9d %8d %12.3f\n", name, B.base, B.m.n_vertices, B.threads, median_of(times, repeat) * 1e3);
         fflush(stdout);
     }
-    sf_graph_free(&g);
-    sf_mesh_free(&m);
-    sf_thread_pool_destroy(pool);
-    sf_context_release(&ctx);
+    mesh_bench_release(&B);
     return EXIT_OK;
 }
 
 
 static int bench_feastconv(int argc, char **argv)
 {
-    const char *path = NULL, *base;
-    int threads = 1, repeat = 7, json = 0, i, r, cs, pass;
+    mesh_bench B;
+    int i, r, cs, pass, rc = mesh_bench_setup(&B, argc, argv, "feastconv"), repeat = B.repeat, json = B.json;
     int cases[4][2] = {{6, 32}, {32, 64}, {64, 64}, {128, 128}}, heads = 9;
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
-    sf_thread_pool *pool = NULL;
-    sf_mesh m;
-    sf_graph g;
+    sf_context *ctxp = &B.ctx;
     double times[64];
-    for (i = 2; i < argc; i++) {
-        if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
-        else if (strcmp(argv[i], "--json") == 0) json = 1;
-        else if (strcmp(argv[i], "--mesh") == 0 && i + 1 < argc) path = argv[++i];
-        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
-            if ((threads = parse_count(argv[++i])) < 0 || threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
-        } else if (strcmp(argv[i], "--repeat") == 0 && i + 1 < argc) {
-            if ((repeat = parse_count(argv[++i])) < 0 || repeat > 63) return usage_error("bench: bad --repeat '%s'", argv[i]);
-            if (repeat < 5) repeat = 5;
-        } else return usage_error("bench feastconv: unknown option '%s'", argv[i]);
-    }
-    if (!path) return usage_error("bench feastconv: %s", "--mesh FILE is required");
-    if (!load_mesh_or_fail(&ctx, path, &m, NULL)) return EXIT_FAILED;
-    if (sf_mesh_graph(&ctx, &m, &g) != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", path, ctx.message); return EXIT_FAILED; }
-    if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
-    base = strrchr(path, '/');
-    base = base ? base + 1 : path;
+    if (rc >= 0) return rc;
     if (!json) printf("%-8s %-8s %8s %12s %10s\n", "case", "pass", "threads", "median ms", "peak MB");
     for (cs = 0; cs < 4; cs++) {
-        int cin = cases[cs][0], cout = cases[cs][1], n = m.n_vertices;
+        int cin = cases[cs][0], cout = cases[cs][1], n = B.m.n_vertices;
         int sx[2], sw[2], su[2], sc[1], sb[1];
         sf_params ps;
         sf_tensor *x, *w, *u, *c, *b;
@@ -598,36 +605,36 @@ static int bench_feastconv(int argc, char **argv)
         memset(&ps, 0, sizeof ps);
         sx[0] = n; sx[1] = cin; sw[0] = heads * cout; sw[1] = cin; su[0] = heads; su[1] = cin; sc[0] = heads; sb[0] = cout;
         sf_rng_seed(&rng, (uint64_t)cs, 0);
-        x = sf_params_add(&ctx, &ps, "x", 2, sx);
-        w = sf_params_add(&ctx, &ps, "w", 2, sw);
-        u = sf_params_add(&ctx, &ps, "u", 2, su);
-        c = sf_params_add(&ctx, &ps, "c", 1, sc);
-        b = sf_params_add(&ctx, &ps, "b", 1, sb);
-        if (!x || !w || !u || !c || !b || !dy) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+        x = sf_params_add(ctxp, &ps, "x", 2, sx);
+        w = sf_params_add(ctxp, &ps, "w", 2, sw);
+        u = sf_params_add(ctxp, &ps, "u", 2, su);
+        c = sf_params_add(ctxp, &ps, "c", 1, sc);
+        b = sf_params_add(ctxp, &ps, "b", 1, sb);
+        if (!x || !w || !u || !c || !b || !dy) { fprintf(stderr, "shapeflow: %s\n", B.ctx.message); return EXIT_FAILED; }
         sf_init_normal(x, &rng, 0, 1); sf_init_xavier_uniform(w, &rng); sf_init_xavier_uniform(u, &rng);
         for (i = 0; i < n * cout; i++) dy[i] = sf_rng_uniform(&rng) - 0.5f;
-        sf_tape_init(&t, &ctx);
+        sf_tape_init(&t, ctxp);
         for (pass = 0; pass < 2; pass++) {
             for (r = 0; r <= repeat; r++) {
                 double t0 = now_seconds();
                 sf_tensor *y;
                 sf_tape_reset(&t);
                 t.no_grad = pass == 0;
-                y = sf_feastconv(&t, x, &g, w, u, c, b);
+                y = sf_feastconv(&t, x, &B.g, w, u, c, b);
                 if (y && pass == 1) sf_backward_from(&t, y, dy);
-                if (!y || t.error) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+                if (!y || t.error) { fprintf(stderr, "shapeflow: %s\n", B.ctx.message); return EXIT_FAILED; }
                 if (r > 0) times[r - 1] = now_seconds() - t0;
             }
             {
                 /* peak: the tape's arena (activations, saved tensors, gradients) plus the
                    context's scratch; parameters and their gradients are the same for any
                    implementation and left out */
-                double peak = (double)(t.arena.peak + ctx.scratch_size) / (1024.0 * 1024.0);
+                double peak = (double)(t.arena.peak + B.ctx.scratch_size) / (1024.0 * 1024.0);
                 char name[16];
                 snprintf(name, sizeof name, "%d-%d", cin, cout);
                 if (json) printf("{\"bench\":\"feastconv\",\"case\":\"%s\",\"pass\":\"%s\",\"mesh\":\"%s\",\"vertices\":%d,\"heads\":%d,\"threads\":%d,\"median_ms\":%.4f,\"peak_mb\":%.2f}\n",
-                                 name, pass ? "fwd+bwd" : "fwd", base, n, heads, threads, median_of(times, repeat) * 1e3, peak);
-                else printf("%-8s %-8s %8d %12.3f %10.1f\n", name, pass ? "fwd+bwd" : "fwd", threads, median_of(times, repeat) * 1e3, peak);
+                                 name, pass ? "fwd+bwd" : "fwd", B.base, n, heads, B.threads, median_of(times, repeat) * 1e3, peak);
+                else printf("%-8s %-8s %8d %12.3f %10.1f\n", name, pass ? "fwd+bwd" : "fwd", B.threads, median_of(times, repeat) * 1e3, peak);
                 fflush(stdout);
             }
         }
@@ -635,10 +642,7 @@ static int bench_feastconv(int argc, char **argv)
         sf_params_free(&ps);
         free(dy);
     }
-    sf_graph_free(&g);
-    sf_mesh_free(&m);
-    sf_thread_pool_destroy(pool);
-    sf_context_release(&ctx);
+    mesh_bench_release(&B);
     return EXIT_OK;
 }
 
