@@ -17,7 +17,7 @@ VARIANTS = test_tensor_avx2 test_tensor_scalar test_feastconv_avx2 test_feastcon
 
 BINS = $(BUILD)/shapeflow $(TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/tests/%) $(EXAMPLES:%=$(BUILD)/examples/%)
 
-.PHONY: all test demo bench sanitize clean fixtures
+.PHONY: all test demo bench sanitize clean fixtures fuzz
 all: $(BINS)
 
 $(BUILD)/shapeflow: tools/shapeflow.c shapeflow.h
@@ -55,6 +55,22 @@ demo: all
 # Benchmarks with their peers side by side (peers are built only when their library exists).
 bench: $(BUILD)/shapeflow
 	@sh tools/bench.sh $(BUILD)
+
+# libFuzzer over every parser (clang with its fuzzer runtime: libclang-rt-14-dev on Debian),
+# FUZZ_SECONDS each; any crash, leak, timeout or sanitizer report fails.
+FUZZ_SECONDS ?= 30
+FUZZERS = fuzz_mesh fuzz_safetensors
+fuzz:
+	@mkdir -p build/fuzz
+	@for f in $(FUZZERS); do \
+	  clang -O1 -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -o build/fuzz/$$f tests/fuzz/$$f.c -lm || exit 1; \
+	  seeds=tests/fuzz/seeds_$${f#fuzz_}; corpus=build/fuzz/corpus_$${f#fuzz_}; mkdir -p $$corpus; \
+	  echo "== $$f for $(FUZZ_SECONDS) s"; \
+	  build/fuzz/$$f -max_total_time=$(FUZZ_SECONDS) -timeout=10 -max_len=65536 -dict=tests/fuzz/$${f#fuzz_}.dict \
+	    -artifact_prefix=build/fuzz/$$f- $$corpus $$seeds 2>&1 | grep -E "^#[0-9]+.*DONE|ERROR|SUMMARY|Done" ; \
+	  test $${PIPESTATUS:-0} -eq 0 || exit 1; \
+	  ! ls build/fuzz/$$f-crash-* build/fuzz/$$f-leak-* build/fuzz/$$f-timeout-* >/dev/null 2>&1 || { echo "FAIL $$f: see build/fuzz/$$f-*"; exit 1; }; \
+	done
 
 # Regenerates the fixtures (needs /usr/bin/python3 with torch; the tests never do).
 fixtures:
