@@ -59,17 +59,21 @@ bench: $(BUILD)/shapeflow
 # libFuzzer over every parser (clang with its fuzzer runtime: libclang-rt-14-dev on Debian),
 # FUZZ_SECONDS each; any crash, leak, timeout or sanitizer report fails.
 FUZZ_SECONDS ?= 30
-FUZZERS = fuzz_mesh fuzz_safetensors
+FUZZERS = obj off ply xyz auto safetensors
 fuzz:
 	@mkdir -p build/fuzz
 	@for f in $(FUZZERS); do \
-	  clang -O1 -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -o build/fuzz/$$f tests/fuzz/$$f.c -lm || exit 1; \
-	  seeds=tests/fuzz/seeds_$${f#fuzz_}; corpus=build/fuzz/corpus_$${f#fuzz_}; mkdir -p $$corpus; \
-	  echo "== $$f for $(FUZZ_SECONDS) s"; \
-	  build/fuzz/$$f -max_total_time=$(FUZZ_SECONDS) -timeout=10 -max_len=65536 -dict=tests/fuzz/$${f#fuzz_}.dict \
-	    -artifact_prefix=build/fuzz/$$f- $$corpus $$seeds 2>&1 | grep -E "^#[0-9]+.*DONE|ERROR|SUMMARY|Done" ; \
-	  test $${PIPESTATUS:-0} -eq 0 || exit 1; \
-	  ! ls build/fuzz/$$f-crash-* build/fuzz/$$f-leak-* build/fuzz/$$f-timeout-* >/dev/null 2>&1 || { echo "FAIL $$f: see build/fuzz/$$f-*"; exit 1; }; \
+	  case $$f in obj) src=mesh; def=-DFUZZ_FORMAT=SF_MESH_OBJ;; off) src=mesh; def=-DFUZZ_FORMAT=SF_MESH_OFF;; \
+	    ply) src=mesh; def=-DFUZZ_FORMAT=SF_MESH_PLY;; xyz) src=mesh; def=-DFUZZ_FORMAT=SF_MESH_XYZ;; \
+	    auto) src=mesh; def=-DFUZZ_FORMAT=SF_MESH_AUTO;; *) src=$$f; def=;; esac; \
+	  clang -O1 -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all $$def -o build/fuzz/$$f tests/fuzz/fuzz_$$src.c -lm || exit 1; \
+	  mkdir -p build/fuzz/corpus_$$f; rm -f build/fuzz/$$f-crash-* build/fuzz/$$f-leak-* build/fuzz/$$f-timeout-*; \
+	  echo "== fuzz $$f for $(FUZZ_SECONDS) s"; \
+	  build/fuzz/$$f -max_total_time=$(FUZZ_SECONDS) -timeout=10 -max_len=65536 -dict=tests/fuzz/$$f.dict \
+	    -artifact_prefix=build/fuzz/$$f- build/fuzz/corpus_$$f tests/fuzz/seeds_$$f > build/fuzz/$$f.log 2>&1; \
+	  st=$$?; grep -E "^Done|ERROR|SUMMARY" build/fuzz/$$f.log; \
+	  if [ $$st -ne 0 ] || ls build/fuzz/$$f-crash-* build/fuzz/$$f-leak-* build/fuzz/$$f-timeout-* >/dev/null 2>&1; then \
+	    echo "FAIL fuzz $$f: see build/fuzz/$$f.log and build/fuzz/$$f-*"; exit 1; fi; \
 	done
 
 # Regenerates the fixtures (needs /usr/bin/python3 with torch; the tests never do).

@@ -1,18 +1,24 @@
-/* libFuzzer target: every mesh reader (the first byte picks OBJ, OFF, PLY, XYZ or detection),
-   then the graph and a small patch hierarchy on whatever loads. Build and run: make fuzz. */
+/* libFuzzer target for the mesh readers: built once per format (FUZZ_FORMAT = SF_MESH_OBJ,
+   SF_MESH_OFF, SF_MESH_PLY, SF_MESH_XYZ, or SF_MESH_AUTO for the format detection), then the
+   graph and a small patch hierarchy on whatever loads. The first byte sets the options.
+   Build and run: make fuzz. */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../../shapeflow.h"
 
+#ifndef FUZZ_FORMAT
+#define FUZZ_FORMAT SF_MESH_AUTO
+#endif
+
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
-    static const char *const names[5] = {"f.obj", "f.off", "f.ply", "f.xyz", "f"};
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
     sf_mesh_load_options o;
     sf_mesh m;
     if (size < 1) return 0;
     memset(&o, 0, sizeof o);
-    o.drop_invalid_faces = data[0] & 8;
-    if (sf_mesh_load_memory(&ctx, data + 1, size - 1, names[data[0] % 5], &o, &m, NULL) == SF_OK) {
+    o.format = FUZZ_FORMAT;
+    o.drop_invalid_faces = data[0] & 1;
+    if (sf_mesh_load_memory(&ctx, data + 1, size - 1, "fuzz", &o, &m, NULL) == SF_OK) {
         sf_graph g;
         if (sf_mesh_validate(&ctx, &m) != SF_OK) __builtin_trap();   /* a loaded mesh is always valid */
         if (m.n_vertices < 5000 && sf_mesh_graph(&ctx, &m, &g) == SF_OK) {
