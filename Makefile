@@ -17,7 +17,7 @@ VARIANTS = test_tensor_avx2 test_tensor_scalar test_feastconv_avx2 test_feastcon
 
 BINS = $(BUILD)/shapeflow $(TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/tests/%) $(EXAMPLES:%=$(BUILD)/examples/%)
 
-.PHONY: all test demo bench sanitize clean fixtures fuzz
+.PHONY: all test demo bench sanitize valgrind clean fixtures fuzz
 all: $(BINS)
 
 $(BUILD)/shapeflow: tools/shapeflow.c shapeflow.h
@@ -49,6 +49,14 @@ sanitize:
 	@$(MAKE) --no-print-directory BUILD=build/sanitize OPT="-O1 -march=native -fno-omit-frame-pointer" \
 	  SAN="-fsanitize=address,undefined -fno-sanitize-recover=all" test
 
+# The suite under valgrind memcheck: zero errors, no definite leaks. valgrind 3.19 does not
+# decode AVX-512, so this build takes the AVX2 path.
+valgrind:
+	@command -v valgrind >/dev/null || { echo "valgrind is not installed (apt-get install valgrind)"; exit 1; }
+	@$(MAKE) --no-print-directory BUILD=build/valgrind OPT="-O1 -march=native -mno-avx512f" all
+	@RUNNER="valgrind -q --error-exitcode=99 --leak-check=full --errors-for-leak-kinds=definite --show-leak-kinds=definite" \
+	  sh tests/run.sh build/valgrind "$(TESTS)" "$(EXAMPLES)"
+
 demo: all
 	@sh tests/run.sh $(BUILD) "" "$(EXAMPLES)" demo
 
@@ -62,7 +70,7 @@ FUZZ_SECONDS ?= 30
 FUZZERS = obj off ply xyz auto safetensors
 fuzz:
 	@mkdir -p build/fuzz
-	@for f in $(FUZZERS); do \
+	@n=0; for f in $(FUZZERS); do \
 	  case $$f in obj) src=mesh; def=-DFUZZ_FORMAT=SF_MESH_OBJ;; off) src=mesh; def=-DFUZZ_FORMAT=SF_MESH_OFF;; \
 	    ply) src=mesh; def=-DFUZZ_FORMAT=SF_MESH_PLY;; xyz) src=mesh; def=-DFUZZ_FORMAT=SF_MESH_XYZ;; \
 	    auto) src=mesh; def=-DFUZZ_FORMAT=SF_MESH_AUTO;; *) src=$$f; def=;; esac; \
@@ -73,8 +81,9 @@ fuzz:
 	    -artifact_prefix=build/fuzz/$$f- build/fuzz/corpus_$$f tests/fuzz/seeds_$$f > build/fuzz/$$f.log 2>&1; \
 	  st=$$?; grep -E "^Done|ERROR|SUMMARY" build/fuzz/$$f.log; \
 	  if [ $$st -ne 0 ] || ls build/fuzz/$$f-crash-* build/fuzz/$$f-leak-* build/fuzz/$$f-timeout-* >/dev/null 2>&1; then \
-	    echo "FAIL fuzz $$f: see build/fuzz/$$f.log and build/fuzz/$$f-*"; exit 1; fi; \
-	done
+	    echo "FAIL fuzz $$f: see build/fuzz/$$f.log and build/fuzz/$$f-*"; echo "$$n passed, 1 failed"; exit 1; fi; \
+	  n=$$((n + 1)); echo "PASS fuzz $$f"; \
+	done; echo "$$n passed, 0 failed"
 
 # Regenerates the fixtures (needs /usr/bin/python3 with torch; the tests never do).
 fixtures:

@@ -4548,6 +4548,14 @@ static sf_result sf__mb_vertex(sf__scan *s, sf__mb *b, const double *xyz)
     return SF_OK;
 }
 
+/* double to float without the undefined behaviour of an out-of-range conversion */
+static float sf__to_float(double v)
+{
+    if (v > FLT_MAX) return FLT_MAX;
+    if (v < -FLT_MAX) return -FLT_MAX;
+    return v == v ? (float)v : 0.0f;
+}
+
 static unsigned char sf__color_byte(double v, int is_float)
 {
     if (is_float) v *= 255.0;
@@ -4721,7 +4729,7 @@ static sf_result sf__load_off(sf__scan *s, sf__mb *b, size_t size)
             if (!nn) return sf_error(s->ctx, SF_ERR_NOMEM, "%s: out of memory", s->name);
             for (k = 0; k < 3; k++) {
                 if (!sf__scan_double(s, &extra[0], 0)) return sf__scan_fail(s, "vertex %d: expected a normal", i);
-                nn[k] = (float)extra[0];
+                nn[k] = sf__to_float(extra[0]);
             }
             skip -= 3;
         }
@@ -4939,7 +4947,9 @@ static sf_result sf__load_ply(sf__scan *s, const unsigned char *data, size_t siz
                     if (k == iface) b->poly.n = 0;
                     for (j = 0; j < (long long)cnt; j++) {
                         if (!sf__ply_read(&rd, P->type, &v)) return sf__ply_fail(&rd, "truncated data", E->name, i);
-                        if (k == iface && (r = sf__mb_poly_add(s, b, v == floor(v) ? (long long)v : -1)) != SF_OK) return r;
+                        /* only an integral value within int range is an index (casting a huge
+                           double to an integer would be undefined) */
+                        if (k == iface && (r = sf__mb_poly_add(s, b, v == floor(v) && fabs(v) < 2147483648.0 ? (long long)v : -1)) != SF_OK) return r;
                     }
                     if (k == iface && (r = sf__mb_polygon(s, b)) != SF_OK) return r;
                 } else {
@@ -4955,7 +4965,7 @@ static sf_result sf__load_ply(sf__scan *s, const unsigned char *data, size_t siz
                 if (want_n) {
                     float *nn = (float *)sf__vec_push(&b->normals, 3);
                     if (!nn) return sf_error(s->ctx, SF_ERR_NOMEM, "%s: out of memory", s->name);
-                    nn[0] = (float)val[3]; nn[1] = (float)val[4]; nn[2] = (float)val[5];
+                    nn[0] = sf__to_float(val[3]); nn[1] = sf__to_float(val[4]); nn[2] = sf__to_float(val[5]);
                 }
                 if (want_c && (r = sf__mb_color(s, b, (size_t)i, val + 6, 4, col_float)) != SF_OK) return r;
             }
@@ -4978,7 +4988,8 @@ static sf_result sf__load_xyz(sf__scan *s, sf__mb *b)
             if (n == 6 || b->normals.n) {
                 float *nn = (float *)sf__vec_push(&b->normals, 3);
                 if (!nn) return sf_error(s->ctx, SF_ERR_NOMEM, "%s: out of memory", s->name);
-                nn[0] = n == 6 ? (float)v[3] : 0.0f; nn[1] = n == 6 ? (float)v[4] : 0.0f; nn[2] = n == 6 ? (float)v[5] : 0.0f;
+                nn[0] = n == 6 ? sf__to_float(v[3]) : 0.0f; nn[1] = n == 6 ? sf__to_float(v[4]) : 0.0f;
+                nn[2] = n == 6 ? sf__to_float(v[5]) : 0.0f;
             }
         }
         sf__scan_next_line(s);

@@ -2,12 +2,14 @@
 # Runs the test programs and examples built in $1, plus the compiler checks, and prints one
 # closing line "N passed, N failed". Usage: tests/run.sh BUILD "TESTS" "EXAMPLES" [demo]
 build=$1; tests=$2; examples=$3; mode=${4:-test}
+# RUNNER (e.g. "valgrind ...") is put before every test and example command
+runner=${RUNNER:-}
 passed=0; failed=0
 pass() { passed=$((passed + 1)); }
 fail() { failed=$((failed + 1)); echo "FAIL $1"; }
 log=$(mktemp); trap 'rm -f "$log"' EXIT
 
-if [ "$mode" = test ]; then
+if [ "$mode" = test ] && [ -z "$runner" ]; then
   # The header must build cleanly as C99 (gcc, clang) and as C++, in every configuration.
   tu=$(mktemp --suffix=.c)
   printf '#define SHAPEFLOW_IMPLEMENTATION\n#include "shapeflow.h"\nint main(void) { return 0; }\n' > "$tu"
@@ -21,9 +23,11 @@ if [ "$mode" = test ]; then
     done
   done
   rm -f "$tu"
+fi
+if [ "$mode" = test ]; then
   for t in $tests; do
     echo "== $t"
-    "$build/tests/$t" > "$log" 2>&1; rc=$?
+    $runner "$build/tests/$t" > "$log" 2>&1; rc=$?
     cat "$log"
     p=$(grep -c '^PASS ' "$log"); f=$(grep -c '^FAIL ' "$log")
     passed=$((passed + p)); failed=$((failed + f))
@@ -32,7 +36,7 @@ if [ "$mode" = test ]; then
 fi
 for e in $examples; do
   echo "== example $e"
-  if "$build/examples/$e"; then pass; echo "PASS example $e"; else fail "example $e"; fi
+  if $runner "$build/examples/$e"; then pass; echo "PASS example $e"; else fail "example $e"; fi
 done
 echo "$passed passed, $failed failed"
 [ "$failed" -eq 0 ]

@@ -197,6 +197,9 @@ static void test_malformed_inputs(void)
         {"p.ply", "ply\nformat ascii 1.0\nelement vertex 999999999\nproperty float x\nend_header\n", SF_ERR_FORMAT, "bad element line"},
         {"p.ply", "ply\nformat ascii 1.0\nwhatever\nend_header\n", SF_ERR_FORMAT, "unknown header line 'whatever'"},
         {"x.xyz", "1 2\n", SF_ERR_FORMAT, "x.xyz:1: a point needs 3 coordinates"},
+        /* found by the fuzzer: a face index too large for any integer type */
+        {"p.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1e39 2\n", SF_ERR_FORMAT, "face 0 uses vertex -1"},
+        {"p.ply", "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\nend_header\n0 0 0 1e300 0 0\n", SF_OK, ""},
         {"p.ply", "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 nan\n", SF_ERR_FORMAT, "truncated or non-numeric"},
         {"p.ply", "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 1e300\n", SF_ERR_FORMAT, "out-of-float-range"},
     };

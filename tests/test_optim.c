@@ -1,9 +1,17 @@
+#define _POSIX_C_SOURCE 200809L
 /* Optimizers & checkpoints: update rules against PyTorch, schedules, initializers, safetensors
    reading (an independent writer's file, corrupt files), checkpoint round trips and resume. */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
 #include "sf_test.h"
 #include <stdlib.h>
+#if defined(__unix__) || defined(__APPLE__)
+#include <signal.h>
+#include <sys/wait.h>
+#include <time.h>
+#include <unistd.h>
+#define HAVE_FORK 1
+#endif
 
 static sf_context ctx;
 
@@ -450,6 +458,73 @@ static void test_atomic_write_keeps_old_file(void)
     sf_params_free(&a);
 }
 
+#ifdef HAVE_FORK
+/* A writer killed in the middle of a write leaves the old file as it was. */
+static sf_result produce_slowly(sf_context *c, sf_write_fn fn, void *fn_user, void *user)
+{
+    static char chunk[65536];
+    struct timespec ts;
+    int i;
+    (void)c; (void)user;
+    memset(chunk, 'x', sizeof chunk);
+    ts.tv_sec = 0;
+    ts.tv_nsec = 2000000;
+    for (i = 0; i < 500; i++) {          /* 32 MB over about a second */
+        fn(fn_user, chunk, sizeof chunk);
+        nanosleep(&ts, NULL);
+    }
+    return SF_OK;
+}
+
+static void test_killed_writer_keeps_old_file(void)
+{
+    sf_params a;
+    sf_optimizer oa;
+    const char *path = "build/test_killed.safetensors";
+    unsigned char *before, *after;
+    size_t nb, na;
+    pid_t child;
+    int status, waited = 0;
+    make_model(&a, &oa, 7);
+    remove("build/test_killed.safetensors.sf-partial-0");
+    CHECK(sf_checkpoint_save(&ctx, path, &a, &oa, NULL, 0) == SF_OK);
+    CHECK(sf_read_file(&ctx, path, &before, &nb) == SF_OK);
+    fflush(stdout);
+    child = fork();
+    if (child == 0) {
+        sf_context c;
+        memset(&c, 0, sizeof c);
+        sf_write_file_atomic(&c, path, produce_slowly, NULL);
+        _exit(0);
+    }
+    CHECK(child > 0);
+    /* kill it once the temporary file exists and has grown (the write is under way) */
+    while (waited < 2000) {
+        FILE *f = fopen("build/test_killed.safetensors.sf-partial-0", "rb");
+        long size = 0;
+        struct timespec ts;
+        if (f) { fseek(f, 0, SEEK_END); size = ftell(f); fclose(f); }
+        if (size > 1000000) break;
+        ts.tv_sec = 0; ts.tv_nsec = 1000000;
+        nanosleep(&ts, NULL);
+        waited++;
+    }
+    CHECK(waited < 2000);
+    kill(child, SIGKILL);
+    waitpid(child, &status, 0);
+    CHECK(WIFSIGNALED(status));
+    CHECK(sf_read_file(&ctx, path, &after, &na) == SF_OK);
+    CHECK(na == nb && memcmp(before, after, nb) == 0);
+    /* the checkpoint still loads; the killed writer's partial file is left beside it */
+    CHECK(sf_checkpoint_load(&ctx, path, &a, &oa) == SF_OK);
+    remove("build/test_killed.safetensors.sf-partial-0");
+    free(before);
+    free(after);
+    sf_optimizer_release(&oa);
+    sf_params_free(&a);
+}
+#endif
+
 int main(void)
 {
     RUN(test_optimizers_vs_torch);
@@ -463,6 +538,9 @@ int main(void)
     RUN(test_checkpoint_resume_is_exact);
     RUN(test_checkpoint_load_errors_change_nothing);
     RUN(test_atomic_write_keeps_old_file);
+#ifdef HAVE_FORK
+    RUN(test_killed_writer_keeps_old_file);
+#endif
     sf_context_release(&ctx);
     TEST_MAIN_END();
 }
