@@ -49,13 +49,14 @@ sanitize:
 	@$(MAKE) --no-print-directory BUILD=build/sanitize OPT="-O1 -march=native -fno-omit-frame-pointer" \
 	  SAN="-fsanitize=address,undefined -fno-sanitize-recover=all" test
 
-# The suite under valgrind memcheck: zero errors, no definite leaks. valgrind 3.19 does not
-# decode AVX-512, so this build takes the AVX2 path.
+# The tests under valgrind memcheck: zero errors, no definite leaks (the examples, long
+# training loops, run under the sanitizers instead). valgrind 3.19 does not decode AVX-512, so
+# this build takes the AVX2 path.
 valgrind:
 	@command -v valgrind >/dev/null || { echo "valgrind is not installed (apt-get install valgrind)"; exit 1; }
 	@$(MAKE) --no-print-directory BUILD=build/valgrind OPT="-O1 -march=native -mno-avx512f" all
 	@RUNNER="valgrind -q --error-exitcode=99 --leak-check=full --errors-for-leak-kinds=definite --show-leak-kinds=definite" \
-	  sh tests/run.sh build/valgrind "$(TESTS)" "$(EXAMPLES)"
+	  sh tests/run.sh build/valgrind "$(TESTS)" ""
 
 demo: all
 	@sh tests/run.sh $(BUILD) "" "$(EXAMPLES)" demo
