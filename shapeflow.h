@@ -1663,30 +1663,52 @@ static __m512 sf__v_exp(__m512 x)
 #define SF__MCHUNK 12       /* MC blocks handled per compute phase (bounds the A-pack scratch) */
 #define SF__MIN_TASKS 8     /* in parallel, split columns too when there are fewer row blocks */
 
+#if SF__AVX512
+/* The 14 x 32 AVX-512 tile, written once for two layouts of A: AT(i) is row i's value at the
+   current k and STEP advances A by one k. */
+#define SF__K_DECL(i) __m512 c##i##0 = _mm512_setzero_ps(), c##i##1 = _mm512_setzero_ps();
+#define SF__K_STEP(i, AT) { __m512 ai = _mm512_set1_ps(AT(i)); c##i##0 = _mm512_fmadd_ps(ai, b0, c##i##0); \
+                            c##i##1 = _mm512_fmadd_ps(ai, b1, c##i##1); }
+#define SF__K_STORE(i) { _mm512_storeu_ps(tile + (i) * 32, c##i##0); _mm512_storeu_ps(tile + (i) * 32 + 16, c##i##1); }
+#define SF__K_TILE(AT, STEP)                                                                                  \
+    SF__K_DECL(0) SF__K_DECL(1) SF__K_DECL(2) SF__K_DECL(3) SF__K_DECL(4) SF__K_DECL(5) SF__K_DECL(6)        \
+    SF__K_DECL(7) SF__K_DECL(8) SF__K_DECL(9) SF__K_DECL(10) SF__K_DECL(11) SF__K_DECL(12) SF__K_DECL(13)    \
+    for (k = 0; k < kc; k++) {                                                                                \
+        __m512 b0 = _mm512_loadu_ps(b), b1 = _mm512_loadu_ps(b + 16);                                         \
+        SF__K_STEP(0, AT) SF__K_STEP(1, AT) SF__K_STEP(2, AT) SF__K_STEP(3, AT) SF__K_STEP(4, AT)             \
+        SF__K_STEP(5, AT) SF__K_STEP(6, AT) SF__K_STEP(7, AT) SF__K_STEP(8, AT) SF__K_STEP(9, AT)             \
+        SF__K_STEP(10, AT) SF__K_STEP(11, AT) SF__K_STEP(12, AT) SF__K_STEP(13, AT)                           \
+        STEP;                                                                                                 \
+        b += 32;                                                                                              \
+    }                                                                                                         \
+    SF__K_STORE(0) SF__K_STORE(1) SF__K_STORE(2) SF__K_STORE(3) SF__K_STORE(4) SF__K_STORE(5) SF__K_STORE(6) \
+    SF__K_STORE(7) SF__K_STORE(8) SF__K_STORE(9) SF__K_STORE(10) SF__K_STORE(11) SF__K_STORE(12) SF__K_STORE(13)
+#define SF__AT_PACKED(i) a[i]
+#define SF__AT_ROWS(i) r##i[k]
+
+/* Reads 14 rows of a row-major A in place (no packing): for narrow or short products packing A
+   costs as much as the arithmetic. */
+static void sf__gemm_kernel_rows(int kc, const float *a, size_t lda, const float *b, float *tile)
+{
+    /* one pointer per row: indexing a with i * lda at every k would cost a multiply per load */
+    const float *r0 = a, *r1 = r0 + lda, *r2 = r1 + lda, *r3 = r2 + lda, *r4 = r3 + lda, *r5 = r4 + lda, *r6 = r5 + lda,
+                *r7 = r6 + lda, *r8 = r7 + lda, *r9 = r8 + lda, *r10 = r9 + lda, *r11 = r10 + lda, *r12 = r11 + lda,
+                *r13 = r12 + lda;
+    int k;
+    SF__K_TILE(SF__AT_ROWS, (void)0)
+}
+#endif
+
 /* tile (MR x NR, row-major) = sum over kc of a[k][0..MR) (outer) b[k][0..NR) */
 static void sf__gemm_kernel(int kc, const float *a, const float *b, float *tile)
 {
 #if SF__AVX512
-#define SF__K_DECL(i) __m512 c##i##0 = _mm512_setzero_ps(), c##i##1 = _mm512_setzero_ps();
-#define SF__K_STEP(i) { __m512 ai = _mm512_set1_ps(a[i]); c##i##0 = _mm512_fmadd_ps(ai, b0, c##i##0); \
-                        c##i##1 = _mm512_fmadd_ps(ai, b1, c##i##1); }
-#define SF__K_STORE(i) { _mm512_storeu_ps(tile + (i) * 32, c##i##0); _mm512_storeu_ps(tile + (i) * 32 + 16, c##i##1); }
     int k;
-    SF__K_DECL(0) SF__K_DECL(1) SF__K_DECL(2) SF__K_DECL(3) SF__K_DECL(4) SF__K_DECL(5) SF__K_DECL(6)
-    SF__K_DECL(7) SF__K_DECL(8) SF__K_DECL(9) SF__K_DECL(10) SF__K_DECL(11) SF__K_DECL(12) SF__K_DECL(13)
-    for (k = 0; k < kc; k++) {
-        __m512 b0 = _mm512_loadu_ps(b), b1 = _mm512_loadu_ps(b + 16);
-        SF__K_STEP(0) SF__K_STEP(1) SF__K_STEP(2) SF__K_STEP(3) SF__K_STEP(4) SF__K_STEP(5) SF__K_STEP(6)
-        SF__K_STEP(7) SF__K_STEP(8) SF__K_STEP(9) SF__K_STEP(10) SF__K_STEP(11) SF__K_STEP(12) SF__K_STEP(13)
-        a += 14;
-        b += 32;
-    }
-    SF__K_STORE(0) SF__K_STORE(1) SF__K_STORE(2) SF__K_STORE(3) SF__K_STORE(4) SF__K_STORE(5) SF__K_STORE(6)
-    SF__K_STORE(7) SF__K_STORE(8) SF__K_STORE(9) SF__K_STORE(10) SF__K_STORE(11) SF__K_STORE(12) SF__K_STORE(13)
+    SF__K_TILE(SF__AT_PACKED, a += 14)
+#elif SF__AVX2
 #undef SF__K_DECL
 #undef SF__K_STEP
 #undef SF__K_STORE
-#elif SF__AVX2
 #define SF__K_DECL(i) __m256 c##i##0 = _mm256_setzero_ps(), c##i##1 = _mm256_setzero_ps();
 #define SF__K_STEP(i) { __m256 ai = _mm256_broadcast_ss(a + i); c##i##0 = _mm256_fmadd_ps(ai, b0, c##i##0); \
                         c##i##1 = _mm256_fmadd_ps(ai, b1, c##i##1); }
@@ -1713,32 +1735,6 @@ static void sf__gemm_kernel(int kc, const float *a, const float *b, float *tile)
     memcpy(tile, acc, sizeof acc);
 #endif
 }
-
-#if SF__AVX512
-/* The same tile reading 14 rows of a row-major A directly (no packing): for narrow products
-   packing A costs as much as the arithmetic. */
-static void sf__gemm_kernel_rows(int kc, const float *a, size_t lda, const float *b, float *tile)
-{
-#define SF__K_DECL(i) __m512 c##i##0 = _mm512_setzero_ps(), c##i##1 = _mm512_setzero_ps(); const float *a##i = a + (i) * lda;
-#define SF__K_STEP(i) { __m512 ai = _mm512_set1_ps(a##i[k]); c##i##0 = _mm512_fmadd_ps(ai, b0, c##i##0); \
-                        c##i##1 = _mm512_fmadd_ps(ai, b1, c##i##1); }
-#define SF__K_STORE(i) { _mm512_storeu_ps(tile + (i) * 32, c##i##0); _mm512_storeu_ps(tile + (i) * 32 + 16, c##i##1); }
-    int k;
-    SF__K_DECL(0) SF__K_DECL(1) SF__K_DECL(2) SF__K_DECL(3) SF__K_DECL(4) SF__K_DECL(5) SF__K_DECL(6)
-    SF__K_DECL(7) SF__K_DECL(8) SF__K_DECL(9) SF__K_DECL(10) SF__K_DECL(11) SF__K_DECL(12) SF__K_DECL(13)
-    for (k = 0; k < kc; k++) {
-        __m512 b0 = _mm512_loadu_ps(b), b1 = _mm512_loadu_ps(b + 16);
-        SF__K_STEP(0) SF__K_STEP(1) SF__K_STEP(2) SF__K_STEP(3) SF__K_STEP(4) SF__K_STEP(5) SF__K_STEP(6)
-        SF__K_STEP(7) SF__K_STEP(8) SF__K_STEP(9) SF__K_STEP(10) SF__K_STEP(11) SF__K_STEP(12) SF__K_STEP(13)
-        b += 32;
-    }
-    SF__K_STORE(0) SF__K_STORE(1) SF__K_STORE(2) SF__K_STORE(3) SF__K_STORE(4) SF__K_STORE(5) SF__K_STORE(6)
-    SF__K_STORE(7) SF__K_STORE(8) SF__K_STORE(9) SF__K_STORE(10) SF__K_STORE(11) SF__K_STORE(12) SF__K_STORE(13)
-#undef SF__K_DECL
-#undef SF__K_STEP
-#undef SF__K_STORE
-}
-#endif
 
 typedef struct sf__gemm_job {
     int trans_a, trans_b, m, n, k, lda, ldb, ldc;
