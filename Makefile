@@ -36,7 +36,7 @@ $(BUILD)/tests/%_scalar: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) -DSF_NO_SIMD $(SAN) -o $@ $< $(LIBS)
 
-$(BUILD)/examples/%: examples/%.c shapeflow.h
+$(BUILD)/examples/%: examples/%.c shapeflow.h examples/example_shapes.h
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $< $(LIBS)
 

@@ -11,39 +11,7 @@
 #define RINGS 40
 #define SEGS 48
 
-/* A UV sphere stretched along x and pinched at x = 0. */
-static int make_peanut(sf_context *ctx, sf_mesh *m)
-{
-    int nv = (RINGS - 1) * SEGS + 2, nf = 2 * SEGS * (RINGS - 1), i, j, f = 0;
-    if (sf_mesh_alloc(ctx, m, nv, nf, 0, 0) != SF_OK) return 0;
-    for (i = 0; i <= RINGS; i++) {
-        double th = 3.14159265358979 * i / RINGS, x = 2.0 * cos(th);
-        double r = sin(th) * (0.55 + 0.45 * fabs(cos(th)));        /* thinner in the middle */
-        for (j = 0; j < (i == 0 || i == RINGS ? 1 : SEGS); j++) {
-            double ph = 2 * 3.14159265358979 * j / SEGS;
-            int v = i == 0 ? 0 : i == RINGS ? nv - 1 : 1 + (i - 1) * SEGS + j;
-            m->positions[3 * v] = (float)x;
-            m->positions[3 * v + 1] = (float)(r * cos(ph));
-            m->positions[3 * v + 2] = (float)(r * sin(ph));
-        }
-    }
-    for (j = 0; j < SEGS; j++) {
-        int a = 1 + j, b = 1 + (j + 1) % SEGS, c = 1 + (RINGS - 2) * SEGS + j, d = 1 + (RINGS - 2) * SEGS + (j + 1) % SEGS;
-        int32_t *t = m->faces + 3 * f++;
-        t[0] = 0; t[1] = b; t[2] = a;
-        t = m->faces + 3 * f++;
-        t[0] = nv - 1; t[1] = c; t[2] = d;
-    }
-    for (i = 0; i < RINGS - 2; i++)
-        for (j = 0; j < SEGS; j++) {
-            int a = 1 + i * SEGS + j, b = 1 + i * SEGS + (j + 1) % SEGS;
-            int32_t *t = m->faces + 3 * f++;
-            t[0] = a; t[1] = b; t[2] = a + SEGS;
-            t = m->faces + 3 * f++;
-            t[0] = b; t[1] = b + SEGS; t[2] = a + SEGS;
-        }
-    return f == nf;
-}
+#include "example_shapes.h"
 
 int main(void)
 {
@@ -57,7 +25,7 @@ int main(void)
     int l, i, c, failures = 0;
     memset(&o, 0, sizeof o);
     o.n_levels = 3; o.counts[0] = 300; o.counts[1] = 60; o.counts[2] = 12; o.seed = 1;
-    if (!make_peanut(&ctx, &m) || sf_mesh_graph(&ctx, &m, &g) != SF_OK || sf_patch_hierarchy_build(&ctx, &g, &o, &h) != SF_OK) {
+    if (!make_peanut(&ctx, &m, RINGS, SEGS) || sf_mesh_graph(&ctx, &m, &g) != SF_OK || sf_patch_hierarchy_build(&ctx, &g, &o, &h) != SF_OK) {
         fprintf(stderr, "failed: %s\n", ctx.message);
         return 1;
     }

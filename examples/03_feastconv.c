@@ -14,36 +14,7 @@
 #define WIDTH 32
 #define STEPS 300
 
-static int make_peanut(sf_context *ctx, sf_mesh *m)
-{
-    int nv = (RINGS - 1) * SEGS + 2, nf = 2 * SEGS * (RINGS - 1), i, j, f = 0;
-    if (sf_mesh_alloc(ctx, m, nv, nf, 0, 0) != SF_OK) return 0;
-    for (i = 0; i <= RINGS; i++) {
-        double th = 3.14159265358979 * i / RINGS, x = 2.0 * cos(th), r = sin(th) * (0.55 + 0.45 * fabs(cos(th)));
-        for (j = 0; j < (i == 0 || i == RINGS ? 1 : SEGS); j++) {
-            double ph = 2 * 3.14159265358979 * j / SEGS;
-            int v = i == 0 ? 0 : i == RINGS ? nv - 1 : 1 + (i - 1) * SEGS + j;
-            m->positions[3 * v] = (float)x;
-            m->positions[3 * v + 1] = (float)(r * cos(ph));
-            m->positions[3 * v + 2] = (float)(r * sin(ph));
-        }
-    }
-    for (j = 0; j < SEGS; j++) {
-        int32_t *t = m->faces + 3 * f++;
-        t[0] = 0; t[1] = 1 + (j + 1) % SEGS; t[2] = 1 + j;
-        t = m->faces + 3 * f++;
-        t[0] = nv - 1; t[1] = 1 + (RINGS - 2) * SEGS + j; t[2] = 1 + (RINGS - 2) * SEGS + (j + 1) % SEGS;
-    }
-    for (i = 0; i < RINGS - 2; i++)
-        for (j = 0; j < SEGS; j++) {
-            int a = 1 + i * SEGS + j, b = 1 + i * SEGS + (j + 1) % SEGS;
-            int32_t *t = m->faces + 3 * f++;
-            t[0] = a; t[1] = b; t[2] = a + SEGS;
-            t = m->faces + 3 * f++;
-            t[0] = b; t[1] = b + SEGS; t[2] = a + SEGS;
-        }
-    return f == nf;
-}
+#include "example_shapes.h"
 
 /* one FeaStConv layer's parameters, PyG layout */
 static void add_layer(sf_context *ctx, sf_params *ps, const char *name, int in, int out, sf_rng *rng)
@@ -87,7 +58,7 @@ int main(void)
     int32_t *label;
     int i, k, step, nv, correct = 0, sx[2], sy[2];
     const unsigned char palette[3][3] = {{230, 90, 70}, {240, 220, 90}, {70, 120, 230}};
-    if (!make_peanut(&ctx, &m) || sf_mesh_compute_normals(&ctx, &m) != SF_OK || sf_mesh_graph(&ctx, &m, &g) != SF_OK) {
+    if (!make_peanut(&ctx, &m, RINGS, SEGS) || sf_mesh_compute_normals(&ctx, &m) != SF_OK || sf_mesh_graph(&ctx, &m, &g) != SF_OK) {
         fprintf(stderr, "failed: %s\n", ctx.message);
         return 1;
     }
