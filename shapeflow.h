@@ -292,6 +292,43 @@ SFDEF sf_tensor *sf_mse(sf_tape *t, sf_tensor *a, sf_tensor *b);
 SFDEF sf_tensor *sf_bce_with_logits(sf_tape *t, sf_tensor *x, sf_tensor *z);
 
 /* ============================================================================================== */
+/* === layers: conv3d, pooling, unpooling, batchnorm ============================================ */
+/* ============================================================================================== */
+
+#define SF_CONV3D_MAX_KERNEL 15
+
+/* 3-D convolution as PyTorch's conv3d with stride 1 and "same" zero padding (k/2 on each side):
+   x (N, Cin, D, H, W), w (Cout, Cin, k, k, k) with k odd, b (Cout) or NULL -> (N, Cout, D, H, W).
+   im2col over blocks of output voxels (workspace from the tape's arena) feeding sf_sgemm;
+   parallel through the context, the same bits for any thread count. */
+SFDEF sf_tensor *sf_conv3d(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor *b);
+/* Upconvolution: corner un-pooling (sf_unpool3d) followed by sf_conv3d, fused. Output voxel
+   (2d+rd, 2h+rh, 2w+rw) only meets inputs through the taps of matching parity, so each of the
+   8 parity classes is a small convolution on the coarse grid (5^3 kernel: 27, 18, 12 or 8 taps,
+   about 1/8 of the dense work). x (N, Cin, D, H, W) -> (N, Cout, 2D, 2H, 2W). */
+SFDEF sf_tensor *sf_upconv3d(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor *b);
+/* 2x2x2 max pooling with stride 2 (odd sizes round down, as PyTorch), argmax kept for backward
+   (ties: the first in (d, h, w) order). (N, C, D, H, W) -> (N, C, D/2, H/2, W/2) */
+SFDEF sf_tensor *sf_max_pool3d(sf_tape *t, sf_tensor *x);
+/* Corner un-pooling: y[.., 2d, 2h, 2w] = x[.., d, h, w], zeros elsewhere.
+   (N, C, D, H, W) -> (N, C, 2D, 2H, 2W) */
+SFDEF sf_tensor *sf_unpool3d(sf_tape *t, sf_tensor *x);
+
+/* Batch normalization over axis 1 of x (N, C, ...): (N, C) as BatchNorm1d, (N, C, D, H, W) as
+   BatchNorm3d. gamma, beta (C) or NULL (no affine part). Training: normalize with the batch's
+   mean and biased variance and, when the running tensors are given, update them as PyTorch does
+   (r = (1 - momentum) r + momentum * batch value, the variance unbiased). Inference: normalize
+   with the running statistics. Zero options mean PyTorch's defaults. */
+typedef struct sf_batchnorm_options {
+    int training;     /* 1: batch statistics (and update the running ones); 0: running ones */
+    float momentum;   /* default 0.1 */
+    float eps;        /* default 1e-5 */
+} sf_batchnorm_options;
+SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_tensor *beta,
+                              sf_tensor *running_mean, sf_tensor *running_var,
+                              const sf_batchnorm_options *opts);
+
+/* ============================================================================================== */
 /* === layers: FeaStConv, patch pooling ========================================================= */
 /* ============================================================================================== */
 
@@ -2605,6 +2642,542 @@ SFDEF sf_tensor *sf_bce_with_logits(sf_tape *t, sf_tensor *x, sf_tensor *z)
     y->data[0] = x->size ? (float)(s / (double)x->size) : 0.0f;
     nd = sf__record(t, y, sf__bce_backward, x, z, NULL);
     if (nd) nd->f[0] = x->size ? 1.0f / (float)x->size : 0.0f;
+    return t->error ? NULL : y;
+}
+
+/* ============================================================================================== */
+/* === layers: conv3d, pooling, unpooling, batchnorm ============================================ */
+/* ============================================================================================== */
+
+/* --- convolution engine ----------------------------------------------------------------------
+   One engine serves conv3d and the fused upconvolution. A "class" is a set of output voxels
+   that share their taps: for conv3d all voxels (one class, every tap), for the upconvolution
+   the 8 parity classes. A class computes on a grid q (the output grid, or the coarse input grid)
+   and writes voxel q * step + r; tap j of axis a reads input q_a + off[a][j]. Columns run over
+   (sample, q) flattened; they are processed in blocks whose im2col matrix (rows: (ci, taps))
+   stays in cache, and the block's products are sf_sgemm calls. */
+typedef struct sf__conv_class {
+    int ntap[3], tap[3][SF_CONV3D_MAX_KERNEL], off[3][SF_CONV3D_MAX_KERNEL];
+    int r[3];
+    int taps, rows;              /* taps per input channel, rows of the im2col matrix (cin * taps) */
+} sf__conv_class;
+
+typedef struct sf__conv {
+    int n, cin, cout, k, up, step;
+    int in[3], out[3], q[3];
+    size_t in_vol, out_vol, q_vol;
+    sf__conv_class cls[8];
+    int n_cls;
+    /* the current block */
+    const sf__conv_class *cl;
+    const float *x;              /* (N, Cin, in) */
+    float *col;                  /* (rows, np) */
+    float *dx;                   /* (N, Cin, in), col2im target */
+    size_t p0;
+    int np, n_tasks;
+} sf__conv;
+
+static void sf__conv_setup(sf__conv *cv, const sf_tensor *x, const sf_tensor *w, int up)
+{
+    int a, j, r;
+    memset(cv, 0, sizeof *cv);
+    cv->n = x->shape[0]; cv->cin = x->shape[1]; cv->cout = w->shape[0]; cv->k = w->shape[2];
+    cv->up = up; cv->step = up ? 2 : 1;
+    for (a = 0; a < 3; a++) {
+        cv->in[a] = x->shape[2 + a];
+        cv->out[a] = cv->in[a] * cv->step;
+        cv->q[a] = cv->in[a];
+    }
+    cv->in_vol = (size_t)cv->in[0] * cv->in[1] * cv->in[2];
+    cv->out_vol = (size_t)cv->out[0] * cv->out[1] * cv->out[2];
+    cv->q_vol = cv->in_vol;
+    cv->n_cls = up ? 8 : 1;
+    for (r = 0; r < cv->n_cls; r++) {
+        sf__conv_class *cl = &cv->cls[r];
+        int pad = cv->k / 2;
+        cl->r[0] = (r >> 2) & 1; cl->r[1] = (r >> 1) & 1; cl->r[2] = r & 1;
+        for (a = 0; a < 3; a++)
+            for (j = 0; j < cv->k; j++) {
+                if (!up) { cl->tap[a][cl->ntap[a]] = j; cl->off[a][cl->ntap[a]++] = j - pad; continue; }
+                /* unpooled voxel 2q + r + j - pad holds x[q + (r + j - pad) / 2] when even */
+                if (((cl->r[a] + j - pad) & 1) == 0) {
+                    cl->tap[a][cl->ntap[a]] = j;
+                    cl->off[a][cl->ntap[a]++] = (cl->r[a] + j - pad) / 2;
+                }
+            }
+        cl->taps = cl->ntap[0] * cl->ntap[1] * cl->ntap[2];
+        cl->rows = cv->cin * cl->taps;
+    }
+}
+
+/* Columns per block: the im2col block near 2 MB, whole rows of q when it fits, at least 32. */
+static int sf__conv_block_cols(const sf__conv *cv, int rows)
+{
+    size_t cols = ((size_t)1 << 19) / (size_t)(rows > 0 ? rows : 1), total = (size_t)cv->n * cv->q_vol;
+    if (cols < 256) cols = 256;
+    if (cols > total) cols = total;
+    if (cols > (size_t)cv->q[2] && cols < total) cols -= cols % (size_t)cv->q[2];
+    return (int)cols;
+}
+
+/* Decodes a row of the im2col matrix into its channel and input offsets. */
+static void sf__conv_row(const sf__conv_class *cl, int row, int *ci, int off[3])
+{
+    int tap = row % cl->taps, jd = tap / (cl->ntap[1] * cl->ntap[2]), jh = (tap / cl->ntap[2]) % cl->ntap[1];
+    int jw = tap % cl->ntap[2];
+    *ci = row / cl->taps;
+    off[0] = cl->off[0][jd]; off[1] = cl->off[1][jh]; off[2] = cl->off[2][jw];
+}
+
+/* Calls fn(cv, sample, channel plane offset, qw0, len, input line or NULL, dst) for each run of
+   one row of the block along w; the helper for im2col and col2im. */
+#define SF__CONV_FOR_RUNS(cv, row, BODY)                                                              \
+    {                                                                                                 \
+        int ci_, off_[3];                                                                             \
+        size_t p_ = (cv)->p0, pend_ = (cv)->p0 + (size_t)(cv)->np, pos_ = 0;                          \
+        sf__conv_row((cv)->cl, row, &ci_, off_);                                                      \
+        while (p_ < pend_) {                                                                          \
+            size_t n_ = p_ / (cv)->q_vol, s_ = p_ % (cv)->q_vol;                                      \
+            int qw_ = (int)(s_ % (size_t)(cv)->q[2]), qh_ = (int)((s_ / (size_t)(cv)->q[2]) % (size_t)(cv)->q[1]); \
+            int qd_ = (int)(s_ / ((size_t)(cv)->q[2] * (size_t)(cv)->q[1]));                         \
+            int len = (cv)->q[2] - qw_, id_ = qd_ + off_[0], ih_ = qh_ + off_[1], lo, hi;             \
+            size_t line_ = 0;                                                                         \
+            int inside_ = id_ >= 0 && id_ < (cv)->in[0] && ih_ >= 0 && ih_ < (cv)->in[1];             \
+            if ((size_t)len > pend_ - p_) len = (int)(pend_ - p_);                                    \
+            /* input w = qw + j + off for j in [0, len): valid j in [lo, hi) */                    \
+            lo = -(qw_ + off_[2]); if (lo < 0) lo = 0;                                                \
+            hi = (cv)->in[2] - (qw_ + off_[2]); if (hi > len) hi = len;                               \
+            if (!inside_ || hi < lo) hi = lo = 0;                                                     \
+            /* line_: the input value that column lo reads (used only when hi > lo) */                \
+            line_ = ((n_ * (size_t)(cv)->cin + (size_t)ci_) * (size_t)(cv)->in[0] + (size_t)(inside_ ? id_ : 0)) * \
+                    (size_t)(cv)->in[1] + (size_t)(inside_ ? ih_ : 0);                                \
+            line_ = line_ * (size_t)(cv)->in[2] + (hi > lo ? (size_t)(qw_ + off_[2] + lo) : 0);       \
+            BODY                                                                                      \
+            pos_ += (size_t)len;                                                                      \
+            p_ += (size_t)len;                                                                        \
+        }                                                                                             \
+    }
+
+static void sf__im2col_task(void *arg, int task)
+{
+    const sf__conv *cv = (const sf__conv *)arg;
+    int rows = cv->cl->rows, r0 = (int)((long long)rows * task / cv->n_tasks), r1 = (int)((long long)rows * (task + 1) / cv->n_tasks), row;
+    for (row = r0; row < r1; row++) {
+        float *dst = cv->col + (size_t)row * (size_t)cv->np;
+        SF__CONV_FOR_RUNS(cv, row, {
+            float *d = dst + pos_;
+            int j;
+            for (j = 0; j < lo; j++) d[j] = 0.0f;
+            if (hi > lo) memcpy(d + lo, cv->x + line_, sizeof(float) * (size_t)(hi - lo));
+            for (j = hi > lo ? hi : lo; j < len; j++) d[j] = 0.0f;
+        })
+    }
+}
+
+/* col2im: task = a range of input channels, so each dx value has one writer and a fixed order */
+static void sf__col2im_task(void *arg, int task)
+{
+    const sf__conv *cv = (const sf__conv *)arg;
+    int c0 = (int)((long long)cv->cin * task / cv->n_tasks), c1 = (int)((long long)cv->cin * (task + 1) / cv->n_tasks);
+    int row, taps = cv->cl->taps;
+    for (row = c0 * taps; row < c1 * taps; row++) {
+        const float *src = cv->col + (size_t)row * (size_t)cv->np;
+        SF__CONV_FOR_RUNS(cv, row, {
+            const float *s = src + pos_ + lo;
+            float *d = cv->dx + line_;
+            int j;
+            for (j = 0; j < hi - lo; j++) d[j] += s[j];
+        })
+    }
+}
+
+static void sf__conv_im2col(sf_context *ctx, sf__conv *cv, sf_task_fn fn, int units)
+{
+    cv->n_tasks = ctx->parallel_for ? (units < 32 ? units : 32) : 1;
+    if (cv->n_tasks < 1) cv->n_tasks = 1;
+    sf_parallel_run(ctx, cv->n_tasks, fn, cv);
+}
+
+/* The weights of a class as a (Cout, rows) matrix; conv3d's single class is w itself. */
+static void sf__conv_class_weights(const sf__conv *cv, const sf__conv_class *cl, float *w, float *wc, int add_back)
+{
+    int co, ci, jd, jh, jw, k = cv->k;
+    size_t kk = (size_t)k * k * k;
+    for (co = 0; co < cv->cout; co++)
+        for (ci = 0; ci < cv->cin; ci++) {
+            float *wk = w + ((size_t)co * cv->cin + ci) * kk;
+            float *dst = wc + (size_t)co * cl->rows + (size_t)ci * cl->taps;
+            for (jd = 0; jd < cl->ntap[0]; jd++)
+                for (jh = 0; jh < cl->ntap[1]; jh++)
+                    for (jw = 0; jw < cl->ntap[2]; jw++) {
+                        size_t src = ((size_t)cl->tap[0][jd] * k + cl->tap[1][jh]) * k + cl->tap[2][jw];
+                        if (add_back) wk[src] += *dst++;
+                        else *dst++ = wk[src];
+                    }
+        }
+}
+
+/* Output voxel of column p (sample n, class grid position) as an offset into (N, C, out) with
+   channel 0; the stride between channels is out_vol. */
+static size_t sf__conv_out_index(const sf__conv *cv, const sf__conv_class *cl, size_t p)
+{
+    size_t n = p / cv->q_vol, s = p % cv->q_vol;
+    size_t qw = s % (size_t)cv->q[2], qh = (s / (size_t)cv->q[2]) % (size_t)cv->q[1], qd = s / ((size_t)cv->q[2] * cv->q[1]);
+    size_t od = qd * cv->step + cl->r[0], oh = qh * cv->step + cl->r[1], ow = qw * cv->step + cl->r[2];
+    return n * (size_t)cv->cout * cv->out_vol + (od * cv->out[1] + oh) * cv->out[2] + ow;
+}
+
+/* A block writes straight into y when its columns are one sample's consecutive voxels. */
+static int sf__conv_direct(const sf__conv *cv)
+{
+    return !cv->up && cv->p0 / cv->q_vol == (cv->p0 + (size_t)cv->np - 1) / cv->q_vol;
+}
+
+static int sf__conv_check(sf_tape *t, const char *who, sf_tensor *x, sf_tensor *w, sf_tensor *b)
+{
+    char sx[64], sw[64];
+    if (x->ndim != 5 || w->ndim != 5 || w->shape[1] != x->shape[1] || w->shape[2] != w->shape[3] ||
+        w->shape[2] != w->shape[4] || (w->shape[2] & 1) == 0 || w->shape[2] > SF_CONV3D_MAX_KERNEL ||
+        (b && b->size != (size_t)w->shape[0])) {
+        sf__fail(t, SF_ERR_SHAPE, "%s: input %s (N, Cin, D, H, W) does not fit weight %s (Cout, Cin, k, k, k), k odd <= %d%s",
+                 who, sf_tensor_shape_str(x, sx, sizeof sx), sf_tensor_shape_str(w, sw, sizeof sw),
+                 SF_CONV3D_MAX_KERNEL, b && b->size != (size_t)w->shape[0] ? ", or the bias" : "");
+        return 0;
+    }
+    return 1;
+}
+
+static void sf__conv_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0], *w = nd->in[1], *b = nd->in[2], *y = nd->out;
+    float *gx = sf__grad(t, x), *gw = sf__grad(t, w), *gb = sf__grad(t, b);
+    sf__conv cv;
+    float *col, *wc = NULL, *dwc = NULL, *dyc;
+    size_t total, p0, maxrows = 0;
+    int r, cols, i, co;
+    sf_result res = SF_OK;
+    if (t->error) return;
+    sf__conv_setup(&cv, x, w, nd->i[0]);
+    for (r = 0; r < cv.n_cls; r++) if ((size_t)cv.cls[r].rows > maxrows) maxrows = (size_t)cv.cls[r].rows;
+    cols = sf__conv_block_cols(&cv, (int)maxrows);
+    col = (float *)sf__talloc(t, maxrows * (size_t)cols, sizeof(float));
+    dyc = (float *)sf__talloc(t, (size_t)cv.cout * cols, sizeof(float));
+    if (cv.up) {
+        wc = (float *)sf__talloc(t, (size_t)cv.cout * maxrows, sizeof(float));
+        dwc = (float *)sf__talloc(t, (size_t)cv.cout * maxrows, sizeof(float));
+    }
+    if (!col || !dyc || (cv.up && (!wc || !dwc))) return;
+    cv.x = x->data;
+    cv.dx = gx;
+    total = (size_t)cv.n * cv.q_vol;
+    for (r = 0; r < cv.n_cls && res == SF_OK; r++) {
+        const sf__conv_class *cl = &cv.cls[r];
+        const float *wr = w->data;
+        float *dwr = gw;
+        cv.cl = cl;
+        if (cv.up) {
+            sf__conv_class_weights(&cv, cl, w->data, wc, 0);
+            wr = wc;
+            if (gw) { memset(dwc, 0, sizeof(float) * (size_t)cv.cout * cl->rows); dwr = dwc; }
+        }
+        for (p0 = 0; p0 < total && res == SF_OK; p0 += (size_t)cols) {
+            const float *dy;
+            int ld;
+            cv.p0 = p0;
+            cv.np = total - p0 < (size_t)cols ? (int)(total - p0) : cols;
+            if (sf__conv_direct(&cv)) {
+                dy = y->grad + (p0 / cv.q_vol) * cv.cout * cv.out_vol + p0 % cv.q_vol;
+                ld = (int)cv.out_vol;
+            } else {
+                for (i = 0; i < cv.np; i++) {
+                    size_t o = sf__conv_out_index(&cv, cl, p0 + (size_t)i);
+                    for (co = 0; co < cv.cout; co++) dyc[(size_t)co * cv.np + i] = y->grad[o + (size_t)co * cv.out_vol];
+                }
+                dy = dyc;
+                ld = cv.np;
+            }
+            if (gb)
+                for (co = 0; co < cv.cout; co++) {
+                    const float *d = dy + (size_t)co * ld;
+                    float s = 0.0f;
+                    for (i = 0; i < cv.np; i++) s += d[i];
+                    gb[co] += s;
+                }
+            if (gw) {                                        /* dW (Cout, rows) += dy col^T */
+                cv.col = col;
+                sf__conv_im2col(t->ctx, &cv, sf__im2col_task, cl->rows);
+                res = sf_sgemm(t->ctx, 0, 1, cv.cout, cl->rows, cv.np, 1.0f, dy, ld, col, cv.np, 1.0f, dwr, cl->rows);
+            }
+            if (gx && res == SF_OK) {                        /* dcol (rows, np) = W^T dy, then col2im */
+                res = sf_sgemm(t->ctx, 1, 0, cl->rows, cv.np, cv.cout, 1.0f, wr, cl->rows, dy, ld, 0.0f, col, cv.np);
+                cv.col = col;
+                if (res == SF_OK) sf__conv_im2col(t->ctx, &cv, sf__col2im_task, cv.cin);
+            }
+        }
+        if (cv.up && gw) sf__conv_class_weights(&cv, cl, gw, dwc, 1);
+    }
+    if (res != SF_OK) sf__fail(t, res, "%s", t->ctx->message);
+}
+
+static sf_tensor *sf__conv_op(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor *b, int up)
+{
+    int shape[5], r, cols, i, co;
+    sf__conv cv;
+    sf_tensor *y;
+    float *col, *wc = NULL, *yc;
+    size_t total, p0, maxrows = 0;
+    sf__node *nd;
+    if (!x || !w) return NULL;
+    if (!sf__conv_check(t, up ? "sf_upconv3d" : "sf_conv3d", x, w, b)) return NULL;
+    sf__conv_setup(&cv, x, w, up);
+    shape[0] = cv.n; shape[1] = cv.cout; shape[2] = cv.out[0]; shape[3] = cv.out[1]; shape[4] = cv.out[2];
+    y = sf__new(t, 5, shape);
+    if (!y) return NULL;
+    for (r = 0; r < cv.n_cls; r++) if ((size_t)cv.cls[r].rows > maxrows) maxrows = (size_t)cv.cls[r].rows;
+    cols = sf__conv_block_cols(&cv, (int)maxrows);
+    col = (float *)sf__talloc(t, maxrows * (size_t)cols, sizeof(float));
+    yc = (float *)sf__talloc(t, (size_t)cv.cout * cols, sizeof(float));
+    if (up) wc = (float *)sf__talloc(t, (size_t)cv.cout * maxrows, sizeof(float));
+    if (!col || !yc || (up && !wc)) return NULL;
+    cv.x = x->data;
+    cv.col = col;
+    total = (size_t)cv.n * cv.q_vol;
+    for (r = 0; r < cv.n_cls; r++) {
+        const sf__conv_class *cl = &cv.cls[r];
+        const float *wr = w->data;
+        cv.cl = cl;
+        if (up) { sf__conv_class_weights(&cv, cl, w->data, wc, 0); wr = wc; }
+        for (p0 = 0; p0 < total; p0 += (size_t)cols) {
+            int direct;
+            cv.p0 = p0;
+            cv.np = total - p0 < (size_t)cols ? (int)(total - p0) : cols;
+            direct = sf__conv_direct(&cv);
+            sf__conv_im2col(t->ctx, &cv, sf__im2col_task, cl->rows);
+            if (sf_sgemm(t->ctx, 0, 0, cv.cout, cv.np, cl->rows, 1.0f, wr, cl->rows, col, cv.np, 0.0f,
+                         direct ? y->data + (p0 / cv.q_vol) * cv.cout * cv.out_vol + p0 % cv.q_vol : yc,
+                         direct ? (int)cv.out_vol : cv.np) != SF_OK)
+                return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
+            if (!direct)
+                for (i = 0; i < cv.np; i++) {
+                    size_t o = sf__conv_out_index(&cv, cl, p0 + (size_t)i);
+                    for (co = 0; co < cv.cout; co++) y->data[o + (size_t)co * cv.out_vol] = yc[(size_t)co * cv.np + i];
+                }
+        }
+    }
+    if (b)
+        for (i = 0; i < cv.n; i++)
+            for (co = 0; co < cv.cout; co++) {
+                float *py = y->data + ((size_t)i * cv.cout + co) * cv.out_vol, bv = b->data[co];
+                size_t v;
+                for (v = 0; v < cv.out_vol; v++) py[v] += bv;
+            }
+    nd = sf__record(t, y, sf__conv_backward, x, w, b);
+    if (nd) nd->i[0] = up;
+    return t->error ? NULL : y;
+}
+
+SFDEF sf_tensor *sf_conv3d(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor *b) { return sf__conv_op(t, x, w, b, 0); }
+SFDEF sf_tensor *sf_upconv3d(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor *b) { return sf__conv_op(t, x, w, b, 1); }
+
+/* --- 3-D pooling and un-pooling --------------------------------------------------------------- */
+static void sf__max_pool3d_backward(sf_tape *t, sf__node *nd)
+{
+    float *gx = sf__grad(t, nd->in[0]);
+    const int32_t *arg = (const int32_t *)nd->aux;
+    size_t i, plane_in = (size_t)nd->i[0], plane_out = (size_t)nd->i[1], n = nd->out->size;
+    if (!gx) return;
+    for (i = 0; i < n; i++) gx[(i / plane_out) * plane_in + (size_t)arg[i]] += nd->out->grad[i];
+}
+
+SFDEF sf_tensor *sf_max_pool3d(sf_tape *t, sf_tensor *x)
+{
+    int shape[5], d, h, w, a;
+    size_t plane, in_plane, out_plane, nc, c;
+    sf_tensor *y;
+    int32_t *arg;
+    sf__node *nd;
+    if (!x) return NULL;
+    if (x->ndim != 5 || x->shape[2] < 2 || x->shape[3] < 2 || x->shape[4] < 2) {
+        char sx[64];
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_max_pool3d: input %s is not (N, C, D, H, W) with D, H, W >= 2",
+                                     sf_tensor_shape_str(x, sx, sizeof sx));
+    }
+    shape[0] = x->shape[0]; shape[1] = x->shape[1];
+    for (a = 2; a < 5; a++) shape[a] = x->shape[a] / 2;
+    y = sf__new(t, 5, shape);
+    arg = (int32_t *)sf__talloc(t, y ? y->size : 1, sizeof(int32_t));
+    if (!y || !arg) return NULL;
+    in_plane = (size_t)x->shape[2] * x->shape[3] * x->shape[4];
+    out_plane = (size_t)shape[2] * shape[3] * shape[4];
+    nc = (size_t)shape[0] * shape[1];
+    plane = (size_t)x->shape[3] * x->shape[4];
+    for (c = 0; c < nc; c++) {
+        const float *xp = x->data + c * in_plane;
+        float *yp = y->data + c * out_plane;
+        int32_t *ap = arg + c * out_plane;
+        for (d = 0; d < shape[2]; d++)
+            for (h = 0; h < shape[3]; h++)
+                for (w = 0; w < shape[4]; w++) {
+                    size_t base = (size_t)(2 * d) * plane + (size_t)(2 * h) * x->shape[4] + (size_t)(2 * w), best = base;
+                    int dd, hh, ww;
+                    for (dd = 0; dd < 2; dd++)
+                        for (hh = 0; hh < 2; hh++)
+                            for (ww = 0; ww < 2; ww++) {
+                                size_t o = base + dd * plane + (size_t)hh * x->shape[4] + (size_t)ww;
+                                /* NaN wins, as in PyTorch: it propagates instead of vanishing */
+                                if (xp[o] > xp[best] || (xp[o] != xp[o] && xp[best] == xp[best])) best = o;
+                            }
+                    *yp++ = xp[best];
+                    *ap++ = (int32_t)best;
+                }
+    }
+    nd = sf__record(t, y, sf__max_pool3d_backward, x, NULL, NULL);
+    if (nd) { nd->aux = arg; nd->i[0] = (int)in_plane; nd->i[1] = (int)out_plane; }
+    return t->error ? NULL : y;
+}
+
+/* Visits the corner voxel of every input value: fn(input index, output index). */
+#define SF__UNPOOL_FOR(x, BODY)                                                                       \
+    {                                                                                                 \
+        size_t c_, nc_ = (size_t)(x)->shape[0] * (x)->shape[1];                                       \
+        int D_ = (x)->shape[2], H_ = (x)->shape[3], W_ = (x)->shape[4], d_, h_, w_;                   \
+        size_t ii = 0, in_plane_ = (size_t)D_ * H_ * W_;                                              \
+        for (c_ = 0; c_ < nc_; c_++)                                                                  \
+            for (d_ = 0; d_ < D_; d_++)                                                               \
+                for (h_ = 0; h_ < H_; h_++)                                                           \
+                    for (w_ = 0; w_ < W_; w_++, ii++) {                                               \
+                        size_t oi = c_ * in_plane_ * 8 + ((size_t)(2 * d_) * (2 * H_) + (size_t)(2 * h_)) * (size_t)(2 * W_) + (size_t)(2 * w_); \
+                        BODY                                                                          \
+                    }                                                                                 \
+    }
+
+static void sf__unpool3d_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0];
+    float *gx = sf__grad(t, x);
+    const float *gy = nd->out->grad;
+    if (!gx) return;
+    SF__UNPOOL_FOR(x, { gx[ii] += gy[oi]; })
+}
+
+SFDEF sf_tensor *sf_unpool3d(sf_tape *t, sf_tensor *x)
+{
+    int shape[5], a;
+    sf_tensor *y;
+    if (!x) return NULL;
+    if (x->ndim != 5) {
+        char sx[64];
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_unpool3d: input %s is not (N, C, D, H, W)", sf_tensor_shape_str(x, sx, sizeof sx));
+    }
+    shape[0] = x->shape[0]; shape[1] = x->shape[1];
+    for (a = 2; a < 5; a++) {
+        if (x->shape[a] > (1 << 29)) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_unpool3d: grid too large");
+        shape[a] = 2 * x->shape[a];
+    }
+    y = sf__new(t, 5, shape);
+    if (!y) return NULL;
+    memset(y->data, 0, y->size * sizeof(float));
+    SF__UNPOOL_FOR(x, { y->data[oi] = x->data[ii]; })
+    sf__record(t, y, sf__unpool3d_backward, x, NULL, NULL);
+    return t->error ? NULL : y;
+}
+
+/* --- batch normalization ---------------------------------------------------------------------- */
+/* aux: per channel mean and 1/sqrt(var + eps) of the pass, then x_hat (x->size) */
+static void sf__batchnorm_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *x = nd->in[0], *gamma = nd->in[1], *beta = nd->in[2], *y = nd->out;
+    float *gx = sf__grad(t, x), *gg = sf__grad(t, gamma), *gbeta = sf__grad(t, beta);
+    const float *stat = (const float *)nd->aux, *xhat = stat + 2 * (size_t)nd->i[0];
+    int C = nd->i[0], training = nd->i[1], n = x->shape[0], i, c;
+    size_t inner = x->size / ((size_t)n * (size_t)C), m = (size_t)n * inner, v;
+    for (c = 0; c < C; c++) {
+        double sdy = 0.0, sdyx = 0.0;
+        float g = gamma ? gamma->data[c] : 1.0f, istd = stat[C + c];
+        for (i = 0; i < n; i++) {
+            const float *dy = y->grad + ((size_t)i * C + c) * inner, *xh = xhat + ((size_t)i * C + c) * inner;
+            for (v = 0; v < inner; v++) { sdy += dy[v]; sdyx += (double)dy[v] * xh[v]; }
+        }
+        if (gg) gg[c] += (float)sdyx;
+        if (gbeta) gbeta[c] += (float)sdy;
+        if (!gx) continue;
+        {
+            /* training: dx = g istd (dy - mean(dy) - x_hat mean(dy x_hat)); inference: g istd dy */
+            float k = g * istd, mdy = training ? (float)(sdy / (double)m) : 0.0f, mdyx = training ? (float)(sdyx / (double)m) : 0.0f;
+            for (i = 0; i < n; i++) {
+                const float *dy = y->grad + ((size_t)i * C + c) * inner, *xh = xhat + ((size_t)i * C + c) * inner;
+                float *d = gx + ((size_t)i * C + c) * inner;
+                for (v = 0; v < inner; v++) d[v] += k * (dy[v] - mdy - xh[v] * mdyx);
+            }
+        }
+    }
+}
+
+SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_tensor *beta,
+                              sf_tensor *running_mean, sf_tensor *running_var, const sf_batchnorm_options *opts)
+{
+    sf_batchnorm_options o;
+    sf_tensor *y;
+    float *stat, *xhat;
+    int C, n, i, c;
+    size_t inner, m, v;
+    sf__node *nd;
+    if (!x) return NULL;
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (o.momentum == 0.0f) o.momentum = 0.1f;
+    else if (o.momentum < 0.0f) o.momentum = 0.0f;
+    if (o.eps <= 0.0f) o.eps = 1e-5f;
+    C = x->ndim >= 2 ? x->shape[1] : 0;
+    if (x->ndim < 2 || C < 1 || x->shape[0] < 1 || (gamma && gamma->size != (size_t)C) || (beta && beta->size != (size_t)C) ||
+        (running_mean && running_mean->size != (size_t)C) || (running_var && running_var->size != (size_t)C) ||
+        (!o.training && (!running_mean || !running_var))) {
+        char sx[64];
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_batchnorm: input %s is not (N, C, ...) with C-sized gamma/beta/running "
+                                     "statistics (inference needs the running statistics)", sf_tensor_shape_str(x, sx, sizeof sx));
+    }
+    n = x->shape[0];
+    inner = x->size / ((size_t)n * (size_t)C);
+    m = (size_t)n * inner;
+    if (o.training && m < 2)
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_batchnorm: training needs more than one value per channel (got %lu)", (unsigned long)m);
+    y = sf__new_like(t, x);
+    stat = (float *)sf__talloc(t, 2 * (size_t)C + x->size, sizeof(float));
+    if (!y || !stat) return NULL;
+    xhat = stat + 2 * (size_t)C;
+    for (c = 0; c < C; c++) {
+        double mean, var;
+        float g = gamma ? gamma->data[c] : 1.0f, bb = beta ? beta->data[c] : 0.0f, fm, istd;
+        if (o.training) {
+            double s = 0.0, ss = 0.0;
+            for (i = 0; i < n; i++) {
+                const float *px = x->data + ((size_t)i * C + c) * inner;
+                for (v = 0; v < inner; v++) s += px[v];
+            }
+            mean = s / (double)m;
+            for (i = 0; i < n; i++) {   /* two passes: no cancellation for data far from 0 */
+                const float *px = x->data + ((size_t)i * C + c) * inner;
+                for (v = 0; v < inner; v++) { double d = px[v] - mean; ss += d * d; }
+            }
+            var = ss / (double)m;
+            if (running_mean) running_mean->data[c] = (1.0f - o.momentum) * running_mean->data[c] + o.momentum * (float)mean;
+            if (running_var) running_var->data[c] = (1.0f - o.momentum) * running_var->data[c] + o.momentum * (float)(ss / (double)(m - 1));
+        } else {
+            mean = running_mean->data[c];
+            var = running_var->data[c];
+        }
+        fm = (float)mean;
+        istd = (float)(1.0 / sqrt(var + o.eps));
+        stat[c] = fm;
+        stat[C + c] = istd;
+        for (i = 0; i < n; i++) {
+            const float *px = x->data + ((size_t)i * C + c) * inner;
+            float *py = y->data + ((size_t)i * C + c) * inner, *ph = xhat + ((size_t)i * C + c) * inner;
+            for (v = 0; v < inner; v++) { ph[v] = (px[v] - fm) * istd; py[v] = g * ph[v] + bb; }
+        }
+    }
+    nd = sf__record(t, y, sf__batchnorm_backward, x, gamma, beta);
+    if (nd) { nd->aux = stat; nd->i[0] = C; nd->i[1] = o.training; }
     return t->error ? NULL : y;
 }
 
