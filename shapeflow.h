@@ -2833,6 +2833,420 @@ static int sf__conv_direct(const sf__conv *cv)
     return !cv->up && cv->p0 / cv->q_vol == (cv->p0 + (size_t)cv->np - 1) / cv->q_vol;
 }
 
+#if SF__AVX512
+/* --- direct convolution (AVX-512) ------------------------------------------------------------
+   The im2col matrix is never formed: the input is copied once into a zero-padded grid, where
+   every tap of every voxel is a fixed offset (shift[row]) from the voxel's own padded position.
+   Forward and dx: the GEMM micro-kernel reads its 14 "A rows" (14 voxels) straight from the
+   padded input, op(B) is W^T in 32-wide panels of output channels. dW: the 14 A rows are 14
+   rows (channel, tap) of W and k runs over voxels, op(B) is dy^T. With at most 4 output
+   channels the 32-wide panels would be mostly padding, so two kernels vectorize over voxels
+   along the grid's lines instead. Every task owns a fixed set of outputs and sums them in a
+   fixed order: the same bits for any thread count. */
+typedef struct sf__dconv {
+    const float *xp;             /* (N, C, P) padded input, P = pd[0] * pd[1] * pd[2] */
+    int pd[3], lo[3];            /* padded dims and the padding before the first voxel */
+    size_t pvol;
+    int cin, n, q[3];            /* channels of xp; the grid the voxels run over */
+    size_t q_vol;
+    int rows, n_panels;
+    int *shift;                  /* (rows) offset of each (channel, tap) row in xp */
+    int *woff;                   /* (rows) its offset in a (Cin, k, k, k) block of W */
+    float *bpack;                /* forward/dx: (n_panels, rows, 32); dW: (n_panels, kc, 32) */
+    float *y;                    /* (N, cout, out): voxel q goes to q * step + r */
+    int cout, out[3], step, r[3];
+    size_t out_vol;
+    int accumulate;              /* add to y instead of storing */
+    const float *g;              /* small kernels: (N, cout, q) compact input (dy for dW) */
+    float *dw;                   /* dW target (cout, cin * k^3) */
+    size_t w_stride;             /* cin * k^3 */
+    const int *vsh;              /* dW: voxel offsets in xp of the current block */
+    int kc, n_groups, n_tasks, vpl;
+} sf__dconv;
+
+static void sf__dconv_kernel(int kc, const float *const *rp, const int *sh, const float *b, float *tile)
+{
+    const float *r0 = rp[0], *r1 = rp[1], *r2 = rp[2], *r3 = rp[3], *r4 = rp[4], *r5 = rp[5], *r6 = rp[6],
+                *r7 = rp[7], *r8 = rp[8], *r9 = rp[9], *r10 = rp[10], *r11 = rp[11], *r12 = rp[12], *r13 = rp[13];
+    int k;
+#define SF__AT_SHIFT(i) r##i[sh[k]]
+    SF__K_TILE(SF__AT_SHIFT, (void)0)
+#undef SF__AT_SHIFT
+}
+
+/* Voxel v of the (N, q) grid: its offset in xp and in y (channel 0). */
+static void sf__dconv_voxel(const sf__dconv *dc, size_t v, size_t *xo, size_t *yo)
+{
+    size_t n = v / dc->q_vol, s = v % dc->q_vol;
+    size_t qw = s % (size_t)dc->q[2], qh = (s / (size_t)dc->q[2]) % (size_t)dc->q[1], qd = s / ((size_t)dc->q[2] * dc->q[1]);
+    *xo = n * (size_t)dc->cin * dc->pvol + ((qd + (size_t)dc->lo[0]) * (size_t)dc->pd[1] + qh + (size_t)dc->lo[1]) * (size_t)dc->pd[2] +
+          qw + (size_t)dc->lo[2];
+    *yo = n * (size_t)dc->cout * dc->out_vol +
+          ((qd * dc->step + (size_t)dc->r[0]) * (size_t)dc->out[1] + qh * dc->step + (size_t)dc->r[1]) * (size_t)dc->out[2] +
+          qw * dc->step + (size_t)dc->r[2];
+}
+
+/* forward / dx, 14 voxels x 32 output channels per tile */
+static void sf__dconv_task(void *arg, int task)
+{
+    const sf__dconv *dc = (const sf__dconv *)arg;
+    int g0 = (int)((long long)dc->n_groups * task / dc->n_tasks), g1 = (int)((long long)dc->n_groups * (task + 1) / dc->n_tasks);
+    size_t total = (size_t)dc->n * dc->q_vol;
+    int g, kb, p, i, j;
+    float tile[14 * 32];
+    for (kb = 0; kb < dc->rows; kb += SF__KC) {
+        int kc = dc->rows - kb < SF__KC ? dc->rows - kb : SF__KC, first = kb == 0;
+        for (g = g0; g < g1; g++) {
+            const float *rp[14];
+            size_t yi[14], xo;
+            int h = 0;
+            for (i = 0; i < 14; i++) {
+                size_t v = (size_t)g * 14 + (size_t)i;
+                if (v >= total) { rp[i] = rp[0]; continue; }   /* the last group repeats a voxel, discarded */
+                sf__dconv_voxel(dc, v, &xo, &yi[i]);
+                rp[i] = dc->xp + xo;
+                h++;
+            }
+            for (p = 0; p < dc->n_panels; p++) {
+                int c0 = p * 32, w = dc->cout - c0 < 32 ? dc->cout - c0 : 32;
+                sf__dconv_kernel(kc, rp, dc->shift + kb, dc->bpack + ((size_t)p * dc->rows + (size_t)kb) * 32, tile);
+                for (j = 0; j < w; j++) {
+                    float *yc = dc->y + (size_t)(c0 + j) * dc->out_vol;
+                    const float *tc = tile + j;
+                    if (!first || dc->accumulate) for (i = 0; i < h; i++) yc[yi[i]] += tc[i * 32];
+                    else for (i = 0; i < h; i++) yc[yi[i]] = tc[i * 32];
+                }
+            }
+        }
+    }
+}
+
+/* forward with at most 4 output channels: 6 vectors of 16 voxels along lines x 4 channels.
+   Writes the compact (N, cout, q) grid dc->y (the caller scatters when step is 2). */
+#define SF__SMALL_V 6
+static void sf__dconv_small_task(void *arg, int task)
+{
+    const sf__dconv *dc = (const sf__dconv *)arg;
+    size_t n_vec = (size_t)dc->n * dc->q[0] * dc->q[1] * (size_t)dc->vpl;
+    size_t g0 = n_vec * (size_t)task / (size_t)dc->n_tasks, g1 = n_vec * (size_t)(task + 1) / (size_t)dc->n_tasks, g;
+    const float *wt = dc->bpack;          /* (rows, 4) */
+    /* rows in blocks of whole channels whose padded planes stay in L2 (~512 KB), all voxels
+       per block: without it every 6 vectors would stream the whole input */
+    int taps = dc->rows / dc->cin, cb = (int)(((size_t)1 << 17) / dc->pvol), kb;
+    if (cb < 1) cb = 1;
+    if (taps < 1) taps = 1;
+    for (kb = 0; kb == 0 || kb < dc->rows; kb += cb * taps)
+    for (g = g0; g < g1; g += SF__SMALL_V) {
+        int k1 = dc->rows - kb < cb * taps ? dc->rows : kb + cb * taps;
+        __m512 acc[SF__SMALL_V][4];
+        const float *pv[SF__SMALL_V];
+        float *yv[SF__SMALL_V];
+        __mmask16 mk[SF__SMALL_V];
+        int nv = g1 - g < SF__SMALL_V ? (int)(g1 - g) : SF__SMALL_V, j, c, k;
+        for (j = 0; j < SF__SMALL_V; j++) {
+            size_t vec = g + (size_t)(j < nv ? j : 0), line = vec / (size_t)dc->vpl, n = line / ((size_t)dc->q[0] * dc->q[1]);
+            size_t lq = line % ((size_t)dc->q[0] * dc->q[1]), qd = lq / (size_t)dc->q[1], qh = lq % (size_t)dc->q[1];
+            int w0 = (int)(vec % (size_t)dc->vpl) * 16, len = dc->q[2] - w0 < 16 ? dc->q[2] - w0 : 16;
+            pv[j] = dc->xp + n * (size_t)dc->cin * dc->pvol + ((qd + (size_t)dc->lo[0]) * (size_t)dc->pd[1] + qh + (size_t)dc->lo[1]) * (size_t)dc->pd[2] +
+                    (size_t)(w0 + dc->lo[2]);
+            yv[j] = dc->y + n * (size_t)dc->cout * dc->q_vol + lq * (size_t)dc->q[2] + (size_t)w0;
+            mk[j] = (__mmask16)(j < nv ? (len >= 16 ? 0xFFFF : (1u << len) - 1) : 0);
+            for (c = 0; c < 4; c++)
+                acc[j][c] = kb && c < dc->cout ? _mm512_maskz_loadu_ps(mk[j], yv[j] + (size_t)c * dc->q_vol) : _mm512_setzero_ps();
+        }
+        {
+            /* named registers: an indexed accumulator array would live in memory */
+            __m512 a00 = acc[0][0], a01 = acc[0][1], a02 = acc[0][2], a03 = acc[0][3], a10 = acc[1][0], a11 = acc[1][1];
+            __m512 a12 = acc[1][2], a13 = acc[1][3], a20 = acc[2][0], a21 = acc[2][1], a22 = acc[2][2], a23 = acc[2][3];
+            __m512 a30 = acc[3][0], a31 = acc[3][1], a32 = acc[3][2], a33 = acc[3][3], a40 = acc[4][0], a41 = acc[4][1];
+            __m512 a42 = acc[4][2], a43 = acc[4][3], a50 = acc[5][0], a51 = acc[5][1], a52 = acc[5][2], a53 = acc[5][3];
+            const float *p0 = pv[0], *p1 = pv[1], *p2 = pv[2], *p3 = pv[3], *p4 = pv[4], *p5 = pv[5];
+            __mmask16 m0 = mk[0], m1 = mk[1], m2 = mk[2], m3 = mk[3], m4 = mk[4], m5 = mk[5];
+            for (k = kb; k < k1; k++) {
+                const float *wk = wt + (size_t)k * 4;
+                __m512 w0 = _mm512_set1_ps(wk[0]), w1 = _mm512_set1_ps(wk[1]), w2 = _mm512_set1_ps(wk[2]), w3 = _mm512_set1_ps(wk[3]);
+                int s = dc->shift[k];
+#define SF__SMALL_STEP(j)                                                                             \
+                { __m512 xv = _mm512_maskz_loadu_ps(m##j, p##j + s);                                   \
+                  a##j##0 = _mm512_fmadd_ps(xv, w0, a##j##0); a##j##1 = _mm512_fmadd_ps(xv, w1, a##j##1); \
+                  a##j##2 = _mm512_fmadd_ps(xv, w2, a##j##2); a##j##3 = _mm512_fmadd_ps(xv, w3, a##j##3); }
+                SF__SMALL_STEP(0) SF__SMALL_STEP(1) SF__SMALL_STEP(2) SF__SMALL_STEP(3) SF__SMALL_STEP(4) SF__SMALL_STEP(5)
+#undef SF__SMALL_STEP
+            }
+            acc[0][0] = a00; acc[0][1] = a01; acc[0][2] = a02; acc[0][3] = a03; acc[1][0] = a10; acc[1][1] = a11;
+            acc[1][2] = a12; acc[1][3] = a13; acc[2][0] = a20; acc[2][1] = a21; acc[2][2] = a22; acc[2][3] = a23;
+            acc[3][0] = a30; acc[3][1] = a31; acc[3][2] = a32; acc[3][3] = a33; acc[4][0] = a40; acc[4][1] = a41;
+            acc[4][2] = a42; acc[4][3] = a43; acc[5][0] = a50; acc[5][1] = a51; acc[5][2] = a52; acc[5][3] = a53;
+        }
+        for (j = 0; j < nv; j++)
+            for (c = 0; c < dc->cout; c++) _mm512_mask_storeu_ps(yv[j] + (size_t)c * dc->q_vol, mk[j], acc[j][c]);
+    }
+}
+
+/* dW, 14 rows of W x 32 output channels per tile, k over the voxels of one block */
+static void sf__dconv_dw_task(void *arg, int task)
+{
+    const sf__dconv *dc = (const sf__dconv *)arg;
+    int n_rg = (dc->rows + 13) / 14, g0 = (int)((long long)n_rg * task / dc->n_tasks), g1 = (int)((long long)n_rg * (task + 1) / dc->n_tasks);
+    int g, p, i, j;
+    float tile[14 * 32];
+    for (g = g0; g < g1; g++) {
+        const float *rp[14];
+        int h = dc->rows - g * 14 < 14 ? dc->rows - g * 14 : 14;
+        for (i = 0; i < 14; i++) rp[i] = dc->xp + dc->shift[g * 14 + (i < h ? i : 0)];
+        for (p = 0; p < dc->n_panels; p++) {
+            int c0 = p * 32, w = dc->cout - c0 < 32 ? dc->cout - c0 : 32;
+            sf__dconv_kernel(dc->kc, rp, dc->vsh, dc->bpack + (size_t)p * dc->kc * 32, tile);
+            for (i = 0; i < h; i++) {
+                float *d = dc->dw + (size_t)dc->woff[g * 14 + i] + (size_t)c0 * dc->w_stride;
+                for (j = 0; j < w; j++) d[(size_t)j * dc->w_stride] += tile[i * 32 + j];
+            }
+        }
+    }
+}
+
+/* dW with at most 4 output channels: 6 rows x 4 channels of 16-lane partial sums over the
+   voxels, reduced at the end; g is the compact (N, cout, q) dy. */
+static void sf__dconv_dw_small_task(void *arg, int task)
+{
+    const sf__dconv *dc = (const sf__dconv *)arg;
+    int n_rg = (dc->rows + SF__SMALL_V - 1) / SF__SMALL_V;
+    int g0 = (int)((long long)n_rg * task / dc->n_tasks), g1 = (int)((long long)n_rg * (task + 1) / dc->n_tasks), g, j, c;
+    size_t n_lines = (size_t)dc->n * dc->q[0] * dc->q[1], line;
+    for (g = g0; g < g1; g++) {
+        __m512 acc[SF__SMALL_V][4];
+        int nr = dc->rows - g * SF__SMALL_V < SF__SMALL_V ? dc->rows - g * SF__SMALL_V : SF__SMALL_V;
+        const float *rp[SF__SMALL_V];
+        __m512 a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23, a30, a31, a32, a33, a40, a41, a42, a43, a50, a51, a52, a53;
+        const float *r0, *r1, *r2, *r3, *r4, *r5;
+        for (j = 0; j < SF__SMALL_V; j++) rp[j] = dc->xp + dc->shift[g * SF__SMALL_V + (j < nr ? j : 0)];
+        r0 = rp[0]; r1 = rp[1]; r2 = rp[2]; r3 = rp[3]; r4 = rp[4]; r5 = rp[5];
+        a00 = a01 = a02 = a03 = a10 = a11 = a12 = a13 = a20 = a21 = a22 = a23 = _mm512_setzero_ps();
+        a30 = a31 = a32 = a33 = a40 = a41 = a42 = a43 = a50 = a51 = a52 = a53 = _mm512_setzero_ps();
+        for (line = 0; line < n_lines; line++) {
+            size_t n = line / ((size_t)dc->q[0] * dc->q[1]), lq = line % ((size_t)dc->q[0] * dc->q[1]);
+            size_t qd = lq / (size_t)dc->q[1], qh = lq % (size_t)dc->q[1];
+            size_t xo = n * (size_t)dc->cin * dc->pvol + ((qd + (size_t)dc->lo[0]) * (size_t)dc->pd[1] + qh + (size_t)dc->lo[1]) * (size_t)dc->pd[2] +
+                        (size_t)dc->lo[2];
+            const float *gl = dc->g + n * (size_t)dc->cout * dc->q_vol + lq * (size_t)dc->q[2];
+            int w0;
+            for (w0 = 0; w0 < dc->q[2]; w0 += 16) {
+                int len = dc->q[2] - w0 < 16 ? dc->q[2] - w0 : 16;
+                __mmask16 mk = (__mmask16)(len >= 16 ? 0xFFFF : (1u << len) - 1);
+                __m512 d0 = _mm512_maskz_loadu_ps(mk, gl + w0);
+                __m512 d1 = dc->cout > 1 ? _mm512_maskz_loadu_ps(mk, gl + dc->q_vol + w0) : _mm512_setzero_ps();
+                __m512 d2 = dc->cout > 2 ? _mm512_maskz_loadu_ps(mk, gl + 2 * dc->q_vol + w0) : _mm512_setzero_ps();
+                __m512 d3 = dc->cout > 3 ? _mm512_maskz_loadu_ps(mk, gl + 3 * dc->q_vol + w0) : _mm512_setzero_ps();
+#define SF__SMALL_STEP(j)                                                                             \
+                { __m512 xv = _mm512_maskz_loadu_ps(mk, r##j + xo + (size_t)w0);                       \
+                  a##j##0 = _mm512_fmadd_ps(xv, d0, a##j##0); a##j##1 = _mm512_fmadd_ps(xv, d1, a##j##1); \
+                  a##j##2 = _mm512_fmadd_ps(xv, d2, a##j##2); a##j##3 = _mm512_fmadd_ps(xv, d3, a##j##3); }
+                SF__SMALL_STEP(0) SF__SMALL_STEP(1) SF__SMALL_STEP(2) SF__SMALL_STEP(3) SF__SMALL_STEP(4) SF__SMALL_STEP(5)
+#undef SF__SMALL_STEP
+            }
+        }
+        acc[0][0] = a00; acc[0][1] = a01; acc[0][2] = a02; acc[0][3] = a03; acc[1][0] = a10; acc[1][1] = a11;
+        acc[1][2] = a12; acc[1][3] = a13; acc[2][0] = a20; acc[2][1] = a21; acc[2][2] = a22; acc[2][3] = a23;
+        acc[3][0] = a30; acc[3][1] = a31; acc[3][2] = a32; acc[3][3] = a33; acc[4][0] = a40; acc[4][1] = a41;
+        acc[4][2] = a42; acc[4][3] = a43; acc[5][0] = a50; acc[5][1] = a51; acc[5][2] = a52; acc[5][3] = a53;
+        for (j = 0; j < nr; j++)
+            for (c = 0; c < dc->cout; c++)
+                dc->dw[(size_t)c * dc->w_stride + (size_t)dc->woff[g * SF__SMALL_V + j]] += _mm512_cvtss_f32(sf__v_allsum(acc[j][c]));
+    }
+}
+
+/* Copies grid positions q * step + r of src (N, C, sdims) into a zero-padded (N, C, pd). */
+typedef struct sf__dpad {
+    const float *src;
+    float *dst;
+    int sd[3], step, r[3], q[3], pd[3], lo[3];
+} sf__dpad;
+
+static void sf__dpad_task(void *arg, int task)
+{
+    const sf__dpad *pp = (const sf__dpad *)arg;
+    size_t pvol = (size_t)pp->pd[0] * pp->pd[1] * pp->pd[2], svol = (size_t)pp->sd[0] * pp->sd[1] * pp->sd[2];
+    const float *s = pp->src + (size_t)task * svol;
+    float *d = pp->dst + (size_t)task * pvol;
+    int a, b, c;
+    if (pvol != (size_t)pp->q[0] * pp->q[1] * pp->q[2]) memset(d, 0, sizeof(float) * pvol);
+    for (a = 0; a < pp->q[0]; a++)
+        for (b = 0; b < pp->q[1]; b++) {
+            const float *sl = s + ((size_t)(a * pp->step + pp->r[0]) * pp->sd[1] + (size_t)(b * pp->step + pp->r[1])) * pp->sd[2] + pp->r[2];
+            float *dl = d + ((size_t)(a + pp->lo[0]) * pp->pd[1] + (size_t)(b + pp->lo[1])) * pp->pd[2] + pp->lo[2];
+            if (pp->step == 1) memcpy(dl, sl, sizeof(float) * (size_t)pp->q[2]);
+            else for (c = 0; c < pp->q[2]; c++) dl[c] = sl[(size_t)c * pp->step];
+        }
+}
+
+/* Padded copy of n * c planes: src positions q * step + r, with lo/hi padding (0 for none). */
+static float *sf__dconv_pad(sf_tape *t, const float *src, int planes, const int sdims[3], int step, const int r[3],
+                            const int q[3], const int lo[3], const int pd[3])
+{
+    sf__dpad pp;
+    int a;
+    memset(&pp, 0, sizeof pp);
+    for (a = 0; a < 3; a++) { pp.sd[a] = sdims[a]; pp.r[a] = r[a]; pp.q[a] = q[a]; pp.pd[a] = pd[a]; pp.lo[a] = lo[a]; }
+    pp.src = src;
+    pp.step = step;
+    pp.dst = (float *)sf__talloc(t, (size_t)planes * pd[0] * pd[1] * pd[2], sizeof(float));
+    if (pp.dst) sf_parallel_run(t->ctx, planes, sf__dpad_task, &pp);
+    return pp.dst;
+}
+
+/* Sets up a class for the direct kernels: the padded copy of src (its channels read at
+   positions q * sstep + sr), the row shifts (taps negated for dx) and W offsets. */
+static int sf__dconv_prepare(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl, int transposed,
+                             const float *src, const int sdims[3], int sstep, const int sr[3], sf__dconv *dc)
+{
+    int a, j, row, ci, jd, jh, jw, sg = transposed ? -1 : 1;
+    size_t kk = (size_t)cv->k * cv->k * cv->k;
+    memset(dc, 0, sizeof *dc);
+    for (a = 0; a < 3; a++) {
+        int mn = 0, mx = 0;
+        for (j = 0; j < cl->ntap[a]; j++) {
+            int o = sg * cl->off[a][j];
+            if (o < mn) mn = o;
+            if (o > mx) mx = o;
+        }
+        dc->lo[a] = -mn;
+        dc->q[a] = cv->q[a];
+        dc->pd[a] = cv->q[a] + mx - mn;
+    }
+    dc->pvol = (size_t)dc->pd[0] * dc->pd[1] * dc->pd[2];
+    dc->q_vol = cv->q_vol;
+    dc->cin = transposed ? cv->cout : cv->cin;
+    dc->n = cv->n;
+    dc->rows = dc->cin * cl->taps;
+    dc->vpl = (cv->q[2] + 15) / 16;
+    dc->xp = sf__dconv_pad(t, src, cv->n * dc->cin, sdims, sstep, sr, dc->q, dc->lo, dc->pd);
+    dc->shift = (int *)sf__talloc(t, (size_t)(dc->rows ? dc->rows : 1), sizeof(int));
+    dc->woff = (int *)sf__talloc(t, (size_t)(dc->rows ? dc->rows : 1), sizeof(int));
+    if (!dc->xp || !dc->shift || !dc->woff) return 0;
+    row = 0;
+    for (ci = 0; ci < dc->cin; ci++)
+        for (jd = 0; jd < cl->ntap[0]; jd++)
+            for (jh = 0; jh < cl->ntap[1]; jh++)
+                for (jw = 0; jw < cl->ntap[2]; jw++, row++) {
+                    dc->shift[row] = (int)((size_t)ci * dc->pvol) +
+                                     (sg * cl->off[0][jd] * dc->pd[1] + sg * cl->off[1][jh]) * dc->pd[2] + sg * cl->off[2][jw];
+                    dc->woff[row] = (int)((size_t)ci * kk + ((size_t)cl->tap[0][jd] * cv->k + cl->tap[1][jh]) * cv->k + cl->tap[2][jw]);
+                }
+    return 1;
+}
+
+/* The padded input's offsets must fit an int. */
+static int sf__dconv_fits(const sf__conv *cv)
+{
+    double pv = (double)(cv->q[0] + cv->k) * (cv->q[1] + cv->k) * (cv->q[2] + cv->k);
+    return pv * (double)cv->n * (double)(cv->cin > cv->cout ? cv->cin : cv->cout) < 2e9;
+}
+
+/* Forward (transposed = 0: x -> y) or dx (transposed = 1: dy -> dx, accumulated) of a class. */
+static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl, int transposed,
+                         const float *src, const float *w, float *dst)
+{
+    static const int zero3[3] = {0, 0, 0};
+    sf__dconv dc;
+    int a, j, row, p;
+    size_t kk = (size_t)cv->k * cv->k * cv->k;
+    if (transposed) { if (!sf__dconv_prepare(t, cv, cl, 1, src, cv->out, cv->step, cl->r, &dc)) return 0; }
+    else if (!sf__dconv_prepare(t, cv, cl, 0, src, cv->in, 1, zero3, &dc)) return 0;
+    dc.cout = transposed ? cv->cin : cv->cout;
+    dc.step = transposed ? 1 : cv->step;
+    for (a = 0; a < 3; a++) { dc.out[a] = transposed ? cv->in[a] : cv->out[a]; dc.r[a] = transposed ? 0 : cl->r[a]; }
+    dc.out_vol = (size_t)dc.out[0] * dc.out[1] * dc.out[2];
+    dc.y = dst;
+    dc.accumulate = transposed;
+    if (!transposed && dc.cout <= 4) {
+        /* small output: W^T as (rows, 4); compact result scattered to its class positions */
+        float *yc = cv->step == 1 ? dst : (float *)sf__talloc(t, (size_t)cv->n * dc.cout * cv->q_vol, sizeof(float));
+        dc.bpack = (float *)sf__talloc(t, (size_t)(dc.rows ? dc.rows : 1) * 4, sizeof(float));
+        if (!yc || !dc.bpack) return 0;
+        for (row = 0; row < dc.rows; row++)
+            for (j = 0; j < 4; j++) dc.bpack[(size_t)row * 4 + j] = j < dc.cout ? w[(size_t)j * cv->cin * kk + (size_t)dc.woff[row]] : 0.0f;
+        dc.y = yc;
+        dc.n_tasks = t->ctx->parallel_for ? 32 : 1;
+        sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_small_task, &dc);
+        if (cv->step != 1) {
+            size_t v, yo, xo;
+            int c;
+            for (v = 0; v < (size_t)cv->n * cv->q_vol; v++) {
+                sf__dconv_voxel(&dc, v, &xo, &yo);
+                for (c = 0; c < dc.cout; c++)
+                    dst[yo + (size_t)c * dc.out_vol] = yc[(v / cv->q_vol * (size_t)dc.cout + (size_t)c) * cv->q_vol + v % cv->q_vol];
+            }
+        }
+        return 1;
+    }
+    dc.n_panels = (dc.cout + 31) / 32;
+    dc.bpack = (float *)sf__talloc(t, (size_t)dc.n_panels * (dc.rows ? dc.rows : 1) * 32, sizeof(float));
+    if (!dc.bpack) return 0;
+    for (row = 0; row < dc.rows; row++) {
+        int ci = row / cl->taps;
+        size_t tap = (size_t)dc.woff[row] - (size_t)ci * kk;
+        for (p = 0; p < dc.n_panels; p++) {
+            float *b = dc.bpack + ((size_t)p * dc.rows + (size_t)row) * 32;
+            for (j = 0; j < 32; j++) {
+                int co = p * 32 + j;
+                /* forward: b(row = (ci, tap), co) = W[co, ci, tap]; dx: the rows run over W's
+                   output channels and the columns over its inputs */
+                b[j] = co >= dc.cout ? 0.0f : transposed ? w[((size_t)ci * cv->cin + (size_t)co) * kk + tap]
+                                                         : w[((size_t)co * cv->cin + (size_t)ci) * kk + tap];
+            }
+        }
+    }
+    dc.n_groups = (int)(((size_t)cv->n * cv->q_vol + 13) / 14);
+    dc.n_tasks = t->ctx->parallel_for ? (dc.n_groups < 64 ? dc.n_groups : 64) : 1;
+    sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_task, &dc);
+    return 1;
+}
+
+/* dW += sum over voxels of dy (class positions) x the padded input at each row's tap. */
+static int sf__dconv_dw(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl, const float *x, const float *dy, float *dw)
+{
+    static const int zero3[3] = {0, 0, 0};
+    sf__dconv dc;
+    size_t total = (size_t)cv->n * cv->q_vol, v0, v, xo, yo;
+    int a, j, c;
+    if (!sf__dconv_prepare(t, cv, cl, 0, x, cv->in, 1, zero3, &dc)) return 0;
+    dc.cout = cv->cout;
+    dc.step = cv->step;
+    for (a = 0; a < 3; a++) { dc.out[a] = cv->out[a]; dc.r[a] = cl->r[a]; }
+    dc.out_vol = cv->out_vol;
+    dc.dw = dw;
+    dc.w_stride = (size_t)cv->cin * cv->k * cv->k * cv->k;
+    if (dc.rows == 0) return 1;
+    if (dc.cout <= 4) {
+        /* dy of the class as a compact (N, cout, q) grid */
+        dc.g = cv->step == 1 ? dy : sf__dconv_pad(t, dy, cv->n * dc.cout, cv->out, cv->step, cl->r, cv->q, zero3, cv->q);
+        if (!dc.g) return 0;
+        dc.n_tasks = t->ctx->parallel_for ? 32 : 1;
+        sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_dw_small_task, &dc);
+        return 1;
+    }
+    dc.n_panels = (dc.cout + 31) / 32;
+    dc.bpack = (float *)sf__talloc(t, (size_t)dc.n_panels * SF__KC * 32, sizeof(float));
+    dc.vsh = (int *)sf__talloc(t, SF__KC, sizeof(int));
+    if (!dc.bpack || !dc.vsh) return 0;
+    dc.n_tasks = t->ctx->parallel_for ? ((dc.rows + 13) / 14 < 32 ? (dc.rows + 13) / 14 : 32) : 1;
+    for (v0 = 0; v0 < total; v0 += SF__KC) {
+        int *vsh = (int *)dc.vsh;
+        dc.kc = total - v0 < SF__KC ? (int)(total - v0) : SF__KC;
+        for (v = 0; v < (size_t)dc.kc; v++) {
+            sf__dconv_voxel(&dc, v0 + v, &xo, &yo);
+            vsh[v] = (int)xo;
+            for (j = 0; j < dc.n_panels * 32; j++) {
+                c = j;
+                dc.bpack[((size_t)(j / 32) * dc.kc + v) * 32 + (size_t)(j % 32)] = c < dc.cout ? dy[yo + (size_t)c * dc.out_vol] : 0.0f;
+            }
+        }
+        sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_dw_task, &dc);
+    }
+    return 1;
+}
+#endif
+
 static int sf__conv_check(sf_tape *t, const char *who, sf_tensor *x, sf_tensor *w, sf_tensor *b)
 {
     char sx[64], sw[64];
@@ -2870,11 +3284,28 @@ static void sf__conv_backward(sf_tape *t, sf__node *nd)
     cv.x = x->data;
     cv.dx = gx;
     total = (size_t)cv.n * cv.q_vol;
+    if (gb)
+        for (i = 0; i < cv.n; i++)
+            for (co = 0; co < cv.cout; co++) {
+                const float *d = y->grad + ((size_t)i * cv.cout + co) * cv.out_vol;
+                float s = 0.0f;
+                for (p0 = 0; p0 < cv.out_vol; p0++) s += d[p0];
+                gb[co] += s;
+            }
     for (r = 0; r < cv.n_cls && res == SF_OK; r++) {
         const sf__conv_class *cl = &cv.cls[r];
         const float *wr = w->data;
         float *dwr = gw;
+        int im2col_dx = gx != NULL;
         cv.cl = cl;
+#if SF__AVX512
+        if (sf__dconv_fits(&cv)) {
+            if ((gx && !sf__dconv_run(t, &cv, cl, 1, y->grad, w->data, gx)) ||
+                (gw && !sf__dconv_dw(t, &cv, cl, x->data, y->grad, gw)))
+                return;
+            continue;
+        }
+#endif
         if (cv.up) {
             sf__conv_class_weights(&cv, cl, w->data, wc, 0);
             wr = wc;
@@ -2896,19 +3327,12 @@ static void sf__conv_backward(sf_tape *t, sf__node *nd)
                 dy = dyc;
                 ld = cv.np;
             }
-            if (gb)
-                for (co = 0; co < cv.cout; co++) {
-                    const float *d = dy + (size_t)co * ld;
-                    float s = 0.0f;
-                    for (i = 0; i < cv.np; i++) s += d[i];
-                    gb[co] += s;
-                }
             if (gw) {                                        /* dW (Cout, rows) += dy col^T */
                 cv.col = col;
                 sf__conv_im2col(t->ctx, &cv, sf__im2col_task, cl->rows);
                 res = sf_sgemm(t->ctx, 0, 1, cv.cout, cl->rows, cv.np, 1.0f, dy, ld, col, cv.np, 1.0f, dwr, cl->rows);
             }
-            if (gx && res == SF_OK) {                        /* dcol (rows, np) = W^T dy, then col2im */
+            if (im2col_dx && res == SF_OK) {                 /* dcol (rows, np) = W^T dy, then col2im */
                 res = sf_sgemm(t->ctx, 1, 0, cl->rows, cv.np, cv.cout, 1.0f, wr, cl->rows, dy, ld, 0.0f, col, cv.np);
                 cv.col = col;
                 if (res == SF_OK) sf__conv_im2col(t->ctx, &cv, sf__col2im_task, cv.cin);
@@ -2942,10 +3366,18 @@ static sf_tensor *sf__conv_op(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor 
     cv.x = x->data;
     cv.col = col;
     total = (size_t)cv.n * cv.q_vol;
+    /* a class without taps (k = 1: the voxels off the corners) outputs only the bias */
+    for (r = 0; r < cv.n_cls; r++) if (cv.cls[r].rows == 0) memset(y->data, 0, y->size * sizeof(float));
     for (r = 0; r < cv.n_cls; r++) {
         const sf__conv_class *cl = &cv.cls[r];
         const float *wr = w->data;
         cv.cl = cl;
+#if SF__AVX512
+        if (sf__dconv_fits(&cv)) {
+            if (!sf__dconv_run(t, &cv, cl, 0, x->data, w->data, y->data)) return NULL;
+            continue;
+        }
+#endif
         if (up) { sf__conv_class_weights(&cv, cl, w->data, wc, 0); wr = wc; }
         for (p0 = 0; p0 < total; p0 += (size_t)cols) {
             int direct;

@@ -70,8 +70,9 @@ static double max_diff_d(const float *a, const double *b, size_t n)
 }
 
 /* Against brute force for several kernels, odd grids, and blocks that straddle samples or end
-   inside a row (12^3 x 2 samples: 3456 columns in blocks of 1392). Tolerance: float32 sums of
-   at most 3 * 125 products of values in [-1, 1] stay within ~1e-5 of the double sums. */
+   inside a row (12^3 x 2 samples: 3456 voxels, several blocks on every path). Tolerance: float32
+   sums of up to 40 * 125 products of values in [-1, 1] (sums ~ 25) stay within ~1e-4 of the
+   double sums. */
 static void conv_case(int n, int ci, int co, int d, int h, int w, int k, int with_bias)
 {
     sf_rng rng;
@@ -100,8 +101,8 @@ static void conv_case(int n, int ci, int co, int d, int h, int w, int k, int wit
     CHECK(sf_backward_from(&t, y, g) == SF_OK);
     naive_conv(x, wt, b, g, ry, rdx, rdw, rdb);
     CHECK(y->shape[1] == co && y->shape[2] == d && y->shape[3] == h && y->shape[4] == w);
-    CHECK(max_diff_d(y->data, ry, y->size) < 1e-4);
-    CHECK(max_diff_d(x->grad, rdx, x->size) < 1e-4);
+    CHECK(max_diff_d(y->data, ry, y->size) < 2e-4);
+    CHECK(max_diff_d(x->grad, rdx, x->size) < 2e-4);
     /* dW sums over every voxel: up to 3456 products, ~1e-3 of float32 rounding */
     CHECK(max_diff_d(wt->grad, rdw, wt->size) < 2e-3);
     if (b) CHECK(max_diff_d(b->grad, rdb, (size_t)co) < 2e-3);
@@ -117,6 +118,7 @@ static void test_conv3d_brute_force(void)
     conv_case(1, 2, 3, 5, 4, 3, 5, 0);
     conv_case(2, 3, 2, 7, 5, 6, 7, 1);    /* kernel larger than the grid along w */
     conv_case(2, 3, 5, 12, 12, 12, 5, 1); /* several blocks */
+    conv_case(1, 40, 3, 12, 12, 12, 5, 1); /* few outputs: the line kernels, two channel blocks */
 }
 
 /* The same bits at 1 and 2 threads (the split never changes a sum's order). */
