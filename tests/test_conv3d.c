@@ -400,6 +400,124 @@ static void test_conv3d_bad_shapes(void)
     sf_tensor_destroy(x); sf_tensor_destroy(w_even); sf_tensor_destroy(w_ci);
 }
 
+/* --- PyTorch fixtures -------------------------------------------------------------------------- */
+static sf_tensor *fixture(const char *prefix, const char *name, int rg)
+{
+    char key[96];
+    const sf_st_tensor *e;
+    int shape[SF_MAX_DIMS], d;
+    sf_tensor *t;
+    snprintf(key, sizeof key, "%s.%s", prefix, name);
+    e = sf_safetensors_find(&fx, key);
+    if (!e) { printf("  fixture %s missing\n", key); return NULL; }
+    for (d = 0; d < e->ndim; d++) shape[d] = (int)e->shape[d];
+    t = sf_tensor_create(&ctx, e->ndim, shape, rg);
+    if (t) sf_safetensors_read_f32(&ctx, e, t->data, t->size);
+    return t;
+}
+
+/* Compares out (or its gradient) with the fixture; tol as explained at the callers. */
+static int fixture_close(const char *prefix, const char *name, const float *got, size_t n, double tol)
+{
+    sf_tensor *want = fixture(prefix, name, 0);
+    double e, scale = 1.0;
+    size_t i;
+    if (!want) return 0;
+    for (i = 0; i < want->size; i++) if (fabs(want->data[i]) > scale) scale = fabs(want->data[i]);
+    tol *= scale;   /* relative to the largest value when that exceeds 1 */
+    e = want->size == n ? sft_max_diff(got, want->data, n) : 1e30;
+    sf_tensor_destroy(want);
+    if (!(e <= tol)) { printf("  %s.%s: max error %g (tolerance %g)\n", prefix, name, e, tol); return 0; }
+    return 1;
+}
+
+/* conv3d / upconv3d against torch's conv3d (upconv: zero insertion then conv3d). The weights
+   are scaled by 1/sqrt(fan_in), so outputs are O(1) sums of up to 1000 terms; float32 in a
+   different order agrees to ~1e-5, dW and db sum over every voxel (O(10) values): 1e-4. */
+static void fixture_conv(const char *prefix, int up)
+{
+    sf_tensor *x = fixture(prefix, "x", 1), *w = fixture(prefix, "w", 1), *b = fixture(prefix, "b", 1), *dy = fixture(prefix, "dy", 0), *y;
+    sf_tape t;
+    if (!x || !w || !b || !dy) { CHECK(0); return; }
+    sf_tape_init(&t, &ctx);
+    y = up ? sf_upconv3d(&t, x, w, b) : sf_conv3d(&t, x, w, b);
+    CHECK(y && sf_backward_from(&t, y, dy->data) == SF_OK);
+    if (y) {
+        CHECK(fixture_close(prefix, "y", y->data, y->size, 2e-5));
+        CHECK(fixture_close(prefix, "dx", x->grad, x->size, 2e-5));
+        CHECK(fixture_close(prefix, "dw", w->grad, w->size, 1e-4));
+        CHECK(fixture_close(prefix, "db", b->grad, b->size, 1e-4));
+    }
+    sf_tape_release(&t);
+    sf_tensor_destroy(x); sf_tensor_destroy(w); sf_tensor_destroy(b); sf_tensor_destroy(dy);
+}
+
+static void test_conv3d_pytorch(void)
+{
+    fixture_conv("conv_k1", 0);
+    fixture_conv("conv_k3", 0);
+    fixture_conv("conv_k5", 0);
+    fixture_conv("conv_k5_small", 0);
+    fixture_conv("conv_k5_first", 0);
+    fixture_conv("upconv_k5", 1);
+    fixture_conv("upconv_k5_small", 1);
+    fixture_conv("upconv_k3", 1);
+}
+
+/* Pooling and un-pooling move values without arithmetic: exact. */
+static void test_pool_unpool_pytorch(void)
+{
+    int k;
+    for (k = 0; k < 2; k++) {
+        const char *prefix = k ? "unpool" : "maxpool";
+        sf_tensor *x = fixture(prefix, "x", 1), *dy = fixture(prefix, "dy", 0), *y;
+        sf_tape t;
+        if (!x || !dy) { CHECK(0); return; }
+        sf_tape_init(&t, &ctx);
+        y = k ? sf_unpool3d(&t, x) : sf_max_pool3d(&t, x);
+        CHECK(y && sf_backward_from(&t, y, dy->data) == SF_OK);
+        if (y) {
+            CHECK(fixture_close(prefix, "y", y->data, y->size, 0.0));
+            CHECK(fixture_close(prefix, "dx", x->grad, x->size, 0.0));
+        }
+        sf_tape_release(&t);
+        sf_tensor_destroy(x); sf_tensor_destroy(dy);
+    }
+}
+
+/* BatchNorm against torch in training (batch statistics, running update) and inference.
+   Inputs ~N(0.5, 4): y and dx are O(1) and agree to ~1e-5; the running statistics to 1e-6. */
+static void test_batchnorm_pytorch(void)
+{
+    static const char *cases[3] = {"bn3d_train", "bn3d_eval", "bn1d_train"};
+    int k;
+    for (k = 0; k < 3; k++) {
+        const char *prefix = cases[k];
+        sf_tensor *x = fixture(prefix, "x", 1), *g = fixture(prefix, "gamma", 1), *b = fixture(prefix, "beta", 1);
+        sf_tensor *rm = fixture(prefix, "running_mean_before", 0), *rv = fixture(prefix, "running_var_before", 0);
+        sf_tensor *dy = fixture(prefix, "dy", 0), *y;
+        sf_batchnorm_options bo;
+        sf_tape t;
+        if (!x || !g || !b || !rm || !rv || !dy) { CHECK(0); return; }
+        memset(&bo, 0, sizeof bo);
+        bo.training = k != 1;
+        sf_tape_init(&t, &ctx);
+        y = sf_batchnorm(&t, x, g, b, rm, rv, &bo);
+        CHECK(y && sf_backward_from(&t, y, dy->data) == SF_OK);
+        if (y) {
+            CHECK(fixture_close(prefix, "y", y->data, y->size, 2e-5));
+            CHECK(fixture_close(prefix, "dx", x->grad, x->size, 2e-5));
+            CHECK(fixture_close(prefix, "dgamma", g->grad, g->size, 1e-4));
+            CHECK(fixture_close(prefix, "dbeta", b->grad, b->size, 1e-4));
+            CHECK(fixture_close(prefix, "running_mean", rm->data, rm->size, 1e-6));
+            CHECK(fixture_close(prefix, "running_var", rv->data, rv->size, 1e-5));
+        }
+        sf_tape_release(&t);
+        sf_tensor_destroy(x); sf_tensor_destroy(g); sf_tensor_destroy(b); sf_tensor_destroy(rm);
+        sf_tensor_destroy(rv); sf_tensor_destroy(dy);
+    }
+}
+
 int main(void)
 {
     RUN(test_conv3d_brute_force);
@@ -409,7 +527,14 @@ int main(void)
     RUN(test_unpool3d_corner);
     RUN(test_gradcheck_volumetric);
     RUN(test_conv3d_bad_shapes);
+    if (sf_safetensors_load_file(&ctx, "tests/fixtures/conv3d.safetensors", &fx) != SF_OK) {
+        printf("FAIL load_fixtures: %s\n", ctx.message);
+        return 1;
+    }
+    RUN(test_conv3d_pytorch);
+    RUN(test_pool_unpool_pytorch);
+    RUN(test_batchnorm_pytorch);
+    sf_safetensors_free(&fx);
     sf_context_release(&ctx);
-    (void)fx;
     TEST_MAIN_END();
 }
