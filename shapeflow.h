@@ -716,6 +716,104 @@ SFDEF sf_result sf_patch_hierarchy_build(sf_context *ctx, const sf_graph *g, con
 SFDEF sf_result sf_patch_hierarchy_center_distances(sf_context *ctx, const sf_graph *g, sf_patch_hierarchy *h);
 SFDEF void sf_patch_hierarchy_free(sf_patch_hierarchy *h);
 
+/* ============================================================================================== */
+/* === flow networks (F1/F2/S1/S2) ============================================================== */
+/* ============================================================================================== */
+#ifndef SF_NO_FLOW
+
+/* The deformation-flow networks of Yumer & Mitra (seed 001, SPEC.md "Deformation flows"): an
+   encoder of 5^3 convolutions (BatchNorm + LeakyReLU(0.2), 2x2x2 max pooling) over an R^3
+   occupancy grid, a fully connected part joining the shape code (1536) with the K = 5 semantic
+   intentions (512), and a decoder of upconvolutions (corner un-pooling + 5^3 convolution) that
+   predicts a 3-channel flow at R^3. F2 adds skip connections and coarse flow predictions p8 and
+   p16 that feed the finer levels; S1/S2 (synthesis baselines) output one occupancy logit per
+   voxel instead. Layers are listed once (sf_flownet.layers) and that list drives parameter
+   creation, the forward pass and `shapeflow flow info`. Parameter names follow PyTorch
+   state_dict keys of tools/flow_models.py ("enc1.weight", "enc1_bn.running_var", ...), so
+   weights trained there load here and back. */
+typedef enum sf_flow_arch {
+    SF_FLOW_F1_16 = 0, SF_FLOW_F2_16, SF_FLOW_F1_32, SF_FLOW_F2_32, SF_FLOW_S1_32, SF_FLOW_S2_32, SF_FLOW_ARCH_COUNT
+} sf_flow_arch;
+SFDEF const char *sf_flow_arch_name(sf_flow_arch arch);   /* "F2-32" */
+SFDEF int sf_flow_arch_from_name(const char *name);       /* case-insensitive; -1 if unknown */
+
+typedef enum sf_flow_layer_kind {
+    SF_FLOW_CONV = 0,    /* 5^3 "same" convolution */
+    SF_FLOW_UPCONV,      /* corner un-pooling + 5^3 convolution, fused (sf_upconv3d) */
+    SF_FLOW_POOL,        /* 2x2x2 max pooling */
+    SF_FLOW_UNPOOL,      /* corner un-pooling of a prediction that joins a concat */
+    SF_FLOW_LINEAR,      /* fully connected (its input flattened) */
+    SF_FLOW_CONCAT,      /* channels (or features) of up to 3 inputs joined */
+    SF_FLOW_RESHAPE      /* a vector of C * r^3 values as a (C, r, r, r) grid */
+} sf_flow_layer_kind;
+enum { SF_FLOW_ROLE_NONE = 0, SF_FLOW_ROLE_OUTPUT, SF_FLOW_ROLE_P8, SF_FLOW_ROLE_P16 };
+
+#define SF_FLOW_MAX_LAYERS 32
+typedef struct sf_flow_layer {
+    sf_flow_layer_kind kind;
+    char name[16];       /* parameters NAME.weight, NAME.bias, NAME_bn.{weight,bias,running_mean,running_var} */
+    int in[3], n_in;     /* value slots read: 0 is the voxel grid, 1 the intentions */
+    int out;             /* slot written */
+    int in_channels;     /* of the (first) input; LINEAR: the flattened input size */
+    int channels;        /* output channels, or features of a vector */
+    int res;             /* output grid resolution; 0 for vectors */
+    int bn_act;          /* BatchNorm + LeakyReLU follow the layer */
+    int role;            /* SF_FLOW_ROLE_*: the network's output or a coarse prediction */
+    sf_tensor *w, *b, *gamma, *beta, *running_mean, *running_var;   /* NULL where none */
+} sf_flow_layer;
+
+typedef struct sf_flownet_options {
+    int he_init;          /* 1: He normal weights; 0 (default): N(0, init_variance), the paper's */
+    float init_variance;  /* default 0.015 (the paper's sigma^2) */
+    uint64_t seed;        /* initialization stream */
+    float bn_momentum;    /* default 0.1 (PyTorch's) */
+    float leaky_slope;    /* default 0.2 (the paper's) */
+} sf_flownet_options;
+
+typedef struct sf_flownet {
+    sf_flow_arch arch;
+    int res;              /* input and output grid: 16 or 32 */
+    int n_intentions;     /* K = 5 */
+    int out_channels;     /* 3 (flow) or 1 (occupancy logit) */
+    int n_layers, n_slots;
+    sf_flow_layer layers[SF_FLOW_MAX_LAYERS];
+    sf_params params;     /* trained: weights, biases, BatchNorm gamma and beta */
+    sf_params buffers;    /* BatchNorm running mean and variance (checkpointed, not trained) */
+    float bn_momentum, leaky_slope;
+} sf_flownet;
+
+/* The tensors of one forward pass: out (N, out_channels, R, R, R); p8 (N, 3, 8, 8, 8) and
+   p16 (N, 3, 16, 16, 16) for the F2/S2 networks that have them, else NULL. */
+typedef struct sf_flownet_output {
+    sf_tensor *out, *p8, *p16;
+} sf_flownet_output;
+
+SFDEF sf_result sf_flownet_init(sf_context *ctx, sf_flownet *net, sf_flow_arch arch, const sf_flownet_options *opts);
+/* Only the layer list (shapes, names, parameter counts), nothing allocated: for inspection. */
+SFDEF sf_result sf_flownet_layout(sf_context *ctx, sf_flownet *net, sf_flow_arch arch);
+SFDEF void sf_flownet_free(sf_flownet *net);
+/* voxels (N, 1, R, R, R), intentions (N, K). training: BatchNorm with batch statistics (and
+   running updates), else with the running ones; a batch of one has no variance across samples,
+   so there the fully connected BatchNorms use their running statistics even when training
+   (the convolutional ones still normalize over the voxels). */
+SFDEF sf_result sf_flownet_forward(sf_tape *t, sf_flownet *net, sf_tensor *voxels, sf_tensor *intentions,
+                                   int training, sf_flownet_output *out);
+/* Flow networks: the dense Euclidean loss, mean squared error over every voxel and component
+   (voxels that no point touched have target 0), plus for F2 the same loss of p16 and p8 against
+   the target averaged over 2^3 and 4^3 blocks. Synthesis networks: binary cross-entropy of the
+   logits against the target occupancy in [0, 1] (S2's coarse branches are not supervised).
+   target (N, out_channels, R, R, R) -> scalar. */
+SFDEF sf_tensor *sf_flownet_loss(sf_tape *t, const sf_flownet *net, const sf_flownet_output *out, sf_tensor *target);
+/* Parameters (trained values) of one layer, and of a whole network, from the layer list. */
+SFDEF size_t sf_flow_layer_num_params(const sf_flow_layer *l);
+SFDEF size_t sf_flownet_num_params(const sf_flownet *net);
+/* Everything a checkpoint holds, params then buffers, as one sf_params view over the net's own
+   tensors (for sf_checkpoint_save / sf_checkpoint_load); release frees only the view. */
+SFDEF sf_result sf_flownet_state(sf_context *ctx, const sf_flownet *net, sf_params *view);
+SFDEF void sf_flownet_state_release(sf_params *view);
+
+#endif /* SF_NO_FLOW */
+
 #endif /* SHAPEFLOW_H */
 
 /* ============================================================================================== */
@@ -4140,7 +4238,13 @@ SFDEF void sf_init_uniform(sf_tensor *t, sf_rng *rng, float lo, float hi)
 SFDEF void sf_init_normal(sf_tensor *t, sf_rng *rng, float mean, float stddev)
 {
     size_t i;
-    for (i = 0; i < t->size; i++) t->data[i] = mean + stddev * sf_rng_normal(rng);
+    /* both values of each Box-Muller pair: half the logarithms of sf_rng_normal */
+    for (i = 0; i + 1 < t->size; i += 2) {
+        double u1 = 1.0 - sf_rng_uniform_double(rng), u2 = sf_rng_uniform_double(rng), r = sqrt(-2.0 * log(u1));
+        t->data[i] = mean + stddev * (float)(r * cos(6.283185307179586 * u2));
+        t->data[i + 1] = mean + stddev * (float)(r * sin(6.283185307179586 * u2));
+    }
+    if (i < t->size) t->data[i] = mean + stddev * sf_rng_normal(rng);
 }
 
 SFDEF void sf_init_xavier_uniform(sf_tensor *t, sf_rng *rng)
@@ -7099,6 +7203,334 @@ SFDEF sf_result sf_patch_hierarchy_center_distances(sf_context *ctx, const sf_gr
     }
     return SF_OK;
 }
+
+/* ============================================================================================== */
+/* === flow networks (F1/F2/S1/S2) ============================================================== */
+/* ============================================================================================== */
+#ifndef SF_NO_FLOW
+
+static const char *const sf__flow_arch_names[SF_FLOW_ARCH_COUNT] = {"F1-16", "F2-16", "F1-32", "F2-32", "S1-32", "S2-32"};
+
+SFDEF const char *sf_flow_arch_name(sf_flow_arch arch)
+{
+    return (int)arch >= 0 && arch < SF_FLOW_ARCH_COUNT ? sf__flow_arch_names[arch] : "?";
+}
+
+SFDEF int sf_flow_arch_from_name(const char *name)
+{
+    int a, i;
+    for (a = 0; name && a < SF_FLOW_ARCH_COUNT; a++) {
+        const char *s = sf__flow_arch_names[a];
+        for (i = 0; s[i] && (name[i] == s[i] || (name[i] >= 'a' && name[i] - 32 == s[i])); i++) {}
+        if (!s[i] && !name[i]) return a;
+    }
+    return -1;
+}
+
+/* The layer list builder: slot 0 is the voxel grid, slot 1 the intentions. */
+typedef struct sf__flow_builder {
+    sf_flownet *net;
+    int ch[SF_FLOW_MAX_LAYERS + 2], res[SF_FLOW_MAX_LAYERS + 2];
+} sf__flow_builder;
+
+static int sf__flow_add(sf__flow_builder *fb, sf_flow_layer_kind kind, const char *name, int a, int b, int c,
+                        int channels, int bn_act, int role)
+{
+    sf_flownet *net = fb->net;
+    sf_flow_layer *l = &net->layers[net->n_layers++];
+    int s = net->n_slots++, r = fb->res[a];
+    SF_ASSERT(net->n_layers <= SF_FLOW_MAX_LAYERS);
+    memset(l, 0, sizeof *l);
+    l->kind = kind;
+    snprintf(l->name, sizeof l->name, "%s", name);
+    l->in[0] = a; l->in[1] = b; l->in[2] = c;
+    l->n_in = c >= 0 ? 3 : b >= 0 ? 2 : 1;
+    l->out = s;
+    l->in_channels = fb->ch[a];
+    l->bn_act = bn_act;
+    l->role = role;
+    switch (kind) {
+    case SF_FLOW_POOL: channels = fb->ch[a]; r /= 2; break;
+    case SF_FLOW_UNPOOL: channels = fb->ch[a]; r *= 2; break;
+    case SF_FLOW_UPCONV: r *= 2; break;
+    case SF_FLOW_LINEAR: l->in_channels = fb->ch[a] * (r ? r * r * r : 1); r = 0; break;
+    case SF_FLOW_CONCAT: channels = fb->ch[a] + fb->ch[b] + (c >= 0 ? fb->ch[c] : 0); break;
+    case SF_FLOW_RESHAPE: r = 4; channels = fb->ch[a] / 64; break;
+    default: break;
+    }
+    l->channels = channels;
+    l->res = r;
+    fb->ch[s] = channels;
+    fb->res[s] = r;
+    return s;
+}
+
+/* The six networks of SPEC.md. */
+static void sf__flow_layers(sf_flownet *net)
+{
+    sf__flow_builder fb;
+    int big = net->res == 32, two = net->arch == SF_FLOW_F2_16 || net->arch == SF_FLOW_F2_32 || net->arch == SF_FLOW_S2_32;
+    int e32 = -1, e16, e8, x, shape, intent, p8, p16, c;
+    memset(&fb, 0, sizeof fb);
+    fb.net = net;
+    net->n_layers = 0;
+    net->n_slots = 2;
+    fb.ch[0] = 1; fb.res[0] = net->res;
+    fb.ch[1] = net->n_intentions; fb.res[1] = 0;
+    /* encoder */
+    if (big) {
+        e32 = sf__flow_add(&fb, SF_FLOW_CONV, "enc32", 0, -1, -1, 32, 1, 0);
+        x = sf__flow_add(&fb, SF_FLOW_POOL, "pool32", e32, -1, -1, 0, 0, 0);
+        e16 = sf__flow_add(&fb, SF_FLOW_CONV, "enc16", x, -1, -1, 64, 1, 0);
+    } else {
+        e16 = sf__flow_add(&fb, SF_FLOW_CONV, "enc16", 0, -1, -1, 64, 1, 0);
+    }
+    x = sf__flow_add(&fb, SF_FLOW_POOL, "pool16", e16, -1, -1, 0, 0, 0);
+    e8 = sf__flow_add(&fb, SF_FLOW_CONV, "enc8", x, -1, -1, 128, 1, 0);
+    x = sf__flow_add(&fb, SF_FLOW_POOL, "pool8", e8, -1, -1, 0, 0, 0);
+    /* fully connected part */
+    shape = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc_shape", x, -1, -1, 1536, 1, 0);
+    intent = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc_intent", 1, -1, -1, 512, 1, 0);
+    x = sf__flow_add(&fb, SF_FLOW_CONCAT, "fc_cat", shape, intent, -1, 0, 0, 0);
+    x = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc1", x, -1, -1, 2048, 1, 0);
+    x = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc2", x, -1, -1, 2048, 1, 0);
+    x = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc3", x, -1, -1, 8192, 1, 0);
+    x = sf__flow_add(&fb, SF_FLOW_RESHAPE, "x4", x, -1, -1, 0, 0, 0);
+    /* decoder */
+    if (!two) {
+        x = sf__flow_add(&fb, SF_FLOW_UPCONV, "dec8", x, -1, -1, 64, 1, 0);
+        if (big) x = sf__flow_add(&fb, SF_FLOW_UPCONV, "dec16", x, -1, -1, 32, 1, 0);
+        sf__flow_add(&fb, SF_FLOW_UPCONV, "out", x, -1, -1, net->out_channels, 0, SF_FLOW_ROLE_OUTPUT);
+        return;
+    }
+    x = sf__flow_add(&fb, SF_FLOW_UPCONV, "dec8", x, -1, -1, 128, 1, 0);
+    c = sf__flow_add(&fb, SF_FLOW_CONCAT, "cat8", x, e8, -1, 0, 0, 0);
+    p8 = sf__flow_add(&fb, SF_FLOW_CONV, "pred8", c, -1, -1, 3, 0, SF_FLOW_ROLE_P8);
+    x = sf__flow_add(&fb, SF_FLOW_UPCONV, "dec16", c, -1, -1, 64, 1, 0);
+    p8 = sf__flow_add(&fb, SF_FLOW_UNPOOL, "up_pred8", p8, -1, -1, 0, 0, 0);
+    c = sf__flow_add(&fb, SF_FLOW_CONCAT, "cat16", x, e16, p8, 0, 0, 0);
+    if (!big) {
+        sf__flow_add(&fb, SF_FLOW_CONV, "out", c, -1, -1, net->out_channels, 0, SF_FLOW_ROLE_OUTPUT);
+        return;
+    }
+    p16 = sf__flow_add(&fb, SF_FLOW_CONV, "pred16", c, -1, -1, 3, 0, SF_FLOW_ROLE_P16);
+    x = sf__flow_add(&fb, SF_FLOW_UPCONV, "dec32", c, -1, -1, 32, 1, 0);
+    p16 = sf__flow_add(&fb, SF_FLOW_UNPOOL, "up_pred16", p16, -1, -1, 0, 0, 0);
+    c = sf__flow_add(&fb, SF_FLOW_CONCAT, "cat32", x, e32, p16, 0, 0, 0);
+    sf__flow_add(&fb, SF_FLOW_CONV, "out", c, -1, -1, net->out_channels, 0, SF_FLOW_ROLE_OUTPUT);
+}
+
+SFDEF size_t sf_flow_layer_num_params(const sf_flow_layer *l)
+{
+    size_t c = (size_t)l->channels, n;
+    if (l->kind == SF_FLOW_CONV || l->kind == SF_FLOW_UPCONV) n = c * (size_t)l->in_channels * 125 + c;
+    else if (l->kind == SF_FLOW_LINEAR) n = c * (size_t)l->in_channels + c;
+    else return 0;
+    return n + (l->bn_act ? 2 * c : 0);
+}
+
+SFDEF size_t sf_flownet_num_params(const sf_flownet *net)
+{
+    size_t n = 0;
+    int i;
+    for (i = 0; i < net->n_layers; i++) n += sf_flow_layer_num_params(&net->layers[i]);
+    return n;
+}
+
+SFDEF sf_result sf_flownet_layout(sf_context *ctx, sf_flownet *net, sf_flow_arch arch)
+{
+    memset(net, 0, sizeof *net);
+    if ((int)arch < 0 || arch >= SF_FLOW_ARCH_COUNT) return sf_error(ctx, SF_ERR_INVALID, "unknown flow network architecture %d", (int)arch);
+    net->arch = arch;
+    net->res = arch == SF_FLOW_F1_16 || arch == SF_FLOW_F2_16 ? 16 : 32;
+    net->n_intentions = 5;
+    net->out_channels = arch == SF_FLOW_S1_32 || arch == SF_FLOW_S2_32 ? 1 : 3;
+    net->bn_momentum = 0.1f;
+    net->leaky_slope = 0.2f;
+    sf__flow_layers(net);
+    return SF_OK;
+}
+
+static sf_tensor *sf__flow_param(sf_context *ctx, sf_params *ps, const char *layer, const char *suffix, int ndim, const int *shape)
+{
+    char name[48];
+    snprintf(name, sizeof name, "%s%s", layer, suffix);
+    return sf_params_add(ctx, ps, name, ndim, shape);
+}
+
+SFDEF sf_result sf_flownet_init(sf_context *ctx, sf_flownet *net, sf_flow_arch arch, const sf_flownet_options *opts)
+{
+    sf_flownet_options o;
+    sf_rng rng;
+    int i;
+    if (sf_flownet_layout(ctx, net, arch) != SF_OK) return ctx->result;
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (o.init_variance <= 0.0f) o.init_variance = 0.015f;
+    if (o.bn_momentum > 0.0f) net->bn_momentum = o.bn_momentum;
+    if (o.leaky_slope > 0.0f) net->leaky_slope = o.leaky_slope;
+    sf_rng_seed(&rng, o.seed, 0x666c6f77u /* "flow" */);
+    for (i = 0; i < net->n_layers; i++) {
+        sf_flow_layer *l = &net->layers[i];
+        int shape[5], c = l->channels;
+        if (l->kind == SF_FLOW_CONV || l->kind == SF_FLOW_UPCONV) {
+            shape[0] = c; shape[1] = l->in_channels; shape[2] = shape[3] = shape[4] = 5;
+            l->w = sf__flow_param(ctx, &net->params, l->name, ".weight", 5, shape);
+        } else if (l->kind == SF_FLOW_LINEAR) {
+            shape[0] = c; shape[1] = l->in_channels;
+            l->w = sf__flow_param(ctx, &net->params, l->name, ".weight", 2, shape);
+        } else continue;
+        l->b = sf__flow_param(ctx, &net->params, l->name, ".bias", 1, &c);
+        if (!l->w || !l->b) { sf_flownet_free(net); return ctx->result; }
+        if (o.he_init) sf_init_he_normal(l->w, &rng);
+        else sf_init_normal(l->w, &rng, 0.0f, sqrtf(o.init_variance));
+        if (l->bn_act) {
+            l->gamma = sf__flow_param(ctx, &net->params, l->name, "_bn.weight", 1, &c);
+            l->beta = sf__flow_param(ctx, &net->params, l->name, "_bn.bias", 1, &c);
+            l->running_mean = sf__flow_param(ctx, &net->buffers, l->name, "_bn.running_mean", 1, &c);
+            l->running_var = sf__flow_param(ctx, &net->buffers, l->name, "_bn.running_var", 1, &c);
+            if (!l->gamma || !l->beta || !l->running_mean || !l->running_var) { sf_flownet_free(net); return ctx->result; }
+            sf_init_constant(l->gamma, 1.0f);
+            sf_init_constant(l->running_var, 1.0f);
+            /* statistics are not trained: no gradient buffers */
+            l->running_mean->requires_grad = l->running_var->requires_grad = 0;
+            SF_FREE(l->running_mean->grad); SF_FREE(l->running_var->grad);
+            l->running_mean->grad = l->running_var->grad = NULL;
+        }
+    }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_flownet_state(sf_context *ctx, const sf_flownet *net, sf_params *view)
+{
+    int n = net->params.count + net->buffers.count;
+    memset(view, 0, sizeof *view);
+    view->names = (char **)sf__alloc(ctx, (size_t)(n ? n : 1), sizeof(char *));
+    view->tensors = (sf_tensor **)sf__alloc(ctx, (size_t)(n ? n : 1), sizeof(sf_tensor *));
+    if (!view->names || !view->tensors) { sf_flownet_state_release(view); return SF_ERR_NOMEM; }
+    memcpy(view->names, net->params.names, sizeof(char *) * (size_t)net->params.count);
+    memcpy(view->tensors, net->params.tensors, sizeof(sf_tensor *) * (size_t)net->params.count);
+    memcpy(view->names + net->params.count, net->buffers.names, sizeof(char *) * (size_t)net->buffers.count);
+    memcpy(view->tensors + net->params.count, net->buffers.tensors, sizeof(sf_tensor *) * (size_t)net->buffers.count);
+    view->count = view->cap = n;
+    return SF_OK;
+}
+
+SFDEF void sf_flownet_state_release(sf_params *view)
+{
+    SF_FREE(view->names);
+    SF_FREE(view->tensors);
+    memset(view, 0, sizeof *view);
+}
+
+SFDEF void sf_flownet_free(sf_flownet *net)
+{
+    sf_params_free(&net->params);
+    sf_params_free(&net->buffers);
+    memset(net, 0, sizeof *net);
+}
+
+SFDEF sf_result sf_flownet_forward(sf_tape *t, sf_flownet *net, sf_tensor *voxels, sf_tensor *intentions,
+                                   int training, sf_flownet_output *out)
+{
+    sf_tensor *slot[SF_FLOW_MAX_LAYERS + 2];
+    int i, n, r = net->res;
+    char sv[64], si[64];
+    memset(out, 0, sizeof *out);
+    if (!voxels || !intentions) return sf_error(t->ctx, SF_ERR_INVALID, "sf_flownet_forward: NULL input");
+    n = voxels->ndim == 5 ? voxels->shape[0] : 0;
+    if (voxels->ndim != 5 || voxels->shape[1] != 1 || voxels->shape[2] != r || voxels->shape[3] != r || voxels->shape[4] != r ||
+        intentions->ndim != 2 || intentions->shape[0] != n || intentions->shape[1] != net->n_intentions || n < 1)
+        return sf_error(t->ctx, SF_ERR_SHAPE, "sf_flownet_forward: %s needs voxels (N, 1, %d, %d, %d) and intentions (N, %d); got %s and %s",
+                        sf_flow_arch_name(net->arch), r, r, r, net->n_intentions, sf_tensor_shape_str(voxels, sv, sizeof sv),
+                        sf_tensor_shape_str(intentions, si, sizeof si));
+    slot[0] = voxels;
+    slot[1] = intentions;
+    for (i = 0; i < net->n_layers; i++) {
+        const sf_flow_layer *l = &net->layers[i];
+        sf_tensor *x = slot[l->in[0]], *y = NULL;
+        switch (l->kind) {
+        case SF_FLOW_CONV: y = sf_conv3d(t, x, l->w, l->b); break;
+        case SF_FLOW_UPCONV: y = sf_upconv3d(t, x, l->w, l->b); break;
+        case SF_FLOW_POOL: y = sf_max_pool3d(t, x); break;
+        case SF_FLOW_UNPOOL: y = sf_unpool3d(t, x); break;
+        case SF_FLOW_LINEAR: {
+            int s2[2];
+            s2[0] = n; s2[1] = l->in_channels;
+            y = sf_linear(t, x && x->ndim != 2 ? sf_reshape(t, x, 2, s2) : x, l->w, l->b);
+            break;
+        }
+        case SF_FLOW_CONCAT: {
+            sf_tensor *xs[3];
+            xs[0] = slot[l->in[0]]; xs[1] = slot[l->in[1]]; xs[2] = l->n_in > 2 ? slot[l->in[2]] : NULL;
+            y = xs[0] && xs[1] && (l->n_in < 3 || xs[2]) ? sf_concat(t, xs, l->n_in, 1) : NULL;
+            break;
+        }
+        case SF_FLOW_RESHAPE: {
+            int s5[5];
+            s5[0] = n; s5[1] = l->channels; s5[2] = s5[3] = s5[4] = l->res;
+            y = sf_reshape(t, x, 5, s5);
+            break;
+        }
+        }
+        if (l->bn_act && y) {
+            sf_batchnorm_options bo;
+            memset(&bo, 0, sizeof bo);
+            bo.training = training && (l->kind != SF_FLOW_LINEAR || n > 1);
+            bo.momentum = net->bn_momentum;
+            y = sf_leaky_relu(t, sf_batchnorm(t, y, l->gamma, l->beta, l->running_mean, l->running_var, &bo), net->leaky_slope);
+        }
+        if (!y) return t->error ? t->error : SF_ERR_INVALID;
+        slot[l->out] = y;
+        if (l->role == SF_FLOW_ROLE_OUTPUT) out->out = y;
+        else if (l->role == SF_FLOW_ROLE_P8) out->p8 = y;
+        else if (l->role == SF_FLOW_ROLE_P16) out->p16 = y;
+    }
+    return SF_OK;
+}
+
+/* target averaged over f^3 blocks: (N, C, R, R, R) -> (N, C, R/f, R/f, R/f), no gradient */
+static sf_tensor *sf__flow_downsample(sf_tape *t, sf_tensor *x, int f)
+{
+    int s[5], d, h, w, a, b, c;
+    size_t nc, i;
+    sf_tensor *y;
+    s[0] = x->shape[0]; s[1] = x->shape[1];
+    for (a = 2; a < 5; a++) s[a] = x->shape[a] / f;
+    y = sf_tape_zeros(t, 5, s);
+    if (!y) return NULL;
+    nc = (size_t)s[0] * s[1];
+    for (i = 0; i < nc; i++)
+        for (d = 0; d < s[2]; d++)
+            for (h = 0; h < s[3]; h++)
+                for (w = 0; w < s[4]; w++) {
+                    double sum = 0.0;
+                    for (a = 0; a < f; a++)
+                        for (b = 0; b < f; b++)
+                            for (c = 0; c < f; c++)
+                                sum += x->data[((i * x->shape[2] + (size_t)(d * f + a)) * x->shape[3] + (size_t)(h * f + b)) * x->shape[4] + (size_t)(w * f + c)];
+                    y->data[((i * s[2] + (size_t)d) * s[3] + (size_t)h) * s[4] + (size_t)w] = (float)(sum / (double)(f * f * f));
+                }
+    return y;
+}
+
+SFDEF sf_tensor *sf_flownet_loss(sf_tape *t, const sf_flownet *net, const sf_flownet_output *out, sf_tensor *target)
+{
+    sf_tensor *loss;
+    if (!out || !out->out || !target) return NULL;
+    if (!sf_tensor_same_shape(out->out, target)) {
+        char a[64], b[64];
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_flownet_loss: target %s does not match the output %s",
+                                     sf_tensor_shape_str(target, a, sizeof a), sf_tensor_shape_str(out->out, b, sizeof b));
+    }
+    if (net->out_channels == 1) return sf_bce_with_logits(t, out->out, target);
+    loss = sf_mse(t, out->out, target);
+    if (out->p16) loss = sf_add(t, loss, sf_mse(t, out->p16, sf__flow_downsample(t, target, net->res / 16)));
+    if (out->p8) loss = sf_add(t, loss, sf_mse(t, out->p8, sf__flow_downsample(t, target, net->res / 8)));
+    return loss;
+}
+
+#endif /* SF_NO_FLOW */
 
 #endif /* SHAPEFLOW_IMPLEMENTATION_DONE */
 #endif /* SHAPEFLOW_IMPLEMENTATION */
