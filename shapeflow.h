@@ -415,6 +415,7 @@ typedef struct sf_optimizer {
     int64_t step;          /* steps taken */
     sf_params *params;
     sf_params state;       /* "adam.m.NAME", "adam.v.NAME" or "sgd.momentum.NAME" */
+    sf_context *ctx;       /* the context given at init: its parallel_for splits the update */
 } sf_optimizer;
 
 #ifndef SF_NO_TRAINING
@@ -1977,6 +1978,102 @@ static void sf__gemm_compute(void *arg, int task)
     }
 }
 
+/* --- thin products ---------------------------------------------------------------------------
+   With at most SF__THIN rows (a few samples through a linear layer) or a depth of at most
+   SF__THIN (a rank-k weight-gradient update) the product is bound by reading B or writing C:
+   streaming them once with dot products and axpys beats packing. Tasks own disjoint parts of
+   C and sum over k in order, so the results do not depend on the thread count either. */
+#define SF__THIN 8
+typedef struct sf__thin_job {
+    int trans_a, trans_b, m, n, k, lda, ldb, ldc, n_tasks;
+    const float *a, *b;          /* a: op(A) as m contiguous rows of k when gathered */
+    float *c, alpha, beta;
+    const float *bt;             /* small k with trans_b: op(B) gathered as k rows of n */
+} sf__thin_job;
+
+static void sf__thin_scale_rows(const sf__thin_job *g, int i0, int i1, int j0, int j1)
+{
+    int i, j;
+    for (i = i0; i < i1; i++) {
+        float *cr = g->c + (size_t)i * g->ldc;
+        if (g->beta == 0.0f) for (j = j0; j < j1; j++) cr[j] = 0.0f;
+        else if (g->beta != 1.0f) for (j = j0; j < j1; j++) cr[j] *= g->beta;
+    }
+}
+
+static void sf__thin_task(void *arg, int task)
+{
+    const sf__thin_job *g = (const sf__thin_job *)arg;
+    int i, j, kk;
+    if (g->m <= SF__THIN) {
+        /* few rows: the task owns columns [j0, j1) of C */
+        int j0 = (int)((long long)g->n * task / g->n_tasks), j1 = (int)((long long)g->n * (task + 1) / g->n_tasks);
+        if (g->trans_b) {
+            for (j = j0; j < j1; j++) {
+                const float *bj = g->b + (size_t)j * g->ldb;
+                for (i = 0; i < g->m; i++) {
+                    float *cij = g->c + (size_t)i * g->ldc + j, d = sf__dot(g->a + (size_t)i * g->k, bj, g->k);
+                    *cij = g->beta == 0.0f ? g->alpha * d : g->alpha * d + g->beta * *cij;
+                }
+            }
+            return;
+        }
+        sf__thin_scale_rows(g, 0, g->m, j0, j1);
+        for (kk = 0; kk < g->k; kk++) {
+            const float *bk = g->b + (size_t)kk * g->ldb + j0;
+            for (i = 0; i < g->m; i++) {
+                float aik = g->alpha * g->a[(size_t)i * g->k + kk];
+                if (aik != 0.0f) sf__axpy(g->c + (size_t)i * g->ldc + j0, aik, bk, j1 - j0);
+            }
+        }
+        return;
+    }
+    /* shallow: the task owns rows [i0, i1) of C, a rank-k update of each */
+    {
+        int i0 = (int)((long long)g->m * task / g->n_tasks), i1 = (int)((long long)g->m * (task + 1) / g->n_tasks);
+        const float *b = g->trans_b ? g->bt : g->b;
+        size_t ldb = g->trans_b ? (size_t)g->n : (size_t)g->ldb;
+        sf__thin_scale_rows(g, i0, i1, 0, g->n);
+        for (i = i0; i < i1; i++)
+            for (kk = 0; kk < g->k; kk++) {
+                float aik = g->alpha * (g->trans_a ? g->a[(size_t)kk * g->lda + i] : g->a[(size_t)i * g->lda + kk]);
+                if (aik != 0.0f) sf__axpy(g->c + (size_t)i * g->ldc, aik, b + (size_t)kk * ldb, g->n);
+            }
+    }
+}
+
+static sf_result sf__gemm_thin(sf_context *ctx, int trans_a, int trans_b, int m, int n, int k, float alpha,
+                               const float *a, int lda, const float *b, int ldb, float beta, float *c, int ldc)
+{
+    sf__thin_job g;
+    int i, kk, j;
+    memset(&g, 0, sizeof g);
+    g.trans_a = trans_a; g.trans_b = trans_b; g.m = m; g.n = n; g.k = k; g.lda = lda; g.ldb = ldb; g.ldc = ldc;
+    g.a = a; g.b = b; g.c = c; g.alpha = alpha; g.beta = beta;
+    if (m <= SF__THIN) {
+        /* op(A) as m contiguous rows (a copy unless A already is one) */
+        if (trans_a || lda != k) {
+            float *ar = sf__scratch(ctx, (size_t)m * k);
+            if (!ar) return SF_ERR_NOMEM;
+            for (i = 0; i < m; i++)
+                for (kk = 0; kk < k; kk++) ar[(size_t)i * k + kk] = trans_a ? a[(size_t)kk * lda + i] : a[(size_t)i * lda + kk];
+            g.a = ar;
+        }
+        g.n_tasks = ctx->parallel_for ? (n / 256 < 32 ? (n / 256 > 0 ? n / 256 : 1) : 32) : 1;
+    } else {
+        if (trans_b) {
+            float *bt = sf__scratch(ctx, (size_t)k * n);
+            if (!bt) return SF_ERR_NOMEM;
+            for (kk = 0; kk < k; kk++)
+                for (j = 0; j < n; j++) bt[(size_t)kk * n + j] = b[(size_t)j * ldb + kk];
+            g.bt = bt;
+        }
+        g.n_tasks = ctx->parallel_for ? (m < 32 ? m : 32) : 1;
+    }
+    sf_parallel_run(ctx, g.n_tasks, sf__thin_task, &g);
+    return SF_OK;
+}
+
 SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n, int k,
                          float alpha, const float *a, int lda, const float *b, int ldb,
                          float beta, float *c, int ldc)
@@ -1994,6 +2091,7 @@ SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n
             for (j = 0; j < n; j++) c[(size_t)i * ldc + j] = beta == 0.0f ? 0.0f : beta * c[(size_t)i * ldc + j];
         return SF_OK;
     }
+    if (m <= SF__THIN || k <= SF__THIN) return sf__gemm_thin(ctx, trans_a, trans_b, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
     memset(&g, 0, sizeof g);
     g.trans_a = trans_a; g.trans_b = trans_b; g.m = m; g.n = n; g.k = k;
     g.a = a; g.b = b; g.c = c; g.lda = lda; g.ldb = ldb; g.ldc = ldc; g.alpha = alpha; g.beta = beta;
@@ -4311,6 +4409,7 @@ SFDEF sf_result sf_optimizer_init_adam(sf_context *ctx, sf_optimizer *opt, sf_pa
     if (!o) o = &z;
     memset(opt, 0, sizeof *opt);
     opt->kind = SF_OPTIM_ADAM;
+    opt->ctx = ctx;
     opt->lr = sf__opt_default(o->lr, 1e-3f);
     opt->beta1 = sf__opt_default(o->beta1, 0.9f);
     opt->beta2 = sf__opt_default(o->beta2, 0.999f);
@@ -4335,6 +4434,7 @@ SFDEF sf_result sf_optimizer_init_sgd(sf_context *ctx, sf_optimizer *opt, sf_par
     if (!o) o = &z;
     memset(opt, 0, sizeof *opt);
     opt->kind = SF_OPTIM_SGD;
+    opt->ctx = ctx;
     opt->lr = sf__opt_default(o->lr, 1e-2f);
     opt->momentum = sf__opt_default(o->momentum, 0.0f);
     opt->weight_decay = sf__opt_default(o->weight_decay, 0.0f);
@@ -4347,43 +4447,87 @@ SFDEF sf_result sf_optimizer_init_sgd(sf_context *ctx, sf_optimizer *opt, sf_par
     return SF_OK;
 }
 
+/* One parameter's update, split in chunks: every element is independent, so any split gives
+   the same bits. The AVX-512 loop does the scalar loop's operations in its order (multiplies
+   and adds, no fused multiply-add), lane by lane. */
+typedef struct sf__optim_job {
+    const sf_optimizer *opt;
+    float *w, *m, *v;
+    const float *g;
+    size_t n;
+    int n_tasks;
+    float step_size, inv_sqrt_bc2;
+} sf__optim_job;
+
+static void sf__optim_task(void *arg, int task)
+{
+    const sf__optim_job *J = (const sf__optim_job *)arg;
+    const sf_optimizer *opt = J->opt;
+    size_t j0 = J->n * (size_t)task / (size_t)J->n_tasks, j1 = J->n * (size_t)(task + 1) / (size_t)J->n_tasks, j = j0;
+    float *w = J->w, *m = J->m, *v = J->v, lr = opt->lr, wd = opt->weight_decay;
+    const float *g = J->g;
+    if (opt->kind == SF_OPTIM_ADAM) {
+        float b1 = opt->beta1, b2 = opt->beta2, eps = opt->eps, c1 = 1.0f - b1, c2 = 1.0f - b2, ss = J->step_size, ib = J->inv_sqrt_bc2;
+#if SF__AVX512
+        if (wd == 0.0f) {
+            __m512 vb1 = _mm512_set1_ps(b1), vb2 = _mm512_set1_ps(b2), vc1 = _mm512_set1_ps(c1), vc2 = _mm512_set1_ps(c2);
+            __m512 vss = _mm512_set1_ps(ss), vib = _mm512_set1_ps(ib), veps = _mm512_set1_ps(eps);
+            for (; j + 16 <= j1; j += 16) {
+                __m512 gj = _mm512_loadu_ps(g + j);
+                __m512 mj = _mm512_add_ps(_mm512_mul_ps(vb1, _mm512_loadu_ps(m + j)), _mm512_mul_ps(vc1, gj));
+                __m512 vj = _mm512_add_ps(_mm512_mul_ps(vb2, _mm512_loadu_ps(v + j)), _mm512_mul_ps(_mm512_mul_ps(vc2, gj), gj));
+                __m512 den = _mm512_add_ps(_mm512_mul_ps(_mm512_sqrt_ps(vj), vib), veps);
+                _mm512_storeu_ps(m + j, mj);
+                _mm512_storeu_ps(v + j, vj);
+                _mm512_storeu_ps(w + j, _mm512_sub_ps(_mm512_loadu_ps(w + j), _mm512_div_ps(_mm512_mul_ps(vss, mj), den)));
+            }
+        }
+#endif
+        for (; j < j1; j++) {
+            float gj = g[j];
+            if (wd != 0.0f) {
+                if (opt->decoupled) w[j] -= lr * wd * w[j];
+                else gj += wd * w[j];
+            }
+            m[j] = b1 * m[j] + c1 * gj;
+            v[j] = b2 * v[j] + c2 * gj * gj;
+            w[j] -= ss * m[j] / (sqrtf(v[j]) * ib + eps);
+        }
+    } else {
+        float mu = opt->momentum;
+        for (; j < j1; j++) {
+            float gj = g[j] + wd * w[j];
+            if (mu != 0.0f) {
+                m[j] = mu * m[j] + gj;
+                gj = opt->nesterov ? gj + mu * m[j] : m[j];
+            }
+            w[j] -= lr * gj;
+        }
+    }
+}
+
 SFDEF void sf_optimizer_step(sf_optimizer *opt)
 {
     int i, n = opt->params->count;
-    size_t j;
-    float lr = opt->lr, wd = opt->weight_decay;
     opt->step++;
     for (i = 0; i < n; i++) {
         sf_tensor *p = opt->params->tensors[i];
-        float *w = p->data;
-        const float *g = p->grad;
-        if (!g) continue;
+        sf__optim_job J;
+        if (!p->grad) continue;
+        memset(&J, 0, sizeof J);
+        J.opt = opt;
+        J.w = p->data;
+        J.g = p->grad;
+        J.n = p->size;
+        J.m = opt->state.tensors[i]->data;
         if (opt->kind == SF_OPTIM_ADAM) {
-            float *m = opt->state.tensors[i]->data, *v = opt->state.tensors[n + i]->data;
-            float b1 = opt->beta1, b2 = opt->beta2, eps = opt->eps;
-            double bc1 = 1.0 - pow(b1, (double)opt->step), bc2 = 1.0 - pow(b2, (double)opt->step);
-            float step_size = (float)(lr / bc1), inv_sqrt_bc2 = (float)(1.0 / sqrt(bc2));
-            for (j = 0; j < p->size; j++) {
-                float gj = g[j];
-                if (wd != 0.0f) {
-                    if (opt->decoupled) w[j] -= lr * wd * w[j];
-                    else gj += wd * w[j];
-                }
-                m[j] = b1 * m[j] + (1.0f - b1) * gj;
-                v[j] = b2 * v[j] + (1.0f - b2) * gj * gj;
-                w[j] -= step_size * m[j] / (sqrtf(v[j]) * inv_sqrt_bc2 + eps);
-            }
-        } else {
-            float *buf = opt->state.tensors[i]->data, mu = opt->momentum;
-            for (j = 0; j < p->size; j++) {
-                float gj = g[j] + wd * w[j];
-                if (mu != 0.0f) {
-                    buf[j] = mu * buf[j] + gj;
-                    gj = opt->nesterov ? gj + mu * buf[j] : buf[j];
-                }
-                w[j] -= lr * gj;
-            }
+            double bc1 = 1.0 - pow(opt->beta1, (double)opt->step), bc2 = 1.0 - pow(opt->beta2, (double)opt->step);
+            J.v = opt->state.tensors[n + i]->data;
+            J.step_size = (float)(opt->lr / bc1);
+            J.inv_sqrt_bc2 = (float)(1.0 / sqrt(bc2));
         }
+        J.n_tasks = opt->ctx && opt->ctx->parallel_for && p->size >= ((size_t)1 << 16) ? 16 : 1;
+        sf_parallel_run(opt->ctx, J.n_tasks, sf__optim_task, &J);
     }
 }
 

@@ -4,6 +4,8 @@
 #   patches: shapeflow vs SciPy's csgraph (python3-scipy) on a real ~13k-vertex mesh
 #   feastconv: shapeflow vs plain PyTorch in PyG's two usual forms (python3-torch), the faster
 #            of the two in the ratio column, 1 and 2 threads
+#   conv3d:  shapeflow vs PyTorch's conv3d / conv_transpose3d (oneDNN) on the flow networks'
+#            layers and whole training steps, each PyTorch form in its own column
 build=$1
 out=$(mktemp); trap 'rm -f "$out"' EXIT
 # the peers get the same malloc settings the shapeflow benchmarks set for themselves
@@ -49,8 +51,18 @@ if [ -f "$mesh" ]; then
   done
 fi
 
+# conv3d: shapeflow vs PyTorch 1.13 (oneDNN) in two forms, zero insertion + conv3d and
+# conv_transpose3d; layers at batch 1, whole networks at batch 1 and 8
+for t in 1 2; do
+  "$build/shapeflow" bench conv3d --threads $t --json | tee -a "$out"
+  if /usr/bin/python3 -c "import torch" 2>/dev/null; then
+    OMP_NUM_THREADS=$t /usr/bin/python3 tools/bench_conv3d_torch.py --threads $t | tee -a "$out"
+  fi
+done
+
 echo
 awk -F'[:,"]+' '
+  /"bench": *"conv3d"/ { next }
   { peer = ($0 ~ /"peer"/); b = ""; c = ""; t = ""; g = ""; ms = "";
     for (i = 1; i <= NF; i++) { if ($i == "bench") b = $(i+1); if ($i == "case") c = $(i+1); if ($i == "threads") t = $(i+1);
                                 if ($i == "gflops") g = $(i+1) + 0; if ($i == "median_ms") ms = $(i+1) + 0 }
@@ -68,3 +80,25 @@ awk -F'[:,"]+' '
       else {
         if (k in oms) printf "%-34s %9.2f ms %9.2f ms %7.2fx\n", name, sms[k], oms[k], oms[k] / sms[k];
         else printf "%-34s %9.2f ms %12s\n", name, sms[k], "-" } } }' "$out"
+
+# conv3d: one row per case, pass, batch and threads; PyTorch's two forms side by side
+echo
+awk -F'[:,"]+' '
+  !/"bench": *"conv3d"|"bench":"conv3d"/ { next }
+  { f = "shapeflow"; c = ""; ps = "step"; bt = ""; t = ""; ms = ""; g = "";
+    for (i = 1; i <= NF; i++) { if ($i == "peer") f = $(i+1); if ($i == "case") c = $(i+1); if ($i == "pass") ps = $(i+1);
+                                if ($i == "batch") bt = $(i+1); if ($i == "threads") t = $(i+1); if ($i == "median_ms") ms = $(i+1) + 0;
+                                if ($i == "gflops") g = $(i+1) + 0 }
+    if (c ~ /\/infer/) ps = "fwd";
+    k = c " " ps " b" bt " x" t;
+    if (f == "torch") { z[k] = ms; tr[k] = ms } else if (f == "torch-zero") z[k] = ms; else if (f == "torch-transpose") tr[k] = ms;
+    else { s[k] = ms; sg[k] = g; if (!(k in seen)) { seen[k] = 1; keys[++n] = k } } }
+  END {
+    printf "%-32s %10s %8s %11s %11s %9s %9s\n", "conv3d case", "shapeflow", "GF/s", "torch-zero", "torch-trans", "vs zero", "vs trans";
+    for (i = 1; i <= n; i++) { k = keys[i];
+      printf "%-32s %8.2fms %8.1f", k, s[k], sg[k];
+      if (k in z) printf " %9.2fms", z[k]; else printf " %11s", "-";
+      if (k in tr) printf " %9.2fms", tr[k]; else printf " %11s", "-";
+      if (k in z) printf " %8.2fx", z[k] / s[k]; else printf " %9s", "-";
+      if (k in tr) printf " %8.2fx", tr[k] / s[k]; else printf " %9s", "-";
+      printf "\n" } }' "$out"

@@ -458,6 +458,85 @@ static int cmd_patches(int argc, char **argv)
     return EXIT_OK;
 }
 
+/* ------------------------------------------------------------------------------ flow info */
+static const char *flow_help =
+    "usage: shapeflow flow info --arch NAME [--json]\n"
+    "\n"
+    "The layers of a deformation-flow network (F1-16, F2-16, F1-32, F2-32, S1-32, S2-32) with\n"
+    "their output shapes and parameter counts (weights, biases, BatchNorm gamma and beta; the\n"
+    "running statistics are listed apart), and the total.\n"
+    "  --json   one JSON object: {\"arch\", \"params\", \"buffers\", \"layers\": [{\"name\", \"kind\",\n"
+    "           \"inputs\", \"shape\", \"params\", \"bn\"}]}\n";
+
+static const char *flow_kind_name(sf_flow_layer_kind k)
+{
+    static const char *const names[] = {"conv", "upconv", "maxpool", "unpool", "linear", "concat", "reshape"};
+    return (int)k >= 0 && (int)k < 7 ? names[k] : "?";
+}
+
+static int cmd_flow(int argc, char **argv)
+{
+    const char *arch_name = NULL;
+    int json = 0, i, arch;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_flownet net;
+    size_t total, buffers = 0;
+    if (argc < 2 || is_help(argv[1])) { fputs(flow_help, argc < 2 ? stderr : stdout); return argc < 2 ? EXIT_USAGE : EXIT_OK; }
+    if (strcmp(argv[1], "info") != 0) return usage_error("flow: unknown action '%s'", argv[1]);
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(flow_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
+        else if (strcmp(argv[i], "--arch") == 0 && i + 1 < argc) arch_name = argv[++i];
+        else return usage_error("flow info: unknown option '%s'", argv[i]);
+    }
+    if (!arch_name) return usage_error("flow info: --arch NAME is required%s", "");
+    arch = sf_flow_arch_from_name(arch_name);
+    if (arch < 0) return usage_error("flow info: unknown architecture '%s' (have F1-16, F2-16, F1-32, F2-32, S1-32, S2-32)", arch_name);
+    if (sf_flownet_layout(&ctx, &net, (sf_flow_arch)arch) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+    total = sf_flownet_num_params(&net);
+    for (i = 0; i < net.n_layers; i++) if (net.layers[i].bn_act) buffers += 2 * (size_t)net.layers[i].channels;
+    if (json) {
+        printf("{\"arch\":\"%s\",\"resolution\":%d,\"intentions\":%d,\"params\":%lu,\"buffers\":%lu,\"layers\":[",
+               sf_flow_arch_name(net.arch), net.res, net.n_intentions, (unsigned long)total, (unsigned long)buffers);
+        for (i = 0; i < net.n_layers; i++) {
+            const sf_flow_layer *l = &net.layers[i];
+            int k;
+            printf("%s{\"name\":\"%s\",\"kind\":\"%s\",\"inputs\":[", i ? "," : "", l->name, flow_kind_name(l->kind));
+            for (k = 0; k < l->n_in; k++) {
+                int s = l->in[k];
+                const char *nm = s == 0 ? "voxels" : s == 1 ? "intentions" : net.layers[s - 2].name;
+                printf("%s\"%s\"", k ? "," : "", nm);
+            }
+            if (l->res) printf("],\"shape\":[%d,%d,%d,%d]", l->channels, l->res, l->res, l->res);
+            else printf("],\"shape\":[%d]", l->channels);
+            printf(",\"params\":%lu,\"bn\":%s%s%s%s}", (unsigned long)sf_flow_layer_num_params(l), l->bn_act ? "true" : "false",
+                   l->role ? ",\"role\":\"" : "", l->role == SF_FLOW_ROLE_OUTPUT ? "output" : l->role == SF_FLOW_ROLE_P8 ? "p8" : l->role == SF_FLOW_ROLE_P16 ? "p16" : "",
+                   l->role ? "\"" : "");
+        }
+        printf("]}\n");
+    } else {
+        printf("%s: input (1, %d, %d, %d) voxels + (%d) intentions\n", sf_flow_arch_name(net.arch), net.res, net.res, net.res, net.n_intentions);
+        printf("%-10s %-8s %-28s %-18s %12s\n", "layer", "kind", "input", "output", "params");
+        for (i = 0; i < net.n_layers; i++) {
+            const sf_flow_layer *l = &net.layers[i];
+            char in[64], shape[32];
+            int k, at = 0;
+            in[0] = 0;
+            for (k = 0; k < l->n_in; k++) {
+                int s = l->in[k];
+                at += snprintf(in + at, sizeof in - (size_t)at, "%s%s", k ? "+" : "", s == 0 ? "voxels" : s == 1 ? "intentions" : net.layers[s - 2].name);
+                if (at >= (int)sizeof in) break;
+            }
+            if (l->res) snprintf(shape, sizeof shape, "(%d, %d, %d, %d)", l->channels, l->res, l->res, l->res);
+            else snprintf(shape, sizeof shape, "(%d)", l->channels);
+            printf("%-10s %-8s %-28s %-18s %12lu%s%s\n", l->name, flow_kind_name(l->kind), in, shape, (unsigned long)sf_flow_layer_num_params(l),
+                   l->bn_act ? "  +bn,lrelu" : "", l->role == SF_FLOW_ROLE_OUTPUT ? "  output" : l->role == SF_FLOW_ROLE_P8 ? "  p8" : l->role == SF_FLOW_ROLE_P16 ? "  p16" : "");
+        }
+        printf("parameters: %lu (running statistics: %lu more values)\n", (unsigned long)total, (unsigned long)buffers);
+    }
+    return EXIT_OK;
+}
+
 /* ------------------------------------------------------------------------------ bench */
 static double now_seconds(void)
 {
@@ -476,6 +555,7 @@ static const char *bench_help =
     "usage: shapeflow bench matmul [--threads T] [--sizes 256,512,1024,2048] [--repeat N] [--json]\n"
     "       shapeflow bench patches --mesh FILE [--threads T] [--repeat N] [--json]\n"
     "       shapeflow bench feastconv --mesh FILE [--threads T] [--repeat N] [--json]\n"
+    "       shapeflow bench conv3d [--threads T] [--batch B] [--layers | --nets] [--repeat N] [--json]\n"
     "\n"
     "matmul:  C = A B for square float32 matrices with sf_sgemm.\n"
     "         --json: {\"bench\":\"matmul\",\"case\":\"1024\",\"threads\":1,\"median_ms\":..,\"gflops\":..}\n"
@@ -485,6 +565,13 @@ static const char *bench_help =
     "feastconv: FeaStConv with 9 heads on the mesh's vertex graph, cases 6-32, 32-64, 64-64, 128-128\n"
     "         (in-out channels), passes fwd and fwd+bwd; peak_mb is the tape arena plus scratch.\n"
     "         --json: {\"bench\":\"feastconv\",\"case\":\"64-64\",\"pass\":\"fwd+bwd\",\"threads\":1,\"median_ms\":..}\n"
+    "conv3d:  every distinct convolution of F2-32 and F1-16 (case Cin-Cout@R, R the output grid, kind\n"
+    "         conv or upconv, passes fwd and fwd+bwd, batch B, default 1), then whole networks: a\n"
+    "         training step (forward, loss, backward, Adam) of F1-16, F2-16, F2-32 at batch 1 and 8,\n"
+    "         and F1-16 inference at batch 1 (at most 5 runs at batch 8). GFLOP/s counts the useful\n"
+    "         multiply-adds (an upconvolution's 1/8). peak_mb: tape, scratch, and for networks the\n"
+    "         parameters, gradients, Adam state and BatchNorm statistics.\n"
+    "         --json: {\"bench\":\"conv3d\",\"case\":..,\"batch\":..,\"threads\":..,\"median_ms\":..,\"gflops\":..}\n"
     "Each figure is the median of N runs (default 7, at least 5) after a warm-up run. --threads\n"
     "uses the built-in pool (default 1). Freed memory is kept by malloc between runs (glibc\n"
     "mallopt), as a program that reuses its buffers would have it.\n";
@@ -646,6 +733,167 @@ static int bench_feastconv(int argc, char **argv)
     return EXIT_OK;
 }
 
+/* Every distinct convolution of F2-32 and F1-16: (kind, in, out, output grid). */
+static const struct { int up, cin, cout, res; } conv_layers[] = {
+    {0, 1, 32, 32}, {0, 32, 64, 16}, {0, 64, 128, 8}, {1, 128, 128, 8}, {0, 256, 3, 8}, {1, 256, 64, 16},
+    {0, 131, 3, 16}, {1, 131, 32, 32}, {0, 67, 3, 32},                                /* F2-32 */
+    {0, 1, 64, 16}, {1, 128, 64, 8}, {1, 64, 3, 16}                                   /* F1-16 */
+};
+
+/* Multiply-adds of one sample's forward pass through a layer of the network (up: 1/8). */
+static double flow_layer_macs(const sf_flow_layer *l)
+{
+    double r3 = (double)l->res * l->res * l->res;
+    if (l->kind == SF_FLOW_CONV) return (double)l->channels * l->in_channels * 125.0 * r3;
+    if (l->kind == SF_FLOW_UPCONV) return (double)l->channels * l->in_channels * 125.0 * r3 / 8.0;
+    if (l->kind == SF_FLOW_LINEAR) return (double)l->channels * l->in_channels;
+    return 0.0;
+}
+
+static int bench_conv3d(int argc, char **argv)
+{
+    int threads = 1, repeat = 7, json = 0, batch = 1, i, r, pass, do_layers = 1, do_nets = 1;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_thread_pool *pool = NULL;
+    sf_tape t;
+    double times[64];
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
+        else if (strcmp(argv[i], "--layers") == 0) do_nets = 0;
+        else if (strcmp(argv[i], "--nets") == 0) do_layers = 0;
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
+            if ((threads = parse_count(argv[++i])) < 0 || threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
+        } else if (strcmp(argv[i], "--batch") == 0 && i + 1 < argc) {
+            if ((batch = parse_count(argv[++i])) < 0 || batch > 64) return usage_error("bench: bad --batch '%s'", argv[i]);
+        } else if (strcmp(argv[i], "--repeat") == 0 && i + 1 < argc) {
+            if ((repeat = parse_count(argv[++i])) < 0 || repeat > 63) return usage_error("bench: bad --repeat '%s'", argv[i]);
+            if (repeat < 3) repeat = 3;
+        } else return usage_error("bench conv3d: unknown option '%s'", argv[i]);
+    }
+    if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
+    sf_tape_init(&t, &ctx);
+    if (!json) printf("%-14s %-7s %-8s %6s %8s %12s %9s %9s\n", "case", "kind", "pass", "batch", "threads", "median ms", "GFLOP/s", "peak MB");
+    for (i = 0; do_layers && i < (int)(sizeof conv_layers / sizeof conv_layers[0]); i++) {
+        int up = conv_layers[i].up, cin = conv_layers[i].cin, cout = conv_layers[i].cout, res = conv_layers[i].res;
+        int rin = up ? res / 2 : res, sx[5], sw[5], sy[5];
+        sf_tensor *x, *w, *b, *dy;
+        sf_rng rng;
+        size_t q;
+        double macs = (double)batch * cout * cin * 125.0 * res * res * res / (up ? 8.0 : 1.0);
+        char name[32];
+        sx[0] = batch; sx[1] = cin; sx[2] = sx[3] = sx[4] = rin;
+        sw[0] = cout; sw[1] = cin; sw[2] = sw[3] = sw[4] = 5;
+        sy[0] = batch; sy[1] = cout; sy[2] = sy[3] = sy[4] = res;
+        x = sf_tensor_create(&ctx, 5, sx, cin > 1);   /* the first layer's input (voxels) needs no gradient */
+        w = sf_tensor_create(&ctx, 5, sw, 1);
+        b = sf_tensor_create(&ctx, 1, &cout, 1);
+        dy = sf_tensor_create(&ctx, 5, sy, 0);
+        if (!x || !w || !b || !dy) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+        sf_rng_seed(&rng, (uint64_t)i, 0);
+        for (q = 0; q < x->size; q++) x->data[q] = sf_rng_uniform(&rng) - 0.5f;
+        for (q = 0; q < dy->size; q++) dy->data[q] = sf_rng_uniform(&rng) - 0.5f;
+        sf_init_he_normal(w, &rng);
+        snprintf(name, sizeof name, "%d-%d@%d", cin, cout, res);
+        for (pass = 0; pass < 2; pass++) {
+            double med;
+            for (r = 0; r <= repeat; r++) {
+                double t0 = now_seconds();
+                sf_tensor *y;
+                sf_tape_reset(&t);
+                t.no_grad = pass == 0;
+                y = up ? sf_upconv3d(&t, x, w, b) : sf_conv3d(&t, x, w, b);
+                if (y && pass == 1) sf_backward_from(&t, y, dy->data);
+                if (!y || t.error) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+                if (r > 0) times[r - 1] = now_seconds() - t0;
+            }
+            med = median_of(times, repeat);
+            {
+                double gf = 2.0 * macs * (pass ? 3.0 : 1.0) / med * 1e-9, peak = (double)(t.arena.peak + ctx.scratch_size) / (1024.0 * 1024.0);
+                if (json) printf("{\"bench\":\"conv3d\",\"case\":\"%s\",\"kind\":\"%s\",\"pass\":\"%s\",\"batch\":%d,\"threads\":%d,\"median_ms\":%.4f,\"gflops\":%.2f,\"peak_mb\":%.2f}\n",
+                                 name, up ? "upconv" : "conv", pass ? "fwd+bwd" : "fwd", batch, threads, med * 1e3, gf, peak);
+                else printf("%-14s %-7s %-8s %6d %8d %12.3f %9.1f %9.1f\n", name, up ? "upconv" : "conv", pass ? "fwd+bwd" : "fwd", batch, threads, med * 1e3, gf, peak);
+                fflush(stdout);
+            }
+        }
+        t.no_grad = 0;
+        sf_tape_release(&t);    /* each layer's arena from scratch: its own peak */
+        sf_tape_init(&t, &ctx);
+        sf_tensor_destroy(x); sf_tensor_destroy(w); sf_tensor_destroy(b); sf_tensor_destroy(dy);
+    }
+    /* whole networks: a training step (forward, loss, backward, Adam) at batch 1 and 8, and
+       inference at batch 1; peak counts the tape, the scratch, the parameters with their
+       gradients, the Adam state and the BatchNorm statistics */
+    for (i = 0; do_nets && i < 7; i++) {
+        static const struct { sf_flow_arch arch; int train, batch; } nets[7] = {
+            {SF_FLOW_F1_16, 1, 1}, {SF_FLOW_F1_16, 1, 8}, {SF_FLOW_F2_16, 1, 1}, {SF_FLOW_F2_16, 1, 8},
+            {SF_FLOW_F2_32, 1, 1}, {SF_FLOW_F2_32, 1, 8}, {SF_FLOW_F1_16, 0, 1}};
+        sf_flownet net;
+        sf_optimizer opt;
+        sf_adam_options ao;
+        sf_flownet_output out;
+        sf_tensor *vox, *intent, *target, *loss;
+        sf_rng rng;
+        int n = nets[i].batch, R, sv[5], si[2], st[5], reps = n > 1 ? (repeat < 5 ? repeat : 5) : repeat, l;
+        double macs = 0.0, med, held;
+        size_t q;
+        char name[32];
+        if (sf_flownet_init(&ctx, &net, nets[i].arch, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+        memset(&ao, 0, sizeof ao);
+        ao.lr = 2e-4f; ao.beta1 = 0.5f; ao.beta2 = 0.999f;   /* the paper's */
+        if (nets[i].train && sf_optimizer_init_adam(&ctx, &opt, &net.params, &ao) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+        R = net.res;
+        sv[0] = n; sv[1] = 1; sv[2] = sv[3] = sv[4] = R;
+        si[0] = n; si[1] = net.n_intentions;
+        st[0] = n; st[1] = net.out_channels; st[2] = st[3] = st[4] = R;
+        vox = sf_tensor_create(&ctx, 5, sv, 0);
+        intent = sf_tensor_create(&ctx, 2, si, 0);
+        target = sf_tensor_create(&ctx, 5, st, 0);
+        if (!vox || !intent || !target) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+        sf_rng_seed(&rng, (uint64_t)i, 1);
+        for (q = 0; q < vox->size; q++) vox->data[q] = sf_rng_uniform(&rng) < 0.2f ? 1.0f : 0.0f;
+        for (q = 0; q < intent->size; q++) intent->data[q] = 0.5f * (float)sf_rng_below(&rng, 3);
+        for (q = 0; q < target->size; q++) target->data[q] = 0.1f * (sf_rng_uniform(&rng) - 0.5f);
+        for (l = 0; l < net.n_layers; l++) macs += flow_layer_macs(&net.layers[l]) * n;
+        snprintf(name, sizeof name, "%s/%s", sf_flow_arch_name(net.arch), nets[i].train ? "train" : "infer");
+        for (r = 0; r <= reps; r++) {
+            double t0 = now_seconds();
+            sf_result res;
+            sf_tape_reset(&t);
+            t.no_grad = !nets[i].train;
+            res = sf_flownet_forward(&t, &net, vox, intent, nets[i].train, &out);
+            if (res == SF_OK && nets[i].train) {
+                loss = sf_flownet_loss(&t, &net, &out, target);
+                sf_params_zero_grad(&net.params);
+                res = loss ? sf_backward(&t, loss) : t.error;
+                if (res == SF_OK) sf_optimizer_step(&opt);
+            }
+            if (res != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+            if (r > 0) times[r - 1] = now_seconds() - t0;
+        }
+        med = median_of(times, reps);
+        held = (double)sf_params_num_values(&net.params) * (nets[i].train ? 4.0 : 1.0) + (double)sf_params_num_values(&net.buffers);
+        {
+            double gf = 2.0 * macs * (nets[i].train ? 3.0 : 1.0) / med * 1e-9;
+            double peak = ((double)(t.arena.peak + ctx.scratch_size) + 4.0 * held) / (1024.0 * 1024.0);
+            if (json) printf("{\"bench\":\"conv3d\",\"case\":\"%s\",\"batch\":%d,\"threads\":%d,\"median_ms\":%.4f,\"gflops\":%.2f,\"peak_mb\":%.1f}\n",
+                             name, n, threads, med * 1e3, gf, peak);
+            else printf("%-14s %-7s %-8s %6d %8d %12.3f %9.1f %9.1f\n", name, "net", nets[i].train ? "step" : "fwd", n, threads, med * 1e3, gf, peak);
+            fflush(stdout);
+        }
+        t.no_grad = 0;
+        sf_tape_release(&t);    /* each network's arena from scratch: its own peak */
+        sf_tape_init(&t, &ctx);
+        if (nets[i].train) sf_optimizer_release(&opt);
+        sf_flownet_free(&net);
+        sf_tensor_destroy(vox); sf_tensor_destroy(intent); sf_tensor_destroy(target);
+    }
+    sf_tape_release(&t);
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&ctx);
+    return EXIT_OK;
+}
+
 static int cmd_bench(int argc, char **argv)
 {
     int threads = 1, repeat = 7, json = 0, i, n_sizes = 4, s;
@@ -659,7 +907,8 @@ static int cmd_bench(int argc, char **argv)
 #endif
     if (strcmp(argv[1], "patches") == 0) return bench_patches(argc, argv);
     if (strcmp(argv[1], "feastconv") == 0) return bench_feastconv(argc, argv);
-    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv)", argv[1]);
+    if (strcmp(argv[1], "conv3d") == 0) return bench_conv3d(argc, argv);
+    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv, conv3d)", argv[1]);
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--json") == 0) json = 1;
@@ -727,9 +976,11 @@ static const char *main_help =
     "  geodesic MESH      geodesic distances from a vertex (Dijkstra over the edges)\n"
     "  patches MESH       the geodesic patch hierarchy (FPS + Voronoi cells), as PLY and JSON\n"
     "  ckpt info FILE     list the tensors and metadata of a safetensors checkpoint\n"
+    "  flow info          the layers, shapes and parameter count of a deformation-flow network\n"
     "  bench matmul       time the library's matrix multiply\n"
     "  bench patches      time the patch hierarchy and the center distances\n"
     "  bench feastconv    time the FeaStConv layer forward and backward\n"
+    "  bench conv3d       time the flow networks' convolutions and whole training steps\n"
     "\n"
     "'shapeflow COMMAND --help' explains a command. Exit codes: 0 ok, 1 failed, 2 bad usage.\n";
 
@@ -743,5 +994,6 @@ int main(int argc, char **argv)
     if (strcmp(argv[1], "geodesic") == 0) return cmd_geodesic(argc - 1, argv + 1);
     if (strcmp(argv[1], "patches") == 0) return cmd_patches(argc - 1, argv + 1);
     if (strcmp(argv[1], "bench") == 0) return cmd_bench(argc - 1, argv + 1);
+    if (strcmp(argv[1], "flow") == 0) return cmd_flow(argc - 1, argv + 1);
     return usage_error("unknown command '%s'", argv[1]);
 }
