@@ -3293,17 +3293,23 @@ static float *sf__dconv_pad(sf_tape *t, const float *src, int planes, const int 
 /* Sets up a class for the direct kernels: the padded copy of src (its channels read at
    positions q * sstep + sr), the row shifts (taps negated for dx) and W offsets. */
 static int sf__dconv_prepare(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl, int transposed,
-                             const float *src, const int sdims[3], int sstep, const int sr[3], sf__dconv *dc)
+                             const float *src, const int sdims[3], int sstep, const int sr[3], sf__dconv *dc,
+                             float **xp_cache)
 {
-    int a, j, row, ci, jd, jh, jw, sg = transposed ? -1 : 1;
+    int a, j, row, ci, jd, jh, jw, sg = transposed ? -1 : 1, c;
     size_t kk = (size_t)cv->k * cv->k * cv->k;
     memset(dc, 0, sizeof *dc);
     for (a = 0; a < 3; a++) {
+        /* the input x gets one padding that serves every class (so forward and dW share one
+           copy, *xp_cache); dy (dx pass) is a different subgrid per class anyway */
         int mn = 0, mx = 0;
-        for (j = 0; j < cl->ntap[a]; j++) {
-            int o = sg * cl->off[a][j];
-            if (o < mn) mn = o;
-            if (o > mx) mx = o;
+        for (c = transposed ? 0 : 0; c < (transposed ? 1 : cv->n_cls); c++) {
+            const sf__conv_class *k = transposed ? cl : &cv->cls[c];
+            for (j = 0; j < k->ntap[a]; j++) {
+                int o = sg * k->off[a][j];
+                if (o < mn) mn = o;
+                if (o > mx) mx = o;
+            }
         }
         dc->lo[a] = -mn;
         dc->q[a] = cv->q[a];
@@ -3315,7 +3321,11 @@ static int sf__dconv_prepare(sf_tape *t, const sf__conv *cv, const sf__conv_clas
     dc->n = cv->n;
     dc->rows = dc->cin * cl->taps;
     dc->vpl = (cv->q[2] + 15) / 16;
-    dc->xp = sf__dconv_pad(t, src, cv->n * dc->cin, sdims, sstep, sr, dc->q, dc->lo, dc->pd);
+    if (xp_cache && *xp_cache) dc->xp = *xp_cache;
+    else {
+        dc->xp = sf__dconv_pad(t, src, cv->n * dc->cin, sdims, sstep, sr, dc->q, dc->lo, dc->pd);
+        if (xp_cache) *xp_cache = (float *)dc->xp;
+    }
     dc->shift = (int *)sf__talloc(t, (size_t)(dc->rows ? dc->rows : 1), sizeof(int));
     dc->woff = (int *)sf__talloc(t, (size_t)(dc->rows ? dc->rows : 1), sizeof(int));
     if (!dc->xp || !dc->shift || !dc->woff) return 0;
@@ -3340,14 +3350,14 @@ static int sf__dconv_fits(const sf__conv *cv)
 
 /* Forward (transposed = 0: x -> y) or dx (transposed = 1: dy -> dx, accumulated) of a class. */
 static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl, int transposed,
-                         const float *src, const float *w, float *dst)
+                         const float *src, const float *w, float *dst, float **xp_cache)
 {
     static const int zero3[3] = {0, 0, 0};
     sf__dconv dc;
     int a, j, row, p;
     size_t kk = (size_t)cv->k * cv->k * cv->k;
-    if (transposed) { if (!sf__dconv_prepare(t, cv, cl, 1, src, cv->out, cv->step, cl->r, &dc)) return 0; }
-    else if (!sf__dconv_prepare(t, cv, cl, 0, src, cv->in, 1, zero3, &dc)) return 0;
+    if (transposed) { if (!sf__dconv_prepare(t, cv, cl, 1, src, cv->out, cv->step, cl->r, &dc, NULL)) return 0; }
+    else if (!sf__dconv_prepare(t, cv, cl, 0, src, cv->in, 1, zero3, &dc, xp_cache)) return 0;
     dc.cout = transposed ? cv->cin : cv->cout;
     dc.step = transposed ? 1 : cv->step;
     for (a = 0; a < 3; a++) { dc.out[a] = transposed ? cv->in[a] : cv->out[a]; dc.r[a] = transposed ? 0 : cl->r[a]; }
@@ -3399,13 +3409,14 @@ static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *c
 }
 
 /* dW += sum over voxels of dy (class positions) x the padded input at each row's tap. */
-static int sf__dconv_dw(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl, const float *x, const float *dy, float *dw)
+static int sf__dconv_dw(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl, const float *x, const float *dy, float *dw,
+                        float **xp_cache)
 {
     static const int zero3[3] = {0, 0, 0};
     sf__dconv dc;
     size_t total = (size_t)cv->n * cv->q_vol, v0, v, xo, yo;
     int a, j, c;
-    if (!sf__dconv_prepare(t, cv, cl, 0, x, cv->in, 1, zero3, &dc)) return 0;
+    if (!sf__dconv_prepare(t, cv, cl, 0, x, cv->in, 1, zero3, &dc, xp_cache)) return 0;
     dc.cout = cv->cout;
     dc.step = cv->step;
     for (a = 0; a < 3; a++) { dc.out[a] = cv->out[a]; dc.r[a] = cl->r[a]; }
@@ -3443,6 +3454,17 @@ static int sf__dconv_dw(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl
 }
 #endif
 
+/* The direct AVX-512 kernels take every class of a layer whose padded offsets fit an int. */
+static int sf__conv_uses_direct(const sf__conv *cv)
+{
+#if SF__AVX512
+    return sf__dconv_fits(cv);
+#else
+    (void)cv;
+    return 0;
+#endif
+}
+
 static int sf__conv_check(sf_tape *t, const char *who, sf_tensor *x, sf_tensor *w, sf_tensor *b)
 {
     char sx[64], sw[64];
@@ -3461,7 +3483,9 @@ static void sf__conv_backward(sf_tape *t, sf__node *nd)
 {
     sf_tensor *x = nd->in[0], *w = nd->in[1], *b = nd->in[2], *y = nd->out;
     float *gx = sf__grad(t, x), *gw = sf__grad(t, w), *gb = sf__grad(t, b);
+    float *xp = (float *)nd->aux;   /* the forward's padded input (direct kernels), or NULL */
     sf__conv cv;
+    (void)xp;
     float *col, *wc = NULL, *dwc = NULL, *dyc;
     size_t total, p0, maxrows = 0;
     int r, cols, i, co;
@@ -3470,13 +3494,16 @@ static void sf__conv_backward(sf_tape *t, sf__node *nd)
     sf__conv_setup(&cv, x, w, nd->i[0]);
     for (r = 0; r < cv.n_cls; r++) if ((size_t)cv.cls[r].rows > maxrows) maxrows = (size_t)cv.cls[r].rows;
     cols = sf__conv_block_cols(&cv, (int)maxrows);
-    col = (float *)sf__talloc(t, maxrows * (size_t)cols, sizeof(float));
-    dyc = (float *)sf__talloc(t, (size_t)cv.cout * cols, sizeof(float));
-    if (cv.up) {
-        wc = (float *)sf__talloc(t, (size_t)cv.cout * maxrows, sizeof(float));
-        dwc = (float *)sf__talloc(t, (size_t)cv.cout * maxrows, sizeof(float));
+    col = dyc = NULL;
+    if (!sf__conv_uses_direct(&cv)) {
+        col = (float *)sf__talloc(t, maxrows * (size_t)cols, sizeof(float));
+        dyc = (float *)sf__talloc(t, (size_t)cv.cout * cols, sizeof(float));
+        if (cv.up) {
+            wc = (float *)sf__talloc(t, (size_t)cv.cout * maxrows, sizeof(float));
+            dwc = (float *)sf__talloc(t, (size_t)cv.cout * maxrows, sizeof(float));
+        }
+        if (!col || !dyc || (cv.up && (!wc || !dwc))) return;
     }
-    if (!col || !dyc || (cv.up && (!wc || !dwc))) return;
     cv.x = x->data;
     cv.dx = gx;
     total = (size_t)cv.n * cv.q_vol;
@@ -3495,9 +3522,9 @@ static void sf__conv_backward(sf_tape *t, sf__node *nd)
         int im2col_dx = gx != NULL;
         cv.cl = cl;
 #if SF__AVX512
-        if (sf__dconv_fits(&cv)) {
-            if ((gx && !sf__dconv_run(t, &cv, cl, 1, y->grad, w->data, gx)) ||
-                (gw && !sf__dconv_dw(t, &cv, cl, x->data, y->grad, gw)))
+        if (sf__conv_uses_direct(&cv)) {
+            if ((gx && !sf__dconv_run(t, &cv, cl, 1, y->grad, w->data, gx, NULL)) ||
+                (gw && !sf__dconv_dw(t, &cv, cl, x->data, y->grad, gw, &xp)))
                 return;
             continue;
         }
@@ -3544,7 +3571,7 @@ static sf_tensor *sf__conv_op(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor 
     int shape[5], r, cols, i, co;
     sf__conv cv;
     sf_tensor *y;
-    float *col, *wc = NULL, *yc;
+    float *col, *wc = NULL, *yc, *xp = NULL;
     size_t total, p0, maxrows = 0;
     sf__node *nd;
     if (!x || !w) return NULL;
@@ -3555,10 +3582,13 @@ static sf_tensor *sf__conv_op(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor 
     if (!y) return NULL;
     for (r = 0; r < cv.n_cls; r++) if ((size_t)cv.cls[r].rows > maxrows) maxrows = (size_t)cv.cls[r].rows;
     cols = sf__conv_block_cols(&cv, (int)maxrows);
-    col = (float *)sf__talloc(t, maxrows * (size_t)cols, sizeof(float));
-    yc = (float *)sf__talloc(t, (size_t)cv.cout * cols, sizeof(float));
-    if (up) wc = (float *)sf__talloc(t, (size_t)cv.cout * maxrows, sizeof(float));
-    if (!col || !yc || (up && !wc)) return NULL;
+    col = yc = NULL;
+    if (!sf__conv_uses_direct(&cv)) {      /* the im2col workspace, only where it is used */
+        col = (float *)sf__talloc(t, maxrows * (size_t)cols, sizeof(float));
+        yc = (float *)sf__talloc(t, (size_t)cv.cout * cols, sizeof(float));
+        if (up) wc = (float *)sf__talloc(t, (size_t)cv.cout * maxrows, sizeof(float));
+        if (!col || !yc || (up && !wc)) return NULL;
+    }
     cv.x = x->data;
     cv.col = col;
     total = (size_t)cv.n * cv.q_vol;
@@ -3569,8 +3599,8 @@ static sf_tensor *sf__conv_op(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor 
         const float *wr = w->data;
         cv.cl = cl;
 #if SF__AVX512
-        if (sf__dconv_fits(&cv)) {
-            if (!sf__dconv_run(t, &cv, cl, 0, x->data, w->data, y->data)) return NULL;
+        if (sf__conv_uses_direct(&cv)) {
+            if (!sf__dconv_run(t, &cv, cl, 0, x->data, w->data, y->data, &xp)) return NULL;
             continue;
         }
 #endif
@@ -3600,7 +3630,7 @@ static sf_tensor *sf__conv_op(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor 
                 for (v = 0; v < cv.out_vol; v++) py[v] += bv;
             }
     nd = sf__record(t, y, sf__conv_backward, x, w, b);
-    if (nd) nd->i[0] = up;
+    if (nd) { nd->i[0] = up; nd->aux = xp; }
     return t->error ? NULL : y;
 }
 

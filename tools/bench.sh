@@ -62,7 +62,7 @@ done
 
 echo
 awk -F'[:,"]+' '
-  /"bench": *"conv3d"/ { next }
+  /"bench":"conv3d"/ { next }
   { peer = ($0 ~ /"peer"/); b = ""; c = ""; t = ""; g = ""; ms = "";
     for (i = 1; i <= NF; i++) { if ($i == "bench") b = $(i+1); if ($i == "case") c = $(i+1); if ($i == "threads") t = $(i+1);
                                 if ($i == "gflops") g = $(i+1) + 0; if ($i == "median_ms") ms = $(i+1) + 0 }
@@ -84,7 +84,7 @@ awk -F'[:,"]+' '
 # conv3d: one row per case, pass, batch and threads; PyTorch's two forms side by side
 echo
 awk -F'[:,"]+' '
-  !/"bench": *"conv3d"|"bench":"conv3d"/ { next }
+  !/"bench":"conv3d"/ { next }
   { f = "shapeflow"; c = ""; ps = "step"; bt = ""; t = ""; ms = ""; g = "";
     for (i = 1; i <= NF; i++) { if ($i == "peer") f = $(i+1); if ($i == "case") c = $(i+1); if ($i == "pass") ps = $(i+1);
                                 if ($i == "batch") bt = $(i+1); if ($i == "threads") t = $(i+1); if ($i == "median_ms") ms = $(i+1) + 0;

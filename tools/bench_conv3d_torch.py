@@ -5,11 +5,11 @@
   transpose: ConvTranspose3d with stride 2 for each un-pooling + convolution (the fastest form
              a PyTorch user would write; the same function, see gen_conv3d_fixtures.py).
 Plain convolutions are the same in both forms. Networks run each in their own process so the
-peak memory (maximum resident set size above the process's start) can be read.
+peak memory (the process's resident-set high-water mark, VmHWM, above its size once torch is loaded)
+can be read; getrusage's maximum would carry over the parent's across exec.
 usage: bench_conv3d_torch.py [--threads T] [--batch B] [--layers | --nets] [--repeat N]   (JSON lines)"""
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -70,16 +70,25 @@ def bench_layers(threads, batch, repeat):
                     print(json.dumps({"bench": "conv3d", "peer": peer, "case": "%d-%d@%d" % (cin, cout, res),
                                       "kind": "upconv" if up else "conv", "pass": pas, "batch": batch, "threads": threads,
                                       "median_ms": round(med * 1e3, 4),
-                                      "gflops": round(2.0 * macs * (3 if pas != "fwd" else 1) / med * 1e-9, 2)}), flush=True)
+                                      "gflops": round(2.0 * macs * (3 if pas != "fwd" else 1) / med * 1e-9, 2)}, separators=(",", ":")), flush=True)
+
+
+def vm_kb(key):
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    return 0
 
 
 def bench_net(arch, train, batch, form, threads, repeat):
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     import torch
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import flow_models
     torch.set_num_threads(threads)
     torch.manual_seed(0)
+    torch.zeros(1).add_(1)   # the runtime itself is not counted: memory from here on
+    base = vm_kb("VmRSS")
     net = flow_models.FlowNet(arch, upconv=form)
     for m in net.modules():
         if isinstance(m, (torch.nn.Conv3d, torch.nn.ConvTranspose3d, torch.nn.Linear)):
@@ -109,10 +118,10 @@ def bench_net(arch, train, batch, form, threads, repeat):
                 net(vox, intent)
         if i:
             ts.append(time.perf_counter() - t0)
-    peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024.0
+    peak = (vm_kb("VmHWM") - base) / 1024.0
     print(json.dumps({"bench": "conv3d", "peer": "torch-" + form, "case": "%s/%s" % (arch, "train" if train else "infer"),
                       "batch": batch, "threads": threads, "median_ms": round(median(ts) * 1e3, 4),
-                      "peak_mb": round(peak, 1)}), flush=True)
+                      "peak_mb": round(peak, 1)}, separators=(",", ":")), flush=True)
 
 
 def main():
