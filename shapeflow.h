@@ -2006,8 +2006,9 @@ static void sf__thin_task(void *arg, int task)
     const sf__thin_job *g = (const sf__thin_job *)arg;
     int i, j, kk;
     if (g->m <= SF__THIN) {
-        /* few rows: the task owns columns [j0, j1) of C */
-        int j0 = (int)((long long)g->n * task / g->n_tasks), j1 = (int)((long long)g->n * (task + 1) / g->n_tasks);
+        /* few rows: the task owns columns [j0, j1) of C, cut at multiples of 16 so that every
+           column sits in the same lane of sf__axpy's vector body (or its tail) for any split */
+        int j0 = (int)((long long)g->n * task / g->n_tasks) & ~15, j1 = task + 1 == g->n_tasks ? g->n : (int)((long long)g->n * (task + 1) / g->n_tasks) & ~15;
         if (g->trans_b) {
             for (j = j0; j < j1; j++) {
                 const float *bj = g->b + (size_t)j * g->ldb;

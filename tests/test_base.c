@@ -97,6 +97,12 @@ static void gemm_with(sf_context *c, float *out, const float *a, const float *b,
 {
     CHECK(sf_sgemm(c, 0, 1, m, n, k, 1.0f, a, k, b, k, 0.0f, out, n) == SF_OK);
 }
+/* the same operands as C = A B (b read as k x n) and C += A^T-style layouts: the thin paths */
+static void gemm_nn_with(sf_context *c, float *out, const float *a, const float *b, int m, int n, int k)
+{
+    CHECK(sf_sgemm(c, 0, 0, m, n, k, 1.0f, a, k, b, n, 0.0f, out, n) == SF_OK);
+    CHECK(sf_sgemm(c, 0, 0, m, n, k, 0.5f, a, k, b, n, 1.0f, out, n) == SF_OK);
+}
 
 static void test_results_independent_of_threads(void)
 {
@@ -126,14 +132,16 @@ static void test_results_independent_of_threads(void)
     free(a); free(b); free(c1); free(c2); free(c3);
 }
 
-/* Many shapes (one row block, more row blocks than a chunk holds, several column blocks) and
+/* Many shapes (one row block, more row blocks than a chunk holds, several column blocks, the
+   thin paths: few rows, shallow depth) as C = A B^T and C = A B (with beta 0, then 1), and
    pools of 2, 3 and 4 threads: always the serial result, bit for bit. */
 static void test_gemm_shapes_and_pool_sizes(void)
 {
-    int shapes[5][3] = {{1, 1, 1}, {2100, 20, 5}, {5, 3100, 9}, {57, 33, 1500}, {300, 130, 64}};
+    int shapes[7][3] = {{1, 1, 1}, {2100, 20, 5}, {5, 3100, 9}, {57, 33, 1500}, {300, 130, 64}, {3, 8197, 40}, {1, 1000, 3000}};
     int s, th, bad = 0;
-    for (s = 0; s < 5; s++) {
-        int m = shapes[s][0], n = shapes[s][1], k = shapes[s][2];
+    for (s = 0; s < 14; s++) {
+        void (*gemm)(sf_context *, float *, const float *, const float *, int, int, int) = s < 7 ? gemm_with : gemm_nn_with;
+        int m = shapes[s % 7][0], n = shapes[s % 7][1], k = shapes[s % 7][2];
         size_t i;
         float *a = (float *)malloc(sizeof(float) * (size_t)m * k), *b = (float *)malloc(sizeof(float) * (size_t)n * k);
         float *c1 = (float *)malloc(sizeof(float) * (size_t)m * n), *c2 = (float *)malloc(sizeof(float) * (size_t)m * n);
@@ -142,12 +150,12 @@ static void test_gemm_shapes_and_pool_sizes(void)
         sf_rng_seed(&rng, (uint64_t)s, 0);
         for (i = 0; i < (size_t)m * k; i++) a[i] = sf_rng_normal(&rng);
         for (i = 0; i < (size_t)n * k; i++) b[i] = sf_rng_normal(&rng);
-        gemm_with(&serial, c1, a, b, m, n, k);
+        gemm(&serial, c1, a, b, m, n, k);
         for (th = 2; th <= 4; th++) {
             sf_context pooled = {SF_OK, {0}, NULL, NULL, NULL, 0};
             sf_thread_pool *pool = sf_thread_pool_create(th);
             sf_context_set_thread_pool(&pooled, pool);
-            gemm_with(&pooled, c2, a, b, m, n, k);
+            gemm(&pooled, c2, a, b, m, n, k);
             bad |= memcmp(c1, c2, sizeof(float) * (size_t)m * n) != 0;
             sf_thread_pool_destroy(pool);
             sf_context_release(&pooled);
