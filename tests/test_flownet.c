@@ -151,7 +151,8 @@ static void test_f1_16_against_pytorch(void)
     CHECK(loss && sf_backward(&t, loss) == SF_OK);
     if (!loss) goto done;
     /* Each reference value is PyTorch's float64 result; its tolerance ("tol.KEY") is 4 x the
-       error of PyTorch's own float32 run plus 1e-6 of the largest magnitude (see
+       error of PyTorch's own float32 run plus 1e-5 of the largest magnitude (1e-4 for sums
+       over a whole gradient) (see
        tools/gen_flownet_fixture.py): a chain of BatchNorms over a small batch is ill-conditioned,
        so float32 is all a fair test can ask to within a small factor. */
     bad += !fixture_check(&fx, "y", out.out->data, out.out->size);

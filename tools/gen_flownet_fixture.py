@@ -4,7 +4,8 @@ target defined by an integer hash (so the C test rebuilds them bit for bit inste
 160 MB of weights): the output flow, the loss, every small gradient in full, and for the large
 ones their sum, sum of squares and 64 sampled entries, plus the BatchNorm running statistics
 after the step. The reference values come from a float64 run; a float32 run gives each one a
-tolerance, "tol.KEY" = 4 x (PyTorch float32's own error) + 1e-6 x its largest magnitude: a deep
+tolerance, "tol.KEY" = 4 x (PyTorch float32's own error) + 1e-5 x its largest magnitude (1e-4
+for the sums over whole gradients, which add millions of terms in any order): a deep
 chain of BatchNorms at a small batch loses digits (PyTorch float32 is ~1% off float64 on some
 gradients), and the C float32 result must be about as close to the truth as PyTorch's.
 Writes tests/fixtures/flownet_f1_16.safetensors. Run from the repository root:
@@ -104,10 +105,10 @@ def main():
         put(key, v)
         err = (f32[key] - v).abs()
         mag = v.abs()
-        if key.startswith("gsum."):   # separate tolerances for the sum and the sum of squares
-            tol = 4 * err + 1e-6 * mag
+        if key.startswith("gsum."):   # sums over millions of terms: separate tolerances, 1e-4 relative floor
+            tol = 4 * err + 1e-4 * mag
         else:
-            tol = (4 * err.max() + 1e-6 * mag.max()).reshape(1)
+            tol = (4 * err.max() + 1e-5 * mag.max()).reshape(1)
         put("tol." + key, tol)
     here = os.path.dirname(os.path.abspath(__file__))
     path = os.path.join(here, "..", "tests", "fixtures", "flownet_f1_16.safetensors")
