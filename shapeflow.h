@@ -1598,50 +1598,81 @@ static float sf__sigmoidf(float x)
     else { float e = expf(x); return e / (1.0f + e); }
 }
 
+/* Elementwise work in chunks through the context (large tensors only): each element's
+   arithmetic is the same in any chunk, so the split never changes a bit. */
+typedef struct sf__ew_job {
+    int op, backward, n_tasks;
+    float p;
+    const float *xv, *yv, *dy;
+    float *out;
+    size_t n;
+} sf__ew_job;
+
+static int sf__ew_tasks(const sf_context *ctx, size_t n)
+{
+    return ctx->parallel_for && n >= ((size_t)1 << 16) ? 16 : 1;
+}
+
+static void sf__unary_task(void *arg, int task)
+{
+    const sf__ew_job *J = (const sf__ew_job *)arg;
+    const float *xv = J->xv, *yv = J->yv, *dy = J->dy;
+    float p = J->p, *o = J->out;
+    size_t i = J->n * (size_t)task / (size_t)J->n_tasks, n = J->n * (size_t)(task + 1) / (size_t)J->n_tasks;
+    if (J->backward) {
+        switch (J->op) {
+        case SF__SCALE: for (; i < n; i++) o[i] += dy[i] * p; break;
+        case SF__RELU: for (; i < n; i++) o[i] += xv[i] > 0 ? dy[i] : 0.0f; break;
+        case SF__LEAKY: for (; i < n; i++) o[i] += xv[i] > 0 ? dy[i] : dy[i] * p; break;
+        case SF__ELU: for (; i < n; i++) o[i] += xv[i] > 0 ? dy[i] : dy[i] * (yv[i] + p); break;
+        case SF__TANH: for (; i < n; i++) o[i] += dy[i] * (1.0f - yv[i] * yv[i]); break;
+        case SF__SIGMOID: for (; i < n; i++) o[i] += dy[i] * yv[i] * (1.0f - yv[i]); break;
+        case SF__EXP: for (; i < n; i++) o[i] += dy[i] * yv[i]; break;
+        case SF__LOG: for (; i < n; i++) o[i] += dy[i] / xv[i]; break;
+        case SF__SQRT: for (; i < n; i++) o[i] += dy[i] * 0.5f / yv[i]; break;
+        default: for (; i < n; i++) o[i] += dy[i] * 2.0f * xv[i]; break;
+        }
+        return;
+    }
+    switch (J->op) {
+    case SF__SCALE: for (; i < n; i++) o[i] = xv[i] * p; break;
+    case SF__RELU: for (; i < n; i++) o[i] = xv[i] > 0 ? xv[i] : 0.0f; break;
+    case SF__LEAKY: for (; i < n; i++) o[i] = xv[i] > 0 ? xv[i] : xv[i] * p; break;
+    case SF__ELU: for (; i < n; i++) o[i] = xv[i] > 0 ? xv[i] : p * expm1f(xv[i]); break;
+    case SF__TANH: for (; i < n; i++) o[i] = tanhf(xv[i]); break;
+    case SF__SIGMOID: for (; i < n; i++) o[i] = sf__sigmoidf(xv[i]); break;
+    case SF__EXP: for (; i < n; i++) o[i] = expf(xv[i]); break;
+    case SF__LOG: for (; i < n; i++) o[i] = logf(xv[i]); break;
+    case SF__SQRT: for (; i < n; i++) o[i] = sqrtf(xv[i]); break;
+    default: for (; i < n; i++) o[i] = xv[i] * xv[i]; break;
+    }
+}
+
 static void sf__unary_backward(sf_tape *t, sf__node *nd)
 {
     sf_tensor *x = nd->in[0], *y = nd->out;
-    float *gx = sf__grad(t, x), p = nd->f[0];
-    const float *dy = y->grad, *xv = x->data, *yv = y->data;
-    size_t i, n = x->size;
-    if (!gx) return;
-    switch (nd->i[0]) {
-    case SF__SCALE: for (i = 0; i < n; i++) gx[i] += dy[i] * p; break;
-    case SF__RELU: for (i = 0; i < n; i++) gx[i] += xv[i] > 0 ? dy[i] : 0.0f; break;
-    case SF__LEAKY: for (i = 0; i < n; i++) gx[i] += xv[i] > 0 ? dy[i] : dy[i] * p; break;
-    case SF__ELU: for (i = 0; i < n; i++) gx[i] += xv[i] > 0 ? dy[i] : dy[i] * (yv[i] + p); break;
-    case SF__TANH: for (i = 0; i < n; i++) gx[i] += dy[i] * (1.0f - yv[i] * yv[i]); break;
-    case SF__SIGMOID: for (i = 0; i < n; i++) gx[i] += dy[i] * yv[i] * (1.0f - yv[i]); break;
-    case SF__EXP: for (i = 0; i < n; i++) gx[i] += dy[i] * yv[i]; break;
-    case SF__LOG: for (i = 0; i < n; i++) gx[i] += dy[i] / xv[i]; break;
-    case SF__SQRT: for (i = 0; i < n; i++) gx[i] += dy[i] * 0.5f / yv[i]; break;
-    default: for (i = 0; i < n; i++) gx[i] += dy[i] * 2.0f * xv[i]; break;
-    }
+    sf__ew_job J;
+    memset(&J, 0, sizeof J);
+    J.out = sf__grad(t, x);
+    if (!J.out) return;
+    J.op = nd->i[0]; J.p = nd->f[0]; J.backward = 1;
+    J.xv = x->data; J.yv = y->data; J.dy = y->grad; J.n = x->size;
+    J.n_tasks = sf__ew_tasks(t->ctx, J.n);
+    sf_parallel_run(t->ctx, J.n_tasks, sf__unary_task, &J);
 }
 
 static sf_tensor *sf__unary(sf_tape *t, sf_tensor *x, int op, float p)
 {
     sf_tensor *y;
     sf__node *nd;
-    const float *xv;
-    float *yv;
-    size_t i, n;
+    sf__ew_job J;
     if (!x) return NULL;
     y = sf__new_like(t, x);
     if (!y) return NULL;
-    xv = x->data; yv = y->data; n = x->size;
-    switch (op) {
-    case SF__SCALE: for (i = 0; i < n; i++) yv[i] = xv[i] * p; break;
-    case SF__RELU: for (i = 0; i < n; i++) yv[i] = xv[i] > 0 ? xv[i] : 0.0f; break;
-    case SF__LEAKY: for (i = 0; i < n; i++) yv[i] = xv[i] > 0 ? xv[i] : xv[i] * p; break;
-    case SF__ELU: for (i = 0; i < n; i++) yv[i] = xv[i] > 0 ? xv[i] : p * expm1f(xv[i]); break;
-    case SF__TANH: for (i = 0; i < n; i++) yv[i] = tanhf(xv[i]); break;
-    case SF__SIGMOID: for (i = 0; i < n; i++) yv[i] = sf__sigmoidf(xv[i]); break;
-    case SF__EXP: for (i = 0; i < n; i++) yv[i] = expf(xv[i]); break;
-    case SF__LOG: for (i = 0; i < n; i++) yv[i] = logf(xv[i]); break;
-    case SF__SQRT: for (i = 0; i < n; i++) yv[i] = sqrtf(xv[i]); break;
-    default: for (i = 0; i < n; i++) yv[i] = xv[i] * xv[i]; break;
-    }
+    memset(&J, 0, sizeof J);
+    J.op = op; J.p = p; J.xv = x->data; J.out = y->data; J.n = x->size;
+    J.n_tasks = sf__ew_tasks(t->ctx, J.n);
+    sf_parallel_run(t->ctx, J.n_tasks, sf__unary_task, &J);
     nd = sf__record(t, y, sf__unary_backward, x, NULL, NULL);
     if (nd) { nd->i[0] = op; nd->f[0] = p; }
     return t->error ? NULL : y;
@@ -3058,7 +3089,8 @@ typedef struct sf__dconv {
     float *dw;                   /* dW target (cout, cin * k^3) */
     size_t w_stride;             /* cin * k^3 */
     const int *vsh;              /* dW: voxel offsets in xp of the current block */
-    int kc, n_groups, n_tasks, vpl;
+    size_t v0;                   /* dW: the block's first voxel */
+    int kc, n_groups, n_tasks, vpl, pack_tasks;
 } sf__dconv;
 
 static void sf__dconv_kernel(int kc, const float *const *rp, const int *sh, const float *b, float *tile)
@@ -3177,6 +3209,21 @@ static void sf__dconv_small_task(void *arg, int task)
         }
         for (j = 0; j < nv; j++)
             for (c = 0; c < dc->cout; c++) _mm512_mask_storeu_ps(yv[j] + (size_t)c * dc->q_vol, mk[j], acc[j][c]);
+    }
+}
+
+/* dW's operands for the voxel block [v0, v0 + kc): each voxel's offset in xp and its dy^T
+   row (32-wide panels); tasks own voxel ranges */
+static void sf__dconv_dw_pack_task(void *arg, int task)
+{
+    const sf__dconv *dc = (const sf__dconv *)arg;
+    int n_tasks = dc->pack_tasks, j;
+    size_t a = (size_t)dc->kc * (size_t)task / (size_t)n_tasks, b = (size_t)dc->kc * (size_t)(task + 1) / (size_t)n_tasks, v, xo, yo;
+    for (v = a; v < b; v++) {
+        sf__dconv_voxel(dc, dc->v0 + v, &xo, &yo);
+        ((int *)dc->vsh)[v] = (int)xo;
+        for (j = 0; j < dc->n_panels * 32; j++)
+            dc->bpack[((size_t)(j / 32) * dc->kc + v) * 32 + (size_t)(j % 32)] = j < dc->cout ? dc->g[yo + (size_t)j * dc->out_vol] : 0.0f;
     }
 }
 
@@ -3438,19 +3485,15 @@ static int sf__dconv_dw(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl
     dc.vsh = (int *)sf__talloc(t, SF__KC, sizeof(int));
     if (!dc.bpack || !dc.vsh) return 0;
     dc.n_tasks = t->ctx->parallel_for ? ((dc.rows + 13) / 14 < 32 ? (dc.rows + 13) / 14 : 32) : 1;
+    dc.g = dy;
     for (v0 = 0; v0 < total; v0 += SF__KC) {
-        int *vsh = (int *)dc.vsh;
         dc.kc = total - v0 < SF__KC ? (int)(total - v0) : SF__KC;
-        for (v = 0; v < (size_t)dc.kc; v++) {
-            sf__dconv_voxel(&dc, v0 + v, &xo, &yo);
-            vsh[v] = (int)xo;
-            for (j = 0; j < dc.n_panels * 32; j++) {
-                c = j;
-                dc.bpack[((size_t)(j / 32) * dc.kc + v) * 32 + (size_t)(j % 32)] = c < dc.cout ? dy[yo + (size_t)c * dc.out_vol] : 0.0f;
-            }
-        }
+        dc.v0 = v0;
+        dc.pack_tasks = t->ctx->parallel_for ? 8 : 1;
+        sf_parallel_run(t->ctx, dc.pack_tasks, sf__dconv_dw_pack_task, &dc);
         sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_dw_task, &dc);
     }
+    (void)v; (void)xo; (void)yo; (void)j; (void)c;
     return 1;
 }
 #endif
@@ -3639,21 +3682,91 @@ SFDEF sf_tensor *sf_conv3d(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor *b)
 SFDEF sf_tensor *sf_upconv3d(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor *b) { return sf__conv_op(t, x, w, b, 1); }
 
 /* --- 3-D pooling and un-pooling --------------------------------------------------------------- */
+/* Tasks own ranges of (sample, channel) planes. */
+typedef struct sf__pool_job {
+    const float *x, *gy;
+    float *y, *gx;
+    int32_t *arg;
+    int d[3], o[3], kind, n_tasks;   /* kind: 0 max forward, 1 max backward, 2 unpool forward, 3 unpool backward */
+    size_t planes;
+} sf__pool_job;
+
+static void sf__pool_task(void *arg, int task)
+{
+    const sf__pool_job *J = (const sf__pool_job *)arg;
+    size_t p0 = J->planes * (size_t)task / (size_t)J->n_tasks, p1 = J->planes * (size_t)(task + 1) / (size_t)J->n_tasks, c;
+    size_t in_plane = (size_t)J->d[0] * J->d[1] * J->d[2], out_plane = (size_t)J->o[0] * J->o[1] * J->o[2];
+    size_t plane2 = (size_t)J->d[1] * J->d[2];
+    int d, h, w;
+    for (c = p0; c < p1; c++) {
+        if (J->kind == 0) {
+            const float *xp = J->x + c * in_plane;
+            float *yp = J->y + c * out_plane;
+            int32_t *ap = J->arg + c * out_plane;
+            for (d = 0; d < J->o[0]; d++)
+                for (h = 0; h < J->o[1]; h++)
+                    for (w = 0; w < J->o[2]; w++) {
+                        size_t base = (size_t)(2 * d) * plane2 + (size_t)(2 * h) * J->d[2] + (size_t)(2 * w), best = base;
+                        int dd, hh, ww;
+                        for (dd = 0; dd < 2; dd++)
+                            for (hh = 0; hh < 2; hh++)
+                                for (ww = 0; ww < 2; ww++) {
+                                    size_t q = base + dd * plane2 + (size_t)hh * J->d[2] + (size_t)ww;
+                                    /* NaN wins, as in PyTorch: it propagates instead of vanishing */
+                                    if (xp[q] > xp[best] || (xp[q] != xp[q] && xp[best] == xp[best])) best = q;
+                                }
+                        *yp++ = xp[best];
+                        *ap++ = (int32_t)best;
+                    }
+        } else if (J->kind == 1) {
+            const float *gy = J->gy + c * out_plane;
+            const int32_t *ap = J->arg + c * out_plane;
+            float *gx = J->gx + c * in_plane;
+            size_t i;
+            for (i = 0; i < out_plane; i++) gx[ap[i]] += gy[i];
+        } else {
+            /* un-pooling: input plane c (d) <-> the corners of output plane c (o = 2d) */
+            const float *xp = J->x + c * in_plane, *gy = J->gy ? J->gy + c * out_plane : NULL;
+            float *yp = J->y ? J->y + c * out_plane : NULL, *gx = J->gx ? J->gx + c * in_plane : NULL;
+            size_t ii = 0;
+            if (J->kind == 2) memset(yp, 0, sizeof(float) * out_plane);
+            for (d = 0; d < J->d[0]; d++)
+                for (h = 0; h < J->d[1]; h++)
+                    for (w = 0; w < J->d[2]; w++, ii++) {
+                        size_t oi = ((size_t)(2 * d) * J->o[1] + (size_t)(2 * h)) * J->o[2] + (size_t)(2 * w);
+                        if (J->kind == 2) yp[oi] = xp[ii];
+                        else gx[ii] += gy[oi];
+                    }
+        }
+    }
+}
+
+static void sf__pool_run(sf_tape *t, sf__pool_job *J, const sf_tensor *x, const int out[3], int kind)
+{
+    int a;
+    for (a = 0; a < 3; a++) { J->d[a] = x->shape[2 + a]; J->o[a] = out[a]; }
+    J->planes = (size_t)x->shape[0] * x->shape[1];
+    J->kind = kind;
+    J->n_tasks = sf__ew_tasks(t->ctx, x->size) > 1 ? (J->planes < 16 ? (int)J->planes : 16) : 1;
+    sf_parallel_run(t->ctx, J->n_tasks, sf__pool_task, J);
+}
+
 static void sf__max_pool3d_backward(sf_tape *t, sf__node *nd)
 {
-    float *gx = sf__grad(t, nd->in[0]);
-    const int32_t *arg = (const int32_t *)nd->aux;
-    size_t i, plane_in = (size_t)nd->i[0], plane_out = (size_t)nd->i[1], n = nd->out->size;
-    if (!gx) return;
-    for (i = 0; i < n; i++) gx[(i / plane_out) * plane_in + (size_t)arg[i]] += nd->out->grad[i];
+    sf__pool_job J;
+    memset(&J, 0, sizeof J);
+    J.gx = sf__grad(t, nd->in[0]);
+    if (!J.gx) return;
+    J.gy = nd->out->grad;
+    J.arg = (int32_t *)nd->aux;
+    sf__pool_run(t, &J, nd->in[0], nd->out->shape + 2, 1);
 }
 
 SFDEF sf_tensor *sf_max_pool3d(sf_tape *t, sf_tensor *x)
 {
-    int shape[5], d, h, w, a;
-    size_t plane, in_plane, out_plane, nc, c;
+    int shape[5], a;
     sf_tensor *y;
-    int32_t *arg;
+    sf__pool_job J;
     sf__node *nd;
     if (!x) return NULL;
     if (x->ndim != 5 || x->shape[2] < 2 || x->shape[3] < 2 || x->shape[4] < 2) {
@@ -3664,65 +3777,33 @@ SFDEF sf_tensor *sf_max_pool3d(sf_tape *t, sf_tensor *x)
     shape[0] = x->shape[0]; shape[1] = x->shape[1];
     for (a = 2; a < 5; a++) shape[a] = x->shape[a] / 2;
     y = sf__new(t, 5, shape);
-    arg = (int32_t *)sf__talloc(t, y ? y->size : 1, sizeof(int32_t));
-    if (!y || !arg) return NULL;
-    in_plane = (size_t)x->shape[2] * x->shape[3] * x->shape[4];
-    out_plane = (size_t)shape[2] * shape[3] * shape[4];
-    nc = (size_t)shape[0] * shape[1];
-    plane = (size_t)x->shape[3] * x->shape[4];
-    for (c = 0; c < nc; c++) {
-        const float *xp = x->data + c * in_plane;
-        float *yp = y->data + c * out_plane;
-        int32_t *ap = arg + c * out_plane;
-        for (d = 0; d < shape[2]; d++)
-            for (h = 0; h < shape[3]; h++)
-                for (w = 0; w < shape[4]; w++) {
-                    size_t base = (size_t)(2 * d) * plane + (size_t)(2 * h) * x->shape[4] + (size_t)(2 * w), best = base;
-                    int dd, hh, ww;
-                    for (dd = 0; dd < 2; dd++)
-                        for (hh = 0; hh < 2; hh++)
-                            for (ww = 0; ww < 2; ww++) {
-                                size_t o = base + dd * plane + (size_t)hh * x->shape[4] + (size_t)ww;
-                                /* NaN wins, as in PyTorch: it propagates instead of vanishing */
-                                if (xp[o] > xp[best] || (xp[o] != xp[o] && xp[best] == xp[best])) best = o;
-                            }
-                    *yp++ = xp[best];
-                    *ap++ = (int32_t)best;
-                }
-    }
+    memset(&J, 0, sizeof J);
+    J.arg = (int32_t *)sf__talloc(t, y ? y->size : 1, sizeof(int32_t));
+    if (!y || !J.arg) return NULL;
+    J.x = x->data;
+    J.y = y->data;
+    sf__pool_run(t, &J, x, shape + 2, 0);
     nd = sf__record(t, y, sf__max_pool3d_backward, x, NULL, NULL);
-    if (nd) { nd->aux = arg; nd->i[0] = (int)in_plane; nd->i[1] = (int)out_plane; }
+    if (nd) nd->aux = J.arg;
     return t->error ? NULL : y;
 }
 
-/* Visits the corner voxel of every input value: fn(input index, output index). */
-#define SF__UNPOOL_FOR(x, BODY)                                                                       \
-    {                                                                                                 \
-        size_t c_, nc_ = (size_t)(x)->shape[0] * (x)->shape[1];                                       \
-        int D_ = (x)->shape[2], H_ = (x)->shape[3], W_ = (x)->shape[4], d_, h_, w_;                   \
-        size_t ii = 0, in_plane_ = (size_t)D_ * H_ * W_;                                              \
-        for (c_ = 0; c_ < nc_; c_++)                                                                  \
-            for (d_ = 0; d_ < D_; d_++)                                                               \
-                for (h_ = 0; h_ < H_; h_++)                                                           \
-                    for (w_ = 0; w_ < W_; w_++, ii++) {                                               \
-                        size_t oi = c_ * in_plane_ * 8 + ((size_t)(2 * d_) * (2 * H_) + (size_t)(2 * h_)) * (size_t)(2 * W_) + (size_t)(2 * w_); \
-                        BODY                                                                          \
-                    }                                                                                 \
-    }
-
 static void sf__unpool3d_backward(sf_tape *t, sf__node *nd)
 {
-    sf_tensor *x = nd->in[0];
-    float *gx = sf__grad(t, x);
-    const float *gy = nd->out->grad;
-    if (!gx) return;
-    SF__UNPOOL_FOR(x, { gx[ii] += gy[oi]; })
+    sf__pool_job J;
+    memset(&J, 0, sizeof J);
+    J.gx = sf__grad(t, nd->in[0]);
+    if (!J.gx) return;
+    J.x = nd->in[0]->data;
+    J.gy = nd->out->grad;
+    sf__pool_run(t, &J, nd->in[0], nd->out->shape + 2, 3);
 }
 
 SFDEF sf_tensor *sf_unpool3d(sf_tape *t, sf_tensor *x)
 {
     int shape[5], a;
     sf_tensor *y;
+    sf__pool_job J;
     if (!x) return NULL;
     if (x->ndim != 5) {
         char sx[64];
@@ -3735,39 +3816,103 @@ SFDEF sf_tensor *sf_unpool3d(sf_tape *t, sf_tensor *x)
     }
     y = sf__new(t, 5, shape);
     if (!y) return NULL;
-    memset(y->data, 0, y->size * sizeof(float));
-    SF__UNPOOL_FOR(x, { y->data[oi] = x->data[ii]; })
+    memset(&J, 0, sizeof J);
+    J.x = x->data;
+    J.y = y->data;
+    sf__pool_run(t, &J, x, shape + 2, 2);
     sf__record(t, y, sf__unpool3d_backward, x, NULL, NULL);
     return t->error ? NULL : y;
 }
 
 /* --- batch normalization ---------------------------------------------------------------------- */
+/* Tasks own ranges of channels (every statistic and value of a channel stays in one task). */
+typedef struct sf__bn_job {
+    const sf_tensor *x, *gamma, *beta, *y;
+    sf_tensor *running_mean, *running_var;
+    float *stat, *xhat, *gx, *gg, *gb;
+    int C, n, training, n_tasks;
+    size_t inner;
+    float momentum, eps;
+} sf__bn_job;
+
 /* aux: per channel mean and 1/sqrt(var + eps) of the pass, then x_hat (x->size) */
-static void sf__batchnorm_backward(sf_tape *t, sf__node *nd)
+static void sf__bn_backward_task(void *arg, int task)
 {
-    sf_tensor *x = nd->in[0], *gamma = nd->in[1], *beta = nd->in[2], *y = nd->out;
-    float *gx = sf__grad(t, x), *gg = sf__grad(t, gamma), *gbeta = sf__grad(t, beta);
-    const float *stat = (const float *)nd->aux, *xhat = stat + 2 * (size_t)nd->i[0];
-    int C = nd->i[0], training = nd->i[1], n = x->shape[0], i, c;
-    size_t inner = x->size / ((size_t)n * (size_t)C), m = (size_t)n * inner, v;
-    for (c = 0; c < C; c++) {
+    const sf__bn_job *J = (const sf__bn_job *)arg;
+    int C = J->C, n = J->n, i, c, c0 = C * task / J->n_tasks, c1 = C * (task + 1) / J->n_tasks;
+    size_t inner = J->inner, m = (size_t)n * inner, v;
+    const float *stat = J->stat, *xhat = J->xhat;
+    for (c = c0; c < c1; c++) {
         double sdy = 0.0, sdyx = 0.0;
-        float g = gamma ? gamma->data[c] : 1.0f, istd = stat[C + c];
+        float g = J->gamma ? J->gamma->data[c] : 1.0f, istd = stat[C + c];
         for (i = 0; i < n; i++) {
-            const float *dy = y->grad + ((size_t)i * C + c) * inner, *xh = xhat + ((size_t)i * C + c) * inner;
+            const float *dy = J->y->grad + ((size_t)i * C + c) * inner, *xh = xhat + ((size_t)i * C + c) * inner;
             for (v = 0; v < inner; v++) { sdy += dy[v]; sdyx += (double)dy[v] * xh[v]; }
         }
-        if (gg) gg[c] += (float)sdyx;
-        if (gbeta) gbeta[c] += (float)sdy;
-        if (!gx) continue;
+        if (J->gg) J->gg[c] += (float)sdyx;
+        if (J->gb) J->gb[c] += (float)sdy;
+        if (!J->gx) continue;
         {
             /* training: dx = g istd (dy - mean(dy) - x_hat mean(dy x_hat)); inference: g istd dy */
-            float k = g * istd, mdy = training ? (float)(sdy / (double)m) : 0.0f, mdyx = training ? (float)(sdyx / (double)m) : 0.0f;
+            float k = g * istd, mdy = J->training ? (float)(sdy / (double)m) : 0.0f, mdyx = J->training ? (float)(sdyx / (double)m) : 0.0f;
             for (i = 0; i < n; i++) {
-                const float *dy = y->grad + ((size_t)i * C + c) * inner, *xh = xhat + ((size_t)i * C + c) * inner;
-                float *d = gx + ((size_t)i * C + c) * inner;
+                const float *dy = J->y->grad + ((size_t)i * C + c) * inner, *xh = xhat + ((size_t)i * C + c) * inner;
+                float *d = J->gx + ((size_t)i * C + c) * inner;
                 for (v = 0; v < inner; v++) d[v] += k * (dy[v] - mdy - xh[v] * mdyx);
             }
+        }
+    }
+}
+
+static void sf__batchnorm_backward(sf_tape *t, sf__node *nd)
+{
+    sf__bn_job J;
+    sf_tensor *x = nd->in[0];
+    memset(&J, 0, sizeof J);
+    J.x = x; J.gamma = nd->in[1]; J.beta = nd->in[2]; J.y = nd->out;
+    J.gx = sf__grad(t, x); J.gg = sf__grad(t, nd->in[1]); J.gb = sf__grad(t, nd->in[2]);
+    J.C = nd->i[0]; J.training = nd->i[1]; J.n = x->shape[0];
+    J.inner = x->size / ((size_t)J.n * (size_t)J.C);
+    J.stat = (float *)nd->aux;
+    J.xhat = J.stat + 2 * (size_t)J.C;
+    J.n_tasks = sf__ew_tasks(t->ctx, x->size) > 1 ? (J.C < 16 ? J.C : 16) : 1;
+    sf_parallel_run(t->ctx, J.n_tasks, sf__bn_backward_task, &J);
+}
+
+static void sf__bn_forward_task(void *arg, int task)
+{
+    const sf__bn_job *J = (const sf__bn_job *)arg;
+    int C = J->C, n = J->n, i, c, c0 = C * task / J->n_tasks, c1 = C * (task + 1) / J->n_tasks;
+    size_t inner = J->inner, m = (size_t)n * inner, v;
+    for (c = c0; c < c1; c++) {
+        double mean, var;
+        float g = J->gamma ? J->gamma->data[c] : 1.0f, bb = J->beta ? J->beta->data[c] : 0.0f, fm, istd;
+        if (J->training) {
+            double s = 0.0, ss = 0.0;
+            for (i = 0; i < n; i++) {
+                const float *px = J->x->data + ((size_t)i * C + c) * inner;
+                for (v = 0; v < inner; v++) s += px[v];
+            }
+            mean = s / (double)m;
+            for (i = 0; i < n; i++) {   /* two passes: no cancellation for data far from 0 */
+                const float *px = J->x->data + ((size_t)i * C + c) * inner;
+                for (v = 0; v < inner; v++) { double d = px[v] - mean; ss += d * d; }
+            }
+            var = ss / (double)m;
+            if (J->running_mean) J->running_mean->data[c] = (1.0f - J->momentum) * J->running_mean->data[c] + J->momentum * (float)mean;
+            if (J->running_var) J->running_var->data[c] = (1.0f - J->momentum) * J->running_var->data[c] + J->momentum * (float)(ss / (double)(m - 1));
+        } else {
+            mean = J->running_mean->data[c];
+            var = J->running_var->data[c];
+        }
+        fm = (float)mean;
+        istd = (float)(1.0 / sqrt(var + J->eps));
+        J->stat[c] = fm;
+        J->stat[C + c] = istd;
+        for (i = 0; i < n; i++) {
+            const float *px = J->x->data + ((size_t)i * C + c) * inner;
+            float *py = J->y->data + ((size_t)i * C + c) * inner, *ph = J->xhat + ((size_t)i * C + c) * inner;
+            for (v = 0; v < inner; v++) { ph[v] = (px[v] - fm) * istd; py[v] = g * ph[v] + bb; }
         }
     }
 }
@@ -3777,9 +3922,9 @@ SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_ten
 {
     sf_batchnorm_options o;
     sf_tensor *y;
-    float *stat, *xhat;
-    int C, n, i, c;
-    size_t inner, m, v;
+    sf__bn_job J;
+    int C, n;
+    size_t inner, m;
     sf__node *nd;
     if (!x) return NULL;
     memset(&o, 0, sizeof o);
@@ -3801,42 +3946,16 @@ SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_ten
     if (o.training && m < 2)
         return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_batchnorm: training needs more than one value per channel (got %lu)", (unsigned long)m);
     y = sf__new_like(t, x);
-    stat = (float *)sf__talloc(t, 2 * (size_t)C + x->size, sizeof(float));
-    if (!y || !stat) return NULL;
-    xhat = stat + 2 * (size_t)C;
-    for (c = 0; c < C; c++) {
-        double mean, var;
-        float g = gamma ? gamma->data[c] : 1.0f, bb = beta ? beta->data[c] : 0.0f, fm, istd;
-        if (o.training) {
-            double s = 0.0, ss = 0.0;
-            for (i = 0; i < n; i++) {
-                const float *px = x->data + ((size_t)i * C + c) * inner;
-                for (v = 0; v < inner; v++) s += px[v];
-            }
-            mean = s / (double)m;
-            for (i = 0; i < n; i++) {   /* two passes: no cancellation for data far from 0 */
-                const float *px = x->data + ((size_t)i * C + c) * inner;
-                for (v = 0; v < inner; v++) { double d = px[v] - mean; ss += d * d; }
-            }
-            var = ss / (double)m;
-            if (running_mean) running_mean->data[c] = (1.0f - o.momentum) * running_mean->data[c] + o.momentum * (float)mean;
-            if (running_var) running_var->data[c] = (1.0f - o.momentum) * running_var->data[c] + o.momentum * (float)(ss / (double)(m - 1));
-        } else {
-            mean = running_mean->data[c];
-            var = running_var->data[c];
-        }
-        fm = (float)mean;
-        istd = (float)(1.0 / sqrt(var + o.eps));
-        stat[c] = fm;
-        stat[C + c] = istd;
-        for (i = 0; i < n; i++) {
-            const float *px = x->data + ((size_t)i * C + c) * inner;
-            float *py = y->data + ((size_t)i * C + c) * inner, *ph = xhat + ((size_t)i * C + c) * inner;
-            for (v = 0; v < inner; v++) { ph[v] = (px[v] - fm) * istd; py[v] = g * ph[v] + bb; }
-        }
-    }
+    memset(&J, 0, sizeof J);
+    J.stat = (float *)sf__talloc(t, 2 * (size_t)C + x->size, sizeof(float));
+    if (!y || !J.stat) return NULL;
+    J.xhat = J.stat + 2 * (size_t)C;
+    J.x = x; J.gamma = gamma; J.beta = beta; J.y = y; J.running_mean = running_mean; J.running_var = running_var;
+    J.C = C; J.n = n; J.inner = inner; J.training = o.training; J.momentum = o.momentum; J.eps = o.eps;
+    J.n_tasks = sf__ew_tasks(t->ctx, x->size) > 1 ? (C < 16 ? C : 16) : 1;
+    sf_parallel_run(t->ctx, J.n_tasks, sf__bn_forward_task, &J);
     nd = sf__record(t, y, sf__batchnorm_backward, x, gamma, beta);
-    if (nd) { nd->aux = stat; nd->i[0] = C; nd->i[1] = o.training; }
+    if (nd) { nd->aux = J.stat; nd->i[0] = C; nd->i[1] = o.training; }
     return t->error ? NULL : y;
 }
 
