@@ -19,6 +19,7 @@
      SF_NO_SIMD         scalar code only (the SIMD paths give the same results within rounding)
      SF_THREADS         a built-in pthread pool (sf_thread_pool) that plugs into the context
      SF_NO_TRAINING     drop optimizers and the gradient checker (inference-only builds)
+     SF_NO_FLOW         drop the deformation-flow networks (F1/F2/S1/S2)
 
    CONVENTIONS
      * Every fallible function returns sf_result (SF_OK == 0) or NULL, and leaves a one-line
@@ -51,9 +52,16 @@
      sf_checkpoint_save(&ctx, "model.safetensors", &params, &opt, NULL, 0);
 
    SECTIONS (search for the banner "=== name ===")
-     base (results, allocation, RNG, threads) -> tensor & autograd -> layers -> optimizers &
-     checkpoints. Later modules (mesh, geodesics, voxels/FFD, networks, training, visualization)
-     follow in the order of SPEC.md.
+     base (results, allocation, RNG, threads) -> tensor & autograd -> layers (linear and
+     activations; conv3d, pooling, un-pooling, batchnorm; FeaStConv and patch pooling) ->
+     optimizers & checkpoints -> mesh -> geodesics & patches -> flow networks. Later modules
+     (voxels/FFD, matching networks, training, visualization) follow in the order of SPEC.md.
+
+   A FLOW NETWORK
+     sf_flownet net; sf_flownet_output out;
+     sf_flownet_init(&ctx, &net, SF_FLOW_F2_32, NULL);        // 43,869,907 parameters
+     sf_flownet_forward(&tape, &net, voxels, intentions, 1, &out);   // (N,1,32,32,32), (N,5)
+     sf_tensor *loss = sf_flownet_loss(&tape, &net, &out, target_flow);   // (N,3,32,32,32)
 */
 #ifndef SHAPEFLOW_H
 #define SHAPEFLOW_H
