@@ -3404,6 +3404,37 @@ static int sf__dconv_fits(const sf__conv *cv)
     return pv * (double)cv->n * (double)(cv->cin > cv->cout ? cv->cin : cv->cout) < 2e9;
 }
 
+/* W^T in 32-wide panels of output channels, b(row = (ci, tap), co); tasks own row ranges */
+typedef struct sf__dconv_wpack {
+    sf__dconv *dc;
+    const sf__conv *cv;
+    const sf__conv_class *cl;
+    const float *w;
+    int transposed, n_tasks;
+} sf__dconv_wpack;
+
+static void sf__dconv_wpack_task(void *arg, int task)
+{
+    const sf__dconv_wpack *wp = (const sf__dconv_wpack *)arg;
+    const sf__dconv *dc = wp->dc;
+    size_t kk = (size_t)wp->cv->k * wp->cv->k * wp->cv->k;
+    int r0 = (int)((long long)dc->rows * task / wp->n_tasks), r1 = (int)((long long)dc->rows * (task + 1) / wp->n_tasks), row, p, j;
+    for (row = r0; row < r1; row++) {
+        int ci = row / wp->cl->taps;
+        size_t tap = (size_t)dc->woff[row] - (size_t)ci * kk;
+        for (p = 0; p < dc->n_panels; p++) {
+            float *b = dc->bpack + ((size_t)p * dc->rows + (size_t)row) * 32;
+            for (j = 0; j < 32; j++) {
+                int co = p * 32 + j;
+                /* forward: b(row = (ci, tap), co) = W[co, ci, tap]; dx: the rows run over W's
+                   output channels and the columns over its inputs */
+                b[j] = co >= dc->cout ? 0.0f : wp->transposed ? wp->w[((size_t)ci * wp->cv->cin + (size_t)co) * kk + tap]
+                                                             : wp->w[((size_t)co * wp->cv->cin + (size_t)ci) * kk + tap];
+            }
+        }
+    }
+}
+
 /* Forward (transposed = 0: x -> y) or dx (transposed = 1: dy -> dx, accumulated) of a class. */
 static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl, int transposed,
                          const float *src, const float *w, float *dst, float **xp_cache)
@@ -3444,20 +3475,13 @@ static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *c
     dc.n_panels = (dc.cout + 31) / 32;
     dc.bpack = (float *)sf__talloc(t, (size_t)dc.n_panels * (dc.rows ? dc.rows : 1) * 32, sizeof(float));
     if (!dc.bpack) return 0;
-    for (row = 0; row < dc.rows; row++) {
-        int ci = row / cl->taps;
-        size_t tap = (size_t)dc.woff[row] - (size_t)ci * kk;
-        for (p = 0; p < dc.n_panels; p++) {
-            float *b = dc.bpack + ((size_t)p * dc.rows + (size_t)row) * 32;
-            for (j = 0; j < 32; j++) {
-                int co = p * 32 + j;
-                /* forward: b(row = (ci, tap), co) = W[co, ci, tap]; dx: the rows run over W's
-                   output channels and the columns over its inputs */
-                b[j] = co >= dc.cout ? 0.0f : transposed ? w[((size_t)ci * cv->cin + (size_t)co) * kk + tap]
-                                                         : w[((size_t)co * cv->cin + (size_t)ci) * kk + tap];
-            }
-        }
+    {
+        sf__dconv_wpack wp;
+        wp.dc = &dc; wp.cv = cv; wp.cl = cl; wp.w = w; wp.transposed = transposed;
+        wp.n_tasks = t->ctx->parallel_for && dc.rows >= 256 ? 16 : 1;
+        sf_parallel_run(t->ctx, wp.n_tasks, sf__dconv_wpack_task, &wp);
     }
+    (void)row; (void)p; (void)kk;
     dc.n_groups = (int)(((size_t)cv->n * cv->q_vol + 13) / 14);
     dc.n_tasks = t->ctx->parallel_for ? (dc.n_groups < 64 ? dc.n_groups : 64) : 1;
     sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_task, &dc);

@@ -555,7 +555,7 @@ static const char *bench_help =
     "usage: shapeflow bench matmul [--threads T] [--sizes 256,512,1024,2048] [--repeat N] [--json]\n"
     "       shapeflow bench patches --mesh FILE [--threads T] [--repeat N] [--json]\n"
     "       shapeflow bench feastconv --mesh FILE [--threads T] [--repeat N] [--json]\n"
-    "       shapeflow bench conv3d [--threads T] [--batch B] [--layers | --nets] [--repeat N] [--json]\n"
+    "       shapeflow bench conv3d [--threads T] [--batch B] [--layers | --nets | --net CASE] [--repeat N] [--json]\n"
     "\n"
     "matmul:  C = A B for square float32 matrices with sf_sgemm.\n"
     "         --json: {\"bench\":\"matmul\",\"case\":\"1024\",\"threads\":1,\"median_ms\":..,\"gflops\":..}\n"
@@ -568,7 +568,8 @@ static const char *bench_help =
     "conv3d:  every distinct convolution of F2-32 and F1-16 (case Cin-Cout@R, R the output grid, kind\n"
     "         conv or upconv, passes fwd and fwd+bwd, batch B, default 1), then whole networks: a\n"
     "         training step (forward, loss, backward, Adam) of F1-16, F2-16, F2-32 at batch 1 and 8,\n"
-    "         and F1-16 inference at batch 1 (at most 5 runs at batch 8). GFLOP/s counts the useful\n"
+    "         and F1-16 and F2-32 inference at batch 1 (at most 5 runs at batch 8; --net F2-32/infer\n"
+    "         runs one of these cases). GFLOP/s counts the useful\n"
     "         multiply-adds (an upconvolution's 1/8). peak_mb: tape, scratch, and for networks the\n"
     "         parameters, gradients, Adam state and BatchNorm statistics.\n"
     "         --json: {\"bench\":\"conv3d\",\"case\":..,\"batch\":..,\"threads\":..,\"median_ms\":..,\"gflops\":..}\n"
@@ -753,6 +754,7 @@ static double flow_layer_macs(const sf_flow_layer *l)
 static int bench_conv3d(int argc, char **argv)
 {
     int threads = 1, repeat = 7, json = 0, batch = 1, i, r, pass, do_layers = 1, do_nets = 1;
+    const char *only = NULL;   /* --net F2-32/infer: one network case */
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
     sf_thread_pool *pool = NULL;
     sf_tape t;
@@ -762,6 +764,7 @@ static int bench_conv3d(int argc, char **argv)
         else if (strcmp(argv[i], "--json") == 0) json = 1;
         else if (strcmp(argv[i], "--layers") == 0) do_nets = 0;
         else if (strcmp(argv[i], "--nets") == 0) do_layers = 0;
+        else if (strcmp(argv[i], "--net") == 0 && i + 1 < argc) { only = argv[++i]; do_layers = 0; }
         else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
             if ((threads = parse_count(argv[++i])) < 0 || threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
         } else if (strcmp(argv[i], "--batch") == 0 && i + 1 < argc) {
@@ -824,10 +827,10 @@ static int bench_conv3d(int argc, char **argv)
     /* whole networks: a training step (forward, loss, backward, Adam) at batch 1 and 8, and
        inference at batch 1; peak counts the tape, the scratch, the parameters with their
        gradients, the Adam state and the BatchNorm statistics */
-    for (i = 0; do_nets && i < 7; i++) {
-        static const struct { sf_flow_arch arch; int train, batch; } nets[7] = {
+    for (i = 0; do_nets && i < 8; i++) {
+        static const struct { sf_flow_arch arch; int train, batch; } nets[8] = {
             {SF_FLOW_F1_16, 1, 1}, {SF_FLOW_F1_16, 1, 8}, {SF_FLOW_F2_16, 1, 1}, {SF_FLOW_F2_16, 1, 8},
-            {SF_FLOW_F2_32, 1, 1}, {SF_FLOW_F2_32, 1, 8}, {SF_FLOW_F1_16, 0, 1}};
+            {SF_FLOW_F2_32, 1, 1}, {SF_FLOW_F2_32, 1, 8}, {SF_FLOW_F1_16, 0, 1}, {SF_FLOW_F2_32, 0, 1}};
         sf_flownet net;
         sf_optimizer opt;
         sf_adam_options ao;
@@ -838,6 +841,8 @@ static int bench_conv3d(int argc, char **argv)
         double macs = 0.0, med, held;
         size_t q;
         char name[32];
+        snprintf(name, sizeof name, "%s/%s", sf_flow_arch_name(nets[i].arch), nets[i].train ? "train" : "infer");
+        if (only && strcmp(only, name) != 0) continue;
         if (sf_flownet_init(&ctx, &net, nets[i].arch, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
         memset(&ao, 0, sizeof ao);
         ao.lr = 2e-4f; ao.beta1 = 0.5f; ao.beta2 = 0.999f;   /* the paper's */
@@ -855,7 +860,6 @@ static int bench_conv3d(int argc, char **argv)
         for (q = 0; q < intent->size; q++) intent->data[q] = 0.5f * (float)sf_rng_below(&rng, 3);
         for (q = 0; q < target->size; q++) target->data[q] = 0.1f * (sf_rng_uniform(&rng) - 0.5f);
         for (l = 0; l < net.n_layers; l++) macs += flow_layer_macs(&net.layers[l]) * n;
-        snprintf(name, sizeof name, "%s/%s", sf_flow_arch_name(net.arch), nets[i].train ? "train" : "infer");
         for (r = 0; r <= reps; r++) {
             double t0 = now_seconds();
             sf_result res;
