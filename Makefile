@@ -50,13 +50,14 @@ sanitize:
 	  SAN="-fsanitize=address,undefined -fno-sanitize-recover=all" test
 
 # The tests under valgrind memcheck: zero errors, no definite leaks (the examples, long
-# training loops, run under the sanitizers instead). valgrind 3.19 does not decode AVX-512, so
+# training loops, and test_flownet, whole 40M-parameter networks, run under the sanitizers
+# instead). valgrind 3.19 does not decode AVX-512, so
 # this build takes the AVX2 path.
 valgrind:
 	@command -v valgrind >/dev/null || { echo "valgrind is not installed (apt-get install valgrind)"; exit 1; }
 	@$(MAKE) --no-print-directory BUILD=build/valgrind OPT="-O1 -march=native -mno-avx512f" all
 	@RUNNER="valgrind -q --error-exitcode=99 --leak-check=full --errors-for-leak-kinds=definite --show-leak-kinds=definite" \
-	  sh tests/run.sh build/valgrind "$(TESTS)" ""
+	  sh tests/run.sh build/valgrind "$(filter-out test_flownet,$(TESTS))" ""
 
 demo: all
 	@sh tests/run.sh $(BUILD) "" "$(EXAMPLES)" demo
