@@ -3158,6 +3158,20 @@ static void sf__dconv_task(void *arg, int task)
     }
 }
 
+/* The two line kernels' shared inner step: row j's 16 lanes (masked load from PTR) times four
+   broadcast values into its four accumulators a<j>0..a<j>3, for the six rows; and the copy of
+   the named accumulators back into acc[6][4]. */
+#define SF__SMALL_FMA4(j, PTR, MASK, v0, v1, v2, v3)                                                   \
+    { __m512 xv = _mm512_maskz_loadu_ps(MASK, PTR);                                                    \
+      a##j##0 = _mm512_fmadd_ps(xv, v0, a##j##0); a##j##1 = _mm512_fmadd_ps(xv, v1, a##j##1);          \
+      a##j##2 = _mm512_fmadd_ps(xv, v2, a##j##2); a##j##3 = _mm512_fmadd_ps(xv, v3, a##j##3); }
+#define SF__SMALL_ROWS(STEP) STEP(0) STEP(1) STEP(2) STEP(3) STEP(4) STEP(5)
+#define SF__SMALL_SAVE(acc)                                                                            \
+    acc[0][0] = a00; acc[0][1] = a01; acc[0][2] = a02; acc[0][3] = a03; acc[1][0] = a10; acc[1][1] = a11; \
+    acc[1][2] = a12; acc[1][3] = a13; acc[2][0] = a20; acc[2][1] = a21; acc[2][2] = a22; acc[2][3] = a23; \
+    acc[3][0] = a30; acc[3][1] = a31; acc[3][2] = a32; acc[3][3] = a33; acc[4][0] = a40; acc[4][1] = a41; \
+    acc[4][2] = a42; acc[4][3] = a43; acc[5][0] = a50; acc[5][1] = a51; acc[5][2] = a52; acc[5][3] = a53;
+
 /* forward with at most 4 output channels: 6 vectors of 16 voxels along lines x 4 channels.
    Writes the compact (N, cout, q) grid dc->y (the caller scatters when step is 2). */
 #define SF__SMALL_V 6
@@ -3203,17 +3217,11 @@ static void sf__dconv_small_task(void *arg, int task)
                 const float *wk = wt + (size_t)k * 4;
                 __m512 w0 = _mm512_set1_ps(wk[0]), w1 = _mm512_set1_ps(wk[1]), w2 = _mm512_set1_ps(wk[2]), w3 = _mm512_set1_ps(wk[3]);
                 int s = dc->shift[k];
-#define SF__SMALL_STEP(j)                                                                             \
-                { __m512 xv = _mm512_maskz_loadu_ps(m##j, p##j + s);                                   \
-                  a##j##0 = _mm512_fmadd_ps(xv, w0, a##j##0); a##j##1 = _mm512_fmadd_ps(xv, w1, a##j##1); \
-                  a##j##2 = _mm512_fmadd_ps(xv, w2, a##j##2); a##j##3 = _mm512_fmadd_ps(xv, w3, a##j##3); }
-                SF__SMALL_STEP(0) SF__SMALL_STEP(1) SF__SMALL_STEP(2) SF__SMALL_STEP(3) SF__SMALL_STEP(4) SF__SMALL_STEP(5)
-#undef SF__SMALL_STEP
+#define SF__STEP(j) SF__SMALL_FMA4(j, p##j + s, m##j, w0, w1, w2, w3)
+                SF__SMALL_ROWS(SF__STEP)
+#undef SF__STEP
             }
-            acc[0][0] = a00; acc[0][1] = a01; acc[0][2] = a02; acc[0][3] = a03; acc[1][0] = a10; acc[1][1] = a11;
-            acc[1][2] = a12; acc[1][3] = a13; acc[2][0] = a20; acc[2][1] = a21; acc[2][2] = a22; acc[2][3] = a23;
-            acc[3][0] = a30; acc[3][1] = a31; acc[3][2] = a32; acc[3][3] = a33; acc[4][0] = a40; acc[4][1] = a41;
-            acc[4][2] = a42; acc[4][3] = a43; acc[5][0] = a50; acc[5][1] = a51; acc[5][2] = a52; acc[5][3] = a53;
+            SF__SMALL_SAVE(acc)
         }
         for (j = 0; j < nv; j++)
             for (c = 0; c < dc->cout; c++) _mm512_mask_storeu_ps(yv[j] + (size_t)c * dc->q_vol, mk[j], acc[j][c]);
@@ -3289,18 +3297,12 @@ static void sf__dconv_dw_small_task(void *arg, int task)
                 __m512 d1 = dc->cout > 1 ? _mm512_maskz_loadu_ps(mk, gl + dc->q_vol + w0) : _mm512_setzero_ps();
                 __m512 d2 = dc->cout > 2 ? _mm512_maskz_loadu_ps(mk, gl + 2 * dc->q_vol + w0) : _mm512_setzero_ps();
                 __m512 d3 = dc->cout > 3 ? _mm512_maskz_loadu_ps(mk, gl + 3 * dc->q_vol + w0) : _mm512_setzero_ps();
-#define SF__SMALL_STEP(j)                                                                             \
-                { __m512 xv = _mm512_maskz_loadu_ps(mk, r##j + xo + (size_t)w0);                       \
-                  a##j##0 = _mm512_fmadd_ps(xv, d0, a##j##0); a##j##1 = _mm512_fmadd_ps(xv, d1, a##j##1); \
-                  a##j##2 = _mm512_fmadd_ps(xv, d2, a##j##2); a##j##3 = _mm512_fmadd_ps(xv, d3, a##j##3); }
-                SF__SMALL_STEP(0) SF__SMALL_STEP(1) SF__SMALL_STEP(2) SF__SMALL_STEP(3) SF__SMALL_STEP(4) SF__SMALL_STEP(5)
-#undef SF__SMALL_STEP
+#define SF__STEP(j) SF__SMALL_FMA4(j, r##j + xo + (size_t)w0, mk, d0, d1, d2, d3)
+                SF__SMALL_ROWS(SF__STEP)
+#undef SF__STEP
             }
         }
-        acc[0][0] = a00; acc[0][1] = a01; acc[0][2] = a02; acc[0][3] = a03; acc[1][0] = a10; acc[1][1] = a11;
-        acc[1][2] = a12; acc[1][3] = a13; acc[2][0] = a20; acc[2][1] = a21; acc[2][2] = a22; acc[2][3] = a23;
-        acc[3][0] = a30; acc[3][1] = a31; acc[3][2] = a32; acc[3][3] = a33; acc[4][0] = a40; acc[4][1] = a41;
-        acc[4][2] = a42; acc[4][3] = a43; acc[5][0] = a50; acc[5][1] = a51; acc[5][2] = a52; acc[5][3] = a53;
+        SF__SMALL_SAVE(acc)
         for (j = 0; j < nr; j++)
             for (c = 0; c < dc->cout; c++)
                 dc->dw[(size_t)c * dc->w_stride + (size_t)dc->woff[g * SF__SMALL_V + j]] += _mm512_cvtss_f32(sf__v_allsum(acc[j][c]));

@@ -51,4 +51,26 @@ static double sft_max_diff(const float *a, const float *b, size_t n)
     }
     return m;
 }
+#ifdef SHAPEFLOW_H
+/* Fixture tensor PREFIX.NAME (or NAME when prefix is NULL) of a loaded safetensors file as a
+   new leaf (requires_grad rg); NULL, with a line saying so, when missing. */
+#if defined(__GNUC__) || defined(__clang__)
+__attribute__((unused))
+#endif
+static sf_tensor *sft_fixture(sf_context *ctx, const sf_safetensors *fx, const char *prefix, const char *name, int rg)
+{
+    char key[128];
+    const sf_st_tensor *e;
+    int shape[SF_MAX_DIMS], d;
+    sf_tensor *t;
+    if (prefix) snprintf(key, sizeof key, "%s.%s", prefix, name);
+    else snprintf(key, sizeof key, "%s", name);
+    e = sf_safetensors_find(fx, key);
+    if (!e) { printf("  fixture %s missing\n", key); return NULL; }
+    for (d = 0; d < e->ndim; d++) shape[d] = (int)e->shape[d];
+    t = sf_tensor_create(ctx, e->ndim, shape, rg);
+    if (t) sf_safetensors_read_f32(ctx, e, t->data, t->size);
+    return t;
+}
+#endif
 #endif

@@ -401,20 +401,7 @@ static void test_conv3d_bad_shapes(void)
 }
 
 /* --- PyTorch fixtures -------------------------------------------------------------------------- */
-static sf_tensor *fixture(const char *prefix, const char *name, int rg)
-{
-    char key[96];
-    const sf_st_tensor *e;
-    int shape[SF_MAX_DIMS], d;
-    sf_tensor *t;
-    snprintf(key, sizeof key, "%s.%s", prefix, name);
-    e = sf_safetensors_find(&fx, key);
-    if (!e) { printf("  fixture %s missing\n", key); return NULL; }
-    for (d = 0; d < e->ndim; d++) shape[d] = (int)e->shape[d];
-    t = sf_tensor_create(&ctx, e->ndim, shape, rg);
-    if (t) sf_safetensors_read_f32(&ctx, e, t->data, t->size);
-    return t;
-}
+static sf_tensor *fixture(const char *prefix, const char *name, int rg) { return sft_fixture(&ctx, &fx, prefix, name, rg); }
 
 /* Compares out (or its gradient) with the fixture; tol as explained at the callers. */
 static int fixture_close(const char *prefix, const char *name, const float *got, size_t n, double tol)

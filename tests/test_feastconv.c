@@ -11,20 +11,7 @@
 static sf_context ctx;
 static sf_safetensors fx;
 
-static sf_tensor *fixture(const char *prefix, const char *name, int rg)
-{
-    char key[64];
-    const sf_st_tensor *e;
-    int shape[SF_MAX_DIMS], d;
-    sf_tensor *t;
-    snprintf(key, sizeof key, "%s.%s", prefix, name);
-    e = sf_safetensors_find(&fx, key);
-    if (!e) { printf("  fixture %s missing\n", key); return NULL; }
-    for (d = 0; d < e->ndim; d++) shape[d] = (int)e->shape[d];
-    t = sf_tensor_create(&ctx, e->ndim, shape, rg);
-    sf_safetensors_read_f32(&ctx, e, t->data, t->size);
-    return t;
-}
+static sf_tensor *fixture(const char *prefix, const char *name, int rg) { return sft_fixture(&ctx, &fx, prefix, name, rg); }
 
 static int fixture_graph(const char *prefix, sf_graph *g)
 {

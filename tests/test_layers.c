@@ -8,17 +8,7 @@ static sf_context ctx;
 static sf_safetensors fx;
 
 /* A fixture tensor as a leaf that requires grad (NULL if missing). */
-static sf_tensor *fixture(const char *name)
-{
-    const sf_st_tensor *e = sf_safetensors_find(&fx, name);
-    int shape[SF_MAX_DIMS], d;
-    sf_tensor *t;
-    if (!e) { printf("  fixture tensor %s missing\n", name); return NULL; }
-    for (d = 0; d < e->ndim; d++) shape[d] = (int)e->shape[d];
-    t = sf_tensor_create(&ctx, e->ndim, shape, 1);
-    if (t) sf_safetensors_read_f32(&ctx, e, t->data, t->size);
-    return t;
-}
+static sf_tensor *fixture(const char *name) { return sft_fixture(&ctx, &fx, NULL, name, 1); }
 
 typedef enum { L_LINEAR, L_MM_TN, L_MM_NT, L_SOFTMAX, L_LOGSOFTMAX, L_L2N, L_ELU, L_LEAKY, L_SIGMOID, L_TANH, L_BCE, L_MSE } layer_kind;
 
