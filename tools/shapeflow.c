@@ -771,7 +771,7 @@ static int bench_conv3d(int argc, char **argv)
             if ((batch = parse_count(argv[++i])) < 0 || batch > 64) return usage_error("bench: bad --batch '%s'", argv[i]);
         } else if (strcmp(argv[i], "--repeat") == 0 && i + 1 < argc) {
             if ((repeat = parse_count(argv[++i])) < 0 || repeat > 63) return usage_error("bench: bad --repeat '%s'", argv[i]);
-            if (repeat < 3) repeat = 3;
+            if (repeat < 5) repeat = 5;
         } else return usage_error("bench conv3d: unknown option '%s'", argv[i]);
     }
     if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
