@@ -3063,8 +3063,9 @@ static size_t sf__conv_out_index(const sf__conv *cv, const sf__conv_class *cl, s
     return n * (size_t)cv->cout * cv->out_vol + (od * cv->out[1] + oh) * cv->out[2] + ow;
 }
 
-/* A block writes straight into y when its columns are one sample's consecutive voxels. */
-static int sf__conv_direct(const sf__conv *cv)
+/* im2col path: a block writes straight into y (and reads dy in place) when its columns are
+   one sample's consecutive voxels. */
+static int sf__conv_block_in_place(const sf__conv *cv)
 {
     return !cv->up && cv->p0 / cv->q_vol == (cv->p0 + (size_t)cv->np - 1) / cv->q_vol;
 }
@@ -3361,7 +3362,7 @@ static int sf__dconv_prepare(sf_tape *t, const sf__conv *cv, const sf__conv_clas
         /* the input x gets one padding that serves every class (so forward and dW share one
            copy, *xp_cache); dy (dx pass) is a different subgrid per class anyway */
         int mn = 0, mx = 0;
-        for (c = transposed ? 0 : 0; c < (transposed ? 1 : cv->n_cls); c++) {
+        for (c = 0; c < (transposed ? 1 : cv->n_cls); c++) {
             const sf__conv_class *k = transposed ? cl : &cv->cls[c];
             for (j = 0; j < k->ntap[a]; j++) {
                 int o = sg * k->off[a][j];
@@ -3441,9 +3442,9 @@ static void sf__dconv_wpack_task(void *arg, int task)
 static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl, int transposed,
                          const float *src, const float *w, float *dst, float **xp_cache)
 {
-    static const int zero3[3] = {0, 0, 0};
+    const int zero3[3] = {0, 0, 0};
     sf__dconv dc;
-    int a, j, row, p;
+    int a, j, row;
     size_t kk = (size_t)cv->k * cv->k * cv->k;
     if (transposed) { if (!sf__dconv_prepare(t, cv, cl, 1, src, cv->out, cv->step, cl->r, &dc, NULL)) return 0; }
     else if (!sf__dconv_prepare(t, cv, cl, 0, src, cv->in, 1, zero3, &dc, xp_cache)) return 0;
@@ -3483,7 +3484,6 @@ static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *c
         wp.n_tasks = t->ctx->parallel_for && dc.rows >= 256 ? 16 : 1;
         sf_parallel_run(t->ctx, wp.n_tasks, sf__dconv_wpack_task, &wp);
     }
-    (void)row; (void)p; (void)kk;
     dc.n_groups = (int)(((size_t)cv->n * cv->q_vol + 13) / 14);
     dc.n_tasks = t->ctx->parallel_for ? (dc.n_groups < 64 ? dc.n_groups : 64) : 1;
     sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_task, &dc);
@@ -3494,10 +3494,10 @@ static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *c
 static int sf__dconv_dw(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl, const float *x, const float *dy, float *dw,
                         float **xp_cache)
 {
-    static const int zero3[3] = {0, 0, 0};
+    const int zero3[3] = {0, 0, 0};
     sf__dconv dc;
-    size_t total = (size_t)cv->n * cv->q_vol, v0, v, xo, yo;
-    int a, j, c;
+    size_t total = (size_t)cv->n * cv->q_vol, v0;
+    int a;
     if (!sf__dconv_prepare(t, cv, cl, 0, x, cv->in, 1, zero3, &dc, xp_cache)) return 0;
     dc.cout = cv->cout;
     dc.step = cv->step;
@@ -3527,7 +3527,6 @@ static int sf__dconv_dw(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl
         sf_parallel_run(t->ctx, dc.pack_tasks, sf__dconv_dw_pack_task, &dc);
         sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_dw_task, &dc);
     }
-    (void)v; (void)xo; (void)yo; (void)j; (void)c;
     return 1;
 }
 #endif
@@ -3617,7 +3616,7 @@ static void sf__conv_backward(sf_tape *t, sf__node *nd)
             int ld;
             cv.p0 = p0;
             cv.np = total - p0 < (size_t)cols ? (int)(total - p0) : cols;
-            if (sf__conv_direct(&cv)) {
+            if (sf__conv_block_in_place(&cv)) {
                 dy = y->grad + (p0 / cv.q_vol) * cv.cout * cv.out_vol + p0 % cv.q_vol;
                 ld = (int)cv.out_vol;
             } else {
@@ -3684,16 +3683,16 @@ static sf_tensor *sf__conv_op(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor 
 #endif
         if (up) { sf__conv_class_weights(&cv, cl, w->data, wc, 0); wr = wc; }
         for (p0 = 0; p0 < total; p0 += (size_t)cols) {
-            int direct;
+            int in_place;
             cv.p0 = p0;
             cv.np = total - p0 < (size_t)cols ? (int)(total - p0) : cols;
-            direct = sf__conv_direct(&cv);
+            in_place = sf__conv_block_in_place(&cv);
             sf__conv_im2col(t->ctx, &cv, sf__im2col_task, cl->rows);
             if (sf_sgemm(t->ctx, 0, 0, cv.cout, cv.np, cl->rows, 1.0f, wr, cl->rows, col, cv.np, 0.0f,
-                         direct ? y->data + (p0 / cv.q_vol) * cv.cout * cv.out_vol + p0 % cv.q_vol : yc,
-                         direct ? (int)cv.out_vol : cv.np) != SF_OK)
+                         in_place ? y->data + (p0 / cv.q_vol) * cv.cout * cv.out_vol + p0 % cv.q_vol : yc,
+                         in_place ? (int)cv.out_vol : cv.np) != SF_OK)
                 return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
-            if (!direct)
+            if (!in_place)
                 for (i = 0; i < cv.np; i++) {
                     size_t o = sf__conv_out_index(&cv, cl, p0 + (size_t)i);
                     for (co = 0; co < cv.cout; co++) y->data[o + (size_t)co * cv.out_vol] = yc[(size_t)co * cv.np + i];
@@ -7537,18 +7536,24 @@ SFDEF sf_result sf_patch_hierarchy_center_distances(sf_context *ctx, const sf_gr
 /* ============================================================================================== */
 #ifndef SF_NO_FLOW
 
-static const char *const sf__flow_arch_names[SF_FLOW_ARCH_COUNT] = {"F1-16", "F2-16", "F1-32", "F2-32", "S1-32", "S2-32"};
-
 SFDEF const char *sf_flow_arch_name(sf_flow_arch arch)
 {
-    return (int)arch >= 0 && arch < SF_FLOW_ARCH_COUNT ? sf__flow_arch_names[arch] : "?";
+    switch (arch) {
+    case SF_FLOW_F1_16: return "F1-16";
+    case SF_FLOW_F2_16: return "F2-16";
+    case SF_FLOW_F1_32: return "F1-32";
+    case SF_FLOW_F2_32: return "F2-32";
+    case SF_FLOW_S1_32: return "S1-32";
+    case SF_FLOW_S2_32: return "S2-32";
+    default: return "?";
+    }
 }
 
 SFDEF int sf_flow_arch_from_name(const char *name)
 {
     int a, i;
     for (a = 0; name && a < SF_FLOW_ARCH_COUNT; a++) {
-        const char *s = sf__flow_arch_names[a];
+        const char *s = sf_flow_arch_name((sf_flow_arch)a);
         for (i = 0; s[i] && (name[i] == s[i] || (name[i] >= 'a' && name[i] - 32 == s[i])); i++) {}
         if (!s[i] && !name[i]) return a;
     }
