@@ -664,6 +664,10 @@ SFDEF double sf_mesh_mean_edge_length(sf_context *ctx, const sf_mesh *m);
    corners 0, 1, 2) and the point. Deterministic for a given rng state. */
 typedef struct sf_surface_sample { int32_t face; float bary[3]; float point[3]; } sf_surface_sample;
 SFDEF sf_result sf_mesh_sample_surface(sf_context *ctx, const sf_mesh *m, int n, sf_rng *rng, sf_surface_sample *out);
+/* 1-to-4 midpoint subdivision: every edge gets its midpoint (shared by its faces), every face
+   four faces of the same orientation; colors are averaged, normals recomputed. The shape does
+   not change, only its sampling (a finer mesh follows a deformation more closely). */
+SFDEF sf_result sf_mesh_subdivide(sf_context *ctx, sf_mesh *m);
 
 /* ============================================================================================== */
 /* === geodesics & patches ====================================================================== */
@@ -724,6 +728,225 @@ SFDEF sf_result sf_patch_hierarchy_build(sf_context *ctx, const sf_graph *g, con
    through the context; the matrices are exactly symmetric. */
 SFDEF sf_result sf_patch_hierarchy_center_distances(sf_context *ctx, const sf_graph *g, sf_patch_hierarchy *h);
 SFDEF void sf_patch_hierarchy_free(sf_patch_hierarchy *h);
+
+/* ============================================================================================== */
+/* === voxels, FFD, flow fitting, ray casting, marching cubes =================================== */
+/* ============================================================================================== */
+
+/* One convention for the whole section (SPEC.md "Deformation flows"): an axis-aligned cube
+   [lo, hi] is cut into R voxels per axis of side h = (hi - lo) / R. Voxel (a, b, c) spans
+   lo + [a, a + 1] h on x (b on y, c on z), and its center lo + (a + 1/2) h is FFD lattice vertex
+   (a, b, c). Every array over the grid is (R, R, R) with x slowest and z fastest:
+   index (a * R + b) * R + c. A network sees the same array as (N, 1, D, H, W) with D = x,
+   H = y, W = z. */
+#define SF_VOXEL_MAX_RES 512
+#define SF_CUBE_DEFAULT_MARGIN 0.05f
+
+typedef struct sf_cube { float lo[3], hi[3]; } sf_cube;
+
+/* The shape cube: centered at the bounding-box center of the points, side = largest extent x
+   (1 + 2 margin). margin 0 takes the default 0.05; a negative margin means none. Points that are
+   not finite, or all equal (zero extent), are an error. */
+SFDEF sf_result sf_shape_cube(sf_context *ctx, const float *points, int n, float margin, sf_cube *out);
+
+typedef struct sf_voxel_grid {
+    int res;                     /* R */
+    sf_cube cube;
+    unsigned char *occ;          /* (R, R, R): 1 occupied, 0 empty */
+} sf_voxel_grid;
+
+typedef struct sf_voxelize_options {
+    int res;                     /* R in [1, SF_VOXEL_MAX_RES]; 0: 32 */
+    float margin;                /* of the shape cube: 0 = 0.05, negative = none */
+    int fill;                    /* 1: solid, also the voxels enclosed by the surface */
+    int use_cube;                /* 1: voxelize into `cube` instead of the shape's own cube */
+    sf_cube cube;
+} sf_voxelize_options;
+
+/* Mesh surface: every voxel (a closed box) that a triangle touches, by the separating-axis test
+   (Akenine-Moller's 13 axes, in double precision). A mesh without faces is voxelized as its
+   points. With fill, then sf_voxel_fill. */
+SFDEF sf_result sf_voxelize_mesh(sf_context *ctx, const sf_mesh *m, const sf_voxelize_options *opts,
+                                 sf_voxel_grid *out);
+/* Points (n, 3): the voxel holding each point; a point on an upper face of the cube goes to the
+   last voxel. Points outside the cube (only possible with use_cube) are skipped and counted in
+   *n_outside (may be NULL). */
+SFDEF sf_result sf_voxelize_points(sf_context *ctx, const float *points, int n, const sf_voxelize_options *opts,
+                                   sf_voxel_grid *out, int *n_outside);
+/* Solid fill in place: sets every empty voxel that cannot be reached from the grid's border
+   through empty voxels (6-connected). */
+SFDEF sf_result sf_voxel_fill(sf_context *ctx, sf_voxel_grid *g);
+SFDEF sf_result sf_voxel_grid_alloc(sf_context *ctx, sf_voxel_grid *g, int res, const sf_cube *cube); /* empty */
+SFDEF void sf_voxel_grid_free(sf_voxel_grid *g);
+SFDEF size_t sf_voxel_count(const sf_voxel_grid *g);
+SFDEF void sf_voxel_grid_to_floats(const sf_voxel_grid *g, float *dst);   /* (R, R, R) 0.0 / 1.0 */
+
+/* binvox (Kazhdan / Min; ShapeNet's voxelizations): an ASCII header "#binvox 1", "dim d d d",
+   optional "translate tx ty tz" and "scale s", "data", then (value, count) byte pairs with y
+   fastest, then z, then x. The cube is [translate, translate + scale] (unit cube when absent).
+   Version 2 files (values up to 255) load as occupied where the value is not 0. Only cubic grids
+   up to SF_VOXEL_MAX_RES are accepted. */
+SFDEF sf_result sf_binvox_load_memory(sf_context *ctx, const void *data, size_t size, const char *name,
+                                      sf_voxel_grid *out);
+SFDEF sf_result sf_binvox_save_to_func(sf_context *ctx, const sf_voxel_grid *g, sf_write_fn fn, void *user);
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_binvox_load(sf_context *ctx, const char *path, sf_voxel_grid *out);
+SFDEF sf_result sf_binvox_save(sf_context *ctx, const char *path, const sf_voxel_grid *g);   /* atomic */
+#endif
+
+/* --- free-form deformation --------------------------------------------------------------------
+   For a point p, per axis s = (p - lo) / h - 1/2, a0 = floor(s), u = s - a0; lattice vertices
+   a0 - 1 .. a0 + 2 get the weights w(u) of the basis, and p' = p + sum_ijk wx_i wy_j wz_k v[...]
+   over the 4 x 4 x 4 stencil; vertices outside [0, R - 1] (ghosts) contribute zero. Both bases
+   sum to 1 and reproduce linear fields, so zero flow is the identity.
+     SF_FFD_BSPLINE    uniform cubic B-spline ((1-u)^3, 3u^3 - 6u^2 + 4, -3u^3 + 3u^2 + 3u + 1,
+                       u^3) / 6: C2 across the lattice planes. The default.
+     SF_FFD_BERNSTEIN  the paper's Eq. 1: cubic Bernstein B_i(t) = C(3,i) t^i (1-t)^(3-i) at
+                       t = (1 + u) / 3. Jumps where s crosses an integer (the stencil moves and
+                       the weights switch from (1,6,12,8)/27 to (8,12,6,1)/27). */
+typedef enum sf_ffd_basis { SF_FFD_BSPLINE = 0, SF_FFD_BERNSTEIN = 1 } sf_ffd_basis;
+SFDEF const char *sf_ffd_basis_name(sf_ffd_basis b);      /* "bspline", "bernstein" */
+SFDEF int sf_ffd_basis_from_name(const char *name);       /* -1 if unknown */
+SFDEF void sf_ffd_basis_weights(sf_ffd_basis b, float u, float w[4]);
+
+/* A deformation flow: one displacement per lattice vertex. */
+typedef struct sf_flow_field {
+    int res;                     /* R */
+    sf_cube cube;
+    sf_ffd_basis basis;
+    float *v;                    /* (R, R, R, 3) */
+} sf_flow_field;
+
+SFDEF sf_result sf_flow_field_alloc(sf_context *ctx, sf_flow_field *f, int res, const sf_cube *cube,
+                                    sf_ffd_basis basis);   /* zero flow */
+SFDEF void sf_flow_field_free(sf_flow_field *f);
+/* Network layout (3, R, R, R) <-> the field's (R, R, R, 3). */
+SFDEF void sf_flow_field_from_channels(sf_flow_field *f, const float *chw);
+SFDEF void sf_flow_field_to_channels(const sf_flow_field *f, float *chw);
+/* The 64 (lattice index, weight) pairs of p, x slowest; a ghost vertex gets index -1 (its weight
+   is still reported). Returns how many indices are in range. v is not used. */
+SFDEF int sf_ffd_weights(const sf_flow_field *f, const float p[3], int32_t idx[64], float w[64]);
+/* out (n, 3) = FFD(points); out may be points. Parallel through the context. */
+SFDEF sf_result sf_ffd_apply(sf_context *ctx, const sf_flow_field *f, const float *points, int n, float *out);
+SFDEF sf_result sf_ffd_apply_mesh(sf_context *ctx, const sf_flow_field *f, sf_mesh *m); /* normals recomputed */
+
+/* Flow fitting (the paper's Eq. 2): the lattice displacements v minimizing
+       sum_i |p_i + F(v)(p_i) - p'_i|^2 + lambda |v|^2
+   over the vertices that some point touches (a non-zero weight); every other vertex gets exactly
+   zero. Solved by conjugate gradients on the normal equations (W'W + lambda I) v = W'(p' - p)
+   with a Jacobi preconditioner, in double precision. lambda = damping x the mean diagonal of
+   W'W, so it does not depend on the number of points: it keeps vertices that only a few points
+   touch at their edge from taking huge values, at a relative bias of about `damping` elsewhere. */
+typedef struct sf_ffd_fit_options {
+    double damping;              /* 0: 1e-4; negative: none */
+    int max_iterations;          /* 0: 2000 */
+    double tolerance;            /* on |residual| / |right-hand side| of the normal equations; 0: 1e-6 */
+} sf_ffd_fit_options;
+typedef struct sf_ffd_fit_report {
+    int iterations, converged;
+    int n_active;                /* lattice vertices touched by some point */
+    double rms_residual, max_residual;   /* |p + F(v)(p) - p'| over the points */
+    double rms_target;           /* |p' - p| over the points, for scale */
+} sf_ffd_fit_report;
+/* f->res, cube and basis say which lattice; f->v receives the flow. src, dst (n, 3). */
+SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, const float *dst, int n,
+                           const sf_ffd_fit_options *opts, sf_ffd_fit_report *report);
+
+/* Flow files: safetensors with the float tensor "flow" (R, R, R, 3) and the metadata strings
+   "lo" and "hi" ("x,y,z", the cube's corners) and "basis" ("bspline" or "bernstein"; bspline when
+   absent). Any float dtype loads (converted to float32). */
+SFDEF sf_result sf_flow_field_load_memory(sf_context *ctx, const void *data, size_t size, const char *name,
+                                          sf_flow_field *out);
+SFDEF sf_result sf_flow_field_save_to_func(sf_context *ctx, const sf_flow_field *f, sf_write_fn fn, void *user);
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_flow_field_load(sf_context *ctx, const char *path, sf_flow_field *out);
+SFDEF sf_result sf_flow_field_save(sf_context *ctx, const char *path, const sf_flow_field *f);   /* atomic */
+#endif
+
+/* A classic global lattice (Sederberg & Parry 1986) for authoring deformations: control points
+   P_ijk = origin + i/l S + j/m T + k/n U; a point with local coordinates (s, t, u) in [0, 1]^3
+   moves to sum B^l_i(s) B^m_j(t) B^n_k(u) P_ijk (Bernstein polynomials of degrees l, m, n);
+   points outside the parallelepiped stay where they are. */
+#define SF_SP_MAX_DEGREE 15
+typedef struct sf_sp_lattice {
+    int l, m, n;                 /* degrees along S, T, U, each in [1, SF_SP_MAX_DEGREE] */
+    float origin[3], axes[3][3]; /* X0 and S, T, U */
+    float *control;              /* ((l+1)(m+1)(n+1), 3): P_ijk at (i (m+1) + j)(n+1) + k */
+} sf_sp_lattice;
+/* Control points at rest (the identity). For a box [lo, hi]: origin lo, axes the diagonal
+   matrix of hi - lo. The axes must be linearly independent. */
+SFDEF sf_result sf_sp_lattice_init(sf_context *ctx, sf_sp_lattice *lat, int l, int m, int n,
+                                   const float origin[3], const float axes[3][3]);
+SFDEF sf_result sf_sp_lattice_deform(sf_context *ctx, const sf_sp_lattice *lat, const float *points, int n,
+                                     float *out);
+SFDEF void sf_sp_lattice_free(sf_sp_lattice *lat);
+
+/* --- ray casting ------------------------------------------------------------------------------
+   A bounding volume hierarchy over a mesh's triangles (binned SAH, at most 4 triangles a leaf).
+   It copies what it needs, so the mesh may change or go after the build. */
+typedef struct sf_bvh_node { float lo[3], hi[3]; int32_t first, count; } sf_bvh_node; /* count 0: inner node, children first and first + 1 */
+typedef struct sf_bvh {
+    int n_nodes, n_tris;
+    sf_bvh_node *nodes;
+    float *tri;                  /* (T, 9): corner 0, edge 0->1, edge 0->2, in leaf order */
+    int32_t *face;               /* (T) the mesh face of each */
+} sf_bvh;
+typedef struct sf_ray_hit {
+    float t;                     /* origin + t dir */
+    int32_t face;
+    float bary[3];               /* weights of the face's corners 0, 1, 2 */
+} sf_ray_hit;
+SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out);
+SFDEF void sf_bvh_free(sf_bvh *b);
+/* The nearest hit with 0 < t <= t_max (either side of a triangle; equal t: the lower face index).
+   Returns 1 on a hit, 0 on a miss. */
+SFDEF int sf_bvh_raycast(const sf_bvh *b, const float origin[3], const float dir[3], float t_max, sf_ray_hit *hit);
+
+/* --- simulated depth scans --------------------------------------------------------------------
+   A pinhole camera looking from position at target; one ray through the center of every stride-th
+   pixel; image y runs downwards. Zeroed fields take the defaults of a Kinect-like sensor. */
+typedef struct sf_camera {
+    float position[3], target[3];
+    float up[3];                 /* 0,0,0: (0, 1, 0), or (0, 0, 1) when looking along y */
+    int width, height;           /* 0: 640 x 480 */
+    float fov_y_degrees;         /* vertical field of view; 0: 45 */
+} sf_camera;
+typedef struct sf_scan_options {
+    sf_camera camera;
+    int stride;                  /* 0 or 1: every pixel */
+    float max_depth;             /* 0: no limit */
+} sf_scan_options;
+/* The points seen, in pixel order. The hits are exact on the mesh: the same face and barycentric
+   coordinates on a deformed copy of the mesh (sf_mesh_points_at) give the point's deformed place. */
+typedef struct sf_scan {
+    int n_points;
+    float *points;               /* (n, 3) */
+    float *normals;              /* (n, 3) unit face normals, facing the camera */
+    int32_t *face;               /* (n) */
+    float *bary;                 /* (n, 3) */
+    int32_t *pixel;              /* (n) y * width + x */
+} sf_scan;
+/* The mesh is the one the BVH was built from (only used for the points; may be deformed since). */
+SFDEF sf_result sf_depth_scan(sf_context *ctx, const sf_bvh *bvh, const sf_mesh *m, const sf_scan_options *opts,
+                              sf_scan *out);
+SFDEF void sf_scan_free(sf_scan *s);
+/* A camera at a uniformly random direction around the cube, looking at its center, far enough that
+   the cube's bounding sphere fits the vertical field of view (fov_y_degrees 0: 45). */
+SFDEF void sf_camera_around(const sf_cube *cube, sf_rng *rng, float fov_y_degrees, sf_camera *cam);
+/* out (n, 3) = the points with the given faces and barycentric coordinates on m. */
+SFDEF sf_result sf_mesh_points_at(sf_context *ctx, const sf_mesh *m, const int32_t *face, const float *bary, int n,
+                                  float *out);
+
+/* --- marching cubes ---------------------------------------------------------------------------
+   values (nx, ny, nz), z fastest, sample (i, j, k) at origin + (i, j, k) spacing. The surface
+   encloses the region where value > iso (an occupancy grid: iso 0.5; a signed distance that is
+   negative inside: pass -sdf and iso 0). The grid is treated as surrounded by outside values, so the
+   mesh is always closed; each face's ambiguous case is decided by the bilinear saddle (the
+   asymptotic decider), the same from both cells, so the mesh is watertight and every edge has
+   exactly two triangles, oriented counter-clockwise seen from outside. For a voxel grid, origin =
+   lo + h/2 and spacing = h. */
+SFDEF sf_result sf_marching_cubes(sf_context *ctx, const float *values, int nx, int ny, int nz, float iso,
+                                  const float origin[3], float spacing, sf_mesh *out);
 
 /* ============================================================================================== */
 /* === flow networks (F1/F2/S1/S2) ============================================================== */
@@ -6876,6 +7099,60 @@ SFDEF void sf_mesh_edges_free(sf_mesh_edges *e)
     memset(e, 0, sizeof *e);
 }
 
+static int sf__edge_find(const sf_mesh_edges *e, int32_t u, int32_t v)
+{
+    int lo = 0, hi = e->n_edges - 1;
+    if (u > v) { int32_t t = u; u = v; v = t; }
+    while (lo <= hi) {
+        int mid = (lo + hi) / 2;
+        int32_t a = e->vertices[2 * mid], b = e->vertices[2 * mid + 1];
+        if (a == u && b == v) return mid;
+        if (a < u || (a == u && b < v)) lo = mid + 1; else hi = mid - 1;
+    }
+    return -1;
+}
+
+SFDEF sf_result sf_mesh_subdivide(sf_context *ctx, sf_mesh *m)
+{
+    sf_mesh_edges e;
+    sf_mesh out;
+    int f, k, nv;
+    sf_result r;
+    if ((r = sf_mesh_validate(ctx, m)) != SF_OK) return r;
+    if (m->n_faces < 1) return sf_error(ctx, SF_ERR_INVALID, "subdivide: the mesh has no faces");
+    if ((size_t)m->n_faces * 4 > SF_MESH_MAX_ELEMENTS) return sf_error(ctx, SF_ERR_RANGE, "subdivide: %d faces would exceed the element limit", m->n_faces * 4);
+    if ((r = sf_mesh_edges_build(ctx, m, &e)) != SF_OK) return r;
+    nv = m->n_vertices + e.n_edges;
+    if ((r = sf_mesh_alloc(ctx, &out, nv, 4 * m->n_faces, m->normals != NULL, m->colors != NULL)) != SF_OK) { sf_mesh_edges_free(&e); return r; }
+    memcpy(out.positions, m->positions, sizeof(float) * 3 * (size_t)m->n_vertices);
+    if (m->colors) memcpy(out.colors, m->colors, 4 * (size_t)m->n_vertices);
+    for (k = 0; k < e.n_edges; k++) {
+        int32_t a = e.vertices[2 * k], b = e.vertices[2 * k + 1], c;
+        size_t v = (size_t)m->n_vertices + k;
+        for (c = 0; c < 3; c++) out.positions[3 * v + c] = 0.5f * (m->positions[3 * (size_t)a + c] + m->positions[3 * (size_t)b + c]);
+        if (m->colors)
+            for (c = 0; c < 4; c++) out.colors[4 * v + c] = (unsigned char)((m->colors[4 * (size_t)a + c] + m->colors[4 * (size_t)b + c] + 1) / 2);
+    }
+    for (f = 0; f < m->n_faces; f++) {
+        const int32_t *t = m->faces + 3 * (size_t)f;
+        int32_t mid[3], *o = out.faces + 12 * (size_t)f;
+        for (k = 0; k < 3; k++) {
+            int ei = sf__edge_find(&e, t[k], t[(k + 1) % 3]);
+            mid[k] = ei >= 0 ? m->n_vertices + ei : t[k];   /* a degenerate edge (u, u) has no midpoint */
+        }
+        /* corner triangles keep the face's orientation; the middle one too */
+        o[0] = t[0]; o[1] = mid[0]; o[2] = mid[2];
+        o[3] = t[1]; o[4] = mid[1]; o[5] = mid[0];
+        o[6] = t[2]; o[7] = mid[2]; o[8] = mid[1];
+        o[9] = mid[0]; o[10] = mid[1]; o[11] = mid[2];
+    }
+    sf_mesh_edges_free(&e);
+    if (out.normals && (r = sf_mesh_compute_normals(ctx, &out)) != SF_OK) { sf_mesh_free(&out); return r; }
+    sf_mesh_free(m);
+    *m = out;
+    return SF_OK;
+}
+
 SFDEF sf_result sf_mesh_graph(sf_context *ctx, const sf_mesh *m, sf_graph *g)
 {
     int32_t *off, *nb;
@@ -7529,6 +7806,1612 @@ SFDEF sf_result sf_patch_hierarchy_center_distances(sf_context *ctx, const sf_gr
         for (i = 0; i < m; i++) memcpy(h->levels[l].center_dist + (size_t)i * m, J.out + (size_t)i * nc, sizeof(double) * (size_t)m);
     }
     return SF_OK;
+}
+
+/* ============================================================================================== */
+/* === voxels, FFD, flow fitting, ray casting, marching cubes =================================== */
+/* ============================================================================================== */
+
+static int sf__finite3(const float *p) { return isfinite(p[0]) && isfinite(p[1]) && isfinite(p[2]); }
+
+static sf_result sf__check_points(sf_context *ctx, const char *who, const float *p, int n)
+{
+    int i;
+    if (n < 0 || (n > 0 && !p)) return sf_error(ctx, SF_ERR_INVALID, "%s: no points", who);
+    for (i = 0; i < n; i++)
+        if (!sf__finite3(p + 3 * (size_t)i)) return sf_error(ctx, SF_ERR_INVALID, "%s: point %d is not finite", who, i);
+    return SF_OK;
+}
+
+static sf_result sf__check_cube(sf_context *ctx, const char *who, int res, const sf_cube *c)
+{
+    int k;
+    if (res < 1 || res > SF_VOXEL_MAX_RES)
+        return sf_error(ctx, SF_ERR_RANGE, "%s: resolution %d outside [1, %d]", who, res, SF_VOXEL_MAX_RES);
+    for (k = 0; k < 3; k++)
+        if (!isfinite(c->lo[k]) || !isfinite(c->hi[k]) || !(c->hi[k] > c->lo[k]))
+            return sf_error(ctx, SF_ERR_INVALID, "%s: the cube [lo, hi] is empty or not finite on axis %d", who, k);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_shape_cube(sf_context *ctx, const float *p, int n, float margin, sf_cube *out)
+{
+    double lo[3], hi[3], ext = 0, m = margin == 0 ? SF_CUBE_DEFAULT_MARGIN : margin < 0 ? 0 : margin;
+    int i, k;
+    sf_result r = sf__check_points(ctx, "shape cube", p, n);
+    if (r != SF_OK) return r;
+    if (n < 1) return sf_error(ctx, SF_ERR_INVALID, "shape cube: no points");
+    if (!isfinite(m)) return sf_error(ctx, SF_ERR_INVALID, "shape cube: margin is not finite");
+    for (k = 0; k < 3; k++) lo[k] = hi[k] = p[k];
+    for (i = 1; i < n; i++)
+        for (k = 0; k < 3; k++) {
+            double v = p[3 * (size_t)i + k];
+            if (v < lo[k]) lo[k] = v;
+            if (v > hi[k]) hi[k] = v;
+        }
+    for (k = 0; k < 3; k++) if (hi[k] - lo[k] > ext) ext = hi[k] - lo[k];
+    if (!(ext > 0)) return sf_error(ctx, SF_ERR_INVALID, "shape cube: all points are equal (zero extent)");
+    for (k = 0; k < 3; k++) {
+        double c = 0.5 * (lo[k] + hi[k]), half = 0.5 * ext * (1 + 2 * m);
+        out->lo[k] = (float)(c - half);
+        out->hi[k] = (float)(c + half);
+    }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_voxel_grid_alloc(sf_context *ctx, sf_voxel_grid *g, int res, const sf_cube *cube)
+{
+    sf_result r;
+    memset(g, 0, sizeof *g);
+    r = sf__check_cube(ctx, "voxel grid", res, cube);
+    if (r != SF_OK) return r;
+    g->occ = (unsigned char *)sf__calloc(ctx, (size_t)res * res * res, 1);
+    if (!g->occ) return SF_ERR_NOMEM;
+    g->res = res;
+    g->cube = *cube;
+    return SF_OK;
+}
+
+SFDEF void sf_voxel_grid_free(sf_voxel_grid *g)
+{
+    SF_FREE(g->occ);
+    memset(g, 0, sizeof *g);
+}
+
+SFDEF size_t sf_voxel_count(const sf_voxel_grid *g)
+{
+    size_t i, n = (size_t)g->res * g->res * g->res, c = 0;
+    for (i = 0; i < n; i++) c += g->occ[i] != 0;
+    return c;
+}
+
+SFDEF void sf_voxel_grid_to_floats(const sf_voxel_grid *g, float *dst)
+{
+    size_t i, n = (size_t)g->res * g->res * g->res;
+    for (i = 0; i < n; i++) dst[i] = g->occ[i] ? 1.0f : 0.0f;
+}
+
+/* Options with their defaults applied, and the cube. */
+static sf_result sf__vox_setup(sf_context *ctx, const char *who, const float *points, int n,
+                               const sf_voxelize_options *opts, sf_voxelize_options *o, sf_voxel_grid *out)
+{
+    sf_result r;
+    memset(o, 0, sizeof *o);
+    if (opts) *o = *opts;
+    if (o->res == 0) o->res = 32;
+    if (o->res < 1 || o->res > SF_VOXEL_MAX_RES)
+        return sf_error(ctx, SF_ERR_RANGE, "%s: resolution %d outside [1, %d]", who, o->res, SF_VOXEL_MAX_RES);
+    if (!o->use_cube) {
+        r = sf_shape_cube(ctx, points, n, o->margin, &o->cube);
+        if (r != SF_OK) return r;
+    }
+    return sf_voxel_grid_alloc(ctx, out, o->res, &o->cube);
+}
+
+/* The voxel of coordinate x on axis k, or -1 outside [lo, hi] (hi itself is in the last voxel). */
+static int sf__voxel_index(const sf_voxel_grid *g, int k, float x)
+{
+    double s = ((double)x - g->cube.lo[k]) / ((double)g->cube.hi[k] - g->cube.lo[k]) * g->res;
+    int a;
+    if (!(s >= 0 && s <= g->res)) return -1;
+    a = (int)s;
+    return a < g->res ? a : g->res - 1;
+}
+
+SFDEF sf_result sf_voxelize_points(sf_context *ctx, const float *points, int n, const sf_voxelize_options *opts,
+                                   sf_voxel_grid *out, int *n_outside)
+{
+    sf_voxelize_options o;
+    int i, outside = 0;
+    sf_result r = sf__check_points(ctx, "voxelize points", points, n);
+    memset(out, 0, sizeof *out);
+    if (n_outside) *n_outside = 0;
+    if (r != SF_OK) return r;
+    if ((r = sf__vox_setup(ctx, "voxelize points", points, n, opts, &o, out)) != SF_OK) return r;
+    for (i = 0; i < n; i++) {
+        const float *p = points + 3 * (size_t)i;
+        int a = sf__voxel_index(out, 0, p[0]), b = sf__voxel_index(out, 1, p[1]), c = sf__voxel_index(out, 2, p[2]);
+        if (a < 0 || b < 0 || c < 0) { outside++; continue; }
+        out->occ[((size_t)a * o.res + b) * o.res + c] = 1;
+    }
+    if (n_outside) *n_outside = outside;
+    if (o.fill) return sf_voxel_fill(ctx, out);
+    return SF_OK;
+}
+
+/* Triangle / closed box overlap by the separating-axis theorem: the box's 3 face normals, the
+   triangle's normal and the 9 cross products of their edges. v: corners relative to the box
+   center; hs: the box's half sizes. */
+static int sf__tri_box_overlap(const double v[3][3], const double e[3][3], const double nrm[3], const double hs[3])
+{
+    int i, k;
+    double d = nrm[0] * v[0][0] + nrm[1] * v[0][1] + nrm[2] * v[0][2];
+    double rad = hs[0] * fabs(nrm[0]) + hs[1] * fabs(nrm[1]) + hs[2] * fabs(nrm[2]);
+    if (d > rad || d < -rad) return 0;
+    for (k = 0; k < 3; k++) {
+        double mn = v[0][k], mx = v[0][k];
+        for (i = 1; i < 3; i++) { if (v[i][k] < mn) mn = v[i][k]; if (v[i][k] > mx) mx = v[i][k]; }
+        if (mn > hs[k] || mx < -hs[k]) return 0;
+    }
+    for (i = 0; i < 3; i++)          /* edge i */
+        for (k = 0; k < 3; k++) {    /* x unit axis k */
+            int k1 = (k + 1) % 3, k2 = (k + 2) % 3, j;
+            double a[3], mn, mx;
+            a[k] = 0; a[k1] = -e[i][k2]; a[k2] = e[i][k1];    /* e_k x edge */
+            mn = mx = a[k1] * v[0][k1] + a[k2] * v[0][k2];
+            for (j = 1; j < 3; j++) {
+                double q = a[k1] * v[j][k1] + a[k2] * v[j][k2];
+                if (q < mn) mn = q;
+                if (q > mx) mx = q;
+            }
+            rad = hs[k1] * fabs(a[k1]) + hs[k2] * fabs(a[k2]);
+            if (mn > rad || mx < -rad) return 0;
+        }
+    return 1;
+}
+
+/* Voxelization tasks own slabs of x, so each voxel is written by one task only. */
+typedef struct sf__vox_job {
+    const sf_mesh *m;
+    sf_voxel_grid *g;
+    int n_tasks;
+} sf__vox_job;
+
+static void sf__vox_task(void *arg, int task)
+{
+    const sf__vox_job *J = (const sf__vox_job *)arg;
+    const sf_mesh *m = J->m;
+    sf_voxel_grid *g = J->g;
+    int R = g->res, f, k;
+    int x0 = R * task / J->n_tasks, x1 = R * (task + 1) / J->n_tasks;
+    double lo[3], h[3], hs[3];
+    for (k = 0; k < 3; k++) {
+        lo[k] = g->cube.lo[k];
+        h[k] = ((double)g->cube.hi[k] - g->cube.lo[k]) / R;
+        hs[k] = 0.5 * h[k];
+    }
+    for (f = 0; f < m->n_faces; f++) {
+        const int32_t *t = m->faces + 3 * (size_t)f;
+        double p[3][3], e[3][3], nrm[3], v[3][3];
+        int b0[3], b1[3], a, b, c, i, single = 1;
+        for (i = 0; i < 3; i++)
+            for (k = 0; k < 3; k++) p[i][k] = ((double)m->positions[3 * (size_t)t[i] + k] - lo[k]) / h[k];
+        /* the candidate voxels: the closed boxes meeting the triangle's bounding box */
+        for (k = 0; k < 3; k++) {
+            double mn = p[0][k], mx = p[0][k];
+            for (i = 1; i < 3; i++) { if (p[i][k] < mn) mn = p[i][k]; if (p[i][k] > mx) mx = p[i][k]; }
+            if (mx < 0 || mn > R) break;
+            b0[k] = (int)ceil(mn) - 1;
+            b1[k] = (int)floor(mx);
+            single &= b0[k] == b1[k];   /* the bounding box lies in one closed voxel */
+            if (b0[k] < 0) b0[k] = 0;
+            if (b1[k] > R - 1) b1[k] = R - 1;
+        }
+        if (k < 3) continue;
+        if (b0[0] < x0) b0[0] = x0;
+        if (b1[0] > x1 - 1) b1[0] = x1 - 1;
+        if (b0[0] > b1[0] || b0[1] > b1[1] || b0[2] > b1[2]) continue;
+        if (single) {   /* inside one voxel: it overlaps, no test needed */
+            g->occ[((size_t)b0[0] * R + b0[1]) * R + b0[2]] = 1;
+            continue;
+        }
+        for (i = 0; i < 3; i++)
+            for (k = 0; k < 3; k++) {
+                p[i][k] = (double)m->positions[3 * (size_t)t[i] + k];
+            }
+        for (k = 0; k < 3; k++) { e[0][k] = p[1][k] - p[0][k]; e[1][k] = p[2][k] - p[1][k]; e[2][k] = p[0][k] - p[2][k]; }
+        nrm[0] = e[0][1] * e[1][2] - e[0][2] * e[1][1];
+        nrm[1] = e[0][2] * e[1][0] - e[0][0] * e[1][2];
+        nrm[2] = e[0][0] * e[1][1] - e[0][1] * e[1][0];
+        for (a = b0[0]; a <= b1[0]; a++)
+            for (b = b0[1]; b <= b1[1]; b++)
+                for (c = b0[2]; c <= b1[2]; c++) {
+                    unsigned char *o = &g->occ[((size_t)a * R + b) * R + c];
+                    double ctr[3];
+                    if (*o) continue;
+                    ctr[0] = lo[0] + (a + 0.5) * h[0];
+                    ctr[1] = lo[1] + (b + 0.5) * h[1];
+                    ctr[2] = lo[2] + (c + 0.5) * h[2];
+                    for (i = 0; i < 3; i++)
+                        for (k = 0; k < 3; k++) v[i][k] = p[i][k] - ctr[k];
+                    if (sf__tri_box_overlap((const double(*)[3])v, (const double(*)[3])e, nrm, hs)) *o = 1;
+                }
+    }
+}
+
+SFDEF sf_result sf_voxelize_mesh(sf_context *ctx, const sf_mesh *m, const sf_voxelize_options *opts, sf_voxel_grid *out)
+{
+    sf_voxelize_options o;
+    sf__vox_job J;
+    sf_result r;
+    memset(out, 0, sizeof *out);
+    if (!m || m->n_vertices < 1) return sf_error(ctx, SF_ERR_INVALID, "voxelize: empty mesh");
+    if ((r = sf_mesh_validate(ctx, m)) != SF_OK) return r;
+    if (m->n_faces == 0) return sf_voxelize_points(ctx, m->positions, m->n_vertices, opts, out, NULL);
+    if ((r = sf__vox_setup(ctx, "voxelize", m->positions, m->n_vertices, opts, &o, out)) != SF_OK) return r;
+    J.m = m;
+    J.g = out;
+    J.n_tasks = ctx->parallel_for ? (o.res < 16 ? o.res : 16) : 1;
+    sf_parallel_run(ctx, J.n_tasks, sf__vox_task, &J);
+    if (o.fill) return sf_voxel_fill(ctx, out);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_voxel_fill(sf_context *ctx, sf_voxel_grid *g)
+{
+    int R = g->res;
+    size_t n = (size_t)R * R * R, head = 0, tail = 0, i;
+    int32_t *queue;
+    unsigned char *occ = g->occ;
+    if (!occ || R < 1) return sf_error(ctx, SF_ERR_INVALID, "voxel fill: empty grid");
+    queue = (int32_t *)sf__alloc(ctx, n, sizeof(int32_t));
+    if (!queue) return SF_ERR_NOMEM;
+    /* 2 marks "outside": every empty border voxel, then whatever empty voxel they reach */
+    for (i = 0; i < n; i++) {
+        int a = (int)(i / ((size_t)R * R)), b = (int)(i / R % R), c = (int)(i % R);
+        if (!occ[i] && (a == 0 || b == 0 || c == 0 || a == R - 1 || b == R - 1 || c == R - 1)) {
+            occ[i] = 2;
+            queue[tail++] = (int32_t)i;
+        }
+    }
+    while (head < tail) {
+        size_t v = (size_t)queue[head++];
+        int a = (int)(v / ((size_t)R * R)), b = (int)(v / R % R), c = (int)(v % R), d;
+        for (d = 0; d < 6; d++) {
+            int na = a + (d == 0) - (d == 1), nb = b + (d == 2) - (d == 3), nc = c + (d == 4) - (d == 5);
+            size_t u;
+            if (na < 0 || nb < 0 || nc < 0 || na >= R || nb >= R || nc >= R) continue;
+            u = ((size_t)na * R + nb) * R + nc;
+            if (!occ[u]) { occ[u] = 2; queue[tail++] = (int32_t)u; }
+        }
+    }
+    for (i = 0; i < n; i++) occ[i] = occ[i] != 2;
+    SF_FREE(queue);
+    return SF_OK;
+}
+
+/* --- binvox ----------------------------------------------------------------------------------- */
+SFDEF sf_result sf_binvox_load_memory(sf_context *ctx, const void *data, size_t size, const char *name,
+                                      sf_voxel_grid *out)
+{
+    const unsigned char *d = (const unsigned char *)data, *end = d + size;
+    const unsigned char *p = d;
+    double tr[3] = {0, 0, 0}, scale = 1;
+    long long dims[3] = {0, 0, 0};
+    int have_dim = 0, version = 1, line_no = 0, R, k;
+    size_t n, pos = 0;
+    sf_cube cube;
+    sf_result r;
+    char line[256];
+    memset(out, 0, sizeof *out);
+    if (!name) name = "binvox";
+    if (!data) return sf_error(ctx, SF_ERR_INVALID, "%s: no data", name);
+    for (;;) {
+        size_t len = 0;
+        const char *s, *e;
+        line_no++;
+        while (p < end && *p != '\n') {
+            if (len + 1 >= sizeof line) return sf_error(ctx, SF_ERR_FORMAT, "%s: header line %d is too long", name, line_no);
+            line[len++] = (char)*p++;
+        }
+        if (p >= end) return sf_error(ctx, SF_ERR_FORMAT, "%s: header ends before \"data\"", name);
+        p++;
+        if (len && line[len - 1] == '\r') len--;
+        line[len] = 0;
+        s = line;
+        if (line_no == 1) {
+            if (strncmp(line, "#binvox ", 8) != 0) return sf_error(ctx, SF_ERR_FORMAT, "%s: not a binvox file (no \"#binvox\" line)", name);
+            version = atoi(line + 8);
+            if (version != 1 && version != 2) return sf_error(ctx, SF_ERR_UNSUPPORTED, "%s: binvox version %d", name, version);
+            continue;
+        }
+        while (*s == ' ' || *s == '\t') s++;
+        if (strcmp(s, "data") == 0) break;
+        if (strncmp(s, "dim", 3) == 0 && (s[3] == ' ' || s[3] == '\t')) {
+            for (s += 3, k = 0; k < 3; k++) {
+                while (*s == ' ' || *s == '\t') s++;
+                if (!sf__parse_long(s, &e, &dims[k])) return sf_error(ctx, SF_ERR_FORMAT, "%s:%d: bad dim", name, line_no);
+                s = e;
+            }
+            have_dim = 1;
+        } else if (strncmp(s, "translate", 9) == 0 && (s[9] == ' ' || s[9] == '\t')) {
+            for (s += 9, k = 0; k < 3; k++) {
+                while (*s == ' ' || *s == '\t') s++;
+                if (!sf__parse_double(s, &e, &tr[k]) || !isfinite(tr[k])) return sf_error(ctx, SF_ERR_FORMAT, "%s:%d: bad translate", name, line_no);
+                s = e;
+            }
+        } else if (strncmp(s, "scale", 5) == 0 && (s[5] == ' ' || s[5] == '\t')) {
+            s += 5;
+            while (*s == ' ' || *s == '\t') s++;
+            if (!sf__parse_double(s, &e, &scale) || !isfinite(scale) || !(scale > 0))
+                return sf_error(ctx, SF_ERR_FORMAT, "%s:%d: bad scale (must be positive)", name, line_no);
+            s = e;
+        } else if (*s) {
+            return sf_error(ctx, SF_ERR_FORMAT, "%s:%d: unknown header line \"%.40s\"", name, line_no, s);
+        }
+        while (*s == ' ' || *s == '\t') s++;
+        if (*s) return sf_error(ctx, SF_ERR_FORMAT, "%s:%d: trailing characters in the header", name, line_no);
+    }
+    if (!have_dim) return sf_error(ctx, SF_ERR_FORMAT, "%s: no \"dim\" line", name);
+    if (dims[0] != dims[1] || dims[1] != dims[2]) return sf_error(ctx, SF_ERR_UNSUPPORTED, "%s: grid %lld x %lld x %lld is not cubic", name, dims[0], dims[1], dims[2]);
+    if (dims[0] < 1 || dims[0] > SF_VOXEL_MAX_RES) return sf_error(ctx, SF_ERR_UNSUPPORTED, "%s: dim %lld outside [1, %d]", name, dims[0], SF_VOXEL_MAX_RES);
+    R = (int)dims[0];
+    for (k = 0; k < 3; k++) { cube.lo[k] = (float)tr[k]; cube.hi[k] = (float)(tr[k] + scale); }
+    for (k = 0; k < 3; k++)
+        if (!(cube.hi[k] > cube.lo[k]) || !isfinite(cube.hi[k]))
+            return sf_error(ctx, SF_ERR_FORMAT, "%s: translate / scale give an empty or infinite cube", name);
+    if ((r = sf_voxel_grid_alloc(ctx, out, R, &cube)) != SF_OK) return r;
+    n = (size_t)R * R * R;
+    while (pos < n) {
+        unsigned value, count;
+        if (end - p < 2) { sf_voxel_grid_free(out); return sf_error(ctx, SF_ERR_FORMAT, "%s: voxel data ends after %lu of %lu voxels", name, (unsigned long)pos, (unsigned long)n); }
+        value = p[0]; count = p[1]; p += 2;
+        if (version == 1 && value > 1) { sf_voxel_grid_free(out); return sf_error(ctx, SF_ERR_FORMAT, "%s: value %u in a version 1 file (byte %ld)", name, value, (long)(p - d - 2)); }
+        if (count > n - pos) { sf_voxel_grid_free(out); return sf_error(ctx, SF_ERR_FORMAT, "%s: a run goes past the last voxel", name); }
+        if (value)
+            for (; count; count--, pos++) {
+                /* binvox: y fastest, then z, then x */
+                size_t x = pos / ((size_t)R * R), z = pos / R % R, y = pos % R;
+                out->occ[(x * R + y) * R + z] = 1;
+            }
+        else pos += count;
+    }
+    if (p != end) { sf_voxel_grid_free(out); return sf_error(ctx, SF_ERR_FORMAT, "%s: %ld bytes after the last voxel", name, (long)(end - p)); }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_binvox_save_to_func(sf_context *ctx, const sf_voxel_grid *g, sf_write_fn fn, void *user)
+{
+    sf__out *o;
+    char head[256];
+    int R = g->res, failed;
+    size_t n, pos;
+    unsigned char run[2] = {0, 0};
+    sf_result r = sf__check_cube(ctx, "binvox", R, &g->cube);
+    if (r != SF_OK) return r;
+    if (!g->occ) return sf_error(ctx, SF_ERR_INVALID, "binvox: empty grid");
+    if (!(o = (sf__out *)sf__alloc(ctx, 1, sizeof *o))) return SF_ERR_NOMEM;
+    o->fn = fn; o->user = user; o->len = 0; o->failed = 0;
+    snprintf(head, sizeof head, "#binvox 1\ndim %d %d %d\ntranslate ", R, R, R);
+    sf__out_str(o, head);
+    sf__out_float(o, g->cube.lo[0]); sf__out_str(o, " ");
+    sf__out_float(o, g->cube.lo[1]); sf__out_str(o, " ");
+    sf__out_float(o, g->cube.lo[2]); sf__out_str(o, "\nscale ");
+    sf__out_float(o, g->cube.hi[0] - g->cube.lo[0]); sf__out_str(o, "\ndata\n");
+    n = (size_t)R * R * R;
+    for (pos = 0; pos < n; pos++) {
+        size_t x = pos / ((size_t)R * R), z = pos / R % R, y = pos % R;
+        unsigned char v = g->occ[(x * R + y) * R + z] != 0;
+        if (run[1] && (v != run[0] || run[1] == 255)) { sf__out_bytes(o, run, 2); run[1] = 0; }
+        run[0] = v;
+        run[1]++;
+    }
+    if (run[1]) sf__out_bytes(o, run, 2);
+    sf__out_flush(o);
+    failed = o->failed;
+    SF_FREE(o);
+    return failed ? sf_error(ctx, SF_ERR_IO, "binvox: write failed") : SF_OK;
+}
+
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_binvox_load(sf_context *ctx, const char *path, sf_voxel_grid *out)
+{
+    unsigned char *buf;
+    size_t size;
+    sf_result r = sf_read_file(ctx, path, &buf, &size);
+    memset(out, 0, sizeof *out);
+    if (r != SF_OK) return r;
+    r = sf_binvox_load_memory(ctx, buf, size, path, out);
+    SF_FREE(buf);
+    return r;
+}
+static sf_result sf__produce_binvox(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    return sf_binvox_save_to_func(ctx, (const sf_voxel_grid *)user, fn, fn_user);
+}
+SFDEF sf_result sf_binvox_save(sf_context *ctx, const char *path, const sf_voxel_grid *g)
+{
+    return sf_write_file_atomic(ctx, path, sf__produce_binvox, (void *)(uintptr_t)g);
+}
+#endif
+
+/* --- free-form deformation -------------------------------------------------------------------- */
+SFDEF const char *sf_ffd_basis_name(sf_ffd_basis b) { return b == SF_FFD_BERNSTEIN ? "bernstein" : "bspline"; }
+
+SFDEF int sf_ffd_basis_from_name(const char *name)
+{
+    if (!name) return -1;
+    if (strcmp(name, "bspline") == 0) return SF_FFD_BSPLINE;
+    if (strcmp(name, "bernstein") == 0) return SF_FFD_BERNSTEIN;
+    return -1;
+}
+
+SFDEF void sf_ffd_basis_weights(sf_ffd_basis b, float u, float w[4])
+{
+    if (b == SF_FFD_BERNSTEIN) {
+        float t = (1.0f + u) * (1.0f / 3.0f), s = 1.0f - t;
+        w[0] = s * s * s;
+        w[1] = 3.0f * t * s * s;
+        w[2] = 3.0f * t * t * s;
+        w[3] = t * t * t;
+    } else {
+        float u2 = u * u, u3 = u2 * u, s = 1.0f - u;
+        w[0] = s * s * s * (1.0f / 6.0f);
+        w[1] = (3.0f * u3 - 6.0f * u2 + 4.0f) * (1.0f / 6.0f);
+        w[2] = (-3.0f * u3 + 3.0f * u2 + 3.0f * u + 1.0f) * (1.0f / 6.0f);
+        w[3] = u3 * (1.0f / 6.0f);
+    }
+}
+
+SFDEF sf_result sf_flow_field_alloc(sf_context *ctx, sf_flow_field *f, int res, const sf_cube *cube, sf_ffd_basis basis)
+{
+    sf_result r;
+    memset(f, 0, sizeof *f);
+    if ((r = sf__check_cube(ctx, "flow field", res, cube)) != SF_OK) return r;
+    if (basis != SF_FFD_BSPLINE && basis != SF_FFD_BERNSTEIN) return sf_error(ctx, SF_ERR_INVALID, "flow field: unknown basis %d", (int)basis);
+    f->v = (float *)sf__calloc(ctx, (size_t)res * res * res * 3, sizeof(float));
+    if (!f->v) return SF_ERR_NOMEM;
+    f->res = res;
+    f->cube = *cube;
+    f->basis = basis;
+    return SF_OK;
+}
+
+SFDEF void sf_flow_field_free(sf_flow_field *f)
+{
+    SF_FREE(f->v);
+    memset(f, 0, sizeof *f);
+}
+
+SFDEF void sf_flow_field_from_channels(sf_flow_field *f, const float *chw)
+{
+    size_t i, n = (size_t)f->res * f->res * f->res;
+    int c;
+    for (c = 0; c < 3; c++)
+        for (i = 0; i < n; i++) f->v[3 * i + c] = chw[c * n + i];
+}
+
+SFDEF void sf_flow_field_to_channels(const sf_flow_field *f, float *chw)
+{
+    size_t i, n = (size_t)f->res * f->res * f->res;
+    int c;
+    for (c = 0; c < 3; c++)
+        for (i = 0; i < n; i++) chw[c * n + i] = f->v[3 * i + c];
+}
+
+/* The stencil of coordinate x on axis k: first vertex a0 - 1 and the 4 weights. s is clamped to
+   a range where all 4 vertices are ghosts anyway, so far points cannot overflow the index. */
+static int sf__ffd_axis(const sf_flow_field *f, int k, float x, float w[4])
+{
+    double s = ((double)x - f->cube.lo[k]) / ((double)f->cube.hi[k] - f->cube.lo[k]) * f->res - 0.5, a0;
+    if (!(s > -4.0)) s = -4.0;           /* NaN lands here too: all ghosts */
+    if (s > f->res + 3.0) s = f->res + 3.0;
+    a0 = floor(s);
+    sf_ffd_basis_weights(f->basis, (float)(s - a0), w);
+    return (int)a0 - 1;
+}
+
+SFDEF int sf_ffd_weights(const sf_flow_field *f, const float p[3], int32_t idx[64], float w[64])
+{
+    float wx[4], wy[4], wz[4];
+    int a = sf__ffd_axis(f, 0, p[0], wx), b = sf__ffd_axis(f, 1, p[1], wy), c = sf__ffd_axis(f, 2, p[2], wz);
+    int R = f->res, i, j, k, n = 0;
+    for (i = 0; i < 4; i++)
+        for (j = 0; j < 4; j++)
+            for (k = 0; k < 4; k++) {
+                int q = (i * 4 + j) * 4 + k, x = a + i, y = b + j, z = c + k;
+                int in = x >= 0 && y >= 0 && z >= 0 && x < R && y < R && z < R;
+                idx[q] = in ? (int32_t)(((size_t)x * R + y) * R + z) : -1;
+                w[q] = wx[i] * wy[j] * wz[k];
+                n += in;
+            }
+    return n;
+}
+
+/* Displacement of one point: the 4 x 4 x 4 stencil as 16 runs of 4 consecutive z vertices. */
+static void sf__ffd_displace(const sf_flow_field *f, const float *p, float d[3])
+{
+    float wx[4], wy[4], wz[4];
+    int a = sf__ffd_axis(f, 0, p[0], wx), b = sf__ffd_axis(f, 1, p[1], wy), c = sf__ffd_axis(f, 2, p[2], wz);
+    int R = f->res, i, j, k;
+    float dx = 0, dy = 0, dz = 0;
+    if (a >= 0 && b >= 0 && c >= 0 && a + 3 < R && b + 3 < R && c + 3 < R) {
+        for (i = 0; i < 4; i++)
+            for (j = 0; j < 4; j++) {
+                const float *v = f->v + 3 * (((size_t)(a + i) * R + (b + j)) * R + c);
+                float w = wx[i] * wy[j];
+                float sx = wz[0] * v[0] + wz[1] * v[3] + wz[2] * v[6] + wz[3] * v[9];
+                float sy = wz[0] * v[1] + wz[1] * v[4] + wz[2] * v[7] + wz[3] * v[10];
+                float sz = wz[0] * v[2] + wz[1] * v[5] + wz[2] * v[8] + wz[3] * v[11];
+                dx += w * sx; dy += w * sy; dz += w * sz;
+            }
+    } else {
+        for (i = 0; i < 4; i++) {
+            if (a + i < 0 || a + i >= R) continue;
+            for (j = 0; j < 4; j++) {
+                float w = wx[i] * wy[j];
+                if (b + j < 0 || b + j >= R) continue;
+                for (k = 0; k < 4; k++) {
+                    const float *v;
+                    if (c + k < 0 || c + k >= R) continue;
+                    v = f->v + 3 * (((size_t)(a + i) * R + (b + j)) * R + (c + k));
+                    dx += w * wz[k] * v[0]; dy += w * wz[k] * v[1]; dz += w * wz[k] * v[2];
+                }
+            }
+        }
+    }
+    d[0] = dx; d[1] = dy; d[2] = dz;
+}
+
+typedef struct sf__ffd_job { const sf_flow_field *f; const float *in; float *out; int n, n_tasks; } sf__ffd_job;
+
+static void sf__ffd_task(void *arg, int task)
+{
+    const sf__ffd_job *J = (const sf__ffd_job *)arg;
+    int i = (int)((int64_t)J->n * task / J->n_tasks), e = (int)((int64_t)J->n * (task + 1) / J->n_tasks);
+    for (; i < e; i++) {
+        const float *p = J->in + 3 * (size_t)i;
+        float d[3], *o = J->out + 3 * (size_t)i;
+        sf__ffd_displace(J->f, p, d);
+        o[0] = p[0] + d[0]; o[1] = p[1] + d[1]; o[2] = p[2] + d[2];
+    }
+}
+
+static sf_result sf__check_flow(sf_context *ctx, const char *who, const sf_flow_field *f, int need_v)
+{
+    sf_result r = sf__check_cube(ctx, who, f->res, &f->cube);
+    if (r != SF_OK) return r;
+    if (f->basis != SF_FFD_BSPLINE && f->basis != SF_FFD_BERNSTEIN) return sf_error(ctx, SF_ERR_INVALID, "%s: unknown basis %d", who, (int)f->basis);
+    if (need_v && !f->v) return sf_error(ctx, SF_ERR_INVALID, "%s: the flow has no values", who);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_ffd_apply(sf_context *ctx, const sf_flow_field *f, const float *points, int n, float *out)
+{
+    sf__ffd_job J;
+    sf_result r = sf__check_flow(ctx, "ffd", f, 1);
+    if (r != SF_OK) return r;
+    if ((r = sf__check_points(ctx, "ffd", points, n)) != SF_OK) return r;
+    if (n > 0 && !out) return sf_error(ctx, SF_ERR_INVALID, "ffd: no output");
+    J.f = f; J.in = points; J.out = out; J.n = n;
+    J.n_tasks = ctx->parallel_for && n >= 8192 ? 32 : 1;
+    sf_parallel_run(ctx, J.n_tasks, sf__ffd_task, &J);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_ffd_apply_mesh(sf_context *ctx, const sf_flow_field *f, sf_mesh *m)
+{
+    sf_result r = sf_ffd_apply(ctx, f, m->positions, m->n_vertices, m->positions);
+    if (r == SF_OK && m->normals && m->n_faces > 0) r = sf_mesh_compute_normals(ctx, m);
+    return r;
+}
+
+/* --- flow fitting ----------------------------------------------------------------------------- */
+typedef struct sf__fit {
+    int n, nv;                   /* points, lattice vertices */
+    const int32_t *pidx;         /* (n, 64) lattice index or -1 */
+    const float *pw;             /* (n, 64) */
+    const int32_t *voff, *vpt;   /* transpose: the entries (point * 64 + slot) of each vertex */
+    const double *x;             /* (nv, 3) in */
+    double *y;                   /* (n, 3) or (nv, 3) out */
+    const double *yp;            /* (n, 3): W x, input of the transpose */
+    double lambda;
+    int n_tasks, transpose;
+} sf__fit;
+
+static void sf__fit_task(void *arg, int task)
+{
+    const sf__fit *F = (const sf__fit *)arg;
+    if (!F->transpose) {             /* y = W x over points */
+        int i = (int)((int64_t)F->n * task / F->n_tasks), e = (int)((int64_t)F->n * (task + 1) / F->n_tasks), q;
+        for (; i < e; i++) {
+            double s0 = 0, s1 = 0, s2 = 0;
+            for (q = 0; q < 64; q++) {
+                int32_t j = F->pidx[64 * (size_t)i + q];
+                double w;
+                if (j < 0) continue;
+                w = F->pw[64 * (size_t)i + q];
+                s0 += w * F->x[3 * (size_t)j]; s1 += w * F->x[3 * (size_t)j + 1]; s2 += w * F->x[3 * (size_t)j + 2];
+            }
+            F->y[3 * (size_t)i] = s0; F->y[3 * (size_t)i + 1] = s1; F->y[3 * (size_t)i + 2] = s2;
+        }
+    } else {                         /* y = W' yp + lambda x over vertices (active ones only) */
+        int v = (int)((int64_t)F->nv * task / F->n_tasks), e = (int)((int64_t)F->nv * (task + 1) / F->n_tasks), q;
+        for (; v < e; v++) {
+            double s0 = 0, s1 = 0, s2 = 0;
+            if (F->voff[v] == F->voff[v + 1]) { F->y[3 * (size_t)v] = F->y[3 * (size_t)v + 1] = F->y[3 * (size_t)v + 2] = 0; continue; }
+            for (q = F->voff[v]; q < F->voff[v + 1]; q++) {
+                int32_t ent = F->vpt[q];
+                double w = F->pw[ent];
+                size_t i = (size_t)(ent >> 6);
+                s0 += w * F->yp[3 * i]; s1 += w * F->yp[3 * i + 1]; s2 += w * F->yp[3 * i + 2];
+            }
+            F->y[3 * (size_t)v] = s0 + F->lambda * F->x[3 * (size_t)v];
+            F->y[3 * (size_t)v + 1] = s1 + F->lambda * F->x[3 * (size_t)v + 1];
+            F->y[3 * (size_t)v + 2] = s2 + F->lambda * F->x[3 * (size_t)v + 2];
+        }
+    }
+}
+
+static void sf__fit_run(sf_context *ctx, sf__fit *F, int transpose, const double *x, const double *yp, double *y)
+{
+    F->transpose = transpose;
+    F->x = x; F->yp = yp; F->y = y;
+    sf_parallel_run(ctx, F->n_tasks, sf__fit_task, F);
+}
+
+static double sf__dot_d(const double *a, const double *b, size_t n)
+{
+    double s = 0;
+    size_t i;
+    for (i = 0; i < n; i++) s += a[i] * b[i];
+    return s;
+}
+
+SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, const float *dst, int n,
+                           const sf_ffd_fit_options *opts, sf_ffd_fit_report *rep)
+{
+    sf_ffd_fit_options o;
+    sf_ffd_fit_report z;
+    sf__fit F;
+    int32_t *pidx = NULL, *voff = NULL, *vpt = NULL;
+    float *pw = NULL;
+    double *work = NULL, *b, *x, *r, *zv, *p, *ap, *tmp, *diag, rz, bnorm, dsum = 0;
+    size_t nv, m3, i;
+    int it, q, nact = 0;
+    sf_result res;
+    if (!rep) rep = &z;
+    memset(rep, 0, sizeof *rep);
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (o.damping == 0) o.damping = 1e-4;
+    if (o.damping < 0) o.damping = 0;
+    if (o.max_iterations <= 0) o.max_iterations = 2000;
+    if (o.tolerance <= 0) o.tolerance = 1e-6;
+    if ((res = sf__check_flow(ctx, "ffd fit", f, 0)) != SF_OK) return res;
+    if ((res = sf__check_points(ctx, "ffd fit (source)", src, n)) != SF_OK) return res;
+    if ((res = sf__check_points(ctx, "ffd fit (target)", dst, n)) != SF_OK) return res;
+    if (n < 1) return sf_error(ctx, SF_ERR_INVALID, "ffd fit: no point pairs");
+    if (n > (1 << 24)) return sf_error(ctx, SF_ERR_RANGE, "ffd fit: %d point pairs (at most 2^24)", n);
+    nv = (size_t)f->res * f->res * f->res;
+    m3 = 3 * nv;
+    if (!f->v && !(f->v = (float *)sf__alloc(ctx, m3, sizeof(float)))) return SF_ERR_NOMEM;
+    pidx = (int32_t *)sf__alloc(ctx, 64 * (size_t)n, sizeof(int32_t));
+    pw = (float *)sf__alloc(ctx, 64 * (size_t)n, sizeof(float));
+    voff = (int32_t *)sf__calloc(ctx, nv + 1, sizeof(int32_t));
+    vpt = (int32_t *)sf__alloc(ctx, 64 * (size_t)n, sizeof(int32_t));
+    work = (double *)sf__alloc(ctx, 7 * m3 + 3 * (size_t)n, sizeof(double));
+    if (!pidx || !pw || !voff || !vpt || !work) { res = SF_ERR_NOMEM; goto done; }
+    b = work; x = b + m3; r = x + m3; zv = r + m3; p = zv + m3; ap = p + m3; diag = ap + m3; tmp = diag + m3;
+    /* the sparse matrix W: 64 entries per point, zero weights dropped */
+    for (i = 0; i < (size_t)n; i++) {
+        sf_ffd_weights(f, src + 3 * i, pidx + 64 * i, pw + 64 * i);
+        for (q = 0; q < 64; q++) {
+            if (pw[64 * i + q] == 0) pidx[64 * i + q] = -1;
+            if (pidx[64 * i + q] >= 0) voff[pidx[64 * i + q] + 1]++;
+        }
+    }
+    for (i = 0; i < nv; i++) voff[i + 1] += voff[i];
+    {
+        int32_t *fill = (int32_t *)sf__alloc(ctx, nv + 1, sizeof(int32_t));
+        if (!fill) { res = SF_ERR_NOMEM; goto done; }
+        memcpy(fill, voff, sizeof(int32_t) * nv);
+        for (i = 0; i < 64 * (size_t)n; i++)
+            if (pidx[i] >= 0) vpt[fill[pidx[i]]++] = (int32_t)i;
+        SF_FREE(fill);
+    }
+    F.n = n; F.nv = (int)nv; F.pidx = pidx; F.pw = pw; F.voff = voff; F.vpt = vpt;
+    F.n_tasks = ctx->parallel_for && n >= 4096 ? 16 : 1;
+    F.lambda = 0;
+    /* diagonal of W'W, and lambda relative to its mean over the active vertices */
+    for (i = 0; i < nv; i++) {
+        double d = 0;
+        int e;
+        for (e = voff[i]; e < voff[i + 1]; e++) d += (double)pw[vpt[e]] * pw[vpt[e]];
+        diag[3 * i] = d;
+        if (voff[i + 1] > voff[i]) { nact++; dsum += d; }
+    }
+    rep->n_active = nact;
+    F.lambda = nact ? o.damping * dsum / nact : 0;
+    /* b = W'(p' - p) */
+    for (i = 0; i < (size_t)n; i++) {
+        int k;
+        for (k = 0; k < 3; k++) tmp[3 * i + k] = (double)dst[3 * i + k] - src[3 * i + k];
+        rep->rms_target += tmp[3 * i] * tmp[3 * i] + tmp[3 * i + 1] * tmp[3 * i + 1] + tmp[3 * i + 2] * tmp[3 * i + 2];
+    }
+    rep->rms_target = sqrt(rep->rms_target / n);
+    memset(x, 0, sizeof(double) * m3);
+    {
+        double lam = F.lambda;
+        F.lambda = 0;
+        sf__fit_run(ctx, &F, 1, x, tmp, b);
+        F.lambda = lam;
+    }
+    for (i = 0; i < nv; i++) {
+        double d = voff[i + 1] > voff[i] ? 1.0 / (diag[3 * i] + F.lambda) : 0;
+        diag[3 * i] = diag[3 * i + 1] = diag[3 * i + 2] = d;   /* the Jacobi preconditioner */
+    }
+    /* preconditioned conjugate gradients from x = 0 */
+    memcpy(r, b, sizeof(double) * m3);
+    for (i = 0; i < m3; i++) zv[i] = diag[i] * r[i];
+    memcpy(p, zv, sizeof(double) * m3);
+    rz = sf__dot_d(r, zv, m3);
+    bnorm = sqrt(sf__dot_d(b, b, m3));
+    rep->converged = bnorm == 0;
+    for (it = 0; it < o.max_iterations && !rep->converged; it++) {
+        double pap, alpha, rz1, beta;
+        sf__fit_run(ctx, &F, 0, p, NULL, tmp);
+        sf__fit_run(ctx, &F, 1, p, tmp, ap);
+        pap = sf__dot_d(p, ap, m3);
+        if (!(pap > 0)) break;
+        alpha = rz / pap;
+        for (i = 0; i < m3; i++) { x[i] += alpha * p[i]; r[i] -= alpha * ap[i]; }
+        rep->iterations = it + 1;
+        if (sqrt(sf__dot_d(r, r, m3)) <= o.tolerance * bnorm) { rep->converged = 1; break; }
+        for (i = 0; i < m3; i++) zv[i] = diag[i] * r[i];
+        rz1 = sf__dot_d(r, zv, m3);
+        beta = rz1 / rz;
+        rz = rz1;
+        for (i = 0; i < m3; i++) p[i] = zv[i] + beta * p[i];
+    }
+    for (i = 0; i < m3; i++) f->v[i] = (float)x[i];   /* untouched vertices: exactly 0 */
+    /* the fit's residual at the points, with the float flow as it will be applied */
+    for (i = 0; i < (size_t)n; i++) {
+        float d[3];
+        double e2 = 0;
+        int k;
+        sf__ffd_displace(f, src + 3 * i, d);
+        for (k = 0; k < 3; k++) {
+            double e = (double)src[3 * i + k] + d[k] - dst[3 * i + k];
+            e2 += e * e;
+        }
+        rep->rms_residual += e2;
+        if (sqrt(e2) > rep->max_residual) rep->max_residual = sqrt(e2);
+    }
+    rep->rms_residual = sqrt(rep->rms_residual / n);
+    res = SF_OK;
+done:
+    SF_FREE(pidx); SF_FREE(pw); SF_FREE(voff); SF_FREE(vpt); SF_FREE(work);
+    return res;
+}
+
+/* --- flow files ------------------------------------------------------------------------------- */
+static int sf__parse_vec3(const char *s, float v[3])
+{
+    int k;
+    for (k = 0; k < 3; k++) {
+        const char *e;
+        double d;
+        while (*s == ' ') s++;
+        if (!sf__parse_double(s, &e, &d) || !isfinite(d)) return 0;
+        v[k] = (float)d;
+        s = e;
+        while (*s == ' ') s++;
+        if (k < 2) { if (*s != ',') return 0; s++; }
+    }
+    return *s == 0;
+}
+
+SFDEF sf_result sf_flow_field_load_memory(sf_context *ctx, const void *data, size_t size, const char *name,
+                                          sf_flow_field *out)
+{
+    sf_safetensors st;
+    const sf_st_tensor *t;
+    const char *lo, *hi, *basis;
+    sf_cube cube;
+    int R, bs = SF_FFD_BSPLINE;
+    sf_result r;
+    memset(out, 0, sizeof *out);
+    if (!name) name = "flow";
+    if ((r = sf_safetensors_parse(ctx, data, size, &st)) != SF_OK) return r;
+    t = sf_safetensors_find(&st, "flow");
+    lo = sf_safetensors_meta(&st, "lo");
+    hi = sf_safetensors_meta(&st, "hi");
+    basis = sf_safetensors_meta(&st, "basis");
+    if (!t) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: no tensor named \"flow\"", name); goto done; }
+    if (t->ndim != 4 || t->shape[3] != 3 || t->shape[0] != t->shape[1] || t->shape[1] != t->shape[2] ||
+        t->shape[0] < 1 || t->shape[0] > SF_VOXEL_MAX_RES) {
+        r = sf_error(ctx, SF_ERR_SHAPE, "%s: \"flow\" must be (R, R, R, 3) with R in [1, %d]", name, SF_VOXEL_MAX_RES);
+        goto done;
+    }
+    if (!lo || !hi || !sf__parse_vec3(lo, cube.lo) || !sf__parse_vec3(hi, cube.hi)) {
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: metadata \"lo\" and \"hi\" must be \"x,y,z\"", name);
+        goto done;
+    }
+    if (basis && (bs = sf_ffd_basis_from_name(basis)) < 0) {
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: unknown basis \"%.40s\" (bspline, bernstein)", name, basis);
+        goto done;
+    }
+    R = (int)t->shape[0];
+    if ((r = sf_flow_field_alloc(ctx, out, R, &cube, (sf_ffd_basis)bs)) != SF_OK) goto done;
+    if ((r = sf_safetensors_read_f32(ctx, t, out->v, (size_t)R * R * R * 3)) != SF_OK) { sf_flow_field_free(out); goto done; }
+    {
+        size_t i, n = (size_t)R * R * R * 3;
+        for (i = 0; i < n; i++)
+            if (!isfinite(out->v[i])) { sf_flow_field_free(out); r = sf_error(ctx, SF_ERR_FORMAT, "%s: the flow has a value that is not finite", name); goto done; }
+    }
+done:
+    sf_safetensors_free(&st);
+    return r;
+}
+
+SFDEF sf_result sf_flow_field_save_to_func(sf_context *ctx, const sf_flow_field *f, sf_write_fn fn, void *user)
+{
+    char lo[96], hi[96], b[3][32];
+    const char *meta[6];
+    int shape[4], k;
+    sf_st_write_item item;
+    sf_result r = sf__check_flow(ctx, "flow save", f, 1);
+    if (r != SF_OK) return r;
+    for (k = 0; k < 3; k++) sf__format_float(b[k], sizeof b[k], f->cube.lo[k]);
+    snprintf(lo, sizeof lo, "%s,%s,%s", b[0], b[1], b[2]);
+    for (k = 0; k < 3; k++) sf__format_float(b[k], sizeof b[k], f->cube.hi[k]);
+    snprintf(hi, sizeof hi, "%s,%s,%s", b[0], b[1], b[2]);
+    meta[0] = "lo"; meta[1] = lo; meta[2] = "hi"; meta[3] = hi; meta[4] = "basis"; meta[5] = sf_ffd_basis_name(f->basis);
+    shape[0] = shape[1] = shape[2] = f->res; shape[3] = 3;
+    item.name = "flow"; item.data = f->v; item.ndim = 4; item.shape = shape;
+    return sf_safetensors_write_to_func(ctx, fn, user, &item, 1, meta, 3);
+}
+
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_flow_field_load(sf_context *ctx, const char *path, sf_flow_field *out)
+{
+    unsigned char *buf;
+    size_t size;
+    sf_result r = sf_read_file(ctx, path, &buf, &size);
+    memset(out, 0, sizeof *out);
+    if (r != SF_OK) return r;
+    r = sf_flow_field_load_memory(ctx, buf, size, path, out);
+    SF_FREE(buf);
+    return r;
+}
+static sf_result sf__produce_flow(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    return sf_flow_field_save_to_func(ctx, (const sf_flow_field *)user, fn, fn_user);
+}
+SFDEF sf_result sf_flow_field_save(sf_context *ctx, const char *path, const sf_flow_field *f)
+{
+    return sf_write_file_atomic(ctx, path, sf__produce_flow, (void *)(uintptr_t)f);
+}
+#endif
+
+/* --- Sederberg-Parry lattices ----------------------------------------------------------------- */
+static void sf__bernstein(int deg, double t, double *w)
+{
+    int i, j;
+    double binom = 1;
+    for (i = 0; i <= deg; i++) {
+        double v = binom;
+        for (j = 0; j < i; j++) v *= t;
+        for (j = 0; j < deg - i; j++) v *= 1 - t;
+        w[i] = v;
+        binom = binom * (deg - i) / (i + 1);
+    }
+}
+
+/* Inverse of the matrix with columns S, T, U; 0 if they are (nearly) dependent. */
+static int sf__sp_inverse(const sf_sp_lattice *lat, double inv[3][3])
+{
+    const float (*a)[3] = lat->axes;
+    double m[3][3], det;
+    int i, j;
+    for (i = 0; i < 3; i++) for (j = 0; j < 3; j++) m[i][j] = a[j][i];   /* column j = axis j */
+    det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0]) +
+          m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
+    {
+        double s0 = 0, s1 = 0, s2 = 0;
+        for (i = 0; i < 3; i++) { s0 += m[i][0] * m[i][0]; s1 += m[i][1] * m[i][1]; s2 += m[i][2] * m[i][2]; }
+        if (!isfinite(det) || fabs(det) <= 1e-12 * sqrt(s0 * s1 * s2)) return 0;
+    }
+    inv[0][0] = (m[1][1] * m[2][2] - m[1][2] * m[2][1]) / det;
+    inv[0][1] = (m[0][2] * m[2][1] - m[0][1] * m[2][2]) / det;
+    inv[0][2] = (m[0][1] * m[1][2] - m[0][2] * m[1][1]) / det;
+    inv[1][0] = (m[1][2] * m[2][0] - m[1][0] * m[2][2]) / det;
+    inv[1][1] = (m[0][0] * m[2][2] - m[0][2] * m[2][0]) / det;
+    inv[1][2] = (m[0][2] * m[1][0] - m[0][0] * m[1][2]) / det;
+    inv[2][0] = (m[1][0] * m[2][1] - m[1][1] * m[2][0]) / det;
+    inv[2][1] = (m[0][1] * m[2][0] - m[0][0] * m[2][1]) / det;
+    inv[2][2] = (m[0][0] * m[1][1] - m[0][1] * m[1][0]) / det;
+    return 1;
+}
+
+SFDEF sf_result sf_sp_lattice_init(sf_context *ctx, sf_sp_lattice *lat, int l, int m, int n,
+                                   const float origin[3], const float axes[3][3])
+{
+    int i, j, k, c;
+    double inv[3][3];
+    memset(lat, 0, sizeof *lat);
+    if (l < 1 || m < 1 || n < 1 || l > SF_SP_MAX_DEGREE || m > SF_SP_MAX_DEGREE || n > SF_SP_MAX_DEGREE)
+        return sf_error(ctx, SF_ERR_RANGE, "lattice: degrees %d, %d, %d outside [1, %d]", l, m, n, SF_SP_MAX_DEGREE);
+    if (!origin || !axes || !sf__finite3(origin) || !sf__finite3(axes[0]) || !sf__finite3(axes[1]) || !sf__finite3(axes[2]))
+        return sf_error(ctx, SF_ERR_INVALID, "lattice: origin and axes must be finite");
+    lat->l = l; lat->m = m; lat->n = n;
+    memcpy(lat->origin, origin, sizeof lat->origin);
+    memcpy(lat->axes, axes, sizeof lat->axes);
+    if (!sf__sp_inverse(lat, inv)) { memset(lat, 0, sizeof *lat); return sf_error(ctx, SF_ERR_INVALID, "lattice: the axes are linearly dependent"); }
+    lat->control = (float *)sf__alloc(ctx, (size_t)(l + 1) * (m + 1) * (n + 1) * 3, sizeof(float));
+    if (!lat->control) { memset(lat, 0, sizeof *lat); return SF_ERR_NOMEM; }
+    for (i = 0; i <= l; i++)
+        for (j = 0; j <= m; j++)
+            for (k = 0; k <= n; k++)
+                for (c = 0; c < 3; c++)
+                    lat->control[(((size_t)i * (m + 1) + j) * (n + 1) + k) * 3 + c] =
+                        (float)(origin[c] + (double)i / l * axes[0][c] + (double)j / m * axes[1][c] + (double)k / n * axes[2][c]);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_sp_lattice_deform(sf_context *ctx, const sf_sp_lattice *lat, const float *points, int n, float *out)
+{
+    double inv[3][3], ws[SF_SP_MAX_DEGREE + 1], wt[SF_SP_MAX_DEGREE + 1], wu[SF_SP_MAX_DEGREE + 1];
+    int p, i, j, k, c;
+    sf_result r = sf__check_points(ctx, "lattice deform", points, n);
+    if (r != SF_OK) return r;
+    if (!lat->control || !sf__sp_inverse(lat, inv)) return sf_error(ctx, SF_ERR_INVALID, "lattice deform: lattice not initialized");
+    for (p = 0; p < n; p++) {
+        const float *x = points + 3 * (size_t)p;
+        double d[3], stu[3], acc[3] = {0, 0, 0};
+        for (c = 0; c < 3; c++) d[c] = (double)x[c] - lat->origin[c];
+        for (c = 0; c < 3; c++) stu[c] = inv[c][0] * d[0] + inv[c][1] * d[1] + inv[c][2] * d[2];
+        if (stu[0] < 0 || stu[0] > 1 || stu[1] < 0 || stu[1] > 1 || stu[2] < 0 || stu[2] > 1) {
+            for (c = 0; c < 3; c++) out[3 * (size_t)p + c] = x[c];
+            continue;
+        }
+        sf__bernstein(lat->l, stu[0], ws);
+        sf__bernstein(lat->m, stu[1], wt);
+        sf__bernstein(lat->n, stu[2], wu);
+        for (i = 0; i <= lat->l; i++)
+            for (j = 0; j <= lat->m; j++)
+                for (k = 0; k <= lat->n; k++) {
+                    const float *cp = lat->control + (((size_t)i * (lat->m + 1) + j) * (lat->n + 1) + k) * 3;
+                    double w = ws[i] * wt[j] * wu[k];
+                    acc[0] += w * cp[0]; acc[1] += w * cp[1]; acc[2] += w * cp[2];
+                }
+        for (c = 0; c < 3; c++) out[3 * (size_t)p + c] = (float)acc[c];
+    }
+    return SF_OK;
+}
+
+SFDEF void sf_sp_lattice_free(sf_sp_lattice *lat)
+{
+    SF_FREE(lat->control);
+    memset(lat, 0, sizeof *lat);
+}
+
+/* --- ray casting ------------------------------------------------------------------------------ */
+#define SF__BVH_BINS 16
+#define SF__BVH_LEAF 4
+
+typedef struct sf__bvh_bin { float lo[3], hi[3]; int count; } sf__bvh_bin;
+
+static void sf__box_empty(float lo[3], float hi[3])
+{
+    lo[0] = lo[1] = lo[2] = FLT_MAX;
+    hi[0] = hi[1] = hi[2] = -FLT_MAX;
+}
+static void sf__box_grow(float lo[3], float hi[3], const float *plo, const float *phi)
+{
+    int k;
+    for (k = 0; k < 3; k++) {
+        if (plo[k] < lo[k]) lo[k] = plo[k];
+        if (phi[k] > hi[k]) hi[k] = phi[k];
+    }
+}
+static float sf__box_area(const float lo[3], const float hi[3])
+{
+    float dx = hi[0] - lo[0], dy = hi[1] - lo[1], dz = hi[2] - lo[2];
+    if (dx < 0) return 0;
+    return dx * dy + dy * dz + dz * dx;
+}
+
+SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
+{
+    float *tb = NULL, *cen = NULL;      /* per triangle: box (6) and centroid (3) */
+    int32_t *order = NULL, *stack = NULL;
+    int T, f, k, sp = 0;
+    sf_result r;
+    memset(out, 0, sizeof *out);
+    if (!m || m->n_faces < 1) return sf_error(ctx, SF_ERR_INVALID, "bvh: the mesh has no faces");
+    if ((r = sf_mesh_validate(ctx, m)) != SF_OK) return r;
+    T = m->n_faces;
+    tb = (float *)sf__alloc(ctx, (size_t)T, 6 * sizeof(float));
+    cen = (float *)sf__alloc(ctx, (size_t)T, 3 * sizeof(float));
+    order = (int32_t *)sf__alloc(ctx, (size_t)T, sizeof(int32_t));
+    stack = (int32_t *)sf__alloc(ctx, 128, sizeof(int32_t));
+    out->nodes = (sf_bvh_node *)sf__alloc(ctx, 2 * (size_t)T, sizeof(sf_bvh_node));
+    out->tri = (float *)sf__alloc(ctx, (size_t)T, 9 * sizeof(float));
+    out->face = (int32_t *)sf__alloc(ctx, (size_t)T, sizeof(int32_t));
+    if (!tb || !cen || !order || !stack || !out->nodes || !out->tri || !out->face) { r = SF_ERR_NOMEM; goto fail; }
+    for (f = 0; f < T; f++) {
+        const int32_t *t = m->faces + 3 * (size_t)f;
+        float *b = tb + 6 * (size_t)f;
+        sf__box_empty(b, b + 3);
+        for (k = 0; k < 3; k++) sf__box_grow(b, b + 3, m->positions + 3 * (size_t)t[k], m->positions + 3 * (size_t)t[k]);
+        for (k = 0; k < 3; k++) cen[3 * (size_t)f + k] = 0.5f * (b[k] + b[3 + k]);
+        order[f] = f;
+    }
+    out->n_nodes = 1;
+    out->nodes[0].first = 0;
+    out->nodes[0].count = T;
+    stack[sp++] = 0;
+    while (sp > 0) {
+        sf_bvh_node *nd = &out->nodes[stack[--sp]];
+        float clo[3], chi[3], best_cost = FLT_MAX;
+        int first = nd->first, count = nd->count, i, best_axis = -1, best_split = 0, mid;
+        sf__box_empty(nd->lo, nd->hi);
+        sf__box_empty(clo, chi);
+        for (i = first; i < first + count; i++) {
+            sf__box_grow(nd->lo, nd->hi, tb + 6 * (size_t)order[i], tb + 6 * (size_t)order[i] + 3);
+            sf__box_grow(clo, chi, cen + 3 * (size_t)order[i], cen + 3 * (size_t)order[i]);
+        }
+        if (count <= SF__BVH_LEAF) continue;
+        /* binned surface-area heuristic over the centroids' box */
+        for (k = 0; k < 3; k++) {
+            sf__bvh_bin bins[SF__BVH_BINS];
+            float scale, llo[3], lhi[3], rlo[3], rhi[3], larea[SF__BVH_BINS];
+            int b, lcount[SF__BVH_BINS], nl = 0, nr = 0;
+            if (!(chi[k] > clo[k])) continue;
+            scale = SF__BVH_BINS / (chi[k] - clo[k]);
+            for (b = 0; b < SF__BVH_BINS; b++) { bins[b].count = 0; sf__box_empty(bins[b].lo, bins[b].hi); }
+            for (i = first; i < first + count; i++) {
+                int bi = (int)((cen[3 * (size_t)order[i] + k] - clo[k]) * scale);
+                if (bi > SF__BVH_BINS - 1) bi = SF__BVH_BINS - 1;
+                if (bi < 0) bi = 0;
+                bins[bi].count++;
+                sf__box_grow(bins[bi].lo, bins[bi].hi, tb + 6 * (size_t)order[i], tb + 6 * (size_t)order[i] + 3);
+            }
+            sf__box_empty(llo, lhi);
+            for (b = 0; b < SF__BVH_BINS - 1; b++) {
+                nl += bins[b].count;
+                if (bins[b].count) sf__box_grow(llo, lhi, bins[b].lo, bins[b].hi);
+                lcount[b] = nl;
+                larea[b] = sf__box_area(llo, lhi);
+            }
+            sf__box_empty(rlo, rhi);
+            for (b = SF__BVH_BINS - 1; b > 0; b--) {
+                float cost;
+                nr += bins[b].count;
+                if (bins[b].count) sf__box_grow(rlo, rhi, bins[b].lo, bins[b].hi);
+                if (lcount[b - 1] == 0 || nr == 0) continue;
+                cost = larea[b - 1] * lcount[b - 1] + sf__box_area(rlo, rhi) * nr;
+                if (cost < best_cost) { best_cost = cost; best_axis = k; best_split = b; }
+            }
+        }
+        if (best_axis >= 0) {
+            float scale = SF__BVH_BINS / (chi[best_axis] - clo[best_axis]);
+            int a = first, z = first + count - 1;
+            while (a <= z) {
+                int bi = (int)((cen[3 * (size_t)order[a] + best_axis] - clo[best_axis]) * scale);
+                if (bi > SF__BVH_BINS - 1) bi = SF__BVH_BINS - 1;
+                if (bi < best_split) a++;
+                else { int32_t t = order[a]; order[a] = order[z]; order[z] = t; z--; }
+            }
+            mid = a;
+        } else {
+            mid = first + count / 2;      /* all centroids equal: split by count */
+        }
+        if (mid == first || mid == first + count) mid = first + count / 2;
+        if (sp + 2 > 128) { r = sf_error(ctx, SF_ERR_UNSUPPORTED, "bvh: tree too deep"); goto fail; }
+        nd->first = out->n_nodes;
+        nd->count = 0;
+        out->nodes[out->n_nodes].first = first;
+        out->nodes[out->n_nodes].count = mid - first;
+        out->nodes[out->n_nodes + 1].first = mid;
+        out->nodes[out->n_nodes + 1].count = first + count - mid;
+        stack[sp++] = out->n_nodes + 1;
+        stack[sp++] = out->n_nodes;
+        out->n_nodes += 2;
+    }
+    for (f = 0; f < T; f++) {
+        const int32_t *t = m->faces + 3 * (size_t)order[f];
+        const float *a = m->positions + 3 * (size_t)t[0], *b = m->positions + 3 * (size_t)t[1], *c = m->positions + 3 * (size_t)t[2];
+        float *d = out->tri + 9 * (size_t)f;
+        for (k = 0; k < 3; k++) { d[k] = a[k]; d[3 + k] = b[k] - a[k]; d[6 + k] = c[k] - a[k]; }
+        out->face[f] = order[f];
+    }
+    out->n_tris = T;
+    SF_FREE(tb); SF_FREE(cen); SF_FREE(order); SF_FREE(stack);
+    return SF_OK;
+fail:
+    SF_FREE(tb); SF_FREE(cen); SF_FREE(order); SF_FREE(stack);
+    sf_bvh_free(out);
+    return r;
+}
+
+SFDEF void sf_bvh_free(sf_bvh *b)
+{
+    SF_FREE(b->nodes);
+    SF_FREE(b->tri);
+    SF_FREE(b->face);
+    memset(b, 0, sizeof *b);
+}
+
+/* Ray / triangle (Moller-Trumbore, both sides). Barycentrics slightly outside [0, 1] (by 1e-6)
+   still count, so a ray through a shared edge cannot slip between the two triangles. */
+static int sf__ray_tri(const float *o, const float *d, const float *tri, float *t, float *u, float *v)
+{
+    const float *e1 = tri + 3, *e2 = tri + 6;
+    float px = d[1] * e2[2] - d[2] * e2[1], py = d[2] * e2[0] - d[0] * e2[2], pz = d[0] * e2[1] - d[1] * e2[0];
+    float det = e1[0] * px + e1[1] * py + e1[2] * pz, inv, sx, sy, sz, qx, qy, qz;
+    const float eps = 1e-6f;
+    if (det == 0) return 0;
+    inv = 1.0f / det;
+    sx = o[0] - tri[0]; sy = o[1] - tri[1]; sz = o[2] - tri[2];
+    *u = (sx * px + sy * py + sz * pz) * inv;
+    if (*u < -eps || *u > 1 + eps) return 0;
+    qx = sy * e1[2] - sz * e1[1]; qy = sz * e1[0] - sx * e1[2]; qz = sx * e1[1] - sy * e1[0];
+    *v = (d[0] * qx + d[1] * qy + d[2] * qz) * inv;
+    if (*v < -eps || *u + *v > 1 + eps) return 0;
+    *t = (e2[0] * qx + e2[1] * qy + e2[2] * qz) * inv;
+    return 1;
+}
+
+static float sf__ray_box(const float *lo, const float *hi, const float *o, const float *inv, float tmax)
+{
+    float t0 = 0, t1 = tmax;
+    int k;
+    for (k = 0; k < 3; k++) {
+        float a = (lo[k] - o[k]) * inv[k], b = (hi[k] - o[k]) * inv[k];
+        if (a > b) { float s = a; a = b; b = s; }
+        if (a > t0) t0 = a;
+        if (b < t1) t1 = b;
+        /* NaN from 0 * inf (a ray in a box face plane) leaves t0 / t1 alone: counted as inside */
+    }
+    return t0 <= t1 ? t0 : FLT_MAX;
+}
+
+SFDEF int sf_bvh_raycast(const sf_bvh *b, const float origin[3], const float dir[3], float t_max, sf_ray_hit *hit)
+{
+    int32_t stack[64];
+    int sp = 0, found = -1, k;
+    float inv[3], best = t_max, bu = 0, bv = 0;
+    if (!b || b->n_nodes < 1) return 0;
+    for (k = 0; k < 3; k++) inv[k] = 1.0f / dir[k];
+    if (sf__ray_box(b->nodes[0].lo, b->nodes[0].hi, origin, inv, best) == FLT_MAX) return 0;
+    stack[sp++] = 0;
+    while (sp > 0) {
+        const sf_bvh_node *nd = &b->nodes[stack[--sp]];
+        if (nd->count) {
+            int i;
+            for (i = nd->first; i < nd->first + nd->count; i++) {
+                float t, u, v;
+                if (sf__ray_tri(origin, dir, b->tri + 9 * (size_t)i, &t, &u, &v) && t > 0 &&
+                    (t < best || (t == best && found >= 0 && b->face[i] < b->face[found]) || (t == best && found < 0))) {
+                    best = t; bu = u; bv = v; found = i;
+                }
+            }
+        } else {
+            const sf_bvh_node *c0 = &b->nodes[nd->first], *c1 = c0 + 1;
+            float d0 = sf__ray_box(c0->lo, c0->hi, origin, inv, best), d1 = sf__ray_box(c1->lo, c1->hi, origin, inv, best);
+            if (sp + 2 > 64) return 0;   /* cannot happen with a tree built here (depth < 64) */
+            /* push the far child first so the near one is searched first */
+            if (d0 <= d1) {
+                if (d1 != FLT_MAX) stack[sp++] = nd->first + 1;
+                if (d0 != FLT_MAX) stack[sp++] = nd->first;
+            } else {
+                if (d0 != FLT_MAX) stack[sp++] = nd->first;
+                if (d1 != FLT_MAX) stack[sp++] = nd->first + 1;
+            }
+        }
+    }
+    if (found < 0) return 0;
+    if (hit) {
+        float w;
+        if (bu < 0) bu = 0;
+        if (bv < 0) bv = 0;
+        if (bu + bv > 1) { float s = bu + bv; bu /= s; bv /= s; }
+        w = 1 - bu - bv;
+        hit->t = best;
+        hit->face = b->face[found];
+        hit->bary[0] = w; hit->bary[1] = bu; hit->bary[2] = bv;
+    }
+    return 1;
+}
+
+/* --- depth scans ------------------------------------------------------------------------------ */
+typedef struct sf__scan_job {
+    const sf_bvh *bvh;
+    int W, H, stride, cols, rows, n_tasks;
+    float eye[3], fwd[3], right[3], up[3], tan_y, aspect, max_depth;
+    sf_ray_hit *hits;            /* (rows, cols); face -1 = miss */
+} sf__scan_job;
+
+static void sf__scan_task(void *arg, int task)
+{
+    const sf__scan_job *J = (const sf__scan_job *)arg;
+    int r0 = J->rows * task / J->n_tasks, r1 = J->rows * (task + 1) / J->n_tasks, r, c, k;
+    for (r = r0; r < r1; r++)
+        for (c = 0; c < J->cols; c++) {
+            int px = c * J->stride, py = r * J->stride;
+            float sx = ((px + 0.5f) / J->W * 2 - 1) * J->tan_y * J->aspect, sy = (1 - (py + 0.5f) / J->H * 2) * J->tan_y, d[3];
+            sf_ray_hit *h = &J->hits[(size_t)r * J->cols + c];
+            for (k = 0; k < 3; k++) d[k] = J->fwd[k] + sx * J->right[k] + sy * J->up[k];
+            if (!sf_bvh_raycast(J->bvh, J->eye, d, J->max_depth, h)) h->face = -1;
+        }
+}
+
+static void sf__normalize3(float v[3])
+{
+    float n = sqrtf(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    if (n > 0) { v[0] /= n; v[1] /= n; v[2] /= n; }
+}
+static void sf__cross3(const float a[3], const float b[3], float c[3])
+{
+    c[0] = a[1] * b[2] - a[2] * b[1];
+    c[1] = a[2] * b[0] - a[0] * b[2];
+    c[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+SFDEF sf_result sf_depth_scan(sf_context *ctx, const sf_bvh *bvh, const sf_mesh *m, const sf_scan_options *opts,
+                              sf_scan *out)
+{
+    sf_scan_options o;
+    sf__scan_job J;
+    float fov, len;
+    int k, n = 0;
+    size_t i, cells;
+    memset(out, 0, sizeof *out);
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (!bvh || bvh->n_nodes < 1 || !m) return sf_error(ctx, SF_ERR_INVALID, "scan: no BVH or mesh");
+    if (m->n_faces != bvh->n_tris) return sf_error(ctx, SF_ERR_INVALID, "scan: the mesh is not the BVH's (%d vs %d faces)", m->n_faces, bvh->n_tris);
+    if (o.camera.width == 0) o.camera.width = 640;
+    if (o.camera.height == 0) o.camera.height = 480;
+    if (o.camera.fov_y_degrees == 0) o.camera.fov_y_degrees = 45;
+    if (o.stride <= 0) o.stride = 1;
+    fov = o.camera.fov_y_degrees;
+    if (o.camera.width < 1 || o.camera.height < 1 || o.camera.width > 16384 || o.camera.height > 16384)
+        return sf_error(ctx, SF_ERR_RANGE, "scan: image %d x %d outside [1, 16384]", o.camera.width, o.camera.height);
+    if (!(fov > 0 && fov < 180)) return sf_error(ctx, SF_ERR_RANGE, "scan: field of view %g outside (0, 180) degrees", (double)fov);
+    if (!sf__finite3(o.camera.position) || !sf__finite3(o.camera.target) || !sf__finite3(o.camera.up) || !(o.max_depth >= 0))
+        return sf_error(ctx, SF_ERR_INVALID, "scan: camera values must be finite");
+    for (k = 0; k < 3; k++) J.fwd[k] = o.camera.target[k] - o.camera.position[k];
+    len = sqrtf(J.fwd[0] * J.fwd[0] + J.fwd[1] * J.fwd[1] + J.fwd[2] * J.fwd[2]);
+    if (!(len > 0)) return sf_error(ctx, SF_ERR_INVALID, "scan: camera position equals the target");
+    sf__normalize3(J.fwd);
+    memcpy(J.up, o.camera.up, sizeof J.up);
+    if (J.up[0] == 0 && J.up[1] == 0 && J.up[2] == 0) {
+        J.up[1] = 1;
+        if (fabsf(J.fwd[1]) > 0.999f) { J.up[1] = 0; J.up[2] = 1; }
+    }
+    sf__cross3(J.fwd, J.up, J.right);
+    if (!(J.right[0] * J.right[0] + J.right[1] * J.right[1] + J.right[2] * J.right[2] > 1e-12f))
+        return sf_error(ctx, SF_ERR_INVALID, "scan: the up vector is parallel to the viewing direction");
+    sf__normalize3(J.right);
+    sf__cross3(J.right, J.fwd, J.up);
+    J.bvh = bvh;
+    memcpy(J.eye, o.camera.position, sizeof J.eye);
+    J.W = o.camera.width; J.H = o.camera.height; J.stride = o.stride;
+    J.cols = (J.W + o.stride - 1) / o.stride;
+    J.rows = (J.H + o.stride - 1) / o.stride;
+    J.tan_y = tanf(fov * 0.5f * 3.14159265358979f / 180);
+    J.aspect = (float)J.W / J.H;
+    /* t is along the unnormalized ray fwd + ...: depth along the optical axis, as a sensor reports */
+    J.max_depth = o.max_depth > 0 ? o.max_depth : FLT_MAX;
+    cells = (size_t)J.rows * J.cols;
+    J.hits = (sf_ray_hit *)sf__alloc(ctx, cells, sizeof(sf_ray_hit));
+    if (!J.hits) return SF_ERR_NOMEM;
+    J.n_tasks = ctx->parallel_for ? (J.rows < 32 ? J.rows : 32) : 1;
+    sf_parallel_run(ctx, J.n_tasks, sf__scan_task, &J);
+    for (i = 0; i < cells; i++) n += J.hits[i].face >= 0;
+    out->points = (float *)sf__alloc(ctx, (size_t)n + 1, 3 * sizeof(float));
+    out->normals = (float *)sf__alloc(ctx, (size_t)n + 1, 3 * sizeof(float));
+    out->bary = (float *)sf__alloc(ctx, (size_t)n + 1, 3 * sizeof(float));
+    out->face = (int32_t *)sf__alloc(ctx, (size_t)n + 1, sizeof(int32_t));
+    out->pixel = (int32_t *)sf__alloc(ctx, (size_t)n + 1, sizeof(int32_t));
+    if (!out->points || !out->normals || !out->bary || !out->face || !out->pixel) {
+        SF_FREE(J.hits);
+        sf_scan_free(out);
+        return SF_ERR_NOMEM;
+    }
+    for (i = 0, n = 0; i < cells; i++) {
+        const sf_ray_hit *h = &J.hits[i];
+        const int32_t *t;
+        float e1[3], e2[3], *nn = out->normals + 3 * (size_t)n, dot = 0;
+        int r = (int)(i / J.cols), c = (int)(i % J.cols);
+        if (h->face < 0) continue;
+        t = m->faces + 3 * (size_t)h->face;
+        out->face[n] = h->face;
+        out->pixel[n] = r * o.stride * J.W + c * o.stride;
+        for (k = 0; k < 3; k++) {
+            const float *a = m->positions + 3 * (size_t)t[0], *b = m->positions + 3 * (size_t)t[1], *cc = m->positions + 3 * (size_t)t[2];
+            out->bary[3 * (size_t)n + k] = h->bary[k];
+            out->points[3 * (size_t)n + k] = h->bary[0] * a[k] + h->bary[1] * b[k] + h->bary[2] * cc[k];
+            e1[k] = b[k] - a[k];
+            e2[k] = cc[k] - a[k];
+        }
+        sf__cross3(e1, e2, nn);
+        sf__normalize3(nn);
+        for (k = 0; k < 3; k++) dot += nn[k] * (out->points[3 * (size_t)n + k] - J.eye[k]);
+        if (dot > 0) { nn[0] = -nn[0]; nn[1] = -nn[1]; nn[2] = -nn[2]; }
+        n++;
+    }
+    out->n_points = n;
+    SF_FREE(J.hits);
+    return SF_OK;
+}
+
+SFDEF void sf_scan_free(sf_scan *s)
+{
+    SF_FREE(s->points); SF_FREE(s->normals); SF_FREE(s->face); SF_FREE(s->bary); SF_FREE(s->pixel);
+    memset(s, 0, sizeof *s);
+}
+
+SFDEF void sf_camera_around(const sf_cube *cube, sf_rng *rng, float fov_y_degrees, sf_camera *cam)
+{
+    double z = 2 * sf_rng_uniform_double(rng) - 1, phi = 2 * 3.14159265358979 * sf_rng_uniform_double(rng);
+    double s = sqrt(1 - z * z), dir[3], radius = 0, dist;
+    int k;
+    if (fov_y_degrees <= 0 || fov_y_degrees >= 180) fov_y_degrees = 45;
+    dir[0] = s * cos(phi); dir[1] = z; dir[2] = s * sin(phi);   /* y is the usual up: z is the height */
+    memset(cam, 0, sizeof *cam);
+    for (k = 0; k < 3; k++) {
+        double h = 0.5 * ((double)cube->hi[k] - cube->lo[k]);
+        radius += h * h;
+    }
+    radius = sqrt(radius);
+    dist = radius / sin(0.5 * fov_y_degrees * 3.14159265358979 / 180);
+    for (k = 0; k < 3; k++) {
+        cam->target[k] = 0.5f * (cube->lo[k] + cube->hi[k]);
+        cam->position[k] = (float)(cam->target[k] + dist * dir[k]);
+    }
+    cam->width = 640;
+    cam->height = 480;
+    cam->fov_y_degrees = fov_y_degrees;
+}
+
+SFDEF sf_result sf_mesh_points_at(sf_context *ctx, const sf_mesh *m, const int32_t *face, const float *bary, int n,
+                                  float *out)
+{
+    int i, k;
+    for (i = 0; i < n; i++) {
+        const int32_t *t;
+        const float *w = bary + 3 * (size_t)i;
+        if (face[i] < 0 || face[i] >= m->n_faces) return sf_error(ctx, SF_ERR_RANGE, "points at: face %d of point %d out of range", (int)face[i], i);
+        t = m->faces + 3 * (size_t)face[i];
+        for (k = 0; k < 3; k++)
+            out[3 * (size_t)i + k] = w[0] * m->positions[3 * (size_t)t[0] + k] + w[1] * m->positions[3 * (size_t)t[1] + k] +
+                                     w[2] * m->positions[3 * (size_t)t[2] + k];
+    }
+    return SF_OK;
+}
+
+/* --- marching cubes ---------------------------------------------------------------------------
+   No case table: each cell builds its polygons from its six faces. Walking a face's corners
+   counter-clockwise seen from outside the cell, every sign change is a crossing; a segment runs
+   from an outside->inside crossing to an inside->outside one, which orients the surface with the
+   inside on the left. A face with four crossings is ambiguous: the bilinear saddle decides
+   whether its inside corners connect. The segments chain into loops (every crossing starts one
+   segment and ends another), and each loop becomes a fan. A fan diagonal between two crossings of
+   one face could be shared with the neighbor cell, so the apex is chosen to avoid such
+   diagonals, with a center vertex when no apex can. Corners: id = dx + 2 dy + 4 dz. */
+typedef struct sf__mc {
+    const float *values;
+    int nx, ny, nz, NY, NZ;      /* NY, NZ: padded sizes (ny + 2, nz + 2) */
+    float iso;
+    float origin[3], spacing;
+    int32_t *xe, *ye[2], *ze[2]; /* crossing vertex of each grid edge, by padded sample; -1 none */
+    sf__vec pos, tri;
+    int failed;
+} sf__mc;
+
+/* Value at padded sample (I, J, K) minus iso; outside the grid: -1 (below iso). */
+static float sf__mc_val(const sf__mc *M, int I, int J, int K, int *virt)
+{
+    if (I < 1 || J < 1 || K < 1 || I > M->nx || J > M->ny || K > M->nz) { *virt = 1; return -1.0f; }
+    *virt = 0;
+    return M->values[((size_t)(I - 1) * M->ny + (J - 1)) * M->nz + (K - 1)] - M->iso;
+}
+
+static int32_t sf__mc_vertex(sf__mc *M, int I, int J, int K, int axis, int layer_bit, float fa, int va, float fb, int vb)
+{
+    int32_t *slot;
+    size_t jk = (size_t)J * M->NZ + K;
+    float *p, t;
+    double base[3];
+    if (axis == 0) slot = &M->xe[jk];
+    else if (axis == 1) slot = &M->ye[layer_bit][jk];
+    else slot = &M->ze[layer_bit][jk];
+    if (*slot >= 0) return *slot;
+    /* a crossing with a virtual sample sits halfway (the virtual value is arbitrary) */
+    t = (va || vb) ? 0.5f : fa / (fa - fb);
+    p = (float *)sf__vec_push(&M->pos, 3);
+    if (!p) { M->failed = 1; return 0; }
+    base[0] = I - 1; base[1] = J - 1; base[2] = K - 1;
+    base[axis] += t;
+    p[0] = (float)(M->origin[0] + base[0] * M->spacing);
+    p[1] = (float)(M->origin[1] + base[1] * M->spacing);
+    p[2] = (float)(M->origin[2] + base[2] * M->spacing);
+    *slot = (int32_t)(M->pos.n / 3 - 1);
+    return *slot;
+}
+
+static void sf__mc_tri(sf__mc *M, int32_t a, int32_t b, int32_t c)
+{
+    int32_t *t = (int32_t *)sf__vec_push(&M->tri, 3);
+    if (!t) { M->failed = 1; return; }
+    t[0] = a; t[1] = b; t[2] = c;
+}
+
+/* The cell tables, made at the start of each call (a few hundred operations). */
+typedef struct sf__mc_tables {
+    int face_corner[6][4];       /* CCW seen from outside */
+    int edge_of[8][8];           /* cell edge id of a corner pair, -1 if none */
+    int edge_c0[12], edge_axis[12];
+    int edge_faces[12];          /* bit mask of the two faces holding the edge */
+} sf__mc_tables;
+
+static void sf__mc_make_tables(sf__mc_tables *T)
+{
+    int a, s, c, e = 0, f, q;
+    for (a = 0; a < 8; a++) for (c = 0; c < 8; c++) T->edge_of[a][c] = -1;
+    for (a = 0; a < 3; a++)
+        for (c = 0; c < 8; c++)
+            if (!(c >> a & 1)) {
+                int c1 = c | 1 << a;
+                T->edge_of[c][c1] = T->edge_of[c1][c] = e;
+                T->edge_c0[e] = c;
+                T->edge_axis[e] = a;
+                T->edge_faces[e] = 0;
+                e++;
+            }
+    for (a = 0; a < 3; a++)
+        for (s = 0; s < 2; s++) {
+            int b = (a + 1) % 3, cc = (a + 2) % 3;
+            /* (b, c) bits (0,0) (1,0) (1,1) (0,1) is CCW around +e_a */
+            int ord[4][2] = {{0, 0}, {1, 0}, {1, 1}, {0, 1}};
+            f = 2 * a + s;
+            for (q = 0; q < 4; q++) {
+                int qq = s ? q : (4 - q) % 4;
+                T->face_corner[f][q] = s << a | ord[qq][0] << b | ord[qq][1] << cc;
+            }
+        }
+    for (f = 0; f < 6; f++)
+        for (q = 0; q < 4; q++) {
+            int ee = T->edge_of[T->face_corner[f][q]][T->face_corner[f][(q + 1) % 4]];
+            T->edge_faces[ee] |= 1 << f;
+        }
+}
+
+static void sf__mc_cell(sf__mc *M, const sf__mc_tables *T, int I, int J, int K)
+{
+    float fv[8];
+    int virt[8], inside = 0, c, f, q, nxt[12], seen[12], e;
+    for (c = 0; c < 8; c++) {
+        fv[c] = sf__mc_val(M, I + (c & 1), J + (c >> 1 & 1), K + (c >> 2 & 1), &virt[c]);
+        if (fv[c] > 0) inside |= 1 << c;
+    }
+    if (inside == 0 || inside == 255) return;
+    for (e = 0; e < 12; e++) { nxt[e] = -1; seen[e] = 0; }
+    for (f = 0; f < 6; f++) {
+        int cr[4], type[4], nc = 0;       /* crossings in walking order; type 1: outside -> inside */
+        for (q = 0; q < 4; q++) {
+            int a = T->face_corner[f][q], b = T->face_corner[f][(q + 1) % 4];
+            int ia = inside >> a & 1, ib = inside >> b & 1;
+            if (ia != ib) { cr[nc] = T->edge_of[a][b]; type[nc] = ib; nc++; }
+        }
+        if (nc == 2) {
+            if (type[0]) nxt[cr[0]] = cr[1]; else nxt[cr[1]] = cr[0];
+        } else if (nc == 4) {
+            const int *fc = T->face_corner[f];
+            int connect = 0, p;
+            if (!virt[fc[0]] && !virt[fc[1]] && !virt[fc[2]] && !virt[fc[3]]) {
+                /* corners 0, 2 form one diagonal, 1, 3 the other; the saddle's sign compares them */
+                float d02 = fv[fc[0]] * fv[fc[2]], d13 = fv[fc[1]] * fv[fc[3]];
+                int in02 = inside >> fc[0] & 1;
+                connect = in02 ? d02 > d13 : d13 > d02;
+            }
+            for (p = 0; p < 4; p++)
+                if (type[p]) nxt[cr[p]] = cr[connect ? (p + 3) % 4 : (p + 1) % 4];
+        }
+    }
+    for (e = 0; e < 12; e++) {
+        int loop[12], vid[12], n = 0, x = e, apex, k, best = -1;
+        if (nxt[e] < 0 || seen[e]) continue;
+        while (!seen[x] && n < 12) {
+            int c0 = T->edge_c0[x], a = T->edge_axis[x], c1 = c0 | 1 << a;
+            int I0 = I + (c0 & 1), J0 = J + (c0 >> 1 & 1), K0 = K + (c0 >> 2 & 1);
+            seen[x] = 1;
+            loop[n] = x;
+            /* y and z edges live in the layer of their x; x edges between the slab's layers */
+            vid[n] = sf__mc_vertex(M, I0, J0, K0, a, I0 & 1, fv[c0], virt[c0], fv[c1], virt[c1]);
+            n++;
+            x = nxt[x];
+            if (x < 0) { M->failed = 2; return; }
+        }
+        if (n < 3) { M->failed = 2; return; }
+        for (apex = 0; apex < n && best < 0; apex++) {
+            int ok = 1;
+            for (k = 2; k <= n - 2 && ok; k++)
+                if (T->edge_faces[loop[apex]] & T->edge_faces[loop[(apex + k) % n]]) ok = 0;
+            if (ok) best = apex;
+        }
+        if (best >= 0) {
+            for (k = 1; k + 1 < n; k++) sf__mc_tri(M, vid[best], vid[(best + k) % n], vid[(best + k + 1) % n]);
+        } else {
+            float cen[3] = {0, 0, 0}, *p;
+            int32_t ci;
+            for (k = 0; k < n; k++) {
+                const float *v = (const float *)M->pos.p + 3 * (size_t)vid[k];
+                cen[0] += v[0] / n; cen[1] += v[1] / n; cen[2] += v[2] / n;
+            }
+            p = (float *)sf__vec_push(&M->pos, 3);
+            if (!p) { M->failed = 1; return; }
+            p[0] = cen[0]; p[1] = cen[1]; p[2] = cen[2];
+            ci = (int32_t)(M->pos.n / 3 - 1);
+            for (k = 0; k < n; k++) sf__mc_tri(M, ci, vid[k], vid[(k + 1) % n]);
+        }
+    }
+}
+
+SFDEF sf_result sf_marching_cubes(sf_context *ctx, const float *values, int nx, int ny, int nz, float iso,
+                                  const float origin[3], float spacing, sf_mesh *out)
+{
+    sf__mc M;
+    sf__mc_tables T;
+    size_t layer, i, n;
+    int I, J, K;
+    sf_result r = SF_OK;
+    memset(out, 0, sizeof *out);
+    if (!values || nx < 1 || ny < 1 || nz < 1 || nx > 4096 || ny > 4096 || nz > 4096)
+        return sf_error(ctx, SF_ERR_INVALID, "marching cubes: grid %d x %d x %d outside [1, 4096]", nx, ny, nz);
+    if (!origin || !sf__finite3(origin) || !isfinite(spacing) || !(spacing > 0) || !isfinite(iso))
+        return sf_error(ctx, SF_ERR_INVALID, "marching cubes: origin, spacing (> 0) and iso must be finite");
+    n = (size_t)nx * ny * nz;
+    for (i = 0; i < n; i++)
+        if (!isfinite(values[i])) return sf_error(ctx, SF_ERR_INVALID, "marching cubes: value %lu is not finite", (unsigned long)i);
+    memset(&M, 0, sizeof M);
+    M.values = values; M.nx = nx; M.ny = ny; M.nz = nz; M.NY = ny + 2; M.NZ = nz + 2;
+    M.iso = iso; M.spacing = spacing;
+    memcpy(M.origin, origin, sizeof M.origin);
+    M.pos.elem = sizeof(float);
+    M.tri.elem = sizeof(int32_t);
+    layer = (size_t)M.NY * M.NZ;
+    M.xe = (int32_t *)sf__alloc(ctx, 5 * layer, sizeof(int32_t));
+    if (!M.xe) return SF_ERR_NOMEM;
+    M.ye[0] = M.xe + layer; M.ye[1] = M.xe + 2 * layer; M.ze[0] = M.xe + 3 * layer; M.ze[1] = M.xe + 4 * layer;
+    for (i = 0; i < 5 * layer; i++) M.xe[i] = -1;
+    sf__mc_make_tables(&T);
+    /* cells between padded samples I and I + 1, I in [0, nx]: the virtual border closes the mesh */
+    for (I = 0; I <= nx && !M.failed; I++) {
+        for (J = 0; J <= ny && !M.failed; J++)
+            for (K = 0; K <= nz && !M.failed; K++) sf__mc_cell(&M, &T, I, J, K);
+        /* layer I is done: its slots take layer I + 2; the x edges take the next slab's */
+        for (i = 0; i < layer; i++) { M.xe[i] = -1; M.ye[I & 1][i] = -1; M.ze[I & 1][i] = -1; }
+    }
+    SF_FREE(M.xe);
+    if (M.failed || M.pos.n / 3 > (size_t)INT_MAX || M.tri.n / 3 > (size_t)INT_MAX) {
+        SF_FREE(M.pos.p); SF_FREE(M.tri.p);
+        if (M.failed == 2) return sf_error(ctx, SF_ERR_INVALID, "marching cubes: inconsistent cell (internal error)");
+        return sf_error(ctx, SF_ERR_NOMEM, "marching cubes: out of memory");
+    }
+    out->n_vertices = (int)(M.pos.n / 3);
+    out->n_faces = (int)(M.tri.n / 3);
+    out->positions = (float *)M.pos.p;
+    out->faces = (int32_t *)M.tri.p;
+    if (!out->positions) out->positions = (float *)sf__alloc(ctx, 3, sizeof(float));
+    if (!out->faces) out->faces = (int32_t *)sf__alloc(ctx, 3, sizeof(int32_t));
+    if (!out->positions || !out->faces) { sf_mesh_free(out); r = SF_ERR_NOMEM; }
+    return r;
 }
 
 /* ============================================================================================== */
