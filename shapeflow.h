@@ -834,13 +834,16 @@ SFDEF sf_result sf_ffd_apply_mesh(sf_context *ctx, const sf_flow_field *f, sf_me
        sum_i |p_i + F(v)(p_i) - p'_i|^2 + lambda |v|^2
    over the vertices that some point touches (a non-zero weight); every other vertex gets exactly
    zero. Solved by conjugate gradients on the normal equations (W'W + lambda I) v = W'(p' - p)
-   with a Jacobi preconditioner, in double precision. lambda = damping x the mean diagonal of
-   W'W, so it does not depend on the number of points: it keeps vertices that only a few points
-   touch at their edge from taking huge values, at a relative bias of about `damping` elsewhere. */
+   with a Jacobi preconditioner, in double precision, starting from the weighted average of the
+   displacements around each vertex. lambda = damping x the mean diagonal of W'W, so it does not
+   depend on the number of points: it keeps vertices that only a few points touch at their edge
+   from taking huge values, at a relative bias of about `damping` elsewhere. At the default
+   tolerance the points' residual is within about 20% of the exact minimizer's (a smooth flow
+   on a real mesh, 20k points at 32^3: 25 iterations). */
 typedef struct sf_ffd_fit_options {
     double damping;              /* 0: 1e-4; negative: none */
     int max_iterations;          /* 0: 2000 */
-    double tolerance;            /* on |residual| / |right-hand side| of the normal equations; 0: 1e-6 */
+    double tolerance;            /* on |residual| / |right-hand side| of the normal equations; 0: 1e-4 */
 } sf_ffd_fit_options;
 typedef struct sf_ffd_fit_report {
     int iterations, converged;
@@ -8407,57 +8410,102 @@ SFDEF sf_result sf_ffd_apply_mesh(sf_context *ctx, const sf_flow_field *f, sf_me
 }
 
 /* --- flow fitting ----------------------------------------------------------------------------- */
+/* The normal equations are applied without forming W: W x gathers each point's 4 x 4 x 4 stencil
+   (16 runs of 4 consecutive z vertices, as in sf_ffd_apply) and W'y splats it back. Points are
+   kept sorted by their stencil's first x plane, so a splat task that owns a slab of x planes
+   visits only the points reaching it, always in the same order: the sums are the same for any
+   number of threads. */
+typedef struct sf__fitpt { int32_t a, b, c; float wx[4], wy[4], wz[4]; } sf__fitpt;
+
 typedef struct sf__fit {
-    int n, nv;                   /* points, lattice vertices */
-    const int32_t *pidx;         /* (n, 64) lattice index or -1 */
-    const float *pw;             /* (n, 64) */
-    const int32_t *voff, *vpt;   /* transpose: the entries (point * 64 + slot) of each vertex */
-    const double *x;             /* (nv, 3) in */
-    double *y;                   /* (n, 3) or (nv, 3) out */
-    const double *yp;            /* (n, 3): W x, input of the transpose */
+    const sf__fitpt *pt;         /* (n) sorted by a */
+    const int32_t *aoff;         /* (R + 9) first point of each a + 5 */
+    int n, R, n_tasks, n_slabs;  /* point tasks (W x), lattice slabs (W'y) */
+    int mode;                    /* 0: y = W x; 1: y = W'yp (+ lambda x); 2: y = diag(W'W) */
+    const double *x, *yp;
+    double *y;
     double lambda;
-    int n_tasks, transpose;
 } sf__fit;
+
+static void sf__fit_gather(const sf__fit *F, int i, double out[3])
+{
+    const sf__fitpt *q = &F->pt[i];
+    int R = F->R, ii, jj, kk;
+    double s0 = 0, s1 = 0, s2 = 0;
+    if (q->a >= 0 && q->b >= 0 && q->c >= 0 && q->a + 3 < R && q->b + 3 < R && q->c + 3 < R) {
+        for (ii = 0; ii < 4; ii++)
+            for (jj = 0; jj < 4; jj++) {
+                const double *v = F->x + 3 * (((size_t)(q->a + ii) * R + (q->b + jj)) * R + q->c);
+                double w = (double)q->wx[ii] * q->wy[jj], z0 = q->wz[0], z1 = q->wz[1], z2 = q->wz[2], z3 = q->wz[3];
+                s0 += w * (z0 * v[0] + z1 * v[3] + z2 * v[6] + z3 * v[9]);
+                s1 += w * (z0 * v[1] + z1 * v[4] + z2 * v[7] + z3 * v[10]);
+                s2 += w * (z0 * v[2] + z1 * v[5] + z2 * v[8] + z3 * v[11]);
+            }
+    } else {
+        for (ii = 0; ii < 4; ii++)
+            for (jj = 0; jj < 4; jj++)
+                for (kk = 0; kk < 4; kk++) {
+                    int x = q->a + ii, y = q->b + jj, z = q->c + kk;
+                    const double *v;
+                    double w;
+                    if (x < 0 || y < 0 || z < 0 || x >= R || y >= R || z >= R) continue;
+                    v = F->x + 3 * (((size_t)x * R + y) * R + z);
+                    w = (double)q->wx[ii] * q->wy[jj] * q->wz[kk];
+                    s0 += w * v[0]; s1 += w * v[1]; s2 += w * v[2];
+                }
+    }
+    out[0] = s0; out[1] = s1; out[2] = s2;
+}
 
 static void sf__fit_task(void *arg, int task)
 {
     const sf__fit *F = (const sf__fit *)arg;
-    if (!F->transpose) {             /* y = W x over points */
-        int i = (int)((int64_t)F->n * task / F->n_tasks), e = (int)((int64_t)F->n * (task + 1) / F->n_tasks), q;
-        for (; i < e; i++) {
-            double s0 = 0, s1 = 0, s2 = 0;
-            for (q = 0; q < 64; q++) {
-                int32_t j = F->pidx[64 * (size_t)i + q];
-                double w;
-                if (j < 0) continue;
-                w = F->pw[64 * (size_t)i + q];
-                s0 += w * F->x[3 * (size_t)j]; s1 += w * F->x[3 * (size_t)j + 1]; s2 += w * F->x[3 * (size_t)j + 2];
+    int R = F->R, i;
+    if (F->mode == 0) {
+        int e = (int)((int64_t)F->n * (task + 1) / F->n_tasks);
+        for (i = (int)((int64_t)F->n * task / F->n_tasks); i < e; i++) sf__fit_gather(F, i, F->y + 3 * (size_t)i);
+    } else {
+        /* this task owns lattice planes [x0, x1) and the points whose stencil reaches them */
+        int x0 = R * task / F->n_slabs, x1 = R * (task + 1) / F->n_slabs, lo = x0 - 3 + 5, hi = x1 - 1 + 5 + 1;
+        size_t plane = (size_t)R * R * 3, v;
+        double *y = F->y;
+        if (lo < 0) lo = 0;
+        if (hi > R + 8) hi = R + 8;
+        memset(y + x0 * plane, 0, sizeof(double) * (size_t)(x1 - x0) * plane);
+        for (i = F->aoff[lo]; i < F->aoff[hi]; i++) {
+            const sf__fitpt *q = &F->pt[i];
+            double d[3] = {0, 0, 0};
+            int ii, jj, kk;
+            if (F->mode == 1) { d[0] = F->yp[3 * (size_t)i]; d[1] = F->yp[3 * (size_t)i + 1]; d[2] = F->yp[3 * (size_t)i + 2]; }
+            for (ii = 0; ii < 4; ii++) {
+                int x = q->a + ii;
+                if (x < x0 || x >= x1) continue;
+                for (jj = 0; jj < 4; jj++) {
+                    int yy = q->b + jj;
+                    double wxy = (double)q->wx[ii] * q->wy[jj];
+                    if (yy < 0 || yy >= R) continue;
+                    for (kk = 0; kk < 4; kk++) {
+                        int z = q->c + kk;
+                        double w = wxy * q->wz[kk], *o;
+                        if (z < 0 || z >= R) continue;
+                        o = y + 3 * (((size_t)x * R + yy) * R + z);
+                        if (F->mode == 1) { o[0] += w * d[0]; o[1] += w * d[1]; o[2] += w * d[2]; }
+                        else o[0] += w * w;
+                    }
+                }
             }
-            F->y[3 * (size_t)i] = s0; F->y[3 * (size_t)i + 1] = s1; F->y[3 * (size_t)i + 2] = s2;
         }
-    } else {                         /* y = W' yp + lambda x over vertices (active ones only) */
-        int v = (int)((int64_t)F->nv * task / F->n_tasks), e = (int)((int64_t)F->nv * (task + 1) / F->n_tasks), q;
-        for (; v < e; v++) {
-            double s0 = 0, s1 = 0, s2 = 0;
-            if (F->voff[v] == F->voff[v + 1]) { F->y[3 * (size_t)v] = F->y[3 * (size_t)v + 1] = F->y[3 * (size_t)v + 2] = 0; continue; }
-            for (q = F->voff[v]; q < F->voff[v + 1]; q++) {
-                int32_t ent = F->vpt[q];
-                double w = F->pw[ent];
-                size_t i = (size_t)(ent >> 6);
-                s0 += w * F->yp[3 * i]; s1 += w * F->yp[3 * i + 1]; s2 += w * F->yp[3 * i + 2];
-            }
-            F->y[3 * (size_t)v] = s0 + F->lambda * F->x[3 * (size_t)v];
-            F->y[3 * (size_t)v + 1] = s1 + F->lambda * F->x[3 * (size_t)v + 1];
-            F->y[3 * (size_t)v + 2] = s2 + F->lambda * F->x[3 * (size_t)v + 2];
-        }
+        if (F->mode == 1 && F->lambda != 0)
+            for (v = x0 * plane; v < x1 * plane; v++) y[v] += F->lambda * F->x[v];
     }
 }
 
-static void sf__fit_run(sf_context *ctx, sf__fit *F, int transpose, const double *x, const double *yp, double *y)
+static void sf__fit_run(sf_context *ctx, sf__fit *F, int mode, const double *x, const double *yp, double *y)
 {
-    F->transpose = transpose;
+    F->n_slabs = F->n_tasks == 1 ? 1 : F->R < 16 ? F->R : 16;
+    F->mode = mode;
     F->x = x; F->yp = yp; F->y = y;
-    sf_parallel_run(ctx, F->n_tasks, sf__fit_task, F);
+    sf_parallel_run(ctx, mode == 0 ? F->n_tasks : F->n_slabs, sf__fit_task, F);
 }
 
 static double sf__dot_d(const double *a, const double *b, size_t n)
@@ -8474,11 +8522,11 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
     sf_ffd_fit_options o;
     sf_ffd_fit_report z;
     sf__fit F;
-    int32_t *pidx = NULL, *voff = NULL, *vpt = NULL;
-    float *pw = NULL;
-    double *work = NULL, *b, *x, *r, *zv, *p, *ap, *tmp, *diag, rz, bnorm, dsum = 0;
+    sf__fitpt *pt = NULL;
+    int32_t *aoff = NULL, *order = NULL;
+    double *work = NULL, *b, *x, *r, *zv, *p, *ap, *tmp, *diag, *d, rz, bnorm, dsum = 0;
     size_t nv, m3, i;
-    int it, q, nact = 0;
+    int it, nact = 0, R;
     sf_result res;
     if (!rep) rep = &z;
     memset(rep, 0, sizeof *rep);
@@ -8487,72 +8535,85 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
     if (o.damping == 0) o.damping = 1e-4;
     if (o.damping < 0) o.damping = 0;
     if (o.max_iterations <= 0) o.max_iterations = 2000;
-    if (o.tolerance <= 0) o.tolerance = 1e-6;
+    if (o.tolerance <= 0) o.tolerance = 1e-4;
     if ((res = sf__check_flow(ctx, "ffd fit", f, 0)) != SF_OK) return res;
     if ((res = sf__check_points(ctx, "ffd fit (source)", src, n)) != SF_OK) return res;
     if ((res = sf__check_points(ctx, "ffd fit (target)", dst, n)) != SF_OK) return res;
     if (n < 1) return sf_error(ctx, SF_ERR_INVALID, "ffd fit: no point pairs");
-    if (n > (1 << 24)) return sf_error(ctx, SF_ERR_RANGE, "ffd fit: %d point pairs (at most 2^24)", n);
-    nv = (size_t)f->res * f->res * f->res;
+    if (n > (1 << 26)) return sf_error(ctx, SF_ERR_RANGE, "ffd fit: %d point pairs (at most 2^26)", n);
+    R = f->res;
+    nv = (size_t)R * R * R;
     m3 = 3 * nv;
     if (!f->v && !(f->v = (float *)sf__alloc(ctx, m3, sizeof(float)))) return SF_ERR_NOMEM;
-    pidx = (int32_t *)sf__alloc(ctx, 64 * (size_t)n, sizeof(int32_t));
-    pw = (float *)sf__alloc(ctx, 64 * (size_t)n, sizeof(float));
-    voff = (int32_t *)sf__calloc(ctx, nv + 1, sizeof(int32_t));
-    vpt = (int32_t *)sf__alloc(ctx, 64 * (size_t)n, sizeof(int32_t));
-    work = (double *)sf__alloc(ctx, 7 * m3 + 3 * (size_t)n, sizeof(double));
-    if (!pidx || !pw || !voff || !vpt || !work) { res = SF_ERR_NOMEM; goto done; }
-    b = work; x = b + m3; r = x + m3; zv = r + m3; p = zv + m3; ap = p + m3; diag = ap + m3; tmp = diag + m3;
-    /* the sparse matrix W: 64 entries per point, zero weights dropped */
+    /* all work space in the context's scratch, reused by the next fit: no page faults then */
+    work = (double *)sf__scratch(ctx, 2 * (7 * m3 + 6 * (size_t)n) + (sizeof(sf__fitpt) / 4 + 1) * (size_t)n + 2 * (size_t)R + 24);
+    if (!work) { res = SF_ERR_NOMEM; goto done; }
+    pt = (sf__fitpt *)(work + 7 * m3 + 6 * (size_t)n);
+    order = (int32_t *)(pt + n);
+    aoff = order + n;
+    memset(aoff, 0, sizeof(int32_t) * ((size_t)R + 10));
+    b = work; x = b + m3; r = x + m3; zv = r + m3; p = zv + m3; ap = p + m3; diag = ap + m3; tmp = diag + m3; d = tmp + 3 * (size_t)n;
+    /* the stencils, counting-sorted by their first x plane (a in [-5, R + 2]) */
     for (i = 0; i < (size_t)n; i++) {
-        sf_ffd_weights(f, src + 3 * i, pidx + 64 * i, pw + 64 * i);
-        for (q = 0; q < 64; q++) {
-            if (pw[64 * i + q] == 0) pidx[64 * i + q] = -1;
-            if (pidx[64 * i + q] >= 0) voff[pidx[64 * i + q] + 1]++;
+        sf__fitpt q;
+        q.a = sf__ffd_axis(f, 0, src[3 * i], q.wx);
+        aoff[q.a + 5 + 1]++;
+    }
+    for (i = 0; i < (size_t)R + 8; i++) aoff[i + 1] += aoff[i];
+    {
+        int32_t *fill = aoff + R + 10;
+        memcpy(fill, aoff, sizeof(int32_t) * ((size_t)R + 9));
+        for (i = 0; i < (size_t)n; i++) {
+            sf__fitpt *q;
+            float wx[4];
+            int32_t a = sf__ffd_axis(f, 0, src[3 * i], wx), s = fill[a + 5]++;
+            q = &pt[s];
+            order[s] = (int32_t)i;
+            q->a = a;
+            memcpy(q->wx, wx, sizeof wx);
+            q->b = sf__ffd_axis(f, 1, src[3 * i + 1], q->wy);
+            q->c = sf__ffd_axis(f, 2, src[3 * i + 2], q->wz);
         }
     }
-    for (i = 0; i < nv; i++) voff[i + 1] += voff[i];
-    {
-        int32_t *fill = (int32_t *)sf__alloc(ctx, nv + 1, sizeof(int32_t));
-        if (!fill) { res = SF_ERR_NOMEM; goto done; }
-        memcpy(fill, voff, sizeof(int32_t) * nv);
-        for (i = 0; i < 64 * (size_t)n; i++)
-            if (pidx[i] >= 0) vpt[fill[pidx[i]]++] = (int32_t)i;
-        SF_FREE(fill);
-    }
-    F.n = n; F.nv = (int)nv; F.pidx = pidx; F.pw = pw; F.voff = voff; F.vpt = vpt;
+    F.pt = pt; F.aoff = aoff; F.n = n; F.R = R; F.lambda = 0;
     F.n_tasks = ctx->parallel_for && n >= 4096 ? 16 : 1;
-    F.lambda = 0;
-    /* diagonal of W'W, and lambda relative to its mean over the active vertices */
-    for (i = 0; i < nv; i++) {
-        double d = 0;
-        int e;
-        for (e = voff[i]; e < voff[i + 1]; e++) d += (double)pw[vpt[e]] * pw[vpt[e]];
-        diag[3 * i] = d;
-        if (voff[i + 1] > voff[i]) { nact++; dsum += d; }
-    }
+    /* diagonal of W'W; lambda relative to its mean over the active vertices */
+    sf__fit_run(ctx, &F, 2, NULL, NULL, diag);
+    for (i = 0; i < nv; i++)
+        if (diag[3 * i] > 0) { nact++; dsum += diag[3 * i]; }
     rep->n_active = nact;
     F.lambda = nact ? o.damping * dsum / nact : 0;
     /* b = W'(p' - p) */
     for (i = 0; i < (size_t)n; i++) {
+        size_t s = (size_t)order[i];
         int k;
-        for (k = 0; k < 3; k++) tmp[3 * i + k] = (double)dst[3 * i + k] - src[3 * i + k];
-        rep->rms_target += tmp[3 * i] * tmp[3 * i] + tmp[3 * i + 1] * tmp[3 * i + 1] + tmp[3 * i + 2] * tmp[3 * i + 2];
+        for (k = 0; k < 3; k++) d[3 * i + k] = (double)dst[3 * s + k] - src[3 * s + k];
+        rep->rms_target += d[3 * i] * d[3 * i] + d[3 * i + 1] * d[3 * i + 1] + d[3 * i + 2] * d[3 * i + 2];
     }
     rep->rms_target = sqrt(rep->rms_target / n);
-    memset(x, 0, sizeof(double) * m3);
     {
         double lam = F.lambda;
         F.lambda = 0;
-        sf__fit_run(ctx, &F, 1, x, tmp, b);
+        sf__fit_run(ctx, &F, 1, NULL, d, b);
         F.lambda = lam;
     }
     for (i = 0; i < nv; i++) {
-        double d = voff[i + 1] > voff[i] ? 1.0 / (diag[3 * i] + F.lambda) : 0;
-        diag[3 * i] = diag[3 * i + 1] = diag[3 * i + 2] = d;   /* the Jacobi preconditioner */
+        double w = diag[3 * i] > 0 ? 1.0 / (diag[3 * i] + F.lambda) : 0;
+        diag[3 * i] = diag[3 * i + 1] = diag[3 * i + 2] = w;   /* the Jacobi preconditioner */
     }
-    /* preconditioned conjugate gradients from x = 0 */
-    memcpy(r, b, sizeof(double) * m3);
+    /* start from the weighted average of the displacements around each vertex, W'd / W'1 (close
+       for smooth flows), then preconditioned conjugate gradients */
+    for (i = 0; i < 3 * (size_t)n; i++) tmp[i] = 1;
+    {
+        double lam = F.lambda;
+        F.lambda = 0;
+        sf__fit_run(ctx, &F, 1, NULL, tmp, ap);
+        F.lambda = lam;
+    }
+    for (i = 0; i < m3; i++) x[i] = ap[i] > 0 && diag[i] > 0 ? b[i] / ap[i] : 0;
+    sf__fit_run(ctx, &F, 0, x, NULL, tmp);
+    sf__fit_run(ctx, &F, 1, x, tmp, ap);
+    for (i = 0; i < m3; i++) r[i] = b[i] - ap[i];
     for (i = 0; i < m3; i++) zv[i] = diag[i] * r[i];
     memcpy(p, zv, sizeof(double) * m3);
     rz = sf__dot_d(r, zv, m3);
@@ -8574,15 +8635,15 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
         rz = rz1;
         for (i = 0; i < m3; i++) p[i] = zv[i] + beta * p[i];
     }
-    for (i = 0; i < m3; i++) f->v[i] = (float)x[i];   /* untouched vertices: exactly 0 */
+    for (i = 0; i < m3; i++) f->v[i] = diag[i] > 0 ? (float)x[i] : 0.0f;   /* untouched vertices: exactly 0 */
     /* the fit's residual at the points, with the float flow as it will be applied */
     for (i = 0; i < (size_t)n; i++) {
-        float d[3];
+        float dd[3];
         double e2 = 0;
         int k;
-        sf__ffd_displace(f, src + 3 * i, d);
+        sf__ffd_displace(f, src + 3 * i, dd);
         for (k = 0; k < 3; k++) {
-            double e = (double)src[3 * i + k] + d[k] - dst[3 * i + k];
+            double e = (double)src[3 * i + k] + dd[k] - dst[3 * i + k];
             e2 += e * e;
         }
         rep->rms_residual += e2;
@@ -8591,7 +8652,6 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
     rep->rms_residual = sqrt(rep->rms_residual / n);
     res = SF_OK;
 done:
-    SF_FREE(pidx); SF_FREE(pw); SF_FREE(voff); SF_FREE(vpt); SF_FREE(work);
     return res;
 }
 
@@ -8811,9 +8871,9 @@ static void sf__box_empty(float lo[3], float hi[3])
 static void sf__box_grow(float lo[3], float hi[3], const float *plo, const float *phi)
 {
     int k;
-    for (k = 0; k < 3; k++) {
-        if (plo[k] < lo[k]) lo[k] = plo[k];
-        if (phi[k] > hi[k]) hi[k] = phi[k];
+    for (k = 0; k < 3; k++) {   /* select, not branch: min/max instructions in the binning loop */
+        lo[k] = plo[k] < lo[k] ? plo[k] : lo[k];
+        hi[k] = phi[k] > hi[k] ? phi[k] : hi[k];
     }
 }
 static float sf__box_area(const float lo[3], const float hi[3])
@@ -8823,31 +8883,32 @@ static float sf__box_area(const float lo[3], const float hi[3])
     return dx * dy + dy * dz + dz * dx;
 }
 
+/* A triangle during the build: its box, centroid and face, moved as the nodes are split. */
+typedef struct sf__bvh_item { float lo[3], hi[3], c[3]; int32_t face; } sf__bvh_item;
+
 SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
 {
-    float *tb = NULL, *cen = NULL;      /* per triangle: box (6) and centroid (3) */
-    int32_t *order = NULL, *stack = NULL;
+    sf__bvh_item *it = NULL;
+    int32_t *stack = NULL;
     int T, f, k, sp = 0;
     sf_result r;
     memset(out, 0, sizeof *out);
     if (!m || m->n_faces < 1) return sf_error(ctx, SF_ERR_INVALID, "bvh: the mesh has no faces");
     if ((r = sf_mesh_validate(ctx, m)) != SF_OK) return r;
     T = m->n_faces;
-    tb = (float *)sf__alloc(ctx, (size_t)T, 6 * sizeof(float));
-    cen = (float *)sf__alloc(ctx, (size_t)T, 3 * sizeof(float));
-    order = (int32_t *)sf__alloc(ctx, (size_t)T, sizeof(int32_t));
+    it = (sf__bvh_item *)sf__alloc(ctx, (size_t)T, sizeof(sf__bvh_item));
     stack = (int32_t *)sf__alloc(ctx, 128, sizeof(int32_t));
     out->nodes = (sf_bvh_node *)sf__alloc(ctx, 2 * (size_t)T, sizeof(sf_bvh_node));
     out->tri = (float *)sf__alloc(ctx, (size_t)T, 9 * sizeof(float));
     out->face = (int32_t *)sf__alloc(ctx, (size_t)T, sizeof(int32_t));
-    if (!tb || !cen || !order || !stack || !out->nodes || !out->tri || !out->face) { r = SF_ERR_NOMEM; goto fail; }
+    if (!it || !stack || !out->nodes || !out->tri || !out->face) { r = SF_ERR_NOMEM; goto fail; }
     for (f = 0; f < T; f++) {
         const int32_t *t = m->faces + 3 * (size_t)f;
-        float *b = tb + 6 * (size_t)f;
-        sf__box_empty(b, b + 3);
-        for (k = 0; k < 3; k++) sf__box_grow(b, b + 3, m->positions + 3 * (size_t)t[k], m->positions + 3 * (size_t)t[k]);
-        for (k = 0; k < 3; k++) cen[3 * (size_t)f + k] = 0.5f * (b[k] + b[3 + k]);
-        order[f] = f;
+        sf__bvh_item *q = &it[f];
+        sf__box_empty(q->lo, q->hi);
+        for (k = 0; k < 3; k++) sf__box_grow(q->lo, q->hi, m->positions + 3 * (size_t)t[k], m->positions + 3 * (size_t)t[k]);
+        for (k = 0; k < 3; k++) q->c[k] = 0.5f * (q->lo[k] + q->hi[k]);
+        q->face = f;
     }
     out->n_nodes = 1;
     out->nodes[0].first = 0;
@@ -8855,55 +8916,59 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
     stack[sp++] = 0;
     while (sp > 0) {
         sf_bvh_node *nd = &out->nodes[stack[--sp]];
-        float clo[3], chi[3], best_cost = FLT_MAX;
-        int first = nd->first, count = nd->count, i, best_axis = -1, best_split = 0, mid;
+        sf__bvh_bin bins[3][SF__BVH_BINS];
+        float clo[3], chi[3], scale[3], best_cost = FLT_MAX;
+        int first = nd->first, count = nd->count, i, b, best_axis = -1, best_split = 0, mid;
         sf__box_empty(nd->lo, nd->hi);
         sf__box_empty(clo, chi);
         for (i = first; i < first + count; i++) {
-            sf__box_grow(nd->lo, nd->hi, tb + 6 * (size_t)order[i], tb + 6 * (size_t)order[i] + 3);
-            sf__box_grow(clo, chi, cen + 3 * (size_t)order[i], cen + 3 * (size_t)order[i]);
+            sf__box_grow(nd->lo, nd->hi, it[i].lo, it[i].hi);
+            sf__box_grow(clo, chi, it[i].c, it[i].c);
         }
         if (count <= SF__BVH_LEAF) continue;
-        /* binned surface-area heuristic over the centroids' box */
+        /* binned surface-area heuristic over the centroids' box, the three axes in one pass */
         for (k = 0; k < 3; k++) {
-            sf__bvh_bin bins[SF__BVH_BINS];
-            float scale, llo[3], lhi[3], rlo[3], rhi[3], larea[SF__BVH_BINS];
-            int b, lcount[SF__BVH_BINS], nl = 0, nr = 0;
-            if (!(chi[k] > clo[k])) continue;
-            scale = SF__BVH_BINS / (chi[k] - clo[k]);
-            for (b = 0; b < SF__BVH_BINS; b++) { bins[b].count = 0; sf__box_empty(bins[b].lo, bins[b].hi); }
-            for (i = first; i < first + count; i++) {
-                int bi = (int)((cen[3 * (size_t)order[i] + k] - clo[k]) * scale);
+            scale[k] = chi[k] > clo[k] ? SF__BVH_BINS / (chi[k] - clo[k]) : 0;
+            for (b = 0; b < SF__BVH_BINS; b++) { bins[k][b].count = 0; sf__box_empty(bins[k][b].lo, bins[k][b].hi); }
+        }
+        for (i = first; i < first + count; i++)
+            for (k = 0; k < 3; k++) {
+                int bi = (int)((it[i].c[k] - clo[k]) * scale[k]);
+                sf__bvh_bin *bn;
                 if (bi > SF__BVH_BINS - 1) bi = SF__BVH_BINS - 1;
                 if (bi < 0) bi = 0;
-                bins[bi].count++;
-                sf__box_grow(bins[bi].lo, bins[bi].hi, tb + 6 * (size_t)order[i], tb + 6 * (size_t)order[i] + 3);
+                bn = &bins[k][bi];
+                bn->count++;
+                sf__box_grow(bn->lo, bn->hi, it[i].lo, it[i].hi);
             }
+        for (k = 0; k < 3; k++) {
+            float llo[3], lhi[3], rlo[3], rhi[3], larea[SF__BVH_BINS];
+            int lcount[SF__BVH_BINS], nl = 0, nr = 0;
+            if (scale[k] == 0) continue;
             sf__box_empty(llo, lhi);
             for (b = 0; b < SF__BVH_BINS - 1; b++) {
-                nl += bins[b].count;
-                if (bins[b].count) sf__box_grow(llo, lhi, bins[b].lo, bins[b].hi);
+                nl += bins[k][b].count;
+                if (bins[k][b].count) sf__box_grow(llo, lhi, bins[k][b].lo, bins[k][b].hi);
                 lcount[b] = nl;
                 larea[b] = sf__box_area(llo, lhi);
             }
             sf__box_empty(rlo, rhi);
             for (b = SF__BVH_BINS - 1; b > 0; b--) {
                 float cost;
-                nr += bins[b].count;
-                if (bins[b].count) sf__box_grow(rlo, rhi, bins[b].lo, bins[b].hi);
+                nr += bins[k][b].count;
+                if (bins[k][b].count) sf__box_grow(rlo, rhi, bins[k][b].lo, bins[k][b].hi);
                 if (lcount[b - 1] == 0 || nr == 0) continue;
                 cost = larea[b - 1] * lcount[b - 1] + sf__box_area(rlo, rhi) * nr;
                 if (cost < best_cost) { best_cost = cost; best_axis = k; best_split = b; }
             }
         }
         if (best_axis >= 0) {
-            float scale = SF__BVH_BINS / (chi[best_axis] - clo[best_axis]);
             int a = first, z = first + count - 1;
             while (a <= z) {
-                int bi = (int)((cen[3 * (size_t)order[a] + best_axis] - clo[best_axis]) * scale);
+                int bi = (int)((it[a].c[best_axis] - clo[best_axis]) * scale[best_axis]);
                 if (bi > SF__BVH_BINS - 1) bi = SF__BVH_BINS - 1;
                 if (bi < best_split) a++;
-                else { int32_t t = order[a]; order[a] = order[z]; order[z] = t; z--; }
+                else { sf__bvh_item t = it[a]; it[a] = it[z]; it[z] = t; z--; }
             }
             mid = a;
         } else {
@@ -8922,17 +8987,17 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
         out->n_nodes += 2;
     }
     for (f = 0; f < T; f++) {
-        const int32_t *t = m->faces + 3 * (size_t)order[f];
+        const int32_t *t = m->faces + 3 * (size_t)it[f].face;
         const float *a = m->positions + 3 * (size_t)t[0], *b = m->positions + 3 * (size_t)t[1], *c = m->positions + 3 * (size_t)t[2];
         float *d = out->tri + 9 * (size_t)f;
         for (k = 0; k < 3; k++) { d[k] = a[k]; d[3 + k] = b[k] - a[k]; d[6 + k] = c[k] - a[k]; }
-        out->face[f] = order[f];
+        out->face[f] = it[f].face;
     }
     out->n_tris = T;
-    SF_FREE(tb); SF_FREE(cen); SF_FREE(order); SF_FREE(stack);
+    SF_FREE(it); SF_FREE(stack);
     return SF_OK;
 fail:
-    SF_FREE(tb); SF_FREE(cen); SF_FREE(order); SF_FREE(stack);
+    SF_FREE(it); SF_FREE(stack);
     sf_bvh_free(out);
     return r;
 }

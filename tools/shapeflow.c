@@ -537,6 +537,292 @@ static int cmd_flow(int argc, char **argv)
     return EXIT_OK;
 }
 
+/* ------------------------------------------------------------------------------ voxelize, scan, ffd */
+static int fail_ctx(const sf_context *ctx)
+{
+    fprintf(stderr, "shapeflow: %s\n", ctx->message);
+    return EXIT_FAILED;
+}
+
+/* "x,y,z" -> 3 finite floats; 0 on error. */
+static int parse_vec3(const char *s, float v[3])
+{
+    int k;
+    for (k = 0; k < 3; k++) {
+        char *end;
+        double d = strtod(s, &end);
+        if (end == s || !isfinite(d)) return 0;
+        v[k] = (float)d;
+        s = end;
+        if (k < 2) { if (*s != ',') return 0; s++; }
+    }
+    return *s == 0;
+}
+
+static int parse_float(const char *s, float *v)
+{
+    char *end;
+    double d = strtod(s, &end);
+    if (end == s || *end || !isfinite(d)) return 0;
+    *v = (float)d;
+    return 1;
+}
+
+static const char *voxelize_help =
+    "usage: shapeflow voxelize SHAPE --res R [--fill] [--margin M] -o OUT.binvox [--json]\n"
+    "\n"
+    "Voxelizes a mesh (every voxel a triangle touches) or a point set (every voxel holding a point)\n"
+    "into an R^3 grid over the shape cube: centered on the bounding box, side = largest extent x\n"
+    "(1 + 2 M), M = 0.05 by default (--margin 0 for none). --fill also sets the voxels enclosed by\n"
+    "the surface. The grid is written as binvox (atomically), its cube as translate/scale.\n"
+    "  --json   {\"file\", \"res\", \"occupied\", \"lo\", \"hi\"}\n";
+
+static int cmd_voxelize(int argc, char **argv)
+{
+    const char *path = NULL, *out = NULL;
+    int i, json = 0;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_voxelize_options o;
+    sf_mesh m;
+    sf_voxel_grid g;
+    memset(&o, 0, sizeof o);
+    for (i = 1; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(voxelize_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
+        else if (strcmp(argv[i], "--fill") == 0) o.fill = 1;
+        else if (strcmp(argv[i], "--res") == 0 && i + 1 < argc) {
+            if ((o.res = parse_count(argv[++i])) < 0 || o.res > SF_VOXEL_MAX_RES) return usage_error("voxelize: bad --res '%s' (1 to 512)", argv[i]);
+        } else if (strcmp(argv[i], "--margin") == 0 && i + 1 < argc) {
+            if (!parse_float(argv[++i], &o.margin) || o.margin < 0 || o.margin > 10) return usage_error("voxelize: bad --margin '%s' (0 to 10)", argv[i]);
+            if (o.margin == 0) o.margin = -1;   /* the library's "none" */
+        } else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out = argv[++i];
+        else if (argv[i][0] == '-') return usage_error("voxelize: unknown option '%s'", argv[i]);
+        else if (!path) path = argv[i];
+        else return usage_error("voxelize: more than one shape ('%s')", argv[i]);
+    }
+    if (!path) return usage_error("voxelize: %s", "no SHAPE given");
+    if (o.res <= 0) return usage_error("voxelize: %s", "--res R is required");
+    if (!out) return usage_error("voxelize: %s", "-o OUT.binvox is required");
+    if (!load_mesh_or_fail(&ctx, path, &m, NULL)) return EXIT_FAILED;
+    if (sf_voxelize_mesh(&ctx, &m, &o, &g) != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", path, ctx.message); return EXIT_FAILED; }
+    if (sf_binvox_save(&ctx, out, &g) != SF_OK) return fail_ctx(&ctx);
+    if (json) {
+        printf("{\"file\":"); json_string(stdout, out);
+        printf(",\"res\":%d,\"occupied\":%lu,\"lo\":[%.9g,%.9g,%.9g],\"hi\":[%.9g,%.9g,%.9g]}\n", g.res, (unsigned long)sf_voxel_count(&g),
+               g.cube.lo[0], g.cube.lo[1], g.cube.lo[2], g.cube.hi[0], g.cube.hi[1], g.cube.hi[2]);
+    } else {
+        printf("%s: %d^3 %s voxels of %s, %lu occupied, cube [%g, %g, %g] .. [%g, %g, %g]\n", out, g.res, o.fill ? "solid" : "surface",
+               m.n_faces ? "a mesh" : "a point set", (unsigned long)sf_voxel_count(&g), g.cube.lo[0], g.cube.lo[1], g.cube.lo[2],
+               g.cube.hi[0], g.cube.hi[1], g.cube.hi[2]);
+    }
+    sf_voxel_grid_free(&g);
+    sf_mesh_free(&m);
+    sf_context_release(&ctx);
+    return EXIT_OK;
+}
+
+static const char *scan_help =
+    "usage: shapeflow scan MESH [--camera X,Y,Z] [--target X,Y,Z] [--up X,Y,Z] [--size WxH] [--fov DEG]\n"
+    "                      [--stride S] [--seed N] -o OUT.ply [--json]\n"
+    "\n"
+    "Simulates a single-view depth scan: a pinhole camera (default 640x480, 45 degrees vertical field\n"
+    "of view, like a Kinect) casts one ray through every S-th pixel and keeps the nearest hits. The\n"
+    "camera is given in the mesh's coordinates; by default it looks at the center of the shape cube\n"
+    "from a random direction (seeded by --seed, default 1) far enough to see the whole shape.\n"
+    "Writes the points with normals facing the camera as a PLY point set (atomically).\n"
+    "  --json   {\"file\", \"points\", \"rays\", \"camera\", \"target\", \"up\"}\n";
+
+static int cmd_scan(int argc, char **argv)
+{
+    const char *path = NULL, *out = NULL;
+    int i, json = 0, have_cam = 0, have_target = 0;
+    long seed = 1;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_scan_options o;
+    sf_camera cam;
+    sf_mesh m, pts;
+    sf_bvh bvh;
+    sf_scan s;
+    sf_cube cube;
+    sf_rng rng;
+    memset(&o, 0, sizeof o);
+    memset(&cam, 0, sizeof cam);
+    for (i = 1; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(scan_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
+        else if (strcmp(argv[i], "--camera") == 0 && i + 1 < argc) {
+            if (!parse_vec3(argv[++i], cam.position)) return usage_error("scan: bad --camera '%s' (X,Y,Z)", argv[i]);
+            have_cam = 1;
+        } else if (strcmp(argv[i], "--target") == 0 && i + 1 < argc) {
+            if (!parse_vec3(argv[++i], cam.target)) return usage_error("scan: bad --target '%s' (X,Y,Z)", argv[i]);
+            have_target = 1;
+        } else if (strcmp(argv[i], "--up") == 0 && i + 1 < argc) {
+            if (!parse_vec3(argv[++i], cam.up)) return usage_error("scan: bad --up '%s' (X,Y,Z)", argv[i]);
+        } else if (strcmp(argv[i], "--size") == 0 && i + 1 < argc) {
+            char *end;
+            long w = strtol(argv[++i], &end, 10), h;
+            if (*end != 'x' || w < 1 || w > 16384) return usage_error("scan: bad --size '%s' (WxH)", argv[i]);
+            h = strtol(end + 1, &end, 10);
+            if (*end || h < 1 || h > 16384) return usage_error("scan: bad --size '%s' (WxH)", argv[i]);
+            cam.width = (int)w; cam.height = (int)h;
+        } else if (strcmp(argv[i], "--fov") == 0 && i + 1 < argc) {
+            if (!parse_float(argv[++i], &cam.fov_y_degrees) || !(cam.fov_y_degrees > 0 && cam.fov_y_degrees < 180))
+                return usage_error("scan: bad --fov '%s' (degrees, 0 to 180)", argv[i]);
+        } else if (strcmp(argv[i], "--stride") == 0 && i + 1 < argc) {
+            if ((o.stride = parse_count(argv[++i])) < 0) return usage_error("scan: bad --stride '%s'", argv[i]);
+        } else if (strcmp(argv[i], "--seed") == 0 && i + 1 < argc) {
+            char *end;
+            seed = strtol(argv[++i], &end, 10);
+            if (*end || seed < 0) return usage_error("scan: bad --seed '%s'", argv[i]);
+        } else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out = argv[++i];
+        else if (argv[i][0] == '-') return usage_error("scan: unknown option '%s'", argv[i]);
+        else if (!path) path = argv[i];
+        else return usage_error("scan: more than one mesh ('%s')", argv[i]);
+    }
+    if (!path) return usage_error("scan: %s", "no MESH given");
+    if (!out) return usage_error("scan: %s", "-o OUT.ply is required");
+    if (!load_mesh_or_fail(&ctx, path, &m, NULL)) return EXIT_FAILED;
+    if (m.n_faces == 0) { fprintf(stderr, "shapeflow: %s: a point set has no surface to scan\n", path); return EXIT_FAILED; }
+    if (sf_shape_cube(&ctx, m.positions, m.n_vertices, 0, &cube) != SF_OK || sf_bvh_build(&ctx, &m, &bvh) != SF_OK) {
+        fprintf(stderr, "shapeflow: %s: %s\n", path, ctx.message);
+        return EXIT_FAILED;
+    }
+    o.camera = cam;
+    if (!have_cam) {
+        sf_rng_seed(&rng, (uint64_t)seed, 0);
+        sf_camera_around(&cube, &rng, cam.fov_y_degrees, &o.camera);
+        o.camera.width = cam.width; o.camera.height = cam.height;
+        memcpy(o.camera.up, cam.up, sizeof cam.up);
+    }
+    if (have_target) memcpy(o.camera.target, cam.target, sizeof cam.target);
+    else if (have_cam) for (i = 0; i < 3; i++) o.camera.target[i] = 0.5f * (cube.lo[i] + cube.hi[i]);
+    if (sf_depth_scan(&ctx, &bvh, &m, &o, &s) != SF_OK) return fail_ctx(&ctx);
+    if (sf_mesh_alloc(&ctx, &pts, s.n_points, 0, 1, 0) != SF_OK) return fail_ctx(&ctx);
+    memcpy(pts.positions, s.points, sizeof(float) * 3 * (size_t)s.n_points);
+    memcpy(pts.normals, s.normals, sizeof(float) * 3 * (size_t)s.n_points);
+    if (s.n_points == 0) fprintf(stderr, "shapeflow: %s: warning: the camera sees nothing of the mesh\n", path);
+    if (sf_mesh_save(&ctx, out, &pts, NULL) != SF_OK) return fail_ctx(&ctx);
+    {
+        int w = o.camera.width ? o.camera.width : 640, h = o.camera.height ? o.camera.height : 480, st = o.stride ? o.stride : 1;
+        long rays = (long)((w + st - 1) / st) * ((h + st - 1) / st);
+        const float *p = o.camera.position, *t = o.camera.target;
+        if (json) {
+            printf("{\"file\":"); json_string(stdout, out);
+            printf(",\"points\":%d,\"rays\":%ld,\"camera\":[%.9g,%.9g,%.9g],\"target\":[%.9g,%.9g,%.9g]}\n", s.n_points, rays, p[0], p[1], p[2], t[0], t[1], t[2]);
+        } else {
+            printf("%s: %d points from %ld rays, camera (%g, %g, %g) looking at (%g, %g, %g)\n", out, s.n_points, rays, p[0], p[1], p[2], t[0], t[1], t[2]);
+        }
+    }
+    sf_mesh_free(&pts);
+    sf_scan_free(&s);
+    sf_bvh_free(&bvh);
+    sf_mesh_free(&m);
+    sf_context_release(&ctx);
+    return EXIT_OK;
+}
+
+static const char *ffd_help =
+    "usage: shapeflow ffd apply SHAPE --flow FLOW.safetensors -o OUT [--threads T]\n"
+    "       shapeflow ffd fit SRC DST --res R [--basis bspline|bernstein] [--margin M] [--damping D]\n"
+    "                         -o FLOW.safetensors [--threads T] [--json]\n"
+    "\n"
+    "apply: deforms a mesh or point set by a flow (free-form deformation whose lattice vertices are\n"
+    "       the voxel centers of the flow's cube). The flow file holds the float tensor \"flow\"\n"
+    "       (R, R, R, 3), axes x, y, z (z fastest), and the metadata \"lo\", \"hi\" (\"x,y,z\") and\n"
+    "       \"basis\" (bspline when absent). The output format follows OUT's extension.\n"
+    "fit:   the least-squares flow that moves SRC's vertices to DST's (the same count and order),\n"
+    "       on the R^3 lattice of SRC's shape cube (margin M, default 0.05), by conjugate gradients\n"
+    "       with damping D x the mean diagonal (default 1e-4); lattice vertices no point touches get\n"
+    "       zero. Prints the residual.\n"
+    "       --json  {\"file\", \"res\", \"basis\", \"points\", \"iterations\", \"converged\", \"active\",\n"
+    "               \"rms_residual\", \"max_residual\", \"rms_displacement\"}\n"
+    "Outputs are written atomically.\n";
+
+static int cmd_ffd(int argc, char **argv)
+{
+    const char *paths[2] = {NULL, NULL}, *out = NULL, *flow_path = NULL;
+    int i, n_paths = 0, json = 0, res = 0, basis = SF_FFD_BSPLINE, fit, threads = 1;
+    float margin = 0;
+    double damping = 0;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_thread_pool *pool = NULL;
+    if (argc < 2 || is_help(argv[1])) { fputs(ffd_help, argc < 2 ? stderr : stdout); return argc < 2 ? EXIT_USAGE : EXIT_OK; }
+    if (strcmp(argv[1], "apply") != 0 && strcmp(argv[1], "fit") != 0) return usage_error("ffd: unknown action '%s' (apply, fit)", argv[1]);
+    fit = strcmp(argv[1], "fit") == 0;
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(ffd_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--json") == 0 && fit) json = 1;
+        else if (strcmp(argv[i], "--flow") == 0 && i + 1 < argc && !fit) flow_path = argv[++i];
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
+            if ((threads = parse_count(argv[++i])) < 0 || threads > 256) return usage_error("ffd: bad --threads '%s'", argv[i]);
+        }
+        else if (strcmp(argv[i], "--res") == 0 && i + 1 < argc && fit) {
+            if ((res = parse_count(argv[++i])) < 0 || res > SF_VOXEL_MAX_RES) return usage_error("ffd fit: bad --res '%s' (1 to 512)", argv[i]);
+        } else if (strcmp(argv[i], "--basis") == 0 && i + 1 < argc && fit) {
+            if ((basis = sf_ffd_basis_from_name(argv[++i])) < 0) return usage_error("ffd fit: unknown --basis '%s' (bspline, bernstein)", argv[i]);
+        } else if (strcmp(argv[i], "--margin") == 0 && i + 1 < argc && fit) {
+            if (!parse_float(argv[++i], &margin) || margin < 0 || margin > 10) return usage_error("ffd fit: bad --margin '%s' (0 to 10)", argv[i]);
+            if (margin == 0) margin = -1;
+        } else if (strcmp(argv[i], "--damping") == 0 && i + 1 < argc && fit) {
+            float d;
+            if (!parse_float(argv[++i], &d) || d < 0 || d > 1) return usage_error("ffd fit: bad --damping '%s' (0 to 1)", argv[i]);
+            damping = d > 0 ? d : -1;
+        } else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out = argv[++i];
+        else if (argv[i][0] == '-') return usage_error("ffd: unknown option '%s'", argv[i]);
+        else if (n_paths < (fit ? 2 : 1)) paths[n_paths++] = argv[i];
+        else return usage_error("ffd: too many files ('%s')", argv[i]);
+    }
+    if (n_paths < (fit ? 2 : 1)) return usage_error("ffd: %s", fit ? "SRC and DST are required" : "no SHAPE given");
+    if (!out) return usage_error("ffd: %s", "-o OUT is required");
+    if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
+    if (!fit) {
+        sf_flow_field f;
+        sf_mesh m;
+        if (!flow_path) return usage_error("ffd apply: %s", "--flow FLOW.safetensors is required");
+        if (sf_flow_field_load(&ctx, flow_path, &f) != SF_OK) return fail_ctx(&ctx);
+        if (!load_mesh_or_fail(&ctx, paths[0], &m, NULL)) return EXIT_FAILED;
+        if (sf_ffd_apply_mesh(&ctx, &f, &m) != SF_OK || sf_mesh_save(&ctx, out, &m, NULL) != SF_OK) return fail_ctx(&ctx);
+        printf("%s: %d vertices deformed by the %d^3 %s flow of %s\n", out, m.n_vertices, f.res, sf_ffd_basis_name(f.basis), flow_path);
+        sf_mesh_free(&m);
+        sf_flow_field_free(&f);
+    } else {
+        sf_mesh a, b;
+        sf_cube cube;
+        sf_flow_field f;
+        sf_ffd_fit_options fo;
+        sf_ffd_fit_report rep;
+        if (res <= 0) return usage_error("ffd fit: %s", "--res R is required");
+        if (!load_mesh_or_fail(&ctx, paths[0], &a, NULL) || !load_mesh_or_fail(&ctx, paths[1], &b, NULL)) return EXIT_FAILED;
+        if (a.n_vertices != b.n_vertices) {
+            fprintf(stderr, "shapeflow: ffd fit: %s has %d vertices, %s has %d (they must correspond one to one)\n", paths[0], a.n_vertices, paths[1], b.n_vertices);
+            return EXIT_FAILED;
+        }
+        memset(&fo, 0, sizeof fo);
+        fo.damping = damping;
+        if (sf_shape_cube(&ctx, a.positions, a.n_vertices, margin, &cube) != SF_OK ||
+            sf_flow_field_alloc(&ctx, &f, res, &cube, (sf_ffd_basis)basis) != SF_OK ||
+            sf_ffd_fit(&ctx, &f, a.positions, b.positions, a.n_vertices, &fo, &rep) != SF_OK ||
+            sf_flow_field_save(&ctx, out, &f) != SF_OK)
+            return fail_ctx(&ctx);
+        if (json) {
+            printf("{\"file\":"); json_string(stdout, out);
+            printf(",\"res\":%d,\"basis\":\"%s\",\"points\":%d,\"iterations\":%d,\"converged\":%s,\"active\":%d,\"rms_residual\":%.6g,"
+                   "\"max_residual\":%.6g,\"rms_displacement\":%.6g}\n", res, sf_ffd_basis_name(f.basis), a.n_vertices, rep.iterations,
+                   rep.converged ? "true" : "false", rep.n_active, rep.rms_residual, rep.max_residual, rep.rms_target);
+        } else {
+            printf("%s: %d^3 %s flow from %d point pairs: %d CG iterations%s, %d lattice vertices touched; residual rms %.4g, max %.4g "
+                   "(displacements: rms %.4g)\n", out, res, sf_ffd_basis_name(f.basis), a.n_vertices, rep.iterations,
+                   rep.converged ? "" : " (not converged)", rep.n_active, rep.rms_residual, rep.max_residual, rep.rms_target);
+        }
+        sf_flow_field_free(&f);
+        sf_mesh_free(&a);
+        sf_mesh_free(&b);
+    }
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&ctx);
+    return EXIT_OK;
+}
+
 /* ------------------------------------------------------------------------------ bench */
 static double now_seconds(void)
 {
@@ -898,6 +1184,306 @@ static int bench_conv3d(int argc, char **argv)
     return EXIT_OK;
 }
 
+/* ------------------------------------------------------------------------------ bench voxel, ffd, scan */
+/* What the geometry benchmarks share: a mesh of at least 100k triangles (the given one,
+   midpoint-subdivided until it is that large, or a bumpy sphere of 100,352 triangles built
+   here), a smooth random flow, the options. */
+typedef struct geo_bench {
+    const char *name, *dump;
+    int threads, repeat, json;
+    sf_context ctx;
+    sf_thread_pool *pool;
+    sf_mesh m;
+} geo_bench;
+
+static int geo_bench_setup(geo_bench *b, int argc, char **argv, const char *who)
+{
+    const char *path = NULL;
+    int i;
+    memset(b, 0, sizeof *b);
+    b->threads = 1;
+    b->repeat = 7;
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--json") == 0) b->json = 1;
+        else if (strcmp(argv[i], "--mesh") == 0 && i + 1 < argc) path = argv[++i];
+        else if (strcmp(argv[i], "--dump") == 0 && i + 1 < argc) b->dump = argv[++i];
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
+            if ((b->threads = parse_count(argv[++i])) < 0 || b->threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
+        } else if (strcmp(argv[i], "--repeat") == 0 && i + 1 < argc) {
+            if ((b->repeat = parse_count(argv[++i])) < 0 || b->repeat > 63) return usage_error("bench: bad --repeat '%s'", argv[i]);
+            if (b->repeat < 5) b->repeat = 5;
+        } else {
+            fprintf(stderr, "shapeflow: bench %s: unknown option '%s' (see --help)\n", who, argv[i]);
+            return EXIT_USAGE;
+        }
+    }
+    if (path) {
+        if (!load_mesh_or_fail(&b->ctx, path, &b->m, NULL)) return EXIT_FAILED;
+        if (b->m.n_faces == 0) { fprintf(stderr, "shapeflow: bench %s: %s has no faces\n", who, path); return EXIT_FAILED; }
+        while (b->m.n_faces < 100000)
+            if (sf_mesh_subdivide(&b->ctx, &b->m) != SF_OK) return fail_ctx(&b->ctx);
+        b->name = strrchr(path, '/');
+        b->name = b->name ? b->name + 1 : path;
+    } else {
+        /* rings x segments UV sphere, radius modulated by a few low-frequency bumps */
+        int rings = 197, segs = 256, nv = (rings - 1) * segs + 2, nf = 2 * segs * (rings - 1), r, s, f = 0;
+        if (sf_mesh_alloc(&b->ctx, &b->m, nv, nf, 0, 0) != SF_OK) return fail_ctx(&b->ctx);
+        for (i = 0; i < nv; i++) {
+            double th = i == 0 ? 0 : i == nv - 1 ? 3.14159265358979 : 3.14159265358979 * ((i - 1) / segs + 1) / rings;
+            double ph = i == 0 || i == nv - 1 ? 0 : 2 * 3.14159265358979 * ((i - 1) % segs) / segs;
+            double rad = 1 + 0.15 * sin(3 * th) * cos(4 * ph) + 0.08 * cos(7 * ph + 2 * th);
+            b->m.positions[3 * i] = (float)(rad * sin(th) * cos(ph));
+            b->m.positions[3 * i + 1] = (float)(rad * sin(th) * sin(ph));
+            b->m.positions[3 * i + 2] = (float)(rad * cos(th));
+        }
+        for (s = 0; s < segs; s++) {
+            int32_t *t = b->m.faces + 3 * f++;
+            t[0] = 0; t[1] = 1 + s; t[2] = 1 + (s + 1) % segs;
+            t = b->m.faces + 3 * f++;
+            t[0] = nv - 1; t[1] = 1 + (rings - 2) * segs + (s + 1) % segs; t[2] = 1 + (rings - 2) * segs + s;
+        }
+        for (r = 0; r < rings - 2; r++)
+            for (s = 0; s < segs; s++) {
+                int a = 1 + r * segs + s, c = 1 + r * segs + (s + 1) % segs;
+                int32_t *t = b->m.faces + 3 * f++;
+                t[0] = a; t[1] = a + segs; t[2] = c;
+                t = b->m.faces + 3 * f++;
+                t[0] = c; t[1] = a + segs; t[2] = c + segs;
+            }
+        b->name = "bumpy-sphere";
+    }
+    if (b->threads > 1) { b->pool = sf_thread_pool_create(b->threads); sf_context_set_thread_pool(&b->ctx, b->pool); }
+    return -1;
+}
+
+static void geo_bench_release(geo_bench *b)
+{
+    sf_mesh_free(&b->m);
+    sf_thread_pool_destroy(b->pool);
+    sf_context_release(&b->ctx);
+}
+
+/* Appends a float32 tensor to the dump (copies the data, which may be temporary). */
+typedef struct dump_set { sf_st_write_item items[16]; float *owned[16]; int shapes[16][4]; int n; } dump_set;
+static void dump_add(dump_set *d, const char *name, const float *data, size_t count, int ndim, const int *shape)
+{
+    if (d->n >= 16) return;
+    d->owned[d->n] = (float *)malloc(sizeof(float) * (count ? count : 1));
+    if (!d->owned[d->n]) return;
+    memcpy(d->owned[d->n], data, sizeof(float) * count);
+    memcpy(d->shapes[d->n], shape, sizeof(int) * (size_t)ndim);
+    d->items[d->n].name = name;
+    d->items[d->n].data = d->owned[d->n];
+    d->items[d->n].ndim = ndim;
+    d->items[d->n].shape = d->shapes[d->n];
+    d->n++;
+}
+static int dump_write(geo_bench *B, dump_set *d, const char *file, const char *const *meta, int n_meta)
+{
+    char path[4096];
+    int i, rc = 1;
+    snprintf(path, sizeof path, "%s/%s", B->dump, file);
+    if (sf_safetensors_write_file(&B->ctx, path, d->items, d->n, meta, n_meta) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", B->ctx.message); rc = 0; }
+    for (i = 0; i < d->n; i++) free(d->owned[i]);
+    d->n = 0;
+    return rc;
+}
+static void dump_mesh(dump_set *d, const sf_mesh *m)
+{
+    float *faces = (float *)malloc(sizeof(float) * 3 * (size_t)m->n_faces);
+    int sv[2], sf[2], i;
+    if (!faces) return;
+    for (i = 0; i < 3 * m->n_faces; i++) faces[i] = (float)m->faces[i];   /* exact below 2^24 */
+    sv[0] = m->n_vertices; sv[1] = 3; sf[0] = m->n_faces; sf[1] = 3;
+    dump_add(d, "positions", m->positions, 3 * (size_t)m->n_vertices, 2, sv);
+    dump_add(d, "faces", faces, 3 * (size_t)m->n_faces, 2, sf);
+    free(faces);
+}
+
+static int bench_voxel(int argc, char **argv)
+{
+    geo_bench B;
+    int rc = geo_bench_setup(&B, argc, argv, "voxel"), res, fill, r;
+    double times[64];
+    dump_set d;
+    if (rc >= 0) return rc;
+    memset(&d, 0, sizeof d);
+    if (B.dump) dump_mesh(&d, &B.m);
+    if (!B.json) printf("%-12s %-16s %10s %8s %12s %10s\n", "case", "mesh", "triangles", "threads", "median ms", "occupied");
+    for (res = 32; res <= 64; res *= 2)
+        for (fill = 0; fill < 2; fill++) {
+            sf_voxelize_options o;
+            sf_voxel_grid g;
+            char name[32];
+            size_t occ = 0;
+            memset(&o, 0, sizeof o);
+            o.res = res;
+            o.fill = fill;
+            for (r = 0; r <= B.repeat; r++) {
+                double t0 = now_seconds();
+                if (sf_voxelize_mesh(&B.ctx, &B.m, &o, &g) != SF_OK) return fail_ctx(&B.ctx);
+                if (r > 0) times[r - 1] = now_seconds() - t0;
+                if (r < B.repeat) sf_voxel_grid_free(&g);
+            }
+            occ = sf_voxel_count(&g);
+            snprintf(name, sizeof name, "%s@%d", fill ? "solid" : "surface", res);
+            if (B.json) printf("{\"bench\":\"voxel\",\"case\":\"%s\",\"mesh\":\"%s\",\"triangles\":%d,\"threads\":%d,\"median_ms\":%.4f,\"occupied\":%lu}\n",
+                               name, B.name, B.m.n_faces, B.threads, median_of(times, B.repeat) * 1e3, (unsigned long)occ);
+            else printf("%-12s %-16s %10d %8d %12.3f %10lu\n", name, B.name, B.m.n_faces, B.threads, median_of(times, B.repeat) * 1e3, (unsigned long)occ);
+            fflush(stdout);
+            if (B.dump) {
+                int shape[3];
+                float *v = (float *)malloc(sizeof(float) * (size_t)res * res * res);
+                static const char *names[4] = {"surface32", "solid32", "surface64", "solid64"};
+                shape[0] = shape[1] = shape[2] = res;
+                if (v) { sf_voxel_grid_to_floats(&g, v); dump_add(&d, names[(res == 64) * 2 + fill], v, (size_t)res * res * res, 3, shape); free(v); }
+            }
+            sf_voxel_grid_free(&g);
+        }
+    if (B.dump && !dump_write(&B, &d, "voxel.safetensors", NULL, 0)) return EXIT_FAILED;
+    geo_bench_release(&B);
+    return EXIT_OK;
+}
+
+/* A smooth random flow on the lattice: a few sines, amplitude ~ 2 voxels. */
+static void smooth_flow(sf_flow_field *f, uint64_t seed)
+{
+    sf_rng rng;
+    double a[3][3], ph[3];
+    int i, c, R = f->res;
+    sf_rng_seed(&rng, seed, 0);
+    for (c = 0; c < 3; c++) { ph[c] = 6.28 * sf_rng_uniform(&rng); for (i = 0; i < 3; i++) a[c][i] = 1 + 3 * sf_rng_uniform(&rng); }
+    for (i = 0; i < R * R * R; i++) {
+        double x = (i / (R * R)) / (double)R, y = (i / R % R) / (double)R, z = (i % R) / (double)R;
+        for (c = 0; c < 3; c++) f->v[3 * i + c] = (float)(2.0 / R * (f->cube.hi[0] - f->cube.lo[0]) * sin(a[c][0] * x + a[c][1] * y + a[c][2] * z + ph[c]));
+    }
+}
+
+static int bench_ffd(int argc, char **argv)
+{
+    geo_bench B;
+    int rc = geo_bench_setup(&B, argc, argv, "ffd"), r, b, n = 1000000, nfit = 20000, res = 32;
+    double times[64];
+    sf_cube cube;
+    sf_surface_sample *ss;
+    float *p, *q;
+    sf_rng rng;
+    dump_set d;
+    char lo[64], hi[64];
+    const char *meta[6];
+    if (rc >= 0) return rc;
+    memset(&d, 0, sizeof d);
+    ss = (sf_surface_sample *)malloc(sizeof *ss * (size_t)n);
+    p = (float *)malloc(sizeof(float) * 3 * (size_t)n);
+    q = (float *)malloc(sizeof(float) * 3 * (size_t)n);
+    if (!ss || !p || !q) { fprintf(stderr, "shapeflow: bench ffd: out of memory\n"); return EXIT_FAILED; }
+    sf_rng_seed(&rng, 42, 0);
+    if (sf_shape_cube(&B.ctx, B.m.positions, B.m.n_vertices, 0, &cube) != SF_OK ||
+        sf_mesh_sample_surface(&B.ctx, &B.m, n, &rng, ss) != SF_OK) return fail_ctx(&B.ctx);
+    for (r = 0; r < n; r++) memcpy(p + 3 * (size_t)r, ss[r].point, sizeof(float) * 3);
+    snprintf(lo, sizeof lo, "%.9g,%.9g,%.9g", cube.lo[0], cube.lo[1], cube.lo[2]);
+    snprintf(hi, sizeof hi, "%.9g,%.9g,%.9g", cube.hi[0], cube.hi[1], cube.hi[2]);
+    meta[0] = "lo"; meta[1] = lo; meta[2] = "hi"; meta[3] = hi; meta[4] = "basis"; meta[5] = "";
+    if (!B.json) printf("%-22s %10s %8s %12s %12s  %s\n", "case", "points", "threads", "median ms", "Mpoints/s", "");
+    for (b = 0; b < 2; b++) {
+        sf_flow_field f, g;
+        sf_ffd_fit_report rep;
+        char name[48];
+        double med;
+        int shp[4] = {res, res, res, 3}, sp[2] = {n, 3};
+        if (sf_flow_field_alloc(&B.ctx, &f, res, &cube, (sf_ffd_basis)b) != SF_OK) return fail_ctx(&B.ctx);
+        smooth_flow(&f, 7);
+        for (r = 0; r <= B.repeat; r++) {
+            double t0 = now_seconds();
+            if (sf_ffd_apply(&B.ctx, &f, p, n, q) != SF_OK) return fail_ctx(&B.ctx);
+            if (r > 0) times[r - 1] = now_seconds() - t0;
+        }
+        med = median_of(times, B.repeat);
+        snprintf(name, sizeof name, "apply-%s@%d", sf_ffd_basis_name(f.basis), res);
+        if (B.json) printf("{\"bench\":\"ffd\",\"case\":\"%s\",\"mesh\":\"%s\",\"points\":%d,\"threads\":%d,\"median_ms\":%.4f,\"mpoints_per_s\":%.2f}\n",
+                           name, B.name, n, B.threads, med * 1e3, n / med * 1e-6);
+        else printf("%-22s %10d %8d %12.3f %12.2f\n", name, n, B.threads, med * 1e3, n / med * 1e-6);
+        fflush(stdout);
+        /* fitting: 20k of the points and their deformed places; recovers the flow where touched */
+        if (sf_flow_field_alloc(&B.ctx, &g, res, &cube, (sf_ffd_basis)b) != SF_OK) return fail_ctx(&B.ctx);
+        for (r = 0; r <= B.repeat; r++) {
+            double t0 = now_seconds();
+            if (sf_ffd_fit(&B.ctx, &g, p, q, nfit, NULL, &rep) != SF_OK) return fail_ctx(&B.ctx);
+            if (r > 0) times[r - 1] = now_seconds() - t0;
+        }
+        med = median_of(times, B.repeat);
+        snprintf(name, sizeof name, "fit-%s@%d", sf_ffd_basis_name(f.basis), res);
+        if (B.json) printf("{\"bench\":\"ffd\",\"case\":\"%s\",\"mesh\":\"%s\",\"points\":%d,\"threads\":%d,\"median_ms\":%.4f,\"iterations\":%d,\"rms_residual\":%.3g,\"rms_displacement\":%.3g}\n",
+                           name, B.name, nfit, B.threads, med * 1e3, rep.iterations, rep.rms_residual, rep.rms_target);
+        else printf("%-22s %10d %8d %12.3f %12s  %d CG iterations, residual rms %.2e of %.2e\n", name, nfit, B.threads, med * 1e3, "",
+                    rep.iterations, rep.rms_residual, rep.rms_target);
+        fflush(stdout);
+        if (B.dump) {
+            char file[32];
+            dump_add(&d, "points", p, 3 * (size_t)n, 2, sp);
+            dump_add(&d, "flow", f.v, (size_t)res * res * res * 3, 4, shp);
+            dump_add(&d, "deformed", q, 3 * (size_t)n, 2, sp);
+            meta[5] = sf_ffd_basis_name(f.basis);
+            snprintf(file, sizeof file, "ffd_%s.safetensors", meta[5]);
+            if (!dump_write(&B, &d, file, meta, 3)) return EXIT_FAILED;
+        }
+        sf_flow_field_free(&f);
+        sf_flow_field_free(&g);
+    }
+    free(ss); free(p); free(q);
+    geo_bench_release(&B);
+    return EXIT_OK;
+}
+
+static int bench_scan(int argc, char **argv)
+{
+    geo_bench B;
+    int rc = geo_bench_setup(&B, argc, argv, "scan"), r, hits = 0;
+    double times[64], med;
+    sf_bvh bvh;
+    sf_cube cube;
+    sf_scan_options o;
+    sf_scan s;
+    if (rc >= 0) return rc;
+    if (!B.json) printf("%-14s %-16s %10s %8s %12s %12s %8s\n", "case", "mesh", "triangles", "threads", "median ms", "Mrays/s", "hits");
+    for (r = 0; r <= B.repeat; r++) {
+        double t0 = now_seconds();
+        if (sf_bvh_build(&B.ctx, &B.m, &bvh) != SF_OK) return fail_ctx(&B.ctx);
+        if (r > 0) times[r - 1] = now_seconds() - t0;
+        if (r < B.repeat) sf_bvh_free(&bvh);
+    }
+    med = median_of(times, B.repeat);
+    if (B.json) printf("{\"bench\":\"scan\",\"case\":\"bvh-build\",\"mesh\":\"%s\",\"triangles\":%d,\"threads\":%d,\"median_ms\":%.4f,\"nodes\":%d}\n",
+                       B.name, B.m.n_faces, B.threads, med * 1e3, bvh.n_nodes);
+    else printf("%-14s %-16s %10d %8d %12.3f %12s %8s\n", "bvh-build", B.name, B.m.n_faces, B.threads, med * 1e3, "", "");
+    memset(&o, 0, sizeof o);
+    if (sf_shape_cube(&B.ctx, B.m.positions, B.m.n_vertices, 0, &cube) != SF_OK) return fail_ctx(&B.ctx);
+    {
+        /* a fixed view from the front-right-above, the shape filling most of the image */
+        double rad = 0.5 * (cube.hi[0] - cube.lo[0]);
+        int k;
+        for (k = 0; k < 3; k++) o.camera.target[k] = 0.5f * (cube.lo[k] + cube.hi[k]);
+        o.camera.position[0] = o.camera.target[0] + (float)(1.2 * rad);
+        o.camera.position[1] = o.camera.target[1] + (float)(0.9 * rad);
+        o.camera.position[2] = o.camera.target[2] + (float)(2.0 * rad);
+    }
+    for (r = 0; r <= B.repeat; r++) {
+        double t0 = now_seconds();
+        if (sf_depth_scan(&B.ctx, &bvh, &B.m, &o, &s) != SF_OK) return fail_ctx(&B.ctx);
+        if (r > 0) times[r - 1] = now_seconds() - t0;
+        hits = s.n_points;
+        sf_scan_free(&s);
+    }
+    med = median_of(times, B.repeat);
+    if (B.json) printf("{\"bench\":\"scan\",\"case\":\"scan-640x480\",\"mesh\":\"%s\",\"triangles\":%d,\"threads\":%d,\"median_ms\":%.4f,\"mrays_per_s\":%.3f,\"hits\":%d}\n",
+                       B.name, B.m.n_faces, B.threads, med * 1e3, 640 * 480 / med * 1e-6, hits);
+    else printf("%-14s %-16s %10d %8d %12.3f %12.3f %8d\n", "scan-640x480", B.name, B.m.n_faces, B.threads, med * 1e3, 640 * 480 / med * 1e-6, hits);
+    sf_bvh_free(&bvh);
+    geo_bench_release(&B);
+    return EXIT_OK;
+}
+
 static int cmd_bench(int argc, char **argv)
 {
     int threads = 1, repeat = 7, json = 0, i, n_sizes = 4, s;
@@ -912,7 +1498,10 @@ static int cmd_bench(int argc, char **argv)
     if (strcmp(argv[1], "patches") == 0) return bench_patches(argc, argv);
     if (strcmp(argv[1], "feastconv") == 0) return bench_feastconv(argc, argv);
     if (strcmp(argv[1], "conv3d") == 0) return bench_conv3d(argc, argv);
-    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv, conv3d)", argv[1]);
+    if (strcmp(argv[1], "voxel") == 0) return bench_voxel(argc, argv);
+    if (strcmp(argv[1], "ffd") == 0) return bench_ffd(argc, argv);
+    if (strcmp(argv[1], "scan") == 0) return bench_scan(argc, argv);
+    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv, conv3d, voxel, ffd, scan)", argv[1]);
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--json") == 0) json = 1;
@@ -980,6 +1569,9 @@ static const char *main_help =
     "  geodesic MESH      geodesic distances from a vertex (Dijkstra over the edges)\n"
     "  patches MESH       the geodesic patch hierarchy (FPS + Voronoi cells), as PLY and JSON\n"
     "  ckpt info FILE     list the tensors and metadata of a safetensors checkpoint\n"
+    "  voxelize SHAPE     a mesh or point set as an R^3 voxel grid (surface or solid), binvox\n"
+    "  scan MESH          a simulated single-view depth scan (pinhole camera), as a PLY point set\n"
+    "  ffd apply|fit      deform a shape by a flow, or fit the flow between two shapes\n"
     "  flow info          the layers, shapes and parameter count of a deformation-flow network\n"
     "  bench matmul       time the library's matrix multiply\n"
     "  bench patches      time the patch hierarchy and the center distances\n"
@@ -999,5 +1591,8 @@ int main(int argc, char **argv)
     if (strcmp(argv[1], "patches") == 0) return cmd_patches(argc - 1, argv + 1);
     if (strcmp(argv[1], "bench") == 0) return cmd_bench(argc - 1, argv + 1);
     if (strcmp(argv[1], "flow") == 0) return cmd_flow(argc - 1, argv + 1);
+    if (strcmp(argv[1], "voxelize") == 0) return cmd_voxelize(argc - 1, argv + 1);
+    if (strcmp(argv[1], "scan") == 0) return cmd_scan(argc - 1, argv + 1);
+    if (strcmp(argv[1], "ffd") == 0) return cmd_ffd(argc - 1, argv + 1);
     return usage_error("unknown command '%s'", argv[1]);
 }
