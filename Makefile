@@ -11,7 +11,7 @@ BUILD   ?= build
 LIBS    = -lm -lpthread
 
 TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_flownet test_voxel test_ffd test_scan
-EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv 04_conv3d
+EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv 04_conv3d 05_ffd_bend
 # the kernel-heavy tests again on the other code paths: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
 VARIANTS = test_tensor_avx2 test_tensor_scalar test_feastconv_avx2 test_feastconv_scalar test_conv3d_avx2 test_conv3d_scalar
 
@@ -69,7 +69,7 @@ bench: $(BUILD)/shapeflow
 # libFuzzer over every parser (clang with its fuzzer runtime: libclang-rt-14-dev on Debian),
 # FUZZ_SECONDS each; any crash, leak, timeout or sanitizer report fails.
 FUZZ_SECONDS ?= 30
-FUZZERS = obj off ply xyz auto safetensors
+FUZZERS = obj off ply xyz auto safetensors binvox
 fuzz:
 	@mkdir -p build/fuzz
 	@n=0; for f in $(FUZZERS); do \

@@ -7973,12 +7973,34 @@ static int sf__tri_box_overlap(const double v[3][3], const double e[3][3], const
     return 1;
 }
 
-/* Voxelization tasks own slabs of x, so each voxel is written by one task only. */
+/* Voxelization runs in two passes: tasks over triangle ranges find each triangle's x voxel
+   range, then tasks that own slabs of x planes test the triangles reaching their slab, so each
+   voxel is written by one task only (and a set of voxels does not depend on the split). */
 typedef struct sf__vox_job {
     const sf_mesh *m;
     sf_voxel_grid *g;
-    int n_tasks;
+    int16_t *xr;                 /* (T, 2) first and last x voxel; first > last: outside */
+    int n_tasks, pass;
 } sf__vox_job;
+
+static void sf__vox_xrange_task(const sf__vox_job *J, int task)
+{
+    const sf_mesh *m = J->m;
+    int R = J->g->res, T = m->n_faces, f = (int)((int64_t)T * task / J->n_tasks), e = (int)((int64_t)T * (task + 1) / J->n_tasks);
+    double lo = J->g->cube.lo[0], h = ((double)J->g->cube.hi[0] - J->g->cube.lo[0]) / R;
+    for (; f < e; f++) {
+        const int32_t *t = m->faces + 3 * (size_t)f;
+        double a = ((double)m->positions[3 * (size_t)t[0]] - lo) / h, b = ((double)m->positions[3 * (size_t)t[1]] - lo) / h;
+        double c = ((double)m->positions[3 * (size_t)t[2]] - lo) / h;
+        double mn = a < b ? (a < c ? a : c) : (b < c ? b : c), mx = a > b ? (a > c ? a : c) : (b > c ? b : c);
+        int b0, b1;
+        if (mx < 0 || mn > R) { J->xr[2 * (size_t)f] = 1; J->xr[2 * (size_t)f + 1] = 0; continue; }
+        b0 = (int)ceil(mn) - 1;
+        b1 = (int)floor(mx);
+        J->xr[2 * (size_t)f] = (int16_t)(b0 < 0 ? 0 : b0);
+        J->xr[2 * (size_t)f + 1] = (int16_t)(b1 > R - 1 ? R - 1 : b1);
+    }
+}
 
 static void sf__vox_task(void *arg, int task)
 {
@@ -7988,6 +8010,7 @@ static void sf__vox_task(void *arg, int task)
     int R = g->res, f, k;
     int x0 = R * task / J->n_tasks, x1 = R * (task + 1) / J->n_tasks;
     double lo[3], h[3], hs[3];
+    if (J->pass == 0) { sf__vox_xrange_task(J, task); return; }
     for (k = 0; k < 3; k++) {
         lo[k] = g->cube.lo[k];
         h[k] = ((double)g->cube.hi[k] - g->cube.lo[k]) / R;
@@ -7997,6 +8020,7 @@ static void sf__vox_task(void *arg, int task)
         const int32_t *t = m->faces + 3 * (size_t)f;
         double p[3][3], e[3][3], nrm[3], v[3][3];
         int b0[3], b1[3], a, b, c, i, single = 1;
+        if (J->xr[2 * (size_t)f + 1] < x0 || J->xr[2 * (size_t)f] >= x1 || J->xr[2 * (size_t)f] > J->xr[2 * (size_t)f + 1]) continue;
         for (i = 0; i < 3; i++)
             for (k = 0; k < 3; k++) p[i][k] = ((double)m->positions[3 * (size_t)t[i] + k] - lo[k]) / h[k];
         /* the candidate voxels: the closed boxes meeting the triangle's bounding box */
@@ -8054,7 +8078,13 @@ SFDEF sf_result sf_voxelize_mesh(sf_context *ctx, const sf_mesh *m, const sf_vox
     if ((r = sf__vox_setup(ctx, "voxelize", m->positions, m->n_vertices, opts, &o, out)) != SF_OK) return r;
     J.m = m;
     J.g = out;
+    /* the x ranges live in the context's scratch: no page faults when called again */
+    J.xr = (int16_t *)sf__scratch(ctx, (size_t)m->n_faces + 1);
+    if (!J.xr) { sf_voxel_grid_free(out); return SF_ERR_NOMEM; }
     J.n_tasks = ctx->parallel_for ? (o.res < 16 ? o.res : 16) : 1;
+    J.pass = 0;
+    sf_parallel_run(ctx, J.n_tasks, sf__vox_task, &J);
+    J.pass = 1;
     sf_parallel_run(ctx, J.n_tasks, sf__vox_task, &J);
     if (o.fill) return sf_voxel_fill(ctx, out);
     return SF_OK;
@@ -8067,7 +8097,7 @@ SFDEF sf_result sf_voxel_fill(sf_context *ctx, sf_voxel_grid *g)
     int32_t *queue;
     unsigned char *occ = g->occ;
     if (!occ || R < 1) return sf_error(ctx, SF_ERR_INVALID, "voxel fill: empty grid");
-    queue = (int32_t *)sf__alloc(ctx, n, sizeof(int32_t));
+    queue = (int32_t *)sf__scratch(ctx, n);   /* reused across calls: no page faults */
     if (!queue) return SF_ERR_NOMEM;
     /* 2 marks "outside": every empty border voxel, then whatever empty voxel they reach */
     for (i = 0; i < n; i++) {
@@ -8089,7 +8119,6 @@ SFDEF sf_result sf_voxel_fill(sf_context *ctx, sf_voxel_grid *g)
         }
     }
     for (i = 0; i < n; i++) occ[i] = occ[i] != 2;
-    SF_FREE(queue);
     return SF_OK;
 }
 

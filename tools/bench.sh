@@ -6,6 +6,8 @@
 #            of the two in the ratio column, 1 and 2 threads
 #   conv3d:  shapeflow vs PyTorch's conv3d / conv_transpose3d (oneDNN) on the flow networks'
 #            layers and whole training steps, each PyTorch form in its own column
+#   voxel, ffd, scan: shapeflow, with voxelization and FFD checked against (and timed next to)
+#            an independent NumPy implementation
 build=$1
 out=$(mktemp); trap 'rm -f "$out"' EXIT
 # the peers get the same malloc settings the shapeflow benchmarks set for themselves
@@ -59,6 +61,23 @@ for t in 1 2; do
     OMP_NUM_THREADS=$t /usr/bin/python3 tools/bench_conv3d_torch.py --threads $t | tee -a "$out"
   fi
 done
+
+# voxel, ffd, scan: the geometric half of the flow system on a 100,352-triangle shape built by
+# the benchmark; NumPy (an independent implementation) checks the voxels and FFD results and
+# is timed on the same work, single-threaded
+dump="$build/geometry_dump"; mkdir -p "$dump"
+for t in 1 2; do
+  d=""; [ $t = 1 ] && d="--dump $dump"
+  "$build/shapeflow" bench voxel --threads $t --json $d | tee -a "$out"
+  "$build/shapeflow" bench ffd --threads $t --json $d | tee -a "$out"
+  "$build/shapeflow" bench scan --threads $t --json | tee -a "$out"
+done
+if /usr/bin/python3 -c "import numpy, scipy" 2>/dev/null; then
+  OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 /usr/bin/python3 tools/check_geometry_numpy.py "$dump" | tee -a "$out" ||
+    echo "FAIL: shapeflow's voxels or FFD differ from NumPy's (see the lines above)"
+else
+  echo "(NumPy/SciPy not found: apt-get install python3-scipy for the check and the peer column)"
+fi
 
 echo
 awk -F'[:,"]+' '

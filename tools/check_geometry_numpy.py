@@ -135,7 +135,7 @@ def main():
             ours = vox[f"{kind}{R}"] > 0.5
             diff = int((ours != ref).sum())
             failed |= diff > 0
-            print(json.dumps({"bench": "voxel-numpy", "case": f"{kind}@{R}", "triangles": len(faces), "median_ms": round(t, 2),
+            print(json.dumps({"bench": "voxel", "peer": "numpy", "case": f"{kind}@{R}", "threads": 1, "triangles": len(faces), "median_ms": round(t, 2),
                               "occupied": int(ref.sum()), "voxels_differing": diff}, separators=(",", ":")))
     for kind in ("bspline", "bernstein"):
         t, meta = load_safetensors(f"{d}/ffd_{kind}.safetensors")
@@ -145,7 +145,7 @@ def main():
         err = float(np.abs(ref - t["deformed"]).max())
         scale = float(np.abs(ref - t["points"]).max())
         failed |= not err <= 1e-5 * max(1.0, float(np.abs(t["points"]).max()))   # float32 sums of 64 terms
-        print(json.dumps({"bench": "ffd-numpy", "case": f"apply-{kind}@{t['flow'].shape[0]}", "points": len(ref), "median_ms": round(ms, 2),
+        print(json.dumps({"bench": "ffd", "peer": "numpy", "case": f"apply-{kind}@{t['flow'].shape[0]}", "threads": 1, "points": len(ref), "median_ms": round(ms, 2),
                           "mpoints_per_s": round(len(ref) / ms * 1e-3, 3), "max_abs_diff": err, "max_displacement": scale},
                          separators=(",", ":")))
     sys.exit(1 if failed else 0)

@@ -1,4 +1,5 @@
-/* libFuzzer target: the safetensors reader (header JSON, offsets, dtypes) and checkpoint load. */
+/* libFuzzer target: the safetensors reader (header JSON, offsets, dtypes), checkpoint load and
+   flow files (tensor "flow", metadata lo / hi / basis). */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../../shapeflow.h"
 
@@ -22,6 +23,17 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         sf_params_add(&ctx, &ps, "weight", 2, shape);
         sf_checkpoint_load_memory(&ctx, data, size, &ps, NULL);
         sf_params_free(&ps);
+    }
+    {
+        /* as a flow file: a loaded flow must deform points without trouble */
+        sf_flow_field f;
+        if (sf_flow_field_load_memory(&ctx, data, size, "fuzz", &f) == SF_OK) {
+            float p[9] = {0, 0, 0, 1, 1, 1, -1e30f, 5, 1e30f}, q[9];
+            int k;
+            for (k = 0; k < 3; k++) p[k] = 0.5f * (f.cube.lo[k] + f.cube.hi[k]);
+            if (sf_ffd_apply(&ctx, &f, p, 3, q) != SF_OK) __builtin_trap();
+            sf_flow_field_free(&f);
+        }
     }
     sf_context_release(&ctx);
     return 0;
