@@ -54,8 +54,16 @@
    SECTIONS (search for the banner "=== name ===")
      base (results, allocation, RNG, threads) -> tensor & autograd -> layers (linear and
      activations; conv3d, pooling, un-pooling, batchnorm; FeaStConv and patch pooling) ->
-     optimizers & checkpoints -> mesh -> geodesics & patches -> flow networks. Later modules
-     (voxels/FFD, matching networks, training, visualization) follow in the order of SPEC.md.
+     optimizers & checkpoints -> mesh -> geodesics & patches -> voxels, FFD, flow fitting, ray
+     casting, marching cubes -> flow networks. Later modules (matching networks, training,
+     visualization) follow in the order of SPEC.md.
+
+   VOXELS AND FREE-FORM DEFORMATION
+     sf_voxelize_options vo = {0}; vo.res = 32; vo.fill = 1;
+     sf_voxel_grid g; sf_voxelize_mesh(&ctx, &mesh, &vo, &g);   // g.cube: the shape cube
+     sf_flow_field f; sf_flow_field_alloc(&ctx, &f, 32, &g.cube, SF_FFD_BSPLINE);
+     sf_ffd_fit(&ctx, &f, rest_points, deformed_points, n, NULL, &report);   // Eq. 2
+     sf_ffd_apply_mesh(&ctx, &f, &other_mesh);                  // deform any shape in the cube
 
    A FLOW NETWORK
      sf_flownet net; sf_flownet_output out;
@@ -8889,6 +8897,7 @@ SFDEF void sf_sp_lattice_free(sf_sp_lattice *lat)
 /* --- ray casting ------------------------------------------------------------------------------ */
 #define SF__BVH_BINS 16
 #define SF__BVH_LEAF 4
+#define SF__BVH_STACK 128   /* below depth 48 SAH splits, then splits by count: depth < 48 + 28 */
 
 typedef struct sf__bvh_bin { float lo[3], hi[3]; int count; } sf__bvh_bin;
 
@@ -8918,7 +8927,7 @@ typedef struct sf__bvh_item { float lo[3], hi[3], c[3]; int32_t face; } sf__bvh_
 SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
 {
     sf__bvh_item *it = NULL;
-    int32_t *stack = NULL;
+    int32_t *stack = NULL;     /* (node, depth) pairs */
     int T, f, k, sp = 0;
     sf_result r;
     memset(out, 0, sizeof *out);
@@ -8926,7 +8935,7 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
     if ((r = sf_mesh_validate(ctx, m)) != SF_OK) return r;
     T = m->n_faces;
     it = (sf__bvh_item *)sf__alloc(ctx, (size_t)T, sizeof(sf__bvh_item));
-    stack = (int32_t *)sf__alloc(ctx, 128, sizeof(int32_t));
+    stack = (int32_t *)sf__alloc(ctx, 2 * SF__BVH_STACK, sizeof(int32_t));
     out->nodes = (sf_bvh_node *)sf__alloc(ctx, 2 * (size_t)T, sizeof(sf_bvh_node));
     out->tri = (float *)sf__alloc(ctx, (size_t)T, 9 * sizeof(float));
     out->face = (int32_t *)sf__alloc(ctx, (size_t)T, sizeof(int32_t));
@@ -8942,9 +8951,10 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
     out->n_nodes = 1;
     out->nodes[0].first = 0;
     out->nodes[0].count = T;
-    stack[sp++] = 0;
+    stack[0] = 0; stack[1] = 0; sp = 1;
     while (sp > 0) {
-        sf_bvh_node *nd = &out->nodes[stack[--sp]];
+        int depth = stack[2 * (sp - 1) + 1];
+        sf_bvh_node *nd = &out->nodes[stack[2 * --sp]];
         sf__bvh_bin bins[3][SF__BVH_BINS];
         float clo[3], chi[3], scale[3], best_cost = FLT_MAX;
         int first = nd->first, count = nd->count, i, b, best_axis = -1, best_split = 0, mid;
@@ -8991,6 +9001,7 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
                 if (cost < best_cost) { best_cost = cost; best_axis = k; best_split = b; }
             }
         }
+        if (depth >= SF__BVH_STACK / 2 - 16) best_axis = -1;   /* deep: split by count, bounding the depth */
         if (best_axis >= 0) {
             int a = first, z = first + count - 1;
             while (a <= z) {
@@ -9004,15 +9015,15 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
             mid = first + count / 2;      /* all centroids equal: split by count */
         }
         if (mid == first || mid == first + count) mid = first + count / 2;
-        if (sp + 2 > 128) { r = sf_error(ctx, SF_ERR_UNSUPPORTED, "bvh: tree too deep"); goto fail; }
+        if (sp + 2 > SF__BVH_STACK) { r = sf_error(ctx, SF_ERR_UNSUPPORTED, "bvh: tree too deep"); goto fail; }
         nd->first = out->n_nodes;
         nd->count = 0;
         out->nodes[out->n_nodes].first = first;
         out->nodes[out->n_nodes].count = mid - first;
         out->nodes[out->n_nodes + 1].first = mid;
         out->nodes[out->n_nodes + 1].count = first + count - mid;
-        stack[sp++] = out->n_nodes + 1;
-        stack[sp++] = out->n_nodes;
+        stack[2 * sp] = out->n_nodes + 1; stack[2 * sp + 1] = depth + 1; sp++;
+        stack[2 * sp] = out->n_nodes; stack[2 * sp + 1] = depth + 1; sp++;
         out->n_nodes += 2;
     }
     for (f = 0; f < T; f++) {
@@ -9075,7 +9086,7 @@ static float sf__ray_box(const float *lo, const float *hi, const float *o, const
 
 SFDEF int sf_bvh_raycast(const sf_bvh *b, const float origin[3], const float dir[3], float t_max, sf_ray_hit *hit)
 {
-    int32_t stack[64];
+    int32_t stack[SF__BVH_STACK];
     int sp = 0, found = -1, k;
     float inv[3], best = t_max, bu = 0, bv = 0;
     if (!b || b->n_nodes < 1) return 0;
@@ -9096,7 +9107,7 @@ SFDEF int sf_bvh_raycast(const sf_bvh *b, const float origin[3], const float dir
         } else {
             const sf_bvh_node *c0 = &b->nodes[nd->first], *c1 = c0 + 1;
             float d0 = sf__ray_box(c0->lo, c0->hi, origin, inv, best), d1 = sf__ray_box(c1->lo, c1->hi, origin, inv, best);
-            if (sp + 2 > 64) return 0;   /* cannot happen with a tree built here (depth < 64) */
+            if (sp + 2 > SF__BVH_STACK) return 0;   /* cannot happen: the build bounds the depth */
             /* push the far child first so the near one is searched first */
             if (d0 <= d1) {
                 if (d1 != FLT_MAX) stack[sp++] = nd->first + 1;

@@ -57,12 +57,23 @@ static void test_weights(void)
     sf_context_release(&ctx);
 }
 
+/* Whether the whole 4^3 stencil of x lies in the lattice of [-1, 1]^3 with spacing h. */
+static int stencil_inside(const float *x, double h, int R)
+{
+    int k;
+    for (k = 0; k < 3; k++) {
+        double s = (x[k] + 1) / h - 0.5;
+        if (s < 1 || s >= R - 2) return 0;
+    }
+    return 1;
+}
+
 static void test_identity_constant_linear(void)
 {
     sf_context ctx = {0};
     sf_flow_field f;
     sf_rng rng;
-    int b, i, a, c, k, R = 10;
+    int b, i, a, c, R = 10;
     float p[3000], q[3000];
     sf_rng_seed(&rng, 2, 0);
     random_points(p, 1000, &rng, -1.2f, 1.2f);       /* some outside the cube too */
@@ -75,12 +86,7 @@ static void test_identity_constant_linear(void)
         CHECK(sf_ffd_apply(&ctx, &f, p, 1000, q) == SF_OK);
         for (i = 0; i < 1000; i++) {
             const float *x = p + 3 * i;
-            int inside = 1;
-            for (k = 0; k < 3; k++) {
-                double s = (x[k] + 1) / h - 0.5;
-                if (s < 1 || s >= R - 2) inside = 0;  /* the whole 4^3 stencil in range */
-            }
-            if (!inside) continue;
+            if (!stencil_inside(x, h, R)) continue;
             worst_c = fmax(worst_c, fabs(q[3 * i] - x[0] - 0.1));
             worst_c = fmax(worst_c, fabs(q[3 * i + 1] - x[1] + 0.2));
             worst_c = fmax(worst_c, fabs(q[3 * i + 2] - x[2] - 0.3));
@@ -97,12 +103,7 @@ static void test_identity_constant_linear(void)
         CHECK(sf_ffd_apply(&ctx, &f, p, 1000, q) == SF_OK);
         for (i = 0; i < 1000; i++) {
             const float *x = p + 3 * i;
-            int inside = 1;
-            for (k = 0; k < 3; k++) {
-                double s = (x[k] + 1) / h - 0.5;
-                if (s < 1 || s >= R - 2) inside = 0;
-            }
-            if (!inside) continue;
+            if (!stencil_inside(x, h, R)) continue;
             worst_l = fmax(worst_l, fabs(q[3 * i] - x[0] - (0.1 * x[0] - 0.05 * x[2])));
             worst_l = fmax(worst_l, fabs(q[3 * i + 1] - x[1] - 0.2 * x[1]));
             worst_l = fmax(worst_l, fabs(q[3 * i + 2] - x[2] - (0.03 * x[0] + 0.07 * x[1])));
@@ -248,6 +249,19 @@ static void test_fit(void)
         CHECK(sft_max_diff(f.v, g.v, 8 * 8 * 8 * 3) < 1e-4);
         sf_flow_field_free(&f);
         sf_flow_field_free(&g);
+    }
+    /* 1 vs 2 threads: the same bits (splats by slabs, in a fixed point order) */
+    {
+        sf_context serial = {0};
+        smooth_deformation(p, q, n);
+        CHECK(sf_flow_field_alloc(&ctx, &f, R, &unit_cube, SF_FFD_BSPLINE) == SF_OK);
+        CHECK(sf_flow_field_alloc(&serial, &g, R, &unit_cube, SF_FFD_BSPLINE) == SF_OK);
+        CHECK(sf_ffd_fit(&ctx, &f, p, q, n, NULL, NULL) == SF_OK);
+        CHECK(sf_ffd_fit(&serial, &g, p, q, n, NULL, NULL) == SF_OK);
+        CHECK(memcmp(f.v, g.v, sizeof(float) * 3 * R * R * R) == 0);
+        sf_flow_field_free(&f);
+        sf_flow_field_free(&g);
+        sf_context_release(&serial);
     }
     CHECK(sf_flow_field_alloc(&ctx, &f, 8, &unit_cube, SF_FFD_BSPLINE) == SF_OK);
     p[4] = NAN;

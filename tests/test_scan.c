@@ -53,6 +53,21 @@ static void test_bvh_vs_brute_force(void)
     }
     CHECK(mismatch == 0);
     CHECK(hits > 500);
+    sf_bvh_free(&bvh);
+    /* 200 copies of one triangle: all centroids equal (split by count); equal t goes to face 0 */
+    {
+        sf_mesh same;
+        float o[3] = {0.2f, 0.2f, 1}, d[3] = {0, 0, -1};
+        sf_ray_hit h;
+        CHECK(sf_mesh_alloc(&ctx, &same, 3, 200, 0, 0) == SF_OK);
+        same.positions[3] = 1; same.positions[7] = 1;
+        for (i = 0; i < 200; i++) { same.faces[3 * i] = 0; same.faces[3 * i + 1] = 1; same.faces[3 * i + 2] = 2; }
+        CHECK(sf_bvh_build(&ctx, &same, &bvh) == SF_OK);
+        CHECK(sf_bvh_raycast(&bvh, o, d, FLT_MAX, &h) == 1 && h.face == 0 && h.t == 1);
+        CHECK_NEAR(h.bary[1], 0.2, 1e-6);
+        CHECK(sf_bvh_raycast(&bvh, o, d, 0.5f, &h) == 0);      /* beyond t_max */
+        sf_mesh_free(&same);
+    }
     printf("  3000 random rays, %d hits, BVH = brute force on every one\n", hits);
     sf_bvh_free(&bvh);
     sf_mesh_free(&m);
