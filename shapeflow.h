@@ -846,8 +846,9 @@ SFDEF sf_result sf_ffd_apply_mesh(sf_context *ctx, const sf_flow_field *f, sf_me
    displacements around each vertex. lambda = damping x the mean diagonal of W'W, so it does not
    depend on the number of points: it keeps vertices that only a few points touch at their edge
    from taking huge values, at a relative bias of about `damping` elsewhere. At the default
-   tolerance the points' residual is within about 20% of the exact minimizer's (a smooth flow
-   on a real mesh, 20k points at 32^3: 25 iterations). */
+   tolerance the points' residual came within 20% of a fully converged solve's (a smooth flow
+   on a real mesh, 20k points at 32^3: 25 iterations instead of 900); pass a smaller tolerance
+   to go further. */
 typedef struct sf_ffd_fit_options {
     double damping;              /* 0: 1e-4; negative: none */
     int max_iterations;          /* 0: 2000 */
