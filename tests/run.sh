@@ -24,6 +24,13 @@ if [ "$mode" = test ] && [ -z "$runner" ]; then
   done
   rm -f "$tu"
 fi
+if [ "$mode" = test ] && [ -z "$runner" ] && [ -x "$build/shapeflow" ]; then
+  echo "== cli"
+  sh tests/test_cli.sh "$build" > "$log" 2>&1
+  cat "$log"
+  p=$(grep -c '^PASS ' "$log"); f=$(grep -c '^FAIL ' "$log")
+  passed=$((passed + p)); failed=$((failed + f))
+fi
 if [ "$mode" = test ]; then
   for t in $tests; do
     echo "== $t"
