@@ -3335,6 +3335,7 @@ typedef struct sf__dconv {
     const int *vsh;              /* dW: voxel offsets in xp of the current block */
     size_t v0;                   /* dW: the block's first voxel */
     int kc, n_groups, n_tasks, vpl, pack_tasks;
+    int pw, tr;                  /* panel width (32 or 64) and tile rows (14 or 6) of the kernel */
 } sf__dconv;
 
 static void sf__dconv_kernel(int kc, const float *const *rp, const int *sh, const float *b, float *tile)
@@ -3345,6 +3346,39 @@ static void sf__dconv_kernel(int kc, const float *const *rp, const int *sh, cons
 #define SF__AT_SHIFT(i) r##i[sh[k]]
     SF__K_TILE(SF__AT_SHIFT, (void)0)
 #undef SF__AT_SHIFT
+}
+
+/* The same product as 6 rows x 64 columns: for 64 or more output channels. Half the row
+   pointers of the 14 x 32 tile (which has more than the 16 general registers hold, so four
+   are reloaded from the stack at every k) and 6 broadcasts per 24 FMAs instead of 14 per 28. */
+#define SF__K6_DECL(i) __m512 d##i##0 = _mm512_setzero_ps(), d##i##1 = d##i##0, d##i##2 = d##i##0, d##i##3 = d##i##0;
+#define SF__K6_STEP(i) { __m512 ai = _mm512_set1_ps(r##i[s]); d##i##0 = _mm512_fmadd_ps(ai, b0, d##i##0); \
+                         d##i##1 = _mm512_fmadd_ps(ai, b1, d##i##1); d##i##2 = _mm512_fmadd_ps(ai, b2, d##i##2); \
+                         d##i##3 = _mm512_fmadd_ps(ai, b3, d##i##3); }
+#define SF__K6_STORE(i) { _mm512_storeu_ps(tile + (i) * 64, d##i##0); _mm512_storeu_ps(tile + (i) * 64 + 16, d##i##1); \
+                          _mm512_storeu_ps(tile + (i) * 64 + 32, d##i##2); _mm512_storeu_ps(tile + (i) * 64 + 48, d##i##3); }
+static void sf__dconv_kernel64(int kc, const float *const *rp, const int *sh, const float *b, float *tile)
+{
+    const float *r0 = rp[0], *r1 = rp[1], *r2 = rp[2], *r3 = rp[3], *r4 = rp[4], *r5 = rp[5];
+    int k;
+    SF__K6_DECL(0) SF__K6_DECL(1) SF__K6_DECL(2) SF__K6_DECL(3) SF__K6_DECL(4) SF__K6_DECL(5)
+    for (k = 0; k < kc; k++) {
+        __m512 b0 = _mm512_loadu_ps(b), b1 = _mm512_loadu_ps(b + 16), b2 = _mm512_loadu_ps(b + 32), b3 = _mm512_loadu_ps(b + 48);
+        int s = sh[k];
+        SF__K6_STEP(0) SF__K6_STEP(1) SF__K6_STEP(2) SF__K6_STEP(3) SF__K6_STEP(4) SF__K6_STEP(5)
+        b += 64;
+    }
+    SF__K6_STORE(0) SF__K6_STORE(1) SF__K6_STORE(2) SF__K6_STORE(3) SF__K6_STORE(4) SF__K6_STORE(5)
+}
+#undef SF__K6_DECL
+#undef SF__K6_STEP
+#undef SF__K6_STORE
+
+/* One tile of either shape. */
+static void sf__dconv_tile(const sf__dconv *dc, int kc, const float *const *rp, const int *sh, const float *b, float *tile)
+{
+    if (dc->pw == 64) sf__dconv_kernel64(kc, rp, sh, b, tile);
+    else sf__dconv_kernel(kc, rp, sh, b, tile);
 }
 
 /* Voxel v of the (N, q) grid: its offset in xp and in y (channel 0). */
@@ -3359,35 +3393,35 @@ static void sf__dconv_voxel(const sf__dconv *dc, size_t v, size_t *xo, size_t *y
           qw * dc->step + (size_t)dc->r[2];
 }
 
-/* forward / dx, 14 voxels x 32 output channels per tile */
+/* forward / dx, tr voxels x pw output channels per tile (14 x 32 or 6 x 64) */
 static void sf__dconv_task(void *arg, int task)
 {
     const sf__dconv *dc = (const sf__dconv *)arg;
     int g0 = (int)((long long)dc->n_groups * task / dc->n_tasks), g1 = (int)((long long)dc->n_groups * (task + 1) / dc->n_tasks);
     size_t total = (size_t)dc->n * dc->q_vol;
-    int g, kb, p, i, j;
-    float tile[14 * 32];
+    int g, kb, p, i, j, tr = dc->tr, pw = dc->pw;
+    float tile[14 * 32];          /* holds either tile (448 or 384 values) */
     for (kb = 0; kb < dc->rows; kb += SF__KC) {
         int kc = dc->rows - kb < SF__KC ? dc->rows - kb : SF__KC, first = kb == 0;
         for (g = g0; g < g1; g++) {
             const float *rp[14];
             size_t yi[14], xo;
             int h = 0;
-            for (i = 0; i < 14; i++) {
-                size_t v = (size_t)g * 14 + (size_t)i;
+            for (i = 0; i < tr; i++) {
+                size_t v = (size_t)g * tr + (size_t)i;
                 if (v >= total) { rp[i] = rp[0]; continue; }   /* the last group repeats a voxel, discarded */
                 sf__dconv_voxel(dc, v, &xo, &yi[i]);
                 rp[i] = dc->xp + xo;
                 h++;
             }
             for (p = 0; p < dc->n_panels; p++) {
-                int c0 = p * 32, w = dc->cout - c0 < 32 ? dc->cout - c0 : 32;
-                sf__dconv_kernel(kc, rp, dc->shift + kb, dc->bpack + ((size_t)p * dc->rows + (size_t)kb) * 32, tile);
+                int c0 = p * pw, w = dc->cout - c0 < pw ? dc->cout - c0 : pw;
+                sf__dconv_tile(dc, kc, rp, dc->shift + kb, dc->bpack + ((size_t)p * dc->rows + (size_t)kb) * (size_t)pw, tile);
                 for (j = 0; j < w; j++) {
                     float *yc = dc->y + (size_t)(c0 + j) * dc->out_vol;
                     const float *tc = tile + j;
-                    if (!first || dc->accumulate) for (i = 0; i < h; i++) yc[yi[i]] += tc[i * 32];
-                    else for (i = 0; i < h; i++) yc[yi[i]] = tc[i * 32];
+                    if (!first || dc->accumulate) for (i = 0; i < h; i++) yc[yi[i]] += tc[i * pw];
+                    else for (i = 0; i < h; i++) yc[yi[i]] = tc[i * pw];
                 }
             }
         }
@@ -3474,28 +3508,29 @@ static void sf__dconv_dw_pack_task(void *arg, int task)
     for (v = a; v < b; v++) {
         sf__dconv_voxel(dc, dc->v0 + v, &xo, &yo);
         ((int *)dc->vsh)[v] = (int)xo;
-        for (j = 0; j < dc->n_panels * 32; j++)
-            dc->bpack[((size_t)(j / 32) * dc->kc + v) * 32 + (size_t)(j % 32)] = j < dc->cout ? dc->g[yo + (size_t)j * dc->out_vol] : 0.0f;
+        for (j = 0; j < dc->n_panels * dc->pw; j++)
+            dc->bpack[((size_t)(j / dc->pw) * dc->kc + v) * (size_t)dc->pw + (size_t)(j % dc->pw)] = j < dc->cout ? dc->g[yo + (size_t)j * dc->out_vol] : 0.0f;
     }
 }
 
-/* dW, 14 rows of W x 32 output channels per tile, k over the voxels of one block */
+/* dW, tr rows of W x pw output channels per tile, k over the voxels of one block */
 static void sf__dconv_dw_task(void *arg, int task)
 {
     const sf__dconv *dc = (const sf__dconv *)arg;
-    int n_rg = (dc->rows + 13) / 14, g0 = (int)((long long)n_rg * task / dc->n_tasks), g1 = (int)((long long)n_rg * (task + 1) / dc->n_tasks);
+    int tr = dc->tr, pw = dc->pw;
+    int n_rg = (dc->rows + tr - 1) / tr, g0 = (int)((long long)n_rg * task / dc->n_tasks), g1 = (int)((long long)n_rg * (task + 1) / dc->n_tasks);
     int g, p, i, j;
     float tile[14 * 32];
     for (g = g0; g < g1; g++) {
         const float *rp[14];
-        int h = dc->rows - g * 14 < 14 ? dc->rows - g * 14 : 14;
-        for (i = 0; i < 14; i++) rp[i] = dc->xp + dc->shift[g * 14 + (i < h ? i : 0)];
+        int h = dc->rows - g * tr < tr ? dc->rows - g * tr : tr;
+        for (i = 0; i < tr; i++) rp[i] = dc->xp + dc->shift[g * tr + (i < h ? i : 0)];
         for (p = 0; p < dc->n_panels; p++) {
-            int c0 = p * 32, w = dc->cout - c0 < 32 ? dc->cout - c0 : 32;
-            sf__dconv_kernel(dc->kc, rp, dc->vsh, dc->bpack + (size_t)p * dc->kc * 32, tile);
+            int c0 = p * pw, w = dc->cout - c0 < pw ? dc->cout - c0 : pw;
+            sf__dconv_tile(dc, dc->kc, rp, dc->vsh, dc->bpack + (size_t)p * dc->kc * (size_t)pw, tile);
             for (i = 0; i < h; i++) {
-                float *d = dc->dw + (size_t)dc->woff[g * 14 + i] + (size_t)c0 * dc->w_stride;
-                for (j = 0; j < w; j++) d[(size_t)j * dc->w_stride] += tile[i * 32 + j];
+                float *d = dc->dw + (size_t)dc->woff[g * tr + i] + (size_t)c0 * dc->w_stride;
+                for (j = 0; j < w; j++) d[(size_t)j * dc->w_stride] += tile[i * pw + j];
             }
         }
     }
@@ -3651,25 +3686,41 @@ typedef struct sf__dconv_wpack {
     int transposed, n_tasks;
 } sf__dconv_wpack;
 
+/* The tile for dc->cout output channels: 6 x 64 when they come in 64s, else 14 x 32. */
+static void sf__dconv_shape(sf__dconv *dc)
+{
+    dc->pw = dc->cout % 64 == 0 ? 64 : 32;
+    dc->tr = dc->pw == 64 ? 6 : 14;
+    dc->n_panels = (dc->cout + dc->pw - 1) / dc->pw;
+}
+
 static void sf__dconv_wpack_task(void *arg, int task)
 {
     const sf__dconv_wpack *wp = (const sf__dconv_wpack *)arg;
     const sf__dconv *dc = wp->dc;
-    size_t kk = (size_t)wp->cv->k * wp->cv->k * wp->cv->k;
-    int r0 = (int)((long long)dc->rows * task / wp->n_tasks), r1 = (int)((long long)dc->rows * (task + 1) / wp->n_tasks), row, p, j;
-    for (row = r0; row < r1; row++) {
-        int ci = row / wp->cl->taps;
-        size_t tap = (size_t)dc->woff[row] - (size_t)ci * kk;
-        for (p = 0; p < dc->n_panels; p++) {
-            float *b = dc->bpack + ((size_t)p * dc->rows + (size_t)row) * 32;
-            for (j = 0; j < 32; j++) {
-                int co = p * 32 + j;
-                /* forward: b(row = (ci, tap), co) = W[co, ci, tap]; dx: the rows run over W's
-                   output channels and the columns over its inputs */
-                b[j] = co >= dc->cout ? 0.0f : wp->transposed ? wp->w[((size_t)ci * wp->cv->cin + (size_t)co) * kk + tap]
-                                                             : wp->w[((size_t)co * wp->cv->cin + (size_t)ci) * kk + tap];
-            }
+    size_t kk = (size_t)wp->cv->k * wp->cv->k * wp->cv->k, rbase[64];
+    /* forward: b(row = (ci, tap), co) = W[co, ci, tap]; dx: the rows run over W's output
+       channels and the columns over its inputs. Either way W[rbase[row] + co * cstride]. */
+    size_t cstride = wp->transposed ? kk : (size_t)wp->cv->cin * kk;
+    int r0 = (int)((long long)dc->rows * task / wp->n_tasks), r1 = (int)((long long)dc->rows * (task + 1) / wp->n_tasks);
+    int rb, row, p, j, pw = dc->pw;
+    /* a blocked transpose, 64 rows at a time: the reads of W run along its taps and the writes
+       stay in a 16 KB block of the panel (row by row over all columns, the reads would jump by
+       a whole filter each) */
+    for (rb = r0; rb < r1; rb += 64) {
+        int re = rb + 64 < r1 ? rb + 64 : r1;
+        for (row = rb; row < re; row++) {
+            size_t ci = (size_t)(row / wp->cl->taps), tap = (size_t)dc->woff[row] - ci * kk;
+            rbase[row - rb] = wp->transposed ? ci * (size_t)wp->cv->cin * kk + tap : (size_t)dc->woff[row];
         }
+        for (p = 0; p < dc->n_panels; p++)
+            for (j = 0; j < pw; j++) {
+                int co = p * pw + j;
+                float *b = dc->bpack + ((size_t)p * dc->rows + (size_t)rb) * (size_t)pw + (size_t)j;
+                const float *wc = wp->w + (size_t)co * cstride;
+                if (co >= dc->cout) { for (row = rb; row < re; row++, b += pw) *b = 0.0f; continue; }
+                for (row = rb; row < re; row++, b += pw) *b = wc[rbase[row - rb]];
+            }
     }
 }
 
@@ -3710,8 +3761,8 @@ static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *c
         }
         return 1;
     }
-    dc.n_panels = (dc.cout + 31) / 32;
-    dc.bpack = (float *)sf__talloc(t, (size_t)dc.n_panels * (dc.rows ? dc.rows : 1) * 32, sizeof(float));
+    sf__dconv_shape(&dc);
+    dc.bpack = (float *)sf__talloc(t, (size_t)dc.n_panels * (dc.rows ? dc.rows : 1) * (size_t)dc.pw, sizeof(float));
     if (!dc.bpack) return 0;
     {
         sf__dconv_wpack wp;
@@ -3719,7 +3770,7 @@ static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *c
         wp.n_tasks = t->ctx->parallel_for && dc.rows >= 256 ? 16 : 1;
         sf_parallel_run(t->ctx, wp.n_tasks, sf__dconv_wpack_task, &wp);
     }
-    dc.n_groups = (int)(((size_t)cv->n * cv->q_vol + 13) / 14);
+    dc.n_groups = (int)(((size_t)cv->n * cv->q_vol + (size_t)dc.tr - 1) / (size_t)dc.tr);
     dc.n_tasks = t->ctx->parallel_for ? (dc.n_groups < 64 ? dc.n_groups : 64) : 1;
     sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_task, &dc);
     return 1;
@@ -3749,11 +3800,11 @@ static int sf__dconv_dw(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl
         sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_dw_small_task, &dc);
         return 1;
     }
-    dc.n_panels = (dc.cout + 31) / 32;
-    dc.bpack = (float *)sf__talloc(t, (size_t)dc.n_panels * SF__KC * 32, sizeof(float));
+    sf__dconv_shape(&dc);
+    dc.bpack = (float *)sf__talloc(t, (size_t)dc.n_panels * SF__KC * (size_t)dc.pw, sizeof(float));
     dc.vsh = (int *)sf__talloc(t, SF__KC, sizeof(int));
     if (!dc.bpack || !dc.vsh) return 0;
-    dc.n_tasks = t->ctx->parallel_for ? ((dc.rows + 13) / 14 < 32 ? (dc.rows + 13) / 14 : 32) : 1;
+    dc.n_tasks = t->ctx->parallel_for ? ((dc.rows + dc.tr - 1) / dc.tr < 32 ? (dc.rows + dc.tr - 1) / dc.tr : 32) : 1;
     dc.g = dy;
     for (v0 = 0; v0 < total; v0 += SF__KC) {
         dc.kc = total - v0 < SF__KC ? (int)(total - v0) : SF__KC;

@@ -119,6 +119,8 @@ static void test_conv3d_brute_force(void)
     conv_case(2, 3, 2, 7, 5, 6, 7, 1);    /* kernel larger than the grid along w */
     conv_case(2, 3, 5, 12, 12, 12, 5, 1); /* several blocks */
     conv_case(1, 40, 3, 12, 12, 12, 5, 1); /* few outputs: the line kernels, two channel blocks */
+    conv_case(2, 3, 64, 5, 6, 7, 3, 1);   /* 64 and 128 outputs: the 6 x 64 tiles */
+    conv_case(1, 5, 128, 6, 5, 7, 5, 0);
 }
 
 /* The same bits at 1 and 2 threads (the split never changes a sum's order). */
@@ -210,6 +212,7 @@ static void test_upconv_equals_unpool_conv(void)
     upconv_case(1, 5, 3, 4, 4, 4, 3);
     upconv_case(2, 2, 3, 3, 2, 3, 1);
     upconv_case(2, 4, 6, 6, 6, 6, 5);
+    upconv_case(1, 3, 64, 3, 4, 3, 5);    /* 6 x 64 tiles */
 }
 
 /* Pooling against brute force: odd sizes round down, the argmax takes the whole gradient. */
