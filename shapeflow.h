@@ -1945,6 +1945,20 @@ static void sf__axpy(float *y, float a, const float *x, int n)
     for (; k < n; k++) y[k] += a * x[k];
 }
 
+#if SF__AVX512
+/* A horizontal sum in four shuffles; the _mask_ forms with a defined source because the plain
+   ones (and _mm512_reduce_add_ps) trip GCC 12's -Wmaybe-uninitialized. */
+static float sf__hsum512(__m512 acc)
+{
+    const __mmask16 all = (__mmask16)0xFFFF;
+    __m512 t = _mm512_add_ps(acc, _mm512_mask_shuffle_f32x4(acc, all, acc, acc, _MM_SHUFFLE(1, 0, 3, 2)));
+    t = _mm512_add_ps(t, _mm512_mask_shuffle_f32x4(t, all, t, t, _MM_SHUFFLE(2, 3, 0, 1)));
+    t = _mm512_add_ps(t, _mm512_mask_permute_ps(t, all, t, _MM_SHUFFLE(1, 0, 3, 2)));
+    t = _mm512_add_ps(t, _mm512_mask_permute_ps(t, all, t, _MM_SHUFFLE(2, 3, 0, 1)));
+    return _mm512_cvtss_f32(t);
+}
+#endif
+
 static float sf__dot(const float *a, const float *b, int n)
 {
     int k = 0;
@@ -1955,16 +1969,7 @@ static float sf__dot(const float *a, const float *b, int n)
         __mmask16 mk = (__mmask16)((1u << (n - k)) - 1);
         acc = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, a + k), _mm512_maskz_loadu_ps(mk, b + k), acc);
     }
-    {
-        /* a horizontal sum in four shuffles; the _mask_ forms with a defined source because
-           the plain ones (and _mm512_reduce_add_ps) trip GCC 12's -Wmaybe-uninitialized */
-        const __mmask16 all = (__mmask16)0xFFFF;
-        __m512 t = _mm512_add_ps(acc, _mm512_mask_shuffle_f32x4(acc, all, acc, acc, _MM_SHUFFLE(1, 0, 3, 2)));
-        t = _mm512_add_ps(t, _mm512_mask_shuffle_f32x4(t, all, t, t, _MM_SHUFFLE(2, 3, 0, 1)));
-        t = _mm512_add_ps(t, _mm512_mask_permute_ps(t, all, t, _MM_SHUFFLE(1, 0, 3, 2)));
-        t = _mm512_add_ps(t, _mm512_mask_permute_ps(t, all, t, _MM_SHUFFLE(2, 3, 0, 1)));
-        return _mm512_cvtss_f32(t);
-    }
+    return sf__hsum512(acc);
 #else
     float s = 0;
 #if SF__AVX2
@@ -1978,6 +1983,53 @@ static float sf__dot(const float *a, const float *b, int n)
     for (; k < n; k++) s += a[k] * b[k];
     return s;
 #endif
+}
+
+/* out[i] = sf__dot(a[i], b, n) for i < m <= 8, bit for bit, in one pass over b: the
+   independent sums hide the FMA latency that chains a single dot, and b (a row of W in a thin
+   product) is read once for all m. Named accumulators: an array would live on the stack. */
+static void sf__dotn(const float *const *a, int m, const float *b, int n, float *out)
+{
+#if SF__AVX512
+    if (m > 1) {
+        const float *a0 = a[0], *a1 = a[m > 1], *a2 = a[m > 2 ? 2 : 0], *a3 = a[m > 3 ? 3 : 0], *a4 = a[m > 4 ? 4 : 0],
+                    *a5 = a[m > 5 ? 5 : 0], *a6 = a[m > 6 ? 6 : 0], *a7 = a[m > 7 ? 7 : 0];
+        __m512 s0 = _mm512_setzero_ps(), s1 = s0, s2 = s0, s3 = s0, s4 = s0, s5 = s0, s6 = s0, s7 = s0;
+        float r[8];
+        int k = 0, i;
+        if (m > 4) {
+            for (; k + 16 <= n; k += 16) {
+                __m512 bv = _mm512_loadu_ps(b + k);
+                s0 = _mm512_fmadd_ps(_mm512_loadu_ps(a0 + k), bv, s0); s1 = _mm512_fmadd_ps(_mm512_loadu_ps(a1 + k), bv, s1);
+                s2 = _mm512_fmadd_ps(_mm512_loadu_ps(a2 + k), bv, s2); s3 = _mm512_fmadd_ps(_mm512_loadu_ps(a3 + k), bv, s3);
+                s4 = _mm512_fmadd_ps(_mm512_loadu_ps(a4 + k), bv, s4); s5 = _mm512_fmadd_ps(_mm512_loadu_ps(a5 + k), bv, s5);
+                s6 = _mm512_fmadd_ps(_mm512_loadu_ps(a6 + k), bv, s6); s7 = _mm512_fmadd_ps(_mm512_loadu_ps(a7 + k), bv, s7);
+            }
+        } else {
+            for (; k + 16 <= n; k += 16) {
+                __m512 bv = _mm512_loadu_ps(b + k);
+                s0 = _mm512_fmadd_ps(_mm512_loadu_ps(a0 + k), bv, s0); s1 = _mm512_fmadd_ps(_mm512_loadu_ps(a1 + k), bv, s1);
+                s2 = _mm512_fmadd_ps(_mm512_loadu_ps(a2 + k), bv, s2); s3 = _mm512_fmadd_ps(_mm512_loadu_ps(a3 + k), bv, s3);
+            }
+        }
+        if (k < n) {
+            __mmask16 mk = (__mmask16)((1u << (n - k)) - 1);
+            __m512 bv = _mm512_maskz_loadu_ps(mk, b + k);
+            s0 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, a0 + k), bv, s0); s1 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, a1 + k), bv, s1);
+            s2 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, a2 + k), bv, s2); s3 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, a3 + k), bv, s3);
+            s4 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, a4 + k), bv, s4); s5 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, a5 + k), bv, s5);
+            s6 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, a6 + k), bv, s6); s7 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(mk, a7 + k), bv, s7);
+        }
+        r[0] = sf__hsum512(s0); r[1] = sf__hsum512(s1); r[2] = sf__hsum512(s2); r[3] = sf__hsum512(s3);
+        r[4] = sf__hsum512(s4); r[5] = sf__hsum512(s5); r[6] = sf__hsum512(s6); r[7] = sf__hsum512(s7);
+        for (i = 0; i < m; i++) out[i] = r[i];
+        return;
+    }
+#endif
+    {
+        int i;
+        for (i = 0; i < m; i++) out[i] = sf__dot(a[i], b, n);
+    }
 }
 
 /* e^x for the attention softmaxes: Cody-Waite reduction x = n ln2 + r, |r| <= ln2/2, and a
@@ -2284,11 +2336,17 @@ static void sf__thin_task(void *arg, int task)
            column sits in the same lane of sf__axpy's vector body (or its tail) for any split */
         int j0 = (int)((long long)g->n * task / g->n_tasks) & ~15, j1 = task + 1 == g->n_tasks ? g->n : (int)((long long)g->n * (task + 1) / g->n_tasks) & ~15;
         if (g->trans_b) {
+            /* C[i, j] = dot(A row i, B row j): each row of B is read once for all m rows
+               (splitting the depth to keep A in L1 measured slower: B's rows then stream in
+               pieces) */
+            const float *ar[SF__THIN];
+            float d[SF__THIN];
+            for (i = 0; i < g->m; i++) ar[i] = g->a + (size_t)i * g->k;
             for (j = j0; j < j1; j++) {
-                const float *bj = g->b + (size_t)j * g->ldb;
+                sf__dotn(ar, g->m, g->b + (size_t)j * g->ldb, g->k, d);
                 for (i = 0; i < g->m; i++) {
-                    float *cij = g->c + (size_t)i * g->ldc + j, d = sf__dot(g->a + (size_t)i * g->k, bj, g->k);
-                    *cij = g->beta == 0.0f ? g->alpha * d : g->alpha * d + g->beta * *cij;
+                    float *cij = g->c + (size_t)i * g->ldc + j;
+                    *cij = g->beta == 0.0f ? g->alpha * d[i] : g->alpha * d[i] + g->beta * *cij;
                 }
             }
             return;
