@@ -1945,6 +1945,53 @@ static void sf__axpy(float *y, float a, const float *x, int n)
     for (; k < n; k++) y[k] += a * x[k];
 }
 
+/* y += a[0] x0 + a[1] x1 + a[2] x2 + a[3] x3 in one pass: bit for bit four sf__axpy calls
+   in that order, with y read and written once instead of four times (a thin product's row of
+   C then stays in cache instead of being streamed per row of B). */
+static void sf__axpy4(float *y, const float *a, const float *x0, const float *x1, const float *x2, const float *x3, int n)
+{
+    int k = 0;
+#if SF__AVX512
+    __m512 v0 = _mm512_set1_ps(a[0]), v1 = _mm512_set1_ps(a[1]), v2 = _mm512_set1_ps(a[2]), v3 = _mm512_set1_ps(a[3]);
+    for (; k + 16 <= n; k += 16) {
+        __m512 acc = _mm512_loadu_ps(y + k);
+        acc = _mm512_fmadd_ps(v0, _mm512_loadu_ps(x0 + k), acc);
+        acc = _mm512_fmadd_ps(v1, _mm512_loadu_ps(x1 + k), acc);
+        acc = _mm512_fmadd_ps(v2, _mm512_loadu_ps(x2 + k), acc);
+        acc = _mm512_fmadd_ps(v3, _mm512_loadu_ps(x3 + k), acc);
+        _mm512_storeu_ps(y + k, acc);
+    }
+    if (k < n) {
+        __mmask16 mk = (__mmask16)((1u << (n - k)) - 1);
+        __m512 acc = _mm512_maskz_loadu_ps(mk, y + k);
+        acc = _mm512_fmadd_ps(v0, _mm512_maskz_loadu_ps(mk, x0 + k), acc);
+        acc = _mm512_fmadd_ps(v1, _mm512_maskz_loadu_ps(mk, x1 + k), acc);
+        acc = _mm512_fmadd_ps(v2, _mm512_maskz_loadu_ps(mk, x2 + k), acc);
+        acc = _mm512_fmadd_ps(v3, _mm512_maskz_loadu_ps(mk, x3 + k), acc);
+        _mm512_mask_storeu_ps(y + k, mk, acc);
+    }
+    return;
+#elif SF__AVX2
+    __m256 v0 = _mm256_set1_ps(a[0]), v1 = _mm256_set1_ps(a[1]), v2 = _mm256_set1_ps(a[2]), v3 = _mm256_set1_ps(a[3]);
+    for (; k + 8 <= n; k += 8) {
+        __m256 acc = _mm256_loadu_ps(y + k);
+        acc = _mm256_fmadd_ps(v0, _mm256_loadu_ps(x0 + k), acc);
+        acc = _mm256_fmadd_ps(v1, _mm256_loadu_ps(x1 + k), acc);
+        acc = _mm256_fmadd_ps(v2, _mm256_loadu_ps(x2 + k), acc);
+        acc = _mm256_fmadd_ps(v3, _mm256_loadu_ps(x3 + k), acc);
+        _mm256_storeu_ps(y + k, acc);
+    }
+#endif
+    for (; k < n; k++) {
+        float v = y[k];
+        v += a[0] * x0[k];
+        v += a[1] * x1[k];
+        v += a[2] * x2[k];
+        v += a[3] * x3[k];
+        y[k] = v;
+    }
+}
+
 #if SF__AVX512
 /* A horizontal sum in four shuffles; the _mask_ forms with a defined source because the plain
    ones (and _mm512_reduce_add_ps) trip GCC 12's -Wmaybe-uninitialized. */
@@ -2327,6 +2374,18 @@ static void sf__thin_scale_rows(const sf__thin_job *g, int i0, int i1, int j0, i
     }
 }
 
+/* c[0..n) += alpha * sum of a[t * as] * b[t * ldb ..] over the next min(left, 4) rows of B,
+   in order, skipping zero coefficients: four rows in one pass when all are non-zero. */
+static void sf__thin_update(float *c, float alpha, const float *a, size_t as, const float *b, size_t ldb, int left, int n)
+{
+    float co[4];
+    int t, cnt = left < 4 ? left : 4, nz = 0;
+    for (t = 0; t < cnt; t++) { co[t] = alpha * a[(size_t)t * as]; nz += co[t] != 0.0f; }
+    if (cnt == 4 && nz == 4) { sf__axpy4(c, co, b, b + ldb, b + 2 * ldb, b + 3 * ldb, n); return; }
+    for (t = 0; t < cnt; t++)
+        if (co[t] != 0.0f) sf__axpy(c, co[t], b + (size_t)t * ldb, n);
+}
+
 static void sf__thin_task(void *arg, int task)
 {
     const sf__thin_job *g = (const sf__thin_job *)arg;
@@ -2352,11 +2411,11 @@ static void sf__thin_task(void *arg, int task)
             return;
         }
         sf__thin_scale_rows(g, 0, g->m, j0, j1);
-        for (kk = 0; kk < g->k; kk++) {
+        for (kk = 0; kk < g->k; kk += 4) {
             const float *bk = g->b + (size_t)kk * g->ldb + j0;
             for (i = 0; i < g->m; i++) {
-                float aik = g->alpha * g->a[(size_t)i * g->k + kk];
-                if (aik != 0.0f) sf__axpy(g->c + (size_t)i * g->ldc + j0, aik, bk, j1 - j0);
+                const float *ai = g->a + (size_t)i * g->k + kk;
+                sf__thin_update(g->c + (size_t)i * g->ldc + j0, g->alpha, ai, 1, bk, (size_t)g->ldb, g->k - kk, j1 - j0);
             }
         }
         return;
@@ -2368,9 +2427,10 @@ static void sf__thin_task(void *arg, int task)
         size_t ldb = g->trans_b ? (size_t)g->n : (size_t)g->ldb;
         sf__thin_scale_rows(g, i0, i1, 0, g->n);
         for (i = i0; i < i1; i++)
-            for (kk = 0; kk < g->k; kk++) {
-                float aik = g->alpha * (g->trans_a ? g->a[(size_t)kk * g->lda + i] : g->a[(size_t)i * g->lda + kk]);
-                if (aik != 0.0f) sf__axpy(g->c + (size_t)i * g->ldc, aik, b + (size_t)kk * ldb, g->n);
+            for (kk = 0; kk < g->k; kk += 4) {
+                const float *ai = g->trans_a ? g->a + (size_t)kk * g->lda + i : g->a + (size_t)i * g->lda + kk;
+                sf__thin_update(g->c + (size_t)i * g->ldc, g->alpha, ai, g->trans_a ? (size_t)g->lda : 1, b + (size_t)kk * ldb, ldb,
+                                g->k - kk, g->n);
             }
     }
 }
