@@ -8034,6 +8034,7 @@ SFDEF sf_result sf_shape_cube(sf_context *ctx, const float *p, int n, float marg
     if (!(ext > 0)) return sf_error(ctx, SF_ERR_INVALID, "shape cube: all points are equal (zero extent)");
     for (k = 0; k < 3; k++) {
         double c = 0.5 * (lo[k] + hi[k]), half = 0.5 * ext * (1 + 2 * m);
+        if (!(fabs(c) + half < FLT_MAX)) return sf_error(ctx, SF_ERR_RANGE, "shape cube: the cube does not fit float32");
         out->lo[k] = (float)(c - half);
         out->hi[k] = (float)(c + half);
     }
@@ -8173,10 +8174,11 @@ static void sf__vox_xrange_task(const sf__vox_job *J, int task)
         double mn = a < b ? (a < c ? a : c) : (b < c ? b : c), mx = a > b ? (a > c ? a : c) : (b > c ? b : c);
         int b0, b1;
         if (mx < 0 || mn > R) { J->xr[2 * (size_t)f] = 1; J->xr[2 * (size_t)f + 1] = 0; continue; }
-        b0 = (int)ceil(mn) - 1;
-        b1 = (int)floor(mx);
+        /* clamped before the conversion: a huge triangle must not overflow the int */
+        b0 = mn < 0 ? 0 : (int)ceil(mn) - 1;
+        b1 = mx > R - 1 ? R - 1 : (int)floor(mx);
         J->xr[2 * (size_t)f] = (int16_t)(b0 < 0 ? 0 : b0);
-        J->xr[2 * (size_t)f + 1] = (int16_t)(b1 > R - 1 ? R - 1 : b1);
+        J->xr[2 * (size_t)f + 1] = (int16_t)b1;
     }
 }
 
@@ -8206,8 +8208,9 @@ static void sf__vox_task(void *arg, int task)
             double mn = p[0][k], mx = p[0][k];
             for (i = 1; i < 3; i++) { if (p[i][k] < mn) mn = p[i][k]; if (p[i][k] > mx) mx = p[i][k]; }
             if (mx < 0 || mn > R) break;
-            b0[k] = (int)ceil(mn) - 1;
-            b1[k] = (int)floor(mx);
+            /* clamped to [-1, R] before the conversion (a huge triangle must not overflow) */
+            b0[k] = (int)ceil(mn < -1 ? -1 : mn) - 1;
+            b1[k] = (int)floor(mx > R ? R : mx);
             single &= b0[k] == b1[k];   /* the bounding box lies in one closed voxel */
             if (b0[k] < 0) b0[k] = 0;
             if (b1[k] > R - 1) b1[k] = R - 1;
@@ -8366,6 +8369,8 @@ SFDEF sf_result sf_binvox_load_memory(sf_context *ctx, const void *data, size_t 
     if (dims[0] != dims[1] || dims[1] != dims[2]) return sf_error(ctx, SF_ERR_UNSUPPORTED, "%s: grid %lld x %lld x %lld is not cubic", name, dims[0], dims[1], dims[2]);
     if (dims[0] < 1 || dims[0] > SF_VOXEL_MAX_RES) return sf_error(ctx, SF_ERR_UNSUPPORTED, "%s: dim %lld outside [1, %d]", name, dims[0], SF_VOXEL_MAX_RES);
     R = (int)dims[0];
+    for (k = 0; k < 3; k++)
+        if (!(fabs(tr[k]) + scale < FLT_MAX)) return sf_error(ctx, SF_ERR_FORMAT, "%s: translate / scale outside float32", name);
     for (k = 0; k < 3; k++) { cube.lo[k] = (float)tr[k]; cube.hi[k] = (float)(tr[k] + scale); }
     for (k = 0; k < 3; k++)
         if (!(cube.hi[k] > cube.lo[k]) || !isfinite(cube.hi[k]))
@@ -8842,6 +8847,8 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
         rz = rz1;
         for (i = 0; i < m3; i++) p[i] = zv[i] + beta * p[i];
     }
+    for (i = 0; i < m3; i++)
+        if (!(fabs(x[i]) < FLT_MAX)) { res = sf_error(ctx, SF_ERR_RANGE, "ffd fit: the solution left float32 (add damping)"); goto done; }
     for (i = 0; i < m3; i++) f->v[i] = diag[i] > 0 ? (float)x[i] : 0.0f;   /* untouched vertices: exactly 0 */
     /* the fit's residual at the points, with the float flow as it will be applied */
     for (i = 0; i < (size_t)n; i++) {
@@ -8870,7 +8877,7 @@ static int sf__parse_vec3(const char *s, float v[3])
         const char *e;
         double d;
         while (*s == ' ') s++;
-        if (!sf__parse_double(s, &e, &d) || !isfinite(d)) return 0;
+        if (!sf__parse_double(s, &e, &d) || !(fabs(d) <= FLT_MAX)) return 0;
         v[k] = (float)d;
         s = e;
         while (*s == ' ') s++;
@@ -9126,7 +9133,8 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
         int depth = stack[2 * (sp - 1) + 1];
         sf_bvh_node *nd = &out->nodes[stack[2 * --sp]];
         sf__bvh_bin bins[3][SF__BVH_BINS];
-        float clo[3], chi[3], scale[3], best_cost = FLT_MAX;
+        float clo[3], chi[3], best_cost = FLT_MAX;
+        double scale[3];             /* double: a tiny extent must not overflow it */
         int first = nd->first, count = nd->count, i, b, best_axis = -1, best_split = 0, mid;
         sf__box_empty(nd->lo, nd->hi);
         sf__box_empty(clo, chi);
@@ -9137,12 +9145,13 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
         if (count <= SF__BVH_LEAF) continue;
         /* binned surface-area heuristic over the centroids' box, the three axes in one pass */
         for (k = 0; k < 3; k++) {
-            scale[k] = chi[k] > clo[k] ? SF__BVH_BINS / (chi[k] - clo[k]) : 0;
+            scale[k] = chi[k] > clo[k] ? SF__BVH_BINS / ((double)chi[k] - clo[k]) : 0;
             for (b = 0; b < SF__BVH_BINS; b++) { bins[k][b].count = 0; sf__box_empty(bins[k][b].lo, bins[k][b].hi); }
         }
         for (i = first; i < first + count; i++)
             for (k = 0; k < 3; k++) {
-                int bi = (int)((it[i].c[k] - clo[k]) * scale[k]);
+                double fb = ((double)it[i].c[k] - clo[k]) * scale[k];
+                int bi = fb < SF__BVH_BINS - 1 ? (int)fb : SF__BVH_BINS - 1;
                 sf__bvh_bin *bn;
                 if (bi > SF__BVH_BINS - 1) bi = SF__BVH_BINS - 1;
                 if (bi < 0) bi = 0;
@@ -9175,7 +9184,8 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
         if (best_axis >= 0) {
             int a = first, z = first + count - 1;
             while (a <= z) {
-                int bi = (int)((it[a].c[best_axis] - clo[best_axis]) * scale[best_axis]);
+                double fb = ((double)it[a].c[best_axis] - clo[best_axis]) * scale[best_axis];
+                int bi = fb < SF__BVH_BINS - 1 ? (int)fb : SF__BVH_BINS - 1;
                 if (bi > SF__BVH_BINS - 1) bi = SF__BVH_BINS - 1;
                 if (bi < best_split) a++;
                 else { sf__bvh_item t = it[a]; it[a] = it[z]; it[z] = t; z--; }
@@ -9651,6 +9661,13 @@ SFDEF sf_result sf_marching_cubes(sf_context *ctx, const float *values, int nx, 
         return sf_error(ctx, SF_ERR_INVALID, "marching cubes: grid %d x %d x %d outside [1, 4096]", nx, ny, nz);
     if (!origin || !sf__finite3(origin) || !isfinite(spacing) || !(spacing > 0) || !isfinite(iso))
         return sf_error(ctx, SF_ERR_INVALID, "marching cubes: origin, spacing (> 0) and iso must be finite");
+    {
+        int k, dims[3];
+        dims[0] = nx; dims[1] = ny; dims[2] = nz;
+        for (k = 0; k < 3; k++)
+            if (!(fabs((double)origin[k]) + (dims[k] + 1.0) * spacing < FLT_MAX))
+                return sf_error(ctx, SF_ERR_RANGE, "marching cubes: the grid's extent does not fit float32");
+    }
     n = (size_t)nx * ny * nz;
     for (i = 0; i < n; i++)
         if (!isfinite(values[i])) return sf_error(ctx, SF_ERR_INVALID, "marching cubes: value %lu is not finite", (unsigned long)i);

@@ -354,9 +354,41 @@ static void test_marching_cubes_random(void)
     sf_context_release(&ctx);
 }
 
+/* Far and huge input: a triangle from -1e30 to 1e30 through an explicit cube marks the plane's
+   voxels; coordinates near FLT_MAX cannot make a cube; nothing overflows on the way. */
+static void test_voxelize_extremes(void)
+{
+    sf_context ctx = {0};
+    sf_mesh m;
+    sf_voxelize_options o;
+    sf_voxel_grid g;
+    sf_cube c;
+    float big[6] = {-3.2e38f, 0, 0, 3.2e38f, 1, 1};   /* side 7e38 with the margin */
+    int a, b, k, on_plane = 1;
+    CHECK(sf_mesh_alloc(&ctx, &m, 3, 1, 0, 0) == SF_OK);
+    /* the plane z = 0.3 */
+    m.positions[0] = -1e30f; m.positions[1] = -1e30f; m.positions[2] = 0.3f;
+    m.positions[3] = 1e30f; m.positions[4] = -1e30f; m.positions[5] = 0.3f;
+    m.positions[6] = 0; m.positions[7] = 1e30f; m.positions[8] = 0.3f;
+    m.faces[0] = 0; m.faces[1] = 1; m.faces[2] = 2;
+    memset(&o, 0, sizeof o);
+    o.res = 10;
+    o.use_cube = 1;
+    for (k = 0; k < 3; k++) { o.cube.lo[k] = 0; o.cube.hi[k] = 1; }
+    CHECK(sf_voxelize_mesh(&ctx, &m, &o, &g) == SF_OK);
+    for (a = 0; a < 10; a++)
+        for (b = 0; b < 10; b++) on_plane &= g.occ[(a * 10 + b) * 10 + 3] == 1;
+    CHECK(on_plane && sf_voxel_count(&g) == 100);
+    sf_voxel_grid_free(&g);
+    sf_mesh_free(&m);
+    CHECK(sf_shape_cube(&ctx, big, 2, 0, &c) == SF_ERR_RANGE);
+    sf_context_release(&ctx);
+}
+
 int main(void)
 {
     RUN(test_shape_cube);
+    RUN(test_voxelize_extremes);
     RUN(test_voxelize_vs_clipping);
     RUN(test_voxelize_threads_and_fill);
     RUN(test_voxelize_points);

@@ -551,7 +551,7 @@ static int parse_vec3(const char *s, float v[3])
     for (k = 0; k < 3; k++) {
         char *end;
         double d = strtod(s, &end);
-        if (end == s || !isfinite(d)) return 0;
+        if (end == s || !(fabs(d) <= FLT_MAX)) return 0;
         v[k] = (float)d;
         s = end;
         if (k < 2) { if (*s != ',') return 0; s++; }
@@ -563,7 +563,7 @@ static int parse_float(const char *s, float *v)
 {
     char *end;
     double d = strtod(s, &end);
-    if (end == s || *end || !isfinite(d)) return 0;
+    if (end == s || *end || !(fabs(d) <= FLT_MAX)) return 0;
     *v = (float)d;
     return 1;
 }
