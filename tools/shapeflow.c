@@ -842,6 +842,7 @@ static const char *bench_help =
     "       shapeflow bench patches --mesh FILE [--threads T] [--repeat N] [--json]\n"
     "       shapeflow bench feastconv --mesh FILE [--threads T] [--repeat N] [--json]\n"
     "       shapeflow bench conv3d [--threads T] [--batch B] [--layers | --nets | --net CASE] [--repeat N] [--json]\n"
+    "       shapeflow bench voxel|ffd|scan [--mesh FILE] [--threads T] [--repeat N] [--dump DIR] [--json]\n"
     "\n"
     "matmul:  C = A B for square float32 matrices with sf_sgemm.\n"
     "         --json: {\"bench\":\"matmul\",\"case\":\"1024\",\"threads\":1,\"median_ms\":..,\"gflops\":..}\n"
@@ -859,6 +860,13 @@ static const char *bench_help =
     "         multiply-adds (an upconvolution's 1/8). peak_mb: tape, scratch, and for networks the\n"
     "         parameters, gradients, Adam state and BatchNorm statistics.\n"
     "         --json: {\"bench\":\"conv3d\",\"case\":..,\"batch\":..,\"threads\":..,\"median_ms\":..,\"gflops\":..}\n"
+    "voxel:   voxelization of a mesh of >= 100k triangles (FILE midpoint-subdivided until it is that\n"
+    "         large, or a bumpy sphere of 100,352 triangles) at 32^3 and 64^3, surface and solid.\n"
+    "ffd:     FFD of 1M points sampled on the surface by a smooth 32^3 flow, and fitting that flow\n"
+    "         back from 20k of them, both bases. scan: the BVH build and a 640x480 depth scan.\n"
+    "         --dump DIR writes the inputs and results for tools/check_geometry_numpy.py.\n"
+    "         --json: {\"bench\":\"voxel\",\"case\":\"solid@64\",\"threads\":1,\"median_ms\":..} (ffd adds\n"
+    "         mpoints_per_s, scan mrays_per_s)\n"
     "Each figure is the median of N runs (default 7, at least 5) after a warm-up run. --threads\n"
     "uses the built-in pool (default 1). Freed memory is kept by malloc between runs (glibc\n"
     "mallopt), as a program that reuses its buffers would have it.\n";
@@ -1577,6 +1585,7 @@ static const char *main_help =
     "  bench patches      time the patch hierarchy and the center distances\n"
     "  bench feastconv    time the FeaStConv layer forward and backward\n"
     "  bench conv3d       time the flow networks' convolutions and whole training steps\n"
+    "  bench voxel|ffd|scan  time voxelization, FFD and flow fitting, ray casting and scans\n"
     "\n"
     "'shapeflow COMMAND --help' explains a command. Exit codes: 0 ok, 1 failed, 2 bad usage.\n";
 
