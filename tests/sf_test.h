@@ -5,6 +5,7 @@
 #include <math.h>
 #include <stdio.h>
 #include <string.h>
+#include <stdlib.h>
 
 static int sft_failed_cases, sft_passed_cases, sft_case_failed;
 
@@ -50,6 +51,27 @@ static double sft_max_diff(const float *a, const float *b, size_t n)
         if (d > m || d != d) m = d != d ? 1e30 : d;
     }
     return m;
+}
+/* A growable memory buffer behind the writers' callbacks (sf_write_fn); fail_after > 0 makes
+   it refuse a write that would go past that many bytes, to test the writers' error paths. */
+typedef struct sft_buf { unsigned char *p; size_t len, cap, fail_after; } sft_buf;
+#if defined(__GNUC__) || defined(__clang__)
+__attribute__((unused))
+#endif
+static int sft_buf_write(void *user, const void *data, size_t size)
+{
+    sft_buf *b = (sft_buf *)user;
+    if (b->fail_after > 0 && b->len + size > b->fail_after) return 1;
+    if (b->len + size > b->cap) {
+        unsigned char *np;
+        b->cap = (b->len + size) * 2;
+        np = (unsigned char *)realloc(b->p, b->cap);
+        if (!np) return 1;
+        b->p = np;
+    }
+    memcpy(b->p + b->len, data, size);
+    b->len += size;
+    return 0;
 }
 #ifdef SHAPEFLOW_H
 /* Fixture tensor PREFIX.NAME (or NAME when prefix is NULL) of a loaded safetensors file as a

@@ -273,29 +273,20 @@ static void test_fit(void)
     sf_thread_pool_destroy(pool);
 }
 
-typedef struct membuf { unsigned char *p; size_t n, cap; } membuf;
-static int membuf_write(void *user, const void *data, size_t size)
-{
-    membuf *b = (membuf *)user;
-    if (b->n + size > b->cap) { b->cap = (b->n + size) * 2; b->p = (unsigned char *)realloc(b->p, b->cap); }
-    memcpy(b->p + b->n, data, size);
-    b->n += size;
-    return 0;
-}
 
 static void test_flow_file(void)
 {
     sf_context ctx = {0};
     sf_flow_field f, g;
     sf_cube c = {{-0.3f, 1.25f, 7}, {2.7f, 4.25f, 10}};
-    membuf b = {NULL, 0, 0};
+    sft_buf b = {NULL, 0, 0, 0};
     int i;
     int shape[4] = {3, 3, 3, 3};
     float vals[81];
     CHECK(sf_flow_field_alloc(&ctx, &f, 3, &c, SF_FFD_BERNSTEIN) == SF_OK);
     for (i = 0; i < 81; i++) f.v[i] = (float)i / 7;
-    CHECK(sf_flow_field_save_to_func(&ctx, &f, membuf_write, &b) == SF_OK);
-    CHECK(sf_flow_field_load_memory(&ctx, b.p, b.n, "mem", &g) == SF_OK);
+    CHECK(sf_flow_field_save_to_func(&ctx, &f, sft_buf_write, &b) == SF_OK);
+    CHECK(sf_flow_field_load_memory(&ctx, b.p, b.len, "mem", &g) == SF_OK);
     CHECK(g.res == 3 && g.basis == SF_FFD_BERNSTEIN && memcmp(f.v, g.v, sizeof vals) == 0);
     CHECK(memcmp(&g.cube, &c, sizeof c) == 0);
     sf_flow_field_free(&g);
@@ -304,18 +295,18 @@ static void test_flow_file(void)
         sf_st_write_item it = {"flow", vals, 4, shape};
         const char *meta[4] = {"lo", " -1, -1 ,-1", "hi", "1,1,1"}, *badmeta[4] = {"lo", "-1,-1", "hi", "1,1,1"};
         for (i = 0; i < 81; i++) vals[i] = 0;
-        b.n = 0;
-        CHECK(sf_safetensors_write_to_func(&ctx, membuf_write, &b, &it, 1, meta, 2) == SF_OK);
-        CHECK(sf_flow_field_load_memory(&ctx, b.p, b.n, "mem", &g) == SF_OK);
+        b.len = 0;
+        CHECK(sf_safetensors_write_to_func(&ctx, sft_buf_write, &b, &it, 1, meta, 2) == SF_OK);
+        CHECK(sf_flow_field_load_memory(&ctx, b.p, b.len, "mem", &g) == SF_OK);
         CHECK(g.basis == SF_FFD_BSPLINE && g.cube.lo[1] == -1 && g.cube.hi[2] == 1);
         sf_flow_field_free(&g);
-        b.n = 0;
-        CHECK(sf_safetensors_write_to_func(&ctx, membuf_write, &b, &it, 1, badmeta, 2) == SF_OK);
-        CHECK(sf_flow_field_load_memory(&ctx, b.p, b.n, "mem", &g) == SF_ERR_FORMAT);
+        b.len = 0;
+        CHECK(sf_safetensors_write_to_func(&ctx, sft_buf_write, &b, &it, 1, badmeta, 2) == SF_OK);
+        CHECK(sf_flow_field_load_memory(&ctx, b.p, b.len, "mem", &g) == SF_ERR_FORMAT);
         shape[3] = 1; shape[0] = 9;
-        b.n = 0;
-        CHECK(sf_safetensors_write_to_func(&ctx, membuf_write, &b, &it, 1, meta, 2) == SF_OK);
-        CHECK(sf_flow_field_load_memory(&ctx, b.p, b.n, "mem", &g) == SF_ERR_SHAPE);
+        b.len = 0;
+        CHECK(sf_safetensors_write_to_func(&ctx, sft_buf_write, &b, &it, 1, meta, 2) == SF_OK);
+        CHECK(sf_flow_field_load_memory(&ctx, b.p, b.len, "mem", &g) == SF_ERR_SHAPE);
     }
     free(b.p);
     sf_flow_field_free(&f);

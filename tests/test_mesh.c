@@ -8,18 +8,6 @@
 
 static sf_context ctx;
 
-typedef struct membuf { unsigned char *p; size_t len, cap; } membuf;
-static int mem_write(void *user, const void *data, size_t size)
-{
-    membuf *m = (membuf *)user;
-    if (m->len + size > m->cap) {
-        m->cap = (m->len + size) * 2 + 64;
-        m->p = (unsigned char *)realloc(m->p, m->cap);
-    }
-    memcpy(m->p + m->len, data, size);
-    m->len += size;
-    return 0;
-}
 
 static sf_result load_text(const char *text, const char *name, sf_mesh *m)
 {
@@ -50,12 +38,12 @@ static void test_every_loader_reads_every_saver(void)
     int k;
     make_test_mesh(&m);
     for (k = 0; k < 6; k++) {
-        membuf b = {NULL, 0, 0};
+        sft_buf b = {NULL, 0, 0, 0};
         sf_mesh_save_options so;
         int ok;
         memset(&so, 0, sizeof so);
         so.format = fm[k].f; so.ascii = fm[k].ascii; so.big_endian = fm[k].big;
-        CHECK(sf_mesh_save_to_func(&ctx, &m, &so, mem_write, &b) == SF_OK);
+        CHECK(sf_mesh_save_to_func(&ctx, &m, &so, sft_buf_write, &b) == SF_OK);
         /* detected from the name, and again from the contents alone (no extension) */
         CHECK(sf_mesh_load_memory(&ctx, b.p, b.len, fm[k].name, NULL, &back, NULL) == SF_OK);
         ok = back.n_vertices == m.n_vertices && memcmp(back.positions, m.positions, 12 * (size_t)m.n_vertices) == 0;
@@ -234,11 +222,11 @@ static void test_truncated_files(void)
     const char *names[3] = {"t.ply", "t.off", "t.obj"};
     make_test_mesh(&m);
     for (k = 0; k < 3; k++) {
-        membuf b = {NULL, 0, 0};
+        sft_buf b = {NULL, 0, 0, 0};
         size_t cut;
         memset(&so, 0, sizeof so);
         so.format = fmts[k];
-        sf_mesh_save_to_func(&ctx, &m, &so, mem_write, &b);
+        sf_mesh_save_to_func(&ctx, &m, &so, sft_buf_write, &b);
         for (cut = 0; cut < b.len; cut += (k == 0 ? 1 : 7)) {
             unsigned char *copy = (unsigned char *)malloc(cut + 1);
             sf_result r;

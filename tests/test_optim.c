@@ -206,19 +206,6 @@ static void test_reads_independent_writer(void)
     sf_safetensors_free(&st);
 }
 
-typedef struct membuf { unsigned char *p; size_t len, cap; int fail_after; } membuf;
-static int mem_write(void *user, const void *data, size_t size)
-{
-    membuf *m = (membuf *)user;
-    if (m->fail_after >= 0 && m->len + size > (size_t)m->fail_after) return 1;
-    if (m->len + size > m->cap) {
-        m->cap = (m->len + size) * 2;
-        m->p = (unsigned char *)realloc(m->p, m->cap);
-    }
-    memcpy(m->p + m->len, data, size);
-    m->len += size;
-    return 0;
-}
 
 /* Builds a file image from a header text and n data bytes (all 0). */
 static sf_result parse_text(const char *header, size_t data_bytes, size_t declared_extra)
@@ -282,7 +269,7 @@ static void test_rejects_corrupt_files(void)
 /* Every prefix of a valid file is rejected cleanly (and never read out of bounds: ASan). */
 static void test_every_truncation_is_rejected(void)
 {
-    membuf m = {NULL, 0, 0, -1};
+    sft_buf m = {NULL, 0, 0, 0};
     float data[6] = {1, 2, 3, 4, 5, 6};
     int shape[2] = {2, 3};
     sf_st_write_item it[2];
@@ -291,7 +278,7 @@ static void test_every_truncation_is_rejected(void)
     int bad = 0;
     it[0].name = "x"; it[0].data = data; it[0].ndim = 2; it[0].shape = shape;
     it[1].name = "y"; it[1].data = data; it[1].ndim = 1; it[1].shape = shape;
-    CHECK(sf_safetensors_write_to_func(&ctx, mem_write, &m, it, 2, meta, 1) == SF_OK);
+    CHECK(sf_safetensors_write_to_func(&ctx, sft_buf_write, &m, it, 2, meta, 1) == SF_OK);
     for (cut = 0; cut < m.len; cut++) {
         sf_safetensors st;
         unsigned char *copy = (unsigned char *)malloc(cut + 1);
@@ -305,7 +292,7 @@ static void test_every_truncation_is_rejected(void)
 
 static void test_write_parse_round_trip(void)
 {
-    membuf m = {NULL, 0, 0, -1};
+    sft_buf m = {NULL, 0, 0, 0};
     float a[6] = {1, -2, 3.5f, 1e-30f, -0.0f, 7}, b[1] = {9}, back[6];
     int sa[2] = {2, 3};
     sf_st_write_item it[3];
@@ -314,7 +301,7 @@ static void test_write_parse_round_trip(void)
     it[0].name = "a/b.c"; it[0].data = a; it[0].ndim = 2; it[0].shape = sa;
     it[1].name = "scalar"; it[1].data = b; it[1].ndim = 0; it[1].shape = NULL;
     it[2].name = "t\tab"; it[2].data = a; it[2].ndim = 1; it[2].shape = sa + 1;
-    CHECK(sf_safetensors_write_to_func(&ctx, mem_write, &m, it, 3, meta, 2) == SF_OK);
+    CHECK(sf_safetensors_write_to_func(&ctx, sft_buf_write, &m, it, 3, meta, 2) == SF_OK);
     CHECK((m.p[0] | (m.p[1] << 8)) % 8 == 0);           /* data 8-byte aligned */
     CHECK(sf_safetensors_parse(&ctx, m.p, m.len, &st) == SF_OK);
     CHECK(st.n_tensors == 3 && st.n_meta == 2);
@@ -327,7 +314,7 @@ static void test_write_parse_round_trip(void)
     free(m.p);
     /* a failing sink gives SF_ERR_IO */
     m.p = NULL; m.len = m.cap = 0; m.fail_after = 20;
-    CHECK(sf_safetensors_write_to_func(&ctx, mem_write, &m, it, 3, meta, 2) == SF_ERR_IO);
+    CHECK(sf_safetensors_write_to_func(&ctx, sft_buf_write, &m, it, 3, meta, 2) == SF_ERR_IO);
     free(m.p);
 }
 

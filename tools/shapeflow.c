@@ -887,27 +887,38 @@ typedef struct mesh_bench {
     sf_graph g;
 } mesh_bench;
 
-/* Returns -1 when set up, else the exit code. */
-static int mesh_bench_setup(mesh_bench *b, int argc, char **argv, const char *who)
+/* The options every mesh and geometry benchmark takes. Returns -1 when parsed, else the exit
+   code; --dump only where dump is non-NULL. */
+static int bench_parse(int argc, char **argv, const char *who, const char **mesh, const char **dump,
+                       int *threads, int *repeat, int *json)
 {
     int i;
-    memset(b, 0, sizeof *b);
-    b->threads = 1;
-    b->repeat = 7;
+    *threads = 1;
+    *repeat = 7;
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
-        else if (strcmp(argv[i], "--json") == 0) b->json = 1;
-        else if (strcmp(argv[i], "--mesh") == 0 && i + 1 < argc) b->path = argv[++i];
+        else if (strcmp(argv[i], "--json") == 0) *json = 1;
+        else if (strcmp(argv[i], "--mesh") == 0 && i + 1 < argc) *mesh = argv[++i];
+        else if (dump && strcmp(argv[i], "--dump") == 0 && i + 1 < argc) *dump = argv[++i];
         else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
-            if ((b->threads = parse_count(argv[++i])) < 0 || b->threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
+            if ((*threads = parse_count(argv[++i])) < 0 || *threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
         } else if (strcmp(argv[i], "--repeat") == 0 && i + 1 < argc) {
-            if ((b->repeat = parse_count(argv[++i])) < 0 || b->repeat > 63) return usage_error("bench: bad --repeat '%s'", argv[i]);
-            if (b->repeat < 5) b->repeat = 5;
+            if ((*repeat = parse_count(argv[++i])) < 0 || *repeat > 63) return usage_error("bench: bad --repeat '%s'", argv[i]);
+            if (*repeat < 5) *repeat = 5;
         } else {
             fprintf(stderr, "shapeflow: bench %s: unknown option '%s' (see --help)\n", who, argv[i]);
             return EXIT_USAGE;
         }
     }
+    return -1;
+}
+
+/* Returns -1 when set up, else the exit code. */
+static int mesh_bench_setup(mesh_bench *b, int argc, char **argv, const char *who)
+{
+    int rc;
+    memset(b, 0, sizeof *b);
+    if ((rc = bench_parse(argc, argv, who, &b->path, NULL, &b->threads, &b->repeat, &b->json)) >= 0) return rc;
     if (!b->path) { fprintf(stderr, "shapeflow: bench %s: --mesh FILE is required (see --help)\n", who); return EXIT_USAGE; }
     if (!load_mesh_or_fail(&b->ctx, b->path, &b->m, NULL)) return EXIT_FAILED;
     if (sf_mesh_graph(&b->ctx, &b->m, &b->g) != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", b->path, b->ctx.message); return EXIT_FAILED; }
@@ -1207,25 +1218,9 @@ typedef struct geo_bench {
 static int geo_bench_setup(geo_bench *b, int argc, char **argv, const char *who)
 {
     const char *path = NULL;
-    int i;
+    int i, rc;
     memset(b, 0, sizeof *b);
-    b->threads = 1;
-    b->repeat = 7;
-    for (i = 2; i < argc; i++) {
-        if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
-        else if (strcmp(argv[i], "--json") == 0) b->json = 1;
-        else if (strcmp(argv[i], "--mesh") == 0 && i + 1 < argc) path = argv[++i];
-        else if (strcmp(argv[i], "--dump") == 0 && i + 1 < argc) b->dump = argv[++i];
-        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
-            if ((b->threads = parse_count(argv[++i])) < 0 || b->threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
-        } else if (strcmp(argv[i], "--repeat") == 0 && i + 1 < argc) {
-            if ((b->repeat = parse_count(argv[++i])) < 0 || b->repeat > 63) return usage_error("bench: bad --repeat '%s'", argv[i]);
-            if (b->repeat < 5) b->repeat = 5;
-        } else {
-            fprintf(stderr, "shapeflow: bench %s: unknown option '%s' (see --help)\n", who, argv[i]);
-            return EXIT_USAGE;
-        }
-    }
+    if ((rc = bench_parse(argc, argv, who, &path, &b->dump, &b->threads, &b->repeat, &b->json)) >= 0) return rc;
     if (path) {
         if (!load_mesh_or_fail(&b->ctx, path, &b->m, NULL)) return EXIT_FAILED;
         if (b->m.n_faces == 0) { fprintf(stderr, "shapeflow: bench %s: %s has no faces\n", who, path); return EXIT_FAILED; }
