@@ -9133,8 +9133,7 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
         int depth = stack[2 * (sp - 1) + 1];
         sf_bvh_node *nd = &out->nodes[stack[2 * --sp]];
         sf__bvh_bin bins[3][SF__BVH_BINS];
-        float clo[3], chi[3], best_cost = FLT_MAX;
-        double scale[3];             /* double: a tiny extent must not overflow it */
+        float clo[3], chi[3], scale[3], best_cost = FLT_MAX;
         int first = nd->first, count = nd->count, i, b, best_axis = -1, best_split = 0, mid;
         sf__box_empty(nd->lo, nd->hi);
         sf__box_empty(clo, chi);
@@ -9145,13 +9144,14 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
         if (count <= SF__BVH_LEAF) continue;
         /* binned surface-area heuristic over the centroids' box, the three axes in one pass */
         for (k = 0; k < 3; k++) {
-            scale[k] = chi[k] > clo[k] ? SF__BVH_BINS / ((double)chi[k] - clo[k]) : 0;
+            double sd = chi[k] > clo[k] ? SF__BVH_BINS / ((double)chi[k] - clo[k]) : 0;
+            scale[k] = sd < 1e30 ? (float)sd : 0.0f;   /* a degenerate extent: no split on this axis */
             for (b = 0; b < SF__BVH_BINS; b++) { bins[k][b].count = 0; sf__box_empty(bins[k][b].lo, bins[k][b].hi); }
         }
         for (i = first; i < first + count; i++)
             for (k = 0; k < 3; k++) {
-                double fb = ((double)it[i].c[k] - clo[k]) * scale[k];
-                int bi = fb < SF__BVH_BINS - 1 ? (int)fb : SF__BVH_BINS - 1;
+                float fb = (it[i].c[k] - clo[k]) * scale[k];
+                int bi = fb < SF__BVH_BINS - 1 ? (int)fb : SF__BVH_BINS - 1;   /* compared first: inf/NaN go last */
                 sf__bvh_bin *bn;
                 if (bi > SF__BVH_BINS - 1) bi = SF__BVH_BINS - 1;
                 if (bi < 0) bi = 0;
@@ -9184,7 +9184,7 @@ SFDEF sf_result sf_bvh_build(sf_context *ctx, const sf_mesh *m, sf_bvh *out)
         if (best_axis >= 0) {
             int a = first, z = first + count - 1;
             while (a <= z) {
-                double fb = ((double)it[a].c[best_axis] - clo[best_axis]) * scale[best_axis];
+                float fb = (it[a].c[best_axis] - clo[best_axis]) * scale[best_axis];
                 int bi = fb < SF__BVH_BINS - 1 ? (int)fb : SF__BVH_BINS - 1;
                 if (bi > SF__BVH_BINS - 1) bi = SF__BVH_BINS - 1;
                 if (bi < best_split) a++;

@@ -178,25 +178,13 @@ static void test_voxelize_points(void)
     sf_context_release(&ctx);
 }
 
-typedef struct membuf { unsigned char *p; size_t n, cap; } membuf;
-static int membuf_write(void *user, const void *data, size_t size)
-{
-    membuf *b = (membuf *)user;
-    if (b->n + size > b->cap) {
-        b->cap = (b->n + size) * 2;
-        b->p = (unsigned char *)realloc(b->p, b->cap);
-    }
-    memcpy(b->p + b->n, data, size);
-    b->n += size;
-    return 0;
-}
 
 static void test_binvox(void)
 {
     sf_context ctx = {0};
     sf_voxel_grid g, h;
     sf_cube cube = {{-1.5f, 0.25f, 3}, {1.5f, 3.25f, 6}};
-    membuf b = {NULL, 0, 0};
+    sft_buf b = {NULL, 0, 0, 0};
     size_t i;
     sf_rng rng;
     /* runs 0 x1, 1 x2, 0 x1, 1 x1, 0 x3: file positions 1, 2 and 4 are set */
@@ -204,13 +192,13 @@ static void test_binvox(void)
     CHECK(sf_voxel_grid_alloc(&ctx, &g, 5, &cube) == SF_OK);
     sf_rng_seed(&rng, 3, 0);
     for (i = 0; i < 125; i++) g.occ[i] = sf_rng_below(&rng, 3) == 0;
-    CHECK(sf_binvox_save_to_func(&ctx, &g, membuf_write, &b) == SF_OK);
-    CHECK(sf_binvox_load_memory(&ctx, b.p, b.n, "mem", &h) == SF_OK);
+    CHECK(sf_binvox_save_to_func(&ctx, &g, sft_buf_write, &b) == SF_OK);
+    CHECK(sf_binvox_load_memory(&ctx, b.p, b.len, "mem", &h) == SF_OK);
     CHECK(h.res == 5 && memcmp(g.occ, h.occ, 125) == 0);
     CHECK(h.cube.lo[0] == cube.lo[0] && h.cube.lo[1] == cube.lo[1] && h.cube.hi[2] == cube.hi[2]);
     sf_voxel_grid_free(&h);
     /* truncated at every length, never a crash; only the whole file loads */
-    for (i = 0; i < b.n; i++) {
+    for (i = 0; i < b.len; i++) {
         sf_result r = sf_binvox_load_memory(&ctx, b.p, i, "mem", &h);
         CHECK(r != SF_OK);
         if (r == SF_OK) sf_voxel_grid_free(&h);
@@ -316,6 +304,7 @@ static void test_marching_cubes_sphere(void)
     area = sf_mesh_area(&m);
     vol = mesh_volume(&m);
     /* the inscribed polyhedron of a sphere sampled at 50 cells per diameter: about 0.1% small */
+    printf("  sphere at 64^3: area %.4f%%, volume %.4f%% of the true sphere\n", 100 * (area / (4 * pi * r * r) - 1), 100 * (vol / (4.0 / 3 * pi * r * r * r) - 1));
     CHECK_NEAR(area / (4 * pi * r * r), 1, 0.005);
     CHECK_NEAR(vol / (4.0 / 3 * pi * r * r * r), 1, 0.005);   /* positive: outward orientation */
     CHECK(check_closed_oriented(&m, &euler));
