@@ -339,6 +339,9 @@ typedef struct sf_batchnorm_options {
     int training;     /* 1: batch statistics (and update the running ones); 0: running ones */
     float momentum;   /* default 0.1 */
     float eps;        /* default 1e-5 */
+    int leaky_relu;   /* 1: y = leaky_relu(normalized, negative_slope) in the same pass (saves a
+                         tensor and two passes over it each way); 0: no activation */
+    float negative_slope; /* of that leaky ReLU; 0 gives a plain ReLU */
 } sf_batchnorm_options;
 SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_tensor *beta,
                               sf_tensor *running_mean, sf_tensor *running_var,
@@ -4128,6 +4131,44 @@ typedef struct sf__pool_job {
     size_t planes;
 } sf__pool_job;
 
+#if SF__AVX512
+/* One output row of the max pool, 16 outputs at a time: the even and odd columns of the four
+   input rows are the eight candidates, taken in the scalar loop's order with its comparison,
+   so the values and the argmax are the same. */
+static void sf__pool_row512(const float *xp, size_t base, size_t plane2, int in_w, int out_w, float *yp, int32_t *ap)
+{
+    const __m512i even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+    const __m512i odd = _mm512_add_epi32(even, _mm512_set1_epi32(1));
+    const __m512i lane2 = _mm512_add_epi32(even, _mm512_set1_epi32((int)base));
+    int w0, r, c;
+    for (w0 = 0; w0 < out_w; w0 += 16) {
+        int cnt = out_w - w0 < 16 ? out_w - w0 : 16, nin = 2 * cnt;
+        __mmask16 mo = (__mmask16)((1u << cnt) - 1), mlo = (__mmask16)(nin >= 16 ? 0xFFFF : (1u << nin) - 1);
+        __mmask16 mhi = (__mmask16)(nin > 16 ? (1u << (nin - 16)) - 1 : 0);
+        __m512 bv = _mm512_setzero_ps();
+        __m512i bi = _mm512_setzero_si512(), q0 = _mm512_add_epi32(lane2, _mm512_set1_epi32(2 * w0));
+        for (r = 0; r < 4; r++) {
+            size_t off = (size_t)(r >> 1) * plane2 + (size_t)(r & 1) * (size_t)in_w;
+            const float *row = xp + base + off + 2 * (size_t)w0;
+            __m512 lo = _mm512_maskz_loadu_ps(mlo, row), hi = _mm512_maskz_loadu_ps(mhi, row + 16);
+            for (c = 0; c < 2; c++) {
+                __m512 v = _mm512_permutex2var_ps(lo, c ? odd : even, hi);
+                __m512i q = _mm512_add_epi32(q0, _mm512_set1_epi32((int)off + c));
+                if (r == 0 && c == 0) { bv = v; bi = q; continue; }
+                {
+                    __mmask16 take = _mm512_cmp_ps_mask(v, bv, _CMP_GT_OQ) |
+                                     (_mm512_cmp_ps_mask(v, v, _CMP_UNORD_Q) & _mm512_cmp_ps_mask(bv, bv, _CMP_ORD_Q));
+                    bv = _mm512_mask_blend_ps(take, bv, v);
+                    bi = _mm512_mask_blend_epi32(take, bi, q);
+                }
+            }
+        }
+        _mm512_mask_storeu_ps(yp + w0, mo, bv);
+        _mm512_mask_storeu_epi32(ap + w0, mo, bi);
+    }
+}
+#endif
+
 static void sf__pool_task(void *arg, int task)
 {
     const sf__pool_job *J = (const sf__pool_job *)arg;
@@ -4140,6 +4181,12 @@ static void sf__pool_task(void *arg, int task)
             const float *xp = J->x + c * in_plane;
             float *yp = J->y + c * out_plane;
             int32_t *ap = J->arg + c * out_plane;
+#if SF__AVX512
+            for (d = 0; d < J->o[0]; d++)
+                for (h = 0; h < J->o[1]; h++, yp += J->o[2], ap += J->o[2])
+                    sf__pool_row512(xp, (size_t)(2 * d) * plane2 + (size_t)(2 * h) * J->d[2], plane2, J->d[2], J->o[2], yp, ap);
+            continue;
+#endif
             for (d = 0; d < J->o[0]; d++)
                 for (h = 0; h < J->o[1]; h++)
                     for (w = 0; w < J->o[2]; w++) {
@@ -4262,40 +4309,164 @@ SFDEF sf_tensor *sf_unpool3d(sf_tape *t, sf_tensor *x)
 }
 
 /* --- batch normalization ---------------------------------------------------------------------- */
-/* Tasks own ranges of channels (every statistic and value of a channel stays in one task). */
+/* Tasks own ranges of channels (every statistic and value of a channel stays in one task). A
+   channel's sums run in 16 float lanes, folded into a double every SF__BN_BLOCK values: the
+   lanes vectorize, the doubles keep long channels accurate, and the scalar path does the same
+   lane arithmetic (multiplies and adds, no fused multiply-add), so both paths give the same
+   bits. The optional leaky ReLU is applied in the same pass, and its slope is recomputed from
+   x_hat in backward, so the pre-activation is never stored. */
+#define SF__BN_BLOCK 1024
 typedef struct sf__bn_job {
     const sf_tensor *x, *gamma, *beta, *y;
     sf_tensor *running_mean, *running_var;
     float *stat, *xhat, *gx, *gg, *gb;
-    int C, n, training, n_tasks;
+    int C, n, training, n_tasks, act;
     size_t inner;
-    float momentum, eps;
+    float momentum, eps, slope;
 } sf__bn_job;
+
+/* what the sums need of one channel: its affine map and activation, for the slope of backward */
+typedef struct sf__bn_chan { float mean, g, b, slope; int act; } sf__bn_chan;
+
+/* kind 0: sum of x; 1: sum of (x - mean)^2; 2: sum of dz and of dz x_hat (x = dy, h = x_hat),
+   dz the gradient before the activation. Adds to s[0] (and s[1]). */
+static void sf__bn_sums(const float *x, const float *h, size_t n, const sf__bn_chan *ch, int kind, double *s)
+{
+    size_t v0, v, l;
+    if (n < 16) {
+        /* a few values per sample ((N, F) inputs): straight into the doubles */
+        for (v = 0; v < n; v++) {
+            float dz = x[v];
+            if (kind == 0) s[0] += x[v];
+            else if (kind == 1) s[0] += ((double)x[v] - ch->mean) * ((double)x[v] - ch->mean);
+            else {
+                if (ch->act && !(ch->g * h[v] + ch->b > 0.0f)) dz = x[v] * ch->slope;
+                s[0] += dz;
+                s[1] += (double)dz * h[v];
+            }
+        }
+        return;
+    }
+    for (v0 = 0; v0 < n; v0 += SF__BN_BLOCK) {
+        size_t v1 = v0 + SF__BN_BLOCK < n ? v0 + SF__BN_BLOCK : n;
+        float a0[16], a1[16];
+#if SF__AVX512
+        __m512 s0 = _mm512_setzero_ps(), s1 = s0, mean = _mm512_set1_ps(ch->mean), g = _mm512_set1_ps(ch->g);
+        __m512 b = _mm512_set1_ps(ch->b), slope = _mm512_set1_ps(ch->slope), zero = _mm512_setzero_ps();
+        for (v = v0; v < v1; v += 16) {
+            __mmask16 mk = v1 - v >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << (v1 - v)) - 1);
+            __m512 xv = _mm512_maskz_loadu_ps(mk, x + v);
+            if (kind == 0) s0 = _mm512_add_ps(s0, xv);
+            else if (kind == 1) {
+                __m512 d = _mm512_maskz_sub_ps(mk, xv, mean);
+                s0 = _mm512_add_ps(s0, _mm512_mul_ps(d, d));
+            } else {
+                __m512 hv = _mm512_maskz_loadu_ps(mk, h + v), dz = xv;
+                if (ch->act) {
+                    __mmask16 pos = _mm512_cmp_ps_mask(_mm512_add_ps(_mm512_mul_ps(g, hv), b), zero, _CMP_GT_OQ);
+                    dz = _mm512_mask_blend_ps(pos, _mm512_mul_ps(xv, slope), xv);
+                }
+                s0 = _mm512_add_ps(s0, dz);
+                s1 = _mm512_add_ps(s1, _mm512_mul_ps(dz, hv));
+            }
+        }
+        _mm512_storeu_ps(a0, s0);
+        _mm512_storeu_ps(a1, s1);
+#else
+        for (l = 0; l < 16; l++) a0[l] = a1[l] = 0.0f;
+        for (v = v0; v < v1; v++) {
+            float xv = x[v];
+            l = (v - v0) & 15;
+            if (kind == 0) a0[l] += xv;
+            else if (kind == 1) { float d = xv - ch->mean; a0[l] += d * d; }
+            else {
+                float dz = xv;
+                if (ch->act && !(ch->g * h[v] + ch->b > 0.0f)) dz = xv * ch->slope;
+                a0[l] += dz;
+                a1[l] += dz * h[v];
+            }
+        }
+#endif
+        for (l = 0; l < 16; l++) { s[0] += a0[l]; if (kind == 2) s[1] += a1[l]; }
+    }
+}
+
+/* forward: x_hat = (x - mean) istd, y = act(g x_hat + b) */
+static void sf__bn_normalize(const float *x, float *xh, float *y, size_t n, const sf__bn_chan *ch, float istd)
+{
+    size_t v = 0;
+#if SF__AVX512
+    __m512 mean = _mm512_set1_ps(ch->mean), is = _mm512_set1_ps(istd), g = _mm512_set1_ps(ch->g), b = _mm512_set1_ps(ch->b);
+    __m512 slope = _mm512_set1_ps(ch->slope), zero = _mm512_setzero_ps();
+    for (; v < n; v += 16) {
+        __mmask16 mk = n - v >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << (n - v)) - 1);
+        __m512 hv = _mm512_mul_ps(_mm512_sub_ps(_mm512_maskz_loadu_ps(mk, x + v), mean), is);
+        __m512 z = _mm512_add_ps(_mm512_mul_ps(g, hv), b);
+        if (ch->act) z = _mm512_mask_blend_ps(_mm512_cmp_ps_mask(z, zero, _CMP_GT_OQ), _mm512_mul_ps(z, slope), z);
+        _mm512_mask_storeu_ps(xh + v, mk, hv);
+        _mm512_mask_storeu_ps(y + v, mk, z);
+    }
+#endif
+    for (; v < n; v++) {
+        float hv = (x[v] - ch->mean) * istd, z = ch->g * hv + ch->b;
+        xh[v] = hv;
+        y[v] = ch->act && !(z > 0.0f) ? z * ch->slope : z;
+    }
+}
+
+/* backward: gx += k (dz - mdy - x_hat mdyx) */
+static void sf__bn_grad_input(const float *dy, const float *xh, float *gx, size_t n, const sf__bn_chan *ch, float k, float mdy, float mdyx)
+{
+    size_t v = 0;
+#if SF__AVX512
+    __m512 g = _mm512_set1_ps(ch->g), b = _mm512_set1_ps(ch->b), slope = _mm512_set1_ps(ch->slope), zero = _mm512_setzero_ps();
+    __m512 kv = _mm512_set1_ps(k), m1 = _mm512_set1_ps(mdy), m2 = _mm512_set1_ps(mdyx);
+    for (; v < n; v += 16) {
+        __mmask16 mk = n - v >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << (n - v)) - 1);
+        __m512 dz = _mm512_maskz_loadu_ps(mk, dy + v), hv = _mm512_maskz_loadu_ps(mk, xh + v);
+        if (ch->act) {
+            __mmask16 pos = _mm512_cmp_ps_mask(_mm512_add_ps(_mm512_mul_ps(g, hv), b), zero, _CMP_GT_OQ);
+            dz = _mm512_mask_blend_ps(pos, _mm512_mul_ps(dz, slope), dz);
+        }
+        dz = _mm512_mul_ps(kv, _mm512_sub_ps(_mm512_sub_ps(dz, m1), _mm512_mul_ps(hv, m2)));
+        _mm512_mask_storeu_ps(gx + v, mk, _mm512_add_ps(_mm512_maskz_loadu_ps(mk, gx + v), dz));
+    }
+#endif
+    for (; v < n; v++) {
+        float dz = dy[v];
+        if (ch->act && !(ch->g * xh[v] + ch->b > 0.0f)) dz = dy[v] * ch->slope;
+        gx[v] += k * (dz - mdy - xh[v] * mdyx);
+    }
+}
 
 /* aux: per channel mean and 1/sqrt(var + eps) of the pass, then x_hat (x->size) */
 static void sf__bn_backward_task(void *arg, int task)
 {
     const sf__bn_job *J = (const sf__bn_job *)arg;
     int C = J->C, n = J->n, i, c, c0 = C * task / J->n_tasks, c1 = C * (task + 1) / J->n_tasks;
-    size_t inner = J->inner, m = (size_t)n * inner, v;
+    size_t inner = J->inner, m = (size_t)n * inner;
     const float *stat = J->stat, *xhat = J->xhat;
     for (c = c0; c < c1; c++) {
-        double sdy = 0.0, sdyx = 0.0;
-        float g = J->gamma ? J->gamma->data[c] : 1.0f, istd = stat[C + c];
+        double s[2] = {0.0, 0.0};
+        float istd = stat[C + c];
+        sf__bn_chan ch;
+        ch.mean = stat[c];
+        ch.g = J->gamma ? J->gamma->data[c] : 1.0f;
+        ch.b = J->beta ? J->beta->data[c] : 0.0f;
+        ch.act = J->act; ch.slope = J->slope;
         for (i = 0; i < n; i++) {
-            const float *dy = J->y->grad + ((size_t)i * C + c) * inner, *xh = xhat + ((size_t)i * C + c) * inner;
-            for (v = 0; v < inner; v++) { sdy += dy[v]; sdyx += (double)dy[v] * xh[v]; }
+            size_t off = ((size_t)i * C + c) * inner;
+            sf__bn_sums(J->y->grad + off, xhat + off, inner, &ch, 2, s);
         }
-        if (J->gg) J->gg[c] += (float)sdyx;
-        if (J->gb) J->gb[c] += (float)sdy;
+        if (J->gg) J->gg[c] += (float)s[1];
+        if (J->gb) J->gb[c] += (float)s[0];
         if (!J->gx) continue;
         {
-            /* training: dx = g istd (dy - mean(dy) - x_hat mean(dy x_hat)); inference: g istd dy */
-            float k = g * istd, mdy = J->training ? (float)(sdy / (double)m) : 0.0f, mdyx = J->training ? (float)(sdyx / (double)m) : 0.0f;
+            /* training: dx = g istd (dz - mean(dz) - x_hat mean(dz x_hat)); inference: g istd dz */
+            float k = ch.g * istd, mdy = J->training ? (float)(s[0] / (double)m) : 0.0f, mdyx = J->training ? (float)(s[1] / (double)m) : 0.0f;
             for (i = 0; i < n; i++) {
-                const float *dy = J->y->grad + ((size_t)i * C + c) * inner, *xh = xhat + ((size_t)i * C + c) * inner;
-                float *d = J->gx + ((size_t)i * C + c) * inner;
-                for (v = 0; v < inner; v++) d[v] += k * (dy[v] - mdy - xh[v] * mdyx);
+                size_t off = ((size_t)i * C + c) * inner;
+                sf__bn_grad_input(J->y->grad + off, xhat + off, J->gx + off, inner, &ch, k, mdy, mdyx);
             }
         }
     }
@@ -4308,7 +4479,7 @@ static void sf__batchnorm_backward(sf_tape *t, sf__node *nd)
     memset(&J, 0, sizeof J);
     J.x = x; J.gamma = nd->in[1]; J.beta = nd->in[2]; J.y = nd->out;
     J.gx = sf__grad(t, x); J.gg = sf__grad(t, nd->in[1]); J.gb = sf__grad(t, nd->in[2]);
-    J.C = nd->i[0]; J.training = nd->i[1]; J.n = x->shape[0];
+    J.C = nd->i[0]; J.training = nd->i[1]; J.act = nd->i[2]; J.slope = nd->f[0]; J.n = x->shape[0];
     J.inner = x->size / ((size_t)J.n * (size_t)J.C);
     J.stat = (float *)nd->aux;
     J.xhat = J.stat + 2 * (size_t)J.C;
@@ -4320,21 +4491,22 @@ static void sf__bn_forward_task(void *arg, int task)
 {
     const sf__bn_job *J = (const sf__bn_job *)arg;
     int C = J->C, n = J->n, i, c, c0 = C * task / J->n_tasks, c1 = C * (task + 1) / J->n_tasks;
-    size_t inner = J->inner, m = (size_t)n * inner, v;
+    size_t inner = J->inner, m = (size_t)n * inner;
     for (c = c0; c < c1; c++) {
         double mean, var;
-        float g = J->gamma ? J->gamma->data[c] : 1.0f, bb = J->beta ? J->beta->data[c] : 0.0f, fm, istd;
+        float istd;
+        sf__bn_chan ch;
+        ch.g = J->gamma ? J->gamma->data[c] : 1.0f;
+        ch.b = J->beta ? J->beta->data[c] : 0.0f;
+        ch.act = J->act; ch.slope = J->slope;
         if (J->training) {
             double s = 0.0, ss = 0.0;
-            for (i = 0; i < n; i++) {
-                const float *px = J->x->data + ((size_t)i * C + c) * inner;
-                for (v = 0; v < inner; v++) s += px[v];
-            }
+            ch.mean = 0.0f;
+            for (i = 0; i < n; i++) sf__bn_sums(J->x->data + ((size_t)i * C + c) * inner, NULL, inner, &ch, 0, &s);
             mean = s / (double)m;
-            for (i = 0; i < n; i++) {   /* two passes: no cancellation for data far from 0 */
-                const float *px = J->x->data + ((size_t)i * C + c) * inner;
-                for (v = 0; v < inner; v++) { double d = px[v] - mean; ss += d * d; }
-            }
+            ch.mean = (float)mean;
+            /* two passes: no cancellation for data far from 0 */
+            for (i = 0; i < n; i++) sf__bn_sums(J->x->data + ((size_t)i * C + c) * inner, NULL, inner, &ch, 1, &ss);
             var = ss / (double)m;
             if (J->running_mean) J->running_mean->data[c] = (1.0f - J->momentum) * J->running_mean->data[c] + J->momentum * (float)mean;
             if (J->running_var) J->running_var->data[c] = (1.0f - J->momentum) * J->running_var->data[c] + J->momentum * (float)(ss / (double)(m - 1));
@@ -4342,14 +4514,13 @@ static void sf__bn_forward_task(void *arg, int task)
             mean = J->running_mean->data[c];
             var = J->running_var->data[c];
         }
-        fm = (float)mean;
+        ch.mean = (float)mean;
         istd = (float)(1.0 / sqrt(var + J->eps));
-        J->stat[c] = fm;
+        J->stat[c] = ch.mean;
         J->stat[C + c] = istd;
         for (i = 0; i < n; i++) {
-            const float *px = J->x->data + ((size_t)i * C + c) * inner;
-            float *py = J->y->data + ((size_t)i * C + c) * inner, *ph = J->xhat + ((size_t)i * C + c) * inner;
-            for (v = 0; v < inner; v++) { ph[v] = (px[v] - fm) * istd; py[v] = g * ph[v] + bb; }
+            size_t off = ((size_t)i * C + c) * inner;
+            sf__bn_normalize(J->x->data + off, J->xhat + off, J->y->data + off, inner, &ch, istd);
         }
     }
 }
@@ -4389,10 +4560,11 @@ SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_ten
     J.xhat = J.stat + 2 * (size_t)C;
     J.x = x; J.gamma = gamma; J.beta = beta; J.y = y; J.running_mean = running_mean; J.running_var = running_var;
     J.C = C; J.n = n; J.inner = inner; J.training = o.training; J.momentum = o.momentum; J.eps = o.eps;
+    J.act = o.leaky_relu != 0; J.slope = o.negative_slope;
     J.n_tasks = sf__ew_tasks(t->ctx, x->size) > 1 ? (C < 16 ? C : 16) : 1;
     sf_parallel_run(t->ctx, J.n_tasks, sf__bn_forward_task, &J);
     nd = sf__record(t, y, sf__batchnorm_backward, x, gamma, beta);
-    if (nd) { nd->aux = J.stat; nd->i[0] = C; nd->i[1] = o.training; }
+    if (nd) { nd->aux = J.stat; nd->i[0] = C; nd->i[1] = o.training; nd->i[2] = J.act; nd->f[0] = J.slope; }
     return t->error ? NULL : y;
 }
 
@@ -9986,7 +10158,9 @@ SFDEF sf_result sf_flownet_forward(sf_tape *t, sf_flownet *net, sf_tensor *voxel
             memset(&bo, 0, sizeof bo);
             bo.training = training && (l->kind != SF_FLOW_LINEAR || n > 1);
             bo.momentum = net->bn_momentum;
-            y = sf_leaky_relu(t, sf_batchnorm(t, y, l->gamma, l->beta, l->running_mean, l->running_var, &bo), net->leaky_slope);
+            bo.leaky_relu = 1;
+            bo.negative_slope = net->leaky_slope;
+            y = sf_batchnorm(t, y, l->gamma, l->beta, l->running_mean, l->running_var, &bo);
         }
         if (!y) return t->error ? t->error : SF_ERR_INVALID;
         slot[l->out] = y;

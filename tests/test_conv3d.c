@@ -216,45 +216,56 @@ static void test_upconv_equals_unpool_conv(void)
 }
 
 /* Pooling against brute force: odd sizes round down, the argmax takes the whole gradient. */
+/* Against a brute-force pool with the same rule (first maximum in (d, h, w) order wins, NaN wins):
+   odd sizes, and a row of 18 outputs (more than one vector of 16) with many ties and a NaN. */
 static void test_max_pool3d_brute_force(void)
 {
-    sf_rng rng;
-    sf_tensor *x, *y;
-    sf_tape t;
-    int n, c, d, h, w, D = 5, H = 4, W = 7;
-    float *g;
-    size_t i;
-    double *want = (double *)calloc(2 * 3 * D * H * W, sizeof(double));
-    sf_rng_seed(&rng, 5, 5);
-    x = leaf5(2, 3, D, H, W, &rng);
-    sf_tape_init(&t, &ctx);
-    y = sf_max_pool3d(&t, x);
-    CHECK(y && y->shape[2] == 2 && y->shape[3] == 2 && y->shape[4] == 3);
-    if (!y) return;
-    g = (float *)malloc(sizeof(float) * y->size);
-    for (i = 0; i < y->size; i++) g[i] = (float)(i + 1);
-    CHECK(sf_backward_from(&t, y, g) == SF_OK);
-    for (n = 0; n < 2; n++)
-        for (c = 0; c < 3; c++)
-            for (d = 0; d < 2; d++)
-                for (h = 0; h < 2; h++)
-                    for (w = 0; w < 3; w++) {
-                        size_t o = ((((size_t)n * 3 + c) * 2 + d) * 2 + h) * 3 + w, best = 0;
-                        float m = -1e30f;
-                        int a, b2, e;
-                        for (a = 0; a < 2; a++)
-                            for (b2 = 0; b2 < 2; b2++)
-                                for (e = 0; e < 2; e++) {
-                                    size_t xi = ((((size_t)n * 3 + c) * D + 2 * d + a) * H + 2 * h + b2) * W + 2 * w + e;
-                                    if (x->data[xi] > m) { m = x->data[xi]; best = xi; }
-                                }
-                        CHECK(y->data[o] == m);
-                        want[best] += g[o];
-                    }
-    CHECK(max_diff_d(x->grad, want, x->size) == 0.0);
-    free(g); free(want);
-    sf_tape_release(&t);
-    sf_tensor_destroy(x);
+    static const int dims[2][3] = {{5, 4, 7}, {3, 2, 37}};
+    int k;
+    for (k = 0; k < 2; k++) {
+        sf_rng rng;
+        sf_tensor *x, *y;
+        sf_tape t;
+        int n, c, d, h, w, D = dims[k][0], H = dims[k][1], W = dims[k][2], od = D / 2, oh = H / 2, ow = W / 2;
+        float *g;
+        size_t i;
+        double *want = (double *)calloc(2 * 3 * (size_t)D * H * W, sizeof(double));
+        sf_rng_seed(&rng, 5, 5 + (uint64_t)k);
+        x = leaf5(2, 3, D, H, W, &rng);
+        if (k == 1) {
+            for (i = 0; i < x->size; i++) x->data[i] = (float)(int)(4.0f * x->data[i]);   /* 9 levels: ties */
+            x->data[W + 9] = NAN;
+        }
+        sf_tape_init(&t, &ctx);
+        y = sf_max_pool3d(&t, x);
+        CHECK(y && y->shape[2] == od && y->shape[3] == oh && y->shape[4] == ow);
+        if (!y) return;
+        g = (float *)malloc(sizeof(float) * y->size);
+        for (i = 0; i < y->size; i++) g[i] = (float)(i + 1);
+        CHECK(sf_backward_from(&t, y, g) == SF_OK);
+        for (n = 0; n < 2; n++)
+            for (c = 0; c < 3; c++)
+                for (d = 0; d < od; d++)
+                    for (h = 0; h < oh; h++)
+                        for (w = 0; w < ow; w++) {
+                            size_t o = ((((size_t)n * 3 + c) * od + d) * oh + h) * ow + w, best = 0;
+                            float m = 0.0f;
+                            int a, b2, e, first = 1;
+                            for (a = 0; a < 2; a++)
+                                for (b2 = 0; b2 < 2; b2++)
+                                    for (e = 0; e < 2; e++) {
+                                        size_t xi = ((((size_t)n * 3 + c) * D + 2 * d + a) * H + 2 * h + b2) * W + 2 * w + e;
+                                        float v = x->data[xi];
+                                        if (first || v > m || (isnan(v) && !isnan(m))) { m = v; best = xi; first = 0; }
+                                    }
+                            CHECK(isnan(m) ? isnan(y->data[o]) : y->data[o] == m);
+                            want[best] += g[o];
+                        }
+        CHECK(max_diff_d(x->grad, want, x->size) == 0.0);
+        free(g); free(want);
+        sf_tape_release(&t);
+        sf_tensor_destroy(x);
+    }
 }
 
 static void test_unpool3d_corner(void)
@@ -284,9 +295,11 @@ static void test_unpool3d_corner(void)
 }
 
 /* --- finite differences ------------------------------------------------------------------------ */
-enum { GC_CONV3, GC_CONV5, GC_UPCONV5, GC_UPCONV3, GC_POOL, GC_UNPOOL, GC_BN5_TRAIN, GC_BN2_TRAIN, GC_BN5_EVAL, GC_COUNT };
+enum { GC_CONV3, GC_CONV5, GC_UPCONV5, GC_UPCONV3, GC_POOL, GC_UNPOOL, GC_BN5_TRAIN, GC_BN2_TRAIN, GC_BN5_EVAL, GC_BN5_LEAKY,
+       GC_BN5_EVAL_LEAKY, GC_COUNT };
 static const char *gc_names[GC_COUNT] = {"conv3d k3", "conv3d k5", "upconv3d k5", "upconv3d k3", "max_pool3d", "unpool3d",
-                                         "batchnorm (N,C,D,H,W) train", "batchnorm (N,F) train", "batchnorm eval"};
+                                         "batchnorm (N,C,D,H,W) train", "batchnorm (N,F) train", "batchnorm eval",
+                                         "batchnorm + leaky ReLU train", "batchnorm + leaky ReLU eval"};
 typedef struct { int op; sf_tensor *rm, *rv; } gc_user;
 
 static sf_tensor *gc_build(sf_tape *t, sf_tensor **in, void *user)
@@ -299,6 +312,11 @@ static sf_tensor *gc_build(sf_tape *t, sf_tensor **in, void *user)
     case GC_UPCONV5: case GC_UPCONV3: return sf_upconv3d(t, in[0], in[1], in[2]);
     case GC_POOL: return sf_max_pool3d(t, in[0]);
     case GC_UNPOOL: return sf_unpool3d(t, in[0]);
+    case GC_BN5_LEAKY: case GC_BN5_EVAL_LEAKY:
+        bo.training = u->op == GC_BN5_LEAKY;
+        bo.leaky_relu = 1;
+        bo.negative_slope = 0.2f;
+        return sf_square(t, sf_batchnorm(t, in[0], in[1], in[2], u->rm, u->rv, &bo));
     case GC_BN5_TRAIN: case GC_BN2_TRAIN:
         bo.training = 1;
         /* a non-linear head, so that the gradient through the batch statistics matters */
@@ -338,9 +356,9 @@ static void test_gradcheck_volumetric(void)
             for (q = 0; q < in[0]->size; q++) in[0]->data[q] = 0.03f * (float)((q * 37) % in[0]->size) - 1.0f;
             break;
         case GC_UNPOOL: in[0] = leaf5(2, 2, 2, 3, 2, &rng); break;
-        case GC_BN5_TRAIN: case GC_BN5_EVAL:
+        case GC_BN5_TRAIN: case GC_BN5_EVAL: case GC_BN5_LEAKY: case GC_BN5_EVAL_LEAKY:
             in[0] = leaf5(2, 3, 2, 3, 2, &rng); in[1] = leaf1(3, &rng); in[2] = leaf1(3, &rng); n = 3;
-            if (op == GC_BN5_EVAL) {
+            if (op == GC_BN5_EVAL || op == GC_BN5_EVAL_LEAKY) {
                 u.rm = leaf1(3, &rng);
                 u.rv = leaf1(3, &rng);
                 for (q = 0; q < 3; q++) u.rv->data[q] = 0.5f + u.rv->data[q] * u.rv->data[q];
@@ -508,6 +526,62 @@ static void test_batchnorm_pytorch(void)
     }
 }
 
+static sf_tensor *copy_leaf(const sf_tensor *src)
+{
+    sf_tensor *t = sf_tensor_create(&ctx, src->ndim, src->shape, 1);
+    if (t) memcpy(t->data, src->data, src->size * sizeof(float));
+    return t;
+}
+
+/* The fused leaky ReLU is the same function as batchnorm followed by sf_leaky_relu, bit for bit
+   (forward, every gradient, the running statistics), in training and inference and for one and
+   two threads; the grid (9, 11, 13) has channels longer than one summation block (1024 values)
+   and not a multiple of 16. */
+static void test_batchnorm_fused_leaky(void)
+{
+    int mode, threads, same = 1;
+    for (mode = 0; mode < 2; mode++)
+        for (threads = 1; threads <= 2; threads++) {
+            sf_rng rng;
+            sf_tensor *x[2], *g[2], *b[2], *rm[2], *rv[2], *y[2], *dy;
+            sf_thread_pool *pool = threads > 1 ? sf_thread_pool_create(threads) : NULL;
+            sf_tape t[2];
+            int k;
+            size_t q;
+            if (pool) sf_context_set_thread_pool(&ctx, pool);
+            sf_rng_seed(&rng, 77, 1);
+            x[0] = leaf5(2, 3, 9, 11, 13, &rng); g[0] = leaf1(3, &rng); b[0] = leaf1(3, &rng);
+            rm[0] = leaf1(3, &rng); rv[0] = leaf1(3, &rng);
+            dy = leaf5(2, 3, 9, 11, 13, &rng);
+            for (q = 0; q < 3; q++) rv[0]->data[q] = 0.5f + rv[0]->data[q] * rv[0]->data[q];
+            x[1] = copy_leaf(x[0]); g[1] = copy_leaf(g[0]); b[1] = copy_leaf(b[0]);
+            rm[1] = copy_leaf(rm[0]); rv[1] = copy_leaf(rv[0]);
+            for (k = 0; k < 2; k++) {
+                sf_batchnorm_options bo;
+                sf_tape_init(&t[k], &ctx);
+                memset(&bo, 0, sizeof bo);
+                bo.training = mode == 0;
+                bo.leaky_relu = k == 0;
+                bo.negative_slope = 0.2f;
+                y[k] = sf_batchnorm(&t[k], x[k], g[k], b[k], rm[k], rv[k], &bo);
+                if (k == 1) y[k] = sf_leaky_relu(&t[k], y[k], 0.2f);
+                CHECK(y[k] && sf_backward_from(&t[k], y[k], dy->data) == SF_OK);
+            }
+            same &= memcmp(y[0]->data, y[1]->data, y[0]->size * sizeof(float)) == 0;
+            same &= memcmp(x[0]->grad, x[1]->grad, x[0]->size * sizeof(float)) == 0;
+            same &= memcmp(g[0]->grad, g[1]->grad, 3 * sizeof(float)) == 0 && memcmp(b[0]->grad, b[1]->grad, 3 * sizeof(float)) == 0;
+            same &= memcmp(rm[0]->data, rm[1]->data, 3 * sizeof(float)) == 0 && memcmp(rv[0]->data, rv[1]->data, 3 * sizeof(float)) == 0;
+            for (k = 0; k < 2; k++) {
+                sf_tape_release(&t[k]);
+                sf_tensor_destroy(x[k]); sf_tensor_destroy(g[k]); sf_tensor_destroy(b[k]);
+                sf_tensor_destroy(rm[k]); sf_tensor_destroy(rv[k]);
+            }
+            sf_tensor_destroy(dy);
+            if (pool) { sf_context_set_thread_pool(&ctx, NULL); sf_thread_pool_destroy(pool); }
+        }
+    CHECK(same);
+}
+
 int main(void)
 {
     RUN(test_conv3d_brute_force);
@@ -517,6 +591,7 @@ int main(void)
     RUN(test_unpool3d_corner);
     RUN(test_gradcheck_volumetric);
     RUN(test_conv3d_bad_shapes);
+    RUN(test_batchnorm_fused_leaky);
     if (sf_safetensors_load_file(&ctx, "tests/fixtures/conv3d.safetensors", &fx) != SF_OK) {
         printf("FAIL load_fixtures: %s\n", ctx.message);
         return 1;
