@@ -178,6 +178,7 @@ typedef struct sf_tensor {
     size_t size;                 /* number of elements (1 for a scalar) */
     int requires_grad;           /* gradients flow into this tensor */
     int owned;                   /* internal: 1 if created by sf_tensor_create (heap) */
+    float *grad_spare;           /* internal: the buffer sf_params_clear_grad set aside */
 } sf_tensor;
 
 /* Heap tensors (leaves). data is zeroed; grad is allocated (zeroed) when requires_grad. */
@@ -392,6 +393,11 @@ SFDEF sf_tensor *sf_params_add(sf_context *ctx, sf_params *ps, const char *name,
                                const int *shape);
 SFDEF sf_tensor *sf_params_find(const sf_params *ps, const char *name);
 SFDEF void sf_params_zero_grad(sf_params *ps);
+/* As PyTorch's zero_grad(set_to_none=True): every grad becomes NULL (no gradient yet) and its
+   buffer is set aside; the next backward takes it back, and an op that writes all of it (the
+   weight gradient of sf_linear) overwrites it instead of adding to zeros. Saves zeroing the
+   buffers and one read of the largest. The optimizers skip parameters whose grad is NULL. */
+SFDEF void sf_params_clear_grad(sf_params *ps);
 SFDEF size_t sf_params_num_values(const sf_params *ps);
 SFDEF void sf_params_free(sf_params *ps);
 
@@ -1480,6 +1486,7 @@ SFDEF void sf_tensor_destroy(sf_tensor *t)
     if (!t || !t->owned) return;
     SF_FREE(t->data);
     SF_FREE(t->grad);
+    SF_FREE(t->grad_spare);
     SF_FREE(t);
 }
 
@@ -1491,6 +1498,7 @@ SFDEF void sf_tensor_fill(sf_tensor *t, float value)
 
 SFDEF void sf_tensor_zero_grad(sf_tensor *t)
 {
+    if (t && !t->grad && t->grad_spare) { t->grad = t->grad_spare; t->grad_spare = NULL; }
     if (t && t->grad) memset(t->grad, 0, t->size * sizeof(float));
 }
 
@@ -1700,15 +1708,28 @@ static sf__node *sf__record(sf_tape *t, sf_tensor *out, sf__backward_fn bw, sf_t
     return n;
 }
 
-/* Gradient buffer of x during backward (NULL when x needs none); zeroed on first use. */
-static float *sf__grad(sf_tape *t, sf_tensor *x)
+/* Gradient buffer of x during backward (NULL when x needs none). *fresh = 1 when it is new
+   (from the tape, or a cleared parameter's spare) and holds garbage: the caller then writes
+   every element instead of adding. */
+static float *sf__grad_w(sf_tape *t, sf_tensor *x, int *fresh)
 {
+    *fresh = 0;
     if (!x || !x->requires_grad) return NULL;
     if (!x->grad) {
-        x->grad = (float *)sf__talloc(t, x->size ? x->size : 1, sizeof(float));
-        if (x->grad) memset(x->grad, 0, x->size * sizeof(float));
+        if (x->grad_spare) { x->grad = x->grad_spare; x->grad_spare = NULL; }
+        else x->grad = (float *)sf__talloc(t, x->size ? x->size : 1, sizeof(float));
+        *fresh = x->grad != NULL;
     }
     return x->grad;
+}
+
+/* The same, zeroed on first use: for ops that add into it. */
+static float *sf__grad(sf_tape *t, sf_tensor *x)
+{
+    int fresh;
+    float *g = sf__grad_w(t, x, &fresh);
+    if (fresh) memset(g, 0, x->size * sizeof(float));
+    return g;
 }
 
 SFDEF sf_result sf_backward_from(sf_tape *t, sf_tensor *y, const float *dy)
@@ -2428,13 +2449,14 @@ static void sf__thin_task(void *arg, int task)
         int i0 = (int)((long long)g->m * task / g->n_tasks), i1 = (int)((long long)g->m * (task + 1) / g->n_tasks);
         const float *b = g->trans_b ? g->bt : g->b;
         size_t ldb = g->trans_b ? (size_t)g->n : (size_t)g->ldb;
-        sf__thin_scale_rows(g, i0, i1, 0, g->n);
-        for (i = i0; i < i1; i++)
+        for (i = i0; i < i1; i++) {
+            sf__thin_scale_rows(g, i, i + 1, 0, g->n);   /* row by row: still in cache for its updates */
             for (kk = 0; kk < g->k; kk += 4) {
                 const float *ai = g->trans_a ? g->a + (size_t)kk * g->lda + i : g->a + (size_t)i * g->lda + kk;
                 sf__thin_update(g->c + (size_t)i * g->ldc, g->alpha, ai, g->trans_a ? (size_t)g->lda : 1, b + (size_t)kk * ldb, ldb,
                                 g->k - kk, g->n);
             }
+        }
     }
 }
 
@@ -3002,11 +3024,13 @@ static void sf__linear_backward(sf_tape *t, sf__node *nd)
 {
     sf_tensor *x = nd->in[0], *w = nd->in[1], *b = nd->in[2], *y = nd->out;
     int rows = (int)(x->size / (size_t)w->shape[1]), in = w->shape[1], out = w->shape[0], i, j;
-    float *gx = sf__grad(t, x), *gw = sf__grad(t, w), *gb = sf__grad(t, b);
+    int gw_fresh;
+    float *gx = sf__grad(t, x), *gw = sf__grad_w(t, w, &gw_fresh), *gb = sf__grad(t, b);
     const float *dy = y->grad;
     sf_result r = SF_OK;
     if (gx) r = sf_sgemm(t->ctx, 0, 0, rows, in, out, 1.0f, dy, out, w->data, in, 1.0f, gx, in);      /* dx += dy W */
-    if (gw && r == SF_OK) r = sf_sgemm(t->ctx, 1, 0, out, in, rows, 1.0f, dy, out, x->data, in, 1.0f, gw, in); /* dW += dy^T x */
+    if (gw && r == SF_OK)   /* dW += dy^T x, or = when the buffer is fresh */
+        r = sf_sgemm(t->ctx, 1, 0, out, in, rows, 1.0f, dy, out, x->data, in, gw_fresh ? 0.0f : 1.0f, gw, in);
     if (gb)
         for (i = 0; i < rows; i++)
             for (j = 0; j < out; j++) gb[j] += dy[(size_t)i * out + j];
@@ -5055,6 +5079,15 @@ SFDEF void sf_params_zero_grad(sf_params *ps)
 {
     int i;
     for (i = 0; i < ps->count; i++) sf_tensor_zero_grad(ps->tensors[i]);
+}
+
+SFDEF void sf_params_clear_grad(sf_params *ps)
+{
+    int i;
+    for (i = 0; i < ps->count; i++) {
+        sf_tensor *p = ps->tensors[i];
+        if (p->grad && !p->grad_spare) { p->grad_spare = p->grad; p->grad = NULL; }
+    }
 }
 
 SFDEF size_t sf_params_num_values(const sf_params *ps)

@@ -333,7 +333,7 @@ static void make_model(sf_params *ps, sf_optimizer *opt, uint64_t seed)
     sf_optimizer_init_adam(&ctx, opt, ps, &o);
 }
 
-static void train_steps(sf_params *ps, sf_optimizer *opt, int from, int n)
+static void train_steps_clearing(sf_params *ps, sf_optimizer *opt, int from, int n, int clear)
 {
     sf_tape t;
     int step, xs[2] = {5, 3}, ys[2] = {5, 4};
@@ -344,12 +344,57 @@ static void train_steps(sf_params *ps, sf_optimizer *opt, int from, int n)
         for (i = 0; i < 15; i++) x[i] = sinf((float)(i + step));
         for (i = 0; i < 20; i++) y[i] = cosf((float)(i * step));
         sf_tape_reset(&t);
-        sf_params_zero_grad(ps);
+        if (clear) sf_params_clear_grad(ps);
+        else sf_params_zero_grad(ps);
         sf_backward(&t, sf_mse(&t, sf_linear(&t, sf_tape_from(&t, 2, xs, x), ps->tensors[0], ps->tensors[1]),
                                sf_tape_from(&t, 2, ys, y)));
         sf_optimizer_step(opt);
     }
     sf_tape_release(&t);
+}
+
+static void train_steps(sf_params *ps, sf_optimizer *opt, int from, int n) { train_steps_clearing(ps, opt, from, n, 0); }
+
+/* Clearing (set to none) trains exactly as zeroing: the weight gradient overwrites the reused
+   buffer, the bias adds into a zeroed one; a parameter outside the graph keeps no gradient and
+   the optimizer leaves it alone; zeroing after clearing gives zeros again. */
+static void test_clear_grad(void)
+{
+    sf_params a, b;
+    sf_optimizer oa, ob;
+    sf_tensor *unused;
+    float *wbuf;
+    int i, s3 = 3;
+    size_t q;
+    make_model(&a, &oa, 5);
+    make_model(&b, &ob, 5);
+    sf_optimizer_release(&ob);
+    unused = sf_params_add(&ctx, &b, "unused", 1, &s3);
+    sf_init_constant(unused, 2.0f);
+    {
+        sf_adam_options o;
+        memset(&o, 0, sizeof o);
+        o.lr = 0.01f;
+        sf_optimizer_init_adam(&ctx, &ob, &b, &o);
+    }
+    wbuf = b.tensors[0]->grad;
+    train_steps_clearing(&a, &oa, 0, 10, 0);
+    train_steps_clearing(&b, &ob, 0, 10, 1);
+    for (i = 0; i < a.count; i++) {
+        CHECK(memcmp(a.tensors[i]->data, b.tensors[i]->data, a.tensors[i]->size * 4) == 0);
+        CHECK(memcmp(a.tensors[i]->grad, b.tensors[i]->grad, a.tensors[i]->size * 4) == 0);
+    }
+    CHECK(b.tensors[0]->grad == wbuf);                         /* the same buffer, taken back */
+    CHECK(unused->grad == NULL && unused->data[0] == 2.0f && unused->data[2] == 2.0f);
+    sf_params_clear_grad(&b);
+    CHECK(b.tensors[0]->grad == NULL && b.tensors[1]->grad == NULL);
+    CHECK(sf_clip_grad_norm(&b, 1.0f) == 0.0f);
+    sf_params_zero_grad(&b);
+    for (i = 0; i < b.count; i++)
+        for (q = 0; q < b.tensors[i]->size; q++) CHECK(b.tensors[i]->grad && b.tensors[i]->grad[q] == 0.0f);
+    sf_params_clear_grad(&b);   /* freed with the parameters while set aside: no leak */
+    sf_optimizer_release(&oa); sf_optimizer_release(&ob);
+    sf_params_free(&a); sf_params_free(&b);
 }
 
 static int file_exists(const char *path)
@@ -522,6 +567,7 @@ int main(void)
     RUN(test_rejects_corrupt_files);
     RUN(test_every_truncation_is_rejected);
     RUN(test_write_parse_round_trip);
+    RUN(test_clear_grad);
     RUN(test_checkpoint_resume_is_exact);
     RUN(test_checkpoint_load_errors_change_nothing);
     RUN(test_atomic_write_keeps_old_file);

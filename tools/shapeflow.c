@@ -1173,7 +1173,7 @@ static int bench_conv3d(int argc, char **argv)
             res = sf_flownet_forward(&t, &net, vox, intent, nets[i].train, &out);
             if (res == SF_OK && nets[i].train) {
                 loss = sf_flownet_loss(&t, &net, &out, target);
-                sf_params_zero_grad(&net.params);
+                sf_params_clear_grad(&net.params);   /* as the PyTorch peer: zero_grad(set_to_none=True) */
                 res = loss ? sf_backward(&t, loss) : t.error;
                 if (res == SF_OK) sf_optimizer_step(&opt);
             }
