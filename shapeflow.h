@@ -3474,6 +3474,7 @@ typedef struct sf__dconv {
     int cout, out[3], step, r[3];
     size_t out_vol;
     int accumulate;              /* add to y instead of storing */
+    const float *bias;           /* forward: (cout) added to each output once, or NULL */
     const float *g;              /* small kernels: (N, cout, q) compact input (dy for dW) */
     float *dw;                   /* dW target (cout, cin * k^3) */
     size_t w_stride;             /* cin * k^3 */
@@ -3547,7 +3548,7 @@ static void sf__dconv_task(void *arg, int task)
     int g, kb, p, i, j, tr = dc->tr, pw = dc->pw;
     float tile[14 * 32];          /* holds either tile (448 or 384 values) */
     for (kb = 0; kb < dc->rows; kb += SF__KC) {
-        int kc = dc->rows - kb < SF__KC ? dc->rows - kb : SF__KC, first = kb == 0;
+        int kc = dc->rows - kb < SF__KC ? dc->rows - kb : SF__KC, first = kb == 0, last = kb + kc == dc->rows;
         for (g = g0; g < g1; g++) {
             const float *rp[14];
             size_t yi[14], xo;
@@ -3567,6 +3568,7 @@ static void sf__dconv_task(void *arg, int task)
                     const float *tc = tile + j;
                     if (!first || dc->accumulate) for (i = 0; i < h; i++) yc[yi[i]] += tc[i * pw];
                     else for (i = 0; i < h; i++) yc[yi[i]] = tc[i * pw];
+                    if (last && dc->bias) for (i = 0; i < h; i++) yc[yi[i]] += dc->bias[c0 + j];
                 }
             }
         }
@@ -3587,24 +3589,27 @@ static void sf__dconv_task(void *arg, int task)
     acc[3][0] = a30; acc[3][1] = a31; acc[3][2] = a32; acc[3][3] = a33; acc[4][0] = a40; acc[4][1] = a41; \
     acc[4][2] = a42; acc[4][3] = a43; acc[5][0] = a50; acc[5][1] = a51; acc[5][2] = a52; acc[5][3] = a53;
 
-/* forward with at most 4 output channels: 6 vectors of 16 voxels along lines x 4 channels.
-   Writes the compact (N, cout, q) grid dc->y (the caller scatters when step is 2). */
+/* forward along the grid's lines: 6 vectors of 16 voxels x 4 output channels per step, the
+   channels in groups of 4. For at most 4 output channels (a 64-wide tile would be mostly
+   padding) and for few rows (one input channel: the tile kernel's scatter of its 6 x 64
+   results would cost as much as its 125 steps). Writes the compact (N, cout, q) grid dc->y
+   (the caller scatters when step is 2), the bias added after the last row. */
 #define SF__SMALL_V 6
 static void sf__dconv_small_task(void *arg, int task)
 {
     const sf__dconv *dc = (const sf__dconv *)arg;
-    size_t n_vec = (size_t)dc->n * dc->q[0] * dc->q[1] * (size_t)dc->vpl;
-    size_t g0 = n_vec * (size_t)task / (size_t)dc->n_tasks, g1 = n_vec * (size_t)(task + 1) / (size_t)dc->n_tasks, g;
-    const float *wt = dc->bpack;          /* (rows, 4) */
+    /* tasks own whole steps of 6 vectors: a step with fewer costs as much */
+    size_t n_vec = (size_t)dc->n * dc->q[0] * dc->q[1] * (size_t)dc->vpl, n_units = (n_vec + SF__SMALL_V - 1) / SF__SMALL_V;
+    size_t g0 = n_units * (size_t)task / (size_t)dc->n_tasks * SF__SMALL_V, g1 = n_units * (size_t)(task + 1) / (size_t)dc->n_tasks * SF__SMALL_V, g;
     /* rows in blocks of whole channels whose padded planes stay in L2 (~512 KB), all voxels
        per block: without it every 6 vectors would stream the whole input */
-    int taps = dc->rows / dc->cin, cb = (int)(((size_t)1 << 17) / dc->pvol), kb;
+    int taps = dc->rows / dc->cin, cb = (int)(((size_t)1 << 17) / dc->pvol), kb, cg, n_cg = (dc->cout + 3) / 4;
+    if (g1 > n_vec) g1 = n_vec;
     if (cb < 1) cb = 1;
     if (taps < 1) taps = 1;
     for (kb = 0; kb == 0 || kb < dc->rows; kb += cb * taps)
     for (g = g0; g < g1; g += SF__SMALL_V) {
         int k1 = dc->rows - kb < cb * taps ? dc->rows : kb + cb * taps;
-        __m512 acc[SF__SMALL_V][4];
         const float *pv[SF__SMALL_V];
         float *yv[SF__SMALL_V];
         __mmask16 mk[SF__SMALL_V];
@@ -3617,29 +3622,39 @@ static void sf__dconv_small_task(void *arg, int task)
                     (size_t)(w0 + dc->lo[2]);
             yv[j] = dc->y + n * (size_t)dc->cout * dc->q_vol + lq * (size_t)dc->q[2] + (size_t)w0;
             mk[j] = (__mmask16)(j < nv ? (len >= 16 ? 0xFFFF : (1u << len) - 1) : 0);
-            for (c = 0; c < 4; c++)
-                acc[j][c] = kb && c < dc->cout ? _mm512_maskz_loadu_ps(mk[j], yv[j] + (size_t)c * dc->q_vol) : _mm512_setzero_ps();
         }
-        {
-            /* named registers: an indexed accumulator array would live in memory */
-            __m512 a00 = acc[0][0], a01 = acc[0][1], a02 = acc[0][2], a03 = acc[0][3], a10 = acc[1][0], a11 = acc[1][1];
-            __m512 a12 = acc[1][2], a13 = acc[1][3], a20 = acc[2][0], a21 = acc[2][1], a22 = acc[2][2], a23 = acc[2][3];
-            __m512 a30 = acc[3][0], a31 = acc[3][1], a32 = acc[3][2], a33 = acc[3][3], a40 = acc[4][0], a41 = acc[4][1];
-            __m512 a42 = acc[4][2], a43 = acc[4][3], a50 = acc[5][0], a51 = acc[5][1], a52 = acc[5][2], a53 = acc[5][3];
-            const float *p0 = pv[0], *p1 = pv[1], *p2 = pv[2], *p3 = pv[3], *p4 = pv[4], *p5 = pv[5];
-            __mmask16 m0 = mk[0], m1 = mk[1], m2 = mk[2], m3 = mk[3], m4 = mk[4], m5 = mk[5];
-            for (k = kb; k < k1; k++) {
-                const float *wk = wt + (size_t)k * 4;
-                __m512 w0 = _mm512_set1_ps(wk[0]), w1 = _mm512_set1_ps(wk[1]), w2 = _mm512_set1_ps(wk[2]), w3 = _mm512_set1_ps(wk[3]);
-                int s = dc->shift[k];
-#define SF__STEP(j) SF__SMALL_FMA4(j, p##j + s, m##j, w0, w1, w2, w3)
-                SF__SMALL_ROWS(SF__STEP)
+        for (cg = 0; cg < n_cg; cg++) {
+            const float *wt = dc->bpack + (size_t)cg * dc->rows * 4;   /* (rows, 4) of this group */
+            int nc = dc->cout - 4 * cg < 4 ? dc->cout - 4 * cg : 4;
+            __m512 acc[SF__SMALL_V][4];
+            for (j = 0; j < SF__SMALL_V; j++)
+                for (c = 0; c < 4; c++)
+                    acc[j][c] = kb && c < nc ? _mm512_maskz_loadu_ps(mk[j], yv[j] + (size_t)(4 * cg + c) * dc->q_vol) : _mm512_setzero_ps();
+            {
+                /* named registers: an indexed accumulator array would live in memory */
+                __m512 a00 = acc[0][0], a01 = acc[0][1], a02 = acc[0][2], a03 = acc[0][3], a10 = acc[1][0], a11 = acc[1][1];
+                __m512 a12 = acc[1][2], a13 = acc[1][3], a20 = acc[2][0], a21 = acc[2][1], a22 = acc[2][2], a23 = acc[2][3];
+                __m512 a30 = acc[3][0], a31 = acc[3][1], a32 = acc[3][2], a33 = acc[3][3], a40 = acc[4][0], a41 = acc[4][1];
+                __m512 a42 = acc[4][2], a43 = acc[4][3], a50 = acc[5][0], a51 = acc[5][1], a52 = acc[5][2], a53 = acc[5][3];
+                const float *p0 = pv[0], *p1 = pv[1], *p2 = pv[2], *p3 = pv[3], *p4 = pv[4], *p5 = pv[5];
+                __mmask16 m0 = mk[0], m1 = mk[1], m2 = mk[2], m3 = mk[3], m4 = mk[4], m5 = mk[5];
+                for (k = kb; k < k1; k++) {
+                    const float *wk = wt + (size_t)k * 4;
+                    __m512 w0 = _mm512_set1_ps(wk[0]), w1 = _mm512_set1_ps(wk[1]), w2 = _mm512_set1_ps(wk[2]), w3 = _mm512_set1_ps(wk[3]);
+                    int sh = dc->shift[k];
+#define SF__STEP(j) SF__SMALL_FMA4(j, p##j + sh, m##j, w0, w1, w2, w3)
+                    SF__SMALL_ROWS(SF__STEP)
 #undef SF__STEP
+                }
+                SF__SMALL_SAVE(acc)
             }
-            SF__SMALL_SAVE(acc)
+            for (j = 0; j < nv; j++)
+                for (c = 0; c < nc; c++) {
+                    __m512 v = acc[j][c];
+                    if (dc->bias && k1 == dc->rows) v = _mm512_add_ps(v, _mm512_set1_ps(dc->bias[4 * cg + c]));
+                    _mm512_mask_storeu_ps(yv[j] + (size_t)(4 * cg + c) * dc->q_vol, mk[j], v);
+                }
         }
-        for (j = 0; j < nv; j++)
-            for (c = 0; c < dc->cout; c++) _mm512_mask_storeu_ps(yv[j] + (size_t)c * dc->q_vol, mk[j], acc[j][c]);
     }
 }
 
@@ -3869,9 +3884,10 @@ static void sf__dconv_wpack_task(void *arg, int task)
     }
 }
 
-/* Forward (transposed = 0: x -> y) or dx (transposed = 1: dy -> dx, accumulated) of a class. */
+/* Forward (transposed = 0: x -> y, plus the bias when not NULL) or dx (transposed = 1:
+   dy -> dx, accumulated) of a class. */
 static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl, int transposed,
-                         const float *src, const float *w, float *dst, float **xp_cache)
+                         const float *src, const float *w, const float *bias, float *dst, float **xp_cache)
 {
     const int zero3[3] = {0, 0, 0};
     sf__dconv dc;
@@ -3885,15 +3901,24 @@ static int sf__dconv_run(sf_tape *t, const sf__conv *cv, const sf__conv_class *c
     dc.out_vol = (size_t)dc.out[0] * dc.out[1] * dc.out[2];
     dc.y = dst;
     dc.accumulate = transposed;
-    if (!transposed && dc.cout <= 4) {
-        /* small output: W^T as (rows, 4); compact result scattered to its class positions */
+    dc.bias = transposed ? NULL : bias;
+    if (!transposed && (dc.cout <= 4 || dc.rows == 0 || (dc.rows <= 128 && cv->q[2] % 16 == 0))) {
+        /* along lines: W^T as (groups of 4 channels, rows, 4); a compact result scattered to
+           its class positions */
+        int cg, n_cg = (dc.cout + 3) / 4;
         float *yc = cv->step == 1 ? dst : (float *)sf__talloc(t, (size_t)cv->n * dc.cout * cv->q_vol, sizeof(float));
-        dc.bpack = (float *)sf__talloc(t, (size_t)(dc.rows ? dc.rows : 1) * 4, sizeof(float));
+        dc.bpack = (float *)sf__talloc(t, (size_t)n_cg * (dc.rows ? dc.rows : 1) * 4, sizeof(float));
         if (!yc || !dc.bpack) return 0;
-        for (row = 0; row < dc.rows; row++)
-            for (j = 0; j < 4; j++) dc.bpack[(size_t)row * 4 + j] = j < dc.cout ? w[(size_t)j * cv->cin * kk + (size_t)dc.woff[row]] : 0.0f;
+        for (cg = 0; cg < n_cg; cg++)
+            for (row = 0; row < dc.rows; row++)
+                for (j = 0; j < 4; j++)
+                    dc.bpack[((size_t)cg * dc.rows + (size_t)row) * 4 + j] =
+                        4 * cg + j < dc.cout ? w[(size_t)(4 * cg + j) * cv->cin * kk + (size_t)dc.woff[row]] : 0.0f;
         dc.y = yc;
-        dc.n_tasks = t->ctx->parallel_for ? 32 : 1;
+        {
+            size_t units = ((size_t)cv->n * cv->q[0] * cv->q[1] * (size_t)dc.vpl + SF__SMALL_V - 1) / SF__SMALL_V;
+            dc.n_tasks = t->ctx->parallel_for ? (units < 32 ? (int)units : 32) : 1;
+        }
         sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_small_task, &dc);
         if (cv->step != 1) {
             size_t v, yo, xo;
@@ -4031,7 +4056,7 @@ static void sf__conv_backward(sf_tape *t, sf__node *nd)
         cv.cl = cl;
 #if SF__AVX512
         if (sf__conv_uses_direct(&cv)) {
-            if ((gx && !sf__dconv_run(t, &cv, cl, 1, y->grad, w->data, gx, NULL)) ||
+            if ((gx && !sf__dconv_run(t, &cv, cl, 1, y->grad, w->data, NULL, gx, NULL)) ||
                 (gw && !sf__dconv_dw(t, &cv, cl, x->data, y->grad, gw, &xp)))
                 return;
             continue;
@@ -4108,7 +4133,7 @@ static sf_tensor *sf__conv_op(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor 
         cv.cl = cl;
 #if SF__AVX512
         if (sf__conv_uses_direct(&cv)) {
-            if (!sf__dconv_run(t, &cv, cl, 0, x->data, w->data, y->data, &xp)) return NULL;
+            if (!sf__dconv_run(t, &cv, cl, 0, x->data, w->data, b ? b->data : NULL, y->data, &xp)) return NULL;
             continue;
         }
 #endif
@@ -4130,7 +4155,7 @@ static sf_tensor *sf__conv_op(sf_tape *t, sf_tensor *x, sf_tensor *w, sf_tensor 
                 }
         }
     }
-    if (b)
+    if (b && !sf__conv_uses_direct(&cv))   /* the direct kernels add it as they store */
         for (i = 0; i < cv.n; i++)
             for (co = 0; co < cv.cout; co++) {
                 float *py = y->data + ((size_t)i * cv.cout + co) * cv.out_vol, bv = b->data[co];

@@ -121,6 +121,8 @@ static void test_conv3d_brute_force(void)
     conv_case(1, 40, 3, 12, 12, 12, 5, 1); /* few outputs: the line kernels, two channel blocks */
     conv_case(2, 3, 64, 5, 6, 7, 3, 1);   /* 64 and 128 outputs: the 6 x 64 tiles */
     conv_case(1, 5, 128, 6, 5, 7, 5, 0);
+    conv_case(2, 1, 10, 3, 4, 32, 5, 1);  /* one input channel on lines of 16s: the line kernel, 3 groups of channels */
+    conv_case(1, 1, 64, 4, 3, 16, 3, 1);
 }
 
 /* The same bits at 1 and 2 threads (the split never changes a sum's order). */
@@ -213,9 +215,9 @@ static void test_upconv_equals_unpool_conv(void)
     upconv_case(2, 2, 3, 3, 2, 3, 1);
     upconv_case(2, 4, 6, 6, 6, 6, 5);
     upconv_case(1, 3, 64, 3, 4, 3, 5);    /* 6 x 64 tiles */
+    upconv_case(1, 2, 64, 2, 3, 2, 1);    /* k = 1: the classes without taps output the bias */
 }
 
-/* Pooling against brute force: odd sizes round down, the argmax takes the whole gradient. */
 /* Against a brute-force pool with the same rule (first maximum in (d, h, w) order wins, NaN wins):
    odd sizes, and a row of 18 outputs (more than one vector of 16) with many ties and a NaN. */
 static void test_max_pool3d_brute_force(void)
