@@ -2056,6 +2056,27 @@ static float sf__dot(const float *a, const float *b, int n)
 #endif
 }
 
+/* The sum of n floats in 16 lanes (eight on AVX2), then across them. */
+static float sf__sum(const float *a, size_t n)
+{
+    size_t k = 0;
+    float s = 0;
+#if SF__AVX512
+    __m512 acc = _mm512_setzero_ps();
+    for (; k + 16 <= n; k += 16) acc = _mm512_add_ps(acc, _mm512_loadu_ps(a + k));
+    s = sf__hsum512(acc);
+#elif SF__AVX2
+    __m256 acc = _mm256_setzero_ps();
+    float lanes[8];
+    int l;
+    for (; k + 8 <= n; k += 8) acc = _mm256_add_ps(acc, _mm256_loadu_ps(a + k));
+    _mm256_storeu_ps(lanes, acc);
+    for (l = 0; l < 8; l++) s += lanes[l];
+#endif
+    for (; k < n; k++) s += a[k];
+    return s;
+}
+
 /* out[i] = sf__dot(a[i], b, n) for i < m <= 8, bit for bit, in one pass over b: the
    independent sums hide the FMA latency that chains a single dot, and b (a row of W in a thin
    product) is read once for all m. Named accumulators: an array would live on the stack. */
@@ -3696,15 +3717,17 @@ static void sf__dconv_dw_task(void *arg, int task)
     }
 }
 
-/* dW with at most 4 output channels: 6 rows x 4 channels of 16-lane partial sums over the
-   voxels, reduced at the end; g is the compact (N, cout, q) dy. */
+/* dW along lines, for the outputs of the line kernel: 6 rows x 4 channels (a group of the
+   output channels) of 16-lane partial sums over the voxels, reduced at the end; g is the
+   compact (N, cout, q) dy. Tasks own (row group, channel group) pairs. */
 static void sf__dconv_dw_small_task(void *arg, int task)
 {
     const sf__dconv *dc = (const sf__dconv *)arg;
-    int n_rg = (dc->rows + SF__SMALL_V - 1) / SF__SMALL_V;
-    int g0 = (int)((long long)n_rg * task / dc->n_tasks), g1 = (int)((long long)n_rg * (task + 1) / dc->n_tasks), g, j, c;
-    size_t n_lines = (size_t)dc->n * dc->q[0] * dc->q[1], line;
-    for (g = g0; g < g1; g++) {
+    int n_rg = (dc->rows + SF__SMALL_V - 1) / SF__SMALL_V, n_cg = (dc->cout + 3) / 4, n_pairs = n_rg * n_cg;
+    int g0 = (int)((long long)n_pairs * task / dc->n_tasks), g1 = (int)((long long)n_pairs * (task + 1) / dc->n_tasks), gp, j, c;
+    size_t n_lines = (size_t)dc->n * dc->q[0] * dc->q[1], line, n, qd, qh;
+    for (gp = g0; gp < g1; gp++) {
+        int g = gp / n_cg, cg = gp % n_cg, nc = dc->cout - 4 * cg < 4 ? dc->cout - 4 * cg : 4;
         __m512 acc[SF__SMALL_V][4];
         int nr = dc->rows - g * SF__SMALL_V < SF__SMALL_V ? dc->rows - g * SF__SMALL_V : SF__SMALL_V;
         const float *rp[SF__SMALL_V];
@@ -3714,20 +3737,21 @@ static void sf__dconv_dw_small_task(void *arg, int task)
         r0 = rp[0]; r1 = rp[1]; r2 = rp[2]; r3 = rp[3]; r4 = rp[4]; r5 = rp[5];
         a00 = a01 = a02 = a03 = a10 = a11 = a12 = a13 = a20 = a21 = a22 = a23 = _mm512_setzero_ps();
         a30 = a31 = a32 = a33 = a40 = a41 = a42 = a43 = a50 = a51 = a52 = a53 = _mm512_setzero_ps();
-        for (line = 0; line < n_lines; line++) {
-            size_t n = line / ((size_t)dc->q[0] * dc->q[1]), lq = line % ((size_t)dc->q[0] * dc->q[1]);
-            size_t qd = lq / (size_t)dc->q[1], qh = lq % (size_t)dc->q[1];
+        for (line = 0, n = 0, qd = 0, qh = 0; line < n_lines; line++) {
+            /* (n, qd, qh) of the line by counting: a division per line cost more than its vector */
+            size_t lq = qd * (size_t)dc->q[1] + qh;
             size_t xo = n * (size_t)dc->cin * dc->pvol + ((qd + (size_t)dc->lo[0]) * (size_t)dc->pd[1] + qh + (size_t)dc->lo[1]) * (size_t)dc->pd[2] +
                         (size_t)dc->lo[2];
-            const float *gl = dc->g + n * (size_t)dc->cout * dc->q_vol + lq * (size_t)dc->q[2];
+            const float *gl = dc->g + (n * (size_t)dc->cout + 4 * (size_t)cg) * dc->q_vol + lq * (size_t)dc->q[2];
             int w0;
+            if (++qh == (size_t)dc->q[1]) { qh = 0; if (++qd == (size_t)dc->q[0]) { qd = 0; n++; } }
             for (w0 = 0; w0 < dc->q[2]; w0 += 16) {
                 int len = dc->q[2] - w0 < 16 ? dc->q[2] - w0 : 16;
                 __mmask16 mk = (__mmask16)(len >= 16 ? 0xFFFF : (1u << len) - 1);
                 __m512 d0 = _mm512_maskz_loadu_ps(mk, gl + w0);
-                __m512 d1 = dc->cout > 1 ? _mm512_maskz_loadu_ps(mk, gl + dc->q_vol + w0) : _mm512_setzero_ps();
-                __m512 d2 = dc->cout > 2 ? _mm512_maskz_loadu_ps(mk, gl + 2 * dc->q_vol + w0) : _mm512_setzero_ps();
-                __m512 d3 = dc->cout > 3 ? _mm512_maskz_loadu_ps(mk, gl + 3 * dc->q_vol + w0) : _mm512_setzero_ps();
+                __m512 d1 = nc > 1 ? _mm512_maskz_loadu_ps(mk, gl + dc->q_vol + w0) : _mm512_setzero_ps();
+                __m512 d2 = nc > 2 ? _mm512_maskz_loadu_ps(mk, gl + 2 * dc->q_vol + w0) : _mm512_setzero_ps();
+                __m512 d3 = nc > 3 ? _mm512_maskz_loadu_ps(mk, gl + 3 * dc->q_vol + w0) : _mm512_setzero_ps();
 #define SF__STEP(j) SF__SMALL_FMA4(j, r##j + xo + (size_t)w0, mk, d0, d1, d2, d3)
                 SF__SMALL_ROWS(SF__STEP)
 #undef SF__STEP
@@ -3735,8 +3759,8 @@ static void sf__dconv_dw_small_task(void *arg, int task)
         }
         SF__SMALL_SAVE(acc)
         for (j = 0; j < nr; j++)
-            for (c = 0; c < dc->cout; c++)
-                dc->dw[(size_t)c * dc->w_stride + (size_t)dc->woff[g * SF__SMALL_V + j]] += _mm512_cvtss_f32(sf__v_allsum(acc[j][c]));
+            for (c = 0; c < nc; c++)
+                dc->dw[(size_t)(4 * cg + c) * dc->w_stride + (size_t)dc->woff[g * SF__SMALL_V + j]] += _mm512_cvtss_f32(sf__v_allsum(acc[j][c]));
     }
 }
 
@@ -3963,10 +3987,13 @@ static int sf__dconv_dw(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl
     dc.w_stride = (size_t)cv->cin * cv->k * cv->k * cv->k;
     if (dc.rows == 0) return 1;
     if (dc.cout <= 4) {
+        /* (more output channels in groups of 4 measured slower than the tiles: every row
+           group streams dy again) */
         /* dy of the class as a compact (N, cout, q) grid */
+        int pairs = (dc.rows + SF__SMALL_V - 1) / SF__SMALL_V * ((dc.cout + 3) / 4);
         dc.g = cv->step == 1 ? dy : sf__dconv_pad(t, dy, cv->n * dc.cout, cv->out, cv->step, cl->r, cv->q, zero3, cv->q);
         if (!dc.g) return 0;
-        dc.n_tasks = t->ctx->parallel_for ? 32 : 1;
+        dc.n_tasks = t->ctx->parallel_for ? (pairs < 32 ? pairs : 32) : 1;
         sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_dw_small_task, &dc);
         return 1;
     }
@@ -4043,10 +4070,7 @@ static void sf__conv_backward(sf_tape *t, sf__node *nd)
     if (gb)
         for (i = 0; i < cv.n; i++)
             for (co = 0; co < cv.cout; co++) {
-                const float *d = y->grad + ((size_t)i * cv.cout + co) * cv.out_vol;
-                float s = 0.0f;
-                for (p0 = 0; p0 < cv.out_vol; p0++) s += d[p0];
-                gb[co] += s;
+                gb[co] += sf__sum(y->grad + ((size_t)i * cv.cout + co) * cv.out_vol, cv.out_vol);
             }
     for (r = 0; r < cv.n_cls && res == SF_OK; r++) {
         const sf__conv_class *cl = &cv.cls[r];
