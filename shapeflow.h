@@ -8607,6 +8607,7 @@ SFDEF sf_result sf_binvox_load_memory(sf_context *ctx, const void *data, size_t 
         line_no++;
         while (p < end && *p != '\n') {
             if (len + 1 >= sizeof line) return sf_error(ctx, SF_ERR_FORMAT, "%s: header line %d is too long", name, line_no);
+            if (*p == 0) return sf_error(ctx, SF_ERR_FORMAT, "%s:%d: NUL byte in the header", name, line_no);
             line[len++] = (char)*p++;
         }
         if (p >= end) return sf_error(ctx, SF_ERR_FORMAT, "%s: header ends before \"data\"", name);
@@ -8653,7 +8654,15 @@ SFDEF sf_result sf_binvox_load_memory(sf_context *ctx, const void *data, size_t 
     R = (int)dims[0];
     for (k = 0; k < 3; k++)
         if (!(fabs(tr[k]) + scale < FLT_MAX)) return sf_error(ctx, SF_ERR_FORMAT, "%s: translate / scale outside float32", name);
-    for (k = 0; k < 3; k++) { cube.lo[k] = (float)tr[k]; cube.hi[k] = (float)(tr[k] + scale); }
+    /* hi from the float lo, as a reload of what sf_binvox_save writes computes it: far from the
+       origin a small scale can vanish in float32, and the cube must not be empty then either.
+       The volatile keeps the rounding to float: GCC 12's vectorizer at -O2 folded
+       (double)(float)t back into t here. */
+    for (k = 0; k < 3; k++) {
+        volatile float lo = (float)tr[k];
+        cube.lo[k] = lo;
+        cube.hi[k] = (float)((double)lo + scale);
+    }
     for (k = 0; k < 3; k++)
         if (!(cube.hi[k] > cube.lo[k]) || !isfinite(cube.hi[k]))
             return sf_error(ctx, SF_ERR_FORMAT, "%s: translate / scale give an empty or infinite cube", name);

@@ -222,6 +222,9 @@ static void test_binvox(void)
             BAD("#binvox 1\ndim 99999 99999 99999\ndata\n"),
             BAD("#binvox 1\ndata\n"),
             BAD("hello"),
+            BAD("#binvox 1\ndim 2 2 2\ntranslate 0 0 0\0 junk\ndata\n\x00\x08"),   /* a NUL hiding the rest of a line */
+            /* far from the origin a unit scale vanishes in float32: the saved file would not load */
+            BAD("#binvox 1\ndim 2 2 2\ntranslate 0 62322557 0\nscale 1\ndata\n\x00\x08"),
         };
 #undef BAD
         for (i = 0; i < sizeof bad / sizeof bad[0]; i++) {
