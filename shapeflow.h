@@ -3745,17 +3745,15 @@ static void sf__dconv_dw_task(void *arg, int task)
     }
 }
 
-/* dW along lines, for the outputs of the line kernel: 6 rows x 4 channels (a group of the
-   output channels) of 16-lane partial sums over the voxels, reduced at the end; g is the
-   compact (N, cout, q) dy. Tasks own (row group, channel group) pairs. */
+/* dW with at most 4 output channels: 6 rows x 4 channels of 16-lane partial sums over the
+   voxels, reduced at the end; g is the compact (N, cout, q) dy. Tasks own groups of 6 rows. */
 static void sf__dconv_dw_small_task(void *arg, int task)
 {
     const sf__dconv *dc = (const sf__dconv *)arg;
-    int n_rg = (dc->rows + SF__SMALL_V - 1) / SF__SMALL_V, n_cg = (dc->cout + 3) / 4, n_pairs = n_rg * n_cg;
-    int g0 = (int)((long long)n_pairs * task / dc->n_tasks), g1 = (int)((long long)n_pairs * (task + 1) / dc->n_tasks), gp, j, c;
+    int n_rg = (dc->rows + SF__SMALL_V - 1) / SF__SMALL_V, nc = dc->cout;
+    int g0 = (int)((long long)n_rg * task / dc->n_tasks), g1 = (int)((long long)n_rg * (task + 1) / dc->n_tasks), g, j, c;
     size_t n_lines = (size_t)dc->n * dc->q[0] * dc->q[1], line, n, qd, qh;
-    for (gp = g0; gp < g1; gp++) {
-        int g = gp / n_cg, cg = gp % n_cg, nc = dc->cout - 4 * cg < 4 ? dc->cout - 4 * cg : 4;
+    for (g = g0; g < g1; g++) {
         __m512 acc[SF__SMALL_V][4];
         int nr = dc->rows - g * SF__SMALL_V < SF__SMALL_V ? dc->rows - g * SF__SMALL_V : SF__SMALL_V;
         const float *rp[SF__SMALL_V];
@@ -3770,7 +3768,7 @@ static void sf__dconv_dw_small_task(void *arg, int task)
             size_t lq = qd * (size_t)dc->q[1] + qh;
             size_t xo = n * (size_t)dc->cin * dc->pvol + ((qd + (size_t)dc->lo[0]) * (size_t)dc->pd[1] + qh + (size_t)dc->lo[1]) * (size_t)dc->pd[2] +
                         (size_t)dc->lo[2];
-            const float *gl = dc->g + (n * (size_t)dc->cout + 4 * (size_t)cg) * dc->q_vol + lq * (size_t)dc->q[2];
+            const float *gl = dc->g + n * (size_t)dc->cout * dc->q_vol + lq * (size_t)dc->q[2];
             int w0;
             if (++qh == (size_t)dc->q[1]) { qh = 0; if (++qd == (size_t)dc->q[0]) { qd = 0; n++; } }
             for (w0 = 0; w0 < dc->q[2]; w0 += 16) {
@@ -3788,7 +3786,7 @@ static void sf__dconv_dw_small_task(void *arg, int task)
         SF__SMALL_SAVE(acc)
         for (j = 0; j < nr; j++)
             for (c = 0; c < nc; c++)
-                dc->dw[(size_t)(4 * cg + c) * dc->w_stride + (size_t)dc->woff[g * SF__SMALL_V + j]] += _mm512_cvtss_f32(sf__v_allsum(acc[j][c]));
+                dc->dw[(size_t)c * dc->w_stride + (size_t)dc->woff[g * SF__SMALL_V + j]] += _mm512_cvtss_f32(sf__v_allsum(acc[j][c]));
     }
 }
 
@@ -4015,13 +4013,13 @@ static int sf__dconv_dw(sf_tape *t, const sf__conv *cv, const sf__conv_class *cl
     dc.w_stride = (size_t)cv->cin * cv->k * cv->k * cv->k;
     if (dc.rows == 0) return 1;
     if (dc.cout <= 4) {
-        /* (more output channels in groups of 4 measured slower than the tiles: every row
-           group streams dy again) */
+        /* (more output channels in groups of 4, as the forward's line kernel takes them,
+           measured slower than the tiles at batch 8: every row group streams dy again) */
         /* dy of the class as a compact (N, cout, q) grid */
-        int pairs = (dc.rows + SF__SMALL_V - 1) / SF__SMALL_V * ((dc.cout + 3) / 4);
+        int groups = (dc.rows + SF__SMALL_V - 1) / SF__SMALL_V;
         dc.g = cv->step == 1 ? dy : sf__dconv_pad(t, dy, cv->n * dc.cout, cv->out, cv->step, cl->r, cv->q, zero3, cv->q);
         if (!dc.g) return 0;
-        dc.n_tasks = t->ctx->parallel_for ? (pairs < 32 ? pairs : 32) : 1;
+        dc.n_tasks = t->ctx->parallel_for ? (groups < 32 ? groups : 32) : 1;
         sf_parallel_run(t->ctx, dc.n_tasks, sf__dconv_dw_small_task, &dc);
         return 1;
     }
