@@ -2435,6 +2435,7 @@ typedef struct sf__thin_job {
     const float *a, *b;          /* a: op(A) as m contiguous rows of k when gathered */
     float *c, alpha, beta;
     const float *bt;             /* small k with trans_b: op(B) gathered as k rows of n */
+    int stream;                  /* write C with non-temporal stores (beta 0, aligned, large) */
 } sf__thin_job;
 
 static void sf__thin_scale_rows(const sf__thin_job *g, int i0, int i1, int j0, int j1)
@@ -2459,6 +2460,121 @@ static void sf__thin_update(float *c, float alpha, const float *a, size_t as, co
         if (co[t] != 0.0f) sf__axpy(c, co[t], b + (size_t)t * ldb, n);
 }
 
+#if SF__AVX512
+/* The AVX-512 kernels of the thin products at a few rows (an FC layer at batch 8: each value
+   of W feeds only 8 multiply-adds, so these are about streaming W through as fast as DRAM
+   gives it). With one row of W per pass and 8 loads of A per vector of W, the three products
+   of the F1-16 FC layers ran at 7-12 GB/s; these kernels load fewer vectors per vector of W and
+   prefetch the rows to come, and write a large C with streaming stores. */
+
+/* o_r[i] = sf__dot(a[i], b_r, n) for three rows b_r of B and i < m <= 8, bit for bit: each
+   vector of A loaded feeds three FMAs instead of one. pf (when not 0): the offset of the next
+   three rows, prefetched one line per line read (the hardware prefetcher alone left DRAM
+   idle at the jumps from row to row). */
+static void sf__dotn3(const float *const *a, int m, const float *b0, const float *b1, const float *b2, int n,
+                      float *o0, float *o1, float *o2, size_t pf)
+{
+    const float *a0 = a[0], *a1 = a[m > 1], *a2 = a[m > 2 ? 2 : 0], *a3 = a[m > 3 ? 3 : 0], *a4 = a[m > 4 ? 4 : 0],
+                *a5 = a[m > 5 ? 5 : 0], *a6 = a[m > 6 ? 6 : 0], *a7 = a[m > 7 ? 7 : 0];
+    __m512 z = _mm512_setzero_ps();
+    __m512 s00 = z, s01 = z, s02 = z, s10 = z, s11 = z, s12 = z, s20 = z, s21 = z, s22 = z, s30 = z, s31 = z, s32 = z;
+    __m512 s40 = z, s41 = z, s42 = z, s50 = z, s51 = z, s52 = z, s60 = z, s61 = z, s62 = z, s70 = z, s71 = z, s72 = z;
+    __mmask16 mk = (__mmask16)0xFFFF;
+    int k, i;
+    float r[3][8];
+#define SF__DOT3_ROW(ai, sa, sb, sc)                                                                                  \
+    { __m512 av = _mm512_maskz_loadu_ps(mk, ai + k);                                                                   \
+      sa = _mm512_fmadd_ps(av, v0, sa); sb = _mm512_fmadd_ps(av, v1, sb); sc = _mm512_fmadd_ps(av, v2, sc); }
+    for (k = 0; k < n; k += 16) {
+        __m512 v0, v1, v2;
+        if (k + 16 > n) mk = (__mmask16)((1u << (n - k)) - 1);
+        v0 = _mm512_maskz_loadu_ps(mk, b0 + k); v1 = _mm512_maskz_loadu_ps(mk, b1 + k); v2 = _mm512_maskz_loadu_ps(mk, b2 + k);
+        if (pf) {
+            _mm_prefetch((const char *)(b0 + pf + k), _MM_HINT_T0); _mm_prefetch((const char *)(b1 + pf + k), _MM_HINT_T0);
+            _mm_prefetch((const char *)(b2 + pf + k), _MM_HINT_T0);
+        }
+        SF__DOT3_ROW(a0, s00, s01, s02) SF__DOT3_ROW(a1, s10, s11, s12) SF__DOT3_ROW(a2, s20, s21, s22) SF__DOT3_ROW(a3, s30, s31, s32)
+        if (m > 4) { SF__DOT3_ROW(a4, s40, s41, s42) SF__DOT3_ROW(a5, s50, s51, s52) SF__DOT3_ROW(a6, s60, s61, s62) SF__DOT3_ROW(a7, s70, s71, s72) }
+    }
+#undef SF__DOT3_ROW
+    r[0][0] = sf__hsum512(s00); r[1][0] = sf__hsum512(s01); r[2][0] = sf__hsum512(s02);
+    r[0][1] = sf__hsum512(s10); r[1][1] = sf__hsum512(s11); r[2][1] = sf__hsum512(s12);
+    r[0][2] = sf__hsum512(s20); r[1][2] = sf__hsum512(s21); r[2][2] = sf__hsum512(s22);
+    r[0][3] = sf__hsum512(s30); r[1][3] = sf__hsum512(s31); r[2][3] = sf__hsum512(s32);
+    r[0][4] = sf__hsum512(s40); r[1][4] = sf__hsum512(s41); r[2][4] = sf__hsum512(s42);
+    r[0][5] = sf__hsum512(s50); r[1][5] = sf__hsum512(s51); r[2][5] = sf__hsum512(s52);
+    r[0][6] = sf__hsum512(s60); r[1][6] = sf__hsum512(s61); r[2][6] = sf__hsum512(s62);
+    r[0][7] = sf__hsum512(s70); r[1][7] = sf__hsum512(s71); r[2][7] = sf__hsum512(s72);
+    for (i = 0; i < m; i++) { o0[i] = r[0][i]; o1[i] = r[1][i]; o2[i] = r[2][i]; }
+}
+
+/* Rows [i, i + 3) of C = beta C + alpha A B for a depth k <= 8, one pass over each row: every
+   vector of C is written once, and each vector of B's k rows (from L2 when long) feeds three
+   rows. The per-element chain is sf__thin_update's (beta first, then the depth in order). A
+   C far larger than the caches (a weight gradient of an FC layer) is written with streaming
+   stores: it is evicted before anyone reads it anyway, and they skip the read for ownership. */
+static void sf__thin_rows3(const sf__thin_job *g, const float *b, size_t ldb, int i)
+{
+    float co[3][SF__THIN];
+    float *c0 = g->c + (size_t)i * g->ldc, *c1 = c0 + g->ldc, *c2 = c1 + g->ldc;
+    __m512 vb = _mm512_set1_ps(g->beta);
+    __mmask16 mk = (__mmask16)0xFFFF;
+    int r, kk, j, n = g->n;
+    for (r = 0; r < 3; r++)
+        for (kk = 0; kk < g->k; kk++)
+            co[r][kk] = g->alpha * (g->trans_a ? g->a[(size_t)kk * g->lda + i + r] : g->a[(size_t)(i + r) * g->lda + kk]);
+    for (j = 0; j < n; j += 16) {
+        __m512 x0, x1, x2;
+        if (j + 16 > n) mk = (__mmask16)((1u << (n - j)) - 1);
+        if (g->beta == 0.0f) { x0 = _mm512_setzero_ps(); x1 = x0; x2 = x0; }
+        else {
+            x0 = _mm512_maskz_loadu_ps(mk, c0 + j); x1 = _mm512_maskz_loadu_ps(mk, c1 + j); x2 = _mm512_maskz_loadu_ps(mk, c2 + j);
+            if (g->beta != 1.0f) { x0 = _mm512_mul_ps(x0, vb); x1 = _mm512_mul_ps(x1, vb); x2 = _mm512_mul_ps(x2, vb); }
+        }
+        for (kk = 0; kk < g->k; kk++) {
+            __m512 bv = _mm512_maskz_loadu_ps(mk, b + (size_t)kk * ldb + j);
+            x0 = _mm512_fmadd_ps(_mm512_set1_ps(co[0][kk]), bv, x0);
+            x1 = _mm512_fmadd_ps(_mm512_set1_ps(co[1][kk]), bv, x1);
+            x2 = _mm512_fmadd_ps(_mm512_set1_ps(co[2][kk]), bv, x2);
+        }
+        if (g->stream && mk == (__mmask16)0xFFFF) { _mm512_stream_ps(c0 + j, x0); _mm512_stream_ps(c1 + j, x1); _mm512_stream_ps(c2 + j, x2); } else
+        { _mm512_mask_storeu_ps(c0 + j, mk, x0); _mm512_mask_storeu_ps(c1 + j, mk, x1); _mm512_mask_storeu_ps(c2 + j, mk, x2); }
+    }
+    if (g->stream) _mm_sfence();   /* the stores are weakly ordered: done before the task ends */
+}
+
+/* Four rows of C each given sf__axpy4 with its own four coefficients (co[r][0..3]) over the same
+   four rows of B: bit for bit four sf__axpy4 calls, with each vector of B loaded once for the
+   four rows of C instead of once per row (a thin product's rows of B are long: from L2).
+   pf0, pf1 (or NULL): two rows of B to prefetch, one line per line read. */
+static void sf__axpy4x4(float *const *y, const float (*co)[4], const float *x0, const float *x1, const float *x2, const float *x3, int n,
+                        const float *pf0, const float *pf1)
+{
+    __m512 a00 = _mm512_set1_ps(co[0][0]), a01 = _mm512_set1_ps(co[0][1]), a02 = _mm512_set1_ps(co[0][2]), a03 = _mm512_set1_ps(co[0][3]);
+    __m512 a10 = _mm512_set1_ps(co[1][0]), a11 = _mm512_set1_ps(co[1][1]), a12 = _mm512_set1_ps(co[1][2]), a13 = _mm512_set1_ps(co[1][3]);
+    __m512 a20 = _mm512_set1_ps(co[2][0]), a21 = _mm512_set1_ps(co[2][1]), a22 = _mm512_set1_ps(co[2][2]), a23 = _mm512_set1_ps(co[2][3]);
+    __m512 a30 = _mm512_set1_ps(co[3][0]), a31 = _mm512_set1_ps(co[3][1]), a32 = _mm512_set1_ps(co[3][2]), a33 = _mm512_set1_ps(co[3][3]);
+    float *y0 = y[0], *y1 = y[1], *y2 = y[2], *y3 = y[3];
+    __mmask16 mk = (__mmask16)0xFFFF;
+    int k;
+    for (k = 0; k < n; k += 16) {
+        __m512 b0, b1, b2, b3, c0, c1, c2, c3;
+        if (k + 16 > n) mk = (__mmask16)((1u << (n - k)) - 1);
+        if (pf0) { _mm_prefetch((const char *)(pf0 + k), _MM_HINT_T0); _mm_prefetch((const char *)(pf1 + k), _MM_HINT_T0); }
+        b0 = _mm512_maskz_loadu_ps(mk, x0 + k); b1 = _mm512_maskz_loadu_ps(mk, x1 + k);
+        b2 = _mm512_maskz_loadu_ps(mk, x2 + k); b3 = _mm512_maskz_loadu_ps(mk, x3 + k);
+        c0 = _mm512_maskz_loadu_ps(mk, y0 + k); c1 = _mm512_maskz_loadu_ps(mk, y1 + k);
+        c2 = _mm512_maskz_loadu_ps(mk, y2 + k); c3 = _mm512_maskz_loadu_ps(mk, y3 + k);
+        c0 = _mm512_fmadd_ps(a00, b0, c0); c1 = _mm512_fmadd_ps(a10, b0, c1); c2 = _mm512_fmadd_ps(a20, b0, c2); c3 = _mm512_fmadd_ps(a30, b0, c3);
+        c0 = _mm512_fmadd_ps(a01, b1, c0); c1 = _mm512_fmadd_ps(a11, b1, c1); c2 = _mm512_fmadd_ps(a21, b1, c2); c3 = _mm512_fmadd_ps(a31, b1, c3);
+        c0 = _mm512_fmadd_ps(a02, b2, c0); c1 = _mm512_fmadd_ps(a12, b2, c1); c2 = _mm512_fmadd_ps(a22, b2, c2); c3 = _mm512_fmadd_ps(a32, b2, c3);
+        c0 = _mm512_fmadd_ps(a03, b3, c0); c1 = _mm512_fmadd_ps(a13, b3, c1); c2 = _mm512_fmadd_ps(a23, b3, c2); c3 = _mm512_fmadd_ps(a33, b3, c3);
+        _mm512_mask_storeu_ps(y0 + k, mk, c0); _mm512_mask_storeu_ps(y1 + k, mk, c1);
+        _mm512_mask_storeu_ps(y2 + k, mk, c2); _mm512_mask_storeu_ps(y3 + k, mk, c3);
+    }
+}
+#endif
+
 static void sf__thin_task(void *arg, int task)
 {
     const sf__thin_job *g = (const sf__thin_job *)arg;
@@ -2474,7 +2590,21 @@ static void sf__thin_task(void *arg, int task)
             const float *ar[SF__THIN];
             float d[SF__THIN];
             for (i = 0; i < g->m; i++) ar[i] = g->a + (size_t)i * g->k;
-            for (j = j0; j < j1; j++) {
+            j = j0;
+#if SF__AVX512
+            for (; j + 3 <= j1; j += 3) {
+                float d1[SF__THIN], d2[SF__THIN];
+                const float *bj = g->b + (size_t)j * g->ldb;
+                int r;
+                sf__dotn3(ar, g->m, bj, bj + g->ldb, bj + 2 * (size_t)g->ldb, g->k, d, d1, d2, j + 6 <= j1 ? 3 * (size_t)g->ldb : 0);
+                for (r = 0; r < 3; r++)
+                    for (i = 0; i < g->m; i++) {
+                        float *cij = g->c + (size_t)i * g->ldc + j + r, s = r == 0 ? d[i] : r == 1 ? d1[i] : d2[i];
+                        *cij = g->beta == 0.0f ? g->alpha * s : g->alpha * s + g->beta * *cij;
+                    }
+            }
+#endif
+            for (; j < j1; j++) {
                 sf__dotn(ar, g->m, g->b + (size_t)j * g->ldb, g->k, d);
                 for (i = 0; i < g->m; i++) {
                     float *cij = g->c + (size_t)i * g->ldc + j;
@@ -2486,7 +2616,25 @@ static void sf__thin_task(void *arg, int task)
         sf__thin_scale_rows(g, 0, g->m, j0, j1);
         for (kk = 0; kk < g->k; kk += 4) {
             const float *bk = g->b + (size_t)kk * g->ldb + j0;
-            for (i = 0; i < g->m; i++) {
+            i = 0;
+#if SF__AVX512
+            for (; kk + 4 <= g->k && i + 4 <= g->m; i += 4) {
+                float co[4][4], *cr[4];
+                int r, t, nz = 0;
+                for (r = 0; r < 4; r++) {
+                    cr[r] = g->c + (size_t)(i + r) * g->ldc + j0;
+                    for (t = 0; t < 4; t++) { co[r][t] = g->alpha * g->a[(size_t)(i + r) * g->k + kk + t]; nz += co[r][t] != 0.0f; }
+                }
+                if (nz < 16) break;   /* sf__thin_update's zero skipping decides, row by row */
+                {
+                    /* the next four rows of B, two per pass, while these come from L2 */
+                    const float *pf = kk + 8 <= g->k && i < 8 ? bk + (size_t)(4 + i / 2) * g->ldb : NULL;
+                    sf__axpy4x4(cr, (const float (*)[4])co, bk, bk + g->ldb, bk + 2 * (size_t)g->ldb, bk + 3 * (size_t)g->ldb, j1 - j0,
+                                pf, pf ? pf + g->ldb : NULL);
+                }
+            }
+#endif
+            for (; i < g->m; i++) {
                 const float *ai = g->a + (size_t)i * g->k + kk;
                 sf__thin_update(g->c + (size_t)i * g->ldc + j0, g->alpha, ai, 1, bk, (size_t)g->ldb, g->k - kk, j1 - j0);
             }
@@ -2498,7 +2646,11 @@ static void sf__thin_task(void *arg, int task)
         int i0 = (int)((long long)g->m * task / g->n_tasks), i1 = (int)((long long)g->m * (task + 1) / g->n_tasks);
         const float *b = g->trans_b ? g->bt : g->b;
         size_t ldb = g->trans_b ? (size_t)g->n : (size_t)g->ldb;
-        for (i = i0; i < i1; i++) {
+        i = i0;
+#if SF__AVX512
+        for (; i + 3 <= i1; i += 3) sf__thin_rows3(g, b, ldb, i);
+#endif
+        for (; i < i1; i++) {
             sf__thin_scale_rows(g, i, i + 1, 0, g->n);   /* row by row: still in cache for its updates */
             for (kk = 0; kk < g->k; kk += 4) {
                 const float *ai = g->trans_a ? g->a + (size_t)kk * g->lda + i : g->a + (size_t)i * g->lda + kk;
@@ -2536,6 +2688,7 @@ static sf_result sf__gemm_thin(sf_context *ctx, int trans_a, int trans_b, int m,
             g.bt = bt;
         }
         g.n_tasks = ctx->parallel_for ? (m < 32 ? m : 32) : 1;
+        g.stream = beta == 0.0f && ((uintptr_t)c & 63) == 0 && ldc % 16 == 0 && (size_t)m * (size_t)ldc >= ((size_t)2 << 20);
     }
     sf_parallel_run(ctx, g.n_tasks, sf__thin_task, &g);
     return SF_OK;

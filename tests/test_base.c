@@ -137,11 +137,12 @@ static void test_results_independent_of_threads(void)
    pools of 2, 3 and 4 threads: always the serial result, bit for bit. */
 static void test_gemm_shapes_and_pool_sizes(void)
 {
-    int shapes[7][3] = {{1, 1, 1}, {2100, 20, 5}, {5, 3100, 9}, {57, 33, 1500}, {300, 130, 64}, {3, 8197, 40}, {1, 1000, 3000}};
+    int shapes[9][3] = {{1, 1, 1}, {2100, 20, 5}, {5, 3100, 9}, {57, 33, 1500}, {300, 130, 64}, {3, 8197, 40}, {1, 1000, 3000},
+                        {8, 2003, 300}, {1200, 2048, 8}};
     int s, th, bad = 0;
-    for (s = 0; s < 14; s++) {
-        void (*gemm)(sf_context *, float *, const float *, const float *, int, int, int) = s < 7 ? gemm_with : gemm_nn_with;
-        int m = shapes[s % 7][0], n = shapes[s % 7][1], k = shapes[s % 7][2];
+    for (s = 0; s < 18; s++) {
+        void (*gemm)(sf_context *, float *, const float *, const float *, int, int, int) = s < 9 ? gemm_with : gemm_nn_with;
+        int m = shapes[s % 9][0], n = shapes[s % 9][1], k = shapes[s % 9][2];
         size_t i;
         float *a = (float *)malloc(sizeof(float) * (size_t)m * k), *b = (float *)malloc(sizeof(float) * (size_t)n * k);
         float *c1 = (float *)malloc(sizeof(float) * (size_t)m * n), *c2 = (float *)malloc(sizeof(float) * (size_t)m * n);

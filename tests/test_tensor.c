@@ -32,8 +32,10 @@ static void check_gemm(int ta, int tb, int m, int n, int k, float alpha, float b
 {
     int lda = (ta ? m : k) + pad, ldb = (tb ? k : n) + pad, ldc = n + pad, i, j, q, bad = 0;
     size_t asz = (size_t)(ta ? k : m) * lda, bsz = (size_t)(tb ? n : k) * ldb, csz = (size_t)m * ldc;
-    float *a = (float *)malloc(asz * 4 + 4), *b = (float *)malloc(bsz * 4 + 4), *c = (float *)malloc(csz * 4 + 4);
+    float *a = (float *)malloc(asz * 4 + 4), *b = (float *)malloc(bsz * 4 + 4), *cmem = (float *)malloc(csz * 4 + 68);
     float *c0 = (float *)malloc(csz * 4 + 4);
+    /* C on a 64-byte boundary, as tensors are: large products then take the streaming stores */
+    float *c = (float *)((char *)cmem + ((64 - (size_t)((uintptr_t)cmem & 63)) & 63));
     sf_rng rng;
     sf_rng_seed(&rng, (uint64_t)(m * 131 + n * 7 + k), 1);
     for (i = 0; i < (int)asz; i++) a[i] = 2 * sf_rng_uniform(&rng) - 1;
@@ -62,7 +64,7 @@ static void check_gemm(int ta, int tb, int m, int n, int k, float alpha, float b
         for (j = n; j < ldc; j++)
             if (memcmp(&c[(size_t)i * ldc + j], &c0[(size_t)i * ldc + j], 4) != 0) bad = 1;
     CHECK(!bad);
-    free(a); free(b); free(c); free(c0);
+    free(a); free(b); free(cmem); free(c0);
 }
 
 static void test_sgemm_matches_reference(void)
@@ -79,6 +81,18 @@ static void test_sgemm_matches_reference(void)
     check_gemm(0, 0, 2100, 20, 5, 1.0f, 0.0f, 0);   /* more than one MCHUNK of row blocks */
     check_gemm(0, 1, 4, 3100, 9, 1.0f, 0.0f, 2);    /* more than one NC column block */
     check_gemm(0, 0, 5, 6, 0, 1.0f, 0.5f, 0);       /* k = 0: C = beta C */
+    /* the thin kernels: few rows of C against three rows of B at a time (with a row left over,
+       a depth tail, and the prefetch of the next rows), four rows of C updated together
+       (and two alone), three rows of a shallow product per pass (with streaming stores once
+       C is larger than 8 MB and aligned; not with a padded row) */
+    check_gemm(0, 1, 8, 301, 37, 1.0f, 0.0f, 0);
+    check_gemm(0, 1, 6, 1000, 2049, 0.5f, 1.0f, 1);
+    check_gemm(0, 0, 8, 1003, 37, 1.0f, 0.5f, 0);
+    check_gemm(1, 0, 6, 77, 64, -1.0f, 0.0f, 2);
+    check_gemm(0, 0, 301, 8192, 8, 1.0f, 0.0f, 0);
+    check_gemm(1, 0, 301, 8192, 8, 1.0f, 0.0f, 0);
+    check_gemm(1, 0, 301, 8192, 8, 1.0f, 0.0f, 1);
+    check_gemm(0, 0, 10, 70, 7, -1.0f, 2.0f, 3);
 }
 
 static void test_sgemm_rejects_bad_arguments(void)
