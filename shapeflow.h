@@ -4581,24 +4581,11 @@ typedef struct sf__bn_job {
 typedef struct sf__bn_chan { float mean, g, b, slope; int act; } sf__bn_chan;
 
 /* kind 0: sum of x; 1: sum of (x - mean)^2; 2: sum of dz and of dz x_hat (x = dy, h = x_hat),
-   dz the gradient before the activation. Adds to s[0] (and s[1]). */
+   dz the gradient before the activation. Adds to s[0] (and s[1]). For n >= 16 (shorter
+   channels take sf__bn_forward_short / sf__bn_backward_short). */
 static void sf__bn_sums(const float *x, const float *h, size_t n, const sf__bn_chan *ch, int kind, double *s)
 {
     size_t v0, v, l;
-    if (n < 16) {
-        /* a few values per sample ((N, F) inputs): straight into the doubles */
-        for (v = 0; v < n; v++) {
-            float dz = x[v];
-            if (kind == 0) s[0] += x[v];
-            else if (kind == 1) s[0] += ((double)x[v] - ch->mean) * ((double)x[v] - ch->mean);
-            else {
-                if (ch->act && !(ch->g * h[v] + ch->b > 0.0f)) dz = x[v] * ch->slope;
-                s[0] += dz;
-                s[1] += (double)dz * h[v];
-            }
-        }
-        return;
-    }
     for (v0 = 0; v0 < n; v0 += SF__BN_BLOCK) {
         size_t v1 = v0 + SF__BN_BLOCK < n ? v0 + SF__BN_BLOCK : n;
         float a0[16], a1[16];
@@ -4691,6 +4678,100 @@ static void sf__bn_grad_input(const float *dy, const float *xh, float *gx, size_
     }
 }
 
+/* Short channels (fewer than 16 values per sample: (N, F) inputs above all): a block of
+   channels at a time, the loops running along the contiguous features, each statistic summed
+   sample by sample straight into a double, each value given the formulas of
+   sf__bn_normalize and sf__bn_grad_input. Per channel and per statistic, calling the channel
+   routines once per sample made a (8, 8192) BatchNorm1d forward take 0.92 ms; this takes 0.26. */
+#define SF__BN_CB 64
+static float sf__bn_dz(const sf__bn_job *J, float dy, float h, float g, float b)
+{
+    return J->act && !(g * h + b > 0.0f) ? dy * J->slope : dy;
+}
+
+static void sf__bn_forward_short(const sf__bn_job *J, int c0, int c1)
+{
+    int C = J->C, n = J->n, i, c, cb;
+    size_t inner = J->inner, m = (size_t)n * inner, v;
+    for (cb = c0; cb < c1; cb += SF__BN_CB) {
+        int ce = cb + SF__BN_CB < c1 ? cb + SF__BN_CB : c1;
+        double s[SF__BN_CB], ss[SF__BN_CB];
+        float mean[SF__BN_CB], istd[SF__BN_CB];
+        for (c = cb; c < ce; c++) { s[c - cb] = ss[c - cb] = 0.0; }
+        if (J->training) {
+            for (i = 0; i < n; i++)
+                for (c = cb; c < ce; c++) {
+                    const float *xc = J->x->data + ((size_t)i * C + c) * inner;
+                    for (v = 0; v < inner; v++) s[c - cb] += xc[v];
+                }
+            for (c = cb; c < ce; c++) mean[c - cb] = (float)(s[c - cb] / (double)m);
+            for (i = 0; i < n; i++)
+                for (c = cb; c < ce; c++) {
+                    const float *xc = J->x->data + ((size_t)i * C + c) * inner;
+                    for (v = 0; v < inner; v++) ss[c - cb] += ((double)xc[v] - mean[c - cb]) * ((double)xc[v] - mean[c - cb]);
+                }
+        }
+        for (c = cb; c < ce; c++) {
+            double var;
+            if (J->training) {
+                var = ss[c - cb] / (double)m;
+                if (J->running_mean) J->running_mean->data[c] = (1.0f - J->momentum) * J->running_mean->data[c] + J->momentum * mean[c - cb];
+                if (J->running_var) J->running_var->data[c] = (1.0f - J->momentum) * J->running_var->data[c] + J->momentum * (float)(ss[c - cb] / (double)(m - 1));
+            } else {
+                mean[c - cb] = J->running_mean->data[c];
+                var = J->running_var->data[c];
+            }
+            istd[c - cb] = (float)(1.0 / sqrt(var + J->eps));
+            J->stat[c] = mean[c - cb];
+            J->stat[C + c] = istd[c - cb];
+        }
+        for (i = 0; i < n; i++)
+            for (c = cb; c < ce; c++) {
+                size_t off = ((size_t)i * C + c) * inner;
+                float g = J->gamma ? J->gamma->data[c] : 1.0f, b = J->beta ? J->beta->data[c] : 0.0f;
+                for (v = 0; v < inner; v++) {
+                    float hv = (J->x->data[off + v] - mean[c - cb]) * istd[c - cb], z = g * hv + b;
+                    J->xhat[off + v] = hv;
+                    J->y->data[off + v] = J->act && !(z > 0.0f) ? z * J->slope : z;
+                }
+            }
+    }
+}
+
+static void sf__bn_backward_short(const sf__bn_job *J, int c0, int c1)
+{
+    int C = J->C, n = J->n, i, c, cb;
+    size_t inner = J->inner, m = (size_t)n * inner, v;
+    const float *dy = J->y->grad, *xh = J->xhat;
+    for (cb = c0; cb < c1; cb += SF__BN_CB) {
+        int ce = cb + SF__BN_CB < c1 ? cb + SF__BN_CB : c1;
+        double s0[SF__BN_CB], s1[SF__BN_CB];
+        for (c = cb; c < ce; c++) s0[c - cb] = s1[c - cb] = 0.0;
+        for (i = 0; i < n; i++)
+            for (c = cb; c < ce; c++) {
+                size_t off = ((size_t)i * C + c) * inner;
+                float g = J->gamma ? J->gamma->data[c] : 1.0f, b = J->beta ? J->beta->data[c] : 0.0f;
+                for (v = off; v < off + inner; v++) {
+                    float dz = sf__bn_dz(J, dy[v], xh[v], g, b);
+                    s0[c - cb] += dz;
+                    s1[c - cb] += (double)dz * xh[v];
+                }
+            }
+        for (c = cb; c < ce; c++) {
+            if (J->gg) J->gg[c] += (float)s1[c - cb];
+            if (J->gb) J->gb[c] += (float)s0[c - cb];
+        }
+        if (!J->gx) continue;
+        for (i = 0; i < n; i++)
+            for (c = cb; c < ce; c++) {
+                size_t off = ((size_t)i * C + c) * inner;
+                float g = J->gamma ? J->gamma->data[c] : 1.0f, b = J->beta ? J->beta->data[c] : 0.0f, k = g * J->stat[C + c];
+                float mdy = J->training ? (float)(s0[c - cb] / (double)m) : 0.0f, mdyx = J->training ? (float)(s1[c - cb] / (double)m) : 0.0f;
+                for (v = off; v < off + inner; v++) J->gx[v] += k * (sf__bn_dz(J, dy[v], xh[v], g, b) - mdy - xh[v] * mdyx);
+            }
+    }
+}
+
 /* aux: per channel mean and 1/sqrt(var + eps) of the pass, then x_hat (x->size) */
 static void sf__bn_backward_task(void *arg, int task)
 {
@@ -4698,6 +4779,7 @@ static void sf__bn_backward_task(void *arg, int task)
     int C = J->C, n = J->n, i, c, c0 = C * task / J->n_tasks, c1 = C * (task + 1) / J->n_tasks;
     size_t inner = J->inner, m = (size_t)n * inner;
     const float *stat = J->stat, *xhat = J->xhat;
+    if (inner < 16) { sf__bn_backward_short(J, c0, c1); return; }
     for (c = c0; c < c1; c++) {
         double s[2] = {0.0, 0.0};
         float istd = stat[C + c];
@@ -4744,6 +4826,7 @@ static void sf__bn_forward_task(void *arg, int task)
     const sf__bn_job *J = (const sf__bn_job *)arg;
     int C = J->C, n = J->n, i, c, c0 = C * task / J->n_tasks, c1 = C * (task + 1) / J->n_tasks;
     size_t inner = J->inner, m = (size_t)n * inner;
+    if (inner < 16) { sf__bn_forward_short(J, c0, c1); return; }
     for (c = c0; c < c1; c++) {
         double mean, var;
         float istd;

@@ -584,6 +584,89 @@ static void test_batchnorm_fused_leaky(void)
     CHECK(same);
 }
 
+/* Short channels ((N, F), and (N, C, 3): fewer than 16 values per sample, which run channel
+   blocks of 64 along the features) against a double reference of the batch statistics, the
+   fused leaky ReLU, the running statistics and the three gradients of sum(dy * y), in
+   training, at one and two threads (bit for bit the same). F = 150 leaves a partial block.
+   Tolerance 1e-5 relative to the sizes involved: a handful of float roundings on values O(1). */
+static void test_batchnorm_short_channels(void)
+{
+    int shapes[2][3] = {{5, 150, 1}, {4, 70, 3}}, sh, threads, ok = 1, same = 1;
+    for (sh = 0; sh < 2; sh++) {
+        int n = shapes[sh][0], C = shapes[sh][1], L = shapes[sh][2], shape[3];
+        float *first[4] = {NULL, NULL, NULL, NULL};
+        shape[0] = n; shape[1] = C; shape[2] = L;
+        for (threads = 1; threads <= 2; threads++) {
+            sf_rng rng;
+            sf_tensor *x, *g, *b, *rm, *rv, *y;
+            sf_thread_pool *pool = threads > 1 ? sf_thread_pool_create(threads) : NULL;
+            sf_batchnorm_options bo;
+            sf_tape t;
+            float *dy, *old;
+            int c, i, l, k;
+            if (pool) sf_context_set_thread_pool(&ctx, pool);
+            sf_rng_seed(&rng, 5 + (uint64_t)sh, 2);
+            x = sf_tensor_create(&ctx, L > 1 ? 3 : 2, shape, 1);
+            for (k = 0; k < (int)x->size; k++) x->data[k] = 2.0f * sf_rng_uniform(&rng) - 1.0f + 0.01f * (float)(k % C);
+            g = leaf1(C, &rng); b = leaf1(C, &rng); rm = leaf1(C, &rng); rv = leaf1(C, &rng);
+            for (c = 0; c < C; c++) rv->data[c] = 0.5f + rv->data[c] * rv->data[c];
+            old = (float *)malloc(sizeof(float) * 2 * (size_t)C);
+            memcpy(old, rm->data, sizeof(float) * (size_t)C);
+            memcpy(old + C, rv->data, sizeof(float) * (size_t)C);
+            dy = (float *)malloc(sizeof(float) * x->size);
+            for (k = 0; k < (int)x->size; k++) dy[k] = 2.0f * sf_rng_uniform(&rng) - 1.0f;
+            memset(&bo, 0, sizeof bo);
+            bo.training = 1; bo.leaky_relu = 1; bo.negative_slope = 0.2f;
+            sf_tape_init(&t, &ctx);
+            y = sf_batchnorm(&t, x, g, b, rm, rv, &bo);
+            CHECK(y && sf_backward_from(&t, y, dy) == SF_OK);
+            for (c = 0; c < C && y && ok; c++) {
+                double mean = 0, var = 0, sdz = 0, sdzh = 0, m = (double)n * L, istd;
+                for (i = 0; i < n; i++) for (l = 0; l < L; l++) mean += x->data[(i * C + c) * L + l];
+                mean /= m;
+                for (i = 0; i < n; i++) for (l = 0; l < L; l++) { double d = x->data[(i * C + c) * L + l] - mean; var += d * d; }
+                istd = 1.0 / sqrt(var / m + 1e-5);
+                for (i = 0; i < n; i++)
+                    for (l = 0; l < L; l++) {
+                        int q = (i * C + c) * L + l;
+                        double h = (x->data[q] - mean) * istd, z = g->data[c] * h + b->data[c], want = z > 0 ? z : 0.2 * z;
+                        double dz = z > 0 ? dy[q] : 0.2 * dy[q];
+                        ok &= fabs(y->data[q] - want) <= 1e-5 * (1.0 + fabs(want));
+                        sdz += dz; sdzh += dz * h;
+                    }
+                ok &= fabs(b->grad[c] - sdz) <= 1e-5 * m && fabs(g->grad[c] - sdzh) <= 1e-5 * m;
+                for (i = 0; i < n; i++)
+                    for (l = 0; l < L; l++) {
+                        int q = (i * C + c) * L + l;
+                        double h = (x->data[q] - mean) * istd, z = g->data[c] * h + b->data[c], dz = z > 0 ? dy[q] : 0.2 * dy[q];
+                        double want = g->data[c] * istd * (dz - sdz / m - h * sdzh / m);
+                        ok &= fabs(x->grad[q] - want) <= 1e-5 * (1.0 + fabs(g->data[c]) * istd * 4.0);
+                    }
+                /* momentum 0.1, the unbiased variance */
+                ok &= fabs(rm->data[c] - (0.9 * old[c] + 0.1 * mean)) <= 1e-6 * (1.0 + fabs(mean));
+                ok &= fabs(rv->data[c] - (0.9 * old[C + c] + 0.1 * var / (m - 1))) <= 1e-6 * (1.0 + old[C + c]);
+            }
+            {
+                float *now[4];
+                now[0] = y ? y->data : NULL; now[1] = x->grad; now[2] = g->grad; now[3] = rm->data;
+                for (k = 0; k < 4; k++) {
+                    size_t bytes = sizeof(float) * (k < 2 ? x->size : (size_t)C);
+                    if (!now[k]) { same = 0; continue; }
+                    if (threads == 1) { first[k] = (float *)malloc(bytes); memcpy(first[k], now[k], bytes); }
+                    else same &= memcmp(first[k], now[k], bytes) == 0;
+                }
+            }
+            sf_tape_release(&t);
+            free(dy); free(old);
+            sf_tensor_destroy(x); sf_tensor_destroy(g); sf_tensor_destroy(b); sf_tensor_destroy(rm); sf_tensor_destroy(rv);
+            if (pool) { sf_context_set_thread_pool(&ctx, NULL); sf_thread_pool_destroy(pool); }
+        }
+        for (threads = 0; threads < 4; threads++) free(first[threads]);
+    }
+    CHECK(ok);
+    CHECK(same);
+}
+
 int main(void)
 {
     RUN(test_conv3d_brute_force);
@@ -594,6 +677,7 @@ int main(void)
     RUN(test_gradcheck_volumetric);
     RUN(test_conv3d_bad_shapes);
     RUN(test_batchnorm_fused_leaky);
+    RUN(test_batchnorm_short_channels);
     if (sf_safetensors_load_file(&ctx, "tests/fixtures/conv3d.safetensors", &fx) != SF_OK) {
         printf("FAIL load_fixtures: %s\n", ctx.message);
         return 1;
