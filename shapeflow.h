@@ -4061,29 +4061,39 @@ static void sf__dconv_wpack_task(void *arg, int task)
 {
     const sf__dconv_wpack *wp = (const sf__dconv_wpack *)arg;
     const sf__dconv *dc = wp->dc;
-    size_t kk = (size_t)wp->cv->k * wp->cv->k * wp->cv->k, rbase[64];
-    /* forward: b(row = (ci, tap), co) = W[co, ci, tap]; dx: the rows run over W's output
-       channels and the columns over its inputs. Either way W[rbase[row] + co * cstride]. */
-    size_t cstride = wp->transposed ? kk : (size_t)wp->cv->cin * kk;
-    int r0 = (int)((long long)dc->rows * task / wp->n_tasks), r1 = (int)((long long)dc->rows * (task + 1) / wp->n_tasks);
-    int rb, row, p, j, pw = dc->pw;
-    /* a blocked transpose, 64 rows at a time: the reads of W run along its taps and the writes
-       stay in a 16 KB block of the panel (row by row over all columns, the reads would jump by
-       a whole filter each) */
-    for (rb = r0; rb < r1; rb += 64) {
-        int re = rb + 64 < r1 ? rb + 64 : r1;
-        for (row = rb; row < re; row++) {
-            size_t ci = (size_t)(row / wp->cl->taps), tap = (size_t)dc->woff[row] - ci * kk;
-            rbase[row - rb] = wp->transposed ? ci * (size_t)wp->cv->cin * kk + tap : (size_t)dc->woff[row];
-        }
-        for (p = 0; p < dc->n_panels; p++)
-            for (j = 0; j < pw; j++) {
-                int co = p * pw + j;
-                float *b = dc->bpack + ((size_t)p * dc->rows + (size_t)rb) * (size_t)pw + (size_t)j;
-                const float *wc = wp->w + (size_t)co * cstride;
-                if (co >= dc->cout) { for (row = rb; row < re; row++, b += pw) *b = 0.0f; continue; }
-                for (row = rb; row < re; row++, b += pw) *b = wc[rbase[row - rb]];
+    size_t kk = (size_t)wp->cv->k * wp->cv->k * wp->cv->k, rows = (size_t)dc->rows, cstride = (size_t)wp->cv->cin * kk;
+    int taps = wp->cl->taps, pw = dc->pw, col;
+    /* The rows are (a, t): a channel a and its t-th live tap, at W offset woff[t] within a
+       filter (woff[row] = a kk + woff[t]). Forward: b(row, co) = W[co, a, tap]; dx: the rows
+       run over W's output channels and the columns over its inputs, b(row, ci) = W[a, ci, tap]. */
+    if (wp->transposed) {
+        /* a channel's taps of one column at a time: W is read in the order of memory and the
+           writes stay in the channel's rows of the panels (16000 x 64: 1.5 -> 0.7 ms) */
+        int n_a = taps ? dc->rows / taps : 0, a, tp;
+        int a0 = (int)((long long)n_a * task / wp->n_tasks), a1 = (int)((long long)n_a * (task + 1) / wp->n_tasks);
+        for (a = a0; a < a1; a++)
+            for (col = 0; col < dc->n_panels * pw; col++) {
+                float *b = dc->bpack + ((size_t)(col / pw) * rows + (size_t)a * (size_t)taps) * (size_t)pw + (size_t)(col % pw);
+                const float *wa = wp->w + (size_t)a * cstride + (size_t)col * kk;
+                if (col >= dc->cout) { for (tp = 0; tp < taps; tp++) b[(size_t)tp * pw] = 0.0f; continue; }
+                for (tp = 0; tp < taps; tp++) b[(size_t)tp * pw] = wa[dc->woff[tp]];
             }
+        return;
+    }
+    {
+        /* forward: a blocked transpose, 64 rows at a time; the reads of W run along its taps
+           and the writes stay in a 16 KB block of the panel (in the order above, the writes
+           of one channel span all output channels' panels: 0.6 -> 1.0 ms for 8000 x 128) */
+        int r0 = (int)((long long)dc->rows * task / wp->n_tasks), r1 = (int)((long long)dc->rows * (task + 1) / wp->n_tasks), rb, row;
+        for (rb = r0; rb < r1; rb += 64) {
+            int re = rb + 64 < r1 ? rb + 64 : r1;
+            for (col = 0; col < dc->n_panels * pw; col++) {
+                float *b = dc->bpack + ((size_t)(col / pw) * rows + (size_t)rb) * (size_t)pw + (size_t)(col % pw);
+                const float *wc = wp->w + (size_t)col * cstride;
+                if (col >= dc->cout) { for (row = rb; row < re; row++, b += pw) *b = 0.0f; continue; }
+                for (row = rb; row < re; row++, b += pw) *b = wc[dc->woff[row]];
+            }
+        }
     }
 }
 
