@@ -2449,15 +2449,15 @@ static void sf__thin_scale_rows(const sf__thin_job *g, int i0, int i1, int j0, i
 }
 
 /* c[0..n) += alpha * sum of a[t * as] * b[t * ldb ..] over the next min(left, 4) rows of B,
-   in order, skipping zero coefficients: four rows in one pass when all are non-zero. */
+   in order: four rows in one pass. Zero coefficients are multiplied like any other (0 times
+   an infinity is NaN, as in BLAS), so every kernel of the thin products computes the same. */
 static void sf__thin_update(float *c, float alpha, const float *a, size_t as, const float *b, size_t ldb, int left, int n)
 {
     float co[4];
-    int t, cnt = left < 4 ? left : 4, nz = 0;
-    for (t = 0; t < cnt; t++) { co[t] = alpha * a[(size_t)t * as]; nz += co[t] != 0.0f; }
-    if (cnt == 4 && nz == 4) { sf__axpy4(c, co, b, b + ldb, b + 2 * ldb, b + 3 * ldb, n); return; }
-    for (t = 0; t < cnt; t++)
-        if (co[t] != 0.0f) sf__axpy(c, co[t], b + (size_t)t * ldb, n);
+    int t, cnt = left < 4 ? left : 4;
+    for (t = 0; t < cnt; t++) co[t] = alpha * a[(size_t)t * as];
+    if (cnt == 4) { sf__axpy4(c, co, b, b + ldb, b + 2 * ldb, b + 3 * ldb, n); return; }
+    for (t = 0; t < cnt; t++) sf__axpy(c, co[t], b + (size_t)t * ldb, n);
 }
 
 #if SF__AVX512
@@ -2620,12 +2620,11 @@ static void sf__thin_task(void *arg, int task)
 #if SF__AVX512
             for (; kk + 4 <= g->k && i + 4 <= g->m; i += 4) {
                 float co[4][4], *cr[4];
-                int r, t, nz = 0;
+                int r, t;
                 for (r = 0; r < 4; r++) {
                     cr[r] = g->c + (size_t)(i + r) * g->ldc + j0;
-                    for (t = 0; t < 4; t++) { co[r][t] = g->alpha * g->a[(size_t)(i + r) * g->k + kk + t]; nz += co[r][t] != 0.0f; }
+                    for (t = 0; t < 4; t++) co[r][t] = g->alpha * g->a[(size_t)(i + r) * g->k + kk + t];
                 }
-                if (nz < 16) break;   /* sf__thin_update's zero skipping decides, row by row */
                 {
                     /* the next four rows of B, two per pass, while these come from L2 */
                     const float *pf = kk + 8 <= g->k && i < 8 ? bk + (size_t)(4 + i / 2) * g->ldb : NULL;

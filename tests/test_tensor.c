@@ -95,6 +95,29 @@ static void test_sgemm_matches_reference(void)
     check_gemm(0, 0, 10, 70, 7, -1.0f, 2.0f, 3);
 }
 
+/* Zero coefficients are multiplied, not skipped, in every kernel of the thin products (so the
+   kernels agree with each other and with BLAS): a zero in A against an infinity in B gives
+   NaN in C. Shapes: 8 and 1 rows (four rows of C per pass, one row), and depths 8 and 5 of
+   the shallow form (three rows per pass and the rows left over). */
+static void test_sgemm_thin_zero_times_inf(void)
+{
+    int shapes[4][3] = {{8, 40, 12}, {1, 40, 12}, {7, 40, 8}, {7, 40, 5}}, s, i, j, ok = 1;
+    for (s = 0; s < 4; s++) {
+        int m = shapes[s][0], n = shapes[s][1], k = shapes[s][2];
+        float *a = (float *)malloc(sizeof(float) * (size_t)m * k), *b = (float *)malloc(sizeof(float) * (size_t)k * n);
+        float *c = (float *)malloc(sizeof(float) * (size_t)m * n);
+        for (i = 0; i < m * k; i++) a[i] = 0.5f;
+        for (i = 0; i < k * n; i++) b[i] = 0.25f;
+        for (i = 0; i < m; i++) a[(size_t)i * k + 1] = 0.0f;   /* A(:, 1) = 0 */
+        b[(size_t)1 * n + 3] = INFINITY;                          /* B(1, 3) = inf */
+        CHECK(sf_sgemm(&ctx, 0, 0, m, n, k, 1.0f, a, k, b, n, 0.0f, c, n) == SF_OK);
+        for (i = 0; i < m; i++)
+            for (j = 0; j < n; j++) ok &= j == 3 ? isnan(c[(size_t)i * n + j]) : c[(size_t)i * n + j] == 0.125f * (float)(k - 1);
+        free(a); free(b); free(c);
+    }
+    CHECK(ok);
+}
+
 static void test_sgemm_rejects_bad_arguments(void)
 {
     float a[4] = {0}, b[4] = {0}, c[4] = {0};
@@ -448,6 +471,7 @@ static void test_reject_bad_shapes(void)
 int main(void)
 {
     RUN(test_sgemm_matches_reference);
+    RUN(test_sgemm_thin_zero_times_inf);
     RUN(test_sgemm_rejects_bad_arguments);
     RUN(test_broadcast_values);
     RUN(test_shape_op_values);
