@@ -2592,7 +2592,8 @@ static void sf__thin_task(void *arg, int task)
             for (i = 0; i < g->m; i++) ar[i] = g->a + (size_t)i * g->k;
             j = j0;
 #if SF__AVX512
-            for (; j + 3 <= j1; j += 3) {
+            /* (one row: sf__dot's two loads per vector of W streamed faster, 40 vs 30 GB/s) */
+            for (; g->m > 1 && j + 3 <= j1; j += 3) {
                 float d1[SF__THIN], d2[SF__THIN];
                 const float *bj = g->b + (size_t)j * g->ldb;
                 int r;
