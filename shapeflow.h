@@ -2594,14 +2594,14 @@ static void sf__thin_task(void *arg, int task)
 #if SF__AVX512
             /* (one row: sf__dot's two loads per vector of W streamed faster, 40 vs 30 GB/s) */
             for (; g->m > 1 && j + 3 <= j1; j += 3) {
-                float d1[SF__THIN], d2[SF__THIN];
+                float d3[3][SF__THIN];
                 const float *bj = g->b + (size_t)j * g->ldb;
                 int r;
-                sf__dotn3(ar, g->m, bj, bj + g->ldb, bj + 2 * (size_t)g->ldb, g->k, d, d1, d2, j + 6 <= j1 ? 3 * (size_t)g->ldb : 0);
+                sf__dotn3(ar, g->m, bj, bj + g->ldb, bj + 2 * (size_t)g->ldb, g->k, d3[0], d3[1], d3[2], j + 6 <= j1 ? 3 * (size_t)g->ldb : 0);
                 for (r = 0; r < 3; r++)
                     for (i = 0; i < g->m; i++) {
-                        float *cij = g->c + (size_t)i * g->ldc + j + r, s = r == 0 ? d[i] : r == 1 ? d1[i] : d2[i];
-                        *cij = g->beta == 0.0f ? g->alpha * s : g->alpha * s + g->beta * *cij;
+                        float *cij = g->c + (size_t)i * g->ldc + j + r;
+                        *cij = g->beta == 0.0f ? g->alpha * d3[r][i] : g->alpha * d3[r][i] + g->beta * *cij;
                     }
             }
 #endif
@@ -2628,7 +2628,7 @@ static void sf__thin_task(void *arg, int task)
                 }
                 {
                     /* the next four rows of B, two per pass, while these come from L2 */
-                    const float *pf = kk + 8 <= g->k && i < 8 ? bk + (size_t)(4 + i / 2) * g->ldb : NULL;
+                    const float *pf = kk + 8 <= g->k ? bk + (size_t)(4 + i / 2) * g->ldb : NULL;
                     sf__axpy4x4(cr, (const float (*)[4])co, bk, bk + g->ldb, bk + 2 * (size_t)g->ldb, bk + 3 * (size_t)g->ldb, j1 - j0,
                                 pf, pf ? pf + g->ldb : NULL);
                 }
@@ -4083,7 +4083,7 @@ static void sf__dconv_wpack_task(void *arg, int task)
     {
         /* forward: a blocked transpose, 64 rows at a time; the reads of W run along its taps
            and the writes stay in a 16 KB block of the panel (in the order above, the writes
-           of one channel span all output channels' panels: 0.6 -> 1.0 ms for 8000 x 128) */
+           of one channel span all output channels' panels, and it measured slower) */
         int r0 = (int)((long long)dc->rows * task / wp->n_tasks), r1 = (int)((long long)dc->rows * (task + 1) / wp->n_tasks), rb, row;
         for (rb = r0; rb < r1; rb += 64) {
             int re = rb + 64 < r1 ? rb + 64 : r1;
@@ -4590,6 +4590,11 @@ typedef struct sf__bn_job {
 /* what the sums need of one channel: its affine map and activation, for the slope of backward */
 typedef struct sf__bn_chan { float mean, g, b, slope; int act; } sf__bn_chan;
 
+/* The scalar forms of the activation and of its gradient (dy to dz, from x_hat h), shared by
+   the tails of the vector loops and the short-channel path. */
+static float sf__bn_act(const sf__bn_chan *ch, float z) { return ch->act && !(z > 0.0f) ? z * ch->slope : z; }
+static float sf__bn_dz(const sf__bn_chan *ch, float dy, float h) { return ch->act && !(ch->g * h + ch->b > 0.0f) ? dy * ch->slope : dy; }
+
 /* kind 0: sum of x; 1: sum of (x - mean)^2; 2: sum of dz and of dz x_hat (x = dy, h = x_hat),
    dz the gradient before the activation. Adds to s[0] (and s[1]). For n >= 16 (shorter
    channels take sf__bn_forward_short / sf__bn_backward_short). */
@@ -4629,8 +4634,7 @@ static void sf__bn_sums(const float *x, const float *h, size_t n, const sf__bn_c
             if (kind == 0) a0[l] += xv;
             else if (kind == 1) { float d = xv - ch->mean; a0[l] += d * d; }
             else {
-                float dz = xv;
-                if (ch->act && !(ch->g * h[v] + ch->b > 0.0f)) dz = xv * ch->slope;
+                float dz = sf__bn_dz(ch, xv, h[v]);
                 a0[l] += dz;
                 a1[l] += dz * h[v];
             }
@@ -4659,7 +4663,7 @@ static void sf__bn_normalize(const float *x, float *xh, float *y, size_t n, cons
     for (; v < n; v++) {
         float hv = (x[v] - ch->mean) * istd, z = ch->g * hv + ch->b;
         xh[v] = hv;
-        y[v] = ch->act && !(z > 0.0f) ? z * ch->slope : z;
+        y[v] = sf__bn_act(ch, z);
     }
 }
 
@@ -4682,9 +4686,7 @@ static void sf__bn_grad_input(const float *dy, const float *xh, float *gx, size_
     }
 #endif
     for (; v < n; v++) {
-        float dz = dy[v];
-        if (ch->act && !(ch->g * xh[v] + ch->b > 0.0f)) dz = dy[v] * ch->slope;
-        gx[v] += k * (dz - mdy - xh[v] * mdyx);
+        gx[v] += k * (sf__bn_dz(ch, dy[v], xh[v]) - mdy - xh[v] * mdyx);
     }
 }
 
@@ -4694,9 +4696,14 @@ static void sf__bn_grad_input(const float *dy, const float *xh, float *gx, size_
    sf__bn_normalize and sf__bn_grad_input. Per channel and per statistic, calling the channel
    routines once per sample made a (8, 8192) BatchNorm1d forward take 0.92 ms; this takes 0.26. */
 #define SF__BN_CB 64
-static float sf__bn_dz(const sf__bn_job *J, float dy, float h, float g, float b)
+static sf__bn_chan sf__bn_channel(const sf__bn_job *J, int c)
 {
-    return J->act && !(g * h + b > 0.0f) ? dy * J->slope : dy;
+    sf__bn_chan ch;
+    ch.mean = 0.0f;
+    ch.g = J->gamma ? J->gamma->data[c] : 1.0f;
+    ch.b = J->beta ? J->beta->data[c] : 0.0f;
+    ch.act = J->act; ch.slope = J->slope;
+    return ch;
 }
 
 static void sf__bn_forward_short(const sf__bn_job *J, int c0, int c1)
@@ -4738,11 +4745,11 @@ static void sf__bn_forward_short(const sf__bn_job *J, int c0, int c1)
         for (i = 0; i < n; i++)
             for (c = cb; c < ce; c++) {
                 size_t off = ((size_t)i * C + c) * inner;
-                float g = J->gamma ? J->gamma->data[c] : 1.0f, b = J->beta ? J->beta->data[c] : 0.0f;
+                sf__bn_chan ch = sf__bn_channel(J, c);
                 for (v = 0; v < inner; v++) {
-                    float hv = (J->x->data[off + v] - mean[c - cb]) * istd[c - cb], z = g * hv + b;
+                    float hv = (J->x->data[off + v] - mean[c - cb]) * istd[c - cb];
                     J->xhat[off + v] = hv;
-                    J->y->data[off + v] = J->act && !(z > 0.0f) ? z * J->slope : z;
+                    J->y->data[off + v] = sf__bn_act(&ch, ch.g * hv + ch.b);
                 }
             }
     }
@@ -4760,9 +4767,9 @@ static void sf__bn_backward_short(const sf__bn_job *J, int c0, int c1)
         for (i = 0; i < n; i++)
             for (c = cb; c < ce; c++) {
                 size_t off = ((size_t)i * C + c) * inner;
-                float g = J->gamma ? J->gamma->data[c] : 1.0f, b = J->beta ? J->beta->data[c] : 0.0f;
+                sf__bn_chan ch = sf__bn_channel(J, c);
                 for (v = off; v < off + inner; v++) {
-                    float dz = sf__bn_dz(J, dy[v], xh[v], g, b);
+                    float dz = sf__bn_dz(&ch, dy[v], xh[v]);
                     s0[c - cb] += dz;
                     s1[c - cb] += (double)dz * xh[v];
                 }
@@ -4775,9 +4782,10 @@ static void sf__bn_backward_short(const sf__bn_job *J, int c0, int c1)
         for (i = 0; i < n; i++)
             for (c = cb; c < ce; c++) {
                 size_t off = ((size_t)i * C + c) * inner;
-                float g = J->gamma ? J->gamma->data[c] : 1.0f, b = J->beta ? J->beta->data[c] : 0.0f, k = g * J->stat[C + c];
+                sf__bn_chan ch = sf__bn_channel(J, c);
+                float k = ch.g * J->stat[C + c];
                 float mdy = J->training ? (float)(s0[c - cb] / (double)m) : 0.0f, mdyx = J->training ? (float)(s1[c - cb] / (double)m) : 0.0f;
-                for (v = off; v < off + inner; v++) J->gx[v] += k * (sf__bn_dz(J, dy[v], xh[v], g, b) - mdy - xh[v] * mdyx);
+                for (v = off; v < off + inner; v++) J->gx[v] += k * (sf__bn_dz(&ch, dy[v], xh[v]) - mdy - xh[v] * mdyx);
             }
     }
 }
@@ -4793,11 +4801,8 @@ static void sf__bn_backward_task(void *arg, int task)
     for (c = c0; c < c1; c++) {
         double s[2] = {0.0, 0.0};
         float istd = stat[C + c];
-        sf__bn_chan ch;
+        sf__bn_chan ch = sf__bn_channel(J, c);
         ch.mean = stat[c];
-        ch.g = J->gamma ? J->gamma->data[c] : 1.0f;
-        ch.b = J->beta ? J->beta->data[c] : 0.0f;
-        ch.act = J->act; ch.slope = J->slope;
         for (i = 0; i < n; i++) {
             size_t off = ((size_t)i * C + c) * inner;
             sf__bn_sums(J->y->grad + off, xhat + off, inner, &ch, 2, s);
@@ -4840,10 +4845,7 @@ static void sf__bn_forward_task(void *arg, int task)
     for (c = c0; c < c1; c++) {
         double mean, var;
         float istd;
-        sf__bn_chan ch;
-        ch.g = J->gamma ? J->gamma->data[c] : 1.0f;
-        ch.b = J->beta ? J->beta->data[c] : 0.0f;
-        ch.act = J->act; ch.slope = J->slope;
+        sf__bn_chan ch = sf__bn_channel(J, c);
         if (J->training) {
             double s = 0.0, ss = 0.0;
             ch.mean = 0.0f;

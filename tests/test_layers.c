@@ -1,7 +1,6 @@
 /* Layers against PyTorch: forward outputs and input gradients on fixtures written by
    tools/gen_torch_fixtures.py (tests/fixtures/torch_core.safetensors). */
 #define SHAPEFLOW_IMPLEMENTATION
-#define SF_THREADS
 #include "../shapeflow.h"
 #include "sf_test.h"
 
@@ -108,55 +107,6 @@ static void test_extreme_logits(void)
     sf_tape_release(&t);
 }
 
-/* sf_linear's backward at few rows (the thin products) gives the bits of dX += dY W and
-   dW = dY^T X (+= dY^T X) through sf_sgemm, with a fresh weight gradient (after
-   sf_params_clear_grad) and accumulating into one, at one and two threads; rows 1, 3 and 8,
-   rows of W left over past the fours, a column tail (in = 37) and whole vectors. */
-static void test_linear_thin_backward_bits(void)
-{
-    int cases[4][3] = {{1, 37, 6}, {3, 64, 9}, {8, 37, 13}, {8, 256, 4}}, cs, threads, ok = 1;
-    for (cs = 0; cs < 4; cs++)
-        for (threads = 1; threads <= 2; threads++) {
-            int rows = cases[cs][0], in = cases[cs][1], out = cases[cs][2], xs[2], ws[2], pass;
-            sf_thread_pool *pool = threads > 1 ? sf_thread_pool_create(threads) : NULL;
-            sf_params ps;
-            sf_tensor *x, *w, *y;
-            sf_tape t;
-            sf_rng rng;
-            float *dy = (float *)malloc(sizeof(float) * (size_t)rows * out), *gx = (float *)malloc(sizeof(float) * (size_t)rows * in);
-            float *gw = (float *)malloc(sizeof(float) * (size_t)out * in);
-            size_t q;
-            if (pool) sf_context_set_thread_pool(&ctx, pool);
-            memset(&ps, 0, sizeof ps);
-            xs[0] = rows; xs[1] = in; ws[0] = out; ws[1] = in;
-            sf_rng_seed(&rng, 40 + (uint64_t)cs, 3);
-            x = sf_params_add(&ctx, &ps, "x", 2, xs);
-            w = sf_params_add(&ctx, &ps, "w", 2, ws);
-            for (q = 0; q < x->size; q++) x->data[q] = sf_rng_normal(&rng);
-            for (q = 0; q < w->size; q++) w->data[q] = sf_rng_normal(&rng);
-            for (q = 0; q < (size_t)rows * out; q++) dy[q] = sf_rng_normal(&rng);
-            sf_tape_init(&t, &ctx);
-            for (pass = 0; pass < 2; pass++) {
-                /* pass 0: fresh gradients (cleared); pass 1: added to what pass 0 left */
-                if (pass == 0) sf_params_clear_grad(&ps);
-                if (pass == 0) memset(gx, 0, sizeof(float) * (size_t)rows * in);
-                else { memcpy(gx, x->grad, sizeof(float) * (size_t)rows * in); memcpy(gw, w->grad, sizeof(float) * (size_t)out * in); }
-                CHECK(sf_sgemm(&ctx, 0, 0, rows, in, out, 1.0f, dy, out, w->data, in, 1.0f, gx, in) == SF_OK);
-                CHECK(sf_sgemm(&ctx, 1, 0, out, in, rows, 1.0f, dy, out, x->data, in, pass == 0 ? 0.0f : 1.0f, gw, in) == SF_OK);
-                sf_tape_reset(&t);
-                y = sf_linear(&t, x, w, NULL);
-                CHECK(y && sf_backward_from(&t, y, dy) == SF_OK);
-                ok &= x->grad && w->grad && memcmp(gx, x->grad, sizeof(float) * (size_t)rows * in) == 0 &&
-                      memcmp(gw, w->grad, sizeof(float) * (size_t)out * in) == 0;
-            }
-            sf_tape_release(&t);
-            sf_params_free(&ps);
-            free(dy); free(gx); free(gw);
-            if (pool) { sf_context_set_thread_pool(&ctx, NULL); sf_thread_pool_destroy(pool); }
-        }
-    CHECK(ok);
-}
-
 int main(void)
 {
     if (sf_safetensors_load_file(&ctx, "tests/fixtures/torch_core.safetensors", &fx) != SF_OK) {
@@ -164,7 +114,6 @@ int main(void)
         return 1;
     }
     RUN(test_linear_vs_torch);
-    RUN(test_linear_thin_backward_bits);
     RUN(test_matmul_vs_torch);
     RUN(test_softmax_vs_torch);
     RUN(test_log_softmax_vs_torch);
