@@ -2244,15 +2244,66 @@ static __m512 sf__v_exp(__m512 x)
 #define SF__NC 2048         /* a multiple of every NR above */
 #define SF__MCHUNK 12       /* MC blocks handled per compute phase (bounds the A-pack scratch) */
 #define SF__MIN_TASKS 8     /* in parallel, split columns too when there are fewer row blocks */
+#define SF__PACK_ROWS 128   /* k rows of a B block per packing task */
+
+/* Where a finished MR x NR tile goes: rows [0, h) and columns [0, w) of c, as
+   c = alpha tile + beta c on the first k block (c not read when beta is 0) and c += alpha tile
+   on the later ones. */
+typedef struct sf__tile_out {
+    float *c;
+    size_t ldc;
+    int h, w, first;
+    float alpha, beta;
+} sf__tile_out;
+
+#if !SF__AVX512
+/* The same update from a row-major tile buffer (AVX2 and scalar kernels); the same operations,
+   in the same order, as the AVX-512 register form below, so every path rounds alike. */
+static void sf__tile_flush(const sf__tile_out *o, const float *tile)
+{
+    float alpha = o->alpha, beta = o->beta;
+    int i, j, w = o->w;
+    for (i = 0; i < o->h; i++) {
+        float *cr = o->c + (size_t)i * o->ldc;
+        const float *tr = tile + i * SF__NR;
+        if (!o->first) for (j = 0; j < w; j++) cr[j] += alpha * tr[j];
+        else if (beta == 0.0f) for (j = 0; j < w; j++) cr[j] = alpha * tr[j];
+        else for (j = 0; j < w; j++) cr[j] = alpha * tr[j] + beta * cr[j];
+    }
+}
+#else
+/* Row i of a tile straight from its two accumulators: a store of a tile buffer and a scalar
+   update loop cost as much as 30 k steps, a quarter of the work at kc = 128. */
+static inline void sf__tile_row_out(const sf__tile_out *o, int i, __m512 v0, __m512 v1)
+{
+    float *cr = o->c + (size_t)i * o->ldc;
+    __mmask16 m0 = (__mmask16)(o->w >= 16 ? 0xFFFF : (1u << o->w) - 1);
+    __mmask16 m1 = (__mmask16)(o->w >= 32 ? 0xFFFF : o->w > 16 ? (1u << (o->w - 16)) - 1 : 0);
+    __m512 va = _mm512_set1_ps(o->alpha);
+    v0 = _mm512_mul_ps(va, v0);
+    v1 = _mm512_mul_ps(va, v1);
+    if (!o->first) {
+        v0 = _mm512_add_ps(_mm512_maskz_loadu_ps(m0, cr), v0);
+        v1 = _mm512_add_ps(_mm512_maskz_loadu_ps(m1, cr + 16), v1);
+    } else if (o->beta != 0.0f) {
+        __m512 vb = _mm512_set1_ps(o->beta);
+        v0 = _mm512_add_ps(v0, _mm512_mul_ps(vb, _mm512_maskz_loadu_ps(m0, cr)));
+        v1 = _mm512_add_ps(v1, _mm512_mul_ps(vb, _mm512_maskz_loadu_ps(m1, cr + 16)));
+    }
+    _mm512_mask_storeu_ps(cr, m0, v0);
+    _mm512_mask_storeu_ps(cr + 16, m1, v1);
+}
+#endif
 
 #if SF__AVX512
 /* The 14 x 32 AVX-512 tile, written once for two layouts of A: AT(i) is row i's value at the
-   current k and STEP advances A by one k. */
+   current k, STEP advances A by one k and OUT(i) writes row i of the result. */
 #define SF__K_DECL(i) __m512 c##i##0 = _mm512_setzero_ps(), c##i##1 = _mm512_setzero_ps();
 #define SF__K_STEP(i, AT) { __m512 ai = _mm512_set1_ps(AT(i)); c##i##0 = _mm512_fmadd_ps(ai, b0, c##i##0); \
                             c##i##1 = _mm512_fmadd_ps(ai, b1, c##i##1); }
 #define SF__K_STORE(i) { _mm512_storeu_ps(tile + (i) * 32, c##i##0); _mm512_storeu_ps(tile + (i) * 32 + 16, c##i##1); }
-#define SF__K_TILE(AT, STEP)                                                                                  \
+#define SF__K_OUT(i) if ((i) < o->h) sf__tile_row_out(o, i, c##i##0, c##i##1);
+#define SF__K_TILE(AT, STEP, OUT)                                                                             \
     SF__K_DECL(0) SF__K_DECL(1) SF__K_DECL(2) SF__K_DECL(3) SF__K_DECL(4) SF__K_DECL(5) SF__K_DECL(6)        \
     SF__K_DECL(7) SF__K_DECL(8) SF__K_DECL(9) SF__K_DECL(10) SF__K_DECL(11) SF__K_DECL(12) SF__K_DECL(13)    \
     for (k = 0; k < kc; k++) {                                                                                \
@@ -2263,30 +2314,29 @@ static __m512 sf__v_exp(__m512 x)
         STEP;                                                                                                 \
         b += 32;                                                                                              \
     }                                                                                                         \
-    SF__K_STORE(0) SF__K_STORE(1) SF__K_STORE(2) SF__K_STORE(3) SF__K_STORE(4) SF__K_STORE(5) SF__K_STORE(6) \
-    SF__K_STORE(7) SF__K_STORE(8) SF__K_STORE(9) SF__K_STORE(10) SF__K_STORE(11) SF__K_STORE(12) SF__K_STORE(13)
+    OUT(0) OUT(1) OUT(2) OUT(3) OUT(4) OUT(5) OUT(6) OUT(7) OUT(8) OUT(9) OUT(10) OUT(11) OUT(12) OUT(13)
 #define SF__AT_PACKED(i) a[i]
 #define SF__AT_ROWS(i) r##i[k]
 
 /* Reads 14 rows of a row-major A in place (no packing): for narrow or short products packing A
    costs as much as the arithmetic. */
-static void sf__gemm_kernel_rows(int kc, const float *a, size_t lda, const float *b, float *tile)
+static void sf__gemm_kernel_rows(int kc, const float *a, size_t lda, const float *b, const sf__tile_out *o)
 {
     /* one pointer per row: indexing a with i * lda at every k would cost a multiply per load */
     const float *r0 = a, *r1 = r0 + lda, *r2 = r1 + lda, *r3 = r2 + lda, *r4 = r3 + lda, *r5 = r4 + lda, *r6 = r5 + lda,
                 *r7 = r6 + lda, *r8 = r7 + lda, *r9 = r8 + lda, *r10 = r9 + lda, *r11 = r10 + lda, *r12 = r11 + lda,
                 *r13 = r12 + lda;
     int k;
-    SF__K_TILE(SF__AT_ROWS, (void)0)
+    SF__K_TILE(SF__AT_ROWS, (void)0, SF__K_OUT)
 }
 #endif
 
-/* tile (MR x NR, row-major) = sum over kc of a[k][0..MR) (outer) b[k][0..NR) */
-static void sf__gemm_kernel(int kc, const float *a, const float *b, float *tile)
+/* the tile sum over kc of a[k][0..MR) (outer) b[k][0..NR), written out through o */
+static void sf__gemm_kernel(int kc, const float *a, const float *b, const sf__tile_out *o)
 {
 #if SF__AVX512
     int k;
-    SF__K_TILE(SF__AT_PACKED, a += 14)
+    SF__K_TILE(SF__AT_PACKED, a += 14, SF__K_OUT)
 #elif SF__AVX2
 #undef SF__K_DECL
 #undef SF__K_STEP
@@ -2295,6 +2345,7 @@ static void sf__gemm_kernel(int kc, const float *a, const float *b, float *tile)
 #define SF__K_STEP(i) { __m256 ai = _mm256_broadcast_ss(a + i); c##i##0 = _mm256_fmadd_ps(ai, b0, c##i##0); \
                         c##i##1 = _mm256_fmadd_ps(ai, b1, c##i##1); }
 #define SF__K_STORE(i) { _mm256_storeu_ps(tile + (i) * 16, c##i##0); _mm256_storeu_ps(tile + (i) * 16 + 8, c##i##1); }
+    float tile[SF__MR * SF__NR];
     int k;
     SF__K_DECL(0) SF__K_DECL(1) SF__K_DECL(2) SF__K_DECL(3) SF__K_DECL(4) SF__K_DECL(5)
     for (k = 0; k < kc; k++) {
@@ -2304,6 +2355,7 @@ static void sf__gemm_kernel(int kc, const float *a, const float *b, float *tile)
         b += 16;
     }
     SF__K_STORE(0) SF__K_STORE(1) SF__K_STORE(2) SF__K_STORE(3) SF__K_STORE(4) SF__K_STORE(5)
+    sf__tile_flush(o, tile);
 #undef SF__K_DECL
 #undef SF__K_STEP
 #undef SF__K_STORE
@@ -2314,7 +2366,7 @@ static void sf__gemm_kernel(int kc, const float *a, const float *b, float *tile)
     for (k = 0; k < kc; k++, a += SF__MR, b += SF__NR)
         for (i = 0; i < SF__MR; i++)
             for (j = 0; j < SF__NR; j++) acc[i][j] += a[i] * b[j];
-    memcpy(tile, acc, sizeof acc);
+    sf__tile_flush(o, &acc[0][0]);
 #endif
 }
 
@@ -2331,28 +2383,37 @@ typedef struct sf__gemm_job {
 static void sf__gemm_pack_b(void *arg, int task)
 {
     sf__gemm_job *g = (sf__gemm_job *)arg;
-    int n_panels = (g->nc + SF__NR - 1) / SF__NR, p0 = task * 8, p1 = p0 + 8, p, k, j;
-    if (p1 > n_panels) p1 = n_panels;
-    for (p = p0; p < p1; p++) {
+    int n_panels = (g->nc + SF__NR - 1) / SF__NR, k0 = task * SF__PACK_ROWS, k1 = k0 + SF__PACK_ROWS, p, k, j;
+    if (k1 > g->kc) k1 = g->kc;
+    if (!g->trans_b) {
+        /* row k of B across all panels: one contiguous read of the block's row */
+        for (k = k0; k < k1; k++) {
+            const float *src = g->b + (size_t)(g->pc + k) * g->ldb + g->jc;
+            for (p = 0; p < n_panels; p++) {
+                float *dst = g->bpack + ((size_t)p * g->kc + k) * SF__NR;
+                const float *sp = src + p * SF__NR;
+                int w = g->nc - p * SF__NR < SF__NR ? g->nc - p * SF__NR : SF__NR;
+#if SF__AVX512
+                /* NR = 32: two (masked, zero padded) vector copies */
+                __mmask16 m0 = (__mmask16)(w >= 16 ? 0xFFFF : (1u << w) - 1), m1 = (__mmask16)(w >= 32 ? 0xFFFF : w > 16 ? (1u << (w - 16)) - 1 : 0);
+                _mm512_storeu_ps(dst, _mm512_maskz_loadu_ps(m0, sp));
+                _mm512_storeu_ps(dst + 16, _mm512_maskz_loadu_ps(m1, sp + 16));
+#else
+                for (j = 0; j < w; j++) dst[j] = sp[j];
+                for (; j < SF__NR; j++) dst[j] = 0.0f;
+#endif
+            }
+        }
+        return;
+    }
+    /* op(B) = B^T: column j of a panel is a contiguous run of row j0 + j of B */
+    for (p = 0; p < n_panels; p++) {
         float *dst = g->bpack + (size_t)p * SF__NR * g->kc;
         int j0 = g->jc + p * SF__NR, w = g->nc - p * SF__NR < SF__NR ? g->nc - p * SF__NR : SF__NR;
-        for (k = 0; k < g->kc; k++, dst += SF__NR) {
-            if (!g->trans_b) {
-                const float *src = g->b + (size_t)(g->pc + k) * g->ldb + j0;
-#if SF__AVX512
-                /* NR = 32: two masked vector copies (zero padded), no memcpy call per row */
-                __mmask16 m0 = (__mmask16)(w >= 16 ? 0xFFFF : (1u << w) - 1), m1 = (__mmask16)(w >= 32 ? 0xFFFF : w > 16 ? (1u << (w - 16)) - 1 : 0);
-                _mm512_storeu_ps(dst, _mm512_maskz_loadu_ps(m0, src));
-                _mm512_storeu_ps(dst + 16, _mm512_maskz_loadu_ps(m1, src + 16));
-                continue;
-#else
-                for (j = 0; j < w; j++) dst[j] = src[j];
-#endif
-            } else {
-                const float *src = g->b + (size_t)j0 * g->ldb + g->pc + k;
-                for (j = 0; j < w; j++) dst[j] = src[(size_t)j * g->ldb];
-            }
-            for (j = w; j < SF__NR; j++) dst[j] = 0.0f;
+        for (j = 0; j < SF__NR; j++) {
+            const float *src = g->b + (size_t)(j0 + j) * g->ldb + g->pc;
+            if (j < w) for (k = k0; k < k1; k++) dst[(size_t)k * SF__NR + j] = src[k];
+            else for (k = k0; k < k1; k++) dst[(size_t)k * SF__NR + j] = 0.0f;
         }
     }
 }
@@ -2366,11 +2427,12 @@ static void sf__gemm_compute(void *arg, int task)
     int n_panels = (g->nc + SF__NR - 1) / SF__NR;
     int p0 = jg * g->panels_per_group, p1 = p0 + g->panels_per_group;
     float *apack = g->apack + (size_t)task * SF__MC * (size_t)g->kc;
-    float tile[SF__MR * SF__NR];
-    int ir, p, k, i, j, direct = 0;
+    sf__tile_out out;
+    int ir, p, k, i, direct = 0;
     (void)direct;
     if (p1 > n_panels) p1 = n_panels;
     if (p0 >= p1) return;
+    out.ldc = (size_t)g->ldc; out.first = g->first; out.alpha = g->alpha; out.beta = g->beta;
     /* pack A rows i0..i0+mc, k pc..pc+kc into MR-row micro-panels (zero padded); a narrow
        product (at most 4 column panels) or a short one (k <= 128) reads full micro-panels of a
        row-major A in place */
@@ -2405,21 +2467,15 @@ static void sf__gemm_compute(void *arg, int task)
         const float *bp = g->bpack + (size_t)p * SF__NR * g->kc;
         int j0 = g->jc + p * SF__NR, w = g->nc - p * SF__NR < SF__NR ? g->nc - p * SF__NR : SF__NR;
         for (ir = 0; ir < mc; ir += SF__MR) {
-            int h = mc - ir < SF__MR ? mc - ir : SF__MR;
-            float *crow = g->c + (size_t)(i0 + ir) * g->ldc + j0;
+            out.c = g->c + (size_t)(i0 + ir) * g->ldc + j0;
+            out.h = mc - ir < SF__MR ? mc - ir : SF__MR;
+            out.w = w;
 #if SF__AVX512
-            if (direct && h == SF__MR)
-                sf__gemm_kernel_rows(g->kc, g->a + (size_t)(i0 + ir) * g->lda + g->pc, (size_t)g->lda, bp, tile);
+            if (direct && out.h == SF__MR)
+                sf__gemm_kernel_rows(g->kc, g->a + (size_t)(i0 + ir) * g->lda + g->pc, (size_t)g->lda, bp, &out);
             else
 #endif
-            sf__gemm_kernel(g->kc, apack + (size_t)ir * g->kc, bp, tile);
-            for (i = 0; i < h; i++) {
-                float *cr = crow + (size_t)i * g->ldc;
-                const float *tr = tile + i * SF__NR;
-                if (!g->first) for (j = 0; j < w; j++) cr[j] += g->alpha * tr[j];
-                else if (g->beta == 0.0f) for (j = 0; j < w; j++) cr[j] = g->alpha * tr[j];
-                else for (j = 0; j < w; j++) cr[j] = g->alpha * tr[j] + g->beta * cr[j];
-            }
+            sf__gemm_kernel(g->kc, apack + (size_t)ir * g->kc, bp, &out);
         }
     }
 }
@@ -2733,7 +2789,7 @@ SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n
             int n_ib_total = (m + SF__MC - 1) / SF__MC;
             g.kc = k - g.pc < SF__KC ? k - g.pc : SF__KC;
             g.first = g.pc == 0;
-            sf_parallel_run(ctx, (n_panels + 7) / 8, sf__gemm_pack_b, &g);
+            sf_parallel_run(ctx, (g.kc + SF__PACK_ROWS - 1) / SF__PACK_ROWS, sf__gemm_pack_b, &g);
             for (g.ic0 = 0; g.ic0 < n_ib_total; g.ic0 += SF__MCHUNK) {
                 g.n_ic = n_ib_total - g.ic0 < SF__MCHUNK ? n_ib_total - g.ic0 : SF__MCHUNK;
                 /* The split never changes the arithmetic (every C tile sums its k blocks in
@@ -3692,7 +3748,7 @@ static void sf__dconv_kernel(int kc, const float *const *rp, const int *sh, cons
                 *r7 = rp[7], *r8 = rp[8], *r9 = rp[9], *r10 = rp[10], *r11 = rp[11], *r12 = rp[12], *r13 = rp[13];
     int k;
 #define SF__AT_SHIFT(i) r##i[sh[k]]
-    SF__K_TILE(SF__AT_SHIFT, (void)0)
+    SF__K_TILE(SF__AT_SHIFT, (void)0, SF__K_STORE)
 #undef SF__AT_SHIFT
 }
 
