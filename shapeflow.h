@@ -4984,6 +4984,7 @@ typedef struct sf__feast {
     int n, in, out, heads, mi;   /* mi = heads * in */
     const int32_t *eoff, *src;   /* extended rows (self-loop first): slots eoff[i]..eoff[i+1] */
     const float *x, *a, *c;      /* a = x u^T (N, M) */
+    float *q;                    /* (slots, M): each slot's attention, kept for the backward */
     float *s;                    /* (N, M*in): s_i,m = mean over slots of q_ij,m x_j */
     /* backward */
     const float *ds;             /* (N, M*in) */
@@ -5048,28 +5049,97 @@ static void sf__dot_heads(const float *s, const float *x, int heads, int n, floa
     for (m = 0; m < heads; m++) d[m] = sf__dot(s + (size_t)m * n, x, n);
 }
 
+#if SF__AVX512
+/* Lane m of the result = the sum of the lanes of v[m], for n <= 16 vectors: a transposing tree
+   of 2 shuffles and 1 add per pair (15 pairs for 16 vectors, against 4 + 4 per vector for
+   sf__v_allsum each). */
+static __m512 sf__v_sums(const __m512 *v, int n)
+{
+    __m512 t[8], u[4], w[2], z, zero = _mm512_setzero_ps();
+    int p;
+    for (p = 0; p < 8; p++) {
+        __m512 a = 2 * p < n ? v[2 * p] : zero, b = 2 * p + 1 < n ? v[2 * p + 1] : zero;
+        /* lanes 0-7: a's halves added, 8-15: b's */
+        t[p] = 2 * p < n ? _mm512_add_ps(_mm512_shuffle_f32x4(a, b, _MM_SHUFFLE(1, 0, 1, 0)), _mm512_shuffle_f32x4(a, b, _MM_SHUFFLE(3, 2, 3, 2))) : zero;
+    }
+    for (p = 0; p < 4; p++)   /* 128-bit lane L: four partial sums of vector 4p + L */
+        u[p] = 4 * p < n ? _mm512_add_ps(_mm512_shuffle_f32x4(t[2 * p], t[2 * p + 1], _MM_SHUFFLE(2, 0, 2, 0)),
+                                         _mm512_shuffle_f32x4(t[2 * p], t[2 * p + 1], _MM_SHUFFLE(3, 1, 3, 1))) : zero;
+    for (p = 0; p < 2; p++)   /* lane L: two partials of vector 8p + L, then two of 8p + 4 + L */
+        w[p] = 8 * p < n ? _mm512_add_ps(_mm512_shuffle_ps(u[2 * p], u[2 * p + 1], _MM_SHUFFLE(1, 0, 1, 0)),
+                                         _mm512_shuffle_ps(u[2 * p], u[2 * p + 1], _MM_SHUFFLE(3, 2, 3, 2))) : zero;
+    /* element 4L + q: the sum of vector 4q + L; then into element order */
+    z = _mm512_add_ps(_mm512_shuffle_ps(w[0], w[1], _MM_SHUFFLE(2, 0, 2, 0)), _mm512_shuffle_ps(w[0], w[1], _MM_SHUFFLE(3, 1, 3, 1)));
+    return _mm512_permutexvar_ps(_mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15), z);
+}
+
+/* The masks of nv vectors covering nc <= 16 nv columns */
+static void sf__col_masks(int nc, int nv, __mmask16 *mk)
+{
+    int v;
+    for (v = 0; v < nv; v++) {
+        int r = nc - 16 * v;
+        mk[v] = (__mmask16)(r >= 16 ? 0xFFFF : r > 0 ? (1u << r) - 1 : 0);
+    }
+}
+
+/* s_i for heads [m0, m0 + 3) and columns [c0, c0 + 16 NV) of node i: the 3 x NV accumulators
+   stay in registers over all slots and each row of s is written once (updating s in memory per
+   slot made the aggregation store bound). Written out for NV = 4, 2, 1 by macros: with a loop
+   over the vectors GCC keeps the accumulators on the stack. */
+#define SF__REP1(X) X(0)
+#define SF__REP2(X) X(0) X(1)
+#define SF__REP4(X) X(0) X(1) X(2) X(3)
+#define SF__GB_DECL(v) __m512 a0##v = _mm512_setzero_ps(), a1##v = a0##v, a2##v = a0##v;
+#define SF__GB_FMA(v) { __m512 xv = _mm512_maskz_loadu_ps(mk[v], xj + 16 * (v)); a0##v = _mm512_fmadd_ps(q0, xv, a0##v); \
+                        a1##v = _mm512_fmadd_ps(q1, xv, a1##v); a2##v = _mm512_fmadd_ps(q2, xv, a2##v); }
+#define SF__GB_STORE(v) { _mm512_mask_storeu_ps(si + 16 * (v), mk[v], a0##v);                                  \
+                          if (hb > 1) _mm512_mask_storeu_ps(si + (size_t)F->in + 16 * (v), mk[v], a1##v);     \
+                          if (hb > 2) _mm512_mask_storeu_ps(si + 2 * (size_t)F->in + 16 * (v), mk[v], a2##v); }
+#define SF__GB_FN(name, NV, REP)                                                                              \
+static void name(const sf__feast *F, int i, float inv, int m0, int c0, int nc)                               \
+{                                                                                                             \
+    __mmask16 mk[4];                                                                                          \
+    int e, hb = F->heads - m0 < 3 ? F->heads - m0 : 3;                                                        \
+    float *si = F->s + (size_t)i * F->mi + (size_t)m0 * F->in + c0;                                           \
+    REP(SF__GB_DECL)                                                                                          \
+    sf__col_masks(nc, NV, mk);                                                                                \
+    for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {                                                           \
+        const float *xj = F->x + (size_t)F->src[e] * F->in + c0, *qe = F->q + (size_t)e * F->heads + m0;     \
+        __m512 q0 = _mm512_set1_ps(qe[0] * inv), q1 = _mm512_set1_ps(hb > 1 ? qe[1] * inv : 0.0f);           \
+        __m512 q2 = _mm512_set1_ps(hb > 2 ? qe[2] * inv : 0.0f);                                              \
+        REP(SF__GB_FMA)                                                                                       \
+    }                                                                                                         \
+    REP(SF__GB_STORE)                                                                                         \
+}
+SF__GB_FN(sf__feast_gather4, 4, SF__REP4)
+SF__GB_FN(sf__feast_gather2, 2, SF__REP2)
+SF__GB_FN(sf__feast_gather1, 1, SF__REP1)
+#endif
+
 /* Aggregation first: y_i = b + sum_m W_m s_i,m with s_i,m the attention-weighted mean of the
    neighbors' x_j, so an edge reads x_j (in values) instead of W_m x_j (M * out values), and
    the product with W runs once over all nodes as one matrix multiply. */
 static void sf__feast_forward_task(void *arg, int task)
 {
     const sf__feast *F = (const sf__feast *)arg;
-    int i0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), i1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), i;
-    float q[SF__FEAST_MAX_HEADS];
+    int i0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), i1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), i, e;
+    /* the attention of every slot first: independent softmaxes that overlap in the pipeline */
+    for (i = i0; i < i1; i++)
+        for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) sf__feast_attention(F, i, F->src[e], F->q + (size_t)e * F->heads);
     for (i = i0; i < i1; i++) {
         float *si = F->s + (size_t)i * F->mi, inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
-        int e, m, k;
-        for (k = 0; k < F->mi; k++) si[k] = 0.0f;
+        int m, k;
 #if SF__AVX512
         if (F->heads <= 16 && F->in <= 16) {
             /* small inputs: q stays a vector and each head accumulates in its own register;
                the short rows of s are written once at the end (updating them in place would
                load what a masked store just wrote, which stalls store forwarding) */
-            __mmask16 mk = (__mmask16)((1u << F->in) - 1);
+            __mmask16 mk = (__mmask16)((1u << F->in) - 1), mh = (__mmask16)((1u << F->heads) - 1);
             __m512 vinv = _mm512_set1_ps(inv), acc[16];
             for (m = 0; m < F->heads; m++) acc[m] = _mm512_setzero_ps();
             for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
-                __m512 qv = _mm512_mul_ps(sf__feast_attention_v(F, i, F->src[e]), vinv);
+                __m512 qv = _mm512_mul_ps(_mm512_maskz_loadu_ps(mh, F->q + (size_t)e * F->heads), vinv);
                 __m512 xv = _mm512_maskz_loadu_ps(mk, F->x + (size_t)F->src[e] * F->in);
                 for (m = 0; m < F->heads; m++)
                     acc[m] = _mm512_fmadd_ps(_mm512_mask_permutexvar_ps(qv, (__mmask16)0xFFFF, _mm512_set1_epi32(m), qv), xv, acc[m]);
@@ -5077,15 +5147,88 @@ static void sf__feast_forward_task(void *arg, int task)
             for (m = 0; m < F->heads; m++) _mm512_mask_storeu_ps(si + (size_t)m * F->in, mk, acc[m]);
             continue;
         }
+        for (m = 0; m < F->heads; m += 3)
+            for (k = 0; k < F->in; k += 64) {
+                int nc = F->in - k < 64 ? F->in - k : 64;
+                if (nc > 32) sf__feast_gather4(F, i, inv, m, k, nc);
+                else if (nc > 16) sf__feast_gather2(F, i, inv, m, k, nc);
+                else sf__feast_gather1(F, i, inv, m, k, nc);
+            }
+        continue;
 #endif
+        for (k = 0; k < F->mi; k++) si[k] = 0.0f;
         for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
-            const float *xj = F->x + (size_t)F->src[e] * F->in;
-            sf__feast_attention(F, i, F->src[e], q);
-            for (m = 0; m < F->heads; m++) q[m] *= inv;
+            const float *xj = F->x + (size_t)F->src[e] * F->in, *qe = F->q + (size_t)e * F->heads;
+            float q[SF__FEAST_MAX_HEADS];
+            for (m = 0; m < F->heads; m++) q[m] = qe[m] * inv;
             sf__axpy_heads(si, q, xj, F->heads, F->in);
         }
     }
 }
+
+#if SF__AVX512
+/* The slot gradients of destination i for heads <= 16 and in > 16: dq_m = ds_i,m . x_j / deg
+   with two partial accumulators per head (4 heads a pass: 8 independent FMA chains), then all
+   heads' sums in one vector; v = sum_m q_m ds_i,m / deg accumulated over the heads in
+   registers, 32 columns a pass. Returns the sum of the slots' logit gradients. */
+static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
+{
+    const float *dsi = F->ds + (size_t)i * F->mi;
+    const __mmask16 mh = (__mmask16)((1u << F->heads) - 1);
+    float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), qs[16];
+    __m512 vinv = _mm512_set1_ps(inv), dlsum = _mm512_setzero_ps(), part[16];
+    int e, m, k, in = F->in, heads = F->heads;
+    for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
+        const float *xj = F->x + (size_t)F->src[e] * in;
+        __m512 qv = _mm512_maskz_loadu_ps(mh, F->q + (size_t)e * heads), dqv, dlv;
+        for (m = 0; m < heads; m += 4) {
+            int hb = heads - m < 4 ? heads - m : 4;
+            /* rows past the last head repeat a valid one (computed, not kept) */
+            const float *d0 = dsi + (size_t)m * in, *d1 = dsi + (size_t)(hb > 1 ? m + 1 : m) * in;
+            const float *d2 = dsi + (size_t)(hb > 2 ? m + 2 : m) * in, *d3 = dsi + (size_t)(hb > 3 ? m + 3 : m) * in;
+            __m512 a00 = _mm512_setzero_ps(), a01 = a00, a10 = a00, a11 = a00, a20 = a00, a21 = a00, a30 = a00, a31 = a00;
+            for (k = 0; k < in; k += 32) {
+                __mmask16 k0 = (__mmask16)(in - k >= 16 ? 0xFFFF : (1u << (in - k)) - 1);
+                __mmask16 k1 = (__mmask16)(in - k >= 32 ? 0xFFFF : in - k > 16 ? (1u << (in - k - 16)) - 1 : 0);
+                __m512 x0 = _mm512_maskz_loadu_ps(k0, xj + k), x1 = _mm512_maskz_loadu_ps(k1, xj + k + 16);
+                a00 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k0, d0 + k), x0, a00);
+                a01 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k1, d0 + k + 16), x1, a01);
+                a10 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k0, d1 + k), x0, a10);
+                a11 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k1, d1 + k + 16), x1, a11);
+                a20 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k0, d2 + k), x0, a20);
+                a21 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k1, d2 + k + 16), x1, a21);
+                a30 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k0, d3 + k), x0, a30);
+                a31 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k1, d3 + k + 16), x1, a31);
+            }
+            part[m] = _mm512_add_ps(a00, a01);
+            if (hb > 1) part[m + 1] = _mm512_add_ps(a10, a11);
+            if (hb > 2) part[m + 2] = _mm512_add_ps(a20, a21);
+            if (hb > 3) part[m + 3] = _mm512_add_ps(a30, a31);
+        }
+        dqv = _mm512_mul_ps(sf__v_sums(part, heads), vinv);
+        dlv = _mm512_maskz_mov_ps(mh, _mm512_mul_ps(qv, _mm512_sub_ps(dqv, sf__v_allsum(_mm512_mul_ps(qv, dqv)))));
+        _mm512_mask_storeu_ps(F->dl + (size_t)e * heads, mh, dlv);
+        dlsum = _mm512_add_ps(dlsum, dlv);
+        if (F->gx) {
+            float *ve = F->v + (size_t)e * in;
+            _mm512_storeu_ps(qs, _mm512_mul_ps(qv, vinv));
+            for (k = 0; k < in; k += 32) {
+                __mmask16 k0 = (__mmask16)(in - k >= 16 ? 0xFFFF : (1u << (in - k)) - 1);
+                __mmask16 k1 = (__mmask16)(in - k >= 32 ? 0xFFFF : in - k > 16 ? (1u << (in - k - 16)) - 1 : 0);
+                __m512 v0 = _mm512_setzero_ps(), v1 = _mm512_setzero_ps();
+                for (m = 0; m < heads; m++) {
+                    __m512 qb = _mm512_set1_ps(qs[m]);
+                    v0 = _mm512_fmadd_ps(qb, _mm512_maskz_loadu_ps(k0, dsi + (size_t)m * in + k), v0);
+                    v1 = _mm512_fmadd_ps(qb, _mm512_maskz_loadu_ps(k1, dsi + (size_t)m * in + k + 16), v1);
+                }
+                _mm512_mask_storeu_ps(ve + k, k0, v0);
+                _mm512_mask_storeu_ps(ve + k + 16, k1, v1);
+            }
+        }
+    }
+    return dlsum;
+}
+#endif
 
 /* Backward pass A, per destination i: the attention gradients of its slots and each slot's
    share of dx of its source, v = sum_m q_m ds_i,m / deg_i. */
@@ -5093,10 +5236,22 @@ static void sf__feast_backward_dst(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
     int i0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), i1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), i, m;
-    float *dc = F->dc_part + (size_t)task * F->heads, q[SF__FEAST_MAX_HEADS];
+    float *dc = F->dc_part + (size_t)task * F->heads;
     for (m = 0; m < F->heads; m++) dc[m] = 0.0f;
 #if SF__AVX512
-    if (F->heads <= 16 && F->in <= 16) {
+    if (F->heads <= 16 && F->in > 16) {
+        const __mmask16 mh = (__mmask16)((1u << F->heads) - 1);
+        __m512 dcv = _mm512_setzero_ps();
+        for (i = i0; i < i1; i++) {
+            __m512 dl = sf__feast_backward_wide(F, i);
+            float *dai = F->da + (size_t)i * F->heads;
+            _mm512_mask_storeu_ps(dai, mh, _mm512_sub_ps(_mm512_maskz_loadu_ps(mh, dai), dl));
+            dcv = _mm512_add_ps(dcv, dl);
+        }
+        _mm512_mask_storeu_ps(dc, mh, dcv);
+        return;
+    }
+    if (F->heads <= 16) {
         /* small inputs: everything of a slot in registers (see the forward) */
         const __mmask16 all = (__mmask16)0xFFFF, mh = (__mmask16)((1u << F->heads) - 1), mk = (__mmask16)((1u << F->in) - 1);
         __m512 dcv = _mm512_setzero_ps();
@@ -5107,7 +5262,7 @@ static void sf__feast_backward_dst(void *arg, int task)
             int e;
             for (m = 0; m < F->heads; m++) dsr[m] = _mm512_maskz_loadu_ps(mk, dsi + (size_t)m * F->in);
             for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
-                __m512 qv = sf__feast_attention_v(F, i, F->src[e]);
+                __m512 qv = _mm512_maskz_loadu_ps(mh, F->q + (size_t)e * F->heads);
                 __m512 xv = _mm512_maskz_loadu_ps(mk, F->x + (size_t)F->src[e] * F->in), dqv = _mm512_setzero_ps(), dlv;
                 for (m = 0; m < F->heads; m++)
                     dqv = _mm512_mask_mov_ps(dqv, (__mmask16)(1u << m), sf__v_allsum(_mm512_mul_ps(dsr[m], xv)));
@@ -5134,9 +5289,8 @@ static void sf__feast_backward_dst(void *arg, int task)
         float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), *dai = F->da + (size_t)i * F->heads;
         int e, k;
         for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
-            const float *xj = F->x + (size_t)F->src[e] * F->in;
+            const float *xj = F->x + (size_t)F->src[e] * F->in, *q = F->q + (size_t)e * F->heads;
             float *dl = F->dl + (size_t)e * F->heads, s = 0;
-            sf__feast_attention(F, i, F->src[e], q);
             sf__dot_heads(dsi, xj, F->heads, F->in, dl);
             for (m = 0; m < F->heads; m++) {
                 dl[m] *= inv;                      /* dq_m for now */
@@ -5252,7 +5406,7 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
 {
     sf__feast F;
     sf_tensor *y, *a, **extra;
-    float *s, *w2;
+    float *s, *w2, *q;
     int32_t *eoff, *src;
     int i, j, k, m, o, shape[2], heads, out, n, in, at = 0, need;
     sf__node *nd;
@@ -5277,7 +5431,8 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     y = sf__new(t, 2, shape);
     s = (float *)sf__talloc(t, (size_t)n * heads * in + 1, sizeof(float));
     w2 = (float *)sf__talloc(t, (size_t)heads * in * out + 1, sizeof(float));
-    if (!eoff || !src || !a || !y || !s || !w2) return NULL;
+    q = (float *)sf__talloc(t, ((size_t)g->offsets[n] + (size_t)n) * heads + 1, sizeof(float));
+    if (!eoff || !src || !a || !y || !s || !w2 || !q) return NULL;
     for (i = 0; i < n; i++) {
         eoff[i] = at;
         src[at++] = i;
@@ -5292,7 +5447,7 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
         return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
     memset(&F, 0, sizeof F);
     F.n = n; F.in = in; F.out = out; F.heads = heads; F.mi = heads * in;
-    F.eoff = eoff; F.src = src; F.x = x->data; F.a = a->data; F.c = c->data; F.s = s;
+    F.eoff = eoff; F.src = src; F.x = x->data; F.a = a->data; F.c = c->data; F.s = s; F.q = q;
     sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_forward_task, &F);
     if (sf_sgemm(t->ctx, 0, 0, n, out, F.mi, 1.0f, s, F.mi, w2, out, 0.0f, y->data, out) != SF_OK)
         return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);

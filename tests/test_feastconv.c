@@ -99,21 +99,24 @@ static sf_tensor *build_feast(sf_tape *t, sf_tensor **in, void *user)
     return sf_feastconv(t, in[0], &small_graph, in[1], in[2], in[3], in[4]);
 }
 
-static void test_feastconv_gradients(void)
+static void check_feastconv_gradients(int c_in, int heads, int c_out)
 {
     /* 6 nodes: 0-1-2-3 path, 3-4, node 5 isolated, and a self-loop 2-2 that must be ignored */
     int32_t off[7] = {0, 1, 3, 6, 8, 9, 9}, adj[9] = {1, 0, 2, 1, 2, 3, 2, 4, 3};
-    int sx[2] = {6, 4}, sw[2] = {3 * 5, 4}, su[2] = {3, 4}, sc[1] = {3}, sb[1] = {5};
+    int sx[2], sw[2], su[2], sc[1], sb[1];
     sf_tensor *in[5];
     sf_rng rng;
     sf_gradcheck_report rep;
     sf_gradcheck_options o;
     int i;
+    sx[0] = 6; sx[1] = c_in; sw[0] = heads * c_out; sw[1] = c_in; su[0] = heads; su[1] = c_in; sc[0] = heads; sb[0] = c_out;
     small_graph.n_nodes = 6; small_graph.offsets = off; small_graph.adj = adj; small_graph.weights = NULL;
     sf_rng_seed(&rng, 4, 4);
     in[0] = sf_tensor_create(&ctx, 2, sx, 1); in[1] = sf_tensor_create(&ctx, 2, sw, 1);
     in[2] = sf_tensor_create(&ctx, 2, su, 1); in[3] = sf_tensor_create(&ctx, 1, sc, 1); in[4] = sf_tensor_create(&ctx, 1, sb, 1);
     for (i = 0; i < 5; i++) sf_init_uniform(in[i], &rng, -1, 1);
+    /* logits u . (x_j - x_i) of O(1) at any width: the softmax stays smooth at the step size */
+    for (i = 0; i < (int)in[2]->size; i++) in[2]->data[i] *= 2.0f / sqrtf((float)c_in);
     memset(&o, 0, sizeof o);
     o.max_per_input = 100;
     /* tolerances as in test_tensor.c: smooth function, O(1) values */
@@ -122,6 +125,14 @@ static void test_feastconv_gradients(void)
                            (unsigned long)rep.worst_index, rep.worst_analytic, rep.worst_numeric);
     CHECK(rep.failed == 0 && rep.checked > 100);
     for (i = 0; i < 5; i++) sf_tensor_destroy(in[i]);
+}
+
+/* the small-input kernels (4 channels, 3 heads) and the wide ones (70 channels, 9 heads: the
+   64-column block, a 6-column tail, and a last group of one head) */
+static void test_feastconv_gradients(void)
+{
+    check_feastconv_gradients(4, 3, 5);
+    check_feastconv_gradients(70, 9, 3);
 }
 
 static void test_feastconv_rejects_bad_shapes(void)
