@@ -2331,6 +2331,16 @@ static void sf__gemm_kernel_rows(int kc, const float *a, size_t lda, const float
 }
 #endif
 
+#if SF__AVX512
+/* The same for op(A) = A^T read in place: row i's value at step k is a[k * lda + i], so the
+   tile's 14 values of a step are contiguous and A needs no packing. */
+static void sf__gemm_kernel_cols(int kc, const float *a, size_t lda, const float *b, const sf__tile_out *o)
+{
+    int k;
+    SF__K_TILE(SF__AT_PACKED, a += lda, SF__K_OUT)
+}
+#endif
+
 /* the tile sum over kc of a[k][0..MR) (outer) b[k][0..NR), written out through o */
 static void sf__gemm_kernel(int kc, const float *a, const float *b, const sf__tile_out *o)
 {
@@ -2434,10 +2444,10 @@ static void sf__gemm_compute(void *arg, int task)
     if (p0 >= p1) return;
     out.ldc = (size_t)g->ldc; out.first = g->first; out.alpha = g->alpha; out.beta = g->beta;
     /* pack A rows i0..i0+mc, k pc..pc+kc into MR-row micro-panels (zero padded); a narrow
-       product (at most 4 column panels) or a short one (k <= 128) reads full micro-panels of a
-       row-major A in place */
+       product (at most 4 column panels) or a short one (k <= 128) reads full micro-panels of A
+       in place, row-major or transposed */
 #if SF__AVX512
-    direct = !g->trans_a && (p1 - p0 <= 4 || g->kc <= 128);
+    direct = p1 - p0 <= 4 || g->kc <= 128;
 #endif
     for (ir = 0; ir < mc; ir += SF__MR) {
 #if SF__AVX512
@@ -2471,8 +2481,10 @@ static void sf__gemm_compute(void *arg, int task)
             out.h = mc - ir < SF__MR ? mc - ir : SF__MR;
             out.w = w;
 #if SF__AVX512
-            if (direct && out.h == SF__MR)
+            if (direct && out.h == SF__MR && !g->trans_a)
                 sf__gemm_kernel_rows(g->kc, g->a + (size_t)(i0 + ir) * g->lda + g->pc, (size_t)g->lda, bp, &out);
+            else if (direct && out.h == SF__MR)
+                sf__gemm_kernel_cols(g->kc, g->a + (size_t)g->pc * g->lda + i0 + ir, (size_t)g->lda, bp, &out);
             else
 #endif
             sf__gemm_kernel(g->kc, apack + (size_t)ir * g->kc, bp, &out);
@@ -5374,11 +5386,12 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     /* y = s W2 + b: ds = dy W2^T, dW2 = s^T dy */
     r = sf_sgemm(t->ctx, 0, 1, n, F.mi, F.out, 1.0f, y->grad, F.out, w2, F.out, 0.0f, ds, F.mi);
     if (gw && r == SF_OK) {
-        /* dW2^T = dy^T s (out, M*in): the long dimension N is the sum, the wide one the columns */
-        r = sf_sgemm(t->ctx, 1, 0, F.out, F.mi, n, 1.0f, y->grad, F.out, F.s, F.mi, 0.0f, dw2, F.mi);
+        /* dW2 = s^T dy (M*in, out), s read in place as the transposed left operand (as
+           dW2^T = dy^T s, s had to be packed: 130 against 145-160 GFLOP/s at 128-128) */
+        r = sf_sgemm(t->ctx, 1, 0, F.mi, F.out, n, 1.0f, F.s, F.mi, y->grad, F.out, 0.0f, dw2, F.out);
         for (m = 0; m < F.heads; m++)            /* W2[m*in + k][o] = W[m*out + o][k] */
             for (o = 0; o < F.out; o++)
-                for (k = 0; k < F.in; k++) gw[((size_t)m * F.out + o) * F.in + k] += dw2[(size_t)o * F.mi + (size_t)m * F.in + k];
+                for (k = 0; k < F.in; k++) gw[((size_t)m * F.out + o) * F.in + k] += dw2[((size_t)m * F.in + k) * F.out + o];
     }
     if (gb)
         for (i = 0; i < n; i++)
