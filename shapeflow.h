@@ -4991,6 +4991,8 @@ static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_we
 
 #define SF__FEAST_MAX_HEADS 64
 #define SF__FEAST_CHUNKS 64      /* fixed split over nodes: results independent of threads */
+#define SF__FEAST_DS_ROWS 1024   /* backward: ds is formed for this many nodes at a time */
+#define SF__FEAST_DS_TASKS 8     /* and their slots split in this many tasks */
 
 typedef struct sf__feast {
     int n, in, out, heads, mi;   /* mi = heads * in */
@@ -4999,7 +5001,8 @@ typedef struct sf__feast {
     float *q;                    /* (slots, M): each slot's attention, kept for the backward */
     float *s;                    /* (N, M*in): s_i,m = mean over slots of q_ij,m x_j */
     /* backward */
-    const float *ds;             /* (N, M*in) */
+    const float *ds;             /* (rows, M*in) for the nodes [ds0, ds0 + rows) */
+    int ds0, ds_rows;
     float *da, *dl, *v, *dc_part, *gx;   /* dl (slots, M); v (slots, in): a slot's share of dx */
     const int32_t *toff, *teid;  /* transposed: the slots whose source is j */
 } sf__feast;
@@ -5185,7 +5188,7 @@ static void sf__feast_forward_task(void *arg, int task)
    registers, 32 columns a pass. Returns the sum of the slots' logit gradients. */
 static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
 {
-    const float *dsi = F->ds + (size_t)i * F->mi;
+    const float *dsi = F->ds + (size_t)(i - F->ds0) * F->mi;
     const __mmask16 mh = (__mmask16)((1u << F->heads) - 1);
     float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), qs[16];
     __m512 vinv = _mm512_set1_ps(inv), dlsum = _mm512_setzero_ps(), part[16];
@@ -5242,12 +5245,13 @@ static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
 }
 #endif
 
-/* Backward pass A, per destination i: the attention gradients of its slots and each slot's
-   share of dx of its source, v = sum_m q_m ds_i,m / deg_i. */
+/* Backward pass A, per destination i of the current block of ds: the attention gradients of
+   its slots and each slot's share of dx of its source, v = sum_m q_m ds_i,m / deg_i. */
 static void sf__feast_backward_dst(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
-    int i0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), i1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), i, m;
+    int i0 = F->ds0 + (int)((long long)F->ds_rows * task / SF__FEAST_DS_TASKS);
+    int i1 = F->ds0 + (int)((long long)F->ds_rows * (task + 1) / SF__FEAST_DS_TASKS), i, m;
     float *dc = F->dc_part + (size_t)task * F->heads;
     for (m = 0; m < F->heads; m++) dc[m] = 0.0f;
 #if SF__AVX512
@@ -5268,7 +5272,7 @@ static void sf__feast_backward_dst(void *arg, int task)
         const __mmask16 all = (__mmask16)0xFFFF, mh = (__mmask16)((1u << F->heads) - 1), mk = (__mmask16)((1u << F->in) - 1);
         __m512 dcv = _mm512_setzero_ps();
         for (i = i0; i < i1; i++) {
-            const float *dsi = F->ds + (size_t)i * F->mi;
+            const float *dsi = F->ds + (size_t)(i - F->ds0) * F->mi;
             float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
             __m512 vinv = _mm512_set1_ps(inv), dav = _mm512_setzero_ps(), dsr[16];
             int e;
@@ -5297,7 +5301,7 @@ static void sf__feast_backward_dst(void *arg, int task)
     }
 #endif
     for (i = i0; i < i1; i++) {
-        const float *dsi = F->ds + (size_t)i * F->mi;
+        const float *dsi = F->ds + (size_t)(i - F->ds0) * F->mi;
         float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), *dai = F->da + (size_t)i * F->heads;
         int e, k;
         for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
@@ -5364,18 +5368,19 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     sf_tensor *x = nd->in[0], *w = nd->in[1], *u = nd->in[2], *y = nd->out;
     sf_tensor **extra = (sf_tensor **)nd->aux;
     sf_tensor *c = extra[0], *b = extra[1];
-    const float *w2 = (const float *)extra[2];
-    sf__feast F = *(const sf__feast *)(extra + 3);
-    int n = F.n, e_total = F.eoff[n], i, k, m, o;
-    float *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b), *ds, *dw2 = NULL;
+    sf__feast F = *(const sf__feast *)(extra + 2);
+    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, blk;
+    float *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b), *ds, *dw2 = NULL, *wt, *dc_all;
     int32_t *fill, *toff, *teid;
     sf_result r = SF_OK;
     F.gx = sf__grad(t, x);
-    ds = (float *)sf__talloc(t, (size_t)n * F.mi + 1, sizeof(float));
+    n_blocks = (n + SF__FEAST_DS_ROWS - 1) / SF__FEAST_DS_ROWS;
+    ds = (float *)sf__talloc(t, (size_t)(n < SF__FEAST_DS_ROWS ? n : SF__FEAST_DS_ROWS) * F.mi + 1, sizeof(float));
+    wt = (float *)sf__talloc(t, (size_t)F.out * F.mi + 1, sizeof(float));
     F.da = (float *)sf__talloc(t, (size_t)n * F.heads + 1, sizeof(float));
     F.dl = (float *)sf__talloc(t, (size_t)e_total * F.heads + 1, sizeof(float));
     F.v = F.gx ? (float *)sf__talloc(t, (size_t)e_total * F.in + 1, sizeof(float)) : NULL;
-    F.dc_part = (float *)sf__talloc(t, (size_t)SF__FEAST_CHUNKS * F.heads, sizeof(float));
+    dc_all = (float *)sf__talloc(t, (size_t)n_blocks * SF__FEAST_DS_TASKS * F.heads + 1, sizeof(float));
     fill = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     toff = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     teid = (int32_t *)sf__talloc(t, (size_t)e_total + 1, sizeof(int32_t));
@@ -5384,8 +5389,9 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     F.ds = ds; F.toff = toff; F.teid = teid;
     memset(F.da, 0, sizeof(float) * (size_t)n * F.heads);
     /* y = s W2 + b: ds = dy W2^T, dW2 = s^T dy */
-    r = sf_sgemm(t->ctx, 0, 1, n, F.mi, F.out, 1.0f, y->grad, F.out, w2, F.out, 0.0f, ds, F.mi);
-    if (gw && r == SF_OK) {
+    for (m = 0; m < F.heads; m++)               /* W2^T (out, M*in) = W in [o][m][k] order */
+        for (o = 0; o < F.out; o++) memcpy(wt + (size_t)o * F.mi + (size_t)m * F.in, w->data + ((size_t)m * F.out + o) * F.in, sizeof(float) * (size_t)F.in);
+    if (gw) {
         /* dW2 = s^T dy (M*in, out), s read in place as the transposed left operand (as
            dW2^T = dy^T s, s had to be packed: 130 against 145-160 GFLOP/s at 128-128) */
         r = sf_sgemm(t->ctx, 1, 0, F.mi, F.out, n, 1.0f, F.s, F.mi, y->grad, F.out, 0.0f, dw2, F.out);
@@ -5404,11 +5410,20 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     for (i = 0; i < n; i++) toff[i + 1] = toff[i] + fill[i];
     memcpy(fill, toff, sizeof(int32_t) * (size_t)n);
     for (k = 0; k < e_total; k++) teid[fill[F.src[k]]++] = k;
-    sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_backward_dst, &F);
+    /* ds block by block: the destination pass reads each block from the cache it was just
+       written to (all of ds at once is 60 MB at 128-128, written to and read back from DRAM) */
+    for (blk = 0; blk < n_blocks && r == SF_OK; blk++) {
+        F.ds0 = blk * SF__FEAST_DS_ROWS;
+        F.ds_rows = n - F.ds0 < SF__FEAST_DS_ROWS ? n - F.ds0 : SF__FEAST_DS_ROWS;
+        r = sf_sgemm(t->ctx, 0, 0, F.ds_rows, F.mi, F.out, 1.0f, y->grad + (size_t)F.ds0 * F.out, F.out, wt, F.mi, 0.0f, ds, F.mi);
+        F.dc_part = dc_all + (size_t)blk * SF__FEAST_DS_TASKS * F.heads;
+        if (r == SF_OK) sf_parallel_run(t->ctx, SF__FEAST_DS_TASKS, sf__feast_backward_dst, &F);
+    }
+    if (r != SF_OK) { sf__fail(t, r, "%s", t->ctx->message); return; }
     sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_backward_src, &F);
     if (gc)
-        for (k = 0; k < SF__FEAST_CHUNKS; k++)
-            for (m = 0; m < F.heads; m++) gc[m] += F.dc_part[(size_t)k * F.heads + m];
+        for (k = 0; k < n_blocks * SF__FEAST_DS_TASKS; k++)
+            for (m = 0; m < F.heads; m++) gc[m] += dc_all[(size_t)k * F.heads + m];
     /* through a = x u^T */
     if (F.gx) r = sf_sgemm(t->ctx, 0, 0, n, F.in, F.heads, 1.0f, F.da, F.heads, u->data, F.in, 1.0f, F.gx, F.in);
     if (gu && r == SF_OK) r = sf_sgemm(t->ctx, 1, 0, F.heads, F.in, n, 1.0f, F.da, F.heads, x->data, F.in, 1.0f, gu, F.in);
@@ -5469,13 +5484,12 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
             for (o = 0; o < out; o++) y->data[(size_t)i * out + o] += b->data[o];
     need = x->requires_grad || w->requires_grad || u->requires_grad || c->requires_grad || (b && b->requires_grad);
     if (t->no_grad || !need) return y;
-    /* saved for backward: c, b, W2 and the job (its pointers are into the arena) */
-    extra = (sf_tensor **)sf__talloc(t, 3 + (sizeof(sf__feast) + sizeof(sf_tensor *) - 1) / sizeof(sf_tensor *), sizeof(sf_tensor *));
+    /* saved for backward: c, b and the job (its pointers are into the arena) */
+    extra = (sf_tensor **)sf__talloc(t, 2 + (sizeof(sf__feast) + sizeof(sf_tensor *) - 1) / sizeof(sf_tensor *), sizeof(sf_tensor *));
     if (!extra) return NULL;
     extra[0] = c;
     extra[1] = b;
-    extra[2] = (sf_tensor *)(void *)w2;
-    memcpy(extra + 3, &F, sizeof F);
+    memcpy(extra + 2, &F, sizeof F);
     nd = sf__record(t, y, sf__feastconv_backward, x, w, u);
     if (!nd && (c->requires_grad || (b && b->requires_grad))) {
         /* only c or b need a gradient: record on them, keep x, w, u in their slots */

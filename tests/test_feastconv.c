@@ -79,7 +79,11 @@ static void test_feastconv_vs_torch_random_graph(void)
     CHECK(compare_with_torch("wide", &ctx));      /* > 16 input channels */
     CHECK(compare_with_torch("heads20", &ctx));   /* > 16 heads */
 }
-static void test_feastconv_vs_torch_bunny(void) { CHECK(compare_with_torch("bunny", &ctx)); }
+static void test_feastconv_vs_torch_bunny(void)
+{
+    CHECK(compare_with_torch("bunny", &ctx));
+    CHECK(compare_with_torch("bunnywide", &ctx));   /* 20 channels: the wide kernels, 2 blocks of ds */
+}
 
 static void test_feastconv_vs_torch_two_threads(void)
 {
@@ -87,6 +91,7 @@ static void test_feastconv_vs_torch_two_threads(void)
     sf_thread_pool *pool = sf_thread_pool_create(2);
     sf_context_set_thread_pool(&c, pool);
     CHECK(compare_with_torch("bunny", &c));
+    CHECK(compare_with_torch("bunnywide", &c));
     sf_thread_pool_destroy(pool);
     sf_context_release(&c);
 }

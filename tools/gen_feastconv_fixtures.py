@@ -92,6 +92,7 @@ for fc in faces:
         if a != b:
             medges.add((min(a, b), max(a, b)))
 case("bunny", verts, medges, 6, 8, 9)
+case("bunnywide", verts, medges, 20, 4, 9)   # the wide kernels over more than one block of ds
 
 st_writer.write("tests/fixtures/feastconv.safetensors", out, {"torch": torch.__version__})
 print("wrote tests/fixtures/feastconv.safetensors with %d tensors" % len(out))
