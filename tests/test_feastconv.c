@@ -43,32 +43,47 @@ static int close_all(const char *what, const float *a, const float *b, size_t n)
     return 1;
 }
 
-static int compare_with_torch(const char *prefix, sf_context *c)
+/* Runs the layer forward and backward on a fixture's graph and inputs; res[0] = y, res[1..5] =
+   the gradients of x, w, u, c, b (malloc'd copies), n[k] their sizes. */
+static int feast_run(const char *prefix, sf_context *c, float **res, size_t *n)
 {
     sf_graph g;
-    sf_tensor *x, *w, *u, *cc, *b, *dy, *y_ref, *y;
-    const char *names[5] = {"dx", "dw", "du", "dc", "db"};
-    sf_tensor *ins[5];
+    sf_tensor *ins[5], *dy, *y;
+    const char *names[5] = {"x", "w", "u", "c", "b"};
     sf_tape t;
     int k, ok = 1;
     if (!fixture_graph(prefix, &g)) return 0;
-    x = fixture(prefix, "x", 1); w = fixture(prefix, "w", 1); u = fixture(prefix, "u", 1);
-    cc = fixture(prefix, "c", 1); b = fixture(prefix, "b", 1);
-    dy = fixture(prefix, "dy", 0); y_ref = fixture(prefix, "y", 0);
-    ins[0] = x; ins[1] = w; ins[2] = u; ins[3] = cc; ins[4] = b;
+    for (k = 0; k < 5; k++) ins[k] = fixture(prefix, names[k], 1);
+    dy = fixture(prefix, "dy", 0);
     sf_tape_init(&t, c);
-    y = sf_feastconv(&t, x, &g, w, u, cc, b);
+    y = sf_feastconv(&t, ins[0], &g, ins[1], ins[2], ins[3], ins[4]);
     if (!y || sf_backward_from(&t, y, dy->data) != SF_OK) { printf("  %s: %s\n", prefix, c->message); ok = 0; }
-    ok = ok && close_all("y", y->data, y_ref->data, y->size);
-    for (k = 0; ok && k < 5; k++) {
-        sf_tensor *ref = fixture(prefix, names[k], 0);
-        ok = close_all(names[k], ins[k]->grad, ref->data, ref->size);
-        sf_tensor_destroy(ref);
+    for (k = 0; k < 6; k++) {
+        const sf_tensor *src = k == 0 ? y : ins[k - 1];
+        const float *v = k == 0 ? (y ? y->data : NULL) : src->grad;
+        n[k] = src ? src->size : 0;
+        res[k] = (float *)malloc(sizeof(float) * (n[k] + 1));
+        if (ok && v) memcpy(res[k], v, sizeof(float) * n[k]);
     }
     sf_tape_release(&t);
     for (k = 0; k < 5; k++) sf_tensor_destroy(ins[k]);
-    sf_tensor_destroy(dy); sf_tensor_destroy(y_ref);
+    sf_tensor_destroy(dy);
     free(g.offsets); free(g.adj);
+    return ok;
+}
+
+static int compare_with_torch(const char *prefix, sf_context *c)
+{
+    const char *names[6] = {"y", "dx", "dw", "du", "dc", "db"};
+    float *res[6];
+    size_t n[6];
+    int k, ok = feast_run(prefix, c, res, n);
+    for (k = 0; k < 6; k++) {
+        sf_tensor *ref = fixture(prefix, names[k], 0);
+        ok = ok && ref && ref->size == n[k] && close_all(names[k], res[k], ref->data, n[k]);
+        sf_tensor_destroy(ref);
+        free(res[k]);
+    }
     return ok;
 }
 
@@ -94,6 +109,37 @@ static void test_feastconv_vs_torch_two_threads(void)
     CHECK(compare_with_torch("bunnywide", &c));
     sf_thread_pool_destroy(pool);
     sf_context_release(&c);
+}
+
+/* 1, 2 and 3 threads give the same bits: the tasks are cut by the problem size only */
+static void test_feastconv_threads_same_bits(void)
+{
+    const char *prefixes[2] = {"bunny", "bunnywide"};
+    int p, th, k, ok = 1;
+    for (p = 0; p < 2; p++) {
+        float *ref[6];
+        size_t n[6];
+        ok &= feast_run(prefixes[p], &ctx, ref, n);
+        for (th = 2; th <= 3; th++) {
+            sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0};
+            sf_thread_pool *pool = sf_thread_pool_create(th);
+            float *got[6];
+            size_t m[6];
+            sf_context_set_thread_pool(&c, pool);
+            ok &= feast_run(prefixes[p], &c, got, m);
+            for (k = 0; k < 6; k++) {
+                if (m[k] != n[k] || memcmp(got[k], ref[k], sizeof(float) * n[k]) != 0) {
+                    printf("  %s, %d threads: output %d differs\n", prefixes[p], th, k);
+                    ok = 0;
+                }
+                free(got[k]);
+            }
+            sf_thread_pool_destroy(pool);
+            sf_context_release(&c);
+        }
+        for (k = 0; k < 6; k++) free(ref[k]);
+    }
+    CHECK(ok);
 }
 
 /* finite differences on a small graph with an isolated node and a self-loop in the CSR */
@@ -249,6 +295,7 @@ int main(void)
     RUN(test_feastconv_vs_torch_random_graph);
     RUN(test_feastconv_vs_torch_bunny);
     RUN(test_feastconv_vs_torch_two_threads);
+    RUN(test_feastconv_threads_same_bits);
     RUN(test_feastconv_gradients);
     RUN(test_feastconv_rejects_bad_shapes);
     RUN(test_pooling_against_brute_force);
