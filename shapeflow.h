@@ -358,9 +358,9 @@ SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_ten
    over the CSR graph g (row i lists the nodes j sending to i; self-loops in g are ignored and
    one is added, as PyG does). Parameters in PyG's layout: w (M*out, in) = lin.weight, u (M, in)
    = u.weight, c (M), b (out) or NULL. x (N, in) -> (N, out). Fused: per node the attention-
-   weighted means of the neighbors' x (M, in) are formed first, then one matrix multiply
-   applies W to all nodes; no per-edge tensor of M x out values exists, and the edges only read
-   rows of x. Parallel over nodes through the context, deterministic for any thread count. The
+   weighted means of the neighbors' x (M, in) are formed first, then a matrix multiply applies
+   W to 1024 nodes at a time; no per-edge tensor of M x out values exists, and the edges only
+   read rows of x. Parallel over nodes through the context, deterministic for any thread count. The
    graph must outlive the tape's backward pass. */
 SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_tensor *w, sf_tensor *u,
                               sf_tensor *c, sf_tensor *b);
@@ -4991,18 +4991,18 @@ static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_we
 
 #define SF__FEAST_MAX_HEADS 64
 #define SF__FEAST_CHUNKS 64      /* fixed split over nodes: results independent of threads */
-#define SF__FEAST_DS_ROWS 1024   /* backward: ds is formed for this many nodes at a time */
-#define SF__FEAST_DS_TASKS 8     /* and their slots split in this many tasks */
+#define SF__FEAST_BLOCK 1024     /* s and ds are formed for this many nodes at a time */
+#define SF__FEAST_BLOCK_TASKS 8  /* and a block's nodes split in this many tasks */
 
 typedef struct sf__feast {
     int n, in, out, heads, mi;   /* mi = heads * in */
     const int32_t *eoff, *src;   /* extended rows (self-loop first): slots eoff[i]..eoff[i+1] */
     const float *x, *a, *c;      /* a = x u^T (N, M) */
     float *q;                    /* (slots, M): each slot's attention, kept for the backward */
-    float *s;                    /* (N, M*in): s_i,m = mean over slots of q_ij,m x_j */
+    int blk0, blk_rows, blk_tasks; /* the block of nodes [blk0, blk0 + blk_rows), its tasks */
+    float *s;                    /* (blk_rows, M*in): s_i,m = mean over slots of q_ij,m x_j */
     /* backward */
-    const float *ds;             /* (rows, M*in) for the nodes [ds0, ds0 + rows) */
-    int ds0, ds_rows;
+    const float *ds;             /* (blk_rows, M*in) */
     float *da, *dl, *v, *dc_part, *gx;   /* dl (slots, M); v (slots, in): a slot's share of dx */
     const int32_t *toff, *teid;  /* transposed: the slots whose source is j */
 } sf__feast;
@@ -5116,7 +5116,7 @@ static void name(const sf__feast *F, int i, float inv, int m0, int c0, int nc)  
 {                                                                                                             \
     __mmask16 mk[4];                                                                                          \
     int e, hb = F->heads - m0 < 3 ? F->heads - m0 : 3;                                                        \
-    float *si = F->s + (size_t)i * F->mi + (size_t)m0 * F->in + c0;                                           \
+    float *si = F->s + (size_t)(i - F->blk0) * F->mi + (size_t)m0 * F->in + c0;                              \
     REP(SF__GB_DECL)                                                                                          \
     sf__col_masks(nc, NV, mk);                                                                                \
     for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {                                                           \
@@ -5138,12 +5138,13 @@ SF__GB_FN(sf__feast_gather1, 1, SF__REP1)
 static void sf__feast_forward_task(void *arg, int task)
 {
     const sf__feast *F = (const sf__feast *)arg;
-    int i0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), i1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), i, e;
+    int i0 = F->blk0 + (int)((long long)F->blk_rows * task / F->blk_tasks);
+    int i1 = F->blk0 + (int)((long long)F->blk_rows * (task + 1) / F->blk_tasks), i, e;
     /* the attention of every slot first: independent softmaxes that overlap in the pipeline */
     for (i = i0; i < i1; i++)
         for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) sf__feast_attention(F, i, F->src[e], F->q + (size_t)e * F->heads);
     for (i = i0; i < i1; i++) {
-        float *si = F->s + (size_t)i * F->mi, inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
+        float *si = F->s + (size_t)(i - F->blk0) * F->mi, inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
         int m, k;
 #if SF__AVX512
         if (F->heads <= 16 && F->in <= 16) {
@@ -5188,7 +5189,7 @@ static void sf__feast_forward_task(void *arg, int task)
    registers, 32 columns a pass. Returns the sum of the slots' logit gradients. */
 static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
 {
-    const float *dsi = F->ds + (size_t)(i - F->ds0) * F->mi;
+    const float *dsi = F->ds + (size_t)(i - F->blk0) * F->mi;
     const __mmask16 mh = (__mmask16)((1u << F->heads) - 1);
     float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), qs[16];
     __m512 vinv = _mm512_set1_ps(inv), dlsum = _mm512_setzero_ps(), part[16];
@@ -5250,8 +5251,8 @@ static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
 static void sf__feast_backward_dst(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
-    int i0 = F->ds0 + (int)((long long)F->ds_rows * task / SF__FEAST_DS_TASKS);
-    int i1 = F->ds0 + (int)((long long)F->ds_rows * (task + 1) / SF__FEAST_DS_TASKS), i, m;
+    int i0 = F->blk0 + (int)((long long)F->blk_rows * task / SF__FEAST_BLOCK_TASKS);
+    int i1 = F->blk0 + (int)((long long)F->blk_rows * (task + 1) / SF__FEAST_BLOCK_TASKS), i, m;
     float *dc = F->dc_part + (size_t)task * F->heads;
     for (m = 0; m < F->heads; m++) dc[m] = 0.0f;
 #if SF__AVX512
@@ -5272,7 +5273,7 @@ static void sf__feast_backward_dst(void *arg, int task)
         const __mmask16 all = (__mmask16)0xFFFF, mh = (__mmask16)((1u << F->heads) - 1), mk = (__mmask16)((1u << F->in) - 1);
         __m512 dcv = _mm512_setzero_ps();
         for (i = i0; i < i1; i++) {
-            const float *dsi = F->ds + (size_t)(i - F->ds0) * F->mi;
+            const float *dsi = F->ds + (size_t)(i - F->blk0) * F->mi;
             float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
             __m512 vinv = _mm512_set1_ps(inv), dav = _mm512_setzero_ps(), dsr[16];
             int e;
@@ -5301,7 +5302,7 @@ static void sf__feast_backward_dst(void *arg, int task)
     }
 #endif
     for (i = i0; i < i1; i++) {
-        const float *dsi = F->ds + (size_t)(i - F->ds0) * F->mi;
+        const float *dsi = F->ds + (size_t)(i - F->blk0) * F->mi;
         float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), *dai = F->da + (size_t)i * F->heads;
         int e, k;
         for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
@@ -5374,13 +5375,13 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     int32_t *fill, *toff, *teid;
     sf_result r = SF_OK;
     F.gx = sf__grad(t, x);
-    n_blocks = (n + SF__FEAST_DS_ROWS - 1) / SF__FEAST_DS_ROWS;
-    ds = (float *)sf__talloc(t, (size_t)(n < SF__FEAST_DS_ROWS ? n : SF__FEAST_DS_ROWS) * F.mi + 1, sizeof(float));
+    n_blocks = (n + SF__FEAST_BLOCK - 1) / SF__FEAST_BLOCK;
+    ds = (float *)sf__talloc(t, (size_t)(n < SF__FEAST_BLOCK ? n : SF__FEAST_BLOCK) * F.mi + 1, sizeof(float));
     wt = (float *)sf__talloc(t, (size_t)F.out * F.mi + 1, sizeof(float));
     F.da = (float *)sf__talloc(t, (size_t)n * F.heads + 1, sizeof(float));
     F.dl = (float *)sf__talloc(t, (size_t)e_total * F.heads + 1, sizeof(float));
     F.v = F.gx ? (float *)sf__talloc(t, (size_t)e_total * F.in + 1, sizeof(float)) : NULL;
-    dc_all = (float *)sf__talloc(t, (size_t)n_blocks * SF__FEAST_DS_TASKS * F.heads + 1, sizeof(float));
+    dc_all = (float *)sf__talloc(t, (size_t)n_blocks * SF__FEAST_BLOCK_TASKS * F.heads + 1, sizeof(float));
     fill = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     toff = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     teid = (int32_t *)sf__talloc(t, (size_t)e_total + 1, sizeof(int32_t));
@@ -5391,14 +5392,6 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     /* y = s W2 + b: ds = dy W2^T, dW2 = s^T dy */
     for (m = 0; m < F.heads; m++)               /* W2^T (out, M*in) = W in [o][m][k] order */
         for (o = 0; o < F.out; o++) memcpy(wt + (size_t)o * F.mi + (size_t)m * F.in, w->data + ((size_t)m * F.out + o) * F.in, sizeof(float) * (size_t)F.in);
-    if (gw) {
-        /* dW2 = s^T dy (M*in, out), s read in place as the transposed left operand (as
-           dW2^T = dy^T s, s had to be packed: 130 against 145-160 GFLOP/s at 128-128) */
-        r = sf_sgemm(t->ctx, 1, 0, F.mi, F.out, n, 1.0f, F.s, F.mi, y->grad, F.out, 0.0f, dw2, F.out);
-        for (m = 0; m < F.heads; m++)            /* W2[m*in + k][o] = W[m*out + o][k] */
-            for (o = 0; o < F.out; o++)
-                for (k = 0; k < F.in; k++) gw[((size_t)m * F.out + o) * F.in + k] += dw2[((size_t)m * F.in + k) * F.out + o];
-    }
     if (gb)
         for (i = 0; i < n; i++)
             for (k = 0; k < F.out; k++) gb[k] += y->grad[(size_t)i * F.out + k];
@@ -5410,19 +5403,28 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     for (i = 0; i < n; i++) toff[i + 1] = toff[i] + fill[i];
     memcpy(fill, toff, sizeof(int32_t) * (size_t)n);
     for (k = 0; k < e_total; k++) teid[fill[F.src[k]]++] = k;
+    if (gw) {
+        /* dW2 = s^T dy (M*in, out), s read in place as the transposed left operand (as
+           dW2^T = dy^T s, s had to be packed: 130 against 145-160 GFLOP/s at 128-128). Forming
+           s again block by block here, instead of keeping all of it, was slower at 128-128. */
+        r = sf_sgemm(t->ctx, 1, 0, F.mi, F.out, n, 1.0f, F.s, F.mi, y->grad, F.out, 0.0f, dw2, F.out);
+        for (m = 0; m < F.heads && r == SF_OK; m++)   /* W2[m*in + k][o] = W[m*out + o][k] */
+            for (o = 0; o < F.out; o++)
+                for (k = 0; k < F.in; k++) gw[((size_t)m * F.out + o) * F.in + k] += dw2[((size_t)m * F.in + k) * F.out + o];
+    }
     /* ds block by block: the destination pass reads each block from the cache it was just
        written to (all of ds at once is 60 MB at 128-128, written to and read back from DRAM) */
     for (blk = 0; blk < n_blocks && r == SF_OK; blk++) {
-        F.ds0 = blk * SF__FEAST_DS_ROWS;
-        F.ds_rows = n - F.ds0 < SF__FEAST_DS_ROWS ? n - F.ds0 : SF__FEAST_DS_ROWS;
-        r = sf_sgemm(t->ctx, 0, 0, F.ds_rows, F.mi, F.out, 1.0f, y->grad + (size_t)F.ds0 * F.out, F.out, wt, F.mi, 0.0f, ds, F.mi);
-        F.dc_part = dc_all + (size_t)blk * SF__FEAST_DS_TASKS * F.heads;
-        if (r == SF_OK) sf_parallel_run(t->ctx, SF__FEAST_DS_TASKS, sf__feast_backward_dst, &F);
+        F.blk0 = blk * SF__FEAST_BLOCK;
+        F.blk_rows = n - F.blk0 < SF__FEAST_BLOCK ? n - F.blk0 : SF__FEAST_BLOCK;
+        r = sf_sgemm(t->ctx, 0, 0, F.blk_rows, F.mi, F.out, 1.0f, y->grad + (size_t)F.blk0 * F.out, F.out, wt, F.mi, 0.0f, ds, F.mi);
+        F.dc_part = dc_all + (size_t)blk * SF__FEAST_BLOCK_TASKS * F.heads;
+        if (r == SF_OK) sf_parallel_run(t->ctx, SF__FEAST_BLOCK_TASKS, sf__feast_backward_dst, &F);
     }
     if (r != SF_OK) { sf__fail(t, r, "%s", t->ctx->message); return; }
     sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_backward_src, &F);
     if (gc)
-        for (k = 0; k < n_blocks * SF__FEAST_DS_TASKS; k++)
+        for (k = 0; k < n_blocks * SF__FEAST_BLOCK_TASKS; k++)
             for (m = 0; m < F.heads; m++) gc[m] += dc_all[(size_t)k * F.heads + m];
     /* through a = x u^T */
     if (F.gx) r = sf_sgemm(t->ctx, 0, 0, n, F.in, F.heads, 1.0f, F.da, F.heads, u->data, F.in, 1.0f, F.gx, F.in);
@@ -5436,7 +5438,7 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     sf_tensor *y, *a, **extra;
     float *s, *w2, *q;
     int32_t *eoff, *src;
-    int i, j, k, m, o, shape[2], heads, out, n, in, at = 0, need;
+    int i, j, k, m, o, shape[2], heads, out, n, in, at = 0, need, rows;
     sf__node *nd;
     char sx[64], sw[64];
     if (!x || !w || !u || !c) return NULL;
@@ -5457,7 +5459,10 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     a = sf__new(t, 2, shape);
     shape[1] = out;
     y = sf__new(t, 2, shape);
-    s = (float *)sf__talloc(t, (size_t)n * heads * in + 1, sizeof(float));
+    need = !t->no_grad && (x->requires_grad || w->requires_grad || u->requires_grad || c->requires_grad || (b && b->requires_grad));
+    /* the backward's dW needs all of s; without it, s exists for one block of nodes at a time */
+    rows = need || n < SF__FEAST_BLOCK ? n : SF__FEAST_BLOCK;
+    s = (float *)sf__talloc(t, (size_t)rows * heads * in + 1, sizeof(float));
     w2 = (float *)sf__talloc(t, (size_t)heads * in * out + 1, sizeof(float));
     q = (float *)sf__talloc(t, ((size_t)g->offsets[n] + (size_t)n) * heads + 1, sizeof(float));
     if (!eoff || !src || !a || !y || !s || !w2 || !q) return NULL;
@@ -5476,14 +5481,19 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     memset(&F, 0, sizeof F);
     F.n = n; F.in = in; F.out = out; F.heads = heads; F.mi = heads * in;
     F.eoff = eoff; F.src = src; F.x = x->data; F.a = a->data; F.c = c->data; F.s = s; F.q = q;
-    sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_forward_task, &F);
-    if (sf_sgemm(t->ctx, 0, 0, n, out, F.mi, 1.0f, s, F.mi, w2, out, 0.0f, y->data, out) != SF_OK)
-        return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
+    /* s block by block, each multiplied by W2 while in cache (one block of all nodes when
+       the backward needs s); 128 nodes a task */
+    for (F.blk0 = 0; F.blk0 < n; F.blk0 += rows) {
+        F.blk_rows = n - F.blk0 < rows ? n - F.blk0 : rows;
+        F.blk_tasks = (F.blk_rows + 127) / 128;
+        sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_forward_task, &F);
+        if (sf_sgemm(t->ctx, 0, 0, F.blk_rows, out, F.mi, 1.0f, s, F.mi, w2, out, 0.0f, y->data + (size_t)F.blk0 * out, out) != SF_OK)
+            return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
+    }
     if (b)
         for (i = 0; i < n; i++)
             for (o = 0; o < out; o++) y->data[(size_t)i * out + o] += b->data[o];
-    need = x->requires_grad || w->requires_grad || u->requires_grad || c->requires_grad || (b && b->requires_grad);
-    if (t->no_grad || !need) return y;
+    if (!need) return y;
     /* saved for backward: c, b and the job (its pointers are into the arena) */
     extra = (sf_tensor **)sf__talloc(t, 2 + (sizeof(sf__feast) + sizeof(sf_tensor *) - 1) / sizeof(sf_tensor *), sizeof(sf_tensor *));
     if (!extra) return NULL;
