@@ -2176,6 +2176,9 @@ static float sf__expf(float x)
 }
 
 #if SF__AVX512
+/* The lanes [0, r) of a vector, r clipped to 0..16: the mask of a row's tail */
+static __mmask16 sf__mask16(int r) { return (__mmask16)(r >= 16 ? 0xFFFF : r > 0 ? (1u << r) - 1 : 0); }
+
 /* Butterfly reductions: every lane ends up holding the sum (max) of all 16 lanes, so results
    stay in registers (a store followed by scalar loads of its lanes stalls store forwarding).
    The _mask_ forms with a defined source avoid GCC 12's -Wmaybe-uninitialized. */
@@ -2277,8 +2280,7 @@ static void sf__tile_flush(const sf__tile_out *o, const float *tile)
 static inline void sf__tile_row_out(const sf__tile_out *o, int i, __m512 v0, __m512 v1)
 {
     float *cr = o->c + (size_t)i * o->ldc;
-    __mmask16 m0 = (__mmask16)(o->w >= 16 ? 0xFFFF : (1u << o->w) - 1);
-    __mmask16 m1 = (__mmask16)(o->w >= 32 ? 0xFFFF : o->w > 16 ? (1u << (o->w - 16)) - 1 : 0);
+    __mmask16 m0 = sf__mask16(o->w), m1 = sf__mask16(o->w - 16);
     __m512 va = _mm512_set1_ps(o->alpha);
     v0 = _mm512_mul_ps(va, v0);
     v1 = _mm512_mul_ps(va, v1);
@@ -2405,7 +2407,7 @@ static void sf__gemm_pack_b(void *arg, int task)
                 int w = g->nc - p * SF__NR < SF__NR ? g->nc - p * SF__NR : SF__NR;
 #if SF__AVX512
                 /* NR = 32: two (masked, zero padded) vector copies */
-                __mmask16 m0 = (__mmask16)(w >= 16 ? 0xFFFF : (1u << w) - 1), m1 = (__mmask16)(w >= 32 ? 0xFFFF : w > 16 ? (1u << (w - 16)) - 1 : 0);
+                __mmask16 m0 = sf__mask16(w), m1 = sf__mask16(w - 16);
                 _mm512_storeu_ps(dst, _mm512_maskz_loadu_ps(m0, sp));
                 _mm512_storeu_ps(dst + 16, _mm512_maskz_loadu_ps(m1, sp + 16));
 #else
@@ -3891,7 +3893,7 @@ static void sf__dconv_small_task(void *arg, int task)
             pv[j] = dc->xp + n * (size_t)dc->cin * dc->pvol + ((qd + (size_t)dc->lo[0]) * (size_t)dc->pd[1] + qh + (size_t)dc->lo[1]) * (size_t)dc->pd[2] +
                     (size_t)(w0 + dc->lo[2]);
             yv[j] = dc->y + n * (size_t)dc->cout * dc->q_vol + lq * (size_t)dc->q[2] + (size_t)w0;
-            mk[j] = (__mmask16)(j < nv ? (len >= 16 ? 0xFFFF : (1u << len) - 1) : 0);
+            mk[j] = sf__mask16(j < nv ? len : 0);
         }
         for (cg = 0; cg < n_cg; cg++) {
             const float *wt = dc->bpack + (size_t)cg * dc->rows * 4;   /* (rows, 4) of this group */
@@ -3994,7 +3996,7 @@ static void sf__dconv_dw_small_task(void *arg, int task)
             if (++qh == (size_t)dc->q[1]) { qh = 0; if (++qd == (size_t)dc->q[0]) { qd = 0; n++; } }
             for (w0 = 0; w0 < dc->q[2]; w0 += 16) {
                 int len = dc->q[2] - w0 < 16 ? dc->q[2] - w0 : 16;
-                __mmask16 mk = (__mmask16)(len >= 16 ? 0xFFFF : (1u << len) - 1);
+                __mmask16 mk = sf__mask16(len);
                 __m512 d0 = _mm512_maskz_loadu_ps(mk, gl + w0);
                 __m512 d1 = nc > 1 ? _mm512_maskz_loadu_ps(mk, gl + dc->q_vol + w0) : _mm512_setzero_ps();
                 __m512 d2 = nc > 2 ? _mm512_maskz_loadu_ps(mk, gl + 2 * dc->q_vol + w0) : _mm512_setzero_ps();
@@ -4992,7 +4994,7 @@ static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_we
 #define SF__FEAST_MAX_HEADS 64
 #define SF__FEAST_CHUNKS 64      /* fixed split over nodes: results independent of threads */
 #define SF__FEAST_BLOCK 1024     /* s and ds are formed for this many nodes at a time */
-#define SF__FEAST_BLOCK_TASKS 8  /* and a block's nodes split in this many tasks */
+#define SF__FEAST_TASK_ROWS 128  /* a task's share of a block (SF__FEAST_BLOCK is a multiple) */
 
 typedef struct sf__feast {
     int n, in, out, heads, mi;   /* mi = heads * in */
@@ -5072,10 +5074,10 @@ static __m512 sf__v_sums(const __m512 *v, int n)
 {
     __m512 t[8], u[4], w[2], z, zero = _mm512_setzero_ps();
     int p;
-    for (p = 0; p < 8; p++) {
-        __m512 a = 2 * p < n ? v[2 * p] : zero, b = 2 * p + 1 < n ? v[2 * p + 1] : zero;
-        /* lanes 0-7: a's halves added, 8-15: b's */
-        t[p] = 2 * p < n ? _mm512_add_ps(_mm512_shuffle_f32x4(a, b, _MM_SHUFFLE(1, 0, 1, 0)), _mm512_shuffle_f32x4(a, b, _MM_SHUFFLE(3, 2, 3, 2))) : zero;
+    for (p = 0; p < 8; p++) t[p] = zero;
+    for (p = 0; 2 * p < n; p++) {   /* lanes 0-7: vector 2p's halves added, 8-15: vector 2p + 1's */
+        __m512 a = v[2 * p], b = 2 * p + 1 < n ? v[2 * p + 1] : zero;
+        t[p] = _mm512_add_ps(_mm512_shuffle_f32x4(a, b, _MM_SHUFFLE(1, 0, 1, 0)), _mm512_shuffle_f32x4(a, b, _MM_SHUFFLE(3, 2, 3, 2)));
     }
     for (p = 0; p < 4; p++)   /* 128-bit lane L: four partial sums of vector 4p + L */
         u[p] = 4 * p < n ? _mm512_add_ps(_mm512_shuffle_f32x4(t[2 * p], t[2 * p + 1], _MM_SHUFFLE(2, 0, 2, 0)),
@@ -5086,16 +5088,6 @@ static __m512 sf__v_sums(const __m512 *v, int n)
     /* element 4L + q: the sum of vector 4q + L; then into element order */
     z = _mm512_add_ps(_mm512_shuffle_ps(w[0], w[1], _MM_SHUFFLE(2, 0, 2, 0)), _mm512_shuffle_ps(w[0], w[1], _MM_SHUFFLE(3, 1, 3, 1)));
     return _mm512_permutexvar_ps(_mm512_setr_epi32(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15), z);
-}
-
-/* The masks of nv vectors covering nc <= 16 nv columns */
-static void sf__col_masks(int nc, int nv, __mmask16 *mk)
-{
-    int v;
-    for (v = 0; v < nv; v++) {
-        int r = nc - 16 * v;
-        mk[v] = (__mmask16)(r >= 16 ? 0xFFFF : r > 0 ? (1u << r) - 1 : 0);
-    }
 }
 
 /* s_i for heads [m0, m0 + 3) and columns [c0, c0 + 16 NV) of node i: the 3 x NV accumulators
@@ -5114,11 +5106,11 @@ static void sf__col_masks(int nc, int nv, __mmask16 *mk)
 #define SF__GB_FN(name, NV, REP)                                                                              \
 static void name(const sf__feast *F, int i, float inv, int m0, int c0, int nc)                               \
 {                                                                                                             \
-    __mmask16 mk[4];                                                                                          \
-    int e, hb = F->heads - m0 < 3 ? F->heads - m0 : 3;                                                        \
+    __mmask16 mk[4] = {0, 0, 0, 0};                                                                           \
+    int e, v, hb = F->heads - m0 < 3 ? F->heads - m0 : 3;                                                     \
     float *si = F->s + (size_t)(i - F->blk0) * F->mi + (size_t)m0 * F->in + c0;                              \
     REP(SF__GB_DECL)                                                                                          \
-    sf__col_masks(nc, NV, mk);                                                                                \
+    for (v = 0; v < NV; v++) mk[v] = sf__mask16(nc - 16 * v);                                                 \
     for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {                                                           \
         const float *xj = F->x + (size_t)F->src[e] * F->in + c0, *qe = F->q + (size_t)e * F->heads + m0;     \
         __m512 q0 = _mm512_set1_ps(qe[0] * inv), q1 = _mm512_set1_ps(hb > 1 ? qe[1] * inv : 0.0f);           \
@@ -5134,7 +5126,8 @@ SF__GB_FN(sf__feast_gather1, 1, SF__REP1)
 
 /* Aggregation first: y_i = b + sum_m W_m s_i,m with s_i,m the attention-weighted mean of the
    neighbors' x_j, so an edge reads x_j (in values) instead of W_m x_j (M * out values), and
-   the product with W runs once over all nodes as one matrix multiply. */
+   the product with W runs as one matrix multiply per block of nodes. This task: the attention
+   and s of its share of the current block. */
 static void sf__feast_forward_task(void *arg, int task)
 {
     const sf__feast *F = (const sf__feast *)arg;
@@ -5204,8 +5197,7 @@ static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
             const float *d2 = dsi + (size_t)(hb > 2 ? m + 2 : m) * in, *d3 = dsi + (size_t)(hb > 3 ? m + 3 : m) * in;
             __m512 a00 = _mm512_setzero_ps(), a01 = a00, a10 = a00, a11 = a00, a20 = a00, a21 = a00, a30 = a00, a31 = a00;
             for (k = 0; k < in; k += 32) {
-                __mmask16 k0 = (__mmask16)(in - k >= 16 ? 0xFFFF : (1u << (in - k)) - 1);
-                __mmask16 k1 = (__mmask16)(in - k >= 32 ? 0xFFFF : in - k > 16 ? (1u << (in - k - 16)) - 1 : 0);
+                __mmask16 k0 = sf__mask16(in - k), k1 = sf__mask16(in - k - 16);
                 __m512 x0 = _mm512_maskz_loadu_ps(k0, xj + k), x1 = _mm512_maskz_loadu_ps(k1, xj + k + 16);
                 a00 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k0, d0 + k), x0, a00);
                 a01 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k1, d0 + k + 16), x1, a01);
@@ -5229,8 +5221,7 @@ static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
             float *ve = F->v + (size_t)e * in;
             _mm512_storeu_ps(qs, _mm512_mul_ps(qv, vinv));
             for (k = 0; k < in; k += 32) {
-                __mmask16 k0 = (__mmask16)(in - k >= 16 ? 0xFFFF : (1u << (in - k)) - 1);
-                __mmask16 k1 = (__mmask16)(in - k >= 32 ? 0xFFFF : in - k > 16 ? (1u << (in - k - 16)) - 1 : 0);
+                __mmask16 k0 = sf__mask16(in - k), k1 = sf__mask16(in - k - 16);
                 __m512 v0 = _mm512_setzero_ps(), v1 = _mm512_setzero_ps();
                 for (m = 0; m < heads; m++) {
                     __m512 qb = _mm512_set1_ps(qs[m]);
@@ -5251,8 +5242,8 @@ static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
 static void sf__feast_backward_dst(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
-    int i0 = F->blk0 + (int)((long long)F->blk_rows * task / SF__FEAST_BLOCK_TASKS);
-    int i1 = F->blk0 + (int)((long long)F->blk_rows * (task + 1) / SF__FEAST_BLOCK_TASKS), i, m;
+    int i0 = F->blk0 + (int)((long long)F->blk_rows * task / F->blk_tasks);
+    int i1 = F->blk0 + (int)((long long)F->blk_rows * (task + 1) / F->blk_tasks), i, m;
     float *dc = F->dc_part + (size_t)task * F->heads;
     for (m = 0; m < F->heads; m++) dc[m] = 0.0f;
 #if SF__AVX512
@@ -5370,7 +5361,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     sf_tensor **extra = (sf_tensor **)nd->aux;
     sf_tensor *c = extra[0], *b = extra[1];
     sf__feast F = *(const sf__feast *)(extra + 2);
-    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, blk;
+    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, n_tasks, blk;
     float *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b), *ds, *dw2 = NULL, *wt, *dc_all;
     int32_t *fill, *toff, *teid;
     sf_result r = SF_OK;
@@ -5381,7 +5372,8 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     F.da = (float *)sf__talloc(t, (size_t)n * F.heads + 1, sizeof(float));
     F.dl = (float *)sf__talloc(t, (size_t)e_total * F.heads + 1, sizeof(float));
     F.v = F.gx ? (float *)sf__talloc(t, (size_t)e_total * F.in + 1, sizeof(float)) : NULL;
-    dc_all = (float *)sf__talloc(t, (size_t)n_blocks * SF__FEAST_BLOCK_TASKS * F.heads + 1, sizeof(float));
+    n_tasks = (n + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;   /* over all blocks */
+    dc_all = (float *)sf__talloc(t, (size_t)n_tasks * F.heads + 1, sizeof(float));
     fill = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     toff = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     teid = (int32_t *)sf__talloc(t, (size_t)e_total + 1, sizeof(int32_t));
@@ -5418,13 +5410,14 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
         F.blk0 = blk * SF__FEAST_BLOCK;
         F.blk_rows = n - F.blk0 < SF__FEAST_BLOCK ? n - F.blk0 : SF__FEAST_BLOCK;
         r = sf_sgemm(t->ctx, 0, 0, F.blk_rows, F.mi, F.out, 1.0f, y->grad + (size_t)F.blk0 * F.out, F.out, wt, F.mi, 0.0f, ds, F.mi);
-        F.dc_part = dc_all + (size_t)blk * SF__FEAST_BLOCK_TASKS * F.heads;
-        if (r == SF_OK) sf_parallel_run(t->ctx, SF__FEAST_BLOCK_TASKS, sf__feast_backward_dst, &F);
+        F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
+        F.dc_part = dc_all + (size_t)blk * (SF__FEAST_BLOCK / SF__FEAST_TASK_ROWS) * F.heads;
+        if (r == SF_OK) sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_backward_dst, &F);
     }
     if (r != SF_OK) { sf__fail(t, r, "%s", t->ctx->message); return; }
     sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_backward_src, &F);
     if (gc)
-        for (k = 0; k < n_blocks * SF__FEAST_BLOCK_TASKS; k++)
+        for (k = 0; k < n_tasks; k++)
             for (m = 0; m < F.heads; m++) gc[m] += dc_all[(size_t)k * F.heads + m];
     /* through a = x u^T */
     if (F.gx) r = sf_sgemm(t->ctx, 0, 0, n, F.in, F.heads, 1.0f, F.da, F.heads, u->data, F.in, 1.0f, F.gx, F.in);
@@ -5482,10 +5475,10 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     F.n = n; F.in = in; F.out = out; F.heads = heads; F.mi = heads * in;
     F.eoff = eoff; F.src = src; F.x = x->data; F.a = a->data; F.c = c->data; F.s = s; F.q = q;
     /* s block by block, each multiplied by W2 while in cache (one block of all nodes when
-       the backward needs s); 128 nodes a task */
+       the backward needs s) */
     for (F.blk0 = 0; F.blk0 < n; F.blk0 += rows) {
         F.blk_rows = n - F.blk0 < rows ? n - F.blk0 : rows;
-        F.blk_tasks = (F.blk_rows + 127) / 128;
+        F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
         sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_forward_task, &F);
         if (sf_sgemm(t->ctx, 0, 0, F.blk_rows, out, F.mi, 1.0f, s, F.mi, w2, out, 0.0f, y->data + (size_t)F.blk0 * out, out) != SF_OK)
             return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
