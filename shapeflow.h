@@ -2045,6 +2045,14 @@ static void sf__axpy4(float *y, const float *a, const float *x0, const float *x1
 }
 
 #if SF__AVX512
+/* Keeps a loaded vector in a register: GCC otherwise folds a load used by several FMAs into
+   each of them as a memory operand, and a kernel that loads more often than it multiplies
+   stalls on the load ports. An empty asm the compiler cannot see through; elsewhere a no-op. */
+#if defined(__GNUC__) || defined(__clang__)
+#define SF__KEEP(v) __asm__("" : "+v"(v))
+#else
+#define SF__KEEP(v) ((void)0)
+#endif
 /* A horizontal sum in four shuffles; the _mask_ forms with a defined source because the plain
    ones (and _mm512_reduce_add_ps) trip GCC 12's -Wmaybe-uninitialized. */
 static float sf__hsum512(__m512 acc)
@@ -2500,6 +2508,9 @@ static void sf__gemm_compute(void *arg, int task)
    streaming them once with dot products and axpys beats packing. Tasks own disjoint parts of
    C and sum over k in order, so the results do not depend on the thread count either. */
 #define SF__THIN 8
+#ifndef SF__AX_ROWS
+#define SF__AX_ROWS 16     /* rows of B per block of the few-row product (C += A B) */
+#endif
 typedef struct sf__thin_job {
     int trans_a, trans_b, m, n, k, lda, ldb, ldc, n_tasks;
     const float *a, *b;          /* a: op(A) as m contiguous rows of k when gathered */
@@ -2534,48 +2545,43 @@ static void sf__thin_update(float *c, float alpha, const float *a, size_t as, co
 /* The AVX-512 kernels of the thin products at a few rows (an FC layer at batch 8: each value
    of W feeds only 8 multiply-adds, so these are about streaming W through as fast as DRAM
    gives it). With one row of W per pass and 8 loads of A per vector of W, the three products
-   of the F1-16 FC layers ran at 7-12 GB/s; these kernels load fewer vectors per vector of W and
-   prefetch the rows to come, and write a large C with streaming stores. */
+   of the F1-16 FC layers ran at 7-12 GB/s; these kernels keep more sums in registers, load
+   each vector once (SF__KEEP), and write a large C with streaming stores. Software prefetching
+   of the rows to come measured slower here, with the loads already in flight. */
 
-/* o_r[i] = sf__dot(a[i], b_r, n) for three rows b_r of B and i < m <= 8, bit for bit: each
-   vector of A loaded feeds three FMAs instead of one. pf (when not 0): the offset of the next
-   three rows, prefetched one line per line read (the hardware prefetcher alone left DRAM
-   idle at the jumps from row to row). */
-static void sf__dotn3(const float *const *a, int m, const float *b0, const float *b1, const float *b2, int n,
-                      float *o0, float *o1, float *o2, size_t pf)
+/* o[r][i] = sf__dot(a[i], b + r ldb, n) for six rows of B and four rows of A, bit for bit:
+   each vector loaded feeds four or six FMAs (24 sums in registers). SF__KEEP pins every loaded
+   vector in a register: left alone, GCC folds the loads of A into each of their FMAs, and three
+   times the loads made the loop load-bound at half the FMA rate. Eight rows of A take two
+   passes; the second finds the six rows of B (at most 48 KB) in L1 or L2. */
+static void sf__dot6x4(const float *const *a, const float *b, size_t ldb, int n, float (*o)[4])
 {
-    const float *a0 = a[0], *a1 = a[m > 1], *a2 = a[m > 2 ? 2 : 0], *a3 = a[m > 3 ? 3 : 0], *a4 = a[m > 4 ? 4 : 0],
-                *a5 = a[m > 5 ? 5 : 0], *a6 = a[m > 6 ? 6 : 0], *a7 = a[m > 7 ? 7 : 0];
+    const float *a0 = a[0], *a1 = a[1], *a2 = a[2], *a3 = a[3], *b0 = b, *b1 = b0 + ldb, *b2 = b1 + ldb, *b3 = b2 + ldb,
+                *b4 = b3 + ldb, *b5 = b4 + ldb;
     __m512 z = _mm512_setzero_ps();
-    __m512 s00 = z, s01 = z, s02 = z, s10 = z, s11 = z, s12 = z, s20 = z, s21 = z, s22 = z, s30 = z, s31 = z, s32 = z;
-    __m512 s40 = z, s41 = z, s42 = z, s50 = z, s51 = z, s52 = z, s60 = z, s61 = z, s62 = z, s70 = z, s71 = z, s72 = z;
-    __mmask16 mk = (__mmask16)0xFFFF;
-    int k, i;
-    float r[3][8];
-#define SF__DOT3_ROW(ai, sa, sb, sc)                                                                                  \
-    { __m512 av = _mm512_maskz_loadu_ps(mk, ai + k);                                                                   \
-      sa = _mm512_fmadd_ps(av, v0, sa); sb = _mm512_fmadd_ps(av, v1, sb); sc = _mm512_fmadd_ps(av, v2, sc); }
-    for (k = 0; k < n; k += 16) {
-        __m512 v0, v1, v2;
-        if (k + 16 > n) mk = (__mmask16)((1u << (n - k)) - 1);
-        v0 = _mm512_maskz_loadu_ps(mk, b0 + k); v1 = _mm512_maskz_loadu_ps(mk, b1 + k); v2 = _mm512_maskz_loadu_ps(mk, b2 + k);
-        if (pf) {
-            _mm_prefetch((const char *)(b0 + pf + k), _MM_HINT_T0); _mm_prefetch((const char *)(b1 + pf + k), _MM_HINT_T0);
-            _mm_prefetch((const char *)(b2 + pf + k), _MM_HINT_T0);
-        }
-        SF__DOT3_ROW(a0, s00, s01, s02) SF__DOT3_ROW(a1, s10, s11, s12) SF__DOT3_ROW(a2, s20, s21, s22) SF__DOT3_ROW(a3, s30, s31, s32)
-        if (m > 4) { SF__DOT3_ROW(a4, s40, s41, s42) SF__DOT3_ROW(a5, s50, s51, s52) SF__DOT3_ROW(a6, s60, s61, s62) SF__DOT3_ROW(a7, s70, s71, s72) }
-    }
-#undef SF__DOT3_ROW
-    r[0][0] = sf__hsum512(s00); r[1][0] = sf__hsum512(s01); r[2][0] = sf__hsum512(s02);
-    r[0][1] = sf__hsum512(s10); r[1][1] = sf__hsum512(s11); r[2][1] = sf__hsum512(s12);
-    r[0][2] = sf__hsum512(s20); r[1][2] = sf__hsum512(s21); r[2][2] = sf__hsum512(s22);
-    r[0][3] = sf__hsum512(s30); r[1][3] = sf__hsum512(s31); r[2][3] = sf__hsum512(s32);
-    r[0][4] = sf__hsum512(s40); r[1][4] = sf__hsum512(s41); r[2][4] = sf__hsum512(s42);
-    r[0][5] = sf__hsum512(s50); r[1][5] = sf__hsum512(s51); r[2][5] = sf__hsum512(s52);
-    r[0][6] = sf__hsum512(s60); r[1][6] = sf__hsum512(s61); r[2][6] = sf__hsum512(s62);
-    r[0][7] = sf__hsum512(s70); r[1][7] = sf__hsum512(s71); r[2][7] = sf__hsum512(s72);
-    for (i = 0; i < m; i++) { o0[i] = r[0][i]; o1[i] = r[1][i]; o2[i] = r[2][i]; }
+    __m512 s00 = z, s01 = z, s02 = z, s03 = z, s04 = z, s05 = z, s10 = z, s11 = z, s12 = z, s13 = z, s14 = z, s15 = z;
+    __m512 s20 = z, s21 = z, s22 = z, s23 = z, s24 = z, s25 = z, s30 = z, s31 = z, s32 = z, s33 = z, s34 = z, s35 = z;
+    __mmask16 mk = sf__mask16(n % 16);
+    int k;
+    /* the body unmasked (masked loads measured slower), the tail masked */
+#define SF__DOT6_ROW(r, LOAD)                                                                                         \
+    { __m512 v = LOAD(b##r + k); SF__KEEP(v);                                                                         \
+      s0##r = _mm512_fmadd_ps(x0, v, s0##r); s1##r = _mm512_fmadd_ps(x1, v, s1##r);                                   \
+      s2##r = _mm512_fmadd_ps(x2, v, s2##r); s3##r = _mm512_fmadd_ps(x3, v, s3##r); }
+#define SF__DOT6_STEP(LOAD)                                                                                           \
+    { __m512 x0 = LOAD(a0 + k), x1 = LOAD(a1 + k), x2 = LOAD(a2 + k), x3 = LOAD(a3 + k);                              \
+      SF__KEEP(x0); SF__KEEP(x1); SF__KEEP(x2); SF__KEEP(x3);                                                         \
+      SF__DOT6_ROW(0, LOAD) SF__DOT6_ROW(1, LOAD) SF__DOT6_ROW(2, LOAD) SF__DOT6_ROW(3, LOAD) SF__DOT6_ROW(4, LOAD)   \
+      SF__DOT6_ROW(5, LOAD) }
+#define SF__LOAD_TAIL(p) _mm512_maskz_loadu_ps(mk, p)
+    for (k = 0; k + 16 <= n; k += 16) SF__DOT6_STEP(_mm512_loadu_ps)
+    if (k < n) SF__DOT6_STEP(SF__LOAD_TAIL)
+#undef SF__LOAD_TAIL
+#undef SF__DOT6_STEP
+#undef SF__DOT6_ROW
+#define SF__DOT6_OUT(r) o[r][0] = sf__hsum512(s0##r); o[r][1] = sf__hsum512(s1##r); o[r][2] = sf__hsum512(s2##r); o[r][3] = sf__hsum512(s3##r);
+    SF__DOT6_OUT(0) SF__DOT6_OUT(1) SF__DOT6_OUT(2) SF__DOT6_OUT(3) SF__DOT6_OUT(4) SF__DOT6_OUT(5)
+#undef SF__DOT6_OUT
 }
 
 /* Rows [i, i + 3) of C = beta C + alpha A B for a depth k <= 8, one pass over each row: every
@@ -2589,11 +2595,30 @@ static void sf__thin_rows3(const sf__thin_job *g, const float *b, size_t ldb, in
     float *c0 = g->c + (size_t)i * g->ldc, *c1 = c0 + g->ldc, *c2 = c1 + g->ldc;
     __m512 vb = _mm512_set1_ps(g->beta);
     __mmask16 mk = (__mmask16)0xFFFF;
-    int r, kk, j, n = g->n;
+    int r, kk, j = 0, n = g->n;
     for (r = 0; r < 3; r++)
         for (kk = 0; kk < g->k; kk++)
             co[r][kk] = g->alpha * (g->trans_a ? g->a[(size_t)kk * g->lda + i + r] : g->a[(size_t)(i + r) * g->lda + kk]);
-    for (j = 0; j < n; j += 16) {
+    if (g->k == SF__THIN && g->beta == 0.0f) {
+        /* depth 8 into a fresh C (a weight gradient at batch 8): the 24 coefficients stay in
+           registers and each row of B is loaded once per vector (left to itself, GCC reloads
+           a broadcast for every FMA: 32 loads per 3 vectors of C, and the loop is load-bound) */
+#define SF__R3_CO(r) __m512 q##r##0 = _mm512_set1_ps(co[r][0]), q##r##1 = _mm512_set1_ps(co[r][1]), q##r##2 = _mm512_set1_ps(co[r][2]), \
+                            q##r##3 = _mm512_set1_ps(co[r][3]), q##r##4 = _mm512_set1_ps(co[r][4]), q##r##5 = _mm512_set1_ps(co[r][5]), \
+                            q##r##6 = _mm512_set1_ps(co[r][6]), q##r##7 = _mm512_set1_ps(co[r][7]);
+        SF__R3_CO(0) SF__R3_CO(1) SF__R3_CO(2)
+#undef SF__R3_CO
+        for (; j + 16 <= n; j += 16) {
+            __m512 x0 = _mm512_setzero_ps(), x1 = x0, x2 = x0, bv;
+#define SF__R3_K(t) bv = _mm512_loadu_ps(b + (size_t)(t) * ldb + j); SF__KEEP(bv);                                  \
+            x0 = _mm512_fmadd_ps(q0##t, bv, x0); x1 = _mm512_fmadd_ps(q1##t, bv, x1); x2 = _mm512_fmadd_ps(q2##t, bv, x2);
+            SF__R3_K(0) SF__R3_K(1) SF__R3_K(2) SF__R3_K(3) SF__R3_K(4) SF__R3_K(5) SF__R3_K(6) SF__R3_K(7)
+#undef SF__R3_K
+            if (g->stream) { _mm512_stream_ps(c0 + j, x0); _mm512_stream_ps(c1 + j, x1); _mm512_stream_ps(c2 + j, x2); }
+            else { _mm512_storeu_ps(c0 + j, x0); _mm512_storeu_ps(c1 + j, x1); _mm512_storeu_ps(c2 + j, x2); }
+        }
+    }
+    for (; j < n; j += 16) {
         __m512 x0, x1, x2;
         if (j + 16 > n) mk = (__mmask16)((1u << (n - j)) - 1);
         if (g->beta == 0.0f) { x0 = _mm512_setzero_ps(); x1 = x0; x2 = x0; }
@@ -2613,35 +2638,49 @@ static void sf__thin_rows3(const sf__thin_job *g, const float *b, size_t ldb, in
     if (g->stream) _mm_sfence();   /* the stores are weakly ordered: done before the task ends */
 }
 
-/* Four rows of C each given sf__axpy4 with its own four coefficients (co[r][0..3]) over the same
-   four rows of B: bit for bit four sf__axpy4 calls, with each vector of B loaded once for the
-   four rows of C instead of once per row (a thin product's rows of B are long: from L2).
-   pf0, pf1 (or NULL): two rows of B to prefetch, one line per line read. */
-static void sf__axpy4x4(float *const *y, const float (*co)[4], const float *x0, const float *x1, const float *x2, const float *x3, int n,
-                        const float *pf0, const float *pf1)
+/* C rows i < m (at most 8), 48 columns from c, += the sum over t < kn of co[t][i] times row t
+   of B, in order of t: the chain of sf__axpy per element, with the 8 x 48 block of C in
+   registers for all kn rows (the per-row axpys read and wrote C from L2 for every 4 rows of B,
+   and ran at 12 GB/s of B). LOAD is an unmasked load for whole blocks and a masked one
+   (m0..m2) for the last; rows from m on are computed from zero coefficients and not stored. */
+static void sf__axpy8x48(float *c, size_t ldc, int m, const float (*co)[8], int kn, const float *b, size_t ldb,
+                         __mmask16 m0, __mmask16 m1, __mmask16 m2)
 {
-    __m512 a00 = _mm512_set1_ps(co[0][0]), a01 = _mm512_set1_ps(co[0][1]), a02 = _mm512_set1_ps(co[0][2]), a03 = _mm512_set1_ps(co[0][3]);
-    __m512 a10 = _mm512_set1_ps(co[1][0]), a11 = _mm512_set1_ps(co[1][1]), a12 = _mm512_set1_ps(co[1][2]), a13 = _mm512_set1_ps(co[1][3]);
-    __m512 a20 = _mm512_set1_ps(co[2][0]), a21 = _mm512_set1_ps(co[2][1]), a22 = _mm512_set1_ps(co[2][2]), a23 = _mm512_set1_ps(co[2][3]);
-    __m512 a30 = _mm512_set1_ps(co[3][0]), a31 = _mm512_set1_ps(co[3][1]), a32 = _mm512_set1_ps(co[3][2]), a33 = _mm512_set1_ps(co[3][3]);
-    float *y0 = y[0], *y1 = y[1], *y2 = y[2], *y3 = y[3];
-    __mmask16 mk = (__mmask16)0xFFFF;
-    int k;
-    for (k = 0; k < n; k += 16) {
-        __m512 b0, b1, b2, b3, c0, c1, c2, c3;
-        if (k + 16 > n) mk = (__mmask16)((1u << (n - k)) - 1);
-        if (pf0) { _mm_prefetch((const char *)(pf0 + k), _MM_HINT_T0); _mm_prefetch((const char *)(pf1 + k), _MM_HINT_T0); }
-        b0 = _mm512_maskz_loadu_ps(mk, x0 + k); b1 = _mm512_maskz_loadu_ps(mk, x1 + k);
-        b2 = _mm512_maskz_loadu_ps(mk, x2 + k); b3 = _mm512_maskz_loadu_ps(mk, x3 + k);
-        c0 = _mm512_maskz_loadu_ps(mk, y0 + k); c1 = _mm512_maskz_loadu_ps(mk, y1 + k);
-        c2 = _mm512_maskz_loadu_ps(mk, y2 + k); c3 = _mm512_maskz_loadu_ps(mk, y3 + k);
-        c0 = _mm512_fmadd_ps(a00, b0, c0); c1 = _mm512_fmadd_ps(a10, b0, c1); c2 = _mm512_fmadd_ps(a20, b0, c2); c3 = _mm512_fmadd_ps(a30, b0, c3);
-        c0 = _mm512_fmadd_ps(a01, b1, c0); c1 = _mm512_fmadd_ps(a11, b1, c1); c2 = _mm512_fmadd_ps(a21, b1, c2); c3 = _mm512_fmadd_ps(a31, b1, c3);
-        c0 = _mm512_fmadd_ps(a02, b2, c0); c1 = _mm512_fmadd_ps(a12, b2, c1); c2 = _mm512_fmadd_ps(a22, b2, c2); c3 = _mm512_fmadd_ps(a32, b2, c3);
-        c0 = _mm512_fmadd_ps(a03, b3, c0); c1 = _mm512_fmadd_ps(a13, b3, c1); c2 = _mm512_fmadd_ps(a23, b3, c2); c3 = _mm512_fmadd_ps(a33, b3, c3);
-        _mm512_mask_storeu_ps(y0 + k, mk, c0); _mm512_mask_storeu_ps(y1 + k, mk, c1);
-        _mm512_mask_storeu_ps(y2 + k, mk, c2); _mm512_mask_storeu_ps(y3 + k, mk, c3);
+    __m512 z = _mm512_setzero_ps();
+    __m512 c00 = z, c01 = z, c02 = z, c10 = z, c11 = z, c12 = z, c20 = z, c21 = z, c22 = z, c30 = z, c31 = z, c32 = z;
+    __m512 c40 = z, c41 = z, c42 = z, c50 = z, c51 = z, c52 = z, c60 = z, c61 = z, c62 = z, c70 = z, c71 = z, c72 = z;
+    int t, full = (m0 & m1 & m2) == (__mmask16)0xFFFF;
+#define SF__AX8_IN(i) if (i < m) { const float *ci = c + (size_t)(i) * ldc;                                          \
+        c##i##0 = _mm512_maskz_loadu_ps(m0, ci); c##i##1 = _mm512_maskz_loadu_ps(m1, ci + 16);                        \
+        c##i##2 = _mm512_maskz_loadu_ps(m2, ci + 32); }
+#define SF__AX8_OUT(i) if (i < m) { float *ci = c + (size_t)(i) * ldc;                                                \
+        _mm512_mask_storeu_ps(ci, m0, c##i##0); _mm512_mask_storeu_ps(ci + 16, m1, c##i##1);                          \
+        _mm512_mask_storeu_ps(ci + 32, m2, c##i##2); }
+#define SF__AX8_FMA(i) { __m512 a = _mm512_set1_ps(co[t][i]); SF__KEEP(a);                                            \
+        c##i##0 = _mm512_fmadd_ps(a, b0, c##i##0); c##i##1 = _mm512_fmadd_ps(a, b1, c##i##1);                         \
+        c##i##2 = _mm512_fmadd_ps(a, b2, c##i##2); }
+#define SF__AX8_STEP(LOAD0, LOAD1, LOAD2)                                                                             \
+    for (t = 0; t < kn; t++) {                                                                                        \
+        const float *bt = b + (size_t)t * ldb;                                                                        \
+        __m512 b0 = LOAD0(bt), b1 = LOAD1(bt + 16), b2 = LOAD2(bt + 32);                                              \
+        SF__KEEP(b0); SF__KEEP(b1); SF__KEEP(b2);                                                                     \
+        SF__AX8_FMA(0) SF__AX8_FMA(1) SF__AX8_FMA(2) SF__AX8_FMA(3) SF__AX8_FMA(4) SF__AX8_FMA(5) SF__AX8_FMA(6)      \
+        SF__AX8_FMA(7)                                                                                                \
     }
+#define SF__AX8_L0(p) _mm512_maskz_loadu_ps(m0, p)
+#define SF__AX8_L1(p) _mm512_maskz_loadu_ps(m1, p)
+#define SF__AX8_L2(p) _mm512_maskz_loadu_ps(m2, p)
+    SF__AX8_IN(0) SF__AX8_IN(1) SF__AX8_IN(2) SF__AX8_IN(3) SF__AX8_IN(4) SF__AX8_IN(5) SF__AX8_IN(6) SF__AX8_IN(7)
+    if (full) SF__AX8_STEP(_mm512_loadu_ps, _mm512_loadu_ps, _mm512_loadu_ps)
+    else SF__AX8_STEP(SF__AX8_L0, SF__AX8_L1, SF__AX8_L2)
+    SF__AX8_OUT(0) SF__AX8_OUT(1) SF__AX8_OUT(2) SF__AX8_OUT(3) SF__AX8_OUT(4) SF__AX8_OUT(5) SF__AX8_OUT(6) SF__AX8_OUT(7)
+#undef SF__AX8_IN
+#undef SF__AX8_OUT
+#undef SF__AX8_FMA
+#undef SF__AX8_STEP
+#undef SF__AX8_L0
+#undef SF__AX8_L1
+#undef SF__AX8_L2
 }
 #endif
 
@@ -2663,16 +2702,19 @@ static void sf__thin_task(void *arg, int task)
             j = j0;
 #if SF__AVX512
             /* (one row: sf__dot's two loads per vector of W streamed faster, 40 vs 30 GB/s) */
-            for (; g->m > 1 && j + 3 <= j1; j += 3) {
-                float d3[3][SF__THIN];
-                const float *bj = g->b + (size_t)j * g->ldb;
-                int r;
-                sf__dotn3(ar, g->m, bj, bj + g->ldb, bj + 2 * (size_t)g->ldb, g->k, d3[0], d3[1], d3[2], j + 6 <= j1 ? 3 * (size_t)g->ldb : 0);
-                for (r = 0; r < 3; r++)
-                    for (i = 0; i < g->m; i++) {
-                        float *cij = g->c + (size_t)i * g->ldc + j + r;
-                        *cij = g->beta == 0.0f ? g->alpha * d3[r][i] : g->alpha * d3[r][i] + g->beta * *cij;
-                    }
+            for (; g->m > 1 && j + 6 <= j1; j += 6) {
+                float d6[6][4];
+                int h, r;
+                for (h = 0; h < g->m; h += 4) {
+                    const float *a4[4];
+                    for (i = 0; i < 4; i++) a4[i] = ar[h + i < g->m ? h + i : h];   /* rows past m repeat one, unused */
+                    sf__dot6x4(a4, g->b + (size_t)j * g->ldb, (size_t)g->ldb, g->k, d6);
+                    for (r = 0; r < 6; r++)
+                        for (i = h; i < g->m && i < h + 4; i++) {
+                            float *cij = g->c + (size_t)i * g->ldc + j + r;
+                            *cij = g->beta == 0.0f ? g->alpha * d6[r][i - h] : g->alpha * d6[r][i - h] + g->beta * *cij;
+                        }
+                }
             }
 #endif
             for (; j < j1; j++) {
@@ -2685,30 +2727,28 @@ static void sf__thin_task(void *arg, int task)
             return;
         }
         sf__thin_scale_rows(g, 0, g->m, j0, j1);
+#if SF__AVX512
+        /* blocks of SF__AX_ROWS rows of B, swept in strips of 48 columns */
+        for (kk = 0; kk < g->k; kk += SF__AX_ROWS) {
+            int kn = g->k - kk < SF__AX_ROWS ? g->k - kk : SF__AX_ROWS, t;
+            float co[SF__AX_ROWS][8];
+            for (t = 0; t < kn; t++)
+                for (i = 0; i < 8; i++) co[t][i] = i < g->m ? g->alpha * g->a[(size_t)i * g->k + kk + t] : 0.0f;
+            for (j = j0; j < j1; j += 48) {
+                int w = j1 - j < 48 ? j1 - j : 48;
+                sf__axpy8x48(g->c + j, (size_t)g->ldc, g->m, (const float (*)[8])co, kn, g->b + (size_t)kk * g->ldb + j, (size_t)g->ldb,
+                             sf__mask16(w), sf__mask16(w - 16), sf__mask16(w - 32));
+            }
+        }
+#else
         for (kk = 0; kk < g->k; kk += 4) {
             const float *bk = g->b + (size_t)kk * g->ldb + j0;
-            i = 0;
-#if SF__AVX512
-            for (; kk + 4 <= g->k && i + 4 <= g->m; i += 4) {
-                float co[4][4], *cr[4];
-                int r, t;
-                for (r = 0; r < 4; r++) {
-                    cr[r] = g->c + (size_t)(i + r) * g->ldc + j0;
-                    for (t = 0; t < 4; t++) co[r][t] = g->alpha * g->a[(size_t)(i + r) * g->k + kk + t];
-                }
-                {
-                    /* the next four rows of B, two per pass, while these come from L2 */
-                    const float *pf = kk + 8 <= g->k ? bk + (size_t)(4 + i / 2) * g->ldb : NULL;
-                    sf__axpy4x4(cr, (const float (*)[4])co, bk, bk + g->ldb, bk + 2 * (size_t)g->ldb, bk + 3 * (size_t)g->ldb, j1 - j0,
-                                pf, pf ? pf + g->ldb : NULL);
-                }
-            }
-#endif
-            for (; i < g->m; i++) {
+            for (i = 0; i < g->m; i++) {
                 const float *ai = g->a + (size_t)i * g->k + kk;
                 sf__thin_update(g->c + (size_t)i * g->ldc + j0, g->alpha, ai, 1, bk, (size_t)g->ldb, g->k - kk, j1 - j0);
             }
         }
+#endif
         return;
     }
     /* shallow: the task owns rows [i0, i1) of C, a rank-k update of each */
@@ -3930,18 +3970,67 @@ static void sf__dconv_small_task(void *arg, int task)
     }
 }
 
+/* In-register transpose of a 16 x 16 block: r[i] holds row i on entry and column i on exit. */
+static void sf__transpose16(__m512 *r)
+{
+    __m512 t[16], u[16];
+    int i, j;
+    for (i = 0; i < 16; i += 2) { t[i] = _mm512_unpacklo_ps(r[i], r[i + 1]); t[i + 1] = _mm512_unpackhi_ps(r[i], r[i + 1]); }
+    for (i = 0; i < 16; i += 4) {
+        /* lane L of u[i + j]: column 4L + j of rows i..i+3 */
+        u[i] = _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(t[i]), _mm512_castps_pd(t[i + 2])));
+        u[i + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(t[i]), _mm512_castps_pd(t[i + 2])));
+        u[i + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(t[i + 1]), _mm512_castps_pd(t[i + 3])));
+        u[i + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(t[i + 1]), _mm512_castps_pd(t[i + 3])));
+    }
+    for (j = 0; j < 4; j++) {
+        __m512 alo = _mm512_shuffle_f32x4(u[j], u[4 + j], _MM_SHUFFLE(2, 0, 2, 0)), ahi = _mm512_shuffle_f32x4(u[j], u[4 + j], _MM_SHUFFLE(3, 1, 3, 1));
+        __m512 blo = _mm512_shuffle_f32x4(u[8 + j], u[12 + j], _MM_SHUFFLE(2, 0, 2, 0)), bhi = _mm512_shuffle_f32x4(u[8 + j], u[12 + j], _MM_SHUFFLE(3, 1, 3, 1));
+        r[j] = _mm512_shuffle_f32x4(alo, blo, _MM_SHUFFLE(2, 0, 2, 0));
+        r[8 + j] = _mm512_shuffle_f32x4(alo, blo, _MM_SHUFFLE(3, 1, 3, 1));
+        r[4 + j] = _mm512_shuffle_f32x4(ahi, bhi, _MM_SHUFFLE(2, 0, 2, 0));
+        r[12 + j] = _mm512_shuffle_f32x4(ahi, bhi, _MM_SHUFFLE(3, 1, 3, 1));
+    }
+}
+
 /* dW's operands for the voxel block [v0, v0 + kc): each voxel's offset in xp and its dy^T
-   row (32-wide panels); tasks own voxel ranges */
+   row (32-wide panels); tasks own voxel ranges. 16 voxels at a time: each channel's 16 values
+   are one load (a gather when they are not adjacent, as in a parity class), turned into 16
+   voxel rows by a transpose. Reading the 64 channels of one voxel at a time instead, 16 KB
+   apart in a 16^3 grid, all fell into one L1 set: every read missed, and the packing took
+   three times the multiply-adds of the first layer's dW. */
 static void sf__dconv_dw_pack_task(void *arg, int task)
 {
     const sf__dconv *dc = (const sf__dconv *)arg;
-    int n_tasks = dc->pack_tasks, j;
+    int n_tasks = dc->pack_tasks, width = dc->n_panels * dc->pw;
     size_t a = (size_t)dc->kc * (size_t)task / (size_t)n_tasks, b = (size_t)dc->kc * (size_t)(task + 1) / (size_t)n_tasks, v, xo, yo;
-    for (v = a; v < b; v++) {
-        sf__dconv_voxel(dc, dc->v0 + v, &xo, &yo);
-        ((int *)dc->vsh)[v] = (int)xo;
-        for (j = 0; j < dc->n_panels * dc->pw; j++)
-            dc->bpack[((size_t)(j / dc->pw) * dc->kc + v) * (size_t)dc->pw + (size_t)(j % dc->pw)] = j < dc->cout ? dc->g[yo + (size_t)j * dc->out_vol] : 0.0f;
+    for (v = a; v < b; v += 16) {
+        int cnt = b - v < 16 ? (int)(b - v) : 16, i, c0, adjacent = 1;
+        int rel[16];
+        size_t base = 0;
+        __mmask16 mk = sf__mask16(cnt);
+        __m512i relv;
+        for (i = 0; i < cnt; i++) {
+            sf__dconv_voxel(dc, dc->v0 + v + (size_t)i, &xo, &yo);
+            ((int *)dc->vsh)[v + (size_t)i] = (int)xo;
+            if (i == 0) base = yo;
+            rel[i] = (int)(yo - base);   /* within two samples' dy: fits, as the xp offsets do */
+            adjacent &= rel[i] == i;
+        }
+        for (; i < 16; i++) rel[i] = 0;
+        relv = _mm512_loadu_si512((const void *)rel);
+        for (c0 = 0; c0 < width; c0 += 16) {
+            __m512 r[16];
+            float *dst = dc->bpack + ((size_t)(c0 / dc->pw) * dc->kc + v) * (size_t)dc->pw + (size_t)(c0 % dc->pw);
+            for (i = 0; i < 16; i++) {
+                const float *src = dc->g + base + (size_t)(c0 + i) * dc->out_vol;
+                if (c0 + i >= dc->cout) r[i] = _mm512_setzero_ps();
+                else if (adjacent) r[i] = _mm512_maskz_loadu_ps(mk, src);
+                else r[i] = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), mk, relv, src, 4);
+            }
+            sf__transpose16(r);
+            for (i = 0; i < cnt; i++) _mm512_storeu_ps(dst + (size_t)i * dc->pw, r[i]);
+        }
     }
 }
 

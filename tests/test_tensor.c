@@ -94,6 +94,9 @@ static void test_sgemm_matches_reference(void)
     check_gemm(1, 0, 301, 8192, 8, 1.0f, 0.0f, 0);
     check_gemm(1, 0, 301, 8192, 8, 1.0f, 0.0f, 1);
     check_gemm(0, 0, 10, 70, 7, -1.0f, 2.0f, 3);
+    /* depth 8 into a fresh C (the coefficients held in registers) with a column tail */
+    check_gemm(0, 0, 31, 200, 8, 1.0f, 0.0f, 3);
+    check_gemm(1, 0, 13, 37, 8, -0.5f, 0.0f, 0);
 }
 
 /* Zero coefficients are multiplied, not skipped, in every kernel of the thin products (so the
