@@ -5265,6 +5265,96 @@ static void sf__feast_forward_task(void *arg, int task)
 }
 
 #if SF__AVX512
+/* v[0..nc) = sum over heads m of qs[m] ds[m * in + ..] for nc <= 16 NV columns, the heads in
+   order: NV vectors a pass, so NV independent FMA chains (with 2 a pass the chain of 9 heads
+   made the loop latency-bound); unmasked loads unless the block is short. And gx[0..nc) +=
+   the rows v[teid[k]] of the slots [k0, k1) in order, the sums in registers over the slots
+   (sf__axpy per slot loaded and stored gx for every one). Written out for NV = 8, 4, 2, 1. */
+#define SF__REP8(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7)
+#define SF__VB_ZERO(u) __m512 r##u = _mm512_setzero_ps();
+#define SF__VB_LOADGX(u) __m512 r##u = _mm512_maskz_loadu_ps(mk[u], gx + 16 * (u));
+#define SF__VB_FMA(u) r##u = _mm512_fmadd_ps(qb, SF__VB_LOAD(d + 16 * (u), u), r##u);
+#define SF__VB_ADD(u) r##u = _mm512_add_ps(r##u, SF__VB_LOAD(d + 16 * (u), u));
+#define SF__VB_STORE(u) _mm512_mask_storeu_ps(dst + 16 * (u), mk[u], r##u);
+#define SF__VB_FN(vname, gname, NV, REP)                                                                     \
+static void vname(float *dst, const float *ds, const float *qs, int heads, int in, int nc)                   \
+{                                                                                                           \
+    __mmask16 mk[NV];                                                                                       \
+    int u, m;                                                                                               \
+    REP(SF__VB_ZERO)                                                                                        \
+    for (u = 0; u < NV; u++) mk[u] = sf__mask16(nc - 16 * u);                                               \
+    if (nc >= 16 * NV) {                                                                                    \
+        for (m = 0; m < heads; m++) {                                                                       \
+            const float *d = ds + (size_t)m * in; __m512 qb = _mm512_set1_ps(qs[m]);                        \
+            REP(SF__VB_FMA_FULL) }                                                                          \
+    } else {                                                                                                \
+        for (m = 0; m < heads; m++) {                                                                       \
+            const float *d = ds + (size_t)m * in; __m512 qb = _mm512_set1_ps(qs[m]);                        \
+            REP(SF__VB_FMA_MASK) }                                                                          \
+    }                                                                                                       \
+    REP(SF__VB_STORE)                                                                                       \
+}                                                                                                           \
+static void gname(float *gx, const float *v, const int32_t *teid, int k0, int k1, int in, int nc)          \
+{                                                                                                           \
+    __mmask16 mk[NV];                                                                                       \
+    float *dst = gx;                                                                                        \
+    int u, k;                                                                                               \
+    for (u = 0; u < NV; u++) mk[u] = sf__mask16(nc - 16 * u);                                               \
+    {                                                                                                       \
+        REP(SF__VB_LOADGX)                                                                                  \
+        if (nc >= 16 * NV) {                                                                                \
+            for (k = k0; k < k1; k++) { const float *d = v + (size_t)teid[k] * in; REP(SF__VB_ADD_FULL) }   \
+        } else {                                                                                            \
+            for (k = k0; k < k1; k++) { const float *d = v + (size_t)teid[k] * in; REP(SF__VB_ADD_MASK) }   \
+        }                                                                                                   \
+        REP(SF__VB_STORE)                                                                                   \
+    }                                                                                                       \
+}
+#define SF__VB_FMA_FULL(u) r##u = _mm512_fmadd_ps(qb, _mm512_loadu_ps(d + 16 * (u)), r##u);
+#define SF__VB_FMA_MASK(u) r##u = _mm512_fmadd_ps(qb, _mm512_maskz_loadu_ps(mk[u], d + 16 * (u)), r##u);
+#define SF__VB_ADD_FULL(u) r##u = _mm512_add_ps(r##u, _mm512_loadu_ps(d + 16 * (u)));
+#define SF__VB_ADD_MASK(u) r##u = _mm512_add_ps(r##u, _mm512_maskz_loadu_ps(mk[u], d + 16 * (u)));
+SF__VB_FN(sf__feast_v8, sf__feast_gx8, 8, SF__REP8)
+SF__VB_FN(sf__feast_v4, sf__feast_gx4, 4, SF__REP4)
+SF__VB_FN(sf__feast_v2, sf__feast_gx2, 2, SF__REP2)
+SF__VB_FN(sf__feast_v1, sf__feast_gx1, 1, SF__REP1)
+#undef SF__VB_FN
+#undef SF__VB_ZERO
+#undef SF__VB_LOADGX
+#undef SF__VB_FMA
+#undef SF__VB_ADD
+#undef SF__VB_STORE
+#undef SF__VB_FMA_FULL
+#undef SF__VB_FMA_MASK
+#undef SF__VB_ADD_FULL
+#undef SF__VB_ADD_MASK
+#undef SF__REP8
+
+/* v of one slot over all columns, and a source's gx over all columns, by blocks of 128 */
+static void sf__feast_v_row(float *ve, const float *ds, const float *qs, int heads, int in)
+{
+    int k;
+    for (k = 0; k < in; k += 128) {
+        int nc = in - k;
+        if (nc > 64) sf__feast_v8(ve + k, ds + k, qs, heads, in, nc);
+        else if (nc > 32) sf__feast_v4(ve + k, ds + k, qs, heads, in, nc);
+        else if (nc > 16) sf__feast_v2(ve + k, ds + k, qs, heads, in, nc);
+        else sf__feast_v1(ve + k, ds + k, qs, heads, in, nc);
+    }
+}
+
+static void sf__feast_gx_row(float *gx, const float *v, const int32_t *teid, int k0, int k1, int in)
+{
+    int k;
+    for (k = 0; k < in; k += 128) {
+        int nc = in - k;
+        if (nc > 64) sf__feast_gx8(gx + k, v + k, teid, k0, k1, in, nc);
+        else if (nc > 32) sf__feast_gx4(gx + k, v + k, teid, k0, k1, in, nc);
+        else if (nc > 16) sf__feast_gx2(gx + k, v + k, teid, k0, k1, in, nc);
+        else sf__feast_gx1(gx + k, v + k, teid, k0, k1, in, nc);
+    }
+}
+
 /* The slot gradients of destination i for heads <= 16 and in > 16: dq_m = ds_i,m . x_j / deg
    with two partial accumulators per head (4 heads a pass: 8 independent FMA chains), then all
    heads' sums in one vector; v = sum_m q_m ds_i,m / deg accumulated over the heads in
@@ -5307,19 +5397,8 @@ static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
         _mm512_mask_storeu_ps(F->dl + (size_t)e * heads, mh, dlv);
         dlsum = _mm512_add_ps(dlsum, dlv);
         if (F->gx) {
-            float *ve = F->v + (size_t)e * in;
             _mm512_storeu_ps(qs, _mm512_mul_ps(qv, vinv));
-            for (k = 0; k < in; k += 32) {
-                __mmask16 k0 = sf__mask16(in - k), k1 = sf__mask16(in - k - 16);
-                __m512 v0 = _mm512_setzero_ps(), v1 = _mm512_setzero_ps();
-                for (m = 0; m < heads; m++) {
-                    __m512 qb = _mm512_set1_ps(qs[m]);
-                    v0 = _mm512_fmadd_ps(qb, _mm512_maskz_loadu_ps(k0, dsi + (size_t)m * in + k), v0);
-                    v1 = _mm512_fmadd_ps(qb, _mm512_maskz_loadu_ps(k1, dsi + (size_t)m * in + k + 16), v1);
-                }
-                _mm512_mask_storeu_ps(ve + k, k0, v0);
-                _mm512_mask_storeu_ps(ve + k + 16, k1, v1);
-            }
+            sf__feast_v_row(F->v + (size_t)e * in, dsi, qs, heads, in);
         }
     }
     return dlsum;
@@ -5436,11 +5515,15 @@ static void sf__feast_backward_src(void *arg, int task)
         float *daj = F->da + (size_t)j * F->heads, *gxj = F->gx ? F->gx + (size_t)j * F->in : NULL;
         int k, m;
         for (k = F->toff[j]; k < F->toff[j + 1]; k++) {
-            int e = F->teid[k];
-            const float *dl = F->dl + (size_t)e * F->heads;
+            const float *dl = F->dl + (size_t)F->teid[k] * F->heads;
             for (m = 0; m < F->heads; m++) daj[m] += dl[m];
-            if (gxj) sf__axpy(gxj, 1.0f, F->v + (size_t)e * F->in, F->in);
         }
+        if (!gxj) continue;
+#if SF__AVX512
+        sf__feast_gx_row(gxj, F->v, F->teid, F->toff[j], F->toff[j + 1], F->in);
+#else
+        for (k = F->toff[j]; k < F->toff[j + 1]; k++) sf__axpy(gxj, 1.0f, F->v + (size_t)F->teid[k] * F->in, F->in);
+#endif
     }
 }
 
