@@ -179,11 +179,16 @@ static void check_feastconv_gradients(int c_in, int heads, int c_out)
 }
 
 /* the small-input kernels (4 channels, 3 heads) and the wide ones (70 channels, 9 heads: the
-   64-column block, a 6-column tail, and a last group of one head) */
+   64-column block, a 6-column tail, and a last group of one head); then widths that fill the
+   backward's column blocks exactly (32: two vectors, 128: eight, unmasked) and 48 (four
+   vectors, the last masked off) */
 static void test_feastconv_gradients(void)
 {
     check_feastconv_gradients(4, 3, 5);
     check_feastconv_gradients(70, 9, 3);
+    check_feastconv_gradients(32, 9, 3);
+    check_feastconv_gradients(48, 4, 2);
+    check_feastconv_gradients(128, 9, 2);
 }
 
 static void test_feastconv_rejects_bad_shapes(void)
