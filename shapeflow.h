@@ -2050,8 +2050,10 @@ static void sf__axpy4(float *y, const float *a, const float *x0, const float *x1
    stalls on the load ports. An empty asm the compiler cannot see through; elsewhere a no-op. */
 #if defined(__GNUC__) || defined(__clang__)
 #define SF__KEEP(v) __asm__("" : "+v"(v))
+#define SF__NOINLINE __attribute__((noinline))
 #else
 #define SF__KEEP(v) ((void)0)
+#define SF__NOINLINE
 #endif
 /* A horizontal sum in four shuffles; the _mask_ forms with a defined source because the plain
    ones (and _mm512_reduce_add_ps) trip GCC 12's -Wmaybe-uninitialized. */
@@ -5355,50 +5357,73 @@ static void sf__feast_gx_row(float *gx, const float *v, const int32_t *teid, int
     }
 }
 
-/* The slot gradients of destination i for heads <= 16 and in > 16: dq_m = ds_i,m . x_j / deg
-   with two partial accumulators per head (4 heads a pass: 8 independent FMA chains), then all
-   heads' sums in one vector; v = sum_m q_m ds_i,m / deg accumulated over the heads in
-   registers, 32 columns a pass. Returns the sum of the slots' logit gradients. */
+/* The per-head partial sums of dq for two slots with inputs x0, x1 (x1 may repeat x0):
+   p_s[m] holds 16 lanes whose sum is ds_i,m . x_s, each lane the chain over the even 16-column
+   blocks plus the chain over the odd ones. 4 heads a pass for both slots: each row of ds loaded
+   feeds both slots (16 chains in registers), a half of the loads per multiply-add of one slot
+   at a time. Not inlined: inside its caller GCC spilled two of the 16 sums to the stack. */
+static SF__NOINLINE void sf__feast_dq_parts(const float *dsi, int heads, int in, const float *x0, const float *x1, __m512 *p0, __m512 *p1)
+{
+    int m, k;
+    for (m = 0; m < heads; m += 4) {
+        int hb = heads - m < 4 ? heads - m : 4;
+        /* rows past the last head repeat a valid one (computed, not kept) */
+        const float *d0 = dsi + (size_t)m * in, *d1 = dsi + (size_t)(hb > 1 ? m + 1 : m) * in;
+        const float *d2 = dsi + (size_t)(hb > 2 ? m + 2 : m) * in, *d3 = dsi + (size_t)(hb > 3 ? m + 3 : m) * in;
+        __m512 z = _mm512_setzero_ps();
+        __m512 a00 = z, a01 = z, a10 = z, a11 = z, a20 = z, a21 = z, a30 = z, a31 = z;
+        __m512 b00 = z, b01 = z, b10 = z, b11 = z, b20 = z, b21 = z, b30 = z, b31 = z;
+#define SF__DQ_HEAD(h, LOAD0, LOAD1)                                                                  \
+        { __m512 l = LOAD0(d##h + k), r = LOAD1(d##h + k + 16); SF__KEEP(l); SF__KEEP(r);              \
+          a##h##0 = _mm512_fmadd_ps(l, u0, a##h##0); a##h##1 = _mm512_fmadd_ps(r, u1, a##h##1);        \
+          b##h##0 = _mm512_fmadd_ps(l, w0, b##h##0); b##h##1 = _mm512_fmadd_ps(r, w1, b##h##1); }
+#define SF__DQ_STEP(LOAD0, LOAD1)                                                                     \
+        { __m512 u0 = LOAD0(x0 + k), u1 = LOAD1(x0 + k + 16), w0 = LOAD0(x1 + k), w1 = LOAD1(x1 + k + 16); \
+          SF__KEEP(u0); SF__KEEP(u1); SF__KEEP(w0); SF__KEEP(w1);                                     \
+          SF__DQ_HEAD(0, LOAD0, LOAD1) SF__DQ_HEAD(1, LOAD0, LOAD1) SF__DQ_HEAD(2, LOAD0, LOAD1)       \
+          SF__DQ_HEAD(3, LOAD0, LOAD1) }
+#define SF__DQ_L0(p) _mm512_maskz_loadu_ps(k0, p)
+#define SF__DQ_L1(p) _mm512_maskz_loadu_ps(k1, p)
+        for (k = 0; k + 32 <= in; k += 32) SF__DQ_STEP(_mm512_loadu_ps, _mm512_loadu_ps)
+        if (k < in) {
+            __mmask16 k0 = sf__mask16(in - k), k1 = sf__mask16(in - k - 16);
+            SF__DQ_STEP(SF__DQ_L0, SF__DQ_L1)
+        }
+#undef SF__DQ_L0
+#undef SF__DQ_L1
+#undef SF__DQ_STEP
+#undef SF__DQ_HEAD
+        p0[m] = _mm512_add_ps(a00, a01); p1[m] = _mm512_add_ps(b00, b01);
+        if (hb > 1) { p0[m + 1] = _mm512_add_ps(a10, a11); p1[m + 1] = _mm512_add_ps(b10, b11); }
+        if (hb > 2) { p0[m + 2] = _mm512_add_ps(a20, a21); p1[m + 2] = _mm512_add_ps(b20, b21); }
+        if (hb > 3) { p0[m + 3] = _mm512_add_ps(a30, a31); p1[m + 3] = _mm512_add_ps(b30, b31); }
+    }
+}
+
+/* The slot gradients of destination i for heads <= 16 and in > 16: dq_m = ds_i,m . x_j / deg,
+   two slots at a time (sf__feast_dq_parts), then all heads' sums in one vector; v = sum_m q_m
+   ds_i,m / deg accumulated over the heads in registers. Returns the sum of the slots' logit
+   gradients. */
 static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
 {
     const float *dsi = F->ds + (size_t)(i - F->blk0) * F->mi;
     const __mmask16 mh = (__mmask16)((1u << F->heads) - 1);
-    float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), qs[16];
-    __m512 vinv = _mm512_set1_ps(inv), dlsum = _mm512_setzero_ps(), part[16];
-    int e, m, k, in = F->in, heads = F->heads;
-    for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
-        const float *xj = F->x + (size_t)F->src[e] * in;
-        __m512 qv = _mm512_maskz_loadu_ps(mh, F->q + (size_t)e * heads), dqv, dlv;
-        for (m = 0; m < heads; m += 4) {
-            int hb = heads - m < 4 ? heads - m : 4;
-            /* rows past the last head repeat a valid one (computed, not kept) */
-            const float *d0 = dsi + (size_t)m * in, *d1 = dsi + (size_t)(hb > 1 ? m + 1 : m) * in;
-            const float *d2 = dsi + (size_t)(hb > 2 ? m + 2 : m) * in, *d3 = dsi + (size_t)(hb > 3 ? m + 3 : m) * in;
-            __m512 a00 = _mm512_setzero_ps(), a01 = a00, a10 = a00, a11 = a00, a20 = a00, a21 = a00, a30 = a00, a31 = a00;
-            for (k = 0; k < in; k += 32) {
-                __mmask16 k0 = sf__mask16(in - k), k1 = sf__mask16(in - k - 16);
-                __m512 x0 = _mm512_maskz_loadu_ps(k0, xj + k), x1 = _mm512_maskz_loadu_ps(k1, xj + k + 16);
-                a00 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k0, d0 + k), x0, a00);
-                a01 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k1, d0 + k + 16), x1, a01);
-                a10 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k0, d1 + k), x0, a10);
-                a11 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k1, d1 + k + 16), x1, a11);
-                a20 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k0, d2 + k), x0, a20);
-                a21 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k1, d2 + k + 16), x1, a21);
-                a30 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k0, d3 + k), x0, a30);
-                a31 = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k1, d3 + k + 16), x1, a31);
+    int e0 = F->eoff[i], e1 = F->eoff[i + 1], e, s, in = F->in, heads = F->heads;
+    float inv = 1.0f / (float)(e1 - e0), qs[16];
+    __m512 vinv = _mm512_set1_ps(inv), dlsum = _mm512_setzero_ps(), part[2][16];
+    for (e = e0; e < e1; e += 2) {
+        int ns = e + 1 < e1 ? 2 : 1;
+        sf__feast_dq_parts(dsi, heads, in, F->x + (size_t)F->src[e] * in, F->x + (size_t)F->src[e + ns - 1] * in, part[0], part[1]);
+        for (s = 0; s < ns; s++) {
+            __m512 qv = _mm512_maskz_loadu_ps(mh, F->q + (size_t)(e + s) * heads), dqv, dlv;
+            dqv = _mm512_mul_ps(sf__v_sums(part[s], heads), vinv);
+            dlv = _mm512_maskz_mov_ps(mh, _mm512_mul_ps(qv, _mm512_sub_ps(dqv, sf__v_allsum(_mm512_mul_ps(qv, dqv)))));
+            _mm512_mask_storeu_ps(F->dl + (size_t)(e + s) * heads, mh, dlv);
+            dlsum = _mm512_add_ps(dlsum, dlv);
+            if (F->gx) {
+                _mm512_storeu_ps(qs, _mm512_mul_ps(qv, vinv));
+                sf__feast_v_row(F->v + (size_t)(e + s) * in, dsi, qs, heads, in);
             }
-            part[m] = _mm512_add_ps(a00, a01);
-            if (hb > 1) part[m + 1] = _mm512_add_ps(a10, a11);
-            if (hb > 2) part[m + 2] = _mm512_add_ps(a20, a21);
-            if (hb > 3) part[m + 3] = _mm512_add_ps(a30, a31);
-        }
-        dqv = _mm512_mul_ps(sf__v_sums(part, heads), vinv);
-        dlv = _mm512_maskz_mov_ps(mh, _mm512_mul_ps(qv, _mm512_sub_ps(dqv, sf__v_allsum(_mm512_mul_ps(qv, dqv)))));
-        _mm512_mask_storeu_ps(F->dl + (size_t)e * heads, mh, dlv);
-        dlsum = _mm512_add_ps(dlsum, dlv);
-        if (F->gx) {
-            _mm512_storeu_ps(qs, _mm512_mul_ps(qv, vinv));
-            sf__feast_v_row(F->v + (size_t)e * in, dsi, qs, heads, in);
         }
     }
     return dlsum;

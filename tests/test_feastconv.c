@@ -168,6 +168,9 @@ static void check_feastconv_gradients(int c_in, int heads, int c_out)
     for (i = 0; i < 5; i++) sf_init_uniform(in[i], &rng, -1, 1);
     /* logits u . (x_j - x_i) of O(1) at any width: the softmax stays smooth at the step size */
     for (i = 0; i < (int)in[2]->size; i++) in[2]->data[i] *= 2.0f / sqrtf((float)c_in);
+    /* and outputs of O(1): with W in [-1, 1] a sum over 128 channels grows to ~10, and the
+       float32 rounding of the loss, over a step of 1e-3, then reaches the tolerance */
+    for (i = 0; i < (int)in[1]->size; i++) in[1]->data[i] /= sqrtf((float)c_in);
     memset(&o, 0, sizeof o);
     o.max_per_input = 100;
     /* tolerances as in test_tensor.c: smooth function, O(1) values */
