@@ -3912,8 +3912,12 @@ static void sf__dconv_task(void *arg, int task)
 static void sf__dconv_small_task(void *arg, int task)
 {
     const sf__dconv *dc = (const sf__dconv *)arg;
-    /* tasks own whole steps of 6 vectors: a step with fewer costs as much */
-    size_t n_vec = (size_t)dc->n * dc->q[0] * dc->q[1] * (size_t)dc->vpl, n_units = (n_vec + SF__SMALL_V - 1) / SF__SMALL_V;
+    /* tasks own whole steps of 6 vectors: a step with fewer costs as much. Lines of 8 in an
+       even count pair up, h and h + 1 in one vector (as in the dW line kernel): in the compact
+       result they are 16 adjacent values */
+    int pair = dc->q[2] == 8 && (dc->q[1] & 1) == 0;
+    size_t pd2 = (size_t)dc->pd[2] - 8;
+    size_t n_vec = (size_t)dc->n * dc->q[0] * dc->q[1] * (size_t)dc->vpl / (pair ? 2 : 1), n_units = (n_vec + SF__SMALL_V - 1) / SF__SMALL_V;
     size_t g0 = n_units * (size_t)task / (size_t)dc->n_tasks * SF__SMALL_V, g1 = n_units * (size_t)(task + 1) / (size_t)dc->n_tasks * SF__SMALL_V, g;
     /* rows in blocks of whole channels whose padded planes stay in L2 (~512 KB), all voxels
        per block: without it every 6 vectors would stream the whole input */
@@ -3929,9 +3933,9 @@ static void sf__dconv_small_task(void *arg, int task)
         __mmask16 mk[SF__SMALL_V];
         int nv = g1 - g < SF__SMALL_V ? (int)(g1 - g) : SF__SMALL_V, j, c, k;
         for (j = 0; j < SF__SMALL_V; j++) {
-            size_t vec = g + (size_t)(j < nv ? j : 0), line = vec / (size_t)dc->vpl, n = line / ((size_t)dc->q[0] * dc->q[1]);
+            size_t vec = g + (size_t)(j < nv ? j : 0), line = pair ? 2 * vec : vec / (size_t)dc->vpl, n = line / ((size_t)dc->q[0] * dc->q[1]);
             size_t lq = line % ((size_t)dc->q[0] * dc->q[1]), qd = lq / (size_t)dc->q[1], qh = lq % (size_t)dc->q[1];
-            int w0 = (int)(vec % (size_t)dc->vpl) * 16, len = dc->q[2] - w0 < 16 ? dc->q[2] - w0 : 16;
+            int w0 = pair ? 0 : (int)(vec % (size_t)dc->vpl) * 16, len = pair ? 16 : dc->q[2] - w0 < 16 ? dc->q[2] - w0 : 16;
             pv[j] = dc->xp + n * (size_t)dc->cin * dc->pvol + ((qd + (size_t)dc->lo[0]) * (size_t)dc->pd[1] + qh + (size_t)dc->lo[1]) * (size_t)dc->pd[2] +
                     (size_t)(w0 + dc->lo[2]);
             yv[j] = dc->y + n * (size_t)dc->cout * dc->q_vol + lq * (size_t)dc->q[2] + (size_t)w0;
@@ -3952,6 +3956,20 @@ static void sf__dconv_small_task(void *arg, int task)
                 __m512 a42 = acc[4][2], a43 = acc[4][3], a50 = acc[5][0], a51 = acc[5][1], a52 = acc[5][2], a53 = acc[5][3];
                 const float *p0 = pv[0], *p1 = pv[1], *p2 = pv[2], *p3 = pv[3], *p4 = pv[4], *p5 = pv[5];
                 __mmask16 m0 = mk[0], m1 = mk[1], m2 = mk[2], m3 = mk[3], m4 = mk[4], m5 = mk[5];
+                if (pair) {
+                    __mmask16 h0 = (__mmask16)(m0 & 0x00FF), h1 = (__mmask16)(m1 & 0x00FF), h2 = (__mmask16)(m2 & 0x00FF);
+                    __mmask16 h3 = (__mmask16)(m3 & 0x00FF), h4 = (__mmask16)(m4 & 0x00FF), h5 = (__mmask16)(m5 & 0x00FF);
+                    for (k = kb; k < k1; k++) {
+                        const float *wk = wt + (size_t)k * 4;
+                        __m512 w0 = _mm512_set1_ps(wk[0]), w1 = _mm512_set1_ps(wk[1]), w2 = _mm512_set1_ps(wk[2]), w3 = _mm512_set1_ps(wk[3]);
+                        int sh = dc->shift[k];
+#define SF__STEP(j) { __m512 xv = _mm512_mask_loadu_ps(_mm512_maskz_loadu_ps(h##j, p##j + sh), (__mmask16)(m##j & 0xFF00), p##j + sh + pd2); \
+                      a##j##0 = _mm512_fmadd_ps(xv, w0, a##j##0); a##j##1 = _mm512_fmadd_ps(xv, w1, a##j##1);                               \
+                      a##j##2 = _mm512_fmadd_ps(xv, w2, a##j##2); a##j##3 = _mm512_fmadd_ps(xv, w3, a##j##3); }
+                        SF__SMALL_ROWS(SF__STEP)
+#undef SF__STEP
+                    }
+                } else
                 for (k = kb; k < k1; k++) {
                     const float *wk = wt + (size_t)k * 4;
                     __m512 w0 = _mm512_set1_ps(wk[0]), w1 = _mm512_set1_ps(wk[1]), w2 = _mm512_set1_ps(wk[2]), w3 = _mm512_set1_ps(wk[3]);
@@ -4067,6 +4085,7 @@ static void sf__dconv_dw_small_task(void *arg, int task)
     int n_rg = (dc->rows + SF__SMALL_V - 1) / SF__SMALL_V, nc = dc->cout;
     int g0 = (int)((long long)n_rg * task / dc->n_tasks), g1 = (int)((long long)n_rg * (task + 1) / dc->n_tasks), g, j, c;
     size_t n_lines = (size_t)dc->n * dc->q[0] * dc->q[1], line, n, qd, qh;
+    int paired = dc->q[2] == 8 && (dc->q[1] & 1) == 0;
     for (g = g0; g < g1; g++) {
         __m512 acc[SF__SMALL_V][4];
         int nr = dc->rows - g * SF__SMALL_V < SF__SMALL_V ? dc->rows - g * SF__SMALL_V : SF__SMALL_V;
@@ -4077,7 +4096,29 @@ static void sf__dconv_dw_small_task(void *arg, int task)
         r0 = rp[0]; r1 = rp[1]; r2 = rp[2]; r3 = rp[3]; r4 = rp[4]; r5 = rp[5];
         a00 = a01 = a02 = a03 = a10 = a11 = a12 = a13 = a20 = a21 = a22 = a23 = _mm512_setzero_ps();
         a30 = a31 = a32 = a33 = a40 = a41 = a42 = a43 = a50 = a51 = a52 = a53 = _mm512_setzero_ps();
-        for (line = 0, n = 0, qd = 0, qh = 0; line < n_lines; line++) {
+        if (paired) {
+            /* lines of 8 (an upconvolution's classes at 16^3 outputs, a conv at 8^3): lines h
+               and h + 1 share each vector, lanes 8-15 taking the second (half the multiply-adds);
+               in the compact dy they are 16 adjacent values */
+            size_t pd2 = (size_t)dc->pd[2] - 8;
+            for (line = 0, n = 0, qd = 0, qh = 0; line < n_lines; line += 2) {
+                size_t lq = qd * (size_t)dc->q[1] + qh;
+                size_t xo = n * (size_t)dc->cin * dc->pvol + ((qd + (size_t)dc->lo[0]) * (size_t)dc->pd[1] + qh + (size_t)dc->lo[1]) * (size_t)dc->pd[2] +
+                            (size_t)dc->lo[2];
+                const float *gl = dc->g + n * (size_t)dc->cout * dc->q_vol + lq * 8;
+                __m512 d0 = _mm512_loadu_ps(gl), d1 = nc > 1 ? _mm512_loadu_ps(gl + dc->q_vol) : _mm512_setzero_ps();
+                __m512 d2 = nc > 2 ? _mm512_loadu_ps(gl + 2 * dc->q_vol) : _mm512_setzero_ps();
+                __m512 d3 = nc > 3 ? _mm512_loadu_ps(gl + 3 * dc->q_vol) : _mm512_setzero_ps();
+                qh += 2;
+                if (qh == (size_t)dc->q[1]) { qh = 0; if (++qd == (size_t)dc->q[0]) { qd = 0; n++; } }
+#define SF__STEP(j) { __m512 xv = _mm512_mask_loadu_ps(_mm512_maskz_loadu_ps(0x00FF, r##j + xo), 0xFF00, r##j + xo + pd2); \
+                      a##j##0 = _mm512_fmadd_ps(xv, d0, a##j##0); a##j##1 = _mm512_fmadd_ps(xv, d1, a##j##1);             \
+                      a##j##2 = _mm512_fmadd_ps(xv, d2, a##j##2); a##j##3 = _mm512_fmadd_ps(xv, d3, a##j##3); }
+                SF__SMALL_ROWS(SF__STEP)
+#undef SF__STEP
+            }
+        }
+        for (line = paired ? n_lines : 0, n = 0, qd = 0, qh = 0; line < n_lines; line++) {
             /* (n, qd, qh) of the line by counting: a division per line cost more than its vector */
             size_t lq = qd * (size_t)dc->q[1] + qh;
             size_t xo = n * (size_t)dc->cin * dc->pvol + ((qd + (size_t)dc->lo[0]) * (size_t)dc->pd[1] + qh + (size_t)dc->lo[1]) * (size_t)dc->pd[2] +
@@ -5191,6 +5232,8 @@ static __m512 sf__v_sums(const __m512 *v, int n)
 #define SF__GB_DECL(v) __m512 a0##v = _mm512_setzero_ps(), a1##v = a0##v, a2##v = a0##v;
 #define SF__GB_FMA(v) { __m512 xv = _mm512_maskz_loadu_ps(mk[v], xj + 16 * (v)); a0##v = _mm512_fmadd_ps(q0, xv, a0##v); \
                         a1##v = _mm512_fmadd_ps(q1, xv, a1##v); a2##v = _mm512_fmadd_ps(q2, xv, a2##v); }
+#define SF__GB_FMA_FULL(v) { __m512 xv = _mm512_loadu_ps(xj + 16 * (v)); SF__KEEP(xv); a0##v = _mm512_fmadd_ps(q0, xv, a0##v); \
+                             a1##v = _mm512_fmadd_ps(q1, xv, a1##v); a2##v = _mm512_fmadd_ps(q2, xv, a2##v); }
 #define SF__GB_STORE(v) { _mm512_mask_storeu_ps(si + 16 * (v), mk[v], a0##v);                                  \
                           if (hb > 1) _mm512_mask_storeu_ps(si + (size_t)F->in + 16 * (v), mk[v], a1##v);     \
                           if (hb > 2) _mm512_mask_storeu_ps(si + 2 * (size_t)F->in + 16 * (v), mk[v], a2##v); }
@@ -5206,7 +5249,7 @@ static void name(const sf__feast *F, int i, float inv, int m0, int c0, int nc)  
         const float *xj = F->x + (size_t)F->src[e] * F->in + c0, *qe = F->q + (size_t)e * F->heads + m0;     \
         __m512 q0 = _mm512_set1_ps(qe[0] * inv), q1 = _mm512_set1_ps(hb > 1 ? qe[1] * inv : 0.0f);           \
         __m512 q2 = _mm512_set1_ps(hb > 2 ? qe[2] * inv : 0.0f);                                              \
-        REP(SF__GB_FMA)                                                                                       \
+        if (nc == 16 * NV) { REP(SF__GB_FMA_FULL) } else { REP(SF__GB_FMA) }   /* masked loads cost more */  \
     }                                                                                                         \
     REP(SF__GB_STORE)                                                                                         \
 }

@@ -123,6 +123,7 @@ static void test_conv3d_brute_force(void)
     conv_case(1, 5, 128, 6, 5, 7, 5, 0);
     conv_case(2, 1, 10, 3, 4, 32, 5, 1);  /* one input channel on lines of 16s: the line kernel, 3 groups of channels */
     conv_case(1, 1, 64, 4, 3, 16, 3, 1);
+    conv_case(2, 5, 3, 3, 6, 8, 5, 1);    /* lines of 8, an even count: dW takes two lines a vector */
 }
 
 /* The same bits at 1 and 2 threads (the split never changes a sum's order). */
@@ -216,6 +217,7 @@ static void test_upconv_equals_unpool_conv(void)
     upconv_case(2, 4, 6, 6, 6, 6, 5);
     upconv_case(1, 3, 64, 3, 4, 3, 5);    /* 6 x 64 tiles */
     upconv_case(1, 2, 64, 2, 3, 2, 1);    /* k = 1: the classes without taps output the bias */
+    upconv_case(2, 4, 3, 3, 4, 8, 5);     /* class lines of 8: dW two lines a vector */
 }
 
 /* Against a brute-force pool with the same rule (first maximum in (d, h, w) order wins, NaN wins):
