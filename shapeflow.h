@@ -2510,9 +2510,7 @@ static void sf__gemm_compute(void *arg, int task)
    streaming them once with dot products and axpys beats packing. Tasks own disjoint parts of
    C and sum over k in order, so the results do not depend on the thread count either. */
 #define SF__THIN 8
-#ifndef SF__AX_ROWS
 #define SF__AX_ROWS 16     /* rows of B per block of the few-row product (C += A B) */
-#endif
 typedef struct sf__thin_job {
     int trans_a, trans_b, m, n, k, lda, ldb, ldc, n_tasks;
     const float *a, *b;          /* a: op(A) as m contiguous rows of k when gathered */
@@ -2548,8 +2546,8 @@ static void sf__thin_update(float *c, float alpha, const float *a, size_t as, co
    of W feeds only 8 multiply-adds, so these are about streaming W through as fast as DRAM
    gives it). With one row of W per pass and 8 loads of A per vector of W, the three products
    of the F1-16 FC layers ran at 7-12 GB/s; these kernels keep more sums in registers, load
-   each vector once (SF__KEEP), and write a large C with streaming stores. Software prefetching
-   of the rows to come measured slower here, with the loads already in flight. */
+   each vector once (SF__KEEP), and write a large C with streaming stores. Prefetching the rows
+   to come helps the C += A B form only (in the dot form it measured slower). */
 
 /* o[r][i] = sf__dot(a[i], b + r ldb, n) for six rows of B and four rows of A, bit for bit:
    each vector loaded feeds four or six FMAs (24 sums in registers). SF__KEEP pins every loaded
@@ -2644,9 +2642,10 @@ static void sf__thin_rows3(const sf__thin_job *g, const float *b, size_t ldb, in
    of B, in order of t: the chain of sf__axpy per element, with the 8 x 48 block of C in
    registers for all kn rows (the per-row axpys read and wrote C from L2 for every 4 rows of B,
    and ran at 12 GB/s of B). LOAD is an unmasked load for whole blocks and a masked one
-   (m0..m2) for the last; rows from m on are computed from zero coefficients and not stored. */
+   (m0..m2) for the last; rows from m on are computed from zero coefficients and not stored.
+   pf (when not 0): the offset of the rows to prefetch into L2, three lines per row of B read. */
 static void sf__axpy8x48(float *c, size_t ldc, int m, const float (*co)[8], int kn, const float *b, size_t ldb,
-                         __mmask16 m0, __mmask16 m1, __mmask16 m2)
+                         __mmask16 m0, __mmask16 m1, __mmask16 m2, size_t pf)
 {
     __m512 z = _mm512_setzero_ps();
     __m512 c00 = z, c01 = z, c02 = z, c10 = z, c11 = z, c12 = z, c20 = z, c21 = z, c22 = z, c30 = z, c31 = z, c32 = z;
@@ -2665,6 +2664,8 @@ static void sf__axpy8x48(float *c, size_t ldc, int m, const float (*co)[8], int 
     for (t = 0; t < kn; t++) {                                                                                        \
         const float *bt = b + (size_t)t * ldb;                                                                        \
         __m512 b0 = LOAD0(bt), b1 = LOAD1(bt + 16), b2 = LOAD2(bt + 32);                                              \
+        if (pf) { const char *pt = (const char *)(bt + pf);                                                           \
+                  _mm_prefetch(pt, _MM_HINT_T1); _mm_prefetch(pt + 64, _MM_HINT_T1); _mm_prefetch(pt + 128, _MM_HINT_T1); } \
         SF__KEEP(b0); SF__KEEP(b1); SF__KEEP(b2);                                                                     \
         SF__AX8_FMA(0) SF__AX8_FMA(1) SF__AX8_FMA(2) SF__AX8_FMA(3) SF__AX8_FMA(4) SF__AX8_FMA(5) SF__AX8_FMA(6)      \
         SF__AX8_FMA(7)                                                                                                \
@@ -2738,8 +2739,11 @@ static void sf__thin_task(void *arg, int task)
                 for (i = 0; i < 8; i++) co[t][i] = i < g->m ? g->alpha * g->a[(size_t)i * g->k + kk + t] : 0.0f;
             for (j = j0; j < j1; j += 48) {
                 int w = j1 - j < 48 ? j1 - j : 48;
+                /* the same strip of the next block's rows goes to L2 meanwhile: 14 -> 18 GB/s of B
+                   at 8192 x 2048 (with 32 KB rows, 1536 x 8192, no change) */
                 sf__axpy8x48(g->c + j, (size_t)g->ldc, g->m, (const float (*)[8])co, kn, g->b + (size_t)kk * g->ldb + j, (size_t)g->ldb,
-                             sf__mask16(w), sf__mask16(w - 16), sf__mask16(w - 32));
+                             sf__mask16(w), sf__mask16(w - 16), sf__mask16(w - 32),
+                             kk + 2 * SF__AX_ROWS <= g->k && w == 48 ? (size_t)SF__AX_ROWS * g->ldb : 0);
             }
         }
 #else
@@ -5134,6 +5138,7 @@ typedef struct sf__feast {
     const float *x, *a, *c;      /* a = x u^T (N, M) */
     float *q;                    /* (slots, M): each slot's attention, kept for the backward */
     int blk0, blk_rows, blk_tasks; /* the block of nodes [blk0, blk0 + blk_rows), its tasks */
+    int stream_s;                /* s is kept whole for the backward: write it past the caches */
     float *s;                    /* (blk_rows, M*in): s_i,m = mean over slots of q_ij,m x_j */
     /* backward */
     const float *ds;             /* (blk_rows, M*in) */
@@ -5237,6 +5242,9 @@ static __m512 sf__v_sums(const __m512 *v, int n)
 #define SF__GB_STORE(v) { _mm512_mask_storeu_ps(si + 16 * (v), mk[v], a0##v);                                  \
                           if (hb > 1) _mm512_mask_storeu_ps(si + (size_t)F->in + 16 * (v), mk[v], a1##v);     \
                           if (hb > 2) _mm512_mask_storeu_ps(si + 2 * (size_t)F->in + 16 * (v), mk[v], a2##v); }
+#define SF__GB_STREAM(v) { _mm512_stream_ps(si + 16 * (v), a0##v);                                           \
+                           if (hb > 1) _mm512_stream_ps(si + (size_t)F->in + 16 * (v), a1##v);                \
+                           if (hb > 2) _mm512_stream_ps(si + 2 * (size_t)F->in + 16 * (v), a2##v); }
 #define SF__GB_FN(name, NV, REP)                                                                              \
 static void name(const sf__feast *F, int i, float inv, int m0, int c0, int nc)                               \
 {                                                                                                             \
@@ -5251,7 +5259,7 @@ static void name(const sf__feast *F, int i, float inv, int m0, int c0, int nc)  
         __m512 q2 = _mm512_set1_ps(hb > 2 ? qe[2] * inv : 0.0f);                                              \
         if (nc == 16 * NV) { REP(SF__GB_FMA_FULL) } else { REP(SF__GB_FMA) }   /* masked loads cost more */  \
     }                                                                                                         \
-    REP(SF__GB_STORE)                                                                                         \
+    if (F->stream_s && nc == 16 * NV) { REP(SF__GB_STREAM) } else { REP(SF__GB_STORE) }                       \
 }
 SF__GB_FN(sf__feast_gather4, 4, SF__REP4)
 SF__GB_FN(sf__feast_gather2, 2, SF__REP2)
@@ -5307,6 +5315,9 @@ static void sf__feast_forward_task(void *arg, int task)
             sf__axpy_heads(si, q, xj, F->heads, F->in);
         }
     }
+#if SF__AVX512
+    if (F->stream_s) _mm_sfence();   /* the streaming stores are weakly ordered: done before the task ends */
+#endif
 }
 
 #if SF__AVX512
@@ -5714,6 +5725,9 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     memset(&F, 0, sizeof F);
     F.n = n; F.in = in; F.out = out; F.heads = heads; F.mi = heads * in;
     F.eoff = eoff; F.src = src; F.x = x->data; F.a = a->data; F.c = c->data; F.s = s; F.q = q;
+    /* all of s (tens of MB at 13k nodes) is read again only by the backward's dW, long after:
+       streaming stores skip the read for ownership; rows on 64-byte boundaries need in % 16 == 0 */
+    F.stream_s = need && in % 16 == 0 && ((uintptr_t)s & 63) == 0 && (size_t)n * F.mi >= ((size_t)2 << 20);
     /* s block by block, each multiplied by W2 while in cache (one block of all nodes when
        the backward needs s) */
     for (F.blk0 = 0; F.blk0 < n; F.blk0 += rows) {
