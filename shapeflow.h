@@ -2739,11 +2739,13 @@ static void sf__thin_task(void *arg, int task)
                 for (i = 0; i < 8; i++) co[t][i] = i < g->m ? g->alpha * g->a[(size_t)i * g->k + kk + t] : 0.0f;
             for (j = j0; j < j1; j += 48) {
                 int w = j1 - j < 48 ? j1 - j : 48;
-                /* the same strip of the next block's rows goes to L2 meanwhile: 14 -> 18 GB/s of B
-                   at 8192 x 2048 (with 32 KB rows, 1536 x 8192, no change) */
+                /* prefetch into L2 meanwhile: the same strip of the next block's rows, or when a
+                   block's rows pass 256 KB (too far ahead to stay in L2) the strip 8 ahead in
+                   these rows; 14 -> 18 GB/s of B at 8192 x 2048 and 15 -> 18 at 1536 x 8192 */
+                size_t pf = (size_t)g->ldb * SF__AX_ROWS >= ((size_t)1 << 16) ? (j + 48 * 9 <= j1 ? (size_t)48 * 8 : 0)
+                            : kk + 2 * SF__AX_ROWS <= g->k && w == 48 ? (size_t)SF__AX_ROWS * g->ldb : 0;
                 sf__axpy8x48(g->c + j, (size_t)g->ldc, g->m, (const float (*)[8])co, kn, g->b + (size_t)kk * g->ldb + j, (size_t)g->ldb,
-                             sf__mask16(w), sf__mask16(w - 16), sf__mask16(w - 32),
-                             kk + 2 * SF__AX_ROWS <= g->k && w == 48 ? (size_t)SF__AX_ROWS * g->ldb : 0);
+                             sf__mask16(w), sf__mask16(w - 16), sf__mask16(w - 32), pf);
             }
         }
 #else
