@@ -4914,10 +4914,102 @@ static sf__bn_chan sf__bn_channel(const sf__bn_job *J, int c)
     return ch;
 }
 
+#if SF__AVX512
+/* (N, C) inputs (inner 1: an FC layer's features), 8 channels a step with the sums in double
+   as the scalar path keeps them: the same operations in the same order, so the same bits
+   (-std=c99 contracts nothing). The scalar path strode over a row per channel: 30 ns a value. */
+static int sf__bn_forward_rows(const sf__bn_job *J, int c0, int c1)
+{
+    int C = J->C, n = J->n, i, c, l;
+    const float *x = J->x->data;
+    __m512d vm = _mm512_set1_pd((double)n);
+    for (c = c0; c + 8 <= c1; c += 8) {
+        __m256 mean, istd, g = J->gamma ? _mm256_loadu_ps(J->gamma->data + c) : _mm256_set1_ps(1.0f);
+        __m256 b = J->beta ? _mm256_loadu_ps(J->beta->data + c) : _mm256_setzero_ps();
+        if (J->training) {
+            __m512d s = _mm512_setzero_pd(), ss = s, md;
+            float sv[8], mv[8];
+            for (i = 0; i < n; i++) s = _mm512_add_pd(s, _mm512_cvtps_pd(_mm256_loadu_ps(x + (size_t)i * C + c)));
+            mean = _mm512_cvtpd_ps(_mm512_div_pd(s, vm));
+            md = _mm512_cvtps_pd(mean);
+            for (i = 0; i < n; i++) {
+                __m512d d = _mm512_sub_pd(_mm512_cvtps_pd(_mm256_loadu_ps(x + (size_t)i * C + c)), md);
+                ss = _mm512_add_pd(ss, _mm512_mul_pd(d, d));
+            }
+            istd = _mm512_cvtpd_ps(_mm512_div_pd(_mm512_set1_pd(1.0), _mm512_sqrt_pd(_mm512_add_pd(_mm512_div_pd(ss, vm), _mm512_set1_pd((double)J->eps)))));
+            _mm256_storeu_ps(mv, mean);
+            _mm256_storeu_ps(sv, _mm512_cvtpd_ps(_mm512_div_pd(ss, _mm512_set1_pd((double)(n - 1)))));
+            for (l = 0; l < 8; l++) {
+                if (J->running_mean) J->running_mean->data[c + l] = (1.0f - J->momentum) * J->running_mean->data[c + l] + J->momentum * mv[l];
+                if (J->running_var) J->running_var->data[c + l] = (1.0f - J->momentum) * J->running_var->data[c + l] + J->momentum * sv[l];
+            }
+        } else {
+            __m512d var = _mm512_cvtps_pd(_mm256_loadu_ps(J->running_var->data + c));
+            mean = _mm256_loadu_ps(J->running_mean->data + c);
+            istd = _mm512_cvtpd_ps(_mm512_div_pd(_mm512_set1_pd(1.0), _mm512_sqrt_pd(_mm512_add_pd(var, _mm512_set1_pd((double)J->eps)))));
+        }
+        _mm256_storeu_ps(J->stat + c, mean);
+        _mm256_storeu_ps(J->stat + C + c, istd);
+        for (i = 0; i < n; i++) {
+            size_t off = (size_t)i * C + c;
+            __m256 h = _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(x + off), mean), istd);
+            __m256 z = _mm256_add_ps(_mm256_mul_ps(g, h), b);
+            if (J->act) z = _mm256_blendv_ps(_mm256_mul_ps(z, _mm256_set1_ps(J->slope)), z, _mm256_cmp_ps(z, _mm256_setzero_ps(), _CMP_GT_OQ));
+            _mm256_storeu_ps(J->xhat + off, h);
+            _mm256_storeu_ps(J->y->data + off, z);
+        }
+    }
+    return c;
+}
+
+static int sf__bn_backward_rows(const sf__bn_job *J, int c0, int c1)
+{
+    int C = J->C, n = J->n, i, c;
+    const float *dy = J->y->grad, *xh = J->xhat;
+    __m512d vm = _mm512_set1_pd((double)n);
+    __m256 slope = _mm256_set1_ps(J->slope), zero = _mm256_setzero_ps();
+    for (c = c0; c + 8 <= c1; c += 8) {
+        __m256 g = J->gamma ? _mm256_loadu_ps(J->gamma->data + c) : _mm256_set1_ps(1.0f);
+        __m256 b = J->beta ? _mm256_loadu_ps(J->beta->data + c) : _mm256_setzero_ps();
+        __m512d s0 = _mm512_setzero_pd(), s1 = s0;
+#define SF__BN_DZ(off, dz)                                                                                        \
+        { __m256 dyv = _mm256_loadu_ps(dy + (off)), hv = _mm256_loadu_ps(xh + (off));                                \
+          dz = dyv;                                                                                                 \
+          if (J->act) dz = _mm256_blendv_ps(_mm256_mul_ps(dyv, slope), dyv,                                         \
+                                            _mm256_cmp_ps(_mm256_add_ps(_mm256_mul_ps(g, hv), b), zero, _CMP_GT_OQ)); }
+        for (i = 0; i < n; i++) {
+            size_t off = (size_t)i * C + c;
+            __m256 dz;
+            SF__BN_DZ(off, dz)
+            s0 = _mm512_add_pd(s0, _mm512_cvtps_pd(dz));
+            s1 = _mm512_add_pd(s1, _mm512_mul_pd(_mm512_cvtps_pd(dz), _mm512_cvtps_pd(_mm256_loadu_ps(xh + off))));
+        }
+        if (J->gg) _mm256_storeu_ps(J->gg + c, _mm256_add_ps(_mm256_loadu_ps(J->gg + c), _mm512_cvtpd_ps(s1)));
+        if (J->gb) _mm256_storeu_ps(J->gb + c, _mm256_add_ps(_mm256_loadu_ps(J->gb + c), _mm512_cvtpd_ps(s0)));
+        if (J->gx) {
+            __m256 k = _mm256_mul_ps(g, _mm256_loadu_ps(J->stat + C + c));
+            __m256 mdy = J->training ? _mm512_cvtpd_ps(_mm512_div_pd(s0, vm)) : zero, mdyx = J->training ? _mm512_cvtpd_ps(_mm512_div_pd(s1, vm)) : zero;
+            for (i = 0; i < n; i++) {
+                size_t off = (size_t)i * C + c;
+                __m256 dz, t;
+                SF__BN_DZ(off, dz)
+                t = _mm256_sub_ps(_mm256_sub_ps(dz, mdy), _mm256_mul_ps(_mm256_loadu_ps(xh + off), mdyx));
+                _mm256_storeu_ps(J->gx + off, _mm256_add_ps(_mm256_loadu_ps(J->gx + off), _mm256_mul_ps(k, t)));
+            }
+        }
+#undef SF__BN_DZ
+    }
+    return c;
+}
+#endif
+
 static void sf__bn_forward_short(const sf__bn_job *J, int c0, int c1)
 {
     int C = J->C, n = J->n, i, c, cb;
     size_t inner = J->inner, m = (size_t)n * inner, v;
+#if SF__AVX512
+    if (inner == 1) c0 = sf__bn_forward_rows(J, c0, c1);
+#endif
     for (cb = c0; cb < c1; cb += SF__BN_CB) {
         int ce = cb + SF__BN_CB < c1 ? cb + SF__BN_CB : c1;
         double s[SF__BN_CB], ss[SF__BN_CB];
@@ -4968,6 +5060,9 @@ static void sf__bn_backward_short(const sf__bn_job *J, int c0, int c1)
     int C = J->C, n = J->n, i, c, cb;
     size_t inner = J->inner, m = (size_t)n * inner, v;
     const float *dy = J->y->grad, *xh = J->xhat;
+#if SF__AVX512
+    if (inner == 1) c0 = sf__bn_backward_rows(J, c0, c1);
+#endif
     for (cb = c0; cb < c1; cb += SF__BN_CB) {
         int ce = cb + SF__BN_CB < c1 ? cb + SF__BN_CB : c1;
         double s0[SF__BN_CB], s1[SF__BN_CB];
