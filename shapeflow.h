@@ -3909,6 +3909,13 @@ static void sf__dconv_task(void *arg, int task)
     acc[3][0] = a30; acc[3][1] = a31; acc[3][2] = a32; acc[3][3] = a33; acc[4][0] = a40; acc[4][1] = a41; \
     acc[4][2] = a42; acc[4][3] = a43; acc[5][0] = a50; acc[5][1] = a51; acc[5][2] = a52; acc[5][3] = a53;
 
+/* Two lines of 8 in one vector: lanes 0-7 from p, lanes 8-15 from p + second (the line kernels'
+   form for grids whose lines are 8 long); mk, when not full, clears whole vectors. */
+static __m512 sf__load_line_pair(const float *p, size_t second, __mmask16 mk)
+{
+    return _mm512_mask_loadu_ps(_mm512_maskz_loadu_ps((__mmask16)(mk & 0x00FF), p), (__mmask16)(mk & 0xFF00), p + second);
+}
+
 /* forward along the grid's lines: 6 vectors of 16 voxels x 4 output channels per step, the
    channels in groups of 4. For at most 4 output channels (a 64-wide tile would be mostly
    padding) and for few rows (one input channel: the tile kernel's scatter of its 6 x 64
@@ -3963,13 +3970,11 @@ static void sf__dconv_small_task(void *arg, int task)
                 const float *p0 = pv[0], *p1 = pv[1], *p2 = pv[2], *p3 = pv[3], *p4 = pv[4], *p5 = pv[5];
                 __mmask16 m0 = mk[0], m1 = mk[1], m2 = mk[2], m3 = mk[3], m4 = mk[4], m5 = mk[5];
                 if (pair) {
-                    __mmask16 h0 = (__mmask16)(m0 & 0x00FF), h1 = (__mmask16)(m1 & 0x00FF), h2 = (__mmask16)(m2 & 0x00FF);
-                    __mmask16 h3 = (__mmask16)(m3 & 0x00FF), h4 = (__mmask16)(m4 & 0x00FF), h5 = (__mmask16)(m5 & 0x00FF);
                     for (k = kb; k < k1; k++) {
                         const float *wk = wt + (size_t)k * 4;
                         __m512 w0 = _mm512_set1_ps(wk[0]), w1 = _mm512_set1_ps(wk[1]), w2 = _mm512_set1_ps(wk[2]), w3 = _mm512_set1_ps(wk[3]);
                         int sh = dc->shift[k];
-#define SF__STEP(j) { __m512 xv = _mm512_mask_loadu_ps(_mm512_maskz_loadu_ps(h##j, p##j + sh), (__mmask16)(m##j & 0xFF00), p##j + sh + pd2); \
+#define SF__STEP(j) { __m512 xv = sf__load_line_pair(p##j + sh, pd2, m##j);                                              \
                       a##j##0 = _mm512_fmadd_ps(xv, w0, a##j##0); a##j##1 = _mm512_fmadd_ps(xv, w1, a##j##1);                               \
                       a##j##2 = _mm512_fmadd_ps(xv, w2, a##j##2); a##j##3 = _mm512_fmadd_ps(xv, w3, a##j##3); }
                         SF__SMALL_ROWS(SF__STEP)
@@ -4117,7 +4122,7 @@ static void sf__dconv_dw_small_task(void *arg, int task)
                 __m512 d3 = nc > 3 ? _mm512_loadu_ps(gl + 3 * dc->q_vol) : _mm512_setzero_ps();
                 qh += 2;
                 if (qh == (size_t)dc->q[1]) { qh = 0; if (++qd == (size_t)dc->q[0]) { qd = 0; n++; } }
-#define SF__STEP(j) { __m512 xv = _mm512_mask_loadu_ps(_mm512_maskz_loadu_ps(0x00FF, r##j + xo), 0xFF00, r##j + xo + pd2); \
+#define SF__STEP(j) { __m512 xv = sf__load_line_pair(r##j + xo, pd2, (__mmask16)0xFFFF);                        \
                       a##j##0 = _mm512_fmadd_ps(xv, d0, a##j##0); a##j##1 = _mm512_fmadd_ps(xv, d1, a##j##1);             \
                       a##j##2 = _mm512_fmadd_ps(xv, d2, a##j##2); a##j##3 = _mm512_fmadd_ps(xv, d3, a##j##3); }
                 SF__SMALL_ROWS(SF__STEP)
@@ -4917,7 +4922,7 @@ static sf__bn_chan sf__bn_channel(const sf__bn_job *J, int c)
 #if SF__AVX512
 /* (N, C) inputs (inner 1: an FC layer's features), 8 channels a step with the sums in double
    as the scalar path keeps them: the same operations in the same order, so the same bits
-   (-std=c99 contracts nothing). The scalar path strode over a row per channel: 30 ns a value. */
+   (-std=c99 contracts nothing). The scalar path took 15-20 ns a value at (8, 8192). */
 static int sf__bn_forward_rows(const sf__bn_job *J, int c0, int c1)
 {
     int C = J->C, n = J->n, i, c, l;
@@ -5426,8 +5431,6 @@ static void sf__feast_forward_task(void *arg, int task)
 #define SF__REP8(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7)
 #define SF__VB_ZERO(u) __m512 r##u = _mm512_setzero_ps();
 #define SF__VB_LOADGX(u) __m512 r##u = _mm512_maskz_loadu_ps(mk[u], gx + 16 * (u));
-#define SF__VB_FMA(u) r##u = _mm512_fmadd_ps(qb, SF__VB_LOAD(d + 16 * (u), u), r##u);
-#define SF__VB_ADD(u) r##u = _mm512_add_ps(r##u, SF__VB_LOAD(d + 16 * (u), u));
 #define SF__VB_STORE(u) _mm512_mask_storeu_ps(dst + 16 * (u), mk[u], r##u);
 #define SF__VB_FN(vname, gname, NV, REP)                                                                     \
 static void vname(float *dst, const float *ds, const float *qs, int heads, int in, int nc)                   \
@@ -5474,8 +5477,6 @@ SF__VB_FN(sf__feast_v1, sf__feast_gx1, 1, SF__REP1)
 #undef SF__VB_FN
 #undef SF__VB_ZERO
 #undef SF__VB_LOADGX
-#undef SF__VB_FMA
-#undef SF__VB_ADD
 #undef SF__VB_STORE
 #undef SF__VB_FMA_FULL
 #undef SF__VB_FMA_MASK
