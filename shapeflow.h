@@ -2345,12 +2345,19 @@ static void sf__gemm_kernel_rows(int kc, const float *a, size_t lda, const float
 
 #if SF__AVX512
 /* The same for op(A) = A^T read in place: row i's value at step k is a[k * lda + i], so the
-   tile's 14 values of a step are contiguous and A needs no packing. */
+   tile's 14 values of a step are contiguous and A needs no packing. Each step is a row of A
+   of its own: with rows KBs apart (FeaStConv's s^T dy, 4.6 KB) the hardware prefetchers, which
+   stop at page boundaries, miss them, so the lines 32 steps ahead are prefetched (the dW
+   product at 128-128 went from 23 to 20.5 ms). The address is formed as an integer: it may lie
+   past the end of A, and a prefetch never faults. */
+#define SF__PF_COLS(p) _mm_prefetch((const char *)(p), _MM_HINT_T0)
 static void sf__gemm_kernel_cols(int kc, const float *a, size_t lda, const float *b, const sf__tile_out *o)
 {
+    uintptr_t ahead = (uintptr_t)(32 * lda * sizeof(float));
     int k;
-    SF__K_TILE(SF__AT_PACKED, a += lda, SF__K_OUT)
+    SF__K_TILE(SF__AT_PACKED, { SF__PF_COLS((uintptr_t)a + ahead); SF__PF_COLS((uintptr_t)(a + 13) + ahead); a += lda; }, SF__K_OUT)
 }
+#undef SF__PF_COLS
 #endif
 
 /* the tile sum over kc of a[k][0..MR) (outer) b[k][0..NR), written out through o */
@@ -5230,7 +5237,6 @@ SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_ten
 static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_weights); /* geodesics section */
 
 #define SF__FEAST_MAX_HEADS 64
-#define SF__FEAST_CHUNKS 64      /* fixed split over nodes: results independent of threads */
 #define SF__FEAST_BLOCK 1024     /* s and ds are formed for this many nodes at a time */
 #define SF__FEAST_TASK_ROWS 128  /* a task's share of a block (SF__FEAST_BLOCK is a multiple) */
 
@@ -5244,11 +5250,27 @@ typedef struct sf__feast {
     float *s;                    /* (blk_rows, M*in): s_i,m = mean over slots of q_ij,m x_j */
     /* backward */
     const float *ds;             /* (blk_rows, M*in) */
-    float *da, *dl, *v, *dc_part, *gx;   /* dl (slots, M); v (slots, in): a slot's share of dx */
-    const int32_t *toff, *teid;  /* transposed: the slots whose source is j */
+    float *da, *dl, *v, *dc_part, *gx;   /* dl (slots, M); v (block's slots, in): a slot's share of dx */
+    const int32_t *toff, *teid;  /* transposed: the slots whose source is j, in increasing order */
+    int eb0, eb1;                /* the block's slots [eb0, eb1) */
+    const int32_t *bsrc;         /* the sources of the block's slots (bsrc_n of them, each once) */
+    int bsrc_n, src_tasks;
+    int32_t *cur;                /* per source: its first slot in teid not yet summed */
 } sf__feast;
 
 #if SF__AVX512
+/* Prefetches the inputs x_j of node i's slots: the rows are scattered over x (MBs at 64
+   channels and more), and the gathers stalled on them; one node ahead covers the latency. */
+static void sf__feast_prefetch_x(const sf__feast *F, int i)
+{
+    int e, k;
+    if (i >= F->n) return;
+    for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
+        const char *xj = (const char *)(F->x + (size_t)F->src[e] * F->in);
+        for (k = 0; k < F->in * (int)sizeof(float); k += 64) _mm_prefetch(xj + k, _MM_HINT_T0);
+    }
+}
+
 /* q = softmax(a_j - a_i + c) for up to 16 heads in one vector (zero beyond the heads) */
 static __m512 sf__feast_attention_v(const sf__feast *F, int i, int j)
 {
@@ -5400,6 +5422,7 @@ static void sf__feast_forward_task(void *arg, int task)
             for (m = 0; m < F->heads; m++) _mm512_mask_storeu_ps(si + (size_t)m * F->in, mk, acc[m]);
             continue;
         }
+        sf__feast_prefetch_x(F, i + 1);
         for (m = 0; m < F->heads; m += 3)
             for (k = 0; k < F->in; k += 64) {
                 int nc = F->in - k < 64 ? F->in - k : 64;
@@ -5450,7 +5473,7 @@ static void vname(float *dst, const float *ds, const float *qs, int heads, int i
     }                                                                                                       \
     REP(SF__VB_STORE)                                                                                       \
 }                                                                                                           \
-static void gname(float *gx, const float *v, const int32_t *teid, int k0, int k1, int in, int nc)          \
+static void gname(float *gx, const float *v, const int32_t *teid, int base, int k0, int k1, int in, int nc) \
 {                                                                                                           \
     __mmask16 mk[NV];                                                                                       \
     float *dst = gx;                                                                                        \
@@ -5459,9 +5482,9 @@ static void gname(float *gx, const float *v, const int32_t *teid, int k0, int k1
     {                                                                                                       \
         REP(SF__VB_LOADGX)                                                                                  \
         if (nc >= 16 * NV) {                                                                                \
-            for (k = k0; k < k1; k++) { const float *d = v + (size_t)teid[k] * in; REP(SF__VB_ADD_FULL) }   \
+            for (k = k0; k < k1; k++) { const float *d = v + (size_t)(teid[k] - base) * in; REP(SF__VB_ADD_FULL) } \
         } else {                                                                                            \
-            for (k = k0; k < k1; k++) { const float *d = v + (size_t)teid[k] * in; REP(SF__VB_ADD_MASK) }   \
+            for (k = k0; k < k1; k++) { const float *d = v + (size_t)(teid[k] - base) * in; REP(SF__VB_ADD_MASK) } \
         }                                                                                                   \
         REP(SF__VB_STORE)                                                                                   \
     }                                                                                                       \
@@ -5497,15 +5520,15 @@ static void sf__feast_v_row(float *ve, const float *ds, const float *qs, int hea
     }
 }
 
-static void sf__feast_gx_row(float *gx, const float *v, const int32_t *teid, int k0, int k1, int in)
+static void sf__feast_gx_row(float *gx, const float *v, const int32_t *teid, int base, int k0, int k1, int in)
 {
     int k;
     for (k = 0; k < in; k += 128) {
         int nc = in - k;
-        if (nc > 64) sf__feast_gx8(gx + k, v + k, teid, k0, k1, in, nc);
-        else if (nc > 32) sf__feast_gx4(gx + k, v + k, teid, k0, k1, in, nc);
-        else if (nc > 16) sf__feast_gx2(gx + k, v + k, teid, k0, k1, in, nc);
-        else sf__feast_gx1(gx + k, v + k, teid, k0, k1, in, nc);
+        if (nc > 64) sf__feast_gx8(gx + k, v + k, teid, base, k0, k1, in, nc);
+        else if (nc > 32) sf__feast_gx4(gx + k, v + k, teid, base, k0, k1, in, nc);
+        else if (nc > 16) sf__feast_gx2(gx + k, v + k, teid, base, k0, k1, in, nc);
+        else sf__feast_gx1(gx + k, v + k, teid, base, k0, k1, in, nc);
     }
 }
 
@@ -5574,7 +5597,7 @@ static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
             dlsum = _mm512_add_ps(dlsum, dlv);
             if (F->gx) {
                 _mm512_storeu_ps(qs, _mm512_mul_ps(qv, vinv));
-                sf__feast_v_row(F->v + (size_t)(e + s) * in, dsi, qs, heads, in);
+                sf__feast_v_row(F->v + (size_t)(e + s - F->eb0) * in, dsi, qs, heads, in);
             }
         }
     }
@@ -5596,7 +5619,9 @@ static void sf__feast_backward_dst(void *arg, int task)
         const __mmask16 mh = (__mmask16)((1u << F->heads) - 1);
         __m512 dcv = _mm512_setzero_ps();
         for (i = i0; i < i1; i++) {
-            __m512 dl = sf__feast_backward_wide(F, i);
+            __m512 dl;
+            sf__feast_prefetch_x(F, i + 1);
+            dl = sf__feast_backward_wide(F, i);
             float *dai = F->da + (size_t)i * F->heads;
             _mm512_mask_storeu_ps(dai, mh, _mm512_sub_ps(_mm512_maskz_loadu_ps(mh, dai), dl));
             dcv = _mm512_add_ps(dcv, dl);
@@ -5628,7 +5653,7 @@ static void sf__feast_backward_dst(void *arg, int task)
                     __m512 qs = _mm512_mul_ps(qv, vinv), v = _mm512_setzero_ps();
                     for (m = 0; m < F->heads; m++)
                         v = _mm512_fmadd_ps(_mm512_mask_permutexvar_ps(qs, all, _mm512_set1_epi32(m), qs), dsr[m], v);
-                    _mm512_mask_storeu_ps(F->v + (size_t)e * F->in, mk, v);
+                    _mm512_mask_storeu_ps(F->v + (size_t)(e - F->eb0) * F->in, mk, v);
                 }
             }
             _mm512_mask_storeu_ps(F->da + (size_t)i * F->heads, mh, _mm512_add_ps(dav, _mm512_maskz_loadu_ps(mh, F->da + (size_t)i * F->heads)));
@@ -5655,7 +5680,7 @@ static void sf__feast_backward_dst(void *arg, int task)
                 dc[m] += dl[m];
             }
             if (F->gx) {
-                float *v = F->v + (size_t)e * F->in;
+                float *v = F->v + (size_t)(e - F->eb0) * F->in;
                 for (k = 0; k < F->in; k++) v[k] = 0.0f;
                 for (m = 0; m < F->heads; m++) sf__axpy(v, q[m] * inv, dsi + (size_t)m * F->in, F->in);
             }
@@ -5663,44 +5688,37 @@ static void sf__feast_backward_dst(void *arg, int task)
     }
 }
 
-/* Backward pass B, per source j: sums over the slots j sends to (fixed order: deterministic). */
+/* Backward pass B, after pass A of a block: for each source j of the block's slots, da_j and
+   dx_j gain the sums over its slots in the block. Its slots of all blocks are one run of teid
+   in increasing order, so a cursor per source finds the run of this block; every source sums
+   its slots in the same order for any split into tasks (deterministic). v exists for one block
+   of slots only: written and read back from the cache (all of it is 46 MB at 128-128, and
+   writing it to DRAM took a third of pass A). */
 static void sf__feast_backward_src(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
-    int j0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), j1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), j;
-#if SF__AVX512
-    if (F->heads <= 16 && F->in <= 16) {
-        const __mmask16 mh = (__mmask16)((1u << F->heads) - 1), mk = (__mmask16)((1u << F->in) - 1);
-        for (j = j0; j < j1; j++) {
-            __m512 dav = _mm512_setzero_ps(), gv = _mm512_setzero_ps();
-            float *daj = F->da + (size_t)j * F->heads;
-            int k;
-            for (k = F->toff[j]; k < F->toff[j + 1]; k++) {
-                dav = _mm512_add_ps(dav, _mm512_maskz_loadu_ps(mh, F->dl + (size_t)F->teid[k] * F->heads));
-                if (F->gx) gv = _mm512_add_ps(gv, _mm512_maskz_loadu_ps(mk, F->v + (size_t)F->teid[k] * F->in));
-            }
-            _mm512_mask_storeu_ps(daj, mh, _mm512_add_ps(dav, _mm512_maskz_loadu_ps(mh, daj)));
-            if (F->gx) {
-                float *gxj = F->gx + (size_t)j * F->in;
-                _mm512_mask_storeu_ps(gxj, mk, _mm512_add_ps(gv, _mm512_maskz_loadu_ps(mk, gxj)));
-            }
-        }
-        return;
-    }
-#endif
-    for (j = j0; j < j1; j++) {
+    int b0 = (int)((long long)F->bsrc_n * task / F->src_tasks), b1 = (int)((long long)F->bsrc_n * (task + 1) / F->src_tasks), bi;
+    for (bi = b0; bi < b1; bi++) {
+        int j = F->bsrc[bi], k0 = F->cur[j], k1 = k0, k, m;
         float *daj = F->da + (size_t)j * F->heads, *gxj = F->gx ? F->gx + (size_t)j * F->in : NULL;
-        int k, m;
-        for (k = F->toff[j]; k < F->toff[j + 1]; k++) {
+        while (k1 < F->toff[j + 1] && F->teid[k1] < F->eb1) k1++;
+        F->cur[j] = k1;
+#if SF__AVX512
+        if (F->heads <= 16) {
+            const __mmask16 mh = (__mmask16)((1u << F->heads) - 1);
+            __m512 dav = _mm512_setzero_ps();
+            for (k = k0; k < k1; k++) dav = _mm512_add_ps(dav, _mm512_maskz_loadu_ps(mh, F->dl + (size_t)F->teid[k] * F->heads));
+            _mm512_mask_storeu_ps(daj, mh, _mm512_add_ps(dav, _mm512_maskz_loadu_ps(mh, daj)));
+            if (gxj) sf__feast_gx_row(gxj, F->v, F->teid, F->eb0, k0, k1, F->in);
+            continue;
+        }
+#endif
+        for (k = k0; k < k1; k++) {
             const float *dl = F->dl + (size_t)F->teid[k] * F->heads;
             for (m = 0; m < F->heads; m++) daj[m] += dl[m];
         }
-        if (!gxj) continue;
-#if SF__AVX512
-        sf__feast_gx_row(gxj, F->v, F->teid, F->toff[j], F->toff[j + 1], F->in);
-#else
-        for (k = F->toff[j]; k < F->toff[j + 1]; k++) sf__axpy(gxj, 1.0f, F->v + (size_t)F->teid[k] * F->in, F->in);
-#endif
+        if (gxj)
+            for (k = k0; k < k1; k++) sf__axpy(gxj, 1.0f, F->v + (size_t)(F->teid[k] - F->eb0) * F->in, F->in);
     }
 }
 
@@ -5710,9 +5728,9 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     sf_tensor **extra = (sf_tensor **)nd->aux;
     sf_tensor *c = extra[0], *b = extra[1];
     sf__feast F = *(const sf__feast *)(extra + 2);
-    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, n_tasks, blk;
+    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, n_tasks, blk, max_slots = 0;
     float *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b), *ds, *dw2 = NULL, *wt, *dc_all;
-    int32_t *fill, *toff, *teid;
+    int32_t *fill, *toff, *teid, *bsrc, *cur;
     sf_result r = SF_OK;
     F.gx = sf__grad(t, x);
     n_blocks = (n + SF__FEAST_BLOCK - 1) / SF__FEAST_BLOCK;
@@ -5720,15 +5738,21 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     wt = (float *)sf__talloc(t, (size_t)F.out * F.mi + 1, sizeof(float));
     F.da = (float *)sf__talloc(t, (size_t)n * F.heads + 1, sizeof(float));
     F.dl = (float *)sf__talloc(t, (size_t)e_total * F.heads + 1, sizeof(float));
-    F.v = F.gx ? (float *)sf__talloc(t, (size_t)e_total * F.in + 1, sizeof(float)) : NULL;
+    for (blk = 0; blk < n_blocks; blk++) {
+        int i0 = blk * SF__FEAST_BLOCK, i1 = n - i0 < SF__FEAST_BLOCK ? n : i0 + SF__FEAST_BLOCK;
+        if (F.eoff[i1] - F.eoff[i0] > max_slots) max_slots = F.eoff[i1] - F.eoff[i0];
+    }
+    F.v = F.gx ? (float *)sf__talloc(t, (size_t)max_slots * F.in + 1, sizeof(float)) : NULL;
     n_tasks = (n + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;   /* over all blocks */
     dc_all = (float *)sf__talloc(t, (size_t)n_tasks * F.heads + 1, sizeof(float));
     fill = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     toff = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     teid = (int32_t *)sf__talloc(t, (size_t)e_total + 1, sizeof(int32_t));
+    bsrc = (int32_t *)sf__talloc(t, (size_t)max_slots + 1, sizeof(int32_t));
+    cur = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     if (gw) dw2 = (float *)sf__talloc(t, (size_t)F.mi * F.out + 1, sizeof(float));
     if (t->error) return;
-    F.ds = ds; F.toff = toff; F.teid = teid;
+    F.ds = ds; F.toff = toff; F.teid = teid; F.bsrc = bsrc; F.cur = cur;
     memset(F.da, 0, sizeof(float) * (size_t)n * F.heads);
     /* y = s W2 + b: ds = dy W2^T, dW2 = s^T dy */
     for (m = 0; m < F.heads; m++)               /* W2^T (out, M*in) = W in [o][m][k] order */
@@ -5744,6 +5768,8 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     for (i = 0; i < n; i++) toff[i + 1] = toff[i] + fill[i];
     memcpy(fill, toff, sizeof(int32_t) * (size_t)n);
     for (k = 0; k < e_total; k++) teid[fill[F.src[k]]++] = k;
+    memcpy(cur, toff, sizeof(int32_t) * (size_t)n);
+    for (i = 0; i < n; i++) fill[i] = -1;   /* now: the last block that listed source i */
     if (gw) {
         /* dW2 = s^T dy (M*in, out), s read in place as the transposed left operand (as
            dW2^T = dy^T s, s had to be packed: 130 against 145-160 GFLOP/s at 128-128). Forming
@@ -5761,10 +5787,15 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
         r = sf_sgemm(t->ctx, 0, 0, F.blk_rows, F.mi, F.out, 1.0f, y->grad + (size_t)F.blk0 * F.out, F.out, wt, F.mi, 0.0f, ds, F.mi);
         F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
         F.dc_part = dc_all + (size_t)blk * (SF__FEAST_BLOCK / SF__FEAST_TASK_ROWS) * F.heads;
-        if (r == SF_OK) sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_backward_dst, &F);
+        F.eb0 = F.eoff[F.blk0]; F.eb1 = F.eoff[F.blk0 + F.blk_rows];
+        for (F.bsrc_n = 0, k = F.eb0; k < F.eb1; k++)
+            if (fill[F.src[k]] != blk) { fill[F.src[k]] = blk; bsrc[F.bsrc_n++] = F.src[k]; }
+        F.src_tasks = F.blk_tasks;
+        if (r != SF_OK) break;
+        sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_backward_dst, &F);
+        sf_parallel_run(t->ctx, F.src_tasks, sf__feast_backward_src, &F);
     }
     if (r != SF_OK) { sf__fail(t, r, "%s", t->ctx->message); return; }
-    sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_backward_src, &F);
     if (gc)
         for (k = 0; k < n_tasks; k++)
             for (m = 0; m < F.heads; m++) gc[m] += dc_all[(size_t)k * F.heads + m];
