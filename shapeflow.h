@@ -5446,17 +5446,19 @@ static void sf__feast_forward_task(void *arg, int task)
 }
 
 #if SF__AVX512
-/* v[0..nc) = sum over heads m of qs[m] ds[m * in + ..] for nc <= 16 NV columns, the heads in
-   order: NV vectors a pass, so NV independent FMA chains (with 2 a pass the chain of 9 heads
-   made the loop latency-bound); unmasked loads unless the block is short. And gx[0..nc) +=
+/* For two slots s = 0, 1 of one destination: v_s[0..nc) = sum over heads m of q_s[m]
+   ds[m * in + ..] for nc <= 16 NV columns, the heads in order: each vector of ds loaded feeds
+   both slots, and the 2 NV FMA chains a pass keep the loop off the latency of the chain of 9
+   heads; unmasked loads unless the block is short. An odd last slot passes itself twice. And gx[0..nc) +=
    the rows v[teid[k]] of the slots [k0, k1) in order, the sums in registers over the slots
    (sf__axpy per slot loaded and stored gx for every one). Written out for NV = 8, 4, 2, 1. */
 #define SF__REP8(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7)
-#define SF__VB_ZERO(u) __m512 r##u = _mm512_setzero_ps();
+#define SF__VB_ZERO(u) __m512 r##u = _mm512_setzero_ps(), t##u = r##u;
 #define SF__VB_LOADGX(u) __m512 r##u = _mm512_maskz_loadu_ps(mk[u], gx + 16 * (u));
 #define SF__VB_STORE(u) _mm512_mask_storeu_ps(dst + 16 * (u), mk[u], r##u);
+#define SF__VB_STORE2(u) _mm512_mask_storeu_ps(dst0 + 16 * (u), mk[u], r##u); _mm512_mask_storeu_ps(dst1 + 16 * (u), mk[u], t##u);
 #define SF__VB_FN(vname, gname, NV, REP)                                                                     \
-static void vname(float *dst, const float *ds, const float *qs, int heads, int in, int nc)                   \
+static void vname(float *dst0, float *dst1, const float *ds, const float *q0, const float *q1, int heads, int in, int nc) \
 {                                                                                                           \
     __mmask16 mk[NV];                                                                                       \
     int u, m;                                                                                               \
@@ -5464,14 +5466,14 @@ static void vname(float *dst, const float *ds, const float *qs, int heads, int i
     for (u = 0; u < NV; u++) mk[u] = sf__mask16(nc - 16 * u);                                               \
     if (nc >= 16 * NV) {                                                                                    \
         for (m = 0; m < heads; m++) {                                                                       \
-            const float *d = ds + (size_t)m * in; __m512 qb = _mm512_set1_ps(qs[m]);                        \
+            const float *d = ds + (size_t)m * in; __m512 qa = _mm512_set1_ps(q0[m]), qb = _mm512_set1_ps(q1[m]); \
             REP(SF__VB_FMA_FULL) }                                                                          \
     } else {                                                                                                \
         for (m = 0; m < heads; m++) {                                                                       \
-            const float *d = ds + (size_t)m * in; __m512 qb = _mm512_set1_ps(qs[m]);                        \
+            const float *d = ds + (size_t)m * in; __m512 qa = _mm512_set1_ps(q0[m]), qb = _mm512_set1_ps(q1[m]); \
             REP(SF__VB_FMA_MASK) }                                                                          \
     }                                                                                                       \
-    REP(SF__VB_STORE)                                                                                       \
+    REP(SF__VB_STORE2)                                                                                      \
 }                                                                                                           \
 static void gname(float *gx, const float *v, const int32_t *teid, int base, int k0, int k1, int in, int nc) \
 {                                                                                                           \
@@ -5489,8 +5491,8 @@ static void gname(float *gx, const float *v, const int32_t *teid, int base, int 
         REP(SF__VB_STORE)                                                                                   \
     }                                                                                                       \
 }
-#define SF__VB_FMA_FULL(u) r##u = _mm512_fmadd_ps(qb, _mm512_loadu_ps(d + 16 * (u)), r##u);
-#define SF__VB_FMA_MASK(u) r##u = _mm512_fmadd_ps(qb, _mm512_maskz_loadu_ps(mk[u], d + 16 * (u)), r##u);
+#define SF__VB_FMA_FULL(u) { __m512 l = _mm512_loadu_ps(d + 16 * (u)); SF__KEEP(l); r##u = _mm512_fmadd_ps(qa, l, r##u); t##u = _mm512_fmadd_ps(qb, l, t##u); }
+#define SF__VB_FMA_MASK(u) { __m512 l = _mm512_maskz_loadu_ps(mk[u], d + 16 * (u)); SF__KEEP(l); r##u = _mm512_fmadd_ps(qa, l, r##u); t##u = _mm512_fmadd_ps(qb, l, t##u); }
 #define SF__VB_ADD_FULL(u) r##u = _mm512_add_ps(r##u, _mm512_loadu_ps(d + 16 * (u)));
 #define SF__VB_ADD_MASK(u) r##u = _mm512_add_ps(r##u, _mm512_maskz_loadu_ps(mk[u], d + 16 * (u)));
 SF__VB_FN(sf__feast_v8, sf__feast_gx8, 8, SF__REP8)
@@ -5501,22 +5503,23 @@ SF__VB_FN(sf__feast_v1, sf__feast_gx1, 1, SF__REP1)
 #undef SF__VB_ZERO
 #undef SF__VB_LOADGX
 #undef SF__VB_STORE
+#undef SF__VB_STORE2
 #undef SF__VB_FMA_FULL
 #undef SF__VB_FMA_MASK
 #undef SF__VB_ADD_FULL
 #undef SF__VB_ADD_MASK
 #undef SF__REP8
 
-/* v of one slot over all columns, and a source's gx over all columns, by blocks of 128 */
-static void sf__feast_v_row(float *ve, const float *ds, const float *qs, int heads, int in)
+/* v of two slots over all columns, and a source's gx over all columns, by blocks of 128 */
+static void sf__feast_v_rows(float *v0, float *v1, const float *ds, const float *q0, const float *q1, int heads, int in)
 {
     int k;
     for (k = 0; k < in; k += 128) {
         int nc = in - k;
-        if (nc > 64) sf__feast_v8(ve + k, ds + k, qs, heads, in, nc);
-        else if (nc > 32) sf__feast_v4(ve + k, ds + k, qs, heads, in, nc);
-        else if (nc > 16) sf__feast_v2(ve + k, ds + k, qs, heads, in, nc);
-        else sf__feast_v1(ve + k, ds + k, qs, heads, in, nc);
+        if (nc > 64) sf__feast_v8(v0 + k, v1 + k, ds + k, q0, q1, heads, in, nc);
+        else if (nc > 32) sf__feast_v4(v0 + k, v1 + k, ds + k, q0, q1, heads, in, nc);
+        else if (nc > 16) sf__feast_v2(v0 + k, v1 + k, ds + k, q0, q1, heads, in, nc);
+        else sf__feast_v1(v0 + k, v1 + k, ds + k, q0, q1, heads, in, nc);
     }
 }
 
@@ -5534,44 +5537,58 @@ static void sf__feast_gx_row(float *gx, const float *v, const int32_t *teid, int
 
 /* The per-head partial sums of dq for two slots with inputs x0, x1 (x1 may repeat x0):
    p_s[m] holds 16 lanes whose sum is ds_i,m . x_s, each lane the chain over the even 16-column
-   blocks plus the chain over the odd ones. 4 heads a pass for both slots: each row of ds loaded
-   feeds both slots (16 chains in registers), a half of the loads per multiply-add of one slot
-   at a time. Not inlined: inside its caller GCC spilled two of the 16 sums to the stack. */
-static SF__NOINLINE void sf__feast_dq_parts(const float *dsi, int heads, int in, const float *x0, const float *x1, __m512 *p0, __m512 *p1)
+   blocks plus the chain over the odd ones. Heads [m, m + hb) in one pass for both slots: each
+   row of ds loaded feeds both slots (4 hb chains in registers), a half of the loads per
+   multiply-add of one slot at a time. Written out for 5 and 4 heads a pass (rows past hb
+   repeat a valid one: computed, not kept), so that 9 heads take 5 + 4 instead of 4 + 4 + 4.
+   Not inlined: inside its caller GCC spilled sums to the stack. */
+#define SF__REP5(X) X(0) X(1) X(2) X(3) X(4)
+#define SF__DQ_DECL(h) const float *d##h = dsi + (size_t)(hb > (h) ? m + (h) : m) * in;                   \
+                       __m512 a##h##0 = _mm512_setzero_ps(), a##h##1 = a##h##0, b##h##0 = a##h##0, b##h##1 = a##h##0;
+#define SF__DQ_FMA(h) SF__KEEP(l); SF__KEEP(r);                                                           \
+                      a##h##0 = _mm512_fmadd_ps(l, u0, a##h##0); a##h##1 = _mm512_fmadd_ps(r, u1, a##h##1);  \
+                      b##h##0 = _mm512_fmadd_ps(l, w0, b##h##0); b##h##1 = _mm512_fmadd_ps(r, w1, b##h##1);
+#define SF__DQ_FULL(h) { __m512 l = _mm512_loadu_ps(d##h + k), r = _mm512_loadu_ps(d##h + k + 16); SF__DQ_FMA(h) }
+#define SF__DQ_MASK(h) { __m512 l = _mm512_maskz_loadu_ps(k0, d##h + k), r = _mm512_maskz_loadu_ps(k1, d##h + k + 16); SF__DQ_FMA(h) }
+#define SF__DQ_OUT(h) if (hb > (h)) { p0[m + (h)] = _mm512_add_ps(a##h##0, a##h##1); p1[m + (h)] = _mm512_add_ps(b##h##0, b##h##1); }
+#define SF__DQ_FN(name, REPH)                                                                             \
+static SF__NOINLINE void name(const float *dsi, int m, int hb, int in, const float *x0, const float *x1, __m512 *p0, __m512 *p1) \
+{                                                                                                         \
+    int k;                                                                                                \
+    REPH(SF__DQ_DECL)                                                                                     \
+    for (k = 0; k + 32 <= in; k += 32) {                                                                  \
+        __m512 u0 = _mm512_loadu_ps(x0 + k), u1 = _mm512_loadu_ps(x0 + k + 16);                           \
+        __m512 w0 = _mm512_loadu_ps(x1 + k), w1 = _mm512_loadu_ps(x1 + k + 16);                           \
+        SF__KEEP(u0); SF__KEEP(u1); SF__KEEP(w0); SF__KEEP(w1);                                           \
+        REPH(SF__DQ_FULL)                                                                                 \
+    }                                                                                                     \
+    if (k < in) {                                                                                         \
+        __mmask16 k0 = sf__mask16(in - k), k1 = sf__mask16(in - k - 16);                                  \
+        __m512 u0 = _mm512_maskz_loadu_ps(k0, x0 + k), u1 = _mm512_maskz_loadu_ps(k1, x0 + k + 16);       \
+        __m512 w0 = _mm512_maskz_loadu_ps(k0, x1 + k), w1 = _mm512_maskz_loadu_ps(k1, x1 + k + 16);       \
+        REPH(SF__DQ_MASK)                                                                                 \
+    }                                                                                                     \
+    REPH(SF__DQ_OUT)                                                                                      \
+}
+SF__DQ_FN(sf__feast_dq5, SF__REP5)
+SF__DQ_FN(sf__feast_dq4, SF__REP4)
+#undef SF__DQ_FN
+#undef SF__DQ_DECL
+#undef SF__DQ_FMA
+#undef SF__DQ_FULL
+#undef SF__DQ_MASK
+#undef SF__DQ_OUT
+#undef SF__REP5
+
+/* All heads of the two slots: passes of at most 5 heads, as even as they go (9: 5 + 4) */
+static void sf__feast_dq_parts(const float *dsi, int heads, int in, const float *x0, const float *x1, __m512 *p0, __m512 *p1)
 {
-    int m, k;
-    for (m = 0; m < heads; m += 4) {
-        int hb = heads - m < 4 ? heads - m : 4;
-        /* rows past the last head repeat a valid one (computed, not kept) */
-        const float *d0 = dsi + (size_t)m * in, *d1 = dsi + (size_t)(hb > 1 ? m + 1 : m) * in;
-        const float *d2 = dsi + (size_t)(hb > 2 ? m + 2 : m) * in, *d3 = dsi + (size_t)(hb > 3 ? m + 3 : m) * in;
-        __m512 z = _mm512_setzero_ps();
-        __m512 a00 = z, a01 = z, a10 = z, a11 = z, a20 = z, a21 = z, a30 = z, a31 = z;
-        __m512 b00 = z, b01 = z, b10 = z, b11 = z, b20 = z, b21 = z, b30 = z, b31 = z;
-#define SF__DQ_HEAD(h, LOAD0, LOAD1)                                                                  \
-        { __m512 l = LOAD0(d##h + k), r = LOAD1(d##h + k + 16); SF__KEEP(l); SF__KEEP(r);              \
-          a##h##0 = _mm512_fmadd_ps(l, u0, a##h##0); a##h##1 = _mm512_fmadd_ps(r, u1, a##h##1);        \
-          b##h##0 = _mm512_fmadd_ps(l, w0, b##h##0); b##h##1 = _mm512_fmadd_ps(r, w1, b##h##1); }
-#define SF__DQ_STEP(LOAD0, LOAD1)                                                                     \
-        { __m512 u0 = LOAD0(x0 + k), u1 = LOAD1(x0 + k + 16), w0 = LOAD0(x1 + k), w1 = LOAD1(x1 + k + 16); \
-          SF__KEEP(u0); SF__KEEP(u1); SF__KEEP(w0); SF__KEEP(w1);                                     \
-          SF__DQ_HEAD(0, LOAD0, LOAD1) SF__DQ_HEAD(1, LOAD0, LOAD1) SF__DQ_HEAD(2, LOAD0, LOAD1)       \
-          SF__DQ_HEAD(3, LOAD0, LOAD1) }
-#define SF__DQ_L0(p) _mm512_maskz_loadu_ps(k0, p)
-#define SF__DQ_L1(p) _mm512_maskz_loadu_ps(k1, p)
-        for (k = 0; k + 32 <= in; k += 32) SF__DQ_STEP(_mm512_loadu_ps, _mm512_loadu_ps)
-        if (k < in) {
-            __mmask16 k0 = sf__mask16(in - k), k1 = sf__mask16(in - k - 16);
-            SF__DQ_STEP(SF__DQ_L0, SF__DQ_L1)
-        }
-#undef SF__DQ_L0
-#undef SF__DQ_L1
-#undef SF__DQ_STEP
-#undef SF__DQ_HEAD
-        p0[m] = _mm512_add_ps(a00, a01); p1[m] = _mm512_add_ps(b00, b01);
-        if (hb > 1) { p0[m + 1] = _mm512_add_ps(a10, a11); p1[m + 1] = _mm512_add_ps(b10, b11); }
-        if (hb > 2) { p0[m + 2] = _mm512_add_ps(a20, a21); p1[m + 2] = _mm512_add_ps(b20, b21); }
-        if (hb > 3) { p0[m + 3] = _mm512_add_ps(a30, a31); p1[m + 3] = _mm512_add_ps(b30, b31); }
+    int passes = (heads + 4) / 5, m = 0, p;
+    for (p = 0; p < passes; p++) {
+        int hb = (heads - m + passes - p - 1) / (passes - p);
+        if (hb > 4) sf__feast_dq5(dsi, m, hb, in, x0, x1, p0, p1);
+        else sf__feast_dq4(dsi, m, hb, in, x0, x1, p0, p1);
+        m += hb;
     }
 }
 
@@ -5583,23 +5600,31 @@ static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
 {
     const float *dsi = F->ds + (size_t)(i - F->blk0) * F->mi;
     const __mmask16 mh = (__mmask16)((1u << F->heads) - 1);
-    int e0 = F->eoff[i], e1 = F->eoff[i + 1], e, s, in = F->in, heads = F->heads;
-    float inv = 1.0f / (float)(e1 - e0), qs[16];
-    __m512 vinv = _mm512_set1_ps(inv), dlsum = _mm512_setzero_ps(), part[2][16];
-    for (e = e0; e < e1; e += 2) {
-        int ns = e + 1 < e1 ? 2 : 1;
-        sf__feast_dq_parts(dsi, heads, in, F->x + (size_t)F->src[e] * in, F->x + (size_t)F->src[e + ns - 1] * in, part[0], part[1]);
+    int e0 = F->eoff[i], e1 = F->eoff[i + 1], c, s, ns, in = F->in, heads = F->heads;
+    float inv = 1.0f / (float)(e1 - e0), qs[8][16];
+    __m512 vinv = _mm512_set1_ps(inv), dlsum = _mm512_setzero_ps(), part[8][16];
+    /* up to 8 slots at a time, each step over all of them: the 8 reductions and softmaxes are
+       independent and overlap (one pair at a time, their chains of dependent shuffles were
+       exposed) */
+    for (c = e0; c < e1; c += 8) {
+        ns = e1 - c < 8 ? e1 - c : 8;
+        for (s = 0; s < ns; s += 2) {
+            int s1 = s + 1 < ns ? s + 1 : s;
+            sf__feast_dq_parts(dsi, heads, in, F->x + (size_t)F->src[c + s] * in, F->x + (size_t)F->src[c + s1] * in, part[s], part[s1]);
+        }
         for (s = 0; s < ns; s++) {
-            __m512 qv = _mm512_maskz_loadu_ps(mh, F->q + (size_t)(e + s) * heads), dqv, dlv;
+            __m512 qv = _mm512_maskz_loadu_ps(mh, F->q + (size_t)(c + s) * heads), dqv, dlv;
             dqv = _mm512_mul_ps(sf__v_sums(part[s], heads), vinv);
             dlv = _mm512_maskz_mov_ps(mh, _mm512_mul_ps(qv, _mm512_sub_ps(dqv, sf__v_allsum(_mm512_mul_ps(qv, dqv)))));
-            _mm512_mask_storeu_ps(F->dl + (size_t)(e + s) * heads, mh, dlv);
+            _mm512_mask_storeu_ps(F->dl + (size_t)(c + s) * heads, mh, dlv);
             dlsum = _mm512_add_ps(dlsum, dlv);
-            if (F->gx) {
-                _mm512_storeu_ps(qs, _mm512_mul_ps(qv, vinv));
-                sf__feast_v_row(F->v + (size_t)(e + s - F->eb0) * in, dsi, qs, heads, in);
-            }
+            _mm512_storeu_ps(qs[s], _mm512_mul_ps(qv, vinv));
         }
+        if (F->gx)
+            for (s = 0; s < ns; s += 2) {
+                int s1 = s + 1 < ns ? s + 1 : s;
+                sf__feast_v_rows(F->v + (size_t)(c + s - F->eb0) * in, F->v + (size_t)(c + s1 - F->eb0) * in, dsi, qs[s], qs[s1], heads, in);
+            }
     }
     return dlsum;
 }

@@ -184,7 +184,7 @@ static void check_feastconv_gradients(int c_in, int heads, int c_out)
 /* the small-input kernels (4 channels, 3 heads) and the wide ones (70 channels, 9 heads: the
    64-column block, a 6-column tail, and a last group of one head); then widths that fill the
    backward's column blocks exactly (32: two vectors, 128: eight, unmasked) and 48 (four
-   vectors, the last masked off) */
+   vectors, the last masked off); then head counts the dq passes split unevenly */
 static void test_feastconv_gradients(void)
 {
     check_feastconv_gradients(4, 3, 5);
@@ -192,6 +192,8 @@ static void test_feastconv_gradients(void)
     check_feastconv_gradients(32, 9, 3);
     check_feastconv_gradients(48, 4, 2);
     check_feastconv_gradients(128, 9, 2);
+    check_feastconv_gradients(40, 11, 2);   /* dq passes of 4 + 4 + 3 heads (one row repeated) */
+    check_feastconv_gradients(17, 2, 3);    /* one pass of 2 heads, a 1-column tail */
 }
 
 static void test_feastconv_rejects_bad_shapes(void)
