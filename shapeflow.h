@@ -2819,14 +2819,61 @@ static sf_result sf__gemm_thin(sf_context *ctx, int trans_a, int trans_b, int m,
     return SF_OK;
 }
 
+/* The rows of C for one packed block of op(B) (g->jc, g->pc, g->kc, g->nc set, g->bpack filled) */
+static void sf__gemm_rows(sf_context *ctx, sf__gemm_job *g)
+{
+    int n_ib_total = (g->m + SF__MC - 1) / SF__MC, n_panels = (g->nc + SF__NR - 1) / SF__NR;
+    int max_tasks = ctx->parallel_for ? SF__MCHUNK + 2 * SF__MIN_TASKS : SF__MCHUNK;
+    for (g->ic0 = 0; g->ic0 < n_ib_total; g->ic0 += SF__MCHUNK) {
+        g->n_ic = n_ib_total - g->ic0 < SF__MCHUNK ? n_ib_total - g->ic0 : SF__MCHUNK;
+        /* The split never changes the arithmetic (every C tile sums its k blocks in the same
+           order), so it may follow the threading: serially one task per row block, in
+           parallel enough tasks to balance the load. */
+        g->n_jg = ctx->parallel_for ? (SF__MIN_TASKS + g->n_ic - 1) / g->n_ic : 1;
+        if (g->n_jg > n_panels) g->n_jg = n_panels;
+        if (g->n_ic * g->n_jg > max_tasks) g->n_jg = max_tasks / g->n_ic;
+        if (g->n_jg < 1) g->n_jg = 1;
+        SF_ASSERT(g->n_ic * g->n_jg <= max_tasks);
+        g->panels_per_group = (n_panels + g->n_jg - 1) / g->n_jg;
+        sf_parallel_run(ctx, g->n_ic * g->n_jg, sf__gemm_compute, g);
+    }
+}
+
+/* Scratch for a product with n columns and depth k: one packed block of B, then one A slot
+   per task (n_ic <= SF__MCHUNK <= the task count, always) */
+static sf_result sf__gemm_scratch(sf_context *ctx, sf__gemm_job *g, int n, int k)
+{
+    int n_panels_max = ((n < SF__NC ? n : SF__NC) + SF__NR - 1) / SF__NR, kc_max = k < SF__KC ? k : SF__KC;
+    int max_tasks = ctx->parallel_for ? SF__MCHUNK + 2 * SF__MIN_TASKS : SF__MCHUNK;
+    size_t bfloats = (size_t)n_panels_max * SF__NR * (size_t)kc_max;
+    float *scratch = sf__scratch(ctx, bfloats + (size_t)max_tasks * SF__MC * (size_t)kc_max + 16);
+    if (!scratch) return SF_ERR_NOMEM;
+    g->bpack = scratch;
+    g->apack = scratch + ((bfloats + 15) & ~(size_t)15);
+    return SF_OK;
+}
+
+/* C = A B (beta 0, neither transposed) for many A and C with the same B, packed once: the
+   caller then sets a, lda, c, ldc and m and calls sf__gemm_rows for each. Only for a B of one
+   block (k <= SF__KC, n <= SF__NC), and nothing else may take the context's scratch between.
+   FeaStConv's backward forms ds = dy W2^T a few hundred nodes at a time: packing W2^T again
+   for every block would cost more than the smaller blocks save. */
+static sf_result sf__gemm_pack_once(sf_context *ctx, sf__gemm_job *g, int n, int k, const float *b, int ldb)
+{
+    memset(g, 0, sizeof *g);
+    g->n = n; g->k = k; g->b = b; g->ldb = ldb; g->alpha = 1.0f;
+    g->nc = n; g->kc = k; g->first = 1;
+    if (sf__gemm_scratch(ctx, g, n, k) != SF_OK) return SF_ERR_NOMEM;
+    sf_parallel_run(ctx, (g->kc + SF__PACK_ROWS - 1) / SF__PACK_ROWS, sf__gemm_pack_b, g);
+    return SF_OK;
+}
+
 SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n, int k,
                          float alpha, const float *a, int lda, const float *b, int ldb,
                          float beta, float *c, int ldc)
 {
     sf__gemm_job g;
-    int n_panels_max, max_tasks, kc_max, i, j;
-    size_t bfloats;
-    float *scratch;
+    int i, j;
     if (m < 0 || n < 0 || k < 0) return sf_error(ctx, SF_ERR_INVALID, "sf_sgemm: negative size");
     if (m == 0 || n == 0) return SF_OK;
     if (ldc < n || lda < (trans_a ? m : k) || ldb < (trans_b ? k : n))
@@ -2840,38 +2887,14 @@ SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n
     memset(&g, 0, sizeof g);
     g.trans_a = trans_a; g.trans_b = trans_b; g.m = m; g.n = n; g.k = k;
     g.a = a; g.b = b; g.c = c; g.lda = lda; g.ldb = ldb; g.ldc = ldc; g.alpha = alpha; g.beta = beta;
-    /* scratch: B pack for one (KC x NC) block, then one A slot per task */
-    n_panels_max = ((n < SF__NC ? n : SF__NC) + SF__NR - 1) / SF__NR;
-    kc_max = k < SF__KC ? k : SF__KC;
-    /* A slots: one per task, and n_ic <= SF__MCHUNK <= max_tasks always */
-    max_tasks = ctx->parallel_for ? SF__MCHUNK + 2 * SF__MIN_TASKS : SF__MCHUNK;
-    bfloats = (size_t)n_panels_max * SF__NR * (size_t)kc_max;
-    scratch = sf__scratch(ctx, bfloats + (size_t)max_tasks * SF__MC * (size_t)kc_max + 16);
-    if (!scratch) return SF_ERR_NOMEM;
-    g.bpack = scratch;
-    g.apack = scratch + ((bfloats + 15) & ~(size_t)15);
+    if (sf__gemm_scratch(ctx, &g, n, k) != SF_OK) return SF_ERR_NOMEM;
     for (g.jc = 0; g.jc < n; g.jc += SF__NC) {
-        int n_panels;
         g.nc = n - g.jc < SF__NC ? n - g.jc : SF__NC;
-        n_panels = (g.nc + SF__NR - 1) / SF__NR;
         for (g.pc = 0; g.pc < k; g.pc += SF__KC) {
-            int n_ib_total = (m + SF__MC - 1) / SF__MC;
             g.kc = k - g.pc < SF__KC ? k - g.pc : SF__KC;
             g.first = g.pc == 0;
             sf_parallel_run(ctx, (g.kc + SF__PACK_ROWS - 1) / SF__PACK_ROWS, sf__gemm_pack_b, &g);
-            for (g.ic0 = 0; g.ic0 < n_ib_total; g.ic0 += SF__MCHUNK) {
-                g.n_ic = n_ib_total - g.ic0 < SF__MCHUNK ? n_ib_total - g.ic0 : SF__MCHUNK;
-                /* The split never changes the arithmetic (every C tile sums its k blocks in
-                   the same order), so it may follow the threading: serially one task per row
-                   block, in parallel enough tasks to balance the load. */
-                g.n_jg = ctx->parallel_for ? (SF__MIN_TASKS + g.n_ic - 1) / g.n_ic : 1;
-                if (g.n_jg > n_panels) g.n_jg = n_panels;
-                if (g.n_ic * g.n_jg > max_tasks) g.n_jg = max_tasks / g.n_ic;
-                if (g.n_jg < 1) g.n_jg = 1;
-                SF_ASSERT(g.n_ic * g.n_jg <= max_tasks);
-                g.panels_per_group = (n_panels + g.n_jg - 1) / g.n_jg;
-                sf_parallel_run(ctx, g.n_ic * g.n_jg, sf__gemm_compute, &g);
-            }
+            sf__gemm_rows(ctx, &g);
         }
     }
     return SF_OK;
@@ -5237,8 +5260,9 @@ SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_ten
 static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_weights); /* geodesics section */
 
 #define SF__FEAST_MAX_HEADS 64
-#define SF__FEAST_BLOCK 1024     /* s and ds are formed for this many nodes at a time */
-#define SF__FEAST_TASK_ROWS 128  /* a task's share of a block (SF__FEAST_BLOCK is a multiple) */
+#define SF__FEAST_BLOCK 1024     /* the forward forms s for this many nodes at a time */
+#define SF__FEAST_BWD_BLOCK 256  /* the backward forms ds for this many (its pass then runs in L2) */
+#define SF__FEAST_TASK_ROWS 128  /* a task's share of a block (both blocks are multiples) */
 
 typedef struct sf__feast {
     int n, in, out, heads, mi;   /* mi = heads * in */
@@ -5753,18 +5777,19 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     sf_tensor **extra = (sf_tensor **)nd->aux;
     sf_tensor *c = extra[0], *b = extra[1];
     sf__feast F = *(const sf__feast *)(extra + 2);
+    sf__gemm_job gj;
     int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, n_tasks, blk, max_slots = 0;
     float *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b), *ds, *dw2 = NULL, *wt, *dc_all;
     int32_t *fill, *toff, *teid, *bsrc, *cur;
     sf_result r = SF_OK;
     F.gx = sf__grad(t, x);
-    n_blocks = (n + SF__FEAST_BLOCK - 1) / SF__FEAST_BLOCK;
-    ds = (float *)sf__talloc(t, (size_t)(n < SF__FEAST_BLOCK ? n : SF__FEAST_BLOCK) * F.mi + 1, sizeof(float));
+    n_blocks = (n + SF__FEAST_BWD_BLOCK - 1) / SF__FEAST_BWD_BLOCK;
+    ds = (float *)sf__talloc(t, (size_t)(n < SF__FEAST_BWD_BLOCK ? n : SF__FEAST_BWD_BLOCK) * F.mi + 1, sizeof(float));
     wt = (float *)sf__talloc(t, (size_t)F.out * F.mi + 1, sizeof(float));
     F.da = (float *)sf__talloc(t, (size_t)n * F.heads + 1, sizeof(float));
     F.dl = (float *)sf__talloc(t, (size_t)e_total * F.heads + 1, sizeof(float));
     for (blk = 0; blk < n_blocks; blk++) {
-        int i0 = blk * SF__FEAST_BLOCK, i1 = n - i0 < SF__FEAST_BLOCK ? n : i0 + SF__FEAST_BLOCK;
+        int i0 = blk * SF__FEAST_BWD_BLOCK, i1 = n - i0 < SF__FEAST_BWD_BLOCK ? n : i0 + SF__FEAST_BWD_BLOCK;
         if (F.eoff[i1] - F.eoff[i0] > max_slots) max_slots = F.eoff[i1] - F.eoff[i0];
     }
     F.v = F.gx ? (float *)sf__talloc(t, (size_t)max_slots * F.in + 1, sizeof(float)) : NULL;
@@ -5805,13 +5830,21 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
                 for (k = 0; k < F.in; k++) gw[((size_t)m * F.out + o) * F.in + k] += dw2[((size_t)m * F.in + k) * F.out + o];
     }
     /* ds block by block: the destination pass reads each block from the cache it was just
-       written to (all of ds at once is 60 MB at 128-128, written to and read back from DRAM) */
+       written to (all of ds at once is 60 MB at 128-128, written to and read back from DRAM);
+       W2^T is packed once for all blocks when it is one block of the product */
+    gj.bpack = NULL;
+    if (F.out <= SF__KC && F.mi <= SF__NC && F.out > SF__THIN) r = sf__gemm_pack_once(t->ctx, &gj, F.mi, F.out, wt, F.mi);
     for (blk = 0; blk < n_blocks && r == SF_OK; blk++) {
-        F.blk0 = blk * SF__FEAST_BLOCK;
-        F.blk_rows = n - F.blk0 < SF__FEAST_BLOCK ? n - F.blk0 : SF__FEAST_BLOCK;
-        r = sf_sgemm(t->ctx, 0, 0, F.blk_rows, F.mi, F.out, 1.0f, y->grad + (size_t)F.blk0 * F.out, F.out, wt, F.mi, 0.0f, ds, F.mi);
+        F.blk0 = blk * SF__FEAST_BWD_BLOCK;
+        F.blk_rows = n - F.blk0 < SF__FEAST_BWD_BLOCK ? n - F.blk0 : SF__FEAST_BWD_BLOCK;
+        if (gj.bpack) {
+            gj.a = y->grad + (size_t)F.blk0 * F.out; gj.lda = F.out; gj.m = F.blk_rows; gj.c = ds; gj.ldc = F.mi;
+            sf__gemm_rows(t->ctx, &gj);
+        } else {
+            r = sf_sgemm(t->ctx, 0, 0, F.blk_rows, F.mi, F.out, 1.0f, y->grad + (size_t)F.blk0 * F.out, F.out, wt, F.mi, 0.0f, ds, F.mi);
+        }
         F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
-        F.dc_part = dc_all + (size_t)blk * (SF__FEAST_BLOCK / SF__FEAST_TASK_ROWS) * F.heads;
+        F.dc_part = dc_all + (size_t)blk * (SF__FEAST_BWD_BLOCK / SF__FEAST_TASK_ROWS) * F.heads;
         F.eb0 = F.eoff[F.blk0]; F.eb1 = F.eoff[F.blk0 + F.blk_rows];
         for (F.bsrc_n = 0, k = F.eb0; k < F.eb1; k++)
             if (fill[F.src[k]] != blk) { fill[F.src[k]] = blk; bsrc[F.bsrc_n++] = F.src[k]; }
