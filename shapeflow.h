@@ -5263,6 +5263,7 @@ static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_we
 #define SF__FEAST_BLOCK 1024     /* the forward forms s for this many nodes at a time */
 #define SF__FEAST_BWD_BLOCK 256  /* the backward forms ds for this many (its pass then runs in L2) */
 #define SF__FEAST_TASK_ROWS 128  /* a task's share of a block (both blocks are multiples) */
+#define SF__FEAST_CHUNKS 64      /* a fixed split over all nodes: results independent of threads */
 
 typedef struct sf__feast {
     int n, in, out, heads, mi;   /* mi = heads * in */
@@ -5280,6 +5281,8 @@ typedef struct sf__feast {
     const int32_t *bsrc;         /* the sources of the block's slots (bsrc_n of them, each once) */
     int bsrc_n, src_tasks;
     int32_t *cur;                /* per source: its first slot in teid not yet summed */
+    const float *u;              /* (M, in) */
+    float *gu_part;              /* (SF__FEAST_CHUNKS, M, in): each chunk's share of du */
 } sf__feast;
 
 #if SF__AVX512
@@ -5771,6 +5774,28 @@ static void sf__feast_backward_src(void *arg, int task)
     }
 }
 
+/* Through a = x u^T, once da is complete: dx_j += sum_m da_j,m u_m and du_m += da_j,m x_j,
+   one pass over x and dx for both (as two products, dx and x were each read in a pass of
+   their own, and the product with a depth of 9 heads was bound by updating dx). */
+static void sf__feast_backward_attn(void *arg, int task)
+{
+    sf__feast *F = (sf__feast *)arg;
+    int j0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), j1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), j, m;
+    float *gup = F->gu_part ? F->gu_part + (size_t)task * F->mi : NULL;
+    if (gup) memset(gup, 0, sizeof(float) * (size_t)F->mi);
+    for (j = j0; j < j1; j++) {
+        const float *daj = F->da + (size_t)j * F->heads, *xj = F->x + (size_t)j * F->in;
+        if (F->gx) {
+            float *gxj = F->gx + (size_t)j * F->in;
+            const float *um = F->u;
+            for (m = 0; m + 4 <= F->heads; m += 4, um += 4 * (size_t)F->in)
+                sf__axpy4(gxj, daj + m, um, um + F->in, um + 2 * (size_t)F->in, um + 3 * (size_t)F->in, F->in);
+            for (; m < F->heads; m++, um += F->in) sf__axpy(gxj, daj[m], um, F->in);
+        }
+        if (gup) sf__axpy_heads(gup, daj, xj, F->heads, F->in);
+    }
+}
+
 static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
 {
     sf_tensor *x = nd->in[0], *w = nd->in[1], *u = nd->in[2], *y = nd->out;
@@ -5801,6 +5826,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     bsrc = (int32_t *)sf__talloc(t, (size_t)max_slots + 1, sizeof(int32_t));
     cur = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     if (gw) dw2 = (float *)sf__talloc(t, (size_t)F.mi * F.out + 1, sizeof(float));
+    F.gu_part = gu ? (float *)sf__talloc(t, (size_t)SF__FEAST_CHUNKS * F.mi + 1, sizeof(float)) : NULL;
     if (t->error) return;
     F.ds = ds; F.toff = toff; F.teid = teid; F.bsrc = bsrc; F.cur = cur;
     memset(F.da, 0, sizeof(float) * (size_t)n * F.heads);
@@ -5857,10 +5883,11 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     if (gc)
         for (k = 0; k < n_tasks; k++)
             for (m = 0; m < F.heads; m++) gc[m] += dc_all[(size_t)k * F.heads + m];
-    /* through a = x u^T */
-    if (F.gx) r = sf_sgemm(t->ctx, 0, 0, n, F.in, F.heads, 1.0f, F.da, F.heads, u->data, F.in, 1.0f, F.gx, F.in);
-    if (gu && r == SF_OK) r = sf_sgemm(t->ctx, 1, 0, F.heads, F.in, n, 1.0f, F.da, F.heads, x->data, F.in, 1.0f, gu, F.in);
-    if (r != SF_OK) sf__fail(t, r, "%s", t->ctx->message);
+    F.u = u->data;
+    sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_backward_attn, &F);
+    if (gu)
+        for (k = 0; k < SF__FEAST_CHUNKS; k++)
+            for (m = 0; m < F.mi; m++) gu[m] += F.gu_part[(size_t)k * F.mi + m];
 }
 
 SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_tensor *w, sf_tensor *u, sf_tensor *c, sf_tensor *b)
