@@ -5286,15 +5286,25 @@ typedef struct sf__feast {
 } sf__feast;
 
 #if SF__AVX512
-/* Prefetches the inputs x_j of node i's slots: the rows are scattered over x (MBs at 64
-   channels and more), and the gathers stalled on them; one node ahead covers the latency. */
-static void sf__feast_prefetch_x(const sf__feast *F, int i)
+/* Prefetches what node i's slots read, one node ahead: the inputs x_j, scattered over x (MBs
+   at 64 channels and more: the gathers stalled on them), and in the backward the slots' rows
+   of q and dl (read and written in order, but too sparsely for the hardware to follow: the
+   loads of q stalled the backward's pass). */
+static void sf__feast_prefetch_node(const sf__feast *F, int i, int backward)
 {
     int e, k;
     if (i >= F->n) return;
     for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
         const char *xj = (const char *)(F->x + (size_t)F->src[e] * F->in);
         for (k = 0; k < F->in * (int)sizeof(float); k += 64) _mm_prefetch(xj + k, _MM_HINT_T0);
+    }
+    if (backward) {
+        size_t h = (size_t)F->eoff[i] * F->heads, h1 = (size_t)F->eoff[i + 1] * F->heads;
+        for (; h < h1 + 15; h += 16) {   /* every line of [h, h1) */
+            size_t at = h < h1 ? h : h1 - 1;
+            _mm_prefetch((const char *)(F->q + at), _MM_HINT_T0);
+            _mm_prefetch((const char *)(F->dl + at), _MM_HINT_T0);
+        }
     }
 }
 
@@ -5449,7 +5459,7 @@ static void sf__feast_forward_task(void *arg, int task)
             for (m = 0; m < F->heads; m++) _mm512_mask_storeu_ps(si + (size_t)m * F->in, mk, acc[m]);
             continue;
         }
-        sf__feast_prefetch_x(F, i + 1);
+        sf__feast_prefetch_node(F, i + 1, 0);
         for (m = 0; m < F->heads; m += 3)
             for (k = 0; k < F->in; k += 64) {
                 int nc = F->in - k < 64 ? F->in - k : 64;
@@ -5672,7 +5682,7 @@ static void sf__feast_backward_dst(void *arg, int task)
         __m512 dcv = _mm512_setzero_ps();
         for (i = i0; i < i1; i++) {
             __m512 dl;
-            sf__feast_prefetch_x(F, i + 1);
+            sf__feast_prefetch_node(F, i + 1, 1);
             dl = sf__feast_backward_wide(F, i);
             float *dai = F->da + (size_t)i * F->heads;
             _mm512_mask_storeu_ps(dai, mh, _mm512_sub_ps(_mm512_maskz_loadu_ps(mh, dai), dl));
@@ -5756,6 +5766,10 @@ static void sf__feast_backward_src(void *arg, int task)
         while (k1 < F->toff[j + 1] && F->teid[k1] < F->eb1) k1++;
         F->cur[j] = k1;
 #if SF__AVX512
+        if (gxj && bi + 4 < b1) {   /* dx rows are scattered over MBs: the loads of them stalled */
+            const char *pf = (const char *)(F->gx + (size_t)F->bsrc[bi + 4] * F->in);
+            for (k = 0; k < F->in * (int)sizeof(float); k += 64) _mm_prefetch(pf + k, _MM_HINT_T0);
+        }
         if (F->heads <= 16) {
             const __mmask16 mh = (__mmask16)((1u << F->heads) - 1);
             __m512 dav = _mm512_setzero_ps();
