@@ -2254,6 +2254,9 @@ static __m512 sf__v_exp(__m512 x)
 #ifndef SF__MC
 #define SF__MC SF__MC_DEFAULT   /* a multiple of MR */
 #endif
+/* A depth up to a quarter past KC is one block, not KC and a short rest: FeaStConv's forward
+   product (depth 9 x 128 = 1152) as 1024 + 128 wrote C twice, 20.5-24 against 19.2-19.5 ms */
+#define SF__KC_MAX (SF__KC + SF__KC / 4)
 #define SF__NC 2048         /* a multiple of every NR above */
 #define SF__MCHUNK 12       /* MC blocks handled per compute phase (bounds the A-pack scratch) */
 #define SF__MIN_TASKS 8     /* in parallel, split columns too when there are fewer row blocks */
@@ -2843,7 +2846,7 @@ static void sf__gemm_rows(sf_context *ctx, sf__gemm_job *g)
    per task (n_ic <= SF__MCHUNK <= the task count, always) */
 static sf_result sf__gemm_scratch(sf_context *ctx, sf__gemm_job *g, int n, int k)
 {
-    int n_panels_max = ((n < SF__NC ? n : SF__NC) + SF__NR - 1) / SF__NR, kc_max = k < SF__KC ? k : SF__KC;
+    int n_panels_max = ((n < SF__NC ? n : SF__NC) + SF__NR - 1) / SF__NR, kc_max = k <= SF__KC_MAX ? k : SF__KC;
     int max_tasks = ctx->parallel_for ? SF__MCHUNK + 2 * SF__MIN_TASKS : SF__MCHUNK;
     size_t bfloats = (size_t)n_panels_max * SF__NR * (size_t)kc_max;
     float *scratch = sf__scratch(ctx, bfloats + (size_t)max_tasks * SF__MC * (size_t)kc_max + 16);
@@ -2855,7 +2858,7 @@ static sf_result sf__gemm_scratch(sf_context *ctx, sf__gemm_job *g, int n, int k
 
 /* C = A B (beta 0, neither transposed) for many A and C with the same B, packed once: the
    caller then sets a, lda, c, ldc and m and calls sf__gemm_rows for each. Only for a B of one
-   block (k <= SF__KC, n <= SF__NC), and nothing else may take the context's scratch between.
+   block (k <= SF__KC_MAX, n <= SF__NC), and nothing else may take the context's scratch between.
    FeaStConv's backward forms ds = dy W2^T a few hundred nodes at a time: packing W2^T again
    for every block would cost more than the smaller blocks save. */
 static sf_result sf__gemm_pack_once(sf_context *ctx, sf__gemm_job *g, int n, int k, const float *b, int ldb)
@@ -2890,8 +2893,8 @@ SFDEF sf_result sf_sgemm(sf_context *ctx, int trans_a, int trans_b, int m, int n
     if (sf__gemm_scratch(ctx, &g, n, k) != SF_OK) return SF_ERR_NOMEM;
     for (g.jc = 0; g.jc < n; g.jc += SF__NC) {
         g.nc = n - g.jc < SF__NC ? n - g.jc : SF__NC;
-        for (g.pc = 0; g.pc < k; g.pc += SF__KC) {
-            g.kc = k - g.pc < SF__KC ? k - g.pc : SF__KC;
+        for (g.pc = 0; g.pc < k; g.pc += g.kc) {
+            g.kc = k - g.pc <= SF__KC_MAX ? k - g.pc : SF__KC;
             g.first = g.pc == 0;
             sf_parallel_run(ctx, (g.kc + SF__PACK_ROWS - 1) / SF__PACK_ROWS, sf__gemm_pack_b, &g);
             sf__gemm_rows(ctx, &g);
@@ -5873,7 +5876,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
        written to (all of ds at once is 60 MB at 128-128, written to and read back from DRAM);
        W2^T is packed once for all blocks when it is one block of the product */
     gj.bpack = NULL;
-    if (F.out <= SF__KC && F.mi <= SF__NC && F.out > SF__THIN) r = sf__gemm_pack_once(t->ctx, &gj, F.mi, F.out, wt, F.mi);
+    if (F.out <= SF__KC_MAX && F.mi <= SF__NC && F.out > SF__THIN) r = sf__gemm_pack_once(t->ctx, &gj, F.mi, F.out, wt, F.mi);
     for (blk = 0; blk < n_blocks && r == SF_OK; blk++) {
         F.blk0 = blk * SF__FEAST_BWD_BLOCK;
         F.blk_rows = n - F.blk0 < SF__FEAST_BWD_BLOCK ? n - F.blk0 : SF__FEAST_BWD_BLOCK;

@@ -75,7 +75,8 @@ static void test_sgemm_matches_reference(void)
             check_gemm(ta, tb, 1, 1, 1, 1.0f, 0.0f, 0);
             check_gemm(ta, tb, 13, 37, 19, 1.0f, 0.0f, 3);
             check_gemm(ta, tb, 29, 65, 401, 0.5f, 1.0f, 0);   /* four B-packing tasks of 128 rows */
-            check_gemm(ta, tb, 45, 70, 1100, 0.5f, 1.0f, 2);  /* two KC blocks: C = alpha AB + beta C, then += */
+            check_gemm(ta, tb, 45, 70, 1400, 0.5f, 1.0f, 2);  /* two KC blocks: C = alpha AB + beta C, then += */
+            check_gemm(ta, tb, 45, 70, 1200, 0.5f, 1.0f, 0);  /* one block a little deeper than KC */
             check_gemm(ta, tb, 170, 33, 7, -2.0f, 0.25f, 1);  /* m spans two MC blocks */
             check_gemm(ta, tb, 3, 100, 2, 1.0f, 0.0f, 0);
         }
