@@ -5264,8 +5264,10 @@ static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_we
 
 #define SF__FEAST_MAX_HEADS 64
 #define SF__FEAST_BLOCK 1024     /* the forward forms s for this many nodes at a time */
-#define SF__FEAST_BWD_BLOCK 256  /* the backward forms ds for this many (its pass then runs in L2) */
-#define SF__FEAST_TASK_ROWS 128  /* a task's share of a block (both blocks are multiples) */
+#define SF__FEAST_BWD_FLOATS (256 * 1152)   /* the backward forms ds for this many values at a time
+                                              (blocks of 256 nodes at 128-128: its pass then runs in L2;
+                                              more nodes a block at fewer channels) */
+#define SF__FEAST_TASK_ROWS 128  /* a task's share of a block (blocks are multiples of it) */
 #define SF__FEAST_CHUNKS 64      /* a fixed split over all nodes: results independent of threads */
 
 typedef struct sf__feast {
@@ -5800,6 +5802,31 @@ static void sf__feast_backward_attn(void *arg, int task)
     int j0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), j1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), j, m;
     float *gup = F->gu_part ? F->gu_part + (size_t)task * F->mi : NULL;
     if (gup) memset(gup, 0, sizeof(float) * (size_t)F->mi);
+#if SF__AVX512
+    if (F->heads <= 16 && F->in <= 16) {
+        /* short rows: u and the chunk's du in registers (updating rows of a few floats in
+           memory, each masked store read back by the next node's load, stalled on forwarding) */
+        const __mmask16 mk = (__mmask16)((1u << F->in) - 1);
+        __m512 ur[16], gr[16];
+        for (m = 0; m < F->heads; m++) { ur[m] = _mm512_maskz_loadu_ps(mk, F->u + (size_t)m * F->in); gr[m] = _mm512_setzero_ps(); }
+        for (j = j0; j < j1; j++) {
+            const float *daj = F->da + (size_t)j * F->heads;
+            __m512 xv = _mm512_maskz_loadu_ps(mk, F->x + (size_t)j * F->in), g = _mm512_setzero_ps();
+            for (m = 0; m < F->heads; m++) {
+                __m512 d = _mm512_set1_ps(daj[m]);
+                g = _mm512_fmadd_ps(d, ur[m], g);
+                gr[m] = _mm512_fmadd_ps(d, xv, gr[m]);
+            }
+            if (F->gx) {
+                float *gxj = F->gx + (size_t)j * F->in;
+                _mm512_mask_storeu_ps(gxj, mk, _mm512_add_ps(_mm512_maskz_loadu_ps(mk, gxj), g));
+            }
+        }
+        if (gup)
+            for (m = 0; m < F->heads; m++) _mm512_mask_storeu_ps(gup + (size_t)m * F->in, mk, gr[m]);
+        return;
+    }
+#endif
     for (j = j0; j < j1; j++) {
         const float *daj = F->da + (size_t)j * F->heads, *xj = F->x + (size_t)j * F->in;
         if (F->gx) {
@@ -5820,18 +5847,20 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     sf_tensor *c = extra[0], *b = extra[1];
     sf__feast F = *(const sf__feast *)(extra + 2);
     sf__gemm_job gj;
-    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, n_tasks, blk, max_slots = 0;
+    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, n_tasks, blk, max_slots = 0, brows;
     float *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b), *ds, *dw2 = NULL, *wt, *dc_all;
     int32_t *fill, *toff, *teid, *bsrc, *cur;
     sf_result r = SF_OK;
     F.gx = sf__grad(t, x);
-    n_blocks = (n + SF__FEAST_BWD_BLOCK - 1) / SF__FEAST_BWD_BLOCK;
-    ds = (float *)sf__talloc(t, (size_t)(n < SF__FEAST_BWD_BLOCK ? n : SF__FEAST_BWD_BLOCK) * F.mi + 1, sizeof(float));
+    brows = SF__FEAST_BWD_FLOATS / F.mi / SF__FEAST_TASK_ROWS * SF__FEAST_TASK_ROWS;
+    if (brows < SF__FEAST_TASK_ROWS) brows = SF__FEAST_TASK_ROWS;
+    n_blocks = (n + brows - 1) / brows;
+    ds = (float *)sf__talloc(t, (size_t)(n < brows ? n : brows) * F.mi + 1, sizeof(float));
     wt = (float *)sf__talloc(t, (size_t)F.out * F.mi + 1, sizeof(float));
     F.da = (float *)sf__talloc(t, (size_t)n * F.heads + 1, sizeof(float));
     F.dl = (float *)sf__talloc(t, (size_t)e_total * F.heads + 1, sizeof(float));
     for (blk = 0; blk < n_blocks; blk++) {
-        int i0 = blk * SF__FEAST_BWD_BLOCK, i1 = n - i0 < SF__FEAST_BWD_BLOCK ? n : i0 + SF__FEAST_BWD_BLOCK;
+        int i0 = blk * brows, i1 = n - i0 < brows ? n : i0 + brows;
         if (F.eoff[i1] - F.eoff[i0] > max_slots) max_slots = F.eoff[i1] - F.eoff[i0];
     }
     F.v = F.gx ? (float *)sf__talloc(t, (size_t)max_slots * F.in + 1, sizeof(float)) : NULL;
@@ -5878,8 +5907,8 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     gj.bpack = NULL;
     if (F.out <= SF__KC_MAX && F.mi <= SF__NC && F.out > SF__THIN) r = sf__gemm_pack_once(t->ctx, &gj, F.mi, F.out, wt, F.mi);
     for (blk = 0; blk < n_blocks && r == SF_OK; blk++) {
-        F.blk0 = blk * SF__FEAST_BWD_BLOCK;
-        F.blk_rows = n - F.blk0 < SF__FEAST_BWD_BLOCK ? n - F.blk0 : SF__FEAST_BWD_BLOCK;
+        F.blk0 = blk * brows;
+        F.blk_rows = n - F.blk0 < brows ? n - F.blk0 : brows;
         if (gj.bpack) {
             gj.a = y->grad + (size_t)F.blk0 * F.out; gj.lda = F.out; gj.m = F.blk_rows; gj.c = ds; gj.ldc = F.mi;
             sf__gemm_rows(t->ctx, &gj);
@@ -5887,7 +5916,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
             r = sf_sgemm(t->ctx, 0, 0, F.blk_rows, F.mi, F.out, 1.0f, y->grad + (size_t)F.blk0 * F.out, F.out, wt, F.mi, 0.0f, ds, F.mi);
         }
         F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
-        F.dc_part = dc_all + (size_t)blk * (SF__FEAST_BWD_BLOCK / SF__FEAST_TASK_ROWS) * F.heads;
+        F.dc_part = dc_all + (size_t)blk * (brows / SF__FEAST_TASK_ROWS) * F.heads;
         F.eb0 = F.eoff[F.blk0]; F.eb1 = F.eoff[F.blk0 + F.blk_rows];
         for (F.bsrc_n = 0, k = F.eb0; k < F.eb1; k++)
             if (fill[F.src[k]] != blk) { fill[F.src[k]] = blk; bsrc[F.bsrc_n++] = F.src[k]; }

@@ -32,16 +32,17 @@ static int fixture_graph(const char *prefix, sf_graph *g)
 /* Both sides compute in float32 and sum up to ~2000 terms (dW over all nodes) in other orders:
    relative differences stay below 2000 * 6e-8 ~ 1e-4, so |a - b| <= 2e-4 (1 + |b|) holds with
    room, while a wrong formula is off by O(1). */
-static int close_all(const char *what, const float *a, const float *b, size_t n)
+static int close_tol(const char *what, const float *a, const float *b, size_t n, double tol)
 {
     size_t i;
     for (i = 0; i < n; i++)
-        if (!(fabs(a[i] - b[i]) <= 2e-4 * (1 + fabs(b[i])))) {
+        if (!(fabs(a[i] - b[i]) <= tol * (1 + fabs(b[i])))) {
             printf("  %s[%lu] = %.7g, PyTorch %.7g\n", what, (unsigned long)i, a[i], b[i]);
             return 0;
         }
     return 1;
 }
+static int close_all(const char *what, const float *a, const float *b, size_t n) { return close_tol(what, a, b, n, 2e-4); }
 
 /* Runs the layer forward and backward on a fixture's graph and inputs; res[0] = y, res[1..5] =
    the gradients of x, w, u, c, b (malloc'd copies), n[k] their sizes. */
@@ -98,6 +99,61 @@ static void test_feastconv_vs_torch_bunny(void)
 {
     CHECK(compare_with_torch("bunny", &ctx));
     CHECK(compare_with_torch("bunnywide", &ctx));   /* 20 channels: the wide kernels, 2 blocks of ds */
+}
+
+/* Six disjoint copies of the bunny's graph (11,034 nodes) with the fixture's inputs repeated:
+   at 6 channels the backward's blocks hold 5,376 nodes, so blocks end inside copies and the
+   per-block source pass meets sources whose slots span two blocks. Each copy's y and dx must
+   be PyTorch's; the parameter gradients six times PyTorch's (sums over 11k nodes in float32:
+   6.6e-4 relative, so 1e-3 (1 + |b|)). */
+static void test_feastconv_vs_torch_copies(void)
+{
+    const char *names[5] = {"x", "w", "u", "c", "b"}, *refs[6] = {"y", "dx", "dw", "du", "dc", "db"};
+    sf_graph g, g6;
+    sf_tensor *ins[5], *dy, *x6, *y, *ref;
+    sf_tape t;
+    int n, nn, copies = 6, c, k, ok = 1, shape[2];
+    size_t i, ne, row;
+    float *dy6;
+    CHECK(fixture_graph("bunny", &g));
+    n = g.n_nodes; ne = (size_t)g.offsets[n]; nn = copies * n;
+    g6.n_nodes = nn; g6.weights = NULL;
+    g6.offsets = (int32_t *)malloc(sizeof(int32_t) * ((size_t)nn + 1));
+    g6.adj = (int32_t *)malloc(sizeof(int32_t) * ne * copies);
+    for (c = 0; c < copies; c++) {
+        for (k = 0; k < n; k++) g6.offsets[c * n + k] = (int32_t)(c * ne) + g.offsets[k];
+        for (i = 0; i < ne; i++) g6.adj[c * ne + i] = c * n + g.adj[i];
+    }
+    g6.offsets[nn] = (int32_t)(copies * ne);
+    for (k = 0; k < 5; k++) ins[k] = fixture("bunny", names[k], 1);
+    dy = fixture("bunny", "dy", 0);
+    row = ins[0]->size / (size_t)n;
+    shape[0] = nn; shape[1] = (int)row;
+    x6 = sf_tensor_create(&ctx, 2, shape, 1);
+    dy6 = (float *)malloc(sizeof(float) * dy->size * copies);
+    for (c = 0; c < copies; c++) {
+        memcpy(x6->data + (size_t)c * ins[0]->size, ins[0]->data, sizeof(float) * ins[0]->size);
+        memcpy(dy6 + (size_t)c * dy->size, dy->data, sizeof(float) * dy->size);
+    }
+    sf_tape_init(&t, &ctx);
+    y = sf_feastconv(&t, x6, &g6, ins[1], ins[2], ins[3], ins[4]);
+    CHECK(y && sf_backward_from(&t, y, dy6) == SF_OK);
+    for (k = 0; k < 6 && y; k++) {
+        ref = fixture("bunny", refs[k], 0);
+        if (k < 2) {
+            const float *got = k == 0 ? y->data : x6->grad;
+            for (c = 0; c < copies; c++) ok &= close_all(refs[k], got + (size_t)c * ref->size, ref->data, ref->size);
+        } else {
+            for (i = 0; i < ref->size; i++) ref->data[i] *= (float)copies;
+            ok &= close_tol(refs[k], ins[k - 1]->grad, ref->data, ref->size, 1e-3);
+        }
+        sf_tensor_destroy(ref);
+    }
+    CHECK(ok);
+    sf_tape_release(&t);
+    for (k = 0; k < 5; k++) sf_tensor_destroy(ins[k]);
+    sf_tensor_destroy(dy); sf_tensor_destroy(x6); free(dy6);
+    free(g.offsets); free(g.adj); free(g6.offsets); free(g6.adj);
 }
 
 static void test_feastconv_vs_torch_two_threads(void)
@@ -304,6 +360,7 @@ int main(void)
     make_hierarchy();
     RUN(test_feastconv_vs_torch_random_graph);
     RUN(test_feastconv_vs_torch_bunny);
+    RUN(test_feastconv_vs_torch_copies);
     RUN(test_feastconv_vs_torch_two_threads);
     RUN(test_feastconv_threads_same_bits);
     RUN(test_feastconv_gradients);
