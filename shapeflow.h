@@ -2270,6 +2270,7 @@ typedef struct sf__tile_out {
     size_t ldc;
     int h, w, first;
     float alpha, beta;
+    const float *bias;   /* internal products only (beta 0, one k block): added to every row */
 } sf__tile_out;
 
 #if !SF__AVX512
@@ -2283,6 +2284,7 @@ static void sf__tile_flush(const sf__tile_out *o, const float *tile)
         float *cr = o->c + (size_t)i * o->ldc;
         const float *tr = tile + i * SF__NR;
         if (!o->first) for (j = 0; j < w; j++) cr[j] += alpha * tr[j];
+        else if (beta == 0.0f && o->bias) for (j = 0; j < w; j++) cr[j] = alpha * tr[j] + o->bias[j];
         else if (beta == 0.0f) for (j = 0; j < w; j++) cr[j] = alpha * tr[j];
         else for (j = 0; j < w; j++) cr[j] = alpha * tr[j] + beta * cr[j];
     }
@@ -2304,6 +2306,9 @@ static inline void sf__tile_row_out(const sf__tile_out *o, int i, __m512 v0, __m
         __m512 vb = _mm512_set1_ps(o->beta);
         v0 = _mm512_add_ps(v0, _mm512_mul_ps(vb, _mm512_maskz_loadu_ps(m0, cr)));
         v1 = _mm512_add_ps(v1, _mm512_mul_ps(vb, _mm512_maskz_loadu_ps(m1, cr + 16)));
+    } else if (o->bias) {
+        v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, o->bias));
+        v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, o->bias + 16));
     }
     _mm512_mask_storeu_ps(cr, m0, v0);
     _mm512_mask_storeu_ps(cr + 16, m1, v1);
@@ -2407,6 +2412,7 @@ typedef struct sf__gemm_job {
     const float *a, *b;
     float *c, alpha, beta;
     float *bpack, *apack;        /* apack: one MC x KC slot per task */
+    const float *bias;           /* NULL, or (internal, one k block, beta 0) C = A B + bias rows */
     int jc, nc, pc, kc, first;   /* current column block and k block */
     int ic0, n_ic, n_jg, panels_per_group;
 } sf__gemm_job;
@@ -2464,7 +2470,7 @@ static void sf__gemm_compute(void *arg, int task)
     (void)direct;
     if (p1 > n_panels) p1 = n_panels;
     if (p0 >= p1) return;
-    out.ldc = (size_t)g->ldc; out.first = g->first; out.alpha = g->alpha; out.beta = g->beta;
+    out.ldc = (size_t)g->ldc; out.first = g->first; out.alpha = g->alpha; out.beta = g->beta; out.bias = NULL;
     /* pack A rows i0..i0+mc, k pc..pc+kc into MR-row micro-panels (zero padded); a narrow
        product (at most 4 column panels) or a short one (k <= 128) reads full micro-panels of A
        in place, row-major or transposed */
@@ -2498,6 +2504,7 @@ static void sf__gemm_compute(void *arg, int task)
     for (p = p0; p < p1; p++) {
         const float *bp = g->bpack + (size_t)p * SF__NR * g->kc;
         int j0 = g->jc + p * SF__NR, w = g->nc - p * SF__NR < SF__NR ? g->nc - p * SF__NR : SF__NR;
+        out.bias = g->bias ? g->bias + j0 : NULL;
         for (ir = 0; ir < mc; ir += SF__MR) {
             out.c = g->c + (size_t)(i0 + ir) * g->ldc + j0;
             out.h = mc - ir < SF__MR ? mc - ir : SF__MR;
@@ -5939,6 +5946,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
 SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_tensor *w, sf_tensor *u, sf_tensor *c, sf_tensor *b)
 {
     sf__feast F;
+    sf__gemm_job gj;
     sf_tensor *y, *a, **extra;
     float *s, *w2, *q;
     int32_t *eoff, *src;
@@ -5990,14 +5998,24 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     F.stream_s = need && in % 16 == 0 && ((uintptr_t)s & 63) == 0 && (size_t)n * F.mi >= ((size_t)2 << 20);
     /* s block by block, each multiplied by W2 while in cache (one block of all nodes when
        the backward needs s) */
+    /* W2 packed once for all blocks, the bias added as the product writes y (a pass of its own
+       over y cost 0.6 ms at 128-128) */
+    gj.bpack = NULL;
+    if (F.mi <= SF__KC_MAX && out <= SF__NC && F.mi > SF__THIN && n > SF__THIN) {
+        if (sf__gemm_pack_once(t->ctx, &gj, out, F.mi, w2, out) != SF_OK) return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
+        gj.bias = b ? b->data : NULL;
+    }
     for (F.blk0 = 0; F.blk0 < n; F.blk0 += rows) {
         F.blk_rows = n - F.blk0 < rows ? n - F.blk0 : rows;
         F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
         sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_forward_task, &F);
-        if (sf_sgemm(t->ctx, 0, 0, F.blk_rows, out, F.mi, 1.0f, s, F.mi, w2, out, 0.0f, y->data + (size_t)F.blk0 * out, out) != SF_OK)
+        if (gj.bpack) {
+            gj.a = s; gj.lda = F.mi; gj.m = F.blk_rows; gj.c = y->data + (size_t)F.blk0 * out; gj.ldc = out;
+            sf__gemm_rows(t->ctx, &gj);
+        } else if (sf_sgemm(t->ctx, 0, 0, F.blk_rows, out, F.mi, 1.0f, s, F.mi, w2, out, 0.0f, y->data + (size_t)F.blk0 * out, out) != SF_OK)
             return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
     }
-    if (b)
+    if (b && !gj.bpack)
         for (i = 0; i < n; i++)
             for (o = 0; o < out; o++) y->data[(size_t)i * out + o] += b->data[o];
     if (!need) return y;

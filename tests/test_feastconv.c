@@ -156,6 +156,37 @@ static void test_feastconv_vs_torch_copies(void)
     free(g.offsets); free(g.adj); free(g6.offsets); free(g6.adj);
 }
 
+/* The bias is added as the product writes y: with it, y must be y without it plus b, to the
+   bit (one rounding either way), over 40 output columns (a full 32-column panel and a part). */
+static void test_feastconv_bias_columns(void)
+{
+    sf_graph g;
+    sf_tape t;
+    sf_rng rng;
+    sf_tensor *x, *w, *u, *c, *b, *y0, *y1;
+    int n, k, ok = 1, sx[2], sw[2] = {3 * 40, 24}, su[2] = {3, 24}, sc[1] = {3}, sb[1] = {40};
+    size_t i;
+    CHECK(fixture_graph("bunny", &g));
+    n = g.n_nodes; sx[0] = n; sx[1] = 24;
+    sf_rng_seed(&rng, 7, 0);
+    x = sf_tensor_create(&ctx, 2, sx, 0); w = sf_tensor_create(&ctx, 2, sw, 0); u = sf_tensor_create(&ctx, 2, su, 0);
+    c = sf_tensor_create(&ctx, 1, sc, 0); b = sf_tensor_create(&ctx, 1, sb, 0);
+    sf_init_normal(x, &rng, 0, 1); sf_init_normal(w, &rng, 0, 0.2f); sf_init_normal(u, &rng, 0, 0.2f);
+    sf_init_normal(c, &rng, 0, 0.2f); sf_init_normal(b, &rng, 0, 1);
+    sf_tape_init(&t, &ctx);
+    y0 = sf_feastconv(&t, x, &g, w, u, c, NULL);
+    y1 = sf_feastconv(&t, x, &g, w, u, c, b);
+    CHECK(y0 && y1);
+    for (i = 0; y0 && y1 && i < y1->size; i++) {
+        k = (int)(i % 40);
+        if (y1->data[i] != y0->data[i] + b->data[k]) { printf("  y[%lu]: %.9g, without bias %.9g + %.9g\n", (unsigned long)i, y1->data[i], y0->data[i], b->data[k]); ok = 0; break; }
+    }
+    CHECK(ok);
+    sf_tape_release(&t);
+    sf_tensor_destroy(x); sf_tensor_destroy(w); sf_tensor_destroy(u); sf_tensor_destroy(c); sf_tensor_destroy(b);
+    free(g.offsets); free(g.adj);
+}
+
 static void test_feastconv_vs_torch_two_threads(void)
 {
     sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0};
@@ -361,6 +392,7 @@ int main(void)
     RUN(test_feastconv_vs_torch_random_graph);
     RUN(test_feastconv_vs_torch_bunny);
     RUN(test_feastconv_vs_torch_copies);
+    RUN(test_feastconv_bias_columns);
     RUN(test_feastconv_vs_torch_two_threads);
     RUN(test_feastconv_threads_same_bits);
     RUN(test_feastconv_gradients);
