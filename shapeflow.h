@@ -1765,13 +1765,15 @@ SFDEF sf_result sf_backward_from(sf_tape *t, sf_tensor *y, const float *dy)
     sf__node *n;
     float *g;
     size_t i;
+    int fresh;
     if (t->error != SF_OK) return t->error;
     if (!y) return sf_error(t->ctx, SF_ERR_INVALID, "sf_backward: the output is NULL (an earlier op failed?)");
     if (!y->requires_grad)
         return sf_error(t->ctx, SF_ERR_INVALID, "sf_backward: the output does not depend on anything that requires grad");
-    g = sf__grad(t, y);
+    g = sf__grad_w(t, y, &fresh);   /* a fresh buffer is written, not zeroed and added to */
     if (!g) return t->error;
-    for (i = 0; i < y->size; i++) g[i] += dy ? dy[i] : 1.0f;
+    if (fresh) for (i = 0; i < y->size; i++) g[i] = dy ? dy[i] : 1.0f;
+    else for (i = 0; i < y->size; i++) g[i] += dy ? dy[i] : 1.0f;
     for (n = t->last; n && t->error == SF_OK; n = n->prev)
         if (n->out->grad) n->backward(t, n);
     return t->error;
@@ -5284,6 +5286,7 @@ typedef struct sf__feast {
     float *q;                    /* (slots, M): each slot's attention, kept for the backward */
     int blk0, blk_rows, blk_tasks; /* the block of nodes [blk0, blk0 + blk_rows), its tasks */
     int stream_s;                /* s is kept whole for the backward: write it past the caches */
+    int gx_fresh;                /* dx is a new buffer, not yet zeroed */
     float *s;                    /* (blk_rows, M*in): s_i,m = mean over slots of q_ij,m x_j */
     /* backward */
     const float *ds;             /* (blk_rows, M*in) */
@@ -5777,6 +5780,9 @@ static void sf__feast_backward_src(void *arg, int task)
         float *daj = F->da + (size_t)j * F->heads, *gxj = F->gx ? F->gx + (size_t)j * F->in : NULL;
         while (k1 < F->toff[j + 1] && F->teid[k1] < F->eb1) k1++;
         F->cur[j] = k1;
+        /* a fresh dx is zeroed row by row at its first visit (every node is the source of its
+           self-loop), not in a pass of its own over all of dx */
+        if (gxj && F->gx_fresh && k0 == F->toff[j]) memset(gxj, 0, sizeof(float) * (size_t)F->in);
 #if SF__AVX512
         if (gxj && bi + 4 < b1) {   /* dx rows are scattered over MBs: the loads of them stalled */
             const char *pf = (const char *)(F->gx + (size_t)F->bsrc[bi + 4] * F->in);
@@ -5858,7 +5864,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     float *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b), *ds, *dw2 = NULL, *wt, *dc_all;
     int32_t *fill, *toff, *teid, *bsrc, *cur;
     sf_result r = SF_OK;
-    F.gx = sf__grad(t, x);
+    F.gx = sf__grad_w(t, x, &F.gx_fresh);
     brows = SF__FEAST_BWD_FLOATS / F.mi / SF__FEAST_TASK_ROWS * SF__FEAST_TASK_ROWS;
     if (brows < SF__FEAST_TASK_ROWS) brows = SF__FEAST_TASK_ROWS;
     n_blocks = (n + brows - 1) / brows;

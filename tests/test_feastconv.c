@@ -187,6 +187,45 @@ static void test_feastconv_bias_columns(void)
     free(g.offsets); free(g.adj);
 }
 
+/* After sf_params_clear_grad the next backward gets the old gradient buffers back as fresh
+   ones, still holding the old values: every gradient must be written, not added to (dx is
+   zeroed row by row inside the layer). Two passes, the second against PyTorch. */
+static void test_feastconv_cleared_grads(void)
+{
+    const char *names[5] = {"x", "w", "u", "c", "b"}, *refs[5] = {"dx", "dw", "du", "dc", "db"};
+    sf_graph g;
+    sf_params ps;
+    sf_tensor *p[5], *dy, *y;
+    sf_tape t;
+    int k, pass, ok = 1;
+    CHECK(fixture_graph("bunnywide", &g));
+    memset(&ps, 0, sizeof ps);
+    for (k = 0; k < 5; k++) {
+        sf_tensor *f = fixture("bunnywide", names[k], 0);
+        p[k] = sf_params_add(&ctx, &ps, names[k], f->ndim, f->shape);
+        memcpy(p[k]->data, f->data, sizeof(float) * f->size);
+        sf_tensor_destroy(f);
+    }
+    dy = fixture("bunnywide", "dy", 0);
+    sf_tape_init(&t, &ctx);
+    for (pass = 0; pass < 2; pass++) {
+        sf_tape_reset(&t);
+        sf_params_clear_grad(&ps);
+        y = sf_feastconv(&t, p[0], &g, p[1], p[2], p[3], p[4]);
+        CHECK(y && sf_backward_from(&t, y, dy->data) == SF_OK);
+    }
+    for (k = 0; k < 5; k++) {
+        sf_tensor *ref = fixture("bunnywide", refs[k], 0);
+        ok &= ref && p[k]->grad && close_all(refs[k], p[k]->grad, ref->data, ref->size);
+        sf_tensor_destroy(ref);
+    }
+    CHECK(ok);
+    sf_tape_release(&t);
+    sf_params_free(&ps);
+    sf_tensor_destroy(dy);
+    free(g.offsets); free(g.adj);
+}
+
 static void test_feastconv_vs_torch_two_threads(void)
 {
     sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0};
@@ -393,6 +432,7 @@ int main(void)
     RUN(test_feastconv_vs_torch_bunny);
     RUN(test_feastconv_vs_torch_copies);
     RUN(test_feastconv_bias_columns);
+    RUN(test_feastconv_cleared_grads);
     RUN(test_feastconv_vs_torch_two_threads);
     RUN(test_feastconv_threads_same_bits);
     RUN(test_feastconv_gradients);
