@@ -2865,18 +2865,35 @@ static sf_result sf__gemm_scratch(sf_context *ctx, sf__gemm_job *g, int n, int k
     return SF_OK;
 }
 
-/* C = A B (beta 0, neither transposed) for many A and C with the same B, packed once: the
-   caller then sets a, lda, c, ldc and m and calls sf__gemm_rows for each. Only for a B of one
-   block (k <= SF__KC_MAX, n <= SF__NC), and nothing else may take the context's scratch between.
-   FeaStConv's backward forms ds = dy W2^T a few hundred nodes at a time: packing W2^T again
-   for every block would cost more than the smaller blocks save. */
-static sf_result sf__gemm_pack_once(sf_context *ctx, sf__gemm_job *g, int n, int k, const float *b, int ldb)
+/* C = A B + bias rows (bias may be NULL; neither operand transposed) for many A and C with
+   the same B (k x n): sf__gemm_prepare once, then sf__gemm_apply for each A. When B is one
+   block of the product (k <= SF__KC_MAX, n <= SF__NC, not a thin depth) it is packed once, and
+   nothing else may take the context's scratch until the last apply; otherwise every apply is
+   an sf_sgemm. FeaStConv applies W2 and W2^T block by block: packing them again for every
+   block cost more than the blocks save. */
+static sf_result sf__gemm_prepare(sf_context *ctx, sf__gemm_job *g, int n, int k, const float *b, int ldb, const float *bias)
 {
     memset(g, 0, sizeof *g);
-    g->n = n; g->k = k; g->b = b; g->ldb = ldb; g->alpha = 1.0f;
+    g->n = n; g->k = k; g->b = b; g->ldb = ldb; g->alpha = 1.0f; g->bias = bias;
     g->nc = n; g->kc = k; g->first = 1;
+    if (k > SF__KC_MAX || n > SF__NC || k <= SF__THIN) return SF_OK;
     if (sf__gemm_scratch(ctx, g, n, k) != SF_OK) return SF_ERR_NOMEM;
     sf_parallel_run(ctx, (g->kc + SF__PACK_ROWS - 1) / SF__PACK_ROWS, sf__gemm_pack_b, g);
+    return SF_OK;
+}
+
+static sf_result sf__gemm_apply(sf_context *ctx, sf__gemm_job *g, int m, const float *a, int lda, float *c, int ldc)
+{
+    int i, j;
+    if (g->bpack) {
+        g->a = a; g->lda = lda; g->m = m; g->c = c; g->ldc = ldc;
+        sf__gemm_rows(ctx, g);
+        return SF_OK;
+    }
+    if (sf_sgemm(ctx, 0, 0, m, g->n, g->k, 1.0f, a, lda, g->b, g->ldb, 0.0f, c, ldc) != SF_OK) return ctx->result;
+    if (g->bias)
+        for (i = 0; i < m; i++)
+            for (j = 0; j < g->n; j++) c[(size_t)i * ldc + j] += g->bias[j];
     return SF_OK;
 }
 
@@ -5294,7 +5311,7 @@ typedef struct sf__feast {
     const int32_t *toff, *teid;  /* transposed: the slots whose source is j, in increasing order */
     int eb0, eb1;                /* the block's slots [eb0, eb1) */
     const int32_t *bsrc;         /* the sources of the block's slots (bsrc_n of them, each once) */
-    int bsrc_n, src_tasks;
+    int bsrc_n;
     int32_t *cur;                /* per source: its first slot in teid not yet summed */
     const float *u;              /* (M, in) */
     float *gu_part;              /* (SF__FEAST_CHUNKS, M, in): each chunk's share of du */
@@ -5502,7 +5519,7 @@ static void sf__feast_forward_task(void *arg, int task)
    ds[m * in + ..] for nc <= 16 NV columns, the heads in order: each vector of ds loaded feeds
    both slots, and the 2 NV FMA chains a pass keep the loop off the latency of the chain of 9
    heads; unmasked loads unless the block is short. An odd last slot passes itself twice. And gx[0..nc) +=
-   the rows v[teid[k]] of the slots [k0, k1) in order, the sums in registers over the slots
+   the rows v[teid[k] - base] of the slots [k0, k1) in order, the sums in registers over the slots
    (sf__axpy per slot loaded and stored gx for every one). Written out for NV = 8, 4, 2, 1. */
 #define SF__REP8(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7)
 #define SF__VB_ZERO(u) __m512 r##u = _mm512_setzero_ps(), t##u = r##u;
@@ -5774,7 +5791,7 @@ static void sf__feast_backward_dst(void *arg, int task)
 static void sf__feast_backward_src(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
-    int b0 = (int)((long long)F->bsrc_n * task / F->src_tasks), b1 = (int)((long long)F->bsrc_n * (task + 1) / F->src_tasks), bi;
+    int b0 = (int)((long long)F->bsrc_n * task / F->blk_tasks), b1 = (int)((long long)F->bsrc_n * (task + 1) / F->blk_tasks), bi;
     for (bi = b0; bi < b1; bi++) {
         int j = F->bsrc[bi], k0 = F->cur[j], k1 = k0, k, m;
         float *daj = F->da + (size_t)j * F->heads, *gxj = F->gx ? F->gx + (size_t)j * F->in : NULL;
@@ -5907,7 +5924,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     for (i = 0; i < n; i++) fill[i] = -1;   /* now: the last block that listed source i */
     if (gw) {
         /* dW2 = s^T dy (M*in, out), s read in place as the transposed left operand (as
-           dW2^T = dy^T s, s had to be packed: 130 against 145-160 GFLOP/s at 128-128). Forming
+           dW2^T = dy^T s, s has to be packed: 29 against 21 ms at 128-128). Forming
            s again block by block here, instead of keeping all of it, was slower at 128-128. */
         r = sf_sgemm(t->ctx, 1, 0, F.mi, F.out, n, 1.0f, F.s, F.mi, y->grad, F.out, 0.0f, dw2, F.out);
         for (m = 0; m < F.heads && r == SF_OK; m++)   /* W2[m*in + k][o] = W[m*out + o][k] */
@@ -5915,28 +5932,20 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
                 for (k = 0; k < F.in; k++) gw[((size_t)m * F.out + o) * F.in + k] += dw2[((size_t)m * F.in + k) * F.out + o];
     }
     /* ds block by block: the destination pass reads each block from the cache it was just
-       written to (all of ds at once is 60 MB at 128-128, written to and read back from DRAM);
-       W2^T is packed once for all blocks when it is one block of the product */
-    gj.bpack = NULL;
-    if (F.out <= SF__KC_MAX && F.mi <= SF__NC && F.out > SF__THIN) r = sf__gemm_pack_once(t->ctx, &gj, F.mi, F.out, wt, F.mi);
+       written to (all of ds at once is 60 MB at 128-128, written to and read back from DRAM) */
+    if (r == SF_OK) r = sf__gemm_prepare(t->ctx, &gj, F.mi, F.out, wt, F.mi, NULL);
     for (blk = 0; blk < n_blocks && r == SF_OK; blk++) {
         F.blk0 = blk * brows;
         F.blk_rows = n - F.blk0 < brows ? n - F.blk0 : brows;
-        if (gj.bpack) {
-            gj.a = y->grad + (size_t)F.blk0 * F.out; gj.lda = F.out; gj.m = F.blk_rows; gj.c = ds; gj.ldc = F.mi;
-            sf__gemm_rows(t->ctx, &gj);
-        } else {
-            r = sf_sgemm(t->ctx, 0, 0, F.blk_rows, F.mi, F.out, 1.0f, y->grad + (size_t)F.blk0 * F.out, F.out, wt, F.mi, 0.0f, ds, F.mi);
-        }
+        r = sf__gemm_apply(t->ctx, &gj, F.blk_rows, y->grad + (size_t)F.blk0 * F.out, F.out, ds, F.mi);
         F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
         F.dc_part = dc_all + (size_t)blk * (brows / SF__FEAST_TASK_ROWS) * F.heads;
         F.eb0 = F.eoff[F.blk0]; F.eb1 = F.eoff[F.blk0 + F.blk_rows];
         for (F.bsrc_n = 0, k = F.eb0; k < F.eb1; k++)
             if (fill[F.src[k]] != blk) { fill[F.src[k]] = blk; bsrc[F.bsrc_n++] = F.src[k]; }
-        F.src_tasks = F.blk_tasks;
         if (r != SF_OK) break;
         sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_backward_dst, &F);
-        sf_parallel_run(t->ctx, F.src_tasks, sf__feast_backward_src, &F);
+        sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_backward_src, &F);
     }
     if (r != SF_OK) { sf__fail(t, r, "%s", t->ctx->message); return; }
     if (gc)
@@ -6003,27 +6012,17 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
        streaming stores skip the read for ownership; rows on 64-byte boundaries need in % 16 == 0 */
     F.stream_s = need && in % 16 == 0 && ((uintptr_t)s & 63) == 0 && (size_t)n * F.mi >= ((size_t)2 << 20);
     /* s block by block, each multiplied by W2 while in cache (one block of all nodes when
-       the backward needs s) */
-    /* W2 packed once for all blocks, the bias added as the product writes y (a pass of its own
-       over y cost 0.6 ms at 128-128) */
-    gj.bpack = NULL;
-    if (F.mi <= SF__KC_MAX && out <= SF__NC && F.mi > SF__THIN && n > SF__THIN) {
-        if (sf__gemm_pack_once(t->ctx, &gj, out, F.mi, w2, out) != SF_OK) return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
-        gj.bias = b ? b->data : NULL;
-    }
+       the backward needs s); W2 packed once, the bias added as the product writes y (a pass
+       of its own over y cost 0.6 ms at 128-128) */
+    if (sf__gemm_prepare(t->ctx, &gj, out, F.mi, w2, out, b ? b->data : NULL) != SF_OK)
+        return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
     for (F.blk0 = 0; F.blk0 < n; F.blk0 += rows) {
         F.blk_rows = n - F.blk0 < rows ? n - F.blk0 : rows;
         F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
         sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_forward_task, &F);
-        if (gj.bpack) {
-            gj.a = s; gj.lda = F.mi; gj.m = F.blk_rows; gj.c = y->data + (size_t)F.blk0 * out; gj.ldc = out;
-            sf__gemm_rows(t->ctx, &gj);
-        } else if (sf_sgemm(t->ctx, 0, 0, F.blk_rows, out, F.mi, 1.0f, s, F.mi, w2, out, 0.0f, y->data + (size_t)F.blk0 * out, out) != SF_OK)
+        if (sf__gemm_apply(t->ctx, &gj, F.blk_rows, s, F.mi, y->data + (size_t)F.blk0 * out, out) != SF_OK)
             return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
     }
-    if (b && !gj.bpack)
-        for (i = 0; i < n; i++)
-            for (o = 0; o < out; o++) y->data[(size_t)i * out + o] += b->data[o];
     if (!need) return y;
     /* saved for backward: c, b and the job (its pointers are into the arena) */
     extra = (sf_tensor **)sf__talloc(t, 2 + (sizeof(sf__feast) + sizeof(sf_tensor *) - 1) / sizeof(sf_tensor *), sizeof(sf_tensor *));

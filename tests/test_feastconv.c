@@ -156,18 +156,20 @@ static void test_feastconv_vs_torch_copies(void)
     free(g.offsets); free(g.adj); free(g6.offsets); free(g6.adj);
 }
 
-/* The bias is added as the product writes y: with it, y must be y without it plus b, to the
-   bit (one rounding either way), over 40 output columns (a full 32-column panel and a part). */
-static void test_feastconv_bias_columns(void)
+/* The bias is added as the product writes y (W2 packed once), or after it (M * in beyond one
+   block of the product): with it, y must be y without it plus b, to the bit (one rounding
+   either way), over 40 output columns (a full 32-column panel and a part). */
+static void check_bias_columns(int c_in, int heads)
 {
     sf_graph g;
     sf_tape t;
     sf_rng rng;
     sf_tensor *x, *w, *u, *c, *b, *y0, *y1;
-    int n, k, ok = 1, sx[2], sw[2] = {3 * 40, 24}, su[2] = {3, 24}, sc[1] = {3}, sb[1] = {40};
+    int n, k, ok = 1, sx[2], sw[2], su[2], sc[1], sb[1] = {40};
     size_t i;
     CHECK(fixture_graph("bunny", &g));
-    n = g.n_nodes; sx[0] = n; sx[1] = 24;
+    n = g.n_nodes; sx[0] = n; sx[1] = c_in;
+    sw[0] = heads * 40; sw[1] = c_in; su[0] = heads; su[1] = c_in; sc[0] = heads;
     sf_rng_seed(&rng, 7, 0);
     x = sf_tensor_create(&ctx, 2, sx, 0); w = sf_tensor_create(&ctx, 2, sw, 0); u = sf_tensor_create(&ctx, 2, su, 0);
     c = sf_tensor_create(&ctx, 1, sc, 0); b = sf_tensor_create(&ctx, 1, sb, 0);
@@ -185,6 +187,11 @@ static void test_feastconv_bias_columns(void)
     sf_tape_release(&t);
     sf_tensor_destroy(x); sf_tensor_destroy(w); sf_tensor_destroy(u); sf_tensor_destroy(c); sf_tensor_destroy(b);
     free(g.offsets); free(g.adj);
+}
+static void test_feastconv_bias_columns(void)
+{
+    check_bias_columns(24, 3);    /* M * in = 72: packed once */
+    check_bias_columns(150, 9);   /* 1350, deeper than one block: sf_sgemm, then the bias */
 }
 
 /* After sf_params_clear_grad the next backward gets the old gradient buffers back as fresh
