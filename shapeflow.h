@@ -1999,6 +1999,14 @@ static void sf__axpy(float *y, float a, const float *x, int n)
     for (; k < n; k++) y[k] += a * x[k];
 }
 
+/* acc (n) += the sum of the rows of x (rows, n), row by row in order: a bias gradient (the
+   scalar double loop stayed scalar at -O2: 0.7 ms over FeaStConv's 13k x 128 output) */
+static void sf__add_row_sums(float *acc, const float *x, int rows, int n)
+{
+    int i;
+    for (i = 0; i < rows; i++) sf__axpy(acc, 1.0f, x + (size_t)i * n, n);
+}
+
 /* y += a[0] x0 + a[1] x1 + a[2] x2 + a[3] x3 in one pass: bit for bit four sf__axpy calls
    in that order, with y read and written once instead of four times (a thin product's row of
    C then stays in cache instead of being streamed per row of B). */
@@ -3402,7 +3410,7 @@ SFDEF sf_tensor *sf_segment_mean(sf_tape *t, sf_tensor *x, const int32_t *seg, i
 static void sf__linear_backward(sf_tape *t, sf__node *nd)
 {
     sf_tensor *x = nd->in[0], *w = nd->in[1], *b = nd->in[2], *y = nd->out;
-    int rows = (int)(x->size / (size_t)w->shape[1]), in = w->shape[1], out = w->shape[0], i, j;
+    int rows = (int)(x->size / (size_t)w->shape[1]), in = w->shape[1], out = w->shape[0];
     int gw_fresh;
     float *gx = sf__grad(t, x), *gw = sf__grad_w(t, w, &gw_fresh), *gb = sf__grad(t, b);
     const float *dy = y->grad;
@@ -3410,9 +3418,7 @@ static void sf__linear_backward(sf_tape *t, sf__node *nd)
     if (gx) r = sf_sgemm(t->ctx, 0, 0, rows, in, out, 1.0f, dy, out, w->data, in, 1.0f, gx, in);      /* dx += dy W */
     if (gw && r == SF_OK)   /* dW += dy^T x, or = when the buffer is fresh */
         r = sf_sgemm(t->ctx, 1, 0, out, in, rows, 1.0f, dy, out, x->data, in, gw_fresh ? 0.0f : 1.0f, gw, in);
-    if (gb)
-        for (i = 0; i < rows; i++)
-            for (j = 0; j < out; j++) gb[j] += dy[(size_t)i * out + j];
+    if (gb) sf__add_row_sums(gb, dy, rows, out);
     if (r != SF_OK) sf__fail(t, r, "%s", t->ctx->message);
 }
 
@@ -5909,9 +5915,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     /* y = s W2 + b: ds = dy W2^T, dW2 = s^T dy */
     for (m = 0; m < F.heads; m++)               /* W2^T (out, M*in) = W in [o][m][k] order */
         for (o = 0; o < F.out; o++) memcpy(wt + (size_t)o * F.mi + (size_t)m * F.in, w->data + ((size_t)m * F.out + o) * F.in, sizeof(float) * (size_t)F.in);
-    if (gb)
-        for (i = 0; i < n; i++)
-            for (k = 0; k < F.out; k++) gb[k] += y->grad[(size_t)i * F.out + k];
+    if (gb) sf__add_row_sums(gb, y->grad, n, F.out);
     if (r != SF_OK) { sf__fail(t, r, "%s", t->ctx->message); return; }
     /* the slots of every source, in increasing destination order */
     memset(fill, 0, sizeof(int32_t) * ((size_t)n + 1));
@@ -5927,9 +5931,8 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
            dW2^T = dy^T s, s has to be packed: 29 against 21 ms at 128-128). Forming
            s again block by block here, instead of keeping all of it, was slower at 128-128. */
         r = sf_sgemm(t->ctx, 1, 0, F.mi, F.out, n, 1.0f, F.s, F.mi, y->grad, F.out, 0.0f, dw2, F.out);
-        for (m = 0; m < F.heads && r == SF_OK; m++)   /* W2[m*in + k][o] = W[m*out + o][k] */
-            for (o = 0; o < F.out; o++)
-                for (k = 0; k < F.in; k++) gw[((size_t)m * F.out + o) * F.in + k] += dw2[((size_t)m * F.in + k) * F.out + o];
+        for (m = 0; m < F.heads && r == SF_OK; m++)   /* head m of W2 (in, out) is W_m (out, in) transposed */
+            sf__transpose_into(dw2 + (size_t)m * F.in * F.out, gw + (size_t)m * F.out * F.in, F.in, F.out, 1);
     }
     /* ds block by block: the destination pass reads each block from the cache it was just
        written to (all of ds at once is 60 MB at 128-128, written to and read back from DRAM) */
@@ -5965,7 +5968,7 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     sf_tensor *y, *a, **extra;
     float *s, *w2, *q;
     int32_t *eoff, *src;
-    int i, j, k, m, o, shape[2], heads, out, n, in, at = 0, need, rows;
+    int i, j, m, shape[2], heads, out, n, in, at = 0, need, rows;
     sf__node *nd;
     char sx[64], sw[64];
     if (!x || !w || !u || !c) return NULL;
@@ -6000,9 +6003,8 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
             if (g->adj[j] != i) src[at++] = g->adj[j];
     }
     eoff[n] = at;
-    for (m = 0; m < heads; m++)                   /* W2 (M*in, out): W2[m*in + k][o] = W[m*out + o][k] */
-        for (o = 0; o < out; o++)
-            for (k = 0; k < in; k++) w2[((size_t)m * in + k) * out + o] = w->data[((size_t)m * out + o) * in + k];
+    for (m = 0; m < heads; m++)                   /* W2 (M*in, out): head m is W_m (out, in) transposed */
+        sf__transpose_into(w->data + (size_t)m * out * in, w2 + (size_t)m * in * out, out, in, 0);
     if (sf_sgemm(t->ctx, 0, 1, n, heads, in, 1.0f, x->data, in, u->data, in, 0.0f, a->data, heads) != SF_OK)
         return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
     memset(&F, 0, sizeof F);
