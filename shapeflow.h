@@ -5295,11 +5295,21 @@ SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_ten
 static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_weights); /* geodesics section */
 
 #define SF__FEAST_MAX_HEADS 64
-#define SF__FEAST_BLOCK 1024     /* the forward forms s for this many nodes at a time */
-#define SF__FEAST_BWD_FLOATS (256 * 1152)   /* the backward forms ds for this many values at a time
-                                              (blocks of 256 nodes at 128-128: its pass then runs in L2;
-                                              more nodes a block at fewer channels) */
-#define SF__FEAST_TASK_ROWS 128  /* a task's share of a block (blocks are multiples of it) */
+/* s (forward without a backward) and ds (backward) are formed for a block of nodes at a time,
+   of about this many values (more nodes a block at fewer channels: the passes after the product
+   read the block from the cache), in whole row blocks (SF__MC) of the product that reads or
+   writes it: a part block costs it a whole strip of tiles. ds at 128-128 over blocks of 256
+   nodes (4 x 56 + 32) took 20.5 ms, over 224 19.6; the forward over 1024 nodes (18 x 56 + 16)
+   24.5 ms, over 56 (a quarter of the values) 22.7. */
+#define SF__FEAST_BWD_FLOATS (256 * 1152)
+#define SF__FEAST_FWD_FLOATS (SF__FEAST_BWD_FLOATS / 4)
+
+static int sf__feast_block_rows(int mi, int floats)
+{
+    int rows = floats / mi / SF__MC * SF__MC;
+    return rows > SF__MC ? rows : SF__MC;
+}
+#define SF__FEAST_TASK_ROWS 128  /* at most this many nodes of a block per task */
 #define SF__FEAST_CHUNKS 64      /* a fixed split over all nodes: results independent of threads */
 
 typedef struct sf__feast {
@@ -5428,11 +5438,17 @@ static __m512 sf__v_sums(const __m512 *v, int n)
 
 /* s_i for heads [m0, m0 + 3) and columns [c0, c0 + 16 NV) of node i: the 3 x NV accumulators
    stay in registers over all slots and each row of s is written once (updating s in memory per
-   slot made the aggregation store bound). Written out for NV = 4, 2, 1 by macros: with a loop
-   over the vectors GCC keeps the accumulators on the stack. */
+   slot made the aggregation store bound). Written out for NV = 8, 4, 2, 1 by macros: with a
+   loop over the vectors GCC keeps the accumulators on the stack. NV = 8 (24 accumulators)
+   covers 128 columns a pass: at 128 channels half the passes over a node's slots, and so half
+   the per-slot index and attention work, of two passes of 64 (the aggregation at 128-128 took
+   3 ms with everything in cache, three times its multiply-adds). A group of fewer than 3 heads
+   reads head m0's q for the missing ones, scaled by 0 (no branch per slot); those sums are not
+   stored. */
 #define SF__REP1(X) X(0)
 #define SF__REP2(X) X(0) X(1)
 #define SF__REP4(X) X(0) X(1) X(2) X(3)
+#define SF__REP8(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7)
 #define SF__GB_DECL(v) __m512 a0##v = _mm512_setzero_ps(), a1##v = a0##v, a2##v = a0##v;
 #define SF__GB_FMA(v) { __m512 xv = _mm512_maskz_loadu_ps(mk[v], xj + 16 * (v)); a0##v = _mm512_fmadd_ps(q0, xv, a0##v); \
                         a1##v = _mm512_fmadd_ps(q1, xv, a1##v); a2##v = _mm512_fmadd_ps(q2, xv, a2##v); }
@@ -5444,22 +5460,25 @@ static __m512 sf__v_sums(const __m512 *v, int n)
 #define SF__GB_STREAM(v) { _mm512_stream_ps(si + 16 * (v), a0##v);                                           \
                            if (hb > 1) _mm512_stream_ps(si + (size_t)F->in + 16 * (v), a1##v);                \
                            if (hb > 2) _mm512_stream_ps(si + 2 * (size_t)F->in + 16 * (v), a2##v); }
+#define SF__GB_SLOTS(REP, FMA)                                                                                   \
+    for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {                                                           \
+        const float *xj = F->x + (size_t)F->src[e] * F->in + c0, *qe = F->q + (size_t)e * F->heads + m0;     \
+        __m512 q0 = _mm512_set1_ps(qe[0] * inv), q1 = _mm512_set1_ps(qe[o1] * inv1), q2 = _mm512_set1_ps(qe[o2] * inv2); \
+        REP(FMA)                                                                                              \
+    }
 #define SF__GB_FN(name, NV, REP)                                                                              \
 static void name(const sf__feast *F, int i, float inv, int m0, int c0, int nc)                               \
 {                                                                                                             \
-    __mmask16 mk[4] = {0, 0, 0, 0};                                                                           \
-    int e, v, hb = F->heads - m0 < 3 ? F->heads - m0 : 3;                                                     \
+    __mmask16 mk[NV];                                                                                         \
+    int e, v, hb = F->heads - m0 < 3 ? F->heads - m0 : 3, o1 = hb > 1, o2 = hb > 2 ? 2 : 0;                   \
+    float inv1 = hb > 1 ? inv : 0.0f, inv2 = hb > 2 ? inv : 0.0f;                                             \
     float *si = F->s + (size_t)(i - F->blk0) * F->mi + (size_t)m0 * F->in + c0;                              \
     REP(SF__GB_DECL)                                                                                          \
     for (v = 0; v < NV; v++) mk[v] = sf__mask16(nc - 16 * v);                                                 \
-    for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {                                                           \
-        const float *xj = F->x + (size_t)F->src[e] * F->in + c0, *qe = F->q + (size_t)e * F->heads + m0;     \
-        __m512 q0 = _mm512_set1_ps(qe[0] * inv), q1 = _mm512_set1_ps(hb > 1 ? qe[1] * inv : 0.0f);           \
-        __m512 q2 = _mm512_set1_ps(hb > 2 ? qe[2] * inv : 0.0f);                                              \
-        if (nc == 16 * NV) { REP(SF__GB_FMA_FULL) } else { REP(SF__GB_FMA) }   /* masked loads cost more */  \
-    }                                                                                                         \
+    if (nc == 16 * NV) { SF__GB_SLOTS(REP, SF__GB_FMA_FULL) } else { SF__GB_SLOTS(REP, SF__GB_FMA) }   /* masked loads cost more */ \
     if (F->stream_s && nc == 16 * NV) { REP(SF__GB_STREAM) } else { REP(SF__GB_STORE) }                       \
 }
+SF__GB_FN(sf__feast_gather8, 8, SF__REP8)
 SF__GB_FN(sf__feast_gather4, 4, SF__REP4)
 SF__GB_FN(sf__feast_gather2, 2, SF__REP2)
 SF__GB_FN(sf__feast_gather1, 1, SF__REP1)
@@ -5499,9 +5518,10 @@ static void sf__feast_forward_task(void *arg, int task)
         }
         sf__feast_prefetch_node(F, i + 1, 0);
         for (m = 0; m < F->heads; m += 3)
-            for (k = 0; k < F->in; k += 64) {
-                int nc = F->in - k < 64 ? F->in - k : 64;
-                if (nc > 32) sf__feast_gather4(F, i, inv, m, k, nc);
+            for (k = 0; k < F->in; k += 128) {
+                int nc = F->in - k < 128 ? F->in - k : 128;
+                if (nc > 64) sf__feast_gather8(F, i, inv, m, k, nc);
+                else if (nc > 32) sf__feast_gather4(F, i, inv, m, k, nc);
                 else if (nc > 16) sf__feast_gather2(F, i, inv, m, k, nc);
                 else sf__feast_gather1(F, i, inv, m, k, nc);
             }
@@ -5527,7 +5547,6 @@ static void sf__feast_forward_task(void *arg, int task)
    heads; unmasked loads unless the block is short. An odd last slot passes itself twice. And gx[0..nc) +=
    the rows v[teid[k] - base] of the slots [k0, k1) in order, the sums in registers over the slots
    (sf__axpy per slot loaded and stored gx for every one). Written out for NV = 8, 4, 2, 1. */
-#define SF__REP8(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7)
 #define SF__VB_ZERO(u) __m512 r##u = _mm512_setzero_ps(), t##u = r##u;
 #define SF__VB_LOADGX(u) __m512 r##u = _mm512_maskz_loadu_ps(mk[u], gx + 16 * (u));
 #define SF__VB_STORE(u) _mm512_mask_storeu_ps(dst + 16 * (u), mk[u], r##u);
@@ -5583,7 +5602,6 @@ SF__VB_FN(sf__feast_v1, sf__feast_gx1, 1, SF__REP1)
 #undef SF__VB_FMA_MASK
 #undef SF__VB_ADD_FULL
 #undef SF__VB_ADD_MASK
-#undef SF__REP8
 
 /* v of two slots over all columns, and a source's gx over all columns, by blocks of 128 */
 static void sf__feast_v_rows(float *v0, float *v1, const float *ds, const float *q0, const float *q1, int heads, int in)
@@ -5883,13 +5901,13 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     sf_tensor *c = extra[0], *b = extra[1];
     sf__feast F = *(const sf__feast *)(extra + 2);
     sf__gemm_job gj;
-    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, n_tasks, blk, max_slots = 0, brows;
+    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, n_tasks, blk, max_slots = 0, brows, blk_tasks;
     float *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b), *ds, *dw2 = NULL, *wt, *dc_all;
     int32_t *fill, *toff, *teid, *bsrc, *cur;
     sf_result r = SF_OK;
     F.gx = sf__grad_w(t, x, &F.gx_fresh);
-    brows = SF__FEAST_BWD_FLOATS / F.mi / SF__FEAST_TASK_ROWS * SF__FEAST_TASK_ROWS;
-    if (brows < SF__FEAST_TASK_ROWS) brows = SF__FEAST_TASK_ROWS;
+    brows = sf__feast_block_rows(F.mi, SF__FEAST_BWD_FLOATS);
+    blk_tasks = (brows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
     n_blocks = (n + brows - 1) / brows;
     ds = (float *)sf__talloc(t, (size_t)(n < brows ? n : brows) * F.mi + 1, sizeof(float));
     wt = (float *)sf__talloc(t, (size_t)F.out * F.mi + 1, sizeof(float));
@@ -5900,7 +5918,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
         if (F.eoff[i1] - F.eoff[i0] > max_slots) max_slots = F.eoff[i1] - F.eoff[i0];
     }
     F.v = F.gx ? (float *)sf__talloc(t, (size_t)max_slots * F.in + 1, sizeof(float)) : NULL;
-    n_tasks = (n + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;   /* over all blocks */
+    n_tasks = n_blocks * blk_tasks;   /* over all blocks (the last one may leave some unused: zeroed below) */
     dc_all = (float *)sf__talloc(t, (size_t)n_tasks * F.heads + 1, sizeof(float));
     fill = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     toff = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
@@ -5912,6 +5930,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     if (t->error) return;
     F.ds = ds; F.toff = toff; F.teid = teid; F.bsrc = bsrc; F.cur = cur;
     memset(F.da, 0, sizeof(float) * (size_t)n * F.heads);
+    memset(dc_all, 0, sizeof(float) * (size_t)n_tasks * F.heads);
     /* y = s W2 + b: ds = dy W2^T, dW2 = s^T dy */
     for (m = 0; m < F.heads; m++)               /* W2^T (out, M*in) = W in [o][m][k] order */
         for (o = 0; o < F.out; o++) memcpy(wt + (size_t)o * F.mi + (size_t)m * F.in, w->data + ((size_t)m * F.out + o) * F.in, sizeof(float) * (size_t)F.in);
@@ -5942,7 +5961,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
         F.blk_rows = n - F.blk0 < brows ? n - F.blk0 : brows;
         r = sf__gemm_apply(t->ctx, &gj, F.blk_rows, y->grad + (size_t)F.blk0 * F.out, F.out, ds, F.mi);
         F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
-        F.dc_part = dc_all + (size_t)blk * (brows / SF__FEAST_TASK_ROWS) * F.heads;
+        F.dc_part = dc_all + (size_t)blk * blk_tasks * F.heads;
         F.eb0 = F.eoff[F.blk0]; F.eb1 = F.eoff[F.blk0 + F.blk_rows];
         for (F.bsrc_n = 0, k = F.eb0; k < F.eb1; k++)
             if (fill[F.src[k]] != blk) { fill[F.src[k]] = blk; bsrc[F.bsrc_n++] = F.src[k]; }
@@ -5991,7 +6010,8 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     y = sf__new(t, 2, shape);
     need = !t->no_grad && (x->requires_grad || w->requires_grad || u->requires_grad || c->requires_grad || (b && b->requires_grad));
     /* the backward's dW needs all of s; without it, s exists for one block of nodes at a time */
-    rows = need || n < SF__FEAST_BLOCK ? n : SF__FEAST_BLOCK;
+    rows = sf__feast_block_rows(heads * in, SF__FEAST_FWD_FLOATS);
+    if (need || n < rows) rows = n;
     s = (float *)sf__talloc(t, (size_t)rows * heads * in + 1, sizeof(float));
     w2 = (float *)sf__talloc(t, (size_t)heads * in * out + 1, sizeof(float));
     q = (float *)sf__talloc(t, ((size_t)g->offsets[n] + (size_t)n) * heads + 1, sizeof(float));

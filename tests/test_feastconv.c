@@ -102,7 +102,7 @@ static void test_feastconv_vs_torch_bunny(void)
 }
 
 /* Six disjoint copies of the bunny's graph (11,034 nodes) with the fixture's inputs repeated:
-   at 6 channels the backward's blocks hold 5,376 nodes, so blocks end inside copies and the
+   at 6 channels the backward's blocks hold 5,432 nodes, so blocks end inside copies and the
    per-block source pass meets sources whose slots span two blocks. Each copy's y and dx must
    be PyTorch's; the parameter gradients six times PyTorch's (sums over 11k nodes in float32:
    6.6e-4 relative, so 1e-3 (1 + |b|)). */
@@ -275,6 +275,37 @@ static void test_feastconv_threads_same_bits(void)
     CHECK(ok);
 }
 
+/* Without a backward the forward forms s block by block (1,344 nodes a block at 6 channels, 392
+   at 20: the bunny's 1,839 nodes in 2 and 5 blocks, the last ones short); with one, all of s at
+   once. Every row's sums run in the same order either way, so y must be the same bits. */
+static void test_feastconv_inference_same_bits(void)
+{
+    const char *prefixes[2] = {"bunny", "bunnywide"}, *names[5] = {"x", "w", "u", "c", "b"};
+    int p, k, ok = 1;
+    for (p = 0; p < 2; p++) {
+        float *ref[6];
+        size_t n[6];
+        sf_graph g;
+        sf_tensor *ins[5], *y;
+        sf_tape t;
+        ok &= feast_run(prefixes[p], &ctx, ref, n);
+        if (!fixture_graph(prefixes[p], &g)) { ok = 0; continue; }
+        for (k = 0; k < 5; k++) ins[k] = fixture(prefixes[p], names[k], 1);
+        sf_tape_init(&t, &ctx);
+        t.no_grad = 1;
+        y = sf_feastconv(&t, ins[0], &g, ins[1], ins[2], ins[3], ins[4]);
+        if (!y || y->size != n[0] || memcmp(y->data, ref[0], sizeof(float) * n[0]) != 0) {
+            printf("  %s: the inference forward differs from the training forward\n", prefixes[p]);
+            ok = 0;
+        }
+        sf_tape_release(&t);
+        for (k = 0; k < 5; k++) sf_tensor_destroy(ins[k]);
+        for (k = 0; k < 6; k++) free(ref[k]);
+        free(g.offsets); free(g.adj);
+    }
+    CHECK(ok);
+}
+
 /* finite differences on a small graph with an isolated node and a self-loop in the CSR */
 static sf_graph small_graph;
 static sf_tensor *build_feast(sf_tape *t, sf_tensor **in, void *user)
@@ -442,6 +473,7 @@ int main(void)
     RUN(test_feastconv_cleared_grads);
     RUN(test_feastconv_vs_torch_two_threads);
     RUN(test_feastconv_threads_same_bits);
+    RUN(test_feastconv_inference_same_bits);
     RUN(test_feastconv_gradients);
     RUN(test_feastconv_rejects_bad_shapes);
     RUN(test_pooling_against_brute_force);
