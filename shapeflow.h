@@ -2306,9 +2306,11 @@ static inline void sf__tile_row_out(const sf__tile_out *o, int i, __m512 v0, __m
 {
     float *cr = o->c + (size_t)i * o->ldc;
     __mmask16 m0 = sf__mask16(o->w), m1 = sf__mask16(o->w - 16);
-    __m512 va = _mm512_set1_ps(o->alpha);
-    v0 = _mm512_mul_ps(va, v0);
-    v1 = _mm512_mul_ps(va, v1);
+    if (o->alpha != 1.0f) {   /* 1 x v is v: two multiplies a row saved in most products */
+        __m512 va = _mm512_set1_ps(o->alpha);
+        v0 = _mm512_mul_ps(va, v0);
+        v1 = _mm512_mul_ps(va, v1);
+    }
     if (!o->first) {
         v0 = _mm512_add_ps(_mm512_maskz_loadu_ps(m0, cr), v0);
         v1 = _mm512_add_ps(_mm512_maskz_loadu_ps(m1, cr + 16), v1);
@@ -5299,10 +5301,10 @@ static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_we
    of about this many values (more nodes a block at fewer channels: the passes after the product
    read the block from the cache), in whole row blocks (SF__MC) of the product that reads or
    writes it: a part block costs it a whole strip of tiles. ds at 128-128 over blocks of 256
-   nodes (4 x 56 + 32) took 20.5 ms, over 224 19.6; the forward over 1024 nodes (18 x 56 + 16)
-   24.5 ms, over 56 (a quarter of the values) 22.7. */
-#define SF__FEAST_BWD_FLOATS (256 * 1152)
-#define SF__FEAST_FWD_FLOATS (SF__FEAST_BWD_FLOATS / 4)
+   nodes (4 x 56 + 32) took 20.5 ms, over 224 19.6, and the whole backward over 112 1-2% less
+   again; the forward over 1024 nodes (18 x 56 + 16) 24.5 ms, over 56 22.7. */
+#define SF__FEAST_BWD_FLOATS (128 * 1152)
+#define SF__FEAST_FWD_FLOATS (64 * 1152)
 
 static int sf__feast_block_rows(int mi, int floats)
 {

@@ -98,11 +98,11 @@ static void test_feastconv_vs_torch_random_graph(void)
 static void test_feastconv_vs_torch_bunny(void)
 {
     CHECK(compare_with_torch("bunny", &ctx));
-    CHECK(compare_with_torch("bunnywide", &ctx));   /* 20 channels: the wide kernels, 2 blocks of ds */
+    CHECK(compare_with_torch("bunnywide", &ctx));   /* 20 channels: the wide kernels, 3 blocks of ds */
 }
 
 /* Six disjoint copies of the bunny's graph (11,034 nodes) with the fixture's inputs repeated:
-   at 6 channels the backward's blocks hold 5,432 nodes, so blocks end inside copies and the
+   at 6 channels the backward's blocks hold 2,688 nodes, so blocks end inside copies and the
    per-block source pass meets sources whose slots span two blocks. Each copy's y and dx must
    be PyTorch's; the parameter gradients six times PyTorch's (sums over 11k nodes in float32:
    6.6e-4 relative, so 1e-3 (1 + |b|)). */
