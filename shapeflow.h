@@ -5311,7 +5311,8 @@ static int sf__feast_block_rows(int mi, int floats)
     int rows = floats / mi / SF__MC * SF__MC;
     return rows > SF__MC ? rows : SF__MC;
 }
-#define SF__FEAST_TASK_ROWS 128  /* at most this many nodes of a block per task */
+#define SF__FEAST_TASK_ROWS 128  /* at most this many nodes of a block per task (at 2 threads,
+                                    splitting blocks of 112 nodes in two tasks gained nothing) */
 #define SF__FEAST_CHUNKS 64      /* a fixed split over all nodes: results independent of threads */
 
 typedef struct sf__feast {
@@ -5325,7 +5326,10 @@ typedef struct sf__feast {
     float *s;                    /* (blk_rows, M*in): s_i,m = mean over slots of q_ij,m x_j */
     /* backward */
     const float *ds;             /* (blk_rows, M*in) */
-    float *da, *dl, *v, *dc_part, *gx;   /* dl (slots, M); v (block's slots, in): a slot's share of dx */
+    float *da, *dd, *dl, *v, *dc_part, *gx;   /* dl (slots, M); v (block's slots, in): a slot's share of dx */
+    /* da (N, M) gathers each node's slots as a source, dd (N, M) as a destination; da - dd is
+       the logits' gradient. Kept apart, each is summed in slot order whatever the blocks, so
+       the block size does not change the bits and may follow the threads. */
     const int32_t *toff, *teid;  /* transposed: the slots whose source is j, in increasing order */
     int eb0, eb1;                /* the block's slots [eb0, eb1) */
     const int32_t *bsrc;         /* the sources of the block's slots (bsrc_n of them, each once) */
@@ -5732,27 +5736,18 @@ static void sf__feast_backward_dst(void *arg, int task)
     sf__feast *F = (sf__feast *)arg;
     int i0 = F->blk0 + (int)((long long)F->blk_rows * task / F->blk_tasks);
     int i1 = F->blk0 + (int)((long long)F->blk_rows * (task + 1) / F->blk_tasks), i, m;
-    float *dc = F->dc_part + (size_t)task * F->heads;
-    for (m = 0; m < F->heads; m++) dc[m] = 0.0f;
 #if SF__AVX512
     if (F->heads <= 16 && F->in > 16) {
         const __mmask16 mh = (__mmask16)((1u << F->heads) - 1);
-        __m512 dcv = _mm512_setzero_ps();
         for (i = i0; i < i1; i++) {
-            __m512 dl;
             sf__feast_prefetch_node(F, i + 1, 1);
-            dl = sf__feast_backward_wide(F, i);
-            float *dai = F->da + (size_t)i * F->heads;
-            _mm512_mask_storeu_ps(dai, mh, _mm512_sub_ps(_mm512_maskz_loadu_ps(mh, dai), dl));
-            dcv = _mm512_add_ps(dcv, dl);
+            _mm512_mask_storeu_ps(F->dd + (size_t)i * F->heads, mh, sf__feast_backward_wide(F, i));
         }
-        _mm512_mask_storeu_ps(dc, mh, dcv);
         return;
     }
     if (F->heads <= 16) {
         /* small inputs: everything of a slot in registers (see the forward) */
         const __mmask16 all = (__mmask16)0xFFFF, mh = (__mmask16)((1u << F->heads) - 1), mk = (__mmask16)((1u << F->in) - 1);
-        __m512 dcv = _mm512_setzero_ps();
         for (i = i0; i < i1; i++) {
             const float *dsi = F->ds + (size_t)(i - F->blk0) * F->mi;
             float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]);
@@ -5767,8 +5762,7 @@ static void sf__feast_backward_dst(void *arg, int task)
                 dqv = _mm512_mul_ps(dqv, vinv);
                 dlv = _mm512_maskz_mov_ps(mh, _mm512_mul_ps(qv, _mm512_sub_ps(dqv, sf__v_allsum(_mm512_mul_ps(qv, dqv)))));
                 _mm512_mask_storeu_ps(F->dl + (size_t)e * F->heads, mh, dlv);
-                dav = _mm512_sub_ps(dav, dlv);
-                dcv = _mm512_add_ps(dcv, dlv);
+                dav = _mm512_add_ps(dav, dlv);
                 if (F->gx) {
                     __m512 qs = _mm512_mul_ps(qv, vinv), v = _mm512_setzero_ps();
                     for (m = 0; m < F->heads; m++)
@@ -5776,16 +5770,16 @@ static void sf__feast_backward_dst(void *arg, int task)
                     _mm512_mask_storeu_ps(F->v + (size_t)(e - F->eb0) * F->in, mk, v);
                 }
             }
-            _mm512_mask_storeu_ps(F->da + (size_t)i * F->heads, mh, _mm512_add_ps(dav, _mm512_maskz_loadu_ps(mh, F->da + (size_t)i * F->heads)));
+            _mm512_mask_storeu_ps(F->dd + (size_t)i * F->heads, mh, dav);
         }
-        _mm512_mask_storeu_ps(dc, mh, dcv);
         return;
     }
 #endif
     for (i = i0; i < i1; i++) {
         const float *dsi = F->ds + (size_t)(i - F->blk0) * F->mi;
-        float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), *dai = F->da + (size_t)i * F->heads;
+        float inv = 1.0f / (float)(F->eoff[i + 1] - F->eoff[i]), *ddi = F->dd + (size_t)i * F->heads;
         int e, k;
+        for (m = 0; m < F->heads; m++) ddi[m] = 0.0f;
         for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
             const float *xj = F->x + (size_t)F->src[e] * F->in, *q = F->q + (size_t)e * F->heads;
             float *dl = F->dl + (size_t)e * F->heads, s = 0;
@@ -5796,8 +5790,7 @@ static void sf__feast_backward_dst(void *arg, int task)
             }
             for (m = 0; m < F->heads; m++) {
                 dl[m] = q[m] * (dl[m] - s);        /* through the softmax */
-                dai[m] -= dl[m];
-                dc[m] += dl[m];
+                ddi[m] += dl[m];
             }
             if (F->gx) {
                 float *v = F->v + (size_t)(e - F->eb0) * F->in;
@@ -5833,9 +5826,9 @@ static void sf__feast_backward_src(void *arg, int task)
         }
         if (F->heads <= 16) {
             const __mmask16 mh = (__mmask16)((1u << F->heads) - 1);
-            __m512 dav = _mm512_setzero_ps();
+            __m512 dav = _mm512_maskz_loadu_ps(mh, daj);   /* in slot order onto da: any blocks, the same bits */
             for (k = k0; k < k1; k++) dav = _mm512_add_ps(dav, _mm512_maskz_loadu_ps(mh, F->dl + (size_t)F->teid[k] * F->heads));
-            _mm512_mask_storeu_ps(daj, mh, _mm512_add_ps(dav, _mm512_maskz_loadu_ps(mh, daj)));
+            _mm512_mask_storeu_ps(daj, mh, dav);
             if (gxj) sf__feast_gx_row(gxj, F->v, F->teid, F->eb0, k0, k1, F->in);
             continue;
         }
@@ -5849,15 +5842,26 @@ static void sf__feast_backward_src(void *arg, int task)
     }
 }
 
-/* Through a = x u^T, once da is complete: dx_j += sum_m da_j,m u_m and du_m += da_j,m x_j,
-   one pass over x and dx for both (as two products, dx and x were each read in a pass of
-   their own, and the product with a depth of 9 heads was bound by updating dx). */
+/* g = da_j - dd_j, the gradient of the logits a_j; dc += dd_j */
+static void sf__feast_logit_grad(const sf__feast *F, int j, float *g, float *dc)
+{
+    const float *daj = F->da + (size_t)j * F->heads, *ddj = F->dd + (size_t)j * F->heads;
+    int m;
+    for (m = 0; m < F->heads; m++) { g[m] = daj[m] - ddj[m]; dc[m] += ddj[m]; }
+}
+
+/* Through a = x u^T, once da and dd are complete: with g_j = da_j - dd_j the gradient of a_j,
+   dx_j += sum_m g_j,m u_m and du_m += g_j,m x_j, one pass over x and dx for both (as two
+   products, dx and x were each read in a pass of their own, and the product with a depth of 9
+   heads was bound by updating dx); and dc, the sum of every slot's logit gradient, is the sum
+   of dd, here per fixed chunk. */
 static void sf__feast_backward_attn(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
     int j0 = (int)((long long)F->n * task / SF__FEAST_CHUNKS), j1 = (int)((long long)F->n * (task + 1) / SF__FEAST_CHUNKS), j, m;
-    float *gup = F->gu_part ? F->gu_part + (size_t)task * F->mi : NULL;
+    float *gup = F->gu_part ? F->gu_part + (size_t)task * F->mi : NULL, *dc = F->dc_part + (size_t)task * F->heads, g[SF__FEAST_MAX_HEADS];
     if (gup) memset(gup, 0, sizeof(float) * (size_t)F->mi);
+    for (m = 0; m < F->heads; m++) dc[m] = 0.0f;
 #if SF__AVX512
     if (F->heads <= 16 && F->in <= 16) {
         /* short rows: u and the chunk's du in registers (updating rows of a few floats in
@@ -5866,16 +5870,16 @@ static void sf__feast_backward_attn(void *arg, int task)
         __m512 ur[16], gr[16];
         for (m = 0; m < F->heads; m++) { ur[m] = _mm512_maskz_loadu_ps(mk, F->u + (size_t)m * F->in); gr[m] = _mm512_setzero_ps(); }
         for (j = j0; j < j1; j++) {
-            const float *daj = F->da + (size_t)j * F->heads;
-            __m512 xv = _mm512_maskz_loadu_ps(mk, F->x + (size_t)j * F->in), g = _mm512_setzero_ps();
+            __m512 xv = _mm512_maskz_loadu_ps(mk, F->x + (size_t)j * F->in), gv = _mm512_setzero_ps();
+            sf__feast_logit_grad(F, j, g, dc);
             for (m = 0; m < F->heads; m++) {
-                __m512 d = _mm512_set1_ps(daj[m]);
-                g = _mm512_fmadd_ps(d, ur[m], g);
+                __m512 d = _mm512_set1_ps(g[m]);
+                gv = _mm512_fmadd_ps(d, ur[m], gv);
                 gr[m] = _mm512_fmadd_ps(d, xv, gr[m]);
             }
             if (F->gx) {
                 float *gxj = F->gx + (size_t)j * F->in;
-                _mm512_mask_storeu_ps(gxj, mk, _mm512_add_ps(_mm512_maskz_loadu_ps(mk, gxj), g));
+                _mm512_mask_storeu_ps(gxj, mk, _mm512_add_ps(_mm512_maskz_loadu_ps(mk, gxj), gv));
             }
         }
         if (gup)
@@ -5884,15 +5888,16 @@ static void sf__feast_backward_attn(void *arg, int task)
     }
 #endif
     for (j = j0; j < j1; j++) {
-        const float *daj = F->da + (size_t)j * F->heads, *xj = F->x + (size_t)j * F->in;
+        const float *xj = F->x + (size_t)j * F->in;
+        sf__feast_logit_grad(F, j, g, dc);
         if (F->gx) {
             float *gxj = F->gx + (size_t)j * F->in;
             const float *um = F->u;
             for (m = 0; m + 4 <= F->heads; m += 4, um += 4 * (size_t)F->in)
-                sf__axpy4(gxj, daj + m, um, um + F->in, um + 2 * (size_t)F->in, um + 3 * (size_t)F->in, F->in);
-            for (; m < F->heads; m++, um += F->in) sf__axpy(gxj, daj[m], um, F->in);
+                sf__axpy4(gxj, g + m, um, um + F->in, um + 2 * (size_t)F->in, um + 3 * (size_t)F->in, F->in);
+            for (; m < F->heads; m++, um += F->in) sf__axpy(gxj, g[m], um, F->in);
         }
-        if (gup) sf__axpy_heads(gup, daj, xj, F->heads, F->in);
+        if (gup) sf__axpy_heads(gup, g, xj, F->heads, F->in);
     }
 }
 
@@ -5903,25 +5908,28 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     sf_tensor *c = extra[0], *b = extra[1];
     sf__feast F = *(const sf__feast *)(extra + 2);
     sf__gemm_job gj;
-    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, n_tasks, blk, max_slots = 0, brows, blk_tasks;
+    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, blk, max_slots = 0, brows;
     float *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b), *ds, *dw2 = NULL, *wt, *dc_all;
     int32_t *fill, *toff, *teid, *bsrc, *cur;
     sf_result r = SF_OK;
     F.gx = sf__grad_w(t, x, &F.gx_fresh);
-    brows = sf__feast_block_rows(F.mi, SF__FEAST_BWD_FLOATS);
-    blk_tasks = (brows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
+    /* threads share out each block: at 2 threads blocks of twice the nodes (224 at 128-128, two
+       tasks) were 5% faster than blocks of one task; alone, half was 1-3% faster. Doubled after
+       the rounding, so that the product's row blocks split evenly (9 of them at 64-64 left a
+       thread idle for one: 4% slower) */
+    brows = sf__feast_block_rows(F.mi, SF__FEAST_BWD_FLOATS) * (t->ctx->parallel_for ? 2 : 1);
     n_blocks = (n + brows - 1) / brows;
     ds = (float *)sf__talloc(t, (size_t)(n < brows ? n : brows) * F.mi + 1, sizeof(float));
     wt = (float *)sf__talloc(t, (size_t)F.out * F.mi + 1, sizeof(float));
     F.da = (float *)sf__talloc(t, (size_t)n * F.heads + 1, sizeof(float));
+    F.dd = (float *)sf__talloc(t, (size_t)n * F.heads + 1, sizeof(float));   /* every node's, written by pass A */
     F.dl = (float *)sf__talloc(t, (size_t)e_total * F.heads + 1, sizeof(float));
     for (blk = 0; blk < n_blocks; blk++) {
         int i0 = blk * brows, i1 = n - i0 < brows ? n : i0 + brows;
         if (F.eoff[i1] - F.eoff[i0] > max_slots) max_slots = F.eoff[i1] - F.eoff[i0];
     }
     F.v = F.gx ? (float *)sf__talloc(t, (size_t)max_slots * F.in + 1, sizeof(float)) : NULL;
-    n_tasks = n_blocks * blk_tasks;   /* over all blocks (the last one may leave some unused: zeroed below) */
-    dc_all = (float *)sf__talloc(t, (size_t)n_tasks * F.heads + 1, sizeof(float));
+    dc_all = (float *)sf__talloc(t, (size_t)SF__FEAST_CHUNKS * F.heads + 1, sizeof(float));
     fill = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     toff = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     teid = (int32_t *)sf__talloc(t, (size_t)e_total + 1, sizeof(int32_t));
@@ -5932,7 +5940,6 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     if (t->error) return;
     F.ds = ds; F.toff = toff; F.teid = teid; F.bsrc = bsrc; F.cur = cur;
     memset(F.da, 0, sizeof(float) * (size_t)n * F.heads);
-    memset(dc_all, 0, sizeof(float) * (size_t)n_tasks * F.heads);
     /* y = s W2 + b: ds = dy W2^T, dW2 = s^T dy */
     for (m = 0; m < F.heads; m++)               /* W2^T (out, M*in) = W in [o][m][k] order */
         for (o = 0; o < F.out; o++) memcpy(wt + (size_t)o * F.mi + (size_t)m * F.in, w->data + ((size_t)m * F.out + o) * F.in, sizeof(float) * (size_t)F.in);
@@ -5963,7 +5970,6 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
         F.blk_rows = n - F.blk0 < brows ? n - F.blk0 : brows;
         r = sf__gemm_apply(t->ctx, &gj, F.blk_rows, y->grad + (size_t)F.blk0 * F.out, F.out, ds, F.mi);
         F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
-        F.dc_part = dc_all + (size_t)blk * blk_tasks * F.heads;
         F.eb0 = F.eoff[F.blk0]; F.eb1 = F.eoff[F.blk0 + F.blk_rows];
         for (F.bsrc_n = 0, k = F.eb0; k < F.eb1; k++)
             if (fill[F.src[k]] != blk) { fill[F.src[k]] = blk; bsrc[F.bsrc_n++] = F.src[k]; }
@@ -5972,11 +5978,12 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
         sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_backward_src, &F);
     }
     if (r != SF_OK) { sf__fail(t, r, "%s", t->ctx->message); return; }
-    if (gc)
-        for (k = 0; k < n_tasks; k++)
-            for (m = 0; m < F.heads; m++) gc[m] += dc_all[(size_t)k * F.heads + m];
     F.u = u->data;
+    F.dc_part = dc_all;
     sf_parallel_run(t->ctx, SF__FEAST_CHUNKS, sf__feast_backward_attn, &F);
+    if (gc)
+        for (k = 0; k < SF__FEAST_CHUNKS; k++)
+            for (m = 0; m < F.heads; m++) gc[m] += dc_all[(size_t)k * F.heads + m];
     if (gu)
         for (k = 0; k < SF__FEAST_CHUNKS; k++)
             for (m = 0; m < F.mi; m++) gu[m] += F.gu_part[(size_t)k * F.mi + m];
@@ -6012,7 +6019,10 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     y = sf__new(t, 2, shape);
     need = !t->no_grad && (x->requires_grad || w->requires_grad || u->requires_grad || c->requires_grad || (b && b->requires_grad));
     /* the backward's dW needs all of s; without it, s exists for one block of nodes at a time */
-    rows = sf__feast_block_rows(heads * in, SF__FEAST_FWD_FLOATS);
+    /* threads share out each block: at 2 threads blocks of 56 nodes cost 30-50% in waits and
+       tiny products, so 16 times the values then (the bits do not depend on the block: every
+       row's sums run in the same order) */
+    rows = sf__feast_block_rows(heads * in, SF__FEAST_FWD_FLOATS) * (t->ctx->parallel_for ? 16 : 1);
     if (need || n < rows) rows = n;
     s = (float *)sf__talloc(t, (size_t)rows * heads * in + 1, sizeof(float));
     w2 = (float *)sf__talloc(t, (size_t)heads * in * out + 1, sizeof(float));
