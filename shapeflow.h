@@ -5326,7 +5326,8 @@ typedef struct sf__feast {
     float *s;                    /* (blk_rows, M*in): s_i,m = mean over slots of q_ij,m x_j */
     /* backward */
     const float *ds;             /* (blk_rows, M*in) */
-    float *da, *dd, *dl, *v, *dc_part, *gx;   /* dl (slots, M); v (block's slots, in): a slot's share of dx */
+    float *da, *dd, *dl, *v, *dc_part, *gx;   /* dl (slots, M); v (block's slots, in): a slot's share of dx;
+                                                dc_part (SF__FEAST_CHUNKS, M): each chunk's share of dc */
     /* da (N, M) gathers each node's slots as a source, dd (N, M) as a destination; da - dd is
        the logits' gradient. Kept apart, each is summed in slot order whatever the blocks, so
        the block size does not change the bits and may follow the threads. */
@@ -6018,9 +6019,9 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     shape[1] = out;
     y = sf__new(t, 2, shape);
     need = !t->no_grad && (x->requires_grad || w->requires_grad || u->requires_grad || c->requires_grad || (b && b->requires_grad));
-    /* the backward's dW needs all of s; without it, s exists for one block of nodes at a time */
-    /* threads share out each block: at 2 threads blocks of 56 nodes cost 30-50% in waits and
-       tiny products, so 16 times the values then (the bits do not depend on the block: every
+    /* the backward's dW needs all of s; without it, s exists for one block of nodes at a time.
+       Threads share out each block: at 2 threads blocks of 56 nodes cost 30-50% in waits and
+       tiny products, so 16 times the nodes then (the bits do not depend on the block: every
        row's sums run in the same order) */
     rows = sf__feast_block_rows(heads * in, SF__FEAST_FWD_FLOATS) * (t->ctx->parallel_for ? 16 : 1);
     if (need || n < rows) rows = n;
