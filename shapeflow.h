@@ -5731,7 +5731,8 @@ static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
 #endif
 
 /* Backward pass A, per destination i of the current block of ds: the attention gradients of
-   its slots and each slot's share of dx of its source, v = sum_m q_m ds_i,m / deg_i. */
+   its slots (dl, and their sum dd_i), and each slot's share of dx of its source,
+   v = sum_m q_m ds_i,m / deg_i. */
 static void sf__feast_backward_dst(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
@@ -5803,9 +5804,10 @@ static void sf__feast_backward_dst(void *arg, int task)
 }
 
 /* Backward pass B, after pass A of a block: for each source j of the block's slots, da_j and
-   dx_j gain the sums over its slots in the block. Its slots of all blocks are one run of teid
-   in increasing order, so a cursor per source finds the run of this block; every source sums
-   its slots in the same order for any split into tasks (deterministic). v exists for one block
+   dx_j gain its slots in the block, added one by one onto what the earlier blocks left. Its
+   slots of all blocks are one run of teid in increasing order, so a cursor per source finds the
+   run of this block; every source sums its slots in the same order for any split into tasks or
+   blocks (deterministic). v exists for one block
    of slots only: written and read back from the cache (all of it is 46 MB at 128-128, and
    writing it to DRAM took a third of pass A). */
 static void sf__feast_backward_src(void *arg, int task)
