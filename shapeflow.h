@@ -5296,6 +5296,22 @@ SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_ten
 
 static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_weights); /* geodesics section */
 
+/* the index of the lowest set bit of v != 0 */
+static int sf__ctz64(uint64_t v)
+{
+#if defined(__GNUC__) || defined(__clang__)
+    return __builtin_ctzll(v);
+#else
+    int n = 0;
+    if (!(v & 0xFFFFFFFFu)) { n += 32; v >>= 32; }
+    if (!(v & 0xFFFFu)) { n += 16; v >>= 16; }
+    if (!(v & 0xFFu)) { n += 8; v >>= 8; }
+    if (!(v & 0xFu)) { n += 4; v >>= 4; }
+    if (!(v & 0x3u)) { n += 2; v >>= 2; }
+    return n + !(v & 1u);
+#endif
+}
+
 #define SF__FEAST_MAX_HEADS 64
 /* s (forward without a backward) and ds (backward) are formed for a block of nodes at a time,
    of about this many values (more nodes a block at fewer channels: the passes after the product
@@ -5334,6 +5350,7 @@ typedef struct sf__feast {
     const int32_t *toff, *teid;  /* transposed: the slots whose source is j, in increasing order */
     int eb0, eb1;                /* the block's slots [eb0, eb1) */
     const int32_t *bsrc;         /* the sources of the block's slots (bsrc_n of them, each once) */
+    const int32_t *bpart;        /* pass B's task t takes bsrc[bpart[t], bpart[t + 1]) */
     int bsrc_n;
     int32_t *cur;                /* per source: its first slot in teid not yet summed */
     const float *u;              /* (M, in) */
@@ -5813,7 +5830,7 @@ static void sf__feast_backward_dst(void *arg, int task)
 static void sf__feast_backward_src(void *arg, int task)
 {
     sf__feast *F = (sf__feast *)arg;
-    int b0 = (int)((long long)F->bsrc_n * task / F->blk_tasks), b1 = (int)((long long)F->bsrc_n * (task + 1) / F->blk_tasks), bi;
+    int b0 = F->bpart[task], b1 = F->bpart[task + 1], bi;
     for (bi = b0; bi < b1; bi++) {
         int j = F->bsrc[bi], k0 = F->cur[j], k1 = k0, k, m;
         float *daj = F->da + (size_t)j * F->heads, *gxj = F->gx ? F->gx + (size_t)j * F->in : NULL;
@@ -5911,9 +5928,10 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     sf_tensor *c = extra[0], *b = extra[1];
     sf__feast F = *(const sf__feast *)(extra + 2);
     sf__gemm_job gj;
-    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, blk, max_slots = 0, brows;
+    int n = F.n, e_total = F.eoff[n], i, k, m, o, n_blocks, blk, max_slots = 0, brows, lo, hi, task;
     float *gw = sf__grad(t, w), *gu = sf__grad(t, u), *gc = sf__grad(t, c), *gb = sf__grad(t, b), *ds, *dw2 = NULL, *wt, *dc_all;
-    int32_t *fill, *toff, *teid, *bsrc, *cur;
+    int32_t *fill, *toff, *teid, *bsrc, *cur, *bpart;
+    uint64_t *seen;
     sf_result r = SF_OK;
     F.gx = sf__grad_w(t, x, &F.gx_fresh);
     /* threads share out each block: at 2 threads blocks of twice the nodes (224 at 128-128, two
@@ -5938,10 +5956,12 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     teid = (int32_t *)sf__talloc(t, (size_t)e_total + 1, sizeof(int32_t));
     bsrc = (int32_t *)sf__talloc(t, (size_t)max_slots + 1, sizeof(int32_t));
     cur = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
+    seen = (uint64_t *)sf__talloc(t, (size_t)n / 64 + 1, sizeof(uint64_t));
+    bpart = (int32_t *)sf__talloc(t, (size_t)brows / SF__FEAST_TASK_ROWS + 2, sizeof(int32_t));
     if (gw) dw2 = (float *)sf__talloc(t, (size_t)F.mi * F.out + 1, sizeof(float));
     F.gu_part = gu ? (float *)sf__talloc(t, (size_t)SF__FEAST_CHUNKS * F.mi + 1, sizeof(float)) : NULL;
     if (t->error) return;
-    F.ds = ds; F.toff = toff; F.teid = teid; F.bsrc = bsrc; F.cur = cur;
+    F.ds = ds; F.toff = toff; F.teid = teid; F.bsrc = bsrc; F.cur = cur; F.bpart = bpart;
     memset(F.da, 0, sizeof(float) * (size_t)n * F.heads);
     /* y = s W2 + b: ds = dy W2^T, dW2 = s^T dy */
     for (m = 0; m < F.heads; m++)               /* W2^T (out, M*in) = W in [o][m][k] order */
@@ -5956,7 +5976,9 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     memcpy(fill, toff, sizeof(int32_t) * (size_t)n);
     for (k = 0; k < e_total; k++) teid[fill[F.src[k]]++] = k;
     memcpy(cur, toff, sizeof(int32_t) * (size_t)n);
+    memset(seen, 0, sizeof(uint64_t) * ((size_t)n / 64 + 1));
     for (i = 0; i < n; i++) fill[i] = -1;   /* now: the last block that listed source i */
+    bpart[0] = 0;
     if (gw) {
         /* dW2 = s^T dy (M*in, out), s read in place as the transposed left operand (as
            dW2^T = dy^T s, s has to be packed: 29 against 21 ms at 128-128). Forming
@@ -5974,8 +5996,26 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
         r = sf__gemm_apply(t->ctx, &gj, F.blk_rows, y->grad + (size_t)F.blk0 * F.out, F.out, ds, F.mi);
         F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
         F.eb0 = F.eoff[F.blk0]; F.eb1 = F.eoff[F.blk0 + F.blk_rows];
-        for (F.bsrc_n = 0, k = F.eb0; k < F.eb1; k++)
-            if (fill[F.src[k]] != blk) { fill[F.src[k]] = blk; bsrc[F.bsrc_n++] = F.src[k]; }
+        /* the block's sources, each once, listed by the task of pass A that first reads them
+           (so that pass B mostly reads v where it was written: in one list over the block, 2
+           threads were 2-3% slower at 128-128) and in increasing order within a task: pass B
+           then walks cur, teid, da and dx forwards (in first-seen order its loads of them
+           missed the caches: pass B took 3.4 ms at 128-128, 2.4 so) */
+        for (F.bsrc_n = 0, task = 0; task < F.blk_tasks; task++) {
+            int i0 = F.blk0 + (int)((long long)F.blk_rows * task / F.blk_tasks);
+            int i1 = F.blk0 + (int)((long long)F.blk_rows * (task + 1) / F.blk_tasks);
+            for (lo = n, hi = 0, k = F.eoff[i0]; k < F.eoff[i1]; k++) {
+                int j = F.src[k];
+                if (fill[j] == blk) continue;
+                fill[j] = blk;
+                seen[j >> 6] |= (uint64_t)1 << (j & 63);
+                if (j < lo) lo = j;
+                if (j > hi) hi = j;
+            }
+            for (k = lo >> 6; k <= hi >> 6 && lo <= hi; k++)
+                for (; seen[k]; seen[k] &= seen[k] - 1) bsrc[F.bsrc_n++] = k * 64 + sf__ctz64(seen[k]);
+            bpart[task + 1] = F.bsrc_n;
+        }
         if (r != SF_OK) break;
         sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_backward_dst, &F);
         sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_backward_src, &F);
