@@ -101,12 +101,15 @@ static void test_feastconv_vs_torch_bunny(void)
     CHECK(compare_with_torch("bunnywide", &ctx));   /* 20 channels: the wide kernels, 3 blocks of ds */
 }
 
-/* Six disjoint copies of the bunny's graph (11,034 nodes) with the fixture's inputs repeated:
-   at 6 channels the backward's blocks hold 2,688 nodes, so blocks end inside copies and the
-   per-block source pass meets sources whose slots span two blocks. Each copy's y and dx must
-   be PyTorch's; the parameter gradients six times PyTorch's (sums over 11k nodes in float32:
-   6.6e-4 relative, so 1e-3 (1 + |b|)). */
-static void test_feastconv_vs_torch_copies(void)
+/* Six disjoint copies of a fixture's graph (the bunny's: 11,034 nodes) with its inputs
+   repeated. At 6 channels (bunny) the backward's blocks hold 2,688 nodes, so blocks end inside
+   copies and the per-block source pass meets sources whose slots span two blocks; all of s
+   (0.6M values) is kept by the forward. At 20 channels (bunnywide) s is 2M values, so the
+   backward forms it again for dW in chunks of 448 nodes, which end inside copies too. Each
+   copy's y and dx must be PyTorch's; the parameter gradients six times PyTorch's (sums over
+   11k nodes in float32: 6.6e-4 relative, so 1e-3 (1 + |b|)). The outputs (y, dx, dw, du, dc,
+   db) are returned in got (malloc'd). */
+static int feast_copies(const char *prefix, sf_context *cx, float *got[6], size_t sizes[6])
 {
     const char *names[5] = {"x", "w", "u", "c", "b"}, *refs[6] = {"y", "dx", "dw", "du", "dc", "db"};
     sf_graph g, g6;
@@ -115,7 +118,8 @@ static void test_feastconv_vs_torch_copies(void)
     int n, nn, copies = 6, c, k, ok = 1, shape[2];
     size_t i, ne, row;
     float *dy6;
-    CHECK(fixture_graph("bunny", &g));
+    for (k = 0; k < 6; k++) { got[k] = NULL; sizes[k] = 0; }
+    if (!fixture_graph(prefix, &g)) return 0;
     n = g.n_nodes; ne = (size_t)g.offsets[n]; nn = copies * n;
     g6.n_nodes = nn; g6.weights = NULL;
     g6.offsets = (int32_t *)malloc(sizeof(int32_t) * ((size_t)nn + 1));
@@ -125,35 +129,64 @@ static void test_feastconv_vs_torch_copies(void)
         for (i = 0; i < ne; i++) g6.adj[c * ne + i] = c * n + g.adj[i];
     }
     g6.offsets[nn] = (int32_t)(copies * ne);
-    for (k = 0; k < 5; k++) ins[k] = fixture("bunny", names[k], 1);
-    dy = fixture("bunny", "dy", 0);
+    for (k = 0; k < 5; k++) ins[k] = fixture(prefix, names[k], 1);
+    dy = fixture(prefix, "dy", 0);
     row = ins[0]->size / (size_t)n;
     shape[0] = nn; shape[1] = (int)row;
-    x6 = sf_tensor_create(&ctx, 2, shape, 1);
+    x6 = sf_tensor_create(cx, 2, shape, 1);
     dy6 = (float *)malloc(sizeof(float) * dy->size * copies);
     for (c = 0; c < copies; c++) {
         memcpy(x6->data + (size_t)c * ins[0]->size, ins[0]->data, sizeof(float) * ins[0]->size);
         memcpy(dy6 + (size_t)c * dy->size, dy->data, sizeof(float) * dy->size);
     }
-    sf_tape_init(&t, &ctx);
+    sf_tape_init(&t, cx);
     y = sf_feastconv(&t, x6, &g6, ins[1], ins[2], ins[3], ins[4]);
-    CHECK(y && sf_backward_from(&t, y, dy6) == SF_OK);
+    if (!y || sf_backward_from(&t, y, dy6) != SF_OK) { printf("  %s copies: %s\n", prefix, cx->message); ok = 0; y = NULL; }
     for (k = 0; k < 6 && y; k++) {
-        ref = fixture("bunny", refs[k], 0);
+        const float *out = k == 0 ? y->data : k == 1 ? x6->grad : ins[k - 1]->grad;
+        sizes[k] = k == 0 ? y->size : k == 1 ? x6->size : ins[k - 1]->size;
+        got[k] = (float *)malloc(sizeof(float) * sizes[k]);
+        memcpy(got[k], out, sizeof(float) * sizes[k]);
+        ref = fixture(prefix, refs[k], 0);
         if (k < 2) {
-            const float *got = k == 0 ? y->data : x6->grad;
-            for (c = 0; c < copies; c++) ok &= close_all(refs[k], got + (size_t)c * ref->size, ref->data, ref->size);
+            for (c = 0; c < copies; c++) ok &= close_all(refs[k], out + (size_t)c * ref->size, ref->data, ref->size);
         } else {
             for (i = 0; i < ref->size; i++) ref->data[i] *= (float)copies;
-            ok &= close_tol(refs[k], ins[k - 1]->grad, ref->data, ref->size, 1e-3);
+            ok &= close_tol(refs[k], out, ref->data, ref->size, 1e-3);
         }
         sf_tensor_destroy(ref);
     }
-    CHECK(ok);
     sf_tape_release(&t);
     for (k = 0; k < 5; k++) sf_tensor_destroy(ins[k]);
     sf_tensor_destroy(dy); sf_tensor_destroy(x6); free(dy6);
     free(g.offsets); free(g.adj); free(g6.offsets); free(g6.adj);
+    return ok;
+}
+
+/* Both fixtures as copies; bunnywide also at 2 threads, to the bit the one-thread results
+   (s formed again in chunks, with the chunks' tasks shared out) */
+static void test_feastconv_vs_torch_copies(void)
+{
+    sf_context c2 = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_thread_pool *pool = sf_thread_pool_create(2);
+    float *got[6], *got2[6];
+    size_t sz[6], sz2[6];
+    int k, ok;
+    ok = feast_copies("bunny", &ctx, got, sz);
+    for (k = 0; k < 6; k++) free(got[k]);
+    ok &= feast_copies("bunnywide", &ctx, got, sz);
+    sf_context_set_thread_pool(&c2, pool);
+    ok &= feast_copies("bunnywide", &c2, got2, sz2);
+    for (k = 0; k < 6; k++) {
+        if (!got[k] || !got2[k] || sz[k] != sz2[k] || memcmp(got[k], got2[k], sizeof(float) * sz[k]) != 0) {
+            printf("  bunnywide copies, 2 threads: output %d differs from one thread's\n", k);
+            ok = 0;
+        }
+        free(got[k]); free(got2[k]);
+    }
+    CHECK(ok);
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&c2);
 }
 
 /* The bias is added as the product writes y (W2 packed once), or after it (M * in beyond one
@@ -279,7 +312,7 @@ static void test_feastconv_threads_same_bits(void)
 
 /* Without a backward the forward forms s block by block (1,344 nodes a block at 6 channels, 392
    at 20: the bunny's 1,839 nodes in 2 and 5 blocks, the last ones short); with one, all of s at
-   once. Every row's sums run in the same order either way, so y must be the same bits. */
+   once (it is small enough to be kept for the backward). Every row's sums run in the same order either way, so y must be the same bits. */
 static void test_feastconv_inference_same_bits(void)
 {
     const char *prefixes[2] = {"bunny", "bunnywide"}, *names[5] = {"x", "w", "u", "c", "b"};
