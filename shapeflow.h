@@ -5348,6 +5348,7 @@ typedef struct sf__feast {
     int q_ready;                 /* q is formed (the backward forming s again): skip the attention */
     int s_whole;                 /* s holds all nodes, kept for the backward */
     int gx_fresh;                /* dx is a new buffer, not yet zeroed */
+    int fuse_src;                /* pass A also does pass B's work (see sf__feastconv_backward) */
     float *s;                    /* (blk_rows, M*in): s_i,m = mean over slots of q_ij,m x_j */
     /* backward */
     const float *ds;             /* (blk_rows, M*in) */
@@ -5379,6 +5380,14 @@ static void sf__feast_prefetch_node(const sf__feast *F, int i, int backward)
         const char *xj = (const char *)(F->x + (size_t)F->src[e] * F->in);
         for (k = 0; k < F->in * (int)sizeof(float); k += 64) _mm_prefetch(xj + k, _MM_HINT_T0);
     }
+    if (backward && F->fuse_src)   /* the rows of dx and da the slots add to, as scattered */
+        for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {
+            if (F->gx) {
+                const char *g = (const char *)(F->gx + (size_t)F->src[e] * F->in);
+                for (k = 0; k < F->in * (int)sizeof(float); k += 64) _mm_prefetch(g + k, _MM_HINT_T0);
+            }
+            _mm_prefetch((const char *)(F->da + (size_t)F->src[e] * F->heads), _MM_HINT_T0);
+        }
     if (backward) {
         size_t h = (size_t)F->eoff[i] * F->heads, h1 = (size_t)F->eoff[i + 1] * F->heads;
         for (; h < h1 + 15; h += 16) {   /* every line of [h, h1) */
@@ -5578,8 +5587,10 @@ static void sf__feast_forward_task(void *arg, int task)
 #define SF__VB_LOADGX(u) __m512 r##u = _mm512_maskz_loadu_ps(mk[u], gx + 16 * (u));
 #define SF__VB_STORE(u) _mm512_mask_storeu_ps(dst + 16 * (u), mk[u], r##u);
 #define SF__VB_STORE2(u) _mm512_mask_storeu_ps(dst0 + 16 * (u), mk[u], r##u); _mm512_mask_storeu_ps(dst1 + 16 * (u), mk[u], t##u);
+#define SF__VB_ADD0(u) _mm512_mask_storeu_ps(dst0 + 16 * (u), mk[u], _mm512_add_ps(_mm512_maskz_loadu_ps(mk[u], dst0 + 16 * (u)), r##u));
+#define SF__VB_ADD1(u) _mm512_mask_storeu_ps(dst1 + 16 * (u), mk[u], _mm512_add_ps(_mm512_maskz_loadu_ps(mk[u], dst1 + 16 * (u)), t##u));
 #define SF__VB_FN(vname, gname, NV, REP)                                                                     \
-static void vname(float *dst0, float *dst1, const float *ds, const float *q0, const float *q1, int heads, int in, int nc) \
+static void vname(float *dst0, float *dst1, const float *ds, const float *q0, const float *q1, int heads, int in, int nc, int add) \
 {                                                                                                           \
     __mmask16 mk[NV];                                                                                       \
     int u, m;                                                                                               \
@@ -5594,7 +5605,8 @@ static void vname(float *dst0, float *dst1, const float *ds, const float *q0, co
             const float *d = ds + (size_t)m * in; __m512 qa = _mm512_set1_ps(q0[m]), qb = _mm512_set1_ps(q1[m]); \
             REP(SF__VB_FMA_MASK) }                                                                          \
     }                                                                                                       \
-    REP(SF__VB_STORE2)                                                                                      \
+    if (!add) { REP(SF__VB_STORE2) }                                                                        \
+    else { REP(SF__VB_ADD0) if (dst1) { REP(SF__VB_ADD1) } }   /* dst0 first: they may be one row */       \
 }                                                                                                           \
 static void gname(float *gx, const float *v, const int32_t *teid, int base, int k0, int k1, int in, int nc) \
 {                                                                                                           \
@@ -5625,22 +5637,35 @@ SF__VB_FN(sf__feast_v1, sf__feast_gx1, 1, SF__REP1)
 #undef SF__VB_LOADGX
 #undef SF__VB_STORE
 #undef SF__VB_STORE2
+#undef SF__VB_ADD0
+#undef SF__VB_ADD1
 #undef SF__VB_FMA_FULL
 #undef SF__VB_FMA_MASK
 #undef SF__VB_ADD_FULL
 #undef SF__VB_ADD_MASK
 
-/* v of two slots over all columns, and a source's gx over all columns, by blocks of 128 */
-static void sf__feast_v_rows(float *v0, float *v1, const float *ds, const float *q0, const float *q1, int heads, int in)
+/* v of two slots over all columns, and a source's gx over all columns, by blocks of 128. With
+   add, v0 and v1 are rows to add to (v1 NULL: slot 1 repeats slot 0 and is not added). */
+static void sf__feast_v_rows(float *v0, float *v1, const float *ds, const float *q0, const float *q1, int heads, int in, int add)
 {
     int k;
     for (k = 0; k < in; k += 128) {
         int nc = in - k;
-        if (nc > 64) sf__feast_v8(v0 + k, v1 + k, ds + k, q0, q1, heads, in, nc);
-        else if (nc > 32) sf__feast_v4(v0 + k, v1 + k, ds + k, q0, q1, heads, in, nc);
-        else if (nc > 16) sf__feast_v2(v0 + k, v1 + k, ds + k, q0, q1, heads, in, nc);
-        else sf__feast_v1(v0 + k, v1 + k, ds + k, q0, q1, heads, in, nc);
+        float *d1 = v1 ? v1 + k : NULL;
+        if (nc > 64) sf__feast_v8(v0 + k, d1, ds + k, q0, q1, heads, in, nc, add);
+        else if (nc > 32) sf__feast_v4(v0 + k, d1, ds + k, q0, q1, heads, in, nc, add);
+        else if (nc > 16) sf__feast_v2(v0 + k, d1, ds + k, q0, q1, heads, in, nc, add);
+        else sf__feast_v1(v0 + k, d1, ds + k, q0, q1, heads, in, nc, add);
     }
+}
+
+/* Fused pass B: the row of dx that slot e adds to, zeroed at its first slot when dx is new */
+static float *sf__feast_gx_row_of(const sf__feast *F, int e)
+{
+    int j = F->src[e];
+    float *gxj = F->gx + (size_t)j * F->in;
+    if (F->gx_fresh && F->teid[F->toff[j]] == e) memset(gxj, 0, sizeof(float) * (size_t)F->in);
+    return gxj;
 }
 
 static void sf__feast_gx_row(float *gx, const float *v, const int32_t *teid, int base, int k0, int k1, int in)
@@ -5737,13 +5762,23 @@ static __m512 sf__feast_backward_wide(const sf__feast *F, int i)
             dqv = _mm512_mul_ps(sf__v_sums(part[s], heads), vinv);
             dlv = _mm512_maskz_mov_ps(mh, _mm512_mul_ps(qv, _mm512_sub_ps(dqv, sf__v_allsum(_mm512_mul_ps(qv, dqv)))));
             _mm512_mask_storeu_ps(F->dl + (size_t)(c + s) * heads, mh, dlv);
+            if (F->fuse_src) {   /* onto da of the source, in slot order as pass B would */
+                float *daj = F->da + (size_t)F->src[c + s] * heads;
+                _mm512_mask_storeu_ps(daj, mh, _mm512_add_ps(_mm512_maskz_loadu_ps(mh, daj), dlv));
+            }
             dlsum = _mm512_add_ps(dlsum, dlv);
             _mm512_storeu_ps(qs[s], _mm512_mul_ps(qv, vinv));
         }
-        if (F->gx)
+        if (F->gx && F->fuse_src)
             for (s = 0; s < ns; s += 2) {
                 int s1 = s + 1 < ns ? s + 1 : s;
-                sf__feast_v_rows(F->v + (size_t)(c + s - F->eb0) * in, F->v + (size_t)(c + s1 - F->eb0) * in, dsi, qs[s], qs[s1], heads, in);
+                float *g0 = sf__feast_gx_row_of(F, c + s), *g1 = s1 > s ? sf__feast_gx_row_of(F, c + s1) : NULL;
+                sf__feast_v_rows(g0, g1, dsi, qs[s], qs[s1], heads, in, 1);
+            }
+        else if (F->gx)
+            for (s = 0; s < ns; s += 2) {
+                int s1 = s + 1 < ns ? s + 1 : s;
+                sf__feast_v_rows(F->v + (size_t)(c + s - F->eb0) * in, F->v + (size_t)(c + s1 - F->eb0) * in, dsi, qs[s], qs[s1], heads, in, 0);
             }
     }
     return dlsum;
@@ -5937,6 +5972,13 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     uint64_t *seen;
     sf_result r = SF_OK;
     F.gx = sf__grad_w(t, x, &F.gx_fresh);
+    /* Without threads the tasks run one after another, in order: pass A then visits every
+       source's slots in slot order, the order of pass B, and adds each slot's share of dx and
+       da as it forms it, the same bits without v or pass B (at 128-128 they cost 2.2-2.5 ms).
+       Only the wide AVX-512 path does this; the others keep v. */
+#if SF__AVX512
+    F.fuse_src = !t->ctx->parallel_for && F.heads <= 16 && F.in > 16;
+#endif
     /* threads share out each block: at 2 threads blocks of twice the nodes (224 at 128-128, two
        tasks) were 5% faster than blocks of one task; alone, half was 1-3% faster. Doubled after
        the rounding, so that the product's row blocks split evenly (9 of them at 64-64 left a
@@ -5952,7 +5994,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
         int i0 = blk * brows, i1 = n - i0 < brows ? n : i0 + brows;
         if (F.eoff[i1] - F.eoff[i0] > max_slots) max_slots = F.eoff[i1] - F.eoff[i0];
     }
-    F.v = F.gx ? (float *)sf__talloc(t, (size_t)max_slots * F.in + 1, sizeof(float)) : NULL;
+    F.v = F.gx && !F.fuse_src ? (float *)sf__talloc(t, (size_t)max_slots * F.in + 1, sizeof(float)) : NULL;
     dc_all = (float *)sf__talloc(t, (size_t)SF__FEAST_CHUNKS * F.heads + 1, sizeof(float));
     fill = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
     toff = (int32_t *)sf__talloc(t, (size_t)n + 1, sizeof(int32_t));
@@ -6012,6 +6054,10 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
         r = sf__gemm_apply(t->ctx, &gj, F.blk_rows, y->grad + (size_t)F.blk0 * F.out, F.out, ds, F.mi);
         F.blk_tasks = (F.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
         F.eb0 = F.eoff[F.blk0]; F.eb1 = F.eoff[F.blk0 + F.blk_rows];
+        if (F.fuse_src) {
+            if (r == SF_OK) sf_parallel_run(t->ctx, F.blk_tasks, sf__feast_backward_dst, &F);
+            continue;
+        }
         /* the block's sources, each once, listed by the task of pass A that first reads them
            (so that pass B mostly reads v where it was written: in one list over the block, 2
            threads were 2-3% slower at 128-128) and in increasing order within a task: pass B
