@@ -5296,12 +5296,9 @@ SFDEF sf_tensor *sf_batchnorm(sf_tape *t, sf_tensor *x, sf_tensor *gamma, sf_ten
 
 static sf_result sf__check_graph(sf_context *ctx, const sf_graph *g, int need_weights); /* geodesics section */
 
-/* the index of the lowest set bit of v != 0 */
+/* the index of the lowest set bit of v != 0 (portable: called once per source a block) */
 static int sf__ctz64(uint64_t v)
 {
-#if defined(__GNUC__) || defined(__clang__)
-    return __builtin_ctzll(v);
-#else
     int n = 0;
     if (!(v & 0xFFFFFFFFu)) { n += 32; v >>= 32; }
     if (!(v & 0xFFFFu)) { n += 16; v >>= 16; }
@@ -5309,7 +5306,6 @@ static int sf__ctz64(uint64_t v)
     if (!(v & 0xFu)) { n += 4; v >>= 4; }
     if (!(v & 0x3u)) { n += 2; v >>= 2; }
     return n + !(v & 1u);
-#endif
 }
 
 #define SF__FEAST_MAX_HEADS 64
