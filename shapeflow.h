@@ -5325,12 +5325,15 @@ static int sf__feast_block_rows(int mi, int floats)
 }
 #define SF__FEAST_TASK_ROWS 128  /* at most this many nodes of a block per task (at 2 threads,
                                     splitting blocks of 112 nodes in two tasks gained nothing) */
-/* The backward's dW = s^T dy needs all of s. Up to SF__FEAST_KEEP_FLOATS values the forward
-   keeps it (one block of all nodes, in cache for the backward: at 6-32, 0.7M values, forming
-   it again was 7% slower); beyond, the backward forms it again from the kept attention,
-   SF__FEAST_DW_ROWS nodes at a time (kept whole instead, 60 MB at 128-128, streamed to DRAM
-   and read back by the forward's product and dW, the forward took 2.4-3 ms more and the
-   backward gained nothing; chunks of 224 to 1024 nodes were within 1%, 56 2% slower). */
+/* The backward's dW = s^T dy needs all of s. Up to SF__FEAST_KEEP_FLOATS values, or with
+   threads, the forward keeps it (one block of all nodes; when large, written with streaming
+   stores). Otherwise the backward forms it again from the kept attention, SF__FEAST_DW_ROWS
+   nodes at a time (a last chunk up to a quarter longer), for dW's product. Alone, keeping all
+   of s (60 MB at 128-128, streamed to DRAM and read back by the forward's product and dW) made
+   the forward 2.4-3 ms slower and the backward no faster; at 6-32 (0.7M values, in cache)
+   forming it again was 7% slower; chunks of 448 nodes were 0.7-1.2% faster than 1024, 224
+   within 1%, 56 2% slower. At 2 threads the chunks' gathers, each a parallel region, made the
+   backward 8-11% slower (64-64, 128-128) in one state of this machine (2-4% faster in another). */
 #define SF__FEAST_KEEP_FLOATS ((size_t)1 << 20)
 #define SF__FEAST_DW_ROWS 448
 #define SF__FEAST_CHUNKS 64      /* a fixed split over all nodes: results independent of threads */
@@ -5343,6 +5346,7 @@ typedef struct sf__feast {
     int blk0, blk_rows, blk_tasks; /* the block of nodes [blk0, blk0 + blk_rows), its tasks */
     int q_ready;                 /* q is formed (the backward forming s again): skip the attention */
     int s_whole;                 /* s holds all nodes, kept for the backward */
+    int stream_s;                /* ... and is large: written past the caches (read again only by dW) */
     int gx_fresh;                /* dx is a new buffer, not yet zeroed */
     int fuse_src;                /* pass A also does pass B's work (see sf__feastconv_backward) */
     float *s;                    /* (blk_rows, M*in): s_i,m = mean over slots of q_ij,m x_j */
@@ -5495,6 +5499,9 @@ static __m512 sf__v_sums(const __m512 *v, int n)
 #define SF__GB_STORE(v) { _mm512_mask_storeu_ps(si + 16 * (v), mk[v], a0##v);                                  \
                           if (hb > 1) _mm512_mask_storeu_ps(si + (size_t)F->in + 16 * (v), mk[v], a1##v);     \
                           if (hb > 2) _mm512_mask_storeu_ps(si + 2 * (size_t)F->in + 16 * (v), mk[v], a2##v); }
+#define SF__GB_STREAM(v) { _mm512_stream_ps(si + 16 * (v), a0##v);                                           \
+                           if (hb > 1) _mm512_stream_ps(si + (size_t)F->in + 16 * (v), a1##v);                \
+                           if (hb > 2) _mm512_stream_ps(si + 2 * (size_t)F->in + 16 * (v), a2##v); }
 #define SF__GB_SLOTS(REP, FMA)                                                                                   \
     for (e = F->eoff[i]; e < F->eoff[i + 1]; e++) {                                                           \
         const float *xj = F->x + (size_t)F->src[e] * F->in + c0, *qe = F->q + (size_t)e * F->heads + m0;     \
@@ -5511,7 +5518,7 @@ static void name(const sf__feast *F, int i, float inv, int m0, int c0, int nc)  
     REP(SF__GB_DECL)                                                                                          \
     for (v = 0; v < NV; v++) mk[v] = sf__mask16(nc - 16 * v);                                                 \
     if (nc == 16 * NV) { SF__GB_SLOTS(REP, SF__GB_FMA_FULL) } else { SF__GB_SLOTS(REP, SF__GB_FMA) }   /* masked loads cost more */ \
-    REP(SF__GB_STORE)                                                                                         \
+    if (F->stream_s && nc == 16 * NV) { REP(SF__GB_STREAM) } else { REP(SF__GB_STORE) }                       \
 }
 SF__GB_FN(sf__feast_gather8, 8, SF__REP8)
 SF__GB_FN(sf__feast_gather4, 4, SF__REP4)
@@ -5570,6 +5577,9 @@ static void sf__feast_forward_task(void *arg, int task)
             sf__axpy_heads(si, q, xj, F->heads, F->in);
         }
     }
+#if SF__AVX512
+    if (F->stream_s) _mm_sfence();   /* the streaming stores are weakly ordered: done before the task ends */
+#endif
 }
 
 #if SF__AVX512
@@ -6000,7 +6010,7 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     seen = (uint64_t *)sf__talloc(t, (size_t)n / 64 + 1, sizeof(uint64_t));
     bpart = (int32_t *)sf__talloc(t, (size_t)brows / SF__FEAST_TASK_ROWS + 2, sizeof(int32_t));
     if (gw) dw2 = (float *)sf__talloc(t, (size_t)F.mi * F.out + 1, sizeof(float));
-    if (gw && !F.s_whole) schunk = (float *)sf__talloc(t, (size_t)(n < SF__FEAST_DW_ROWS ? n : SF__FEAST_DW_ROWS) * F.mi + 1, sizeof(float));
+    if (gw && !F.s_whole) schunk = (float *)sf__talloc(t, (size_t)(n < SF__FEAST_DW_ROWS * 5 / 4 ? n : SF__FEAST_DW_ROWS * 5 / 4) * F.mi + 1, sizeof(float));
     F.gu_part = gu ? (float *)sf__talloc(t, (size_t)SF__FEAST_CHUNKS * F.mi + 1, sizeof(float)) : NULL;
     if (t->error) return;
     F.ds = ds; F.toff = toff; F.teid = teid; F.bsrc = bsrc; F.cur = cur; F.bpart = bpart;
@@ -6023,20 +6033,18 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     bpart[0] = 0;
     if (gw) {
         /* dW2 = s^T dy (M*in, out), s read in place as the transposed left operand (as
-           dW2^T = dy^T s, s has to be packed: 29 against 21 ms at 128-128): the forward's, or
-           formed again from the kept q for chunks of nodes (SF__FEAST_KEEP_FLOATS) */
-        if (F.s_whole) r = sf_sgemm(t->ctx, 1, 0, F.mi, F.out, n, 1.0f, F.s, F.mi, y->grad, F.out, 0.0f, dw2, F.out);
-        else {
-            sf__feast G = F;   /* the forward's aggregation over chunks, its q as it is */
-            G.q_ready = 1;
-            G.s = schunk;
-            for (G.blk0 = 0; G.blk0 < n && r == SF_OK; G.blk0 += G.blk_rows) {
-                G.blk_rows = n - G.blk0 < SF__FEAST_DW_ROWS ? n - G.blk0 : SF__FEAST_DW_ROWS;
-                G.blk_tasks = (G.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
-                sf_parallel_run(t->ctx, G.blk_tasks, sf__feast_forward_task, &G);
-                r = sf_sgemm(t->ctx, 1, 0, F.mi, F.out, G.blk_rows, 1.0f, schunk, F.mi, y->grad + (size_t)G.blk0 * F.out, F.out,
-                             G.blk0 ? 1.0f : 0.0f, dw2, F.out);
-            }
+           dW2^T = dy^T s, s has to be packed: 29 against 21 ms at 128-128), over chunks of
+           nodes, the forward's s or formed again for the chunk: the same calls, so the same
+           sums, either way (whole s and threads, or neither) */
+        sf__feast G = F;
+        G.q_ready = 1;
+        G.s = schunk;
+        for (G.blk0 = 0; G.blk0 < n && r == SF_OK; G.blk0 += G.blk_rows) {
+            G.blk_rows = n - G.blk0 <= SF__FEAST_DW_ROWS * 5 / 4 ? n - G.blk0 : SF__FEAST_DW_ROWS;
+            G.blk_tasks = (G.blk_rows + SF__FEAST_TASK_ROWS - 1) / SF__FEAST_TASK_ROWS;
+            if (!F.s_whole) sf_parallel_run(t->ctx, G.blk_tasks, sf__feast_forward_task, &G);
+            r = sf_sgemm(t->ctx, 1, 0, F.mi, F.out, G.blk_rows, 1.0f, F.s_whole ? F.s + (size_t)G.blk0 * F.mi : schunk, F.mi,
+                         y->grad + (size_t)G.blk0 * F.out, F.out, G.blk0 ? 1.0f : 0.0f, dw2, F.out);
         }
         for (m = 0; m < F.heads && r == SF_OK; m++)   /* head m of W2 (in, out) is W_m (out, in) transposed */
             sf__transpose_into(dw2 + (size_t)m * F.in * F.out, gw + (size_t)m * F.out * F.in, F.in, F.out, 1);
@@ -6124,7 +6132,7 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
        cost 30-50% in waits and tiny products, so 16 times the nodes then (the bits do not
        depend on the block: every row's sums run in the same order) */
     rows = sf__feast_block_rows(heads * in, SF__FEAST_FWD_FLOATS) * (t->ctx->parallel_for ? 16 : 1);
-    if (n < rows || (need && (size_t)n * heads * in <= SF__FEAST_KEEP_FLOATS)) rows = n;
+    if (n < rows || (need && ((size_t)n * heads * in <= SF__FEAST_KEEP_FLOATS || t->ctx->parallel_for))) rows = n;
     s = (float *)sf__talloc(t, (size_t)rows * heads * in + 1, sizeof(float));
     w2 = (float *)sf__talloc(t, (size_t)heads * in * out + 1, sizeof(float));
     q = (float *)sf__talloc(t, ((size_t)g->offsets[n] + (size_t)n) * heads + 1, sizeof(float));
@@ -6143,6 +6151,8 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     memset(&F, 0, sizeof F);
     F.n = n; F.in = in; F.out = out; F.heads = heads; F.mi = heads * in;
     F.eoff = eoff; F.src = src; F.x = x->data; F.a = a->data; F.c = c->data; F.s = s; F.q = q; F.s_whole = rows == n;
+    /* rows on 64-byte boundaries for the streams need in % 16 == 0 */
+    F.stream_s = need && rows == n && in % 16 == 0 && ((uintptr_t)s & 63) == 0 && (size_t)n * F.mi >= ((size_t)2 << 20);
     /* s block by block, each multiplied by W2 while in cache; W2 packed once, the bias added as the product writes y (a pass
        of its own over y cost 0.6 ms at 128-128) */
     if (sf__gemm_prepare(t->ctx, &gj, out, F.mi, w2, out, b ? b->data : NULL) != SF_OK)
