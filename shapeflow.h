@@ -6066,7 +6066,8 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
            (so that pass B mostly reads v where it was written: in one list over the block, 2
            threads were 2-3% slower at 128-128) and in increasing order within a task: pass B
            then walks cur, teid, da and dx forwards (in first-seen order its loads of them
-           missed the caches: pass B took 3.4 ms at 128-128, 2.4 so) */
+           missed the caches: on one thread, before pass A took its work there, pass B took
+           3.2-3.7 ms at 128-128, sorted 2.4-2.6) */
         for (F.bsrc_n = 0, task = 0; task < F.blk_tasks; task++) {
             int i0 = F.blk0 + (int)((long long)F.blk_rows * task / F.blk_tasks);
             int i1 = F.blk0 + (int)((long long)F.blk_rows * (task + 1) / F.blk_tasks);
@@ -6153,8 +6154,9 @@ SFDEF sf_tensor *sf_feastconv(sf_tape *t, sf_tensor *x, const sf_graph *g, sf_te
     F.eoff = eoff; F.src = src; F.x = x->data; F.a = a->data; F.c = c->data; F.s = s; F.q = q; F.s_whole = rows == n;
     /* rows on 64-byte boundaries for the streams need in % 16 == 0 */
     F.stream_s = need && rows == n && in % 16 == 0 && ((uintptr_t)s & 63) == 0 && (size_t)n * F.mi >= ((size_t)2 << 20);
-    /* s block by block, each multiplied by W2 while in cache; W2 packed once, the bias added as the product writes y (a pass
-       of its own over y cost 0.6 ms at 128-128) */
+    /* s block by block, each multiplied by W2 while in cache (one block of all nodes when it
+       is kept); W2 packed once, the bias added as the product writes y (a pass of its own
+       over y cost 0.6 ms at 128-128) */
     if (sf__gemm_prepare(t->ctx, &gj, out, F.mi, w2, out, b ? b->data : NULL) != SF_OK)
         return (sf_tensor *)sf__fail(t, t->ctx->result, "%s", t->ctx->message);
     for (F.blk0 = 0; F.blk0 < n; F.blk0 += rows) {
