@@ -5333,7 +5333,8 @@ static int sf__feast_block_rows(int mi, int floats)
    the forward 2.4-3 ms slower and the backward no faster; at 6-32 (0.7M values, in cache)
    forming it again was 7% slower; chunks of 448 nodes were 0.7-1.2% faster than 1024, 224
    within 1%, 56 2% slower. At 2 threads the chunks' gathers, each a parallel region, made the
-   backward 8-11% slower (64-64, 128-128) in one state of this machine (2-4% faster in another). */
+   training pass 8-13% slower (32-64 to 128-128; the backward alone 18% at 64-64) in one state
+   of this machine, and 1.5-4.6% faster in another. */
 #define SF__FEAST_KEEP_FLOATS ((size_t)1 << 20)
 #define SF__FEAST_DW_ROWS 448
 #define SF__FEAST_CHUNKS 64      /* a fixed split over all nodes: results independent of threads */
@@ -6028,9 +6029,11 @@ static void sf__feastconv_backward(sf_tape *t, sf__node *nd)
     memcpy(fill, toff, sizeof(int32_t) * (size_t)n);
     for (k = 0; k < e_total; k++) teid[fill[F.src[k]]++] = k;
     memcpy(cur, toff, sizeof(int32_t) * (size_t)n);
-    memset(seen, 0, sizeof(uint64_t) * ((size_t)n / 64 + 1));
-    for (i = 0; i < n; i++) fill[i] = -1;   /* now: the last block that listed source i */
-    bpart[0] = 0;
+    if (!F.fuse_src) {   /* pass B's lists of sources */
+        memset(seen, 0, sizeof(uint64_t) * ((size_t)n / 64 + 1));
+        for (i = 0; i < n; i++) fill[i] = -1;   /* now: the last block that listed source i */
+        bpart[0] = 0;
+    }
     if (gw) {
         /* dW2 = s^T dy (M*in, out), s read in place as the transposed left operand (as
            dW2^T = dy^T s, s has to be packed: 29 against 21 ms at 128-128), over chunks of

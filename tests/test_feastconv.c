@@ -279,7 +279,8 @@ static void test_feastconv_vs_torch_two_threads(void)
 
 /* 1, 2 and 3 threads give the same bits: the tasks are cut by the problem size only. With
    threads the backward takes blocks of twice the nodes (bunnywide: 3 blocks alone, 2 with
-   threads), so this also checks that its sums do not depend on the blocks. */
+   threads), so this also checks that its sums do not depend on the blocks; and alone, at 20
+   channels, pass A does pass B's work, which must add in pass B's order. */
 static void test_feastconv_threads_same_bits(void)
 {
     const char *prefixes[2] = {"bunny", "bunnywide"};
