@@ -10,7 +10,7 @@ SAN     =
 BUILD   ?= build
 LIBS    = -lm -lpthread
 
-TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_flownet test_voxel test_ffd test_scan
+TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_flownet test_voxel test_ffd test_scan test_train
 EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv 04_conv3d 05_ffd_bend
 # the kernel-heavy tests again on the other code paths: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
 VARIANTS = test_tensor_avx2 test_tensor_scalar test_feastconv_avx2 test_feastconv_scalar test_conv3d_avx2 test_conv3d_scalar

@@ -117,7 +117,13 @@ SFDEF const char *sf_result_name(sf_result r); /* "SF_ERR_FORMAT", ... */
 typedef void (*sf_task_fn)(void *arg, int task);
 typedef void (*sf_parallel_for_fn)(void *user, int n_tasks, sf_task_fn fn, void *arg);
 
-/* Caller-owned context: error reporting, threading hook and a reusable scratch buffer.
+/* Data-parallel hook: sums n floats element-wise across all replicas, in place, so that every
+   replica ends with the same bits (an adapter that adds in rank order, 0 + 1 + 2 ..., makes the
+   sum independent of the network, see examples/06_data_parallel_mpi.c). Returns 0 on success.
+   Every replica must make the same calls in the same order. */
+typedef int (*sf_allreduce_fn)(void *user, float *data, size_t n);
+
+/* Caller-owned context: error reporting, threading and data-parallel hooks, scratch memory.
    `sf_context ctx = {0};` is valid (serial). Use one context per thread; release it at the end. */
 typedef struct sf_context {
     sf_result result;                /* code of the last error (SF_OK if none) */
@@ -126,6 +132,9 @@ typedef struct sf_context {
     void *parallel_user;             /* first argument of parallel_for */
     void *scratch;                   /* internal work buffer, grown on demand, kept until release */
     size_t scratch_size;
+    sf_allreduce_fn allreduce;       /* NULL: one replica (no data-parallel training) */
+    void *allreduce_user;            /* first argument of allreduce */
+    int replica, n_replicas;         /* this process's rank and the number of replicas (0: 1) */
 } sf_context;
 
 SFDEF void sf_context_release(sf_context *ctx);    /* frees the scratch buffer */
@@ -1066,6 +1075,163 @@ SFDEF sf_result sf_flownet_state(sf_context *ctx, const sf_flownet *net, sf_para
 SFDEF void sf_flownet_state_release(sf_params *view);
 
 #endif /* SF_NO_FLOW */
+
+/* ============================================================================================== */
+/* === training ================================================================================= */
+/* ============================================================================================== */
+#ifndef SF_NO_TRAINING
+
+/* A training loop for any model (sf_trainer): the caller supplies a batch source and a loss, the
+   trainer owns the tape, the optimizer, the learning-rate schedule, gradient clipping, the step
+   loop, validation, checkpoints (last and best, atomic), exact resume, early stopping, a stop
+   flag, progress and a JSON-lines log, and data-parallel replicas through ctx->allreduce.
+
+   One step of a run with R replicas (ctx->n_replicas) and M micro-batches a step (accumulate):
+       for m in 0..M-1: batch(shard = replica * M + m of R * M); loss; backward
+       gradients: summed over the micro-batches in order, summed over the replicas by allreduce,
+                  times 1 / (R M)   (each shard's loss is a mean, so this is the global mean)
+       non-finite loss or gradient: the run ends with an error, nothing is saved
+       clipping by global norm; the optimizer's step at the epoch's scheduled rate
+       buffers (e.g. BatchNorm statistics): averaged over the replicas
+   One process with M = R gives the same bits as R replicas with M = 1 when allreduce adds in
+   rank order (tested). Replica 0 alone writes checkpoints and the log and calls progress. */
+
+#define SF_TRAIN_MAX_METRICS 8
+/* Named scalars a loss or a validation reports (names must live until the callback returns). */
+typedef struct sf_train_metrics {
+    int n;
+    const char *names[SF_TRAIN_MAX_METRICS];
+    double values[SF_TRAIN_MAX_METRICS];
+} sf_train_metrics;
+/* Adds (or, for a name already there, replaces) a metric; beyond SF_TRAIN_MAX_METRICS it is ignored. */
+SFDEF void sf_train_metric(sf_train_metrics *m, const char *name, double value);
+
+/* What the batch source and the loss are asked for. The source must fill its inputs from these
+   numbers alone, so that a run can be replayed and resumed to the bit. */
+typedef struct sf_train_batch {
+    int64_t step;        /* global step, from 0 */
+    int epoch;           /* step / steps_per_epoch */
+    int index;           /* step % steps_per_epoch */
+    int shard, n_shards; /* this micro-batch's part of the global batch: replica * M + m of R * M */
+    uint64_t seed;       /* a seed for this (run seed, step, shard), for augmentation or dropout */
+} sf_train_batch;
+
+typedef sf_result (*sf_train_batch_fn)(void *user, sf_context *ctx, const sf_train_batch *b);
+/* Builds the forward pass on the tape and returns the scalar loss (NULL on error, message in the
+   context); metrics (zeroed for each call) may receive named values. */
+typedef sf_tensor *(*sf_train_loss_fn)(void *user, sf_tape *t, const sf_train_batch *b, sf_train_metrics *metrics);
+/* Evaluates on this replica's share of the validation data (b->shard of b->n_shards, here the
+   replicas); the tape records nothing. Lower *val_loss is better. */
+typedef sf_result (*sf_train_validate_fn)(void *user, sf_tape *t, const sf_train_batch *b, double *val_loss,
+                                          sf_train_metrics *metrics);
+
+typedef enum sf_train_event { SF_TRAIN_EVENT_STEP = 0, SF_TRAIN_EVENT_VALIDATION } sf_train_event;
+typedef struct sf_train_progress {
+    sf_train_event event;
+    int64_t step;            /* steps done */
+    int64_t total_steps;     /* by the step and epoch budgets; -1 when only time bounds the run */
+    int epoch;
+    double loss;             /* this step's loss (the mean over shards) */
+    double grad_norm;        /* before clipping */
+    float lr;
+    double val_loss, best_val_loss;  /* validation events; best so far (INFINITY before any) */
+    int improved;            /* validation: a new best */
+    double samples_per_s;    /* over this run (all replicas) */
+    double elapsed_s;        /* training time, over all resumes */
+    double eta_s;            /* estimated seconds left; -1 if unknown */
+    const sf_train_metrics *metrics;
+} sf_train_progress;
+/* Return non-zero to stop the run at this step boundary (a checkpoint is saved). */
+typedef int (*sf_train_progress_fn)(void *user, const sf_train_progress *p);
+
+typedef enum sf_train_stop {
+    SF_TRAIN_RUNNING = 0,
+    SF_TRAIN_STOP_STEPS,     /* max_steps reached */
+    SF_TRAIN_STOP_EPOCHS,    /* max_epochs reached */
+    SF_TRAIN_STOP_TIME,      /* max_minutes used */
+    SF_TRAIN_STOP_EARLY,     /* patience validations without improvement */
+    SF_TRAIN_STOP_REQUESTED  /* the stop flag or the progress callback */
+} sf_train_stop;
+SFDEF const char *sf_train_stop_name(sf_train_stop s);   /* "steps", "epochs", "time", "early", "requested" */
+
+/* Valid when zeroed, except that params, batch, loss, steps_per_epoch and one budget are needed. */
+typedef struct sf_trainer_options {
+    sf_params *params;               /* trained */
+    sf_params *buffers;              /* optional: checkpointed, not trained (BatchNorm statistics) */
+    sf_train_batch_fn batch;
+    sf_train_loss_fn loss;
+    sf_train_validate_fn validate;   /* optional */
+    sf_train_progress_fn progress;   /* optional, every step and validation */
+    void *user;                      /* first argument of every callback */
+    int steps_per_epoch;             /* > 0 */
+    int batch_size;                  /* samples per micro-batch, for samples/s; 0: 1 */
+    int accumulate;                  /* micro-batches per step and replica; 0: 1 */
+    /* budget: whichever ends first; at least one must be set */
+    int max_epochs;
+    int64_t max_steps;
+    double max_minutes;              /* training time over all resumes */
+    /* optimizer */
+    sf_optimizer_kind optimizer;     /* 0: Adam */
+    sf_adam_options adam;
+    sf_sgd_options sgd;
+    sf_lr_schedule schedule;         /* by epoch; n == 0: the optimizer's lr throughout */
+    float clip_norm;                 /* max global gradient norm; 0: no clipping */
+    /* validation, checkpoints */
+    int val_every;                   /* steps between validations; 0: at the end of each epoch */
+    int patience;                    /* stop after this many validations without a new best; 0: never */
+    const char *checkpoint_path;     /* the last state: at checkpoint_every, validations, the end */
+    const char *best_path;           /* the state of the best validation so far */
+    int checkpoint_every;            /* steps; 0: only at validations and at the end */
+    int resume;                      /* 1: continue from checkpoint_path when it exists */
+    const char *const *meta;         /* extra metadata in every checkpoint: {key, value, ...} */
+    int n_meta;
+    /* log, stop, seed, clock */
+    sf_write_fn log;                 /* JSON lines: each logged step and each validation */
+    void *log_user;
+    int log_every;                   /* steps between logged steps; 0: every step */
+    const volatile int *stop;        /* when it becomes non-zero the run ends at the next step boundary */
+    uint64_t seed;                   /* of sf_train_batch.seed */
+    double (*clock)(void *user);     /* seconds, monotonic; NULL: built in (clock_gettime, or time()) */
+} sf_trainer_options;
+
+typedef struct sf_trainer {
+    sf_trainer_options opts;
+    sf_context *ctx;
+    sf_tape tape;
+    sf_optimizer opt;
+    sf_params state;                 /* view: params, then buffers (what a checkpoint holds) */
+    float **acc;                     /* per parameter, when a step has several micro-batches */
+    float *reduce;                   /* small vector reduced once a step */
+    int64_t step;                    /* steps done */
+    int64_t best_step;               /* step of the best validation (-1: none) */
+    double best_val;                 /* INFINITY before any validation */
+    int bad_evals;                   /* validations since the best */
+    int resumed;                     /* 1: init continued from checkpoint_path */
+    double elapsed;                  /* training seconds over all resumes */
+    double last_loss, last_val;
+    sf_train_stop stop_reason;
+} sf_trainer;
+
+/* Checks the options, makes the optimizer and the tape and, with resume, loads checkpoint_path
+   (parameters, buffers, optimizer moments, step, best so far, bad evaluations, elapsed time; a
+   checkpoint of another model, another seed or another epoch length is refused, and nothing is
+   changed). */
+SFDEF sf_result sf_trainer_init(sf_context *ctx, sf_trainer *tr, const sf_trainer_options *opts);
+/* Trains until a budget ends, early stopping, a stop request or an error. SF_OK with
+   tr->stop_reason set, or an error (the last checkpoint on disk is left as it was). */
+SFDEF sf_result sf_trainer_run(sf_trainer *tr);
+/* The full state as a checkpoint (parameters, buffers, optimizer, trainer metadata). */
+SFDEF sf_result sf_trainer_save_to_func(sf_trainer *tr, sf_write_fn fn, void *user);
+SFDEF sf_result sf_trainer_load_memory(sf_trainer *tr, const void *data, size_t size, const char *name);
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_trainer_save(sf_trainer *tr, const char *path);   /* atomic */
+#endif
+SFDEF void sf_trainer_release(sf_trainer *tr);
+/* A seeded permutation of [0, n) for an epoch (Fisher-Yates on PCG32 (seed, epoch)): batch
+   sources draw their samples through it, so epochs differ and replay the same. */
+SFDEF void sf_train_permutation(uint64_t seed, int epoch, int n, int32_t *perm);
+
+#endif /* SF_NO_TRAINING */
 
 #endif /* SHAPEFLOW_H */
 
@@ -11502,6 +11668,630 @@ SFDEF sf_tensor *sf_flownet_loss(sf_tape *t, const sf_flownet *net, const sf_flo
 }
 
 #endif /* SF_NO_FLOW */
+
+/* ============================================================================================== */
+/* === training ================================================================================= */
+/* ============================================================================================== */
+#ifndef SF_NO_TRAINING
+#include <time.h>
+
+SFDEF void sf_train_metric(sf_train_metrics *m, const char *name, double value)
+{
+    int i;
+    for (i = 0; i < m->n; i++)
+        if (strcmp(m->names[i], name) == 0) { m->values[i] = value; return; }
+    if (m->n >= SF_TRAIN_MAX_METRICS) return;
+    m->names[m->n] = name;
+    m->values[m->n] = value;
+    m->n++;
+}
+
+SFDEF const char *sf_train_stop_name(sf_train_stop s)
+{
+    static const char *const names[] = {"running", "steps", "epochs", "time", "early", "requested"};
+    return (int)s >= 0 && (int)s <= (int)SF_TRAIN_STOP_REQUESTED ? names[s] : "unknown";
+}
+
+/* Monotonic seconds: clock_gettime where the compilation unit has POSIX, C11's timespec_get,
+   else time() (whole seconds; pass opts.clock for better). */
+static double sf__train_clock_default(void)
+{
+#if defined(CLOCK_MONOTONIC) && !defined(_WIN32)
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+#elif defined(TIME_UTC)
+    struct timespec ts;
+    timespec_get(&ts, TIME_UTC);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+#else
+    return (double)time(NULL);
+#endif
+}
+
+static double sf__train_now(const sf_trainer *tr)
+{
+    return tr->opts.clock ? tr->opts.clock(tr->opts.user) : sf__train_clock_default();
+}
+
+/* splitmix64 finalizer: well-mixed seeds from (run seed, step, shard) */
+static uint64_t sf__mix64(uint64_t z)
+{
+    z += 0x9E3779B97F4A7C15ull;
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+    return z ^ (z >> 31);
+}
+
+SFDEF void sf_train_permutation(uint64_t seed, int epoch, int n, int32_t *perm)
+{
+    sf_rng rng;
+    int i;
+    sf_rng_seed(&rng, sf__mix64(seed), (uint64_t)(uint32_t)epoch);
+    for (i = 0; i < n; i++) perm[i] = i;
+    for (i = n - 1; i > 0; i--) {
+        int j = (int)sf_rng_below(&rng, (uint32_t)i + 1);
+        int32_t tmp = perm[i];
+        perm[i] = perm[j];
+        perm[j] = tmp;
+    }
+}
+
+static int sf__train_replicas(const sf_trainer *tr)
+{
+    return tr->ctx->allreduce && tr->ctx->n_replicas > 1 ? tr->ctx->n_replicas : 1;
+}
+
+static sf_result sf__train_allreduce(sf_trainer *tr, float *data, size_t n, const char *what)
+{
+    if (sf__train_replicas(tr) == 1 || n == 0) return SF_OK;
+    if (tr->ctx->allreduce(tr->ctx->allreduce_user, data, n) != 0)
+        return sf_error(tr->ctx, SF_ERR_IO, "training: step %lld: the allreduce of the %s failed", (long long)tr->step + 1, what);
+    return SF_OK;
+}
+
+/* --- checkpoints of the whole run ------------------------------------------------------------ */
+#define SF__TRAIN_META 7
+SFDEF sf_result sf_trainer_save_to_func(sf_trainer *tr, sf_write_fn fn, void *user)
+{
+    const sf_trainer_options *o = &tr->opts;
+    char vals[SF__TRAIN_META][48];
+    const char *keys[SF__TRAIN_META] = {"trainer.step", "trainer.seed", "trainer.steps_per_epoch", "trainer.best_val",
+                                        "trainer.best_step", "trainer.bad_evals", "trainer.elapsed"};
+    const char **kv;
+    int i, n = 0;
+    sf_result r;
+    kv = (const char **)sf__alloc(tr->ctx, 2 * ((size_t)o->n_meta + SF__TRAIN_META), sizeof(char *));
+    if (!kv) return SF_ERR_NOMEM;
+    snprintf(vals[0], sizeof vals[0], "%lld", (long long)tr->step);
+    snprintf(vals[1], sizeof vals[1], "%llu", (unsigned long long)o->seed);
+    snprintf(vals[2], sizeof vals[2], "%d", o->steps_per_epoch);
+    if (isinf(tr->best_val)) snprintf(vals[3], sizeof vals[3], "inf");
+    else snprintf(vals[3], sizeof vals[3], "%.17g", tr->best_val);   /* 17 digits: the same double back */
+    snprintf(vals[4], sizeof vals[4], "%lld", (long long)tr->best_step);
+    snprintf(vals[5], sizeof vals[5], "%d", tr->bad_evals);
+    snprintf(vals[6], sizeof vals[6], "%.17g", tr->elapsed);
+    for (i = 0; i < o->n_meta; i++) { kv[2 * n] = o->meta[2 * i]; kv[2 * n + 1] = o->meta[2 * i + 1]; n++; }
+    for (i = 0; i < SF__TRAIN_META; i++) { kv[2 * n] = keys[i]; kv[2 * n + 1] = vals[i]; n++; }
+    r = sf_checkpoint_save_to_func(tr->ctx, fn, user, &tr->state, &tr->opt, kv, n);
+    SF_FREE((void *)kv);
+    return r;
+}
+
+static int sf__parse_i64(const char *s, long long lo, long long *out)
+{
+    char *end;
+    long long v;
+    if (!s || !*s) return 0;
+    v = strtoll(s, &end, 10);
+    if (*end || v < lo) return 0;
+    *out = v;
+    return 1;
+}
+
+SFDEF sf_result sf_trainer_load_memory(sf_trainer *tr, const void *data, size_t size, const char *name)
+{
+    sf_context *ctx = tr->ctx;
+    sf_safetensors st;
+    const char *v;
+    long long step = 0, spe = 0, best_step = 0, bad = 0, ostep = 0;
+    unsigned long long seed = 0;
+    double best = 0.0, elapsed = 0.0;
+    char *end;
+    sf_result r;
+    if (!name) name = "checkpoint";
+    r = sf_safetensors_parse(ctx, data, size, &st);
+    if (r != SF_OK) {
+        char msg[sizeof ctx->message];
+        memcpy(msg, ctx->message, sizeof msg);
+        return sf_error(ctx, r, "%s: %s", name, msg);
+    }
+    /* everything is checked before anything changes */
+    if (!sf__parse_i64(sf_safetensors_meta(&st, "trainer.step"), 0, &step))
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: not a training checkpoint (no valid trainer.step)", name);
+    else if (!sf__parse_i64(sf_safetensors_meta(&st, "trainer.steps_per_epoch"), 1, &spe) || spe != tr->opts.steps_per_epoch)
+        r = sf_error(ctx, SF_ERR_INVALID, "%s: trained with %s steps per epoch, this run has %d", name,
+                     sf_safetensors_meta(&st, "trainer.steps_per_epoch") ? sf_safetensors_meta(&st, "trainer.steps_per_epoch") : "?",
+                     tr->opts.steps_per_epoch);
+    else if (!(v = sf_safetensors_meta(&st, "trainer.seed")) || (seed = strtoull(v, &end, 10), *end) || seed != tr->opts.seed)
+        r = sf_error(ctx, SF_ERR_INVALID, "%s: trained with seed %s, this run has %llu (a resumed run must replay the same batches)",
+                     name, v ? v : "?", (unsigned long long)tr->opts.seed);
+    else if (!sf__parse_i64(sf_safetensors_meta(&st, "trainer.best_step"), -1, &best_step) ||
+             !sf__parse_i64(sf_safetensors_meta(&st, "trainer.bad_evals"), 0, &bad) || bad > INT_MAX ||
+             !(v = sf_safetensors_meta(&st, "trainer.best_val")) || (best = strtod(v, &end), *end) ||
+             !(v = sf_safetensors_meta(&st, "trainer.elapsed")) || (elapsed = strtod(v, &end), *end) || !(elapsed >= 0.0))
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: bad trainer metadata (best_val, best_step, bad_evals or elapsed)", name);
+    else if (!sf__parse_i64(sf_safetensors_meta(&st, "optim.step"), 0, &ostep) || ostep != step)
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: the optimizer's step (%s) is not the trainer's (%lld)", name,
+                     sf_safetensors_meta(&st, "optim.step") ? sf_safetensors_meta(&st, "optim.step") : "missing", step);
+    else if (st.n_tensors != tr->state.count + tr->opt.state.count)
+        r = sf_error(ctx, SF_ERR_SHAPE, "%s: holds %d tensors, this model and its optimizer have %d (another model?)", name,
+                     st.n_tensors, tr->state.count + tr->opt.state.count);
+    sf_safetensors_free(&st);
+    if (r != SF_OK) return r;
+    r = sf_checkpoint_load_memory(ctx, data, size, &tr->state, &tr->opt);
+    if (r != SF_OK) {
+        char msg[sizeof ctx->message];
+        memcpy(msg, ctx->message, sizeof msg);
+        return sf_error(ctx, r, "%s: %s", name, msg);
+    }
+    tr->step = step;
+    tr->best_val = best;
+    tr->best_step = best_step;
+    tr->bad_evals = (int)bad;
+    tr->elapsed = elapsed;
+    return SF_OK;
+}
+
+#ifndef SF_NO_STDIO
+static sf_result sf__produce_trainer(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    (void)ctx;
+    return sf_trainer_save_to_func((sf_trainer *)user, fn, fn_user);
+}
+
+SFDEF sf_result sf_trainer_save(sf_trainer *tr, const char *path)
+{
+    return sf_write_file_atomic(tr->ctx, path, sf__produce_trainer, tr);
+}
+#endif
+
+static sf_result sf__trainer_save_if(sf_trainer *tr, const char *path)
+{
+#ifndef SF_NO_STDIO
+    if (path && tr->ctx->replica == 0) return sf_trainer_save(tr, path);
+#else
+    (void)tr; (void)path;
+#endif
+    return SF_OK;
+}
+
+/* --- init ------------------------------------------------------------------------------------ */
+SFDEF sf_result sf_trainer_init(sf_context *ctx, sf_trainer *tr, const sf_trainer_options *opts)
+{
+    const sf_trainer_options *o = opts;
+    int i, R, n_reduce;
+    sf_result r;
+    memset(tr, 0, sizeof *tr);
+    tr->ctx = ctx;
+    tr->best_val = INFINITY;
+    tr->best_step = -1;
+    if (!o) return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: no options");
+    if (!o->params || o->params->count == 0) return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: no parameters to train");
+    if (!o->batch) return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: no batch source (opts.batch)");
+    if (!o->loss) return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: no loss (opts.loss)");
+    if (o->steps_per_epoch <= 0) return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: steps_per_epoch must be positive (%d)", o->steps_per_epoch);
+    if (o->max_epochs < 0 || o->max_steps < 0 || !(o->max_minutes >= 0.0))
+        return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: a negative budget");
+    if (o->max_epochs == 0 && o->max_steps == 0 && o->max_minutes == 0.0)
+        return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: no budget (set max_epochs, max_steps or max_minutes)");
+    if (o->accumulate < 0 || o->batch_size < 0 || o->val_every < 0 || o->patience < 0 || o->checkpoint_every < 0 || o->log_every < 0)
+        return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: a negative count in the options");
+    if (!(o->clip_norm >= 0.0f)) return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: clip_norm must be >= 0");
+    if (o->n_meta < 0 || (o->n_meta && !o->meta)) return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: bad metadata");
+    if (ctx->allreduce && ctx->n_replicas > 1 && (ctx->replica < 0 || ctx->replica >= ctx->n_replicas))
+        return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: replica %d of %d", ctx->replica, ctx->n_replicas);
+    if (o->checkpoint_path && o->best_path && strcmp(o->checkpoint_path, o->best_path) == 0)
+        return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: the last and the best checkpoint need two paths");
+    tr->opts = *o;
+    if (tr->opts.accumulate == 0) tr->opts.accumulate = 1;
+    if (tr->opts.batch_size == 0) tr->opts.batch_size = 1;
+    if (tr->opts.log_every == 0) tr->opts.log_every = 1;
+    /* the checkpoint view: params, then buffers */
+    for (i = 0; i < o->params->count + (o->buffers ? o->buffers->count : 0); i++) {
+        const sf_params *src = i < o->params->count ? o->params : o->buffers;
+        int k = i < o->params->count ? i : i - o->params->count;
+        if (tr->state.count == tr->state.cap) {
+            int cap = tr->state.cap ? 2 * tr->state.cap : 64;
+            char **nn = (char **)SF_REALLOC(tr->state.names, sizeof(char *) * (size_t)cap);
+            sf_tensor **nt;
+            if (!nn) { sf_trainer_release(tr); return sf_error(ctx, SF_ERR_NOMEM, "sf_trainer_init: out of memory"); }
+            tr->state.names = nn;
+            nt = (sf_tensor **)SF_REALLOC(tr->state.tensors, sizeof(sf_tensor *) * (size_t)cap);
+            if (!nt) { sf_trainer_release(tr); return sf_error(ctx, SF_ERR_NOMEM, "sf_trainer_init: out of memory"); }
+            tr->state.tensors = nt;
+            tr->state.cap = cap;
+        }
+        tr->state.names[tr->state.count] = src->names[k];
+        tr->state.tensors[tr->state.count] = src->tensors[k];
+        tr->state.count++;
+    }
+    r = tr->opts.optimizer == SF_OPTIM_SGD ? sf_optimizer_init_sgd(ctx, &tr->opt, o->params, &o->sgd)
+                                           : sf_optimizer_init_adam(ctx, &tr->opt, o->params, &o->adam);
+    if (r != SF_OK) { sf_trainer_release(tr); return r; }
+    if (tr->opts.optimizer == 0) tr->opts.optimizer = SF_OPTIM_ADAM;
+    sf_tape_init(&tr->tape, ctx);
+    if (tr->opts.accumulate > 1) {
+        tr->acc = (float **)sf__alloc(ctx, (size_t)o->params->count, sizeof(float *));
+        if (!tr->acc) { sf_trainer_release(tr); return SF_ERR_NOMEM; }
+        memset(tr->acc, 0, sizeof(float *) * (size_t)o->params->count);
+        for (i = 0; i < o->params->count; i++) {
+            tr->acc[i] = (float *)sf__alloc(ctx, o->params->tensors[i]->size, sizeof(float));
+            if (!tr->acc[i]) { sf_trainer_release(tr); return SF_ERR_NOMEM; }
+        }
+    }
+    n_reduce = 2 * SF_TRAIN_MAX_METRICS + 4;
+    tr->reduce = (float *)sf__alloc(ctx, (size_t)n_reduce, sizeof(float));
+    if (!tr->reduce) { sf_trainer_release(tr); return SF_ERR_NOMEM; }
+#ifndef SF_NO_STDIO
+    if (o->resume && o->checkpoint_path) {
+        FILE *f = fopen(o->checkpoint_path, "rb");
+        if (f) {
+            unsigned char *buf;
+            size_t size;
+            fclose(f);
+            r = sf_read_file(ctx, o->checkpoint_path, &buf, &size);
+            if (r == SF_OK) { r = sf_trainer_load_memory(tr, buf, size, o->checkpoint_path); SF_FREE(buf); }
+            if (r != SF_OK) { sf_trainer_release(tr); return r; }
+            tr->resumed = 1;
+        }
+    }
+#endif
+    /* replicas start from replica 0's values: the others add -0.0, the exact identity of IEEE
+       addition (+0.0 would turn a -0.0 into +0.0) */
+    R = sf__train_replicas(tr);
+    for (i = 0; R > 1 && i < tr->state.count; i++) {
+        sf_tensor *p = tr->state.tensors[i];
+        size_t j;
+        if (ctx->replica != 0) for (j = 0; j < p->size; j++) p->data[j] = -0.0f;
+        if (ctx->allreduce(ctx->allreduce_user, p->data, p->size) != 0) {
+            sf_trainer_release(tr);
+            return sf_error(ctx, SF_ERR_IO, "sf_trainer_init: the allreduce that starts the replicas alike failed");
+        }
+    }
+    return SF_OK;
+}
+
+SFDEF void sf_trainer_release(sf_trainer *tr)
+{
+    int i;
+    if (tr->acc && tr->opts.params)
+        for (i = 0; i < tr->opts.params->count; i++) SF_FREE(tr->acc[i]);
+    SF_FREE(tr->acc);
+    SF_FREE(tr->reduce);
+    SF_FREE(tr->state.names);       /* the view only: the names and tensors are the caller's */
+    SF_FREE(tr->state.tensors);
+    if (tr->opt.params) sf_optimizer_release(&tr->opt);
+    if (tr->tape.ctx) sf_tape_release(&tr->tape);
+    memset(tr, 0, sizeof *tr);
+}
+
+/* --- the loop -------------------------------------------------------------------------------- */
+typedef struct sf__jsonl { char buf[1024]; size_t n; } sf__jsonl;
+static void sf__jsonl_add(sf__jsonl *j, const char *fmt, ...)
+#if defined(__GNUC__) || defined(__clang__)
+    __attribute__((format(printf, 2, 3)))
+#endif
+    ;
+static void sf__jsonl_add(sf__jsonl *j, const char *fmt, ...)
+{
+    va_list ap;
+    int w;
+    if (j->n >= sizeof j->buf) return;
+    va_start(ap, fmt);
+    w = vsnprintf(j->buf + j->n, sizeof j->buf - j->n, fmt, ap);
+    va_end(ap);
+    if (w > 0) j->n += (size_t)w < sizeof j->buf - j->n ? (size_t)w : sizeof j->buf - j->n - 1;
+}
+/* JSON has no NaN or infinity: those become null */
+static void sf__jsonl_num(sf__jsonl *j, const char *key, double v)
+{
+    if (isfinite(v)) sf__jsonl_add(j, ",\"%s\":%.9g", key, v);
+    else sf__jsonl_add(j, ",\"%s\":null", key);
+}
+static void sf__jsonl_metrics(sf__jsonl *j, const sf_train_metrics *m, const char *prefix)
+{
+    int i;
+    for (i = 0; i < m->n; i++) {
+        char key[96];
+        const char *s = m->names[i];
+        size_t k = 0;
+        k = (size_t)snprintf(key, sizeof key, "%s", prefix);
+        for (; *s && k + 1 < sizeof key; s++)           /* keys stay plain: no quotes or controls */
+            key[k++] = (*s == '"' || *s == '\\' || (unsigned char)*s < 0x20) ? '_' : *s;
+        key[k] = 0;
+        sf__jsonl_num(j, key, m->values[i]);
+    }
+}
+static sf_result sf__jsonl_emit(sf_trainer *tr, sf__jsonl *j)
+{
+    sf__jsonl_add(j, "}\n");
+    if (tr->opts.log && tr->ctx->replica == 0 && tr->opts.log(tr->opts.log_user, j->buf, j->n) != 0)
+        return sf_error(tr->ctx, SF_ERR_IO, "training: step %lld: writing the log failed", (long long)tr->step);
+    return SF_OK;
+}
+
+static int64_t sf__train_total_steps(const sf_trainer *tr)
+{
+    int64_t total = -1, e = (int64_t)tr->opts.max_epochs * tr->opts.steps_per_epoch;
+    if (tr->opts.max_steps > 0) total = tr->opts.max_steps;
+    if (tr->opts.max_epochs > 0 && (total < 0 || e < total)) total = e;
+    return total;
+}
+
+/* One validation: every replica evaluates its share, the results are averaged. */
+static sf_result sf__train_validate(sf_trainer *tr, sf_train_progress *pr, int *stop_early)
+{
+    sf_context *ctx = tr->ctx;
+    sf_train_metrics m;
+    sf_train_batch b;
+    double val = 0.0;
+    int R = sf__train_replicas(tr), i;
+    sf_result r;
+    sf__jsonl j;
+    memset(&m, 0, sizeof m);
+    memset(&b, 0, sizeof b);
+    b.step = tr->step;
+    b.epoch = (int)((tr->step - 1) / tr->opts.steps_per_epoch);
+    b.index = (int)((tr->step - 1) % tr->opts.steps_per_epoch);
+    b.shard = R > 1 ? ctx->replica : 0;
+    b.n_shards = R;
+    b.seed = sf__mix64(tr->opts.seed ^ sf__mix64((uint64_t)tr->step ^ 0x76616cull));
+    sf_tape_reset(&tr->tape);
+    tr->tape.no_grad = 1;
+    r = tr->opts.validate(tr->opts.user, &tr->tape, &b, &val, &m);
+    tr->tape.no_grad = 0;
+    sf_tape_reset(&tr->tape);
+    if (r != SF_OK) {
+        char msg[sizeof ctx->message];
+        memcpy(msg, ctx->message, sizeof msg);
+        return sf_error(ctx, r, "training: validation after step %lld: %s", (long long)tr->step, msg);
+    }
+    if (R > 1) {
+        tr->reduce[0] = (float)val;
+        for (i = 0; i < m.n; i++) tr->reduce[1 + i] = (float)m.values[i];
+        if ((r = sf__train_allreduce(tr, tr->reduce, (size_t)(1 + m.n), "validation")) != SF_OK) return r;
+        val = (double)tr->reduce[0] / R;
+        for (i = 0; i < m.n; i++) m.values[i] = (double)tr->reduce[1 + i] / R;
+    }
+    if (!isfinite(val))
+        return sf_error(ctx, SF_ERR_RANGE, "training: the validation loss after step %lld is %s; the last checkpoint is kept",
+                        (long long)tr->step, isnan(val) ? "NaN" : "infinite");
+    tr->last_val = val;
+    pr->event = SF_TRAIN_EVENT_VALIDATION;
+    pr->val_loss = val;
+    pr->improved = val < tr->best_val;
+    if (pr->improved) {
+        tr->best_val = val;
+        tr->best_step = tr->step;
+        tr->bad_evals = 0;
+    } else {
+        tr->bad_evals++;
+    }
+    pr->best_val_loss = tr->best_val;
+    pr->metrics = &m;
+    j.n = 0;
+    sf__jsonl_add(&j, "{\"event\":\"validation\",\"step\":%lld,\"epoch\":%d", (long long)tr->step, pr->epoch);
+    sf__jsonl_num(&j, "val_loss", val);
+    sf__jsonl_num(&j, "best_val_loss", tr->best_val);
+    sf__jsonl_add(&j, ",\"improved\":%s", pr->improved ? "true" : "false");
+    sf__jsonl_metrics(&j, &m, "val_");
+    sf__jsonl_num(&j, "time", tr->elapsed);
+    if ((r = sf__jsonl_emit(tr, &j)) != SF_OK) return r;
+    if (pr->improved && (r = sf__trainer_save_if(tr, tr->opts.best_path)) != SF_OK) return r;
+    if (tr->opts.patience > 0 && tr->bad_evals >= tr->opts.patience) *stop_early = 1;
+    if (tr->opts.progress && ctx->replica == 0 && tr->opts.progress(tr->opts.user, pr)) *stop_early = 2;
+    pr->metrics = NULL;
+    return SF_OK;
+}
+
+SFDEF sf_result sf_trainer_run(sf_trainer *tr)
+{
+    sf_context *ctx = tr->ctx;
+    const sf_trainer_options *o = &tr->opts;
+    sf_params *ps = o->params;
+    int R = sf__train_replicas(tr), M = o->accumulate, n_shards = R * M, i, m;
+    int64_t total = sf__train_total_steps(tr), start_step = tr->step, spe = o->steps_per_epoch;
+    double t0 = sf__train_now(tr), elapsed0 = tr->elapsed, base_lr = tr->opt.lr;
+    int stop_requested = 0, saved_at_step = 0;
+    sf_result r = SF_OK;
+    if (!ps || !tr->reduce) return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_run: the trainer is not initialized");
+    tr->stop_reason = SF_TRAIN_RUNNING;
+    for (;;) {
+        sf_train_metrics metrics, mm;
+        sf_train_progress pr;
+        sf_train_batch b;
+        double loss_sum = 0.0, norm, now;
+        int epoch = (int)(tr->step / spe), stop_early = 0, time_up;
+        float lr;
+        /* budgets, checked at the step boundary */
+        if (o->max_steps > 0 && tr->step >= o->max_steps) { tr->stop_reason = SF_TRAIN_STOP_STEPS; break; }
+        if (o->max_epochs > 0 && tr->step >= (int64_t)o->max_epochs * spe) { tr->stop_reason = SF_TRAIN_STOP_EPOCHS; break; }
+        if (stop_requested == 1) { tr->stop_reason = SF_TRAIN_STOP_TIME; break; }
+        if (stop_requested == 2) { tr->stop_reason = SF_TRAIN_STOP_REQUESTED; break; }
+        if (R == 1 && o->stop && *o->stop) { tr->stop_reason = SF_TRAIN_STOP_REQUESTED; break; }
+        if (R == 1 && o->max_minutes > 0.0 && elapsed0 + (sf__train_now(tr) - t0) >= 60.0 * o->max_minutes) {
+            tr->stop_reason = SF_TRAIN_STOP_TIME;
+            break;
+        }
+        lr = o->schedule.n > 0 ? sf_lr_schedule_at(&o->schedule, epoch) : base_lr;
+        tr->opt.lr = lr;
+        memset(&metrics, 0, sizeof metrics);
+        memset(&b, 0, sizeof b);
+        b.step = tr->step;
+        b.epoch = epoch;
+        b.index = (int)(tr->step % spe);
+        b.n_shards = n_shards;
+        for (m = 0; m < M; m++) {
+            sf_tensor *loss;
+            b.shard = (R > 1 ? ctx->replica : 0) * M + m;
+            b.seed = sf__mix64(o->seed ^ sf__mix64((uint64_t)tr->step * 0x10001ull + (uint64_t)b.shard));
+            r = o->batch(o->user, ctx, &b);
+            if (r != SF_OK) {
+                char msg[sizeof ctx->message];
+                memcpy(msg, ctx->message, sizeof msg);
+                return sf_error(ctx, r, "training: step %lld: the batch source failed: %s", (long long)tr->step + 1, msg);
+            }
+            sf_tape_reset(&tr->tape);
+            memset(&mm, 0, sizeof mm);
+            loss = o->loss(o->user, &tr->tape, &b, &mm);
+            if (!loss || tr->tape.error != SF_OK || loss->size != 1) {
+                char msg[sizeof ctx->message];
+                memcpy(msg, ctx->message, sizeof msg);
+                if (loss && loss->size != 1 && tr->tape.error == SF_OK)
+                    return sf_error(ctx, SF_ERR_SHAPE, "training: step %lld: the loss has %zu values, not one", (long long)tr->step + 1, loss->size);
+                return sf_error(ctx, tr->tape.error != SF_OK ? tr->tape.error : SF_ERR_INVALID, "training: step %lld: the loss failed: %s",
+                                (long long)tr->step + 1, msg);
+            }
+            loss_sum += loss->data[0];
+            for (i = 0; i < mm.n; i++) {
+                int k;
+                for (k = 0; k < metrics.n && strcmp(metrics.names[k], mm.names[i]) != 0; k++) {}
+                if (k == metrics.n) sf_train_metric(&metrics, mm.names[i], 0.0);
+                if (k < metrics.n) metrics.values[k] += mm.values[i];
+            }
+            sf_params_clear_grad(ps);
+            if ((r = sf_backward(&tr->tape, loss)) != SF_OK) {
+                char msg[sizeof ctx->message];
+                memcpy(msg, ctx->message, sizeof msg);
+                return sf_error(ctx, r, "training: step %lld: backward failed: %s", (long long)tr->step + 1, msg);
+            }
+            if (M > 1 || R > 1)   /* every parameter needs its buffer: the sums run over all of them */
+                for (i = 0; i < ps->count; i++)
+                    if (!ps->tensors[i]->grad) sf_tensor_zero_grad(ps->tensors[i]);
+            if (M > 1) {
+                for (i = 0; i < ps->count; i++) {
+                    const float *g = ps->tensors[i]->grad;
+                    float *a = tr->acc[i];
+                    size_t j, n = ps->tensors[i]->size;
+                    if (m == 0) memcpy(a, g, n * sizeof(float));
+                    else for (j = 0; j < n; j++) a[j] += g[j];
+                    if (m == M - 1) memcpy(ps->tensors[i]->grad, a, n * sizeof(float));
+                }
+            }
+        }
+        sf_tape_reset(&tr->tape);
+        /* across replicas: gradients, then the loss, the metrics and the stop votes */
+        for (i = 0; R > 1 && i < ps->count; i++)
+            if ((r = sf__train_allreduce(tr, ps->tensors[i]->grad, ps->tensors[i]->size, "gradients")) != SF_OK) return r;
+        now = sf__train_now(tr);
+        time_up = o->max_minutes > 0.0 && elapsed0 + (now - t0) >= 60.0 * o->max_minutes;
+        if (R > 1) {
+            tr->reduce[0] = (float)loss_sum;
+            tr->reduce[1] = o->stop && *o->stop ? 1.0f : 0.0f;
+            tr->reduce[2] = time_up ? 1.0f : 0.0f;
+            tr->reduce[3] = stop_requested ? 1.0f : 0.0f;
+            for (i = 0; i < metrics.n; i++) tr->reduce[4 + i] = (float)metrics.values[i];
+            if ((r = sf__train_allreduce(tr, tr->reduce, (size_t)(4 + metrics.n), "loss")) != SF_OK) return r;
+            loss_sum = tr->reduce[0];
+            for (i = 0; i < metrics.n; i++) metrics.values[i] = tr->reduce[4 + i];
+            time_up = tr->reduce[2] > 0.0f;
+            if (tr->reduce[1] > 0.0f || tr->reduce[3] > 0.0f) stop_requested = 2;
+        }
+        if (n_shards > 1) {
+            float inv = 1.0f / (float)n_shards;
+            for (i = 0; i < ps->count; i++) {
+                float *g = ps->tensors[i]->grad;
+                size_t j, n = ps->tensors[i]->size;
+                if (g) for (j = 0; j < n; j++) g[j] *= inv;
+            }
+            loss_sum /= n_shards;
+            for (i = 0; i < metrics.n; i++) metrics.values[i] /= n_shards;
+        }
+        if (!isfinite(loss_sum))
+            return sf_error(ctx, SF_ERR_RANGE, "training: step %lld: the loss is %s; the run stops and the last checkpoint is kept",
+                            (long long)tr->step + 1, isnan(loss_sum) ? "NaN" : "infinite");
+        if (o->clip_norm > 0.0f) norm = sf_clip_grad_norm(ps, o->clip_norm);
+        else {
+            double s = 0.0;
+            for (i = 0; i < ps->count; i++) {
+                const float *g = ps->tensors[i]->grad;
+                size_t j, n = ps->tensors[i]->size;
+                if (g) for (j = 0; j < n; j++) s += (double)g[j] * g[j];
+            }
+            norm = sqrt(s);
+        }
+        if (!isfinite(norm))
+            return sf_error(ctx, SF_ERR_RANGE, "training: step %lld: a gradient is %s; the run stops and the last checkpoint is kept",
+                            (long long)tr->step + 1, isnan(norm) ? "NaN" : "infinite");
+        sf_optimizer_step(&tr->opt);
+        if (R > 1 && o->buffers) {
+            for (i = 0; i < o->buffers->count; i++) {
+                sf_tensor *p = o->buffers->tensors[i];
+                size_t j;
+                if ((r = sf__train_allreduce(tr, p->data, p->size, "buffers")) != SF_OK) return r;
+                for (j = 0; j < p->size; j++) p->data[j] /= (float)R;
+            }
+        }
+        tr->step++;
+        now = sf__train_now(tr);
+        tr->elapsed = elapsed0 + (now - t0);
+        tr->last_loss = loss_sum;
+        if (time_up && !stop_requested) stop_requested = 1;
+        /* progress and log */
+        memset(&pr, 0, sizeof pr);
+        pr.event = SF_TRAIN_EVENT_STEP;
+        pr.step = tr->step;
+        pr.total_steps = total;
+        pr.epoch = epoch;
+        pr.loss = loss_sum;
+        pr.grad_norm = norm;
+        pr.lr = lr;
+        pr.best_val_loss = tr->best_val;
+        pr.elapsed_s = tr->elapsed;
+        pr.samples_per_s = now > t0 ? (double)(tr->step - start_step) * o->batch_size * n_shards / (now - t0) : 0.0;
+        pr.eta_s = -1.0;
+        {
+            double rate = now > t0 ? (double)(tr->step - start_step) / (now - t0) : 0.0;
+            if (total >= 0 && rate > 0.0) pr.eta_s = (double)(total - tr->step) / rate;
+            if (o->max_minutes > 0.0) {
+                double left = 60.0 * o->max_minutes - tr->elapsed;
+                if (left < 0.0) left = 0.0;
+                if (pr.eta_s < 0.0 || left < pr.eta_s) pr.eta_s = left;
+            }
+        }
+        pr.metrics = &metrics;
+        if (tr->step % o->log_every == 0 || tr->step == total) {
+            sf__jsonl j;
+            j.n = 0;
+            sf__jsonl_add(&j, "{\"event\":\"step\",\"step\":%lld,\"epoch\":%d", (long long)tr->step, epoch);
+            sf__jsonl_num(&j, "loss", loss_sum);
+            sf__jsonl_metrics(&j, &metrics, "");
+            sf__jsonl_num(&j, "lr", lr);
+            sf__jsonl_num(&j, "grad_norm", norm);
+            sf__jsonl_num(&j, "samples_per_s", pr.samples_per_s);
+            sf__jsonl_num(&j, "time", tr->elapsed);
+            if ((r = sf__jsonl_emit(tr, &j)) != SF_OK) return r;
+        }
+        if (o->progress && ctx->replica == 0 && o->progress(o->user, &pr)) stop_requested = 2;
+        saved_at_step = 0;
+        if (o->validate && (o->val_every > 0 ? tr->step % o->val_every == 0 : tr->step % spe == 0)) {
+            if ((r = sf__train_validate(tr, &pr, &stop_early)) != SF_OK) return r;
+            if (stop_early == 2) stop_requested = 2;
+            if ((r = sf__trainer_save_if(tr, o->checkpoint_path)) != SF_OK) return r;
+            saved_at_step = 1;
+            if (stop_early == 1) { tr->stop_reason = SF_TRAIN_STOP_EARLY; break; }
+        }
+        if (!saved_at_step && o->checkpoint_every > 0 && tr->step % o->checkpoint_every == 0) {
+            if ((r = sf__trainer_save_if(tr, o->checkpoint_path)) != SF_OK) return r;
+            saved_at_step = 1;
+        }
+    }
+    if (!saved_at_step && (r = sf__trainer_save_if(tr, o->checkpoint_path)) != SF_OK) return r;
+    return SF_OK;
+}
+
+#endif /* SF_NO_TRAINING */
 
 #endif /* SHAPEFLOW_IMPLEMENTATION_DONE */
 #endif /* SHAPEFLOW_IMPLEMENTATION */

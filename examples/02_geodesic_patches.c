@@ -15,7 +15,7 @@
 
 int main(void)
 {
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_mesh m;
     sf_graph g;
     sf_patch_hierarchy h;

@@ -46,7 +46,7 @@ static sf_tensor *network(sf_tape *t, sf_params *ps, sf_tensor *x, const sf_grap
 
 int main(void)
 {
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_mesh m;
     sf_graph g;
     sf_params ps = {0, 0, NULL, NULL};

@@ -9,7 +9,7 @@ static sf_context ctx;
 
 static void test_result_names_and_messages(void)
 {
-    sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     int r;
     for (r = SF_OK; r <= SF_ERR_UNSUPPORTED; r++) CHECK(strncmp(sf_result_name((sf_result)r), "SF_", 3) == 0);
     CHECK(strcmp(sf_result_name(SF_ERR_FORMAT), "SF_ERR_FORMAT") == 0);
@@ -111,7 +111,7 @@ static void test_results_independent_of_threads(void)
     float *a = (float *)malloc(sizeof(float) * (size_t)m * k), *b = (float *)malloc(sizeof(float) * (size_t)n * k);
     float *c1 = (float *)malloc(sizeof(float) * (size_t)m * n), *c2 = (float *)malloc(sizeof(float) * (size_t)m * n);
     float *c3 = (float *)malloc(sizeof(float) * (size_t)m * n);
-    sf_context serial = {SF_OK, {0}, NULL, NULL, NULL, 0}, pooled = serial, hooked = serial;
+    sf_context serial = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0}, pooled = serial, hooked = serial;
     sf_thread_pool *pool = sf_thread_pool_create(2);
     sf_rng rng;
     sf_rng_seed(&rng, 11, 0);
@@ -146,14 +146,14 @@ static void test_gemm_shapes_and_pool_sizes(void)
         size_t i;
         float *a = (float *)malloc(sizeof(float) * (size_t)m * k), *b = (float *)malloc(sizeof(float) * (size_t)n * k);
         float *c1 = (float *)malloc(sizeof(float) * (size_t)m * n), *c2 = (float *)malloc(sizeof(float) * (size_t)m * n);
-        sf_context serial = {SF_OK, {0}, NULL, NULL, NULL, 0};
+        sf_context serial = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
         sf_rng rng;
         sf_rng_seed(&rng, (uint64_t)s, 0);
         for (i = 0; i < (size_t)m * k; i++) a[i] = sf_rng_normal(&rng);
         for (i = 0; i < (size_t)n * k; i++) b[i] = sf_rng_normal(&rng);
         gemm(&serial, c1, a, b, m, n, k);
         for (th = 2; th <= 4; th++) {
-            sf_context pooled = {SF_OK, {0}, NULL, NULL, NULL, 0};
+            sf_context pooled = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
             sf_thread_pool *pool = sf_thread_pool_create(th);
             sf_context_set_thread_pool(&pooled, pool);
             gemm(&pooled, c2, a, b, m, n, k);
@@ -173,7 +173,7 @@ static void test_pool_runs_each_task_once(void)
 {
     sf_thread_pool *pool = sf_thread_pool_create(2);
     int hits[1000], i, round, ok = 1;
-    sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_context_set_thread_pool(&c, pool);
     for (round = 0; round < 50; round++) {
         memset(hits, 0, sizeof hits);
@@ -220,7 +220,7 @@ static void train(sf_context *c, float *out_w)
 static void test_training_step_independent_of_threads(void)
 {
     float w1[64 * 96], w2[64 * 96];
-    sf_context c1 = {SF_OK, {0}, NULL, NULL, NULL, 0}, c2 = c1;
+    sf_context c1 = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0}, c2 = c1;
     sf_thread_pool *pool = sf_thread_pool_create(2);
     sf_context_set_thread_pool(&c2, pool);
     train(&c1, w1);

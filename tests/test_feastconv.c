@@ -167,7 +167,7 @@ static int feast_copies(const char *prefix, sf_context *cx, float *got[6], size_
    (s formed again in chunks, with the chunks' tasks shared out) */
 static void test_feastconv_vs_torch_copies(void)
 {
-    sf_context c2 = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context c2 = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_thread_pool *pool = sf_thread_pool_create(2);
     float *got[6], *got2[6];
     size_t sz[6], sz2[6];
@@ -268,7 +268,7 @@ static void test_feastconv_cleared_grads(void)
 
 static void test_feastconv_vs_torch_two_threads(void)
 {
-    sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_thread_pool *pool = sf_thread_pool_create(2);
     sf_context_set_thread_pool(&c, pool);
     CHECK(compare_with_torch("bunny", &c));
@@ -290,7 +290,7 @@ static void test_feastconv_threads_same_bits(void)
         size_t n[6];
         ok &= feast_run(prefixes[p], &ctx, ref, n);
         for (th = 2; th <= 3; th++) {
-            sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0};
+            sf_context c = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
             sf_thread_pool *pool = sf_thread_pool_create(th);
             float *got[6];
             size_t m[6];

@@ -277,7 +277,7 @@ static void test_center_distances_threads_and_seed(void)
     sf_graph g;
     sf_patch_hierarchy a, b, c;
     sf_patch_options o;
-    sf_context pooled = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context pooled = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_thread_pool *pool = sf_thread_pool_create(2);
     const float c0[3] = {0, 0, 0};
     int l;

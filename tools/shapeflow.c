@@ -58,7 +58,7 @@ static int cmd_ckpt(int argc, char **argv)
 {
     const char *path = NULL;
     int json = 0, i;
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_safetensors st;
     if (argc < 2 || is_help(argv[1])) { fputs(ckpt_help, argc < 2 ? stderr : stdout); return argc < 2 ? EXIT_USAGE : EXIT_OK; }
     if (strcmp(argv[1], "info") != 0) return usage_error("ckpt: unknown action '%s'", argv[1]);
@@ -142,7 +142,7 @@ static int cmd_info(int argc, char **argv)
 {
     const char *path = NULL;
     int json = 0, i, nc = 0, boundary = 0, nonmanifold = 0, isolated = 0;
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_mesh m;
     sf_mesh_load_report rep;
     sf_mesh_clean_report cr;
@@ -243,7 +243,7 @@ static int cmd_geodesic(int argc, char **argv)
     const char *path = NULL, *out = NULL;
     long source = -1;
     int i;
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_mesh m;
     sf_graph g;
     double *d;
@@ -382,7 +382,7 @@ static int cmd_patches(int argc, char **argv)
 {
     const char *path = NULL, *out_ply = NULL, *out_json = NULL;
     int i, show = -1, clean = 0;
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_patch_options o;
     sf_mesh m;
     sf_graph g;
@@ -478,7 +478,7 @@ static int cmd_flow(int argc, char **argv)
 {
     const char *arch_name = NULL;
     int json = 0, i, arch;
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_flownet net;
     size_t total, buffers = 0;
     if (argc < 2 || is_help(argv[1])) { fputs(flow_help, argc < 2 ? stderr : stdout); return argc < 2 ? EXIT_USAGE : EXIT_OK; }
@@ -581,7 +581,7 @@ static int cmd_voxelize(int argc, char **argv)
 {
     const char *path = NULL, *out = NULL;
     int i, json = 0;
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_voxelize_options o;
     sf_mesh m;
     sf_voxel_grid g;
@@ -637,7 +637,7 @@ static int cmd_scan(int argc, char **argv)
     const char *path = NULL, *out = NULL;
     int i, json = 0, have_cam = 0, have_target = 0;
     long seed = 1;
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_scan_options o;
     sf_camera cam;
     sf_mesh m, pts;
@@ -744,7 +744,7 @@ static int cmd_ffd(int argc, char **argv)
     int i, n_paths = 0, json = 0, res = 0, basis = SF_FFD_BSPLINE, fit, threads = 1;
     float margin = 0;
     double damping = 0;
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_thread_pool *pool = NULL;
     if (argc < 2 || is_help(argv[1])) { fputs(ffd_help, argc < 2 ? stderr : stdout); return argc < 2 ? EXIT_USAGE : EXIT_OK; }
     if (strcmp(argv[1], "apply") != 0 && strcmp(argv[1], "fit") != 0) return usage_error("ffd: unknown action '%s' (apply, fit)", argv[1]);
@@ -1060,7 +1060,7 @@ static int bench_conv3d(int argc, char **argv)
 {
     int threads = 1, repeat = 7, json = 0, batch = 1, i, r, pass, do_layers = 1, do_nets = 1;
     const char *only = NULL;   /* --net F2-32/infer: one network case */
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_thread_pool *pool = NULL;
     sf_tape t;
     double times[64];
@@ -1491,7 +1491,7 @@ static int cmd_bench(int argc, char **argv)
 {
     int threads = 1, repeat = 7, json = 0, i, n_sizes = 4, s;
     int sizes[16] = {256, 512, 1024, 2048};
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_thread_pool *pool = NULL;
     if (argc < 2 || is_help(argv[1])) { fputs(bench_help, argc < 2 ? stderr : stdout); return argc < 2 ? EXIT_USAGE : EXIT_OK; }
 #ifdef __GLIBC__

@@ -22,7 +22,7 @@ static int buf_write(void *user, const void *data, size_t size)
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_voxel_grid g, h;
     if (sf_binvox_load_memory(&ctx, data, size, "fuzz", &g) == SF_OK) {
         buf b = {NULL, 0, 0};

@@ -11,7 +11,7 @@
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
-    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0};
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_mesh_load_options o;
     sf_mesh m;
     if (size < 1) return 0;
