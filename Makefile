@@ -17,7 +17,7 @@ VARIANTS = test_tensor_avx2 test_tensor_scalar test_feastconv_avx2 test_feastcon
 
 BINS = $(BUILD)/shapeflow $(TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/tests/%) $(EXAMPLES:%=$(BUILD)/examples/%)
 
-.PHONY: all test demo bench sanitize valgrind clean fixtures fuzz
+.PHONY: all test demo bench sanitize valgrind clean fixtures fuzz mpi-test
 all: $(BINS)
 
 $(BUILD)/shapeflow: tools/shapeflow.c shapeflow.h
@@ -86,6 +86,18 @@ fuzz:
 	    echo "FAIL fuzz $$f: see build/fuzz/$$f.log and build/fuzz/$$f-*"; echo "$$n passed, 1 failed"; exit 1; fi; \
 	  n=$$((n + 1)); echo "PASS fuzz $$f"; \
 	done; echo "$$n passed, 0 failed"
+
+# Data-parallel training over MPI (examples/06_data_parallel_mpi.c): installs OpenMPI when mpicc is
+# missing (Debian, as root), then checks on 2 and 3 ranks, loopback only, that every rank ends with
+# the bits of one process taking the same global batch as micro-batches.
+MPIRUN = OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 mpirun --oversubscribe \
+	--mca btl self,vader --mca oob_tcp_if_include lo
+mpi-test:
+	@command -v mpicc >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openmpi-bin libopenmpi-dev; }
+	@mkdir -p $(BUILD)/examples
+	mpicc $(WARN) $(CFLAGS) -o $(BUILD)/examples/06_data_parallel_mpi examples/06_data_parallel_mpi.c $(LIBS)
+	$(MPIRUN) -np 2 $(BUILD)/examples/06_data_parallel_mpi
+	$(MPIRUN) -np 3 $(BUILD)/examples/06_data_parallel_mpi
 
 # Regenerates the fixtures (needs /usr/bin/python3 with torch; the tests never do).
 fixtures:

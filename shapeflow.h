@@ -447,6 +447,9 @@ typedef struct sf_optimizer {
     float lr, beta1, beta2, eps, weight_decay, momentum;
     int decoupled, nesterov;
     int64_t step;          /* steps taken */
+    double grad_sq;        /* the sum of the squared gradients the last step used (the global norm
+                              squared, summed in passing in an order fixed by the task split; NaN
+                              or infinite when a gradient was) */
     sf_params *params;
     sf_params state;       /* "adam.m.NAME", "adam.v.NAME" or "sgd.momentum.NAME" */
     sf_context *ctx;       /* the context given at init: its parallel_for splits the update */
@@ -6662,6 +6665,7 @@ typedef struct sf__optim_job {
     size_t n;
     int n_tasks;
     float step_size, inv_sqrt_bc2;
+    double sq[16];       /* per task: the sum of the squared gradients it read */
 } sf__optim_job;
 
 static void sf__optim_task(void *arg, int task)
@@ -6671,14 +6675,20 @@ static void sf__optim_task(void *arg, int task)
     size_t j0 = J->n * (size_t)task / (size_t)J->n_tasks, j1 = J->n * (size_t)(task + 1) / (size_t)J->n_tasks, j = j0;
     float *w = J->w, *m = J->m, *v = J->v, lr = opt->lr, wd = opt->weight_decay;
     const float *g = J->g;
+    double sq = 0.0;     /* the squared gradients, summed in passing (a non-finite one shows here) */
     if (opt->kind == SF_OPTIM_ADAM) {
         float b1 = opt->beta1, b2 = opt->beta2, eps = opt->eps, c1 = 1.0f - b1, c2 = 1.0f - b2, ss = J->step_size, ib = J->inv_sqrt_bc2;
 #if SF__AVX512
         if (wd == 0.0f) {
             __m512 vb1 = _mm512_set1_ps(b1), vb2 = _mm512_set1_ps(b2), vc1 = _mm512_set1_ps(c1), vc2 = _mm512_set1_ps(c2);
             __m512 vss = _mm512_set1_ps(ss), vib = _mm512_set1_ps(ib), veps = _mm512_set1_ps(eps);
+            __m512d sq_lo = _mm512_setzero_pd(), sq_hi = _mm512_setzero_pd();
             for (; j + 16 <= j1; j += 16) {
                 __m512 gj = _mm512_loadu_ps(g + j);
+                __m512d glo = _mm512_cvtps_pd(_mm512_castps512_ps256(gj));
+                __m512d ghi = _mm512_cvtps_pd(_mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(gj), 1)));
+                sq_lo = _mm512_fmadd_pd(glo, glo, sq_lo);
+                sq_hi = _mm512_fmadd_pd(ghi, ghi, sq_hi);
                 __m512 mj = _mm512_add_ps(_mm512_mul_ps(vb1, _mm512_loadu_ps(m + j)), _mm512_mul_ps(vc1, gj));
                 __m512 vj = _mm512_add_ps(_mm512_mul_ps(vb2, _mm512_loadu_ps(v + j)), _mm512_mul_ps(_mm512_mul_ps(vc2, gj), gj));
                 __m512 den = _mm512_add_ps(_mm512_mul_ps(_mm512_sqrt_ps(vj), vib), veps);
@@ -6686,10 +6696,12 @@ static void sf__optim_task(void *arg, int task)
                 _mm512_storeu_ps(v + j, vj);
                 _mm512_storeu_ps(w + j, _mm512_sub_ps(_mm512_loadu_ps(w + j), _mm512_div_ps(_mm512_mul_ps(vss, mj), den)));
             }
+            sq = _mm512_reduce_add_pd(_mm512_add_pd(sq_lo, sq_hi));
         }
 #endif
         for (; j < j1; j++) {
             float gj = g[j];
+            sq += (double)gj * gj;
             if (wd != 0.0f) {
                 if (opt->decoupled) w[j] -= lr * wd * w[j];
                 else gj += wd * w[j];
@@ -6702,6 +6714,7 @@ static void sf__optim_task(void *arg, int task)
         float mu = opt->momentum;
         for (; j < j1; j++) {
             float gj = g[j] + wd * w[j];
+            sq += (double)g[j] * g[j];
             if (mu != 0.0f) {
                 m[j] = mu * m[j] + gj;
                 gj = opt->nesterov ? gj + mu * m[j] : m[j];
@@ -6709,12 +6722,14 @@ static void sf__optim_task(void *arg, int task)
             w[j] -= lr * gj;
         }
     }
+    ((sf__optim_job *)arg)->sq[task] = sq;
 }
 
 SFDEF void sf_optimizer_step(sf_optimizer *opt)
 {
-    int i, n = opt->params->count;
+    int i, k, n = opt->params->count;
     opt->step++;
+    opt->grad_sq = 0.0;
     for (i = 0; i < n; i++) {
         sf_tensor *p = opt->params->tensors[i];
         sf__optim_job J;
@@ -6733,6 +6748,7 @@ SFDEF void sf_optimizer_step(sf_optimizer *opt)
         }
         J.n_tasks = opt->ctx && opt->ctx->parallel_for && p->size >= ((size_t)1 << 16) ? 16 : 1;
         sf_parallel_run(opt->ctx, J.n_tasks, sf__optim_task, &J);
+        for (k = 0; k < J.n_tasks; k++) opt->grad_sq += J.sq[k];
     }
 }
 
@@ -12211,20 +12227,18 @@ SFDEF sf_result sf_trainer_run(sf_trainer *tr)
         if (!isfinite(loss_sum))
             return sf_error(ctx, SF_ERR_RANGE, "training: step %lld: the loss is %s; the run stops and the last checkpoint is kept",
                             (long long)tr->step + 1, isnan(loss_sum) ? "NaN" : "infinite");
-        if (o->clip_norm > 0.0f) norm = sf_clip_grad_norm(ps, o->clip_norm);
-        else {
-            double s = 0.0;
-            for (i = 0; i < ps->count; i++) {
-                const float *g = ps->tensors[i]->grad;
-                size_t j, n = ps->tensors[i]->size;
-                if (g) for (j = 0; j < n; j++) s += (double)g[j] * g[j];
-            }
-            norm = sqrt(s);
+        /* with clipping the norm comes first and a bad gradient stops the run before the update;
+           without, the optimizer sums the squares as it reads the gradients (a separate pass over
+           F1-16's 40M gradients would cost 2-3% of a step), and a bad one is seen just after */
+        norm = o->clip_norm > 0.0f ? sf_clip_grad_norm(ps, o->clip_norm) : 0.0;
+        if (isfinite(norm)) {
+            sf_optimizer_step(&tr->opt);
+            if (o->clip_norm <= 0.0f) norm = sqrt(tr->opt.grad_sq);
         }
         if (!isfinite(norm))
-            return sf_error(ctx, SF_ERR_RANGE, "training: step %lld: a gradient is %s; the run stops and the last checkpoint is kept",
-                            (long long)tr->step + 1, isnan(norm) ? "NaN" : "infinite");
-        sf_optimizer_step(&tr->opt);
+            return sf_error(ctx, SF_ERR_RANGE, "training: step %lld: a gradient is %s; the run stops and the last checkpoint is kept%s",
+                            (long long)tr->step + 1, isnan(norm) ? "NaN" : "infinite",
+                            o->clip_norm > 0.0f ? "" : " (the parameters in memory took the step)");
         if (R > 1 && o->buffers) {
             for (i = 0; i < o->buffers->count; i++) {
                 sf_tensor *p = o->buffers->tensors[i];

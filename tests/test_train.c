@@ -22,6 +22,7 @@ typedef struct model {
     int perm_epoch;
     uint64_t seed;
     int nan_at_step;          /* 1-based step whose loss is NaN; 0: none */
+    int nan_grad_at_step;     /* 1-based step with a finite loss and a NaN gradient */
     int stop_at_step;         /* progress asks to stop after this step; 0: never */
     volatile int *stop_flag;  /* set at stop_at_step instead of returning from progress */
     int constant_val;         /* validation returns 1.0 always (for early stopping) */
@@ -78,6 +79,11 @@ static sf_tensor *src_loss(void *user, sf_tape *t, const sf_train_batch *b, sf_t
     int sy[2] = {md->batch, 1};
     sf_tensor *loss = sf_mse(t, forward(md, t, md->bx, md->batch), sf_tape_from(t, 2, sy, md->by));
     if (loss && md->nan_at_step && b->step + 1 == md->nan_at_step) loss->data[0] = NAN;  /* a poisoned step */
+    if (loss && md->nan_grad_at_step && b->step + 1 == md->nan_grad_at_step) {
+        /* 0 x sqrt(w - w): the value is 0, the gradient 0 x inf = NaN */
+        sf_tensor *w = sf_params_find(&md->ps, "l1.weight");
+        loss = sf_add(t, loss, sf_scale(t, sf_mean(t, sf_sqrt(t, sf_sub(t, w, w))), 0.0f));
+    }
     if (loss) sf_train_metric(m, "rmse", sqrt(loss->data[0]));
     return loss;
 }
@@ -410,6 +416,28 @@ static void test_trainer_nan_keeps_checkpoint(void)
     CHECK(read_all(ck, &after, &na) && na == nb && memcmp(before, after, nb) == 0);
     free(before); free(after);
     sf_trainer_release(&tr);
+    /* a finite loss with a NaN gradient: with clipping it is seen before the update (the
+       parameters stay as they were), without it just after; both name the step */
+    {
+        int clip;
+        for (clip = 0; clip < 2; clip++) {
+            float w0[HID * DIM];
+            sf_params_free(&md.ps);
+            model_init(&ctx, &md, 3);       /* fresh weights: the clip-less run poisoned them */
+            md.nan_grad_at_step = 9;
+            base_options(&md, &o);
+            o.max_steps = 100;
+            o.clip_norm = clip ? 5.0f : 0.0f;
+            CHECK(sf_trainer_init(&ctx, &tr, &o) == SF_OK);
+            CHECK(sf_trainer_run(&tr) == SF_ERR_RANGE);
+            printf("  %s\n", ctx.message);
+            CHECK(strstr(ctx.message, "step 9") && strstr(ctx.message, "gradient is NaN"));
+            memcpy(w0, sf_params_find(&md.ps, "l1.weight")->data, sizeof w0);
+            CHECK(tr.step == 8);
+            if (clip) { size_t q; for (q = 0; q < HID * DIM; q++) CHECK(isfinite(w0[q])); }
+            sf_trainer_release(&tr);
+        }
+    }
     sf_params_free(&md.ps);
     sf_context_release(&ctx);
 }

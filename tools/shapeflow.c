@@ -843,6 +843,7 @@ static const char *bench_help =
     "       shapeflow bench feastconv --mesh FILE [--threads T] [--repeat N] [--json]\n"
     "       shapeflow bench conv3d [--threads T] [--batch B] [--layers | --nets | --net CASE] [--repeat N] [--json]\n"
     "       shapeflow bench voxel|ffd|scan [--mesh FILE] [--threads T] [--repeat N] [--dump DIR] [--json]\n"
+    "       shapeflow bench trainer [--threads T] [--batch B] [--repeat N] [--json]\n"
     "\n"
     "matmul:  C = A B for square float32 matrices with sf_sgemm.\n"
     "         --json: {\"bench\":\"matmul\",\"case\":\"1024\",\"threads\":1,\"median_ms\":..,\"gflops\":..}\n"
@@ -867,6 +868,9 @@ static const char *bench_help =
     "         --dump DIR writes the inputs and results for tools/check_geometry_numpy.py.\n"
     "         --json: {\"bench\":\"voxel\",\"case\":\"solid@64\",\"threads\":1,\"median_ms\":..} (ffd adds\n"
     "         mpoints_per_s, scan mrays_per_s)\n"
+    "trainer: the training loop's own cost: an F1-16 step (default batch 8) run bare, as bench conv3d\n"
+    "         does it, against the same step run by sf_trainer (progress, a JSON-lines log, checks),\n"
+    "         one of each a round. --json: {\"bench\":\"trainer\",\"bare_ms\":..,\"trainer_ms\":..,\"overhead_pct\":..}\n"
     "Each figure is the median of N runs (default 7, at least 5) after a warm-up run. --threads\n"
     "uses the built-in pool (default 1). Freed memory is kept by malloc between runs (glibc\n"
     "mallopt), as a program that reuses its buffers would have it.\n";
@@ -1487,6 +1491,145 @@ static int bench_scan(int argc, char **argv)
     return EXIT_OK;
 }
 
+
+/* bench trainer: the loop's own cost. F1-16 at batch B: the bare step of bench conv3d (batch
+   fill, forward, loss, backward, Adam) against the same step run by sf_trainer (with its
+   progress callback, a JSON-lines log to memory, non-finite checks), rounds interleaved. */
+typedef struct trainer_bench {
+    sf_flownet net;
+    sf_tensor *vox, *intent, *target;
+    sf_flownet_output out;
+    double last, times[64];
+    int n_times;
+    size_t log_bytes;
+} trainer_bench;
+
+static void trainer_bench_fill(trainer_bench *B, uint64_t seed)
+{
+    sf_rng rng;
+    size_t q;
+    sf_rng_seed(&rng, seed, 0);
+    for (q = 0; q < B->vox->size; q++) B->vox->data[q] = sf_rng_uniform(&rng) < 0.2f ? 1.0f : 0.0f;
+    for (q = 0; q < B->intent->size; q++) B->intent->data[q] = 0.5f * (float)sf_rng_below(&rng, 3);
+    for (q = 0; q < B->target->size; q++) B->target->data[q] = 0.1f * (sf_rng_uniform(&rng) - 0.5f);
+}
+static sf_result trainer_bench_batch(void *user, sf_context *ctx, const sf_train_batch *b)
+{
+    (void)ctx;
+    trainer_bench_fill((trainer_bench *)user, b->seed);
+    return SF_OK;
+}
+static sf_tensor *trainer_bench_loss(void *user, sf_tape *t, const sf_train_batch *b, sf_train_metrics *m)
+{
+    trainer_bench *B = (trainer_bench *)user;
+    (void)b; (void)m;
+    if (sf_flownet_forward(t, &B->net, B->vox, B->intent, 1, &B->out) != SF_OK) return NULL;
+    return sf_flownet_loss(t, &B->net, &B->out, B->target);
+}
+static int trainer_bench_progress(void *user, const sf_train_progress *p)
+{
+    trainer_bench *B = (trainer_bench *)user;
+    double now = now_seconds();
+    (void)p;
+    if (B->n_times < 64) B->times[B->n_times++] = now - B->last;
+    B->last = now;
+    return 0;
+}
+static int trainer_bench_log(void *user, const void *data, size_t size)
+{
+    (void)data;
+    ((trainer_bench *)user)->log_bytes += size;
+    return 0;
+}
+
+static int bench_trainer(int argc, char **argv)
+{
+    int threads = 1, repeat = 7, json = 0, batch = 8, i, round;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
+    sf_thread_pool *pool = NULL;
+    static trainer_bench B;
+    sf_trainer tr;
+    sf_trainer_options o;
+    sf_optimizer opt;
+    sf_adam_options ao;
+    sf_tape t;
+    double bare[64], looped[64], med_bare, med_loop;
+    int sv[5], si[2], n_bare = 0;
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) {
+            if ((threads = parse_count(argv[++i])) < 0 || threads > 256) return usage_error("bench: bad --threads '%s'", argv[i]);
+        } else if (strcmp(argv[i], "--batch") == 0 && i + 1 < argc) {
+            if ((batch = parse_count(argv[++i])) < 0 || batch > 64) return usage_error("bench: bad --batch '%s'", argv[i]);
+        } else if (strcmp(argv[i], "--repeat") == 0 && i + 1 < argc) {
+            if ((repeat = parse_count(argv[++i])) < 0 || repeat > 30) return usage_error("bench: bad --repeat '%s'", argv[i]);
+            if (repeat < 5) repeat = 5;
+        } else return usage_error("bench trainer: unknown option '%s'", argv[i]);
+    }
+    if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
+    if (sf_flownet_init(&ctx, &B.net, SF_FLOW_F1_16, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+    sv[0] = batch; sv[1] = 1; sv[2] = sv[3] = sv[4] = B.net.res;
+    si[0] = batch; si[1] = B.net.n_intentions;
+    B.vox = sf_tensor_create(&ctx, 5, sv, 0);
+    B.intent = sf_tensor_create(&ctx, 2, si, 0);
+    sv[1] = 3;
+    B.target = sf_tensor_create(&ctx, 5, sv, 0);
+    memset(&ao, 0, sizeof ao);
+    ao.lr = 2e-4f; ao.beta1 = 0.5f; ao.beta2 = 0.999f;
+    memset(&o, 0, sizeof o);
+    o.params = &B.net.params;
+    o.buffers = &B.net.buffers;
+    o.batch = trainer_bench_batch;
+    o.loss = trainer_bench_loss;
+    o.progress = trainer_bench_progress;
+    o.log = trainer_bench_log;
+    o.log_user = &B;
+    o.user = &B;
+    o.steps_per_epoch = 1000;
+    o.batch_size = batch;
+    o.max_steps = 1;
+    o.adam = ao;
+    if (!B.vox || !B.intent || !B.target || sf_optimizer_init_adam(&ctx, &opt, &B.net.params, &ao) != SF_OK ||
+        sf_trainer_init(&ctx, &tr, &o) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+    sf_tape_init(&t, &ctx);
+    /* warm-up of both (first touch of every buffer), then interleaved rounds of one step each */
+    for (round = 0; round <= repeat; round++) {
+        double t0 = now_seconds();
+        sf_result r;
+        trainer_bench_fill(&B, (uint64_t)round);
+        sf_tape_reset(&t);
+        r = sf_flownet_forward(&t, &B.net, B.vox, B.intent, 1, &B.out);
+        if (r == SF_OK) {
+            sf_tensor *loss = sf_flownet_loss(&t, &B.net, &B.out, B.target);
+            sf_params_clear_grad(&B.net.params);
+            r = loss ? sf_backward(&t, loss) : t.error;
+            if (r == SF_OK) sf_optimizer_step(&opt);
+        }
+        if (r != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+        if (round > 0) bare[n_bare++] = now_seconds() - t0;
+        tr.opts.max_steps = tr.step + 1;
+        B.last = now_seconds();
+        if (sf_trainer_run(&tr) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+        if (round == 0) B.n_times = 0;
+    }
+    for (i = 0; i < B.n_times; i++) looped[i] = B.times[i];
+    med_bare = median_of(bare, n_bare);
+    med_loop = median_of(looped, B.n_times);
+    if (json) printf("{\"bench\":\"trainer\",\"net\":\"F1-16\",\"batch\":%d,\"threads\":%d,\"bare_ms\":%.3f,\"trainer_ms\":%.3f,\"overhead_pct\":%.2f}\n",
+                     batch, threads, 1e3 * med_bare, 1e3 * med_loop, 100.0 * (med_loop / med_bare - 1.0));
+    else printf("F1-16 training step, batch %d, %d thread(s): bare loop %.1f ms, sf_trainer %.1f ms (median of %d each, interleaved): overhead %+.2f%%\n",
+                batch, threads, 1e3 * med_bare, 1e3 * med_loop, n_bare, 100.0 * (med_loop / med_bare - 1.0));
+    sf_tape_release(&t);
+    sf_trainer_release(&tr);
+    sf_optimizer_release(&opt);
+    sf_flownet_free(&B.net);
+    sf_tensor_destroy(B.vox); sf_tensor_destroy(B.intent); sf_tensor_destroy(B.target);
+    sf_context_release(&ctx);
+    if (pool) sf_thread_pool_destroy(pool);
+    return EXIT_OK;
+}
+
 static int cmd_bench(int argc, char **argv)
 {
     int threads = 1, repeat = 7, json = 0, i, n_sizes = 4, s;
@@ -1504,7 +1647,8 @@ static int cmd_bench(int argc, char **argv)
     if (strcmp(argv[1], "voxel") == 0) return bench_voxel(argc, argv);
     if (strcmp(argv[1], "ffd") == 0) return bench_ffd(argc, argv);
     if (strcmp(argv[1], "scan") == 0) return bench_scan(argc, argv);
-    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv, conv3d, voxel, ffd, scan)", argv[1]);
+    if (strcmp(argv[1], "trainer") == 0) return bench_trainer(argc, argv);
+    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv, conv3d, voxel, ffd, scan, trainer)", argv[1]);
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--json") == 0) json = 1;
