@@ -10,7 +10,7 @@ SAN     =
 BUILD   ?= build
 LIBS    = -lm -lpthread
 
-TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_flownet test_voxel test_ffd test_scan test_train
+TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_flownet test_voxel test_ffd test_scan test_train test_pictures
 EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv 04_conv3d 05_ffd_bend
 # the kernel-heavy tests again on the other code paths: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
 VARIANTS = test_tensor_avx2 test_tensor_scalar test_feastconv_avx2 test_feastconv_scalar test_conv3d_avx2 test_conv3d_scalar
@@ -20,9 +20,10 @@ BINS = $(BUILD)/shapeflow $(TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/test
 .PHONY: all test demo bench sanitize valgrind clean fixtures fuzz mpi-test
 all: $(BINS)
 
-$(BUILD)/shapeflow: tools/shapeflow.c shapeflow.h
+CLI_SRC = tools/shapeflow.c tools/cli_pictures.c tools/cli_progress.c
+$(BUILD)/shapeflow: $(CLI_SRC) tools/cli.h shapeflow.h
 	@mkdir -p $(dir $@)
-	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $< $(LIBS)
+	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $(CLI_SRC) $(LIBS)
 
 $(BUILD)/tests/%: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
 	@mkdir -p $(dir $@)

@@ -1236,6 +1236,117 @@ SFDEF void sf_train_permutation(uint64_t seed, int epoch, int n, int32_t *perm);
 
 #endif /* SF_NO_TRAINING */
 
+/* ============================================================================================== */
+/* === pictures ================================================================================= */
+/* ============================================================================================== */
+#ifndef SF_NO_PICTURES
+
+/* 8-bit images, rows top to bottom, channels interleaved: 1 gray, 3 RGB, 4 RGBA. */
+typedef struct sf_image {
+    int width, height, channels;
+    unsigned char *pixels;       /* (height, width, channels) */
+} sf_image;
+#define SF_IMAGE_MAX_SIDE 16384
+SFDEF sf_result sf_image_alloc(sf_context *ctx, sf_image *img, int width, int height, int channels); /* zeroed */
+SFDEF void sf_image_free(sf_image *img);
+
+/* --- PNG ----------------------------------------------------------------------------------------
+   8-bit gray, RGB or RGBA, non-interlaced. The pixels go through PNG's row filters (per row the
+   one of the five with the smallest sum of absolute values) and a zlib stream compressed with
+   LZ77 (32 KB window, hash chains) and the fixed Huffman codes of deflate (RFC 1951), then CRC-32
+   (PNG) and Adler-32 (zlib) checks. stride: bytes from one row to the next (0: width x channels). */
+SFDEF sf_result sf_png_write_to_func(sf_context *ctx, sf_write_fn fn, void *user, int width, int height, int channels,
+                                     const unsigned char *pixels, int stride);
+SFDEF sf_result sf_image_png_to_func(sf_context *ctx, const sf_image *img, sf_write_fn fn, void *user);
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_png_write(sf_context *ctx, const char *path, int width, int height, int channels,
+                             const unsigned char *pixels, int stride);   /* atomic */
+SFDEF sf_result sf_image_save_png(sf_context *ctx, const char *path, const sf_image *img);   /* atomic */
+#endif
+
+/* --- color maps ---------------------------------------------------------------------------------
+   viridis: t in [0, 1] (clamped; NaN gives gray) through matplotlib's viridis, for error heat maps.
+   xyz: a point of the cube to a smooth, distinct color (each axis drives one channel), for
+   correspondence transfer: color X by its positions, carry the colors to Y by the map. */
+SFDEF void sf_colormap_viridis(float t, unsigned char rgb[3]);
+SFDEF void sf_colormap_xyz(const float p[3], const sf_cube *cube, unsigned char rgb[3]);
+/* Per-vertex RGBA colors (allocates m->colors when missing): by position in cube (NULL: the mesh's
+   shape cube), by normal (n / 2 + 1/2, computed when missing), or by values (V) through viridis
+   over [lo, hi] (lo == hi: the values' own range). */
+SFDEF sf_result sf_mesh_color_by_xyz(sf_context *ctx, sf_mesh *m, const sf_cube *cube);
+SFDEF sf_result sf_mesh_color_by_normal(sf_context *ctx, sf_mesh *m);
+SFDEF sf_result sf_mesh_color_by_values(sf_context *ctx, sf_mesh *m, const float *values, float lo, float hi);
+
+/* --- software rasterizer ------------------------------------------------------------------------
+   Triangle meshes with a z-buffer (flat or smooth shading: Lambert from a headlight and a fill
+   light, ambient, a rim term; two-sided), point sets (a mesh without faces, or with point_cloud)
+   as depth-tested splats shaded as small spheres, per-vertex colors, orthographic or perspective
+   projection, supersampled antialiasing, and an optional voxel grid / lattice and flow arrows.
+   The camera orbits the frame's center at azimuth (about the up axis) and elevation, far enough
+   that the frame's bounding sphere fills the picture; or pass an explicit sf_camera. */
+typedef enum sf_shading { SF_SHADE_SMOOTH = 0, SF_SHADE_FLAT = 1 } sf_shading;
+typedef struct sf_render_options {
+    int width, height;           /* 0: 800 x 600 (per panel) */
+    int supersample;             /* samples per pixel along each axis (1..4); 0: 2 */
+    float azimuth, elevation;    /* degrees; both 0 (and not exact_view): 35, 20 */
+    int exact_view;              /* 1: use azimuth and elevation as given, even 0, 0 */
+    int up_axis;                 /* 0: +y is up (default), 1: +z is up */
+    int perspective;             /* 0: orthographic */
+    float fov_y_degrees;         /* perspective; 0: 30 */
+    const sf_camera *camera;     /* explicit perspective camera (position, target, up, fov_y) */
+    const sf_cube *frame;        /* frame this cube instead of the shape's bounds */
+    sf_shading shading;
+    int point_cloud;             /* 1: draw the vertices as points even when there are faces */
+    float point_radius;          /* in output pixels; 0: about 0.4% of the picture, at least 1.2 */
+    unsigned char color[3];      /* albedo without vertex colors; 0,0,0: a light gray-blue */
+    unsigned char background[3]; /* 0,0,0: white */
+    int black_background;        /* 1: background as given even when 0,0,0 */
+    int grid_res;                /* > 0: the frame cube's outline and an R-grid on its three back faces */
+    const sf_flow_field *flow;   /* arrows from each lattice vertex along its displacement */
+} sf_render_options;
+/* One picture (3 channels). */
+SFDEF sf_result sf_render(sf_context *ctx, const sf_mesh *m, const sf_render_options *opts, sf_image *out);
+/* n shapes side by side in one picture (n x width wide), all framed by one cube (opts->frame, or
+   the union of their bounds), so that before and after compare. */
+SFDEF sf_result sf_render_panels(sf_context *ctx, const sf_mesh *const *meshes, int n, const sf_render_options *opts,
+                                 sf_image *out);
+/* A vertical viridis bar from lo (bottom) to hi (top) at (x, y, w, h), with both values written
+   beside it in a small built-in font, for heat maps. */
+SFDEF void sf_image_colorbar(sf_image *img, int x, int y, int w, int h, float lo, float hi);
+/* Text in a 5 x 7 pixel font scaled by `scale` (digits, letters, a few signs; others are blank). */
+SFDEF void sf_image_text(sf_image *img, int x, int y, int scale, const char *text, const unsigned char rgb[3]);
+
+/* --- SVG plots ----------------------------------------------------------------------------------
+   Line charts (loss curves, PCK curves) with axes, ticks, grid, a legend, linear or log axes; or,
+   with n_groups > 0, a grouped bar chart (one group of bars per category, one color per group),
+   for error tables. Points that are NaN, infinite, or not positive on a log axis are skipped. */
+typedef struct sf_plot_series {
+    const char *name;
+    const double *x, *y;         /* n points; x NULL: 0, 1, 2, ... */
+    int n;
+    int dashed;
+} sf_plot_series;
+typedef struct sf_plot {
+    const char *title, *xlabel, *ylabel;
+    int width, height;           /* 0: 640 x 420 */
+    int logx, logy;
+    const sf_plot_series *series;
+    int n_series;
+    const char *const *categories;   /* bar charts: (n_categories) labels along x */
+    int n_categories;
+    const char *const *groups;       /* (n_groups) legend entries */
+    int n_groups;
+    const double *values;            /* (n_categories, n_groups) */
+    int fixed_y;                     /* 1: the y axis spans [ymin, ymax] */
+    double ymin, ymax;
+} sf_plot;
+SFDEF sf_result sf_svg_plot_to_func(sf_context *ctx, const sf_plot *plot, sf_write_fn fn, void *user);
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_svg_plot_save(sf_context *ctx, const char *path, const sf_plot *plot);   /* atomic */
+#endif
+
+#endif /* SF_NO_PICTURES */
+
 #endif /* SHAPEFLOW_H */
 
 /* ============================================================================================== */
@@ -12306,6 +12417,1197 @@ SFDEF sf_result sf_trainer_run(sf_trainer *tr)
 }
 
 #endif /* SF_NO_TRAINING */
+
+/* ============================================================================================== */
+/* === pictures ================================================================================= */
+/* ============================================================================================== */
+#ifndef SF_NO_PICTURES
+
+SFDEF sf_result sf_image_alloc(sf_context *ctx, sf_image *img, int width, int height, int channels)
+{
+    memset(img, 0, sizeof *img);
+    if (width < 1 || height < 1 || width > SF_IMAGE_MAX_SIDE || height > SF_IMAGE_MAX_SIDE)
+        return sf_error(ctx, SF_ERR_RANGE, "image: size %d x %d is outside 1 .. %d", width, height, SF_IMAGE_MAX_SIDE);
+    if (channels != 1 && channels != 3 && channels != 4)
+        return sf_error(ctx, SF_ERR_INVALID, "image: %d channels (1, 3 or 4)", channels);
+    img->pixels = (unsigned char *)sf__alloc(ctx, (size_t)width * height * channels, 1);
+    if (!img->pixels) return SF_ERR_NOMEM;
+    memset(img->pixels, 0, (size_t)width * height * channels);
+    img->width = width;
+    img->height = height;
+    img->channels = channels;
+    return SF_OK;
+}
+
+SFDEF void sf_image_free(sf_image *img)
+{
+    if (img) { SF_FREE(img->pixels); memset(img, 0, sizeof *img); }
+}
+
+/* --- PNG: CRC-32, Adler-32, deflate with fixed codes ------------------------------------------- */
+static void sf__crc_table(uint32_t t[256])
+{
+    uint32_t n, c;
+    int k;
+    for (n = 0; n < 256; n++) {
+        c = n;
+        for (k = 0; k < 8; k++) c = c & 1 ? 0xEDB88320u ^ (c >> 1) : c >> 1;
+        t[n] = c;
+    }
+}
+static uint32_t sf__crc_update(const uint32_t t[256], uint32_t crc, const unsigned char *p, size_t n)
+{
+    size_t i;
+    for (i = 0; i < n; i++) crc = t[(crc ^ p[i]) & 0xFF] ^ (crc >> 8);
+    return crc;
+}
+
+typedef struct sf__bits {
+    unsigned char *buf;
+    size_t n, cap;
+    uint32_t acc;
+    int nbits;
+    int failed;
+} sf__bits;
+static void sf__bits_reserve(sf__bits *b, size_t more)
+{
+    if (b->failed || b->n + more <= b->cap) return;
+    {
+        size_t cap = b->cap ? b->cap : 4096;
+        unsigned char *nb;
+        while (cap < b->n + more) cap *= 2;
+        nb = (unsigned char *)SF_REALLOC(b->buf, cap);
+        if (!nb) { b->failed = 1; return; }
+        b->buf = nb;
+        b->cap = cap;
+    }
+}
+/* n <= 24 bits, least significant first (deflate's bit order) */
+static void sf__bits_put(sf__bits *b, uint32_t v, int n)
+{
+    b->acc |= v << b->nbits;
+    b->nbits += n;
+    while (b->nbits >= 8) {
+        if (b->n == b->cap) sf__bits_reserve(b, 1);
+        if (b->failed) return;
+        b->buf[b->n++] = (unsigned char)b->acc;
+        b->acc >>= 8;
+        b->nbits -= 8;
+    }
+}
+static uint32_t sf__bit_reverse(uint32_t v, int n)
+{
+    uint32_t r = 0;
+    int i;
+    for (i = 0; i < n; i++) { r = (r << 1) | (v & 1); v >>= 1; }
+    return r;
+}
+/* a literal/length symbol in the fixed code (RFC 1951 3.2.6), Huffman bits most significant first */
+static void sf__deflate_sym(sf__bits *b, int s)
+{
+    if (s < 144) sf__bits_put(b, sf__bit_reverse(0x30u + (uint32_t)s, 8), 8);
+    else if (s < 256) sf__bits_put(b, sf__bit_reverse(0x190u + (uint32_t)(s - 144), 9), 9);
+    else if (s < 280) sf__bits_put(b, sf__bit_reverse((uint32_t)(s - 256), 7), 7);
+    else sf__bits_put(b, sf__bit_reverse(0xC0u + (uint32_t)(s - 280), 8), 8);
+}
+static const unsigned short sf__len_base[29] = {3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 15, 17, 19, 23, 27, 31, 35, 43, 51, 59,
+                                                67, 83, 99, 115, 131, 163, 195, 227, 258};
+static const unsigned char sf__len_extra[29] = {0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4, 5, 5, 5, 5, 0};
+static const unsigned short sf__dist_base[30] = {1, 2, 3, 4, 5, 7, 9, 13, 17, 25, 33, 49, 65, 97, 129, 193, 257, 385, 513, 769,
+                                                 1025, 1537, 2049, 3073, 4097, 6145, 8193, 12289, 16385, 24577};
+static const unsigned char sf__dist_extra[30] = {0, 0, 0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6, 7, 7, 8, 8, 9, 9, 10, 10, 11, 11, 12, 12, 13, 13};
+static void sf__deflate_match(sf__bits *b, int len, int dist)
+{
+    int i = 0, d = 0;
+    while (i < 28 && sf__len_base[i + 1] <= len) i++;
+    sf__deflate_sym(b, 257 + i);
+    if (sf__len_extra[i]) sf__bits_put(b, (uint32_t)(len - sf__len_base[i]), sf__len_extra[i]);
+    while (d < 29 && sf__dist_base[d + 1] <= dist) d++;
+    sf__bits_put(b, sf__bit_reverse((uint32_t)d, 5), 5);
+    if (sf__dist_extra[d]) sf__bits_put(b, (uint32_t)(dist - sf__dist_base[d]), sf__dist_extra[d]);
+}
+
+#define SF__ZWIN 32768
+#define SF__ZHASH 32768
+#define SF__ZCHAIN 48
+/* zlib stream of data (one final block of fixed codes; LZ77 by hash chains, lazy by one byte) */
+static sf_result sf__zlib_compress(sf_context *ctx, const unsigned char *data, size_t n, sf__bits *out)
+{
+    int32_t *head = (int32_t *)sf__alloc(ctx, SF__ZHASH, sizeof(int32_t));
+    int32_t *prev = (int32_t *)sf__alloc(ctx, SF__ZWIN, sizeof(int32_t));
+    uint32_t a = 1, bsum = 0;
+    size_t i, k;
+    if (!head || !prev) { SF_FREE(head); SF_FREE(prev); return SF_ERR_NOMEM; }
+    for (k = 0; k < SF__ZHASH; k++) head[k] = -1;
+    sf__bits_reserve(out, n / 2 + 64);
+    sf__bits_put(out, 0x78, 8);
+    sf__bits_put(out, 0x5E, 8);            /* 32 KB window; (0x78 << 8 | 0x5E) % 31 == 0 */
+    sf__bits_put(out, 1, 1);               /* BFINAL */
+    sf__bits_put(out, 1, 2);               /* BTYPE = 01: fixed codes */
+#define SF__ZH(p) ((((uint32_t)(p)[0] << 16 | (uint32_t)(p)[1] << 8 | (p)[2]) * 2654435761u) >> 17)
+#define SF__ZINSERT(pos) do { uint32_t h_ = SF__ZH(data + (pos)); prev[(pos) & (SF__ZWIN - 1)] = head[h_]; head[h_] = (int32_t)(pos); } while (0)
+    i = 0;
+    while (i < n) {
+        int best = 0, best_dist = 0;
+        if (i + 3 <= n) {
+            /* longest match among the chain of earlier positions with the same 3-byte hash */
+            int32_t cand = head[SF__ZH(data + i)];
+            int chain = SF__ZCHAIN;
+            size_t max_len = n - i < 258 ? n - i : 258;
+            while (cand >= 0 && i - (size_t)cand <= SF__ZWIN - 1 && chain-- > 0) {
+                const unsigned char *p = data + cand, *q = data + i;
+                size_t l = 0;
+                if (p[best] == q[best]) {
+                    while (l < max_len && p[l] == q[l]) l++;
+                    if ((int)l > best) { best = (int)l; best_dist = (int)(i - (size_t)cand); if (l == max_len) break; }
+                }
+                {
+                    int32_t nx = prev[cand & (SF__ZWIN - 1)];
+                    if (nx >= cand) break;    /* the slot was reused by a newer position */
+                    cand = nx;
+                }
+            }
+        }
+        if (best >= 3) {
+            sf__deflate_match(out, best, best_dist);
+            for (k = 0; k < (size_t)best; k++)
+                if (i + k + 3 <= n) SF__ZINSERT(i + k);
+            i += (size_t)best;
+        } else {
+            sf__deflate_sym(out, data[i]);
+            if (i + 3 <= n) SF__ZINSERT(i);
+            i++;
+        }
+        if (out->failed) break;
+    }
+#undef SF__ZH
+#undef SF__ZINSERT
+    sf__deflate_sym(out, 256);                 /* end of block */
+    if (out->nbits > 0) sf__bits_put(out, 0, 8 - out->nbits);
+    /* Adler-32, summed in runs of 5552 bytes (the largest that cannot overflow 32 bits) */
+    for (i = 0; i < n;) {
+        size_t end = n - i > 5552 ? i + 5552 : n;
+        for (; i < end; i++) { a += data[i]; bsum += a; }
+        a %= 65521u;
+        bsum %= 65521u;
+    }
+    sf__bits_put(out, (bsum >> 8) & 0xFF, 8);
+    sf__bits_put(out, bsum & 0xFF, 8);
+    sf__bits_put(out, (a >> 8) & 0xFF, 8);
+    sf__bits_put(out, a & 0xFF, 8);
+    SF_FREE(head);
+    SF_FREE(prev);
+    if (out->failed) return sf_error(ctx, SF_ERR_NOMEM, "png: out of memory compressing");
+    return SF_OK;
+}
+
+static unsigned char sf__paeth(int a, int b, int c)
+{
+    int p = a + b - c, pa = abs(p - a), pb = abs(p - b), pc = abs(p - c);
+    return (unsigned char)(pa <= pb && pa <= pc ? a : pb <= pc ? b : c);
+}
+
+static int sf__png_chunk(sf_write_fn fn, void *user, const uint32_t crc_t[256], const char *type, const unsigned char *data,
+                         size_t n)
+{
+    unsigned char hdr[8], tail[4];
+    uint32_t crc;
+    hdr[0] = (unsigned char)(n >> 24); hdr[1] = (unsigned char)(n >> 16); hdr[2] = (unsigned char)(n >> 8); hdr[3] = (unsigned char)n;
+    memcpy(hdr + 4, type, 4);
+    crc = sf__crc_update(crc_t, 0xFFFFFFFFu, hdr + 4, 4);
+    crc = sf__crc_update(crc_t, crc, data, n) ^ 0xFFFFFFFFu;
+    tail[0] = (unsigned char)(crc >> 24); tail[1] = (unsigned char)(crc >> 16); tail[2] = (unsigned char)(crc >> 8); tail[3] = (unsigned char)crc;
+    return fn(user, hdr, 8) || (n && fn(user, data, n)) || fn(user, tail, 4);
+}
+
+SFDEF sf_result sf_png_write_to_func(sf_context *ctx, sf_write_fn fn, void *user, int width, int height, int channels,
+                                     const unsigned char *pixels, int stride)
+{
+    static const unsigned char sig[8] = {137, 80, 78, 71, 13, 10, 26, 10};
+    uint32_t crc_t[256];
+    unsigned char ihdr[13], *filtered, *trial;
+    size_t row, rowbytes, y;
+    sf__bits z;
+    sf_result r;
+    int f, x;
+    if (!fn || !pixels) return sf_error(ctx, SF_ERR_INVALID, "png: no pixels or no writer");
+    if (width < 1 || height < 1 || width > SF_IMAGE_MAX_SIDE || height > SF_IMAGE_MAX_SIDE)
+        return sf_error(ctx, SF_ERR_RANGE, "png: size %d x %d is outside 1 .. %d", width, height, SF_IMAGE_MAX_SIDE);
+    if (channels != 1 && channels != 3 && channels != 4) return sf_error(ctx, SF_ERR_INVALID, "png: %d channels (1, 3 or 4)", channels);
+    rowbytes = (size_t)width * channels;
+    if (stride == 0) stride = (int)rowbytes;
+    if (stride < 0 || (size_t)stride < rowbytes) return sf_error(ctx, SF_ERR_INVALID, "png: stride %d is less than a row", stride);
+    row = rowbytes + 1;
+    filtered = (unsigned char *)sf__alloc(ctx, row * (size_t)height + 5 * row, 1);
+    if (!filtered) return SF_ERR_NOMEM;
+    trial = filtered + row * (size_t)height;
+    /* per row the filter whose output has the smallest sum of |signed bytes| (libpng's heuristic) */
+    for (y = 0; y < (size_t)height; y++) {
+        const unsigned char *cur = pixels + y * (size_t)stride, *up = y ? cur - stride : NULL;
+        long best_cost = -1;
+        int best = 0;
+        for (f = 0; f < 5; f++) {
+            unsigned char *t = trial + (size_t)f * row;
+            long cost = 0;
+            t[0] = (unsigned char)f;
+            for (x = 0; x < (int)rowbytes; x++) {
+                int a = x >= channels ? cur[x - channels] : 0, b = up ? up[x] : 0, c = up && x >= channels ? up[x - channels] : 0;
+                int v = cur[x];
+                unsigned char o;
+                switch (f) {
+                case 0: o = (unsigned char)v; break;
+                case 1: o = (unsigned char)(v - a); break;
+                case 2: o = (unsigned char)(v - b); break;
+                case 3: o = (unsigned char)(v - ((a + b) >> 1)); break;
+                default: o = (unsigned char)(v - sf__paeth(a, b, c)); break;
+                }
+                t[1 + x] = o;
+                cost += o < 128 ? o : 256 - o;
+            }
+            if (best_cost < 0 || cost < best_cost) { best_cost = cost; best = f; }
+        }
+        memcpy(filtered + y * row, trial + (size_t)best * row, row);
+    }
+    memset(&z, 0, sizeof z);
+    r = sf__zlib_compress(ctx, filtered, row * (size_t)height, &z);
+    SF_FREE(filtered);
+    if (r != SF_OK) { SF_FREE(z.buf); return r; }
+    sf__crc_table(crc_t);
+    ihdr[0] = (unsigned char)(width >> 24); ihdr[1] = (unsigned char)(width >> 16); ihdr[2] = (unsigned char)(width >> 8); ihdr[3] = (unsigned char)width;
+    ihdr[4] = (unsigned char)(height >> 24); ihdr[5] = (unsigned char)(height >> 16); ihdr[6] = (unsigned char)(height >> 8); ihdr[7] = (unsigned char)height;
+    ihdr[8] = 8;                                                  /* bit depth */
+    ihdr[9] = (unsigned char)(channels == 1 ? 0 : channels == 3 ? 2 : 6);   /* gray, RGB, RGBA */
+    ihdr[10] = ihdr[11] = ihdr[12] = 0;                           /* deflate, adaptive filters, no interlace */
+    if (fn(user, sig, 8) || sf__png_chunk(fn, user, crc_t, "IHDR", ihdr, 13) ||
+        sf__png_chunk(fn, user, crc_t, "IDAT", z.buf, z.n) || sf__png_chunk(fn, user, crc_t, "IEND", NULL, 0)) {
+        SF_FREE(z.buf);
+        return sf_error(ctx, SF_ERR_IO, "png: write failed");
+    }
+    SF_FREE(z.buf);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_image_png_to_func(sf_context *ctx, const sf_image *img, sf_write_fn fn, void *user)
+{
+    if (!img || !img->pixels) return sf_error(ctx, SF_ERR_INVALID, "png: empty image");
+    return sf_png_write_to_func(ctx, fn, user, img->width, img->height, img->channels, img->pixels, 0);
+}
+
+#ifndef SF_NO_STDIO
+typedef struct sf__png_args { int w, h, c, stride; const unsigned char *px; } sf__png_args;
+static sf_result sf__produce_png(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    const sf__png_args *a = (const sf__png_args *)user;
+    return sf_png_write_to_func(ctx, fn, fn_user, a->w, a->h, a->c, a->px, a->stride);
+}
+SFDEF sf_result sf_png_write(sf_context *ctx, const char *path, int width, int height, int channels,
+                             const unsigned char *pixels, int stride)
+{
+    sf__png_args a;
+    a.w = width; a.h = height; a.c = channels; a.stride = stride; a.px = pixels;
+    if (!pixels) return sf_error(ctx, SF_ERR_INVALID, "%s: no pixels", path);
+    return sf_write_file_atomic(ctx, path, sf__produce_png, &a);
+}
+SFDEF sf_result sf_image_save_png(sf_context *ctx, const char *path, const sf_image *img)
+{
+    if (!img || !img->pixels) return sf_error(ctx, SF_ERR_INVALID, "%s: empty image", path);
+    return sf_png_write(ctx, path, img->width, img->height, img->channels, img->pixels, 0);
+}
+#endif
+
+/* --- color maps -------------------------------------------------------------------------------- */
+SFDEF void sf_colormap_viridis(float t, unsigned char rgb[3])
+{
+    /* matplotlib's viridis at t = 0, 1/9, ..., 1 */
+    static const unsigned char k[10][3] = {{68, 1, 84}, {72, 40, 120}, {62, 73, 137}, {49, 104, 142}, {38, 130, 142},
+                                           {31, 158, 137}, {53, 183, 121}, {110, 206, 88}, {181, 222, 43}, {253, 231, 37}};
+    float s;
+    int i, c;
+    if (!(t == t)) { rgb[0] = rgb[1] = rgb[2] = 128; return; }
+    if (t < 0.0f) t = 0.0f;
+    if (t > 1.0f) t = 1.0f;
+    s = t * 9.0f;
+    i = (int)s;
+    if (i > 8) i = 8;
+    s -= (float)i;
+    for (c = 0; c < 3; c++) rgb[c] = (unsigned char)(k[i][c] + s * ((float)k[i + 1][c] - (float)k[i][c]) + 0.5f);
+}
+
+SFDEF void sf_colormap_xyz(const float p[3], const sf_cube *cube, unsigned char rgb[3])
+{
+    int c;
+    for (c = 0; c < 3; c++) {
+        float ext = cube->hi[c] - cube->lo[c], u = ext > 0.0f ? (p[c] - cube->lo[c]) / ext : 0.5f;
+        if (!(u >= 0.0f)) u = 0.0f;
+        if (u > 1.0f) u = 1.0f;
+        rgb[c] = (unsigned char)(40.0f + 200.0f * u + 0.5f);   /* away from black and white: shading stays visible */
+    }
+}
+
+static sf_result sf__mesh_colors(sf_context *ctx, sf_mesh *m)
+{
+    if (!m || m->n_vertices <= 0 || !m->positions) return sf_error(ctx, SF_ERR_INVALID, "colors: empty mesh");
+    if (!m->colors) {
+        m->colors = (unsigned char *)sf__alloc(ctx, (size_t)m->n_vertices, 4);
+        if (!m->colors) return SF_ERR_NOMEM;
+    }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_mesh_color_by_xyz(sf_context *ctx, sf_mesh *m, const sf_cube *cube)
+{
+    sf_cube own;
+    int v;
+    sf_result r = sf__mesh_colors(ctx, m);
+    if (r != SF_OK) return r;
+    if (!cube) {
+        if ((r = sf_shape_cube(ctx, m->positions, m->n_vertices, -1.0f, &own)) != SF_OK) return r;
+        cube = &own;
+    }
+    for (v = 0; v < m->n_vertices; v++) {
+        sf_colormap_xyz(m->positions + 3 * (size_t)v, cube, m->colors + 4 * (size_t)v);
+        m->colors[4 * (size_t)v + 3] = 255;
+    }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_mesh_color_by_normal(sf_context *ctx, sf_mesh *m)
+{
+    int v, c;
+    sf_result r = sf__mesh_colors(ctx, m);
+    if (r != SF_OK) return r;
+    if (!m->normals && (r = sf_mesh_compute_normals(ctx, m)) != SF_OK) return r;
+    for (v = 0; v < m->n_vertices; v++) {
+        for (c = 0; c < 3; c++) {
+            float n = m->normals[3 * (size_t)v + c];
+            m->colors[4 * (size_t)v + c] = (unsigned char)(127.5f + 127.0f * (n > 1.0f ? 1.0f : n < -1.0f ? -1.0f : n));
+        }
+        m->colors[4 * (size_t)v + 3] = 255;
+    }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_mesh_color_by_values(sf_context *ctx, sf_mesh *m, const float *values, float lo, float hi)
+{
+    int v;
+    sf_result r;
+    if (!values) return sf_error(ctx, SF_ERR_INVALID, "colors: no values");
+    if ((r = sf__mesh_colors(ctx, m)) != SF_OK) return r;
+    if (lo == hi) {
+        int any = 0;
+        for (v = 0; v < m->n_vertices; v++)
+            if (isfinite(values[v])) {
+                if (!any || values[v] < lo) lo = values[v];
+                if (!any || values[v] > hi) hi = values[v];
+                any = 1;
+            }
+    }
+    for (v = 0; v < m->n_vertices; v++) {
+        float t = hi > lo ? (values[v] - lo) / (hi - lo) : 0.0f;
+        sf_colormap_viridis(isfinite(values[v]) ? t : NAN, m->colors + 4 * (size_t)v);
+        m->colors[4 * (size_t)v + 3] = 255;
+    }
+    return SF_OK;
+}
+
+/* --- text -------------------------------------------------------------------------------------- */
+/* 5 x 7 glyphs, one byte a row (bit 4 the left column): digits, letters, signs */
+static const char sf__font_chars[] = "0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZ.-+:/%()=,_";
+static const unsigned char sf__font_rows[][7] = {
+    {0x0E, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0E}, {0x04, 0x0C, 0x04, 0x04, 0x04, 0x04, 0x0E}, {0x0E, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1F},
+    {0x1F, 0x02, 0x04, 0x02, 0x01, 0x11, 0x0E}, {0x02, 0x06, 0x0A, 0x12, 0x1F, 0x02, 0x02}, {0x1F, 0x10, 0x1E, 0x01, 0x01, 0x11, 0x0E},
+    {0x06, 0x08, 0x10, 0x1E, 0x11, 0x11, 0x0E}, {0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08}, {0x0E, 0x11, 0x11, 0x0E, 0x11, 0x11, 0x0E},
+    {0x0E, 0x11, 0x11, 0x0F, 0x01, 0x02, 0x0C}, {0x0E, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11}, {0x1E, 0x11, 0x11, 0x1E, 0x11, 0x11, 0x1E},
+    {0x0E, 0x11, 0x10, 0x10, 0x10, 0x11, 0x0E}, {0x1C, 0x12, 0x11, 0x11, 0x11, 0x12, 0x1C}, {0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x1F},
+    {0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x10}, {0x0E, 0x11, 0x10, 0x17, 0x11, 0x11, 0x0F}, {0x11, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11},
+    {0x0E, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E}, {0x07, 0x02, 0x02, 0x02, 0x02, 0x12, 0x0C}, {0x11, 0x12, 0x14, 0x18, 0x14, 0x12, 0x11},
+    {0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1F}, {0x11, 0x1B, 0x15, 0x15, 0x11, 0x11, 0x11}, {0x11, 0x11, 0x19, 0x15, 0x13, 0x11, 0x11},
+    {0x0E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E}, {0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10, 0x10}, {0x0E, 0x11, 0x11, 0x11, 0x15, 0x12, 0x0D},
+    {0x1E, 0x11, 0x11, 0x1E, 0x14, 0x12, 0x11}, {0x0F, 0x10, 0x10, 0x0E, 0x01, 0x01, 0x1E}, {0x1F, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04},
+    {0x11, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E}, {0x11, 0x11, 0x11, 0x11, 0x11, 0x0A, 0x04}, {0x11, 0x11, 0x11, 0x15, 0x15, 0x15, 0x0A},
+    {0x11, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x11}, {0x11, 0x11, 0x11, 0x0A, 0x04, 0x04, 0x04}, {0x1F, 0x01, 0x02, 0x04, 0x08, 0x10, 0x1F},
+    {0x00, 0x00, 0x00, 0x00, 0x00, 0x0C, 0x0C}, {0x00, 0x00, 0x00, 0x1F, 0x00, 0x00, 0x00}, {0x00, 0x04, 0x04, 0x1F, 0x04, 0x04, 0x00},
+    {0x00, 0x0C, 0x0C, 0x00, 0x0C, 0x0C, 0x00}, {0x01, 0x01, 0x02, 0x04, 0x08, 0x10, 0x10}, {0x18, 0x19, 0x02, 0x04, 0x08, 0x13, 0x03},
+    {0x02, 0x04, 0x08, 0x08, 0x08, 0x04, 0x02}, {0x08, 0x04, 0x02, 0x02, 0x02, 0x04, 0x08}, {0x00, 0x00, 0x1F, 0x00, 0x1F, 0x00, 0x00},
+    {0x00, 0x00, 0x00, 0x00, 0x0C, 0x04, 0x08}, {0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x1F}};
+
+static void sf__image_set(sf_image *img, int x, int y, const unsigned char rgb[3])
+{
+    unsigned char *p;
+    int c;
+    if (x < 0 || y < 0 || x >= img->width || y >= img->height) return;
+    p = img->pixels + ((size_t)y * img->width + x) * img->channels;
+    if (img->channels == 1) { p[0] = (unsigned char)((rgb[0] * 77 + rgb[1] * 150 + rgb[2] * 29) >> 8); return; }
+    for (c = 0; c < 3; c++) p[c] = rgb[c];
+    if (img->channels == 4) p[3] = 255;
+}
+
+SFDEF void sf_image_text(sf_image *img, int x, int y, int scale, const char *text, const unsigned char rgb[3])
+{
+    int i, r, c, a, b;
+    if (!img || !img->pixels || !text) return;
+    if (scale < 1) scale = 1;
+    for (i = 0; text[i]; i++) {
+        int ch = text[i] >= 'a' && text[i] <= 'z' ? text[i] - 32 : (unsigned char)text[i];
+        const char *at = ch ? strchr(sf__font_chars, ch) : NULL;
+        if (at)
+            for (r = 0; r < 7; r++)
+                for (c = 0; c < 5; c++)
+                    if (sf__font_rows[at - sf__font_chars][r] & (0x10 >> c))
+                        for (a = 0; a < scale; a++)
+                            for (b = 0; b < scale; b++) sf__image_set(img, x + (6 * i + c) * scale + b, y + r * scale + a, rgb);
+    }
+}
+
+SFDEF void sf_image_colorbar(sf_image *img, int x, int y, int w, int h, float lo, float hi)
+{
+    static const unsigned char ink[3] = {40, 40, 40};
+    char label[32];
+    int i, j;
+    if (!img || !img->pixels || w < 1 || h < 2) return;
+    for (j = 0; j < h; j++) {
+        unsigned char rgb[3];
+        sf_colormap_viridis(1.0f - (float)j / (float)(h - 1), rgb);
+        for (i = 0; i < w; i++) sf__image_set(img, x + i, y + j, rgb);
+    }
+    snprintf(label, sizeof label, "%.3g", hi);
+    sf_image_text(img, x + w + 4, y, 2, label, ink);
+    snprintf(label, sizeof label, "%.3g", lo);
+    sf_image_text(img, x + w + 4, y + h - 14, 2, label, ink);
+}
+
+/* --- rasterizer -------------------------------------------------------------------------------- */
+typedef struct sf__view {
+    float center[3], right[3], up[3], fwd[3], eye[3];
+    int persp;
+    float scale;                 /* orthographic: pixels per unit; perspective: focal length in pixels */
+    float cx, cy;                /* screen position of the center (orthographic) or of the axis */
+    float unit_px;               /* pixels per unit at the center, for sizes in the scene */
+    float to_eye[3], key_light[3], fill_light[3];   /* unit vectors of the light rig */
+} sf__view;
+
+static void sf__v3_normalize(float v[3])
+{
+    float n = sqrtf(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    if (n > 0.0f) { v[0] /= n; v[1] /= n; v[2] /= n; }
+}
+static void sf__v3_cross(const float a[3], const float b[3], float o[3])
+{
+    o[0] = a[1] * b[2] - a[2] * b[1];
+    o[1] = a[2] * b[0] - a[0] * b[2];
+    o[2] = a[0] * b[1] - a[1] * b[0];
+}
+static float sf__v3_dot(const float a[3], const float b[3]) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+
+/* screen x, y (pixels, y down) and a depth key that grows toward the camera (orthographic: minus
+   the depth; perspective: 1 / z, which interpolates linearly on the screen). 0 when behind. */
+static int sf__view_project(const sf__view *v, const float p[3], float out[3])
+{
+    float d[3], x, y, z;
+    if (v->persp) {
+        d[0] = p[0] - v->eye[0]; d[1] = p[1] - v->eye[1]; d[2] = p[2] - v->eye[2];
+        z = sf__v3_dot(d, v->fwd);
+        if (!(z > 1e-6f)) return 0;
+        x = sf__v3_dot(d, v->right); y = sf__v3_dot(d, v->up);
+        out[0] = v->cx + v->scale * x / z;
+        out[1] = v->cy - v->scale * y / z;
+        out[2] = 1.0f / z;
+    } else {
+        d[0] = p[0] - v->center[0]; d[1] = p[1] - v->center[1]; d[2] = p[2] - v->center[2];
+        out[0] = v->cx + v->scale * sf__v3_dot(d, v->right);
+        out[1] = v->cy - v->scale * sf__v3_dot(d, v->up);
+        out[2] = -sf__v3_dot(d, v->fwd);
+    }
+    return 1;
+}
+
+static void sf__view_lights(sf__view *v)
+{
+    int c;
+    for (c = 0; c < 3; c++) {
+        v->to_eye[c] = -v->fwd[c];
+        v->key_light[c] = 0.8f * v->to_eye[c] + 0.5f * v->up[c] - 0.35f * v->right[c];
+        v->fill_light[c] = 0.6f * v->to_eye[c] - 0.2f * v->up[c] + 0.6f * v->right[c];
+    }
+    sf__v3_normalize(v->key_light);
+    sf__v3_normalize(v->fill_light);
+}
+
+static sf_result sf__view_setup(sf_context *ctx, const sf_render_options *o, const sf_cube *frame, int W, int H, sf__view *v)
+{
+    float up0[3] = {0, 0, 0}, dir[3], az, el, radius, half[3];
+    int c, k;
+    memset(v, 0, sizeof *v);
+    for (c = 0; c < 3; c++) { v->center[c] = 0.5f * (frame->lo[c] + frame->hi[c]); half[c] = 0.5f * (frame->hi[c] - frame->lo[c]); }
+    radius = sqrtf(half[0] * half[0] + half[1] * half[1] + half[2] * half[2]);
+    if (!(radius > 0.0f) || !isfinite(radius)) radius = 1.0f;
+    if (o->camera) {
+        const sf_camera *cam = o->camera;
+        float fov = cam->fov_y_degrees > 0.0f ? cam->fov_y_degrees : 45.0f;
+        for (c = 0; c < 3; c++) { v->eye[c] = cam->position[c]; v->fwd[c] = cam->target[c] - cam->position[c]; up0[c] = cam->up[c]; }
+        sf__v3_normalize(v->fwd);
+        if (up0[0] == 0.0f && up0[1] == 0.0f && up0[2] == 0.0f) {
+            if (fabsf(v->fwd[1]) > 0.99f) up0[2] = 1.0f; else up0[1] = 1.0f;
+        }
+        if (!(fov < 179.0f) || !isfinite(sf__v3_dot(v->fwd, v->fwd)) || sf__v3_dot(v->fwd, v->fwd) < 0.5f)
+            return sf_error(ctx, SF_ERR_INVALID, "render: a camera needs a position, a different target and a field of view below 179 degrees");
+        v->persp = 1;
+        v->scale = 0.5f * (float)H / tanf(0.5f * fov * 3.14159265f / 180.0f);
+    } else {
+        az = o->azimuth; el = o->elevation;
+        if (!o->exact_view && az == 0.0f && el == 0.0f) { az = 35.0f; el = 20.0f; }
+        if (!(el >= -90.0f && el <= 90.0f) || !isfinite(az)) return sf_error(ctx, SF_ERR_RANGE, "render: elevation must be in [-90, 90] degrees");
+        az *= 3.14159265f / 180.0f;
+        el *= 3.14159265f / 180.0f;
+        if (o->up_axis == 1) {   /* z up: azimuth 0 looks along +y */
+            dir[0] = cosf(el) * sinf(az); dir[1] = -cosf(el) * cosf(az); dir[2] = sinf(el);
+            up0[2] = 1.0f;
+        } else {                 /* y up: azimuth 0 looks along -z */
+            dir[0] = cosf(el) * sinf(az); dir[1] = sinf(el); dir[2] = cosf(el) * cosf(az);
+            up0[1] = 1.0f;
+        }
+        for (c = 0; c < 3; c++) v->fwd[c] = -dir[c];
+        if (fabsf(sf__v3_dot(v->fwd, up0)) > 0.999f) {   /* straight down or up: any other up */
+            up0[0] = up0[1] = up0[2] = 0.0f;
+            up0[o->up_axis == 1 ? 1 : 2] = -1.0f;
+        }
+        v->persp = o->perspective;
+        if (v->persp) {
+            float fov = o->fov_y_degrees > 0.0f ? o->fov_y_degrees : 30.0f, dist;
+            if (!(fov < 179.0f)) return sf_error(ctx, SF_ERR_RANGE, "render: field of view %g is not below 179 degrees", fov);
+            dist = 1.08f * radius / sinf(0.5f * fov * 3.14159265f / 180.0f * (W < H ? (float)W / H : 1.0f));
+            for (c = 0; c < 3; c++) v->eye[c] = v->center[c] - dist * v->fwd[c];
+            v->scale = 0.5f * (float)H / tanf(0.5f * fov * 3.14159265f / 180.0f);
+        }
+    }
+    sf__v3_cross(v->fwd, up0, v->right);
+    sf__v3_normalize(v->right);
+    sf__v3_cross(v->right, v->fwd, v->up);
+    sf__view_lights(v);
+    v->cx = 0.5f * (float)W;
+    v->cy = 0.5f * (float)H;
+    if (!v->persp) {
+        /* fit the frame's 8 corners on the screen, 6% margin */
+        float xlo = 1e30f, xhi = -1e30f, ylo = 1e30f, yhi = -1e30f;
+        for (k = 0; k < 8; k++) {
+            float p[3], d[3], x, y;
+            for (c = 0; c < 3; c++) { p[c] = (k >> c) & 1 ? frame->hi[c] : frame->lo[c]; d[c] = p[c] - v->center[c]; }
+            x = sf__v3_dot(d, v->right); y = sf__v3_dot(d, v->up);
+            if (x < xlo) xlo = x;
+            if (x > xhi) xhi = x;
+            if (y < ylo) ylo = y;
+            if (y > yhi) yhi = y;
+        }
+        v->scale = 0.88f * fminf((float)W / fmaxf(xhi - xlo, 1e-20f), (float)H / fmaxf(yhi - ylo, 1e-20f));
+        v->cx = 0.5f * (float)W - v->scale * 0.5f * (xlo + xhi);
+        v->cy = 0.5f * (float)H + v->scale * 0.5f * (ylo + yhi);
+        v->unit_px = v->scale;
+    } else {
+        float d[3];
+        for (c = 0; c < 3; c++) d[c] = v->center[c] - v->eye[c];
+        v->unit_px = v->scale / fmaxf(sf__v3_dot(d, v->fwd), 1e-12f);
+    }
+    return SF_OK;
+}
+
+/* the light rig: a key light from the upper left of the camera, a fill light, ambient, rim */
+static void sf__shade(const sf__view *v, const float n_in[3], const unsigned char albedo[3], unsigned char out[3])
+{
+    const float *vd = v->to_eye, *l1 = v->key_light, *l2 = v->fill_light;
+    float n[3], d1, d2, nv, rim, lum;
+    int c;
+    for (c = 0; c < 3; c++) n[c] = n_in[c];
+    sf__v3_normalize(n);
+    nv = sf__v3_dot(n, vd);
+    if (nv < 0.0f) { n[0] = -n[0]; n[1] = -n[1]; n[2] = -n[2]; nv = -nv; }   /* two-sided */
+    d1 = fmaxf(0.0f, sf__v3_dot(n, l1));
+    d2 = fmaxf(0.0f, sf__v3_dot(n, l2));
+    rim = 1.0f - nv;
+    rim = 0.18f * rim * rim * rim;
+    lum = 0.30f + 0.62f * d1 + 0.20f * d2;
+    for (c = 0; c < 3; c++) {
+        float x = (float)albedo[c] * lum + 255.0f * rim;
+        out[c] = (unsigned char)(x > 255.0f ? 255.0f : x);
+    }
+}
+
+typedef struct sf__raster {
+    int W, H;                    /* supersampled size */
+    float *key;                  /* (H, W) depth keys, -inf where empty */
+    int32_t *id;                 /* (H, W) face, or n_faces + point, or -1 */
+    unsigned char *rgb;          /* (H, W, 3) */
+    float *scr;                  /* (V, 3) screen x, y, key; key NaN: behind the camera */
+    float *nrm;                  /* (V, 3) vertex normals (smooth shading) */
+} sf__raster;
+
+static void sf__raster_triangles(sf__raster *R, const sf_mesh *m)
+{
+    int f;
+    for (f = 0; f < m->n_faces; f++) {
+        const int32_t *t = m->faces + 3 * (size_t)f;
+        const float *a = R->scr + 3 * (size_t)t[0], *b = R->scr + 3 * (size_t)t[1], *c = R->scr + 3 * (size_t)t[2];
+        float area, x0, x1, y0, y1, A0, B0, A1, B1, A2, B2, inv;
+        int ix0, ix1, iy0, iy1, x, y;
+        if (!(a[2] == a[2]) || !(b[2] == b[2]) || !(c[2] == c[2])) continue;
+        area = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]);
+        if (area < 0.0f) { const float *s = b; b = c; c = s; area = -area; }
+        if (!(area > 1e-12f)) continue;
+        x0 = fminf(a[0], fminf(b[0], c[0])); x1 = fmaxf(a[0], fmaxf(b[0], c[0]));
+        y0 = fminf(a[1], fminf(b[1], c[1])); y1 = fmaxf(a[1], fmaxf(b[1], c[1]));
+        ix0 = (int)fmaxf(0.0f, ceilf(x0 - 0.5f)); ix1 = (int)fminf((float)R->W - 1, floorf(x1 - 0.5f));
+        iy0 = (int)fmaxf(0.0f, ceilf(y0 - 0.5f)); iy1 = (int)fminf((float)R->H - 1, floorf(y1 - 0.5f));
+        if (ix0 > ix1 || iy0 > iy1) continue;
+        /* edge functions, each the (doubled) area of the sub-triangle opposite a vertex */
+        A0 = b[1] - c[1]; B0 = c[0] - b[0];
+        A1 = c[1] - a[1]; B1 = a[0] - c[0];
+        A2 = a[1] - b[1]; B2 = b[0] - a[0];
+        inv = 1.0f / area;
+        for (y = iy0; y <= iy1; y++) {
+            float py = (float)y + 0.5f, px = (float)ix0 + 0.5f;
+            float w0 = A0 * (px - b[0]) + B0 * (py - b[1]), w1 = A1 * (px - c[0]) + B1 * (py - c[1]), w2 = A2 * (px - a[0]) + B2 * (py - a[1]);
+            size_t row = (size_t)y * R->W;
+            for (x = ix0; x <= ix1; x++, w0 += A0, w1 += A1, w2 += A2) {
+                if (w0 >= 0.0f && w1 >= 0.0f && w2 >= 0.0f) {
+                    float k = (w0 * a[2] + w1 * b[2] + w2 * c[2]) * inv;
+                    if (k > R->key[row + x]) { R->key[row + x] = k; R->id[row + x] = f; }
+                }
+            }
+        }
+    }
+}
+
+static void sf__raster_points(sf__raster *R, const sf_mesh *m, const sf__view *v, float rad_px)
+{
+    int i, x, y;
+    float r_world = rad_px / fmaxf(v->unit_px, 1e-20f);
+    for (i = 0; i < m->n_vertices; i++) {
+        const float *s = R->scr + 3 * (size_t)i;
+        int x0, x1, y0, y1;
+        if (!(s[2] == s[2])) continue;
+        x0 = (int)fmaxf(0.0f, floorf(s[0] - rad_px)); x1 = (int)fminf((float)R->W - 1, ceilf(s[0] + rad_px));
+        y0 = (int)fmaxf(0.0f, floorf(s[1] - rad_px)); y1 = (int)fminf((float)R->H - 1, ceilf(s[1] + rad_px));
+        for (y = y0; y <= y1; y++)
+            for (x = x0; x <= x1; x++) {
+                float dx = ((float)x + 0.5f - s[0]) / rad_px, dy = ((float)y + 0.5f - s[1]) / rad_px, q = dx * dx + dy * dy, k;
+                size_t at = (size_t)y * R->W + x;
+                if (q > 1.0f) continue;
+                /* the splat is a small sphere: its front bulges toward the camera */
+                k = v->persp ? 1.0f / fmaxf(1.0f / s[2] - sqrtf(1.0f - q) * r_world, 1e-12f) : s[2] + sqrtf(1.0f - q) * r_world;
+                if (k > R->key[at]) { R->key[at] = k; R->id[at] = m->n_faces + i; }
+            }
+    }
+}
+
+static void sf__raster_shade(sf__raster *R, const sf_mesh *m, const sf__view *v, const sf_render_options *o,
+                             const unsigned char albedo[3], const unsigned char bg[3], float rad_px, int points)
+{
+    int x, y, c;
+    for (y = 0; y < R->H; y++)
+        for (x = 0; x < R->W; x++) {
+            size_t at = (size_t)y * R->W + x;
+            int32_t id = R->id[at];
+            unsigned char *px = R->rgb + 3 * at, col[3];
+            float n[3];
+            if (id < 0) { px[0] = bg[0]; px[1] = bg[1]; px[2] = bg[2]; continue; }
+            if (points && id >= m->n_faces) {
+                int i = id - m->n_faces;
+                const float *s = R->scr + 3 * (size_t)i;
+                float dx = ((float)x + 0.5f - s[0]) / rad_px, dy = ((float)y + 0.5f - s[1]) / rad_px, dz = sqrtf(fmaxf(0.0f, 1.0f - dx * dx - dy * dy));
+                for (c = 0; c < 3; c++) {
+                    n[c] = dx * v->right[c] - dy * v->up[c] - dz * v->fwd[c];
+                    col[c] = m->colors ? m->colors[4 * (size_t)i + c] : albedo[c];
+                }
+            } else {
+                const int32_t *t = m->faces + 3 * (size_t)id;
+                const float *a = R->scr + 3 * (size_t)t[0], *b = R->scr + 3 * (size_t)t[1], *cc = R->scr + 3 * (size_t)t[2];
+                float px_ = (float)x + 0.5f, py_ = (float)y + 0.5f, w[3], sum;
+                w[0] = (b[1] - cc[1]) * (px_ - cc[0]) + (cc[0] - b[0]) * (py_ - cc[1]);
+                w[1] = (cc[1] - a[1]) * (px_ - cc[0]) + (a[0] - cc[0]) * (py_ - cc[1]);
+                w[2] = 1.0f;
+                sum = (b[0] - a[0]) * (cc[1] - a[1]) - (cc[0] - a[0]) * (b[1] - a[1]);
+                w[0] /= sum; w[1] /= sum; w[2] = 1.0f - w[0] - w[1];
+                if (v->persp) {   /* perspective-correct weights: screen weights times 1 / z, normalized */
+                    w[0] *= a[2]; w[1] *= b[2]; w[2] *= cc[2];
+                    sum = w[0] + w[1] + w[2];
+                    if (sum != 0.0f) { w[0] /= sum; w[1] /= sum; w[2] /= sum; }
+                }
+                if (o->shading == SF_SHADE_FLAT || !R->nrm) {
+                    const float *p0 = m->positions + 3 * (size_t)t[0], *p1 = m->positions + 3 * (size_t)t[1], *p2 = m->positions + 3 * (size_t)t[2];
+                    float e1[3], e2[3];
+                    for (c = 0; c < 3; c++) { e1[c] = p1[c] - p0[c]; e2[c] = p2[c] - p0[c]; }
+                    sf__v3_cross(e1, e2, n);
+                } else {
+                    for (c = 0; c < 3; c++)
+                        n[c] = w[0] * R->nrm[3 * (size_t)t[0] + c] + w[1] * R->nrm[3 * (size_t)t[1] + c] + w[2] * R->nrm[3 * (size_t)t[2] + c];
+                }
+                for (c = 0; c < 3; c++) {
+                    if (m->colors) {
+                        float q = w[0] * m->colors[4 * (size_t)t[0] + c] + w[1] * m->colors[4 * (size_t)t[1] + c] + w[2] * m->colors[4 * (size_t)t[2] + c];
+                        col[c] = (unsigned char)(q < 0.0f ? 0.0f : q > 255.0f ? 255.0f : q + 0.5f);
+                    } else col[c] = albedo[c];
+                }
+            }
+            sf__shade(v, n, col, px);
+        }
+}
+
+/* a 3-D segment, depth-tested: full strength where in front of the surface, faint behind it */
+static void sf__raster_segment(sf__raster *R, const sf__view *v, const float p0[3], const float p1[3], const unsigned char rgb[3],
+                               int width)
+{
+    float a[3], b[3];
+    int steps, s, dx, dy;
+    if (!sf__view_project(v, p0, a) || !sf__view_project(v, p1, b)) return;
+    steps = (int)ceilf(fmaxf(fabsf(b[0] - a[0]), fabsf(b[1] - a[1])));
+    if (steps < 1) steps = 1;
+    if (steps > 4 * (R->W + R->H)) return;      /* far off screen */
+    for (s = 0; s <= steps; s++) {
+        float t = (float)s / (float)steps, x = a[0] + t * (b[0] - a[0]), y = a[1] + t * (b[1] - a[1]), k = a[2] + t * (b[2] - a[2]);
+        for (dy = 0; dy < width; dy++)
+            for (dx = 0; dx < width; dx++) {
+                int ix = (int)floorf(x) + dx - width / 2, iy = (int)floorf(y) + dy - width / 2, c;
+                size_t at;
+                float alpha;
+                if (ix < 0 || iy < 0 || ix >= R->W || iy >= R->H) continue;
+                at = (size_t)iy * R->W + ix;
+                alpha = k >= R->key[at] - 1e-4f * fabsf(k) ? 0.85f : 0.2f;
+                for (c = 0; c < 3; c++) R->rgb[3 * at + c] = (unsigned char)(alpha * rgb[c] + (1.0f - alpha) * R->rgb[3 * at + c] + 0.5f);
+            }
+    }
+}
+
+static void sf__raster_overlays(sf__raster *R, const sf__view *v, const sf_render_options *o, const sf_cube *frame, int ss)
+{
+    static const unsigned char grid_rgb[3] = {150, 155, 165}, edge_rgb[3] = {90, 95, 105};
+    int a, k, e;
+    if (o->grid_res > 0) {
+        int res = o->grid_res > 256 ? 256 : o->grid_res;
+        float vd[3];
+        for (a = 0; a < 3; a++) vd[a] = -v->fwd[a];
+        /* on each axis the face away from the camera carries the grid: lines at the voxel boundaries */
+        for (a = 0; a < 3; a++) {
+            int b = (a + 1) % 3, c = (a + 2) % 3, dir;
+            float at = vd[a] > 0.0f ? frame->lo[a] : frame->hi[a];
+            for (dir = 0; dir < 2; dir++) {
+                int u = dir ? b : c, w = dir ? c : b;
+                for (k = 0; k <= res; k++) {
+                    float p0[3], p1[3];
+                    p0[a] = p1[a] = at;
+                    p0[u] = p1[u] = frame->lo[u] + (frame->hi[u] - frame->lo[u]) * (float)k / (float)res;
+                    p0[w] = frame->lo[w];
+                    p1[w] = frame->hi[w];
+                    sf__raster_segment(R, v, p0, p1, grid_rgb, ss);
+                }
+            }
+        }
+        for (e = 0; e < 12; e++) {     /* the cube's outline */
+            int axis = e / 4, o1 = (axis + 1) % 3, o2 = (axis + 2) % 3;
+            float p0[3], p1[3];
+            p0[o1] = p1[o1] = e & 1 ? frame->hi[o1] : frame->lo[o1];
+            p0[o2] = p1[o2] = e & 2 ? frame->hi[o2] : frame->lo[o2];
+            p0[axis] = frame->lo[axis];
+            p1[axis] = frame->hi[axis];
+            sf__raster_segment(R, v, p0, p1, edge_rgb, ss);
+        }
+    }
+    if (o->flow && o->flow->v && o->flow->res > 0) {
+        const sf_flow_field *f = o->flow;
+        int r = f->res, i, j, q;
+        float h[3], vmax = 0.0f;
+        size_t n = (size_t)r * r * r, idx;
+        for (idx = 0; idx < n; idx++) {
+            const float *d = f->v + 3 * idx;
+            float l = sqrtf(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+            if (l > vmax) vmax = l;
+        }
+        for (a = 0; a < 3; a++) h[a] = (f->cube.hi[a] - f->cube.lo[a]) / (float)r;
+        for (i = 0; vmax > 0.0f && i < r; i++)
+            for (j = 0; j < r; j++)
+                for (q = 0; q < r; q++) {
+                    const float *d = f->v + 3 * (((size_t)i * r + j) * r + q);
+                    float l = sqrtf(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), p0[3], p1[3];
+                    unsigned char rgb[3];
+                    if (l < 0.02f * vmax) continue;       /* the quiet part of the lattice stays clear */
+                    p0[0] = f->cube.lo[0] + ((float)i + 0.5f) * h[0];
+                    p0[1] = f->cube.lo[1] + ((float)j + 0.5f) * h[1];
+                    p0[2] = f->cube.lo[2] + ((float)q + 0.5f) * h[2];
+                    for (a = 0; a < 3; a++) p1[a] = p0[a] + d[a];
+                    sf_colormap_viridis(l / vmax, rgb);
+                    sf__raster_segment(R, v, p0, p1, rgb, ss);
+                }
+    }
+}
+
+static sf_result sf__render_panel(sf_context *ctx, const sf_mesh *m, const sf_render_options *o, const sf_cube *frame,
+                                  sf_image *out, int x_off)
+{
+    int W = o->width > 0 ? o->width : 800, H = o->height > 0 ? o->height : 600;
+    int ss = o->supersample > 0 ? o->supersample : 2, points, x, y, c, i;
+    size_t N, V = (size_t)m->n_vertices, need;
+    sf__raster R;
+    sf__view v;
+    unsigned char albedo[3], bg[3];
+    float rad_px, *base;
+    sf_result r;
+    if (ss > 4) ss = 4;
+    R.W = W * ss;
+    R.H = H * ss;
+    if ((r = sf__view_setup(ctx, o, frame, R.W, R.H, &v)) != SF_OK) return r;
+    points = o->point_cloud || m->n_faces == 0;
+    N = (size_t)R.W * R.H;
+    need = 2 * N + (3 * N + 3) / 4 + 6 * V + 16;     /* floats: key, id, rgb, screen, normals */
+    base = sf__scratch(ctx, need);
+    if (!base) return SF_ERR_NOMEM;
+    R.key = base;
+    R.id = (int32_t *)(base + N);
+    R.rgb = (unsigned char *)(base + 2 * N);
+    R.scr = base + 2 * N + (3 * N + 3) / 4;
+    R.nrm = NULL;
+    for (i = 0; i < (int)N; i++) { R.key[i] = -INFINITY; R.id[i] = -1; }
+    for (i = 0; i < m->n_vertices; i++)
+        if (!sf__view_project(&v, m->positions + 3 * (size_t)i, R.scr + 3 * (size_t)i)) R.scr[3 * (size_t)i + 2] = NAN;
+    for (c = 0; c < 3; c++) {
+        albedo[c] = o->color[0] || o->color[1] || o->color[2] ? o->color[c] : (unsigned char)(c == 0 ? 178 : c == 1 ? 188 : 206);
+        bg[c] = o->black_background || o->background[0] || o->background[1] || o->background[2] ? o->background[c] : 255;
+    }
+    if (!points && o->shading == SF_SHADE_SMOOTH) {
+        R.nrm = R.scr + 3 * V;
+        if (m->normals) memcpy(R.nrm, m->normals, 3 * V * sizeof(float));
+        else {   /* area-weighted vertex normals of this mesh, without touching it */
+            int f;
+            memset(R.nrm, 0, 3 * V * sizeof(float));
+            for (f = 0; f < m->n_faces; f++) {
+                const int32_t *t = m->faces + 3 * (size_t)f;
+                const float *p0 = m->positions + 3 * (size_t)t[0], *p1 = m->positions + 3 * (size_t)t[1], *p2 = m->positions + 3 * (size_t)t[2];
+                float e1[3], e2[3], n[3];
+                int k;
+                for (c = 0; c < 3; c++) { e1[c] = p1[c] - p0[c]; e2[c] = p2[c] - p0[c]; }
+                sf__v3_cross(e1, e2, n);
+                for (k = 0; k < 3; k++)
+                    for (c = 0; c < 3; c++) R.nrm[3 * (size_t)t[k] + c] += n[c];
+            }
+        }
+    }
+    rad_px = (o->point_radius > 0.0f ? o->point_radius : fmaxf(1.2f, 0.004f * (float)(W < H ? W : H))) * (float)ss;
+    if (points) sf__raster_points(&R, m, &v, rad_px);
+    else sf__raster_triangles(&R, m);
+    sf__raster_shade(&R, m, &v, o, albedo, bg, rad_px, points);
+    sf__raster_overlays(&R, &v, o, frame, ss);
+    /* box filter down to the output */
+    for (y = 0; y < H; y++)
+        for (x = 0; x < W; x++) {
+            unsigned sum[3] = {0, 0, 0};
+            unsigned char rgb[3];
+            int a, b;
+            for (a = 0; a < ss; a++) {
+                const unsigned char *row = R.rgb + 3 * ((size_t)(y * ss + a) * R.W + (size_t)x * ss);
+                for (b = 0; b < ss; b++) { sum[0] += row[3 * b]; sum[1] += row[3 * b + 1]; sum[2] += row[3 * b + 2]; }
+            }
+            for (c = 0; c < 3; c++) rgb[c] = (unsigned char)((sum[c] + (unsigned)(ss * ss) / 2) / (unsigned)(ss * ss));
+            sf__image_set(out, x_off + x, y, rgb);
+        }
+    return SF_OK;
+}
+
+static sf_result sf__render_check(sf_context *ctx, const sf_mesh *m, int k)
+{
+    size_t i;
+    if (!m || m->n_vertices <= 0 || !m->positions) return sf_error(ctx, SF_ERR_INVALID, "render: shape %d is empty", k);
+    for (i = 0; i < 3 * (size_t)m->n_vertices; i++)
+        if (!isfinite(m->positions[i])) return sf_error(ctx, SF_ERR_INVALID, "render: shape %d has a NaN or infinite coordinate (vertex %lu)", k, (unsigned long)(i / 3));
+    for (i = 0; i < 3 * (size_t)m->n_faces; i++)
+        if (!m->faces || m->faces[i] < 0 || m->faces[i] >= m->n_vertices) return sf_error(ctx, SF_ERR_RANGE, "render: shape %d has a face index out of range (face %lu)", k, (unsigned long)(i / 3));
+    return SF_OK;
+}
+
+SFDEF sf_result sf_render_panels(sf_context *ctx, const sf_mesh *const *meshes, int n, const sf_render_options *opts,
+                                 sf_image *out)
+{
+    sf_render_options o;
+    sf_cube frame;
+    int k, c, W, H;
+    sf_result r;
+    memset(out, 0, sizeof *out);
+    if (opts) o = *opts; else memset(&o, 0, sizeof o);
+    W = o.width > 0 ? o.width : 800;
+    H = o.height > 0 ? o.height : 600;
+    if (n < 1 || !meshes) return sf_error(ctx, SF_ERR_INVALID, "render: no shapes");
+    if (W > SF_IMAGE_MAX_SIDE || H > SF_IMAGE_MAX_SIDE || (size_t)W * n > SF_IMAGE_MAX_SIDE || o.width < 0 || o.height < 0)
+        return sf_error(ctx, SF_ERR_RANGE, "render: size %d x %d (x %d panels) is outside 1 .. %d", W, H, n, SF_IMAGE_MAX_SIDE);
+    if (o.supersample < 0 || o.point_radius < 0.0f || o.grid_res < 0) return sf_error(ctx, SF_ERR_INVALID, "render: negative supersample, point radius or grid");
+    for (k = 0; k < n; k++)
+        if ((r = sf__render_check(ctx, meshes[k], k)) != SF_OK) return r;
+    if (o.frame) frame = *o.frame;
+    else {
+        for (k = 0; k < n; k++) {
+            float lo[3], hi[3];
+            sf_mesh_bounds(meshes[k], lo, hi);
+            for (c = 0; c < 3; c++) {
+                if (k == 0 || lo[c] < frame.lo[c]) frame.lo[c] = lo[c];
+                if (k == 0 || hi[c] > frame.hi[c]) frame.hi[c] = hi[c];
+            }
+        }
+    }
+    for (c = 0; c < 3; c++)
+        if (!(frame.hi[c] >= frame.lo[c]) || !isfinite(frame.lo[c]) || !isfinite(frame.hi[c]))
+            return sf_error(ctx, SF_ERR_INVALID, "render: the frame cube is not finite or has hi < lo");
+    if (frame.hi[0] == frame.lo[0] && frame.hi[1] == frame.lo[1] && frame.hi[2] == frame.lo[2])
+        for (c = 0; c < 3; c++) { frame.lo[c] -= 0.5f; frame.hi[c] += 0.5f; }   /* a single point: a unit frame */
+    if ((r = sf_image_alloc(ctx, out, W * n, H, 3)) != SF_OK) return r;
+    for (k = 0; k < n; k++)
+        if ((r = sf__render_panel(ctx, meshes[k], &o, &frame, out, k * W)) != SF_OK) { sf_image_free(out); return r; }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_render(sf_context *ctx, const sf_mesh *m, const sf_render_options *opts, sf_image *out)
+{
+    const sf_mesh *one[1];
+    one[0] = m;
+    return sf_render_panels(ctx, one, 1, opts, out);
+}
+
+/* --- SVG plots --------------------------------------------------------------------------------- */
+typedef struct sf__svg { sf_context *ctx; sf_write_fn fn; void *user; int failed; } sf__svg;
+static void sf__svg_out(sf__svg *s, const char *fmt, ...)
+#if defined(__GNUC__) || defined(__clang__)
+    __attribute__((format(printf, 2, 3)))
+#endif
+    ;
+static void sf__svg_out(sf__svg *s, const char *fmt, ...)
+{
+    char buf[512];
+    va_list ap;
+    int n;
+    if (s->failed) return;
+    va_start(ap, fmt);
+    n = vsnprintf(buf, sizeof buf, fmt, ap);
+    va_end(ap);
+    if (n < 0) { s->failed = 1; return; }
+    if ((size_t)n >= sizeof buf) n = (int)sizeof buf - 1;
+    if (s->fn(s->user, buf, (size_t)n)) s->failed = 1;
+}
+/* text content with &, <, >, " escaped (and control characters dropped) */
+static void sf__svg_text(sf__svg *s, const char *t)
+{
+    char buf[256];
+    size_t n = 0;
+    for (; t && *t; t++) {
+        const char *rep = *t == '&' ? "&amp;" : *t == '<' ? "&lt;" : *t == '>' ? "&gt;" : *t == '"' ? "&quot;" : NULL;
+        if (n + 8 > sizeof buf) { if (s->fn(s->user, buf, n)) s->failed = 1; n = 0; }
+        if (rep) { memcpy(buf + n, rep, strlen(rep)); n += strlen(rep); }
+        else if ((unsigned char)*t >= 0x20) buf[n++] = *t;
+    }
+    if (n && !s->failed && s->fn(s->user, buf, n)) s->failed = 1;
+}
+
+static double sf__nice_step(double range, int target)
+{
+    double raw = range / (target > 0 ? target : 5), p = pow(10.0, floor(log10(raw))), f = raw / p;
+    return (f < 1.5 ? 1.0 : f < 3.0 ? 2.0 : f < 7.0 ? 5.0 : 10.0) * p;
+}
+
+typedef struct sf__axis { double lo, hi; int log; float px0, px1; } sf__axis;
+static float sf__axis_map(const sf__axis *a, double v)
+{
+    double t = a->log ? (log10(v) - log10(a->lo)) / (log10(a->hi) - log10(a->lo)) : (v - a->lo) / (a->hi - a->lo);
+    return (float)(a->px0 + t * (a->px1 - a->px0));
+}
+static int sf__axis_ok(const sf__axis *a, double v) { return isfinite(v) && (!a->log || v > 0.0); }
+
+/* range of the finite (and, on a log axis, positive) values; pads a linear axis by 4% */
+static int sf__axis_fit(sf__axis *a, double lo, double hi, int any)
+{
+    if (!any) return 0;
+    if (a->log) {
+        double l = floor(log10(lo)), h = ceil(log10(hi));
+        if (h <= l) h = l + 1;
+        a->lo = pow(10.0, l);
+        a->hi = pow(10.0, h);
+    } else {
+        double pad = (hi - lo) * 0.04;
+        if (hi == lo) pad = lo != 0.0 ? fabs(lo) * 0.1 : 1.0;
+        a->lo = lo - pad;
+        a->hi = hi + pad;
+    }
+    return 1;
+}
+
+static void sf__svg_ticks(sf__svg *s, const sf__axis *a, int vertical, float other0, float other1)
+{
+    double t, step;
+    char label[32];
+    if (a->log) {
+        double d;
+        for (d = log10(a->lo); d <= log10(a->hi) + 1e-9; d += 1.0) {
+            float p = sf__axis_map(a, pow(10.0, d));
+            snprintf(label, sizeof label, "%g", pow(10.0, d));
+            if (vertical) {
+                sf__svg_out(s, "<line x1=\"%.1f\" y1=\"%.1f\" x2=\"%.1f\" y2=\"%.1f\" stroke=\"#e3e3e3\"/>\n", other0, p, other1, p);
+                sf__svg_out(s, "<text x=\"%.1f\" y=\"%.1f\" text-anchor=\"end\" font-size=\"11\">%s</text>\n", other0 - 6, p + 4, label);
+            } else {
+                sf__svg_out(s, "<line x1=\"%.1f\" y1=\"%.1f\" x2=\"%.1f\" y2=\"%.1f\" stroke=\"#e3e3e3\"/>\n", p, other0, p, other1);
+                sf__svg_out(s, "<text x=\"%.1f\" y=\"%.1f\" text-anchor=\"middle\" font-size=\"11\">%s</text>\n", p, other0 + 16, label);
+            }
+        }
+        return;
+    }
+    step = sf__nice_step(a->hi - a->lo, vertical ? 6 : 7);
+    for (t = ceil(a->lo / step) * step; t <= a->hi + step * 1e-9; t += step) {
+        float p = sf__axis_map(a, t);
+        double show = fabs(t) < step * 1e-9 ? 0.0 : t;
+        snprintf(label, sizeof label, "%g", show);
+        if (vertical) {
+            sf__svg_out(s, "<line x1=\"%.1f\" y1=\"%.1f\" x2=\"%.1f\" y2=\"%.1f\" stroke=\"#e3e3e3\"/>\n", other0, p, other1, p);
+            sf__svg_out(s, "<text x=\"%.1f\" y=\"%.1f\" text-anchor=\"end\" font-size=\"11\">%s</text>\n", other0 - 6, p + 4, label);
+        } else {
+            sf__svg_out(s, "<line x1=\"%.1f\" y1=\"%.1f\" x2=\"%.1f\" y2=\"%.1f\" stroke=\"#e3e3e3\"/>\n", p, other0, p, other1);
+            sf__svg_out(s, "<text x=\"%.1f\" y=\"%.1f\" text-anchor=\"middle\" font-size=\"11\">%s</text>\n", p, other0 + 16, label);
+        }
+    }
+}
+
+SFDEF sf_result sf_svg_plot_to_func(sf_context *ctx, const sf_plot *p, sf_write_fn fn, void *user)
+{
+    static const char *const palette[8] = {"#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f"};
+    sf__svg s;
+    sf__axis ax, ay;
+    int W, H, k, i, bars, any_x = 0, any_y = 0, n_legend;
+    double xlo = 0, xhi = 0, ylo = 0, yhi = 0;
+    float left = 72, right, top = 36, bottom;
+    if (!p || !fn) return sf_error(ctx, SF_ERR_INVALID, "plot: no plot or no writer");
+    W = p->width > 0 ? p->width : 640;
+    H = p->height > 0 ? p->height : 420;
+    if (p->width < 0 || p->height < 0 || W > SF_IMAGE_MAX_SIDE || H > SF_IMAGE_MAX_SIDE || W < 160 || H < 120)
+        return sf_error(ctx, SF_ERR_RANGE, "plot: size %d x %d is outside 160 x 120 .. %d", W, H, SF_IMAGE_MAX_SIDE);
+    bars = p->n_groups > 0;
+    memset(&ax, 0, sizeof ax);
+    memset(&ay, 0, sizeof ay);
+    ax.log = p->logx && !bars;
+    ay.log = p->logy;
+    if (bars) {
+        if (p->n_categories < 1 || !p->values || !p->categories || !p->groups)
+            return sf_error(ctx, SF_ERR_INVALID, "plot: a bar chart needs categories, groups and values");
+        for (i = 0; i < p->n_categories * p->n_groups; i++)
+            if (sf__axis_ok(&ay, p->values[i])) {
+                if (!any_y || p->values[i] < ylo) ylo = p->values[i];
+                if (!any_y || p->values[i] > yhi) yhi = p->values[i];
+                any_y = 1;
+            }
+        if (!ay.log && any_y) { if (ylo > 0) ylo = 0; if (yhi < 0) yhi = 0; }
+        n_legend = p->n_groups;
+    } else {
+        if (p->n_series < 1 || !p->series) return sf_error(ctx, SF_ERR_INVALID, "plot: no series");
+        for (k = 0; k < p->n_series; k++) {
+            const sf_plot_series *se = &p->series[k];
+            if (se->n < 0 || (se->n > 0 && !se->y)) return sf_error(ctx, SF_ERR_INVALID, "plot: series %d has no values", k);
+            for (i = 0; i < se->n; i++) {
+                double x = se->x ? se->x[i] : (double)i, y = se->y[i];
+                if (!sf__axis_ok(&ax, x) || !sf__axis_ok(&ay, y)) continue;
+                if (!any_x || x < xlo) xlo = x;
+                if (!any_x || x > xhi) xhi = x;
+                if (!any_y || y < ylo) ylo = y;
+                if (!any_y || y > yhi) yhi = y;
+                any_x = any_y = 1;
+            }
+        }
+        n_legend = p->n_series;
+    }
+    if (p->fixed_y) {
+        if (!(p->ymax > p->ymin) || (ay.log && !(p->ymin > 0.0))) return sf_error(ctx, SF_ERR_INVALID, "plot: bad fixed y range [%g, %g]", p->ymin, p->ymax);
+        ylo = p->ymin; yhi = p->ymax; any_y = 1;
+    }
+    if (!sf__axis_fit(&ay, ylo, yhi, any_y) || (!bars && !sf__axis_fit(&ax, xlo, xhi, any_x)))
+        return sf_error(ctx, SF_ERR_INVALID, "plot: no finite%s values to plot", ay.log || ax.log ? " (and positive, on a log axis)" : "");
+    if (p->fixed_y && !ay.log) { ay.lo = p->ymin; ay.hi = p->ymax; }
+    right = (float)W - 20;
+    bottom = (float)H - (bars ? 64 : 50);
+    ax.px0 = left; ax.px1 = right;
+    ay.px0 = bottom; ay.px1 = top;
+    s.ctx = ctx; s.fn = fn; s.user = user; s.failed = 0;
+    sf__svg_out(&s, "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"%d\" height=\"%d\" "
+                    "viewBox=\"0 0 %d %d\" font-family=\"Helvetica, Arial, sans-serif\">\n", W, H, W, H);
+    sf__svg_out(&s, "<rect width=\"100%%\" height=\"100%%\" fill=\"white\"/>\n");
+    if (p->title) { sf__svg_out(&s, "<text x=\"%.1f\" y=\"22\" text-anchor=\"middle\" font-size=\"15\">", 0.5f * (left + right)); sf__svg_text(&s, p->title); sf__svg_out(&s, "</text>\n"); }
+    sf__svg_ticks(&s, &ay, 1, left, right);
+    if (!bars) sf__svg_ticks(&s, &ax, 0, bottom, top);
+    sf__svg_out(&s, "<rect x=\"%.1f\" y=\"%.1f\" width=\"%.1f\" height=\"%.1f\" fill=\"none\" stroke=\"#333\"/>\n", left, top, right - left, bottom - top);
+    if (p->xlabel) { sf__svg_out(&s, "<text x=\"%.1f\" y=\"%d\" text-anchor=\"middle\" font-size=\"12\">", 0.5f * (left + right), H - 10); sf__svg_text(&s, p->xlabel); sf__svg_out(&s, "</text>\n"); }
+    if (p->ylabel) {
+        sf__svg_out(&s, "<text x=\"16\" y=\"%.1f\" text-anchor=\"middle\" font-size=\"12\" transform=\"rotate(-90 16 %.1f)\">", 0.5f * (top + bottom), 0.5f * (top + bottom));
+        sf__svg_text(&s, p->ylabel);
+        sf__svg_out(&s, "</text>\n");
+    }
+    if (bars) {
+        float slot = (right - left) / (float)p->n_categories, bw = 0.8f * slot / (float)p->n_groups;
+        double base = ay.log ? ay.lo : (ay.lo > 0 ? ay.lo : ay.hi < 0 ? ay.hi : 0.0);
+        float y0 = sf__axis_map(&ay, base);
+        for (i = 0; i < p->n_categories; i++) {
+            float cx = left + slot * ((float)i + 0.5f);
+            for (k = 0; k < p->n_groups; k++) {
+                double v = p->values[(size_t)i * p->n_groups + k];
+                float x = left + slot * (float)i + 0.1f * slot + bw * (float)k, y1;
+                if (!sf__axis_ok(&ay, v)) continue;
+                if (v > ay.hi) v = ay.hi;
+                if (v < ay.lo) v = ay.lo;
+                y1 = sf__axis_map(&ay, v);
+                sf__svg_out(&s, "<rect x=\"%.1f\" y=\"%.1f\" width=\"%.1f\" height=\"%.1f\" fill=\"%s\"><title>%g</title></rect>\n",
+                            x, y1 < y0 ? y1 : y0, bw * 0.92f, fabsf(y0 - y1), palette[k % 8], p->values[(size_t)i * p->n_groups + k]);
+            }
+            sf__svg_out(&s, "<text x=\"%.1f\" y=\"%.1f\" text-anchor=\"end\" font-size=\"11\" transform=\"rotate(-30 %.1f %.1f)\">", cx, bottom + 14, cx, bottom + 14);
+            sf__svg_text(&s, p->categories[i]);
+            sf__svg_out(&s, "</text>\n");
+        }
+    } else {
+        for (k = 0; k < p->n_series; k++) {
+            const sf_plot_series *se = &p->series[k];
+            int open = 0;
+            for (i = 0; i < se->n; i++) {
+                double x = se->x ? se->x[i] : (double)i, y = se->y[i];
+                if (!sf__axis_ok(&ax, x) || !sf__axis_ok(&ay, y)) {   /* a gap */
+                    if (open) sf__svg_out(&s, "\"/>\n");
+                    open = 0;
+                    continue;
+                }
+                if (!open) sf__svg_out(&s, "<polyline fill=\"none\" stroke=\"%s\" stroke-width=\"1.8\"%s points=\"", palette[k % 8],
+                                       se->dashed ? " stroke-dasharray=\"6 4\"" : "");
+                sf__svg_out(&s, "%.2f,%.2f ", sf__axis_map(&ax, x), sf__axis_map(&ay, y));
+                open = 1;
+            }
+            if (open) sf__svg_out(&s, "\"/>\n");
+        }
+    }
+    /* the legend, top right inside the plot */
+    for (k = 0; k < n_legend; k++) {
+        const char *name = bars ? p->groups[k] : p->series[k].name;
+        float y = top + 16 + 16 * (float)k, x = right - 150;
+        if (!name) continue;
+        if (bars) sf__svg_out(&s, "<rect x=\"%.1f\" y=\"%.1f\" width=\"18\" height=\"9\" fill=\"%s\"/>\n", x, y - 8, palette[k % 8]);
+        else sf__svg_out(&s, "<line x1=\"%.1f\" y1=\"%.1f\" x2=\"%.1f\" y2=\"%.1f\" stroke=\"%s\" stroke-width=\"2\"%s/>\n", x, y - 4, x + 18, y - 4,
+                         palette[k % 8], p->series[k].dashed ? " stroke-dasharray=\"6 4\"" : "");
+        sf__svg_out(&s, "<text x=\"%.1f\" y=\"%.1f\" font-size=\"11\">", x + 24, y);
+        sf__svg_text(&s, name);
+        sf__svg_out(&s, "</text>\n");
+    }
+    sf__svg_out(&s, "</svg>\n");
+    if (s.failed) return sf_error(ctx, SF_ERR_IO, "plot: write failed");
+    return SF_OK;
+}
+
+#ifndef SF_NO_STDIO
+static sf_result sf__produce_svg(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    return sf_svg_plot_to_func(ctx, (const sf_plot *)user, fn, fn_user);
+}
+SFDEF sf_result sf_svg_plot_save(sf_context *ctx, const char *path, const sf_plot *plot)
+{
+    sf_result r;
+    if (!plot) return sf_error(ctx, SF_ERR_INVALID, "%s: no plot", path);
+    r = sf_write_file_atomic(ctx, path, sf__produce_svg, (void *)(uintptr_t)plot);
+    return r;
+}
+#endif
+
+#endif /* SF_NO_PICTURES */
 
 #endif /* SHAPEFLOW_IMPLEMENTATION_DONE */
 #endif /* SHAPEFLOW_IMPLEMENTATION */

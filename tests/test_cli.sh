@@ -34,3 +34,52 @@ check ffd_roundtrip "$x" close
 "$sf" ffd apply "$dir/a.obj" --flow "$dir/a.binvox" -o "$dir/d.obj" 2>/dev/null; check ffd_apply_not_a_flow $? 1
 "$sf" ffd fit "$dir/a.obj" "$dir/b.obj" --res 8 --basis cubic -o "$dir/g.safetensors" 2>/dev/null; check ffd_bad_basis $? 2
 "$sf" ckpt info "$dir/f.safetensors" | grep -q 'basis = bspline'; check ffd_flow_metadata $? 0
+
+# --- pictures: PNG read back pixel-exactly by independent decoders, render, plot, progress
+mkdir -p "$dir/png"
+"$1/tests/test_pictures" --png-dir "$dir/png" > /dev/null; check png_cases_written $? 0
+if command -v python3 >/dev/null 2>&1; then
+  python3 tools/check_png.py "$dir/png"
+else echo "FAIL cli_png_python (python3 is not installed: .ci/run installs it)"; fi
+if command -v pngcheck >/dev/null 2>&1; then
+  pngcheck -q "$dir"/png/*.png > "$dir/pngcheck.txt" 2>&1; check pngcheck $? 0
+else echo "FAIL cli_pngcheck (pngcheck is not installed: .ci/run installs it)"; fi
+
+"$sf" render "$dir/a.obj" --color-by xyz --size 160x120 -o "$dir/r.png" --json > "$dir/r.json"; check render_ok $? 0
+grep -q '"width":160,"height":120,"panels":1' "$dir/r.json"; check render_json $? 0
+"$sf" render "$dir/a.obj" --beside "$dir/b.obj" --grid 4 --size 100x80 -o "$dir/r2.png" --json | grep -q '"width":200'; check render_panels $? 0
+"$sf" render "$dir/s.ply" --size 100x80 -o "$dir/r3.png" > /dev/null; check render_points $? 0
+if command -v pngcheck >/dev/null 2>&1; then pngcheck -q "$dir/r.png" "$dir/r2.png" "$dir/r3.png" > /dev/null 2>&1; check render_pngcheck $? 0; fi
+cp "$dir/r.png" "$dir/keep.png"
+"$sf" render "$dir/bad.obj" -o "$dir/keep.png" 2>/dev/null; check render_bad_mesh $? 1
+cmp -s "$dir/r.png" "$dir/keep.png"; check render_keeps_file $? 0
+printf 'v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n' > "$dir/nan.obj"
+"$sf" render "$dir/nan.obj" -o "$dir/n.png" 2>/dev/null; check render_nan $? 1
+"$sf" render "$dir/a.obj" --size 0x10 -o "$dir/z.png" 2>/dev/null; check render_size_zero $? 2
+"$sf" render "$dir/a.obj" --size 16385x10 -o "$dir/z.png" 2>/dev/null; check render_size_big $? 2
+printf '1\n2\n3\n4\n5\n6\n' > "$dir/vals.txt"
+"$sf" render "$dir/a.obj" --colors "$dir/vals.txt" --size 120x90 -o "$dir/heat.png"; check render_values $? 0
+printf '1\n2\n' > "$dir/short.txt"
+"$sf" render "$dir/a.obj" --colors "$dir/short.txt" -o "$dir/heat2.png" 2>/dev/null; check render_colors_short $? 1
+
+printf '{"event":"step","step":1,"loss":2.5}\n{"event":"step","step":2,"loss":1.5}\n{"event":"validation","step":2,"val_loss":1.7}\n{"event":"step","step":3,"loss":0.9}\n' > "$dir/log.jsonl"
+"$sf" plot "$dir/log.jsonl" --y loss,val_loss --logy -o "$dir/p.svg"; check plot_jsonl $? 0
+grep -c '<polyline' "$dir/p.svg" | grep -qx 2; check plot_series $? 0
+printf 'category,F1-16,kNN\ncar,1.5,2.5\nshoe,1.0,3.0\n' > "$dir/t.csv"
+"$sf" plot "$dir/t.csv" --bars -o "$dir/b.svg"; check plot_bars $? 0
+"$sf" plot "$dir/t.csv" --x category --y kNN -o "$dir/l.svg" 2>/dev/null; check plot_csv_lines $? 0
+if command -v xmllint >/dev/null 2>&1; then
+  xmllint --noout "$dir/p.svg" "$dir/b.svg" "$dir/l.svg"; check plot_xmllint $? 0
+else echo "FAIL cli_plot_xmllint (xmllint is not installed: .ci/run installs libxml2-utils)"; fi
+"$sf" plot "$dir/log.jsonl" --y accuracy -o "$dir/q.svg" 2> "$dir/err.txt"; check plot_no_column $? 1
+grep -q "no line has both 'step' and 'accuracy'" "$dir/err.txt"; check plot_no_column_message $? 0
+"$sf" plot "$dir/t.csv" --y nope -o "$dir/q.svg" 2>/dev/null; check plot_csv_no_column $? 1
+
+# progress: a bar with ETA redrawn in place under a terminal, plain lines (or none) otherwise,
+# never on stdout
+if command -v script >/dev/null 2>&1; then
+  script -qec "$sf bench matmul --sizes 64,96,128 --repeat 5 --json" /dev/null > "$dir/tty.txt" 2>&1
+  grep -q 'ETA\|took' "$dir/tty.txt" && grep -q "$(printf '\r')" "$dir/tty.txt"; check progress_tty $? 0
+  "$sf" bench matmul --sizes 64,96,128 --repeat 5 --json > "$dir/notty.out" 2> "$dir/notty.err"
+  ! grep -q 'ETA\|\[#' "$dir/notty.out" && ! grep -q "$(printf '\r')" "$dir/notty.err"; check progress_not_on_stdout $? 0
+else echo "FAIL cli_progress_tty (script is not installed: .ci/run installs bsdutils)"; fi

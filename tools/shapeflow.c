@@ -2,8 +2,7 @@
 #define _POSIX_C_SOURCE 199309L
 #define SF_THREADS
 #define SHAPEFLOW_IMPLEMENTATION
-#include "../shapeflow.h"
-#include <stdio.h>
+#include "cli.h"
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
@@ -11,11 +10,7 @@
 #include <malloc.h>
 #endif
 
-#define EXIT_OK 0
-#define EXIT_FAILED 1
-#define EXIT_USAGE 2
-
-static int usage_error(const char *fmt, const char *arg)
+int usage_error(const char *fmt, const char *arg)
 {
     fprintf(stderr, "shapeflow: ");
     fprintf(stderr, fmt, arg);
@@ -23,10 +18,10 @@ static int usage_error(const char *fmt, const char *arg)
     return EXIT_USAGE;
 }
 
-static int is_help(const char *s) { return strcmp(s, "--help") == 0 || strcmp(s, "-h") == 0; }
+int is_help(const char *s) { return strcmp(s, "--help") == 0 || strcmp(s, "-h") == 0; }
 
 /* Parses a positive integer option value; -1 on error. */
-static int parse_count(const char *s)
+int parse_count(const char *s)
 {
     char *end;
     long v = strtol(s, &end, 10);
@@ -34,7 +29,7 @@ static int parse_count(const char *s)
     return (int)v;
 }
 
-static void json_string(FILE *f, const char *s)
+void json_string(FILE *f, const char *s)
 {
     fputc('"', f);
     for (; *s; s++) {
@@ -824,7 +819,7 @@ static int cmd_ffd(int argc, char **argv)
 }
 
 /* ------------------------------------------------------------------------------ bench */
-static double now_seconds(void)
+double now_seconds(void)
 {
     struct timespec ts;
     clock_gettime(CLOCK_MONOTONIC, &ts);
@@ -844,6 +839,7 @@ static const char *bench_help =
     "       shapeflow bench conv3d [--threads T] [--batch B] [--layers | --nets | --net CASE] [--repeat N] [--json]\n"
     "       shapeflow bench voxel|ffd|scan [--mesh FILE] [--threads T] [--repeat N] [--dump DIR] [--json]\n"
     "       shapeflow bench trainer [--threads T] [--batch B] [--repeat N] [--json]\n"
+    "       shapeflow bench render [--mesh FILE] [--repeat N] [--dump DIR] [--json]\n"
     "\n"
     "matmul:  C = A B for square float32 matrices with sf_sgemm.\n"
     "         --json: {\"bench\":\"matmul\",\"case\":\"1024\",\"threads\":1,\"median_ms\":..,\"gflops\":..}\n"
@@ -871,6 +867,9 @@ static const char *bench_help =
     "trainer: the training loop's own cost: an F1-16 step (default batch 8) run bare, as bench conv3d\n"
     "         does it, against the same step run by sf_trainer (progress, a JSON-lines log, checks),\n"
     "         one of each a round. --json: {\"bench\":\"trainer\",\"bare_ms\":..,\"trainer_ms\":..,\"overhead_pct\":..}\n"
+    "render:  1024x768 pictures of the >= 100k-triangle mesh (as bench voxel): smooth shading without\n"
+    "         and with 2x2 supersampling, flat, the vertices as splats; then the PNG of the picture.\n"
+    "         first_ms includes the first touch of the buffers; median_ms reuses them (one context).\n"
     "Each figure is the median of N runs (default 7, at least 5) after a warm-up run. --threads\n"
     "uses the built-in pool (default 1). Freed memory is kept by malloc between runs (glibc\n"
     "mallopt), as a program that reuses its buffers would have it.\n";
@@ -1064,6 +1063,8 @@ static int bench_conv3d(int argc, char **argv)
 {
     int threads = 1, repeat = 7, json = 0, batch = 1, i, r, pass, do_layers = 1, do_nets = 1;
     const char *only = NULL;   /* --net F2-32/infer: one network case */
+    cli_progress progress;
+    double cases_done = 0;
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_thread_pool *pool = NULL;
     sf_tape t;
@@ -1086,6 +1087,7 @@ static int bench_conv3d(int argc, char **argv)
     if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
     sf_tape_init(&t, &ctx);
     if (!json) printf("%-14s %-7s %-8s %6s %8s %12s %9s %9s\n", "case", "kind", "pass", "batch", "threads", "median ms", "GFLOP/s", "peak MB");
+    cli_progress_start(&progress, "bench conv3d", (do_layers ? 2.0 * (double)(sizeof conv_layers / sizeof conv_layers[0]) : 0.0) + (do_nets ? (only ? 2.0 : 8.0) : 0.0), "cases");
     for (i = 0; do_layers && i < (int)(sizeof conv_layers / sizeof conv_layers[0]); i++) {
         int up = conv_layers[i].up, cin = conv_layers[i].cin, cout = conv_layers[i].cout, res = conv_layers[i].res;
         int rin = up ? res / 2 : res, sx[5], sw[5], sy[5];
@@ -1126,6 +1128,7 @@ static int bench_conv3d(int argc, char **argv)
                                  name, up ? "upconv" : "conv", pass ? "fwd+bwd" : "fwd", batch, threads, med * 1e3, gf, peak);
                 else printf("%-14s %-7s %-8s %6d %8d %12.3f %9.1f %9.1f\n", name, up ? "upconv" : "conv", pass ? "fwd+bwd" : "fwd", batch, threads, med * 1e3, gf, peak);
                 fflush(stdout);
+                cli_progress_update(&progress, ++cases_done, name);
             }
         }
         t.no_grad = 0;
@@ -1193,6 +1196,7 @@ static int bench_conv3d(int argc, char **argv)
                              name, n, threads, med * 1e3, gf, peak);
             else printf("%-14s %-7s %-8s %6d %8d %12.3f %9.1f %9.1f\n", name, "net", nets[i].train ? "step" : "fwd", n, threads, med * 1e3, gf, peak);
             fflush(stdout);
+            cli_progress_update(&progress, ++cases_done, name);
         }
         t.no_grad = 0;
         sf_tape_release(&t);    /* each network's arena from scratch: its own peak */
@@ -1202,6 +1206,7 @@ static int bench_conv3d(int argc, char **argv)
         sf_tensor_destroy(vox); sf_tensor_destroy(intent); sf_tensor_destroy(target);
     }
     sf_tape_release(&t);
+    cli_progress_end(&progress, cases_done, NULL);
     sf_thread_pool_destroy(pool);
     sf_context_release(&ctx);
     return EXIT_OK;
@@ -1269,6 +1274,64 @@ static void geo_bench_release(geo_bench *b)
     sf_mesh_free(&b->m);
     sf_thread_pool_destroy(b->pool);
     sf_context_release(&b->ctx);
+}
+
+
+/* ------------------------------------------------------------------------------ bench render */
+static int png_count(void *user, const void *data, size_t size) { (void)data; *(size_t *)user += size; return 0; }
+
+static int bench_render(int argc, char **argv)
+{
+    static const struct { const char *name; int ss, flat, points; } cases[] = {
+        {"smooth-ss1", 1, 0, 0}, {"smooth-ss2", 2, 0, 0}, {"flat-ss2", 2, 1, 0}, {"points-ss2", 2, 0, 1}};
+    geo_bench b;
+    int rc = geo_bench_setup(&b, argc, argv, "render"), c, r;
+    double times[64], first = 0.0;
+    sf_image img;
+    memset(&img, 0, sizeof img);
+    if (rc >= 0) return rc;
+    if (b.threads > 1 && !b.json) printf("(the rasterizer runs on one thread; --threads is ignored)\n");
+    if (!b.json) printf("%-12s %-12s %8s %10s %12s %12s\n", "case", "mesh", "faces", "size", "first ms", "median ms");
+    for (c = 0; c < (int)(sizeof cases / sizeof cases[0]); c++) {
+        sf_render_options o;
+        memset(&o, 0, sizeof o);
+        o.width = 1024; o.height = 768;
+        o.supersample = cases[c].ss;
+        o.shading = cases[c].flat ? SF_SHADE_FLAT : SF_SHADE_SMOOTH;
+        o.point_cloud = cases[c].points;
+        for (r = 0; r <= b.repeat; r++) {
+            double t0 = now_seconds();
+            sf_image_free(&img);
+            if (sf_render(&b.ctx, &b.m, &o, &img) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", b.ctx.message); geo_bench_release(&b); return EXIT_FAILED; }
+            if (r == 0) first = now_seconds() - t0; else times[r - 1] = now_seconds() - t0;
+        }
+        if (b.json) printf("{\"bench\":\"render\",\"case\":\"%s\",\"mesh\":\"%s\",\"faces\":%d,\"width\":1024,\"height\":768,\"first_ms\":%.2f,\"median_ms\":%.2f}\n",
+                           cases[c].name, b.name, b.m.n_faces, 1e3 * first, 1e3 * median_of(times, b.repeat));
+        else printf("%-12s %-12s %8d %10s %12.2f %12.2f\n", cases[c].name, b.name, b.m.n_faces, "1024x768", 1e3 * first, 1e3 * median_of(times, b.repeat));
+        fflush(stdout);
+    }
+    /* the PNG of the last picture (a rendered shape on white) */
+    {
+        size_t bytes = 0;
+        for (r = 0; r <= b.repeat; r++) {
+            double t0 = now_seconds();
+            bytes = 0;
+            if (sf_image_png_to_func(&b.ctx, &img, png_count, &bytes) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", b.ctx.message); break; }
+            if (r > 0) times[r - 1] = now_seconds() - t0;
+        }
+        if (b.json) printf("{\"bench\":\"render\",\"case\":\"png\",\"width\":1024,\"height\":768,\"bytes\":%lu,\"ratio\":%.2f,\"median_ms\":%.2f}\n",
+                           (unsigned long)bytes, (double)(1024 * 768 * 3) / (double)bytes, 1e3 * median_of(times, b.repeat));
+        else printf("%-12s %-12s %8s %10s %12s %12.2f   (%lu bytes, %.1fx smaller than raw)\n", "png", "", "", "1024x768", "",
+                    1e3 * median_of(times, b.repeat), (unsigned long)bytes, (double)(1024 * 768 * 3) / (double)bytes);
+    }
+    if (b.dump) {
+        char path[4096];
+        snprintf(path, sizeof path, "%s/render.png", b.dump);
+        if (sf_image_save_png(&b.ctx, path, &img) != SF_OK) fprintf(stderr, "shapeflow: %s\n", b.ctx.message);
+    }
+    sf_image_free(&img);
+    geo_bench_release(&b);
+    return EXIT_OK;
 }
 
 /* Appends a float32 tensor to the dump (copies the data, which may be temporary). */
@@ -1632,6 +1695,7 @@ static int bench_trainer(int argc, char **argv)
 
 static int cmd_bench(int argc, char **argv)
 {
+    cli_progress progress;
     int threads = 1, repeat = 7, json = 0, i, n_sizes = 4, s;
     int sizes[16] = {256, 512, 1024, 2048};
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
@@ -1648,7 +1712,8 @@ static int cmd_bench(int argc, char **argv)
     if (strcmp(argv[1], "ffd") == 0) return bench_ffd(argc, argv);
     if (strcmp(argv[1], "scan") == 0) return bench_scan(argc, argv);
     if (strcmp(argv[1], "trainer") == 0) return bench_trainer(argc, argv);
-    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv, conv3d, voxel, ffd, scan, trainer)", argv[1]);
+    if (strcmp(argv[1], "render") == 0) return bench_render(argc, argv);
+    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv, conv3d, voxel, ffd, scan, trainer, render)", argv[1]);
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--json") == 0) json = 1;
@@ -1674,6 +1739,7 @@ static int cmd_bench(int argc, char **argv)
         sf_context_set_thread_pool(&ctx, pool);
     }
     if (!json) printf("%-6s %8s %12s %10s\n", "size", "threads", "median ms", "GFLOP/s");
+    cli_progress_start(&progress, "bench matmul", (double)n_sizes * repeat, "runs");
     for (s = 0; s < n_sizes; s++) {
         int n = sizes[s], r;
         size_t nn = (size_t)n * n, q;
@@ -1691,6 +1757,7 @@ static int cmd_bench(int argc, char **argv)
             double t0 = now_seconds();
             sf_sgemm(&ctx, 0, 0, n, n, n, 1.0f, a, n, b, n, 0.0f, c, n);
             times[r] = now_seconds() - t0;
+            cli_progress_update(&progress, (double)s * repeat + r + 1, NULL);
         }
         qsort(times, (size_t)repeat, sizeof *times, cmp_double);
         med = repeat % 2 ? times[repeat / 2] : 0.5 * (times[repeat / 2 - 1] + times[repeat / 2]);
@@ -1700,6 +1767,7 @@ static int cmd_bench(int argc, char **argv)
         fflush(stdout);
         free(a); free(b); free(c); free(times);
     }
+    cli_progress_end(&progress, (double)n_sizes * repeat, NULL);
     sf_thread_pool_destroy(pool);
     sf_context_release(&ctx);
     return EXIT_OK;
@@ -1720,11 +1788,15 @@ static const char *main_help =
     "  scan MESH          a simulated single-view depth scan (pinhole camera), as a PLY point set\n"
     "  ffd apply|fit      deform a shape by a flow, or fit the flow between two shapes\n"
     "  flow info          the layers, shapes and parameter count of a deformation-flow network\n"
+    "  render SHAPE       a picture of a mesh or point set (PNG): shading, colors, panels, grids, flows\n"
+    "  plot LOG|TABLE     an SVG chart of a JSON-lines training log or a CSV table\n"
     "  bench matmul       time the library's matrix multiply\n"
     "  bench patches      time the patch hierarchy and the center distances\n"
     "  bench feastconv    time the FeaStConv layer forward and backward\n"
     "  bench conv3d       time the flow networks' convolutions and whole training steps\n"
     "  bench voxel|ffd|scan  time voxelization, FFD and flow fitting, ray casting and scans\n"
+    "  bench trainer      the training loop's own cost on an F1-16 step\n"
+    "  bench render       time the rasterizer and the PNG writer\n"
     "\n"
     "'shapeflow COMMAND --help' explains a command. Exit codes: 0 ok, 1 failed, 2 bad usage.\n";
 
@@ -1742,5 +1814,7 @@ int main(int argc, char **argv)
     if (strcmp(argv[1], "voxelize") == 0) return cmd_voxelize(argc - 1, argv + 1);
     if (strcmp(argv[1], "scan") == 0) return cmd_scan(argc - 1, argv + 1);
     if (strcmp(argv[1], "ffd") == 0) return cmd_ffd(argc - 1, argv + 1);
+    if (strcmp(argv[1], "render") == 0) return cmd_render(argc - 1, argv + 1);
+    if (strcmp(argv[1], "plot") == 0) return cmd_plot(argc - 1, argv + 1);
     return usage_error("unknown command '%s'", argv[1]);
 }
