@@ -18,8 +18,9 @@
      SF_NO_STDIO        no file I/O; every reader still reads memory, every writer a callback
      SF_NO_SIMD         scalar code only (the SIMD paths give the same results within rounding)
      SF_THREADS         a built-in pthread pool (sf_thread_pool) that plugs into the context
-     SF_NO_TRAINING     drop optimizers and the gradient checker (inference-only builds)
+     SF_NO_TRAINING     drop optimizers, the gradient checker and the training loop (inference-only builds)
      SF_NO_FLOW         drop the deformation-flow networks (F1/F2/S1/S2)
+     SF_NO_PICTURES     drop the PNG writer, the rasterizer, the SVG plots and the color maps
 
    CONVENTIONS
      * Every fallible function returns sf_result (SF_OK == 0) or NULL, and leaves a one-line
@@ -55,8 +56,8 @@
      base (results, allocation, RNG, threads) -> tensor & autograd -> layers (linear and
      activations; conv3d, pooling, un-pooling, batchnorm; FeaStConv and patch pooling) ->
      optimizers & checkpoints -> mesh -> geodesics & patches -> voxels, FFD, flow fitting, ray
-     casting, marching cubes -> flow networks. Later modules (matching networks, training,
-     visualization) follow in the order of SPEC.md.
+     casting, marching cubes -> flow networks -> training (sf_trainer) -> pictures (PNG,
+     rasterizer, SVG plots, color maps). The matching networks come next, before training.
 
    VOXELS AND FREE-FORM DEFORMATION
      sf_voxelize_options vo = {0}; vo.res = 32; vo.fill = 1;
@@ -64,6 +65,18 @@
      sf_flow_field f; sf_flow_field_alloc(&ctx, &f, 32, &g.cube, SF_FFD_BSPLINE);
      sf_ffd_fit(&ctx, &f, rest_points, deformed_points, n, NULL, &report);   // Eq. 2
      sf_ffd_apply_mesh(&ctx, &f, &other_mesh);                  // deform any shape in the cube
+
+   A TRAINING LOOP (any model: you give a batch source and a loss, it does the rest)
+     sf_trainer_options to = {0};
+     to.params = &ps; to.batch = my_batch; to.loss = my_loss; to.validate = my_val; to.user = &data;
+     to.steps_per_epoch = 100; to.max_epochs = 20; to.adam.lr = 1e-3f; to.clip_norm = 1.0f;
+     to.checkpoint_path = "last.safetensors"; to.best_path = "best.safetensors"; to.resume = 1;
+     sf_trainer tr; sf_trainer_init(&ctx, &tr, &to); sf_trainer_run(&tr); sf_trainer_release(&tr);
+     // data-parallel: set ctx.allreduce (examples/06_data_parallel_mpi.c does it on MPI)
+
+   PICTURES
+     sf_render_options ro = {0}; ro.width = 800; ro.height = 600;    // 3/4 view, framed
+     sf_image img; sf_render(&ctx, &mesh, &ro, &img); sf_image_save_png(&ctx, "m.png", &img);
 
    A FLOW NETWORK
      sf_flownet net; sf_flownet_output out;
@@ -74,6 +87,7 @@
 #ifndef SHAPEFLOW_H
 #define SHAPEFLOW_H
 
+#include <signal.h>   /* sig_atomic_t, for the trainer's stop flag */
 #include <stddef.h>
 #include <stdint.h>
 
@@ -1192,7 +1206,8 @@ typedef struct sf_trainer_options {
     sf_write_fn log;                 /* JSON lines: each logged step and each validation */
     void *log_user;
     int log_every;                   /* steps between logged steps; 0: every step */
-    const volatile int *stop;        /* when it becomes non-zero the run ends at the next step boundary */
+    const volatile sig_atomic_t *stop;   /* non-zero (a SIGINT handler may set it): the run ends at
+                                        the next step boundary, with the last checkpoint saved */
     uint64_t seed;                   /* of sf_train_batch.seed */
     double (*clock)(void *user);     /* seconds, monotonic; NULL: built in (clock_gettime, or time()) */
 } sf_trainer_options;
@@ -1253,8 +1268,9 @@ SFDEF void sf_image_free(sf_image *img);
 /* --- PNG ----------------------------------------------------------------------------------------
    8-bit gray, RGB or RGBA, non-interlaced. The pixels go through PNG's row filters (per row the
    one of the five with the smallest sum of absolute values) and a zlib stream compressed with
-   LZ77 (32 KB window, hash chains) and the fixed Huffman codes of deflate (RFC 1951), then CRC-32
-   (PNG) and Adler-32 (zlib) checks. stride: bytes from one row to the next (0: width x channels). */
+   LZ77 (32 KB window, hash chains, one step of lazy matching) and deflate's Huffman codes (RFC
+   1951: each block of 64k tokens with its own dynamic codes, or the fixed ones when smaller),
+   then CRC-32 (PNG) and Adler-32 (zlib) checks. stride: bytes from one row to the next (0: width x channels). */
 SFDEF sf_result sf_png_write_to_func(sf_context *ctx, sf_write_fn fn, void *user, int width, int height, int channels,
                                      const unsigned char *pixels, int stride);
 SFDEF sf_result sf_image_png_to_func(sf_context *ctx, const sf_image *img, sf_write_fn fn, void *user);
@@ -12516,73 +12532,281 @@ static const unsigned char sf__len_extra[29] = {0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1,
 static const unsigned short sf__dist_base[30] = {1, 2, 3, 4, 5, 7, 9, 13, 17, 25, 33, 49, 65, 97, 129, 193, 257, 385, 513, 769,
                                                  1025, 1537, 2049, 3073, 4097, 6145, 8193, 12289, 16385, 24577};
 static const unsigned char sf__dist_extra[30] = {0, 0, 0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6, 7, 7, 8, 8, 9, 9, 10, 10, 11, 11, 12, 12, 13, 13};
+static int sf__len_code(int len);
+static int sf__dist_code(int dist);
 static void sf__deflate_match(sf__bits *b, int len, int dist)
 {
-    int i = 0, d = 0;
-    while (i < 28 && sf__len_base[i + 1] <= len) i++;
+    int i = sf__len_code(len), d = sf__dist_code(dist);
     sf__deflate_sym(b, 257 + i);
     if (sf__len_extra[i]) sf__bits_put(b, (uint32_t)(len - sf__len_base[i]), sf__len_extra[i]);
-    while (d < 29 && sf__dist_base[d + 1] <= dist) d++;
     sf__bits_put(b, sf__bit_reverse((uint32_t)d, 5), 5);
     if (sf__dist_extra[d]) sf__bits_put(b, (uint32_t)(dist - sf__dist_base[d]), sf__dist_extra[d]);
 }
 
 #define SF__ZWIN 32768
 #define SF__ZHASH 32768
-#define SF__ZCHAIN 48
-/* zlib stream of data (one final block of fixed codes; LZ77 by hash chains, lazy by one byte) */
+#define SF__ZCHAIN 16
+#define SF__ZBLOCK 65536         /* tokens a block */
+
+/* One LZ77 token: a literal (dist 0, len = the byte) or a match (len 3..258, dist 1..32768). */
+typedef struct sf__ztoken { uint16_t len, dist; } sf__ztoken;
+
+static int sf__len_code(int len)
+{
+    int i = 0;
+    while (i < 28 && sf__len_base[i + 1] <= len) i++;
+    return i;
+}
+static int sf__dist_code(int dist)
+{
+    int d = 0;
+    while (d < 29 && sf__dist_base[d + 1] <= dist) d++;
+    return d;
+}
+
+/* Huffman code lengths for n symbols of the given frequencies, at most `limit` bits: Huffman's
+   merging for the depths, then the lengths over `limit` folded back while keeping Kraft's sum at
+   one (the most frequent symbols keep the shortest codes). Symbols of frequency 0 get 0; a single
+   used symbol gets length 1. */
+static void sf__huff_lengths(const uint32_t *freq, int n, int limit, unsigned char *len)
+{
+    int sym[320], parent[640], active[640], n_used = 0, n_nodes, i, k;
+    uint32_t weight[640];
+    int count[32];
+    memset(len, 0, (size_t)n);
+    for (i = 0; i < n; i++) if (freq[i]) sym[n_used++] = i;
+    if (n_used == 0) return;
+    if (n_used == 1) { len[sym[0]] = 1; return; }
+    for (i = 0; i < n_used; i++) { weight[i] = freq[sym[i]]; active[i] = 1; parent[i] = -1; }
+    n_nodes = n_used;
+    for (k = 0; k < n_used - 1; k++) {   /* join the two lightest (n <= 286: quadratic is fine) */
+        int a = -1, b = -1;
+        for (i = 0; i < n_nodes; i++) {
+            if (!active[i]) continue;
+            if (a < 0 || weight[i] < weight[a]) { b = a; a = i; }
+            else if (b < 0 || weight[i] < weight[b]) b = i;
+        }
+        weight[n_nodes] = weight[a] + weight[b];
+        active[n_nodes] = 1;
+        parent[n_nodes] = -1;
+        active[a] = active[b] = 0;
+        parent[a] = parent[b] = n_nodes;
+        n_nodes++;
+    }
+    memset(count, 0, sizeof count);
+    for (i = 0; i < n_used; i++) {
+        int d = 0, p = i;
+        while (parent[p] >= 0) { p = parent[p]; d++; }
+        count[d > 31 ? 31 : d]++;
+    }
+    /* fold lengths beyond the limit in, then repair Kraft's inequality */
+    {
+        uint32_t total = 0;
+        for (i = limit + 1; i < 32; i++) { count[limit] += count[i]; count[i] = 0; }
+        for (i = 1; i <= limit; i++) total += (uint32_t)count[i] << (limit - i);
+        while (total > (1u << limit)) {
+            count[limit]--;
+            for (i = limit - 1; i > 0; i--)
+                if (count[i]) { count[i]--; count[i + 1] += 2; break; }
+            total--;
+        }
+    }
+    /* the shortest lengths to the most frequent symbols */
+    for (i = 1; i < n_used; i++) {      /* insertion sort by frequency, descending (stable) */
+        int s = sym[i], j = i - 1;
+        while (j >= 0 && freq[sym[j]] < freq[s]) { sym[j + 1] = sym[j]; j--; }
+        sym[j + 1] = s;
+    }
+    for (i = 1, k = 0; i <= limit; i++) {
+        int c;
+        for (c = 0; c < count[i]; c++) len[sym[k++]] = (unsigned char)i;
+    }
+}
+
+/* canonical codes (RFC 1951 3.2.2), bit-reversed for deflate's LSB-first output */
+static void sf__huff_codes(const unsigned char *len, int n, uint16_t *code)
+{
+    int count[16] = {0}, next[16], i, c = 0;
+    for (i = 0; i < n; i++) count[len[i]]++;
+    count[0] = 0;
+    for (i = 1; i < 16; i++) { c = (c + count[i - 1]) << 1; next[i] = c; }
+    for (i = 0; i < n; i++)
+        if (len[i]) code[i] = (uint16_t)sf__bit_reverse((uint32_t)next[len[i]]++, len[i]);
+}
+
+/* Writes one block of tokens with dynamic codes or the fixed ones, whichever is smaller. */
+static void sf__deflate_block(sf__bits *out, const sf__ztoken *tok, int n_tok, int final)
+{
+    static const unsigned char cl_order[19] = {16, 17, 18, 0, 8, 7, 9, 6, 10, 5, 11, 4, 12, 3, 13, 2, 14, 1, 15};
+    uint32_t lfreq[286], dfreq[30], cfreq[19];
+    unsigned char llen[286], dlen[30], clen[19], lens[316], rle[316], rle_extra[316];
+    uint16_t lcode[286], dcode[30], ccode[19];
+    int i, hlit, hdist, hclen, n_lens, n_rle = 0;
+    uint64_t dyn_bits = 17, fix_bits = 3;
+    memset(lfreq, 0, sizeof lfreq);
+    memset(dfreq, 0, sizeof dfreq);
+    memset(cfreq, 0, sizeof cfreq);
+    for (i = 0; i < n_tok; i++) {
+        if (tok[i].dist == 0) lfreq[tok[i].len]++;
+        else { lfreq[257 + sf__len_code(tok[i].len)]++; dfreq[sf__dist_code(tok[i].dist)]++; }
+    }
+    lfreq[256] = 1;
+    sf__huff_lengths(lfreq, 286, 15, llen);
+    sf__huff_lengths(dfreq, 30, 15, dlen);
+    {   /* a block without matches still needs one distance code; two keep the code complete */
+        int used = 0;
+        for (i = 0; i < 30; i++) used += dlen[i] != 0;
+        if (used < 2) { if (!dlen[0]) dlen[0] = 1; if (!dlen[1]) dlen[1] = 1; if (used == 1) for (i = 2; i < 30; i++) if (dlen[i]) { dlen[i] = 1; dlen[1] = 0; } }
+    }
+    for (hlit = 286; hlit > 257 && !llen[hlit - 1]; hlit--) {}
+    for (hdist = 30; hdist > 1 && !dlen[hdist - 1]; hdist--) {}
+    n_lens = hlit + hdist;
+    memcpy(lens, llen, (size_t)hlit);
+    memcpy(lens + hlit, dlen, (size_t)hdist);
+    /* run-length code the lengths: 16 repeats the last 3-6 times, 17/18 give 3-10/11-138 zeros */
+    for (i = 0; i < n_lens;) {
+        int run = 1;
+        while (i + run < n_lens && lens[i + run] == lens[i]) run++;
+        if (lens[i] == 0 && run >= 3) {
+            int r = run > 138 ? 138 : run;
+            rle[n_rle] = (unsigned char)(r >= 11 ? 18 : 17);
+            rle_extra[n_rle++] = (unsigned char)(r >= 11 ? r - 11 : r - 3);
+            i += r;
+        } else if (lens[i] != 0 && run >= 4) {
+            int r = run - 1 > 6 ? 6 : run - 1;
+            rle[n_rle] = lens[i]; rle_extra[n_rle++] = 0;
+            rle[n_rle] = 16; rle_extra[n_rle++] = (unsigned char)(r - 3);
+            i += 1 + r;
+        } else {
+            rle[n_rle] = lens[i]; rle_extra[n_rle++] = 0;
+            i++;
+        }
+    }
+    for (i = 0; i < n_rle; i++) cfreq[rle[i]]++;
+    sf__huff_lengths(cfreq, 19, 7, clen);
+    for (hclen = 19; hclen > 4 && !clen[cl_order[hclen - 1]]; hclen--) {}
+    /* the cost of each way */
+    dyn_bits += 3 * (uint64_t)hclen;
+    for (i = 0; i < n_rle; i++) dyn_bits += clen[rle[i]] + (rle[i] == 16 ? 2 : rle[i] == 17 ? 3 : rle[i] == 18 ? 7 : 0);
+    for (i = 0; i < 286; i++) {
+        uint64_t extra = i >= 257 ? sf__len_extra[i - 257] : 0;
+        int fixed_len = i < 144 ? 8 : i < 256 ? 9 : i < 280 ? 7 : 8;
+        dyn_bits += lfreq[i] * (llen[i] + extra);
+        fix_bits += lfreq[i] * (fixed_len + extra);
+    }
+    for (i = 0; i < 30; i++) {
+        dyn_bits += dfreq[i] * (uint64_t)(dlen[i] + sf__dist_extra[i]);
+        fix_bits += dfreq[i] * (uint64_t)(5 + sf__dist_extra[i]);
+    }
+    sf__bits_put(out, final ? 1u : 0u, 1);
+    if (fix_bits <= dyn_bits) {
+        sf__bits_put(out, 1, 2);
+        for (i = 0; i < n_tok; i++) {
+            if (tok[i].dist == 0) sf__deflate_sym(out, tok[i].len);
+            else sf__deflate_match(out, tok[i].len, tok[i].dist);
+        }
+        sf__deflate_sym(out, 256);
+        return;
+    }
+    sf__bits_put(out, 2, 2);
+    sf__bits_put(out, (uint32_t)(hlit - 257), 5);
+    sf__bits_put(out, (uint32_t)(hdist - 1), 5);
+    sf__bits_put(out, (uint32_t)(hclen - 4), 4);
+    for (i = 0; i < hclen; i++) sf__bits_put(out, clen[cl_order[i]], 3);
+    sf__huff_codes(clen, 19, ccode);
+    for (i = 0; i < n_rle; i++) {
+        sf__bits_put(out, ccode[rle[i]], clen[rle[i]]);
+        if (rle[i] == 16) sf__bits_put(out, rle_extra[i], 2);
+        else if (rle[i] == 17) sf__bits_put(out, rle_extra[i], 3);
+        else if (rle[i] == 18) sf__bits_put(out, rle_extra[i], 7);
+    }
+    sf__huff_codes(llen, 286, lcode);
+    sf__huff_codes(dlen, 30, dcode);
+    for (i = 0; i < n_tok; i++) {
+        if (tok[i].dist == 0) sf__bits_put(out, lcode[tok[i].len], llen[tok[i].len]);
+        else {
+            int lc = sf__len_code(tok[i].len), dc = sf__dist_code(tok[i].dist);
+            sf__bits_put(out, lcode[257 + lc], llen[257 + lc]);
+            if (sf__len_extra[lc]) sf__bits_put(out, (uint32_t)(tok[i].len - sf__len_base[lc]), sf__len_extra[lc]);
+            sf__bits_put(out, dcode[dc], dlen[dc]);
+            if (sf__dist_extra[dc]) sf__bits_put(out, (uint32_t)(tok[i].dist - sf__dist_base[dc]), sf__dist_extra[dc]);
+        }
+    }
+    sf__bits_put(out, lcode[256], llen[256]);
+}
+
+/* The longest earlier match of data[i..] (at least 3 bytes) along the hash chain; 0 if none. */
+static int sf__zmatch(const unsigned char *data, size_t n, size_t i, const int32_t *head, const int32_t *prev, int *dist)
+{
+    int32_t cand;
+    int chain = SF__ZCHAIN, best = 0;
+    size_t max_len = n - i < 258 ? n - i : 258;
+    if (i + 3 > n) return 0;
+    cand = head[((((uint32_t)data[i] << 16 | (uint32_t)data[i + 1] << 8 | data[i + 2]) * 2654435761u) >> 17)];
+    while (cand >= 0 && i - (size_t)cand <= SF__ZWIN - 1 && chain-- > 0) {
+        const unsigned char *p = data + cand, *q = data + i;
+        if (p[best] == q[best] && p[0] == q[0]) {
+            size_t l = 0;
+            while (l < max_len && p[l] == q[l]) l++;
+            if ((int)l > best) { best = (int)l; *dist = (int)(i - (size_t)cand); if (l == max_len) break; }
+        }
+        {
+            int32_t nx = prev[cand & (SF__ZWIN - 1)];
+            if (nx >= cand) break;      /* the slot was reused by a newer position */
+            cand = nx;
+        }
+    }
+    return best >= 3 ? best : 0;
+}
+
+/* Puts every position before `end` (not yet in) at the head of its hash chain. */
+static void sf__zinsert(const unsigned char *data, size_t n, size_t *inserted, size_t end, int32_t *head, int32_t *prev)
+{
+    size_t p;
+    for (p = *inserted; p < end && p + 3 <= n; p++) {
+        uint32_t h = (((uint32_t)data[p] << 16 | (uint32_t)data[p + 1] << 8 | data[p + 2]) * 2654435761u) >> 17;
+        prev[p & (SF__ZWIN - 1)] = head[h];
+        head[h] = (int32_t)p;
+    }
+    *inserted = end;
+}
+
+/* zlib stream of data: LZ77 over hash chains with one step of lazy matching, in blocks of
+   SF__ZBLOCK tokens, each with its own dynamic Huffman codes (or the fixed ones when smaller) */
 static sf_result sf__zlib_compress(sf_context *ctx, const unsigned char *data, size_t n, sf__bits *out)
 {
     int32_t *head = (int32_t *)sf__alloc(ctx, SF__ZHASH, sizeof(int32_t));
     int32_t *prev = (int32_t *)sf__alloc(ctx, SF__ZWIN, sizeof(int32_t));
+    sf__ztoken *tok = (sf__ztoken *)sf__alloc(ctx, SF__ZBLOCK + 2, sizeof(sf__ztoken));
     uint32_t a = 1, bsum = 0;
-    size_t i, k;
-    if (!head || !prev) { SF_FREE(head); SF_FREE(prev); return SF_ERR_NOMEM; }
+    size_t i, k, inserted = 0;
+    int n_tok = 0;
+    if (!head || !prev || !tok) { SF_FREE(head); SF_FREE(prev); SF_FREE(tok); return SF_ERR_NOMEM; }
     for (k = 0; k < SF__ZHASH; k++) head[k] = -1;
-    sf__bits_reserve(out, n / 2 + 64);
+    sf__bits_reserve(out, n / 3 + 64);
     sf__bits_put(out, 0x78, 8);
     sf__bits_put(out, 0x5E, 8);            /* 32 KB window; (0x78 << 8 | 0x5E) % 31 == 0 */
-    sf__bits_put(out, 1, 1);               /* BFINAL */
-    sf__bits_put(out, 1, 2);               /* BTYPE = 01: fixed codes */
-#define SF__ZH(p) ((((uint32_t)(p)[0] << 16 | (uint32_t)(p)[1] << 8 | (p)[2]) * 2654435761u) >> 17)
-#define SF__ZINSERT(pos) do { uint32_t h_ = SF__ZH(data + (pos)); prev[(pos) & (SF__ZWIN - 1)] = head[h_]; head[h_] = (int32_t)(pos); } while (0)
     i = 0;
     while (i < n) {
-        int best = 0, best_dist = 0;
-        if (i + 3 <= n) {
-            /* longest match among the chain of earlier positions with the same 3-byte hash */
-            int32_t cand = head[SF__ZH(data + i)];
-            int chain = SF__ZCHAIN;
-            size_t max_len = n - i < 258 ? n - i : 258;
-            while (cand >= 0 && i - (size_t)cand <= SF__ZWIN - 1 && chain-- > 0) {
-                const unsigned char *p = data + cand, *q = data + i;
-                size_t l = 0;
-                if (p[best] == q[best]) {
-                    while (l < max_len && p[l] == q[l]) l++;
-                    if ((int)l > best) { best = (int)l; best_dist = (int)(i - (size_t)cand); if (l == max_len) break; }
-                }
-                {
-                    int32_t nx = prev[cand & (SF__ZWIN - 1)];
-                    if (nx >= cand) break;    /* the slot was reused by a newer position */
-                    cand = nx;
-                }
-            }
+        int dist = 0, len = sf__zmatch(data, n, i, head, prev, &dist);
+        if (len > 0 && len < 16 && i + 1 < n) {
+            /* lazy: a longer match one byte on wins, and this byte goes out as a literal */
+            int dist2 = 0, len2;
+            sf__zinsert(data, n, &inserted, i + 1, head, prev);
+            len2 = sf__zmatch(data, n, i + 1, head, prev, &dist2);
+            if (len2 > len) { tok[n_tok].len = data[i]; tok[n_tok].dist = 0; n_tok++; i++; len = len2; dist = dist2; }
         }
-        if (best >= 3) {
-            sf__deflate_match(out, best, best_dist);
-            for (k = 0; k < (size_t)best; k++)
-                if (i + k + 3 <= n) SF__ZINSERT(i + k);
-            i += (size_t)best;
+        if (len > 0) {
+            tok[n_tok].len = (uint16_t)len; tok[n_tok].dist = (uint16_t)dist; n_tok++;
+            i += (size_t)len;
         } else {
-            sf__deflate_sym(out, data[i]);
-            if (i + 3 <= n) SF__ZINSERT(i);
+            tok[n_tok].len = data[i]; tok[n_tok].dist = 0; n_tok++;
             i++;
         }
-        if (out->failed) break;
+        sf__zinsert(data, n, &inserted, i, head, prev);
+        if (n_tok >= SF__ZBLOCK) { sf__deflate_block(out, tok, n_tok, i >= n); n_tok = 0; if (out->failed) break; }
     }
-#undef SF__ZH
-#undef SF__ZINSERT
-    sf__deflate_sym(out, 256);                 /* end of block */
+    if (n_tok > 0 || n == 0) sf__deflate_block(out, tok, n_tok, 1);
     if (out->nbits > 0) sf__bits_put(out, 0, 8 - out->nbits);
     /* Adler-32, summed in runs of 5552 bytes (the largest that cannot overflow 32 bits) */
     for (i = 0; i < n;) {
@@ -12597,14 +12821,9 @@ static sf_result sf__zlib_compress(sf_context *ctx, const unsigned char *data, s
     sf__bits_put(out, a & 0xFF, 8);
     SF_FREE(head);
     SF_FREE(prev);
+    SF_FREE(tok);
     if (out->failed) return sf_error(ctx, SF_ERR_NOMEM, "png: out of memory compressing");
     return SF_OK;
-}
-
-static unsigned char sf__paeth(int a, int b, int c)
-{
-    int p = a + b - c, pa = abs(p - a), pb = abs(p - b), pc = abs(p - c);
-    return (unsigned char)(pa <= pb && pa <= pc ? a : pb <= pc ? b : c);
 }
 
 static int sf__png_chunk(sf_write_fn fn, void *user, const uint32_t crc_t[256], const char *type, const unsigned char *data,
@@ -12641,31 +12860,27 @@ SFDEF sf_result sf_png_write_to_func(sf_context *ctx, sf_write_fn fn, void *user
     filtered = (unsigned char *)sf__alloc(ctx, row * (size_t)height + 5 * row, 1);
     if (!filtered) return SF_ERR_NOMEM;
     trial = filtered + row * (size_t)height;
-    /* per row the filter whose output has the smallest sum of |signed bytes| (libpng's heuristic) */
+    /* per row the filter whose output has the smallest sum of |signed bytes| (libpng's heuristic);
+       each filter is one plain loop (a switch per byte cost twice as much) */
     for (y = 0; y < (size_t)height; y++) {
         const unsigned char *cur = pixels + y * (size_t)stride, *up = y ? cur - stride : NULL;
-        long best_cost = -1;
-        int best = 0;
-        for (f = 0; f < 5; f++) {
-            unsigned char *t = trial + (size_t)f * row;
-            long cost = 0;
-            t[0] = (unsigned char)f;
-            for (x = 0; x < (int)rowbytes; x++) {
-                int a = x >= channels ? cur[x - channels] : 0, b = up ? up[x] : 0, c = up && x >= channels ? up[x - channels] : 0;
-                int v = cur[x];
-                unsigned char o;
-                switch (f) {
-                case 0: o = (unsigned char)v; break;
-                case 1: o = (unsigned char)(v - a); break;
-                case 2: o = (unsigned char)(v - b); break;
-                case 3: o = (unsigned char)(v - ((a + b) >> 1)); break;
-                default: o = (unsigned char)(v - sf__paeth(a, b, c)); break;
-                }
-                t[1 + x] = o;
-                cost += o < 128 ? o : 256 - o;
-            }
-            if (best_cost < 0 || cost < best_cost) { best_cost = cost; best = f; }
+        long cost[5] = {0, 0, 0, 0, 0}, best_cost;
+        int best = 0, n = (int)rowbytes, ch = channels;
+        unsigned char *t0 = trial, *t1 = trial + row, *t2 = trial + 2 * row, *t3 = trial + 3 * row, *t4 = trial + 4 * row;
+#define SF__COST(o) ((o) < 128 ? (long)(o) : 256L - (long)(o))
+        for (x = 0; x < n; x++) {
+            int v = cur[x], a = x >= ch ? cur[x - ch] : 0, b = up ? up[x] : 0, c = up && x >= ch ? up[x - ch] : 0;
+            int pp = a + b - c, pa = abs(pp - a), pb = abs(pp - b), pc = abs(pp - c);
+            unsigned char o0 = (unsigned char)v, o1 = (unsigned char)(v - a), o2 = (unsigned char)(v - b);
+            unsigned char o3 = (unsigned char)(v - ((a + b) >> 1));
+            unsigned char o4 = (unsigned char)(v - (pa <= pb && pa <= pc ? a : pb <= pc ? b : c));
+            t0[1 + x] = o0; t1[1 + x] = o1; t2[1 + x] = o2; t3[1 + x] = o3; t4[1 + x] = o4;
+            cost[0] += SF__COST(o0); cost[1] += SF__COST(o1); cost[2] += SF__COST(o2); cost[3] += SF__COST(o3); cost[4] += SF__COST(o4);
         }
+#undef SF__COST
+        best_cost = cost[0];
+        for (f = 1; f < 5; f++) if (cost[f] < best_cost) { best_cost = cost[f]; best = f; }
+        trial[(size_t)best * row] = (unsigned char)best;
         memcpy(filtered + y * row, trial + (size_t)best * row, row);
     }
     memset(&z, 0, sizeof z);
@@ -13040,6 +13255,10 @@ typedef struct sf__raster {
     float *nrm;                  /* (V, 3) vertex normals (smooth shading) */
 } sf__raster;
 
+/* libm's fminf / fmaxf are calls (they handle NaN); the rasterizer's values are never NaN */
+static float sf__minf(float a, float b) { return a < b ? a : b; }
+static float sf__maxf(float a, float b) { return a > b ? a : b; }
+
 static void sf__raster_triangles(sf__raster *R, const sf_mesh *m)
 {
     int f;
@@ -13052,10 +13271,10 @@ static void sf__raster_triangles(sf__raster *R, const sf_mesh *m)
         area = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]);
         if (area < 0.0f) { const float *s = b; b = c; c = s; area = -area; }
         if (!(area > 1e-12f)) continue;
-        x0 = fminf(a[0], fminf(b[0], c[0])); x1 = fmaxf(a[0], fmaxf(b[0], c[0]));
-        y0 = fminf(a[1], fminf(b[1], c[1])); y1 = fmaxf(a[1], fmaxf(b[1], c[1]));
-        ix0 = (int)fmaxf(0.0f, ceilf(x0 - 0.5f)); ix1 = (int)fminf((float)R->W - 1, floorf(x1 - 0.5f));
-        iy0 = (int)fmaxf(0.0f, ceilf(y0 - 0.5f)); iy1 = (int)fminf((float)R->H - 1, floorf(y1 - 0.5f));
+        x0 = sf__minf(a[0], sf__minf(b[0], c[0])); x1 = sf__maxf(a[0], sf__maxf(b[0], c[0]));
+        y0 = sf__minf(a[1], sf__minf(b[1], c[1])); y1 = sf__maxf(a[1], sf__maxf(b[1], c[1]));
+        ix0 = (int)sf__maxf(0.0f, ceilf(x0 - 0.5f)); ix1 = (int)sf__minf((float)R->W - 1, floorf(x1 - 0.5f));
+        iy0 = (int)sf__maxf(0.0f, ceilf(y0 - 0.5f)); iy1 = (int)sf__minf((float)R->H - 1, floorf(y1 - 0.5f));
         if (ix0 > ix1 || iy0 > iy1) continue;
         /* edge functions, each the (doubled) area of the sub-triangle opposite a vertex */
         A0 = b[1] - c[1]; B0 = c[0] - b[0];
@@ -13079,75 +13298,107 @@ static void sf__raster_triangles(sf__raster *R, const sf_mesh *m)
 static void sf__raster_points(sf__raster *R, const sf_mesh *m, const sf__view *v, float rad_px)
 {
     int i, x, y;
-    float r_world = rad_px / fmaxf(v->unit_px, 1e-20f);
+    float r_world = rad_px / sf__maxf(v->unit_px, 1e-20f);
     for (i = 0; i < m->n_vertices; i++) {
         const float *s = R->scr + 3 * (size_t)i;
         int x0, x1, y0, y1;
         if (!(s[2] == s[2])) continue;
-        x0 = (int)fmaxf(0.0f, floorf(s[0] - rad_px)); x1 = (int)fminf((float)R->W - 1, ceilf(s[0] + rad_px));
-        y0 = (int)fmaxf(0.0f, floorf(s[1] - rad_px)); y1 = (int)fminf((float)R->H - 1, ceilf(s[1] + rad_px));
+        x0 = (int)sf__maxf(0.0f, floorf(s[0] - rad_px)); x1 = (int)sf__minf((float)R->W - 1, ceilf(s[0] + rad_px));
+        y0 = (int)sf__maxf(0.0f, floorf(s[1] - rad_px)); y1 = (int)sf__minf((float)R->H - 1, ceilf(s[1] + rad_px));
         for (y = y0; y <= y1; y++)
             for (x = x0; x <= x1; x++) {
                 float dx = ((float)x + 0.5f - s[0]) / rad_px, dy = ((float)y + 0.5f - s[1]) / rad_px, q = dx * dx + dy * dy, k;
                 size_t at = (size_t)y * R->W + x;
                 if (q > 1.0f) continue;
                 /* the splat is a small sphere: its front bulges toward the camera */
-                k = v->persp ? 1.0f / fmaxf(1.0f / s[2] - sqrtf(1.0f - q) * r_world, 1e-12f) : s[2] + sqrtf(1.0f - q) * r_world;
+                k = v->persp ? 1.0f / sf__maxf(1.0f / s[2] - sqrtf(1.0f - q) * r_world, 1e-12f) : s[2] + sqrtf(1.0f - q) * r_world;
                 if (k > R->key[at]) { R->key[at] = k; R->id[at] = m->n_faces + i; }
             }
     }
 }
 
-static void sf__raster_shade(sf__raster *R, const sf_mesh *m, const sf__view *v, const sf_render_options *o,
-                             const unsigned char albedo[3], const unsigned char bg[3], float rad_px, int points)
+/* The color of surface `id` seen at screen position (fx, fy). */
+static void sf__shade_at(const sf__raster *R, const sf_mesh *m, const sf__view *v, const sf_render_options *o,
+                         const unsigned char albedo[3], float rad_px, int points, int32_t id, float fx, float fy,
+                         unsigned char px[3])
 {
-    int x, y, c;
-    for (y = 0; y < R->H; y++)
-        for (x = 0; x < R->W; x++) {
-            size_t at = (size_t)y * R->W + x;
-            int32_t id = R->id[at];
-            unsigned char *px = R->rgb + 3 * at, col[3];
-            float n[3];
-            if (id < 0) { px[0] = bg[0]; px[1] = bg[1]; px[2] = bg[2]; continue; }
-            if (points && id >= m->n_faces) {
-                int i = id - m->n_faces;
-                const float *s = R->scr + 3 * (size_t)i;
-                float dx = ((float)x + 0.5f - s[0]) / rad_px, dy = ((float)y + 0.5f - s[1]) / rad_px, dz = sqrtf(fmaxf(0.0f, 1.0f - dx * dx - dy * dy));
-                for (c = 0; c < 3; c++) {
-                    n[c] = dx * v->right[c] - dy * v->up[c] - dz * v->fwd[c];
-                    col[c] = m->colors ? m->colors[4 * (size_t)i + c] : albedo[c];
-                }
-            } else {
-                const int32_t *t = m->faces + 3 * (size_t)id;
-                const float *a = R->scr + 3 * (size_t)t[0], *b = R->scr + 3 * (size_t)t[1], *cc = R->scr + 3 * (size_t)t[2];
-                float px_ = (float)x + 0.5f, py_ = (float)y + 0.5f, w[3], sum;
-                w[0] = (b[1] - cc[1]) * (px_ - cc[0]) + (cc[0] - b[0]) * (py_ - cc[1]);
-                w[1] = (cc[1] - a[1]) * (px_ - cc[0]) + (a[0] - cc[0]) * (py_ - cc[1]);
-                w[2] = 1.0f;
-                sum = (b[0] - a[0]) * (cc[1] - a[1]) - (cc[0] - a[0]) * (b[1] - a[1]);
-                w[0] /= sum; w[1] /= sum; w[2] = 1.0f - w[0] - w[1];
-                if (v->persp) {   /* perspective-correct weights: screen weights times 1 / z, normalized */
-                    w[0] *= a[2]; w[1] *= b[2]; w[2] *= cc[2];
-                    sum = w[0] + w[1] + w[2];
-                    if (sum != 0.0f) { w[0] /= sum; w[1] /= sum; w[2] /= sum; }
-                }
-                if (o->shading == SF_SHADE_FLAT || !R->nrm) {
-                    const float *p0 = m->positions + 3 * (size_t)t[0], *p1 = m->positions + 3 * (size_t)t[1], *p2 = m->positions + 3 * (size_t)t[2];
-                    float e1[3], e2[3];
-                    for (c = 0; c < 3; c++) { e1[c] = p1[c] - p0[c]; e2[c] = p2[c] - p0[c]; }
-                    sf__v3_cross(e1, e2, n);
-                } else {
-                    for (c = 0; c < 3; c++)
-                        n[c] = w[0] * R->nrm[3 * (size_t)t[0] + c] + w[1] * R->nrm[3 * (size_t)t[1] + c] + w[2] * R->nrm[3 * (size_t)t[2] + c];
-                }
-                for (c = 0; c < 3; c++) {
-                    if (m->colors) {
-                        float q = w[0] * m->colors[4 * (size_t)t[0] + c] + w[1] * m->colors[4 * (size_t)t[1] + c] + w[2] * m->colors[4 * (size_t)t[2] + c];
-                        col[c] = (unsigned char)(q < 0.0f ? 0.0f : q > 255.0f ? 255.0f : q + 0.5f);
-                    } else col[c] = albedo[c];
-                }
+    unsigned char col[3];
+    float n[3];
+    int c;
+    if (points && id >= m->n_faces) {
+        int i = id - m->n_faces;
+        const float *s = R->scr + 3 * (size_t)i;
+        float dx = (fx - s[0]) / rad_px, dy = (fy - s[1]) / rad_px, q = 1.0f - dx * dx - dy * dy, dz = q > 0.0f ? sqrtf(q) : 0.0f;
+        for (c = 0; c < 3; c++) {
+            n[c] = dx * v->right[c] - dy * v->up[c] - dz * v->fwd[c];
+            col[c] = m->colors ? m->colors[4 * (size_t)i + c] : albedo[c];
+        }
+    } else {
+        const int32_t *t = m->faces + 3 * (size_t)id;
+        const float *a = R->scr + 3 * (size_t)t[0], *b = R->scr + 3 * (size_t)t[1], *cc = R->scr + 3 * (size_t)t[2];
+        float w[3], sum;
+        w[0] = (b[1] - cc[1]) * (fx - cc[0]) + (cc[0] - b[0]) * (fy - cc[1]);
+        w[1] = (cc[1] - a[1]) * (fx - cc[0]) + (a[0] - cc[0]) * (fy - cc[1]);
+        sum = (b[0] - a[0]) * (cc[1] - a[1]) - (cc[0] - a[0]) * (b[1] - a[1]);
+        w[0] /= sum; w[1] /= sum; w[2] = 1.0f - w[0] - w[1];
+        if (v->persp) {   /* perspective-correct weights: screen weights times 1 / z, normalized */
+            w[0] *= a[2]; w[1] *= b[2]; w[2] *= cc[2];
+            sum = w[0] + w[1] + w[2];
+            if (sum != 0.0f) { w[0] /= sum; w[1] /= sum; w[2] /= sum; }
+        }
+        if (o->shading == SF_SHADE_FLAT || !R->nrm) {
+            const float *p0 = m->positions + 3 * (size_t)t[0], *p1 = m->positions + 3 * (size_t)t[1], *p2 = m->positions + 3 * (size_t)t[2];
+            float e1[3], e2[3];
+            for (c = 0; c < 3; c++) { e1[c] = p1[c] - p0[c]; e2[c] = p2[c] - p0[c]; }
+            sf__v3_cross(e1, e2, n);
+        } else {
+            for (c = 0; c < 3; c++)
+                n[c] = w[0] * R->nrm[3 * (size_t)t[0] + c] + w[1] * R->nrm[3 * (size_t)t[1] + c] + w[2] * R->nrm[3 * (size_t)t[2] + c];
+        }
+        for (c = 0; c < 3; c++) {
+            if (m->colors) {
+                float q = w[0] * m->colors[4 * (size_t)t[0] + c] + w[1] * m->colors[4 * (size_t)t[1] + c] + w[2] * m->colors[4 * (size_t)t[2] + c];
+                col[c] = (unsigned char)(q < 0.0f ? 0.0f : q > 255.0f ? 255.0f : q + 0.5f);
+            } else col[c] = albedo[c];
+        }
+    }
+    sf__shade(v, n, col, px);
+}
+
+/* Shades the samples. A block of ss x ss samples (one output pixel) that one surface covers
+   wholly is shaded once, at the block's center (inside that surface, which is convex), and the
+   color given to all of its samples: only the edges pay for every sample. */
+static void sf__raster_shade(sf__raster *R, const sf_mesh *m, const sf__view *v, const sf_render_options *o,
+                             const unsigned char albedo[3], const unsigned char bg[3], float rad_px, int points, int ss)
+{
+    int bx, by, x, y;
+    for (by = 0; by < R->H / ss; by++)
+        for (bx = 0; bx < R->W / ss; bx++) {
+            size_t first = (size_t)(by * ss) * R->W + (size_t)bx * ss;
+            int32_t id = R->id[first];
+            int same = 1;
+            for (y = 0; y < ss && same; y++)
+                for (x = 0; x < ss; x++)
+                    if (R->id[first + (size_t)y * R->W + x] != id) { same = 0; break; }
+            if (same) {
+                unsigned char col[3];
+                if (id < 0) { col[0] = bg[0]; col[1] = bg[1]; col[2] = bg[2]; }
+                else sf__shade_at(R, m, v, o, albedo, rad_px, points, id, (float)((bx + 0.5) * ss), (float)((by + 0.5) * ss), col);
+                for (y = 0; y < ss; y++)
+                    for (x = 0; x < ss; x++) {
+                        unsigned char *px = R->rgb + 3 * (first + (size_t)y * R->W + x);
+                        px[0] = col[0]; px[1] = col[1]; px[2] = col[2];
+                    }
+                continue;
             }
-            sf__shade(v, n, col, px);
+            for (y = 0; y < ss; y++)
+                for (x = 0; x < ss; x++) {
+                    size_t at = first + (size_t)y * R->W + x;
+                    unsigned char *px = R->rgb + 3 * at;
+                    int32_t sid = R->id[at];
+                    if (sid < 0) { px[0] = bg[0]; px[1] = bg[1]; px[2] = bg[2]; }
+                    else sf__shade_at(R, m, v, o, albedo, rad_px, points, sid, (float)(bx * ss + x) + 0.5f, (float)(by * ss + y) + 0.5f, px);
+                }
         }
 }
 
@@ -13291,7 +13542,7 @@ static sf_result sf__render_panel(sf_context *ctx, const sf_mesh *m, const sf_re
     rad_px = (o->point_radius > 0.0f ? o->point_radius : fmaxf(1.2f, 0.004f * (float)(W < H ? W : H))) * (float)ss;
     if (points) sf__raster_points(&R, m, &v, rad_px);
     else sf__raster_triangles(&R, m);
-    sf__raster_shade(&R, m, &v, o, albedo, bg, rad_px, points);
+    sf__raster_shade(&R, m, &v, o, albedo, bg, rad_px, points, ss);
     sf__raster_overlays(&R, &v, o, frame, ss);
     /* box filter down to the output */
     for (y = 0; y < H; y++)

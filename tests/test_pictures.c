@@ -78,7 +78,7 @@ static void test_png_structure(void)
             if (memcmp(b.p + pos + 4, "IDAT", 4) == 0) {
                 const unsigned char *z = b.p + pos + 8;
                 CHECK(((z[0] << 8) | z[1]) % 31 == 0 && (z[0] & 15) == 8);   /* zlib header: deflate */
-                CHECK((z[2] & 7) == 3);                                       /* BFINAL, fixed codes */
+                CHECK((z[2] & 1) == 1 && ((z[2] >> 1) & 3) == 2);            /* BFINAL, dynamic codes (one block) */
                 /* compressed: the smooth and flat thirds must shrink well below raw */
                 CHECK(n < (uint32_t)((w * ch + 1) * h) * 3 / 4);
             }

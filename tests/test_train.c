@@ -24,7 +24,7 @@ typedef struct model {
     int nan_at_step;          /* 1-based step whose loss is NaN; 0: none */
     int nan_grad_at_step;     /* 1-based step with a finite loss and a NaN gradient */
     int stop_at_step;         /* progress asks to stop after this step; 0: never */
-    volatile int *stop_flag;  /* set at stop_at_step instead of returning from progress */
+    int raise_signal;         /* at stop_at_step, raise SIGINT (its handler sets the flag) */
     int constant_val;         /* validation returns 1.0 always (for early stopping) */
     int progress_calls, val_calls;
 } model;
@@ -106,7 +106,7 @@ static int src_progress(void *user, const sf_train_progress *p)
     model *md = (model *)user;
     md->progress_calls++;
     if (p->event == SF_TRAIN_EVENT_STEP && md->stop_at_step && p->step == md->stop_at_step) {
-        if (md->stop_flag) { *md->stop_flag = 1; return 0; }
+        if (md->raise_signal) { raise(SIGINT); return 0; }
         return 1;
     }
     return 0;
@@ -140,6 +140,9 @@ static int same_bits(const sf_params *a, const sf_params *b)
             memcmp(a->tensors[i]->data, b->tensors[i]->data, a->tensors[i]->size * sizeof(float)) != 0) return 0;
     return 1;
 }
+
+static volatile sig_atomic_t sigint_flag;
+static void on_sigint(int sig) { (void)sig; sigint_flag = 1; }
 
 static char dir[256];
 static void path_of(char *out, size_t cap, const char *name) { snprintf(out, cap, "%s/%s", dir, name); }
@@ -214,7 +217,7 @@ static void resume_case(int stop, int use_flag)
     sf_trainer ta, tb;
     sf_trainer_options o;
     char ck[300], best[300];
-    volatile int flag = 0;
+    void (*old_handler)(int) = signal(SIGINT, on_sigint);
     path_of(ck, sizeof ck, "resume_last.safetensors");
     path_of(best, sizeof best, "resume_best.safetensors");
     remove(ck); remove(best);
@@ -225,19 +228,21 @@ static void resume_case(int stop, int use_flag)
 
     model_init(&ctx, &b, 5);
     b.stop_at_step = stop;
-    if (use_flag) { b.stop_flag = (volatile int *)&flag; }
+    b.raise_signal = use_flag;
+    sigint_flag = 0;
     base_options(&b, &o);
     o.max_steps = 100;
     o.checkpoint_path = ck;
     o.best_path = best;
-    o.stop = &flag;
+    o.stop = &sigint_flag;
     CHECK(sf_trainer_init(&ctx, &tb, &o) == SF_OK && sf_trainer_run(&tb) == SF_OK);
+    signal(SIGINT, old_handler);
     CHECK(tb.stop_reason == SF_TRAIN_STOP_REQUESTED);
     CHECK(tb.step == stop);     /* the flag is seen at the next boundary: nothing is lost */
     sf_trainer_release(&tb);
     sf_params_free(&b.ps);
     /* a new process: new model, fresh parameters, resumed from the file */
-    flag = 0;
+    sigint_flag = 0;
     model_init(&ctx, &b, 5);
     base_options(&b, &o);
     o.max_steps = 100;
@@ -266,7 +271,7 @@ static void resume_case(int stop, int use_flag)
 static void test_trainer_resume_bit_identical(void)
 {
     resume_case(37, 0);   /* mid-epoch, stopped by the progress callback */
-    resume_case(48, 1);   /* at a validation and an epoch boundary, stopped by the flag (as SIGINT) */
+    resume_case(48, 1);   /* at a validation and an epoch boundary, stopped by a real SIGINT */
 }
 
 /* ------------------------------------------------------------------ replicas */

@@ -1283,7 +1283,7 @@ static int png_count(void *user, const void *data, size_t size) { (void)data; *(
 static int bench_render(int argc, char **argv)
 {
     static const struct { const char *name; int ss, flat, points; } cases[] = {
-        {"smooth-ss1", 1, 0, 0}, {"smooth-ss2", 2, 0, 0}, {"flat-ss2", 2, 1, 0}, {"points-ss2", 2, 0, 1}};
+        {"smooth-ss1", 1, 0, 0}, {"flat-ss2", 2, 1, 0}, {"points-ss2", 2, 0, 1}, {"smooth-ss2", 2, 0, 0}};   /* the last one's picture goes to the PNG case */
     geo_bench b;
     int rc = geo_bench_setup(&b, argc, argv, "render"), c, r;
     double times[64], first = 0.0;
@@ -1310,7 +1310,7 @@ static int bench_render(int argc, char **argv)
         else printf("%-12s %-12s %8d %10s %12.2f %12.2f\n", cases[c].name, b.name, b.m.n_faces, "1024x768", 1e3 * first, 1e3 * median_of(times, b.repeat));
         fflush(stdout);
     }
-    /* the PNG of the last picture (a rendered shape on white) */
+    /* the PNG of the last picture (the smooth-shaded shape on white) */
     {
         size_t bytes = 0;
         for (r = 0; r <= b.repeat; r++) {

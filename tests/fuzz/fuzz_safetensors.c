@@ -1,7 +1,10 @@
-/* libFuzzer target: the safetensors reader (header JSON, offsets, dtypes), checkpoint load and
-   flow files (tensor "flow", metadata lo / hi / basis). */
+/* libFuzzer target: the safetensors reader (header JSON, offsets, dtypes), checkpoint load,
+   a trainer's resume (trainer.* metadata) and flow files (tensor "flow", metadata lo / hi / basis). */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../../shapeflow.h"
+
+static sf_result fuzz_batch(void *user, sf_context *ctx, const sf_train_batch *b) { (void)user; (void)ctx; (void)b; return SF_OK; }
+static sf_tensor *fuzz_loss(void *user, sf_tape *t, const sf_train_batch *b, sf_train_metrics *m) { (void)user; (void)t; (void)b; (void)m; return NULL; }
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
@@ -22,6 +25,20 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         memset(&ps, 0, sizeof ps);
         sf_params_add(&ctx, &ps, "weight", 2, shape);
         sf_checkpoint_load_memory(&ctx, data, size, &ps, NULL);
+        {
+            sf_trainer tr;
+            sf_trainer_options o;
+            memset(&o, 0, sizeof o);
+            o.params = &ps;
+            o.batch = fuzz_batch;
+            o.loss = fuzz_loss;
+            o.steps_per_epoch = 4;
+            o.max_steps = 1;
+            if (sf_trainer_init(&ctx, &tr, &o) == SF_OK) {
+                sf_trainer_load_memory(&tr, data, size, "fuzz");
+                sf_trainer_release(&tr);
+            }
+        }
         sf_params_free(&ps);
     }
     {
