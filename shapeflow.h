@@ -1318,7 +1318,8 @@ typedef struct sf_render_options {
     unsigned char background[3]; /* 0,0,0: white */
     int black_background;        /* 1: background as given even when 0,0,0 */
     int grid_res;                /* > 0: the frame cube's outline and an R-grid on its three back faces */
-    const sf_flow_field *flow;   /* arrows from each lattice vertex along its displacement */
+    const sf_flow_field *flow;   /* arrows from lattice vertices along their displacements (at most
+                                    8 an axis, colored by length through viridis) */
 } sf_render_options;
 /* One picture (3 channels). */
 SFDEF sf_result sf_render(sf_context *ctx, const sf_mesh *m, const sf_render_options *opts, sf_image *out);
@@ -11831,8 +11832,15 @@ SFDEF void sf_train_metric(sf_train_metrics *m, const char *name, double value)
 
 SFDEF const char *sf_train_stop_name(sf_train_stop s)
 {
-    static const char *const names[] = {"running", "steps", "epochs", "time", "early", "requested"};
-    return (int)s >= 0 && (int)s <= (int)SF_TRAIN_STOP_REQUESTED ? names[s] : "unknown";
+    switch (s) {
+    case SF_TRAIN_RUNNING: return "running";
+    case SF_TRAIN_STOP_STEPS: return "steps";
+    case SF_TRAIN_STOP_EPOCHS: return "epochs";
+    case SF_TRAIN_STOP_TIME: return "time";
+    case SF_TRAIN_STOP_EARLY: return "early";
+    case SF_TRAIN_STOP_REQUESTED: return "requested";
+    }
+    return "unknown";
 }
 
 /* Monotonic seconds: clock_gettime where the compilation unit has POSIX, C11's timespec_get,
@@ -12408,7 +12416,7 @@ SFDEF sf_result sf_trainer_run(sf_trainer *tr)
             sf__jsonl_add(&j, "{\"event\":\"step\",\"step\":%lld,\"epoch\":%d", (long long)tr->step, epoch);
             sf__jsonl_num(&j, "loss", loss_sum);
             sf__jsonl_metrics(&j, &metrics, "");
-            sf__jsonl_num(&j, "lr", lr);
+            sf__jsonl_add(&j, ",\"lr\":%.7g", (double)lr);   /* a float as set: 7 digits, not 0.100000001 */
             sf__jsonl_num(&j, "grad_norm", norm);
             sf__jsonl_num(&j, "samples_per_s", pr.samples_per_s);
             sf__jsonl_num(&j, "time", tr->elapsed);
@@ -13101,17 +13109,6 @@ typedef struct sf__view {
     float to_eye[3], key_light[3], fill_light[3];   /* unit vectors of the light rig */
 } sf__view;
 
-static void sf__v3_normalize(float v[3])
-{
-    float n = sqrtf(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
-    if (n > 0.0f) { v[0] /= n; v[1] /= n; v[2] /= n; }
-}
-static void sf__v3_cross(const float a[3], const float b[3], float o[3])
-{
-    o[0] = a[1] * b[2] - a[2] * b[1];
-    o[1] = a[2] * b[0] - a[0] * b[2];
-    o[2] = a[0] * b[1] - a[1] * b[0];
-}
 static float sf__v3_dot(const float a[3], const float b[3]) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
 
 /* screen x, y (pixels, y down) and a depth key that grows toward the camera (orthographic: minus
@@ -13144,8 +13141,8 @@ static void sf__view_lights(sf__view *v)
         v->key_light[c] = 0.8f * v->to_eye[c] + 0.5f * v->up[c] - 0.35f * v->right[c];
         v->fill_light[c] = 0.6f * v->to_eye[c] - 0.2f * v->up[c] + 0.6f * v->right[c];
     }
-    sf__v3_normalize(v->key_light);
-    sf__v3_normalize(v->fill_light);
+    sf__normalize3(v->key_light);
+    sf__normalize3(v->fill_light);
 }
 
 static sf_result sf__view_setup(sf_context *ctx, const sf_render_options *o, const sf_cube *frame, int W, int H, sf__view *v)
@@ -13160,7 +13157,7 @@ static sf_result sf__view_setup(sf_context *ctx, const sf_render_options *o, con
         const sf_camera *cam = o->camera;
         float fov = cam->fov_y_degrees > 0.0f ? cam->fov_y_degrees : 45.0f;
         for (c = 0; c < 3; c++) { v->eye[c] = cam->position[c]; v->fwd[c] = cam->target[c] - cam->position[c]; up0[c] = cam->up[c]; }
-        sf__v3_normalize(v->fwd);
+        sf__normalize3(v->fwd);
         if (up0[0] == 0.0f && up0[1] == 0.0f && up0[2] == 0.0f) {
             if (fabsf(v->fwd[1]) > 0.99f) up0[2] = 1.0f; else up0[1] = 1.0f;
         }
@@ -13195,9 +13192,9 @@ static sf_result sf__view_setup(sf_context *ctx, const sf_render_options *o, con
             v->scale = 0.5f * (float)H / tanf(0.5f * fov * 3.14159265f / 180.0f);
         }
     }
-    sf__v3_cross(v->fwd, up0, v->right);
-    sf__v3_normalize(v->right);
-    sf__v3_cross(v->right, v->fwd, v->up);
+    sf__cross3(v->fwd, up0, v->right);
+    sf__normalize3(v->right);
+    sf__cross3(v->right, v->fwd, v->up);
     sf__view_lights(v);
     v->cx = 0.5f * (float)W;
     v->cy = 0.5f * (float)H;
@@ -13232,7 +13229,7 @@ static void sf__shade(const sf__view *v, const float n_in[3], const unsigned cha
     float n[3], d1, d2, nv, rim, lum;
     int c;
     for (c = 0; c < 3; c++) n[c] = n_in[c];
-    sf__v3_normalize(n);
+    sf__normalize3(n);
     nv = sf__v3_dot(n, vd);
     if (nv < 0.0f) { n[0] = -n[0]; n[1] = -n[1]; n[2] = -n[2]; nv = -nv; }   /* two-sided */
     d1 = fmaxf(0.0f, sf__v3_dot(n, l1));
@@ -13350,7 +13347,7 @@ static void sf__shade_at(const sf__raster *R, const sf_mesh *m, const sf__view *
             const float *p0 = m->positions + 3 * (size_t)t[0], *p1 = m->positions + 3 * (size_t)t[1], *p2 = m->positions + 3 * (size_t)t[2];
             float e1[3], e2[3];
             for (c = 0; c < 3; c++) { e1[c] = p1[c] - p0[c]; e2[c] = p2[c] - p0[c]; }
-            sf__v3_cross(e1, e2, n);
+            sf__cross3(e1, e2, n);
         } else {
             for (c = 0; c < 3; c++)
                 n[c] = w[0] * R->nrm[3 * (size_t)t[0] + c] + w[1] * R->nrm[3 * (size_t)t[1] + c] + w[2] * R->nrm[3 * (size_t)t[2] + c];
@@ -13463,7 +13460,7 @@ static void sf__raster_overlays(sf__raster *R, const sf__view *v, const sf_rende
     }
     if (o->flow && o->flow->v && o->flow->res > 0) {
         const sf_flow_field *f = o->flow;
-        int r = f->res, i, j, q;
+        int r = f->res, i, j, q, stride = (f->res + 7) / 8, off = stride / 2;
         float h[3], vmax = 0.0f;
         size_t n = (size_t)r * r * r, idx;
         for (idx = 0; idx < n; idx++) {
@@ -13472,9 +13469,10 @@ static void sf__raster_overlays(sf__raster *R, const sf__view *v, const sf_rende
             if (l > vmax) vmax = l;
         }
         for (a = 0; a < 3; a++) h[a] = (f->cube.hi[a] - f->cube.lo[a]) / (float)r;
-        for (i = 0; vmax > 0.0f && i < r; i++)
-            for (j = 0; j < r; j++)
-                for (q = 0; q < r; q++) {
+        /* at most 8 arrows an axis (every stride-th vertex), so the shape stays in sight */
+        for (i = off; vmax > 0.0f && i < r; i += stride)
+            for (j = off; j < r; j += stride)
+                for (q = off; q < r; q += stride) {
                     const float *d = f->v + 3 * (((size_t)i * r + j) * r + q);
                     float l = sqrtf(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), p0[3], p1[3];
                     unsigned char rgb[3];
@@ -13533,7 +13531,7 @@ static sf_result sf__render_panel(sf_context *ctx, const sf_mesh *m, const sf_re
                 float e1[3], e2[3], n[3];
                 int k;
                 for (c = 0; c < 3; c++) { e1[c] = p1[c] - p0[c]; e2[c] = p2[c] - p0[c]; }
-                sf__v3_cross(e1, e2, n);
+                sf__cross3(e1, e2, n);
                 for (k = 0; k < 3; k++)
                     for (c = 0; c < 3; c++) R.nrm[3 * (size_t)t[k] + c] += n[c];
             }
@@ -13719,7 +13717,7 @@ static void sf__svg_ticks(sf__svg *s, const sf__axis *a, int vertical, float oth
 
 SFDEF sf_result sf_svg_plot_to_func(sf_context *ctx, const sf_plot *p, sf_write_fn fn, void *user)
 {
-    static const char *const palette[8] = {"#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f"};
+    static const char palette[8][8] = {"#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f"};
     sf__svg s;
     sf__axis ax, ay;
     int W, H, k, i, bars, any_x = 0, any_y = 0, n_legend;

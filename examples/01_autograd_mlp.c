@@ -1,7 +1,7 @@
 /* 01_autograd_mlp: a small MLP learns f(x, y) = sin(pi x) cos(pi y) on [-1, 1]^2 with Adam,
    through the training loop (sf_trainer: the caller gives a batch source and a loss).
-   It prints the loss curve, writes the learned function next to the target as a PGM picture
-   (build/01_autograd_mlp.pgm), and fails unless the held-out error is small.
+   It prints the loss curve, writes the learned function next to the target as a PNG picture
+   (build/01_autograd_mlp.png), and fails unless the held-out error is small.
        cc -std=c99 -O2 examples/01_autograd_mlp.c -lm -o mlp && ./mlp                          */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
@@ -69,7 +69,6 @@ int main(void)
     int s_gx[2] = {GRID * GRID, 2}, s_gy[2] = {GRID * GRID, 1};
     int i, px, py;
     float test_mse = 1e9f;
-    FILE *f;
 
     sf_rng_seed(&rng, 2024, 0);
     for (i = 0; i < N_TRAIN; i++) {
@@ -120,18 +119,16 @@ int main(void)
         sf_tensor *mse = sf_mse(&tape, pred, sf_tape_from(&tape, 2, s_gy, grid_y));
         if (!mse) { fprintf(stderr, "evaluation failed: %s\n", ctx.message); return 1; }
         test_mse = mse->data[0];
-        /* left: learned, right: target; gray levels map [-1, 1] to [0, 255] */
-        f = fopen("build/01_autograd_mlp.pgm", "wb");
-        if (f) {
-            fprintf(f, "P5\n%d %d\n255\n", 2 * GRID, GRID);
-            for (py = GRID - 1; py >= 0; py--)
+        /* left: learned, right: target, through viridis over [-1, 1] */
+        {
+            static unsigned char rgb[GRID * 2 * GRID * 3];
+            for (py = 0; py < GRID; py++)
                 for (px = 0; px < 2 * GRID; px++) {
-                    float v = px < GRID ? pred->data[py * GRID + px] : grid_y[py * GRID + px - GRID];
-                    int g = (int)(127.5f * (v + 1));
-                    fputc(g < 0 ? 0 : g > 255 ? 255 : g, f);
+                    float v = px < GRID ? pred->data[(GRID - 1 - py) * GRID + px] : grid_y[(GRID - 1 - py) * GRID + px - GRID];
+                    sf_colormap_viridis(0.5f * (v + 1), rgb + 3 * (py * 2 * GRID + px));
                 }
-            fclose(f);
-            printf("  wrote build/01_autograd_mlp.pgm (learned | target)\n");
+            if (sf_png_write(&ctx, "build/01_autograd_mlp.png", 2 * GRID, GRID, 3, rgb, 0) == SF_OK)
+                printf("  wrote build/01_autograd_mlp.png (learned | target)\n");
         }
     }
     printf("  held-out MSE on a %dx%d grid: %.5f (must be below %.3f)\n", GRID, GRID, test_mse, MAX_TEST_MSE);

@@ -3,8 +3,8 @@
    gets the displacement of an analytic bend at its position. The FFD carries the bend to the
    mesh; then the flow is fitted back from the (rest, bent) vertex pairs alone, as the paper's
    Eq. 2 does for training pairs, and the refitted flow must bend the bar the same way again.
-   Writes build/05_ffd_rest.ply, build/05_ffd_bent.ply, build/05_ffd_refit.ply and fails if the
-   round trip is off by more than 0.01% of the cube.
+   Writes build/05_ffd_rest.ply, build/05_ffd_bent.ply, build/05_ffd_refit.ply, a picture of
+   both (build/05_ffd_bend.png), and fails if the round trip is off by more than 0.01% of the cube.
        cc -std=c99 -O2 examples/05_ffd_bend.c -lm -o ffd_bend && ./ffd_bend                        */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
@@ -122,6 +122,21 @@ int main(void)
     if (sf_mesh_save(&ctx, "build/05_ffd_rest.ply", &rest, NULL) == SF_OK && sf_mesh_save(&ctx, "build/05_ffd_bent.ply", &bent, NULL) == SF_OK &&
         sf_mesh_save(&ctx, "build/05_ffd_refit.ply", &refit, NULL) == SF_OK)
         printf("  wrote build/05_ffd_rest.ply, build/05_ffd_bent.ply, build/05_ffd_refit.ply\n");
+    {
+        /* before and after side by side, framed alike by the lattice's cube */
+        const sf_mesh *panels[2];
+        sf_render_options ro;
+        sf_image img;
+        memset(&ro, 0, sizeof ro);
+        ro.width = 480; ro.height = 360;
+        ro.frame = &flow.cube;
+        ro.grid_res = 4;
+        panels[0] = &rest; panels[1] = &bent;
+        if (sf_render_panels(&ctx, panels, 2, &ro, &img) == SF_OK) {
+            if (sf_image_save_png(&ctx, "build/05_ffd_bend.png", &img) == SF_OK) printf("  wrote build/05_ffd_bend.png (rest | bent)\n");
+            sf_image_free(&img);
+        }
+    }
     sf_mesh_free(&rest); sf_mesh_free(&bent); sf_mesh_free(&refit);
     sf_flow_field_free(&flow); sf_flow_field_free(&fitted);
     sf_context_release(&ctx);
