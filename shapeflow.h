@@ -6888,14 +6888,22 @@ SFDEF void sf_optimizer_release(sf_optimizer *opt)
 
 SFDEF float sf_clip_grad_norm(sf_params *ps, float max_norm)
 {
-    double s = 0;
+    double s = 0, lane[8];
     float norm, coef;
-    int i;
+    int i, k;
     size_t j;
+    /* eight running sums, so the loop vectorizes (one sum was 24 ms over F1-16's 40M gradients,
+       18% of a step; this is bound by memory), added in a fixed order at the end */
+    for (k = 0; k < 8; k++) lane[k] = 0.0;
     for (i = 0; i < ps->count; i++) {
         const sf_tensor *p = ps->tensors[i];
-        if (p->grad) for (j = 0; j < p->size; j++) s += (double)p->grad[j] * p->grad[j];
+        const float *g = p->grad;
+        if (!g) continue;
+        for (j = 0; j + 8 <= p->size; j += 8)
+            for (k = 0; k < 8; k++) lane[k] += (double)g[j + k] * g[j + k];
+        for (; j < p->size; j++) lane[j & 7] += (double)g[j] * g[j];
     }
+    for (k = 0; k < 8; k++) s += lane[k];
     norm = (float)sqrt(s);
     coef = max_norm / (norm + 1e-6f);
     if (coef < 1.0f)

@@ -8,6 +8,8 @@
 #            layers and whole training steps, each PyTorch form in its own column
 #   voxel, ffd, scan: shapeflow, with voxelization and FFD checked against (and timed next to)
 #            an independent NumPy implementation
+#   trainer: sf_trainer's own cost on an F1-16 step; render: the rasterizer, and the PNG writer
+#            next to Pillow's encoder (python3-pil)
 build=$1
 out=$(mktemp); trap 'rm -f "$out"' EXIT
 # the peers get the same malloc settings the shapeflow benchmarks set for themselves
@@ -121,3 +123,14 @@ awk -F'[:,"]+' '
       if (k in z) printf " %8.2fx", z[k] / s[k]; else printf " %9s", "-";
       if (k in tr) printf " %8.2fx", tr[k] / s[k]; else printf " %9s", "-";
       printf "\n" } }' "$out"
+
+# the training loop's own cost (an F1-16 step bare and in sf_trainer), and pictures: the
+# rasterizer, and its PNG next to Pillow's (python3-pil) on the same pixels
+echo
+for t in 1 2; do "$build/shapeflow" bench trainer --threads $t --repeat 15 --json; done
+"$build/shapeflow" bench render --repeat 9 --dump "$dump" --json
+if /usr/bin/python3 -c "import PIL" 2>/dev/null; then
+  /usr/bin/python3 tools/bench_png_pil.py "$dump/render.png"
+else
+  echo "(Pillow not found: apt-get install python3-pil for the PNG peer)"
+fi
