@@ -13833,7 +13833,10 @@ SFDEF sf_result sf_svg_plot_to_func(sf_context *ctx, const sf_plot *p, sf_write_
             if (open) sf__svg_out(&s, "\"/>\n");
         }
     }
-    /* the legend, top right inside the plot */
+    /* the legend, top right inside the plot, on a white box so that lines under it stay apart */
+    if (n_legend > 0)
+        sf__svg_out(&s, "<rect x=\"%.1f\" y=\"%.1f\" width=\"146\" height=\"%.1f\" fill=\"white\" fill-opacity=\"0.85\" stroke=\"#cccccc\"/>\n",
+                    right - 156, top + 4, 16.0f * (float)n_legend + 6);
     for (k = 0; k < n_legend; k++) {
         const char *name = bars ? p->groups[k] : p->series[k].name;
         float y = top + 16 + 16 * (float)k, x = right - 150;

@@ -424,7 +424,7 @@ static void test_svg_plot(void)
         CHECK(sf_svg_plot_to_func(&ctx, &p, buf_write, &b) == SF_OK);
         buf_write(&b, "", 1);
         for (q = (const char *)b.p; (q = strstr(q, "<rect")) != NULL; q++) rects++;
-        CHECK(rects == 1 + 1 + 6 + 2);            /* background, frame, bars, legend keys */
+        CHECK(rects == 1 + 1 + 6 + 1 + 2);        /* background, frame, bars, legend box and keys */
         free(b.p);
     }
     /* nothing to plot: a clear error */

@@ -27,8 +27,6 @@ typedef struct cli_progress {
 void cli_progress_start(cli_progress *p, const char *label, double total, const char *unit);
 void cli_progress_update(cli_progress *p, double done, const char *note);
 void cli_progress_end(cli_progress *p, double done, const char *note);
-/* The same for a training run: sf_trainer_options.progress with user = a cli_progress. */
-int cli_progress_train(void *user, const sf_train_progress *p);
 
 int cmd_render(int argc, char **argv);
 int cmd_plot(int argc, char **argv);

@@ -68,14 +68,3 @@ void cli_progress_end(cli_progress *p, double done, const char *note)
     p->done = 1;
     draw(p, done, note, 1);
 }
-
-int cli_progress_train(void *user, const sf_train_progress *tp)
-{
-    cli_progress *p = (cli_progress *)user;
-    char note[96];
-    if (tp->event == SF_TRAIN_EVENT_VALIDATION) snprintf(note, sizeof note, "val %.4g (best %.4g)", tp->val_loss, tp->best_val_loss);
-    else snprintf(note, sizeof note, "loss %.4g  lr %.2g  %.3g samples/s", tp->loss, (double)tp->lr, tp->samples_per_s);
-    if (tp->total_steps > 0) p->total = (double)tp->total_steps;
-    cli_progress_update(p, (double)tp->step, note);
-    return 0;
-}
