@@ -12262,7 +12262,10 @@ SFDEF sf_result sf_trainer_run(sf_trainer *tr)
     int R = sf__train_replicas(tr), M = o->accumulate, n_shards = R * M, i, m;
     int64_t total = sf__train_total_steps(tr), start_step = tr->step, spe = o->steps_per_epoch;
     double t0 = sf__train_now(tr), elapsed0 = tr->elapsed, base_lr = tr->opt.lr;
-    int stop_requested = 0, saved_at_step = 0;
+    /* stop_requested ends the run at the next boundary (1: time, 2: asked); with replicas only
+       the reduced votes set it, so that all stop at the same step. local_request holds this
+       replica's own vote (the progress callback, which only replica 0 runs) until then. */
+    int stop_requested = 0, local_request = 0, saved_at_step = 0;
     sf_result r = SF_OK;
     if (!ps || !tr->reduce) return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_run: the trainer is not initialized");
     tr->stop_reason = SF_TRAIN_RUNNING;
@@ -12278,7 +12281,7 @@ SFDEF sf_result sf_trainer_run(sf_trainer *tr)
         if (o->max_epochs > 0 && tr->step >= (int64_t)o->max_epochs * spe) { tr->stop_reason = SF_TRAIN_STOP_EPOCHS; break; }
         if (stop_requested == 1) { tr->stop_reason = SF_TRAIN_STOP_TIME; break; }
         if (stop_requested == 2) { tr->stop_reason = SF_TRAIN_STOP_REQUESTED; break; }
-        if (R == 1 && o->stop && *o->stop) { tr->stop_reason = SF_TRAIN_STOP_REQUESTED; break; }
+        if (R == 1 && ((o->stop && *o->stop) || local_request)) { tr->stop_reason = SF_TRAIN_STOP_REQUESTED; break; }
         if (R == 1 && o->max_minutes > 0.0 && elapsed0 + (sf__train_now(tr) - t0) >= 60.0 * o->max_minutes) {
             tr->stop_reason = SF_TRAIN_STOP_TIME;
             break;
@@ -12349,7 +12352,7 @@ SFDEF sf_result sf_trainer_run(sf_trainer *tr)
             tr->reduce[0] = (float)loss_sum;
             tr->reduce[1] = o->stop && *o->stop ? 1.0f : 0.0f;
             tr->reduce[2] = time_up ? 1.0f : 0.0f;
-            tr->reduce[3] = stop_requested ? 1.0f : 0.0f;
+            tr->reduce[3] = local_request ? 1.0f : 0.0f;
             for (i = 0; i < metrics.n; i++) tr->reduce[4 + i] = (float)metrics.values[i];
             if ((r = sf__train_allreduce(tr, tr->reduce, (size_t)(4 + metrics.n), "loss")) != SF_OK) return r;
             loss_sum = tr->reduce[0];
@@ -12430,11 +12433,11 @@ SFDEF sf_result sf_trainer_run(sf_trainer *tr)
             sf__jsonl_num(&j, "time", tr->elapsed);
             if ((r = sf__jsonl_emit(tr, &j)) != SF_OK) return r;
         }
-        if (o->progress && ctx->replica == 0 && o->progress(o->user, &pr)) stop_requested = 2;
+        if (o->progress && ctx->replica == 0 && o->progress(o->user, &pr)) local_request = 1;
         saved_at_step = 0;
         if (o->validate && (o->val_every > 0 ? tr->step % o->val_every == 0 : tr->step % spe == 0)) {
             if ((r = sf__train_validate(tr, &pr, &stop_early)) != SF_OK) return r;
-            if (stop_early == 2) stop_requested = 2;
+            if (stop_early == 2) local_request = 1;
             if ((r = sf__trainer_save_if(tr, o->checkpoint_path)) != SF_OK) return r;
             saved_at_step = 1;
             if (stop_early == 1) { tr->stop_reason = SF_TRAIN_STOP_EARLY; break; }

@@ -315,7 +315,7 @@ static int hub_allreduce(void *user, float *data, size_t n)
     free(sum);
     return 0;
 }
-typedef struct replica_job { replica_arg arg; model md; sf_trainer tr; sf_context ctx; sf_result r; int ok; } replica_job;
+typedef struct replica_job { replica_arg arg; model md; sf_trainer tr; sf_context ctx; sf_result r; int stop_at; } replica_job;
 static void *replica_main(void *p)
 {
     replica_job *J = (replica_job *)p;
@@ -332,6 +332,7 @@ static void *replica_main(void *p)
     }
     base_options(&J->md, &o);
     o.max_steps = 60;
+    J->md.stop_at_step = J->stop_at;     /* only replica 0 runs the progress callback */
     J->r = sf_trainer_init(&J->ctx, &J->tr, &o);
     if (J->r == SF_OK) J->r = sf_trainer_run(&J->tr);
     return NULL;
@@ -378,6 +379,18 @@ static void test_trainer_replicas_equal_microbatches(void)
         CHECK(!same_bits(&one.ps, &m16.ps));
         sf_trainer_release(&t16);
         sf_params_free(&m16.ps);
+    }
+    for (r = 0; r < N_REPL; r++) { sf_trainer_release(&jobs[r].tr); sf_params_free(&jobs[r].md.ps); sf_context_release(&jobs[r].ctx); }
+    /* replica 0's progress callback asks to stop after step 10: its vote goes out with step 11's
+       reduction and every replica stops there, none waits for the others (a hang would end the
+       test by timeout) */
+    for (r = 0; r < N_REPL; r++) { memset(&jobs[r], 0, sizeof jobs[r]); jobs[r].arg.h = &h; jobs[r].arg.rank = r; jobs[r].stop_at = 10; }
+    for (r = 0; r < N_REPL; r++) pthread_create(&th[r], NULL, replica_main, &jobs[r]);
+    for (r = 0; r < N_REPL; r++) pthread_join(th[r], NULL);
+    for (r = 0; r < N_REPL; r++) {
+        CHECK(jobs[r].r == SF_OK && jobs[r].tr.stop_reason == SF_TRAIN_STOP_REQUESTED);
+        CHECK(jobs[r].tr.step == 11);
+        CHECK(same_bits(&jobs[0].md.ps, &jobs[r].md.ps));
     }
     for (r = 0; r < N_REPL; r++) { sf_trainer_release(&jobs[r].tr); sf_params_free(&jobs[r].md.ps); sf_context_release(&jobs[r].ctx); }
     sf_trainer_release(&t1);
