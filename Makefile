@@ -9,6 +9,8 @@ CFLAGS  ?= $(OPT) -g
 SAN     =
 BUILD   ?= build
 LIBS    = -lm -lpthread
+# build in parallel on every core (each program compiles the whole header: about 10 s apiece)
+MAKEFLAGS += -j$(shell nproc 2>/dev/null || echo 2)
 
 TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_flownet test_voxel test_ffd test_scan test_train test_pictures
 EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv 04_conv3d 05_ffd_bend
