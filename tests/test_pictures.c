@@ -470,6 +470,33 @@ static void test_colormaps(void)
     CHECK(b[0] < a[0] && b[0] >= a[0] - 3);              /* smooth */
 }
 
+/* text and the color bar draw what they say, where they say */
+static void test_text_and_colorbar(void)
+{
+    static const unsigned char ink[3] = {200, 10, 20};
+    sf_image img;
+    unsigned char top[3], bottom[3];
+    int x, y, inked = 0, outside = 0;
+    CHECK(sf_image_alloc(&ctx, &img, 120, 60, 3) == SF_OK);
+    sf_image_text(&img, 10, 10, 2, "1.5e-3", ink);    /* 6 glyphs of 5 x 7 at scale 2, 12 pixels apart */
+    for (y = 0; y < 60; y++)
+        for (x = 0; x < 120; x++) {
+            const unsigned char *p = img.pixels + 3 * ((size_t)y * 120 + x);
+            int is_ink = p[0] == 200 && p[1] == 10 && p[2] == 20;
+            inked += is_ink;
+            if (is_ink && (x < 10 || x >= 10 + 6 * 12 || y < 10 || y >= 24)) outside++;
+        }
+    CHECK(inked > 6 * 20 && outside == 0);
+    sf_image_free(&img);
+    CHECK(sf_image_alloc(&ctx, &img, 100, 100, 3) == SF_OK);
+    sf_image_colorbar(&img, 5, 10, 10, 80, 0.0f, 2.5f);
+    sf_colormap_viridis(1.0f, top);
+    sf_colormap_viridis(0.0f, bottom);
+    CHECK(memcmp(img.pixels + 3 * (10 * 100 + 5), top, 3) == 0);      /* hi at the top */
+    CHECK(memcmp(img.pixels + 3 * (89 * 100 + 14), bottom, 3) == 0);  /* lo at the bottom */
+    sf_image_free(&img);
+}
+
 int main(int argc, char **argv)
 {
     memset(&ctx, 0, sizeof ctx);
@@ -484,6 +511,7 @@ int main(int argc, char **argv)
     RUN(test_render_framing_points_panels);
     RUN(test_svg_plot);
     RUN(test_colormaps);
+    RUN(test_text_and_colorbar);
     sf_context_release(&ctx);
     TEST_MAIN_END();
 }

@@ -148,6 +148,7 @@ static char dir[256];
 static void path_of(char *out, size_t cap, const char *name) { snprintf(out, cap, "%s/%s", dir, name); }
 
 static int file_write(void *user, const void *data, size_t size) { return fwrite(data, 1, size, (FILE *)user) != size; }
+static int failing_log(void *user, const void *data, size_t size) { (void)user; (void)data; (void)size; return 1; }
 
 static int read_all(const char *path, unsigned char **buf, size_t *n)
 {
@@ -542,6 +543,44 @@ static void test_trainer_bad_input(void)
     CHECK(strstr(ctx.message, "other.safetensors") && strstr(ctx.message, "l1.weight"));
     CHECK(read_all(ck, &after, &na) && na == nb && memcmp(before, after, nb) == 0);
     free(after); after = NULL;
+    /* names that differ: a model with one more tensor, and one with a renamed tensor */
+    {
+        sf_params bigger;
+        sf_trainer t5, t6;
+        char ck2[300];
+        int s3[1] = {3};
+        path_of(ck2, sizeof ck2, "bigger.safetensors");
+        memset(&bigger, 0, sizeof bigger);
+        sf_params_add(&ctx, &bigger, "l1.weight", 2, (int[2]){HID, DIM});
+        sf_params_add(&ctx, &bigger, "l1.bias", 1, (int[1]){HID});
+        sf_params_add(&ctx, &bigger, "l2.weight", 2, (int[2]){1, HID});
+        sf_params_add(&ctx, &bigger, "l2.bias", 1, (int[1]){1});
+        sf_params_add(&ctx, &bigger, "extra", 1, s3);
+        base_options(&md, &o); o.params = &bigger; o.max_steps = 1;
+        CHECK(sf_trainer_init(&ctx, &t5, &o) == SF_OK && sf_trainer_save(&t5, ck2) == SF_OK);
+        sf_trainer_release(&t5);
+        base_options(&md, &o); o.max_steps = 5; o.checkpoint_path = ck2; o.resume = 1;
+        CHECK(sf_trainer_init(&ctx, &tr, &o) == SF_ERR_SHAPE && strstr(ctx.message, "another model"));
+        sf_params_free(&bigger);
+        memset(&bigger, 0, sizeof bigger);
+        sf_params_add(&ctx, &bigger, "l1.weight", 2, (int[2]){HID, DIM});
+        sf_params_add(&ctx, &bigger, "l1.bias", 1, (int[1]){HID});
+        sf_params_add(&ctx, &bigger, "l2.w", 2, (int[2]){1, HID});
+        sf_params_add(&ctx, &bigger, "l2.bias", 1, (int[1]){1});
+        base_options(&md, &o); o.params = &bigger; o.max_steps = 1;
+        CHECK(sf_trainer_init(&ctx, &t6, &o) == SF_OK && sf_trainer_save(&t6, ck2) == SF_OK);
+        sf_trainer_release(&t6);
+        base_options(&md, &o); o.max_steps = 5; o.checkpoint_path = ck2; o.resume = 1;
+        CHECK(sf_trainer_init(&ctx, &tr, &o) == SF_ERR_FORMAT && strstr(ctx.message, "'l2.weight' is missing"));
+        sf_params_free(&bigger);
+    }
+    /* a log that cannot be written ends the run with an error */
+    {
+        base_options(&md, &o); o.max_steps = 5; o.log = failing_log;
+        CHECK(sf_trainer_init(&ctx, &tr, &o) == SF_OK);
+        CHECK(sf_trainer_run(&tr) == SF_ERR_IO && strstr(ctx.message, "log"));
+        sf_trainer_release(&tr);
+    }
     /* another seed is refused too */
     {
         sf_trainer t3;
