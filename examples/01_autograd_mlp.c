@@ -1,8 +1,10 @@
 /* 01_autograd_mlp: a small MLP learns f(x, y) = sin(pi x) cos(pi y) on [-1, 1]^2 with Adam,
    through the training loop (sf_trainer: the caller gives a batch source and a loss).
-   It prints the loss curve, writes the learned function next to the target as a PNG picture
-   (build/01_autograd_mlp.png), and fails unless the held-out error is small.
+   It prints the loss curve, writes the training log (build/01_autograd_mlp.jsonl) and the learned
+   function next to the target as a PNG picture (build/01_autograd_mlp.png), and fails unless
+   the held-out error is small.
        cc -std=c99 -O2 examples/01_autograd_mlp.c -lm -o mlp && ./mlp                          */
+#define _POSIX_C_SOURCE 200809L    /* clock_gettime under -std=c99: the log's times and rates */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
 #include <stdio.h>
@@ -43,6 +45,8 @@ static sf_tensor *mse_loss(void *user, sf_tape *t, const sf_train_batch *b, sf_t
     (void)b; (void)m;
     return sf_mse(t, mlp_forward(t, &pb->ps, sf_tape_from(t, 2, s_x, pb->xs)), sf_tape_from(t, 2, s_y, pb->ys));
 }
+
+static int write_log(void *user, const void *data, size_t size) { return fwrite(data, 1, size, (FILE *)user) != size; }
 
 static int show_progress(void *user, const sf_train_progress *p)
 {
@@ -103,6 +107,10 @@ int main(void)
     to.batch_size = N_TRAIN;
     to.max_steps = STEPS;
     to.adam.lr = 3e-3f;
+    to.log = write_log;          /* one JSON line every 10 steps: shapeflow plot draws it */
+    to.log_user = fopen("build/01_autograd_mlp.jsonl", "w");
+    to.log_every = 10;
+    if (!to.log_user) to.log = NULL;
     printf("01_autograd_mlp: an MLP 2-%d-%d-1 (tanh) fits sin(pi x) cos(pi y) from %d samples, Adam lr %g\n",
            HIDDEN, HIDDEN, N_TRAIN, to.adam.lr);
     if (sf_trainer_init(&ctx, &tr, &to) != SF_OK || sf_trainer_run(&tr) != SF_OK) {
@@ -110,6 +118,10 @@ int main(void)
         return 1;
     }
     sf_trainer_release(&tr);
+    if (to.log_user) {
+        fclose((FILE *)to.log_user);
+        printf("  wrote build/01_autograd_mlp.jsonl (the training log; shapeflow plot FILE --logy -o loss.svg)\n");
+    }
 
     sf_tape_init(&tape, &ctx);
     tape.no_grad = 1;               /* inference: nothing is recorded */
