@@ -866,7 +866,9 @@ static const char *bench_help =
     "         mpoints_per_s, scan mrays_per_s)\n"
     "trainer: the training loop's own cost: an F1-16 step (default batch 8) run bare, as bench conv3d\n"
     "         does it, against the same step run by sf_trainer (progress, a JSON-lines log, checks),\n"
-    "         one of each a round. --json: {\"bench\":\"trainer\",\"bare_ms\":..,\"trainer_ms\":..,\"overhead_pct\":..}\n"
+    "         one of each a round; then the loop's own work per step on a one-value model (least of\n"
+    "         5 runs of 20000 steps). --json: {\"bench\":\"trainer\",\"bare_ms\":..,\"trainer_ms\":..,\"overhead_pct\":..},\n"
+    "         {\"bench\":\"trainer\",\"case\":\"loop-alone\",\"overhead_us\":..,\"pct_of_f1_16_step\":..}\n"
     "render:  1024x768 pictures of the >= 100k-triangle mesh (as bench voxel): smooth shading without\n"
     "         and with 2x2 supersampling, flat, the vertices as splats; then the PNG of the picture.\n"
     "         first_ms includes the first touch of the buffers; median_ms reuses them (one context).\n"
@@ -1605,6 +1607,69 @@ static int trainer_bench_log(void *user, const void *data, size_t size)
     return 0;
 }
 
+/* The loop alone: a one-value model (loss w^2), so that nearly all of a step is the loop's own
+   work (batch and loss callbacks, checks, the log line, progress); the bare loop runs the same
+   tape, backward and Adam. */
+typedef struct tiny_model { sf_tensor *w; long progress_calls; size_t log_bytes; } tiny_model;
+static sf_result tiny_batch(void *user, sf_context *ctx, const sf_train_batch *b) { (void)user; (void)ctx; (void)b; return SF_OK; }
+static sf_tensor *tiny_loss(void *user, sf_tape *t, const sf_train_batch *b, sf_train_metrics *m)
+{
+    tiny_model *tm = (tiny_model *)user;
+    sf_tensor *l = sf_sum(t, sf_square(t, tm->w));
+    (void)b;
+    if (l) sf_train_metric(m, "w", tm->w->data[0]);
+    return l;
+}
+static int tiny_progress(void *user, const sf_train_progress *p) { (void)p; ((tiny_model *)user)->progress_calls++; return 0; }
+static int tiny_log(void *user, const void *data, size_t size) { (void)data; ((tiny_model *)user)->log_bytes += size; return 0; }
+
+/* seconds per step, bare and in sf_trainer (every step logged) */
+static int trainer_loop_alone(int steps, double *bare_s, double *trainer_s)
+{
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
+    sf_params ps = {0, 0, NULL, NULL};
+    int shape[1] = {1}, k, ok = 1;
+    tiny_model tm;
+    sf_optimizer opt;
+    sf_adam_options ao;
+    sf_trainer tr;
+    sf_trainer_options o;
+    sf_tape t;
+    double t0;
+    memset(&tm, 0, sizeof tm);
+    tm.w = sf_params_add(&ctx, &ps, "w", 1, shape);
+    memset(&ao, 0, sizeof ao);
+    if (!tm.w || sf_optimizer_init_adam(&ctx, &opt, &ps, &ao) != SF_OK) return 0;
+    sf_tape_init(&t, &ctx);
+    tm.w->data[0] = 1.0f;
+    t0 = now_seconds();
+    for (k = 0; k < steps && ok; k++) {
+        sf_tensor *l;
+        sf_tape_reset(&t);
+        l = sf_sum(&t, sf_square(&t, tm.w));
+        sf_params_clear_grad(&ps);
+        ok = l && sf_backward(&t, l) == SF_OK;
+        sf_optimizer_step(&opt);
+    }
+    *bare_s = (now_seconds() - t0) / steps;
+    memset(&o, 0, sizeof o);
+    o.params = &ps; o.batch = tiny_batch; o.loss = tiny_loss; o.progress = tiny_progress;
+    o.log = tiny_log; o.log_user = &tm; o.user = &tm;
+    o.steps_per_epoch = 1000; o.max_steps = steps;
+    tm.w->data[0] = 1.0f;
+    if (ok && sf_trainer_init(&ctx, &tr, &o) == SF_OK) {
+        t0 = now_seconds();
+        ok = sf_trainer_run(&tr) == SF_OK && tm.progress_calls == steps && tm.log_bytes > 0;
+        *trainer_s = (now_seconds() - t0) / steps;
+        sf_trainer_release(&tr);
+    } else ok = 0;
+    sf_tape_release(&t);
+    sf_optimizer_release(&opt);
+    sf_params_free(&ps);
+    sf_context_release(&ctx);
+    return ok;
+}
+
 static int bench_trainer(int argc, char **argv)
 {
     int threads = 1, repeat = 7, json = 0, batch = 8, i, round;
@@ -1683,6 +1748,17 @@ static int bench_trainer(int argc, char **argv)
                      batch, threads, 1e3 * med_bare, 1e3 * med_loop, 100.0 * (med_loop / med_bare - 1.0));
     else printf("F1-16 training step, batch %d, %d thread(s): bare loop %.1f ms, sf_trainer %.1f ms (median of %d each, interleaved): overhead %+.2f%%\n",
                 batch, threads, 1e3 * med_bare, 1e3 * med_loop, n_bare, 100.0 * (med_loop / med_bare - 1.0));
+    {
+        /* the loop's own work, where it is all there is: the difference per step, against the step above */
+        double bare_s = 0, loop_s = 0, best = 1e30;
+        int k;
+        for (k = 0; k < 5; k++)
+            if (trainer_loop_alone(20000, &bare_s, &loop_s) && loop_s - bare_s < best) best = loop_s - bare_s;
+        if (json) printf("{\"bench\":\"trainer\",\"case\":\"loop-alone\",\"steps\":20000,\"overhead_us\":%.3f,\"pct_of_f1_16_step\":%.4f}\n",
+                         1e6 * best, 100.0 * best / med_bare);
+        else printf("the loop's own work (a one-value model, every step logged; least of 5 runs of 20000 steps): %.2f us a step = %.4f%% of the F1-16 step\n",
+                    1e6 * best, 100.0 * best / med_bare);
+    }
     sf_tape_release(&t);
     sf_trainer_release(&tr);
     sf_optimizer_release(&opt);
