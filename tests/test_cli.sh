@@ -83,3 +83,8 @@ if command -v script >/dev/null 2>&1; then
   "$sf" bench matmul --sizes 64,96,128 --repeat 5 --json > "$dir/notty.out" 2> "$dir/notty.err"
   ! grep -q 'ETA\|\[#' "$dir/notty.out" && ! grep -q "$(printf '\r')" "$dir/notty.err"; check progress_not_on_stdout $? 0
 else echo "FAIL cli_progress_tty (script is not installed: .ci/run installs bsdutils)"; fi
+
+# Ctrl-C: a long command stops at its next boundary, reports what it did, exits 1
+"$sf" bench conv3d --nets --repeat 5 > "$dir/int.out" 2> "$dir/int.err" &
+pid=$!; sleep 1; kill -INT $pid; wait $pid; check interrupt_exit $? 1
+grep -q "interrupted after" "$dir/int.err"; check interrupt_message $? 0

@@ -28,6 +28,11 @@ void cli_progress_start(cli_progress *p, const char *label, double total, const 
 void cli_progress_update(cli_progress *p, double done, const char *note);
 void cli_progress_end(cli_progress *p, double done, const char *note);
 
+/* Ctrl-C and SIGTERM set the returned flag instead of ending the program, so a long command
+   stops at its next boundary with its work saved or reported (a training run passes it to
+   sf_trainer_options.stop); a second signal ends the program at once. */
+const volatile sig_atomic_t *cli_catch_stop(void);
+
 int cmd_render(int argc, char **argv);
 int cmd_plot(int argc, char **argv);
 #endif

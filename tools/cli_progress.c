@@ -1,8 +1,29 @@
 /* Progress bars for the long commands (see cli.h). */
 #define _POSIX_C_SOURCE 200809L
 #include "cli.h"
+#include <signal.h>
 #include <string.h>
 #include <unistd.h>
+
+/* the program's one stop flag (the library has no such state; a program may) */
+static volatile sig_atomic_t cli_stop_flag;
+
+static void cli_on_stop_signal(int sig)
+{
+    cli_stop_flag = 1;
+    signal(sig, SIG_DFL);    /* the next one ends the program */
+}
+
+const volatile sig_atomic_t *cli_catch_stop(void)
+{
+    struct sigaction sa;
+    memset(&sa, 0, sizeof sa);
+    sa.sa_handler = cli_on_stop_signal;
+    sigemptyset(&sa.sa_mask);
+    sigaction(SIGINT, &sa, NULL);
+    sigaction(SIGTERM, &sa, NULL);
+    return &cli_stop_flag;
+}
 
 static void fmt_seconds(char *buf, size_t cap, double s)
 {

@@ -1067,6 +1067,7 @@ static int bench_conv3d(int argc, char **argv)
     const char *only = NULL;   /* --net F2-32/infer: one network case */
     cli_progress progress;
     double cases_done = 0;
+    const volatile sig_atomic_t *stop = cli_catch_stop();
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_thread_pool *pool = NULL;
     sf_tape t;
@@ -1090,7 +1091,7 @@ static int bench_conv3d(int argc, char **argv)
     sf_tape_init(&t, &ctx);
     if (!json) printf("%-14s %-7s %-8s %6s %8s %12s %9s %9s\n", "case", "kind", "pass", "batch", "threads", "median ms", "GFLOP/s", "peak MB");
     cli_progress_start(&progress, "bench conv3d", (do_layers ? 2.0 * (double)(sizeof conv_layers / sizeof conv_layers[0]) : 0.0) + (do_nets ? (only ? 2.0 : 8.0) : 0.0), "cases");
-    for (i = 0; do_layers && i < (int)(sizeof conv_layers / sizeof conv_layers[0]); i++) {
+    for (i = 0; do_layers && !*stop && i < (int)(sizeof conv_layers / sizeof conv_layers[0]); i++) {
         int up = conv_layers[i].up, cin = conv_layers[i].cin, cout = conv_layers[i].cout, res = conv_layers[i].res;
         int rin = up ? res / 2 : res, sx[5], sw[5], sy[5];
         sf_tensor *x, *w, *b, *dy;
@@ -1141,7 +1142,7 @@ static int bench_conv3d(int argc, char **argv)
     /* whole networks: a training step (forward, loss, backward, Adam) at batch 1 and 8, and
        inference at batch 1; peak counts the tape, the scratch, the parameters with their
        gradients, the Adam state and the BatchNorm statistics */
-    for (i = 0; do_nets && i < 8; i++) {
+    for (i = 0; do_nets && !*stop && i < 8; i++) {
         static const struct { sf_flow_arch arch; int train, batch; } nets[8] = {
             {SF_FLOW_F1_16, 1, 1}, {SF_FLOW_F1_16, 1, 8}, {SF_FLOW_F2_16, 1, 1}, {SF_FLOW_F2_16, 1, 8},
             {SF_FLOW_F2_32, 1, 1}, {SF_FLOW_F2_32, 1, 8}, {SF_FLOW_F1_16, 0, 1}, {SF_FLOW_F2_32, 0, 1}};
@@ -1208,9 +1209,13 @@ static int bench_conv3d(int argc, char **argv)
         sf_tensor_destroy(vox); sf_tensor_destroy(intent); sf_tensor_destroy(target);
     }
     sf_tape_release(&t);
-    cli_progress_end(&progress, cases_done, NULL);
+    cli_progress_end(&progress, cases_done, *stop ? "interrupted" : NULL);
     sf_thread_pool_destroy(pool);
     sf_context_release(&ctx);
+    if (*stop) {   /* Ctrl-C: the finished cases are printed above */
+        fprintf(stderr, "shapeflow: bench conv3d interrupted after %.0f cases\n", cases_done);
+        return EXIT_FAILED;
+    }
     return EXIT_OK;
 }
 
