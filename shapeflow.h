@@ -1359,7 +1359,7 @@ typedef struct sf_plot {
 } sf_plot;
 SFDEF sf_result sf_svg_plot_to_func(sf_context *ctx, const sf_plot *plot, sf_write_fn fn, void *user);
 #ifndef SF_NO_STDIO
-SFDEF sf_result sf_svg_plot_save(sf_context *ctx, const char *path, const sf_plot *plot);   /* atomic */
+SFDEF sf_result sf_svg_plot(sf_context *ctx, const char *path, const sf_plot *plot);   /* atomic */
 #endif
 
 #endif /* SF_NO_PICTURES */
@@ -13861,7 +13861,7 @@ static sf_result sf__produce_svg(sf_context *ctx, sf_write_fn fn, void *fn_user,
 {
     return sf_svg_plot_to_func(ctx, (const sf_plot *)user, fn, fn_user);
 }
-SFDEF sf_result sf_svg_plot_save(sf_context *ctx, const char *path, const sf_plot *plot)
+SFDEF sf_result sf_svg_plot(sf_context *ctx, const char *path, const sf_plot *plot)
 {
     sf_result r;
     if (!plot) return sf_error(ctx, SF_ERR_INVALID, "%s: no plot", path);

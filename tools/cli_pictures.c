@@ -377,7 +377,7 @@ int cmd_plot(int argc, char **argv)
         plot.series = series;
         plot.n_series = n_y;
     }
-    if (sf_svg_plot_save(&ctx, out, &plot) != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", in, ctx.message); goto done; }
+    if (sf_svg_plot(&ctx, out, &plot) != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", in, ctx.message); goto done; }
     rc = EXIT_OK;
 done:
     for (k = 0; k < PLOT_MAX_Y; k++) { free(xs[k].v); free(ys[k].v); }
