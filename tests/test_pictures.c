@@ -27,6 +27,8 @@ static int buf_write(void *user, const void *data, size_t size)
     return 0;
 }
 
+static int refusing_write(void *user, const void *data, size_t size) { (void)user; (void)data; (void)size; return 1; }
+
 static uint32_t be32(const unsigned char *p) { return (uint32_t)p[0] << 24 | (uint32_t)p[1] << 16 | (uint32_t)p[2] << 8 | p[3]; }
 
 /* an image with smooth parts, noise and flat runs: every filter and match length gets used */
@@ -100,7 +102,9 @@ static void test_png_structure(void)
         CHECK(sf_png_write_to_func(&ctx, buf_write, &b, 2, 2, 2, px, 0) == SF_ERR_INVALID);
         CHECK(sf_png_write_to_func(&ctx, buf_write, &b, 2, 2, 3, px, 3) == SF_ERR_INVALID);
         CHECK(sf_png_write_to_func(&ctx, buf_write, &b, 2, 2, 3, NULL, 0) == SF_ERR_INVALID);
-        b.fail_after = 1;
+        CHECK(b.len == 0);                         /* nothing was written for bad input */
+        /* a writer that refuses: the PNG writer reports it */
+        CHECK(sf_png_write_to_func(&ctx, refusing_write, NULL, 2, 2, 3, px, 0) == SF_ERR_IO);
         free(b.p);
     }
 }
@@ -191,11 +195,9 @@ static void test_render_sphere_disc(void)
             /* orthographic: the frame's projected corners fill 88% of the picture; the sphere's
                radius is then known. The boundary pixels (2 pi r of them, 0.8% of the area at
                r ~ 170) are in or out about evenly, and the tessellation costs 0.01% */
-            float h[3] = {1, 1, 1};
             sf__view v;
             sf__view_setup(&ctx, &o, &frame, 600, 600, &v);
             r_px = v.scale;
-            (void)h;
             want = 3.14159265358979 * r_px * r_px;
             printf("  orthographic: disc %.0f px, analytic %.0f px (%+.2f%%), center (%.1f, %.1f)\n", covered, want, 100 * (covered / want - 1), cx, cy);
             CHECK(fabs(covered / want - 1) < 0.005);   /* measured 0.02%: the boundary pixels cancel on average */

@@ -496,6 +496,29 @@ static void test_trainer_budgets_and_early_stop(void)
     sf_context_release(&ctx);
 }
 
+/* A checkpoint of this model's layout with l2.weight named `l2_name`, and with one extra
+   tensor when `extra`: another model's file for the resume checks. */
+static int save_variant(sf_context *ctx, model *md, const char *path, const char *l2_name, int extra)
+{
+    sf_params ps;
+    sf_trainer t;
+    sf_trainer_options o;
+    int s1[2] = {HID, DIM}, b1[1] = {HID}, s2[2] = {1, HID}, b2[1] = {1}, s3[1] = {3}, ok;
+    memset(&ps, 0, sizeof ps);
+    sf_params_add(ctx, &ps, "l1.weight", 2, s1);
+    sf_params_add(ctx, &ps, "l1.bias", 1, b1);
+    sf_params_add(ctx, &ps, l2_name, 2, s2);
+    sf_params_add(ctx, &ps, "l2.bias", 1, b2);
+    if (extra) sf_params_add(ctx, &ps, "extra", 1, s3);
+    base_options(md, &o);
+    o.params = &ps;
+    o.max_steps = 1;
+    ok = sf_trainer_init(ctx, &t, &o) == SF_OK && sf_trainer_save(&t, path) == SF_OK;
+    sf_trainer_release(&t);
+    sf_params_free(&ps);
+    return ok;
+}
+
 /* ------------------------------------------------------------------ bad input */
 static void test_trainer_bad_input(void)
 {
@@ -545,34 +568,14 @@ static void test_trainer_bad_input(void)
     free(after); after = NULL;
     /* names that differ: a model with one more tensor, and one with a renamed tensor */
     {
-        sf_params bigger;
-        sf_trainer t5, t6;
         char ck2[300];
-        int s3[1] = {3};
         path_of(ck2, sizeof ck2, "bigger.safetensors");
-        memset(&bigger, 0, sizeof bigger);
-        sf_params_add(&ctx, &bigger, "l1.weight", 2, (int[2]){HID, DIM});
-        sf_params_add(&ctx, &bigger, "l1.bias", 1, (int[1]){HID});
-        sf_params_add(&ctx, &bigger, "l2.weight", 2, (int[2]){1, HID});
-        sf_params_add(&ctx, &bigger, "l2.bias", 1, (int[1]){1});
-        sf_params_add(&ctx, &bigger, "extra", 1, s3);
-        base_options(&md, &o); o.params = &bigger; o.max_steps = 1;
-        CHECK(sf_trainer_init(&ctx, &t5, &o) == SF_OK && sf_trainer_save(&t5, ck2) == SF_OK);
-        sf_trainer_release(&t5);
+        CHECK(save_variant(&ctx, &md, ck2, "l2.weight", 1));
         base_options(&md, &o); o.max_steps = 5; o.checkpoint_path = ck2; o.resume = 1;
         CHECK(sf_trainer_init(&ctx, &tr, &o) == SF_ERR_SHAPE && strstr(ctx.message, "another model"));
-        sf_params_free(&bigger);
-        memset(&bigger, 0, sizeof bigger);
-        sf_params_add(&ctx, &bigger, "l1.weight", 2, (int[2]){HID, DIM});
-        sf_params_add(&ctx, &bigger, "l1.bias", 1, (int[1]){HID});
-        sf_params_add(&ctx, &bigger, "l2.w", 2, (int[2]){1, HID});
-        sf_params_add(&ctx, &bigger, "l2.bias", 1, (int[1]){1});
-        base_options(&md, &o); o.params = &bigger; o.max_steps = 1;
-        CHECK(sf_trainer_init(&ctx, &t6, &o) == SF_OK && sf_trainer_save(&t6, ck2) == SF_OK);
-        sf_trainer_release(&t6);
+        CHECK(save_variant(&ctx, &md, ck2, "l2.w", 0));
         base_options(&md, &o); o.max_steps = 5; o.checkpoint_path = ck2; o.resume = 1;
         CHECK(sf_trainer_init(&ctx, &tr, &o) == SF_ERR_FORMAT && strstr(ctx.message, "'l2.weight' is missing"));
-        sf_params_free(&bigger);
     }
     /* a log that cannot be written ends the run with an error */
     {
