@@ -20,6 +20,7 @@
      SF_THREADS         a built-in pthread pool (sf_thread_pool) that plugs into the context
      SF_NO_TRAINING     drop optimizers, the gradient checker and the training loop (inference-only builds)
      SF_NO_FLOW         drop the deformation-flow networks (F1/F2/S1/S2)
+     SF_NO_DATASETS     drop the procedural shapes and the flow dataset generator
      SF_NO_PICTURES     drop the PNG writer, the rasterizer, the SVG plots and the color maps
 
    CONVENTIONS
@@ -538,12 +539,15 @@ SFDEF const char *sf_safetensors_meta(const sf_safetensors *st, const char *key)
 SFDEF sf_result sf_safetensors_read_f32(sf_context *ctx, const sf_st_tensor *t, float *dst,
                                         size_t count);
 
-/* One float32 tensor to write. */
+/* One tensor to write: float32 from data, or, when raw is set, any dtype from raw (host byte
+   order; swapped to little-endian on a big-endian host). A zeroed dtype is F32. */
 typedef struct sf_st_write_item {
     const char *name;
     const float *data;
     int ndim;
     const int *shape;
+    sf_dtype dtype;              /* with raw */
+    const void *raw;
 } sf_st_write_item;
 /* meta: n_meta key/value pairs laid out as {key0, value0, key1, value1, ...}. */
 SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, void *user,
@@ -1252,6 +1256,211 @@ SFDEF void sf_train_permutation(uint64_t seed, int epoch, int n, int32_t *perm);
 #endif /* SF_NO_TRAINING */
 
 /* ============================================================================================== */
+/* === datasets ================================================================================= */
+/* ============================================================================================== */
+#ifndef SF_NO_DATASETS
+
+/* --- procedural shapes ------------------------------------------------------------------------
+   A stand-in for ShapeNet and Yumer et al.'s semantic controllers (seed 001, SPEC.md "Deformation
+   flows", Data): four categories, each a parametric template assembled from closed parts
+   (generalized cylinders: superellipse cross-sections swept along a spine, capped at both ends;
+   parts overlap as CAD parts do). Every shape lives in the category cube [-0.5, 0.5]^3 with +y up
+   and +x forward (the car's and the airplane's nose, the shoe's toe, the chair's front); z is the
+   width or the span.
+   Fixed topology: a (category, variant) always gives the same vertices and faces, whatever the
+   parameters, so a change of parameters only moves vertices and the vertex (or any face and
+   barycentric coordinates) of one shape corresponds exactly to the same on another. */
+typedef enum sf_shape_category {
+    SF_SHAPE_CAR = 0, SF_SHAPE_SHOE, SF_SHAPE_CHAIR, SF_SHAPE_AIRPLANE, SF_SHAPE_CATEGORY_COUNT
+} sf_shape_category;
+#define SF_SHAPE_MAX_PARAMS 24
+#define SF_SHAPE_MAX_PARTS 16
+#define SF_SHAPE_VARIANTS 3
+#define SF_FLOW_ATTRIBUTES 5     /* K: semantic attributes a category (the intention vector's length) */
+#define SF_FLOW_LEVELS 6         /* severity levels 0..5, so 5 steps an attribute */
+
+typedef struct sf_shape_params {
+    int category;                /* sf_shape_category */
+    int variant;                 /* 0 .. SF_SHAPE_VARIANTS - 1 (sedan / hatchback / van, ...) */
+    float value[SF_SHAPE_MAX_PARAMS];   /* in cube units or ratios, see sf_shape_param_name */
+} sf_shape_params;
+
+/* Where each part sits in the mesh: faces [first_face[p], first_face[p + 1]) and vertices
+   likewise; parts never share vertices. */
+typedef struct sf_shape_parts {
+    int n_parts;
+    int32_t first_face[SF_SHAPE_MAX_PARTS + 1];
+    int32_t first_vertex[SF_SHAPE_MAX_PARTS + 1];
+    char name[SF_SHAPE_MAX_PARTS][16];
+} sf_shape_parts;
+
+SFDEF const char *sf_shape_category_name(int category);            /* "car", ...; NULL if out of range */
+SFDEF int sf_shape_category_from_name(const char *name);          /* -1 if unknown */
+SFDEF int sf_shape_n_params(int category);
+SFDEF const char *sf_shape_param_name(int category, int param);   /* "roof height", ... */
+SFDEF const char *sf_shape_variant_name(int category, int variant);
+/* The paper's names: car luxurious, sporty, compact, muscular, modern; shoe fashionable, durable,
+   comfortable, feminine, active; chair comfortable, ergonomic, elegant, antique, sturdy; airplane
+   fighter, fast, stealth, sleek, civilian. */
+SFDEF const char *sf_shape_attribute_name(int category, int attribute);
+SFDEF int sf_shape_attribute_from_name(int category, const char *name);   /* -1 if unknown */
+/* How far attribute a moves parameter j over its whole range (level 0 to level 5), in the
+   parameter's units: the mapping the README's attribute table prints. */
+SFDEF float sf_shape_attribute_delta(int category, int attribute, int param);
+/* The cube every shape of the category fits at every level: [-0.5, 0.5]^3. */
+SFDEF void sf_shape_category_cube(int category, sf_cube *cube);
+
+/* A random shape of the category: a variant, then each parameter uniformly in its range (the
+   variant's, where it has its own). Deterministic for a given rng state. */
+SFDEF sf_result sf_shape_sample(sf_context *ctx, int category, sf_rng *rng, sf_shape_params *out);
+/* The shape at severity `level` (0..5, fractions allowed) of one attribute: each parameter moves
+   along the attribute's direction, linearly in the level, with the sampled shape at level 2.5.
+   Level 0 is "least", level 5 "most" of the attribute. */
+SFDEF sf_result sf_shape_at_level(sf_context *ctx, const sf_shape_params *base, int attribute, float level,
+                                  sf_shape_params *out);
+/* The triangle mesh (5k to 40k triangles, closed parts, outward-facing). parts may be NULL.
+   If out already holds a mesh of the same (category, variant) its arrays are reused, so a loop
+   over levels allocates once; otherwise pass a zeroed sf_mesh. */
+SFDEF sf_result sf_shape_build(sf_context *ctx, const sf_shape_params *p, sf_mesh *out, sf_shape_parts *parts);
+
+
+/* --- the flow dataset ---------------------------------------------------------------------------
+   Training pairs (shape at level s, intention, flow to level s +- 1) of one category, for three
+   input types, with augmentation, stored in safetensors shards that PyTorch reads too.
+   A pair of attribute a from level s to s + 1 has the intention 0.5 everywhere and 1 at a
+   ("more"); from s + 1 to s it has 0 at a ("less"). So per shape: 5 attributes x 5 steps x 2
+   directions = 50 pairs, each for every input type and augmented copy.
+   The cube is the category cube for every input type (sf_shape_category_cube): it does not
+   depend on what a scan missed, so a scan's target is the very flow of its mesh.
+   The target flow is fitted once per (shape, attribute, step, direction) with sf_ffd_fit from
+   n_fit_points surface samples (face, barycentric) of the source shape and the same (face,
+   barycentric) on the target shape, exact under the fixed topology; every input type and every
+   augmented copy reuses it. The deformed place of a point-set or scan point comes the same way
+   from its face and barycentric coordinates on the deformed mesh: exact, where the paper moved
+   each scan point with its nearest point on the shape. */
+enum { SF_FLOW_DATA_MESH = 0, SF_FLOW_DATA_POINTS = 1, SF_FLOW_DATA_SCAN = 2, SF_FLOW_DATA_TYPE_COUNT = 3 };
+enum { SF_FLOW_SPLIT_TRAIN = 0, SF_FLOW_SPLIT_VAL = 1, SF_FLOW_SPLIT_TEST = 2 };
+/* augmentation of a sample: none; a part left out of the input (the target is the whole shape's
+   flow); the input and the flow turned a quarter turns about +y and shifted by whole voxels
+   (exact: the lattice maps onto itself and both bases are symmetric); the point set jittered */
+enum { SF_FLOW_AUG_NONE = 0, SF_FLOW_AUG_PART_REMOVED = 1, SF_FLOW_AUG_MOVED = 2, SF_FLOW_AUG_JITTER = 3 };
+SFDEF const char *sf_flow_data_type_name(int type);       /* "mesh", "points", "scan" */
+SFDEF const char *sf_flow_split_name(int split);          /* "train", "val", "test" */
+
+typedef struct sf_flow_data_options {
+    int res;                     /* lattice and voxel grid R: 16, 32 or 64; 0: 32 */
+    sf_ffd_basis basis;          /* of the fitted flows (bspline default) */
+    int types;                   /* bit mask of 1 << SF_FLOW_DATA_*; 0: all three */
+    int augment;                 /* augmented copies of each training and validation sample (the paper: 7) */
+    int n_points;                /* point-set samples, and evaluation points of a test or validation sample; 0: 2048 */
+    int n_train_eval;            /* evaluation points of a training sample (for kNN baselines); 0: 256, negative: none */
+    int n_fit_points;            /* surface samples a fit; 0: 2048 */
+    int n_cameras;               /* scan cameras a shape (each scan sample uses one); 0: 6 */
+    int scan_stride;             /* one ray every stride pixels of a 640 x 480 sensor; 0: 4 */
+    float jitter;                /* standard deviation of point jitter, in cube edges; 0: 0.004 */
+    int n_shapes;                /* shapes in the category (the split is over these); 0: 400 */
+    uint64_t seed;
+    sf_ffd_fit_options fit;
+} sf_flow_data_options;
+
+/* The split of shape `shape_id` of n_shapes: a seeded permutation puts 20% in test, then 10% of
+   the rest in validation, the rest in train. Whole shapes only, so no shape is in two splits. */
+SFDEF int sf_flow_split_of(uint64_t seed, int category, int n_shapes, int shape_id);
+/* The base shape of (seed, category, shape_id): sf_shape_sample on its own stream. */
+SFDEF sf_result sf_flow_base_shape(sf_context *ctx, uint64_t seed, int category, int shape_id, sf_shape_params *out);
+
+/* Samples in memory, growing as shapes are added; then written as one shard. Occupancy is
+   bit-packed: bit k (least significant first) of byte j is voxel 8 j + k, voxels in the grid's
+   order (x slowest); samples share rows (a sample's input is occupancy[occupancy_index] moved
+   by its transform). Flows are stored sparse: a mask of the lattice vertices that some fit
+   point touched (the others are exactly zero), and float16 (3) values for the set bits in
+   order; the sample's target is flow[flow_index] turned and shifted by its transform. */
+typedef struct sf_flow_samples {
+    int res, category, split, n, n_flows, n_occupancy;
+    size_t n_values, n_eval;     /* rows of values and of evaluation points */
+    unsigned char *occupancy;    /* (n_occupancy, R^3 / 8) */
+    int32_t *occupancy_index;    /* (n) */
+    float *intention;            /* (n, 5) */
+    int32_t *flow_index;         /* (n) */
+    int32_t *transform;          /* (n, 4): quarter turns about +y, shift x, y, z in voxels */
+    int32_t *info;               /* (n, 7): category, shape id, attribute, source level, direction
+                                    (+1 more, -1 less), data type, augmentation */
+    float *eval_residual;        /* (n) mean |fitted FFD(p) - p'| over the eval points (-1: none) */
+    int64_t *eval_offset;        /* (n + 1) rows of eval_src / eval_dst of each sample (augmented: none) */
+    float *eval_src, *eval_dst;  /* (n_eval, 3) the input's points and their deformed places */
+    unsigned char *flow_mask;    /* (n_flows, R^3 / 8) */
+    int64_t *flow_offset;        /* (n_flows + 1) rows of flow_values */
+    uint16_t *flow_values;       /* (n_values, 3) float16 */
+    float *fit_rms;              /* (n_flows) rms fit residual over the fit points */
+    float *step_mean;            /* (n_flows) mean |p' - p| over the fit points */
+    size_t cap, cap_flows, cap_values, cap_eval, cap_occupancy;
+} sf_flow_samples;
+SFDEF void sf_flow_samples_free(sf_flow_samples *s);
+/* Appends all of src to dst (same res, category and split), fixing the indices and offsets: how
+   shapes generated in parallel join one shard. */
+SFDEF sf_result sf_flow_samples_append(sf_context *ctx, sf_flow_samples *dst, const sf_flow_samples *src);
+/* Appends every sample of one shape (its split decides augmentation: test has none). */
+SFDEF sf_result sf_flow_samples_add_shape(sf_context *ctx, sf_flow_samples *s, const sf_flow_data_options *opts,
+                                          int category, int shape_id);
+/* A shard: tensors "occupancy" U8, "occupancy_index" I32, "intention" F32, "flow_index" I32, "transform" I32, "info"
+   I32, "eval_residual" F32, "eval_offset" I64, "eval_src" F32, "eval_dst" F32, "flow_mask" U8,
+   "flow_offset" I64, "flow_values" F16, "fit_rms" F32, "step_mean" F32, and metadata "format"
+   ("shapeflow-flow-shard/1"), "category", "split", "res", "basis", "lo", "hi". */
+SFDEF sf_result sf_flow_samples_write_to_func(sf_context *ctx, const sf_flow_samples *s, sf_ffd_basis basis,
+                                              sf_write_fn fn, void *user);
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_flow_samples_write(sf_context *ctx, const char *path, const sf_flow_samples *s, sf_ffd_basis basis); /* atomic */
+#endif
+
+/* A shard read back: the same arrays, validated (dtypes, shapes, offsets, indices, transforms,
+   the masks' bit counts against the value rows), pointing into the file's bytes. */
+typedef struct sf_flow_shard {
+    int res, category, split, n, n_flows, n_occupancy;
+    sf_ffd_basis basis;
+    sf_cube cube;
+    size_t n_eval;
+    const unsigned char *occupancy, *flow_mask;
+    const float *intention, *eval_residual, *eval_src, *eval_dst, *fit_rms, *step_mean;
+    const int32_t *occupancy_index, *flow_index, *transform, *info;
+    const int64_t *eval_offset, *flow_offset;
+    const uint16_t *flow_values;
+    sf_safetensors st;           /* internal */
+    unsigned char *owned;        /* internal: the bytes, when loaded from a file or copied */
+    void *aligned;               /* internal: aligned copies when the file's tensors are not */
+} sf_flow_shard;
+SFDEF sf_result sf_flow_shard_load_memory(sf_context *ctx, const void *data, size_t size, const char *name, sf_flow_shard *out);
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_flow_shard_load(sf_context *ctx, const char *path, sf_flow_shard *out);
+#endif
+SFDEF void sf_flow_shard_free(sf_flow_shard *sh);
+/* Sample i as a network sees it: voxels (R^3) 0/1, intention (5), flow (3, R, R, R) in the
+   network's channel layout; any output may be NULL. */
+SFDEF sf_result sf_flow_shard_sample(sf_context *ctx, const sf_flow_shard *sh, int i, float *voxels, float *intention,
+                                     float *flow);
+
+/* The exact grid motion of the MOVED augmentation, for a (R, R, R, C) array (C = 1 occupancy,
+   C = 3 vectors, whose x and z turn too): a quarter turn about +y maps vertex (a, b, c) to
+   (c, b, R - 1 - a) and the vector (x, y, z) to (z, y, -x); then a shift by whole voxels with
+   zeros coming in. */
+SFDEF void sf_grid_move(int res, int channels, const float *in, int quarter_turns, const int shift[3], float *out);
+
+/* --- test-time corruptions (Fig. 6 d, e) -------------------------------------------------------
+   Both work on an input's voxel grid and hit the requested percentage of its filled voxels within
+   one percentage point (the last sphere's radius, or the last hole's, is bisected to land).
+   noise: solid spheres of radius ~ N(d / 20, d / 100) (d the points' bounding-box diagonal)
+   centered at random points of `points`, until percent% extra voxels are filled.
+   missing: holes around random points: every face whose centroid is within the hole's radius
+   goes, until percent% of the filled voxels are gone. The mesh (for meshes) or the points with
+   their faces (for point sets and scans: `point_face`) are re-voxelized without them. */
+SFDEF sf_result sf_corrupt_noise(sf_context *ctx, sf_voxel_grid *g, const float *points, int n, float percent, sf_rng *rng,
+                                 float *achieved_percent);
+SFDEF sf_result sf_corrupt_missing(sf_context *ctx, const sf_mesh *m, const float *points, const int32_t *point_face, int n,
+                                   int res, const sf_cube *cube, float percent, sf_rng *rng, sf_voxel_grid *out,
+                                   float *achieved_percent);
+
+#endif /* SF_NO_DATASETS */
+
+/* ============================================================================================== */
 /* === pictures ================================================================================= */
 /* ============================================================================================== */
 #ifndef SF_NO_PICTURES
@@ -1559,6 +1768,14 @@ SFDEF uint32_t sf_rng_u32(sf_rng *rng)
     xorshifted = (uint32_t)(((old >> 18) ^ old) >> 27);
     rot = (uint32_t)(old >> 59);
     return (xorshifted >> rot) | (xorshifted << ((32u - rot) & 31u));
+}
+
+static uint64_t sf__mix64(uint64_t x)   /* splitmix64's finalizer: well-mixed seeds from ids */
+{
+    x += 0x9E3779B97F4A7C15ull;
+    x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9ull;
+    x = (x ^ (x >> 27)) * 0x94D049BB133111EBull;
+    return x ^ (x >> 31);
 }
 
 SFDEF void sf_rng_seed(sf_rng *rng, uint64_t seed, uint64_t stream)
@@ -7526,16 +7743,27 @@ SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, vo
         }
         if (n_meta > 0 || i) sf__str_cat(&h, ",");
         sf__str_json(&h, it->name);
-        sf__str_cat(&h, ":{\"dtype\":\"F32\",\"shape\":[");
-        for (d = 0; d < it->ndim; d++) {
-            snprintf(num, sizeof num, d ? ",%d" : "%d", it->shape[d]);
+        {
+            sf_dtype dt = it->raw ? it->dtype : SF_DTYPE_F32;
+            size_t es;
+            if ((int)dt < 0 || dt >= SF_DTYPE_COUNT) {
+                SF_FREE(h.s);
+                return sf_error(ctx, SF_ERR_INVALID, "safetensors: item '%s' has dtype %d", it->name, (int)dt);
+            }
+            es = sf_dtype_size(dt);
+            sf__str_cat(&h, ":{\"dtype\":\"");
+            sf__str_cat(&h, sf_dtype_name(dt));
+            sf__str_cat(&h, "\",\"shape\":[");
+            for (d = 0; d < it->ndim; d++) {
+                snprintf(num, sizeof num, d ? ",%d" : "%d", it->shape[d]);
+                sf__str_cat(&h, num);
+                numel *= (uint64_t)it->shape[d];
+            }
+            snprintf(num, sizeof num, "],\"data_offsets\":[%llu,%llu]}", (unsigned long long)offset,
+                     (unsigned long long)(offset + numel * es));
             sf__str_cat(&h, num);
-            numel *= (uint64_t)it->shape[d];
+            offset += numel * es;
         }
-        snprintf(num, sizeof num, "],\"data_offsets\":[%llu,%llu]}", (unsigned long long)offset,
-                 (unsigned long long)(offset + numel * 4));
-        sf__str_cat(&h, num);
-        offset += numel * 4;
     }
     sf__str_cat(&h, "}");
     while (!h.failed && h.len % 8) sf__str_cat(&h, " "); /* data starts 8-byte aligned */
@@ -7548,7 +7776,22 @@ SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, vo
         const sf_st_write_item *it = &items[i];
         size_t numel = 1, done = 0;
         for (d = 0; d < it->ndim; d++) numel *= (size_t)it->shape[d];
-        if (sf__is_little_endian()) {
+        if (it->raw) {
+            size_t es = sf_dtype_size(it->dtype), q;
+            const unsigned char *src = (const unsigned char *)it->raw;
+            if (sf__is_little_endian() || es == 1) {
+                if (numel && fn(user, src, numel * es)) return sf_error(ctx, SF_ERR_IO, "safetensors: write failed");
+            } else {
+                unsigned char chunk[4096];
+                while (done < numel) {
+                    size_t m = (numel - done) * es < sizeof chunk ? numel - done : sizeof chunk / es, b;
+                    for (q = 0; q < m; q++)
+                        for (b = 0; b < es; b++) chunk[q * es + b] = src[(done + q) * es + (es - 1 - b)];
+                    if (fn(user, chunk, m * es)) return sf_error(ctx, SF_ERR_IO, "safetensors: write failed");
+                    done += m;
+                }
+            }
+        } else if (sf__is_little_endian()) {
             if (numel && fn(user, it->data, numel * 4)) return sf_error(ctx, SF_ERR_IO, "safetensors: write failed");
         } else {
             unsigned char chunk[4096];
@@ -11874,14 +12117,6 @@ static double sf__train_now(const sf_trainer *tr)
 }
 
 /* splitmix64 finalizer: well-mixed seeds from (run seed, step, shard) */
-static uint64_t sf__mix64(uint64_t z)
-{
-    z += 0x9E3779B97F4A7C15ull;
-    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
-    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
-    return z ^ (z >> 31);
-}
-
 SFDEF void sf_train_permutation(uint64_t seed, int epoch, int n, int32_t *perm)
 {
     sf_rng rng;
@@ -12452,6 +12687,1787 @@ SFDEF sf_result sf_trainer_run(sf_trainer *tr)
 }
 
 #endif /* SF_NO_TRAINING */
+
+/* ============================================================================================== */
+/* === datasets ================================================================================= */
+/* ============================================================================================== */
+#ifndef SF_NO_DATASETS
+
+/* --- procedural shapes: tables ----------------------------------------------------------------
+   Every table holds characters and numbers only (no pointers), so it is read-only data. */
+static int sf__strieq(const char *a, const char *b)   /* ASCII, case-insensitive */
+{
+    for (; *a && *b; a++, b++) {
+        int x = *a >= 'A' && *a <= 'Z' ? *a + 32 : *a, y = *b >= 'A' && *b <= 'Z' ? *b + 32 : *b;
+        if (x != y) return 0;
+    }
+    return *a == *b;
+}
+
+typedef struct sf__param_def { char name[24]; float lo, hi; } sf__param_def;
+typedef struct sf__param_override { int variant, param; float lo, hi; } sf__param_override;
+
+enum { SF__CAR_L, SF__CAR_W, SF__CAR_HB, SF__CAR_CLEAR, SF__CAR_HOOD, SF__CAR_REAR, SF__CAR_HC, SF__CAR_RAKE,
+       SF__CAR_RSLOPE, SF__CAR_ROOFW, SF__CAR_RW, SF__CAR_WW, SF__CAR_TRACK, SF__CAR_WB, SF__CAR_EXP, SF__CAR_NOSE,
+       SF__CAR_TAIL, SF__CAR_BULGE, SF__CAR_LIGHT, SF__CAR_N };
+static const sf__param_def sf__car_params[SF__CAR_N] = {
+    {"length", 0.64f, 0.76f},          {"width", 0.27f, 0.32f},           {"body height", 0.095f, 0.125f},
+    {"ground clearance", 0.025f, 0.04f}, {"hood fraction", 0.22f, 0.30f}, {"rear fraction", 0.14f, 0.22f},
+    {"roof height", 0.085f, 0.11f},    {"windshield rake", 0.22f, 0.32f}, {"rear window slope", 0.18f, 0.30f},
+    {"roof width", 0.78f, 0.88f},      {"wheel radius", 0.056f, 0.066f},  {"wheel width", 0.036f, 0.046f},
+    {"track", 0.84f, 0.92f},           {"wheelbase", 0.58f, 0.64f},       {"body squareness", 2.8f, 4.0f},
+    {"nose height", 0.55f, 0.72f},     {"tail height", 0.72f, 0.9f},      {"fender bulge", 0.01f, 0.04f},
+    {"light size", 0.026f, 0.036f}};
+static const sf__param_override sf__car_overrides[] = {
+    {1, SF__CAR_REAR, 0.05f, 0.09f}, {1, SF__CAR_RSLOPE, 0.12f, 0.2f}, {1, SF__CAR_TAIL, 0.85f, 0.98f},
+    {2, SF__CAR_HOOD, 0.12f, 0.17f}, {2, SF__CAR_REAR, 0.05f, 0.08f}, {2, SF__CAR_HC, 0.12f, 0.14f},
+    {2, SF__CAR_RAKE, 0.12f, 0.2f},  {2, SF__CAR_RSLOPE, 0.05f, 0.09f}, {2, SF__CAR_TAIL, 0.9f, 1.0f}};
+/* Full-range changes (level 0 -> 5) per attribute: luxurious, sporty, compact, muscular, modern. */
+static const float sf__car_attr[SF_FLOW_ATTRIBUTES][SF__CAR_N] = {
+    /* L      W      HB     clear  hood   rear   HC     rake   rslope roofw  RW     WW     track  WB     exp    nose   tail   bulge  light */
+    {0.338f, 0.078f, 0.065f, 0.0195f, 0.078f, 0.104f, 0.052f, 0, 0, 0.078f, 0.026f, 0, 0, 0.078f, 1.04f, 0, 0, 0, 0.026f},
+    {0.104f, 0.104f, -0.078f, -0.026f, 0.182f, 0.052f, -0.091f, 0.208f, 0.182f, -0.156f, 0.0156f, 0.026f, 0.104f, 0, 0, -0.325f, 0, 0.052f, 0},
+    {-0.435f, -0.087f, 0.029f, 0, -0.174f, -0.174f, 0.0725f, 0, 0, 0, -0.029f, -0.0145f, 0, -0.087f, 0, 0, 0.217f, 0, 0},
+    {0, 0.15f, 0.1f, 0.0375f, 0.1f, 0, -0.0375f, 0, 0, -0.15f, 0.0375f, 0.05f, 0.1f, 0, 2.5f, 0.312f, 0, 0.15f, 0},
+    {0.216f, 0, -0.054f, 0, -0.18f, -0.18f, 0.054f, 0.45f, 0.54f, -0.27f, 0.045f, 0, 0, 0.18f, -2.88f, -0.63f, 0.36f, 0, -0.036f}};
+
+enum { SF__SHOE_L, SF__SHOE_SOLE, SF__SHOE_W, SF__SHOE_HEELH, SF__SHOE_HEELL, SF__SHOE_HEELTAP, SF__SHOE_UPPER,
+       SF__SHOE_TOEW, SF__SHOE_TOEH, SF__SHOE_SHAFT, SF__SHOE_COLLAR, SF__SHOE_INSTEP, SF__SHOE_SPRING,
+       SF__SHOE_ROUND, SF__SHOE_FLARE, SF__SHOE_HEELF, SF__SHOE_TOEF, SF__SHOE_N };
+static const sf__param_def sf__shoe_params[SF__SHOE_N] = {
+    {"length", 0.66f, 0.74f},        {"sole thickness", 0.025f, 0.04f}, {"sole width", 0.24f, 0.29f},
+    {"heel height", 0.02f, 0.04f},   {"heel length", 0.09f, 0.13f},     {"heel taper", 0.75f, 1.0f},
+    {"upper height", 0.15f, 0.19f},  {"toe width", 0.4f, 0.6f},         {"toe height", 0.065f, 0.085f},
+    {"shaft height", 0.03f, 0.06f},  {"collar width", 0.17f, 0.21f},    {"instep", 0.0f, 0.03f},
+    {"toe spring", 0.005f, 0.03f},   {"upper roundness", 2.3f, 3.2f},   {"sole flare", 0.0f, 0.015f},
+    {"heel fraction", 0.2f, 0.26f},  {"toe cap fraction", 0.2f, 0.28f}};
+static const sf__param_override sf__shoe_overrides[] = {
+    {1, SF__SHOE_HEELH, 0.11f, 0.15f}, {1, SF__SHOE_HEELL, 0.06f, 0.09f}, {1, SF__SHOE_HEELTAP, 0.5f, 0.7f},
+    {1, SF__SHOE_UPPER, 0.1f, 0.13f},  {1, SF__SHOE_SOLE, 0.018f, 0.025f},
+    {2, SF__SHOE_SHAFT, 0.2f, 0.26f},  {2, SF__SHOE_HEELH, 0.035f, 0.06f}, {2, SF__SHOE_UPPER, 0.17f, 0.2f}};
+/* fashionable, durable, comfortable, feminine, active */
+static const float sf__shoe_attr[SF_FLOW_ATTRIBUTES][SF__SHOE_N] = {
+    /* L     sole    W      heelh  heell  taper  upper  toew   toeh   shaft  collar instep spring round  flare  heelf  toef */
+    {0.352f, -0.0264f, -0.132f, 0.132f, 0, -0.66f, -0.132f, -0.66f, -0.066f, 0, -0.088f, 0, 0.044f, -1.32f, 0, 0, 0.176f},
+    {0.084f, 0.084f, 0.147f, 0, 0.105f, 0.63f, 0.126f, 0.42f, 0.084f, 0.126f, 0, 0, 0, 2.52f, 0.063f, 0.084f, 0},
+    {0.156f, 0.078f, 0.26f, -0.104f, 0.13f, 0.78f, 0.13f, 0.78f, 0.104f, 0, 0.156f, 0.13f, 0, 1.56f, 0, 0, 0},
+    {-0.238f, 0, -0.119f, 0.204f, -0.068f, -0.595f, -0.102f, -0.425f, -0.034f, 0, -0.068f, 0.051f, 0, 0, 0, -0.068f, 0},
+    {0.224f, 0.14f, 0.14f, -0.084f, 0, 0, 0.14f, 0.42f, 0.056f, -0.112f, 0, 0.084f, 0.224f, 0, 0.084f, 0, 0.168f}};
+
+enum { SF__CH_SW, SF__CH_SD, SF__CH_SH, SF__CH_ST, SF__CH_BH, SF__CH_TILT, SF__CH_LUMBAR, SF__CH_BT, SF__CH_BTAPER,
+       SF__CH_LT, SF__CH_SPLAY, SF__CH_LTAPER, SF__CH_AH, SF__CH_AT, SF__CH_EXP, SF__CH_CREST, SF__CH_INSET, SF__CH_N };
+static const sf__param_def sf__chair_params[SF__CH_N] = {
+    {"seat width", 0.36f, 0.44f},    {"seat depth", 0.33f, 0.40f},      {"seat height", 0.30f, 0.36f},
+    {"seat thickness", 0.03f, 0.05f}, {"back height", 0.28f, 0.36f},    {"back tilt", 0.06f, 0.16f},
+    {"lumbar curve", 0.0f, 0.02f},   {"back thickness", 0.025f, 0.04f}, {"back taper", 0.8f, 1.0f},
+    {"leg thickness", 0.026f, 0.036f}, {"leg splay", 0.0f, 0.02f},      {"leg taper", 0.7f, 1.0f},
+    {"arm height", 0.15f, 0.2f},     {"arm thickness", 0.03f, 0.045f},  {"cushion squareness", 3.5f, 6.0f},
+    {"crest", 0.0f, 0.1f},           {"leg inset", 0.025f, 0.04f}};
+static const sf__param_override sf__chair_overrides[] = {
+    {1, SF__CH_SW, 0.42f, 0.48f}, {1, SF__CH_BH, 0.24f, 0.3f}, {2, SF__CH_LT, 0.03f, 0.04f}};
+/* comfortable, ergonomic, elegant, antique, sturdy */
+static const float sf__chair_attr[SF_FLOW_ATTRIBUTES][SF__CH_N] = {
+    /* SW    SD     SH     ST     BH     tilt   lumbar BT     btaper LT     splay  ltaper AH     AT     exp    crest  inset */
+    {0.161f, 0.115f, -0.092f, 0.092f, 0.069f, 0.23f, 0.0345f, 0.0575f, 0, 0, 0, 0, 0.069f, 0.0345f, -2.3f, 0, 0},
+    {-0.042f, -0.063f, 0.084f, 0.021f, 0.231f, -0.084f, 0.084f, 0, -0.263f, 0, 0, 0, 0.042f, 0, 0, 0, 0},
+    {-0.1f, -0.04f, 0.08f, -0.03f, 0.2f, 0.08f, 0, -0.015f, -0.25f, -0.014f, 0, -0.4f, 0, -0.015f, 0, 0, 0},
+    {0, 0.055f, 0.066f, 0, 0.264f, -0.132f, 0, 0.033f, 0.33f, 0.0132f, 0.055f, -0.33f, 0, 0, 3.3f, 0.33f, 0},
+    {0.12f, 0.1f, -0.08f, 0.07f, -0.08f, 0, 0, 0.04f, 0.15f, 0.03f, 0.04f, 0.3f, 0, 0.03f, 3.0f, 0, 0.02f}};
+
+enum { SF__AP_L, SF__AP_R, SF__AP_NOSE, SF__AP_TAIL, SF__AP_SPAN, SF__AP_CHORD, SF__AP_TAPER, SF__AP_SWEEP,
+       SF__AP_DIH, SF__AP_THICK, SF__AP_WX, SF__AP_HTS, SF__AP_FINH, SF__AP_FINS, SF__AP_ER, SF__AP_EL,
+       SF__AP_FLAT, SF__AP_UPS, SF__AP_N };
+static const sf__param_def sf__plane_params[SF__AP_N] = {
+    {"fuselage length", 0.66f, 0.76f}, {"fuselage radius", 0.035f, 0.048f}, {"nose fraction", 0.08f, 0.13f},
+    {"tail fraction", 0.2f, 0.28f},    {"wing span", 0.58f, 0.72f},         {"root chord", 0.12f, 0.16f},
+    {"wing taper", 0.28f, 0.42f},      {"wing sweep", 0.25f, 0.5f},         {"dihedral", 0.02f, 0.08f},
+    {"wing thickness", 0.09f, 0.13f},  {"wing position", 0.36f, 0.44f},     {"tail span", 0.2f, 0.27f},
+    {"fin height", 0.1f, 0.13f},       {"fin sweep", 0.5f, 0.9f},           {"engine radius", 0.018f, 0.025f},
+    {"engine length", 0.08f, 0.11f},   {"fuselage roundness", 0.88f, 1.0f}, {"tail upsweep", 0.01f, 0.025f}};
+static const sf__param_override sf__plane_overrides[] = {
+    {1, SF__AP_SWEEP, 0.05f, 0.2f}, {1, SF__AP_DIH, -0.02f, 0.02f}, {2, SF__AP_SPAN, 0.66f, 0.72f}};
+/* fighter, fast, stealth, sleek, civilian */
+static const float sf__plane_attr[SF_FLOW_ATTRIBUTES][SF__AP_N] = {
+    /* L      R      nose   tail   span   chord  taper  sweep  dih    thick  wx     hts    finh   fins   er     el     flat   ups */
+    {-0.2f, 0.0125f, 0.075f, 0, -0.425f, 0.125f, -0.25f, 0.625f, -0.075f, -0.05f, 0.075f, -0.1f, 0.0375f, 0.375f, -0.0125f, 0, 0, 0},
+    {0.12f, -0.04f, 0.4f, 0.156f, -0.5f, 0, -0.519f, 1.2f, 0, -0.13f, 0, -0.13f, 0, 0.8f, -0.0208f, 0.104f, 0, 0},
+    {0, 0.0264f, 0.088f, 0, -0.132f, 0.264f, -0.55f, 0.99f, -0.22f, -0.11f, 0, 0.088f, -0.176f, 0, -0.0264f, 0, -0.99f, -0.044f},
+    {0.425f, -0.0472f, 0.163f, 0.271f, 0.236f, -0.109f, -0.326f, 0.543f, 0, -0.0814f, 0, 0.109f, 0, 0.543f, 0, 0.0814f, 0, 0.0407f},
+    {0.207f, 0.0575f, -0.101f, 0, 0.506f, 0.101f, 0.304f, -0.92f, 0.253f, 0.101f, 0, 0.152f, 0.101f, -0.759f, 0.0354f, 0.101f, 0, 0}};
+
+typedef struct sf__category_def {
+    char name[12];
+    char variants[SF_SHAPE_VARIANTS][20];
+    char attributes[SF_FLOW_ATTRIBUTES][16];
+} sf__category_def;
+static const sf__category_def sf__categories[SF_SHAPE_CATEGORY_COUNT] = {
+    {"car", {"sedan", "hatchback", "van"}, {"luxurious", "sporty", "compact", "muscular", "modern"}},
+    {"shoe", {"flat", "heel", "boot"}, {"fashionable", "durable", "comfortable", "feminine", "active"}},
+    {"chair", {"four-legged", "armchair", "pedestal"}, {"comfortable", "ergonomic", "elegant", "antique", "sturdy"}},
+    {"airplane", {"low-wing", "high-wing T-tail", "four-engine"}, {"fighter", "fast", "stealth", "sleek", "civilian"}}};
+
+static int sf__shape_table(int category, const sf__param_def **defs, const sf__param_override **ov, int *n_ov,
+                           const float **attr)
+{
+    switch (category) {
+    case SF_SHAPE_CAR:
+        *defs = sf__car_params; *ov = sf__car_overrides; *n_ov = (int)(sizeof sf__car_overrides / sizeof *sf__car_overrides);
+        *attr = &sf__car_attr[0][0]; return SF__CAR_N;
+    case SF_SHAPE_SHOE:
+        *defs = sf__shoe_params; *ov = sf__shoe_overrides; *n_ov = (int)(sizeof sf__shoe_overrides / sizeof *sf__shoe_overrides);
+        *attr = &sf__shoe_attr[0][0]; return SF__SHOE_N;
+    case SF_SHAPE_CHAIR:
+        *defs = sf__chair_params; *ov = sf__chair_overrides; *n_ov = (int)(sizeof sf__chair_overrides / sizeof *sf__chair_overrides);
+        *attr = &sf__chair_attr[0][0]; return SF__CH_N;
+    case SF_SHAPE_AIRPLANE:
+        *defs = sf__plane_params; *ov = sf__plane_overrides; *n_ov = (int)(sizeof sf__plane_overrides / sizeof *sf__plane_overrides);
+        *attr = &sf__plane_attr[0][0]; return SF__AP_N;
+    default: return 0;
+    }
+}
+
+SFDEF const char *sf_shape_category_name(int category)
+{
+    return category >= 0 && category < SF_SHAPE_CATEGORY_COUNT ? sf__categories[category].name : NULL;
+}
+SFDEF int sf_shape_category_from_name(const char *name)
+{
+    int c;
+    if (!name) return -1;
+    for (c = 0; c < SF_SHAPE_CATEGORY_COUNT; c++)
+        if (sf__strieq(name, sf__categories[c].name)) return c;
+    return -1;
+}
+SFDEF int sf_shape_n_params(int category)
+{
+    const sf__param_def *d; const sf__param_override *o; const float *a; int no;
+    return sf__shape_table(category, &d, &o, &no, &a);
+}
+SFDEF const char *sf_shape_param_name(int category, int param)
+{
+    const sf__param_def *d; const sf__param_override *o; const float *a; int no;
+    int n = sf__shape_table(category, &d, &o, &no, &a);
+    return param >= 0 && param < n ? d[param].name : NULL;
+}
+SFDEF const char *sf_shape_variant_name(int category, int variant)
+{
+    if (category < 0 || category >= SF_SHAPE_CATEGORY_COUNT || variant < 0 || variant >= SF_SHAPE_VARIANTS) return NULL;
+    return sf__categories[category].variants[variant];
+}
+SFDEF const char *sf_shape_attribute_name(int category, int attribute)
+{
+    if (category < 0 || category >= SF_SHAPE_CATEGORY_COUNT || attribute < 0 || attribute >= SF_FLOW_ATTRIBUTES) return NULL;
+    return sf__categories[category].attributes[attribute];
+}
+SFDEF int sf_shape_attribute_from_name(int category, const char *name)
+{
+    int a;
+    if (category < 0 || category >= SF_SHAPE_CATEGORY_COUNT || !name) return -1;
+    for (a = 0; a < SF_FLOW_ATTRIBUTES; a++)
+        if (sf__strieq(name, sf__categories[category].attributes[a])) return a;
+    return -1;
+}
+SFDEF float sf_shape_attribute_delta(int category, int attribute, int param)
+{
+    const sf__param_def *d; const sf__param_override *o; const float *a; int no;
+    int n = sf__shape_table(category, &d, &o, &no, &a);
+    if (attribute < 0 || attribute >= SF_FLOW_ATTRIBUTES || param < 0 || param >= n) return 0;
+    return a[attribute * n + param];
+}
+SFDEF void sf_shape_category_cube(int category, sf_cube *cube)
+{
+    int k;
+    (void)category;   /* one cube for all four today; the parameter keeps room for another */
+    for (k = 0; k < 3; k++) { cube->lo[k] = -0.5f; cube->hi[k] = 0.5f; }
+}
+
+SFDEF sf_result sf_shape_sample(sf_context *ctx, int category, sf_rng *rng, sf_shape_params *out)
+{
+    const sf__param_def *d; const sf__param_override *o; const float *a;
+    int no, n, j, k;
+    if (!rng || !out) return sf_error(ctx, SF_ERR_INVALID, "shape sample: NULL argument");
+    n = sf__shape_table(category, &d, &o, &no, &a);
+    if (!n) return sf_error(ctx, SF_ERR_RANGE, "shape sample: category %d is not one of the %d", category, SF_SHAPE_CATEGORY_COUNT);
+    memset(out, 0, sizeof *out);
+    out->category = category;
+    out->variant = (int)sf_rng_below(rng, SF_SHAPE_VARIANTS);
+    for (j = 0; j < n; j++) {
+        float lo = d[j].lo, hi = d[j].hi;
+        for (k = 0; k < no; k++)
+            if (o[k].variant == out->variant && o[k].param == j) { lo = o[k].lo; hi = o[k].hi; }
+        out->value[j] = lo + (hi - lo) * sf_rng_uniform(rng);
+    }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_shape_at_level(sf_context *ctx, const sf_shape_params *base, int attribute, float level,
+                                  sf_shape_params *out)
+{
+    const sf__param_def *d; const sf__param_override *o; const float *a;
+    int no, n, j;
+    float t;
+    if (!base || !out) return sf_error(ctx, SF_ERR_INVALID, "shape at level: NULL argument");
+    n = sf__shape_table(base->category, &d, &o, &no, &a);
+    if (!n) return sf_error(ctx, SF_ERR_RANGE, "shape at level: category %d is not one of the %d", base->category, SF_SHAPE_CATEGORY_COUNT);
+    if (attribute < 0 || attribute >= SF_FLOW_ATTRIBUTES)
+        return sf_error(ctx, SF_ERR_RANGE, "shape at level: attribute %d is not in [0, %d)", attribute, SF_FLOW_ATTRIBUTES);
+    if (!(level >= 0 && level <= SF_FLOW_LEVELS - 1))
+        return sf_error(ctx, SF_ERR_RANGE, "shape at level: level %g is not in [0, %d]", (double)level, SF_FLOW_LEVELS - 1);
+    if (out != base) *out = *base;
+    t = level / (float)(SF_FLOW_LEVELS - 1) - 0.5f;
+    for (j = 0; j < n; j++) out->value[j] = base->value[j] + t * a[attribute * n + j];
+    return SF_OK;
+}
+
+/* --- procedural shapes: the part builder --------------------------------------------------------
+   A part is a generalized cylinder: stations along a spine, each a superellipse
+   |x / a|^e + |y / b|^e = 1 in the plane across the spine's tangent t, with x along the part's
+   side axis u (the hint made perpendicular to t) and y along v = t x u; the ends are closed by
+   fans to the first and last centers. Vertices: rings of `segs`, then the two cap centers. */
+typedef struct sf__station { float c[3]; float a, b, e; } sf__station;
+typedef struct sf__shape_builder {
+    sf_mesh *m;                  /* NULL while counting */
+    sf_shape_parts *parts;
+    int nv, nf;
+} sf__shape_builder;
+
+static void sf__sb_part(sf__shape_builder *B, const char *name)
+{
+    sf_shape_parts *P = B->parts;
+    if (P->n_parts >= SF_SHAPE_MAX_PARTS) return;   /* the templates stay below the limit */
+    P->first_face[P->n_parts] = B->nf;
+    P->first_vertex[P->n_parts] = B->nv;
+    snprintf(P->name[P->n_parts], sizeof P->name[0], "%s", name);
+    P->n_parts++;
+    P->first_face[P->n_parts] = B->nf;
+    P->first_vertex[P->n_parts] = B->nv;
+}
+
+static float sf__spow(float c, float p) { return c < 0 ? -powf(-c, p) : powf(c, p); }
+
+static void sf__sb_sweep(sf__shape_builder *B, const sf__station *st, int n, int segs, const float hint[3])
+{
+    int i, j, v0 = B->nv;
+    float prev_t[3] = {0, 0, 0};
+    if (B->m) {
+        float *P = B->m->positions;
+        int32_t *F = B->m->faces;
+        for (i = 0; i < n; i++) {
+            const sf__station *s = &st[i];
+            const float *c0 = st[i > 0 ? i - 1 : 0].c, *c1 = st[i < n - 1 ? i + 1 : n - 1].c;
+            float t[3], u[3], v[3], len, dot;
+            int k;
+            for (k = 0; k < 3; k++) t[k] = c1[k] - c0[k];
+            len = sqrtf(t[0] * t[0] + t[1] * t[1] + t[2] * t[2]);
+            if (len < 1e-9f) { memcpy(t, prev_t, sizeof t); if (i == 0) { t[0] = hint[1]; t[1] = hint[2]; t[2] = hint[0]; } }
+            else for (k = 0; k < 3; k++) t[k] /= len;
+            memcpy(prev_t, t, sizeof t);
+            dot = hint[0] * t[0] + hint[1] * t[1] + hint[2] * t[2];
+            for (k = 0; k < 3; k++) u[k] = hint[k] - dot * t[k];
+            len = sqrtf(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]);
+            for (k = 0; k < 3; k++) u[k] /= len > 1e-9f ? len : 1;
+            v[0] = t[1] * u[2] - t[2] * u[1]; v[1] = t[2] * u[0] - t[0] * u[2]; v[2] = t[0] * u[1] - t[1] * u[0];
+            for (j = 0; j < segs; j++) {
+                double th = 2.0 * 3.14159265358979323846 * j / segs;
+                float pe = 2.0f / (s->e > 0.5f ? s->e : 0.5f);
+                float x = s->a * sf__spow((float)cos(th), pe), y = s->b * sf__spow((float)sin(th), pe);
+                float *q = P + 3 * (size_t)(v0 + i * segs + j);
+                for (k = 0; k < 3; k++) q[k] = s->c[k] + x * u[k] + y * v[k];
+            }
+        }
+        memcpy(P + 3 * (size_t)(v0 + n * segs), st[0].c, 3 * sizeof(float));
+        memcpy(P + 3 * (size_t)(v0 + n * segs + 1), st[n - 1].c, 3 * sizeof(float));
+        F += 3 * (size_t)B->nf;
+        for (i = 0; i + 1 < n; i++)
+            for (j = 0; j < segs; j++) {
+                int32_t a00 = v0 + i * segs + j, a01 = v0 + i * segs + (j + 1) % segs;
+                int32_t a10 = a00 + segs, a11 = a01 + segs;
+                /* the ring runs counter-clockwise about t, so (around, along) faces outward */
+                F[0] = a00; F[1] = a01; F[2] = a11;
+                F[3] = a00; F[4] = a11; F[5] = a10;
+                F += 6;
+            }
+        for (j = 0; j < segs; j++) {
+            int32_t jn = (j + 1) % segs;
+            F[0] = v0 + n * segs; F[1] = v0 + jn; F[2] = v0 + j;                               /* start cap faces -t */
+            F[3] = v0 + n * segs + 1; F[4] = v0 + (n - 1) * segs + j; F[5] = v0 + (n - 1) * segs + jn;   /* end cap +t */
+            F += 6;
+        }
+    }
+    B->nv += n * segs + 2;
+    B->nf += 2 * segs * (n - 1) + 2 * segs;
+    B->parts->first_face[B->parts->n_parts] = B->nf;
+    B->parts->first_vertex[B->parts->n_parts] = B->nv;
+}
+
+static float sf__clamp01(float x) { return x < 0 ? 0 : x > 1 ? 1 : x; }
+static float sf__smooth01(float x) { x = sf__clamp01(x); return x * x * (3 - 2 * x); }
+static float sf__lerpf(float a, float b, float t) { return a + (b - a) * t; }
+/* 1 in the middle of [0, 1], falling like a quarter ellipse over the last r at either end (to a
+   small floor, so that the end caps keep a little area). */
+static float sf__round_end(float t, float r)
+{
+    float d = t < 1 - t ? t : 1 - t, x;
+    if (r <= 0 || d >= r) return 1;
+    x = 1 - d / r;
+    x = 1 - x * x;
+    return x > 0.0064f ? sqrtf(x) : 0.08f;
+}
+static void sf__st_set(sf__station *s, float x, float y, float z, float a, float b, float e)
+{
+    s->c[0] = x; s->c[1] = y; s->c[2] = z; s->a = a > 1e-4f ? a : 1e-4f; s->b = b > 1e-4f ? b : 1e-4f; s->e = e;
+}
+#define SF__MAX_STATIONS 64
+static const float sf__axis_x[3] = {1, 0, 0}, sf__axis_y[3] = {0, 1, 0}, sf__axis_z[3] = {0, 0, 1};
+
+/* car: body, cabin, four wheels, head and tail lights. +x forward, ground at y = -0.2. */
+static float sf__car_body_height(const float *v, float t)
+{
+    float h = v[SF__CAR_HB];
+    float hood = v[SF__CAR_HOOD], rear = v[SF__CAR_REAR];
+    if (t > 1 - hood) h *= 1 - (1 - v[SF__CAR_NOSE]) * sf__smooth01((t - (1 - hood)) / hood);
+    if (t < rear) h *= 1 - (1 - v[SF__CAR_TAIL]) * sf__smooth01((rear - t) / rear);
+    return h;
+}
+static void sf__build_car(sf__shape_builder *B, const sf_shape_params *p)
+{
+    const float *v = p->value;
+    sf__station st[SF__MAX_STATIONS];
+    const float G = -0.2f;
+    float L = v[SF__CAR_L], W = v[SF__CAR_W], C = v[SF__CAR_CLEAR], Rw = v[SF__CAR_RW], wb = v[SF__CAR_WB] * L;
+    float xr, xf, Lc, ex = v[SF__CAR_EXP];
+    int i, k, M = 48, S = 48;
+    sf__sb_part(B, "body");
+    for (i = 0; i < M; i++) {
+        float t = (float)i / (M - 1), x = -L / 2 + L * t, h = sf__car_body_height(v, t), bump = 0;
+        for (k = -1; k <= 1; k += 2) { float d = (x - k * wb / 2) / (1.3f * Rw); bump += expf(-d * d); }
+        h *= sqrtf(sf__round_end(t, 0.05f));
+        sf__st_set(&st[i], x, G + C + h / 2, 0, W / 2 * sf__round_end(t, 0.07f) * (1 + v[SF__CAR_BULGE] * bump), h / 2, ex);
+    }
+    sf__sb_sweep(B, st, M, S, sf__axis_z);
+    sf__sb_part(B, "cabin");
+    xr = -L / 2 + v[SF__CAR_REAR] * L; xf = L / 2 - v[SF__CAR_HOOD] * L; Lc = xf - xr;
+    M = 36;
+    for (i = 0; i < M; i++) {
+        float t = (float)i / (M - 1), x = xr + Lc * t, f = 1, tb = (x + L / 2) / L, hb = sf__car_body_height(v, tb), y0, y1;
+        if (t > 1 - v[SF__CAR_RAKE]) f = (1 - t) / v[SF__CAR_RAKE];
+        if (t < v[SF__CAR_RSLOPE]) f = t / v[SF__CAR_RSLOPE];
+        f = sf__smooth01(f);
+        y0 = G + C + 0.7f * hb;
+        y1 = G + C + hb + v[SF__CAR_HC] * (f > 0.05f ? f : 0.05f);
+        sf__st_set(&st[i], x, (y0 + y1) / 2, 0, W / 2 * v[SF__CAR_ROOFW] * (0.9f + 0.1f * f), (y1 - y0) / 2, ex + 0.5f);
+    }
+    sf__sb_sweep(B, st, M, S, sf__axis_z);
+    for (k = 0; k < 4; k++) {
+        static const float prof[6] = {0.78f, 0.96f, 1, 1, 0.96f, 0.78f};
+        float xc = (k & 1 ? -1 : 1) * wb / 2, zc = (k & 2 ? -1 : 1) * v[SF__CAR_TRACK] * W / 2, ww = v[SF__CAR_WW];
+        sf__sb_part(B, "wheel");
+        for (i = 0; i < 6; i++) sf__st_set(&st[i], xc, G + Rw, zc - ww / 2 + ww * i / 5.0f, Rw * prof[i], Rw * prof[i], 2);
+        sf__sb_sweep(B, st, 6, 32, sf__axis_x);
+    }
+    for (k = 0; k < 4; k++) {
+        float ls = v[SF__CAR_LIGHT], front = k < 2 ? 1.0f : -1.0f, tb = k < 2 ? 0.985f : 0.015f;
+        float xc = front * (L / 2 - 0.6f * ls), zc = (k & 1 ? -1 : 1) * W / 2 * 0.62f;
+        float yc = G + C + sf__car_body_height(v, tb) * (k < 2 ? 0.62f : 0.72f);
+        sf__sb_part(B, k < 2 ? "headlight" : "taillight");
+        for (i = 0; i < 6; i++) {
+            float t = i / 5.0f, r = sf__round_end(t, 0.5f);
+            sf__st_set(&st[i], xc - ls * 0.6f + 1.2f * ls * t, yc, zc, ls * 0.9f * r, ls * 0.45f * r, 2.5f);
+        }
+        sf__sb_sweep(B, st, 6, 16, sf__axis_z);
+    }
+}
+
+/* shoe: sole, heel, upper, toe cap, collar. +x to the toe, ground at y = -0.3. */
+static float sf__shoe_width(const float *v, float t)
+{
+    float w;
+    if (t < 0.35f) w = sf__lerpf(0.66f, 0.6f, sf__smooth01(t / 0.35f));
+    else if (t < 0.7f) w = sf__lerpf(0.6f, 1.0f, sf__smooth01((t - 0.35f) / 0.35f));
+    else w = sf__lerpf(1.0f, v[SF__SHOE_TOEW], powf(sf__smooth01((t - 0.7f) / 0.3f), 1.5f));
+    return v[SF__SHOE_W] / 2 * w;
+}
+static float sf__shoe_sole_y(const float *v, float t)   /* the sole's underside above the ground */
+{
+    float hf = v[SF__SHOE_HEELF], y = 0;
+    if (t < 0.68f) y = v[SF__SHOE_HEELH] * (1 - sf__smooth01((t - hf) / (0.68f - hf)));
+    if (t > 0.84f) { float s = (t - 0.84f) / 0.16f; y += v[SF__SHOE_SPRING] * s * s; }
+    return y;
+}
+static float sf__shoe_upper_h(const float *v, float t)
+{
+    float base = t < 0.3f ? v[SF__SHOE_UPPER]
+                          : sf__lerpf(v[SF__SHOE_UPPER], v[SF__SHOE_TOEH], sf__smooth01((t - 0.3f) / 0.62f));
+    float d = (t - 0.48f) / 0.12f;
+    return base + v[SF__SHOE_INSTEP] * expf(-d * d);
+}
+static void sf__build_shoe(sf__shape_builder *B, const sf_shape_params *p)
+{
+    const float *v = p->value;
+    sf__station st[SF__MAX_STATIONS];
+    const float G = -0.3f;
+    float L = v[SF__SHOE_L], ts = v[SF__SHOE_SOLE];
+    int i, M;
+    sf__sb_part(B, "sole");
+    M = 44;
+    for (i = 0; i < M; i++) {
+        float t = (float)i / (M - 1), r = sf__round_end(t, 0.04f);
+        sf__st_set(&st[i], -L / 2 + L * t, G + sf__shoe_sole_y(v, t) + ts / 2, 0,
+                   sf__shoe_width(v, t) * (1 + 4 * v[SF__SHOE_FLARE]) * r, ts / 2 * sqrtf(r), 4);
+    }
+    sf__sb_sweep(B, st, M, 36, sf__axis_z);
+    sf__sb_part(B, "heel");
+    {
+        float tc = v[SF__SHOE_HEELF] * 0.55f, xc = -L / 2 + L * tc, top = sf__shoe_sole_y(v, tc) + ts * 0.6f;
+        float hw = sf__shoe_width(v, tc) * 0.85f;
+        M = 10;
+        for (i = 0; i < M; i++) {
+            float s = (float)i / (M - 1), tap = sf__lerpf(v[SF__SHOE_HEELTAP], 1, s);
+            sf__st_set(&st[i], xc, G + top * s, 0, v[SF__SHOE_HEELL] / 2 * tap, hw * tap, 3);
+        }
+        sf__sb_sweep(B, st, M, 28, sf__axis_x);
+    }
+    sf__sb_part(B, "upper");
+    M = 48;
+    for (i = 0; i < M; i++) {
+        float t = 0.005f + 0.965f * i / (M - 1), r = sf__round_end((float)i / (M - 1), 0.06f), h = sf__shoe_upper_h(v, t);
+        float y0 = G + sf__shoe_sole_y(v, t) + ts * 0.35f;
+        sf__st_set(&st[i], -L / 2 + L * t, y0 + h * r / 2, 0, sf__shoe_width(v, t) * 0.94f * sqrtf(r), h * r / 2, v[SF__SHOE_ROUND]);
+    }
+    sf__sb_sweep(B, st, M, 40, sf__axis_z);
+    sf__sb_part(B, "toe cap");
+    M = 20;
+    for (i = 0; i < M; i++) {
+        float s = (float)i / (M - 1), t = 1 - v[SF__SHOE_TOEF] + (v[SF__SHOE_TOEF] - 0.005f) * s, r = sf__round_end(s, 0.3f);
+        float h = v[SF__SHOE_TOEH] * 1.08f, y0 = G + sf__shoe_sole_y(v, t) + ts * 0.6f;
+        sf__st_set(&st[i], -L / 2 + L * t, y0 + h * r / 2, 0, sf__shoe_width(v, t) * 0.97f * r, h * r / 2, 2.3f);
+    }
+    sf__sb_sweep(B, st, M, 36, sf__axis_z);
+    sf__sb_part(B, "collar");
+    {
+        float tc = 0.24f, xc = -L / 2 + L * tc, base = G + sf__shoe_sole_y(v, tc) + ts + v[SF__SHOE_UPPER] * 0.55f;
+        float top = G + sf__shoe_sole_y(v, tc) + ts + v[SF__SHOE_UPPER] + v[SF__SHOE_SHAFT], cw = v[SF__SHOE_COLLAR] / 2;
+        M = 12;
+        for (i = 0; i < M; i++) {
+            float s = (float)i / (M - 1), r = sqrtf(sf__round_end(s, 0.12f));
+            sf__st_set(&st[i], xc - 0.03f * s, sf__lerpf(base, top, s), 0, cw * 1.15f * r, cw * 0.9f * r, 2.2f);
+        }
+        sf__sb_sweep(B, st, M, 32, sf__axis_x);
+    }
+}
+
+/* chair: seat, back, four legs (or a column and a five-spoke base), arms. Facing +x, ground at
+   y = -0.46. */
+static void sf__build_chair(sf__shape_builder *B, const sf_shape_params *p)
+{
+    const float *v = p->value;
+    sf__station st[SF__MAX_STATIONS];
+    const float G = -0.46f;
+    float sw = v[SF__CH_SW], sd = v[SF__CH_SD], sh = v[SF__CH_SH], sth = v[SF__CH_ST], bt = v[SF__CH_BT];
+    float ys = G + sh;   /* seat top */
+    int i, k, M;
+    sf__sb_part(B, "seat");
+    M = 24;
+    for (i = 0; i < M; i++) {
+        float t = (float)i / (M - 1), r = powf(sf__round_end(t, 0.1f), 0.35f);
+        sf__st_set(&st[i], 0.01f, ys - sth / 2, -sw / 2 + sw * t, sd / 2 * r, sth / 2 * r, v[SF__CH_EXP]);
+    }
+    sf__sb_sweep(B, st, M, 48, sf__axis_x);
+    sf__sb_part(B, "back");
+    M = 36;
+    for (i = 0; i < M; i++) {
+        float s = (float)i / (M - 1), y = ys - sth * 0.5f + (v[SF__CH_BH] + sth * 0.5f) * s;
+        float lum = (s - 0.3f) / 0.18f, r = powf(sf__round_end(s, 0.1f), 0.35f);
+        float w = sw / 2 * sf__lerpf(1, v[SF__CH_BTAPER], s) * (1 + v[SF__CH_CREST] * sf__smooth01((s - 0.75f) / 0.25f));
+        float x = -sd / 2 + bt / 2 - v[SF__CH_TILT] * (y - ys) + v[SF__CH_LUMBAR] * expf(-lum * lum);
+        sf__st_set(&st[i], x, y, 0, bt / 2 * r, w * r, 4);
+    }
+    sf__sb_sweep(B, st, M, 40, sf__axis_x);
+    if (p->variant != 2) {
+        for (k = 0; k < 4; k++) {
+            float sx = k & 1 ? -1.0f : 1.0f, sz = k & 2 ? -1.0f : 1.0f, lt = v[SF__CH_LT], in = v[SF__CH_INSET];
+            float xl = sx * (sd / 2 - in), zl = sz * (sw / 2 - in), top = ys - sth * 0.8f;
+            sf__sb_part(B, "leg");
+            M = 12;
+            for (i = 0; i < M; i++) {
+                float s = (float)i / (M - 1), rr = lt / 2 * sf__lerpf(v[SF__CH_LTAPER], 1, s);
+                sf__st_set(&st[i], xl + sx * v[SF__CH_SPLAY] * (1 - s), sf__lerpf(G, top, s), zl + sz * v[SF__CH_SPLAY] * (1 - s), rr, rr, 2.4f);
+            }
+            sf__sb_sweep(B, st, M, 20, sf__axis_x);
+        }
+    } else {
+        float lt = v[SF__CH_LT], base = G + 0.035f, top = ys - sth * 0.8f, reach = 0.5f * (sw > sd ? sw : sd);
+        sf__sb_part(B, "column");
+        M = 14;
+        for (i = 0; i < M; i++) {
+            float s = (float)i / (M - 1), rr = lt * sf__lerpf(1.1f, 0.8f, s);
+            sf__st_set(&st[i], 0, sf__lerpf(base, top, s), 0, rr, rr, 2);
+        }
+        sf__sb_sweep(B, st, M, 24, sf__axis_x);
+        for (k = 0; k < 5; k++) {
+            double ang = 2 * 3.14159265358979323846 * k / 5;
+            float dx = (float)cos(ang), dz = (float)sin(ang);
+            sf__sb_part(B, "spoke");
+            M = 10;
+            for (i = 0; i < M; i++) {
+                float s = (float)i / (M - 1), rr = lt * 0.5f * sf__lerpf(1.2f, 0.8f, s) * sqrtf(sf__round_end(s * 0.5f + 0.5f, 0.12f));
+                sf__st_set(&st[i], dx * reach * s, base - (0.01f + 0.5f * v[SF__CH_SPLAY]) * s, dz * reach * s, rr, rr * 0.8f, 2.5f);
+            }
+            sf__sb_sweep(B, st, M, 16, sf__axis_y);
+        }
+    }
+    if (p->variant == 1) {
+        float at = v[SF__CH_AT], ya = ys + v[SF__CH_AH];
+        for (k = 0; k < 2; k++) {
+            float sz = k ? -1.0f : 1.0f, za = sz * (sw / 2 - at / 2);
+            sf__sb_part(B, "armrest");
+            M = 16;
+            for (i = 0; i < M; i++) {
+                float t = (float)i / (M - 1), r = powf(sf__round_end(t, 0.12f), 0.4f);
+                sf__st_set(&st[i], -sd / 2 + (sd * 0.95f) * t, ya, za, at / 2 * r, at / 2 * 0.75f * r, 3);
+            }
+            sf__sb_sweep(B, st, M, 24, sf__axis_z);
+            sf__sb_part(B, "arm support");
+            M = 8;
+            for (i = 0; i < M; i++) {
+                float s = (float)i / (M - 1);
+                sf__st_set(&st[i], sd / 2 * 0.72f, sf__lerpf(ys - sth * 0.5f, ya, s), za, at * 0.32f, at * 0.32f, 2);
+            }
+            sf__sb_sweep(B, st, M, 16, sf__axis_x);
+        }
+    }
+}
+
+/* airplane: fuselage, wings, tail planes, fin, engines. Nose at +x, span along z. */
+static void sf__build_airplane(sf__shape_builder *B, const sf_shape_params *p)
+{
+    const float *v = p->value;
+    sf__station st[SF__MAX_STATIONS];
+    float Lf = v[SF__AP_L], Rf = v[SF__AP_R], span = v[SF__AP_SPAN], rc = v[SF__AP_CHORD];
+    float wy = p->variant == 1 ? 0.6f * Rf : -0.55f * Rf, ytail, xle_root = Lf / 2 - v[SF__AP_WX] * Lf, finh = v[SF__AP_FINH];
+    int i, k, M, side, n_eng = p->variant == 2 ? 4 : 2;
+    sf__sb_part(B, "fuselage");
+    M = 56;
+    for (i = 0; i < M; i++) {
+        float t = (float)i / (M - 1), r = Rf, yc = 0;
+        if (t > 1 - v[SF__AP_NOSE]) { float s = (1 - t) / v[SF__AP_NOSE]; r = Rf * sqrtf(s * (2 - s)); if (r < 0.06f * Rf) r = 0.06f * Rf; }
+        if (t < v[SF__AP_TAIL]) {
+            float s = sf__smooth01(t / v[SF__AP_TAIL]);
+            r = Rf * (0.14f + 0.86f * s);
+            yc = v[SF__AP_UPS] * (1 - s) + (Rf - r) * 0.6f;
+        }
+        if (i == 0) r *= 0.5f;
+        sf__st_set(&st[i], -Lf / 2 + Lf * t, yc, 0, r, r * v[SF__AP_FLAT], 2);
+    }
+    sf__sb_sweep(B, st, M, 40, sf__axis_z);
+    ytail = v[SF__AP_UPS] + Rf * 0.5f;
+    for (side = 0; side < 2; side++) {
+        float sz = side ? -1.0f : 1.0f;
+        sf__sb_part(B, "wing");
+        M = 22;
+        for (i = 0; i < M; i++) {
+            float s = (float)i / (M - 1), c = rc * sf__lerpf(1, v[SF__AP_TAPER], s), zz = s * span / 2;
+            float r = sqrtf(sf__round_end(s * 0.5f + 0.5f, 0.06f));
+            float xle = xle_root - v[SF__AP_SWEEP] * zz;
+            sf__st_set(&st[i], xle - c / 2, wy + v[SF__AP_DIH] * zz, sz * zz, c / 2 * r, v[SF__AP_THICK] * c / 2 * r, 2);
+        }
+        sf__sb_sweep(B, st, M, 32, sf__axis_x);
+    }
+    for (side = 0; side < 2; side++) {
+        float sz = side ? -1.0f : 1.0f, yt = p->variant == 1 ? ytail * 0.5f + finh * 0.96f : ytail * 0.6f;
+        float ct = rc * 0.55f, xle0 = -Lf / 2 + 0.2f * Lf;
+        sf__sb_part(B, "tail plane");
+        M = 12;
+        for (i = 0; i < M; i++) {
+            float s = (float)i / (M - 1), c = ct * sf__lerpf(1, 0.5f, s), zz = s * v[SF__AP_HTS] / 2;
+            float r = sqrtf(sf__round_end(s * 0.5f + 0.5f, 0.08f)), xle = xle0 - v[SF__AP_SWEEP] * 1.1f * zz - (p->variant == 1 ? v[SF__AP_FINS] * finh * 0.9f : 0);
+            sf__st_set(&st[i], xle - c / 2, yt, sz * zz, c / 2 * r, 0.1f * c / 2 * r, 2);
+        }
+        sf__sb_sweep(B, st, M, 24, sf__axis_x);
+    }
+    sf__sb_part(B, "fin");
+    M = 14;
+    for (i = 0; i < M; i++) {
+        float s = (float)i / (M - 1), cf = rc * 0.7f * sf__lerpf(1, 0.6f, s), yy = ytail * 0.5f + finh * s;
+        float r = sqrtf(sf__round_end(s * 0.5f + 0.5f, 0.08f)), xle = -Lf / 2 + 0.24f * Lf - v[SF__AP_FINS] * finh * s;
+        sf__st_set(&st[i], xle - cf / 2, yy, 0, cf / 2 * r, 0.11f * cf / 2 * r, 2);
+    }
+    sf__sb_sweep(B, st, M, 24, sf__axis_x);
+    for (k = 0; k < n_eng; k++) {
+        static const float prof[10] = {0.7f, 0.92f, 1, 1, 1, 0.98f, 0.94f, 0.86f, 0.74f, 0.55f};
+        float frac = n_eng == 2 ? 0.34f : (k < 2 ? 0.28f : 0.56f), sz = k & 1 ? -1.0f : 1.0f, zz = frac * span / 2;
+        float c = rc * sf__lerpf(1, v[SF__AP_TAPER], frac), xle = xle_root - v[SF__AP_SWEEP] * zz;
+        float er = v[SF__AP_ER], el = v[SF__AP_EL], yc = wy + v[SF__AP_DIH] * zz - v[SF__AP_THICK] * c * 0.3f - er * 1.1f;
+        float x0 = xle + 0.35f * el;
+        (void)c;
+        sf__sb_part(B, "engine");
+        for (i = 0; i < 10; i++) sf__st_set(&st[i], x0 - el * i / 9.0f, yc, sz * zz, er * prof[i], er * prof[i], 2);
+        sf__sb_sweep(B, st, 10, 24, sf__axis_z);
+    }
+}
+
+/* A smooth floor: about x above f, never below f (softplus of width w = f / 2), so that a
+   parameter pushed past its limit by an attribute keeps a valid shape and a smooth path. */
+static float sf__soft_floor(float x, float f)
+{
+    float w = 0.5f * fabsf(f) + 1e-6f, z = (x - f) / w;
+    return f + w * (z > 20 ? z : log1pf(expf(z)));
+}
+static void sf__shape_floors(sf_shape_params *q)
+{
+    float *v = q->value;
+    switch (q->category) {
+    case SF_SHAPE_CAR:
+        v[SF__CAR_HOOD] = sf__soft_floor(v[SF__CAR_HOOD], 0.05f); v[SF__CAR_REAR] = sf__soft_floor(v[SF__CAR_REAR], 0.025f);
+        v[SF__CAR_RAKE] = sf__soft_floor(v[SF__CAR_RAKE], 0.05f); v[SF__CAR_RSLOPE] = sf__soft_floor(v[SF__CAR_RSLOPE], 0.03f);
+        v[SF__CAR_EXP] = sf__soft_floor(v[SF__CAR_EXP], 1.8f); v[SF__CAR_HC] = sf__soft_floor(v[SF__CAR_HC], 0.03f);
+        break;
+    case SF_SHAPE_SHOE:
+        v[SF__SHOE_HEELH] = sf__soft_floor(v[SF__SHOE_HEELH], 0.006f); v[SF__SHOE_TOEW] = sf__soft_floor(v[SF__SHOE_TOEW], 0.18f);
+        v[SF__SHOE_HEELTAP] = sf__soft_floor(v[SF__SHOE_HEELTAP], 0.25f); v[SF__SHOE_ROUND] = sf__soft_floor(v[SF__SHOE_ROUND], 1.8f);
+        v[SF__SHOE_SHAFT] = sf__soft_floor(v[SF__SHOE_SHAFT], 0.01f); v[SF__SHOE_SOLE] = sf__soft_floor(v[SF__SHOE_SOLE], 0.01f);
+        v[SF__SHOE_SPRING] = sf__soft_floor(v[SF__SHOE_SPRING], 0.003f); v[SF__SHOE_UPPER] = sf__soft_floor(v[SF__SHOE_UPPER], 0.06f);
+        v[SF__SHOE_TOEH] = sf__soft_floor(v[SF__SHOE_TOEH], 0.03f);
+        break;
+    case SF_SHAPE_CHAIR:
+        v[SF__CH_EXP] = sf__soft_floor(v[SF__CH_EXP], 2.0f); v[SF__CH_LTAPER] = sf__soft_floor(v[SF__CH_LTAPER], 0.3f);
+        v[SF__CH_BTAPER] = sf__soft_floor(v[SF__CH_BTAPER], 0.4f); v[SF__CH_LT] = sf__soft_floor(v[SF__CH_LT], 0.012f);
+        v[SF__CH_ST] = sf__soft_floor(v[SF__CH_ST], 0.012f); v[SF__CH_BT] = sf__soft_floor(v[SF__CH_BT], 0.012f);
+        break;
+    default:
+        v[SF__AP_TAPER] = sf__soft_floor(v[SF__AP_TAPER], 0.1f); v[SF__AP_FLAT] = sf__soft_floor(v[SF__AP_FLAT], 0.4f);
+        v[SF__AP_THICK] = sf__soft_floor(v[SF__AP_THICK], 0.04f); v[SF__AP_R] = sf__soft_floor(v[SF__AP_R], 0.02f);
+        v[SF__AP_FINH] = sf__soft_floor(v[SF__AP_FINH], 0.04f); v[SF__AP_ER] = sf__soft_floor(v[SF__AP_ER], 0.008f);
+        v[SF__AP_CHORD] = sf__soft_floor(v[SF__AP_CHORD], 0.06f); v[SF__AP_SPAN] = sf__soft_floor(v[SF__AP_SPAN], 0.3f);
+        v[SF__AP_HTS] = sf__soft_floor(v[SF__AP_HTS], 0.08f);
+        break;
+    }
+}
+
+static void sf__shape_run(sf__shape_builder *B, const sf_shape_params *p_in)
+{
+    sf_shape_params q = *p_in, *p = &q;
+    sf__shape_floors(p);
+    memset(B->parts, 0, sizeof *B->parts);
+    B->nv = B->nf = 0;
+    switch (p->category) {
+    case SF_SHAPE_CAR: sf__build_car(B, p); break;
+    case SF_SHAPE_SHOE: sf__build_shoe(B, p); break;
+    case SF_SHAPE_CHAIR: sf__build_chair(B, p); break;
+    default: sf__build_airplane(B, p); break;
+    }
+}
+
+SFDEF sf_result sf_shape_build(sf_context *ctx, const sf_shape_params *p, sf_mesh *out, sf_shape_parts *parts)
+{
+    sf__shape_builder B;
+    sf_shape_parts local;
+    int j, n;
+    sf_result r;
+    if (!p || !out) return sf_error(ctx, SF_ERR_INVALID, "shape build: NULL argument");
+    n = sf_shape_n_params(p->category);
+    if (!n) return sf_error(ctx, SF_ERR_RANGE, "shape build: category %d is not one of the %d", p->category, SF_SHAPE_CATEGORY_COUNT);
+    if (p->variant < 0 || p->variant >= SF_SHAPE_VARIANTS)
+        return sf_error(ctx, SF_ERR_RANGE, "shape build: variant %d is not in [0, %d)", p->variant, SF_SHAPE_VARIANTS);
+    for (j = 0; j < n; j++)
+        if (!(p->value[j] == p->value[j]) || fabsf(p->value[j]) > 100)
+            return sf_error(ctx, SF_ERR_RANGE, "shape build: %s %s is %g", sf_shape_category_name(p->category),
+                            sf_shape_param_name(p->category, j), (double)p->value[j]);
+    if (!parts) parts = &local;
+    memset(&B, 0, sizeof B);
+    B.parts = parts;
+    sf__shape_run(&B, p);              /* counting pass */
+    if (!out->positions || !out->faces || out->n_vertices != B.nv || out->n_faces != B.nf) {
+        int normals = out->normals != NULL;
+        sf_mesh_free(out);
+        if ((r = sf_mesh_alloc(ctx, out, B.nv, B.nf, normals, 0)) != SF_OK) return r;
+    }
+    B.m = out;
+    sf__shape_run(&B, p);
+    if (out->normals) return sf_mesh_compute_normals(ctx, out);
+    return SF_OK;
+}
+
+
+/* --- the flow dataset ------------------------------------------------------------------------- */
+SFDEF const char *sf_flow_data_type_name(int type)
+{
+    switch (type) { case SF_FLOW_DATA_MESH: return "mesh"; case SF_FLOW_DATA_POINTS: return "points"; case SF_FLOW_DATA_SCAN: return "scan"; default: return NULL; }
+}
+SFDEF const char *sf_flow_split_name(int split)
+{
+    switch (split) { case SF_FLOW_SPLIT_TRAIN: return "train"; case SF_FLOW_SPLIT_VAL: return "val"; case SF_FLOW_SPLIT_TEST: return "test"; default: return NULL; }
+}
+
+
+SFDEF int sf_flow_split_of(uint64_t seed, int category, int n_shapes, int shape_id)
+{
+    /* the shape's rank in a seeded permutation, without building it: sort by a keyed hash */
+    uint64_t key = sf__mix64(seed ^ sf__mix64((uint64_t)category * 1000003u + (uint64_t)shape_id));
+    int i, rank = 0, n_test, n_val;
+    if (n_shapes <= 0 || shape_id < 0 || shape_id >= n_shapes) return -1;
+    for (i = 0; i < n_shapes; i++) {
+        uint64_t k = sf__mix64(seed ^ sf__mix64((uint64_t)category * 1000003u + (uint64_t)i));
+        if (k < key || (k == key && i < shape_id)) rank++;
+    }
+    n_test = (n_shapes + 2) / 5;                      /* 20%, rounded */
+    n_val = (n_shapes - n_test + 5) / 10;             /* 10% of the rest */
+    if (rank < n_test) return SF_FLOW_SPLIT_TEST;
+    if (rank < n_test + n_val) return SF_FLOW_SPLIT_VAL;
+    return SF_FLOW_SPLIT_TRAIN;
+}
+
+SFDEF sf_result sf_flow_base_shape(sf_context *ctx, uint64_t seed, int category, int shape_id, sf_shape_params *out)
+{
+    sf_rng rng;
+    sf_rng_seed(&rng, sf__mix64(seed ^ sf__mix64((uint64_t)category * 1000003u + (uint64_t)shape_id)), 17);
+    return sf_shape_sample(ctx, category, &rng, out);
+}
+
+static uint16_t sf__float_to_half(float f)   /* round to nearest even; overflow to infinity */
+{
+    uint32_t u, sign, e, m;
+    memcpy(&u, &f, 4);
+    sign = (u >> 16) & 0x8000u;
+    e = (u >> 23) & 0xFF;
+    m = u & 0x7FFFFFu;
+    if (e == 0xFF) return (uint16_t)(sign | 0x7C00u | (m ? 0x200u : 0));
+    if (e > 142) return (uint16_t)(sign | 0x7C00u);
+    if (e < 113) {                                     /* subnormal half, or zero */
+        uint32_t shift, hm, rest, half;
+        if (e < 102) return (uint16_t)sign;
+        m |= 0x800000u;
+        shift = 126 - e;                               /* 14 .. 24 */
+        hm = m >> shift; rest = m & ((1u << shift) - 1); half = 1u << (shift - 1);
+        if (rest > half || (rest == half && (hm & 1))) hm++;
+        return (uint16_t)(sign | hm);
+    }
+    {
+        uint32_t h = ((e - 112) << 10) | (m >> 13), rest = m & 0x1FFFu;
+        if (rest > 0x1000u || (rest == 0x1000u && (h & 1))) h++;   /* may carry into the exponent: right */
+        return (uint16_t)(sign | h);
+    }
+}
+
+static void sf__pack_bits(const unsigned char *occ, size_t n, unsigned char *bits)
+{
+    size_t i;
+    memset(bits, 0, (n + 7) / 8);
+    for (i = 0; i < n; i++) if (occ[i]) bits[i >> 3] |= (unsigned char)(1u << (i & 7));
+}
+
+SFDEF void sf_flow_samples_free(sf_flow_samples *s)
+{
+    if (!s) return;
+    SF_FREE(s->occupancy); SF_FREE(s->occupancy_index); SF_FREE(s->intention); SF_FREE(s->flow_index); SF_FREE(s->transform); SF_FREE(s->info);
+    SF_FREE(s->eval_residual); SF_FREE(s->eval_offset); SF_FREE(s->eval_src); SF_FREE(s->eval_dst);
+    SF_FREE(s->flow_mask); SF_FREE(s->flow_offset); SF_FREE(s->flow_values); SF_FREE(s->fit_rms); SF_FREE(s->step_mean);
+    memset(s, 0, sizeof *s);
+}
+
+static int sf__realloc_to(sf_context *ctx, void **p, size_t count, size_t elem)
+{
+    void *q;
+    if (count > SIZE_MAX / elem) { sf_error(ctx, SF_ERR_NOMEM, "flow samples: size overflows"); return 0; }
+    q = SF_REALLOC(*p, count * elem > 0 ? count * elem : 1);
+    if (!q) { sf_error(ctx, SF_ERR_NOMEM, "flow samples: out of memory for %lu bytes", (unsigned long)(count * elem)); return 0; }
+    *p = q;
+    return 1;
+}
+
+SFDEF sf_result sf_flow_samples_append(sf_context *ctx, sf_flow_samples *dst, const sf_flow_samples *src)
+{
+    size_t nb, i, n, nf, no, ne, nvals;
+    if (!dst || !src) return sf_error(ctx, SF_ERR_INVALID, "flow samples append: NULL");
+    if (src->n == 0 && src->n_flows == 0) return SF_OK;
+    if (dst->n == 0 && dst->n_flows == 0) { dst->res = src->res; dst->category = src->category; dst->split = src->split; }
+    else if (dst->res != src->res || dst->category != src->category || dst->split != src->split)
+        return sf_error(ctx, SF_ERR_INVALID, "flow samples append: (%s, %s, R %d) onto (%s, %s, R %d)", sf_shape_category_name(src->category),
+                        sf_flow_split_name(src->split), src->res, sf_shape_category_name(dst->category), sf_flow_split_name(dst->split), dst->res);
+    nb = (size_t)src->res * src->res * src->res / 8;
+    n = (size_t)dst->n + (size_t)src->n; nf = (size_t)dst->n_flows + (size_t)src->n_flows; no = (size_t)dst->n_occupancy + (size_t)src->n_occupancy;
+    ne = dst->n_eval + src->n_eval; nvals = dst->n_values + src->n_values;
+    if (n > 0x7FFFFFFF || nf > 0x7FFFFFFF || no > 0x7FFFFFFF) return sf_error(ctx, SF_ERR_RANGE, "flow samples append: too many samples");
+    if (n > dst->cap) {
+        if (!sf__realloc_to(ctx, (void **)&dst->intention, n, 5 * sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&dst->occupancy_index, n, sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&dst->flow_index, n, sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&dst->transform, n, 4 * sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&dst->info, n, 7 * sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&dst->eval_residual, n, sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&dst->eval_offset, n + 1, sizeof(int64_t))) return SF_ERR_NOMEM;
+        dst->cap = n;
+    }
+    if (no > dst->cap_occupancy) {
+        if (!sf__realloc_to(ctx, (void **)&dst->occupancy, no, nb)) return SF_ERR_NOMEM;
+        dst->cap_occupancy = no;
+    }
+    if (nf > dst->cap_flows) {
+        if (!sf__realloc_to(ctx, (void **)&dst->flow_mask, nf, nb) || !sf__realloc_to(ctx, (void **)&dst->fit_rms, nf, sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&dst->step_mean, nf, sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&dst->flow_offset, nf + 1, sizeof(int64_t))) return SF_ERR_NOMEM;
+        dst->cap_flows = nf;
+    }
+    if (ne > dst->cap_eval) {
+        if (!sf__realloc_to(ctx, (void **)&dst->eval_src, ne, 3 * sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&dst->eval_dst, ne, 3 * sizeof(float))) return SF_ERR_NOMEM;
+        dst->cap_eval = ne;
+    }
+    if (nvals > dst->cap_values) {
+        if (!sf__realloc_to(ctx, (void **)&dst->flow_values, nvals, 3 * sizeof(uint16_t))) return SF_ERR_NOMEM;
+        dst->cap_values = nvals;
+    }
+    if (dst->n == 0) dst->eval_offset[0] = 0;
+    if (dst->n_flows == 0) dst->flow_offset[0] = 0;
+    memcpy(dst->intention + 5 * (size_t)dst->n, src->intention, 5 * sizeof(float) * (size_t)src->n);
+    memcpy(dst->transform + 4 * (size_t)dst->n, src->transform, 4 * sizeof(int32_t) * (size_t)src->n);
+    memcpy(dst->info + 7 * (size_t)dst->n, src->info, 7 * sizeof(int32_t) * (size_t)src->n);
+    memcpy(dst->eval_residual + dst->n, src->eval_residual, sizeof(float) * (size_t)src->n);
+    for (i = 0; i < (size_t)src->n; i++) {
+        dst->occupancy_index[dst->n + i] = src->occupancy_index[i] + dst->n_occupancy;
+        dst->flow_index[dst->n + i] = src->flow_index[i] + dst->n_flows;
+        dst->eval_offset[dst->n + i + 1] = src->eval_offset[i + 1] + (int64_t)dst->n_eval;
+    }
+    memcpy(dst->occupancy + nb * (size_t)dst->n_occupancy, src->occupancy, nb * (size_t)src->n_occupancy);
+    memcpy(dst->flow_mask + nb * (size_t)dst->n_flows, src->flow_mask, nb * (size_t)src->n_flows);
+    memcpy(dst->fit_rms + dst->n_flows, src->fit_rms, sizeof(float) * (size_t)src->n_flows);
+    memcpy(dst->step_mean + dst->n_flows, src->step_mean, sizeof(float) * (size_t)src->n_flows);
+    for (i = 0; i < (size_t)src->n_flows; i++) dst->flow_offset[dst->n_flows + i + 1] = src->flow_offset[i + 1] + (int64_t)dst->n_values;
+    if (src->n_eval) {
+        memcpy(dst->eval_src + 3 * dst->n_eval, src->eval_src, 3 * sizeof(float) * src->n_eval);
+        memcpy(dst->eval_dst + 3 * dst->n_eval, src->eval_dst, 3 * sizeof(float) * src->n_eval);
+    }
+    if (src->n_values) memcpy(dst->flow_values + 3 * dst->n_values, src->flow_values, 3 * sizeof(uint16_t) * src->n_values);
+    dst->n = (int)n; dst->n_flows = (int)nf; dst->n_occupancy = (int)no; dst->n_eval = ne; dst->n_values = nvals;
+    return SF_OK;
+}
+
+/* room for one more sample (and its eval points) */
+static int sf__samples_reserve(sf_context *ctx, sf_flow_samples *s, size_t nbytes, size_t n_eval_more)
+{
+    size_t need = (size_t)s->n + 1, c;
+    if (need > s->cap) {
+        c = s->cap ? 2 * s->cap : 256;
+        if (!sf__realloc_to(ctx, (void **)&s->intention, c, 5 * sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&s->occupancy_index, c, sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&s->flow_index, c, sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&s->transform, c, 4 * sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&s->info, c, 7 * sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&s->eval_residual, c, sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&s->eval_offset, c + 1, sizeof(int64_t))) return 0;
+        s->cap = c;
+    }
+    if ((size_t)s->n_occupancy + 1 > s->cap_occupancy) {
+        c = s->cap_occupancy ? 2 * s->cap_occupancy : 256;
+        if (!sf__realloc_to(ctx, (void **)&s->occupancy, c, nbytes)) return 0;
+        s->cap_occupancy = c;
+    }
+    if (s->n_eval + n_eval_more > s->cap_eval) {
+        c = s->cap_eval ? 2 * s->cap_eval : 4096;
+        while (c < s->n_eval + n_eval_more) c *= 2;
+        if (!sf__realloc_to(ctx, (void **)&s->eval_src, c, 3 * sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&s->eval_dst, c, 3 * sizeof(float))) return 0;
+        s->cap_eval = c;
+    }
+    return 1;
+}
+
+/* one input of a level: its points (face, barycentric, place) and its packed occupancy */
+typedef struct sf__flow_view {
+    int n;                       /* eval points */
+    int32_t *face; float *bary, *pts;
+    int n_all;                   /* scans: every hit (the input), of which the first n are the eval points */
+    int32_t *face_all; float *pts_all;
+    unsigned char *bits;
+    int ok;
+    int row;                     /* its occupancy row in the samples, -1 until stored */
+} sf__flow_view;
+
+typedef struct sf__flow_work {
+    sf_context *ctx;
+    const sf_flow_data_options *o;
+    sf_mesh meshes[SF_FLOW_LEVELS];
+    sf_shape_parts parts;
+    sf_cube cube;
+    sf_camera cams[32];
+    sf__flow_view views[SF_FLOW_LEVELS][SF_FLOW_DATA_TYPE_COUNT];
+    sf_voxel_grid grid;
+    sf_flow_field flow;
+    float *gridf, *gridf2;       /* (R^3 x 3) each */
+    unsigned char *bits;         /* one packed grid */
+    float *fit_src, *fit_dst, *tmp_pts;
+    int32_t *fit_face; float *fit_bary; sf_surface_sample *smp;
+    int32_t *tmp_face;
+    sf_rng rng;
+} sf__flow_work;
+
+static void sf__flow_view_free(sf__flow_view *v)
+{
+    SF_FREE(v->face); SF_FREE(v->bary); SF_FREE(v->pts); SF_FREE(v->face_all); SF_FREE(v->pts_all); SF_FREE(v->bits);
+    memset(v, 0, sizeof *v);
+}
+
+static sf_result sf__flow_voxelize_points(sf__flow_work *W, const float *pts, int n, unsigned char *bits)
+{
+    sf_voxelize_options vo;
+    sf_result r;
+    int R = W->o->res;
+    memset(&vo, 0, sizeof vo);
+    vo.res = R; vo.use_cube = 1; vo.cube = W->cube;
+    if (n == 0) { memset(bits, 0, (size_t)R * R * R / 8); return SF_OK; }
+    sf_voxel_grid_free(&W->grid);
+    if ((r = sf_voxelize_points(W->ctx, pts, n, &vo, &W->grid, NULL)) != SF_OK) return r;
+    sf__pack_bits(W->grid.occ, (size_t)R * R * R, bits);
+    return SF_OK;
+}
+
+/* the mesh voxelized without the faces [skip_lo, skip_hi) */
+static sf_result sf__flow_voxelize_mesh(sf__flow_work *W, const sf_mesh *m, int skip_lo, int skip_hi, unsigned char *bits)
+{
+    sf_voxelize_options vo;
+    sf_mesh view = *m;
+    sf_result r;
+    int R = W->o->res;
+    memset(&vo, 0, sizeof vo);
+    vo.res = R; vo.use_cube = 1; vo.cube = W->cube;
+    if (skip_hi > skip_lo) {
+        memcpy(W->tmp_face, m->faces, sizeof(int32_t) * 3 * (size_t)skip_lo);
+        memcpy(W->tmp_face + 3 * (size_t)skip_lo, m->faces + 3 * (size_t)skip_hi, sizeof(int32_t) * 3 * (size_t)(m->n_faces - skip_hi));
+        view.faces = W->tmp_face;
+        view.n_faces = m->n_faces - (skip_hi - skip_lo);
+    }
+    view.normals = NULL; view.colors = NULL;
+    sf_voxel_grid_free(&W->grid);
+    if ((r = sf_voxelize_mesh(W->ctx, &view, &vo, &W->grid)) != SF_OK) return r;
+    sf__pack_bits(W->grid.occ, (size_t)R * R * R, bits);
+    return SF_OK;
+}
+
+static sf_result sf__flow_make_view(sf__flow_work *W, int level, int type)
+{
+    sf__flow_view *v = &W->views[level][type];
+    const sf_mesh *m = &W->meshes[level];
+    int np = W->o->n_points, i, R = W->o->res;
+    size_t nb = (size_t)R * R * R / 8;
+    sf_result r;
+    sf__flow_view_free(v);
+    v->bits = (unsigned char *)sf__alloc(W->ctx, nb, 1);
+    v->face = (int32_t *)sf__alloc(W->ctx, (size_t)np, sizeof(int32_t));
+    v->bary = (float *)sf__alloc(W->ctx, 3 * (size_t)np, sizeof(float));
+    v->pts = (float *)sf__alloc(W->ctx, 3 * (size_t)np, sizeof(float));
+    if (!v->bits || !v->face || !v->bary || !v->pts) return SF_ERR_NOMEM;
+    if (type != SF_FLOW_DATA_SCAN) {
+        if ((r = sf_mesh_sample_surface(W->ctx, m, np, &W->rng, W->smp)) != SF_OK) return r;
+        for (i = 0; i < np; i++) {
+            v->face[i] = W->smp[i].face;
+            memcpy(v->bary + 3 * i, W->smp[i].bary, 3 * sizeof(float));
+            memcpy(v->pts + 3 * i, W->smp[i].point, 3 * sizeof(float));
+        }
+        v->n = np;
+        if (type == SF_FLOW_DATA_MESH) r = sf__flow_voxelize_mesh(W, m, 0, 0, v->bits);
+        else r = sf__flow_voxelize_points(W, v->pts, np, v->bits);
+        if (r != SF_OK) return r;
+    } else {
+        sf_bvh bvh;
+        sf_scan scan;
+        sf_scan_options so;
+        int cam = (int)sf_rng_below(&W->rng, (uint32_t)W->o->n_cameras), k;
+        memset(&bvh, 0, sizeof bvh); memset(&scan, 0, sizeof scan); memset(&so, 0, sizeof so);
+        so.camera = W->cams[cam];
+        so.stride = W->o->scan_stride;
+        if ((r = sf_bvh_build(W->ctx, m, &bvh)) != SF_OK) return r;
+        r = sf_depth_scan(W->ctx, &bvh, m, &so, &scan);
+        sf_bvh_free(&bvh);
+        if (r != SF_OK) return r;
+        v->n_all = scan.n_points;
+        v->face_all = (int32_t *)sf__alloc(W->ctx, (size_t)(scan.n_points ? scan.n_points : 1), sizeof(int32_t));
+        v->pts_all = (float *)sf__alloc(W->ctx, 3 * (size_t)(scan.n_points ? scan.n_points : 1), sizeof(float));
+        if (!v->face_all || !v->pts_all) { sf_scan_free(&scan); return SF_ERR_NOMEM; }
+        memcpy(v->face_all, scan.face, sizeof(int32_t) * (size_t)scan.n_points);
+        memcpy(v->pts_all, scan.points, 3 * sizeof(float) * (size_t)scan.n_points);
+        /* eval points: a seeded subset of at most n_points hits (partial Fisher-Yates on an index list) */
+        {
+            int32_t *idx = W->tmp_face, n = scan.n_points, take = n < np ? n : np;
+            for (i = 0; i < n; i++) idx[i] = i;
+            for (i = 0; i < take; i++) {
+                int j = i + (int)sf_rng_below(&W->rng, (uint32_t)(n - i));
+                int32_t t = idx[i]; idx[i] = idx[j]; idx[j] = t;
+                v->face[i] = scan.face[idx[i]];
+                for (k = 0; k < 3; k++) { v->bary[3 * i + k] = scan.bary[3 * (size_t)idx[i] + k]; v->pts[3 * i + k] = scan.points[3 * (size_t)idx[i] + k]; }
+            }
+            v->n = take;
+        }
+        r = sf__flow_voxelize_points(W, scan.points, scan.n_points, v->bits);
+        sf_scan_free(&scan);
+        if (r != SF_OK) return r;
+    }
+    v->ok = v->n > 0;
+    v->row = -1;
+    return SF_OK;
+}
+
+static sf_result sf__samples_add_flow(sf__flow_work *W, sf_flow_samples *s, const sf_ffd_fit_report *rep, double step_mean)
+{
+    int R = W->o->res;
+    size_t nv = (size_t)R * R * R, nb = nv / 8, i, c, active = 0;
+    unsigned char *mask;
+    if ((size_t)s->n_flows + 1 > s->cap_flows) {
+        c = s->cap_flows ? 2 * s->cap_flows : 64;
+        if (!sf__realloc_to(W->ctx, (void **)&s->flow_mask, c, nb) ||
+            !sf__realloc_to(W->ctx, (void **)&s->fit_rms, c, sizeof(float)) ||
+            !sf__realloc_to(W->ctx, (void **)&s->step_mean, c, sizeof(float)) ||
+            !sf__realloc_to(W->ctx, (void **)&s->flow_offset, c + 1, sizeof(int64_t))) return SF_ERR_NOMEM;
+        s->cap_flows = c;
+    }
+    if (s->n_flows == 0) s->flow_offset[0] = 0;
+    mask = s->flow_mask + nb * (size_t)s->n_flows;
+    memset(mask, 0, nb);
+    for (i = 0; i < nv; i++) {
+        const float *v = W->flow.v + 3 * i;
+        if (v[0] != 0 || v[1] != 0 || v[2] != 0) { mask[i >> 3] |= (unsigned char)(1u << (i & 7)); active++; }
+    }
+    if (s->n_values + active > s->cap_values) {
+        c = s->cap_values ? 2 * s->cap_values : 65536;
+        while (c < s->n_values + active) c *= 2;
+        if (!sf__realloc_to(W->ctx, (void **)&s->flow_values, c, 3 * sizeof(uint16_t))) return SF_ERR_NOMEM;
+        s->cap_values = c;
+    }
+    for (i = 0; i < nv; i++)
+        if (mask[i >> 3] & (1u << (i & 7))) {
+            uint16_t *d = s->flow_values + 3 * s->n_values++;
+            d[0] = sf__float_to_half(W->flow.v[3 * i]); d[1] = sf__float_to_half(W->flow.v[3 * i + 1]); d[2] = sf__float_to_half(W->flow.v[3 * i + 2]);
+        }
+    s->fit_rms[s->n_flows] = (float)rep->rms_residual;
+    s->step_mean[s->n_flows] = (float)step_mean;
+    s->n_flows++;
+    s->flow_offset[s->n_flows] = (int64_t)s->n_values;
+    return SF_OK;
+}
+
+/* the bounding box of the set voxels of a (R^3) 0/1 float grid; returns 0 when empty */
+static int sf__grid_bbox(int R, const float *g, int stride, int lo[3], int hi[3])
+{
+    int a, b, c, any = 0;
+    for (a = 0; a < 3; a++) { lo[a] = R; hi[a] = -1; }
+    for (a = 0; a < R; a++) for (b = 0; b < R; b++) for (c = 0; c < R; c++) {
+        const float *p = g + (size_t)stride * (((size_t)a * R + b) * R + c);
+        int k, set = 0;
+        for (k = 0; k < stride; k++) set |= p[k] != 0;
+        if (!set) continue;
+        any = 1;
+        if (a < lo[0]) lo[0] = a;
+        if (a > hi[0]) hi[0] = a;
+        if (b < lo[1]) lo[1] = b;
+        if (b > hi[1]) hi[1] = b;
+        if (c < lo[2]) lo[2] = c;
+        if (c > hi[2]) hi[2] = c;
+    }
+    return any;
+}
+
+SFDEF void sf_grid_move(int res, int channels, const float *in, int quarter_turns, const int shift[3], float *out)
+{
+    int R = res, C = channels, a, b, c, k, q = ((quarter_turns % 4) + 4) % 4;
+    size_t n = (size_t)R * R * R;
+    memset(out, 0, sizeof(float) * n * (size_t)C);
+    for (a = 0; a < R; a++) for (b = 0; b < R; b++) for (c = 0; c < R; c++) {
+        const float *src = in + (size_t)C * (((size_t)a * R + b) * R + c);
+        int x = a, z = c, t, na, nb, nc;
+        float v[3] = {0, 0, 0};
+        for (k = 0; k < C && k < 3; k++) v[k] = src[k];
+        for (t = 0; t < q; t++) {          /* (x, z) -> (z, R - 1 - x); vector (vx, vz) -> (vz, -vx) */
+            int nx = z, nz = R - 1 - x;
+            x = nx; z = nz;
+            if (C == 3) { float vx = v[0]; v[0] = v[2]; v[2] = -vx; }
+        }
+        na = x + shift[0]; nb = b + shift[1]; nc = z + shift[2];
+        if (na < 0 || na >= R || nb < 0 || nb >= R || nc < 0 || nc >= R) continue;
+        {
+            float *dst = out + (size_t)C * (((size_t)na * R + nb) * R + nc);
+            if (C == 3) { dst[0] = v[0]; dst[1] = v[1]; dst[2] = v[2]; }
+            else for (k = 0; k < C; k++) dst[k] = src[k];
+        }
+    }
+}
+
+static void sf__unpack_bits_f(const unsigned char *bits, size_t n, float *out)
+{
+    size_t i;
+    for (i = 0; i < n; i++) out[i] = (bits[i >> 3] >> (i & 7)) & 1 ? 1.0f : 0.0f;
+}
+
+/* bits: a new occupancy row, or NULL to share row `row` */
+static sf_result sf__samples_push(sf__flow_work *W, sf_flow_samples *s, const unsigned char *bits, int row, int attribute,
+                                  int level, int dir, int type, int aug, const int32_t tr[4], const sf__flow_view *eval_view,
+                                  const sf_mesh *dst_mesh, int shape_id)
+{
+    int R = W->o->res, k, ne = 0;
+    size_t nb = (size_t)R * R * R / 8;
+    sf_result r;
+    if (eval_view) {
+        ne = eval_view->n;
+        if (s->split == SF_FLOW_SPLIT_TRAIN) ne = W->o->n_train_eval < 0 ? 0 : ne < W->o->n_train_eval ? ne : W->o->n_train_eval;
+    }
+    if (!sf__samples_reserve(W->ctx, s, nb, (size_t)ne)) return SF_ERR_NOMEM;
+    if (s->n == 0) s->eval_offset[0] = 0;
+    if (bits) {
+        memcpy(s->occupancy + nb * (size_t)s->n_occupancy, bits, nb);
+        row = s->n_occupancy++;
+    }
+    s->occupancy_index[s->n] = row;
+    for (k = 0; k < 5; k++) s->intention[5 * s->n + k] = 0.5f;
+    s->intention[5 * s->n + attribute] = dir > 0 ? 1.0f : 0.0f;
+    s->flow_index[s->n] = s->n_flows - 1;
+    memcpy(s->transform + 4 * s->n, tr, 4 * sizeof(int32_t));
+    s->info[7 * s->n + 0] = s->category;
+    s->info[7 * s->n + 1] = shape_id;
+    s->info[7 * s->n + 2] = attribute;
+    s->info[7 * s->n + 3] = level;
+    s->info[7 * s->n + 4] = dir;
+    s->info[7 * s->n + 5] = type;
+    s->info[7 * s->n + 6] = aug;
+    s->eval_residual[s->n] = -1;
+    if (ne > 0) {
+        float *src = s->eval_src + 3 * s->n_eval, *dst = s->eval_dst + 3 * s->n_eval, *fit = W->tmp_pts;
+        double sum = 0;
+        int i;
+        memcpy(src, eval_view->pts, 3 * sizeof(float) * (size_t)ne);
+        if ((r = sf_mesh_points_at(W->ctx, dst_mesh, eval_view->face, eval_view->bary, ne, dst)) != SF_OK) return r;
+        if ((r = sf_ffd_apply(W->ctx, &W->flow, src, ne, fit)) != SF_OK) return r;
+        for (i = 0; i < ne; i++) {
+            float dx = fit[3 * i] - dst[3 * i], dy = fit[3 * i + 1] - dst[3 * i + 1], dz = fit[3 * i + 2] - dst[3 * i + 2];
+            sum += sqrt((double)dx * dx + (double)dy * dy + (double)dz * dz);
+        }
+        s->eval_residual[s->n] = (float)(sum / ne);
+        s->n_eval += (size_t)ne;
+    }
+    s->n++;
+    s->eval_offset[s->n] = (int64_t)s->n_eval;
+    return SF_OK;
+}
+
+static sf_result sf__flow_augment(sf__flow_work *W, sf_flow_samples *s, int src_level, int type, int attribute,
+                                  int level, int dir, int shape_id)
+{
+    sf__flow_view *v = &W->views[src_level][type];
+    const sf_mesh *m = &W->meshes[src_level];
+    int R = W->o->res, kind, k;
+    size_t nv = (size_t)R * R * R;
+    int32_t tr[4] = {0, 0, 0, 0};
+    sf_result r;
+    kind = (int)sf_rng_below(&W->rng, type == SF_FLOW_DATA_POINTS ? 3u : 2u);
+    if (kind == 0 && W->parts.n_parts < 2) kind = 1;
+    if (kind == 0) {                      /* leave one part out of the input, never the largest */
+        int largest = 0, p, n_pts = 0, i, total = type == SF_FLOW_DATA_SCAN ? v->n_all : v->n;
+        const int32_t *faces = type == SF_FLOW_DATA_SCAN ? v->face_all : v->face;
+        const float *pts = type == SF_FLOW_DATA_SCAN ? v->pts_all : v->pts;
+        for (p = 1; p < W->parts.n_parts; p++)
+            if (W->parts.first_face[p + 1] - W->parts.first_face[p] > W->parts.first_face[largest + 1] - W->parts.first_face[largest]) largest = p;
+        p = (int)sf_rng_below(&W->rng, (uint32_t)(W->parts.n_parts - 1));
+        if (p >= largest) p++;
+        if (type == SF_FLOW_DATA_MESH) r = sf__flow_voxelize_mesh(W, m, W->parts.first_face[p], W->parts.first_face[p + 1], W->bits);
+        else {
+            for (i = 0; i < total; i++)
+                if (faces[i] < W->parts.first_face[p] || faces[i] >= W->parts.first_face[p + 1]) {
+                    memcpy(W->tmp_pts + 3 * (size_t)n_pts, pts + 3 * (size_t)i, 3 * sizeof(float));
+                    n_pts++;
+                }
+            r = sf__flow_voxelize_points(W, W->tmp_pts, n_pts, W->bits);
+        }
+        if (r != SF_OK) return r;
+        return sf__samples_push(W, s, W->bits, -1, attribute, level, dir, type, SF_FLOW_AUG_PART_REMOVED, tr, NULL, NULL, shape_id);
+    }
+    if (kind == 2) {                      /* jittered point set */
+        int i;
+        float sd = W->o->jitter * (W->cube.hi[0] - W->cube.lo[0]);
+        for (i = 0; i < 3 * v->n; i++) W->tmp_pts[i] = v->pts[i] + sd * sf_rng_normal(&W->rng);
+        if ((r = sf__flow_voxelize_points(W, W->tmp_pts, v->n, W->bits)) != SF_OK) return r;
+        return sf__samples_push(W, s, W->bits, -1, attribute, level, dir, type, SF_FLOW_AUG_JITTER, tr, NULL, NULL, shape_id);
+    }
+    {                                     /* a quarter turn about +y and a whole-voxel shift, exact */
+        int zero[3] = {0, 0, 0}, lo[3], hi[3], flo[3], fhi[3], turns = (int)sf_rng_below(&W->rng, 4), limit = R / 8 > 0 ? R / 8 : 1;
+        sf__unpack_bits_f(v->bits, nv, W->gridf);
+        sf_grid_move(R, 1, W->gridf, turns, zero, W->gridf2);
+        if (!sf__grid_bbox(R, W->gridf2, 1, lo, hi)) { lo[0] = lo[1] = lo[2] = 0; hi[0] = hi[1] = hi[2] = R - 1; }
+        sf_grid_move(R, 3, W->flow.v, turns, zero, W->gridf);
+        if (sf__grid_bbox(R, W->gridf, 3, flo, fhi))
+            for (k = 0; k < 3; k++) { if (flo[k] < lo[k]) lo[k] = flo[k]; if (fhi[k] > hi[k]) hi[k] = fhi[k]; }
+        tr[0] = turns;
+        for (k = 0; k < 3; k++) {
+            int smin = -lo[k], smax = R - 1 - hi[k];
+            if (smin < -limit) smin = -limit;
+            if (smax > limit) smax = limit;
+            tr[1 + k] = smax >= smin ? smin + (int)sf_rng_below(&W->rng, (uint32_t)(smax - smin + 1)) : 0;
+        }
+        /* the input is the view's row moved by the same transform, at read time */
+        return sf__samples_push(W, s, NULL, v->row, attribute, level, dir, type, SF_FLOW_AUG_MOVED, tr, NULL, NULL, shape_id);
+    }
+}
+
+static void sf__flow_work_free(sf__flow_work *W)
+{
+    int l, t;
+    for (l = 0; l < SF_FLOW_LEVELS; l++) {
+        sf_mesh_free(&W->meshes[l]);
+        for (t = 0; t < SF_FLOW_DATA_TYPE_COUNT; t++) sf__flow_view_free(&W->views[l][t]);
+    }
+    sf_voxel_grid_free(&W->grid);
+    sf_flow_field_free(&W->flow);
+    SF_FREE(W->gridf); SF_FREE(W->gridf2); SF_FREE(W->bits); SF_FREE(W->fit_src); SF_FREE(W->fit_dst); SF_FREE(W->tmp_pts);
+    SF_FREE(W->fit_face); SF_FREE(W->fit_bary); SF_FREE(W->smp); SF_FREE(W->tmp_face);
+}
+
+static sf_result sf__flow_resolve(sf_context *ctx, const sf_flow_data_options *in, sf_flow_data_options *o)
+{
+    memset(o, 0, sizeof *o);
+    if (in) *o = *in;
+    if (o->res == 0) o->res = 32;
+    if (o->res < 2 || o->res > 128 || o->res % 2) return sf_error(ctx, SF_ERR_RANGE, "flow data: res %d (an even number in [2, 128])", o->res);
+    if (o->types == 0) o->types = 7;
+    if (o->types & ~7) return sf_error(ctx, SF_ERR_RANGE, "flow data: types mask %d (bits 0..2: mesh, points, scan)", o->types);
+    if (o->augment < 0 || o->augment > 64) return sf_error(ctx, SF_ERR_RANGE, "flow data: augment %d (0..64)", o->augment);
+    if (o->n_points == 0) o->n_points = 2048;
+    if (o->n_fit_points == 0) o->n_fit_points = 2048;
+    if (o->n_train_eval == 0) o->n_train_eval = 256;
+    if (o->n_cameras == 0) o->n_cameras = 6;
+    if (o->scan_stride == 0) o->scan_stride = 4;
+    if (o->jitter == 0) o->jitter = 0.004f;
+    if (o->n_shapes == 0) o->n_shapes = 400;
+    if (o->n_points < 1 || o->n_points > (1 << 20) || o->n_fit_points < 1 || o->n_fit_points > (1 << 20))
+        return sf_error(ctx, SF_ERR_RANGE, "flow data: n_points %d / n_fit_points %d (1..2^20)", o->n_points, o->n_fit_points);
+    if (o->n_cameras < 1 || o->n_cameras > 32) return sf_error(ctx, SF_ERR_RANGE, "flow data: n_cameras %d (1..32)", o->n_cameras);
+    if (o->scan_stride < 1 || o->scan_stride > 64) return sf_error(ctx, SF_ERR_RANGE, "flow data: scan_stride %d (1..64)", o->scan_stride);
+    if (!(o->jitter >= 0 && o->jitter < 0.1f)) return sf_error(ctx, SF_ERR_RANGE, "flow data: jitter %g (0..0.1)", (double)o->jitter);
+    if (o->n_shapes < 1) return sf_error(ctx, SF_ERR_RANGE, "flow data: n_shapes %d", o->n_shapes);
+    if ((int)o->basis != SF_FFD_BSPLINE && (int)o->basis != SF_FFD_BERNSTEIN) return sf_error(ctx, SF_ERR_RANGE, "flow data: basis %d", (int)o->basis);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_flow_samples_add_shape(sf_context *ctx, sf_flow_samples *s, const sf_flow_data_options *opts,
+                                          int category, int shape_id)
+{
+    sf_flow_data_options o;
+    sf__flow_work W;
+    sf_shape_params base, lv;
+    int a, l, t, step, dir, i, split, R, max_scan;
+    size_t nv;
+    sf_result r;
+    if (!s) return sf_error(ctx, SF_ERR_INVALID, "flow samples: NULL");
+    if ((r = sf__flow_resolve(ctx, opts, &o)) != SF_OK) return r;
+    if (category < 0 || category >= SF_SHAPE_CATEGORY_COUNT) return sf_error(ctx, SF_ERR_RANGE, "flow samples: category %d", category);
+    if (shape_id < 0 || shape_id >= o.n_shapes) return sf_error(ctx, SF_ERR_RANGE, "flow samples: shape %d of %d", shape_id, o.n_shapes);
+    split = sf_flow_split_of(o.seed, category, o.n_shapes, shape_id);
+    if (s->n || s->n_flows) {
+        if (s->res != o.res || s->category != category || s->split != split)
+            return sf_error(ctx, SF_ERR_INVALID, "flow samples: shape %d (%s, %s, R %d) does not join samples of (%s, %s, R %d)", shape_id,
+                            sf_shape_category_name(category), sf_flow_split_name(split), o.res,
+                            sf_shape_category_name(s->category), sf_flow_split_name(s->split), s->res);
+    } else { s->res = o.res; s->category = category; s->split = split; }
+    R = o.res;
+    nv = (size_t)R * R * R;
+    memset(&W, 0, sizeof W);
+    W.ctx = ctx; W.o = &o;
+    sf_shape_category_cube(category, &W.cube);
+    sf_rng_seed(&W.rng, sf__mix64(o.seed ^ sf__mix64((uint64_t)category * 1000003u + (uint64_t)shape_id)), 29);
+    if ((r = sf_flow_base_shape(ctx, o.seed, category, shape_id, &base)) != SF_OK) return r;
+    for (i = 0; i < o.n_cameras; i++) sf_camera_around(&W.cube, &W.rng, 0, &W.cams[i]);
+    max_scan = (640 / o.scan_stride + 1) * (480 / o.scan_stride + 1);
+    if ((r = sf_flow_field_alloc(ctx, &W.flow, R, &W.cube, o.basis)) != SF_OK) return r;
+    W.gridf = (float *)sf__alloc(ctx, 3 * nv, sizeof(float));
+    W.gridf2 = (float *)sf__alloc(ctx, 3 * nv, sizeof(float));
+    W.bits = (unsigned char *)sf__alloc(ctx, nv / 8, 1);
+    W.fit_src = (float *)sf__alloc(ctx, 3 * (size_t)o.n_fit_points, sizeof(float));
+    W.fit_dst = (float *)sf__alloc(ctx, 3 * (size_t)o.n_fit_points, sizeof(float));
+    W.fit_face = (int32_t *)sf__alloc(ctx, (size_t)o.n_fit_points, sizeof(int32_t));
+    W.fit_bary = (float *)sf__alloc(ctx, 3 * (size_t)o.n_fit_points, sizeof(float));
+    W.smp = (sf_surface_sample *)sf__alloc(ctx, (size_t)(o.n_fit_points > o.n_points ? o.n_fit_points : o.n_points), sizeof(sf_surface_sample));
+    W.tmp_pts = (float *)sf__alloc(ctx, 3 * (size_t)(max_scan > o.n_points ? max_scan : o.n_points), sizeof(float));
+    r = SF_OK;
+    if (!W.gridf || !W.gridf2 || !W.bits || !W.fit_src || !W.fit_dst || !W.fit_face || !W.fit_bary || !W.smp || !W.tmp_pts) r = SF_ERR_NOMEM;
+    for (a = 0; a < SF_FLOW_ATTRIBUTES && r == SF_OK; a++) {
+        for (l = 0; l < SF_FLOW_LEVELS && r == SF_OK; l++) {
+            if ((r = sf_shape_at_level(ctx, &base, a, (float)l, &lv)) != SF_OK) break;
+            if ((r = sf_shape_build(ctx, &lv, &W.meshes[l], &W.parts)) != SF_OK) break;
+        }
+        if (r != SF_OK) break;
+        if (!W.tmp_face) {
+            size_t need = (size_t)3 * (size_t)W.meshes[0].n_faces;
+            if ((size_t)max_scan > need) need = (size_t)max_scan;
+            if (!(W.tmp_face = (int32_t *)sf__alloc(ctx, need, sizeof(int32_t)))) { r = SF_ERR_NOMEM; break; }
+        }
+        for (l = 0; l < SF_FLOW_LEVELS && r == SF_OK; l++)
+            for (t = 0; t < SF_FLOW_DATA_TYPE_COUNT && r == SF_OK; t++)
+                if (o.types & (1 << t)) r = sf__flow_make_view(&W, l, t);
+        for (step = 0; step + 1 < SF_FLOW_LEVELS && r == SF_OK; step++)
+            for (dir = 1; dir >= -1 && r == SF_OK; dir -= 2) {
+                int src = dir > 0 ? step : step + 1, dst = dir > 0 ? step + 1 : step;
+                sf_ffd_fit_report rep;
+                double step_sum = 0;
+                int32_t tr0[4] = {0, 0, 0, 0};
+                if ((r = sf_mesh_sample_surface(ctx, &W.meshes[src], o.n_fit_points, &W.rng, W.smp)) != SF_OK) break;
+                for (i = 0; i < o.n_fit_points; i++) {
+                    W.fit_face[i] = W.smp[i].face;
+                    memcpy(W.fit_bary + 3 * i, W.smp[i].bary, 3 * sizeof(float));
+                    memcpy(W.fit_src + 3 * i, W.smp[i].point, 3 * sizeof(float));
+                }
+                if ((r = sf_mesh_points_at(ctx, &W.meshes[dst], W.fit_face, W.fit_bary, o.n_fit_points, W.fit_dst)) != SF_OK) break;
+                if ((r = sf_ffd_fit(ctx, &W.flow, W.fit_src, W.fit_dst, o.n_fit_points, &o.fit, &rep)) != SF_OK) break;
+                for (i = 0; i < o.n_fit_points; i++) {
+                    double dx = W.fit_dst[3 * i] - W.fit_src[3 * i], dy = W.fit_dst[3 * i + 1] - W.fit_src[3 * i + 1], dz = W.fit_dst[3 * i + 2] - W.fit_src[3 * i + 2];
+                    step_sum += sqrt(dx * dx + dy * dy + dz * dz);
+                }
+                if ((r = sf__samples_add_flow(&W, s, &rep, step_sum / o.n_fit_points)) != SF_OK) break;
+                for (t = 0; t < SF_FLOW_DATA_TYPE_COUNT && r == SF_OK; t++) {
+                    sf__flow_view *v = &W.views[src][t];
+                    int k;
+                    if (!(o.types & (1 << t)) || !v->ok) continue;
+                    r = sf__samples_push(&W, s, v->row < 0 ? v->bits : NULL, v->row, a, src, dir, t, SF_FLOW_AUG_NONE, tr0, v,
+                                         &W.meshes[dst], shape_id);
+                    if (r == SF_OK && v->row < 0) v->row = s->occupancy_index[s->n - 1];
+                    for (k = 0; k < o.augment && r == SF_OK && split != SF_FLOW_SPLIT_TEST; k++)
+                        r = sf__flow_augment(&W, s, src, t, a, src, dir, shape_id);
+                }
+            }
+    }
+    sf__flow_work_free(&W);
+    return r;
+}
+
+#define SF__FLOW_SHARD_FORMAT "shapeflow-flow-shard/1"
+
+SFDEF sf_result sf_flow_samples_write_to_func(sf_context *ctx, const sf_flow_samples *s, sf_ffd_basis basis,
+                                              sf_write_fn fn, void *user)
+{
+    sf_st_write_item it[15];
+    int shp[15][2], R, nb, i = 0, n_eval1, n_flow1;
+    char res_s[16], lo_s[64], hi_s[64];
+    const char *meta[14];
+    sf_cube cube;
+    int64_t zero = 0;
+    if (!s || !fn) return sf_error(ctx, SF_ERR_INVALID, "flow shard: NULL argument");
+    if (s->n < 1 || s->n_flows < 1) return sf_error(ctx, SF_ERR_INVALID, "flow shard: no samples to write");
+    R = s->res;
+    nb = R * R * R / 8;
+    n_eval1 = s->n + 1; n_flow1 = s->n_flows + 1;
+    memset(it, 0, sizeof it);
+#define SF__ITEM(nm, dt, ptr, d0, d1) do { it[i].name = nm; it[i].dtype = dt; it[i].raw = ptr; shp[i][0] = d0; shp[i][1] = d1; \
+        it[i].ndim = (d1) > 0 ? 2 : 1; it[i].shape = shp[i]; i++; } while (0)
+    /* 8-byte types first, then the bytes (multiples of 8), 4-byte types, and float16 last: every
+       tensor then starts aligned to its element size */
+    SF__ITEM("eval_offset", SF_DTYPE_I64, s->eval_offset ? (const void *)s->eval_offset : (const void *)&zero, n_eval1, 0);
+    SF__ITEM("flow_offset", SF_DTYPE_I64, s->flow_offset, n_flow1, 0);
+    SF__ITEM("occupancy", SF_DTYPE_U8, s->occupancy, s->n_occupancy, nb);
+    SF__ITEM("flow_mask", SF_DTYPE_U8, s->flow_mask, s->n_flows, nb);
+    SF__ITEM("intention", SF_DTYPE_F32, s->intention, s->n, 5);
+    SF__ITEM("flow_index", SF_DTYPE_I32, s->flow_index, s->n, 0);
+    SF__ITEM("occupancy_index", SF_DTYPE_I32, s->occupancy_index, s->n, 0);
+    SF__ITEM("transform", SF_DTYPE_I32, s->transform, s->n, 4);
+    SF__ITEM("info", SF_DTYPE_I32, s->info, s->n, 7);
+    SF__ITEM("eval_residual", SF_DTYPE_F32, s->eval_residual, s->n, 0);
+    SF__ITEM("fit_rms", SF_DTYPE_F32, s->fit_rms, s->n_flows, 0);
+    SF__ITEM("step_mean", SF_DTYPE_F32, s->step_mean, s->n_flows, 0);
+    SF__ITEM("eval_src", SF_DTYPE_F32, s->n_eval ? (const void *)s->eval_src : (const void *)&zero, (int)s->n_eval, 3);
+    SF__ITEM("eval_dst", SF_DTYPE_F32, s->n_eval ? (const void *)s->eval_dst : (const void *)&zero, (int)s->n_eval, 3);
+    SF__ITEM("flow_values", SF_DTYPE_F16, s->n_values ? (const void *)s->flow_values : (const void *)&zero, (int)s->n_values, 3);
+#undef SF__ITEM
+    if (s->n_eval > 0x7FFFFFFF || s->n_values > 0x7FFFFFFF) return sf_error(ctx, SF_ERR_RANGE, "flow shard: too many rows for one shard");
+    sf_shape_category_cube(s->category, &cube);
+    snprintf(res_s, sizeof res_s, "%d", R);
+    snprintf(lo_s, sizeof lo_s, "%.9g,%.9g,%.9g", (double)cube.lo[0], (double)cube.lo[1], (double)cube.lo[2]);
+    snprintf(hi_s, sizeof hi_s, "%.9g,%.9g,%.9g", (double)cube.hi[0], (double)cube.hi[1], (double)cube.hi[2]);
+    meta[0] = "format"; meta[1] = SF__FLOW_SHARD_FORMAT;
+    meta[2] = "category"; meta[3] = sf_shape_category_name(s->category);
+    meta[4] = "split"; meta[5] = sf_flow_split_name(s->split);
+    meta[6] = "res"; meta[7] = res_s;
+    meta[8] = "basis"; meta[9] = sf_ffd_basis_name(basis);
+    meta[10] = "lo"; meta[11] = lo_s;
+    meta[12] = "hi"; meta[13] = hi_s;
+    return sf_safetensors_write_to_func(ctx, fn, user, it, i, meta, 7);
+}
+
+#ifndef SF_NO_STDIO
+typedef struct sf__samples_write_args { const sf_flow_samples *s; sf_ffd_basis basis; } sf__samples_write_args;
+static sf_result sf__samples_produce(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    const sf__samples_write_args *a = (const sf__samples_write_args *)user;
+    return sf_flow_samples_write_to_func(ctx, a->s, a->basis, fn, fn_user);
+}
+SFDEF sf_result sf_flow_samples_write(sf_context *ctx, const char *path, const sf_flow_samples *s, sf_ffd_basis basis)
+{
+    sf__samples_write_args a;
+    a.s = s; a.basis = basis;
+    return sf_write_file_atomic(ctx, path, sf__samples_produce, &a);
+}
+#endif
+
+static const sf_st_tensor *sf__shard_tensor(sf_context *ctx, const sf_safetensors *st, const char *shard, const char *name,
+                                            sf_dtype dt, int ndim, int64_t d0, int64_t d1, sf_result *r)
+{
+    const sf_st_tensor *t = sf_safetensors_find(st, name);
+    if (*r != SF_OK) return NULL;
+    if (!t) { *r = sf_error(ctx, SF_ERR_FORMAT, "%s: flow shard lacks the tensor '%s'", shard, name); return NULL; }
+    if (t->dtype != dt) { *r = sf_error(ctx, SF_ERR_FORMAT, "%s: tensor '%s' is %s, not %s", shard, name, sf_dtype_name(t->dtype), sf_dtype_name(dt)); return NULL; }
+    if (t->ndim != ndim || (d0 >= 0 && t->shape[0] != d0) || (ndim == 2 && d1 >= 0 && t->shape[1] != d1)) {
+        *r = sf_error(ctx, SF_ERR_FORMAT, "%s: tensor '%s' has shape [%lld%s%lld], expected [%lld%s%lld]", shard, name,
+                      (long long)t->shape[0], t->ndim == 2 ? ", " : "", t->ndim == 2 ? (long long)t->shape[1] : 0LL,
+                      (long long)d0, ndim == 2 ? ", " : "", ndim == 2 ? (long long)d1 : 0LL);
+        return NULL;
+    }
+    return t;
+}
+
+static int sf__popcount8(unsigned v) { int c = 0; while (v) { c += v & 1; v >>= 1; } return c; }
+
+SFDEF sf_result sf_flow_shard_load_memory(sf_context *ctx, const void *data, size_t size, const char *name, sf_flow_shard *out)
+{
+    sf_flow_shard sh;
+    const sf_st_tensor *t_occ, *t_oi, *t_int, *t_fi, *t_tr, *t_info, *t_er, *t_eo, *t_es, *t_ed, *t_fm, *t_fo, *t_fv, *t_fr, *t_sm;
+    const char *fmt, *cat, *split, *res, *basis;
+    const unsigned char *base;
+    sf_result r = SF_OK;
+    int64_t n, nf, ne, nvals, i;
+    size_t nb;
+    if (!out) return sf_error(ctx, SF_ERR_INVALID, "flow shard: NULL output");
+    memset(out, 0, sizeof *out);
+    if (!data) return sf_error(ctx, SF_ERR_INVALID, "flow shard: NULL data");
+    if (!name) name = "flow shard";
+    memset(&sh, 0, sizeof sh);
+    if (((uintptr_t)data & 7) != 0) {           /* tensors of 8-byte elements want 8-byte alignment */
+        if (!(sh.owned = (unsigned char *)sf__alloc(ctx, size ? size : 1, 1))) return SF_ERR_NOMEM;
+        memcpy(sh.owned, data, size);
+        data = sh.owned;
+    }
+    base = (const unsigned char *)data;
+    if ((r = sf_safetensors_parse(ctx, base, size, &sh.st)) != SF_OK) {
+        char msg[sizeof ctx->message];
+        memcpy(msg, ctx->message, sizeof msg);
+        SF_FREE(sh.owned);
+        return sf_error(ctx, r, "%s: %s", name, msg);
+    }
+    fmt = sf_safetensors_meta(&sh.st, "format"); cat = sf_safetensors_meta(&sh.st, "category");
+    split = sf_safetensors_meta(&sh.st, "split"); res = sf_safetensors_meta(&sh.st, "res"); basis = sf_safetensors_meta(&sh.st, "basis");
+    if (!fmt || strcmp(fmt, SF__FLOW_SHARD_FORMAT) != 0) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: not a flow shard (format '%s', expected '%s')", name, fmt ? fmt : "(none)", SF__FLOW_SHARD_FORMAT); goto fail; }
+    sh.category = sf_shape_category_from_name(cat);
+    if (sh.category < 0) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: unknown category '%s'", name, cat ? cat : "(none)"); goto fail; }
+    for (sh.split = 0; sh.split < 3 && !(split && strcmp(split, sf_flow_split_name(sh.split)) == 0); sh.split++) {}
+    if (sh.split == 3) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: unknown split '%s'", name, split ? split : "(none)"); goto fail; }
+    sh.res = res ? atoi(res) : 0;
+    if (sh.res < 2 || sh.res > 128 || sh.res % 2) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: res '%s' (an even number in [2, 128])", name, res ? res : "(none)"); goto fail; }
+    {
+        int b = sf_ffd_basis_from_name(basis ? basis : "bspline");
+        if (b < 0) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: unknown basis '%s'", name, basis); goto fail; }
+        sh.basis = (sf_ffd_basis)b;
+    }
+    sf_shape_category_cube(sh.category, &sh.cube);
+    nb = (size_t)sh.res * sh.res * sh.res / 8;
+    t_occ = sf__shard_tensor(ctx, &sh.st, name, "occupancy", SF_DTYPE_U8, 2, -1, (int64_t)nb, &r);
+    if (r != SF_OK) goto fail;
+    t_fm = sf__shard_tensor(ctx, &sh.st, name, "flow_mask", SF_DTYPE_U8, 2, -1, (int64_t)nb, &r);
+    if (r != SF_OK) goto fail;
+    nf = t_fm->shape[0];
+    t_es = sf__shard_tensor(ctx, &sh.st, name, "eval_src", SF_DTYPE_F32, 2, -1, 3, &r);
+    if (r != SF_OK) goto fail;
+    ne = t_es->shape[0];
+    t_fv = sf__shard_tensor(ctx, &sh.st, name, "flow_values", SF_DTYPE_F16, 2, -1, 3, &r);
+    if (r != SF_OK) goto fail;
+    nvals = t_fv->shape[0];
+    t_int = sf__shard_tensor(ctx, &sh.st, name, "intention", SF_DTYPE_F32, 2, -1, 5, &r);
+    if (r != SF_OK) goto fail;
+    n = t_int->shape[0];
+    t_oi = sf__shard_tensor(ctx, &sh.st, name, "occupancy_index", SF_DTYPE_I32, 1, n, 0, &r);
+    t_fi = sf__shard_tensor(ctx, &sh.st, name, "flow_index", SF_DTYPE_I32, 1, n, 0, &r);
+    t_tr = sf__shard_tensor(ctx, &sh.st, name, "transform", SF_DTYPE_I32, 2, n, 4, &r);
+    t_info = sf__shard_tensor(ctx, &sh.st, name, "info", SF_DTYPE_I32, 2, n, 7, &r);
+    t_er = sf__shard_tensor(ctx, &sh.st, name, "eval_residual", SF_DTYPE_F32, 1, n, 0, &r);
+    t_eo = sf__shard_tensor(ctx, &sh.st, name, "eval_offset", SF_DTYPE_I64, 1, n + 1, 0, &r);
+    t_ed = sf__shard_tensor(ctx, &sh.st, name, "eval_dst", SF_DTYPE_F32, 2, ne, 3, &r);
+    t_fo = sf__shard_tensor(ctx, &sh.st, name, "flow_offset", SF_DTYPE_I64, 1, nf + 1, 0, &r);
+    t_fr = sf__shard_tensor(ctx, &sh.st, name, "fit_rms", SF_DTYPE_F32, 1, nf, 0, &r);
+    t_sm = sf__shard_tensor(ctx, &sh.st, name, "step_mean", SF_DTYPE_F32, 1, nf, 0, &r);
+    if (r != SF_OK) goto fail;
+    if (n < 1 || nf < 1 || n > 0x7FFFFFFF || nf > 0x7FFFFFFF) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: %lld samples and %lld flows", name, (long long)n, (long long)nf); goto fail; }
+    {
+        const sf_st_tensor *all[15];
+        int k;
+        all[14] = t_oi;
+        all[0] = t_occ; all[1] = t_int; all[2] = t_fi; all[3] = t_tr; all[4] = t_info; all[5] = t_er; all[6] = t_eo;
+        all[7] = t_es; all[8] = t_ed; all[9] = t_fm; all[10] = t_fo; all[11] = t_fv; all[12] = t_fr; all[13] = t_sm;
+        for (k = 0; k < 15; k++)
+            if (((uintptr_t)all[k]->data % sf_dtype_size(all[k]->dtype)) != 0) {
+                r = sf_error(ctx, SF_ERR_FORMAT, "%s: tensor '%s' is not aligned to its %lu-byte elements", name, all[k]->name,
+                             (unsigned long)sf_dtype_size(all[k]->dtype));
+                goto fail;
+            }
+    }
+    if (!sf__is_little_endian()) { r = sf_error(ctx, SF_ERR_UNSUPPORTED, "%s: flow shards are read on little-endian hosts only", name); goto fail; }
+    sh.n = (int)n; sh.n_flows = (int)nf; sh.n_eval = (size_t)ne; sh.n_occupancy = (int)t_occ->shape[0];
+    sh.occupancy_index = (const int32_t *)(const void *)t_oi->data;
+    sh.occupancy = t_occ->data; sh.flow_mask = t_fm->data;
+    sh.intention = (const float *)(const void *)t_int->data; sh.eval_residual = (const float *)(const void *)t_er->data;
+    sh.eval_src = (const float *)(const void *)t_es->data; sh.eval_dst = (const float *)(const void *)t_ed->data;
+    sh.fit_rms = (const float *)(const void *)t_fr->data; sh.step_mean = (const float *)(const void *)t_sm->data;
+    sh.flow_index = (const int32_t *)(const void *)t_fi->data; sh.transform = (const int32_t *)(const void *)t_tr->data;
+    sh.info = (const int32_t *)(const void *)t_info->data;
+    sh.eval_offset = (const int64_t *)(const void *)t_eo->data; sh.flow_offset = (const int64_t *)(const void *)t_fo->data;
+    sh.flow_values = (const uint16_t *)(const void *)t_fv->data;
+    /* every index and offset, so that reading a sample can never leave its arrays */
+    if (sh.flow_offset[0] != 0 || sh.flow_offset[nf] != nvals) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: flow_offset does not span the %lld value rows", name, (long long)nvals); goto fail; }
+    for (i = 0; i < nf; i++) {
+        size_t b;
+        int64_t cnt = 0;
+        if (sh.flow_offset[i + 1] < sh.flow_offset[i]) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: flow_offset decreases at flow %lld", name, (long long)i); goto fail; }
+        for (b = 0; b < nb; b++) cnt += sf__popcount8(sh.flow_mask[(size_t)i * nb + b]);
+        if (cnt != sh.flow_offset[i + 1] - sh.flow_offset[i]) {
+            r = sf_error(ctx, SF_ERR_FORMAT, "%s: flow %lld has %lld mask bits but %lld value rows", name, (long long)i, (long long)cnt,
+                         (long long)(sh.flow_offset[i + 1] - sh.flow_offset[i]));
+            goto fail;
+        }
+    }
+    if (sh.eval_offset[0] != 0 || sh.eval_offset[n] != ne) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: eval_offset does not span the %lld eval rows", name, (long long)ne); goto fail; }
+    for (i = 0; i < n; i++) {
+        const int32_t *tr = sh.transform + 4 * i, *inf = sh.info + 7 * i;
+        int k;
+        if (sh.eval_offset[i + 1] < sh.eval_offset[i]) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: eval_offset decreases at sample %lld", name, (long long)i); goto fail; }
+        if (sh.occupancy_index[i] < 0 || sh.occupancy_index[i] >= sh.n_occupancy) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: sample %lld refers to occupancy row %d of %d", name, (long long)i, sh.occupancy_index[i], sh.n_occupancy); goto fail; }
+        if (sh.flow_index[i] < 0 || sh.flow_index[i] >= nf) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: sample %lld refers to flow %d of %lld", name, (long long)i, sh.flow_index[i], (long long)nf); goto fail; }
+        if (tr[0] < 0 || tr[0] > 3) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: sample %lld turns %d quarter turns (0..3)", name, (long long)i, tr[0]); goto fail; }
+        for (k = 1; k < 4; k++)
+            if (tr[k] <= -sh.res || tr[k] >= sh.res) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: sample %lld shifts by %d voxels", name, (long long)i, tr[k]); goto fail; }
+        if (inf[0] != sh.category || inf[2] < 0 || inf[2] >= SF_FLOW_ATTRIBUTES || inf[3] < 0 || inf[3] >= SF_FLOW_LEVELS ||
+            (inf[4] != 1 && inf[4] != -1) || inf[5] < 0 || inf[5] >= SF_FLOW_DATA_TYPE_COUNT || inf[6] < 0 || inf[6] > SF_FLOW_AUG_JITTER) {
+            r = sf_error(ctx, SF_ERR_FORMAT, "%s: sample %lld has bad info (%d %d %d %d %d %d %d)", name, (long long)i,
+                         inf[0], inf[1], inf[2], inf[3], inf[4], inf[5], inf[6]);
+            goto fail;
+        }
+        for (k = 0; k < 5; k++)
+            if (!(sh.intention[5 * i + k] >= 0 && sh.intention[5 * i + k] <= 1)) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: sample %lld has intention %g", name, (long long)i, (double)sh.intention[5 * i + k]); goto fail; }
+    }
+    *out = sh;
+    return SF_OK;
+fail:
+    sf_safetensors_free(&sh.st);
+    SF_FREE(sh.owned);
+    return r;
+}
+
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_flow_shard_load(sf_context *ctx, const char *path, sf_flow_shard *out)
+{
+    unsigned char *data = NULL;
+    size_t size = 0;
+    sf_result r;
+    if (out) memset(out, 0, sizeof *out);
+    if ((r = sf_read_file(ctx, path, &data, &size)) != SF_OK) return r;
+    r = sf_flow_shard_load_memory(ctx, data, size, path, out);
+    if (r != SF_OK) { SF_FREE(data); return r; }
+    if (out->owned) SF_FREE(data);      /* it was copied (not aligned): keep the copy */
+    else out->owned = data;
+    return SF_OK;
+}
+#endif
+
+SFDEF void sf_flow_shard_free(sf_flow_shard *sh)
+{
+    if (!sh) return;
+    sf_safetensors_free(&sh->st);
+    SF_FREE(sh->owned);
+    SF_FREE(sh->aligned);
+    memset(sh, 0, sizeof *sh);
+}
+
+SFDEF sf_result sf_flow_shard_sample(sf_context *ctx, const sf_flow_shard *sh, int i, float *voxels, float *intention,
+                                     float *flow)
+{
+    int R;
+    size_t nv, nb;
+    if (!sh || !sh->occupancy) return sf_error(ctx, SF_ERR_INVALID, "flow shard sample: no shard");
+    if (i < 0 || i >= sh->n) return sf_error(ctx, SF_ERR_RANGE, "flow shard sample: %d is not in [0, %d)", i, sh->n);
+    R = sh->res; nv = (size_t)R * R * R; nb = nv / 8;
+    if (voxels) {
+        const int32_t *tr = sh->transform + 4 * (size_t)i;
+        const unsigned char *bits = sh->occupancy + nb * (size_t)sh->occupancy_index[i];
+        if (tr[0] || tr[1] || tr[2] || tr[3]) {
+            float *tmp = sf__scratch(ctx, nv + 16);
+            if (!tmp) return SF_ERR_NOMEM;
+            sf__unpack_bits_f(bits, nv, tmp);
+            sf_grid_move(R, 1, tmp, tr[0], tr + 1, voxels);
+        } else sf__unpack_bits_f(bits, nv, voxels);
+    }
+    if (intention) memcpy(intention, sh->intention + 5 * (size_t)i, 5 * sizeof(float));
+    if (flow) {
+        const int32_t *tr = sh->transform + 4 * (size_t)i;
+        int f = sh->flow_index[i];
+        const unsigned char *mask = sh->flow_mask + nb * (size_t)f;
+        const uint16_t *vals = sh->flow_values + 3 * (size_t)sh->flow_offset[f];
+        float *dense = sf__scratch(ctx, 6 * nv + 16), *moved;
+        size_t v, k = 0;
+        if (!dense) return SF_ERR_NOMEM;
+        moved = dense + 3 * nv;
+        for (v = 0; v < nv; v++) {
+            if ((mask[v >> 3] >> (v & 7)) & 1) {
+                dense[3 * v] = sf__half_to_float(vals[3 * k]); dense[3 * v + 1] = sf__half_to_float(vals[3 * k + 1]);
+                dense[3 * v + 2] = sf__half_to_float(vals[3 * k + 2]);
+                k++;
+            } else dense[3 * v] = dense[3 * v + 1] = dense[3 * v + 2] = 0;
+        }
+        if (tr[0] || tr[1] || tr[2] || tr[3]) { sf_grid_move(R, 3, dense, tr[0], tr + 1, moved); dense = moved; }
+        for (v = 0; v < nv; v++) { flow[v] = dense[3 * v]; flow[nv + v] = dense[3 * v + 1]; flow[2 * nv + v] = dense[3 * v + 2]; }
+    }
+    return SF_OK;
+}
+
+/* --- test-time corruptions ------------------------------------------------------------------- */
+static void sf__points_bbox_diag(const float *p, int n, float *diag)
+{
+    float lo[3] = {FLT_MAX, FLT_MAX, FLT_MAX}, hi[3] = {-FLT_MAX, -FLT_MAX, -FLT_MAX};
+    int i, k;
+    for (i = 0; i < n; i++) for (k = 0; k < 3; k++) { if (p[3 * i + k] < lo[k]) lo[k] = p[3 * i + k]; if (p[3 * i + k] > hi[k]) hi[k] = p[3 * i + k]; }
+    *diag = n ? sqrtf((hi[0] - lo[0]) * (hi[0] - lo[0]) + (hi[1] - lo[1]) * (hi[1] - lo[1]) + (hi[2] - lo[2]) * (hi[2] - lo[2])) : 0;
+}
+
+/* empty voxels whose centers lie within r of c: counted, or set when mark */
+static size_t sf__ball_voxels(sf_voxel_grid *g, const float c[3], float r, int mark)
+{
+    int R = g->res, lo[3], hi[3], k, a, b, d;
+    float h[3];
+    size_t n = 0;
+    for (k = 0; k < 3; k++) {
+        h[k] = (g->cube.hi[k] - g->cube.lo[k]) / R;
+        lo[k] = (int)floorf((c[k] - r - g->cube.lo[k]) / h[k]); hi[k] = (int)floorf((c[k] + r - g->cube.lo[k]) / h[k]);
+        if (lo[k] < 0) lo[k] = 0;
+        if (hi[k] > R - 1) hi[k] = R - 1;
+    }
+    for (a = lo[0]; a <= hi[0]; a++) for (b = lo[1]; b <= hi[1]; b++) for (d = lo[2]; d <= hi[2]; d++) {
+        float x = g->cube.lo[0] + (a + 0.5f) * h[0] - c[0], y = g->cube.lo[1] + (b + 0.5f) * h[1] - c[1], z = g->cube.lo[2] + (d + 0.5f) * h[2] - c[2];
+        unsigned char *o = g->occ + ((size_t)a * R + b) * R + d;
+        if (x * x + y * y + z * z <= r * r && !*o) { n++; if (mark) *o = 1; }
+    }
+    return n;
+}
+
+SFDEF sf_result sf_corrupt_noise(sf_context *ctx, sf_voxel_grid *g, const float *points, int n, float percent, sf_rng *rng,
+                                 float *achieved_percent)
+{
+    size_t filled, target, added = 0;
+    float d;
+    int guard;
+    if (!g || !g->occ || !points || n < 1 || !rng) return sf_error(ctx, SF_ERR_INVALID, "corrupt noise: needs a grid and points");
+    if (!(percent >= 0 && percent <= 1000)) return sf_error(ctx, SF_ERR_RANGE, "corrupt noise: %g%% (0..1000)", (double)percent);
+    filled = sf_voxel_count(g);
+    if (!filled) return sf_error(ctx, SF_ERR_INVALID, "corrupt noise: the grid is empty");
+    target = (size_t)floor(filled * (double)percent / 100.0 + 0.5);
+    sf__points_bbox_diag(points, n, &d);
+    for (guard = 0; added < target && guard < 100000; guard++) {
+        const float *c = points + 3 * (size_t)sf_rng_below(rng, (uint32_t)n);
+        float r = d / 20 + d / 100 * sf_rng_normal(rng);
+        size_t more;
+        if (r < d / 200) r = d / 200;
+        more = sf__ball_voxels(g, c, r, 0);
+        if (added + more > target) {           /* bisect this sphere's radius to land on the target */
+            float lo = 0, hi = r;
+            int it;
+            for (it = 0; it < 30; it++) {
+                float mid = 0.5f * (lo + hi);
+                if (added + sf__ball_voxels(g, c, mid, 0) > target) hi = mid; else lo = mid;
+            }
+            r = lo;
+        }
+        added += sf__ball_voxels(g, c, r, 1);
+    }
+    if (achieved_percent) *achieved_percent = (float)(100.0 * added / filled);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_corrupt_missing(sf_context *ctx, const sf_mesh *m, const float *points, const int32_t *point_face, int n,
+                                   int res, const sf_cube *cube, float percent, sf_rng *rng, sf_voxel_grid *out,
+                                   float *achieved_percent)
+{
+    sf_voxelize_options vo;
+    unsigned char *gone = NULL, *trial = NULL;
+    float *cent = NULL, *kept = NULL, d;
+    int32_t *faces = NULL;
+    size_t filled0, target, lost = 0;
+    int guard, F, i;
+    sf_result r = SF_OK;
+    sf_mesh view;
+    if (!m || !m->faces || m->n_faces < 1 || !cube || !rng || !out) return sf_error(ctx, SF_ERR_INVALID, "corrupt missing: needs a mesh, a cube and an output");
+    if (points && (!point_face || n < 1)) return sf_error(ctx, SF_ERR_INVALID, "corrupt missing: points need their faces");
+    if (!(percent >= 0 && percent <= 100)) return sf_error(ctx, SF_ERR_RANGE, "corrupt missing: %g%% (0..100)", (double)percent);
+    F = m->n_faces;
+    memset(&vo, 0, sizeof vo);
+    vo.res = res; vo.use_cube = 1; vo.cube = *cube;
+    memset(out, 0, sizeof *out);
+    gone = (unsigned char *)sf__calloc(ctx, (size_t)F, 1);
+    trial = (unsigned char *)sf__calloc(ctx, (size_t)F, 1);
+    cent = (float *)sf__alloc(ctx, 3 * (size_t)F, sizeof(float));
+    faces = (int32_t *)sf__alloc(ctx, 3 * (size_t)F, sizeof(int32_t));
+    kept = (float *)sf__alloc(ctx, 3 * (size_t)(points ? n : 1), sizeof(float));
+    if (!gone || !trial || !cent || !faces || !kept) { r = SF_ERR_NOMEM; goto done; }
+    for (i = 0; i < F; i++) {
+        int k, c;
+        for (k = 0; k < 3; k++) {
+            float s = 0;
+            for (c = 0; c < 3; c++) s += m->positions[3 * (size_t)m->faces[3 * i + c] + k];
+            cent[3 * i + k] = s / 3;
+        }
+    }
+    view = *m; view.normals = NULL; view.colors = NULL; view.faces = faces;
+#define SF__MISSING_VOXELIZE(mask, count_out) do {                                                     \
+        int nf_ = 0, np_ = 0, j_;                                                                       \
+        sf_voxel_grid_free(out);                                                                        \
+        if (points) {                                                                                   \
+            for (j_ = 0; j_ < n; j_++) if (!(mask)[point_face[j_]]) { memcpy(kept + 3 * (size_t)np_, points + 3 * (size_t)j_, 12); np_++; } \
+            if (np_ == 0) { r = sf_voxel_grid_alloc(ctx, out, res, cube); }                           \
+            else r = sf_voxelize_points(ctx, kept, np_, &vo, out, NULL);                               \
+        } else {                                                                                        \
+            for (j_ = 0; j_ < F; j_++) if (!(mask)[j_]) { memcpy(faces + 3 * (size_t)nf_, m->faces + 3 * (size_t)j_, 12); nf_++; } \
+            view.n_faces = nf_;                                                                         \
+            if (nf_ == 0) r = sf_voxel_grid_alloc(ctx, out, res, cube);                                 \
+            else r = sf_voxelize_mesh(ctx, &view, &vo, out);                                            \
+        }                                                                                               \
+        count_out = r == SF_OK ? sf_voxel_count(out) : 0;                                               \
+    } while (0)
+    SF__MISSING_VOXELIZE(gone, filled0);
+    if (r != SF_OK) goto done;
+    if (!filled0) { r = sf_error(ctx, SF_ERR_INVALID, "corrupt missing: the input fills no voxel"); goto done; }
+    target = (size_t)floor(filled0 * (double)percent / 100.0 + 0.5);
+    if (points) sf__points_bbox_diag(points, n, &d);
+    else sf__points_bbox_diag(m->positions, m->n_vertices, &d);
+    for (guard = 0; lost < target && guard < 10000; guard++) {
+        float c[3], rad = d / 10, lo = 0, hi;
+        size_t now;
+        int it;
+        if (points) memcpy(c, points + 3 * (size_t)sf_rng_below(rng, (uint32_t)n), sizeof c);
+        else memcpy(c, cent + 3 * (size_t)sf_rng_below(rng, (uint32_t)F), sizeof c);
+        hi = rad;
+        for (it = 0; it < 24; it++) {           /* the largest radius <= d/10 that does not pass the target */
+            float rr = it == 0 ? rad : 0.5f * (lo + hi), dx, dy, dz;
+            for (i = 0; i < F; i++) {
+                dx = cent[3 * i] - c[0]; dy = cent[3 * i + 1] - c[1]; dz = cent[3 * i + 2] - c[2];
+                trial[i] = gone[i] || dx * dx + dy * dy + dz * dz <= rr * rr;
+            }
+            SF__MISSING_VOXELIZE(trial, now);
+            if (r != SF_OK) goto done;
+            if (it == 0 && filled0 - now <= target) { lo = rad; break; }
+            if (filled0 - now > target) hi = rr; else lo = rr;
+        }
+        for (i = 0; i < F; i++) {
+            float dx = cent[3 * i] - c[0], dy = cent[3 * i + 1] - c[1], dz = cent[3 * i + 2] - c[2];
+            if (dx * dx + dy * dy + dz * dz <= lo * lo) gone[i] = 1;
+        }
+        SF__MISSING_VOXELIZE(gone, now);
+        if (r != SF_OK) goto done;
+        lost = filled0 - now;
+    }
+#undef SF__MISSING_VOXELIZE
+    if (achieved_percent) *achieved_percent = (float)(100.0 * lost / filled0);
+done:
+    SF_FREE(gone); SF_FREE(trial); SF_FREE(cent); SF_FREE(faces); SF_FREE(kept);
+    if (r != SF_OK) sf_voxel_grid_free(out);
+    return r;
+}
+
+#endif /* SF_NO_DATASETS */
 
 /* ============================================================================================== */
 /* === pictures ================================================================================= */

@@ -16,7 +16,7 @@ if [ "$mode" = test ] && [ -z "$runner" ]; then
   for cc in "gcc -std=c99" "clang -std=c99" "g++ -x c++ -std=c++11"; do
     set -- $cc
     if ! command -v "$1" >/dev/null 2>&1; then fail "compile[$cc]: $1 is not installed"; continue; fi
-    for cfg in "-DSF_THREADS" "-DSHAPEFLOW_STATIC -DSF_NO_PICTURES" "-DSF_NO_SIMD -DSF_NO_STDIO -DSF_NO_TRAINING -DSF_NO_FLOW" "-march=native"; do
+    for cfg in "-DSF_THREADS" "-DSHAPEFLOW_STATIC -DSF_NO_PICTURES -DSF_NO_DATASETS" "-DSF_NO_SIMD -DSF_NO_STDIO -DSF_NO_TRAINING -DSF_NO_FLOW" "-march=native"; do
       if $cc -I. -Wall -Wextra -Wpedantic -Werror $cfg -fsyntax-only "$tu" > "$log" 2>&1; then
         pass; echo "PASS compile[$cc $cfg]"
       else fail "compile[$cc $cfg]"; head -20 "$log"; fi

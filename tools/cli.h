@@ -35,4 +35,8 @@ const volatile sig_atomic_t *cli_catch_stop(void);
 
 int cmd_render(int argc, char **argv);
 int cmd_plot(int argc, char **argv);
+int cmd_flow_data(int argc, char **argv);
+int cmd_flow_stats(int argc, char **argv);
+int cmd_flow_attributes(int argc, char **argv);
+int bench_dataset(int argc, char **argv);
 #endif

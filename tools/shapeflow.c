@@ -456,6 +456,7 @@ static int cmd_patches(int argc, char **argv)
 /* ------------------------------------------------------------------------------ flow info */
 static const char *flow_help =
     "usage: shapeflow flow info --arch NAME [--json]\n"
+    "       shapeflow flow data|stats|attributes ...   (the dataset; see 'shapeflow flow data --help')\n"
     "\n"
     "The layers of a deformation-flow network (F1-16, F2-16, F1-32, F2-32, S1-32, S2-32) with\n"
     "their output shapes and parameter counts (weights, biases, BatchNorm gamma and beta; the\n"
@@ -477,7 +478,10 @@ static int cmd_flow(int argc, char **argv)
     sf_flownet net;
     size_t total, buffers = 0;
     if (argc < 2 || is_help(argv[1])) { fputs(flow_help, argc < 2 ? stderr : stdout); return argc < 2 ? EXIT_USAGE : EXIT_OK; }
-    if (strcmp(argv[1], "info") != 0) return usage_error("flow: unknown action '%s'", argv[1]);
+    if (strcmp(argv[1], "data") == 0) return cmd_flow_data(argc, argv);
+    if (strcmp(argv[1], "stats") == 0) return cmd_flow_stats(argc, argv);
+    if (strcmp(argv[1], "attributes") == 0) return cmd_flow_attributes(argc, argv);
+    if (strcmp(argv[1], "info") != 0) return usage_error("flow: unknown action '%s' (have info, data, stats, attributes)", argv[1]);
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(flow_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--json") == 0) json = 1;
@@ -1794,7 +1798,8 @@ static int cmd_bench(int argc, char **argv)
     if (strcmp(argv[1], "scan") == 0) return bench_scan(argc, argv);
     if (strcmp(argv[1], "trainer") == 0) return bench_trainer(argc, argv);
     if (strcmp(argv[1], "render") == 0) return bench_render(argc, argv);
-    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv, conv3d, voxel, ffd, scan, trainer, render)", argv[1]);
+    if (strcmp(argv[1], "dataset") == 0) return bench_dataset(argc, argv);
+    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv, conv3d, voxel, ffd, scan, trainer, render, dataset)", argv[1]);
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--json") == 0) json = 1;
@@ -1869,6 +1874,9 @@ static const char *main_help =
     "  scan MESH          a simulated single-view depth scan (pinhole camera), as a PLY point set\n"
     "  ffd apply|fit      deform a shape by a flow, or fit the flow between two shapes\n"
     "  flow info          the layers, shapes and parameter count of a deformation-flow network\n"
+    "  flow data          generate the flow dataset: procedural shapes, attributes, fitted flows, shards\n"
+    "  flow stats DIR     a dataset's step sizes and the errors of the trivial baselines\n"
+    "  flow attributes    the semantic attributes and the parameters each one moves\n"
     "  render SHAPE       a picture of a mesh or point set (PNG): shading, colors, panels, grids, flows\n"
     "  plot LOG|TABLE     an SVG chart of a JSON-lines training log or a CSV table\n"
     "  bench matmul       time the library's matrix multiply\n"
@@ -1878,6 +1886,7 @@ static const char *main_help =
     "  bench voxel|ffd|scan  time voxelization, FFD and flow fitting, ray casting and scans\n"
     "  bench trainer      the training loop's own cost on an F1-16 step\n"
     "  bench render       time the rasterizer and the PNG writer\n"
+    "  bench dataset      the flow dataset's generation, write and read rates\n"
     "\n"
     "'shapeflow COMMAND --help' explains a command. Exit codes: 0 ok, 1 failed, 2 bad usage.\n";
 
