@@ -57,8 +57,9 @@
      base (results, allocation, RNG, threads) -> tensor & autograd -> layers (linear and
      activations; conv3d, pooling, un-pooling, batchnorm; FeaStConv and patch pooling) ->
      optimizers & checkpoints -> mesh -> geodesics & patches -> voxels, FFD, flow fitting, ray
-     casting, marching cubes -> flow networks -> training (sf_trainer) -> pictures (PNG,
-     rasterizer, SVG plots, color maps). The matching networks come next, before training.
+     casting, marching cubes -> flow networks -> training (sf_trainer) -> datasets (procedural
+     shapes with semantic attributes, the flow dataset and its shards, corruptions) -> pictures
+     (PNG, rasterizer, SVG plots, color maps). The matching networks come next, before training.
 
    VOXELS AND FREE-FORM DEFORMATION
      sf_voxelize_options vo = {0}; vo.res = 32; vo.fill = 1;
@@ -74,6 +75,17 @@
      to.checkpoint_path = "last.safetensors"; to.best_path = "best.safetensors"; to.resume = 1;
      sf_trainer tr; sf_trainer_init(&ctx, &tr, &to); sf_trainer_run(&tr); sf_trainer_release(&tr);
      // data-parallel: set ctx.allreduce (examples/06_data_parallel_mpi.c does it on MPI)
+
+   THE FLOW DATASET (procedural shapes, five semantic attributes a category, fitted targets)
+     sf_shape_params base, more; sf_mesh m = {0};
+     sf_flow_base_shape(&ctx, seed, SF_SHAPE_CAR, shape_id, &base);
+     sf_shape_at_level(&ctx, &base, 1, 4.0f, &more);            // "sporty", level 4 of 0..5
+     sf_shape_build(&ctx, &more, &m, NULL);                     // same topology at every level
+     sf_flow_data_options fo = {0}; fo.res = 32; fo.augment = 7;
+     sf_flow_samples s = {0}; sf_flow_samples_add_shape(&ctx, &s, &fo, SF_SHAPE_CAR, shape_id);
+     sf_flow_samples_write(&ctx, "car.safetensors", &s, SF_FFD_BSPLINE);   // a shard
+     sf_flow_shard sh; sf_flow_shard_load(&ctx, "car.safetensors", &sh);
+     sf_flow_shard_sample(&ctx, &sh, i, voxels, intention, flow);   // what a network sees
 
    PICTURES
      sf_render_options ro = {0}; ro.width = 800; ro.height = 600;    // 3/4 view, framed
@@ -539,20 +551,29 @@ SFDEF const char *sf_safetensors_meta(const sf_safetensors *st, const char *key)
 SFDEF sf_result sf_safetensors_read_f32(sf_context *ctx, const sf_st_tensor *t, float *dst,
                                         size_t count);
 
-/* One tensor to write: float32 from data, or, when raw is set, any dtype from raw (host byte
-   order; swapped to little-endian on a big-endian host). A zeroed dtype is F32. */
+/* One float32 tensor to write. */
 typedef struct sf_st_write_item {
     const char *name;
     const float *data;
     int ndim;
     const int *shape;
-    sf_dtype dtype;              /* with raw */
-    const void *raw;
 } sf_st_write_item;
+/* One tensor of any dtype to write, its elements in host byte order (swapped to little-endian
+   on a big-endian host). */
+typedef struct sf_st_write_typed {
+    const char *name;
+    sf_dtype dtype;
+    const void *data;
+    int ndim;
+    const int *shape;
+} sf_st_write_typed;
 /* meta: n_meta key/value pairs laid out as {key0, value0, key1, value1, ...}. */
 SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, void *user,
                                              const sf_st_write_item *items, int n_items,
                                              const char *const *meta, int n_meta);
+SFDEF sf_result sf_safetensors_write_typed_to_func(sf_context *ctx, sf_write_fn fn, void *user,
+                                                   const sf_st_write_typed *items, int n_items,
+                                                   const char *const *meta, int n_meta);
 
 /* Checkpoints: the params by name, the optimizer state (if opt) and metadata strings, with
    "shapeflow.version", "optim.kind", "optim.step" and the optimizer's hyper-parameters. Loading
@@ -7713,9 +7734,17 @@ static int sf__is_little_endian(void)
     return c == 1;
 }
 
-SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, void *user,
-                                             const sf_st_write_item *items, int n_items,
-                                             const char *const *meta, int n_meta)
+/* item i of either kind of list (the float32 one when given), as a typed item */
+static sf_st_write_typed sf__st_item(const sf_st_write_item *f32, const sf_st_write_typed *typed, int i)
+{
+    sf_st_write_typed t;
+    if (!f32) return typed[i];
+    t.name = f32[i].name; t.dtype = SF_DTYPE_F32; t.data = f32[i].data; t.ndim = f32[i].ndim; t.shape = f32[i].shape;
+    return t;
+}
+
+static sf_result sf__st_write(sf_context *ctx, sf_write_fn fn, void *user, const sf_st_write_item *f32,
+                              const sf_st_write_typed *typed, int n_items, const char *const *meta, int n_meta)
 {
     sf__str h;
     uint64_t offset = 0, hlen;
@@ -7735,7 +7764,7 @@ SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, vo
         sf__str_cat(&h, "}");
     }
     for (i = 0; i < n_items; i++) {
-        const sf_st_write_item *it = &items[i];
+        sf_st_write_typed item = sf__st_item(f32, typed, i), *it = &item;
         uint64_t numel = 1;
         if (!it->name || strcmp(it->name, "__metadata__") == 0 || it->ndim < 0 || it->ndim > SF_ST_MAX_DIMS) {
             SF_FREE(h.s);
@@ -7744,7 +7773,7 @@ SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, vo
         if (n_meta > 0 || i) sf__str_cat(&h, ",");
         sf__str_json(&h, it->name);
         {
-            sf_dtype dt = it->raw ? it->dtype : SF_DTYPE_F32;
+            sf_dtype dt = it->dtype;
             size_t es;
             if ((int)dt < 0 || dt >= SF_DTYPE_COUNT) {
                 SF_FREE(h.s);
@@ -7773,12 +7802,12 @@ SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, vo
     if (fn(user, len8, 8) || fn(user, h.s, h.len)) { SF_FREE(h.s); return sf_error(ctx, SF_ERR_IO, "safetensors: write failed"); }
     SF_FREE(h.s);
     for (i = 0; i < n_items; i++) {
-        const sf_st_write_item *it = &items[i];
+        sf_st_write_typed item = sf__st_item(f32, typed, i), *it = &item;
         size_t numel = 1, done = 0;
         for (d = 0; d < it->ndim; d++) numel *= (size_t)it->shape[d];
-        if (it->raw) {
+        {
             size_t es = sf_dtype_size(it->dtype), q;
-            const unsigned char *src = (const unsigned char *)it->raw;
+            const unsigned char *src = (const unsigned char *)it->data;
             if (sf__is_little_endian() || es == 1) {
                 if (numel && fn(user, src, numel * es)) return sf_error(ctx, SF_ERR_IO, "safetensors: write failed");
             } else {
@@ -7791,24 +7820,26 @@ SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, vo
                     done += m;
                 }
             }
-        } else if (sf__is_little_endian()) {
-            if (numel && fn(user, it->data, numel * 4)) return sf_error(ctx, SF_ERR_IO, "safetensors: write failed");
-        } else {
-            unsigned char chunk[4096];
-            while (done < numel) {
-                size_t m = numel - done < 1024 ? numel - done : 1024, q;
-                for (q = 0; q < m; q++) {
-                    uint32_t u;
-                    memcpy(&u, it->data + done + q, 4);
-                    chunk[4 * q] = (unsigned char)u; chunk[4 * q + 1] = (unsigned char)(u >> 8);
-                    chunk[4 * q + 2] = (unsigned char)(u >> 16); chunk[4 * q + 3] = (unsigned char)(u >> 24);
-                }
-                if (fn(user, chunk, 4 * m)) return sf_error(ctx, SF_ERR_IO, "safetensors: write failed");
-                done += m;
-            }
         }
     }
     return SF_OK;
+}
+
+SFDEF sf_result sf_safetensors_write_to_func(sf_context *ctx, sf_write_fn fn, void *user,
+                                             const sf_st_write_item *items, int n_items,
+                                             const char *const *meta, int n_meta)
+{
+    static const sf_st_write_item none[1] = {{NULL, NULL, 0, NULL}};
+    if (n_items > 0 && !items) return sf_error(ctx, SF_ERR_INVALID, "safetensors: NULL items");
+    return sf__st_write(ctx, fn, user, items ? items : none, NULL, n_items, meta, n_meta);
+}
+
+SFDEF sf_result sf_safetensors_write_typed_to_func(sf_context *ctx, sf_write_fn fn, void *user,
+                                                   const sf_st_write_typed *items, int n_items,
+                                                   const char *const *meta, int n_meta)
+{
+    if (n_items > 0 && !items) return sf_error(ctx, SF_ERR_INVALID, "safetensors: NULL items");
+    return sf__st_write(ctx, fn, user, NULL, items, n_items, meta, n_meta);
 }
 
 /* --- checkpoints ------------------------------------------------------------------------------ */
@@ -14038,7 +14069,7 @@ SFDEF sf_result sf_flow_samples_add_shape(sf_context *ctx, sf_flow_samples *s, c
 SFDEF sf_result sf_flow_samples_write_to_func(sf_context *ctx, const sf_flow_samples *s, sf_ffd_basis basis,
                                               sf_write_fn fn, void *user)
 {
-    sf_st_write_item it[15];
+    sf_st_write_typed it[15];
     int shp[15][2], R, nb, i = 0, n_eval1, n_flow1;
     char res_s[16], lo_s[64], hi_s[64];
     const char *meta[14];
@@ -14050,7 +14081,7 @@ SFDEF sf_result sf_flow_samples_write_to_func(sf_context *ctx, const sf_flow_sam
     nb = R * R * R / 8;
     n_eval1 = s->n + 1; n_flow1 = s->n_flows + 1;
     memset(it, 0, sizeof it);
-#define SF__ITEM(nm, dt, ptr, d0, d1) do { it[i].name = nm; it[i].dtype = dt; it[i].raw = ptr; shp[i][0] = d0; shp[i][1] = d1; \
+#define SF__ITEM(nm, dt, ptr, d0, d1) do { it[i].name = nm; it[i].dtype = dt; it[i].data = ptr; shp[i][0] = d0; shp[i][1] = d1; \
         it[i].ndim = (d1) > 0 ? 2 : 1; it[i].shape = shp[i]; i++; } while (0)
     /* 8-byte types first, then the bytes (multiples of 8), 4-byte types, and float16 last: every
        tensor then starts aligned to its element size */
@@ -14082,7 +14113,7 @@ SFDEF sf_result sf_flow_samples_write_to_func(sf_context *ctx, const sf_flow_sam
     meta[8] = "basis"; meta[9] = sf_ffd_basis_name(basis);
     meta[10] = "lo"; meta[11] = lo_s;
     meta[12] = "hi"; meta[13] = hi_s;
-    return sf_safetensors_write_to_func(ctx, fn, user, it, i, meta, 7);
+    return sf_safetensors_write_typed_to_func(ctx, fn, user, it, i, meta, 7);
 }
 
 #ifndef SF_NO_STDIO

@@ -35,6 +35,34 @@ check ffd_roundtrip "$x" close
 "$sf" ffd fit "$dir/a.obj" "$dir/b.obj" --res 8 --basis cubic -o "$dir/g.safetensors" 2>/dev/null; check ffd_bad_basis $? 2
 "$sf" ckpt info "$dir/f.safetensors" | grep -q 'basis = bspline'; check ffd_flow_metadata $? 0
 
+# --- the flow dataset: generation, resume, other options refused, a broken shard made again,
+# statistics, the attribute table, previews
+fd="$dir/fd"
+"$sf" flow data --category chair --res 16 --shapes 3 --types mesh --augment 1 --per-shard 2 -o "$fd" > "$dir/fd.out" 2>&1; check flow_data_ok $? 0
+ls "$fd/chair" | tr '\n' ' ' | grep -qx 'test-0000.safetensors train-0000.safetensors '; check flow_data_shards $? 0
+"$sf" ckpt info "$fd/chair/train-0000.safetensors" | grep -q 'format = shapeflow-flow-shard/1'; check flow_data_safetensors $? 0
+"$sf" flow data --category chair --res 16 --shapes 3 --types mesh --augment 1 --per-shard 2 -o "$fd" > "$dir/fd2.out" 2>&1; check flow_data_rerun $? 0
+grep -q '0 shards written, 2 already there' "$dir/fd2.out"; check flow_data_resume $? 0
+cp "$fd/chair/test-0000.safetensors" "$dir/keep.st"
+"$sf" flow data --category chair --res 16 --shapes 3 --types mesh --augment 2 --per-shard 2 -o "$fd" > /dev/null 2> "$dir/fd3.err"; check flow_data_other_options $? 1
+grep -q 'made with other options' "$dir/fd3.err" && cmp -s "$dir/keep.st" "$fd/chair/test-0000.safetensors"; check flow_data_other_options_message $? 0
+head -c 5000 "$dir/keep.st" > "$fd/chair/test-0000.safetensors"
+"$sf" flow data --category chair --res 16 --shapes 3 --types mesh --augment 1 --per-shard 2 -o "$fd" > "$dir/fd4.out" 2> "$dir/fd4.err"; check flow_data_remake $? 0
+grep -q 'unreadable' "$dir/fd4.err" && cmp -s "$dir/keep.st" "$fd/chair/test-0000.safetensors"; check flow_data_remake_same_bits $? 0
+"$sf" flow stats "$fd" --category chair --json > "$dir/fs.json"; check flow_stats_ok $? 0
+awk -F'[:,]' '/"attribute"/ { for (i = 1; i < NF; i++) { if ($i == "\"step\"") s = $(i + 1); if ($i == "\"floor\"") f = $(i + 1) }
+  if (s > 1.5 && f < s / 4) ok++ } END { print ok + 0 }' "$dir/fs.json" | grep -qx 5; check flow_stats_step_above_floor $? 0
+"$sf" flow stats "$dir/nothing" --category chair 2>/dev/null; check flow_stats_missing $? 1
+"$sf" flow attributes --markdown | grep -c '^| airplane |' | grep -qx 5; check flow_attributes $? 0
+"$sf" flow data --category car --preview-only -o "$dir/pv" > /dev/null; check flow_preview $? 0
+if command -v pngcheck >/dev/null 2>&1; then
+  pngcheck -q "$dir/pv/preview-car.png" "$dir/pv/attributes-car.png" > /dev/null; check flow_preview_png $? 0
+else echo "FAIL cli_flow_preview_png (pngcheck is not installed: .ci/run installs it)"; fi
+"$sf" flow data --res 20 -o "$dir/x" 2>/dev/null; check flow_data_bad_res $? 2
+"$sf" flow data --types mesh,voxels -o "$dir/x" 2>/dev/null; check flow_data_bad_types $? 2
+"$sf" flow data --category boat -o "$dir/x" 2>/dev/null; check flow_data_bad_category $? 2
+"$sf" flow data --shapes 3 2>/dev/null; check flow_data_no_dir $? 2
+
 # --- pictures: PNG read back pixel-exactly by independent decoders, render, plot, progress
 mkdir -p "$dir/png"
 "$1/tests/test_pictures" --png-dir "$dir/png" > /dev/null; check png_cases_written $? 0

@@ -292,7 +292,7 @@ static void test_flow_file(void)
     sf_flow_field_free(&g);
     /* written by another tool: no basis (bspline), other spacing in the strings */
     {
-        sf_st_write_item it = {"flow", vals, 4, shape, SF_DTYPE_F32, NULL};
+        sf_st_write_item it = {"flow", vals, 4, shape};
         const char *meta[4] = {"lo", " -1, -1 ,-1", "hi", "1,1,1"}, *badmeta[4] = {"lo", "-1,-1", "hi", "1,1,1"};
         for (i = 0; i < 81; i++) vals[i] = 0;
         b.len = 0;

@@ -10,6 +10,7 @@
 #            an independent NumPy implementation
 #   trainer: sf_trainer's own cost on an F1-16 step; render: the rasterizer, and the PNG writer
 #            next to Pillow's encoder (python3-pil)
+#   dataset: the flow dataset's generation, shard size and read rate (no peer: nothing else makes it)
 build=$1
 out=$(mktemp); trap 'rm -f "$out"' EXIT
 # the peers get the same malloc settings the shapeflow benchmarks set for themselves
@@ -134,3 +135,10 @@ if /usr/bin/python3 -c "import PIL" 2>/dev/null; then
 else
   echo "(Pillow not found: apt-get install python3-pil for the PNG peer)"
 fi
+
+# the flow dataset: generation (fits included) at 16^3 and 32^3 on 2 threads, shard bytes, and
+# the read rate next to the F1-16 training step at batch 8 it has to feed (20x its rate at least)
+echo
+"$build/shapeflow" bench dataset --res 16 --shapes 4 --threads 2
+"$build/shapeflow" bench dataset --res 32 --shapes 4 --threads 2
+"$build/shapeflow" bench conv3d --threads 2 --net F1-16/train --repeat 5

@@ -27,7 +27,7 @@ static const char *flow_data_help =
     "                 (one shape at levels 0..5 of each attribute); --preview-only: only those\n";
 
 static const char *flow_stats_help =
-    "usage: shapeflow flow stats DIR [--category NAME|all] [--json]\n"
+    "usage: shapeflow flow stats DIR [--category NAME|all] [--type mesh|points|scan] [--json]\n"
     "\n"
     "What a network has to beat, per category and attribute, on the test shards (errors are mean\n"
     "distances of the evaluation points to their true deformed places, in cube edges x 10^-2):\n"
@@ -35,7 +35,8 @@ static const char *flow_stats_help =
     "  affine     the best affine map of each test pair, fitted to that very pair (an oracle)\n"
     "  meanflow   the mean of the training flows of the same attribute and direction\n"
     "  floor      the fitted target flow itself (its residual: the floor no network can beat)\n"
-    "and the fraction of deformed points that leave the cube.\n";
+    "and the fraction of deformed points that leave the cube. --type: only that input type's samples\n"
+    "(the default averages the three).\n";
 
 static const char *flow_attributes_help =
     "usage: shapeflow flow attributes [--category NAME|all] [--markdown]\n"
@@ -361,19 +362,23 @@ int cmd_flow_stats(int argc, char **argv)
 {
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     const char *dir = NULL;
-    int first = 0, last = SF_SHAPE_CATEGORY_COUNT - 1, json = 0, i, c;
+    int first = 0, last = SF_SHAPE_CATEGORY_COUNT - 1, json = 0, i, c, only_type = -1, header = 0;
     char (*paths)[1024] = (char (*)[1024])malloc(4096 * 1024);
     if (!paths) { fprintf(stderr, "shapeflow: out of memory\n"); return EXIT_FAILED; }
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(flow_stats_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--json") == 0) json = 1;
         else if (strcmp(argv[i], "--category") == 0 && i + 1 < argc) { if (!parse_category_arg(argv[++i], &first, &last)) return usage_error("flow stats: unknown category '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--type") == 0 && i + 1 < argc) {
+            int m;
+            if (!parse_types(argv[++i], &m) || (m & (m - 1))) return usage_error("flow stats: --type '%s' (one of mesh, points, scan)", argv[i]);
+            for (only_type = 0; !(m & (1 << only_type)); only_type++) {}
+        }
         else if (argv[i][0] == '-') return usage_error("flow stats: unknown option '%s'", argv[i]);
         else if (!dir) dir = argv[i];
         else return usage_error("flow stats: one DIR only ('%s')", argv[i]);
     }
     if (!dir) { fputs(flow_stats_help, stderr); return EXIT_USAGE; }
-    if (!json) printf("%-9s %-12s %7s %7s %9s %7s %8s %7s %9s\n", "category", "attribute", "step", "affine", "meanflow", "floor", "outside", "pairs", "floorfit");
     for (c = first; c <= last; c++) {
         const char *cname = sf_shape_category_name(c);
         int n_train = list_shards(dir, cname, "train", paths, 4096), n_test, s, R = 0, a;
@@ -433,7 +438,7 @@ int cmd_flow_stats(int argc, char **argv)
                     const float *src = sh.eval_src + 3 * e0, *dst = sh.eval_dst + 3 * e0;
                     double sid = 0, smf = 0;
                     a = inf[2];
-                    if (n <= 0 || n > 65536) continue;
+                    if (n <= 0 || n > 65536 || (only_type >= 0 && inf[5] != only_type)) continue;
                     sf_flow_field_from_channels(&mf, mean[a][inf[4] > 0 ? 1 : 0]);
                     if (sf_ffd_apply(&ctx, &mf, src, (int)n, moved) != SF_OK) return fail_ctx_message(&ctx);
                     for (k = 0; k < n; k++) {
@@ -456,6 +461,8 @@ int cmd_flow_stats(int argc, char **argv)
             }
             sf_flow_field_free(&mf); sf_flow_field_free(&fit);
         }
+        if (!json && !header++)
+            printf("%-9s %-12s %7s %7s %9s %7s %8s %7s %9s\n", "category", "attribute", "step", "affine", "meanflow", "floor", "outside", "pairs", "fit_rms");
         for (a = 0; a < SF_FLOW_ATTRIBUTES; a++) {
             double np = n_pairs[a] > 0 ? n_pairs[a] : 1, edge = cube.hi[0] - cube.lo[0], u = 100.0 / edge;
             if (json)
