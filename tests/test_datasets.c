@@ -88,6 +88,7 @@ static void test_topology_and_closed_parts(void)
             sf_mesh_free(&m0);
             sf_mesh_free(&m1);
         }
+    sf_context_release(&ctx);
 }
 
 /* The same seed gives the same bits; another seed another shape. */
@@ -105,6 +106,7 @@ static void test_determinism(void)
     CHECK(ma.n_vertices == mb.n_vertices && memcmp(ma.positions, mb.positions, sizeof(float) * 3 * (size_t)ma.n_vertices) == 0);
     sf_mesh_free(&ma);
     sf_mesh_free(&mb);
+    sf_context_release(&ctx);
 }
 
 /* Each attribute's mean step (over the surface, exact correspondence by face and barycentric
@@ -151,6 +153,7 @@ static void test_step_sizes(void)
             CHECK(sum >= 0.02 && sum <= 0.12);
             CHECK(outside == 0);
         }
+    sf_context_release(&ctx);
 }
 
 /* Level 5 minus level 0 is the table's delta, and the geometry moves the way the word says. */
@@ -200,6 +203,7 @@ static void test_attributes_move_what_they_say(void)
     CHECK((h5[1] - l5[1]) / (h5[2] - l5[2]) < 0.8f * (h0[1] - l0[1]) / (h0[2] - l0[2]));
 #undef EXTENTS
     sf_mesh_free(&m);
+    sf_context_release(&ctx);
 }
 
 /* The split is by whole shapes: each id in one split, 20% test and 10% of the rest validation,
@@ -239,6 +243,7 @@ static void test_splits(void)
         CHECK(strstr(ctx.message, "does not join") != NULL);
         sf_flow_samples_free(&s);
     }
+    sf_context_release(&ctx);
 }
 
 /* A quarter turn about +y and a whole-voxel shift of a flow deform turned and shifted points
@@ -290,6 +295,7 @@ static void test_grid_move_is_exact(void)
             sf_flow_field_free(&f);
             sf_flow_field_free(&g);
         }
+    sf_context_release(&ctx);
 }
 
 /* Noise and missing parts land on the requested percentage of filled voxels within one point,
@@ -356,6 +362,7 @@ static void test_corruptions(void)
     CHECK(sf_corrupt_missing(&ctx, &m, pts, NULL, 2048, 32, &cube, 10, &rng, &g, &got) != SF_OK);
     sf_voxel_grid_free(&g0);
     sf_mesh_free(&m);
+    sf_context_release(&ctx);
 }
 
 /* distance from p to triangle abc, brute force through the closest point on the plane or edges */
