@@ -911,6 +911,8 @@ SFDEF sf_result sf_ffd_apply_mesh(sf_context *ctx, const sf_flow_field *f, sf_me
    to go further. */
 typedef struct sf_ffd_fit_options {
     double damping;              /* 0: 1e-4; negative: none */
+    double smoothness;           /* 0: none (the paper's Eq. 2); > 0: adds smoothness x mean diag x
+                                    sum over pairs of touched 6-neighbor vertices of |v_i - v_j|^2 */
     int max_iterations;          /* 0: 2000 */
     double tolerance;            /* on |residual| / |right-hand side| of the normal equations; 0: 1e-4 */
 } sf_ffd_fit_options;
@@ -1375,14 +1377,17 @@ typedef struct sf_flow_data_options {
     int augment;                 /* augmented copies of each training and validation sample (the paper: 7) */
     int n_points;                /* point-set samples, and evaluation points of a test or validation sample; 0: 2048 */
     int n_train_eval;            /* evaluation points of a training sample (for kNN baselines); 0: 256, negative: none */
-    int n_fit_points;            /* surface samples a fit; 0: 2048 */
+    int n_fit_points;            /* surface samples a fit; 0: 4096 */
     int n_cameras;               /* scan cameras a shape (each scan sample uses one); 0: 6 */
     int scan_stride;             /* one ray every stride pixels of a 640 x 480 sensor; 0: 4 */
     float jitter;                /* standard deviation of point jitter, in cube edges; 0: 0.004 */
     int n_shapes;                /* shapes in the category (the split is over these); 0: 400 */
     uint64_t seed;
-    sf_ffd_fit_options fit;
+    sf_ffd_fit_options fit;      /* smoothness 0 here means 0.03 (negative: none); see below */
 } sf_flow_data_options;
+
+/* The options with every default filled in and checked (what a dataset's manifest records). */
+SFDEF sf_result sf_flow_data_options_resolve(sf_context *ctx, const sf_flow_data_options *in, sf_flow_data_options *out);
 
 /* The split of shape `shape_id` of n_shapes: a seeded permutation puts 20% in test, then 10% of
    the rest in validation, the rest in train. Whole shapes only, so no shape is in two splits. */
@@ -10773,6 +10778,26 @@ static void sf__fit_run(sf_context *ctx, sf__fit *F, int mode, const double *x, 
     sf_parallel_run(ctx, mode == 0 ? F->n_tasks : F->n_slabs, sf__fit_task, F);
 }
 
+/* y += mu L x for the graph Laplacian of the touched vertices (active[i]) and their 6-neighbor
+   pairs: (L x)_i = sum over touched neighbors j of (x_i - x_j), per component */
+static void sf__fit_add_smooth(int R, const double *active, double mu, const double *x, double *y)
+{
+    int a, b, c, k;
+    if (mu == 0) return;
+    for (a = 0; a < R; a++) for (b = 0; b < R; b++) for (c = 0; c < R; c++) {
+        size_t i = ((size_t)a * R + b) * R + c, j;
+        int d;
+        if (!(active[3 * i] > 0)) continue;
+        for (d = 0; d < 6; d++) {
+            int na = a + (d == 0) - (d == 1), nb = b + (d == 2) - (d == 3), nc = c + (d == 4) - (d == 5);
+            if (na < 0 || na >= R || nb < 0 || nb >= R || nc < 0 || nc >= R) continue;
+            j = ((size_t)na * R + nb) * R + nc;
+            if (!(active[3 * j] > 0)) continue;
+            for (k = 0; k < 3; k++) y[3 * i + k] += mu * (x[3 * i + k] - x[3 * j + k]);
+        }
+    }
+}
+
 static double sf__dot_d(const double *a, const double *b, size_t n)
 {
     double s = 0;
@@ -10789,7 +10814,7 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
     sf__fit F;
     sf__fitpt *pt = NULL;
     int32_t *aoff = NULL, *order = NULL;
-    double *work = NULL, *b, *x, *r, *zv, *p, *ap, *tmp, *diag, *d, rz, bnorm, dsum = 0;
+    double *work = NULL, *b, *x, *r, *zv, *p, *ap, *tmp, *diag, *d, rz, bnorm, dsum = 0, mu;
     size_t nv, m3, i;
     int it, nact = 0, R;
     sf_result res;
@@ -10799,6 +10824,7 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
     if (opts) o = *opts;
     if (o.damping == 0) o.damping = 1e-4;
     if (o.damping < 0) o.damping = 0;
+    if (!(o.smoothness >= 0 && o.smoothness < 1e6)) return sf_error(ctx, SF_ERR_RANGE, "ffd fit: smoothness %g (0 .. 1e6)", o.smoothness);
     if (o.max_iterations <= 0) o.max_iterations = 2000;
     if (o.tolerance <= 0) o.tolerance = 1e-4;
     if ((res = sf__check_flow(ctx, "ffd fit", f, 0)) != SF_OK) return res;
@@ -10848,6 +10874,7 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
         if (diag[3 * i] > 0) { nact++; dsum += diag[3 * i]; }
     rep->n_active = nact;
     F.lambda = nact ? o.damping * dsum / nact : 0;
+    mu = nact && o.smoothness > 0 ? o.smoothness * dsum / nact : 0;
     /* b = W'(p' - p) */
     for (i = 0; i < (size_t)n; i++) {
         size_t s = (size_t)order[i];
@@ -10863,8 +10890,18 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
         F.lambda = lam;
     }
     for (i = 0; i < nv; i++) {
-        double w = diag[3 * i] > 0 ? 1.0 / (diag[3 * i] + F.lambda) : 0;
-        diag[3 * i] = diag[3 * i + 1] = diag[3 * i + 2] = w;   /* the Jacobi preconditioner */
+        double deg = 0, w;
+        if (mu > 0 && diag[3 * i] > 0) {       /* touched 6-neighbors: the Laplacian's diagonal */
+            int a = (int)(i / ((size_t)R * R)), bq = (int)(i / (size_t)R % (size_t)R), c = (int)(i % (size_t)R), dd;
+            for (dd = 0; dd < 6; dd++) {
+                int na = a + (dd == 0) - (dd == 1), nb = bq + (dd == 2) - (dd == 3), nc = c + (dd == 4) - (dd == 5);
+                if (na >= 0 && na < R && nb >= 0 && nb < R && nc >= 0 && nc < R && diag[3 * (((size_t)na * R + nb) * R + nc)] > 0) deg += 1;
+            }
+        }
+        /* the Jacobi preconditioner, in place: it stays > 0 exactly where a point touches, which
+           is all the neighbors' test above and sf__fit_add_smooth need */
+        w = diag[3 * i] > 0 ? 1.0 / (diag[3 * i] + F.lambda + mu * deg) : 0;
+        diag[3 * i] = diag[3 * i + 1] = diag[3 * i + 2] = w;
     }
     /* start from the weighted average of the displacements around each vertex, W'd / W'1 (close
        for smooth flows), then preconditioned conjugate gradients */
@@ -10878,6 +10915,7 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
     for (i = 0; i < m3; i++) x[i] = ap[i] > 0 && diag[i] > 0 ? b[i] / ap[i] : 0;
     sf__fit_run(ctx, &F, 0, x, NULL, tmp);
     sf__fit_run(ctx, &F, 1, x, tmp, ap);
+    sf__fit_add_smooth(R, diag, mu, x, ap);
     for (i = 0; i < m3; i++) r[i] = b[i] - ap[i];
     for (i = 0; i < m3; i++) zv[i] = diag[i] * r[i];
     memcpy(p, zv, sizeof(double) * m3);
@@ -10888,6 +10926,7 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
         double pap, alpha, rz1, beta;
         sf__fit_run(ctx, &F, 0, p, NULL, tmp);
         sf__fit_run(ctx, &F, 1, p, tmp, ap);
+        sf__fit_add_smooth(R, diag, mu, p, ap);
         pap = sf__dot_d(p, ap, m3);
         if (!(pap > 0)) break;
         alpha = rz / pap;
@@ -13948,17 +13987,26 @@ static void sf__flow_work_free(sf__flow_work *W)
     SF_FREE(W->fit_face); SF_FREE(W->fit_bary); SF_FREE(W->smp); SF_FREE(W->tmp_face);
 }
 
-static sf_result sf__flow_resolve(sf_context *ctx, const sf_flow_data_options *in, sf_flow_data_options *o)
+SFDEF sf_result sf_flow_data_options_resolve(sf_context *ctx, const sf_flow_data_options *in, sf_flow_data_options *o)
 {
-    memset(o, 0, sizeof *o);
-    if (in) *o = *in;
+    sf_flow_data_options given;
+    memset(&given, 0, sizeof given);
+    if (in) given = *in;            /* in may be o */
+    *o = given;
     if (o->res == 0) o->res = 32;
     if (o->res < 2 || o->res > 128 || o->res % 2) return sf_error(ctx, SF_ERR_RANGE, "flow data: res %d (an even number in [2, 128])", o->res);
     if (o->types == 0) o->types = 7;
     if (o->types & ~7) return sf_error(ctx, SF_ERR_RANGE, "flow data: types mask %d (bits 0..2: mesh, points, scan)", o->types);
     if (o->augment < 0 || o->augment > 64) return sf_error(ctx, SF_ERR_RANGE, "flow data: augment %d (0..64)", o->augment);
     if (o->n_points == 0) o->n_points = 2048;
-    if (o->n_fit_points == 0) o->n_fit_points = 2048;
+    if (o->n_fit_points == 0) o->n_fit_points = 4096;
+    /* Eq. 2 alone is under-determined at 32^3 (12k unknowns for 4096 points x 3): the points fit
+       to 0.3% of the cube edge but lattice vertices that few points graze take values up to 2
+       cube edges, and fresh points on the same surface miss by 0.4%. A little smoothness fixes
+       both (car, sporty step: fresh-point error 0.43 -> 0.18 x 10^-2, largest value 2.5 -> 0.09)
+       and cuts the CG iterations from ~500 to ~35. */
+    if (o->fit.smoothness == 0) o->fit.smoothness = 0.03;
+    else if (o->fit.smoothness < 0) o->fit.smoothness = 0;
     if (o->n_train_eval == 0) o->n_train_eval = 256;
     if (o->n_cameras == 0) o->n_cameras = 6;
     if (o->scan_stride == 0) o->scan_stride = 4;
@@ -13984,7 +14032,7 @@ SFDEF sf_result sf_flow_samples_add_shape(sf_context *ctx, sf_flow_samples *s, c
     size_t nv;
     sf_result r;
     if (!s) return sf_error(ctx, SF_ERR_INVALID, "flow samples: NULL");
-    if ((r = sf__flow_resolve(ctx, opts, &o)) != SF_OK) return r;
+    if ((r = sf_flow_data_options_resolve(ctx, opts, &o)) != SF_OK) return r;
     if (category < 0 || category >= SF_SHAPE_CATEGORY_COUNT) return sf_error(ctx, SF_ERR_RANGE, "flow samples: category %d", category);
     if (shape_id < 0 || shape_id >= o.n_shapes) return sf_error(ctx, SF_ERR_RANGE, "flow samples: shape %d of %d", shape_id, o.n_shapes);
     split = sf_flow_split_of(o.seed, category, o.n_shapes, shape_id);

@@ -33,6 +33,8 @@ check ffd_roundtrip "$x" close
 "$sf" ffd fit "$dir/a.obj" "$dir/bad.obj" --res 8 -o "$dir/g.safetensors" 2>/dev/null; check ffd_fit_bad $? 1
 "$sf" ffd apply "$dir/a.obj" --flow "$dir/a.binvox" -o "$dir/d.obj" 2>/dev/null; check ffd_apply_not_a_flow $? 1
 "$sf" ffd fit "$dir/a.obj" "$dir/b.obj" --res 8 --basis cubic -o "$dir/g.safetensors" 2>/dev/null; check ffd_bad_basis $? 2
+"$sf" ffd fit "$dir/a.obj" "$dir/b.obj" --res 8 --smoothness 0.03 -o "$dir/h.safetensors" --json > "$dir/h.json"; check ffd_fit_smoothness $? 0
+"$sf" ffd fit "$dir/a.obj" "$dir/b.obj" --res 8 --smoothness -1 -o "$dir/h.safetensors" 2>/dev/null; check ffd_fit_bad_smoothness $? 2
 "$sf" ckpt info "$dir/f.safetensors" | grep -q 'basis = bspline'; check ffd_flow_metadata $? 0
 
 # --- the flow dataset: generation, resume, other options refused, a broken shard made again,

@@ -468,6 +468,15 @@ static void test_samples_and_shards(void)
     for (i = 0; i < s.n_flows; i++) { floor_sum += s.fit_rms[i]; step_sum += s.step_mean[i]; }
     printf("  shoe at %d^3: fit rms %.4f against a mean step of %.4f (cube edges)\n", R, floor_sum / s.n_flows, step_sum / s.n_flows);
     CHECK(floor_sum < 0.3 * step_sum);          /* the target leaves most of each step to learn */
+    {
+        /* and on fresh points (the eval points are drawn apart from the fit's): the held-out floor */
+        double held = 0;
+        int n_held = 0;
+        for (i = 0; i < s.n; i++) if (s.eval_residual[i] >= 0) { held += s.eval_residual[i]; n_held++; }
+        held /= n_held > 0 ? n_held : 1;
+        printf("  held-out fit error %.4f (%d samples)\n", held, n_held);
+        CHECK(n_held == 150 && held < 0.25 * step_sum / s.n_flows);
+    }
     /* the shard through memory */
     CHECK(sf_flow_samples_write_to_func(&ctx, &s, SF_FFD_BSPLINE, buf_write, &buf) == SF_OK);
     CHECK(sf_flow_shard_load_memory(&ctx, buf.p, buf.len, "mem", &sh) == SF_OK);

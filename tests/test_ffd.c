@@ -189,6 +189,105 @@ static void smooth_deformation(const float *p, float *q, int n)
     }
 }
 
+/* The fit objective sum_i |p_i + F(v)(p_i) - p'_i|^2 + lambda |v|^2 + mu sum_pairs |v_i - v_j|^2
+   computed from sf_ffd_weights in double, with lambda and mu relative to the mean diagonal of
+   W'W over the touched vertices, as sf_ffd_fit defines them. */
+static double fit_objective(const sf_flow_field *f, const double *v, const float *p, const float *q, int n,
+                            double damping, double smoothness, const double *diag_mean)
+{
+    int R = f->res, i, j, k, a, b, c;
+    int32_t idx[64];
+    float w[64];
+    double obj = 0;
+    for (i = 0; i < n; i++) {
+        double d[3] = {0, 0, 0};
+        sf_ffd_weights(f, p + 3 * i, idx, w);
+        for (j = 0; j < 64; j++) if (idx[j] >= 0) for (k = 0; k < 3; k++) d[k] += w[j] * v[3 * idx[j] + k];
+        for (k = 0; k < 3; k++) { double e = p[3 * i + k] + d[k] - q[3 * i + k]; obj += e * e; }
+    }
+    for (i = 0; i < 3 * R * R * R; i++) obj += damping * *diag_mean * v[i] * v[i];
+    for (a = 0; a < R; a++) for (b = 0; b < R; b++) for (c = 0; c < R; c++) {
+        int x = (a * R + b) * R + c, nb[3], t;
+        nb[0] = a + 1 < R ? x + R * R : -1; nb[1] = b + 1 < R ? x + R : -1; nb[2] = c + 1 < R ? x + 1 : -1;
+        if (diag_mean[1 + x] == 0) continue;
+        for (t = 0; t < 3; t++)
+            if (nb[t] >= 0 && diag_mean[1 + nb[t]] != 0)
+                for (k = 0; k < 3; k++) { double e = v[3 * x + k] - v[3 * nb[t] + k]; obj += smoothness * *diag_mean * e * e; }
+    }
+    return obj;
+}
+
+/* Smoothness (sf_ffd_fit_options.smoothness): on an under-determined fit (500 points at 16^3,
+   ~3000 unknowns) the solution minimizes the smoothed objective (no random perturbation lowers
+   it), untouched vertices stay zero, the largest lattice value drops, and fresh points of the
+   same deformation are matched better than by Eq. 2 alone. */
+static void test_fit_smoothness(void)
+{
+    sf_context ctx = {0};
+    sf_flow_field f;
+    sf_ffd_fit_options o;
+    sf_ffd_fit_report rep;
+    sf_rng rng;
+    enum { N = 500, M = 4000, R = 16 };
+    float *p = (float *)malloc(sizeof(float) * 3 * M), *q = (float *)malloc(sizeof(float) * 3 * M), *y = (float *)malloc(sizeof(float) * 3 * M);
+    double *v = (double *)malloc(sizeof(double) * 3 * R * R * R), *diag = (double *)calloc(1 + R * R * R, sizeof(double));
+    double fresh[2], vmax[2], base, worst = 0;
+    int s, i, j, k, t, n_act = 0;
+    sf_rng_seed(&rng, 8, 0);
+    random_points(p, M, &rng, -0.6f, 0.6f);
+    smooth_deformation(p, q, M);
+    for (s = 0; s < 2; s++) {
+        memset(&o, 0, sizeof o);
+        o.smoothness = s ? 0.05 : 0;
+        o.tolerance = 1e-12; o.max_iterations = 20000;
+        CHECK(sf_flow_field_alloc(&ctx, &f, R, &unit_cube, SF_FFD_BSPLINE) == SF_OK);
+        CHECK(sf_ffd_fit(&ctx, &f, p, q, N, &o, &rep) == SF_OK);
+        CHECK(rep.converged);
+        sf_ffd_apply(&ctx, &f, p + 3 * N, M - N, y);          /* the fresh points */
+        fresh[s] = 0; vmax[s] = 0;
+        for (i = 0; i < M - N; i++) {
+            double e2 = 0;
+            for (k = 0; k < 3; k++) { double e = y[3 * i + k] - q[3 * (N + i) + k]; e2 += e * e; }
+            fresh[s] += sqrt(e2) / (M - N);
+        }
+        for (i = 0; i < 3 * R * R * R; i++) if (fabs(f.v[i]) > vmax[s]) vmax[s] = fabs(f.v[i]);
+        if (s == 1) {
+            /* mean diagonal of W'W over the touched vertices; diag[1 + x] marks them */
+            int32_t idx[64];
+            float w[64];
+            for (i = 0; i < N; i++) {
+                sf_ffd_weights(&f, p + 3 * i, idx, w);
+                for (j = 0; j < 64; j++) if (idx[j] >= 0) diag[1 + idx[j]] += (double)w[j] * w[j];
+            }
+            for (i = 0; i < R * R * R; i++) if (diag[1 + i] > 0) { diag[0] += diag[1 + i]; n_act++; }
+            diag[0] /= n_act;
+            for (i = 0; i < 3 * R * R * R; i++) v[i] = f.v[i];
+            base = fit_objective(&f, v, p, q, N, 1e-4, 0.05, diag);
+            for (t = 0; t < 20; t++) {          /* +- a random direction over the touched vertices */
+                double *dv = (double *)malloc(sizeof(double) * 3 * R * R * R), lo, hi;
+                for (i = 0; i < 3 * R * R * R; i++) dv[i] = diag[1 + i / 3] > 0 ? 1e-4 * (sf_rng_uniform(&rng) - 0.5) : 0;
+                for (i = 0; i < 3 * R * R * R; i++) v[i] = f.v[i] + dv[i];
+                hi = fit_objective(&f, v, p, q, N, 1e-4, 0.05, diag);
+                for (i = 0; i < 3 * R * R * R; i++) v[i] = f.v[i] - dv[i];
+                lo = fit_objective(&f, v, p, q, N, 1e-4, 0.05, diag);
+                /* at the minimum both sides rise by the same second-order amount; the first-order
+                   (gradient) part is their half difference, which must be tiny next to it */
+                if (fabs(hi - lo) / (0.5 * (hi + lo) - base) > worst) worst = fabs(hi - lo) / (0.5 * (hi + lo) - base);
+                CHECK(hi > base && lo > base);
+                free(dv);
+            }
+            for (i = 0; i < R * R * R; i++) if (diag[1 + i] == 0) CHECK(f.v[3 * i] == 0 && f.v[3 * i + 1] == 0 && f.v[3 * i + 2] == 0);
+        }
+        sf_flow_field_free(&f);
+    }
+    printf("  500 points at 16^3: fresh-point error %.2e (Eq. 2) -> %.2e (smoothness 0.05), largest value %.3f -> %.3f; "
+           "gradient / curvature at the solution %.1e\n", fresh[0], fresh[1], vmax[0], vmax[1], worst);
+    CHECK(fresh[1] < fresh[0] && vmax[1] < vmax[0]);
+    CHECK(worst < 1e-2);            /* float32 rounding of the stored flow; a wrong gradient gives ~1 */
+    free(p); free(q); free(y); free(v); free(diag);
+    sf_context_release(&ctx);
+}
+
 static void test_fit(void)
 {
     sf_context ctx = {0};
@@ -352,6 +451,7 @@ int main(void)
     RUN(test_bernstein_jump_bspline_continuity);
     RUN(test_apply_vs_weights_threads);
     RUN(test_fit);
+    RUN(test_fit_smoothness);
     RUN(test_flow_file);
     RUN(test_sederberg_parry);
     TEST_MAIN_END();

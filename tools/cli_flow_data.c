@@ -168,9 +168,10 @@ static void options_json(char *buf, size_t size, const sf_flow_data_options *o, 
     snprintf(buf, size,
              "{\"format\":\"shapeflow-flow-dataset/1\",\"categories\":\"%s..%s\",\"res\":%d,\"basis\":\"%s\",\"types\":%d,"
              "\"augment\":%d,\"n_points\":%d,\"n_train_eval\":%d,\"n_fit_points\":%d,\"n_cameras\":%d,\"scan_stride\":%d,"
-             "\"jitter\":%g,\"shapes\":%d,\"seed\":%llu,\"per_shard\":%d}\n",
+             "\"jitter\":%g,\"fit_damping\":%g,\"fit_smoothness\":%g,\"fit_tolerance\":%g,\"shapes\":%d,\"seed\":%llu,\"per_shard\":%d}\n",
              sf_shape_category_name(first), sf_shape_category_name(last), o->res, sf_ffd_basis_name(o->basis), o->types, o->augment,
-             o->n_points, o->n_train_eval, o->n_fit_points, o->n_cameras, o->scan_stride, (double)o->jitter, o->n_shapes,
+             o->n_points, o->n_train_eval, o->n_fit_points, o->n_cameras, o->scan_stride, (double)o->jitter, o->fit.damping,
+             o->fit.smoothness, o->fit.tolerance, o->n_shapes,
              (unsigned long long)o->seed, per_shard);
 }
 
@@ -213,9 +214,8 @@ int cmd_flow_data(int argc, char **argv)
         for (c = first; c <= last; c++)
             if (!write_previews(&ctx, dir, c, o.seed, o.n_shapes)) return EXIT_FAILED;
     if (preview_only) { sf_context_release(&ctx); return EXIT_OK; }
-    /* resolve the defaults the library would take, so the manifest states them */
-    if (o.types == 0) o.types = 7;
-    o.n_points = 2048; o.n_train_eval = 256; o.n_fit_points = 2048; o.n_cameras = 6; o.scan_stride = 4; o.jitter = 0.004f;
+    /* the defaults the library takes, so that the manifest states them */
+    if (sf_flow_data_options_resolve(&ctx, &o, &o) != SF_OK) return fail_ctx_message(&ctx);
     options_json(manifest, sizeof manifest, &o, first, last, per_shard);
     snprintf(path, sizeof path, "%s/dataset.json", dir);
     if (file_exists(path)) {

@@ -723,7 +723,7 @@ static int cmd_scan(int argc, char **argv)
 static const char *ffd_help =
     "usage: shapeflow ffd apply SHAPE --flow FLOW.safetensors -o OUT [--threads T]\n"
     "       shapeflow ffd fit SRC DST --res R [--basis bspline|bernstein] [--margin M] [--damping D]\n"
-    "                         -o FLOW.safetensors [--threads T] [--json]\n"
+    "                         [--smoothness S] -o FLOW.safetensors [--threads T] [--json]\n"
     "\n"
     "apply: deforms a mesh or point set by a flow (free-form deformation whose lattice vertices are\n"
     "       the voxel centers of the flow's cube). The flow file holds the float tensor \"flow\"\n"
@@ -731,8 +731,10 @@ static const char *ffd_help =
     "       \"basis\" (bspline when absent). The output format follows OUT's extension.\n"
     "fit:   the least-squares flow that moves SRC's vertices to DST's (the same count and order),\n"
     "       on the R^3 lattice of SRC's shape cube (margin M, default 0.05), by conjugate gradients\n"
-    "       with damping D x the mean diagonal (default 1e-4); lattice vertices no point touches get\n"
-    "       zero. Prints the residual.\n"
+    "       with damping D x the mean diagonal (default 1e-4) and, with --smoothness S, S x the mean\n"
+    "       diagonal x the squared differences of neighboring touched vertices (default none: the\n"
+    "       paper's Eq. 2; try 0.03 when few points cover a fine lattice); lattice vertices no point\n"
+    "       touches get zero. Prints the residual.\n"
     "       --json  {\"file\", \"res\", \"basis\", \"points\", \"iterations\", \"converged\", \"active\",\n"
     "               \"rms_residual\", \"max_residual\", \"rms_displacement\"}\n"
     "Outputs are written atomically.\n";
@@ -742,7 +744,7 @@ static int cmd_ffd(int argc, char **argv)
     const char *paths[2] = {NULL, NULL}, *out = NULL, *flow_path = NULL;
     int i, n_paths = 0, json = 0, res = 0, basis = SF_FFD_BSPLINE, fit, threads = 1;
     float margin = 0;
-    double damping = 0;
+    double damping = 0, smoothness = 0;
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_thread_pool *pool = NULL;
     if (argc < 2 || is_help(argv[1])) { fputs(ffd_help, argc < 2 ? stderr : stdout); return argc < 2 ? EXIT_USAGE : EXIT_OK; }
@@ -762,6 +764,10 @@ static int cmd_ffd(int argc, char **argv)
         } else if (strcmp(argv[i], "--margin") == 0 && i + 1 < argc && fit) {
             if (!parse_float(argv[++i], &margin) || margin < 0 || margin > 10) return usage_error("ffd fit: bad --margin '%s' (0 to 10)", argv[i]);
             if (margin == 0) margin = -1;
+        } else if (strcmp(argv[i], "--smoothness") == 0 && i + 1 < argc && fit) {
+            float d;
+            if (!parse_float(argv[++i], &d) || d < 0 || d > 100) return usage_error("ffd fit: bad --smoothness '%s' (0 to 100)", argv[i]);
+            smoothness = d;
         } else if (strcmp(argv[i], "--damping") == 0 && i + 1 < argc && fit) {
             float d;
             if (!parse_float(argv[++i], &d) || d < 0 || d > 1) return usage_error("ffd fit: bad --damping '%s' (0 to 1)", argv[i]);
@@ -798,6 +804,7 @@ static int cmd_ffd(int argc, char **argv)
         }
         memset(&fo, 0, sizeof fo);
         fo.damping = damping;
+        fo.smoothness = smoothness;
         if (sf_shape_cube(&ctx, a.positions, a.n_vertices, margin, &cube) != SF_OK ||
             sf_flow_field_alloc(&ctx, &f, res, &cube, (sf_ffd_basis)basis) != SF_OK ||
             sf_ffd_fit(&ctx, &f, a.positions, b.positions, a.n_vertices, &fo, &rep) != SF_OK ||
