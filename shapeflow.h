@@ -1343,7 +1343,8 @@ SFDEF sf_result sf_shape_at_level(sf_context *ctx, const sf_shape_params *base, 
                                   sf_shape_params *out);
 /* The triangle mesh (5k to 40k triangles, closed parts, outward-facing). parts may be NULL.
    If out already holds a mesh of the same (category, variant) its arrays are reused, so a loop
-   over levels allocates once; otherwise pass a zeroed sf_mesh. */
+   over levels allocates once (normals, when it has them, are recomputed; colors dropped);
+   otherwise pass a zeroed sf_mesh. */
 SFDEF sf_result sf_shape_build(sf_context *ctx, const sf_shape_params *p, sf_mesh *out, sf_shape_parts *parts);
 
 
@@ -13452,6 +13453,8 @@ SFDEF sf_result sf_shape_build(sf_context *ctx, const sf_shape_params *p, sf_mes
         sf_mesh_free(out);
         if ((r = sf_mesh_alloc(ctx, out, B.nv, B.nf, normals, 0)) != SF_OK) return r;
     }
+    SF_FREE(out->colors);               /* another shape's colors would not belong to this one */
+    out->colors = NULL;
     B.m = out;
     sf__shape_run(&B, p);
     if (out->normals) return sf_mesh_compute_normals(ctx, out);

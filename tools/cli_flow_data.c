@@ -8,6 +8,7 @@
 #include <string.h>
 #include <sys/stat.h>
 #include <sys/types.h>
+#include <unistd.h>
 
 static const char *flow_data_help =
     "usage: shapeflow flow data [--category car|shoe|chair|airplane|all] [--res 16|32|64] [--shapes N]\n"
@@ -242,7 +243,8 @@ int cmd_flow_data(int argc, char **argv)
         char label[64];
         snprintf(path, sizeof path, "%s/%s", dir, sf_shape_category_name(c));
         if (!make_dir(path)) return EXIT_FAILED;
-        for (split = 0; split < 3; split++) ids[split] = (int *)malloc(sizeof(int) * (size_t)o.n_shapes);
+        for (split = 0; split < 3; split++)
+            if (!(ids[split] = (int *)malloc(sizeof(int) * (size_t)o.n_shapes))) { fprintf(stderr, "shapeflow: out of memory\n"); return EXIT_FAILED; }
         for (s = 0; s < o.n_shapes; s++) { split = sf_flow_split_of(o.seed, c, o.n_shapes, s); ids[split][n_split[split]++] = s; }
         snprintf(label, sizeof label, "flow data %s", sf_shape_category_name(c));
         cli_progress_start(&progress, label, (double)o.n_shapes, "shapes");
@@ -520,13 +522,17 @@ int bench_dataset(int argc, char **argv)
     int ids[64];
     shard_job job;
     double t0, gen, tw, tr;
-    const char *tmp = "build/bench_dataset.safetensors";
+    char tmp[256];
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { printf("usage: shapeflow bench dataset [--res R] [--shapes N] [--threads T]\n"); return EXIT_OK; }
         else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) { if ((threads = parse_count(argv[++i])) < 1 || threads > 256) return usage_error("bench dataset: bad --threads '%s'", argv[i]); }
         else if (strcmp(argv[i], "--shapes") == 0 && i + 1 < argc) { if ((shapes = parse_count(argv[++i])) < 1 || shapes > 64) return usage_error("bench dataset: --shapes '%s' (1..64)", argv[i]); }
         else if (strcmp(argv[i], "--res") == 0 && i + 1 < argc) { res = parse_count(argv[++i]); if (res != 16 && res != 32 && res != 64) return usage_error("bench dataset: --res '%s'", argv[i]); }
         else return usage_error("bench dataset: unknown option '%s'", argv[i]);
+    }
+    {
+        const char *t = getenv("TMPDIR");
+        snprintf(tmp, sizeof tmp, "%s/shapeflow-bench-dataset-%ld.safetensors", t && *t ? t : "/tmp", (long)getpid());
     }
     memset(&o, 0, sizeof o);
     o.res = res; o.augment = 7; o.n_shapes = 1000; o.seed = 1;
