@@ -51,6 +51,12 @@ grep -q 'made with other options' "$dir/fd3.err" && cmp -s "$dir/keep.st" "$fd/c
 head -c 5000 "$dir/keep.st" > "$fd/chair/test-0000.safetensors"
 "$sf" flow data --category chair --res 16 --shapes 3 --types mesh --augment 1 --per-shard 2 -o "$fd" > "$dir/fd4.out" 2> "$dir/fd4.err"; check flow_data_remake $? 0
 grep -q 'unreadable' "$dir/fd4.err" && cmp -s "$dir/keep.st" "$fd/chair/test-0000.safetensors"; check flow_data_remake_same_bits $? 0
+# Ctrl-C: flow data stops after the shard in hand, and the same command goes on from there
+"$sf" flow data --category shoe --res 16 --shapes 12 --types mesh --augment 0 --per-shard 1 -o "$dir/fi" > "$dir/fi.out" 2> "$dir/fi.err" &
+pid=$!; sleep 2; kill -INT $pid; wait $pid; check flow_data_interrupt $? 1
+grep -q 'stopped; rerun the same command' "$dir/fi.err"; check flow_data_interrupt_message $? 0
+"$sf" flow data --category shoe --res 16 --shapes 12 --types mesh --augment 0 --per-shard 1 -o "$dir/fi" > "$dir/fi2.out" 2>&1; check flow_data_interrupt_resume $? 0
+n=$(sed -n 's/.* shards written, \([0-9]*\) already there.*/\1/p' "$dir/fi2.out"); [ "${n:-0}" -ge 1 ] && [ "$n" -lt 12 ]; check flow_data_interrupt_kept $? 0
 "$sf" flow stats "$fd" --category chair --json > "$dir/fs.json"; check flow_stats_ok $? 0
 awk -F'[:,]' '/"attribute"/ { for (i = 1; i < NF; i++) { if ($i == "\"step\"") s = $(i + 1); if ($i == "\"floor\"") f = $(i + 1) }
   if (s > 1.5 && f < s / 4) ok++ } END { print ok + 0 }' "$dir/fs.json" | grep -qx 5; check flow_stats_step_above_floor $? 0
