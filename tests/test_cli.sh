@@ -64,7 +64,7 @@ awk -F'[:,]' '/"attribute"/ { for (i = 1; i < NF; i++) { if ($i == "\"step\"") s
 "$sf" flow attributes --markdown | grep -c '^| airplane |' | grep -qx 5; check flow_attributes $? 0
 "$sf" flow data --category car --preview-only -o "$dir/pv" > /dev/null; check flow_preview $? 0
 if command -v pngcheck >/dev/null 2>&1; then
-  pngcheck -q "$dir/pv/preview-car.png" "$dir/pv/attributes-car.png" > /dev/null; check flow_preview_png $? 0
+  pngcheck -q "$dir/pv/preview-car.png" "$dir/pv/attributes-car.png" "$dir/pv/pairs-car.png" > /dev/null; check flow_preview_png $? 0
 else echo "FAIL cli_flow_preview_png (pngcheck is not installed: .ci/run installs it)"; fi
 "$sf" flow data --res 20 -o "$dir/x" 2>/dev/null; check flow_data_bad_res $? 2
 "$sf" flow data --types mesh,voxels -o "$dir/x" 2>/dev/null; check flow_data_bad_types $? 2

@@ -24,8 +24,11 @@ static const char *flow_data_help =
     "and refuses a DIR made with other options. Ctrl-C stops after the shard in hand.\n"
     "  --shapes N     shapes a category (default 400)       --res R       lattice and grid (default 32)\n"
     "  --augment K    augmented copies (default 7)          --per-shard K shapes a shard (default 4)\n"
-    "  --preview      also DIR/preview-CATEGORY.png (16 random shapes) and DIR/attributes-CATEGORY.png\n"
-    "                 (one shape at levels 0..5 of each attribute); --preview-only: only those\n";
+    "  --preview      also DIR/preview-CATEGORY.png (16 random shapes), DIR/attributes-CATEGORY.png\n"
+    "                 (one shape at levels 0..5 of each attribute) and DIR/pairs-CATEGORY.png (for each\n"
+    "                 attribute the step 2 -> 3: the source, the source deformed by the stored target\n"
+    "                 flow, the true target; the label gives the mean vertex error, cube edges x 10^-2);\n"
+    "                 --preview-only: only those\n";
 
 static const char *flow_stats_help =
     "usage: shapeflow flow stats DIR [--category NAME|all] [--type mesh|points|scan] [--json]\n"
@@ -144,6 +147,87 @@ static int write_previews(sf_context *ctx, const char *dir, int category, uint64
     return ok;
 }
 
+/* a growable memory buffer for the shard written to memory */
+typedef struct mem_buf { unsigned char *p; size_t len, cap; } mem_buf;
+static int mem_write(void *user, const void *data, size_t size)
+{
+    mem_buf *b = (mem_buf *)user;
+    if (b->len + size > b->cap) {
+        size_t c = b->cap ? b->cap : 1 << 20;
+        unsigned char *q;
+        while (c < b->len + size) c *= 2;
+        if (!(q = (unsigned char *)realloc(b->p, c))) return 1;
+        b->p = q; b->cap = c;
+    }
+    memcpy(b->p + b->len, data, size);
+    b->len += size;
+    return 0;
+}
+
+/* The stored targets at work: shape 0 of the dataset's options, for each attribute the pair
+   from level 2 to 3 ("more"), read back from a shard made in memory: the source mesh, the source
+   deformed by the stored flow, and the true target, with the mean vertex error in the label. */
+static int write_pair_preview(sf_context *ctx, const char *dir, int category, const sf_flow_data_options *opts)
+{
+    sf_flow_data_options o = *opts;
+    sf_flow_samples s;
+    sf_flow_shard sh;
+    mem_buf buf = {NULL, 0, 0};
+    sf_mesh meshes[3 * SF_FLOW_ATTRIBUTES];
+    char labels_text[SF_FLOW_ATTRIBUTES][64], path[1024];
+    const char *labels[SF_FLOW_ATTRIBUTES];
+    sf_shape_params base, lv;
+    float *flow = NULL;
+    int a, i, ok;
+    size_t nv;
+    memset(&s, 0, sizeof s);
+    memset(meshes, 0, sizeof meshes);
+    o.types = 1 << SF_FLOW_DATA_MESH;
+    o.augment = 0;
+    nv = (size_t)o.res * o.res * o.res;
+    ok = sf_flow_samples_add_shape(ctx, &s, &o, category, 0) == SF_OK &&
+         sf_flow_samples_write_to_func(ctx, &s, o.basis, mem_write, &buf) == SF_OK &&
+         sf_flow_shard_load_memory(ctx, buf.p, buf.len, "preview", &sh) == SF_OK;
+    sf_flow_samples_free(&s);
+    if (ok) ok = (flow = (float *)malloc(3 * nv * sizeof(float))) != NULL && sf_flow_base_shape(ctx, o.seed, category, 0, &base) == SF_OK;
+    for (a = 0; a < SF_FLOW_ATTRIBUTES && ok; a++) {
+        sf_flow_field f;
+        double err = 0;
+        int v;
+        for (i = 0; i < sh.n; i++) {
+            const int32_t *inf = sh.info + 7 * (size_t)i;
+            if (inf[2] == a && inf[3] == 2 && inf[4] == 1) break;
+        }
+        ok = i < sh.n && sf_flow_shard_sample(ctx, &sh, i, NULL, NULL, flow) == SF_OK;
+        for (v = 0; v < 2 && ok; v++)
+            ok = sf_shape_at_level(ctx, &base, a, 2.0f + (float)v, &lv) == SF_OK && sf_shape_build(ctx, &lv, &meshes[3 * a + 2 * v], NULL) == SF_OK;
+        ok = ok && sf_shape_at_level(ctx, &base, a, 2.0f, &lv) == SF_OK && sf_shape_build(ctx, &lv, &meshes[3 * a + 1], NULL) == SF_OK;
+        if (!ok) break;
+        memset(&f, 0, sizeof f);
+        ok = sf_flow_field_alloc(ctx, &f, sh.res, &sh.cube, sh.basis) == SF_OK;
+        if (!ok) break;
+        sf_flow_field_from_channels(&f, flow);
+        ok = sf_ffd_apply_mesh(ctx, &f, &meshes[3 * a + 1]) == SF_OK;
+        sf_flow_field_free(&f);
+        for (v = 0; v < meshes[3 * a + 1].n_vertices && ok; v++) {
+            const float *p = meshes[3 * a + 1].positions + 3 * v, *q = meshes[3 * a + 2].positions + 3 * v;
+            err += sqrt((double)(p[0] - q[0]) * (p[0] - q[0]) + (double)(p[1] - q[1]) * (p[1] - q[1]) + (double)(p[2] - q[2]) * (p[2] - q[2]));
+        }
+        if (ok) err /= meshes[3 * a + 1].n_vertices;
+        snprintf(labels_text[a], sizeof labels_text[a], "%s 2-3: vertex error %.2f", sf_shape_attribute_name(category, a), 100 * err);
+        labels[a] = labels_text[a];
+    }
+    if (ok) sf_flow_shard_free(&sh);
+    snprintf(path, sizeof path, "%s/pairs-%s.png", dir, sf_shape_category_name(category));
+    if (ok) ok = save_grid(ctx, path, meshes, 3 * SF_FLOW_ATTRIBUTES, 3, 320, 220, NULL, labels);
+    if (ok) printf("%s\n", path);
+    else fprintf(stderr, "shapeflow: flow data: pair preview: %s\n", ctx->message);
+    for (i = 0; i < 3 * SF_FLOW_ATTRIBUTES; i++) sf_mesh_free(&meshes[i]);
+    free(flow);
+    free(buf.p);
+    return ok;
+}
+
 /* --- generation ---------------------------------------------------------------------------------- */
 typedef struct shard_job {
     const sf_flow_data_options *opts;
@@ -212,8 +296,12 @@ int cmd_flow_data(int argc, char **argv)
     if (!dir) return usage_error("flow data: -o DIR is required%s", "");
     if (!make_dir(dir)) return EXIT_FAILED;
     if (preview)
-        for (c = first; c <= last; c++)
+        for (c = first; c <= last; c++) {
+            sf_flow_data_options ro;
             if (!write_previews(&ctx, dir, c, o.seed, o.n_shapes)) return EXIT_FAILED;
+            if (sf_flow_data_options_resolve(&ctx, &o, &ro) != SF_OK) return fail_ctx_message(&ctx);
+            if (!write_pair_preview(&ctx, dir, c, &ro)) return EXIT_FAILED;
+        }
     if (preview_only) { sf_context_release(&ctx); return EXIT_OK; }
     /* the defaults the library takes, so that the manifest states them */
     if (sf_flow_data_options_resolve(&ctx, &o, &o) != SF_OK) return fail_ctx_message(&ctx);
