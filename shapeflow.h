@@ -1393,6 +1393,8 @@ SFDEF sf_result sf_flow_data_options_resolve(sf_context *ctx, const sf_flow_data
 /* The split of shape `shape_id` of n_shapes: a seeded permutation puts 20% in test, then 10% of
    the rest in validation, the rest in train. Whole shapes only, so no shape is in two splits. */
 SFDEF int sf_flow_split_of(uint64_t seed, int category, int n_shapes, int shape_id);
+/* The same for every shape at once (split (n_shapes)), in O(n log n) instead of n times O(n). */
+SFDEF sf_result sf_flow_splits(sf_context *ctx, uint64_t seed, int category, int n_shapes, int32_t *split);
 /* The base shape of (seed, category, shape_id): sf_shape_sample on its own stream. */
 SFDEF sf_result sf_flow_base_shape(sf_context *ctx, uint64_t seed, int category, int shape_id, sf_shape_params *out);
 
@@ -13488,6 +13490,33 @@ SFDEF int sf_flow_split_of(uint64_t seed, int category, int n_shapes, int shape_
     if (rank < n_test) return SF_FLOW_SPLIT_TEST;
     if (rank < n_test + n_val) return SF_FLOW_SPLIT_VAL;
     return SF_FLOW_SPLIT_TRAIN;
+}
+
+typedef struct sf__split_key { uint64_t key; int32_t id; } sf__split_key;
+static int sf__split_key_cmp(const void *a, const void *b)
+{
+    const sf__split_key *x = (const sf__split_key *)a, *y = (const sf__split_key *)b;
+    if (x->key != y->key) return x->key < y->key ? -1 : 1;
+    return x->id < y->id ? -1 : x->id > y->id;
+}
+
+SFDEF sf_result sf_flow_splits(sf_context *ctx, uint64_t seed, int category, int n_shapes, int32_t *split)
+{
+    sf__split_key *k;
+    int i, n_test, n_val;
+    if (n_shapes <= 0 || !split) return sf_error(ctx, SF_ERR_INVALID, "flow splits: %d shapes", n_shapes);
+    if (!(k = (sf__split_key *)sf__alloc(ctx, (size_t)n_shapes, sizeof *k))) return SF_ERR_NOMEM;
+    for (i = 0; i < n_shapes; i++) {
+        k[i].key = sf__mix64(seed ^ sf__mix64((uint64_t)category * 1000003u + (uint64_t)i));
+        k[i].id = i;
+    }
+    qsort(k, (size_t)n_shapes, sizeof *k, sf__split_key_cmp);     /* the same order as the ranks above */
+    n_test = (n_shapes + 2) / 5;
+    n_val = (n_shapes - n_test + 5) / 10;
+    for (i = 0; i < n_shapes; i++)
+        split[k[i].id] = i < n_test ? SF_FLOW_SPLIT_TEST : i < n_test + n_val ? SF_FLOW_SPLIT_VAL : SF_FLOW_SPLIT_TRAIN;
+    SF_FREE(k);
+    return SF_OK;
 }
 
 SFDEF sf_result sf_flow_base_shape(sf_context *ctx, uint64_t seed, int category, int shape_id, sf_shape_params *out)

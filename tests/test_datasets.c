@@ -221,6 +221,15 @@ static void test_splits(void)
             same += s == sf_flow_split_of(10, SF_SHAPE_CAR, n, i);
         }
         CHECK(count[SF_FLOW_SPLIT_TEST] == n_test && count[SF_FLOW_SPLIT_VAL] == n_val && count[SF_FLOW_SPLIT_TRAIN] == n - n_test - n_val);
+        {
+            /* all at once: the very same splits */
+            int32_t *all = (int32_t *)malloc(sizeof(int32_t) * (size_t)n);
+            int differ = 0;
+            CHECK(sf_flow_splits(&ctx, 9, SF_SHAPE_CAR, n, all) == SF_OK);
+            for (i = 0; i < n; i++) differ += all[i] != sf_flow_split_of(9, SF_SHAPE_CAR, n, i);
+            CHECK(differ == 0);
+            free(all);
+        }
         if (n >= 100) CHECK(same < n);     /* another seed, another split */
     }
     CHECK(sf_flow_split_of(1, 0, 10, 10) == -1);

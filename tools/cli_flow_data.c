@@ -333,7 +333,12 @@ int cmd_flow_data(int argc, char **argv)
         if (!make_dir(path)) return EXIT_FAILED;
         for (split = 0; split < 3; split++)
             if (!(ids[split] = (int *)malloc(sizeof(int) * (size_t)o.n_shapes))) { fprintf(stderr, "shapeflow: out of memory\n"); return EXIT_FAILED; }
-        for (s = 0; s < o.n_shapes; s++) { split = sf_flow_split_of(o.seed, c, o.n_shapes, s); ids[split][n_split[split]++] = s; }
+        {
+            int32_t *of = (int32_t *)malloc(sizeof(int32_t) * (size_t)o.n_shapes);
+            if (!of || sf_flow_splits(&ctx, o.seed, c, o.n_shapes, of) != SF_OK) { free(of); return fail_ctx_message(&ctx); }
+            for (s = 0; s < o.n_shapes; s++) ids[of[s]][n_split[of[s]]++] = s;
+            free(of);
+        }
         snprintf(label, sizeof label, "flow data %s", sf_shape_category_name(c));
         cli_progress_start(&progress, label, (double)o.n_shapes, "shapes");
         {
