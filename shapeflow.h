@@ -10694,10 +10694,9 @@ typedef struct sf__fit {
     const sf__fitpt *pt;         /* (n) sorted by a */
     const int32_t *aoff;         /* (R + 9) first point of each a + 5 */
     int n, R, n_tasks, n_slabs;  /* point tasks (W x), lattice slabs (W'y) */
-    int mode;                    /* 0: y = W x; 1: y = W'yp (+ lambda x); 2: y = diag(W'W) */
+    int mode;                    /* 0: y = W x; 1: y = W'yp; 2: y = diag(W'W) */
     const double *x, *yp;
     double *y;
-    double lambda;
 } sf__fit;
 
 static void sf__fit_gather(const sf__fit *F, int i, double out[3])
@@ -10740,7 +10739,7 @@ static void sf__fit_task(void *arg, int task)
     } else {
         /* this task owns lattice planes [x0, x1) and the points whose stencil reaches them */
         int x0 = R * task / F->n_slabs, x1 = R * (task + 1) / F->n_slabs, lo = x0 - 3 + 5, hi = x1 - 1 + 5 + 1;
-        size_t plane = (size_t)R * R * 3, v;
+        size_t plane = (size_t)R * R * 3;
         double *y = F->y;
         if (lo < 0) lo = 0;
         if (hi > R + 8) hi = R + 8;
@@ -10768,8 +10767,6 @@ static void sf__fit_task(void *arg, int task)
                 }
             }
         }
-        if (F->mode == 1 && F->lambda != 0)
-            for (v = x0 * plane; v < x1 * plane; v++) y[v] += F->lambda * F->x[v];
     }
 }
 
@@ -10781,16 +10778,17 @@ static void sf__fit_run(sf_context *ctx, sf__fit *F, int mode, const double *x, 
     sf_parallel_run(ctx, mode == 0 ? F->n_tasks : F->n_slabs, sf__fit_task, F);
 }
 
-/* y += mu L x for the graph Laplacian of the touched vertices (active[i]) and their 6-neighbor
-   pairs: (L x)_i = sum over touched neighbors j of (x_i - x_j), per component */
-static void sf__fit_add_smooth(int R, const double *active, double mu, const double *x, double *y)
+/* y += lambda x + mu L x over the touched vertices (act; active[3 i] > 0 marks them), L the graph
+   Laplacian of their 6-neighbor pairs: (L x)_i = sum over touched neighbors j of (x_i - x_j) */
+static void sf__fit_add_smooth(int R, const double *active, const int32_t *act, int nact, double lambda, double mu,
+                               const double *x, double *y)
 {
-    int a, b, c, k;
-    if (mu == 0) return;
-    for (a = 0; a < R; a++) for (b = 0; b < R; b++) for (c = 0; c < R; c++) {
-        size_t i = ((size_t)a * R + b) * R + c, j;
-        int d;
-        if (!(active[3 * i] > 0)) continue;
+    int t, k;
+    for (t = 0; t < nact; t++) {
+        size_t i = (size_t)act[t], j;
+        int a = (int)(i / ((size_t)R * R)), b = (int)(i / (size_t)R % (size_t)R), c = (int)(i % (size_t)R), d;
+        for (k = 0; k < 3; k++) y[3 * i + k] += lambda * x[3 * i + k];
+        if (mu == 0) continue;
         for (d = 0; d < 6; d++) {
             int na = a + (d == 0) - (d == 1), nb = b + (d == 2) - (d == 3), nc = c + (d == 4) - (d == 5);
             if (na < 0 || na >= R || nb < 0 || nb >= R || nc < 0 || nc >= R) continue;
@@ -10801,11 +10799,17 @@ static void sf__fit_add_smooth(int R, const double *active, double mu, const dou
     }
 }
 
-static double sf__dot_d(const double *a, const double *b, size_t n)
+/* The conjugate gradients touch only the vertices some point touches (act, ascending): every
+   other entry of their vectors stays exactly zero, so sums over act equal sums over the whole
+   lattice to the bit, at a fraction of the cost (about 5% of the vertices at 64^3). */
+static double sf__dot_act(const double *a, const double *b, const int32_t *act, int nact)
 {
     double s = 0;
-    size_t i;
-    for (i = 0; i < n; i++) s += a[i] * b[i];
+    int t, k;
+    for (t = 0; t < nact; t++) {
+        size_t i = 3 * (size_t)act[t];
+        for (k = 0; k < 3; k++) s += a[i + k] * b[i + k];
+    }
     return s;
 }
 
@@ -10817,7 +10821,8 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
     sf__fit F;
     sf__fitpt *pt = NULL;
     int32_t *aoff = NULL, *order = NULL;
-    double *work = NULL, *b, *x, *r, *zv, *p, *ap, *tmp, *diag, *d, rz, bnorm, dsum = 0, mu;
+    double *work = NULL, *b, *x, *r, *zv, *p, *ap, *tmp, *diag, *d, rz, bnorm, dsum = 0, mu, lambda;
+    int32_t *act;
     size_t nv, m3, i;
     int it, nact = 0, R;
     sf_result res;
@@ -10840,11 +10845,12 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
     m3 = 3 * nv;
     if (!f->v && !(f->v = (float *)sf__alloc(ctx, m3, sizeof(float)))) return SF_ERR_NOMEM;
     /* all work space in the context's scratch, reused by the next fit: no page faults then */
-    work = (double *)sf__scratch(ctx, 2 * (7 * m3 + 6 * (size_t)n) + (sizeof(sf__fitpt) / 4 + 1) * (size_t)n + 2 * (size_t)R + 24);
+    work = (double *)sf__scratch(ctx, 2 * (7 * m3 + 6 * (size_t)n) + (sizeof(sf__fitpt) / 4 + 1) * (size_t)n + 2 * (size_t)R + 24 + nv);
     if (!work) { res = SF_ERR_NOMEM; goto done; }
     pt = (sf__fitpt *)(work + 7 * m3 + 6 * (size_t)n);
     order = (int32_t *)(pt + n);
     aoff = order + n;
+    act = aoff + 2 * (size_t)R + 24;
     memset(aoff, 0, sizeof(int32_t) * ((size_t)R + 10));
     b = work; x = b + m3; r = x + m3; zv = r + m3; p = zv + m3; ap = p + m3; diag = ap + m3; tmp = diag + m3; d = tmp + 3 * (size_t)n;
     /* the stencils, counting-sorted by their first x plane (a in [-5, R + 2]) */
@@ -10869,14 +10875,14 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
             q->c = sf__ffd_axis(f, 2, src[3 * i + 2], q->wz);
         }
     }
-    F.pt = pt; F.aoff = aoff; F.n = n; F.R = R; F.lambda = 0;
+    F.pt = pt; F.aoff = aoff; F.n = n; F.R = R;
     F.n_tasks = ctx->parallel_for && n >= 4096 ? 16 : 1;
     /* diagonal of W'W; lambda relative to its mean over the active vertices */
     sf__fit_run(ctx, &F, 2, NULL, NULL, diag);
     for (i = 0; i < nv; i++)
-        if (diag[3 * i] > 0) { nact++; dsum += diag[3 * i]; }
+        if (diag[3 * i] > 0) { act[nact++] = (int32_t)i; dsum += diag[3 * i]; }
     rep->n_active = nact;
-    F.lambda = nact ? o.damping * dsum / nact : 0;
+    lambda = nact ? o.damping * dsum / nact : 0;   /* added with the smoothness over act, not in the splat */
     mu = nact && o.smoothness > 0 ? o.smoothness * dsum / nact : 0;
     /* b = W'(p' - p) */
     for (i = 0; i < (size_t)n; i++) {
@@ -10886,12 +10892,7 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
         rep->rms_target += d[3 * i] * d[3 * i] + d[3 * i + 1] * d[3 * i + 1] + d[3 * i + 2] * d[3 * i + 2];
     }
     rep->rms_target = sqrt(rep->rms_target / n);
-    {
-        double lam = F.lambda;
-        F.lambda = 0;
-        sf__fit_run(ctx, &F, 1, NULL, d, b);
-        F.lambda = lam;
-    }
+    sf__fit_run(ctx, &F, 1, NULL, d, b);
     for (i = 0; i < nv; i++) {
         double deg = 0, w;
         if (mu > 0 && diag[3 * i] > 0) {       /* touched 6-neighbors: the Laplacian's diagonal */
@@ -10903,44 +10904,43 @@ SFDEF sf_result sf_ffd_fit(sf_context *ctx, sf_flow_field *f, const float *src, 
         }
         /* the Jacobi preconditioner, in place: it stays > 0 exactly where a point touches, which
            is all the neighbors' test above and sf__fit_add_smooth need */
-        w = diag[3 * i] > 0 ? 1.0 / (diag[3 * i] + F.lambda + mu * deg) : 0;
+        w = diag[3 * i] > 0 ? 1.0 / (diag[3 * i] + lambda + mu * deg) : 0;
         diag[3 * i] = diag[3 * i + 1] = diag[3 * i + 2] = w;
     }
     /* start from the weighted average of the displacements around each vertex, W'd / W'1 (close
        for smooth flows), then preconditioned conjugate gradients */
     for (i = 0; i < 3 * (size_t)n; i++) tmp[i] = 1;
-    {
-        double lam = F.lambda;
-        F.lambda = 0;
-        sf__fit_run(ctx, &F, 1, NULL, tmp, ap);
-        F.lambda = lam;
-    }
+    sf__fit_run(ctx, &F, 1, NULL, tmp, ap);
     for (i = 0; i < m3; i++) x[i] = ap[i] > 0 && diag[i] > 0 ? b[i] / ap[i] : 0;
     sf__fit_run(ctx, &F, 0, x, NULL, tmp);
     sf__fit_run(ctx, &F, 1, x, tmp, ap);
-    sf__fit_add_smooth(R, diag, mu, x, ap);
+    sf__fit_add_smooth(R, diag, act, nact, lambda, mu, x, ap);
     for (i = 0; i < m3; i++) r[i] = b[i] - ap[i];
     for (i = 0; i < m3; i++) zv[i] = diag[i] * r[i];
     memcpy(p, zv, sizeof(double) * m3);
-    rz = sf__dot_d(r, zv, m3);
-    bnorm = sqrt(sf__dot_d(b, b, m3));
+    rz = sf__dot_act(r, zv, act, nact);
+    bnorm = sqrt(sf__dot_act(b, b, act, nact));
     rep->converged = bnorm == 0;
     for (it = 0; it < o.max_iterations && !rep->converged; it++) {
         double pap, alpha, rz1, beta;
+        int t, k;
         sf__fit_run(ctx, &F, 0, p, NULL, tmp);
         sf__fit_run(ctx, &F, 1, p, tmp, ap);
-        sf__fit_add_smooth(R, diag, mu, p, ap);
-        pap = sf__dot_d(p, ap, m3);
+        sf__fit_add_smooth(R, diag, act, nact, lambda, mu, p, ap);
+        pap = sf__dot_act(p, ap, act, nact);
         if (!(pap > 0)) break;
         alpha = rz / pap;
-        for (i = 0; i < m3; i++) { x[i] += alpha * p[i]; r[i] -= alpha * ap[i]; }
+        for (t = 0; t < nact; t++)
+            for (k = 0; k < 3; k++) { size_t q = 3 * (size_t)act[t] + k; x[q] += alpha * p[q]; r[q] -= alpha * ap[q]; }
         rep->iterations = it + 1;
-        if (sqrt(sf__dot_d(r, r, m3)) <= o.tolerance * bnorm) { rep->converged = 1; break; }
-        for (i = 0; i < m3; i++) zv[i] = diag[i] * r[i];
-        rz1 = sf__dot_d(r, zv, m3);
+        if (sqrt(sf__dot_act(r, r, act, nact)) <= o.tolerance * bnorm) { rep->converged = 1; break; }
+        for (t = 0; t < nact; t++)
+            for (k = 0; k < 3; k++) { size_t q = 3 * (size_t)act[t] + k; zv[q] = diag[q] * r[q]; }
+        rz1 = sf__dot_act(r, zv, act, nact);
         beta = rz1 / rz;
         rz = rz1;
-        for (i = 0; i < m3; i++) p[i] = zv[i] + beta * p[i];
+        for (t = 0; t < nact; t++)
+            for (k = 0; k < 3; k++) { size_t q = 3 * (size_t)act[t] + k; p[q] = zv[q] + beta * p[q]; }
     }
     for (i = 0; i < m3; i++)
         if (!(fabs(x[i]) < FLT_MAX)) { res = sf_error(ctx, SF_ERR_RANGE, "ffd fit: the solution left float32 (add damping)"); goto done; }
