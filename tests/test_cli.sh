@@ -53,7 +53,9 @@ head -c 5000 "$dir/keep.st" > "$fd/chair/test-0000.safetensors"
 grep -q 'unreadable' "$dir/fd4.err" && cmp -s "$dir/keep.st" "$fd/chair/test-0000.safetensors"; check flow_data_remake_same_bits $? 0
 # Ctrl-C: flow data stops after the shard in hand, and the same command goes on from there
 "$sf" flow data --category shoe --res 16 --shapes 12 --types mesh --augment 0 --per-shard 1 -o "$dir/fi" > "$dir/fi.out" 2> "$dir/fi.err" &
-pid=$!; sleep 2; kill -INT $pid; wait $pid; check flow_data_interrupt $? 1
+# wait for the first finished shard (however slow the build), then interrupt
+pid=$!; t=0; while [ ! -f "$dir/fi/shoe/train-0000.safetensors" ] && [ $t -lt 600 ]; do sleep 0.1; t=$((t + 1)); done
+kill -INT $pid; wait $pid; check flow_data_interrupt $? 1
 grep -q 'stopped; rerun the same command' "$dir/fi.err"; check flow_data_interrupt_message $? 0
 "$sf" flow data --category shoe --res 16 --shapes 12 --types mesh --augment 0 --per-shard 1 -o "$dir/fi" > "$dir/fi2.out" 2>&1; check flow_data_interrupt_resume $? 0
 n=$(sed -n 's/.* shards written, \([0-9]*\) already there.*/\1/p' "$dir/fi2.out"); [ "${n:-0}" -ge 1 ] && [ "$n" -lt 12 ]; check flow_data_interrupt_kept $? 0
