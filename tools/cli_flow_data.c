@@ -477,6 +477,7 @@ int cmd_flow_stats(int argc, char **argv)
     for (c = first; c <= last; c++) {
         const char *cname = sf_shape_category_name(c);
         int n_train = list_shards(dir, cname, "train", paths, 4096), n_test, s, R = 0, a;
+        if (n_train == 4096) { fprintf(stderr, "shapeflow: flow stats: more than 4096 training shards of %s; use fewer, larger shards (--per-shard)\n", cname); return EXIT_FAILED; }
         float *mean[SF_FLOW_ATTRIBUTES][2];
         double count[SF_FLOW_ATTRIBUTES][2];
         double e_id[SF_FLOW_ATTRIBUTES], e_aff[SF_FLOW_ATTRIBUTES], e_mf[SF_FLOW_ATTRIBUTES], e_floor[SF_FLOW_ATTRIBUTES], e_fit[SF_FLOW_ATTRIBUTES];
@@ -518,6 +519,7 @@ int cmd_flow_stats(int argc, char **argv)
             for (d = 0; d < 2; d++) if (count[a][d] > 0) for (v = 0; v < 3 * nv; v++) mean[a][d][v] /= (float)count[a][d];
         }
         n_test = list_shards(dir, cname, "test", paths, 4096);
+        if (n_test == 4096) { fprintf(stderr, "shapeflow: flow stats: more than 4096 test shards of %s\n", cname); return EXIT_FAILED; }
         {
             sf_flow_field mf, fit;
             memset(&mf, 0, sizeof mf); memset(&fit, 0, sizeof fit);
