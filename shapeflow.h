@@ -13577,6 +13577,60 @@ static int sf__realloc_to(sf_context *ctx, void **p, size_t count, size_t elem)
     return 1;
 }
 
+/* the next capacity: doubled from the old one (or `first`) until it holds need */
+static size_t sf__next_cap(size_t cap, size_t need, size_t first)
+{
+    size_t c = cap ? cap : first;
+    while (c < need) c *= 2;
+    return c;
+}
+
+/* Room for n samples, n_occ inputs, n_flows flows, n_eval evaluation points and n_values flow
+   value rows (each array grown by doubling, so a long run of appends reallocates rarely): the
+   one place that knows which arrays go with which count. */
+static int sf__samples_grow(sf_context *ctx, sf_flow_samples *s, size_t n, size_t n_occ, size_t n_flows, size_t n_eval,
+                            size_t n_values)
+{
+    size_t nb = (size_t)s->res * s->res * s->res / 8, c;
+    if (n > s->cap) {
+        c = sf__next_cap(s->cap, n, 256);
+        if (!sf__realloc_to(ctx, (void **)&s->intention, c, 5 * sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&s->occupancy_index, c, sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&s->flow_index, c, sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&s->transform, c, 4 * sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&s->info, c, 7 * sizeof(int32_t)) ||
+            !sf__realloc_to(ctx, (void **)&s->eval_residual, c, sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&s->eval_offset, c + 1, sizeof(int64_t))) return 0;
+        s->cap = c;
+    }
+    if (n_occ > s->cap_occupancy) {
+        c = sf__next_cap(s->cap_occupancy, n_occ, 256);
+        if (!sf__realloc_to(ctx, (void **)&s->occupancy, c, nb)) return 0;
+        s->cap_occupancy = c;
+    }
+    if (n_flows > s->cap_flows) {
+        c = sf__next_cap(s->cap_flows, n_flows, 64);
+        if (!sf__realloc_to(ctx, (void **)&s->flow_mask, c, nb) || !sf__realloc_to(ctx, (void **)&s->fit_rms, c, sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&s->step_mean, c, sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&s->flow_offset, c + 1, sizeof(int64_t))) return 0;
+        s->cap_flows = c;
+    }
+    if (n_eval > s->cap_eval) {
+        c = sf__next_cap(s->cap_eval, n_eval, 4096);
+        if (!sf__realloc_to(ctx, (void **)&s->eval_src, c, 3 * sizeof(float)) ||
+            !sf__realloc_to(ctx, (void **)&s->eval_dst, c, 3 * sizeof(float))) return 0;
+        s->cap_eval = c;
+    }
+    if (n_values > s->cap_values) {
+        c = sf__next_cap(s->cap_values, n_values, 65536);
+        if (!sf__realloc_to(ctx, (void **)&s->flow_values, c, 3 * sizeof(uint16_t))) return 0;
+        s->cap_values = c;
+    }
+    if (s->n == 0 && s->eval_offset) s->eval_offset[0] = 0;
+    if (s->n_flows == 0 && s->flow_offset) s->flow_offset[0] = 0;
+    return 1;
+}
+
 SFDEF sf_result sf_flow_samples_append(sf_context *ctx, sf_flow_samples *dst, const sf_flow_samples *src)
 {
     size_t nb, i, n, nf, no, ne, nvals;
@@ -13590,37 +13644,7 @@ SFDEF sf_result sf_flow_samples_append(sf_context *ctx, sf_flow_samples *dst, co
     n = (size_t)dst->n + (size_t)src->n; nf = (size_t)dst->n_flows + (size_t)src->n_flows; no = (size_t)dst->n_occupancy + (size_t)src->n_occupancy;
     ne = dst->n_eval + src->n_eval; nvals = dst->n_values + src->n_values;
     if (n > 0x7FFFFFFF || nf > 0x7FFFFFFF || no > 0x7FFFFFFF) return sf_error(ctx, SF_ERR_RANGE, "flow samples append: too many samples");
-    if (n > dst->cap) {
-        if (!sf__realloc_to(ctx, (void **)&dst->intention, n, 5 * sizeof(float)) ||
-            !sf__realloc_to(ctx, (void **)&dst->occupancy_index, n, sizeof(int32_t)) ||
-            !sf__realloc_to(ctx, (void **)&dst->flow_index, n, sizeof(int32_t)) ||
-            !sf__realloc_to(ctx, (void **)&dst->transform, n, 4 * sizeof(int32_t)) ||
-            !sf__realloc_to(ctx, (void **)&dst->info, n, 7 * sizeof(int32_t)) ||
-            !sf__realloc_to(ctx, (void **)&dst->eval_residual, n, sizeof(float)) ||
-            !sf__realloc_to(ctx, (void **)&dst->eval_offset, n + 1, sizeof(int64_t))) return SF_ERR_NOMEM;
-        dst->cap = n;
-    }
-    if (no > dst->cap_occupancy) {
-        if (!sf__realloc_to(ctx, (void **)&dst->occupancy, no, nb)) return SF_ERR_NOMEM;
-        dst->cap_occupancy = no;
-    }
-    if (nf > dst->cap_flows) {
-        if (!sf__realloc_to(ctx, (void **)&dst->flow_mask, nf, nb) || !sf__realloc_to(ctx, (void **)&dst->fit_rms, nf, sizeof(float)) ||
-            !sf__realloc_to(ctx, (void **)&dst->step_mean, nf, sizeof(float)) ||
-            !sf__realloc_to(ctx, (void **)&dst->flow_offset, nf + 1, sizeof(int64_t))) return SF_ERR_NOMEM;
-        dst->cap_flows = nf;
-    }
-    if (ne > dst->cap_eval) {
-        if (!sf__realloc_to(ctx, (void **)&dst->eval_src, ne, 3 * sizeof(float)) ||
-            !sf__realloc_to(ctx, (void **)&dst->eval_dst, ne, 3 * sizeof(float))) return SF_ERR_NOMEM;
-        dst->cap_eval = ne;
-    }
-    if (nvals > dst->cap_values) {
-        if (!sf__realloc_to(ctx, (void **)&dst->flow_values, nvals, 3 * sizeof(uint16_t))) return SF_ERR_NOMEM;
-        dst->cap_values = nvals;
-    }
-    if (dst->n == 0) dst->eval_offset[0] = 0;
-    if (dst->n_flows == 0) dst->flow_offset[0] = 0;
+    if (!sf__samples_grow(ctx, dst, n, no, nf, ne, nvals)) return SF_ERR_NOMEM;
     memcpy(dst->intention + 5 * (size_t)dst->n, src->intention, 5 * sizeof(float) * (size_t)src->n);
     memcpy(dst->transform + 4 * (size_t)dst->n, src->transform, 4 * sizeof(int32_t) * (size_t)src->n);
     memcpy(dst->info + 7 * (size_t)dst->n, src->info, 7 * sizeof(int32_t) * (size_t)src->n);
@@ -13645,33 +13669,10 @@ SFDEF sf_result sf_flow_samples_append(sf_context *ctx, sf_flow_samples *dst, co
 }
 
 /* room for one more sample (and its eval points) */
-static int sf__samples_reserve(sf_context *ctx, sf_flow_samples *s, size_t nbytes, size_t n_eval_more)
+static int sf__samples_reserve(sf_context *ctx, sf_flow_samples *s, size_t n_eval_more)
 {
-    size_t need = (size_t)s->n + 1, c;
-    if (need > s->cap) {
-        c = s->cap ? 2 * s->cap : 256;
-        if (!sf__realloc_to(ctx, (void **)&s->intention, c, 5 * sizeof(float)) ||
-            !sf__realloc_to(ctx, (void **)&s->occupancy_index, c, sizeof(int32_t)) ||
-            !sf__realloc_to(ctx, (void **)&s->flow_index, c, sizeof(int32_t)) ||
-            !sf__realloc_to(ctx, (void **)&s->transform, c, 4 * sizeof(int32_t)) ||
-            !sf__realloc_to(ctx, (void **)&s->info, c, 7 * sizeof(int32_t)) ||
-            !sf__realloc_to(ctx, (void **)&s->eval_residual, c, sizeof(float)) ||
-            !sf__realloc_to(ctx, (void **)&s->eval_offset, c + 1, sizeof(int64_t))) return 0;
-        s->cap = c;
-    }
-    if ((size_t)s->n_occupancy + 1 > s->cap_occupancy) {
-        c = s->cap_occupancy ? 2 * s->cap_occupancy : 256;
-        if (!sf__realloc_to(ctx, (void **)&s->occupancy, c, nbytes)) return 0;
-        s->cap_occupancy = c;
-    }
-    if (s->n_eval + n_eval_more > s->cap_eval) {
-        c = s->cap_eval ? 2 * s->cap_eval : 4096;
-        while (c < s->n_eval + n_eval_more) c *= 2;
-        if (!sf__realloc_to(ctx, (void **)&s->eval_src, c, 3 * sizeof(float)) ||
-            !sf__realloc_to(ctx, (void **)&s->eval_dst, c, 3 * sizeof(float))) return 0;
-        s->cap_eval = c;
-    }
-    return 1;
+    return sf__samples_grow(ctx, s, (size_t)s->n + 1, (size_t)s->n_occupancy + 1, (size_t)s->n_flows, s->n_eval + n_eval_more,
+                            s->n_values);
 }
 
 /* one input of a level: its points (face, barycentric, place) and its packed occupancy */
@@ -13811,29 +13812,18 @@ static sf_result sf__flow_make_view(sf__flow_work *W, int level, int type)
 static sf_result sf__samples_add_flow(sf__flow_work *W, sf_flow_samples *s, const sf_ffd_fit_report *rep, double step_mean)
 {
     int R = W->o->res;
-    size_t nv = (size_t)R * R * R, nb = nv / 8, i, c, active = 0;
+    size_t nv = (size_t)R * R * R, nb = nv / 8, i, active = 0;
     unsigned char *mask;
-    if ((size_t)s->n_flows + 1 > s->cap_flows) {
-        c = s->cap_flows ? 2 * s->cap_flows : 64;
-        if (!sf__realloc_to(W->ctx, (void **)&s->flow_mask, c, nb) ||
-            !sf__realloc_to(W->ctx, (void **)&s->fit_rms, c, sizeof(float)) ||
-            !sf__realloc_to(W->ctx, (void **)&s->step_mean, c, sizeof(float)) ||
-            !sf__realloc_to(W->ctx, (void **)&s->flow_offset, c + 1, sizeof(int64_t))) return SF_ERR_NOMEM;
-        s->cap_flows = c;
-    }
-    if (s->n_flows == 0) s->flow_offset[0] = 0;
+    if (!sf__samples_grow(W->ctx, s, (size_t)s->n, (size_t)s->n_occupancy, (size_t)s->n_flows + 1, s->n_eval, s->n_values))
+        return SF_ERR_NOMEM;
     mask = s->flow_mask + nb * (size_t)s->n_flows;
     memset(mask, 0, nb);
     for (i = 0; i < nv; i++) {
         const float *v = W->flow.v + 3 * i;
         if (v[0] != 0 || v[1] != 0 || v[2] != 0) { mask[i >> 3] |= (unsigned char)(1u << (i & 7)); active++; }
     }
-    if (s->n_values + active > s->cap_values) {
-        c = s->cap_values ? 2 * s->cap_values : 65536;
-        while (c < s->n_values + active) c *= 2;
-        if (!sf__realloc_to(W->ctx, (void **)&s->flow_values, c, 3 * sizeof(uint16_t))) return SF_ERR_NOMEM;
-        s->cap_values = c;
-    }
+    if (!sf__samples_grow(W->ctx, s, (size_t)s->n, (size_t)s->n_occupancy, (size_t)s->n_flows + 1, s->n_eval, s->n_values + active))
+        return SF_ERR_NOMEM;
     for (i = 0; i < nv; i++)
         if (mask[i >> 3] & (1u << (i & 7))) {
             uint16_t *d = s->flow_values + 3 * s->n_values++;
@@ -13910,8 +13900,7 @@ static sf_result sf__samples_push(sf__flow_work *W, sf_flow_samples *s, const un
         ne = eval_view->n;
         if (s->split == SF_FLOW_SPLIT_TRAIN) ne = W->o->n_train_eval < 0 ? 0 : ne < W->o->n_train_eval ? ne : W->o->n_train_eval;
     }
-    if (!sf__samples_reserve(W->ctx, s, nb, (size_t)ne)) return SF_ERR_NOMEM;
-    if (s->n == 0) s->eval_offset[0] = 0;
+    if (!sf__samples_reserve(W->ctx, s, (size_t)ne)) return SF_ERR_NOMEM;
     if (bits) {
         memcpy(s->occupancy + nb * (size_t)s->n_occupancy, bits, nb);
         row = s->n_occupancy++;

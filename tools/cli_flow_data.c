@@ -247,6 +247,31 @@ static void shard_task(void *arg, int task)
     sf_context_release(&ctx);
 }
 
+/* Shapes ids[0 .. n) of a category (n <= 64), one a task on the pool (or serially), joined in
+   order into *all: the samples of one shard. On failure prints the first message, returns 0. */
+static int make_shard(sf_context *ctx, sf_thread_pool *pool, const sf_flow_data_options *o, int category, const int *ids,
+                      int n, sf_flow_samples *all, const char *who)
+{
+    sf_flow_samples parts[64];
+    sf_result results[64];
+    char messages[64][256];
+    shard_job job;
+    int q, ok = 1;
+    memset(parts, 0, sizeof parts);
+    memset(all, 0, sizeof *all);
+    job.opts = o; job.category = category; job.shape_ids = ids;
+    job.parts = parts; job.results = results; job.messages = messages;
+    if (pool) sf_thread_pool_parallel_for(pool, n, shard_task, &job);
+    else for (q = 0; q < n; q++) shard_task(&job, q);
+    for (q = 0; q < n && ok; q++)
+        if (results[q] != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", who, messages[q]); ok = 0; }
+    for (q = 0; q < n && ok; q++)
+        if (sf_flow_samples_append(ctx, all, &parts[q]) != SF_OK) { fprintf(stderr, "shapeflow: %s: %s\n", who, ctx->message); ok = 0; }
+    for (q = 0; q < n; q++) sf_flow_samples_free(&parts[q]);
+    if (!ok) sf_flow_samples_free(all);
+    return ok;
+}
+
 /* the options as JSON: written once into DIR/dataset.json, compared on every rerun */
 static void options_json(char *buf, size_t size, const sf_flow_data_options *o, int first, int last, int per_shard)
 {
@@ -346,11 +371,8 @@ int cmd_flow_data(int argc, char **argv)
             for (split = 0; split < 3 && !*stop; split++) {
                 int k;
                 for (k = 0; k * per_shard < n_split[split] && !*stop; k++) {
-                    int n = n_split[split] - k * per_shard < per_shard ? n_split[split] - k * per_shard : per_shard, q;
-                    sf_flow_samples parts[64], all;
-                    sf_result results[64];
-                    char messages[64][256];
-                    shard_job job;
+                    int n = n_split[split] - k * per_shard < per_shard ? n_split[split] - k * per_shard : per_shard;
+                    sf_flow_samples all;
                     snprintf(path, sizeof path, "%s/%s/%s-%04d.safetensors", dir, sf_shape_category_name(c), sf_flow_split_name(split), k);
                     if (file_exists(path)) {
                         sf_flow_shard sh;
@@ -364,18 +386,7 @@ int cmd_flow_data(int argc, char **argv)
                         }
                         fprintf(stderr, "shapeflow: flow data: %s is unreadable (%s); making it again\n", path, ctx.message);
                     }
-                    memset(parts, 0, sizeof parts);
-                    memset(&all, 0, sizeof all);
-                    job.opts = &o; job.category = c; job.shape_ids = ids[split] + k * per_shard;
-                    job.parts = parts; job.results = results; job.messages = messages;
-                    if (pool) sf_thread_pool_parallel_for(pool, n, shard_task, &job);
-                    else for (q = 0; q < n; q++) shard_task(&job, q);
-                    for (q = 0; q < n; q++)
-                        if (results[q] != SF_OK) { fprintf(stderr, "shapeflow: flow data: %s\n", messages[q]); return EXIT_FAILED; }
-                    for (q = 0; q < n; q++) {
-                        if (sf_flow_samples_append(&ctx, &all, &parts[q]) != SF_OK) return fail_ctx_message(&ctx);
-                        sf_flow_samples_free(&parts[q]);
-                    }
+                    if (!make_shard(&ctx, pool, &o, c, ids[split] + k * per_shard, n, &all, "flow data")) return EXIT_FAILED;
                     if (sf_flow_samples_write(&ctx, path, &all, o.basis) != SF_OK) return fail_ctx_message(&ctx);
                     {
                         struct stat st;
@@ -611,11 +622,8 @@ int bench_dataset(int argc, char **argv)
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_thread_pool *pool = NULL;
     sf_flow_data_options o;
-    sf_flow_samples parts[64], all;
-    sf_result results[64];
-    char messages[64][256];
+    sf_flow_samples all;
     int ids[64];
-    shard_job job;
     double t0, gen, tw, tr;
     char tmp[256];
     for (i = 2; i < argc; i++) {
@@ -634,16 +642,11 @@ int bench_dataset(int argc, char **argv)
     if (threads > 1) pool = sf_thread_pool_create(threads);
     /* training shapes (augmented) of each category, one a task */
     for (c = 0; c < SF_SHAPE_CATEGORY_COUNT; c++) {
-        memset(parts, 0, sizeof parts); memset(&all, 0, sizeof all);
         for (i = 0, q = 0; q < shapes && i < o.n_shapes; i++)
             if (sf_flow_split_of(o.seed, c, o.n_shapes, i) == SF_FLOW_SPLIT_TRAIN) ids[q++] = i;
-        job.opts = &o; job.category = c; job.shape_ids = ids; job.parts = parts; job.results = results; job.messages = messages;
         t0 = now_seconds();
-        if (pool) sf_thread_pool_parallel_for(pool, shapes, shard_task, &job);
-        else for (q = 0; q < shapes; q++) shard_task(&job, q);
-        gen = now_seconds() - t0;
-        for (q = 0; q < shapes; q++) if (results[q] != SF_OK) { fprintf(stderr, "shapeflow: bench dataset: %s\n", messages[q]); return EXIT_FAILED; }
-        for (q = 0; q < shapes; q++) { if (sf_flow_samples_append(&ctx, &all, &parts[q]) != SF_OK) return fail_ctx_message(&ctx); sf_flow_samples_free(&parts[q]); }
+        if (!make_shard(&ctx, pool, &o, c, ids, shapes, &all, "bench dataset")) return EXIT_FAILED;
+        gen = now_seconds() - t0;           /* the shapes and their joining into one shard */
         t0 = now_seconds();
         if (sf_flow_samples_write(&ctx, tmp, &all, o.basis) != SF_OK) return fail_ctx_message(&ctx);
         tw = now_seconds() - t0;
@@ -663,7 +666,7 @@ int bench_dataset(int argc, char **argv)
             stat(tmp, &st);
             printf("%-9s R %d, %d shapes, %d threads: %d samples (%d flows) generated in %.2f s = %.1f pairs/s "
                    "(%.2f s a shape); %.0f bytes a sample; write %.3f s; load + read %.0f samples/s\n",
-                   sf_shape_category_name(c), res, shapes, threads, all.n, all.n_flows, gen, all.n / gen, gen * threads / shapes,
+                   sf_shape_category_name(c), res, shapes, threads, all.n, all.n_flows, gen, all.n / gen, gen * (threads < shapes ? threads : shapes) / shapes,
                    (double)st.st_size / all.n, tw, (double)sh.n * reps / tr);
             fflush(stdout);
             sf_flow_shard_free(&sh);
