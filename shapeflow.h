@@ -670,6 +670,8 @@ typedef struct sf_mesh_save_options {
 /* Allocates V vertices and F faces (zeroed), with normals/colors when asked. */
 SFDEF sf_result sf_mesh_alloc(sf_context *ctx, sf_mesh *m, int n_vertices, int n_faces, int with_normals, int with_colors);
 SFDEF void sf_mesh_free(sf_mesh *m);
+/* A deep copy into a zeroed dst (positions, faces, and normals and colors when src has them). */
+SFDEF sf_result sf_mesh_copy(sf_context *ctx, const sf_mesh *src, sf_mesh *dst);
 /* Reads OBJ / OFF (OFF, COFF, NOFF, CNOFF, STOFF) / PLY (ascii, binary little/big endian) /
    XYZ from memory; `name` is used in error messages (file name, line or byte offset, what is
    wrong). NaN or infinite coordinates, out-of-range indices, absurd counts, truncated data and
@@ -975,6 +977,10 @@ SFDEF void sf_bvh_free(sf_bvh *b);
 /* The nearest hit with 0 < t <= t_max (either side of a triangle; equal t: the lower face index).
    Returns 1 on a hit, 0 on a miss. */
 SFDEF int sf_bvh_raycast(const sf_bvh *b, const float origin[3], const float dir[3], float t_max, sf_ray_hit *hit);
+/* The nearest point of the mesh to p within max_dist (0: unbounded): returns 1 and fills hit (t =
+   the distance, the face, the point's barycentric coordinates; equal distances: the lower face)
+   or 0 when no triangle is that near. Depth-first, nearer child first, boxes pruned by distance. */
+SFDEF int sf_bvh_nearest(const sf_bvh *b, const float p[3], float max_dist, sf_ray_hit *hit);
 
 /* --- simulated depth scans --------------------------------------------------------------------
    A pinhole camera looking from position at target; one ray through the center of every stride-th
@@ -1074,6 +1080,11 @@ typedef struct sf_flownet_options {
     uint64_t seed;        /* initialization stream */
     float bn_momentum;    /* default 0.1 (PyTorch's) */
     float leaky_slope;    /* default 0.2 (the paper's) */
+    int inference;        /* 1: parameters without gradients and left zero, to be loaded (a model
+                             for inference only: no 40M-float gradient buffers touched) */
+    int zero_output;      /* 1: the prediction layers (output, p8, p16) start at zero weights, so
+                             the untrained network predicts no flow (the identity) instead of
+                             flows of about one cube edge; not the paper's */
 } sf_flownet_options;
 
 typedef struct sf_flownet {
@@ -1488,6 +1499,138 @@ SFDEF sf_result sf_corrupt_missing(sf_context *ctx, const sf_mesh *m, const floa
                                    float *achieved_percent);
 
 #endif /* SF_NO_DATASETS */
+
+/* ============================================================================================== */
+/* === flow system: models, deform, kNN ========================================================= */
+/* ============================================================================================== */
+#if !defined(SF_NO_FLOW) && !defined(SF_NO_DATASETS)
+
+/* What seed 001 delivers, as a user calls it: a trained network with everything needed to use it
+   (sf_flow_model), one call that deforms a mesh, a point set or a scan by named intentions
+   (sf_flow_deform), and the paper's kNN baseline (sf_flow_knn). */
+
+/* --- models ------------------------------------------------------------------------------------
+   A model file is a safetensors file with the network's parameters and BatchNorm statistics (the
+   PyTorch state_dict names of sf_flownet) and the metadata strings
+     "format" "shapeflow-flow-model/1", "arch" ("F2-32"), "res", "category" ("chair"),
+     "attributes" (the K names in intention order, comma-separated), "basis", "lo" and "hi" (the
+     cube, "x,y,z"), "convention" (the axes and grid order), "types" ("mesh,points,scan": the
+     inputs trained on), "steps" (optimizer steps trained), "dataset" (the dataset's manifest,
+     JSON: its seed and protocol), and whatever else the trainer adds (best step, validation error,
+     fine-tuned from). */
+typedef struct sf_flow_model {
+    sf_flownet net;
+    int category;                /* sf_shape_category */
+    sf_ffd_basis basis;
+    sf_cube cube;                /* the category cube: inputs are voxelized in it */
+    int types;                   /* bit mask 1 << SF_FLOW_DATA_* of the inputs it was trained on */
+    long long steps;             /* optimizer steps trained */
+    char dataset[1024];          /* the dataset's manifest (JSON), "" if unknown */
+    sf_tape tape;                /* inference scratch, reused across calls */
+} sf_flow_model;
+
+/* A fresh model (weights by opts, see sf_flownet_options) for a category and basis. */
+SFDEF sf_result sf_flow_model_init(sf_context *ctx, sf_flow_model *m, sf_flow_arch arch, int category, sf_ffd_basis basis,
+                                   const sf_flownet_options *opts);
+SFDEF void sf_flow_model_free(sf_flow_model *m);
+/* extra: {key, value, ...} pairs added to the metadata (n_extra pairs). */
+SFDEF sf_result sf_flow_model_save_to_func(sf_context *ctx, const sf_flow_model *m, const char *const *extra, int n_extra,
+                                           sf_write_fn fn, void *user);
+/* Checks the format, the architecture against the resolution, the category and its attribute
+   names, the basis and the cube, then every tensor by name and shape. for_training 0: the
+   parameters carry no gradient buffers (inference only). */
+SFDEF sf_result sf_flow_model_load_memory(sf_context *ctx, const void *data, size_t size, const char *name, int for_training,
+                                          sf_flow_model *out);
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_flow_model_save(sf_context *ctx, const char *path, const sf_flow_model *m, const char *const *extra,
+                                   int n_extra);   /* atomic */
+SFDEF sf_result sf_flow_model_load(sf_context *ctx, const char *path, int for_training, sf_flow_model *out);
+#endif
+/* A metadata value of a model file ("arch", "steps", ...) without loading the weights; NULL if
+   absent. The string lives in st. */
+SFDEF const char *sf_flow_model_meta(const sf_safetensors *st, const char *key);
+
+/* Inference (BatchNorm with running statistics): voxels (n, R, R, R) 0/1, intentions (n, K) ->
+   out (n, C, R, R, R), C = 3 (flow, the network's channel layout) or 1 (occupancy logit). */
+SFDEF sf_result sf_flow_model_predict(sf_context *ctx, sf_flow_model *m, const float *voxels, const float *intentions, int n,
+                                      float *out);
+
+/* Intentions by name: "comfortable+,sturdy-" (a bare name means +) sets those attributes to 1
+   (more) or 0 (less) and the others to 0.5 (no change), the dataset's convention. An unknown
+   name is an error that lists the category's attributes. */
+SFDEF sf_result sf_flow_intention_parse(sf_context *ctx, int category, const char *spec, float intention[SF_FLOW_ATTRIBUTES]);
+
+/* The occupancy a network sees for an input, in the category cube at resolution res: a mesh's
+   surface, or the points of a point set or scan (as the dataset made them). voxels (R^3) 0/1;
+   *n_outside counts the points (vertices) outside the cube, which are not seen (may be NULL). */
+SFDEF sf_result sf_flow_input_voxels(sf_context *ctx, const sf_mesh *input, int as_points, int res, const sf_cube *cube,
+                                     float *voxels, int *n_outside);
+
+/* --- deform -------------------------------------------------------------------------------------
+   The whole system in one call: voxelize the input in the model's cube, predict the flow for the
+   intention, deform the full-detail input by FFD with it; steps > 1 feeds each output back in
+   (the paper's Fig. 5). */
+enum { SF_FLOW_WARN_EMPTY = 1,     /* no voxel occupied: the network sees nothing */
+       SF_FLOW_WARN_FULL = 2,      /* more than half the cube occupied: far from any training shape */
+       SF_FLOW_WARN_OUTSIDE = 4 }; /* some points lie outside the cube: unseen, and they do not move */
+#define SF_FLOW_MAX_STEPS 64
+typedef struct sf_flow_deform_options {
+    float intention[SF_FLOW_ATTRIBUTES];   /* all zero: every attribute 0.5 (no change asked) */
+    int steps;                   /* 0: 1 */
+    int as_points;               /* 1: voxelize the vertices as a point set even when there are faces */
+    sf_flow_field *flows;        /* optional: receives each step's flow (steps fields, zeroed or of
+                                    the model's lattice; the caller frees them) */
+} sf_flow_deform_options;
+typedef struct sf_flow_deform_report {
+    int warnings;                /* SF_FLOW_WARN_* seen at any step */
+    float occupancy;             /* fraction of the cube occupied at the first step */
+    int n_outside;               /* points outside the cube at the first step */
+    double max_displacement;     /* largest move of a point over all steps, in cube units */
+    double seconds_voxelize, seconds_network, seconds_ffd;
+} sf_flow_deform_report;
+/* input: moved in place (normals recomputed when it has them). report may be NULL. A non-finite
+   flow is an error and leaves the input as it was after the last good step. */
+SFDEF sf_result sf_flow_deform(sf_context *ctx, sf_flow_model *m, sf_mesh *input, const sf_flow_deform_options *opts,
+                               sf_flow_deform_report *report);
+
+/* --- kNN baseline (seed 001, Sec. 5.1) -----------------------------------------------------------
+   A database of inputs (point sets) with their intentions and an id for their target flow. A query
+   finds, among entries of exactly the same intention, the k with the smallest distance
+       d(Q, E) = mean over q in Q of min over e in E |q - e|
+   (the average nearest-point distance from the query's points to the entry's; at most
+   max_query_points of the query's points are used). Each entry's points
+   are stored as an implicit k-d tree (median splits), so a nearest point costs O(log n); entries
+   are visited in order of their centroid's distance to the query's, and an entry's sum is
+   abandoned as soon as it exceeds the k-th best so far, so the answer is exact and most entries
+   cost a few lookups. The flows are the caller's (ids); the blend weights are 1 / d, normalized. */
+typedef struct sf_flow_knn {
+    int max_query_points;        /* a query uses at most this many of its points, evenly spread
+                                    (0: 256; negative: all): the mean over 256 points of 2,048 moves
+                                    a distance by a few percent and makes a query 8 times faster */
+    int n_entries, cap_entries;
+    int64_t n_points, cap_points;
+    int64_t *offset;             /* (n_entries + 1) into points */
+    float *points;               /* (n_points, 3) each entry's points in k-d order */
+    unsigned char *axis;         /* (n_points) split axis of each k-d node */
+    float *centroid;             /* (n_entries, 3) */
+    float *intention;            /* (n_entries, K) */
+    int64_t *id;                 /* (n_entries) */
+} sf_flow_knn;
+typedef struct sf_flow_knn_result {
+    int n;                       /* found: min(k, entries of that intention) */
+    int64_t id[64];
+    float distance[64];          /* ascending */
+    float weight[64];            /* 1 / distance, normalized to sum 1 (an exact match takes all) */
+    long long visited, abandoned;   /* entries of the intention, and how many were cut short */
+} sf_flow_knn_result;
+SFDEF sf_result sf_flow_knn_add(sf_context *ctx, sf_flow_knn *db, const float *points, int n,
+                                const float intention[SF_FLOW_ATTRIBUTES], int64_t id);
+/* k in [1, 64]. */
+SFDEF sf_result sf_flow_knn_query(sf_context *ctx, const sf_flow_knn *db, const float *points, int n,
+                                  const float intention[SF_FLOW_ATTRIBUTES], int k, sf_flow_knn_result *out);
+SFDEF void sf_flow_knn_free(sf_flow_knn *db);
+
+#endif /* !SF_NO_FLOW && !SF_NO_DATASETS */
 
 /* ============================================================================================== */
 /* === pictures ================================================================================= */
@@ -6830,7 +6973,12 @@ SFDEF sf_tensor *sf_unpool_vertices(sf_tape *t, sf_tensor *x, const sf_patch_hie
 /* === optimizers & checkpoints ================================================================= */
 /* ============================================================================================== */
 
+static sf_tensor *sf__params_add(sf_context *ctx, sf_params *ps, const char *name, int ndim, const int *shape, int with_grad);
 SFDEF sf_tensor *sf_params_add(sf_context *ctx, sf_params *ps, const char *name, int ndim, const int *shape)
+{
+    return sf__params_add(ctx, ps, name, ndim, shape, 1);
+}
+static sf_tensor *sf__params_add(sf_context *ctx, sf_params *ps, const char *name, int ndim, const int *shape, int with_grad)
 {
     sf_tensor *t;
     char *nm;
@@ -6849,7 +6997,7 @@ SFDEF sf_tensor *sf_params_add(sf_context *ctx, sf_params *ps, const char *name,
     }
     nm = sf__strdup(ctx, name);
     if (!nm) return NULL;
-    t = sf_tensor_create(ctx, ndim, shape, 1);
+    t = sf_tensor_create(ctx, ndim, shape, with_grad);
     if (!t) { SF_FREE(nm); return NULL; }
     ps->names[ps->count] = nm;
     ps->tensors[ps->count] = t;
@@ -8180,6 +8328,17 @@ SFDEF void sf_mesh_free(sf_mesh *m)
     SF_FREE(m->normals);
     SF_FREE(m->colors);
     memset(m, 0, sizeof *m);
+}
+
+SFDEF sf_result sf_mesh_copy(sf_context *ctx, const sf_mesh *src, sf_mesh *dst)
+{
+    sf_result r = sf_mesh_alloc(ctx, dst, src->n_vertices, src->n_faces, src->normals != NULL, src->colors != NULL);
+    if (r != SF_OK) return r;
+    memcpy(dst->positions, src->positions, sizeof(float) * 3 * (size_t)src->n_vertices);
+    if (src->n_faces) memcpy(dst->faces, src->faces, sizeof(int32_t) * 3 * (size_t)src->n_faces);
+    if (src->normals) memcpy(dst->normals, src->normals, sizeof(float) * 3 * (size_t)src->n_vertices);
+    if (src->colors) memcpy(dst->colors, src->colors, 4 * (size_t)src->n_vertices);
+    return SF_OK;
 }
 
 SFDEF sf_result sf_mesh_alloc(sf_context *ctx, sf_mesh *m, int nv, int nf, int with_normals, int with_colors)
@@ -11407,6 +11566,91 @@ SFDEF int sf_bvh_raycast(const sf_bvh *b, const float origin[3], const float dir
     return 1;
 }
 
+/* Closest point of triangle (a, a + e0, a + e1) to p, as barycentric (u on e0, v on e1), by the
+   Voronoi region of p: a corner, an edge, or the inside (Ericson, Real-Time Collision Detection,
+   5.1.5). Returns the squared distance. */
+static double sf__closest_on_tri(const float *tri, const float p[3], double *uo, double *vo)
+{
+    double ab[3], ac[3], ap[3], d1, d2, d3, d4, d5, d6, va, vb, vc, u, v, den, q[3], r = 0;
+    int k;
+    for (k = 0; k < 3; k++) { ab[k] = tri[3 + k]; ac[k] = tri[6 + k]; ap[k] = (double)p[k] - tri[k]; }
+    d1 = ab[0] * ap[0] + ab[1] * ap[1] + ab[2] * ap[2];
+    d2 = ac[0] * ap[0] + ac[1] * ap[1] + ac[2] * ap[2];
+    if (d1 <= 0 && d2 <= 0) { u = 0; v = 0; goto out; }                 /* corner a */
+    /* b - p = ab - ap; c - p = ac - ap */
+    d3 = d1 - (ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2]);          /* ab . (p - b) */
+    d4 = d2 - (ab[0] * ac[0] + ab[1] * ac[1] + ab[2] * ac[2]);          /* ac . (p - b) */
+    if (d3 >= 0 && d4 <= d3) { u = 1; v = 0; goto out; }                /* corner b */
+    vc = d1 * d4 - d3 * d2;
+    if (vc <= 0 && d1 >= 0 && d3 <= 0) { u = d1 / (d1 - d3); v = 0; goto out; }   /* edge ab */
+    d5 = d1 - (ab[0] * ac[0] + ab[1] * ac[1] + ab[2] * ac[2]);          /* ab . (p - c) */
+    d6 = d2 - (ac[0] * ac[0] + ac[1] * ac[1] + ac[2] * ac[2]);          /* ac . (p - c) */
+    if (d6 >= 0 && d5 <= d6) { u = 0; v = 1; goto out; }                /* corner c */
+    vb = d5 * d2 - d1 * d6;
+    if (vb <= 0 && d2 >= 0 && d6 <= 0) { u = 0; v = d2 / (d2 - d6); goto out; }   /* edge ac */
+    va = d3 * d6 - d5 * d4;
+    if (va <= 0 && (d4 - d3) >= 0 && (d5 - d6) >= 0) {                  /* edge bc */
+        double w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+        u = 1 - w; v = w; goto out;
+    }
+    den = 1.0 / (va + vb + vc);                                         /* inside */
+    u = vb * den; v = vc * den;
+out:
+    for (k = 0; k < 3; k++) { q[k] = tri[k] + u * ab[k] + v * ac[k] - p[k]; r += q[k] * q[k]; }
+    *uo = u; *vo = v;
+    return r;
+}
+
+static double sf__point_box2(const float lo[3], const float hi[3], const float p[3])
+{
+    double d = 0;
+    int k;
+    for (k = 0; k < 3; k++) {
+        double e = p[k] < lo[k] ? (double)lo[k] - p[k] : p[k] > hi[k] ? (double)p[k] - hi[k] : 0;
+        d += e * e;
+    }
+    return d;
+}
+
+SFDEF int sf_bvh_nearest(const sf_bvh *b, const float p[3], float max_dist, sf_ray_hit *hit)
+{
+    int32_t stack[SF__BVH_STACK];
+    int sp = 0, found = -1;
+    double best = max_dist > 0 ? (double)max_dist * max_dist : DBL_MAX, bu = 0, bv = 0;
+    if (!b || b->n_nodes < 1) return 0;
+    if (sf__point_box2(b->nodes[0].lo, b->nodes[0].hi, p) > best) return 0;
+    stack[sp++] = 0;
+    while (sp > 0) {
+        const sf_bvh_node *nd = &b->nodes[stack[--sp]];
+        if (sf__point_box2(nd->lo, nd->hi, p) > best) continue;   /* the bound may have shrunk since the push */
+        if (nd->count) {
+            int i;
+            for (i = nd->first; i < nd->first + nd->count; i++) {
+                double u, v, d = sf__closest_on_tri(b->tri + 9 * (size_t)i, p, &u, &v);
+                if (d < best || (d == best && (found < 0 || b->face[i] < b->face[found]))) { best = d; bu = u; bv = v; found = i; }
+            }
+        } else {
+            const sf_bvh_node *c0 = &b->nodes[nd->first], *c1 = c0 + 1;
+            double d0 = sf__point_box2(c0->lo, c0->hi, p), d1 = sf__point_box2(c1->lo, c1->hi, p);
+            if (sp + 2 > SF__BVH_STACK) return 0;   /* cannot happen: the build bounds the depth */
+            if (d0 <= d1) {                          /* the near child on top */
+                if (d1 <= best) stack[sp++] = nd->first + 1;
+                if (d0 <= best) stack[sp++] = nd->first;
+            } else {
+                if (d0 <= best) stack[sp++] = nd->first;
+                if (d1 <= best) stack[sp++] = nd->first + 1;
+            }
+        }
+    }
+    if (found < 0) return 0;
+    if (hit) {
+        hit->t = (float)sqrt(best);
+        hit->face = b->face[found];
+        hit->bary[0] = (float)(1 - bu - bv); hit->bary[1] = (float)bu; hit->bary[2] = (float)bv;
+    }
+    return 1;
+}
+
 /* --- depth scans ------------------------------------------------------------------------------ */
 typedef struct sf__scan_job {
     const sf_bvh *bvh;
@@ -11954,18 +12198,19 @@ SFDEF sf_result sf_flownet_layout(sf_context *ctx, sf_flownet *net, sf_flow_arch
     return SF_OK;
 }
 
-static sf_tensor *sf__flow_param(sf_context *ctx, sf_params *ps, const char *layer, const char *suffix, int ndim, const int *shape)
+static sf_tensor *sf__flow_param(sf_context *ctx, sf_params *ps, const char *layer, const char *suffix, int ndim, const int *shape,
+                                 int with_grad)
 {
     char name[48];
     snprintf(name, sizeof name, "%s%s", layer, suffix);
-    return sf_params_add(ctx, ps, name, ndim, shape);
+    return sf__params_add(ctx, ps, name, ndim, shape, with_grad);
 }
 
 SFDEF sf_result sf_flownet_init(sf_context *ctx, sf_flownet *net, sf_flow_arch arch, const sf_flownet_options *opts)
 {
     sf_flownet_options o;
     sf_rng rng;
-    int i;
+    int i, g;
     if (sf_flownet_layout(ctx, net, arch) != SF_OK) return ctx->result;
     memset(&o, 0, sizeof o);
     if (opts) o = *opts;
@@ -11973,32 +12218,31 @@ SFDEF sf_result sf_flownet_init(sf_context *ctx, sf_flownet *net, sf_flow_arch a
     if (o.bn_momentum > 0.0f) net->bn_momentum = o.bn_momentum;
     if (o.leaky_slope > 0.0f) net->leaky_slope = o.leaky_slope;
     sf_rng_seed(&rng, o.seed, 0x666c6f77u /* "flow" */);
+    g = !o.inference;
     for (i = 0; i < net->n_layers; i++) {
         sf_flow_layer *l = &net->layers[i];
         int shape[5], c = l->channels;
         if (l->kind == SF_FLOW_CONV || l->kind == SF_FLOW_UPCONV) {
             shape[0] = c; shape[1] = l->in_channels; shape[2] = shape[3] = shape[4] = 5;
-            l->w = sf__flow_param(ctx, &net->params, l->name, ".weight", 5, shape);
+            l->w = sf__flow_param(ctx, &net->params, l->name, ".weight", 5, shape, g);
         } else if (l->kind == SF_FLOW_LINEAR) {
             shape[0] = c; shape[1] = l->in_channels;
-            l->w = sf__flow_param(ctx, &net->params, l->name, ".weight", 2, shape);
+            l->w = sf__flow_param(ctx, &net->params, l->name, ".weight", 2, shape, g);
         } else continue;
-        l->b = sf__flow_param(ctx, &net->params, l->name, ".bias", 1, &c);
+        l->b = sf__flow_param(ctx, &net->params, l->name, ".bias", 1, &c, g);
         if (!l->w || !l->b) { sf_flownet_free(net); return ctx->result; }
-        if (o.he_init) sf_init_he_normal(l->w, &rng);
+        if (o.inference) {}
+        else if (o.he_init) sf_init_he_normal(l->w, &rng);
         else sf_init_normal(l->w, &rng, 0.0f, sqrtf(o.init_variance));
+        if (o.zero_output && l->role != SF_FLOW_ROLE_NONE) sf_init_constant(l->w, 0.0f);
         if (l->bn_act) {
-            l->gamma = sf__flow_param(ctx, &net->params, l->name, "_bn.weight", 1, &c);
-            l->beta = sf__flow_param(ctx, &net->params, l->name, "_bn.bias", 1, &c);
-            l->running_mean = sf__flow_param(ctx, &net->buffers, l->name, "_bn.running_mean", 1, &c);
-            l->running_var = sf__flow_param(ctx, &net->buffers, l->name, "_bn.running_var", 1, &c);
+            l->gamma = sf__flow_param(ctx, &net->params, l->name, "_bn.weight", 1, &c, g);
+            l->beta = sf__flow_param(ctx, &net->params, l->name, "_bn.bias", 1, &c, g);
+            l->running_mean = sf__flow_param(ctx, &net->buffers, l->name, "_bn.running_mean", 1, &c, 0);
+            l->running_var = sf__flow_param(ctx, &net->buffers, l->name, "_bn.running_var", 1, &c, 0);
             if (!l->gamma || !l->beta || !l->running_mean || !l->running_var) { sf_flownet_free(net); return ctx->result; }
-            sf_init_constant(l->gamma, 1.0f);
+            sf_init_constant(l->gamma, 1.0f);   /* statistics are not trained: made without gradients */
             sf_init_constant(l->running_var, 1.0f);
-            /* statistics are not trained: no gradient buffers */
-            l->running_mean->requires_grad = l->running_var->requires_grad = 0;
-            sf__floats_free(l->running_mean->grad); sf__floats_free(l->running_var->grad);
-            l->running_mean->grad = l->running_var->grad = NULL;
         }
     }
     return SF_OK;
@@ -14568,6 +14812,574 @@ done:
 }
 
 #endif /* SF_NO_DATASETS */
+
+/* ============================================================================================== */
+/* === flow system: models, deform, kNN ========================================================= */
+/* ============================================================================================== */
+#if !defined(SF_NO_FLOW) && !defined(SF_NO_DATASETS)
+
+#ifndef SF_NO_TRAINING
+#define SF__FLOW_NOW() sf__train_clock_default()
+#else
+#define SF__FLOW_NOW() 0.0
+#endif
+
+#define SF__FLOW_MODEL_FORMAT "shapeflow-flow-model/1"
+#define SF__FLOW_CONVENTION "+y up, +x forward, z width; grid (R,R,R) x slowest; flow channels (3,R,R,R) x,y,z"
+
+SFDEF sf_result sf_flow_model_init(sf_context *ctx, sf_flow_model *m, sf_flow_arch arch, int category, sf_ffd_basis basis,
+                                   const sf_flownet_options *opts)
+{
+    sf_result r;
+    memset(m, 0, sizeof *m);
+    if (!sf_shape_category_name(category)) return sf_error(ctx, SF_ERR_INVALID, "flow model: unknown category %d", category);
+    if (basis != SF_FFD_BSPLINE && basis != SF_FFD_BERNSTEIN) return sf_error(ctx, SF_ERR_INVALID, "flow model: unknown basis %d", (int)basis);
+    if ((r = sf_flownet_init(ctx, &m->net, arch, opts)) != SF_OK) return r;
+    m->category = category;
+    m->basis = basis;
+    sf_shape_category_cube(category, &m->cube);
+    sf_tape_init(&m->tape, ctx);
+    m->tape.no_grad = 1;
+    return SF_OK;
+}
+
+SFDEF void sf_flow_model_free(sf_flow_model *m)
+{
+    sf_flownet_free(&m->net);
+    sf_tape_release(&m->tape);
+    memset(m, 0, sizeof *m);
+}
+
+static void sf__flow_types_string(int types, char *buf, size_t cap)
+{
+    int t;
+    buf[0] = 0;
+    for (t = 0; t < SF_FLOW_DATA_TYPE_COUNT; t++)
+        if (types & (1 << t)) {
+            size_t n = strlen(buf);
+            snprintf(buf + n, cap - n, "%s%s", n ? "," : "", sf_flow_data_type_name(t));
+        }
+}
+
+static void sf__flow_attributes_string(int category, char *buf, size_t cap)
+{
+    int a;
+    buf[0] = 0;
+    for (a = 0; a < SF_FLOW_ATTRIBUTES; a++) {
+        size_t n = strlen(buf);
+        snprintf(buf + n, cap - n, "%s%s", a ? "," : "", sf_shape_attribute_name(category, a));
+    }
+}
+
+typedef struct sf__flow_model_save_args { const sf_flow_model *m; const char *const *extra; int n_extra; } sf__flow_model_save_args;
+
+SFDEF sf_result sf_flow_model_save_to_func(sf_context *ctx, const sf_flow_model *m, const char *const *extra, int n_extra,
+                                           sf_write_fn fn, void *user)
+{
+    char res[16], lo[96], hi[96], b[3][32], types[64], attrs[256], steps[32];
+    const char **kv;
+    sf_params view;
+    int k, n = 0;
+    sf_result r;
+    if (n_extra < 0 || (n_extra && !extra)) return sf_error(ctx, SF_ERR_INVALID, "flow model save: bad extra metadata");
+    kv = (const char **)sf__alloc(ctx, 2 * ((size_t)n_extra + 16), sizeof(char *));
+    if (!kv) return SF_ERR_NOMEM;
+    snprintf(res, sizeof res, "%d", m->net.res);
+    for (k = 0; k < 3; k++) sf__format_float(b[k], sizeof b[k], m->cube.lo[k]);
+    snprintf(lo, sizeof lo, "%s,%s,%s", b[0], b[1], b[2]);
+    for (k = 0; k < 3; k++) sf__format_float(b[k], sizeof b[k], m->cube.hi[k]);
+    snprintf(hi, sizeof hi, "%s,%s,%s", b[0], b[1], b[2]);
+    sf__flow_types_string(m->types, types, sizeof types);
+    sf__flow_attributes_string(m->category, attrs, sizeof attrs);
+    snprintf(steps, sizeof steps, "%lld", m->steps);
+#define SF__KV(key, value) do { kv[2 * n] = (key); kv[2 * n + 1] = (value); n++; } while (0)
+    SF__KV("format", SF__FLOW_MODEL_FORMAT);
+    SF__KV("arch", sf_flow_arch_name(m->net.arch));
+    SF__KV("res", res);
+    SF__KV("category", sf_shape_category_name(m->category));
+    SF__KV("attributes", attrs);
+    SF__KV("basis", sf_ffd_basis_name(m->basis));
+    SF__KV("lo", lo);
+    SF__KV("hi", hi);
+    SF__KV("convention", SF__FLOW_CONVENTION);
+    SF__KV("types", types);
+    SF__KV("steps", steps);
+    SF__KV("dataset", m->dataset);
+#undef SF__KV
+    for (k = 0; k < n_extra; k++) { kv[2 * n] = extra[2 * k]; kv[2 * n + 1] = extra[2 * k + 1]; n++; }
+    if ((r = sf_flownet_state(ctx, &m->net, &view)) == SF_OK) {
+        r = sf_checkpoint_save_to_func(ctx, fn, user, &view, NULL, kv, n);
+        sf_flownet_state_release(&view);
+    }
+    SF_FREE((void *)kv);
+    return r;
+}
+
+SFDEF const char *sf_flow_model_meta(const sf_safetensors *st, const char *key) { return sf_safetensors_meta(st, key); }
+
+SFDEF sf_result sf_flow_model_load_memory(sf_context *ctx, const void *data, size_t size, const char *name, int for_training,
+                                          sf_flow_model *out)
+{
+    sf_safetensors st;
+    const char *fmt, *arch_s, *res_s, *cat_s, *attr_s, *basis_s, *lo_s, *hi_s, *types_s, *steps_s, *ds;
+    char want[256], *end;
+    int arch, category, basis, types = 0;
+    long long steps = 0;
+    sf_flownet_options no;
+    sf_params view;
+    sf_cube cube;
+    sf_result r;
+    memset(out, 0, sizeof *out);
+    if (!name) name = "model";
+    if ((r = sf_safetensors_parse(ctx, data, size, &st)) != SF_OK) {
+        char msg[sizeof ctx->message];
+        memcpy(msg, ctx->message, sizeof msg);
+        return sf_error(ctx, r, "%s: %s", name, msg);
+    }
+    fmt = sf_safetensors_meta(&st, "format");
+    arch_s = sf_safetensors_meta(&st, "arch");
+    res_s = sf_safetensors_meta(&st, "res");
+    cat_s = sf_safetensors_meta(&st, "category");
+    attr_s = sf_safetensors_meta(&st, "attributes");
+    basis_s = sf_safetensors_meta(&st, "basis");
+    lo_s = sf_safetensors_meta(&st, "lo");
+    hi_s = sf_safetensors_meta(&st, "hi");
+    types_s = sf_safetensors_meta(&st, "types");
+    steps_s = sf_safetensors_meta(&st, "steps");
+    ds = sf_safetensors_meta(&st, "dataset");
+    arch = arch_s ? sf_flow_arch_from_name(arch_s) : -1;
+    category = cat_s ? sf_shape_category_from_name(cat_s) : -1;
+    basis = basis_s ? sf_ffd_basis_from_name(basis_s) : -1;
+    if (!fmt || strcmp(fmt, SF__FLOW_MODEL_FORMAT) != 0)
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: not a flow model (metadata \"format\" is %.40s, not " SF__FLOW_MODEL_FORMAT ")", name,
+                     fmt ? fmt : "missing");
+    else if (arch < 0)
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: unknown architecture \"%.40s\"", name, arch_s ? arch_s : "(missing)");
+    else if (category < 0)
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: unknown category \"%.40s\"", name, cat_s ? cat_s : "(missing)");
+    else if (basis < 0)
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: unknown basis \"%.40s\"", name, basis_s ? basis_s : "(missing)");
+    else if (!lo_s || !hi_s || !sf__parse_vec3(lo_s, cube.lo) || !sf__parse_vec3(hi_s, cube.hi) ||
+             !(cube.hi[0] > cube.lo[0] && cube.hi[1] > cube.lo[1] && cube.hi[2] > cube.lo[2]))
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: metadata \"lo\" and \"hi\" must be \"x,y,z\" with lo < hi", name);
+    else if (steps_s && (steps = strtoll(steps_s, &end, 10), *end || steps < 0))
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: bad \"steps\" \"%.40s\"", name, steps_s);
+    if (r == SF_OK) {
+        sf__flow_attributes_string(category, want, sizeof want);
+        if (!attr_s || strcmp(attr_s, want) != 0)
+            r = sf_error(ctx, SF_ERR_FORMAT, "%s: attributes \"%.120s\" are not this library's %s attributes (%s)", name,
+                         attr_s ? attr_s : "(missing)", cat_s, want);
+    }
+    if (r == SF_OK && types_s && *types_s) {
+        const char *p = types_s;
+        while (*p && r == SF_OK) {
+            int t, len = 0, hit = -1;
+            while (p[len] && p[len] != ',') len++;
+            for (t = 0; t < SF_FLOW_DATA_TYPE_COUNT; t++)
+                if ((int)strlen(sf_flow_data_type_name(t)) == len && strncmp(p, sf_flow_data_type_name(t), (size_t)len) == 0) hit = t;
+            if (hit < 0) r = sf_error(ctx, SF_ERR_FORMAT, "%s: unknown input type in \"types\" \"%.40s\"", name, types_s);
+            else types |= 1 << hit;
+            p += len;
+            if (*p == ',') p++;
+        }
+    }
+    if (r == SF_OK) {
+        memset(&no, 0, sizeof no);
+        no.inference = !for_training;
+        r = sf_flow_model_init(ctx, out, (sf_flow_arch)arch, category, (sf_ffd_basis)basis, &no);
+    }
+    if (r == SF_OK && res_s && atoi(res_s) != out->net.res)
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: \"res\" %.20s does not match %s (%d)", name, res_s, arch_s, out->net.res);
+    if (r == SF_OK) {
+        out->cube = cube;
+        out->types = types;
+        out->steps = steps;
+        if (ds) snprintf(out->dataset, sizeof out->dataset, "%s", ds);
+        if ((r = sf_flownet_state(ctx, &out->net, &view)) == SF_OK) {
+            r = sf_checkpoint_load_memory(ctx, data, size, &view, NULL);
+            sf_flownet_state_release(&view);
+            if (r != SF_OK) {
+                char msg[sizeof ctx->message];
+                memcpy(msg, ctx->message, sizeof msg);
+                r = sf_error(ctx, r, "%s: %s", name, msg);
+            }
+        }
+        if (r != SF_OK) sf_flow_model_free(out);
+    }
+    sf_safetensors_free(&st);
+    return r;
+}
+
+#ifndef SF_NO_STDIO
+static sf_result sf__produce_flow_model(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    const sf__flow_model_save_args *a = (const sf__flow_model_save_args *)user;
+    return sf_flow_model_save_to_func(ctx, a->m, a->extra, a->n_extra, fn, fn_user);
+}
+SFDEF sf_result sf_flow_model_save(sf_context *ctx, const char *path, const sf_flow_model *m, const char *const *extra, int n_extra)
+{
+    sf__flow_model_save_args a;
+    a.m = m; a.extra = extra; a.n_extra = n_extra;
+    return sf_write_file_atomic(ctx, path, sf__produce_flow_model, &a);
+}
+SFDEF sf_result sf_flow_model_load(sf_context *ctx, const char *path, int for_training, sf_flow_model *out)
+{
+    unsigned char *data;
+    size_t size;
+    sf_result r;
+    memset(out, 0, sizeof *out);
+    if ((r = sf_read_file(ctx, path, &data, &size)) != SF_OK) return r;
+    r = sf_flow_model_load_memory(ctx, data, size, path, for_training, out);
+    SF_FREE(data);
+    return r;
+}
+#endif
+
+SFDEF sf_result sf_flow_model_predict(sf_context *ctx, sf_flow_model *m, const float *voxels, const float *intentions, int n,
+                                      float *out)
+{
+    int R = m->net.res, sv[5], si[2];
+    sf_tensor *vox, *intent;
+    sf_flownet_output o;
+    sf_result r;
+    if (n < 1) return sf_error(ctx, SF_ERR_INVALID, "flow predict: n = %d", n);
+    m->tape.ctx = ctx;
+    m->tape.no_grad = 1;
+    sf_tape_reset(&m->tape);
+    sv[0] = n; sv[1] = 1; sv[2] = sv[3] = sv[4] = R;
+    si[0] = n; si[1] = m->net.n_intentions;
+    vox = sf_tape_from(&m->tape, 5, sv, voxels);
+    intent = sf_tape_from(&m->tape, 2, si, intentions);
+    if (!vox || !intent) return ctx->result != SF_OK ? ctx->result : SF_ERR_NOMEM;
+    if ((r = sf_flownet_forward(&m->tape, &m->net, vox, intent, 0, &o)) != SF_OK) return r;
+    memcpy(out, o.out->data, sizeof(float) * o.out->size);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_flow_intention_parse(sf_context *ctx, int category, const char *spec, float intention[SF_FLOW_ATTRIBUTES])
+{
+    const char *p = spec;
+    char list[256];
+    int a;
+    if (!sf_shape_category_name(category)) return sf_error(ctx, SF_ERR_INVALID, "intention: unknown category %d", category);
+    for (a = 0; a < SF_FLOW_ATTRIBUTES; a++) intention[a] = 0.5f;
+    sf__flow_attributes_string(category, list, sizeof list);
+    if (!spec || !*spec) return sf_error(ctx, SF_ERR_INVALID, "intention: empty; name one of the %s attributes: %s", sf_shape_category_name(category), list);
+    while (*p) {
+        char name[32];
+        int len = 0, sign = 1, hit;
+        while (p[len] && p[len] != ',') len++;
+        if (len > 0 && (p[len - 1] == '+' || p[len - 1] == '-')) { sign = p[len - 1] == '+' ? 1 : -1; len--; }
+        if (len <= 0 || len >= (int)sizeof name)
+            return sf_error(ctx, SF_ERR_INVALID, "intention: bad item in \"%.60s\"; the %s attributes: %s", spec, sf_shape_category_name(category), list);
+        memcpy(name, p, (size_t)len);
+        name[len] = 0;
+        hit = sf_shape_attribute_from_name(category, name);
+        if (hit < 0)
+            return sf_error(ctx, SF_ERR_INVALID, "intention: \"%s\" is not a %s attribute; the %s attributes: %s", name,
+                            sf_shape_category_name(category), sf_shape_category_name(category), list);
+        intention[hit] = sign > 0 ? 1.0f : 0.0f;
+        p += len + (p[len] == '+' || p[len] == '-');
+        if (*p == ',') p++;
+    }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_flow_input_voxels(sf_context *ctx, const sf_mesh *input, int as_points, int res, const sf_cube *cube,
+                                     float *voxels, int *n_outside)
+{
+    sf_voxelize_options vo;
+    sf_voxel_grid g;
+    sf_result r;
+    int outside = 0, i, k;
+    memset(&vo, 0, sizeof vo);
+    memset(&g, 0, sizeof g);
+    vo.res = res; vo.use_cube = 1; vo.cube = *cube;
+    for (i = 0; i < input->n_vertices; i++)
+        for (k = 0; k < 3; k++) {
+            float x = input->positions[3 * (size_t)i + k];
+            if (!(x >= cube->lo[k] && x <= cube->hi[k])) { outside++; break; }
+        }
+    if (n_outside) *n_outside = outside;
+    if (input->n_vertices == 0) { memset(voxels, 0, sizeof(float) * (size_t)res * res * res); return SF_OK; }
+    if (as_points || input->n_faces == 0) r = sf_voxelize_points(ctx, input->positions, input->n_vertices, &vo, &g, NULL);
+    else {
+        sf_mesh view = *input;
+        view.normals = NULL; view.colors = NULL;
+        r = sf_voxelize_mesh(ctx, &view, &vo, &g);
+    }
+    if (r != SF_OK) return r;
+    sf_voxel_grid_to_floats(&g, voxels);
+    sf_voxel_grid_free(&g);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_flow_deform(sf_context *ctx, sf_flow_model *m, sf_mesh *input, const sf_flow_deform_options *opts,
+                               sf_flow_deform_report *report)
+{
+    sf_flow_deform_options o;
+    sf_flow_deform_report rep;
+    sf_flow_field f;
+    float intention[SF_FLOW_ATTRIBUTES], *vox = NULL, *chw = NULL, *before = NULL;
+    int R = m->net.res, step, a, zero = 1;
+    size_t nv = (size_t)R * R * R, i, np = 3 * (size_t)input->n_vertices;
+    sf_result r = SF_OK;
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    memset(&rep, 0, sizeof rep);
+    memset(&f, 0, sizeof f);
+    if (o.steps == 0) o.steps = 1;
+    if (o.steps < 0 || o.steps > SF_FLOW_MAX_STEPS) return sf_error(ctx, SF_ERR_INVALID, "deform: steps %d (1 to %d)", o.steps, SF_FLOW_MAX_STEPS);
+    if (m->net.out_channels != 3)
+        return sf_error(ctx, SF_ERR_INVALID, "deform: %s is a synthesis network (it predicts occupancy, not a flow)", sf_flow_arch_name(m->net.arch));
+    for (a = 0; a < SF_FLOW_ATTRIBUTES; a++) {
+        if (!(o.intention[a] >= 0.0f && o.intention[a] <= 1.0f)) return sf_error(ctx, SF_ERR_INVALID, "deform: intention %d is %g (0 to 1)", a, (double)o.intention[a]);
+        if (o.intention[a] != 0.0f) zero = 0;
+    }
+    for (a = 0; a < SF_FLOW_ATTRIBUTES; a++) intention[a] = zero ? 0.5f : o.intention[a];
+    if (input->n_vertices < 1) return sf_error(ctx, SF_ERR_INVALID, "deform: the input has no points");
+    for (i = 0; i < np; i++) if (!isfinite(input->positions[i])) return sf_error(ctx, SF_ERR_INVALID, "deform: the input has a coordinate that is not finite");
+    vox = (float *)sf__alloc(ctx, nv, sizeof(float));
+    chw = (float *)sf__alloc(ctx, 3 * nv, sizeof(float));
+    before = (float *)sf__alloc(ctx, np, sizeof(float));
+    if (!vox || !chw || !before) { r = SF_ERR_NOMEM; goto done; }
+    if ((r = sf_flow_field_alloc(ctx, &f, R, &m->cube, m->basis)) != SF_OK) goto done;
+    memcpy(before, input->positions, sizeof(float) * np);
+    for (step = 0; step < o.steps; step++) {
+        double t0 = SF__FLOW_NOW(), t1, t2;
+        size_t occ = 0;
+        int outside = 0;
+        if ((r = sf_flow_input_voxels(ctx, input, o.as_points, R, &m->cube, vox, &outside)) != SF_OK) goto done;
+        for (i = 0; i < nv; i++) occ += vox[i] != 0.0f;
+        if (occ == 0) rep.warnings |= SF_FLOW_WARN_EMPTY;
+        if (occ * 2 > nv) rep.warnings |= SF_FLOW_WARN_FULL;
+        if (outside) rep.warnings |= SF_FLOW_WARN_OUTSIDE;
+        if (step == 0) { rep.occupancy = (float)occ / (float)nv; rep.n_outside = outside; }
+        t1 = SF__FLOW_NOW();
+        if ((r = sf_flow_model_predict(ctx, m, vox, intention, 1, chw)) != SF_OK) goto done;
+        for (i = 0; i < 3 * nv; i++)
+            if (!isfinite(chw[i])) { r = sf_error(ctx, SF_ERR_RANGE, "deform: the network's flow is not finite at step %d (a corrupt model?)", step + 1); goto done; }
+        sf_flow_field_from_channels(&f, chw);
+        t2 = SF__FLOW_NOW();
+        if (input->n_faces > 0 && input->normals) r = sf_ffd_apply_mesh(ctx, &f, input);
+        else r = sf_ffd_apply(ctx, &f, input->positions, input->n_vertices, input->positions);
+        if (r != SF_OK) goto done;
+        if (o.flows) {
+            sf_flow_field *dst = &o.flows[step];
+            if (!dst->v && (r = sf_flow_field_alloc(ctx, dst, R, &m->cube, m->basis)) != SF_OK) goto done;
+            if (dst->res != R) { r = sf_error(ctx, SF_ERR_SHAPE, "deform: flows[%d] has res %d, the model %d", step, dst->res, R); goto done; }
+            dst->cube = m->cube; dst->basis = m->basis;
+            memcpy(dst->v, f.v, sizeof(float) * 3 * nv);
+        }
+        rep.seconds_voxelize += t1 - t0;
+        rep.seconds_network += t2 - t1;
+        rep.seconds_ffd += SF__FLOW_NOW() - t2;
+    }
+    for (i = 0; i < np; i += 3) {
+        double dx = input->positions[i] - before[i], dy = input->positions[i + 1] - before[i + 1], dz = input->positions[i + 2] - before[i + 2];
+        double d = sqrt(dx * dx + dy * dy + dz * dz);
+        if (d > rep.max_displacement) rep.max_displacement = d;
+    }
+done:
+    if (report) *report = rep;
+    sf_flow_field_free(&f);
+    SF_FREE(vox); SF_FREE(chw); SF_FREE(before);
+    return r;
+}
+
+/* --- kNN ----------------------------------------------------------------------------------------- */
+/* Orders pts[lo, hi) as an implicit k-d tree: the median (by the widest axis) at mid = (lo + hi) / 2,
+   the smaller half before it, recursively. Quickselect by nth-element partitioning. */
+static void sf__kd_build(float *pts, unsigned char *axis, int lo, int hi)
+{
+    while (hi - lo > 1) {
+        int mid = (lo + hi) / 2, ax = 0, k, i, a = lo, b = hi - 1;
+        float mn[3] = {FLT_MAX, FLT_MAX, FLT_MAX}, mx[3] = {-FLT_MAX, -FLT_MAX, -FLT_MAX};
+        for (i = lo; i < hi; i++)
+            for (k = 0; k < 3; k++) { float v = pts[3 * i + k]; if (v < mn[k]) mn[k] = v; if (v > mx[k]) mx[k] = v; }
+        for (k = 1; k < 3; k++) if (mx[k] - mn[k] > mx[ax] - mn[ax]) ax = k;
+        axis[mid] = (unsigned char)ax;
+        while (b > a) {            /* Hoare-style selection of the mid-th smallest along ax */
+            float pivot = pts[3 * ((a + b) / 2) + ax];
+            int l = a, r = b;
+            while (l <= r) {
+                while (pts[3 * l + ax] < pivot) l++;
+                while (pts[3 * r + ax] > pivot) r--;
+                if (l <= r) {
+                    for (k = 0; k < 3; k++) { float t = pts[3 * l + k]; pts[3 * l + k] = pts[3 * r + k]; pts[3 * r + k] = t; }
+                    l++; r--;
+                }
+            }
+            if (mid <= r) b = r;
+            else if (mid >= l) a = l;
+            else break;
+        }
+        sf__kd_build(pts, axis, lo, mid);
+        lo = mid + 1;              /* the upper half by the loop */
+    }
+    if (hi - lo == 1) axis[lo] = 0;
+}
+
+static void sf__kd_nearest(const float *pts, const unsigned char *axis, int lo, int hi, const float q[3], float *best2)
+{
+    while (hi > lo) {
+        int mid = (lo + hi) / 2, ax = axis[mid];
+        const float *p = pts + 3 * (size_t)mid;
+        float dx = p[0] - q[0], dy = p[1] - q[1], dz = p[2] - q[2], d2 = dx * dx + dy * dy + dz * dz, diff = q[ax] - p[ax];
+        if (d2 < *best2) *best2 = d2;
+        if (diff < 0) {            /* near side first, the far side only if the plane is nearer than the best */
+            if (diff * diff < *best2) sf__kd_nearest(pts, axis, mid + 1, hi, q, best2);
+            hi = mid;
+        } else {
+            if (diff * diff < *best2) sf__kd_nearest(pts, axis, lo, mid, q, best2);
+            lo = mid + 1;
+        }
+    }
+}
+
+SFDEF sf_result sf_flow_knn_add(sf_context *ctx, sf_flow_knn *db, const float *points, int n,
+                                const float intention[SF_FLOW_ATTRIBUTES], int64_t id)
+{
+    int64_t o;
+    int i, k;
+    double c[3] = {0, 0, 0};
+    if (n < 1) return sf_error(ctx, SF_ERR_INVALID, "knn add: an entry needs points (n = %d)", n);
+    for (i = 0; i < 3 * n; i++) if (!isfinite(points[i])) return sf_error(ctx, SF_ERR_INVALID, "knn add: a point is not finite");
+    if (db->n_entries == db->cap_entries) {
+        int cap = db->cap_entries ? db->cap_entries * 2 : 256;
+        int64_t *off = (int64_t *)SF_REALLOC(db->offset, sizeof(int64_t) * ((size_t)cap + 1));
+        float *cen, *inten;
+        int64_t *ids;
+        if (!off) return sf_error(ctx, SF_ERR_NOMEM, "knn add: out of memory");
+        db->offset = off;
+        if (db->n_entries == 0) db->offset[0] = 0;
+        cen = (float *)SF_REALLOC(db->centroid, sizeof(float) * 3 * (size_t)cap);
+        if (!cen) return sf_error(ctx, SF_ERR_NOMEM, "knn add: out of memory");
+        db->centroid = cen;
+        inten = (float *)SF_REALLOC(db->intention, sizeof(float) * SF_FLOW_ATTRIBUTES * (size_t)cap);
+        if (!inten) return sf_error(ctx, SF_ERR_NOMEM, "knn add: out of memory");
+        db->intention = inten;
+        ids = (int64_t *)SF_REALLOC(db->id, sizeof(int64_t) * (size_t)cap);
+        if (!ids) return sf_error(ctx, SF_ERR_NOMEM, "knn add: out of memory");
+        db->id = ids;
+        db->cap_entries = cap;
+    }
+    if (db->n_points + n > db->cap_points) {
+        int64_t cap = db->cap_points ? db->cap_points : 65536;
+        float *p;
+        unsigned char *ax;
+        while (cap < db->n_points + n) cap *= 2;
+        p = (float *)SF_REALLOC(db->points, sizeof(float) * 3 * (size_t)cap);
+        if (!p) return sf_error(ctx, SF_ERR_NOMEM, "knn add: out of memory");
+        db->points = p;
+        ax = (unsigned char *)SF_REALLOC(db->axis, (size_t)cap);
+        if (!ax) return sf_error(ctx, SF_ERR_NOMEM, "knn add: out of memory");
+        db->axis = ax;
+        db->cap_points = cap;
+    }
+    o = db->n_points;
+    memcpy(db->points + 3 * o, points, sizeof(float) * 3 * (size_t)n);
+    sf__kd_build(db->points + 3 * o, db->axis + o, 0, n);
+    for (i = 0; i < n; i++) for (k = 0; k < 3; k++) c[k] += points[3 * i + k];
+    for (k = 0; k < 3; k++) db->centroid[3 * (size_t)db->n_entries + k] = (float)(c[k] / n);
+    memcpy(db->intention + SF_FLOW_ATTRIBUTES * (size_t)db->n_entries, intention, sizeof(float) * SF_FLOW_ATTRIBUTES);
+    db->id[db->n_entries] = id;
+    db->n_points += n;
+    db->n_entries++;
+    db->offset[db->n_entries] = db->n_points;
+    return SF_OK;
+}
+
+typedef struct sf__knn_cand { float key; int entry; } sf__knn_cand;
+static int sf__knn_cand_cmp(const void *a, const void *b)
+{
+    const sf__knn_cand *x = (const sf__knn_cand *)a, *y = (const sf__knn_cand *)b;
+    if (x->key != y->key) return x->key < y->key ? -1 : 1;
+    return x->entry - y->entry;
+}
+
+SFDEF sf_result sf_flow_knn_query(sf_context *ctx, const sf_flow_knn *db, const float *points, int n,
+                                  const float intention[SF_FLOW_ATTRIBUTES], int k, sf_flow_knn_result *out)
+{
+    sf__knn_cand *cand;
+    double c[3] = {0, 0, 0}, best[64], wsum = 0;
+    int best_e[64], nc = 0, i, j, nb = 0;
+    memset(out, 0, sizeof *out);
+    if (k < 1 || k > 64) return sf_error(ctx, SF_ERR_INVALID, "knn query: k = %d (1 to 64)", k);
+    if (n < 1) return sf_error(ctx, SF_ERR_INVALID, "knn query: no points");
+    if (db->n_entries == 0) return SF_OK;
+    cand = (sf__knn_cand *)sf__alloc(ctx, (size_t)db->n_entries, sizeof(sf__knn_cand));
+    if (!cand) return SF_ERR_NOMEM;
+    {
+        int maxq = db->max_query_points == 0 ? 256 : db->max_query_points;
+        if (maxq > 0 && n > maxq) {   /* evenly spread points of the query, into the scratch copy */
+            float *sub = (float *)sf__alloc(ctx, 3 * (size_t)maxq, sizeof(float));
+            sf_result r;
+            sf_flow_knn view = *db;
+            if (!sub) { SF_FREE(cand); return SF_ERR_NOMEM; }
+            for (i = 0; i < maxq; i++) memcpy(sub + 3 * (size_t)i, points + 3 * ((size_t)i * n / maxq), 3 * sizeof(float));
+            view.max_query_points = -1;
+            SF_FREE(cand);
+            r = sf_flow_knn_query(ctx, &view, sub, maxq, intention, k, out);
+            SF_FREE(sub);
+            return r;
+        }
+    }
+    for (i = 0; i < n; i++) for (j = 0; j < 3; j++) c[j] += points[3 * i + j];
+    for (j = 0; j < 3; j++) c[j] /= n;
+    for (i = 0; i < db->n_entries; i++) {
+        const float *e = db->centroid + 3 * (size_t)i;
+        double dx = e[0] - c[0], dy = e[1] - c[1], dz = e[2] - c[2];
+        if (memcmp(db->intention + SF_FLOW_ATTRIBUTES * (size_t)i, intention, sizeof(float) * SF_FLOW_ATTRIBUTES) != 0) continue;
+        cand[nc].key = (float)(dx * dx + dy * dy + dz * dz);
+        cand[nc].entry = i;
+        nc++;
+    }
+    qsort(cand, (size_t)nc, sizeof *cand, sf__knn_cand_cmp);
+    out->visited = nc;
+    for (i = 0; i < nc; i++) {
+        int e = cand[i].entry, cut = 0;
+        int64_t o = db->offset[e];
+        int ne = (int)(db->offset[e + 1] - o);
+        const float *ep = db->points + 3 * o;
+        const unsigned char *ea = db->axis + o;
+        /* the k-th best so far bounds the sum: beyond it this entry cannot enter the list */
+        double bound = nb == k ? best[k - 1] * n : DBL_MAX, sum = 0;
+        for (j = 0; j < n; j++) {
+            float b2 = FLT_MAX;
+            sf__kd_nearest(ep, ea, 0, ne, points + 3 * (size_t)j, &b2);
+            sum += sqrt((double)b2);
+            if (sum > bound) { cut = 1; break; }
+        }
+        if (cut) { out->abandoned++; continue; }
+        {
+            double d = sum / n;
+            int pos = nb < k ? nb : k - 1;
+            if (nb == k && !(d < best[k - 1])) continue;
+            while (pos > 0 && (best[pos - 1] > d || (best[pos - 1] == d && best_e[pos - 1] > e))) { best[pos] = best[pos - 1]; best_e[pos] = best_e[pos - 1]; pos--; }
+            best[pos] = d; best_e[pos] = e;
+            if (nb < k) nb++;
+        }
+    }
+    SF_FREE(cand);
+    out->n = nb;
+    for (i = 0; i < nb; i++) { out->id[i] = db->id[best_e[i]]; out->distance[i] = (float)best[i]; }
+    if (nb > 0 && best[0] == 0.0) {               /* an exact match: its flow alone */
+        out->weight[0] = 1.0f;
+        return SF_OK;
+    }
+    for (i = 0; i < nb; i++) wsum += 1.0 / best[i];
+    for (i = 0; i < nb; i++) out->weight[i] = (float)(1.0 / best[i] / wsum);
+    return SF_OK;
+}
+
+SFDEF void sf_flow_knn_free(sf_flow_knn *db)
+{
+    SF_FREE(db->offset); SF_FREE(db->points); SF_FREE(db->axis); SF_FREE(db->centroid); SF_FREE(db->intention); SF_FREE(db->id);
+    memset(db, 0, sizeof *db);
+}
+
+#endif /* !SF_NO_FLOW && !SF_NO_DATASETS */
 
 /* ============================================================================================== */
 /* === pictures ================================================================================= */

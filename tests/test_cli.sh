@@ -73,6 +73,44 @@ else echo "FAIL cli_flow_preview_png (pngcheck is not installed: .ci/run install
 "$sf" flow data --category boat -o "$dir/x" 2>/dev/null; check flow_data_bad_category $? 2
 "$sf" flow data --shapes 3 2>/dev/null; check flow_data_no_dir $? 2
 
+# --- the flow system: train (refused without --resume, then resumed), model info, deform by
+# named intentions (bad ones listed, a corrupt model refused, a failed run leaving the output
+# alone), evaluation tables
+ft="$dir/ft"
+"$sf" flow data --category chair --res 16 --shapes 6 --augment 1 --per-shard 3 -o "$ft" > /dev/null 2>&1; check flow_sys_data $? 0
+"$sf" flow train --arch F1-16 --data "$ft" --category chair --steps 3 --val-every 3 --val-samples 16 --he-init --zero-output --lr 1e-3 \
+  -o "$dir/m.safetensors" > /dev/null 2> "$dir/tr.err"; check flow_train_ok $? 0
+[ -f "$dir/m.safetensors" ] && [ -f "$dir/m.last.ckpt" ] && [ -f "$dir/m.log.jsonl" ] && [ ! -f "$dir/m.best.ckpt" ]; check flow_train_files $? 0
+"$sf" flow train --arch F1-16 --data "$ft" --category chair --steps 5 --val-every 3 --val-samples 16 -o "$dir/m.safetensors" > /dev/null 2> "$dir/tr2.err"; check flow_train_needs_resume $? 1
+grep -q 'pass --resume' "$dir/tr2.err"; check flow_train_needs_resume_message $? 0
+"$sf" flow train --arch F1-16 --data "$ft" --category chair --steps 5 --val-every 3 --val-samples 16 --he-init --zero-output --lr 1e-3 --resume \
+  -o "$dir/m.safetensors" > /dev/null 2> "$dir/tr3.err"; check flow_train_resume $? 0
+grep -q '(resumed)' "$dir/tr3.err"; check flow_train_resumed $? 0
+"$sf" flow info "$dir/m.safetensors" > "$dir/info.txt"; check flow_info_model $? 0
+grep -q '^steps  *5$' "$dir/info.txt" && grep -q '^attributes  *comfortable,ergonomic,elegant,antique,sturdy$' "$dir/info.txt" && grep -q '^types  *mesh,points,scan$' "$dir/info.txt"; check flow_info_metadata $? 0
+"$sf" flow info "$dir/m.safetensors" --json | grep -q '"dataset":{"format":"shapeflow-flow-dataset/1"'; check flow_info_json $? 0
+"$sf" flow train --arch F1-32 --data "$ft" --category chair --steps 2 -o "$dir/m32.safetensors" > /dev/null 2> "$dir/tr4.err"; check flow_train_wrong_res $? 1
+grep -q 'works at 32^3' "$dir/tr4.err"; check flow_train_wrong_res_message $? 0
+"$sf" flow train --arch F9-99 --data "$ft" --category chair -o "$dir/x.safetensors" 2>/dev/null; check flow_train_bad_arch $? 2
+"$sf" flow shape --category chair --id 1 --seed 1 -o "$dir/chair.obj"; check flow_shape $? 0
+"$sf" deform "$dir/m.safetensors" "$dir/chair.obj" --attr comfortable+,sturdy- --steps 2 -o "$dir/chair2.obj" --flow "$dir/f.safetensors" \
+  --png "$dir/ba.png" --lattice --json > "$dir/deform.json" 2> "$dir/deform.err"; check deform_ok $? 0
+[ -f "$dir/chair2.obj" ] && [ -f "$dir/f.safetensors" ] && [ -f "$dir/f-2.safetensors" ] && grep -q '"steps":2' "$dir/deform.json"; check deform_outputs $? 0
+"$sf" ffd apply "$dir/chair.obj" --flow "$dir/f.safetensors" -o "$dir/chair1.obj" > /dev/null 2>&1; check deform_flow_file_applies $? 0
+cp "$dir/chair2.obj" "$dir/keep.obj"
+"$sf" deform "$dir/m.safetensors" "$dir/chair.obj" --attr sporty+ -o "$dir/chair2.obj" 2> "$dir/da.err"; check deform_bad_attr $? 2
+grep -q 'comfortable,ergonomic,elegant,antique,sturdy' "$dir/da.err" && cmp -s "$dir/keep.obj" "$dir/chair2.obj"; check deform_bad_attr_lists $? 0
+head -c 100000 "$dir/m.safetensors" > "$dir/broken.safetensors"
+"$sf" deform "$dir/broken.safetensors" "$dir/chair.obj" --attr comfortable -o "$dir/chair2.obj" 2> "$dir/db.err"; check deform_corrupt_model $? 1
+grep -q 'broken.safetensors' "$dir/db.err" && cmp -s "$dir/keep.obj" "$dir/chair2.obj"; check deform_corrupt_model_message $? 0
+"$sf" flow shape --category car --id 0 -o "$dir/car.obj" && awk '/^v / { printf "v %f %f %f\n", $2 + 3, $3, $4; next } { print }' "$dir/car.obj" > "$dir/far.obj"
+"$sf" deform "$dir/m.safetensors" "$dir/far.obj" --attr comfortable -o "$dir/far2.obj" 2> "$dir/dw.err"; check deform_far_ok $? 0
+grep -q 'occupies no voxel' "$dir/dw.err" && grep -q 'outside the cube' "$dir/dw.err"; check deform_far_warns $? 0
+"$sf" flow eval --data "$ft" --models "$dir/m.safetensors" --knn --k 3 -o "$dir/ev" > /dev/null 2>&1; check flow_eval_ok $? 0
+head -1 "$dir/ev/table_scan.csv" | grep -qx 'row,identity,kNN,F1-16,fit floor,samples' && grep -q '^mean,' "$dir/ev/table_mesh.csv" && [ -f "$dir/ev/knn_sweep.csv" ]; check flow_eval_tables $? 0
+awk -F, 'NR > 1 && $1 != "mean" && $3 > 0 && $3 < $2 { n++ } END { exit !(n == 5) }' "$dir/ev/table_mesh.csv"; check flow_eval_knn_beats_identity $? 0
+if command -v pngcheck >/dev/null 2>&1; then pngcheck -q "$dir/ba.png" > /dev/null; check deform_png $? 0; fi
+
 # --- pictures: PNG read back pixel-exactly by independent decoders, render, plot, progress
 mkdir -p "$dir/png"
 "$1/tests/test_pictures" --png-dir "$dir/png" > /dev/null; check png_cases_written $? 0

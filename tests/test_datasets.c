@@ -4,6 +4,7 @@
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
 #include "sf_test.h"
+#include "mesh_shapes.h"
 
 static sf_context ctx0(void)
 {
@@ -372,50 +373,6 @@ static void test_corruptions(void)
     sf_voxel_grid_free(&g0);
     sf_mesh_free(&m);
     sf_context_release(&ctx);
-}
-
-/* distance from p to triangle abc, brute force through the closest point on the plane or edges */
-static double point_triangle_distance(const float *p, const float *a, const float *b, const float *c)
-{
-    double ab[3], ac[3], ap[3], n[3], nn, d, best = 1e30;
-    int k, e;
-    for (k = 0; k < 3; k++) { ab[k] = b[k] - a[k]; ac[k] = c[k] - a[k]; ap[k] = p[k] - a[k]; }
-    n[0] = ab[1] * ac[2] - ab[2] * ac[1]; n[1] = ab[2] * ac[0] - ab[0] * ac[2]; n[2] = ab[0] * ac[1] - ab[1] * ac[0];
-    nn = n[0] * n[0] + n[1] * n[1] + n[2] * n[2];
-    if (nn > 0) {
-        double t = (ap[0] * n[0] + ap[1] * n[1] + ap[2] * n[2]) / nn, q[3], v0[3], v1[3], v2[3], d00, d01, d11, d20, d21, den, u, w;
-        for (k = 0; k < 3; k++) q[k] = p[k] - t * n[k];
-        for (k = 0; k < 3; k++) { v0[k] = ab[k]; v1[k] = ac[k]; v2[k] = q[k] - a[k]; }
-        d00 = v0[0] * v0[0] + v0[1] * v0[1] + v0[2] * v0[2]; d01 = v0[0] * v1[0] + v0[1] * v1[1] + v0[2] * v1[2];
-        d11 = v1[0] * v1[0] + v1[1] * v1[1] + v1[2] * v1[2]; d20 = v2[0] * v0[0] + v2[1] * v0[1] + v2[2] * v0[2];
-        d21 = v2[0] * v1[0] + v2[1] * v1[1] + v2[2] * v1[2]; den = d00 * d11 - d01 * d01;
-        u = (d11 * d20 - d01 * d21) / den; w = (d00 * d21 - d01 * d20) / den;
-        if (u >= 0 && w >= 0 && u + w <= 1) return fabs(t) * sqrt(nn);
-    }
-    for (e = 0; e < 3; e++) {          /* the nearest point of each edge */
-        const float *s = e == 0 ? a : e == 1 ? b : c, *t2 = e == 0 ? b : e == 1 ? c : a;
-        double dir[3], sp[3], len2 = 0, t = 0, x, dd = 0;
-        for (k = 0; k < 3; k++) { dir[k] = t2[k] - s[k]; sp[k] = p[k] - s[k]; len2 += dir[k] * dir[k]; t += dir[k] * sp[k]; }
-        t = len2 > 0 ? t / len2 : 0;
-        if (t < 0) t = 0;
-        if (t > 1) t = 1;
-        for (k = 0; k < 3; k++) { x = sp[k] - t * dir[k]; dd += x * x; }
-        if (dd < best) best = dd;
-    }
-    d = sqrt(best);
-    return d;
-}
-
-static double mesh_distance(const sf_mesh *m, const float *p)
-{
-    double best = 1e30;
-    int f;
-    for (f = 0; f < m->n_faces; f++) {
-        const int32_t *F = m->faces + 3 * f;
-        double d = point_triangle_distance(p, m->positions + 3 * F[0], m->positions + 3 * F[1], m->positions + 3 * F[2]);
-        if (d < best) best = d;
-    }
-    return best;
 }
 
 static int buf_write(void *user, const void *data, size_t size) { return sft_buf_write(user, data, size); }

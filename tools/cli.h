@@ -39,4 +39,37 @@ int cmd_flow_data(int argc, char **argv);
 int cmd_flow_stats(int argc, char **argv);
 int cmd_flow_attributes(int argc, char **argv);
 int bench_dataset(int argc, char **argv);
+int cmd_flow_train(int argc, char **argv);
+int cmd_flow_info(int argc, char **argv);
+int cmd_flow_eval(int argc, char **argv);
+int cmd_deform(int argc, char **argv);
+int cmd_flow_shape(int argc, char **argv);
+
+/* The samples of one category and split of a flow dataset, every shard in memory (tools/cli_flow_train.c). */
+#define FLOW_SET_MAX_SHARDS 4096
+typedef struct flow_ref { int shard, index; } flow_ref;
+typedef struct flow_set {
+    int n_shards, n, res, category, types_seen;
+    sf_ffd_basis basis;
+    sf_cube cube;
+    sf_flow_shard *shards;
+    int shard_first[FLOW_SET_MAX_SHARDS];   /* first global sample index of each shard */
+    flow_ref *sample;                        /* (n) the selected samples */
+    int32_t *target_of;                      /* per shard sample: the sample whose occupancy is its deformed shape, or -1 */
+} flow_set;
+/* types: mask of input types kept; unaugmented_only; want_targets: keep only samples whose
+   deformed shape's occupancy is in the shard (the synthesis target). 0 on failure (reported). */
+int flow_set_load(sf_context *ctx, flow_set *s, const char *dir, const char *category, const char *split, int types,
+                  int unaugmented_only, int want_targets);
+void flow_set_free(flow_set *s);
+int flow_set_sample(sf_context *ctx, const flow_set *s, const flow_ref *r, int synthesis, float *vox, float *intention,
+                    float *target, float *scratch);
+/* mean distance of sample q's evaluation points moved by chw (network layout; NULL: identity) to
+   their true places, cube edges x 10^-2; -1 if the sample has none */
+double flow_point_error(sf_context *ctx, const sf_flow_shard *sh, int q, sf_flow_field *field, const float *chw, float *moved);
+int flow_parse_types(const char *s, int *mask);
+int read_text_file(const char *path, char *buf, size_t cap);
+/* data-parallel over MPI in build/shapeflow-mpi, nothing otherwise (tools/cli_mpi.c) */
+void flow_mpi_attach(sf_context *ctx);
+void flow_mpi_detach(sf_context *ctx);
 #endif

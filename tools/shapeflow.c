@@ -456,6 +456,8 @@ static int cmd_patches(int argc, char **argv)
 /* ------------------------------------------------------------------------------ flow info */
 static const char *flow_help =
     "usage: shapeflow flow info --arch NAME [--json]\n"
+    "       shapeflow flow info MODEL.safetensors [--json]   (a trained model's metadata)\n"
+    "       shapeflow flow train|eval ...              (see 'shapeflow flow train --help')\n"
     "       shapeflow flow data|stats|attributes ...   (the dataset; see 'shapeflow flow data --help')\n"
     "\n"
     "The layers of a deformation-flow network (F1-16, F2-16, F1-32, F2-32, S1-32, S2-32) with\n"
@@ -481,7 +483,12 @@ static int cmd_flow(int argc, char **argv)
     if (strcmp(argv[1], "data") == 0) return cmd_flow_data(argc, argv);
     if (strcmp(argv[1], "stats") == 0) return cmd_flow_stats(argc, argv);
     if (strcmp(argv[1], "attributes") == 0) return cmd_flow_attributes(argc, argv);
-    if (strcmp(argv[1], "info") != 0) return usage_error("flow: unknown action '%s' (have info, data, stats, attributes)", argv[1]);
+    if (strcmp(argv[1], "train") == 0) return cmd_flow_train(argc, argv);
+    if (strcmp(argv[1], "eval") == 0) return cmd_flow_eval(argc, argv);
+    if (strcmp(argv[1], "shape") == 0) return cmd_flow_shape(argc, argv);
+    if (strcmp(argv[1], "info") != 0) return usage_error("flow: unknown action '%s' (have info, train, eval, data, stats, attributes)", argv[1]);
+    for (i = 2; i < argc; i++)   /* flow info MODEL: a trained model's metadata */
+        if (argv[i][0] != '-' && (i == 2 || strcmp(argv[i - 1], "--arch") != 0)) return cmd_flow_info(argc, argv);
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(flow_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--json") == 0) json = 1;
@@ -1880,7 +1887,11 @@ static const char *main_help =
     "  voxelize SHAPE     a mesh or point set as an R^3 voxel grid (surface or solid), binvox\n"
     "  scan MESH          a simulated single-view depth scan (pinhole camera), as a PLY point set\n"
     "  ffd apply|fit      deform a shape by a flow, or fit the flow between two shapes\n"
-    "  flow info          the layers, shapes and parameter count of a deformation-flow network\n"
+    "  flow info          the layers, shapes and parameter count of a deformation-flow network, or a model's metadata\n"
+    "  flow shape         a procedural shape of the flow dataset as a mesh (any attribute level)\n"
+    "  flow train         train a flow (or synthesis) network on a flow dataset, or fine-tune one\n"
+    "  flow eval          the paper's Tables 2-4 and robustness curves: models, kNN, identity, fit floor\n"
+    "  deform MODEL SHAPE deform a mesh, point set or scan by named intentions (\"comfortable+\")\n"
     "  flow data          generate the flow dataset: procedural shapes, attributes, fitted flows, shards\n"
     "  flow stats DIR     a dataset's step sizes and the errors of the trivial baselines\n"
     "  flow attributes    the semantic attributes and the parameters each one moves\n"
@@ -1913,5 +1924,6 @@ int main(int argc, char **argv)
     if (strcmp(argv[1], "ffd") == 0) return cmd_ffd(argc - 1, argv + 1);
     if (strcmp(argv[1], "render") == 0) return cmd_render(argc - 1, argv + 1);
     if (strcmp(argv[1], "plot") == 0) return cmd_plot(argc - 1, argv + 1);
+    if (strcmp(argv[1], "deform") == 0) return cmd_deform(argc - 1, argv + 1);
     return usage_error("unknown command '%s'", argv[1]);
 }

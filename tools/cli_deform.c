@@ -1,0 +1,197 @@
+/* shapeflow deform: a trained flow model deforms a mesh, a point set or a depth scan by named
+   intentions, through sf_flow_deform. */
+#define _POSIX_C_SOURCE 200809L
+#define SF_THREADS   /* the pool's declarations; its code is in tools/shapeflow.c */
+#include "cli.h"
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+static const char *deform_help =
+    "usage: shapeflow deform MODEL INPUT --attr NAME[+|-][,NAME[+|-]...] [--steps K] [--type mesh|points|scan]\n"
+    "                        -o OUTPUT [--flow FLOW.safetensors] [--png BEFORE_AFTER.png] [--lattice]\n"
+    "                        [--threads T] [--json]\n"
+    "\n"
+    "Deforms INPUT (a mesh: OBJ, OFF or PLY; a point set: PLY or XYZ; a depth scan: PLY points) with a\n"
+    "flow model of its category (shapeflow flow train): the input is voxelized in the model's cube\n"
+    "(the category cube [-0.5, 0.5]^3, +y up, +x forward), the network predicts the flow for the\n"
+    "intention, and free-form deformation moves every vertex of the full-detail input. NAME+ asks for\n"
+    "more of an attribute, NAME- for less (a bare NAME is +); several at once share one intention\n"
+    "vector, e.g. --attr sporty+,compact-. K steps feed each output back in (the paper's Fig. 5).\n"
+    "OUTPUT is written atomically (an existing file is replaced whole, never half-written).\n"
+    "  --type T     how the network sees the input: mesh (its surface; default when it has faces),\n"
+    "               points or scan (its vertices as a point set; default without faces)\n"
+    "  --flow F     the predicted flow of each step: F, then F-2, F-3, ... before the extension\n"
+    "  --png P      before and after side by side (--lattice: with the first step's flow as arrows)\n"
+    "  --json       one JSON line on stdout: timings, occupancy, warnings, largest displacement\n";
+
+/* path with "-k" before its extension */
+static void step_path(const char *path, int k, char *out, size_t cap)
+{
+    const char *dot = strrchr(path, '.'), *slash = strrchr(path, '/');
+    if (k == 1) { snprintf(out, cap, "%s", path); return; }
+    if (!dot || (slash && dot < slash)) { snprintf(out, cap, "%s-%d", path, k); return; }
+    snprintf(out, cap, "%.*s-%d%s", (int)(dot - path), path, k, dot);
+}
+
+int cmd_deform(int argc, char **argv)
+{
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
+    const char *model_path = NULL, *input_path = NULL, *attr = NULL, *out = NULL, *flow_path = NULL, *png = NULL, *type_s = NULL;
+    int steps = 1, threads = 2, json = 0, lattice = 0, i, rc = EXIT_FAILED, k;
+    sf_thread_pool *pool = NULL;
+    sf_flow_model m;
+    sf_mesh mesh, before;
+    sf_flow_deform_options o;
+    sf_flow_deform_report rep;
+    sf_flow_field flows[SF_FLOW_MAX_STEPS];
+    double t0, t_load, t_deform;
+    memset(&m, 0, sizeof m);
+    memset(&mesh, 0, sizeof mesh);
+    memset(&before, 0, sizeof before);
+    memset(flows, 0, sizeof flows);
+    memset(&o, 0, sizeof o);
+    for (i = 1; i < argc; i++) {
+        const char *a = argv[i];
+        int more = i + 1 < argc;
+        if (is_help(a)) { fputs(deform_help, stdout); return EXIT_OK; }
+        else if (strcmp(a, "--attr") == 0 && more) attr = argv[++i];
+        else if (strcmp(a, "--steps") == 0 && more) { if ((steps = parse_count(argv[++i])) < 0 || steps > SF_FLOW_MAX_STEPS) return usage_error("deform: --steps '%s' (1 to 64)", argv[i]); }
+        else if (strcmp(a, "--type") == 0 && more) type_s = argv[++i];
+        else if (strcmp(a, "--flow") == 0 && more) flow_path = argv[++i];
+        else if (strcmp(a, "--png") == 0 && more) png = argv[++i];
+        else if (strcmp(a, "--lattice") == 0) lattice = 1;
+        else if (strcmp(a, "--json") == 0) json = 1;
+        else if (strcmp(a, "--threads") == 0 && more) { if ((threads = parse_count(argv[++i])) < 0 || threads > 256) return usage_error("deform: bad --threads '%s'", argv[i]); }
+        else if (strcmp(a, "-o") == 0 && more) out = argv[++i];
+        else if (a[0] == '-') return usage_error("deform: unknown option '%s'", a);
+        else if (!model_path) model_path = a;
+        else if (!input_path) input_path = a;
+        else return usage_error("deform: one MODEL and one INPUT ('%s')", a);
+    }
+    if (!model_path || !input_path || !attr || !out) { fputs(deform_help, stderr); return EXIT_USAGE; }
+    if (type_s && strcmp(type_s, "mesh") && strcmp(type_s, "points") && strcmp(type_s, "scan"))
+        return usage_error("deform: --type '%s' (mesh, points or scan)", type_s);
+    if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
+    t0 = now_seconds();
+    if (sf_flow_model_load(&ctx, model_path, 0, &m) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
+    if (sf_flow_intention_parse(&ctx, m.category, attr, o.intention) != SF_OK) {
+        fprintf(stderr, "shapeflow: deform: %s (%s is a %s model)\n", ctx.message, model_path, sf_shape_category_name(m.category));
+        rc = EXIT_USAGE;
+        goto done;
+    }
+    if (m.net.out_channels != 3) { fprintf(stderr, "shapeflow: deform: %s is a synthesis network (%s): it predicts occupancy, not a flow\n", model_path, sf_flow_arch_name(m.net.arch)); goto done; }
+    if (sf_mesh_load(&ctx, input_path, NULL, &mesh, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
+    if (type_s && strcmp(type_s, "mesh") == 0 && mesh.n_faces == 0) { fprintf(stderr, "shapeflow: deform: %s has no faces: use --type points\n", input_path); goto done; }
+    o.as_points = type_s ? strcmp(type_s, "mesh") != 0 : mesh.n_faces == 0;
+    o.steps = steps;
+    o.flows = flows;
+    if (png && sf_mesh_copy(&ctx, &mesh, &before) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
+    t_load = now_seconds() - t0;
+    t0 = now_seconds();
+    if (sf_flow_deform(&ctx, &m, &mesh, &o, &rep) != SF_OK) { fprintf(stderr, "shapeflow: deform: %s\n", ctx.message); goto done; }
+    t_deform = now_seconds() - t0;
+    if (rep.warnings & SF_FLOW_WARN_EMPTY)
+        fprintf(stderr, "shapeflow: deform: warning: the input occupies no voxel of the %s cube [%g, %g]^3: is it in the category's frame (+y up, +x forward, centered, about unit size)?\n",
+                sf_shape_category_name(m.category), (double)m.cube.lo[0], (double)m.cube.hi[0]);
+    if (rep.warnings & SF_FLOW_WARN_FULL)
+        fprintf(stderr, "shapeflow: deform: warning: the input fills %.0f%% of the cube: far from any training shape, the flow means little\n", 100.0 * rep.occupancy);
+    if (rep.warnings & SF_FLOW_WARN_OUTSIDE)
+        fprintf(stderr, "shapeflow: deform: warning: %d of %d points lie outside the cube [%g, %g]^3: the network does not see them and they do not move\n",
+                rep.n_outside, mesh.n_vertices, (double)m.cube.lo[0], (double)m.cube.hi[0]);
+    if (sf_mesh_save(&ctx, out, &mesh, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
+    if (flow_path)
+        for (k = 0; k < steps; k++) {
+            char p[1200];
+            step_path(flow_path, k + 1, p, sizeof p);
+            if (sf_flow_field_save(&ctx, p, &flows[k]) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
+        }
+    if (png) {
+        const sf_mesh *pair[2];
+        sf_render_options ro;
+        sf_image img;
+        memset(&ro, 0, sizeof ro);
+        memset(&img, 0, sizeof img);
+        ro.width = 480; ro.height = 400;
+        ro.frame = &m.cube;
+        ro.point_cloud = o.as_points;
+        if (lattice) ro.flow = &flows[0];
+        pair[0] = &before; pair[1] = &mesh;
+        if (sf_render_panels(&ctx, pair, 2, &ro, &img) != SF_OK || sf_image_save_png(&ctx, png, &img) != SF_OK) {
+            fprintf(stderr, "shapeflow: %s\n", ctx.message); sf_image_free(&img); goto done;
+        }
+        sf_image_free(&img);
+    }
+    if (json)
+        printf("{\"model\":\"%s\",\"category\":\"%s\",\"vertices\":%d,\"faces\":%d,\"steps\":%d,\"load_s\":%.4f,\"deform_s\":%.4f,"
+               "\"voxelize_s\":%.4f,\"network_s\":%.4f,\"ffd_s\":%.4f,\"occupancy\":%.4f,\"outside\":%d,\"warnings\":%d,\"max_displacement\":%.5f}\n",
+               sf_flow_arch_name(m.net.arch), sf_shape_category_name(m.category), mesh.n_vertices, mesh.n_faces, steps, t_load, t_deform,
+               rep.seconds_voxelize, rep.seconds_network, rep.seconds_ffd, rep.occupancy, rep.n_outside, rep.warnings, rep.max_displacement);
+    else
+        fprintf(stderr, "deform: %s -> %s: %d steps of %s, largest move %.4f (cube units); %.1f ms (voxelize %.1f, network %.1f, FFD %.1f), model load %.0f ms\n",
+                input_path, out, steps, attr, rep.max_displacement, 1e3 * t_deform, 1e3 * rep.seconds_voxelize, 1e3 * rep.seconds_network,
+                1e3 * rep.seconds_ffd, 1e3 * t_load);
+    rc = EXIT_OK;
+done:
+    for (k = 0; k < SF_FLOW_MAX_STEPS; k++) sf_flow_field_free(&flows[k]);
+    sf_mesh_free(&mesh);
+    sf_mesh_free(&before);
+    sf_flow_model_free(&m);
+    sf_context_release(&ctx);
+    if (pool) sf_thread_pool_destroy(pool);
+    return rc;
+}
+
+static const char *flow_shape_help =
+    "usage: shapeflow flow shape --category C [--id N] [--seed S] [--split] [--attr NAME --level L] -o OUT.obj|.ply|.off\n"
+    "\n"
+    "A procedural shape of the flow dataset as a mesh: shape N of category C with dataset seed S (the\n"
+    "same shape flow data makes), optionally at level L (0..5) of one attribute. --split prints which\n"
+    "split (train, val, test of a 400-shape dataset: pass --shapes N for another size) it belongs to.\n";
+
+int cmd_flow_shape(int argc, char **argv)
+{
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
+    const char *cat_s = NULL, *out = NULL, *attr = NULL;
+    int id = 0, i, category, a = -1, split = 0, shapes = 400;
+    double level = -1;
+    unsigned long long seed = 1;
+    sf_shape_params p, q;
+    sf_mesh mesh;
+    memset(&mesh, 0, sizeof mesh);
+    for (i = 2; i < argc; i++) {
+        const char *s = argv[i];
+        int more = i + 1 < argc;
+        if (is_help(s)) { fputs(flow_shape_help, stdout); return EXIT_OK; }
+        else if (strcmp(s, "--category") == 0 && more) cat_s = argv[++i];
+        else if (strcmp(s, "--id") == 0 && more) { char *e; long v = strtol(argv[++i], &e, 10); if (*e || v < 0 || v > 1 << 20) return usage_error("flow shape: bad --id '%s'", argv[i]); id = (int)v; }
+        else if (strcmp(s, "--shapes") == 0 && more) { if ((shapes = parse_count(argv[++i])) < 0) return usage_error("flow shape: bad --shapes '%s'", argv[i]); }
+        else if (strcmp(s, "--seed") == 0 && more) { char *e; seed = strtoull(argv[++i], &e, 10); if (*e) return usage_error("flow shape: bad --seed '%s'", argv[i]); }
+        else if (strcmp(s, "--attr") == 0 && more) attr = argv[++i];
+        else if (strcmp(s, "--level") == 0 && more) { char *e; level = strtod(argv[++i], &e); if (*e || !(level >= 0 && level <= 5)) return usage_error("flow shape: --level '%s' (0 to 5)", argv[i]); }
+        else if (strcmp(s, "--split") == 0) split = 1;
+        else if (strcmp(s, "-o") == 0 && more) out = argv[++i];
+        else return usage_error("flow shape: unknown option '%s'", s);
+    }
+    if (!cat_s || !out) { fputs(flow_shape_help, stderr); return EXIT_USAGE; }
+    if ((category = sf_shape_category_from_name(cat_s)) < 0) return usage_error("flow shape: unknown --category '%s' (car, shoe, chair, airplane)", cat_s);
+    if (attr && (a = sf_shape_attribute_from_name(category, attr)) < 0) {
+        char list[256];
+        int k;
+        list[0] = 0;
+        for (k = 0; k < SF_FLOW_ATTRIBUTES; k++) { strcat(list, k ? ", " : ""); strcat(list, sf_shape_attribute_name(category, k)); }
+        fprintf(stderr, "shapeflow: flow shape: '%s' is not a %s attribute (%s)\n", attr, cat_s, list);
+        return EXIT_USAGE;
+    }
+    if ((a >= 0) != (level >= 0)) return usage_error("flow shape: --attr and --level go together%s", "");
+    if (sf_flow_base_shape(&ctx, seed, category, id, &p) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+    q = p;
+    if (a >= 0 && sf_shape_at_level(&ctx, &p, a, (float)level, &q) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
+    if (sf_shape_build(&ctx, &q, &mesh, NULL) != SF_OK || sf_mesh_save(&ctx, out, &mesh, NULL) != SF_OK) {
+        fprintf(stderr, "shapeflow: %s\n", ctx.message); sf_mesh_free(&mesh); return EXIT_FAILED;
+    }
+    if (split) printf("%s\n", id < shapes ? sf_flow_split_name(sf_flow_split_of(seed, category, shapes, id)) : "none");
+    sf_mesh_free(&mesh);
+    sf_context_release(&ctx);
+    return EXIT_OK;
+}
