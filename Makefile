@@ -13,13 +13,13 @@ LIBS    = -lm -lpthread
 MAKEFLAGS += -j$(shell nproc 2>/dev/null || echo 2)
 
 TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_flownet test_voxel test_ffd test_scan test_train test_pictures test_datasets test_flowsys
-EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv 04_conv3d 05_ffd_bend
+EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv 04_conv3d 05_ffd_bend 07_deform
 # the kernel-heavy tests again on the other code paths: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
 VARIANTS = test_tensor_avx2 test_tensor_scalar test_feastconv_avx2 test_feastconv_scalar test_conv3d_avx2 test_conv3d_scalar
 
 BINS = $(BUILD)/shapeflow $(TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/tests/%) $(EXAMPLES:%=$(BUILD)/examples/%)
 
-.PHONY: all test demo bench sanitize valgrind clean fixtures fuzz mpi-test
+.PHONY: all test demo bench sanitize valgrind clean fixtures fuzz mpi-test mpi
 all: $(BINS)
 
 CLI_SRC = tools/shapeflow.c tools/cli_pictures.c tools/cli_progress.c tools/cli_flow_data.c tools/cli_flow_train.c \
@@ -102,6 +102,18 @@ mpi-test:
 	mpicc $(WARN) $(CFLAGS) -o $(BUILD)/examples/06_data_parallel_mpi examples/06_data_parallel_mpi.c $(LIBS)
 	$(MPIRUN) -np 2 $(BUILD)/examples/06_data_parallel_mpi
 	$(MPIRUN) -np 3 $(BUILD)/examples/06_data_parallel_mpi
+	@$(MAKE) --no-print-directory $(BUILD)/shapeflow-mpi
+	@rm -rf $(BUILD)/mpi-flow && $(BUILD)/shapeflow-mpi flow data --category chair --res 16 --shapes 4 --types mesh --augment 0 -o $(BUILD)/mpi-flow > /dev/null 2>&1
+	$(MPIRUN) -np 2 $(BUILD)/shapeflow-mpi flow train --arch F1-16 --data $(BUILD)/mpi-flow --category chair --steps 3 --val-every 3 \
+	  --val-samples 8 --he-init --zero-output -o $(BUILD)/mpi-flow/model.safetensors 2> $(BUILD)/mpi-flow/train.err
+	@grep -q 'over 2 MPI ranks' $(BUILD)/mpi-flow/train.err && $(BUILD)/shapeflow-mpi flow info $(BUILD)/mpi-flow/model.safetensors | grep -q '^steps  *3$$' \
+	  && echo "PASS mpi flow train: 2 ranks, 3 steps" || { echo "FAIL mpi flow train"; cat $(BUILD)/mpi-flow/train.err; exit 1; }
+
+# The CLI with data-parallel flow training over MPI: mpirun -np N build/shapeflow-mpi flow train ...
+mpi: $(BUILD)/shapeflow-mpi
+$(BUILD)/shapeflow-mpi: $(CLI_SRC) tools/cli.h shapeflow.h examples/sf_mpi.h
+	@mkdir -p $(dir $@)
+	mpicc $(WARN) $(CFLAGS) -DSF_CLI_MPI -o $@ $(CLI_SRC) $(LIBS)
 
 # Regenerates the fixtures (needs /usr/bin/python3 with torch; the tests never do).
 fixtures:

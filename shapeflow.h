@@ -1555,6 +1555,12 @@ SFDEF const char *sf_flow_model_meta(const sf_safetensors *st, const char *key);
 SFDEF sf_result sf_flow_model_predict(sf_context *ctx, sf_flow_model *m, const float *voxels, const float *intentions, int n,
                                       float *out);
 
+/* Plans the inference scratch for batches up to n (runs the network twice on an empty grid, so its
+   arena has grown to one block and its pages are touched): a first deform after it runs at the
+   steady speed instead of paying for about 90 MB of fresh pages (F2-32, n = 1). For engines that
+   load a model once and deform often; optional. */
+SFDEF sf_result sf_flow_model_prepare(sf_context *ctx, sf_flow_model *m, int n);
+
 /* Intentions by name: "comfortable+,sturdy-" (a bare name means +) sets those attributes to 1
    (more) or 0 (less) and the others to 0.5 (no change), the dataset's convention. An unknown
    name is an error that lists the category's attributes. */
@@ -15054,6 +15060,23 @@ SFDEF sf_result sf_flow_model_predict(sf_context *ctx, sf_flow_model *m, const f
     if ((r = sf_flownet_forward(&m->tape, &m->net, vox, intent, 0, &o)) != SF_OK) return r;
     memcpy(out, o.out->data, sizeof(float) * o.out->size);
     return SF_OK;
+}
+
+SFDEF sf_result sf_flow_model_prepare(sf_context *ctx, sf_flow_model *m, int n)
+{
+    size_t nv = (size_t)m->net.res * m->net.res * m->net.res;
+    float *vox, *intent, *out;
+    sf_result r = SF_OK;
+    int k, i;
+    if (n < 1) return sf_error(ctx, SF_ERR_INVALID, "flow prepare: n = %d", n);
+    vox = (float *)sf__calloc(ctx, nv * (size_t)n, sizeof(float));
+    intent = (float *)sf__alloc(ctx, SF_FLOW_ATTRIBUTES * (size_t)n, sizeof(float));
+    out = (float *)sf__alloc(ctx, (size_t)m->net.out_channels * nv * (size_t)n, sizeof(float));
+    if (!vox || !intent || !out) r = SF_ERR_NOMEM;
+    for (i = 0; r == SF_OK && i < SF_FLOW_ATTRIBUTES * n; i++) intent[i] = 0.5f;
+    for (k = 0; k < 2 && r == SF_OK; k++) r = sf_flow_model_predict(ctx, m, vox, intent, n, out);
+    SF_FREE(vox); SF_FREE(intent); SF_FREE(out);
+    return r;
 }
 
 SFDEF sf_result sf_flow_intention_parse(sf_context *ctx, int category, const char *spec, float intention[SF_FLOW_ATTRIBUTES])

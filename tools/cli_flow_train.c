@@ -13,7 +13,7 @@ static const char *flow_train_help =
     "usage: shapeflow flow train --arch F1-16|F2-16|F1-32|F2-32|S1-32|S2-32 --data DIR --category C\n"
     "                            [--types mesh,points,scan] [--epochs N | --minutes M | --steps N]\n"
     "                            [--batch 8] [--lr 2e-4] [--he-init] [--zero-output] [--seed S] [--threads T]\n"
-    "                            [--val-every N] [--val-samples N] [--checkpoint-every N]\n"
+    "                            [--val-every N] [--val-samples N] [--checkpoint-every N] [--clip-norm C]\n"
     "                            [--finetune-from MODEL] [--resume] -o MODEL.safetensors\n"
     "\n"
     "Trains a network on the training shards of one category of a flow dataset (shapeflow flow data):\n"
@@ -31,7 +31,9 @@ static const char *flow_train_help =
     "  --finetune-from M  start from model M (its architecture; lr 1e-6 unless --lr)\n"
     "  --val-every N      steps between validations (default 250)\n"
     "  --val-samples N    validation samples used (default 240, spread over the shards)\n"
-    "  --checkpoint-every N  steps between saves of the last state (default 100)\n";
+    "  --checkpoint-every N  steps between saves of the last state (default 100)\n"
+    "  --clip-norm C      clip the global gradient norm to C (default none): Adam's step is\n"
+    "                     m / sqrt(v), so a gradient far above its running scale takes a huge step\n";
 
 static const char *flow_info_help =
     "usage: shapeflow flow info MODEL.safetensors [--json]\n"
@@ -330,7 +332,7 @@ int cmd_flow_train(int argc, char **argv)
     int types = 0, epochs = 0, batch = 8, threads = 1, resume = 0, he = 0, i, arch = -1, category, rc = EXIT_FAILED;
     int val_every = 250, val_samples = 240, ckpt_every = 100, lr_set = 0, zero_out = 0;
     long long max_steps = 0;
-    double minutes = 0;
+    double minutes = 0, clip = 0;
     float lr = 2e-4f;
     uint64_t seed = 1;
     char base[1024], last_path[1100], best_path[1100], log_path[1100], manifest[1024], dataset_path[1100];
@@ -364,6 +366,7 @@ int cmd_flow_train(int argc, char **argv)
         else if (strcmp(a, "--finetune-from") == 0 && more) finetune = argv[++i];
         else if (strcmp(a, "--he-init") == 0) he = 1;
         else if (strcmp(a, "--zero-output") == 0) zero_out = 1;
+        else if (strcmp(a, "--clip-norm") == 0 && more) { char *e; clip = strtod(argv[++i], &e); if (*e || !(clip >= 0 && clip < 1e6)) return usage_error("flow train: bad --clip-norm '%s'", argv[i]); }
         else if (strcmp(a, "--resume") == 0) resume = 1;
         else if (strcmp(a, "-o") == 0 && more) out = argv[++i];
         else return usage_error("flow train: unknown option '%s'", a);
@@ -397,8 +400,13 @@ int cmd_flow_train(int argc, char **argv)
     }
     J.synthesis = arch == SF_FLOW_S1_32 || arch == SF_FLOW_S2_32;
     if (!types) types = (1 << SF_FLOW_DATA_TYPE_COUNT) - 1;
-    if (!flow_set_load(&ctx, &J.train, data, cat_s, "train", types, 0, J.synthesis) ||
-        !flow_set_load(&ctx, &J.val, data, cat_s, "val", types, 1, J.synthesis)) goto done;
+    if (!flow_set_load(&ctx, &J.train, data, cat_s, "train", types, 0, J.synthesis)) goto done;
+    {
+        char probe[1200];
+        snprintf(probe, sizeof probe, "%s/%s/val-0000.safetensors", data, cat_s);
+        if (!file_exists(probe)) { if (ctx.replica == 0) fprintf(stderr, "shapeflow: flow train: warning: %s/%s has no validation shards (too few shapes): no validation, the last weights are the model\n", data, cat_s); }
+        else if (!flow_set_load(&ctx, &J.val, data, cat_s, "val", types, 1, J.synthesis)) goto done;
+    }
     if (!finetune) {
         memset(&no, 0, sizeof no);
         no.he_init = he;
@@ -435,7 +443,7 @@ int cmd_flow_train(int argc, char **argv)
     o.buffers = &J.model.net.buffers;
     o.batch = train_batch;
     o.loss = train_loss;
-    o.validate = train_validate;
+    o.validate = J.n_val > 0 ? train_validate : NULL;
     o.progress = train_progress;
     o.user = &J;
     o.steps_per_epoch = J.train.n / batch;
@@ -446,6 +454,7 @@ int cmd_flow_train(int argc, char **argv)
     o.adam.lr = lr;
     o.adam.beta1 = 0.5f;
     o.adam.beta2 = 0.999f;
+    o.clip_norm = (float)clip;
     o.val_every = val_every;
     o.checkpoint_path = last_path;
     o.best_path = best_path;
@@ -468,7 +477,7 @@ int cmd_flow_train(int argc, char **argv)
     if (ctx.replica == 0) {
         double id_err = 0;
         int n_id = 0;
-        char types_s[64], id_s[64];
+        char types_s[64], id_s[64], ranks_s[48];
         for (i = 0; i < J.n_val && !J.synthesis; i++) {   /* the identity's error on the same samples, for scale */
             const flow_ref *r = &J.val.sample[(int64_t)i * J.val.n / J.n_val];
             double e = flow_point_error(&ctx, &J.val.shards[r->shard], r->index, &J.field, NULL, J.moved);
@@ -479,9 +488,11 @@ int cmd_flow_train(int argc, char **argv)
             if (J.train.types_seen & (1 << i)) { strcat(types_s, types_s[0] ? "," : ""); strcat(types_s, sf_flow_data_type_name(i)); }
         if (n_id) snprintf(id_s, sizeof id_s, " (identity error %.3f)", id_err / n_id);
         else id_s[0] = 0;
-        fprintf(stderr, "flow train: %s%s on %s of %s: %d training samples (%s), %d validation%s, batch %d, lr %g, %d steps an epoch%s\n",
+        if (ctx.n_replicas > 1) snprintf(ranks_s, sizeof ranks_s, " over %d MPI ranks", ctx.n_replicas);
+        else ranks_s[0] = 0;
+        fprintf(stderr, "flow train: %s%s on %s of %s: %d training samples (%s), %d validation%s, batch %d%s, lr %g, %d steps an epoch%s\n",
                 sf_flow_arch_name(J.model.net.arch), finetune ? " (fine-tuning)" : "", cat_s, data, J.train.n, types_s, J.n_val,
-                id_s, batch, (double)lr, o.steps_per_epoch, tr.resumed ? " (resumed)" : "");
+                id_s, batch, ranks_s, (double)lr, o.steps_per_epoch, tr.resumed ? " (resumed)" : "");
         cli_progress_start(&J.bar, "flow train", max_steps > 0 ? (double)max_steps : epochs > 0 ? (double)epochs * o.steps_per_epoch : 0, "steps");
     } else J.bar.quiet_seconds = 1e30;
     if (sf_trainer_run(&tr) != SF_OK) {
@@ -490,8 +501,8 @@ int cmd_flow_train(int argc, char **argv)
         goto done;
     }
     if (ctx.replica == 0) {
-        char best_step[32], val[64], lr_s[32], batch_s[16], secs[32], seed_s[32];
-        const char *extra[16];
+        char best_step[32], val[64], lr_s[32], batch_s[16], secs[32], seed_s[32], clip_s[32];
+        const char *extra[24];
         int ne = 0;
         sf_params view;
         cli_progress_end(&J.bar, (double)tr.step, sf_train_stop_name(tr.stop_reason));
@@ -513,15 +524,18 @@ int cmd_flow_train(int argc, char **argv)
         extra[ne++] = J.synthesis ? "val_bce" : "val_error"; extra[ne++] = val;
         extra[ne++] = "lr"; extra[ne++] = lr_s;
         extra[ne++] = "batch"; extra[ne++] = batch_s;
+        snprintf(clip_s, sizeof clip_s, "%g", clip);
+        extra[ne++] = "clip_norm"; extra[ne++] = clip_s;
         extra[ne++] = "train_seconds"; extra[ne++] = secs;
         extra[ne++] = "seed"; extra[ne++] = seed_s;
         extra[ne++] = "init"; extra[ne++] = finetune ? "finetuned" : he ? (zero_out ? "he,zero-output" : "he") : (zero_out ? "normal(0,0.015),zero-output" : "normal(0,0.015)");
         if (finetune) { extra[ne++] = "finetuned_from"; extra[ne++] = finetune; }
         if (sf_flow_model_save(&ctx, out, &J.model, extra, ne / 2) != SF_OK) { rc = fail_message(&ctx); goto done; }
         if (tr.stop_reason != SF_TRAIN_STOP_REQUESTED) remove(best_path);
-        fprintf(stderr, "flow train: %s: %lld steps (%s), best validation %s %.4f at step %lld, %.1f s training, %.1f s in all\n", out,
-                (long long)tr.step, sf_train_stop_name(tr.stop_reason), J.synthesis ? "bce" : "error", tr.best_val, (long long)tr.best_step,
-                tr.elapsed, now_seconds() - t_start);
+        if (tr.best_step >= 0) snprintf(val, sizeof val, "best validation %s %.4f at step %lld", J.synthesis ? "bce" : "error", tr.best_val, (long long)tr.best_step);
+        else snprintf(val, sizeof val, "no validation: the last weights");
+        fprintf(stderr, "flow train: %s: %lld steps (%s), %s, %.1f s training, %.1f s in all\n", out,
+                (long long)tr.step, sf_train_stop_name(tr.stop_reason), val, tr.elapsed, now_seconds() - t_start);
         if (tr.stop_reason == SF_TRAIN_STOP_REQUESTED) fprintf(stderr, "flow train: stopped; --resume continues from %s\n", last_path);
     }
     rc = EXIT_OK;
