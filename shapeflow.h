@@ -12204,19 +12204,32 @@ SFDEF sf_result sf_flownet_layout(sf_context *ctx, sf_flownet *net, sf_flow_arch
     return SF_OK;
 }
 
-static sf_tensor *sf__flow_param(sf_context *ctx, sf_params *ps, const char *layer, const char *suffix, int ndim, const int *shape,
-                                 int with_grad)
+/* The tensors of one layer in the order they are made: weight, bias, then for BatchNorm gamma,
+   beta (trained) and the running mean and variance (buffers). One list serves the network's
+   construction and a model file's validation. */
+typedef struct sf__flow_pspec { const char *suffix; int ndim, shape[5], buffer; } sf__flow_pspec;
+static int sf__flow_layer_specs(const sf_flow_layer *l, sf__flow_pspec spec[6])
 {
-    char name[48];
-    snprintf(name, sizeof name, "%s%s", layer, suffix);
-    return sf__params_add(ctx, ps, name, ndim, shape, with_grad);
+    static const char *const bn[4] = {"_bn.weight", "_bn.bias", "_bn.running_mean", "_bn.running_var"};
+    int n, k, c = l->channels;
+    if (l->kind == SF_FLOW_CONV || l->kind == SF_FLOW_UPCONV) {
+        spec[0].ndim = 5; spec[0].shape[0] = c; spec[0].shape[1] = l->in_channels; spec[0].shape[2] = spec[0].shape[3] = spec[0].shape[4] = 5;
+    } else if (l->kind == SF_FLOW_LINEAR) {
+        spec[0].ndim = 2; spec[0].shape[0] = c; spec[0].shape[1] = l->in_channels;
+    } else return 0;
+    spec[0].suffix = ".weight"; spec[0].buffer = 0;
+    spec[1].suffix = ".bias"; spec[1].ndim = 1; spec[1].shape[0] = c; spec[1].buffer = 0;
+    n = 2;
+    if (l->bn_act)
+        for (k = 0; k < 4; k++, n++) { spec[n].suffix = bn[k]; spec[n].ndim = 1; spec[n].shape[0] = c; spec[n].buffer = k >= 2; }
+    return n;
 }
 
 SFDEF sf_result sf_flownet_init(sf_context *ctx, sf_flownet *net, sf_flow_arch arch, const sf_flownet_options *opts)
 {
     sf_flownet_options o;
     sf_rng rng;
-    int i, g;
+    int i, k;
     if (sf_flownet_layout(ctx, net, arch) != SF_OK) return ctx->result;
     memset(&o, 0, sizeof o);
     if (opts) o = *opts;
@@ -12224,30 +12237,28 @@ SFDEF sf_result sf_flownet_init(sf_context *ctx, sf_flownet *net, sf_flow_arch a
     if (o.bn_momentum > 0.0f) net->bn_momentum = o.bn_momentum;
     if (o.leaky_slope > 0.0f) net->leaky_slope = o.leaky_slope;
     sf_rng_seed(&rng, o.seed, 0x666c6f77u /* "flow" */);
-    g = !o.inference;
     for (i = 0; i < net->n_layers; i++) {
         sf_flow_layer *l = &net->layers[i];
-        int shape[5], c = l->channels;
-        if (l->kind == SF_FLOW_CONV || l->kind == SF_FLOW_UPCONV) {
-            shape[0] = c; shape[1] = l->in_channels; shape[2] = shape[3] = shape[4] = 5;
-            l->w = sf__flow_param(ctx, &net->params, l->name, ".weight", 5, shape, g);
-        } else if (l->kind == SF_FLOW_LINEAR) {
-            shape[0] = c; shape[1] = l->in_channels;
-            l->w = sf__flow_param(ctx, &net->params, l->name, ".weight", 2, shape, g);
-        } else continue;
-        l->b = sf__flow_param(ctx, &net->params, l->name, ".bias", 1, &c, g);
-        if (!l->w || !l->b) { sf_flownet_free(net); return ctx->result; }
+        sf__flow_pspec spec[6];
+        sf_tensor *t[6];
+        int n = sf__flow_layer_specs(l, spec);
+        for (k = 0; k < n; k++) {
+            char name[48];
+            snprintf(name, sizeof name, "%s%s", l->name, spec[k].suffix);
+            /* statistics are not trained: made without gradients; inference: none at all */
+            t[k] = sf__params_add(ctx, spec[k].buffer ? &net->buffers : &net->params, name, spec[k].ndim, spec[k].shape,
+                                  !spec[k].buffer && !o.inference);
+            if (!t[k]) { sf_flownet_free(net); return ctx->result; }
+        }
+        if (n == 0) continue;
+        l->w = t[0]; l->b = t[1];
         if (o.inference) {}
         else if (o.he_init) sf_init_he_normal(l->w, &rng);
         else sf_init_normal(l->w, &rng, 0.0f, sqrtf(o.init_variance));
         if (o.zero_output && l->role != SF_FLOW_ROLE_NONE) sf_init_constant(l->w, 0.0f);
-        if (l->bn_act) {
-            l->gamma = sf__flow_param(ctx, &net->params, l->name, "_bn.weight", 1, &c, g);
-            l->beta = sf__flow_param(ctx, &net->params, l->name, "_bn.bias", 1, &c, g);
-            l->running_mean = sf__flow_param(ctx, &net->buffers, l->name, "_bn.running_mean", 1, &c, 0);
-            l->running_var = sf__flow_param(ctx, &net->buffers, l->name, "_bn.running_var", 1, &c, 0);
-            if (!l->gamma || !l->beta || !l->running_mean || !l->running_var) { sf_flownet_free(net); return ctx->result; }
-            sf_init_constant(l->gamma, 1.0f);   /* statistics are not trained: made without gradients */
+        if (n == 6) {
+            l->gamma = t[2]; l->beta = t[3]; l->running_mean = t[4]; l->running_var = t[5];
+            sf_init_constant(l->gamma, 1.0f);
             sf_init_constant(l->running_var, 1.0f);
         }
     }
@@ -14923,6 +14934,34 @@ SFDEF sf_result sf_flow_model_save_to_func(sf_context *ctx, const sf_flow_model 
 
 SFDEF const char *sf_flow_model_meta(const sf_safetensors *st, const char *key) { return sf_safetensors_meta(st, key); }
 
+/* Every tensor the architecture needs is in st, float, with its shape: checked before anything is
+   allocated, so a corrupt model file costs no 40M-parameter network. */
+static sf_result sf__flownet_check_file(sf_context *ctx, const sf_safetensors *st, sf_flow_arch arch, const char *name)
+{
+    sf_flownet layout;
+    int i, k, j;
+    if (sf_flownet_layout(ctx, &layout, arch) != SF_OK) return ctx->result;
+    for (i = 0; i < layout.n_layers; i++) {
+        sf__flow_pspec spec[6];
+        int n = sf__flow_layer_specs(&layout.layers[i], spec);
+        for (k = 0; k < n; k++) {
+            char tn[48];
+            const sf_st_tensor *t;
+            snprintf(tn, sizeof tn, "%s%s", layout.layers[i].name, spec[k].suffix);
+            t = sf_safetensors_find(st, tn);
+            if (!t) return sf_error(ctx, SF_ERR_FORMAT, "%s: no tensor \"%s\" (a %s needs it)", name, tn, sf_flow_arch_name(arch));
+            if (t->dtype != SF_DTYPE_F32 && t->dtype != SF_DTYPE_F16 && t->dtype != SF_DTYPE_BF16 && t->dtype != SF_DTYPE_F64)
+                return sf_error(ctx, SF_ERR_FORMAT, "%s: \"%s\" is not a float tensor", name, tn);
+            if (t->ndim != spec[k].ndim)
+                return sf_error(ctx, SF_ERR_SHAPE, "%s: \"%s\" has %d dimensions, a %s's has %d", name, tn, t->ndim, sf_flow_arch_name(arch), spec[k].ndim);
+            for (j = 0; j < t->ndim; j++)
+                if (t->shape[j] != spec[k].shape[j]) return sf_error(ctx, SF_ERR_SHAPE, "%s: \"%s\" has the wrong shape for a %s", name, tn, sf_flow_arch_name(arch));
+        }
+    }
+    return SF_OK;
+}
+
+
 SFDEF sf_result sf_flow_model_load_memory(sf_context *ctx, const void *data, size_t size, const char *name, int for_training,
                                           sf_flow_model *out)
 {
@@ -14989,6 +15028,7 @@ SFDEF sf_result sf_flow_model_load_memory(sf_context *ctx, const void *data, siz
             if (*p == ',') p++;
         }
     }
+    if (r == SF_OK) r = sf__flownet_check_file(ctx, &st, (sf_flow_arch)arch, name);
     if (r == SF_OK) {
         memset(&no, 0, sizeof no);
         no.inference = !for_training;

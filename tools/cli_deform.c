@@ -143,17 +143,19 @@ done:
 }
 
 static const char *flow_shape_help =
-    "usage: shapeflow flow shape --category C [--id N] [--seed S] [--split] [--attr NAME --level L] -o OUT.obj|.ply|.off\n"
+    "usage: shapeflow flow shape --category C [--id N] [--seed S] [--split] [--attr NAME --level L] [--subdivide K]\n"
+    "                            -o OUT.obj|.ply|.off\n"
     "\n"
     "A procedural shape of the flow dataset as a mesh: shape N of category C with dataset seed S (the\n"
     "same shape flow data makes), optionally at level L (0..5) of one attribute. --split prints which\n"
-    "split (train, val, test of a 400-shape dataset: pass --shapes N for another size) it belongs to.\n";
+    "split (train, val, test of a 400-shape dataset: pass --shapes N for another size) it belongs to.\n"
+    "--subdivide K splits every triangle into 4, K times (a chair's 7k triangles become 113k at K = 2).\n";
 
 int cmd_flow_shape(int argc, char **argv)
 {
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     const char *cat_s = NULL, *out = NULL, *attr = NULL;
-    int id = 0, i, category, a = -1, split = 0, shapes = 400;
+    int id = 0, i, category, a = -1, split = 0, shapes = 400, subdiv = 0, k;
     double level = -1;
     unsigned long long seed = 1;
     sf_shape_params p, q;
@@ -170,6 +172,7 @@ int cmd_flow_shape(int argc, char **argv)
         else if (strcmp(s, "--attr") == 0 && more) attr = argv[++i];
         else if (strcmp(s, "--level") == 0 && more) { char *e; level = strtod(argv[++i], &e); if (*e || !(level >= 0 && level <= 5)) return usage_error("flow shape: --level '%s' (0 to 5)", argv[i]); }
         else if (strcmp(s, "--split") == 0) split = 1;
+        else if (strcmp(s, "--subdivide") == 0 && more) { subdiv = atoi(argv[++i]); if (subdiv < 0 || subdiv > 4) return usage_error("flow shape: --subdivide '%s' (0 to 4)", argv[i]); }
         else if (strcmp(s, "-o") == 0 && more) out = argv[++i];
         else return usage_error("flow shape: unknown option '%s'", s);
     }
@@ -187,9 +190,10 @@ int cmd_flow_shape(int argc, char **argv)
     if (sf_flow_base_shape(&ctx, seed, category, id, &p) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
     q = p;
     if (a >= 0 && sf_shape_at_level(&ctx, &p, a, (float)level, &q) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); return EXIT_FAILED; }
-    if (sf_shape_build(&ctx, &q, &mesh, NULL) != SF_OK || sf_mesh_save(&ctx, out, &mesh, NULL) != SF_OK) {
-        fprintf(stderr, "shapeflow: %s\n", ctx.message); sf_mesh_free(&mesh); return EXIT_FAILED;
-    }
+    if (sf_shape_build(&ctx, &q, &mesh, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); sf_mesh_free(&mesh); return EXIT_FAILED; }
+    for (k = 0; k < subdiv; k++)
+        if (sf_mesh_subdivide(&ctx, &mesh) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); sf_mesh_free(&mesh); return EXIT_FAILED; }
+    if (sf_mesh_save(&ctx, out, &mesh, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); sf_mesh_free(&mesh); return EXIT_FAILED; }
     if (split) printf("%s\n", id < shapes ? sf_flow_split_name(sf_flow_split_of(seed, category, shapes, id)) : "none");
     sf_mesh_free(&mesh);
     sf_context_release(&ctx);

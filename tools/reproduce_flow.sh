@@ -125,7 +125,8 @@ if [ "$BERN" != 0 ] && [ ! -f "$OUT/bernstein/table_mesh.csv" ]; then
     log "eval: Bernstein against B-spline (chair, F1-16)"
     $SF flow eval --data "$OUT/data16-bernstein" --models "$OUT/models/chair-F1-16-bernstein.safetensors" --category chair \
         $extra --threads $T -o "$OUT/bernstein"
-    $SF flow shape --category chair --id 0 --seed 1 -o "$OUT/bernstein/chair.obj"
+    # a test chair (shape 3 of seed 1), subdivided to about 140k triangles so that a seam across a lattice plane shows
+    $SF flow shape --category chair --id 3 --seed 1 --subdivide 2 -o "$OUT/bernstein/chair.obj"
     $SF deform "$OUT/models/chair-F1-16-bernstein.safetensors" "$OUT/bernstein/chair.obj" --attr comfortable+ --steps 3 \
         -o "$OUT/bernstein/chair-bernstein.obj" --png "$OUT/bernstein/seam-bernstein.png"
     $SF deform "$OUT/models/chair-F1-16.safetensors" "$OUT/bernstein/chair.obj" --attr comfortable+ --steps 3 \
