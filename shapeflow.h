@@ -1230,6 +1230,7 @@ typedef struct sf_trainer_options {
     sf_adam_options adam;
     sf_sgd_options sgd;
     sf_lr_schedule schedule;         /* by epoch; n == 0: the optimizer's lr throughout */
+    int warmup_steps;                /* the rate rises linearly over the first steps (0: none) */
     float clip_norm;                 /* max global gradient norm; 0: no clipping */
     /* validation, checkpoints */
     int val_every;                   /* steps between validations; 0: at the end of each epoch */
@@ -1515,7 +1516,9 @@ SFDEF sf_result sf_corrupt_missing(sf_context *ctx, const sf_mesh *m, const floa
      "format" "shapeflow-flow-model/1", "arch" ("F2-32"), "res", "category" ("chair"),
      "attributes" (the K names in intention order, comma-separated), "basis", "lo" and "hi" (the
      cube, "x,y,z"), "convention" (the axes and grid order), "types" ("mesh,points,scan": the
-     inputs trained on), "steps" (optimizer steps trained), "dataset" (the dataset's manifest,
+     inputs trained on), "steps" (optimizer steps trained), "flow_unit" ("voxel": the network's
+     flow is in lattice spacings, as flow train trains it; "cube": in cube units; absent: cube),
+     "dataset" (the dataset's manifest,
      JSON: its seed and protocol), and whatever else the trainer adds (best step, validation error,
      fine-tuned from). */
 typedef struct sf_flow_model {
@@ -1525,6 +1528,10 @@ typedef struct sf_flow_model {
     sf_cube cube;                /* the category cube: inputs are voxelized in it */
     int types;                   /* bit mask 1 << SF_FLOW_DATA_* of the inputs it was trained on */
     long long steps;             /* optimizer steps trained */
+    float flow_unit;             /* cube units per unit of the network's flow output: the lattice
+                                    spacing h (metadata "flow_unit" "voxel", what flow train uses:
+                                    steps of a few percent of the cube are then about one unit, the
+                                    scale Adam's steps suit) or 1 ("cube") */
     char dataset[1024];          /* the dataset's manifest (JSON), "" if unknown */
     sf_tape tape;                /* inference scratch, reused across calls */
 } sf_flow_model;
@@ -1551,7 +1558,8 @@ SFDEF sf_result sf_flow_model_load(sf_context *ctx, const char *path, int for_tr
 SFDEF const char *sf_flow_model_meta(const sf_safetensors *st, const char *key);
 
 /* Inference (BatchNorm with running statistics): voxels (n, R, R, R) 0/1, intentions (n, K) ->
-   out (n, C, R, R, R), C = 3 (flow, the network's channel layout) or 1 (occupancy logit). */
+   out (n, C, R, R, R), C = 3 (flow in cube units, the network's output times flow_unit, in the
+   network's channel layout) or 1 (occupancy logit). */
 SFDEF sf_result sf_flow_model_predict(sf_context *ctx, sf_flow_model *m, const float *voxels, const float *intentions, int n,
                                       float *out);
 
@@ -12856,6 +12864,9 @@ SFDEF sf_result sf_trainer_run(sf_trainer *tr)
             break;
         }
         lr = o->schedule.n > 0 ? sf_lr_schedule_at(&o->schedule, epoch) : base_lr;
+        /* warm-up: step s (from 0) at (s + 1) / warmup of the rate, so that Adam's first steps,
+           which move every parameter by about lr whatever its gradient, stay small */
+        if (o->warmup_steps > 0 && tr->step < o->warmup_steps) lr *= (float)(tr->step + 1) / (float)o->warmup_steps;
         tr->opt.lr = lr;
         memset(&metrics, 0, sizeof metrics);
         memset(&b, 0, sizeof b);
@@ -14855,6 +14866,7 @@ SFDEF sf_result sf_flow_model_init(sf_context *ctx, sf_flow_model *m, sf_flow_ar
     m->category = category;
     m->basis = basis;
     sf_shape_category_cube(category, &m->cube);
+    m->flow_unit = (m->cube.hi[0] - m->cube.lo[0]) / (float)m->net.res;   /* one voxel */
     sf_tape_init(&m->tape, ctx);
     m->tape.no_grad = 1;
     return SF_OK;
@@ -14895,10 +14907,13 @@ SFDEF sf_result sf_flow_model_save_to_func(sf_context *ctx, const sf_flow_model 
 {
     char res[16], lo[96], hi[96], b[3][32], types[64], attrs[256], steps[32];
     const char **kv;
+    float voxel = (m->cube.hi[0] - m->cube.lo[0]) / (float)m->net.res;
     sf_params view;
     int k, n = 0;
     sf_result r;
     if (n_extra < 0 || (n_extra && !extra)) return sf_error(ctx, SF_ERR_INVALID, "flow model save: bad extra metadata");
+    if (m->flow_unit != 1.0f && m->flow_unit != voxel)
+        return sf_error(ctx, SF_ERR_INVALID, "flow model save: flow_unit %g is neither one voxel (%g) nor 1", (double)m->flow_unit, (double)voxel);
     kv = (const char **)sf__alloc(ctx, 2 * ((size_t)n_extra + 16), sizeof(char *));
     if (!kv) return SF_ERR_NOMEM;
     snprintf(res, sizeof res, "%d", m->net.res);
@@ -14921,6 +14936,7 @@ SFDEF sf_result sf_flow_model_save_to_func(sf_context *ctx, const sf_flow_model 
     SF__KV("convention", SF__FLOW_CONVENTION);
     SF__KV("types", types);
     SF__KV("steps", steps);
+    SF__KV("flow_unit", m->flow_unit == 1.0f ? "cube" : "voxel");
     SF__KV("dataset", m->dataset);
 #undef SF__KV
     for (k = 0; k < n_extra; k++) { kv[2 * n] = extra[2 * k]; kv[2 * n + 1] = extra[2 * k + 1]; n++; }
@@ -14966,7 +14982,7 @@ SFDEF sf_result sf_flow_model_load_memory(sf_context *ctx, const void *data, siz
                                           sf_flow_model *out)
 {
     sf_safetensors st;
-    const char *fmt, *arch_s, *res_s, *cat_s, *attr_s, *basis_s, *lo_s, *hi_s, *types_s, *steps_s, *ds;
+    const char *fmt, *arch_s, *res_s, *cat_s, *attr_s, *basis_s, *lo_s, *hi_s, *types_s, *steps_s, *ds, *unit_s;
     char want[256], *end;
     int arch, category, basis, types = 0;
     long long steps = 0;
@@ -14992,6 +15008,7 @@ SFDEF sf_result sf_flow_model_load_memory(sf_context *ctx, const void *data, siz
     types_s = sf_safetensors_meta(&st, "types");
     steps_s = sf_safetensors_meta(&st, "steps");
     ds = sf_safetensors_meta(&st, "dataset");
+    unit_s = sf_safetensors_meta(&st, "flow_unit");
     arch = arch_s ? sf_flow_arch_from_name(arch_s) : -1;
     category = cat_s ? sf_shape_category_from_name(cat_s) : -1;
     basis = basis_s ? sf_ffd_basis_from_name(basis_s) : -1;
@@ -15009,6 +15026,8 @@ SFDEF sf_result sf_flow_model_load_memory(sf_context *ctx, const void *data, siz
         r = sf_error(ctx, SF_ERR_FORMAT, "%s: metadata \"lo\" and \"hi\" must be \"x,y,z\" with lo < hi", name);
     else if (steps_s && (steps = strtoll(steps_s, &end, 10), *end || steps < 0))
         r = sf_error(ctx, SF_ERR_FORMAT, "%s: bad \"steps\" \"%.40s\"", name, steps_s);
+    else if (unit_s && strcmp(unit_s, "voxel") != 0 && strcmp(unit_s, "cube") != 0)
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: \"flow_unit\" \"%.40s\" (voxel or cube)", name, unit_s);
     if (r == SF_OK) {
         sf__flow_attributes_string(category, want, sizeof want);
         if (!attr_s || strcmp(attr_s, want) != 0)
@@ -15040,6 +15059,7 @@ SFDEF sf_result sf_flow_model_load_memory(sf_context *ctx, const void *data, siz
         out->cube = cube;
         out->types = types;
         out->steps = steps;
+        out->flow_unit = unit_s && strcmp(unit_s, "voxel") == 0 ? (cube.hi[0] - cube.lo[0]) / (float)out->net.res : 1.0f;
         if (ds) snprintf(out->dataset, sizeof out->dataset, "%s", ds);
         if ((r = sf_flownet_state(ctx, &out->net, &view)) == SF_OK) {
             r = sf_checkpoint_load_memory(ctx, data, size, &view, NULL);
@@ -15098,7 +15118,10 @@ SFDEF sf_result sf_flow_model_predict(sf_context *ctx, sf_flow_model *m, const f
     intent = sf_tape_from(&m->tape, 2, si, intentions);
     if (!vox || !intent) return ctx->result != SF_OK ? ctx->result : SF_ERR_NOMEM;
     if ((r = sf_flownet_forward(&m->tape, &m->net, vox, intent, 0, &o)) != SF_OK) return r;
-    memcpy(out, o.out->data, sizeof(float) * o.out->size);
+    if (m->net.out_channels == 3 && m->flow_unit != 1.0f) {
+        size_t i;
+        for (i = 0; i < o.out->size; i++) out[i] = o.out->data[i] * m->flow_unit;
+    } else memcpy(out, o.out->data, sizeof(float) * o.out->size);
     return SF_OK;
 }
 

@@ -187,7 +187,7 @@ static void test_model_file(void)
     CHECK(sf_flow_model_load_memory(&ctx, buf.p, buf.len, "mem", 0, &back) == SF_OK);
     CHECK(back.net.arch == SF_FLOW_F1_16 && back.category == SF_SHAPE_SHOE && back.basis == SF_FFD_BERNSTEIN);
     CHECK(back.types == (1 << SF_FLOW_DATA_SCAN) && back.steps == 1234 && strcmp(back.dataset, "{\"seed\":9}") == 0);
-    CHECK(back.cube.lo[0] == -0.5f && back.cube.hi[2] == 0.5f);
+    CHECK(back.cube.lo[0] == -0.5f && back.cube.hi[2] == 0.5f && back.flow_unit == 1.0f / 16);
     CHECK(back.net.params.count == m.net.params.count && back.net.buffers.count == m.net.buffers.count);
     for (i = 0; i < m.net.params.count; i++)
         if (memcmp(m.net.params.tensors[i]->data, back.net.params.tensors[i]->data, sizeof(float) * m.net.params.tensors[i]->size) != 0) same = 0;
@@ -291,8 +291,8 @@ static void test_deform_sees_the_dataset_voxels(void)
 }
 
 /* sf_flow_deform with flows known exactly: zero prediction layers leave every vertex where it was
-   (bit for bit); a constant output bias c moves every vertex whose stencil lies inside the lattice
-   by exactly c a step (both bases sum to one); a NaN bias is an error that leaves the mesh as it
+   (bit for bit); a constant output bias c (in voxels) moves every vertex whose stencil lies inside
+   the lattice by exactly c voxels a step (both bases sum to one); a NaN bias is an error that leaves the mesh as it
    was; an input outside the cube warns, and so does one that fills it. */
 static void test_deform_known_flows(void)
 {
@@ -322,7 +322,8 @@ static void test_deform_known_flows(void)
     /* a constant flow of 0.01 along x */
     out = output_layer(&m.net);
     CHECK(out != NULL);
-    if (out) out->b->data[0] = 0.01f;
+    CHECK(m.flow_unit == 1.0f / 16);   /* the network's flow is in voxels of the 16^3 lattice */
+    if (out) out->b->data[0] = 0.01f / m.flow_unit;   /* exact: a power of two */
     o.steps = 2;
     o.flows = flows;
     CHECK(sf_flow_deform(&ctx, &m, &mesh, &o, &rep) == SF_OK);

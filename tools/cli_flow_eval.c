@@ -787,11 +787,9 @@ int cmd_flow_eval(int argc, char **argv)
                     {
                         static const unsigned char ink[3] = {40, 40, 40};
                         char label[64];
-                        snprintf(label, sizeof label, "%s", sf_flow_data_type_name(typ));
-                        sf_image_text(&rows[have], 6, 6, 2, label, ink);
                         for (st = 0; st < 4; st++) {
-                            snprintf(label, sizeof label, "%d", st);
-                            sf_image_text(&rows[have], 300 * st + 280, 6, 2, label, ink);
+                            snprintf(label, sizeof label, "%s, step %d", sf_flow_data_type_name(typ), st);
+                            sf_image_text(&rows[have], 300 * st + 6, 6, 2, label, ink);
                         }
                     }
                     have++;

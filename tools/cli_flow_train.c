@@ -13,7 +13,7 @@ static const char *flow_train_help =
     "usage: shapeflow flow train --arch F1-16|F2-16|F1-32|F2-32|S1-32|S2-32 --data DIR --category C\n"
     "                            [--types mesh,points,scan] [--epochs N | --minutes M | --steps N]\n"
     "                            [--batch 8] [--lr 2e-4] [--he-init] [--zero-output] [--seed S] [--threads T]\n"
-    "                            [--val-every N] [--val-samples N] [--checkpoint-every N] [--clip-norm C]\n"
+    "                            [--val-every N] [--val-samples N] [--checkpoint-every N] [--clip-norm C] [--warmup N]\n"
     "                            [--finetune-from MODEL] [--resume] -o MODEL.safetensors\n"
     "\n"
     "Trains a network on the training shards of one category of a flow dataset (shapeflow flow data):\n"
@@ -33,7 +33,9 @@ static const char *flow_train_help =
     "  --val-samples N    validation samples used (default 240, spread over the shards)\n"
     "  --checkpoint-every N  steps between saves of the last state (default 100)\n"
     "  --clip-norm C      clip the global gradient norm to C (default none): Adam's step is\n"
-    "                     m / sqrt(v), so a gradient far above its running scale takes a huge step\n";
+    "                     m / sqrt(v), so a gradient far above its running scale takes a huge step\n"
+    "  --warmup N         the learning rate rises linearly over the first N steps (default 0): Adam's\n"
+    "                     first steps move every weight by about lr, coherently in a layer\n";
 
 static const char *flow_info_help =
     "usage: shapeflow flow info MODEL.safetensors [--json]\n"
@@ -191,6 +193,11 @@ static sf_result train_batch(void *user, sf_context *ctx, const sf_train_batch *
                              J->target->data + (size_t)C * nv * j, J->scratch))
             return ctx->result != SF_OK ? ctx->result : sf_error(ctx, SF_ERR_FORMAT, "flow train: a sample without its synthesis target");
     }
+    if (!J->synthesis && J->model.flow_unit != 1.0f) {   /* the network learns the flow in its unit (voxels) */
+        size_t q;
+        float inv = 1.0f / J->model.flow_unit;
+        for (q = 0; q < J->target->size; q++) J->target->data[q] *= inv;
+    }
     return SF_OK;
 }
 
@@ -249,6 +256,10 @@ static sf_result train_validate(void *user, sf_tape *t, const sf_train_batch *b,
                                  target->data + (size_t)C * nv * j, J->scratch)) return ctx->result;
         }
         if (sf_flownet_forward(t, &J->model.net, vox, intent, 0, &out) != SF_OK) return ctx->result;
+        if (!J->synthesis && J->model.flow_unit != 1.0f) {
+            size_t q;
+            for (q = 0; q < out.out->size; q++) out.out->data[q] *= J->model.flow_unit;   /* back to cube units */
+        }
         if (J->synthesis) {
             if (!(loss = sf_flownet_loss(t, &J->model.net, &out, target))) return ctx->result;
             sum += loss->data[0] * nb;
@@ -330,7 +341,7 @@ int cmd_flow_train(int argc, char **argv)
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     const char *arch_s = NULL, *data = NULL, *cat_s = NULL, *out = NULL, *finetune = NULL;
     int types = 0, epochs = 0, batch = 8, threads = 1, resume = 0, he = 0, i, arch = -1, category, rc = EXIT_FAILED;
-    int val_every = 250, val_samples = 240, ckpt_every = 100, lr_set = 0, zero_out = 0;
+    int val_every = 250, val_samples = 240, ckpt_every = 100, lr_set = 0, zero_out = 0, warmup = 0;
     long long max_steps = 0;
     double minutes = 0, clip = 0;
     float lr = 2e-4f;
@@ -366,6 +377,7 @@ int cmd_flow_train(int argc, char **argv)
         else if (strcmp(a, "--finetune-from") == 0 && more) finetune = argv[++i];
         else if (strcmp(a, "--he-init") == 0) he = 1;
         else if (strcmp(a, "--zero-output") == 0) zero_out = 1;
+        else if (strcmp(a, "--warmup") == 0 && more) { if ((warmup = parse_count(argv[++i])) < 0) return usage_error("flow train: bad --warmup '%s'", argv[i]); }
         else if (strcmp(a, "--clip-norm") == 0 && more) { char *e; clip = strtod(argv[++i], &e); if (*e || !(clip >= 0 && clip < 1e6)) return usage_error("flow train: bad --clip-norm '%s'", argv[i]); }
         else if (strcmp(a, "--resume") == 0) resume = 1;
         else if (strcmp(a, "-o") == 0 && more) out = argv[++i];
@@ -455,6 +467,7 @@ int cmd_flow_train(int argc, char **argv)
     o.adam.beta1 = 0.5f;
     o.adam.beta2 = 0.999f;
     o.clip_norm = (float)clip;
+    o.warmup_steps = warmup;
     o.val_every = val_every;
     o.checkpoint_path = last_path;
     o.best_path = best_path;
@@ -501,7 +514,7 @@ int cmd_flow_train(int argc, char **argv)
         goto done;
     }
     if (ctx.replica == 0) {
-        char best_step[32], val[64], lr_s[32], batch_s[16], secs[32], seed_s[32], clip_s[32];
+        char best_step[32], val[64], lr_s[32], batch_s[16], secs[32], seed_s[32], clip_s[32], warm_s[16];
         const char *extra[24];
         int ne = 0;
         sf_params view;
@@ -526,6 +539,8 @@ int cmd_flow_train(int argc, char **argv)
         extra[ne++] = "batch"; extra[ne++] = batch_s;
         snprintf(clip_s, sizeof clip_s, "%g", clip);
         extra[ne++] = "clip_norm"; extra[ne++] = clip_s;
+        snprintf(warm_s, sizeof warm_s, "%d", warmup);
+        extra[ne++] = "warmup"; extra[ne++] = warm_s;
         extra[ne++] = "train_seconds"; extra[ne++] = secs;
         extra[ne++] = "seed"; extra[ne++] = seed_s;
         extra[ne++] = "init"; extra[ne++] = finetune ? "finetuned" : he ? (zero_out ? "he,zero-output" : "he") : (zero_out ? "normal(0,0.015),zero-output" : "normal(0,0.015)");
@@ -563,7 +578,7 @@ int cmd_flow_info(int argc, char **argv)
     size_t size;
     sf_flow_model m;
     static const char *keys[] = {"arch", "res", "category", "attributes", "basis", "lo", "hi", "convention", "types", "steps",
-                                 "best_step", "val_error", "val_bce", "lr", "batch", "init", "seed", "train_seconds",
+                                 "best_step", "val_error", "val_bce", "lr", "batch", "clip_norm", "warmup", "flow_unit", "init", "seed", "train_seconds",
                                  "finetuned_from", "dataset"};
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(flow_info_help, stdout); return EXIT_OK; }

@@ -23,18 +23,18 @@ SF=${SHAPEFLOW:-build/shapeflow}
 T=${THREADS:-2}
 SCALE=${MINUTES_SCALE:-1}
 RUN=${MPIRUN:-}
-# The paper's Adam (beta1 0.5) at lr 5e-4 with He weights, zero-initialized prediction layers and
-# the gradient norm clipped at 0.02 (2-10 times its usual size): measured better than the paper's
-# N(0, 0.015) at 2e-4 for budgets of minutes, and without clipping runs at 5e-4 and 1e-3 blew up
-# after 500-800 steps (README, "Flow system"); HP="" gives the paper's settings.
-HP=${HP---he-init --zero-output --lr 5e-4 --clip-norm 0.02}
+# The paper's Adam (beta1 0.5) at lr 5e-4 with He weights, zero-initialized prediction layers, a
+# 100-step warm-up and the gradient norm clipped at 10 (a few times its usual size; the flows are
+# learned in voxels): measured better than the paper's N(0, 0.015) at 2e-4 for budgets of minutes,
+# and without warm-up and clipping runs blew up (README, "Flow system"); HP="" gives the paper's.
+HP=${HP---he-init --zero-output --lr 5e-4 --warmup 100 --clip-norm 10}
 mkdir -p "$OUT/models"
 log() { echo "[reproduce_flow $(date +%H:%M:%S)] $*" >&2; }
 [ -x "$SF" ] || { echo "reproduce_flow: $SF is missing: run make first" >&2; exit 1; }
 
 case $PROTOCOL in
 quick)   SHAPES=40;  AUG=3; CATS16="chair"; CATS32=""; M16=8; M32=0; MFT=0; BERN=0; MAXPT=0; ROBUST=0 ;;
-reduced) SHAPES=100; AUG=7; CATS16="chair car shoe airplane"; CATS32="chair"; M16=5.5; M32=6.5; MFT=2; BERN=5; MAXPT=300; ROBUST=60 ;;
+reduced) SHAPES=100; AUG=7; CATS16="chair car shoe airplane"; CATS32="chair"; M16=5; M32=6; MFT=2; BERN=4.5; MAXPT=300; ROBUST=60 ;;
 full)    SHAPES=400; AUG=7; CATS16="chair car shoe airplane"; CATS32="chair car shoe airplane"; M16=600; M32=1500; MFT=120; BERN=600; MAXPT=0; ROBUST=200 ;;
 *) echo "reproduce_flow: unknown protocol '$PROTOCOL' (quick, reduced, full)" >&2; exit 2 ;;
 esac
