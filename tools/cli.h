@@ -10,6 +10,7 @@
 #define EXIT_USAGE 2
 
 int usage_error(const char *fmt, const char *arg);   /* prints "shapeflow: ..." and returns EXIT_USAGE */
+int fail_ctx(const sf_context *ctx);                 /* prints "shapeflow: " and the context's message, returns EXIT_FAILED */
 int is_help(const char *s);
 int parse_count(const char *s);                      /* a positive integer up to 2^20, or -1 */
 void json_string(FILE *f, const char *s);

@@ -48,11 +48,6 @@ static const char *flow_attributes_help =
     "The semantic attributes of each category and the parameters each one moves over its whole\n"
     "range (level 0 to level 5), in the parameter's units (cube edges, ratios or exponents).\n";
 
-static int fail_ctx_message(const sf_context *ctx)
-{
-    fprintf(stderr, "shapeflow: %s\n", ctx->message);
-    return EXIT_FAILED;
-}
 
 static int parse_category_arg(const char *s, int *first, int *last)
 {
@@ -64,21 +59,6 @@ static int parse_category_arg(const char *s, int *first, int *last)
     return 1;
 }
 
-static int parse_types(const char *s, int *mask)
-{
-    char buf[64];
-    char *tok, *save = NULL;
-    *mask = 0;
-    if (strlen(s) >= sizeof buf) return 0;
-    strcpy(buf, s);
-    for (tok = strtok_r(buf, ",", &save); tok; tok = strtok_r(NULL, ",", &save)) {
-        int t;
-        for (t = 0; t < SF_FLOW_DATA_TYPE_COUNT && strcmp(tok, sf_flow_data_type_name(t)) != 0; t++) {}
-        if (t == SF_FLOW_DATA_TYPE_COUNT) return 0;
-        *mask |= 1 << t;
-    }
-    return *mask != 0;
-}
 
 static int make_dir(const char *path)
 {
@@ -308,7 +288,7 @@ int cmd_flow_data(int argc, char **argv)
         else if (strcmp(a, "--category") == 0 && has) { if (!parse_category_arg(argv[++i], &first, &last)) return usage_error("flow data: unknown category '%s' (car, shoe, chair, airplane, all)", argv[i]); }
         else if (strcmp(a, "--res") == 0 && has) { o.res = parse_count(argv[++i]); if (o.res != 16 && o.res != 32 && o.res != 64) return usage_error("flow data: --res '%s' (16, 32 or 64)", argv[i]); }
         else if (strcmp(a, "--shapes") == 0 && has) { if ((o.n_shapes = parse_count(argv[++i])) < 1) return usage_error("flow data: bad --shapes '%s'", argv[i]); }
-        else if (strcmp(a, "--types") == 0 && has) { if (!parse_types(argv[++i], &o.types)) return usage_error("flow data: --types '%s' (a list of mesh, points, scan)", argv[i]); }
+        else if (strcmp(a, "--types") == 0 && has) { if (!flow_parse_types(argv[++i], &o.types)) return usage_error("flow data: --types '%s' (a list of mesh, points, scan)", argv[i]); }
         else if (strcmp(a, "--augment") == 0 && has) { char *e; long v = strtol(argv[++i], &e, 10); if (*e || v < 0 || v > 64) return usage_error("flow data: --augment '%s' (0..64)", argv[i]); o.augment = (int)v; }
         else if (strcmp(a, "--seed") == 0 && has) { char *e; o.seed = strtoull(argv[++i], &e, 10); if (*e || !*argv[i]) return usage_error("flow data: bad --seed '%s'", argv[i]); }
         else if (strcmp(a, "--basis") == 0 && has) { int b = sf_ffd_basis_from_name(argv[++i]); if (b < 0) return usage_error("flow data: --basis '%s' (bspline, bernstein)", argv[i]); o.basis = (sf_ffd_basis)b; }
@@ -324,18 +304,18 @@ int cmd_flow_data(int argc, char **argv)
         for (c = first; c <= last; c++) {
             sf_flow_data_options ro;
             if (!write_previews(&ctx, dir, c, o.seed, o.n_shapes)) return EXIT_FAILED;
-            if (sf_flow_data_options_resolve(&ctx, &o, &ro) != SF_OK) return fail_ctx_message(&ctx);
+            if (sf_flow_data_options_resolve(&ctx, &o, &ro) != SF_OK) return fail_ctx(&ctx);
             if (!write_pair_preview(&ctx, dir, c, &ro)) return EXIT_FAILED;
         }
     if (preview_only) { sf_context_release(&ctx); return EXIT_OK; }
     /* the defaults the library takes, so that the manifest states them */
-    if (sf_flow_data_options_resolve(&ctx, &o, &o) != SF_OK) return fail_ctx_message(&ctx);
+    if (sf_flow_data_options_resolve(&ctx, &o, &o) != SF_OK) return fail_ctx(&ctx);
     options_json(manifest, sizeof manifest, &o, first, last, per_shard);
     snprintf(path, sizeof path, "%s/dataset.json", dir);
     if (file_exists(path)) {
         unsigned char *old = NULL;
         size_t size = 0;
-        if (sf_read_file(&ctx, path, &old, &size) != SF_OK) return fail_ctx_message(&ctx);
+        if (sf_read_file(&ctx, path, &old, &size) != SF_OK) return fail_ctx(&ctx);
         if (size != strlen(manifest) || memcmp(old, manifest, size) != 0) {
             fprintf(stderr, "shapeflow: flow data: %s was made with other options:\n  %.*s  now asked:\n  %s"
                             "  use another -o DIR (nothing was changed)\n", path, (int)size, (const char *)old, manifest);
@@ -360,7 +340,7 @@ int cmd_flow_data(int argc, char **argv)
             if (!(ids[split] = (int *)malloc(sizeof(int) * (size_t)o.n_shapes))) { fprintf(stderr, "shapeflow: out of memory\n"); return EXIT_FAILED; }
         {
             int32_t *of = (int32_t *)malloc(sizeof(int32_t) * (size_t)o.n_shapes);
-            if (!of || sf_flow_splits(&ctx, o.seed, c, o.n_shapes, of) != SF_OK) { free(of); return fail_ctx_message(&ctx); }
+            if (!of || sf_flow_splits(&ctx, o.seed, c, o.n_shapes, of) != SF_OK) { free(of); return fail_ctx(&ctx); }
             for (s = 0; s < o.n_shapes; s++) ids[of[s]][n_split[of[s]]++] = s;
             free(of);
         }
@@ -387,7 +367,7 @@ int cmd_flow_data(int argc, char **argv)
                         fprintf(stderr, "shapeflow: flow data: %s is unreadable (%s); making it again\n", path, ctx.message);
                     }
                     if (!make_shard(&ctx, pool, &o, c, ids[split] + k * per_shard, n, &all, "flow data")) return EXIT_FAILED;
-                    if (sf_flow_samples_write(&ctx, path, &all, o.basis) != SF_OK) return fail_ctx_message(&ctx);
+                    if (sf_flow_samples_write(&ctx, path, &all, o.basis) != SF_OK) return fail_ctx(&ctx);
                     {
                         struct stat st;
                         if (stat(path, &st) == 0) bytes += (double)st.st_size;
@@ -477,7 +457,7 @@ int cmd_flow_stats(int argc, char **argv)
         else if (strcmp(argv[i], "--category") == 0 && i + 1 < argc) { if (!parse_category_arg(argv[++i], &first, &last)) return usage_error("flow stats: unknown category '%s'", argv[i]); }
         else if (strcmp(argv[i], "--type") == 0 && i + 1 < argc) {
             int m;
-            if (!parse_types(argv[++i], &m) || (m & (m - 1))) return usage_error("flow stats: --type '%s' (one of mesh, points, scan)", argv[i]);
+            if (!flow_parse_types(argv[++i], &m) || (m & (m - 1))) return usage_error("flow stats: --type '%s' (one of mesh, points, scan)", argv[i]);
             for (only_type = 0; !(m & (1 << only_type)); only_type++) {}
         }
         else if (argv[i][0] == '-') return usage_error("flow stats: unknown option '%s'", argv[i]);
@@ -506,7 +486,7 @@ int cmd_flow_stats(int argc, char **argv)
         for (s = 0; s < n_train; s++) {
             sf_flow_shard sh;
             int q;
-            if (sf_flow_shard_load(&ctx, paths[s], &sh) != SF_OK) return fail_ctx_message(&ctx);
+            if (sf_flow_shard_load(&ctx, paths[s], &sh) != SF_OK) return fail_ctx(&ctx);
             if (!R) {
                 R = sh.res; basis = sh.basis; nv = (size_t)R * R * R;
                 flow = (float *)malloc(3 * nv * sizeof(float));
@@ -518,7 +498,7 @@ int cmd_flow_stats(int argc, char **argv)
                 int d = inf[4] > 0 ? 1 : 0;
                 size_t v;
                 if (inf[6] != SF_FLOW_AUG_NONE || inf[5] != SF_FLOW_DATA_MESH) continue;   /* one sample per flow */
-                if (sf_flow_shard_sample(&ctx, &sh, q, NULL, NULL, flow) != SF_OK) return fail_ctx_message(&ctx);
+                if (sf_flow_shard_sample(&ctx, &sh, q, NULL, NULL, flow) != SF_OK) return fail_ctx(&ctx);
                 for (v = 0; v < 3 * nv; v++) mean[inf[2]][d][v] += flow[v];
                 count[inf[2]][d] += 1;
             }
@@ -534,12 +514,12 @@ int cmd_flow_stats(int argc, char **argv)
         {
             sf_flow_field mf, fit;
             memset(&mf, 0, sizeof mf); memset(&fit, 0, sizeof fit);
-            if (sf_flow_field_alloc(&ctx, &mf, R, &cube, basis) != SF_OK || sf_flow_field_alloc(&ctx, &fit, R, &cube, basis) != SF_OK) return fail_ctx_message(&ctx);
+            if (sf_flow_field_alloc(&ctx, &mf, R, &cube, basis) != SF_OK || sf_flow_field_alloc(&ctx, &fit, R, &cube, basis) != SF_OK) return fail_ctx(&ctx);
             moved = (float *)malloc(3 * sizeof(float) * 65536);
             for (s = 0; s < n_test; s++) {
                 sf_flow_shard sh;
                 int q;
-                if (sf_flow_shard_load(&ctx, paths[s], &sh) != SF_OK) return fail_ctx_message(&ctx);
+                if (sf_flow_shard_load(&ctx, paths[s], &sh) != SF_OK) return fail_ctx(&ctx);
                 for (q = 0; q < sh.n; q++) {
                     const int32_t *inf = sh.info + 7 * (size_t)q;
                     int64_t e0 = sh.eval_offset[q], e1 = sh.eval_offset[q + 1], k, n = e1 - e0;
@@ -548,7 +528,7 @@ int cmd_flow_stats(int argc, char **argv)
                     a = inf[2];
                     if (n <= 0 || n > 65536 || (only_type >= 0 && inf[5] != only_type)) continue;
                     sf_flow_field_from_channels(&mf, mean[a][inf[4] > 0 ? 1 : 0]);
-                    if (sf_ffd_apply(&ctx, &mf, src, (int)n, moved) != SF_OK) return fail_ctx_message(&ctx);
+                    if (sf_ffd_apply(&ctx, &mf, src, (int)n, moved) != SF_OK) return fail_ctx(&ctx);
                     for (k = 0; k < n; k++) {
                         double dx = src[3 * k] - dst[3 * k], dy = src[3 * k + 1] - dst[3 * k + 1], dz = src[3 * k + 2] - dst[3 * k + 2];
                         double mx = moved[3 * k] - dst[3 * k], my = moved[3 * k + 1] - dst[3 * k + 1], mz = moved[3 * k + 2] - dst[3 * k + 2];
@@ -648,7 +628,7 @@ int bench_dataset(int argc, char **argv)
         if (!make_shard(&ctx, pool, &o, c, ids, shapes, &all, "bench dataset")) return EXIT_FAILED;
         gen = now_seconds() - t0;           /* the shapes and their joining into one shard */
         t0 = now_seconds();
-        if (sf_flow_samples_write(&ctx, tmp, &all, o.basis) != SF_OK) return fail_ctx_message(&ctx);
+        if (sf_flow_samples_write(&ctx, tmp, &all, o.basis) != SF_OK) return fail_ctx(&ctx);
         tw = now_seconds() - t0;
         {
             sf_flow_shard sh;
@@ -657,7 +637,7 @@ int bench_dataset(int argc, char **argv)
             struct stat st;
             int reps = 0;
             t0 = now_seconds();
-            if (sf_flow_shard_load(&ctx, tmp, &sh) != SF_OK) return fail_ctx_message(&ctx);
+            if (sf_flow_shard_load(&ctx, tmp, &sh) != SF_OK) return fail_ctx(&ctx);
             do {
                 for (q = 0; q < sh.n; q++) sf_flow_shard_sample(&ctx, &sh, q, vox, it, flow);
                 reps++;

@@ -56,11 +56,6 @@ typedef struct eval_data {
     int res, loaded_train;
 } eval_data;
 
-static int fail_message(const sf_context *ctx)
-{
-    fprintf(stderr, "shapeflow: %s\n", ctx->message);
-    return EXIT_FAILED;
-}
 
 static int make_dir(const char *path)
 {
@@ -466,7 +461,7 @@ int cmd_flow_eval(int argc, char **argv)
             if (n_models == EVAL_MAX_MODELS) { fprintf(stderr, "shapeflow: flow eval: at most %d models\n", EVAL_MAX_MODELS); goto done; }
             e = &models[n_models];
             snprintf(e->path, sizeof e->path, "%.*s", len, p);
-            if (sf_flow_model_load(&ctx, e->path, 0, &e->m) != SF_OK) { rc = fail_message(&ctx); goto done; }
+            if (sf_flow_model_load(&ctx, e->path, 0, &e->m) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
             n_models++;
             model_label(e->path, e, &ctx);
             for (j = 0; j < n_models - 1; j++)   /* two models of one kind: columns by file name */
@@ -539,7 +534,7 @@ int cmd_flow_eval(int argc, char **argv)
                 fprintf(stderr, "shapeflow: out of memory\n"); goto done;
             }
             if (knn) {
-                if (!knn_build(&ctx, &db, &dirs[0].train, t)) { rc = fail_message(&ctx); goto done; }
+                if (!knn_build(&ctx, &db, &dirs[0].train, t)) { rc = fail_ctx(&ctx); goto done; }
                 fprintf(stderr, "flow eval: %s %s kNN database: %d entries, %lld points, built in %.1f s\n", cname, sf_flow_data_type_name(t),
                         db.knn.n_entries, (long long)db.knn.n_points, db.build_s);
                 if (db.knn.n_entries > db_entries_max) db_entries_max = db.knn.n_entries;
@@ -563,16 +558,16 @@ int cmd_flow_eval(int argc, char **argv)
                     float intent[SF_FLOW_ATTRIBUTES];
                     double t0;
                     int kk;
-                    if (sf_flow_shard_sample(&ctx, sh, r->index, NULL, intent, NULL) != SF_OK) { rc = fail_message(&ctx); goto done; }
+                    if (sf_flow_shard_sample(&ctx, sh, r->index, NULL, intent, NULL) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
                     t0 = now_seconds();
-                    if (sf_flow_knn_query(&ctx, &db.knn, sh->eval_src + 3 * e0, (int)(e1 - e0), intent, EVAL_MAX_K, &kr) != SF_OK) { rc = fail_message(&ctx); goto done; }
+                    if (sf_flow_knn_query(&ctx, &db.knn, sh->eval_src + 3 * e0, (int)(e1 - e0), intent, EVAL_MAX_K, &kr) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
                     t0 = now_seconds() - t0;
                     query_s += t0; if (t0 > query_max) query_max = t0; n_queries++;
                     visited_sum += (double)kr.visited; abandoned_sum += (double)kr.abandoned; entries_sum += db.knn.n_entries;
                     for (kk = 1; kk <= EVAL_MAX_K; kk++) {
                         double e;
                         if (kk != k_main && (kk < 3 || kk % 2 == 0)) continue;   /* the sweep: 3, 5, ..., 25 */
-                        if (!knn_blend(&ctx, &dirs[0].train, &kr, kk, flow, tmp)) { rc = fail_message(&ctx); goto done; }
+                        if (!knn_blend(&ctx, &dirs[0].train, &kr, kk, flow, tmp)) { rc = fail_ctx(&ctx); goto done; }
                         e = flow_point_error(&ctx, sh, r->index, &field0, flow, moved);
                         if (kk == k_main) table_add(tab, row, "kNN", e);
                         sweep_sum[t][kk] += e;
@@ -592,7 +587,7 @@ int cmd_flow_eval(int argc, char **argv)
                 d = &dirs[e->dir];
                 R = e->m.net.res; C = e->m.net.out_channels; nv = (size_t)R * R * R;
                 memset(&fieldm, 0, sizeof fieldm);
-                if (sf_flow_field_alloc(&ctx, &fieldm, R, &d->test.cube, d->test.basis) != SF_OK) { rc = fail_message(&ctx); goto done; }
+                if (sf_flow_field_alloc(&ctx, &fieldm, R, &d->test.cube, d->test.basis) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
                 for (s = 0; s < n_idx; s += 8) {
                     int nb = n_idx - s < 8 ? n_idx - s : 8, b;
                     for (b = 0; b < nb; b++) {
@@ -600,9 +595,9 @@ int cmd_flow_eval(int argc, char **argv)
                         const int32_t *a0 = dirs[0].test.shards[dirs[0].test.sample[idx[s + b]].shard].info + 7 * (size_t)dirs[0].test.sample[idx[s + b]].index;
                         const int32_t *a1 = d->test.shards[r->shard].info + 7 * (size_t)r->index;
                         if (memcmp(a0, a1, 7 * sizeof(int32_t)) != 0) { fprintf(stderr, "shapeflow: flow eval: %s and %s hold different test samples (other shapes or seeds)\n", dirs[0].path, d->path); sf_flow_field_free(&fieldm); goto done; }
-                        if (sf_flow_shard_sample(&ctx, &d->test.shards[r->shard], r->index, vbatch + nv * b, ibatch + SF_FLOW_ATTRIBUTES * b, NULL) != SF_OK) { rc = fail_message(&ctx); sf_flow_field_free(&fieldm); goto done; }
+                        if (sf_flow_shard_sample(&ctx, &d->test.shards[r->shard], r->index, vbatch + nv * b, ibatch + SF_FLOW_ATTRIBUTES * b, NULL) != SF_OK) { rc = fail_ctx(&ctx); sf_flow_field_free(&fieldm); goto done; }
                     }
-                    if (sf_flow_model_predict(&ctx, &e->m, vbatch, ibatch, nb, chw) != SF_OK) { rc = fail_message(&ctx); sf_flow_field_free(&fieldm); goto done; }
+                    if (sf_flow_model_predict(&ctx, &e->m, vbatch, ibatch, nb, chw) != SF_OK) { rc = fail_ctx(&ctx); sf_flow_field_free(&fieldm); goto done; }
                     for (b = 0; b < nb; b++) {
                         const flow_ref *r = &d->test.sample[idx[s + b]];
                         const sf_flow_shard *sh = &d->test.shards[r->shard];
@@ -646,14 +641,14 @@ int cmd_flow_eval(int argc, char **argv)
                 if (models[i].synthesis && (!smod || models[i].m.net.arch == SF_FLOW_S2_32)) smod = &models[i];
             }
             if (!pts || !vox || !chw || !flow || !tmp || !moved || seed < 0) { fprintf(stderr, "shapeflow: flow eval: robustness needs %s/dataset.json\n", dirs[0].path); goto done; }
-            if (knn && !knn_build(&ctx, &db, &dirs[0].train, SF_FLOW_DATA_MESH)) { rc = fail_message(&ctx); goto done; }
+            if (knn && !knn_build(&ctx, &db, &dirs[0].train, SF_FLOW_DATA_MESH)) { rc = fail_ctx(&ctx); goto done; }
             for (s = 0; s < dirs[0].test.n; s++) {
                 const flow_ref *r = &dirs[0].test.sample[s];
                 if (dirs[0].test.shards[r->shard].info[7 * (size_t)r->index + 5] == SF_FLOW_DATA_MESH && n_idx < 4096) idx[n_idx++] = s;
             }
             if (n_idx > robust_samples) { for (s = 0; s < robust_samples; s++) idx[s] = idx[(int64_t)s * n_idx / robust_samples]; n_idx = robust_samples; }
-            if (sf_flow_field_alloc(&ctx, &field0, dirs[0].res, &dirs[0].test.cube, dirs[0].test.basis) != SF_OK) { rc = fail_message(&ctx); goto done; }
-            if (fm && sf_flow_field_alloc(&ctx, &fieldm, fm->m.net.res, &fm->m.cube, fm->m.basis) != SF_OK) { rc = fail_message(&ctx); goto done; }
+            if (sf_flow_field_alloc(&ctx, &field0, dirs[0].res, &dirs[0].test.cube, dirs[0].test.basis) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
+            if (fm && sf_flow_field_alloc(&ctx, &fieldm, fm->m.net.res, &fm->m.cube, fm->m.basis) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
             cli_progress_start(&bar, "flow eval robustness", 2.0 * 6 * n_idx, "inputs");
             for (kind = 0; kind < 2; kind++)
                 for (lv = 0; lv < 6; lv++)
@@ -665,7 +660,7 @@ int cmd_flow_eval(int argc, char **argv)
                         uint64_t cseed = ((uint64_t)idx[s] << 8) ^ (uint64_t)(kind * 16 + lv);
                         int nq = 0, m;
                         if (!source_mesh(&ctx, (unsigned long long)seed, sh, r->index, &mesh) ||
-                            sf_flow_shard_sample(&ctx, sh, r->index, NULL, intent, NULL) != SF_OK) { rc = fail_message(&ctx); goto done; }
+                            sf_flow_shard_sample(&ctx, sh, r->index, NULL, intent, NULL) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
                         for (m = 0; m < 3; m++) {   /* 0 kNN, 1 S2-32, 2 F2-32 */
                             eval_model *e = m == 1 ? smod : m == 2 ? fm : NULL;
                             int R = e ? e->m.net.res : dirs[0].res, dd = e ? e->dir : 0;
@@ -674,16 +669,16 @@ int cmd_flow_eval(int argc, char **argv)
                             int64_t f0 = shm->eval_offset[qm], f1 = shm->eval_offset[qm + 1];
                             double err = -1;
                             if ((m == 0 && !knn) || (m > 0 && !e)) continue;
-                            if (!corrupt_input(&ctx, &mesh, shm->eval_src + 3 * f0, (int)(f1 - f0), R, &shm->cube, kind, levels[lv], cseed, vox, pts, &nq, 70000)) { rc = fail_message(&ctx); goto done; }
+                            if (!corrupt_input(&ctx, &mesh, shm->eval_src + 3 * f0, (int)(f1 - f0), R, &shm->cube, kind, levels[lv], cseed, vox, pts, &nq, 70000)) { rc = fail_ctx(&ctx); goto done; }
                             if (m == 0) {
                                 sf_flow_knn_result kr;
                                 if (nq == 0) err = flow_point_error(&ctx, sh, r->index, &field0, NULL, moved);
                                 else {
-                                    if (sf_flow_knn_query(&ctx, &db.knn, pts, nq, intent, k_main, &kr) != SF_OK || !knn_blend(&ctx, &dirs[0].train, &kr, k_main, flow, tmp)) { rc = fail_message(&ctx); goto done; }
+                                    if (sf_flow_knn_query(&ctx, &db.knn, pts, nq, intent, k_main, &kr) != SF_OK || !knn_blend(&ctx, &dirs[0].train, &kr, k_main, flow, tmp)) { rc = fail_ctx(&ctx); goto done; }
                                     err = flow_point_error(&ctx, sh, r->index, &field0, flow, moved);
                                 }
                             } else {
-                                if (sf_flow_model_predict(&ctx, &e->m, vox, intent, 1, chw) != SF_OK) { rc = fail_message(&ctx); goto done; }
+                                if (sf_flow_model_predict(&ctx, &e->m, vox, intent, 1, chw) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
                                 if (m == 1) {
                                     int failed;
                                     err = synthesis_error(&ctx, chw, R, &shm->cube, shm->eval_dst + 3 * f0, (int)(f1 - f0), &failed);
@@ -729,7 +724,7 @@ int cmd_flow_eval(int argc, char **argv)
                 plot.ylabel = "error (cube edge x 10^-2)";
                 plot.series = ser; plot.n_series = ns;
                 snprintf(path, sizeof path, "%s/robust_%s.svg", out, kind ? "missing" : "noise");
-                if (sf_svg_plot(&ctx, path, &plot) != SF_OK) { rc = fail_message(&ctx); goto done; }
+                if (sf_svg_plot(&ctx, path, &plot) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
             }
             sf_flow_knn_free(&db.knn);
             sf_flow_field_free(&field0); sf_flow_field_free(&fieldm);
@@ -763,27 +758,27 @@ int cmd_flow_eval(int argc, char **argv)
                         if (inf[1] == pick_shape && inf[2] == pick_attr && inf[3] == pick_level && inf[4] > 0 && inf[5] == typ) { q = ts->sample[s].index; sh = x; }
                     }
                     if (q < 0) continue;
-                    if (typ == SF_FLOW_DATA_MESH) { if (!source_mesh(&ctx, (unsigned long long)seed, sh, q, &in)) { rc = fail_message(&ctx); goto done; } }
+                    if (typ == SF_FLOW_DATA_MESH) { if (!source_mesh(&ctx, (unsigned long long)seed, sh, q, &in)) { rc = fail_ctx(&ctx); goto done; } }
                     else {
                         int64_t e0 = sh->eval_offset[q], e1 = sh->eval_offset[q + 1];
-                        if (sf_mesh_alloc(&ctx, &in, (int)(e1 - e0), 0, 0, 0) != SF_OK) { rc = fail_message(&ctx); goto done; }
+                        if (sf_mesh_alloc(&ctx, &in, (int)(e1 - e0), 0, 0, 0) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
                         memcpy(in.positions, sh->eval_src + 3 * e0, sizeof(float) * 3 * (size_t)(e1 - e0));
                     }
                     for (st = 0; st < 4; st++) {
                         sf_flow_deform_options o;
-                        if (sf_mesh_copy(&ctx, st == 0 ? &in : &panels[st - 1], &panels[st]) != SF_OK) { rc = fail_message(&ctx); goto done; }
+                        if (sf_mesh_copy(&ctx, st == 0 ? &in : &panels[st - 1], &panels[st]) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
                         if (st == 0) continue;
                         memset(&o, 0, sizeof o);
-                        if (sf_flow_intention_parse(&ctx, c, sf_shape_attribute_name(c, pick_attr), o.intention) != SF_OK) { rc = fail_message(&ctx); goto done; }
+                        if (sf_flow_intention_parse(&ctx, c, sf_shape_attribute_name(c, pick_attr), o.intention) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
                         o.as_points = typ != SF_FLOW_DATA_MESH;
-                        if (sf_flow_deform(&ctx, &fm->m, &panels[st], &o, NULL) != SF_OK) { rc = fail_message(&ctx); goto done; }
+                        if (sf_flow_deform(&ctx, &fm->m, &panels[st], &o, NULL) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
                     }
                     for (st = 0; st < 4; st++) pp[st] = &panels[st];
                     memset(&ro, 0, sizeof ro);
                     ro.width = 300; ro.height = 260;
                     ro.frame = &fm->m.cube;
                     ro.azimuth = 35; ro.elevation = 20;
-                    if (sf_render_panels(&ctx, pp, 4, &ro, &rows[have]) != SF_OK) { rc = fail_message(&ctx); goto done; }
+                    if (sf_render_panels(&ctx, pp, 4, &ro, &rows[have]) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
                     {
                         static const unsigned char ink[3] = {40, 40, 40};
                         char label[64];
@@ -799,9 +794,9 @@ int cmd_flow_eval(int argc, char **argv)
                 if (have) {
                     sf_image grid;
                     memset(&grid, 0, sizeof grid);
-                    if (!stack_images(&ctx, rows, have, &grid)) { rc = fail_message(&ctx); goto done; }
+                    if (!stack_images(&ctx, rows, have, &grid)) { rc = fail_ctx(&ctx); goto done; }
                     snprintf(path, sizeof path, "%s/fig5_%s.png", out, cname);
-                    if (sf_image_save_png(&ctx, path, &grid) != SF_OK) { rc = fail_message(&ctx); sf_image_free(&grid); goto done; }
+                    if (sf_image_save_png(&ctx, path, &grid) != SF_OK) { rc = fail_ctx(&ctx); sf_image_free(&grid); goto done; }
                     fprintf(stderr, "flow eval: %s (%s, %s+ from level %d, steps 0..3)\n", path, fm->label, sf_shape_attribute_name(c, pick_attr), pick_level);
                     sf_image_free(&grid);
                 }

@@ -43,11 +43,6 @@ static const char *flow_info_help =
     "A flow model's metadata: architecture, resolution, category and its attributes in intention\n"
     "order, basis, cube and convention, input types, steps trained, dataset, and its parameters.\n";
 
-static int fail_message(const sf_context *ctx)
-{
-    fprintf(stderr, "shapeflow: %s\n", ctx->message);
-    return EXIT_FAILED;
-}
 
 /* --- the dataset as training reads it ----------------------------------------------------------- */
 static int file_exists(const char *path) { struct stat st; return stat(path, &st) == 0; }
@@ -404,7 +399,7 @@ int cmd_flow_train(int argc, char **argv)
     J.last_val = -1;
     /* the model: fresh, or the one to fine-tune */
     if (finetune) {
-        if (sf_flow_model_load(&ctx, finetune, 1, &J.model) != SF_OK) { rc = fail_message(&ctx); goto done; }
+        if (sf_flow_model_load(&ctx, finetune, 1, &J.model) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
         if (arch >= 0 && arch != (int)J.model.net.arch) { fprintf(stderr, "shapeflow: flow train: %s is %s, not %s\n", finetune, sf_flow_arch_name(J.model.net.arch), arch_s); goto done; }
         if (J.model.category != category) { fprintf(stderr, "shapeflow: flow train: %s is a %s model, not %s\n", finetune, sf_shape_category_name(J.model.category), cat_s); goto done; }
         arch = (int)J.model.net.arch;
@@ -424,7 +419,7 @@ int cmd_flow_train(int argc, char **argv)
         no.he_init = he;
         no.zero_output = zero_out;
         no.seed = seed;
-        if (sf_flow_model_init(&ctx, &J.model, (sf_flow_arch)arch, category, J.train.basis, &no) != SF_OK) { rc = fail_message(&ctx); goto done; }
+        if (sf_flow_model_init(&ctx, &J.model, (sf_flow_arch)arch, category, J.train.basis, &no) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
     } else if (J.model.basis != J.train.basis) {
         fprintf(stderr, "shapeflow: flow train: %s uses the %s basis, the data %s\n", finetune, sf_ffd_basis_name(J.model.basis), sf_ffd_basis_name(J.train.basis));
         goto done;
@@ -485,7 +480,7 @@ int cmd_flow_train(int argc, char **argv)
         o.log = train_log_write;
         o.log_user = J.log;
     }
-    if (sf_trainer_init(&ctx, &tr, &o) != SF_OK) { rc = fail_message(&ctx); goto done; }
+    if (sf_trainer_init(&ctx, &tr, &o) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
     trainer_ok = 1;
     if (ctx.replica == 0) {
         double id_err = 0;
@@ -510,7 +505,7 @@ int cmd_flow_train(int argc, char **argv)
     } else J.bar.quiet_seconds = 1e30;
     if (sf_trainer_run(&tr) != SF_OK) {
         if (ctx.replica == 0) cli_progress_end(&J.bar, (double)tr.step, "failed");
-        rc = fail_message(&ctx);
+        rc = fail_ctx(&ctx);
         goto done;
     }
     if (ctx.replica == 0) {
@@ -522,7 +517,7 @@ int cmd_flow_train(int argc, char **argv)
         /* the best validation's weights are what the model file holds */
         if (file_exists(best_path)) {
             if (sf_flownet_state(&ctx, &J.model.net, &view) != SF_OK || sf_checkpoint_load(&ctx, best_path, &view, NULL) != SF_OK) {
-                rc = fail_message(&ctx); goto done;
+                rc = fail_ctx(&ctx); goto done;
             }
             sf_flownet_state_release(&view);
         }
@@ -545,7 +540,7 @@ int cmd_flow_train(int argc, char **argv)
         extra[ne++] = "seed"; extra[ne++] = seed_s;
         extra[ne++] = "init"; extra[ne++] = finetune ? "finetuned" : he ? (zero_out ? "he,zero-output" : "he") : (zero_out ? "normal(0,0.015),zero-output" : "normal(0,0.015)");
         if (finetune) { extra[ne++] = "finetuned_from"; extra[ne++] = finetune; }
-        if (sf_flow_model_save(&ctx, out, &J.model, extra, ne / 2) != SF_OK) { rc = fail_message(&ctx); goto done; }
+        if (sf_flow_model_save(&ctx, out, &J.model, extra, ne / 2) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
         if (tr.stop_reason != SF_TRAIN_STOP_REQUESTED) remove(best_path);
         if (tr.best_step >= 0) snprintf(val, sizeof val, "best validation %s %.4f at step %lld", J.synthesis ? "bce" : "error", tr.best_val, (long long)tr.best_step);
         else snprintf(val, sizeof val, "no validation: the last weights");
@@ -589,8 +584,8 @@ int cmd_flow_info(int argc, char **argv)
     }
     if (!path) { fputs(flow_info_help, stderr); return EXIT_USAGE; }
     /* everything checked as a use would check it, then the metadata shown */
-    if (sf_flow_model_load(&ctx, path, 0, &m) != SF_OK) return fail_message(&ctx);
-    if (sf_read_file(&ctx, path, &bytes, &size) != SF_OK || sf_safetensors_parse(&ctx, bytes, size, &st) != SF_OK) return fail_message(&ctx);
+    if (sf_flow_model_load(&ctx, path, 0, &m) != SF_OK) return fail_ctx(&ctx);
+    if (sf_read_file(&ctx, path, &bytes, &size) != SF_OK || sf_safetensors_parse(&ctx, bytes, size, &st) != SF_OK) return fail_ctx(&ctx);
     if (json) printf("{");
     for (k = 0; k < (int)(sizeof keys / sizeof keys[0]); k++) {
         const char *v = sf_flow_model_meta(&st, keys[k]);

@@ -18,6 +18,12 @@ int usage_error(const char *fmt, const char *arg)
     return EXIT_USAGE;
 }
 
+int fail_ctx(const sf_context *ctx)
+{
+    fprintf(stderr, "shapeflow: %s\n", ctx->message);
+    return EXIT_FAILED;
+}
+
 int is_help(const char *s) { return strcmp(s, "--help") == 0 || strcmp(s, "-h") == 0; }
 
 /* Parses a positive integer option value; -1 on error. */
@@ -544,11 +550,6 @@ static int cmd_flow(int argc, char **argv)
 }
 
 /* ------------------------------------------------------------------------------ voxelize, scan, ffd */
-static int fail_ctx(const sf_context *ctx)
-{
-    fprintf(stderr, "shapeflow: %s\n", ctx->message);
-    return EXIT_FAILED;
-}
 
 /* "x,y,z" -> 3 finite floats; 0 on error. */
 static int parse_vec3(const char *s, float v[3])
