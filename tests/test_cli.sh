@@ -86,6 +86,12 @@ grep -q 'pass --resume' "$dir/tr2.err"; check flow_train_needs_resume_message $?
 "$sf" flow train --arch F1-16 --data "$ft" --category chair --steps 5 --val-every 3 --val-samples 16 --he-init --zero-output --lr 1e-3 --resume \
   -o "$dir/m.safetensors" > /dev/null 2> "$dir/tr3.err"; check flow_train_resume $? 0
 grep -q '(resumed)' "$dir/tr3.err"; check flow_train_resumed $? 0
+# Ctrl-C: the step in hand finishes, the state and the best model so far are saved, exit 1; --resume goes on
+"$sf" flow train --arch F1-16 --data "$ft" --category chair --steps 400 --val-every 2 --val-samples 4 --he-init --zero-output \
+  -o "$dir/mi.safetensors" > /dev/null 2> "$dir/ti.err" &
+pid=$!; t=0; while [ ! -f "$dir/mi.best.ckpt" ] && [ $t -lt 1200 ]; do sleep 0.1; t=$((t + 1)); done
+kill -INT $pid; wait $pid; check flow_train_interrupt $? 1
+grep -q 'stopped; --resume continues' "$dir/ti.err" && [ -f "$dir/mi.safetensors" ] && [ -f "$dir/mi.last.ckpt" ]; check flow_train_interrupt_saved $? 0
 "$sf" flow info "$dir/m.safetensors" > "$dir/info.txt"; check flow_info_model $? 0
 grep -q '^steps  *5$' "$dir/info.txt" && grep -q '^attributes  *comfortable,ergonomic,elegant,antique,sturdy$' "$dir/info.txt" && grep -q '^types  *mesh,points,scan$' "$dir/info.txt"; check flow_info_metadata $? 0
 "$sf" flow info "$dir/m.safetensors" --json | grep -q '"dataset":{"format":"shapeflow-flow-dataset/1"'; check flow_info_json $? 0

@@ -548,7 +548,8 @@ int cmd_flow_train(int argc, char **argv)
                 (long long)tr.step, sf_train_stop_name(tr.stop_reason), val, tr.elapsed, now_seconds() - t_start);
         if (tr.stop_reason == SF_TRAIN_STOP_REQUESTED) fprintf(stderr, "flow train: stopped; --resume continues from %s\n", last_path);
     }
-    rc = EXIT_OK;
+    /* interrupted: the work is saved, but the run did not finish (exit 1, as every long command) */
+    rc = tr.stop_reason == SF_TRAIN_STOP_REQUESTED ? EXIT_FAILED : EXIT_OK;
 done:
     if (trainer_ok) sf_trainer_release(&tr);
     if (J.log) fclose(J.log);
