@@ -142,3 +142,8 @@ echo
 "$build/shapeflow" bench dataset --res 16 --shapes 4 --threads 2
 "$build/shapeflow" bench dataset --res 32 --shapes 4 --threads 2
 "$build/shapeflow" bench conv3d --threads 2 --net F1-16/train --repeat 5
+
+# the flow system: deform end to end (F2-32, a 100k-triangle chair, 2 threads; the goal is under
+# 300 ms), and the training loop's step rate against the bare step of bench conv3d (goal >= 95%)
+echo
+"$build/shapeflow" bench deform --threads 2 --repeat 9

@@ -199,3 +199,92 @@ int cmd_flow_shape(int argc, char **argv)
     sf_context_release(&ctx);
     return EXIT_OK;
 }
+
+/* bench deform: sf_flow_deform end to end (voxelize, network, FFD) on a mesh of >= 100k triangles:
+   the first call on a fresh model (its scratch not yet planned), then, after
+   sf_flow_model_prepare, the median of --repeat calls. */
+static int cmp_double(const void *a, const void *b)
+{
+    double x = *(const double *)a, y = *(const double *)b;
+    return x < y ? -1 : x > y;
+}
+
+int bench_deform(int argc, char **argv)
+{
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
+    const char *model_path = NULL, *arch_s = "F2-32", *mesh_path = NULL;
+    int threads = 2, repeat = 9, json = 0, i, arch, k;
+    sf_thread_pool *pool = NULL;
+    sf_flow_model m;
+    sf_mesh base, work;
+    sf_flow_deform_options o;
+    sf_flow_deform_report rep;
+    double t0, cold, warm[64], med, load_s;
+    memset(&base, 0, sizeof base);
+    memset(&work, 0, sizeof work);
+    for (i = 2; i < argc; i++) {
+        const char *a = argv[i];
+        int more = i + 1 < argc;
+        if (is_help(a)) {
+            fputs("usage: shapeflow bench deform [--model MODEL | --arch F2-32] [--mesh FILE] [--threads T] [--repeat N] [--json]\n"
+                  "sf_flow_deform end to end on a >= 100k-triangle chair (shape 3 of seed 1 subdivided twice) or FILE\n"
+                  "(subdivided to >= 100k): the first call on a fresh model, and after sf_flow_model_prepare the\n"
+                  "median of N calls. Without --model the network has He weights (the time does not depend on them).\n", stdout);
+            return EXIT_OK;
+        }
+        else if (strcmp(a, "--model") == 0 && more) model_path = argv[++i];
+        else if (strcmp(a, "--arch") == 0 && more) arch_s = argv[++i];
+        else if (strcmp(a, "--mesh") == 0 && more) mesh_path = argv[++i];
+        else if (strcmp(a, "--threads") == 0 && more) { if ((threads = parse_count(argv[++i])) < 0 || threads > 256) return usage_error("bench deform: bad --threads '%s'", argv[i]); }
+        else if (strcmp(a, "--repeat") == 0 && more) { if ((repeat = parse_count(argv[++i])) < 0 || repeat > 64) return usage_error("bench deform: bad --repeat '%s'", argv[i]); }
+        else if (strcmp(a, "--json") == 0) json = 1;
+        else return usage_error("bench deform: unknown option '%s'", a);
+    }
+    if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
+    t0 = now_seconds();
+    if (model_path) { if (sf_flow_model_load(&ctx, model_path, 0, &m) != SF_OK) return fail_ctx(&ctx); }
+    else {
+        sf_flownet_options no;
+        if ((arch = sf_flow_arch_from_name(arch_s)) < 0) return usage_error("bench deform: unknown --arch '%s'", arch_s);
+        memset(&no, 0, sizeof no);
+        no.he_init = 1;
+        if (sf_flow_model_init(&ctx, &m, (sf_flow_arch)arch, SF_SHAPE_CHAIR, SF_FFD_BSPLINE, &no) != SF_OK) return fail_ctx(&ctx);
+    }
+    load_s = now_seconds() - t0;
+    if (m.net.out_channels != 3) return usage_error("bench deform: %s predicts occupancy, not a flow", sf_flow_arch_name(m.net.arch));
+    if (mesh_path) { if (sf_mesh_load(&ctx, mesh_path, NULL, &base, NULL) != SF_OK) return fail_ctx(&ctx); }
+    else {
+        sf_shape_params p;
+        if (sf_flow_base_shape(&ctx, 1, m.category, 3, &p) != SF_OK || sf_shape_build(&ctx, &p, &base, NULL) != SF_OK) return fail_ctx(&ctx);
+    }
+    while (base.n_faces < 100000) if (sf_mesh_subdivide(&ctx, &base) != SF_OK) return fail_ctx(&ctx);
+    memset(&o, 0, sizeof o);
+    if (sf_flow_intention_parse(&ctx, m.category, sf_shape_attribute_name(m.category, 0), o.intention) != SF_OK) return fail_ctx(&ctx);
+    if (sf_mesh_copy(&ctx, &base, &work) != SF_OK) return fail_ctx(&ctx);
+    t0 = now_seconds();
+    if (sf_flow_deform(&ctx, &m, &work, &o, &rep) != SF_OK) return fail_ctx(&ctx);
+    cold = now_seconds() - t0;
+    if (sf_flow_model_prepare(&ctx, &m, 1) != SF_OK) return fail_ctx(&ctx);
+    for (k = 0; k < repeat; k++) {
+        memcpy(work.positions, base.positions, sizeof(float) * 3 * (size_t)base.n_vertices);
+        t0 = now_seconds();
+        if (sf_flow_deform(&ctx, &m, &work, &o, &rep) != SF_OK) return fail_ctx(&ctx);
+        warm[k] = now_seconds() - t0;
+    }
+    qsort(warm, (size_t)repeat, sizeof(double), cmp_double);
+    med = warm[repeat / 2];
+    if (json)
+        printf("{\"case\":\"deform\",\"arch\":\"%s\",\"faces\":%d,\"vertices\":%d,\"threads\":%d,\"load_ms\":%.2f,\"first_ms\":%.2f,"
+               "\"median_ms\":%.2f,\"min_ms\":%.2f,\"max_ms\":%.2f,\"voxelize_ms\":%.2f,\"network_ms\":%.2f,\"ffd_ms\":%.2f}\n",
+               sf_flow_arch_name(m.net.arch), base.n_faces, base.n_vertices, threads, 1e3 * load_s, 1e3 * cold, 1e3 * med, 1e3 * warm[0],
+               1e3 * warm[repeat - 1], 1e3 * rep.seconds_voxelize, 1e3 * rep.seconds_network, 1e3 * rep.seconds_ffd);
+    else
+        printf("deform %s, %d triangles, %d threads: first call %.1f ms, then median %.1f ms (min %.1f, max %.1f) of %d; last call: voxelize %.1f, network %.1f, FFD %.1f ms\n",
+               sf_flow_arch_name(m.net.arch), base.n_faces, threads, 1e3 * cold, 1e3 * med, 1e3 * warm[0], 1e3 * warm[repeat - 1], repeat,
+               1e3 * rep.seconds_voxelize, 1e3 * rep.seconds_network, 1e3 * rep.seconds_ffd);
+    sf_mesh_free(&base); sf_mesh_free(&work);
+    sf_flow_model_free(&m);
+    sf_context_release(&ctx);
+    if (pool) sf_thread_pool_destroy(pool);
+    return EXIT_OK;
+}

@@ -1814,7 +1814,8 @@ static int cmd_bench(int argc, char **argv)
     if (strcmp(argv[1], "trainer") == 0) return bench_trainer(argc, argv);
     if (strcmp(argv[1], "render") == 0) return bench_render(argc, argv);
     if (strcmp(argv[1], "dataset") == 0) return bench_dataset(argc, argv);
-    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv, conv3d, voxel, ffd, scan, trainer, render, dataset)", argv[1]);
+    if (strcmp(argv[1], "deform") == 0) return bench_deform(argc, argv);
+    if (strcmp(argv[1], "matmul") != 0) return usage_error("bench: unknown benchmark '%s' (have: matmul, patches, feastconv, conv3d, voxel, ffd, scan, trainer, render, dataset, deform)", argv[1]);
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(bench_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--json") == 0) json = 1;
@@ -1906,6 +1907,7 @@ static const char *main_help =
     "  bench trainer      the training loop's own cost on an F1-16 step\n"
     "  bench render       time the rasterizer and the PNG writer\n"
     "  bench dataset      the flow dataset's generation, write and read rates\n"
+    "  bench deform       sf_flow_deform end to end on a >= 100k-triangle mesh (F2-32 by default)\n"
     "\n"
     "'shapeflow COMMAND --help' explains a command. Exit codes: 0 ok, 1 failed, 2 bad usage.\n";
 
