@@ -22,7 +22,8 @@ static const char *deform_help =
     "  --type T     how the network sees the input: mesh (its surface; default when it has faces),\n"
     "               points or scan (its vertices as a point set; default without faces)\n"
     "  --flow F     the predicted flow of each step: F, then F-2, F-3, ... before the extension\n"
-    "  --png P      before and after side by side (--lattice: with the first step's flow as arrows)\n"
+    "  --png P      before, after, and after colored by how far each vertex moved (cube units, viridis)\n"
+    "               side by side (--lattice: with the first step's flow as arrows)\n"
     "  --json       one JSON line on stdout: timings, occupancy, warnings, largest displacement\n";
 
 /* path with "-k" before its extension */
@@ -107,19 +108,35 @@ int cmd_deform(int argc, char **argv)
             if (sf_flow_field_save(&ctx, p, &flows[k]) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
         }
     if (png) {
-        const sf_mesh *pair[2];
+        /* before, after, and after colored by how far each vertex moved (viridis, 0 to the
+           largest move): a flow's seams show there as sharp color steps */
+        const sf_mesh *panels[3];
         sf_render_options ro;
         sf_image img;
+        sf_mesh heat;
+        float *moved = (float *)malloc(sizeof(float) * (size_t)(mesh.n_vertices > 0 ? mesh.n_vertices : 1));
+        float top = 0;
+        int v;
         memset(&ro, 0, sizeof ro);
         memset(&img, 0, sizeof img);
+        memset(&heat, 0, sizeof heat);
+        if (!moved || sf_mesh_copy(&ctx, &mesh, &heat) != SF_OK) { free(moved); fprintf(stderr, "shapeflow: out of memory\n"); goto done; }
+        for (v = 0; v < mesh.n_vertices; v++) {
+            const float *a = before.positions + 3 * (size_t)v, *b = mesh.positions + 3 * (size_t)v;
+            moved[v] = sqrtf((a[0] - b[0]) * (a[0] - b[0]) + (a[1] - b[1]) * (a[1] - b[1]) + (a[2] - b[2]) * (a[2] - b[2]));
+            if (moved[v] > top) top = moved[v];
+        }
         ro.width = 480; ro.height = 400;
         ro.frame = &m.cube;
         ro.point_cloud = o.as_points;
         if (lattice) ro.flow = &flows[0];
-        pair[0] = &before; pair[1] = &mesh;
-        if (sf_render_panels(&ctx, pair, 2, &ro, &img) != SF_OK || sf_image_save_png(&ctx, png, &img) != SF_OK) {
-            fprintf(stderr, "shapeflow: %s\n", ctx.message); sf_image_free(&img); goto done;
-        }
+        panels[0] = &before; panels[1] = &mesh; panels[2] = &heat;
+        if (sf_mesh_color_by_values(&ctx, &heat, moved, 0.0f, top > 0 ? top : 1.0f) != SF_OK ||
+            sf_render_panels(&ctx, panels, 3, &ro, &img) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); free(moved); sf_mesh_free(&heat); sf_image_free(&img); goto done; }
+        sf_image_colorbar(&img, 3 * 480 - 90, 40, 14, 200, 0.0f, top);
+        if (sf_image_save_png(&ctx, png, &img) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); free(moved); sf_mesh_free(&heat); sf_image_free(&img); goto done; }
+        free(moved);
+        sf_mesh_free(&heat);
         sf_image_free(&img);
     }
     if (json)
