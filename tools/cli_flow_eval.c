@@ -88,7 +88,7 @@ static void model_label(const char *path, eval_model *e, sf_context *ctx)
         }
         free(bytes);
     }
-    snprintf(e->column, sizeof e->column, "%s", e->label);
+    memcpy(e->column, e->label, sizeof e->column);   /* both char[32] */
     if (e->only_type >= 0) snprintf(e->column, sizeof e->column, "%s-f*", sf_flow_arch_name(e->m.net.arch));
 }
 
@@ -468,7 +468,7 @@ int cmd_flow_eval(int argc, char **argv)
                 if (strcmp(models[j].column, e->column) == 0 && models[j].m.category == e->m.category) {
                     const char *b = strrchr(e->path, '/');
                     snprintf(e->column, sizeof e->column, "%.31s", b ? b + 1 : e->path);
-                    snprintf(e->label, sizeof e->label, "%s", e->column);
+                    memcpy(e->label, e->column, sizeof e->label);
                 }
             e->synthesis = e->m.net.out_channels == 1;
             p += len;
