@@ -80,6 +80,9 @@ static int train_tiny(sf_context *ctx, sf_flow_model *m)
             int i = (int)(((uint64_t)(step * 4 + b) * 2654435761u) % (uint64_t)sh.n);   /* a scrambled walk */
             if (sf_flow_shard_sample(ctx, &sh, i, vox->data + 4096 * b, intent->data + 5 * b, target->data + 3 * 4096 * b) != SF_OK) ok = 0;
         }
+        /* the network learns its flow in voxels (m->flow_unit, a lattice spacing): a step of a few
+           percent of the cube is then about one unit, a scale that suits Adam's steps */
+        for (b = 0; b < 3 * 4096 * 4 && ok; b++) target->data[b] /= m->flow_unit;
         if (!ok || sf_flownet_forward(&t, &m->net, vox, intent, 1, &out) != SF_OK || !(loss = sf_flownet_loss(&t, &m->net, &out, target))) { ok = 0; break; }
         sf_params_clear_grad(&m->net.params);
         if (sf_backward(&t, loss) != SF_OK) { ok = 0; break; }
