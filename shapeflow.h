@@ -1614,9 +1614,10 @@ SFDEF sf_result sf_flow_deform(sf_context *ctx, sf_flow_model *m, sf_mesh *input
    (the average nearest-point distance from the query's points to the entry's; at most
    max_query_points of the query's points are used). Each entry's points
    are stored as an implicit k-d tree (median splits), so a nearest point costs O(log n); entries
-   are visited in order of their centroid's distance to the query's, and an entry's sum is
-   abandoned as soon as it exceeds the k-th best so far, so the answer is exact and most entries
-   cost a few lookups. The flows are the caller's (ids); the blend weights are 1 / d, normalized. */
+   are visited in order of their centroid's distance to the query's; once k are found, an entry
+   whose bounding box alone puts the query farther than the k-th best is skipped, and an entry's
+   sum is abandoned as soon as it exceeds the k-th best, so the answer is exact and most entries
+   cost a few box distances. The flows are the caller's (ids); the blend weights are 1 / d, normalized. */
 typedef struct sf_flow_knn {
     int max_query_points;        /* a query uses at most this many of its points, evenly spread
                                     (0: 256; negative: all): the mean over 256 points of 2,048 moves
@@ -1627,6 +1628,7 @@ typedef struct sf_flow_knn {
     float *points;               /* (n_points, 3) each entry's points in k-d order */
     unsigned char *axis;         /* (n_points) split axis of each k-d node */
     float *centroid;             /* (n_entries, 3) */
+    float *box;                  /* (n_entries, 6) each entry's bounding box, lo then hi */
     float *intention;            /* (n_entries, K) */
     int64_t *id;                 /* (n_entries) */
 } sf_flow_knn;
@@ -15342,6 +15344,9 @@ SFDEF sf_result sf_flow_knn_add(sf_context *ctx, sf_flow_knn *db, const float *p
         cen = (float *)SF_REALLOC(db->centroid, sizeof(float) * 3 * (size_t)cap);
         if (!cen) return sf_error(ctx, SF_ERR_NOMEM, "knn add: out of memory");
         db->centroid = cen;
+        cen = (float *)SF_REALLOC(db->box, sizeof(float) * 6 * (size_t)cap);
+        if (!cen) return sf_error(ctx, SF_ERR_NOMEM, "knn add: out of memory");
+        db->box = cen;
         inten = (float *)SF_REALLOC(db->intention, sizeof(float) * SF_FLOW_ATTRIBUTES * (size_t)cap);
         if (!inten) return sf_error(ctx, SF_ERR_NOMEM, "knn add: out of memory");
         db->intention = inten;
@@ -15368,6 +15373,16 @@ SFDEF sf_result sf_flow_knn_add(sf_context *ctx, sf_flow_knn *db, const float *p
     sf__kd_build(db->points + 3 * o, db->axis + o, 0, n);
     for (i = 0; i < n; i++) for (k = 0; k < 3; k++) c[k] += points[3 * i + k];
     for (k = 0; k < 3; k++) db->centroid[3 * (size_t)db->n_entries + k] = (float)(c[k] / n);
+    {
+        float *bx = db->box + 6 * (size_t)db->n_entries;
+        for (k = 0; k < 3; k++) { bx[k] = points[k]; bx[3 + k] = points[k]; }
+        for (i = 1; i < n; i++)
+            for (k = 0; k < 3; k++) {
+                float v = points[3 * i + k];
+                if (v < bx[k]) bx[k] = v;
+                if (v > bx[3 + k]) bx[3 + k] = v;
+            }
+    }
     memcpy(db->intention + SF_FLOW_ATTRIBUTES * (size_t)db->n_entries, intention, sizeof(float) * SF_FLOW_ATTRIBUTES);
     db->id[db->n_entries] = id;
     db->n_points += n;
@@ -15431,6 +15446,22 @@ SFDEF sf_result sf_flow_knn_query(sf_context *ctx, const sf_flow_knn *db, const 
         const unsigned char *ea = db->axis + o;
         /* the k-th best so far bounds the sum: beyond it this entry cannot enter the list */
         double bound = nb == k ? best[k - 1] * n : DBL_MAX, sum = 0;
+        if (nb == k) {
+            /* a lower bound first: a point's nearest entry point is no nearer than the entry's box */
+            const float *bx = db->box + 6 * (size_t)e;
+            double lb = 0;
+            for (j = 0; j < n && lb <= bound; j++) {
+                const float *q = points + 3 * (size_t)j;
+                double d2 = 0;
+                int a;
+                for (a = 0; a < 3; a++) {
+                    double t = q[a] < bx[a] ? (double)bx[a] - q[a] : q[a] > bx[3 + a] ? (double)q[a] - bx[3 + a] : 0;
+                    d2 += t * t;
+                }
+                lb += sqrt(d2);
+            }
+            if (lb > bound) { out->abandoned++; continue; }
+        }
         for (j = 0; j < n; j++) {
             float b2 = FLT_MAX;
             sf__kd_nearest(ep, ea, 0, ne, points + 3 * (size_t)j, &b2);
@@ -15461,7 +15492,7 @@ SFDEF sf_result sf_flow_knn_query(sf_context *ctx, const sf_flow_knn *db, const 
 
 SFDEF void sf_flow_knn_free(sf_flow_knn *db)
 {
-    SF_FREE(db->offset); SF_FREE(db->points); SF_FREE(db->axis); SF_FREE(db->centroid); SF_FREE(db->intention); SF_FREE(db->id);
+    SF_FREE(db->offset); SF_FREE(db->points); SF_FREE(db->axis); SF_FREE(db->centroid); SF_FREE(db->box); SF_FREE(db->intention); SF_FREE(db->id);
     memset(db, 0, sizeof *db);
 }
 

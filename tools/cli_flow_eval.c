@@ -31,6 +31,8 @@ static const char *flow_eval_help =
     ".md (rows category-attribute, a last row mean, each row's best marked), knn_sweep.csv (k = 3..25),\n"
     "and knn.json (database sizes and query times).\n"
     "  --max-per-type N  at most N test samples a category and type (spread evenly; default all)\n"
+    "  --knn-max-entries N  a kNN database of at most N entries a type (every s-th training sample),\n"
+    "                    to time queries against a given size\n"
     "  --robustness      Fig. 6 d, e: error against noise and missing-part percentage (0..50% of the\n"
     "                    filled voxels) on mesh inputs, for kNN and the F2-32 and S2-32 models given:\n"
     "                    robust_noise.csv, robust_missing.csv and .svg plots (--robust-samples, default 60)\n"
@@ -151,20 +153,25 @@ static int train_points(const sf_flow_shard *sh, int q, const float *vox, float 
     return n;
 }
 
-static int knn_build(sf_context *ctx, knn_db *db, const flow_set *train, int type)
+/* max_entries > 0: every s-th sample of the type only, s chosen to stay within it (to measure
+   query times against a database of a given size) */
+static int knn_build(sf_context *ctx, knn_db *db, const flow_set *train, int type, int max_entries)
 {
     size_t nv = (size_t)train->res * train->res * train->res;
     float *vox = (float *)malloc(sizeof(float) * nv), *pts = (float *)malloc(sizeof(float) * 3 * 65536), intent[SF_FLOW_ATTRIBUTES];
-    int i, ok = 1;
+    int i, ok = 1, n_type = 0, stride = 1, seen = 0;
     double t0 = now_seconds();
     memset(db, 0, sizeof *db);
     db->type = type;
+    for (i = 0; i < train->n; i++) n_type += train->shards[train->sample[i].shard].info[7 * (size_t)train->sample[i].index + 5] == type;
+    if (max_entries > 0) stride = (n_type + max_entries - 1) / max_entries;
     if (!vox || !pts) { free(vox); free(pts); return 0; }
     for (i = 0; i < train->n && ok; i++) {
         const flow_ref *r = &train->sample[i];
         const sf_flow_shard *sh = &train->shards[r->shard];
         int n;
         if (sh->info[7 * (size_t)r->index + 5] != type) continue;
+        if (seen++ % stride) continue;
         if (sf_flow_shard_sample(ctx, sh, r->index, vox, intent, NULL) != SF_OK) { ok = 0; break; }
         n = train_points(sh, r->index, vox, pts, 65536);
         if (n == 0) continue;
@@ -398,7 +405,7 @@ int cmd_flow_eval(int argc, char **argv)
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     const char *data_s = NULL, *models_s = NULL, *out = NULL;
     int knn = 0, k_main = 15, types = (1 << SF_FLOW_DATA_TYPE_COUNT) - 1, first_cat = 0, last_cat = SF_SHAPE_CATEGORY_COUNT - 1;
-    int max_per_type = 0, robustness = 0, robust_samples = 60, fig5 = 0, threads = 2, i, j, n_models = 0, n_dirs = 0, rc = EXIT_FAILED, cat_given = 0;
+    int knn_max = 0, max_per_type = 0, robustness = 0, robust_samples = 60, fig5 = 0, threads = 2, i, j, n_models = 0, n_dirs = 0, rc = EXIT_FAILED, cat_given = 0;
     static eval_model models[EVAL_MAX_MODELS];
     static eval_data dirs[EVAL_MAX_DIRS];
     static eval_table tables[SF_FLOW_DATA_TYPE_COUNT];
@@ -421,6 +428,7 @@ int cmd_flow_eval(int argc, char **argv)
         else if (strcmp(a, "--data") == 0 && more) data_s = argv[++i];
         else if (strcmp(a, "--models") == 0 && more) models_s = argv[++i];
         else if (strcmp(a, "--knn") == 0) knn = 1;
+        else if (strcmp(a, "--knn-max-entries") == 0 && more) { if ((knn_max = parse_count(argv[++i])) < 0) return usage_error("flow eval: bad --knn-max-entries '%s'", argv[i]); }
         else if (strcmp(a, "--k") == 0 && more) { if ((k_main = parse_count(argv[++i])) < 0 || k_main > EVAL_MAX_K) return usage_error("flow eval: --k '%s' (1 to 25)", argv[i]); }
         else if (strcmp(a, "--types") == 0 && more) { if (!flow_parse_types(argv[++i], &types)) return usage_error("flow eval: --types '%s'", argv[i]); }
         else if (strcmp(a, "--category") == 0 && more) {
@@ -534,7 +542,7 @@ int cmd_flow_eval(int argc, char **argv)
                 fprintf(stderr, "shapeflow: out of memory\n"); goto done;
             }
             if (knn) {
-                if (!knn_build(&ctx, &db, &dirs[0].train, t)) { rc = fail_ctx(&ctx); goto done; }
+                if (!knn_build(&ctx, &db, &dirs[0].train, t, knn_max)) { rc = fail_ctx(&ctx); goto done; }
                 fprintf(stderr, "flow eval: %s %s kNN database: %d entries, %lld points, built in %.1f s\n", cname, sf_flow_data_type_name(t),
                         db.knn.n_entries, (long long)db.knn.n_points, db.build_s);
                 if (db.knn.n_entries > db_entries_max) db_entries_max = db.knn.n_entries;
@@ -641,7 +649,7 @@ int cmd_flow_eval(int argc, char **argv)
                 if (models[i].synthesis && (!smod || models[i].m.net.arch == SF_FLOW_S2_32)) smod = &models[i];
             }
             if (!pts || !vox || !chw || !flow || !tmp || !moved || seed < 0) { fprintf(stderr, "shapeflow: flow eval: robustness needs %s/dataset.json\n", dirs[0].path); goto done; }
-            if (knn && !knn_build(&ctx, &db, &dirs[0].train, SF_FLOW_DATA_MESH)) { rc = fail_ctx(&ctx); goto done; }
+            if (knn && !knn_build(&ctx, &db, &dirs[0].train, SF_FLOW_DATA_MESH, knn_max)) { rc = fail_ctx(&ctx); goto done; }
             for (s = 0; s < dirs[0].test.n; s++) {
                 const flow_ref *r = &dirs[0].test.sample[s];
                 if (dirs[0].test.shards[r->shard].info[7 * (size_t)r->index + 5] == SF_FLOW_DATA_MESH && n_idx < 4096) idx[n_idx++] = s;
@@ -661,6 +669,7 @@ int cmd_flow_eval(int argc, char **argv)
                         int nq = 0, m;
                         if (!source_mesh(&ctx, (unsigned long long)seed, sh, r->index, &mesh) ||
                             sf_flow_shard_sample(&ctx, sh, r->index, NULL, intent, NULL) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
+                        int last_R = 0;
                         for (m = 0; m < 3; m++) {   /* 0 kNN, 1 S2-32, 2 F2-32 */
                             eval_model *e = m == 1 ? smod : m == 2 ? fm : NULL;
                             int R = e ? e->m.net.res : dirs[0].res, dd = e ? e->dir : 0;
@@ -669,7 +678,9 @@ int cmd_flow_eval(int argc, char **argv)
                             int64_t f0 = shm->eval_offset[qm], f1 = shm->eval_offset[qm + 1];
                             double err = -1;
                             if ((m == 0 && !knn) || (m > 0 && !e)) continue;
-                            if (!corrupt_input(&ctx, &mesh, shm->eval_src + 3 * f0, (int)(f1 - f0), R, &shm->cube, kind, levels[lv], cseed, vox, pts, &nq, 70000)) { rc = fail_ctx(&ctx); goto done; }
+                            /* one corrupted input a resolution (same seed: the same holes or noise for every method) */
+                            if (R != last_R && !corrupt_input(&ctx, &mesh, shm->eval_src + 3 * f0, (int)(f1 - f0), R, &shm->cube, kind, levels[lv], cseed, vox, pts, &nq, 70000)) { rc = fail_ctx(&ctx); goto done; }
+                            last_R = R;
                             if (m == 0) {
                                 sf_flow_knn_result kr;
                                 if (nq == 0) err = flow_point_error(&ctx, sh, r->index, &field0, NULL, moved);

@@ -65,7 +65,7 @@ train() {
     [ -f "$OUT/models/$name.last.ckpt" ] && resume=--resume
     log "train $name: $arch on $cat, $(mins $m) minutes"
     $RUN $SF flow train --arch $arch --data "$data" --category $cat --minutes $(mins $m) --batch 8 --threads $T \
-        --val-every ${VAL_EVERY:-200} --checkpoint-every 200 $resume "$@" -o "$model"
+        --val-every ${VAL_EVERY:-100} --checkpoint-every 200 $resume "$@" -o "$model"
     rm -f "$OUT/models/$name.last.ckpt" "$OUT/models/$name.best.ckpt"
 }
 val_of() { $SF flow info "$OUT/models/$1.safetensors" | awk '$1 == "val_error" { print $2 }'; }
@@ -81,16 +81,16 @@ for cat in $CATS16; do
         train $cat-S2-32 S2-32 "$D32" $cat $(awk -v m=$M32 'BEGIN { print m * 0.7 }') $HP
         if [ "$MFT" != 0 ]; then
             # fine-tuning on one input type: the paper's lr 1e-6 against 1e-4, chosen on scans by validation
-            train $cat-F2-32-fs-lr1e-6 F2-32 "$D32" $cat $MFT --finetune-from "$OUT/models/$cat-F2-32.safetensors" --types scan --lr 1e-6
-            train $cat-F2-32-fs-lr1e-4 F2-32 "$D32" $cat $MFT --finetune-from "$OUT/models/$cat-F2-32.safetensors" --types scan --lr 1e-4
+            train $cat-F2-32-fs-lr1e-6 F2-32 "$D32" $cat $MFT --finetune-from "$OUT/models/$cat-F2-32.safetensors" --types scan --lr 1e-6 --val-every 30
+            train $cat-F2-32-fs-lr1e-4 F2-32 "$D32" $cat $MFT --finetune-from "$OUT/models/$cat-F2-32.safetensors" --types scan --lr 1e-4 --val-every 30
             a=$(val_of $cat-F2-32-fs-lr1e-6); b=$(val_of $cat-F2-32-fs-lr1e-4)
             FT_LR=$(awk -v a="$a" -v b="$b" 'BEGIN { print (b < a) ? "1e-4" : "1e-6" }')
             log "fine-tuning lr: $FT_LR (validation on scans: 1e-6 $a, 1e-4 $b)"
             echo "$FT_LR $a $b" > "$OUT/models/finetune_lr.txt"
             cp "$OUT/models/$cat-F2-32-fs-lr$FT_LR.safetensors" "$OUT/models/$cat-F2-32-fs.safetensors.tmp"
             mv "$OUT/models/$cat-F2-32-fs.safetensors.tmp" "$OUT/models/$cat-F2-32-fs.safetensors"
-            train $cat-F2-32-fm F2-32 "$D32" $cat $MFT --finetune-from "$OUT/models/$cat-F2-32.safetensors" --types mesh --lr $FT_LR
-            train $cat-F2-32-fp F2-32 "$D32" $cat $MFT --finetune-from "$OUT/models/$cat-F2-32.safetensors" --types points --lr $FT_LR
+            train $cat-F2-32-fm F2-32 "$D32" $cat $MFT --finetune-from "$OUT/models/$cat-F2-32.safetensors" --types mesh --lr $FT_LR --val-every 30
+            train $cat-F2-32-fp F2-32 "$D32" $cat $MFT --finetune-from "$OUT/models/$cat-F2-32.safetensors" --types points --lr $FT_LR --val-every 30
         fi ;;
     *)
         [ "$PROTOCOL" = quick ] || train $cat-F2-16 F2-16 "$D16" $cat $M16 $HP ;;
