@@ -473,7 +473,7 @@ int cmd_flow_eval(int argc, char **argv)
             n_models++;
             model_label(e->path, e, &ctx);
             for (j = 0; j < n_models - 1; j++)   /* two models of one kind: columns by file name */
-                if (strcmp(models[j].column, e->column) == 0 && models[j].m.category == e->m.category) {
+                if (strcmp(models[j].column, e->column) == 0 && models[j].m.category == e->m.category && models[j].only_type == e->only_type) {
                     const char *b = strrchr(e->path, '/');
                     snprintf(e->column, sizeof e->column, "%.31s", b ? b + 1 : e->path);
                     memcpy(e->label, e->column, sizeof e->label);
