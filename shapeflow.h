@@ -12220,7 +12220,7 @@ SFDEF sf_result sf_flownet_layout(sf_context *ctx, sf_flownet *net, sf_flow_arch
 typedef struct sf__flow_pspec { const char *suffix; int ndim, shape[5], buffer; } sf__flow_pspec;
 static int sf__flow_layer_specs(const sf_flow_layer *l, sf__flow_pspec spec[6])
 {
-    static const char *const bn[4] = {"_bn.weight", "_bn.bias", "_bn.running_mean", "_bn.running_var"};
+    static const char bn[4][20] = {"_bn.weight", "_bn.bias", "_bn.running_mean", "_bn.running_var"};   /* char arrays: read-only data, no relocated pointers */
     int n, k, c = l->channels;
     if (l->kind == SF_FLOW_CONV || l->kind == SF_FLOW_UPCONV) {
         spec[0].ndim = 5; spec[0].shape[0] = c; spec[0].shape[1] = l->in_channels; spec[0].shape[2] = spec[0].shape[3] = spec[0].shape[4] = 5;
