@@ -12,7 +12,7 @@ LIBS    = -lm -lpthread
 # build in parallel on every core (each program compiles the whole header: about 10 s apiece)
 MAKEFLAGS += -j$(shell nproc 2>/dev/null || echo 2)
 
-TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_flownet test_voxel test_ffd test_scan test_train test_pictures test_datasets test_flowsys
+TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_flownet test_voxel test_ffd test_scan test_train test_pictures test_datasets test_flowsys test_match
 EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv 04_conv3d 05_ffd_bend 07_deform
 # the kernel-heavy tests again on the other code paths: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
 VARIANTS = test_tensor_avx2 test_tensor_scalar test_feastconv_avx2 test_feastconv_scalar test_conv3d_avx2 test_conv3d_scalar
@@ -23,7 +23,7 @@ BINS = $(BUILD)/shapeflow $(TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/test
 all: $(BINS)
 
 CLI_SRC = tools/shapeflow.c tools/cli_pictures.c tools/cli_progress.c tools/cli_flow_data.c tools/cli_flow_train.c \
-          tools/cli_flow_eval.c tools/cli_deform.c tools/cli_mpi.c
+          tools/cli_flow_eval.c tools/cli_deform.c tools/cli_mpi.c tools/cli_match.c
 $(BUILD)/shapeflow: $(CLI_SRC) tools/cli.h shapeflow.h
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $(CLI_SRC) $(LIBS)
@@ -73,7 +73,7 @@ bench: $(BUILD)/shapeflow
 # libFuzzer over every parser (clang with its fuzzer runtime: libclang-rt-14-dev on Debian),
 # FUZZ_SECONDS each; any crash, leak, timeout or sanitizer report fails.
 FUZZ_SECONDS ?= 30
-FUZZERS = obj off ply xyz auto safetensors binvox flow_shard flow_model
+FUZZERS = obj off ply xyz auto safetensors binvox flow_shard flow_model correspondence
 fuzz:
 	@mkdir -p build/fuzz
 	@n=0; for f in $(FUZZERS); do \

@@ -21,6 +21,8 @@
      SF_NO_TRAINING     drop optimizers, the gradient checker and the training loop (inference-only builds)
      SF_NO_FLOW         drop the deformation-flow networks (F1/F2/S1/S2)
      SF_NO_DATASETS     drop the procedural shapes and the flow dataset generator
+     SF_NO_MATCHING     drop the matching rulers and classical baselines (rigid, spectral, ZoomOut);
+                        SF_NO_DATASETS drops them too
      SF_NO_PICTURES     drop the PNG writer, the rasterizer, the SVG plots and the color maps
 
    CONVENTIONS
@@ -1028,6 +1030,64 @@ SFDEF sf_result sf_mesh_points_at(sf_context *ctx, const sf_mesh *m, const int32
 SFDEF sf_result sf_marching_cubes(sf_context *ctx, const float *values, int nx, int ny, int nz, float iso,
                                   const float origin[3], float spacing, sf_mesh *out);
 
+/* --- nearest points and isotropic remeshing ----------------------------------------------------
+   sf_kdtree: an implicit k-d tree over 3D points (median splits on the widest axis) for exact
+   nearest-point queries; equal distances go to the smaller index, so answers never depend on the
+   build order. */
+typedef struct sf_kdtree {
+    int n;
+    float *points;               /* (n, 3) in tree order */
+    int32_t *ids;                /* (n) each tree point's index in the input */
+    unsigned char *axis;         /* (n) split axis of each node */
+} sf_kdtree;
+SFDEF sf_result sf_kdtree_build(sf_context *ctx, const float *points, int n, sf_kdtree *out);
+/* The index of the input point nearest to q (-1 for an empty tree); dist2 (may be NULL) gets the
+   squared distance. Read-only: any number of threads may query one tree. */
+SFDEF int32_t sf_kdtree_nearest(const sf_kdtree *t, const float q[3], float *dist2);
+SFDEF void sf_kdtree_free(sf_kdtree *t);
+
+/* Points on a mesh's surface, each a face and barycentric coordinates (weights of the face's
+   corners 0, 1, 2): where remeshed vertices sit on the surface they came from, or generated
+   shapes' vertices on their class template. */
+typedef struct sf_surface_locs {
+    int n;
+    int32_t *face;               /* (n) */
+    float *bary;                 /* (n, 3) */
+} sf_surface_locs;
+SFDEF sf_result sf_surface_locs_alloc(sf_context *ctx, sf_surface_locs *l, int n);
+SFDEF void sf_surface_locs_free(sf_surface_locs *l);
+
+/* Isotropic remeshing (Botsch & Kobbelt 2004): rounds of edge splits (longer than 4/3 of the
+   target length), edge collapses (shorter than 4/5, never creating an edge longer than 4/3,
+   a fold, or a non-manifold link), valence-improving flips, and tangential relaxation with the
+   vertices projected back onto the input surface. Every output vertex lies on the input mesh;
+   `locs` receives its input face and barycentric coordinates, so a remeshed shape keeps an exact
+   correspondence to the mesh it came from. The seed decides the order of the operations (and the
+   density field), so two remeshings of one shape share almost no vertex positions and no
+   connectivity. The input must be a closed 2-manifold (every edge in two faces); the output is
+   one too, with the same genus. */
+typedef struct sf_remesh_options {
+    int target_vertices;         /* 0: 5000 (reached within a few percent) */
+    int iterations;              /* 0: 10 */
+    uint64_t seed;
+    float density_variation;     /* 0: uniform; v > 0: the edge length varies smoothly over the
+                                    surface by up to a factor exp(+-v) (a seeded random field) */
+} sf_remesh_options;
+typedef struct sf_remesh_report {
+    int vertices, faces;
+    double mean_edge, min_angle_degrees;
+    double small_angle_fraction; /* of triangle angles below 20 degrees */
+    int valence_min, valence_max;
+} sf_remesh_report;
+SFDEF sf_result sf_mesh_remesh(sf_context *ctx, const sf_mesh *in, const sf_remesh_options *opts, sf_mesh *out,
+                               sf_surface_locs *locs, sf_remesh_report *report);
+/* Mesh quality as the report states it (any triangle mesh). */
+SFDEF void sf_mesh_quality(const sf_mesh *m, sf_remesh_report *report);
+/* Closed 2-manifold check: every edge in exactly two faces, each vertex's faces one fan. Returns
+   SF_OK or SF_ERR_INVALID naming the first offending edge or vertex; genus (may be NULL) gets
+   (2 - V + E - F) / 2 summed over the components when it is one. */
+SFDEF sf_result sf_mesh_check_closed_manifold(sf_context *ctx, const sf_mesh *m, int *genus);
+
 /* ============================================================================================== */
 /* === flow networks (F1/F2/S1/S2) ============================================================== */
 /* ============================================================================================== */
@@ -1499,6 +1559,135 @@ SFDEF sf_result sf_corrupt_missing(sf_context *ctx, const sf_mesh *m, const floa
                                    int res, const sf_cube *cube, float percent, sf_rng *rng, sf_voxel_grid *out,
                                    float *achieved_percent);
 
+/* --- articulated bodies: the matching data ------------------------------------------------------
+   A stand-in for FAUST, SCAPE, SMAL and TOPKIDS (seed 000, SPEC.md "Matching networks", Data):
+   two deformable classes, humans (y up, facing +z, the body's left at +x) and four-legged
+   animals (y up, facing +x, the left at +z), in meters.
+   A class is one skeleton (joints, each with its parent; a bone from a joint's parent to the
+   joint, carried by the parent's frame) whose bones are tapered capsules (radius r0 at the
+   parent, r1 at the joint, some flattened). Their smooth union, polygonized by marching cubes
+   in the template's rest pose and remeshed isotropically, is the class template: one closed,
+   manifold, genus-0 mesh of 30k to 60k vertices. Each template vertex keeps up to four bones
+   with smooth weights (a soft-min of the capsule distances) and its coordinates in each bone's
+   frame. An identity (random proportions) moves every vertex by its bones' new lengths, widths
+   and directions, blended by the weights; a pose (one rotation a joint, within natural limits)
+   moves it by linear blend skinning. So every identity in every pose has the template's
+   vertices and faces: a template face and barycentric coordinates name the same body point on
+   every shape of the class, which is what makes the ground truth exact across identities and
+   poses. */
+typedef enum sf_body_class { SF_BODY_HUMAN = 0, SF_BODY_ANIMAL = 1, SF_BODY_CLASS_COUNT = 2 } sf_body_class;
+#define SF_BODY_MAX_JOINTS 28
+#define SF_BODY_MAX_PARAMS 12
+SFDEF const char *sf_body_class_name(int body_class);          /* "human", "animal"; NULL if out of range */
+SFDEF int sf_body_class_from_name(const char *name);           /* -1 if unknown */
+SFDEF int sf_body_n_params(int body_class);
+SFDEF const char *sf_body_param_name(int body_class, int param); /* "leg length", ...; NULL if out of range */
+SFDEF int sf_body_n_joints(int body_class);
+SFDEF const char *sf_body_joint_name(int body_class, int joint);
+
+/* Proportions as factors of the template's (1 = the template); see sf_body_param_name. */
+typedef struct sf_body_identity { int body_class; float value[SF_BODY_MAX_PARAMS]; } sf_body_identity;
+/* One rotation a joint (a rotation vector in the rest frame, radians); joint 0's turns the body. */
+typedef struct sf_body_pose { int body_class; float rotation[SF_BODY_MAX_JOINTS][3]; } sf_body_pose;
+/* Pose families: any natural pose (arms raised, knees bent, torso twisted, sitting; animals
+   walking, sitting, turning the head), or one that brings body parts close (arms against the
+   torso, legs together, a head or tail turned to the body) for the topological-noise variant. */
+enum { SF_POSE_ANY = 0, SF_POSE_CONTACT = 1 };
+
+typedef struct sf_body_template_options {
+    int target_vertices;         /* 0: 40000 (human), 32000 (animal) */
+    float grid_spacing;          /* marching-cubes spacing in meters; 0: 0.007 */
+    uint64_t seed;               /* the template's remeshing */
+} sf_body_template_options;
+typedef struct sf_body_template {
+    int body_class, n_joints;
+    int32_t parent[SF_BODY_MAX_JOINTS];        /* -1 for joint 0 */
+    float joint[SF_BODY_MAX_JOINTS][3];        /* rest-pose joints of the template identity */
+    sf_mesh mesh;                              /* the dense template (rest pose), with normals */
+    int32_t *bone;                             /* (V, 4) influencing bones (the bone ending at that joint; 0 = none) */
+    float *weight;                             /* (V, 4) skinning weights, summing to 1 */
+    float *local;                              /* (V, 4, 4) per influence: position along the bone, radial offset (3) */
+} sf_body_template;
+SFDEF sf_result sf_body_template_build(sf_context *ctx, int body_class, const sf_body_template_options *opts,
+                                       sf_body_template *out);
+SFDEF void sf_body_template_free(sf_body_template *t);
+
+/* Random proportions (each factor uniform in its range) and poses; deterministic for a given rng. */
+SFDEF sf_result sf_body_sample_identity(sf_context *ctx, int body_class, sf_rng *rng, sf_body_identity *out);
+SFDEF sf_result sf_body_sample_pose(sf_context *ctx, int body_class, int family, sf_rng *rng, sf_body_pose *out);
+/* The identity's joints in the rest pose (n_joints, 3). */
+SFDEF sf_result sf_body_joints(sf_context *ctx, const sf_body_template *t, const sf_body_identity *id, float (*joints)[3]);
+/* The dense shape of an identity in a pose (pose NULL: the rest pose): the template's vertices
+   and faces, moved; out is allocated on first use and reused when it already has the template's
+   size. Normals are recomputed. */
+SFDEF sf_result sf_body_build(sf_context *ctx, const sf_body_template *t, const sf_body_identity *id, const sf_body_pose *pose,
+                              sf_mesh *out);
+
+/* Pairs of triangles that cross each other, among those that share no vertex (BVH-accelerated):
+   the self-intersection test that rejects poses. Stops counting at max_count (0: 1). */
+SFDEF sf_result sf_mesh_self_intersections(sf_context *ctx, const sf_mesh *m, int max_count, int *count);
+
+/* Exact dense ground truth: for each point of x_locs (template face and barycentric coordinates
+   of X's vertices) the vertex of Y geodesically nearest to the same body point on Y, measured on
+   y_dense (Y's dense shape, which has the template's faces) from Y's vertices (y_locs). With
+   max_gap > 0, points farther than max_gap from every Y vertex get -1 (Y is partial there). */
+SFDEF sf_result sf_body_ground_truth(sf_context *ctx, const sf_mesh *y_dense, const sf_surface_locs *x_locs,
+                                     const sf_surface_locs *y_locs, float max_gap, int32_t *gt);
+
+/* Topological noise: where two parts of a mesh nearly touch (points closer than `gap` whose
+   geodesic distance exceeds `min_geodesic`), a small disk of faces around the closest pair on
+   each side is removed and the two boundary loops are joined by a tube of triangles. The vertices
+   stay the same (so ground truth carries over); the mesh stays a closed manifold and its genus
+   grows by one a bridge. */
+typedef struct sf_glue_options {
+    float gap;                   /* 0: 2.5 x the mean edge length */
+    float min_geodesic;          /* 0: 15 x the mean edge length */
+    float radius;                /* of each removed disk; 0: 1.2 x the mean edge length */
+    int max_bridges;             /* 0: 8 */
+    float bridge_spacing;        /* minimum distance between bridges; 0: 6 x the mean edge length */
+} sf_glue_options;
+typedef struct sf_glue_report { int bridges, contact_pairs; } sf_glue_report;
+SFDEF sf_result sf_mesh_glue_contacts(sf_context *ctx, sf_mesh *m, const sf_glue_options *opts, sf_glue_report *report);
+
+/* A single-view range mesh: the depth scan of `m` (through bvh, built from m) triangulated on
+   the sensor's pixel grid (two triangles a 2 x 2 block of hits, unless an edge jumps a depth
+   discontinuity: longer than max_edge, 0: 4 x the median neighbor distance), keeping the largest
+   connected piece. locs receive each vertex's face and barycentric coordinates on m. */
+SFDEF sf_result sf_range_mesh(sf_context *ctx, const sf_bvh *bvh, const sf_mesh *m, const sf_scan_options *opts,
+                              float max_edge, sf_mesh *out, sf_surface_locs *locs);
+
+/* --- matching pairs ---------------------------------------------------------------------------
+   Pair k of a split of a class: two identities and two poses of the split (1000 identities and
+   1000 poses a class, split by seeded permutations into 70% train, 10% validation, 20% test, so
+   no identity or pose is in two splits), each dense shape remeshed on its own (its own seed) to
+   about n_vertices, with the variants applied to Y. */
+typedef struct sf_match_pair_options {
+    int n_vertices;              /* 0: 5000; 1000 .. 15000 */
+    int split;                   /* SF_FLOW_SPLIT_TRAIN / VAL / TEST */
+    uint64_t seed;
+    int topo;                    /* glue near-touching parts of Y (Y posed in the contact family) */
+    int partial;                 /* Y a single-view range mesh (X vertices Y does not see get -1) */
+    float noise;                 /* > 0: jitter Y's vertices by N(0, noise x mean edge) */
+    int rotate;                  /* a random rigid motion of Y (uniform rotation, a shift up to 1 m) */
+    float density_variation;     /* remeshing density field (sf_remesh_options) */
+    int same_identity;           /* Y of X's identity (pose-only pairs) */
+} sf_match_pair_options;
+typedef struct sf_match_pair {
+    sf_mesh x, y;
+    sf_mesh y_clean;             /* topo: Y before gluing (the same vertices), for the geodesic errors; else empty */
+    sf_surface_locs x_locs, y_locs;   /* template face and barycentric coordinates of each vertex */
+    int32_t *gt_xy, *gt_yx;      /* (nx), (ny): the true partner, -1 where none */
+    int identity[2], pose[2];    /* ids in the class's pools */
+    sf_body_identity identity_params[2];
+    sf_body_pose pose_params[2];
+    float rotation[9], translation[3];   /* Y = R Y0 + t (identity when not rotated) */
+    int bridges, pose_attempts;
+} sf_match_pair;
+SFDEF int sf_match_split_of(uint64_t seed, int body_class, int id);   /* identities and poses alike */
+SFDEF sf_result sf_match_pair_generate(sf_context *ctx, const sf_body_template *t, const sf_match_pair_options *opts,
+                                       int index, sf_match_pair *out);
+SFDEF void sf_match_pair_free(sf_match_pair *p);
+
 #endif /* SF_NO_DATASETS */
 
 /* ============================================================================================== */
@@ -1647,6 +1836,139 @@ SFDEF sf_result sf_flow_knn_query(sf_context *ctx, const sf_flow_knn *db, const 
 SFDEF void sf_flow_knn_free(sf_flow_knn *db);
 
 #endif /* !SF_NO_FLOW && !SF_NO_DATASETS */
+
+/* ============================================================================================== */
+/* === matching: rulers and classical baselines ================================================= */
+/* ============================================================================================== */
+#if !defined(SF_NO_MATCHING) && !defined(SF_NO_DATASETS)
+
+/* Correspondence files: one 0-based target vertex a line for each source vertex (-1: none, when
+   allowed). Parsed with the line of the first error in the message; '#' starts a comment line. */
+SFDEF sf_result sf_correspondence_parse(sf_context *ctx, const void *data, size_t size, const char *name, int n_source,
+                                        int n_target, int allow_none, int32_t *out);
+SFDEF sf_result sf_correspondence_save_to_func(sf_context *ctx, const int32_t *corr, int n, sf_write_fn fn, void *user);
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_correspondence_load(sf_context *ctx, const char *path, int n_source, int n_target, int allow_none, int32_t *out);
+SFDEF sf_result sf_correspondence_save(sf_context *ctx, const char *path, const int32_t *corr, int n);   /* atomic */
+#endif
+
+/* --- the rulers (SPEC.md "Matching networks", Evaluation) ---------------------------------------
+   Geodesic distances are shortest paths on the mesh's edge graph (Euclidean edge lengths). The
+   mean geodesic error averages, over X's vertices with ground truth, d_Y(predicted, true), divided
+   by sqrt(area(Y)) (and, again, by Y's geodesic diameter); the PCK curve is the fraction of them
+   within t x diameter for t = 0 .. pck_max, its AUC the curve's mean (1: every match exact); the
+   cycle error averages d_X(x, corr_yx[corr_xy[x]]) / sqrt(area(X)) and needs no ground truth.
+   One Dijkstra a distinct source, stopped once its targets are settled, in parallel. The
+   diameter is the largest distance of double sweeps from seven starts (a lower bound). */
+#define SF_MATCH_PCK_MAX 256
+typedef struct sf_match_eval_options {
+    const sf_mesh *y_geodesic;   /* measure on Y here instead (the same vertices: Y before gluing); NULL: Y */
+    const sf_mesh *x_geodesic;   /* likewise for X in the cycle error */
+    int pck_points;              /* 0: 101 */
+    float pck_max;               /* 0: 0.25 */
+} sf_match_eval_options;
+typedef struct sf_match_eval {
+    int n_evaluated;             /* X vertices with ground truth (and a prediction) */
+    int n_unmatched;             /* of those, predicted -1 (counted as an error of one diameter) */
+    double sqrt_area_y, diameter_y, sqrt_area_x;
+    double mean_error;           /* / sqrt(area(Y)) */
+    double mean_error_diameter;  /* / diameter(Y) */
+    double auc;
+    int n_pck;
+    double pck_t[SF_MATCH_PCK_MAX], pck[SF_MATCH_PCK_MAX];
+    double cycle_error;          /* / sqrt(area(X)); NaN without corr_yx */
+    double seconds;
+} sf_match_eval;
+/* errors (nx, may be NULL) receives each X vertex's error / sqrt(area(Y)) (NaN without ground truth). */
+SFDEF sf_result sf_match_evaluate(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const int32_t *corr_xy,
+                                  const int32_t *gt_xy, const int32_t *corr_yx, const sf_match_eval_options *opts,
+                                  sf_match_eval *out, double *errors);
+/* out[i] = d_m(a[i], b[i]) over m's edge graph (INFINITY across components). */
+SFDEF sf_result sf_mesh_geodesic_pairs(sf_context *ctx, const sf_mesh *m, const int32_t *a, const int32_t *b, int n, double *out);
+SFDEF sf_result sf_mesh_geodesic_diameter(sf_context *ctx, const sf_mesh *m, double *diameter);
+
+/* Inputs of matching: a mesh with faces, finite coordinates, one connected piece, no
+   unreferenced vertex, at least min_vertices vertices. The message names the file. */
+SFDEF sf_result sf_match_check_input(sf_context *ctx, const sf_mesh *m, const char *name, int min_vertices);
+
+/* --- rigid baseline -----------------------------------------------------------------------------
+   X onto Y by a similarity: both centered at their area centroids and scaled to equal area, X's
+   principal axes turned onto Y's under each of the 8 sign choices of the axes that is a rotation
+   (4 of them; the other 4 are reflections, which no rigid motion makes),
+   each refined by trimmed ICP (point to point, nearest vertices through a k-d tree, the worst
+   `trim` fraction dropped each iteration); the choice with the smallest trimmed residual wins.
+   Then each X vertex goes to its nearest Y vertex. */
+typedef struct sf_rigid_options {
+    int icp_iterations;          /* 0: 40 */
+    float trim;                  /* 0: 0.1 */
+    int max_points;              /* X vertices used by ICP; 0: 3000 */
+} sf_rigid_options;
+typedef struct sf_rigid_result {
+    float rotation[9], translation[3], scale;   /* y ~ scale R x + t */
+    double residual;             /* trimmed RMS distance after ICP, in Y's units */
+    int sign_choice;
+} sf_rigid_result;
+SFDEF sf_result sf_match_rigid(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const sf_rigid_options *opts,
+                               sf_rigid_result *result, int32_t *corr_xy);
+
+/* --- spectral baseline: cotangent Laplacian, eigenpairs, WKS, ZoomOut ---------------------------
+   L (the cotangent Laplacian, positive semi-definite) and the lumped mass M (a third of the
+   incident triangle areas); the k smallest generalized eigenpairs L phi = lambda M phi by
+   shift-invert Lanczos with full M-reorthogonalization, its solves by a sparse Cholesky
+   factorization (reverse Cuthill-McKee ordering, envelope storage); phi are M-orthonormal. */
+typedef struct sf_laplacian {
+    int n;
+    int32_t *offsets, *cols;     /* CSR, each row's diagonal included */
+    double *values;
+    double *mass;                /* (n) lumped */
+} sf_laplacian;
+SFDEF sf_result sf_mesh_cotan_laplacian(sf_context *ctx, const sf_mesh *m, sf_laplacian *out);
+SFDEF void sf_laplacian_free(sf_laplacian *L);
+typedef struct sf_eigen_options { int k; double tolerance; } sf_eigen_options;   /* k 0: 50; tolerance 0: 1e-8 */
+typedef struct sf_eigen_report { int lanczos_steps, restarts, converged; double factor_seconds, seconds; } sf_eigen_report;
+/* values (k) ascending, vectors (n, k) row-major */
+SFDEF sf_result sf_laplacian_eigs(sf_context *ctx, const sf_laplacian *L, const sf_eigen_options *opts, double *values,
+                                  double *vectors, sf_eigen_report *report);
+/* Wave kernel signature (Aubry et al. 2011): n_energies log-energies evenly over [log lambda_1,
+   log lambda_{k-1}], variance 7 x their spacing; each descriptor dimension scaled to unit M-norm. */
+SFDEF sf_result sf_wks(sf_context *ctx, const double *values, const double *vectors, int n, int k, const double *mass,
+                       int n_energies, float *out);
+/* corr (n_a) = for each row of a (n_a, dim) the nearest row of b (n_b, dim), by matrix products. */
+SFDEF sf_result sf_nearest_rows(sf_context *ctx, const float *a, int n_a, const float *b, int n_b, int dim, int32_t *corr);
+typedef struct sf_zoomout_options { int k_start, k_end, k_step; } sf_zoomout_options;   /* 0: 20, 100, 5 */
+/* ZoomOut (Melzi et al. 2019): from a map X -> Y, alternately the functional map C = Phi_X^T M_X
+   Pi Phi_Y of growing size and the map back from it (nearest rows of Phi_X and Phi_Y C^T). */
+SFDEF sf_result sf_zoomout(sf_context *ctx, const double *phi_x, int nx, const double *mass_x, const double *phi_y, int ny,
+                           int k_total, const sf_zoomout_options *opts, int32_t *corr_xy);
+/* The whole spectral baseline on two meshes: eigenpairs (k_end of them), WKS nearest neighbors,
+   then ZoomOut (zoomout 0: the WKS map alone). */
+typedef struct sf_spectral_options { sf_eigen_options eigen; int n_energies; int zoomout; sf_zoomout_options zoom; } sf_spectral_options;
+SFDEF sf_result sf_match_spectral(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const sf_spectral_options *opts,
+                                  int32_t *corr_xy);
+
+/* --- real shapes bent at a joint ----------------------------------------------------------------
+   Near-isometric articulation of a mesh that no generator made: a limb tip is a geodesic extremity
+   (farthest-point sampling from the vertex nearest the area centroid; `limb` picks which), the
+   joint the narrowest level set of the distance from the tip between 15% and 45% of the way to the
+   farthest vertex, and the bend a rotation about the joint's center (axis perpendicular to the
+   limb, seeded) whose angle fades smoothly across the joint, so the limb turns rigidly and the
+   skin at the joint bends. The output has the input's vertices and faces, so a face and
+   barycentric coordinates name the same point on both. */
+typedef struct sf_bend_options {
+    int limb;                    /* 0: the first extremity, 1: the second, ... (at most 7) */
+    float angle_degrees;         /* 0: seeded in +-[30, 60] */
+    uint64_t seed;
+} sf_bend_options;
+typedef struct sf_bend_report {
+    int tip;                     /* tip vertex */
+    float center[3], axis[3], angle_degrees;
+    double joint_level, joint_perimeter;
+    int limb_vertices;           /* vertices that turn fully */
+} sf_bend_report;
+SFDEF sf_result sf_mesh_bend_limb(sf_context *ctx, const sf_mesh *m, const sf_bend_options *opts, sf_mesh *out,
+                                  sf_bend_report *report);
+
+#endif /* !SF_NO_MATCHING && !SF_NO_DATASETS */
 
 /* ============================================================================================== */
 /* === pictures ================================================================================= */
@@ -12061,6 +12383,765 @@ SFDEF sf_result sf_marching_cubes(sf_context *ctx, const float *values, int nx, 
     return r;
 }
 
+/* Orders pts[lo, hi) as an implicit k-d tree: the median (by the widest axis) at mid = (lo + hi) / 2,
+   the smaller half before it, recursively. Quickselect by nth-element partitioning; ids (may be
+   NULL) move with their points. */
+static void sf__kd_build(float *pts, int32_t *ids, unsigned char *axis, int lo, int hi)
+{
+    while (hi - lo > 1) {
+        int mid = (lo + hi) / 2, ax = 0, k, i, a = lo, b = hi - 1;
+        float mn[3] = {FLT_MAX, FLT_MAX, FLT_MAX}, mx[3] = {-FLT_MAX, -FLT_MAX, -FLT_MAX};
+        for (i = lo; i < hi; i++)
+            for (k = 0; k < 3; k++) { float v = pts[3 * i + k]; if (v < mn[k]) mn[k] = v; if (v > mx[k]) mx[k] = v; }
+        for (k = 1; k < 3; k++) if (mx[k] - mn[k] > mx[ax] - mn[ax]) ax = k;
+        axis[mid] = (unsigned char)ax;
+        while (b > a) {            /* Hoare-style selection of the mid-th smallest along ax */
+            float pivot = pts[3 * ((a + b) / 2) + ax];
+            int l = a, r = b;
+            while (l <= r) {
+                while (pts[3 * l + ax] < pivot) l++;
+                while (pts[3 * r + ax] > pivot) r--;
+                if (l <= r) {
+                    for (k = 0; k < 3; k++) { float t = pts[3 * l + k]; pts[3 * l + k] = pts[3 * r + k]; pts[3 * r + k] = t; }
+                    if (ids) { int32_t t = ids[l]; ids[l] = ids[r]; ids[r] = t; }
+                    l++; r--;
+                }
+            }
+            if (mid <= r) b = r;
+            else if (mid >= l) a = l;
+            else break;
+        }
+        sf__kd_build(pts, ids, axis, lo, mid);
+        lo = mid + 1;              /* the upper half by the loop */
+    }
+    if (hi - lo == 1) axis[lo] = 0;
+}
+
+/* best2 shrinks to the nearest squared distance; with ids, *best gets that point's id (the
+   smaller id among equal distances, so planes at exactly the best distance are searched too) */
+static void sf__kd_nearest(const float *pts, const int32_t *ids, const unsigned char *axis, int lo, int hi, const float q[3],
+                           float *best2, int32_t *best)
+{
+    while (hi > lo) {
+        int mid = (lo + hi) / 2, ax = axis[mid];
+        const float *p = pts + 3 * (size_t)mid;
+        float dx = p[0] - q[0], dy = p[1] - q[1], dz = p[2] - q[2], d2 = dx * dx + dy * dy + dz * dz, diff = q[ax] - p[ax];
+        if (d2 < *best2 || (ids && d2 == *best2 && ids[mid] < *best)) { *best2 = d2; if (ids) *best = ids[mid]; }
+        /* the near side first (it shrinks the bound), then the far side only if the splitting plane
+           is nearer than the best so far */
+        if (diff < 0) {
+            sf__kd_nearest(pts, ids, axis, lo, mid, q, best2, best);
+            lo = mid + 1;
+        } else {
+            sf__kd_nearest(pts, ids, axis, mid + 1, hi, q, best2, best);
+            hi = mid;
+        }
+        if (!(diff * diff < *best2 || (ids && diff * diff == *best2))) return;
+    }
+}
+
+/* --- nearest points and isotropic remeshing ------------------------------------------------------ */
+SFDEF sf_result sf_kdtree_build(sf_context *ctx, const float *points, int n, sf_kdtree *out)
+{
+    int i;
+    if (!out || n < 0 || (n && !points)) return sf_error(ctx, SF_ERR_INVALID, "sf_kdtree_build: bad arguments");
+    memset(out, 0, sizeof *out);
+    for (i = 0; i < 3 * n; i++)
+        if (!(points[i] >= -FLT_MAX && points[i] <= FLT_MAX)) return sf_error(ctx, SF_ERR_RANGE, "sf_kdtree_build: point %d is not finite", i / 3);
+    out->points = (float *)sf__alloc(ctx, (size_t)(n ? n : 1) * 3, sizeof(float));
+    out->ids = (int32_t *)sf__alloc(ctx, (size_t)(n ? n : 1), sizeof(int32_t));
+    out->axis = (unsigned char *)sf__alloc(ctx, (size_t)(n ? n : 1), 1);
+    if (!out->points || !out->ids || !out->axis) { sf_kdtree_free(out); return SF_ERR_NOMEM; }
+    if (n) memcpy(out->points, points, sizeof(float) * 3 * (size_t)n);
+    for (i = 0; i < n; i++) out->ids[i] = i;
+    out->n = n;
+    sf__kd_build(out->points, out->ids, out->axis, 0, n);
+    return SF_OK;
+}
+
+SFDEF int32_t sf_kdtree_nearest(const sf_kdtree *t, const float q[3], float *dist2)
+{
+    float best2 = FLT_MAX;
+    int32_t best = -1;
+    if (!t || t->n < 1) { if (dist2) *dist2 = FLT_MAX; return -1; }
+    sf__kd_nearest(t->points, t->ids, t->axis, 0, t->n, q, &best2, &best);
+    if (dist2) *dist2 = best2;
+    return best;
+}
+
+SFDEF void sf_kdtree_free(sf_kdtree *t)
+{
+    if (!t) return;
+    SF_FREE(t->points); SF_FREE(t->ids); SF_FREE(t->axis);
+    memset(t, 0, sizeof *t);
+}
+
+SFDEF sf_result sf_surface_locs_alloc(sf_context *ctx, sf_surface_locs *l, int n)
+{
+    if (!l || n < 0) return sf_error(ctx, SF_ERR_INVALID, "sf_surface_locs_alloc: bad arguments");
+    memset(l, 0, sizeof *l);
+    l->face = (int32_t *)sf__calloc(ctx, (size_t)(n ? n : 1), sizeof(int32_t));
+    l->bary = (float *)sf__calloc(ctx, (size_t)(n ? n : 1) * 3, sizeof(float));
+    if (!l->face || !l->bary) { sf_surface_locs_free(l); return SF_ERR_NOMEM; }
+    l->n = n;
+    return SF_OK;
+}
+
+SFDEF void sf_surface_locs_free(sf_surface_locs *l)
+{
+    if (!l) return;
+    SF_FREE(l->face); SF_FREE(l->bary);
+    memset(l, 0, sizeof *l);
+}
+
+static int sf__edge_key_cmp(const void *a, const void *b)
+{
+    const int64_t x = *(const int64_t *)a, y = *(const int64_t *)b;
+    return x < y ? -1 : x > y;
+}
+
+SFDEF sf_result sf_mesh_check_closed_manifold(sf_context *ctx, const sf_mesh *m, int *genus)
+{
+    /* directed half-edges as keys u * V + v: a closed, consistently oriented 2-manifold has each
+       directed edge once and its reverse once */
+    int64_t *keys;
+    size_t nh, i;
+    int32_t *comp = NULL, *fan = NULL, *off = NULL;
+    int v, n_comp = 0, nv = m ? m->n_vertices : 0;
+    sf_result r = SF_OK;
+    if (!m || !m->faces || m->n_faces < 1) return sf_error(ctx, SF_ERR_INVALID, "mesh has no faces");
+    nh = 3 * (size_t)m->n_faces;
+    keys = (int64_t *)sf__alloc(ctx, nh, sizeof(int64_t));
+    if (!keys) return SF_ERR_NOMEM;
+    for (i = 0; i < (size_t)m->n_faces; i++) {
+        int k;
+        for (k = 0; k < 3; k++) {
+            int32_t a = m->faces[3 * i + k], b = m->faces[3 * i + (k + 1) % 3];
+            if (a == b) { SF_FREE(keys); return sf_error(ctx, SF_ERR_INVALID, "face %lu repeats vertex %d", (unsigned long)i, a); }
+            keys[3 * i + k] = (int64_t)a * nv + b;
+        }
+    }
+    qsort(keys, nh, sizeof *keys, sf__edge_key_cmp);
+    for (i = 0; i < nh; i++) {
+        int64_t u = keys[i] / nv, w = keys[i] % nv, rev = w * nv + u;
+        size_t lo = 0, hi = nh;
+        if (i + 1 < nh && keys[i + 1] == keys[i]) { r = sf_error(ctx, SF_ERR_INVALID, "edge %d-%d is used twice in one direction (non-manifold or flipped faces)", (int)u, (int)w); break; }
+        while (lo < hi) { size_t mid = (lo + hi) / 2; if (keys[mid] < rev) lo = mid + 1; else hi = mid; }
+        if (lo >= nh || keys[lo] != rev) { r = sf_error(ctx, SF_ERR_INVALID, "edge %d-%d is a boundary (the mesh is not closed)", (int)u, (int)w); break; }
+    }
+    SF_FREE(keys);
+    if (r != SF_OK) return r;
+    /* each vertex's faces must form one fan: walk it by "next face around the vertex" */
+    off = (int32_t *)sf__calloc(ctx, (size_t)nv + 1, sizeof(int32_t));
+    fan = (int32_t *)sf__alloc(ctx, nh, sizeof(int32_t));
+    comp = (int32_t *)sf__alloc(ctx, (size_t)(nv ? nv : 1), sizeof(int32_t));
+    if (!off || !fan || !comp) { r = SF_ERR_NOMEM; goto done; }
+    for (i = 0; i < nh; i++) off[m->faces[i] + 1]++;
+    for (v = 0; v < nv; v++) off[v + 1] += off[v];
+    {
+        int32_t *fill = comp;
+        for (v = 0; v < nv; v++) fill[v] = off[v];
+        for (i = 0; i < nh; i++) fan[fill[m->faces[i]]++] = (int32_t)(i / 3);
+    }
+    for (v = 0; v < nv && r == SF_OK; v++) {
+        int deg = off[v + 1] - off[v], steps = 0, f0, f;
+        if (deg == 0) continue;
+        f0 = f = fan[off[v]];
+        do {   /* the face after f around v shares the edge (v, w) where w follows v in f... */
+            int k, j;
+            int32_t w = -1, nf = -1;
+            for (k = 0; k < 3; k++) if (m->faces[3 * f + k] == v) w = m->faces[3 * f + (k + 2) % 3];
+            for (j = off[v]; j < off[v + 1] && nf < 0; j++) {
+                int g = fan[j];
+                for (k = 0; k < 3; k++)
+                    if (m->faces[3 * g + k] == v && m->faces[3 * g + (k + 1) % 3] == w) nf = g;
+            }
+            if (nf < 0) break;
+            f = nf;
+            steps++;
+        } while (f != f0 && steps <= deg);
+        if (steps != deg || f != f0) r = sf_error(ctx, SF_ERR_INVALID, "vertex %d is non-manifold (its %d faces are not one fan)", v, deg);
+    }
+    if (r == SF_OK && genus) {
+        sf_graph g;
+        memset(&g, 0, sizeof g);
+        r = sf_mesh_graph(ctx, m, &g);
+        if (r == SF_OK) r = sf_graph_components(ctx, &g, comp, &n_comp);
+        if (r == SF_OK) {
+            int64_t used = 0, e = (int64_t)nh / 2, chi;
+            for (v = 0; v < nv; v++) if (off[v + 1] > off[v]) used++;
+            for (v = 0; v < nv; v++) if (off[v + 1] == off[v]) n_comp--;   /* isolated vertices are components too */
+            chi = used - e + m->n_faces;
+            *genus = (int)((2 * (int64_t)n_comp - chi) / 2);
+        }
+        sf_graph_free(&g);
+    }
+done:
+    SF_FREE(off); SF_FREE(fan); SF_FREE(comp);
+    return r;
+}
+
+static double sf__tri_angle_min(const float *a, const float *b, const float *c)
+{
+    const float *p[3];
+    double best = 180;
+    int k;
+    p[0] = a; p[1] = b; p[2] = c;
+    for (k = 0; k < 3; k++) {
+        const float *o = p[k], *u = p[(k + 1) % 3], *w = p[(k + 2) % 3];
+        double e1[3], e2[3], d = 0, n1 = 0, n2 = 0, ang;
+        int j;
+        for (j = 0; j < 3; j++) { e1[j] = u[j] - o[j]; e2[j] = w[j] - o[j]; d += e1[j] * e2[j]; n1 += e1[j] * e1[j]; n2 += e2[j] * e2[j]; }
+        ang = (n1 > 0 && n2 > 0) ? acos(fmax(-1.0, fmin(1.0, d / sqrt(n1 * n2)))) * 180.0 / 3.14159265358979323846 : 0;
+        if (ang < best) best = ang;
+    }
+    return best;
+}
+
+SFDEF void sf_mesh_quality(const sf_mesh *m, sf_remesh_report *rep)
+{
+    int f, v, *val;
+    double esum = 0, amin = 180;
+    long small = 0, angles = 0;
+    memset(rep, 0, sizeof *rep);
+    if (!m) return;
+    rep->vertices = m->n_vertices;
+    rep->faces = m->n_faces;
+    if (m->n_faces < 1) return;
+    for (f = 0; f < m->n_faces; f++) {
+        const int32_t *t = m->faces + 3 * (size_t)f;
+        int k;
+        for (k = 0; k < 3; k++) {
+            const float *o = m->positions + 3 * (size_t)t[k], *u = m->positions + 3 * (size_t)t[(k + 1) % 3],
+                        *w = m->positions + 3 * (size_t)t[(k + 2) % 3];
+            double e1[3], e2[3], d = 0, n1 = 0, n2 = 0, ang;
+            int j;
+            for (j = 0; j < 3; j++) { e1[j] = u[j] - o[j]; e2[j] = w[j] - o[j]; d += e1[j] * e2[j]; n1 += e1[j] * e1[j]; n2 += e2[j] * e2[j]; }
+            ang = (n1 > 0 && n2 > 0) ? acos(fmax(-1.0, fmin(1.0, d / sqrt(n1 * n2)))) * 180.0 / 3.14159265358979323846 : 0;
+            if (ang < amin) amin = ang;
+            if (ang < 20) small++;
+            angles++;
+            esum += sqrt(n1);
+        }
+    }
+    rep->mean_edge = esum / angles;
+    rep->min_angle_degrees = amin;
+    rep->small_angle_fraction = (double)small / angles;
+    val = (int *)SF_MALLOC(sizeof(int) * (size_t)(m->n_vertices ? m->n_vertices : 1));
+    if (!val) return;
+    memset(val, 0, sizeof(int) * (size_t)m->n_vertices);
+    for (f = 0; f < 3 * m->n_faces; f++) val[m->faces[f]]++;   /* faces of a vertex = its valence when closed */
+    rep->valence_min = INT_MAX;
+    for (v = 0; v < m->n_vertices; v++) {
+        if (!val[v]) continue;
+        if (val[v] < rep->valence_min) rep->valence_min = val[v];
+        if (val[v] > rep->valence_max) rep->valence_max = val[v];
+    }
+    if (rep->valence_min == INT_MAX) rep->valence_min = 0;
+    SF_FREE(val);
+}
+
+/* The working mesh of the remesher. Operations run in passes; each pass rebuilds the vertex ->
+   faces table and locks the vertices an operation touched (and their rings), so the table stays
+   true for every vertex an operation of the same pass may read. */
+typedef struct sf__rm {
+    int nv, nf, capv, capf;
+    float *pos;                  /* (capv, 3) */
+    int32_t *rf;                 /* (capv) reference face */
+    float *rb;                   /* (capv, 3) reference barycentrics */
+    unsigned char *vdead;
+    int32_t *tri;                /* (capf, 3) */
+    unsigned char *fdead;
+    int32_t *lock;               /* (capv) pass stamp */
+    int32_t *off, *vf, *cur;     /* vertex -> faces (CSR over the live faces), a fill cursor */
+    int stamp;
+    const sf_bvh *bvh;
+    const sf_mesh *ref;
+    double L0;
+    int n_bumps;
+    float bump_c[8][3], bump_w[8], bump_r2[8];
+} sf__rm;
+
+static double sf__rm_target(const sf__rm *s, const float p[3])
+{
+    double e = 0;
+    int b;
+    for (b = 0; b < s->n_bumps; b++) {
+        double d2 = 0;
+        int k;
+        for (k = 0; k < 3; k++) d2 += (double)(p[k] - s->bump_c[b][k]) * (p[k] - s->bump_c[b][k]);
+        e += s->bump_w[b] * exp(-d2 / s->bump_r2[b]);
+    }
+    return s->L0 * exp(e);
+}
+
+static int sf__rm_grow(sf__rm *s, int nv, int nf)
+{
+    if (nv > s->capv) {
+        int cap = nv + nv / 2 + 64;
+        float *p = (float *)SF_REALLOC(s->pos, sizeof(float) * 3 * (size_t)cap);
+        if (!p) return 0;
+        s->pos = p;
+        p = (float *)SF_REALLOC(s->rb, sizeof(float) * 3 * (size_t)cap);
+        if (!p) return 0;
+        s->rb = p;
+        { int32_t *q = (int32_t *)SF_REALLOC(s->rf, sizeof(int32_t) * (size_t)cap); if (!q) return 0; s->rf = q; }
+        { int32_t *q = (int32_t *)SF_REALLOC(s->lock, sizeof(int32_t) * (size_t)cap); if (!q) return 0; s->lock = q; }
+        { unsigned char *q = (unsigned char *)SF_REALLOC(s->vdead, (size_t)cap); if (!q) return 0; s->vdead = q; }
+        { int32_t *q = (int32_t *)SF_REALLOC(s->off, sizeof(int32_t) * ((size_t)cap + 1)); if (!q) return 0; s->off = q; }
+        { int32_t *q = (int32_t *)SF_REALLOC(s->cur, sizeof(int32_t) * ((size_t)cap + 1)); if (!q) return 0; s->cur = q; }
+        memset(s->lock + s->capv, 0, sizeof(int32_t) * (size_t)(cap - s->capv));
+        s->capv = cap;
+    }
+    if (nf > s->capf) {
+        int cap = nf + nf / 2 + 64;
+        int32_t *q = (int32_t *)SF_REALLOC(s->tri, sizeof(int32_t) * 3 * (size_t)cap);
+        unsigned char *d;
+        if (!q) return 0;
+        s->tri = q;
+        d = (unsigned char *)SF_REALLOC(s->fdead, (size_t)cap);
+        if (!d) return 0;
+        s->fdead = d;
+        q = (int32_t *)SF_REALLOC(s->vf, sizeof(int32_t) * 3 * (size_t)cap);
+        if (!q) return 0;
+        s->vf = q;
+        s->capf = cap;
+    }
+    return 1;
+}
+
+static void sf__rm_table(sf__rm *s)
+{
+    int v, f;
+    memset(s->off, 0, sizeof(int32_t) * ((size_t)s->nv + 1));
+    for (f = 0; f < s->nf; f++)
+        if (!s->fdead[f]) { s->off[s->tri[3 * f] + 1]++; s->off[s->tri[3 * f + 1] + 1]++; s->off[s->tri[3 * f + 2] + 1]++; }
+    for (v = 0; v < s->nv; v++) s->off[v + 1] += s->off[v];
+    memcpy(s->cur, s->off, sizeof(int32_t) * (size_t)s->nv);
+    for (f = 0; f < s->nf; f++)
+        if (!s->fdead[f]) { int k; for (k = 0; k < 3; k++) s->vf[s->cur[s->tri[3 * f + k]]++] = f; }
+    s->stamp++;
+}
+
+/* The ring of v (distinct neighbors), at most cap; returns the count or -1 when it overflows. */
+static int sf__rm_ring(const sf__rm *s, int v, int32_t *ring, int cap)
+{
+    int j, n = 0;
+    for (j = s->off[v]; j < s->off[v + 1]; j++) {
+        const int32_t *t = s->tri + 3 * (size_t)s->vf[j];
+        int k;
+        for (k = 0; k < 3; k++) {
+            int32_t w = t[k], i;
+            if (w == v) continue;
+            for (i = 0; i < n; i++) if (ring[i] == w) break;
+            if (i == n) { if (n == cap) return -1; ring[n++] = w; }
+        }
+    }
+    return n;
+}
+
+static int sf__rm_locked(const sf__rm *s, int v) { return s->lock[v] == s->stamp; }
+static void sf__rm_lock_ring(sf__rm *s, int v)
+{
+    int j;
+    s->lock[v] = s->stamp;
+    for (j = s->off[v]; j < s->off[v + 1]; j++) {
+        const int32_t *t = s->tri + 3 * (size_t)s->vf[j];
+        s->lock[t[0]] = s->lock[t[1]] = s->lock[t[2]] = s->stamp;
+    }
+}
+
+/* the face of v's table holding the directed edge a -> b, or -1 */
+static int sf__rm_face_with(const sf__rm *s, int v, int a, int b)
+{
+    int j;
+    for (j = s->off[v]; j < s->off[v + 1]; j++) {
+        const int32_t *t = s->tri + 3 * (size_t)s->vf[j];
+        if ((t[0] == a && t[1] == b) || (t[1] == a && t[2] == b) || (t[2] == a && t[0] == b)) return s->vf[j];
+    }
+    return -1;
+}
+
+static void sf__rm_normal(const float *a, const float *b, const float *c, double n[3])
+{
+    double u[3], w[3];
+    int k;
+    for (k = 0; k < 3; k++) { u[k] = b[k] - a[k]; w[k] = c[k] - a[k]; }
+    n[0] = u[1] * w[2] - u[2] * w[1]; n[1] = u[2] * w[0] - u[0] * w[2]; n[2] = u[0] * w[1] - u[1] * w[0];
+}
+
+static double sf__unit_dot(const double a[3], const double b[3])
+{
+    double la = sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]), lb = sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2]);
+    if (la <= 0 || lb <= 0) return -1;
+    return (a[0] * b[0] + a[1] * b[1] + a[2] * b[2]) / (la * lb);
+}
+
+static double sf__dist3f(const float *a, const float *b)
+{
+    double dx = a[0] - b[0], dy = a[1] - b[1], dz = a[2] - b[2];
+    return sqrt(dx * dx + dy * dy + dz * dz);
+}
+
+/* rotates face f so that it reads (a, b, x); returns x */
+static int32_t sf__rm_third(const sf__rm *s, int f, int a, int b)
+{
+    const int32_t *t = s->tri + 3 * (size_t)f;
+    int k;
+    for (k = 0; k < 3; k++) if (t[k] == a && t[(k + 1) % 3] == b) return t[(k + 2) % 3];
+    return -1;
+}
+
+static void sf__rm_project(const sf__rm *s, int v, const float p[3])
+{
+    sf_ray_hit h;
+    const int32_t *t;
+    int k;
+    if (!sf_bvh_nearest(s->bvh, p, 0, &h)) return;
+    t = s->ref->faces + 3 * (size_t)h.face;
+    s->rf[v] = h.face;
+    for (k = 0; k < 3; k++) s->rb[3 * v + k] = h.bary[k];
+    for (k = 0; k < 3; k++)
+        s->pos[3 * v + k] = h.bary[0] * s->ref->positions[3 * t[0] + k] + h.bary[1] * s->ref->positions[3 * t[1] + k] +
+                            h.bary[2] * s->ref->positions[3 * t[2] + k];
+}
+
+static int sf__rm_split_pass(sf__rm *s)
+{
+    int f, n0 = s->nf, done = 0;
+    sf__rm_table(s);
+    for (f = 0; f < n0; f++) {
+        int k;
+        if (s->fdead[f]) continue;
+        for (k = 0; k < 3; k++) {
+            int32_t a = s->tri[3 * f + k], b = s->tri[3 * f + (k + 1) % 3], c, d, g, m;
+            float mid[3];
+            int j;
+            if (a > b || sf__rm_locked(s, a) || sf__rm_locked(s, b)) continue;
+            for (j = 0; j < 3; j++) mid[j] = 0.5f * (s->pos[3 * a + j] + s->pos[3 * b + j]);
+            if (sf__dist3f(s->pos + 3 * a, s->pos + 3 * b) <= (4.0 / 3.0) * sf__rm_target(s, mid)) continue;
+            g = sf__rm_face_with(s, b, b, a);
+            c = sf__rm_third(s, f, a, b);
+            if (g < 0 || c < 0) continue;
+            d = sf__rm_third(s, g, b, a);
+            if (d < 0 || sf__rm_locked(s, c) || sf__rm_locked(s, d)) continue;
+            if (!sf__rm_grow(s, s->nv + 1, s->nf + 2)) return -1;
+            m = s->nv++;
+            s->vdead[m] = 0;
+            s->lock[m] = s->stamp;
+            memcpy(s->pos + 3 * m, mid, sizeof mid);
+            s->rf[m] = s->rf[a]; memcpy(s->rb + 3 * m, s->rb + 3 * a, 3 * sizeof(float));
+            sf__rm_project(s, m, mid);
+            s->tri[3 * f] = a; s->tri[3 * f + 1] = m; s->tri[3 * f + 2] = c;
+            s->tri[3 * g] = b; s->tri[3 * g + 1] = m; s->tri[3 * g + 2] = d;
+            s->tri[3 * s->nf] = m; s->tri[3 * s->nf + 1] = b; s->tri[3 * s->nf + 2] = c; s->fdead[s->nf++] = 0;
+            s->tri[3 * s->nf] = m; s->tri[3 * s->nf + 1] = a; s->tri[3 * s->nf + 2] = d; s->fdead[s->nf++] = 0;
+            s->lock[a] = s->lock[b] = s->lock[c] = s->lock[d] = s->stamp;
+            done++;
+            break;   /* f changed: its other edges wait for the next pass */
+        }
+    }
+    return done;
+}
+
+/* collapses a into b when that keeps the mesh a manifold without folds or long edges */
+static int sf__rm_try_collapse(sf__rm *s, int a, int b, double hi2)
+{
+    int32_t ra[64], rb[64];
+    int na = sf__rm_ring(s, a, ra, 64), nb = sf__rm_ring(s, b, rb, 64), i, j, common = 0, opp[2] = {-1, -1};
+    if (na < 0 || nb < 0) return 0;
+    for (i = 0; i < na; i++)
+        for (j = 0; j < nb; j++)
+            if (ra[i] == rb[j]) { if (common < 2) opp[common] = ra[i]; common++; }
+    if (common != 2) return 0;                                   /* the link condition */
+    for (i = 0; i < 2; i++) if (s->off[opp[i] + 1] - s->off[opp[i]] <= 3) return 0;
+    if (na + nb - 4 < 3) return 0;
+    for (i = 0; i < na; i++) {
+        double d2 = 0;
+        int k;
+        for (k = 0; k < 3; k++) d2 += (double)(s->pos[3 * b + k] - s->pos[3 * ra[i] + k]) * (s->pos[3 * b + k] - s->pos[3 * ra[i] + k]);
+        if (ra[i] != b && d2 > hi2) return 0;
+    }
+    for (j = s->off[a]; j < s->off[a + 1]; j++) {              /* no fold, no sliver */
+        const int32_t *t = s->tri + 3 * (size_t)s->vf[j];
+        const float *p[3], *q[3];
+        double n0[3], n1[3];
+        int k;
+        if (t[0] == b || t[1] == b || t[2] == b) continue;
+        for (k = 0; k < 3; k++) { p[k] = s->pos + 3 * (size_t)t[k]; q[k] = t[k] == a ? s->pos + 3 * (size_t)b : p[k]; }
+        sf__rm_normal(p[0], p[1], p[2], n0);
+        sf__rm_normal(q[0], q[1], q[2], n1);
+        if (sf__unit_dot(n0, n1) < 0.5) return 0;
+        if (sf__tri_angle_min(q[0], q[1], q[2]) < 5) return 0;
+    }
+    for (j = s->off[a]; j < s->off[a + 1]; j++) {
+        int32_t *t = s->tri + 3 * (size_t)s->vf[j];
+        if (t[0] == b || t[1] == b || t[2] == b) s->fdead[s->vf[j]] = 1;
+        else { int k; for (k = 0; k < 3; k++) if (t[k] == a) t[k] = b; }
+    }
+    sf__rm_lock_ring(s, b);
+    sf__rm_lock_ring(s, a);
+    s->vdead[a] = 1;
+    return 1;
+}
+
+static int sf__rm_collapse_pass(sf__rm *s, const int32_t *order)
+{
+    int i, done = 0;
+    sf__rm_table(s);
+    for (i = 0; i < s->nf; i++) {
+        int f = order ? order[i] : i, k;
+        if (f >= s->nf || s->fdead[f]) continue;
+        for (k = 0; k < 3; k++) {
+            int32_t a = s->tri[3 * f + k], b = s->tri[3 * f + (k + 1) % 3];
+            float mid[3];
+            double L, len;
+            int j;
+            if (sf__rm_locked(s, a) || sf__rm_locked(s, b)) continue;
+            for (j = 0; j < 3; j++) mid[j] = 0.5f * (s->pos[3 * a + j] + s->pos[3 * b + j]);
+            L = sf__rm_target(s, mid);
+            len = sf__dist3f(s->pos + 3 * a, s->pos + 3 * b);
+            if (len >= 0.8 * L) continue;
+            /* keep the vertex of the higher valence (fewer flips afterwards); a then b */
+            if (s->off[a + 1] - s->off[a] > s->off[b + 1] - s->off[b]) { int32_t t = a; a = b; b = t; }
+            if (sf__rm_try_collapse(s, a, b, (16.0 / 9.0) * L * L) || sf__rm_try_collapse(s, b, a, (16.0 / 9.0) * L * L)) { done++; break; }
+        }
+    }
+    return done;
+}
+
+static int sf__rm_flip_pass(sf__rm *s)
+{
+    int f, n0 = s->nf, done = 0;
+    sf__rm_table(s);
+    for (f = 0; f < n0; f++) {
+        int k;
+        if (s->fdead[f]) continue;
+        for (k = 0; k < 3; k++) {
+            int32_t a = s->tri[3 * f + k], b = s->tri[3 * f + (k + 1) % 3], c = s->tri[3 * f + (k + 2) % 3], d, g;
+            int va, vb, vc, vd, before, after;
+            double n0[3], n1[3], m0[3], m1[3];
+            if (a > b || sf__rm_locked(s, a) || sf__rm_locked(s, b) || sf__rm_locked(s, c)) continue;
+            g = sf__rm_face_with(s, b, b, a);
+            if (g < 0) continue;
+            d = sf__rm_third(s, g, b, a);
+            if (d < 0 || d == c || sf__rm_locked(s, d)) continue;
+            va = s->off[a + 1] - s->off[a]; vb = s->off[b + 1] - s->off[b];
+            vc = s->off[c + 1] - s->off[c]; vd = s->off[d + 1] - s->off[d];
+            if (va <= 3 || vb <= 3) continue;
+            before = abs(va - 6) + abs(vb - 6) + abs(vc - 6) + abs(vd - 6);
+            after = abs(va - 7) + abs(vb - 7) + abs(vc - 5) + abs(vd - 5);
+            if (after >= before) continue;
+            {   /* c-d must not be an edge already */
+                int32_t rc[64];
+                int nc = sf__rm_ring(s, c, rc, 64), i, hit = 0;
+                for (i = 0; i < nc; i++) if (rc[i] == d) hit = 1;
+                if (nc < 0 || hit) continue;
+            }
+            sf__rm_normal(s->pos + 3 * a, s->pos + 3 * b, s->pos + 3 * c, n0);
+            sf__rm_normal(s->pos + 3 * b, s->pos + 3 * a, s->pos + 3 * d, n1);
+            if (sf__unit_dot(n0, n1) < 0.7) continue;              /* a crease: keep it */
+            sf__rm_normal(s->pos + 3 * d, s->pos + 3 * c, s->pos + 3 * a, m0);
+            sf__rm_normal(s->pos + 3 * c, s->pos + 3 * d, s->pos + 3 * b, m1);
+            if (sf__unit_dot(m0, n0) < 0.5 || sf__unit_dot(m1, n0) < 0.5 || sf__unit_dot(m0, n1) < 0.5 || sf__unit_dot(m1, n1) < 0.5) continue;
+            s->tri[3 * f] = d; s->tri[3 * f + 1] = c; s->tri[3 * f + 2] = a;
+            s->tri[3 * g] = c; s->tri[3 * g + 1] = d; s->tri[3 * g + 2] = b;
+            s->lock[a] = s->lock[b] = s->lock[c] = s->lock[d] = s->stamp;
+            done++;
+            break;
+        }
+    }
+    return done;
+}
+
+typedef struct sf__rm_relax_job { sf__rm *s; const float *target; int n, chunk; } sf__rm_relax_job;
+static void sf__rm_relax_task(void *arg, int task)
+{
+    sf__rm_relax_job *J = (sf__rm_relax_job *)arg;
+    int v, lo = task * J->chunk, hi = lo + J->chunk < J->n ? lo + J->chunk : J->n;
+    for (v = lo; v < hi; v++)
+        if (!J->s->vdead[v]) sf__rm_project(J->s, v, J->target + 3 * (size_t)v);
+}
+
+/* moves every vertex toward the area-weighted centroid of its faces, within its tangent plane,
+   then projects it back onto the input surface */
+static sf_result sf__rm_relax(sf_context *ctx, sf__rm *s)
+{
+    double *acc = (double *)sf__calloc(ctx, (size_t)s->nv * 7, sizeof(double));
+    float *target = (float *)sf__alloc(ctx, (size_t)s->nv * 3, sizeof(float));
+    int f, v;
+    sf__rm_relax_job J;
+    if (!acc || !target) { SF_FREE(acc); SF_FREE(target); return SF_ERR_NOMEM; }
+    for (f = 0; f < s->nf; f++) {
+        const int32_t *t = s->tri + 3 * (size_t)f;
+        double n[3], area, c[3];
+        int k, j;
+        if (s->fdead[f]) continue;
+        sf__rm_normal(s->pos + 3 * t[0], s->pos + 3 * t[1], s->pos + 3 * t[2], n);
+        area = 0.5 * sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+        for (j = 0; j < 3; j++) c[j] = (s->pos[3 * t[0] + j] + s->pos[3 * t[1] + j] + s->pos[3 * t[2] + j]) / 3.0;
+        for (k = 0; k < 3; k++) {
+            double *a = acc + 7 * (size_t)t[k];
+            for (j = 0; j < 3; j++) { a[j] += area * c[j]; a[3 + j] += n[j]; }
+            a[6] += area;
+        }
+    }
+    for (v = 0; v < s->nv; v++) {
+        const double *a = acc + 7 * (size_t)v;
+        double q[3], nn, d[3], dn;
+        int j;
+        for (j = 0; j < 3; j++) target[3 * v + j] = s->pos[3 * v + j];
+        if (s->vdead[v] || a[6] <= 0) continue;
+        nn = sqrt(a[3] * a[3] + a[4] * a[4] + a[5] * a[5]);
+        for (j = 0; j < 3; j++) { q[j] = a[j] / a[6]; d[j] = q[j] - s->pos[3 * v + j]; }
+        dn = nn > 0 ? (d[0] * a[3] + d[1] * a[4] + d[2] * a[5]) / (nn * nn) : 0;
+        for (j = 0; j < 3; j++) target[3 * v + j] = (float)(s->pos[3 * v + j] + 0.9 * (d[j] - dn * a[3 + j]));
+    }
+    J.s = s; J.target = target; J.n = s->nv; J.chunk = 1024;
+    sf_parallel_run(ctx, (s->nv + J.chunk - 1) / J.chunk, sf__rm_relax_task, &J);
+    SF_FREE(acc); SF_FREE(target);
+    return SF_OK;
+}
+
+static int sf__rm_live_vertices(const sf__rm *s)
+{
+    int v, n = 0;
+    for (v = 0; v < s->nv; v++) n += !s->vdead[v];
+    return n;
+}
+
+SFDEF sf_result sf_mesh_remesh(sf_context *ctx, const sf_mesh *in, const sf_remesh_options *opts, sf_mesh *out,
+                               sf_surface_locs *locs, sf_remesh_report *report)
+{
+    sf_remesh_options o;
+    sf__rm s;
+    sf_bvh bvh;
+    sf_rng rng;
+    sf_result r;
+    int it, v, f, target, *newid = NULL;
+    int32_t *order = NULL;
+    double area = 0, weighted = 0;
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (!in || !out || !locs) return sf_error(ctx, SF_ERR_INVALID, "sf_mesh_remesh: NULL argument");
+    target = o.target_vertices ? o.target_vertices : 5000;
+    if (target < 8 || target > (1 << 24)) return sf_error(ctx, SF_ERR_RANGE, "remesh: target of %d vertices is outside [8, 2^24]", target);
+    if (o.iterations <= 0) o.iterations = 10;
+    if (!(o.density_variation >= 0 && o.density_variation <= 3)) return sf_error(ctx, SF_ERR_RANGE, "remesh: density variation must be in [0, 3]");
+    if ((r = sf_mesh_validate(ctx, in)) != SF_OK) return r;
+    if ((r = sf_mesh_check_closed_manifold(ctx, in, NULL)) != SF_OK) {
+        char msg[256];
+        memcpy(msg, ctx->message, sizeof msg);
+        return sf_error(ctx, SF_ERR_INVALID, "remesh needs a closed 2-manifold: %s", msg);
+    }
+    memset(&s, 0, sizeof s);
+    memset(&bvh, 0, sizeof bvh);
+    memset(out, 0, sizeof *out);
+    memset(locs, 0, sizeof *locs);
+    if ((r = sf_bvh_build(ctx, in, &bvh)) != SF_OK) return r;
+    s.bvh = &bvh; s.ref = in;
+    if (!sf__rm_grow(&s, in->n_vertices, in->n_faces)) { r = sf_error(ctx, SF_ERR_NOMEM, "remesh: out of memory"); goto fail; }
+    s.nv = in->n_vertices; s.nf = in->n_faces;
+    memcpy(s.pos, in->positions, sizeof(float) * 3 * (size_t)s.nv);
+    memcpy(s.tri, in->faces, sizeof(int32_t) * 3 * (size_t)s.nf);
+    memset(s.vdead, 0, (size_t)s.nv);
+    memset(s.fdead, 0, (size_t)s.nf);
+    for (v = 0; v < s.nv; v++) s.rf[v] = -1;
+    for (f = 0; f < s.nf; f++) {   /* each input vertex is the corner of some face: its exact place */
+        int k;
+        for (k = 0; k < 3; k++) {
+            int32_t w = in->faces[3 * f + k];
+            if (s.rf[w] < 0) { s.rf[w] = f; s.rb[3 * w] = s.rb[3 * w + 1] = s.rb[3 * w + 2] = 0; s.rb[3 * w + k] = 1; }
+        }
+    }
+    sf_rng_seed(&rng, o.seed, 0x72656d657368ULL);
+    if (o.density_variation > 0) {   /* a smooth log-density: a few random Gaussian bumps */
+        float lo[3], hi[3], diag;
+        int b, k;
+        sf_mesh_bounds(in, lo, hi);
+        diag = sqrtf((hi[0] - lo[0]) * (hi[0] - lo[0]) + (hi[1] - lo[1]) * (hi[1] - lo[1]) + (hi[2] - lo[2]) * (hi[2] - lo[2]));
+        s.n_bumps = 6;
+        for (b = 0; b < s.n_bumps; b++) {
+            for (k = 0; k < 3; k++) s.bump_c[b][k] = lo[k] + sf_rng_uniform(&rng) * (hi[k] - lo[k]);
+            s.bump_w[b] = o.density_variation * (b % 2 ? 1.0f : -1.0f) * (0.5f + 0.5f * sf_rng_uniform(&rng));
+            s.bump_r2[b] = (0.15f + 0.2f * sf_rng_uniform(&rng)) * diag;
+            s.bump_r2[b] *= s.bump_r2[b];
+        }
+    }
+    /* L0 so that the surface holds `target` vertices of area sqrt(3)/2 L^2 each */
+    s.L0 = 1;
+    for (f = 0; f < in->n_faces; f++) {
+        const int32_t *t = in->faces + 3 * (size_t)f;
+        double n[3], a, L;
+        float c[3];
+        int k;
+        sf__rm_normal(in->positions + 3 * t[0], in->positions + 3 * t[1], in->positions + 3 * t[2], n);
+        a = 0.5 * sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+        for (k = 0; k < 3; k++) c[k] = (in->positions[3 * t[0] + k] + in->positions[3 * t[1] + k] + in->positions[3 * t[2] + k]) / 3.0f;
+        L = sf__rm_target(&s, c);
+        area += a;
+        weighted += a / (L * L);
+    }
+    if (!(area > 0)) { r = sf_error(ctx, SF_ERR_INVALID, "remesh: the mesh has no area"); goto fail; }
+    s.L0 = sqrt(weighted / (0.8660254037844386 * target));
+    for (it = 0; it < o.iterations; it++) {
+        int pass, n;
+        for (pass = 0; pass < 12; pass++) { n = sf__rm_split_pass(&s); if (n < 0) goto nomem; if (!n) break; }
+        for (pass = 0; pass < 60; pass++) {
+            int i;
+            SF_FREE(order);
+            order = (int32_t *)sf__alloc(ctx, (size_t)s.nf, sizeof(int32_t));
+            if (!order) goto nomem;
+            for (i = 0; i < s.nf; i++) order[i] = i;
+            for (i = s.nf - 1; i > 0; i--) { int j = (int)sf_rng_below(&rng, (uint32_t)i + 1); int32_t t = order[i]; order[i] = order[j]; order[j] = t; }
+            n = sf__rm_collapse_pass(&s, order);
+            if (n * 1000 < s.nv) break;   /* the few left wait for the next round (flips and relaxation free them) */
+        }
+        for (pass = 0; pass < 8; pass++) { n = sf__rm_flip_pass(&s); if (!n) break; }
+        if ((r = sf__rm_relax(ctx, &s)) != SF_OK) goto fail;
+        if (it >= 2 && it + 2 < o.iterations) {   /* steer the length toward the vertex count asked for */
+            double ratio = (double)sf__rm_live_vertices(&s) / target;
+            if (ratio > 1.02 || ratio < 0.98) s.L0 *= sqrt(sqrt(ratio));
+        }
+    }
+    /* compact */
+    newid = (int *)sf__alloc(ctx, (size_t)s.nv, sizeof(int));
+    if (!newid) goto nomem;
+    {
+        int nv = 0, nf = 0;
+        for (f = 0; f < s.nf; f++) if (!s.fdead[f]) nf++;
+        for (v = 0; v < s.nv; v++) newid[v] = -1;
+        for (f = 0; f < s.nf; f++) if (!s.fdead[f]) { int k; for (k = 0; k < 3; k++) newid[s.tri[3 * f + k]] = 0; }
+        for (v = 0; v < s.nv; v++) if (newid[v] == 0) newid[v] = nv++;
+        if ((r = sf_mesh_alloc(ctx, out, nv, nf, 0, 0)) != SF_OK) goto fail;
+        if ((r = sf_surface_locs_alloc(ctx, locs, nv)) != SF_OK) goto fail;
+        for (v = 0; v < s.nv; v++)
+            if (newid[v] >= 0) {
+                memcpy(out->positions + 3 * (size_t)newid[v], s.pos + 3 * (size_t)v, 3 * sizeof(float));
+                locs->face[newid[v]] = s.rf[v];
+                memcpy(locs->bary + 3 * (size_t)newid[v], s.rb + 3 * (size_t)v, 3 * sizeof(float));
+            }
+        nf = 0;
+        for (f = 0; f < s.nf; f++)
+            if (!s.fdead[f]) { int k; for (k = 0; k < 3; k++) out->faces[3 * nf + k] = newid[s.tri[3 * f + k]]; nf++; }
+    }
+    if ((r = sf_mesh_compute_normals(ctx, out)) != SF_OK) goto fail;
+    if (report) sf_mesh_quality(out, report);
+    r = SF_OK;
+    goto done;
+nomem:
+    r = sf_error(ctx, SF_ERR_NOMEM, "remesh: out of memory");
+fail:
+    sf_mesh_free(out);
+    sf_surface_locs_free(locs);
+done:
+    SF_FREE(newid); SF_FREE(order);
+    SF_FREE(s.pos); SF_FREE(s.rf); SF_FREE(s.rb); SF_FREE(s.vdead); SF_FREE(s.tri); SF_FREE(s.fdead);
+    SF_FREE(s.lock); SF_FREE(s.off); SF_FREE(s.vf); SF_FREE(s.cur);
+    sf_bvh_free(&bvh);
+    return r;
+}
+
 /* ============================================================================================== */
 /* === flow networks (F1/F2/S1/S2) ============================================================== */
 /* ============================================================================================== */
@@ -14841,6 +15922,1434 @@ done:
     return r;
 }
 
+/* --- articulated bodies: the matching data ------------------------------------------------------ */
+typedef struct sf__joint_def {
+    const char *name;
+    int parent;
+    float pos[3];                /* rest position of the template identity (meters) */
+    float r0, r1;                /* the bone's radius at the parent and at this joint */
+    int flat_axis;               /* 0: round; 1, 2, 3: the cross-section is flattened along x, y, z;
+                                    4: along the in-plane normal of the bone (a hand) */
+    float flat;                  /* thickness factor along that axis */
+} sf__joint_def;
+
+/* Humans: y up, facing +z, the body's left at +x; A-pose arms, legs slightly apart. */
+static const sf__joint_def sf__human_joints[] = {
+    {"pelvis", -1, {0, 0.97f, 0}, 0, 0, 0, 1},
+    {"spine", 0, {0, 1.14f, 0}, 0.155f, 0.15f, 3, 0.62f},
+    {"chest", 1, {0, 1.30f, 0}, 0.15f, 0.165f, 3, 0.62f},
+    {"neck", 2, {0, 1.49f, 0}, 0.165f, 0.06f, 3, 0.7f},
+    {"head", 3, {0, 1.60f, 0}, 0.055f, 0.055f, 0, 1},
+    {"head top", 4, {0, 1.70f, 0.01f}, 0.085f, 0.09f, 1, 0.85f},
+    {"left shoulder", 2, {0.18f, 1.43f, 0}, 0.07f, 0.055f, 0, 1},
+    {"left elbow", 6, {0.3656f, 1.2067f, 0}, 0.05f, 0.04f, 0, 1},
+    {"left wrist", 7, {0.532f, 1.0065f, 0}, 0.04f, 0.03f, 0, 1},
+    {"left hand", 8, {0.628f, 0.891f, 0}, 0.032f, 0.026f, 4, 0.5f},
+    {"right shoulder", 2, {-0.18f, 1.43f, 0}, 0.07f, 0.055f, 0, 1},
+    {"right elbow", 10, {-0.3656f, 1.2067f, 0}, 0.05f, 0.04f, 0, 1},
+    {"right wrist", 11, {-0.532f, 1.0065f, 0}, 0.04f, 0.03f, 0, 1},
+    {"right hand", 12, {-0.628f, 0.891f, 0}, 0.032f, 0.026f, 4, 0.5f},
+    {"left hip", 0, {0.09f, 0.92f, 0}, 0.12f, 0.09f, 3, 0.85f},
+    {"left knee", 14, {0.1214f, 0.4711f, 0}, 0.085f, 0.058f, 0, 1},
+    {"left ankle", 15, {0.1508f, 0.0521f, 0}, 0.055f, 0.04f, 0, 1},
+    {"left toe", 16, {0.1508f, 0.0071f, 0.19f}, 0.042f, 0.03f, 2, 0.6f},
+    {"right hip", 0, {-0.09f, 0.92f, 0}, 0.12f, 0.09f, 3, 0.85f},
+    {"right knee", 18, {-0.1214f, 0.4711f, 0}, 0.085f, 0.058f, 0, 1},
+    {"right ankle", 19, {-0.1508f, 0.0521f, 0}, 0.055f, 0.04f, 0, 1},
+    {"right toe", 20, {-0.1508f, 0.0071f, 0.19f}, 0.042f, 0.03f, 2, 0.6f},
+};
+/* Animals: y up, facing +x, the left at +z. */
+static const sf__joint_def sf__animal_joints[] = {
+    {"pelvis", -1, {-0.30f, 0.55f, 0}, 0, 0, 0, 1},
+    {"spine", 0, {0.0f, 0.57f, 0}, 0.13f, 0.14f, 3, 0.85f},
+    {"chest", 1, {0.30f, 0.58f, 0}, 0.14f, 0.15f, 3, 0.85f},
+    {"neck", 2, {0.45f, 0.74f, 0}, 0.11f, 0.075f, 0, 1},
+    {"head", 3, {0.52f, 0.86f, 0}, 0.075f, 0.07f, 0, 1},
+    {"snout", 4, {0.70f, 0.82f, 0}, 0.085f, 0.04f, 3, 0.8f},
+    {"tail base", 0, {-0.47f, 0.62f, 0}, 0.05f, 0.035f, 0, 1},
+    {"tail middle", 6, {-0.65f, 0.62f, 0}, 0.035f, 0.025f, 0, 1},
+    {"tail tip", 7, {-0.82f, 0.56f, 0}, 0.025f, 0.016f, 0, 1},
+    {"front left shoulder", 2, {0.28f, 0.48f, 0.085f}, 0.09f, 0.065f, 0, 1},
+    {"front left elbow", 9, {0.30f, 0.30f, 0.085f}, 0.06f, 0.045f, 0, 1},
+    {"front left wrist", 10, {0.30f, 0.09f, 0.085f}, 0.04f, 0.033f, 0, 1},
+    {"front left paw", 11, {0.36f, 0.035f, 0.085f}, 0.035f, 0.03f, 2, 0.65f},
+    {"front right shoulder", 2, {0.28f, 0.48f, -0.085f}, 0.09f, 0.065f, 0, 1},
+    {"front right elbow", 13, {0.30f, 0.30f, -0.085f}, 0.06f, 0.045f, 0, 1},
+    {"front right wrist", 14, {0.30f, 0.09f, -0.085f}, 0.04f, 0.033f, 0, 1},
+    {"front right paw", 15, {0.36f, 0.035f, -0.085f}, 0.035f, 0.03f, 2, 0.65f},
+    {"hind left hip", 0, {-0.28f, 0.48f, 0.085f}, 0.10f, 0.075f, 0, 1},
+    {"hind left knee", 17, {-0.22f, 0.30f, 0.085f}, 0.07f, 0.05f, 0, 1},
+    {"hind left hock", 18, {-0.30f, 0.11f, 0.085f}, 0.045f, 0.035f, 0, 1},
+    {"hind left paw", 19, {-0.24f, 0.035f, 0.085f}, 0.035f, 0.03f, 2, 0.65f},
+    {"hind right hip", 0, {-0.28f, 0.48f, -0.085f}, 0.10f, 0.075f, 0, 1},
+    {"hind right knee", 21, {-0.22f, 0.30f, -0.085f}, 0.07f, 0.05f, 0, 1},
+    {"hind right hock", 22, {-0.30f, 0.11f, -0.085f}, 0.045f, 0.035f, 0, 1},
+    {"hind right paw", 23, {-0.24f, 0.035f, -0.085f}, 0.035f, 0.03f, 2, 0.65f},
+};
+
+/* How a proportion acts on the bone ending at a joint: its length, its width component (x for
+   humans, z for animals), or its radii at both ends (R) or at the parent end only (R0). */
+enum { SF__BP_LEN = 0, SF__BP_WIDTH, SF__BP_R, SF__BP_R0 };
+typedef struct sf__body_param_def { const char *name; float lo, hi; } sf__body_param_def;
+typedef struct sf__body_effect { int param, joint, kind; } sf__body_effect;
+
+static const sf__body_param_def sf__human_params[] = {
+    {"height", 0.88f, 1.12f}, {"leg length", 0.88f, 1.14f}, {"torso length", 0.88f, 1.12f}, {"arm length", 0.88f, 1.14f},
+    {"shoulder width", 0.85f, 1.15f}, {"hip width", 0.85f, 1.2f}, {"arm girth", 0.78f, 1.3f}, {"leg girth", 0.8f, 1.28f},
+    {"torso girth", 0.8f, 1.3f}, {"head size", 0.88f, 1.14f}, {"neck length", 0.8f, 1.25f},
+};
+static const sf__body_effect sf__human_effects[] = {
+    {1, 15, SF__BP_LEN}, {1, 16, SF__BP_LEN}, {1, 19, SF__BP_LEN}, {1, 20, SF__BP_LEN},
+    {2, 1, SF__BP_LEN}, {2, 2, SF__BP_LEN}, {2, 3, SF__BP_LEN},
+    {3, 7, SF__BP_LEN}, {3, 8, SF__BP_LEN}, {3, 9, SF__BP_LEN}, {3, 11, SF__BP_LEN}, {3, 12, SF__BP_LEN}, {3, 13, SF__BP_LEN},
+    {4, 6, SF__BP_WIDTH}, {4, 10, SF__BP_WIDTH}, {5, 14, SF__BP_WIDTH}, {5, 18, SF__BP_WIDTH},
+    {6, 7, SF__BP_R}, {6, 8, SF__BP_R}, {6, 9, SF__BP_R}, {6, 11, SF__BP_R}, {6, 12, SF__BP_R}, {6, 13, SF__BP_R},
+    {7, 15, SF__BP_R}, {7, 16, SF__BP_R}, {7, 17, SF__BP_R}, {7, 19, SF__BP_R}, {7, 20, SF__BP_R}, {7, 21, SF__BP_R},
+    {8, 1, SF__BP_R}, {8, 2, SF__BP_R}, {8, 3, SF__BP_R0}, {8, 14, SF__BP_R0}, {8, 18, SF__BP_R0},
+    {9, 5, SF__BP_LEN}, {9, 5, SF__BP_R}, {10, 4, SF__BP_LEN},
+};
+static const sf__body_param_def sf__animal_params[] = {
+    {"size", 0.85f, 1.15f}, {"body length", 0.85f, 1.2f}, {"leg length", 0.82f, 1.22f}, {"leg girth", 0.8f, 1.28f},
+    {"body girth", 0.82f, 1.25f}, {"neck length", 0.75f, 1.3f}, {"neck girth", 0.82f, 1.22f}, {"head size", 0.85f, 1.18f},
+    {"snout length", 0.75f, 1.35f}, {"tail length", 0.65f, 1.35f}, {"tail girth", 0.75f, 1.3f},
+};
+static const sf__body_effect sf__animal_effects[] = {
+    {1, 1, SF__BP_LEN}, {1, 2, SF__BP_LEN},
+    {2, 10, SF__BP_LEN}, {2, 11, SF__BP_LEN}, {2, 14, SF__BP_LEN}, {2, 15, SF__BP_LEN},
+    {2, 18, SF__BP_LEN}, {2, 19, SF__BP_LEN}, {2, 22, SF__BP_LEN}, {2, 23, SF__BP_LEN},
+    {3, 9, SF__BP_R}, {3, 10, SF__BP_R}, {3, 11, SF__BP_R}, {3, 12, SF__BP_R}, {3, 13, SF__BP_R}, {3, 14, SF__BP_R},
+    {3, 15, SF__BP_R}, {3, 16, SF__BP_R}, {3, 17, SF__BP_R}, {3, 18, SF__BP_R}, {3, 19, SF__BP_R}, {3, 20, SF__BP_R},
+    {3, 21, SF__BP_R}, {3, 22, SF__BP_R}, {3, 23, SF__BP_R}, {3, 24, SF__BP_R},
+    {4, 1, SF__BP_R}, {4, 2, SF__BP_R}, {4, 3, SF__BP_R0}, {4, 6, SF__BP_R0},
+    {5, 3, SF__BP_LEN}, {6, 3, SF__BP_R}, {6, 4, SF__BP_R}, {7, 5, SF__BP_R}, {7, 4, SF__BP_R},
+    {8, 5, SF__BP_LEN}, {9, 6, SF__BP_LEN}, {9, 7, SF__BP_LEN}, {9, 8, SF__BP_LEN},
+    {10, 6, SF__BP_R}, {10, 7, SF__BP_R}, {10, 8, SF__BP_R},
+};
+
+/* Pose limits: a joint turns about up to three axes (rest frame), each within [lo, hi]. Tables
+   give the left side; the right side is its mirror image (a rotation vector is a pseudovector:
+   mirroring x -> -x maps (a, b, c) to (a, -b, -c)). */
+typedef struct sf__pose_dof { int joint; float axis[3]; float lo, hi; } sf__pose_dof;
+static const sf__pose_dof sf__human_dofs[] = {
+    {0, {0, 1, 0}, -0.5f, 0.5f}, {0, {1, 0, 0}, -0.08f, 0.1f}, {0, {0, 0, 1}, -0.06f, 0.06f},
+    {1, {1, 0, 0}, -0.1f, 0.35f}, {1, {0, 1, 0}, -0.35f, 0.35f}, {1, {0, 0, 1}, -0.15f, 0.15f},
+    {2, {1, 0, 0}, -0.1f, 0.2f}, {2, {0, 1, 0}, -0.3f, 0.3f}, {2, {0, 0, 1}, -0.1f, 0.1f},
+    {3, {1, 0, 0}, -0.25f, 0.35f}, {3, {0, 1, 0}, -0.5f, 0.5f}, {3, {0, 0, 1}, -0.2f, 0.2f},
+    {4, {1, 0, 0}, -0.2f, 0.2f}, {4, {0, 1, 0}, -0.3f, 0.3f},
+    {6, {0, 0, 1}, -0.5f, 1.5f}, {6, {-0.77f, -0.64f, 0}, -0.5f, 1.4f},
+    {7, {-0.77f, -0.64f, 0}, 0.0f, 2.0f},
+    {8, {-0.77f, -0.64f, 0}, -0.5f, 0.5f}, {8, {0.64f, -0.77f, 0}, -0.5f, 0.5f},
+    {14, {1, 0, 0}, -1.4f, 0.35f}, {14, {0, 0, 1}, -0.1f, 0.5f}, {14, {0, 1, 0}, -0.3f, 0.3f},
+    {15, {1, 0, 0}, 0.0f, 1.9f}, {16, {1, 0, 0}, -0.35f, 0.35f},
+};
+/* hands on the hips (elbows out, forearms in), legs together: parts nearly touch */
+static const sf__pose_dof sf__human_contact_dofs[] = {
+    {0, {0, 1, 0}, -0.5f, 0.5f}, {1, {0, 1, 0}, -0.2f, 0.2f}, {3, {0, 1, 0}, -0.4f, 0.4f},
+    {6, {0, 0, 1}, -0.35f, 0.0f}, {6, {-0.77f, -0.64f, 0}, -0.15f, 0.2f},
+    {7, {0, 0, 1}, -1.0f, -0.6f},
+    {14, {1, 0, 0}, -0.3f, 0.15f}, {14, {0, 0, 1}, 0.0f, 0.06f}, {15, {1, 0, 0}, 0.0f, 0.4f},
+};
+static const sf__pose_dof sf__animal_dofs[] = {
+    {0, {0, 1, 0}, -0.4f, 0.4f}, {0, {0, 0, 1}, -0.05f, 0.1f}, {0, {1, 0, 0}, -0.05f, 0.05f},
+    {1, {0, 1, 0}, -0.25f, 0.25f}, {1, {0, 0, 1}, -0.12f, 0.12f},
+    {2, {0, 1, 0}, -0.25f, 0.25f}, {2, {0, 0, 1}, -0.1f, 0.1f},
+    {3, {0, 1, 0}, -0.7f, 0.7f}, {3, {0, 0, 1}, -0.6f, 0.5f}, {3, {1, 0, 0}, -0.2f, 0.2f},
+    {4, {0, 1, 0}, -0.4f, 0.4f}, {4, {0, 0, 1}, -0.4f, 0.4f}, {4, {1, 0, 0}, -0.3f, 0.3f},
+    {6, {0, 1, 0}, -0.6f, 0.6f}, {6, {0, 0, 1}, -0.7f, 0.5f}, {7, {0, 1, 0}, -0.5f, 0.5f}, {7, {0, 0, 1}, -0.5f, 0.5f},
+    {9, {0, 0, 1}, -0.6f, 0.8f}, {9, {1, 0, 0}, -0.12f, 0.12f}, {10, {0, 0, 1}, -1.0f, 0.2f}, {11, {0, 0, 1}, -0.3f, 1.0f},
+    {17, {0, 0, 1}, -0.7f, 0.8f}, {17, {1, 0, 0}, -0.12f, 0.12f}, {18, {0, 0, 1}, -1.0f, 0.2f}, {19, {0, 0, 1}, -0.2f, 1.0f},
+};
+/* legs drawn together, the head turned back to the body, the tail curled against a leg */
+static const sf__pose_dof sf__animal_contact_dofs[] = {
+    {3, {0, 1, 0}, 0.6f, 0.95f}, {3, {0, 0, 1}, -0.4f, -0.1f}, {4, {0, 1, 0}, 0.1f, 0.3f},
+    {6, {0, 1, 0}, 0.6f, 1.0f}, {6, {0, 0, 1}, -0.6f, -0.3f},
+    {9, {1, 0, 0}, 0.0f, 0.05f}, {17, {1, 0, 0}, 0.0f, 0.05f},
+};
+
+typedef struct sf__body_class_def {
+    const char *name;
+    const sf__joint_def *joints; int n_joints;
+    const sf__body_param_def *params; int n_params;
+    const sf__body_effect *effects; int n_effects;
+    const sf__pose_dof *dofs; int n_dofs;
+    const sf__pose_dof *contact; int n_contact;
+    int width_axis;              /* the left-right axis, mirrored for the right side */
+    float blend, skin_sigma;     /* smooth-union width and skinning falloff (meters) */
+} sf__body_class_def;
+
+#define SF__COUNT(a) ((int)(sizeof(a) / sizeof((a)[0])))
+static const sf__body_class_def sf__body_classes[SF_BODY_CLASS_COUNT] = {
+    {"human", sf__human_joints, SF__COUNT(sf__human_joints), sf__human_params, SF__COUNT(sf__human_params),
+     sf__human_effects, SF__COUNT(sf__human_effects), sf__human_dofs, SF__COUNT(sf__human_dofs),
+     sf__human_contact_dofs, SF__COUNT(sf__human_contact_dofs), 0, 0.035f, 0.018f},
+    {"animal", sf__animal_joints, SF__COUNT(sf__animal_joints), sf__animal_params, SF__COUNT(sf__animal_params),
+     sf__animal_effects, SF__COUNT(sf__animal_effects), sf__animal_dofs, SF__COUNT(sf__animal_dofs),
+     sf__animal_contact_dofs, SF__COUNT(sf__animal_contact_dofs), 2, 0.03f, 0.016f},
+};
+
+SFDEF const char *sf_body_class_name(int c) { return c >= 0 && c < SF_BODY_CLASS_COUNT ? sf__body_classes[c].name : NULL; }
+SFDEF int sf_body_class_from_name(const char *name)
+{
+    int c;
+    if (!name) return -1;
+    for (c = 0; c < SF_BODY_CLASS_COUNT; c++) if (strcmp(name, sf__body_classes[c].name) == 0) return c;
+    return -1;
+}
+SFDEF int sf_body_n_params(int c) { return c >= 0 && c < SF_BODY_CLASS_COUNT ? sf__body_classes[c].n_params : 0; }
+SFDEF const char *sf_body_param_name(int c, int p)
+{
+    return p >= 0 && p < sf_body_n_params(c) ? sf__body_classes[c].params[p].name : NULL;
+}
+SFDEF int sf_body_n_joints(int c) { return c >= 0 && c < SF_BODY_CLASS_COUNT ? sf__body_classes[c].n_joints : 0; }
+SFDEF const char *sf_body_joint_name(int c, int j)
+{
+    return j >= 0 && j < sf_body_n_joints(c) ? sf__body_classes[c].joints[j].name : NULL;
+}
+
+/* A side's joint: on the left of the width axis (left > 0), or on the right (< 0), 0 central. */
+static int sf__joint_side(const sf__body_class_def *d, int j) { float w = d->joints[j].pos[d->width_axis]; return w > 1e-6f ? 1 : w < -1e-6f ? -1 : 0; }
+/* the mirror of joint j (itself for central joints) */
+static int sf__joint_mirror(const sf__body_class_def *d, int j)
+{
+    int k, ax = d->width_axis;
+    if (!sf__joint_side(d, j)) return j;
+    for (k = 0; k < d->n_joints; k++) {
+        const float *a = d->joints[j].pos, *b = d->joints[k].pos;
+        int i, same = 1;
+        for (i = 0; i < 3; i++) if (fabsf(i == ax ? a[i] + b[i] : a[i] - b[i]) > 1e-5f) same = 0;
+        if (same && k != j) return k;
+    }
+    return j;
+}
+
+/* Skeleton of an identity: joint positions and bone radii. Proportions act on the template's
+   bone offsets (parents before children), then the whole body is scaled (value[0]) and set on
+   the ground (its lowest bone surface at the template's height). */
+static void sf__body_skeleton(const sf__body_class_def *d, const float *value, float (*J)[3], float *r0, float *r1)
+{
+    float off[SF_BODY_MAX_JOINTS][3], lo_t = FLT_MAX, lo_n = FLT_MAX, s = value ? value[0] : 1;
+    int j, e, k;
+    for (j = 0; j < d->n_joints; j++) {
+        const sf__joint_def *jd = d->joints + j;
+        for (k = 0; k < 3; k++) off[j][k] = jd->parent < 0 ? jd->pos[k] : jd->pos[k] - d->joints[jd->parent].pos[k];
+        r0[j] = jd->r0; r1[j] = jd->r1;
+    }
+    if (value)
+        for (e = 0; e < d->n_effects; e++) {
+            const sf__body_effect *ef = d->effects + e;
+            float f = value[ef->param];
+            switch (ef->kind) {
+            case SF__BP_LEN: for (k = 0; k < 3; k++) off[ef->joint][k] *= f; break;
+            case SF__BP_WIDTH: off[ef->joint][d->width_axis] *= f; break;
+            case SF__BP_R: r0[ef->joint] *= f; r1[ef->joint] *= f; break;
+            default: r0[ef->joint] *= f; break;
+            }
+        }
+    for (j = 0; j < d->n_joints; j++) {
+        int p = d->joints[j].parent;
+        for (k = 0; k < 3; k++) J[j][k] = (p < 0 ? 0 : J[p][k]) + off[j][k];
+    }
+    for (j = 1; j < d->n_joints; j++) {
+        float a = J[j][1] - r1[j], b = d->joints[j].pos[1] - d->joints[j].r1;
+        if (a < lo_n) lo_n = a;
+        if (b < lo_t) lo_t = b;
+    }
+    for (j = 0; j < d->n_joints; j++) {
+        J[j][1] += lo_t - lo_n;
+        for (k = 0; k < 3; k++) J[j][k] *= s;
+        r0[j] *= s; r1[j] *= s;
+    }
+}
+
+/* Distance from p to bone j's capsule surface (negative inside), with t the position along the
+   bone (0 at the parent, 1 at the joint, unclamped). */
+static float sf__bone_distance(const sf__body_class_def *d, float (*J)[3], const float *r0, const float *r1, int j,
+                               const float p[3], float *t_out)
+{
+    const float *a = J[d->joints[j].parent], *b = J[j];
+    float ab[3], ap[3], l2 = 0, t = 0, c[3], off[3], r, dist2 = 0;
+    int k;
+    for (k = 0; k < 3; k++) { ab[k] = b[k] - a[k]; ap[k] = p[k] - a[k]; l2 += ab[k] * ab[k]; t += ap[k] * ab[k]; }
+    t = l2 > 0 ? t / l2 : 0;
+    if (t_out) *t_out = t;
+    if (t < 0) t = 0;
+    if (t > 1) t = 1;
+    for (k = 0; k < 3; k++) { c[k] = a[k] + t * ab[k]; off[k] = p[k] - c[k]; }
+    if (d->joints[j].flat_axis && d->joints[j].flat < 1) {
+        float u[3] = {0, 0, 0}, du = 0, un;
+        if (d->joints[j].flat_axis <= 3) u[d->joints[j].flat_axis - 1] = 1;
+        else {   /* the normal of the bone within the plane of the bone and the up axis */
+            u[0] = -ab[1]; u[1] = ab[0]; u[2] = 0;
+        }
+        un = sqrtf(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]);
+        if (un > 0) {
+            for (k = 0; k < 3; k++) du += off[k] * u[k] / un;
+            for (k = 0; k < 3; k++) off[k] += du * (u[k] / un) * (1.0f / d->joints[j].flat - 1.0f);
+        }
+    }
+    for (k = 0; k < 3; k++) dist2 += off[k] * off[k];
+    r = r0[j] + t * (r1[j] - r0[j]);
+    return sqrtf(dist2) - r;
+}
+
+/* The body's smooth union (polynomial smooth minimum of the bones' distances, width k). */
+static float sf__body_field(const sf__body_class_def *d, float (*J)[3], const float *r0, const float *r1, const float p[3])
+{
+    float f = FLT_MAX, k = d->blend;
+    int j;
+    for (j = 1; j < d->n_joints; j++) {
+        float b = sf__bone_distance(d, J, r0, r1, j, p, NULL), h;
+        if (f == FLT_MAX) { f = b; continue; }
+        h = k - fabsf(f - b);
+        f = (f < b ? f : b) - (h > 0 ? h * h / (4 * k) : 0);
+    }
+    return f;
+}
+
+typedef struct sf__body_mc_job {
+    const sf__body_class_def *d;
+    float (*J)[3];
+    const float *r0, *r1;
+    float *values, origin[3], h;
+    int nx, ny, nz;
+} sf__body_mc_job;
+static void sf__body_mc_task(void *arg, int i)
+{
+    sf__body_mc_job *B = (sf__body_mc_job *)arg;
+    int j, k;
+    for (j = 0; j < B->ny; j++)
+        for (k = 0; k < B->nz; k++) {
+            float p[3];
+            p[0] = B->origin[0] + i * B->h; p[1] = B->origin[1] + j * B->h; p[2] = B->origin[2] + k * B->h;
+            B->values[((size_t)i * B->ny + j) * B->nz + k] = -sf__body_field(B->d, B->J, B->r0, B->r1, p);
+        }
+}
+
+SFDEF void sf_body_template_free(sf_body_template *t)
+{
+    if (!t) return;
+    sf_mesh_free(&t->mesh);
+    SF_FREE(t->bone); SF_FREE(t->weight); SF_FREE(t->local);
+    memset(t, 0, sizeof *t);
+}
+
+/* Up to four bones a vertex: weights exp(-(d_b - d_min) / sigma) of the capsule distances,
+   normalized, and the vertex in each bone's frame (t along it, the radial offset). */
+static void sf__body_skin_vertex(const sf__body_class_def *d, float (*J)[3], const float *r0, const float *r1, const float p[3],
+                                 int32_t bone[4], float weight[4], float local[16])
+{
+    float dist[SF_BODY_MAX_JOINTS], tt[SF_BODY_MAX_JOINTS], dmin = FLT_MAX, sum = 0;
+    int j, k, q;
+    for (q = 0; q < 4; q++) { bone[q] = 0; weight[q] = 0; }
+    for (j = 1; j < d->n_joints; j++) {
+        dist[j] = sf__bone_distance(d, J, r0, r1, j, p, &tt[j]);
+        if (dist[j] < dmin) dmin = dist[j];
+    }
+    for (j = 1; j < d->n_joints; j++) {
+        float w = expf(-(dist[j] - dmin) / d->skin_sigma);
+        if (w < 1e-4f) continue;
+        for (q = 0; q < 4 && weight[q] >= w; q++) {}
+        if (q == 4) continue;
+        for (k = 3; k > q; k--) { bone[k] = bone[k - 1]; weight[k] = weight[k - 1]; }
+        bone[q] = j; weight[q] = w;
+    }
+    for (q = 0; q < 4; q++) sum += weight[q];
+    for (q = 0; q < 4; q++) {
+        const float *a, *b;
+        float t;
+        weight[q] /= sum;
+        if (!bone[q]) { memset(local + 4 * q, 0, 4 * sizeof(float)); continue; }
+        a = J[d->joints[bone[q]].parent]; b = J[bone[q]]; t = tt[bone[q]];
+        local[4 * q] = t;
+        for (k = 0; k < 3; k++) local[4 * q + 1 + k] = p[k] - (a[k] + t * (b[k] - a[k]));
+    }
+}
+
+typedef struct sf__body_skin_job {
+    const sf__body_class_def *d;
+    float (*J)[3];
+    const float *r0, *r1;
+    sf_body_template *t;
+    int chunk;
+} sf__body_skin_job;
+static void sf__body_skin_task(void *arg, int task)
+{
+    sf__body_skin_job *S = (sf__body_skin_job *)arg;
+    int v, lo = task * S->chunk, hi = lo + S->chunk < S->t->mesh.n_vertices ? lo + S->chunk : S->t->mesh.n_vertices;
+    for (v = lo; v < hi; v++)
+        sf__body_skin_vertex(S->d, S->J, S->r0, S->r1, S->t->mesh.positions + 3 * (size_t)v, S->t->bone + 4 * (size_t)v,
+                             S->t->weight + 4 * (size_t)v, S->t->local + 16 * (size_t)v);
+}
+
+SFDEF sf_result sf_body_template_build(sf_context *ctx, int body_class, const sf_body_template_options *opts,
+                                       sf_body_template *out)
+{
+    const sf__body_class_def *d;
+    sf_body_template_options o;
+    float r0[SF_BODY_MAX_JOINTS], r1[SF_BODY_MAX_JOINTS], lo[3] = {FLT_MAX, FLT_MAX, FLT_MAX}, hi[3] = {-FLT_MAX, -FLT_MAX, -FLT_MAX};
+    sf__body_mc_job B;
+    sf__body_skin_job S;
+    sf_mesh mc;
+    sf_remesh_options ro;
+    sf_surface_locs locs;
+    sf_result r;
+    int j, k, comps = 0;
+    if (!out || body_class < 0 || body_class >= SF_BODY_CLASS_COUNT) return sf_error(ctx, SF_ERR_INVALID, "sf_body_template_build: unknown class %d", body_class);
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (!o.target_vertices) o.target_vertices = body_class == SF_BODY_HUMAN ? 40000 : 32000;
+    if (!(o.grid_spacing > 0)) o.grid_spacing = 0.007f;
+    if (o.target_vertices < 1000 || o.target_vertices > 200000) return sf_error(ctx, SF_ERR_RANGE, "body template: %d vertices is outside [1000, 200000]", o.target_vertices);
+    if (o.grid_spacing < 0.002f || o.grid_spacing > 0.05f) return sf_error(ctx, SF_ERR_RANGE, "body template: grid spacing %g is outside [0.002, 0.05] m", o.grid_spacing);
+    d = sf__body_classes + body_class;
+    memset(out, 0, sizeof *out);
+    memset(&mc, 0, sizeof mc);
+    out->body_class = body_class;
+    out->n_joints = d->n_joints;
+    sf__body_skeleton(d, NULL, out->joint, r0, r1);
+    for (j = 0; j < d->n_joints; j++) out->parent[j] = d->joints[j].parent;
+    for (j = 0; j < d->n_joints; j++) {
+        float rm = r0[j] > r1[j] ? r0[j] : r1[j];
+        for (k = 0; k < 3; k++) {
+            if (out->joint[j][k] - rm < lo[k]) lo[k] = out->joint[j][k] - rm;
+            if (out->joint[j][k] + rm > hi[k]) hi[k] = out->joint[j][k] + rm;
+        }
+    }
+    memset(&B, 0, sizeof B);
+    B.d = d; B.J = out->joint; B.r0 = r0; B.r1 = r1; B.h = o.grid_spacing;
+    for (k = 0; k < 3; k++) B.origin[k] = lo[k] - 4 * B.h - d->blend;
+    B.nx = (int)((hi[0] - lo[0] + 2 * d->blend) / B.h) + 9;
+    B.ny = (int)((hi[1] - lo[1] + 2 * d->blend) / B.h) + 9;
+    B.nz = (int)((hi[2] - lo[2] + 2 * d->blend) / B.h) + 9;
+    B.values = (float *)sf__alloc(ctx, (size_t)B.nx * B.ny * B.nz, sizeof(float));
+    if (!B.values) return SF_ERR_NOMEM;
+    sf_parallel_run(ctx, B.nx, sf__body_mc_task, &B);
+    /* no sample may sit exactly on the surface (a zero-length marching-cubes edge) */
+    for (k = 0; k < B.nx * B.ny * B.nz; k++) if (B.values[k] == 0) B.values[k] = 1e-7f;
+    r = sf_marching_cubes(ctx, B.values, B.nx, B.ny, B.nz, 0, B.origin, B.h, &mc);
+    SF_FREE(B.values);
+    if (r != SF_OK) return r;
+    {   /* keep the largest piece (a smooth union of overlapping capsules is one; this is a guard) */
+        sf_graph g;
+        int32_t *comp = (int32_t *)sf__alloc(ctx, (size_t)mc.n_vertices, sizeof(int32_t));
+        memset(&g, 0, sizeof g);
+        if (!comp) { sf_mesh_free(&mc); return SF_ERR_NOMEM; }
+        r = sf_mesh_graph(ctx, &mc, &g);
+        if (r == SF_OK) r = sf_graph_components(ctx, &g, comp, &comps);
+        sf_graph_free(&g);
+        SF_FREE(comp);
+        if (r == SF_OK && comps != 1) r = sf_error(ctx, SF_ERR_INVALID, "body template: the %s surface has %d pieces", d->name, comps);
+        if (r != SF_OK) { sf_mesh_free(&mc); return r; }
+    }
+    memset(&ro, 0, sizeof ro);
+    ro.target_vertices = o.target_vertices;
+    ro.seed = o.seed ^ 0x74656d706cULL;
+    r = sf_mesh_remesh(ctx, &mc, &ro, &out->mesh, &locs, NULL);
+    sf_mesh_free(&mc);
+    sf_surface_locs_free(&locs);
+    if (r != SF_OK) return r;
+    out->bone = (int32_t *)sf__alloc(ctx, (size_t)out->mesh.n_vertices * 4, sizeof(int32_t));
+    out->weight = (float *)sf__alloc(ctx, (size_t)out->mesh.n_vertices * 4, sizeof(float));
+    out->local = (float *)sf__alloc(ctx, (size_t)out->mesh.n_vertices * 16, sizeof(float));
+    if (!out->bone || !out->weight || !out->local) { sf_body_template_free(out); return SF_ERR_NOMEM; }
+    S.d = d; S.J = out->joint; S.r0 = r0; S.r1 = r1; S.t = out; S.chunk = 2048;
+    sf_parallel_run(ctx, (out->mesh.n_vertices + S.chunk - 1) / S.chunk, sf__body_skin_task, &S);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_body_sample_identity(sf_context *ctx, int body_class, sf_rng *rng, sf_body_identity *out)
+{
+    const sf__body_class_def *d;
+    int p;
+    if (!rng || !out || body_class < 0 || body_class >= SF_BODY_CLASS_COUNT) return sf_error(ctx, SF_ERR_INVALID, "sf_body_sample_identity: bad arguments");
+    d = sf__body_classes + body_class;
+    memset(out, 0, sizeof *out);
+    out->body_class = body_class;
+    for (p = 0; p < SF_BODY_MAX_PARAMS; p++) out->value[p] = 1;
+    for (p = 0; p < d->n_params; p++) out->value[p] = d->params[p].lo + (d->params[p].hi - d->params[p].lo) * sf_rng_uniform(rng);
+    return SF_OK;
+}
+
+static void sf__pose_add(const sf__body_class_def *d, sf_body_pose *out, const sf__pose_dof *dof, float angle, int mirror)
+{
+    int j = mirror ? sf__joint_mirror(d, dof->joint) : dof->joint, k;
+    float a[3];
+    for (k = 0; k < 3; k++) a[k] = dof->axis[k];
+    if (mirror) {   /* pseudovector under the mirror of the width axis */
+        for (k = 0; k < 3; k++) if (k != d->width_axis) a[k] = -a[k];
+    }
+    for (k = 0; k < 3; k++) out->rotation[j][k] += angle * a[k];
+}
+
+SFDEF sf_result sf_body_sample_pose(sf_context *ctx, int body_class, int family, sf_rng *rng, sf_body_pose *out)
+{
+    const sf__body_class_def *d;
+    const sf__pose_dof *dofs;
+    int n, i, style = 0;
+    if (!rng || !out || body_class < 0 || body_class >= SF_BODY_CLASS_COUNT || (family != SF_POSE_ANY && family != SF_POSE_CONTACT))
+        return sf_error(ctx, SF_ERR_INVALID, "sf_body_sample_pose: bad arguments");
+    d = sf__body_classes + body_class;
+    memset(out, 0, sizeof *out);
+    out->body_class = body_class;
+    dofs = family == SF_POSE_CONTACT ? d->contact : d->dofs;
+    n = family == SF_POSE_CONTACT ? d->n_contact : d->n_dofs;
+    if (body_class == SF_BODY_ANIMAL && family == SF_POSE_ANY) style = (int)sf_rng_below(rng, 3);   /* 0 free, 1 walk, 2 sit */
+    for (i = 0; i < n; i++) {
+        int side, m;
+        for (m = 0; m < 2; m++) {
+            float u = sf_rng_uniform(rng), a = dofs[i].lo + (dofs[i].hi - dofs[i].lo) * u;
+            side = sf__joint_side(d, dofs[i].joint);
+            if (m == 1 && !side) break;
+            /* a topological-noise pose turns the head and tail to one side only */
+            if (family == SF_POSE_CONTACT && !side && i > 0 && dofs[i].axis[1] != 0 && (sf_rng_u32(rng) & 1)) a = -a;
+            sf__pose_add(d, out, dofs + i, a, m);
+        }
+    }
+    if (style == 1) {   /* a trot: diagonal legs in phase, swinging about the shoulders and hips */
+        float phase = 6.2831853f * sf_rng_uniform(rng), amp = 0.25f + 0.3f * sf_rng_uniform(rng);
+        static const int legs[4] = {9, 13, 17, 21};
+        static const float offset[4] = {0, 3.14159265f, 3.14159265f, 0};
+        int l;
+        for (l = 0; l < 4; l++) {
+            float s = sinf(phase + offset[l]);
+            out->rotation[legs[l]][2] = amp * s;
+            out->rotation[legs[l] + 1][2] = legs[l] < 17 ? -0.5f * amp * (s > 0 ? s : 0) : -0.6f * amp * (s < 0 ? -s : 0);
+        }
+    } else if (style == 2) {   /* sitting: the front up, the hind legs folded, the front legs upright */
+        float tilt = 0.3f + 0.25f * sf_rng_uniform(rng);
+        out->rotation[0][2] = tilt;
+        out->rotation[9][2] = out->rotation[13][2] = -tilt + 0.1f * (sf_rng_uniform(rng) - 0.5f);
+        out->rotation[17][2] = out->rotation[21][2] = 0.05f + 0.3f * sf_rng_uniform(rng);
+        out->rotation[18][2] = out->rotation[22][2] = -0.3f - 0.35f * sf_rng_uniform(rng);
+        out->rotation[19][2] = out->rotation[23][2] = 0.2f + 0.35f * sf_rng_uniform(rng);
+    }
+    return SF_OK;
+}
+
+SFDEF sf_result sf_body_joints(sf_context *ctx, const sf_body_template *t, const sf_body_identity *id, float (*joints)[3])
+{
+    float r0[SF_BODY_MAX_JOINTS], r1[SF_BODY_MAX_JOINTS];
+    if (!t || !joints || t->body_class < 0 || t->body_class >= SF_BODY_CLASS_COUNT) return sf_error(ctx, SF_ERR_INVALID, "sf_body_joints: bad arguments");
+    if (id && id->body_class != t->body_class) return sf_error(ctx, SF_ERR_INVALID, "sf_body_joints: an identity of class %d for a template of class %d", id->body_class, t->body_class);
+    sf__body_skeleton(sf__body_classes + t->body_class, id ? id->value : NULL, joints, r0, r1);
+    return SF_OK;
+}
+
+/* rotation matrix of a rotation vector (Rodrigues) */
+static void sf__rotvec_matrix(const float w[3], float R[9])
+{
+    double th = sqrt((double)w[0] * w[0] + (double)w[1] * w[1] + (double)w[2] * w[2]), k[3], c, s, v;
+    int i, j;
+    if (th < 1e-12) { for (i = 0; i < 9; i++) R[i] = (i % 4 == 0); return; }
+    for (i = 0; i < 3; i++) k[i] = w[i] / th;
+    c = cos(th); s = sin(th); v = 1 - c;
+    for (i = 0; i < 3; i++)
+        for (j = 0; j < 3; j++) R[3 * i + j] = (float)(k[i] * k[j] * v + (i == j ? c : 0));
+    R[1] -= (float)(k[2] * s); R[2] += (float)(k[1] * s);
+    R[3] += (float)(k[2] * s); R[5] -= (float)(k[0] * s);
+    R[6] -= (float)(k[1] * s); R[7] += (float)(k[0] * s);
+}
+
+/* the rotation taking unit a to unit b (the smallest one) */
+static void sf__align_rotation(const float a[3], const float b[3], float R[9])
+{
+    float w[3], s, c, th;
+    int k;
+    w[0] = a[1] * b[2] - a[2] * b[1]; w[1] = a[2] * b[0] - a[0] * b[2]; w[2] = a[0] * b[1] - a[1] * b[0];
+    s = sqrtf(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]);
+    c = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    th = atan2f(s, c);
+    if (s > 1e-9f) for (k = 0; k < 3; k++) w[k] *= th / s;
+    else w[0] = w[1] = w[2] = 0;
+    sf__rotvec_matrix(w, R);
+}
+
+SFDEF sf_result sf_body_build(sf_context *ctx, const sf_body_template *t, const sf_body_identity *id, const sf_body_pose *pose,
+                              sf_mesh *out)
+{
+    const sf__body_class_def *d;
+    float J[SF_BODY_MAX_JOINTS][3], r0[SF_BODY_MAX_JOINTS], r1[SF_BODY_MAX_JOINTS], tr0[SF_BODY_MAX_JOINTS], tr1[SF_BODY_MAX_JOINTS];
+    float TJ[SF_BODY_MAX_JOINTS][3], align[SF_BODY_MAX_JOINTS][9], G[SF_BODY_MAX_JOINTS][12];
+    int j, v, k, nv;
+    sf_result r;
+    if (!t || !out || !t->mesh.n_vertices || t->body_class < 0 || t->body_class >= SF_BODY_CLASS_COUNT)
+        return sf_error(ctx, SF_ERR_INVALID, "sf_body_build: bad arguments");
+    if ((id && id->body_class != t->body_class) || (pose && pose->body_class != t->body_class))
+        return sf_error(ctx, SF_ERR_INVALID, "sf_body_build: identity or pose of another class");
+    d = sf__body_classes + t->body_class;
+    nv = t->mesh.n_vertices;
+    if (id) for (k = 0; k < d->n_params; k++)
+        if (!(id->value[k] > 0.2f && id->value[k] < 5)) return sf_error(ctx, SF_ERR_RANGE, "body: proportion '%s' = %g is outside (0.2, 5)", d->params[k].name, id->value[k]);
+    if (pose) for (j = 0; j < d->n_joints; j++) for (k = 0; k < 3; k++)
+        if (!(fabsf(pose->rotation[j][k]) <= 10)) return sf_error(ctx, SF_ERR_RANGE, "body: rotation of joint '%s' is not finite or beyond 10 rad", d->joints[j].name);
+    if (out->n_vertices != nv || out->n_faces != t->mesh.n_faces || !out->positions || !out->faces) {
+        sf_mesh_free(out);
+        if ((r = sf_mesh_alloc(ctx, out, nv, t->mesh.n_faces, 0, 0)) != SF_OK) return r;
+    }
+    memcpy(out->faces, t->mesh.faces, sizeof(int32_t) * 3 * (size_t)t->mesh.n_faces);
+    if (out->colors) { SF_FREE(out->colors); out->colors = NULL; }
+    sf__body_skeleton(d, NULL, TJ, tr0, tr1);
+    sf__body_skeleton(d, id ? id->value : NULL, J, r0, r1);
+    for (j = 1; j < d->n_joints; j++) {
+        int p = d->joints[j].parent;
+        float a[3], b[3], la = 0, lb = 0;
+        for (k = 0; k < 3; k++) { a[k] = TJ[j][k] - TJ[p][k]; b[k] = J[j][k] - J[p][k]; la += a[k] * a[k]; lb += b[k] * b[k]; }
+        la = sqrtf(la); lb = sqrtf(lb);
+        for (k = 0; k < 3; k++) { a[k] /= la; b[k] /= lb; }
+        sf__align_rotation(a, b, align[j]);
+    }
+    /* forward kinematics: G_j = G_parent o (rotation about joint j), as 3x4 [R | t] */
+    for (j = 0; j < d->n_joints; j++) {
+        float R[9], L[12];
+        int p = d->joints[j].parent, a, b;
+        if (pose) sf__rotvec_matrix(pose->rotation[j], R);
+        else for (a = 0; a < 9; a++) R[a] = (a % 4 == 0);
+        for (a = 0; a < 3; a++) {
+            for (b = 0; b < 3; b++) L[4 * a + b] = R[3 * a + b];
+            L[4 * a + 3] = J[j][a] - (R[3 * a] * J[j][0] + R[3 * a + 1] * J[j][1] + R[3 * a + 2] * J[j][2]);
+        }
+        if (p < 0) memcpy(G[j], L, sizeof L);
+        else
+            for (a = 0; a < 3; a++) {
+                for (b = 0; b < 4; b++)
+                    G[j][4 * a + b] = G[p][4 * a] * L[b] + G[p][4 * a + 1] * L[4 + b] + G[p][4 * a + 2] * L[8 + b] + (b == 3 ? G[p][4 * a + 3] : 0);
+            }
+    }
+    for (v = 0; v < nv; v++) {
+        const int32_t *bn = t->bone + 4 * (size_t)v;
+        const float *w = t->weight + 4 * (size_t)v, *loc = t->local + 16 * (size_t)v;
+        float acc[3] = {0, 0, 0};
+        int q;
+        for (q = 0; q < 4; q++) {
+            int b = bn[q], p;
+            float x[3], tt, g, rr[3], tc;
+            const float *M;
+            if (!b || w[q] <= 0) continue;
+            p = d->joints[b].parent;
+            tt = loc[4 * q];
+            tc = tt < 0 ? 0 : tt > 1 ? 1 : tt;
+            g = (r0[b] + tc * (r1[b] - r0[b])) / (tr0[b] + tc * (tr1[b] - tr0[b]));
+            for (k = 0; k < 3; k++) rr[k] = align[b][3 * k] * loc[4 * q + 1] + align[b][3 * k + 1] * loc[4 * q + 2] + align[b][3 * k + 2] * loc[4 * q + 3];
+            for (k = 0; k < 3; k++) x[k] = J[p][k] + tt * (J[b][k] - J[p][k]) + g * rr[k];   /* the identity's rest place */
+            M = G[p];
+            for (k = 0; k < 3; k++) acc[k] += w[q] * (M[4 * k] * x[0] + M[4 * k + 1] * x[1] + M[4 * k + 2] * x[2] + M[4 * k + 3]);
+        }
+        memcpy(out->positions + 3 * (size_t)v, acc, sizeof acc);
+    }
+    return sf_mesh_compute_normals(ctx, out);
+}
+
+/* segment p + s (q - p), s in [0, 1], against triangle (a, b, c): Moller-Trumbore */
+static int sf__segment_hits_triangle(const float *p, const float *q, const float *a, const float *b, const float *c)
+{
+    double e1[3], e2[3], dir[3], h[3], s[3], qv[3], det, u, v, t;
+    int k;
+    for (k = 0; k < 3; k++) { e1[k] = b[k] - a[k]; e2[k] = c[k] - a[k]; dir[k] = q[k] - p[k]; s[k] = p[k] - a[k]; }
+    h[0] = dir[1] * e2[2] - dir[2] * e2[1]; h[1] = dir[2] * e2[0] - dir[0] * e2[2]; h[2] = dir[0] * e2[1] - dir[1] * e2[0];
+    det = e1[0] * h[0] + e1[1] * h[1] + e1[2] * h[2];
+    if (fabs(det) < 1e-18) return 0;   /* parallel (coplanar contacts are not counted) */
+    u = (s[0] * h[0] + s[1] * h[1] + s[2] * h[2]) / det;
+    if (u < 0 || u > 1) return 0;
+    qv[0] = s[1] * e1[2] - s[2] * e1[1]; qv[1] = s[2] * e1[0] - s[0] * e1[2]; qv[2] = s[0] * e1[1] - s[1] * e1[0];
+    v = (dir[0] * qv[0] + dir[1] * qv[1] + dir[2] * qv[2]) / det;
+    if (v < 0 || u + v > 1) return 0;
+    t = (e2[0] * qv[0] + e2[1] * qv[1] + e2[2] * qv[2]) / det;
+    return t >= 0 && t <= 1;
+}
+
+static int sf__triangles_cross(const sf_mesh *m, int f, int g)
+{
+    const float *A[3], *B[3];
+    int k;
+    for (k = 0; k < 3; k++) { A[k] = m->positions + 3 * (size_t)m->faces[3 * f + k]; B[k] = m->positions + 3 * (size_t)m->faces[3 * g + k]; }
+    for (k = 0; k < 3; k++) {
+        if (sf__segment_hits_triangle(A[k], A[(k + 1) % 3], B[0], B[1], B[2])) return 1;
+        if (sf__segment_hits_triangle(B[k], B[(k + 1) % 3], A[0], A[1], A[2])) return 1;
+    }
+    return 0;
+}
+
+typedef struct sf__selfx_job { const sf_mesh *m; const sf_bvh *bvh; int chunk, max_count; int *counts; } sf__selfx_job;
+static void sf__selfx_task(void *arg, int task)
+{
+    sf__selfx_job *J = (sf__selfx_job *)arg;
+    const sf_mesh *m = J->m;
+    int f, lo = task * J->chunk, hi = lo + J->chunk < m->n_faces ? lo + J->chunk : m->n_faces, count = 0;
+    int32_t stack[64];
+    for (f = lo; f < hi && count < J->max_count; f++) {
+        float bl[3], bh[3];
+        int k, sp = 0;
+        const int32_t *tf = m->faces + 3 * (size_t)f;
+        for (k = 0; k < 3; k++) {
+            float a = m->positions[3 * tf[0] + k], b = m->positions[3 * tf[1] + k], c = m->positions[3 * tf[2] + k];
+            bl[k] = a < b ? (a < c ? a : c) : (b < c ? b : c);
+            bh[k] = a > b ? (a > c ? a : c) : (b > c ? b : c);
+        }
+        stack[sp++] = 0;
+        while (sp > 0 && count < J->max_count) {
+            const sf_bvh_node *nd = J->bvh->nodes + stack[--sp];
+            if (nd->lo[0] > bh[0] || nd->hi[0] < bl[0] || nd->lo[1] > bh[1] || nd->hi[1] < bl[1] || nd->lo[2] > bh[2] || nd->hi[2] < bl[2]) continue;
+            if (nd->count) {
+                int i;
+                for (i = nd->first; i < nd->first + nd->count; i++) {
+                    int g = J->bvh->face[i], a, b, shared = 0;
+                    const int32_t *tg = m->faces + 3 * (size_t)g;
+                    if (g <= f) continue;
+                    for (a = 0; a < 3; a++) for (b = 0; b < 3; b++) if (tf[a] == tg[b]) shared = 1;
+                    if (!shared && sf__triangles_cross(m, f, g)) count++;
+                }
+            } else if (sp + 2 <= 64) {
+                stack[sp++] = nd->first;
+                stack[sp++] = nd->first + 1;
+            }
+        }
+    }
+    J->counts[task] = count;
+}
+
+SFDEF sf_result sf_mesh_self_intersections(sf_context *ctx, const sf_mesh *m, int max_count, int *count)
+{
+    sf_bvh bvh;
+    sf__selfx_job J;
+    sf_result r;
+    int n_tasks, i, total = 0;
+    if (!m || !count || !m->faces) return sf_error(ctx, SF_ERR_INVALID, "sf_mesh_self_intersections: bad arguments");
+    *count = 0;
+    if (m->n_faces < 2) return SF_OK;
+    memset(&bvh, 0, sizeof bvh);
+    if ((r = sf_bvh_build(ctx, m, &bvh)) != SF_OK) return r;
+    J.m = m; J.bvh = &bvh; J.chunk = 2048; J.max_count = max_count > 0 ? max_count : 1;
+    n_tasks = (m->n_faces + J.chunk - 1) / J.chunk;
+    J.counts = (int *)sf__calloc(ctx, (size_t)n_tasks, sizeof(int));
+    if (!J.counts) { sf_bvh_free(&bvh); return SF_ERR_NOMEM; }
+    sf_parallel_run(ctx, n_tasks, sf__selfx_task, &J);
+    for (i = 0; i < n_tasks; i++) total += J.counts[i];
+    *count = total < J.max_count ? total : J.max_count;
+    SF_FREE(J.counts);
+    sf_bvh_free(&bvh);
+    return SF_OK;
+}
+
+/* Dijkstra from seeds with starting distances and labels: dist (n) and label (n) of the nearest
+   seed (ties: the smaller label). A lazy heap; the graph needs weights. */
+static sf_result sf__dijkstra_seeded(sf_context *ctx, const sf_graph *g, const int32_t *seed_node, const double *seed_dist,
+                                     const int32_t *seed_label, int n_seeds, double *dist, int32_t *label)
+{
+    sf__lheap h;
+    int i;
+    memset(&h, 0, sizeof h);
+    for (i = 0; i < g->n_nodes; i++) { dist[i] = INFINITY; label[i] = -1; }
+    for (i = 0; i < n_seeds; i++) {
+        int32_t v = seed_node[i];
+        if (seed_dist[i] < dist[v] || (seed_dist[i] == dist[v] && seed_label[i] < label[v])) {
+            dist[v] = seed_dist[i]; label[v] = seed_label[i];
+            if (!sf__lheap_push(&h, dist[v], v)) { SF_FREE(h.e); return sf_error(ctx, SF_ERR_NOMEM, "dijkstra: out of memory"); }
+        }
+    }
+    while (h.size) {
+        sf__lheap_entry e = sf__lheap_pop(&h);
+        int j;
+        if (e.key > dist[e.v]) continue;
+        for (j = g->offsets[e.v]; j < g->offsets[e.v + 1]; j++) {
+            int32_t w = g->adj[j];
+            double nd = e.key + g->weights[j];
+            if (nd < dist[w] || (nd == dist[w] && label[e.v] < label[w])) {
+                dist[w] = nd; label[w] = label[e.v];
+                if (!sf__lheap_push(&h, nd, w)) { SF_FREE(h.e); return sf_error(ctx, SF_ERR_NOMEM, "dijkstra: out of memory"); }
+            }
+        }
+    }
+    SF_FREE(h.e);
+    return SF_OK;
+}
+
+static void sf__locs_point(const sf_mesh *m, int32_t face, const float *bary, float p[3])
+{
+    const int32_t *t = m->faces + 3 * (size_t)face;
+    int k;
+    for (k = 0; k < 3; k++)
+        p[k] = bary[0] * m->positions[3 * t[0] + k] + bary[1] * m->positions[3 * t[1] + k] + bary[2] * m->positions[3 * t[2] + k];
+}
+
+SFDEF sf_result sf_body_ground_truth(sf_context *ctx, const sf_mesh *y_dense, const sf_surface_locs *x_locs,
+                                     const sf_surface_locs *y_locs, float max_gap, int32_t *gt)
+{
+    sf_graph g;
+    int32_t *seed_node = NULL, *seed_label = NULL, *label = NULL;
+    double *seed_dist = NULL, *dist = NULL;
+    int i, k, ns = 0;
+    sf_result r;
+    if (!y_dense || !x_locs || !y_locs || !gt || !y_dense->faces) return sf_error(ctx, SF_ERR_INVALID, "sf_body_ground_truth: NULL argument");
+    for (i = 0; i < x_locs->n; i++) if (x_locs->face[i] < 0 || x_locs->face[i] >= y_dense->n_faces) return sf_error(ctx, SF_ERR_RANGE, "ground truth: X point %d is on face %d, outside the dense mesh", i, x_locs->face[i]);
+    for (i = 0; i < y_locs->n; i++) if (y_locs->face[i] < 0 || y_locs->face[i] >= y_dense->n_faces) return sf_error(ctx, SF_ERR_RANGE, "ground truth: Y point %d is on face %d, outside the dense mesh", i, y_locs->face[i]);
+    memset(&g, 0, sizeof g);
+    if ((r = sf_mesh_graph(ctx, y_dense, &g)) != SF_OK) return r;
+    seed_node = (int32_t *)sf__alloc(ctx, (size_t)y_locs->n * 3 + 1, sizeof(int32_t));
+    seed_label = (int32_t *)sf__alloc(ctx, (size_t)y_locs->n * 3 + 1, sizeof(int32_t));
+    seed_dist = (double *)sf__alloc(ctx, (size_t)y_locs->n * 3 + 1, sizeof(double));
+    dist = (double *)sf__alloc(ctx, (size_t)y_dense->n_vertices, sizeof(double));
+    label = (int32_t *)sf__alloc(ctx, (size_t)y_dense->n_vertices, sizeof(int32_t));
+    if (!seed_node || !seed_label || !seed_dist || !dist || !label) { r = SF_ERR_NOMEM; goto done; }
+    for (i = 0; i < y_locs->n; i++) {   /* each Y vertex reaches its dense face's corners straight */
+        float p[3];
+        const int32_t *t = y_dense->faces + 3 * (size_t)y_locs->face[i];
+        sf__locs_point(y_dense, y_locs->face[i], y_locs->bary + 3 * (size_t)i, p);
+        for (k = 0; k < 3; k++) {
+            seed_node[ns] = t[k]; seed_label[ns] = i;
+            seed_dist[ns] = sf__dist3f(p, y_dense->positions + 3 * (size_t)t[k]);
+            ns++;
+        }
+    }
+    if ((r = sf__dijkstra_seeded(ctx, &g, seed_node, seed_dist, seed_label, ns, dist, label)) != SF_OK) goto done;
+    for (i = 0; i < x_locs->n; i++) {   /* ...and each X image point reaches its face's corners */
+        float p[3];
+        const int32_t *t = y_dense->faces + 3 * (size_t)x_locs->face[i];
+        double best = INFINITY;
+        int32_t bl = -1;
+        sf__locs_point(y_dense, x_locs->face[i], x_locs->bary + 3 * (size_t)i, p);
+        for (k = 0; k < 3; k++) {
+            double dd = dist[t[k]] + sf__dist3f(p, y_dense->positions + 3 * (size_t)t[k]);
+            if (label[t[k]] >= 0 && (dd < best || (dd == best && label[t[k]] < bl))) { best = dd; bl = label[t[k]]; }
+        }
+        gt[i] = (max_gap > 0 && !(best <= max_gap)) ? -1 : bl;
+    }
+done:
+    sf_graph_free(&g);
+    SF_FREE(seed_node); SF_FREE(seed_label); SF_FREE(seed_dist); SF_FREE(dist); SF_FREE(label);
+    return r;
+}
+
+/* vertex -> faces table of a mesh */
+static sf_result sf__vertex_faces(sf_context *ctx, const sf_mesh *m, int32_t **off_out, int32_t **vf_out)
+{
+    int32_t *off = (int32_t *)sf__calloc(ctx, (size_t)m->n_vertices + 1, sizeof(int32_t));
+    int32_t *vf = (int32_t *)sf__alloc(ctx, 3 * (size_t)m->n_faces + 1, sizeof(int32_t));
+    int32_t *cur = (int32_t *)sf__alloc(ctx, (size_t)m->n_vertices + 1, sizeof(int32_t));
+    int i;
+    if (!off || !vf || !cur) { SF_FREE(off); SF_FREE(vf); SF_FREE(cur); return SF_ERR_NOMEM; }
+    for (i = 0; i < 3 * m->n_faces; i++) off[m->faces[i] + 1]++;
+    for (i = 0; i < m->n_vertices; i++) off[i + 1] += off[i];
+    memcpy(cur, off, sizeof(int32_t) * (size_t)m->n_vertices);
+    for (i = 0; i < 3 * m->n_faces; i++) vf[cur[m->faces[i]]++] = i / 3;
+    SF_FREE(cur);
+    *off_out = off; *vf_out = vf;
+    return SF_OK;
+}
+
+typedef struct sf__contact { double d; int32_t u, v; } sf__contact;
+static int sf__contact_cmp(const void *a, const void *b)
+{
+    const sf__contact *x = (const sf__contact *)a, *y = (const sf__contact *)b;
+    if (x->d != y->d) return x->d < y->d ? -1 : 1;
+    if (x->u != y->u) return x->u < y->u ? -1 : 1;
+    return (x->v > y->v) - (x->v < y->v);
+}
+
+/* A disk of faces around vertex c with every vertex on its boundary (grown as a tree of
+   triangles: each added face shares one edge with the disk and brings a new vertex), within
+   radius of c and avoiding faces and vertices already used. Returns the face count. */
+static int sf__grow_disk(const sf_mesh *m, const int32_t *off, const int32_t *vf, int c, float radius,
+                         const unsigned char *face_used, const unsigned char *vert_used, int32_t *faces, int cap,
+                         unsigned char *in_disk_vert)
+{
+    int n = 0, grew = 1, j, k;
+    const float *pc = m->positions + 3 * (size_t)c;
+    for (j = off[c]; j < off[c + 1]; j++) {
+        int f = vf[j], ok = !face_used[f];
+        for (k = 0; k < 3; k++) if (vert_used[m->faces[3 * f + k]]) ok = 0;
+        if (ok) { faces[n++] = f; break; }
+    }
+    if (!n) return 0;
+    for (k = 0; k < 3; k++) in_disk_vert[m->faces[3 * faces[0] + k]] = 1;
+    while (grew && n < cap) {
+        int i;
+        grew = 0;
+        for (i = 0; i < n && n < cap; i++) {
+            int e;
+            for (e = 0; e < 3 && n < cap; e++) {
+                int32_t p = m->faces[3 * faces[i] + e], q = m->faces[3 * faces[i] + (e + 1) % 3];
+                for (j = off[p]; j < off[p + 1]; j++) {   /* the face across edge p-q holds q -> p */
+                    int g = vf[j], a, w = -1, have = 0, dup = 0;
+                    const int32_t *t = m->faces + 3 * (size_t)g;
+                    float cen[3];
+                    for (a = 0; a < 3; a++) if (t[a] == q && t[(a + 1) % 3] == p) { have = 1; w = t[(a + 2) % 3]; }
+                    if (!have) continue;
+                    for (a = 0; a < n; a++) if (faces[a] == g) dup = 1;
+                    if (dup || face_used[g] || in_disk_vert[w] || vert_used[w]) break;
+                    for (a = 0; a < 3; a++) cen[a] = (m->positions[3 * t[0] + a] + m->positions[3 * t[1] + a] + m->positions[3 * t[2] + a]) / 3;
+                    if (sf__dist3f(cen, pc) > radius) break;
+                    faces[n++] = g;
+                    in_disk_vert[w] = 1;
+                    grew = 1;
+                    break;
+                }
+            }
+        }
+    }
+    return n;
+}
+
+/* the boundary loop of the mesh once the disk is removed, in the mesh's orientation */
+static int sf__disk_loop(const sf_mesh *m, const int32_t *faces, int n, int32_t *loop)
+{
+    int32_t from[64] = {0}, to[64] = {0};
+    int ne = 0, i, k, j, len = 0;
+    for (i = 0; i < n; i++)
+        for (k = 0; k < 3; k++) {
+            int32_t p = m->faces[3 * faces[i] + k], q = m->faces[3 * faces[i] + (k + 1) % 3];
+            int inner = 0;
+            for (j = 0; j < n && !inner; j++) {
+                int a;
+                for (a = 0; a < 3; a++) if (m->faces[3 * faces[j] + a] == q && m->faces[3 * faces[j] + (a + 1) % 3] == p) inner = 1;
+            }
+            if (!inner) { if (ne == 64) return 0; from[ne] = q; to[ne] = p; ne++; }   /* the mesh keeps q -> p */
+        }
+    if (ne != n + 2) return 0;
+    loop[len++] = from[0];
+    while (len < ne) {
+        int32_t cur = loop[len - 1], nxt = -1;
+        for (j = 0; j < ne; j++) if (from[j] == cur) nxt = to[j];
+        if (nxt < 0 || nxt == loop[0]) return 0;
+        loop[len++] = nxt;
+    }
+    for (j = 0; j < ne; j++) if (from[j] == loop[len - 1] && to[j] != loop[0]) return 0;
+    return len;
+}
+
+SFDEF sf_result sf_mesh_glue_contacts(sf_context *ctx, sf_mesh *m, const sf_glue_options *opts, sf_glue_report *report)
+{
+    sf_glue_options o;
+    sf_graph g;
+    double L;
+    int64_t *keys = NULL;
+    int32_t *order = NULL, *off = NULL, *vf = NULL, *touched = NULL, *newf = NULL;
+    double *dist = NULL;
+    sf__contact *con = NULL;
+    unsigned char *face_used = NULL, *vert_used = NULL, *in_disk = NULL;
+    const float *nrm;
+    float chosen[64][3];
+    int nv, i, n_con = 0, cap_con = 0, n_chosen = 0, n_newf = 0, cap_newf = 0, n_bridges = 0;
+    sf_result r;
+    if (!m || !m->faces || m->n_faces < 4) return sf_error(ctx, SF_ERR_INVALID, "sf_mesh_glue_contacts: a mesh with faces is needed");
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (report) memset(report, 0, sizeof *report);
+    nv = m->n_vertices;
+    L = sf_mesh_mean_edge_length(ctx, m);
+    if (!(L > 0)) return sf_error(ctx, SF_ERR_INVALID, "glue: the mesh has no edge length");
+    if (!(o.gap > 0)) o.gap = (float)(2.5 * L);
+    if (!(o.min_geodesic > 0)) o.min_geodesic = (float)(15 * L);
+    if (!(o.radius > 0)) o.radius = (float)(1.2 * L);
+    if (o.max_bridges <= 0) o.max_bridges = 8;
+    if (o.max_bridges > 64) o.max_bridges = 64;
+    if (!(o.bridge_spacing > 0)) o.bridge_spacing = (float)(6 * L);
+    memset(&g, 0, sizeof g);
+    if (!m->normals && (r = sf_mesh_compute_normals(ctx, m)) != SF_OK) return r;
+    nrm = m->normals;
+    if ((r = sf_mesh_graph(ctx, m, &g)) != SF_OK) return r;
+    keys = (int64_t *)sf__alloc(ctx, (size_t)nv, sizeof(int64_t));
+    order = (int32_t *)sf__alloc(ctx, (size_t)nv, sizeof(int32_t));
+    dist = (double *)sf__alloc(ctx, (size_t)nv, sizeof(double));
+    touched = (int32_t *)sf__alloc(ctx, (size_t)nv, sizeof(int32_t));
+    if (!keys || !order || !dist || !touched) { r = SF_ERR_NOMEM; goto done; }
+    {   /* vertices sorted by grid cell (cell = gap), so close pairs come from 27 cells */
+        float lo[3], hi[3];
+        int64_t dim[3];
+        int k;
+        sf_mesh_bounds(m, lo, hi);
+        for (k = 0; k < 3; k++) dim[k] = (int64_t)((hi[k] - lo[k]) / o.gap) + 3;
+        for (i = 0; i < nv; i++) {
+            int64_t c[3];
+            for (k = 0; k < 3; k++) c[k] = (int64_t)((m->positions[3 * i + k] - lo[k]) / o.gap) + 1;
+            keys[i] = ((c[0] * dim[1] + c[1]) * dim[2] + c[2]) * (int64_t)nv + i;
+        }
+        qsort(keys, (size_t)nv, sizeof *keys, sf__edge_key_cmp);
+        for (i = 0; i < nv; i++) dist[i] = INFINITY;
+        for (i = 0; i < nv; i++) {
+            int32_t u = (int32_t)(keys[i] % nv);
+            int64_t cell = keys[i] / nv, cz = cell % dim[2], cy = (cell / dim[2]) % dim[1], cx = cell / (dim[1] * dim[2]);
+            int dx, dy, dz, nt = 0, found = 0, cstart = n_con;
+            for (dx = -1; dx <= 1; dx++)
+                for (dy = -1; dy <= 1; dy++)
+                    for (dz = -1; dz <= 1; dz++) {
+                        int64_t c2 = ((cx + dx) * dim[1] + (cy + dy)) * dim[2] + (cz + dz), lo2 = c2 * nv, a = 0, b = nv;
+                        while (a < b) { int64_t mid = (a + b) / 2; if (keys[mid] < lo2) a = mid + 1; else b = mid; }
+                        for (; a < nv && keys[a] / nv == c2; a++) {
+                            int32_t v = (int32_t)(keys[a] % nv);
+                            double dd;
+                            if (v <= u) continue;
+                            dd = sf__dist3f(m->positions + 3 * (size_t)u, m->positions + 3 * (size_t)v);
+                            if (dd >= o.gap) continue;
+                            {   /* touching sides face each other; near neighbors on one side do not */
+                                const float *nu = nrm + 3 * (size_t)u, *nw = nrm + 3 * (size_t)v;
+                                if (nu[0] * nw[0] + nu[1] * nw[1] + nu[2] * nw[2] > -0.5f) continue;
+                            }
+                            if (n_con == cap_con) {
+                                int cap = cap_con ? 2 * cap_con : 256;
+                                sf__contact *c = (sf__contact *)SF_REALLOC(con, sizeof *c * (size_t)cap);
+                                if (!c) { r = sf_error(ctx, SF_ERR_NOMEM, "glue: out of memory"); goto done; }
+                                con = c; cap_con = cap;
+                            }
+                            con[n_con].d = dd; con[n_con].u = u; con[n_con].v = v; n_con++;
+                            found = 1;
+                        }
+                    }
+            if (!found) continue;
+            {   /* a Dijkstra from u bounded by min_geodesic: candidates it reaches are no contact */
+                sf__lheap h;
+                int c2, kept = cstart;
+                memset(&h, 0, sizeof h);
+                dist[u] = 0; touched[nt++] = u;
+                if (!sf__lheap_push(&h, 0, u)) { r = sf_error(ctx, SF_ERR_NOMEM, "glue: out of memory"); goto done; }
+                while (h.size) {
+                    sf__lheap_entry e = sf__lheap_pop(&h);
+                    int j;
+                    if (e.key > dist[e.v] || e.key > o.min_geodesic) continue;
+                    for (j = g.offsets[e.v]; j < g.offsets[e.v + 1]; j++) {
+                        int32_t w = g.adj[j];
+                        double nd = e.key + g.weights[j];
+                        if (nd < dist[w] && nd <= o.min_geodesic) {
+                            if (dist[w] == INFINITY) touched[nt++] = w;
+                            dist[w] = nd;
+                            if (!sf__lheap_push(&h, nd, w)) { SF_FREE(h.e); r = sf_error(ctx, SF_ERR_NOMEM, "glue: out of memory"); goto done; }
+                        }
+                    }
+                }
+                SF_FREE(h.e);
+                for (c2 = cstart; c2 < n_con; c2++) if (dist[con[c2].v] == INFINITY) con[kept++] = con[c2];
+                n_con = kept;
+                while (nt) dist[touched[--nt]] = INFINITY;
+            }
+        }
+    }
+    if (report) report->contact_pairs = n_con;
+    if (!n_con) { r = SF_OK; goto done; }
+    qsort(con, (size_t)n_con, sizeof *con, sf__contact_cmp);
+    if ((r = sf__vertex_faces(ctx, m, &off, &vf)) != SF_OK) goto done;
+    face_used = (unsigned char *)sf__calloc(ctx, (size_t)m->n_faces, 1);
+    vert_used = (unsigned char *)sf__calloc(ctx, (size_t)nv, 1);
+    in_disk = (unsigned char *)sf__calloc(ctx, (size_t)nv, 1);
+    if (!face_used || !vert_used || !in_disk) { r = SF_ERR_NOMEM; goto done; }
+    for (i = 0; i < n_con && n_bridges < o.max_bridges; i++) {
+        int32_t da[24], db[24], la[32], lb[32];
+        int na, nb, lna, lnb, c, k, ok = 1, j0 = 0, ia = 0, jb = 0;
+        const float *pu = m->positions + 3 * (size_t)con[i].u, *pv = m->positions + 3 * (size_t)con[i].v;
+        for (c = 0; c < n_chosen; c++) if (sf__dist3f(chosen[c], pu) < o.bridge_spacing || sf__dist3f(chosen[c], pv) < o.bridge_spacing) ok = 0;
+        if (!ok) continue;
+        na = sf__grow_disk(m, off, vf, con[i].u, o.radius, face_used, vert_used, da, 12, in_disk);
+        for (k = 0; k < na; k++) { int a; for (a = 0; a < 3; a++) vert_used[m->faces[3 * da[k] + a]] |= 2; }
+        nb = na ? sf__grow_disk(m, off, vf, con[i].v, o.radius, face_used, vert_used, db, 12, in_disk) : 0;
+        for (k = 0; k < na; k++) { int a; for (a = 0; a < 3; a++) vert_used[m->faces[3 * da[k] + a]] &= 1; }
+        lna = na ? sf__disk_loop(m, da, na, la) : 0;
+        lnb = nb ? sf__disk_loop(m, db, nb, lb) : 0;
+        for (k = 0; k < na; k++) { int a; for (a = 0; a < 3; a++) in_disk[m->faces[3 * da[k] + a]] = 0; }
+        for (k = 0; k < nb; k++) { int a; for (a = 0; a < 3; a++) in_disk[m->faces[3 * db[k] + a]] = 0; }
+        if (!lna || !lnb) continue;
+        {   /* zip: A forward, B backward (the two sides face each other) */
+            double best = INFINITY;
+            for (k = 0; k < lnb; k++) { double dd = sf__dist3f(m->positions + 3 * (size_t)la[0], m->positions + 3 * (size_t)lb[k]); if (dd < best) { best = dd; j0 = k; } }
+        }
+        if (n_newf + lna + lnb > cap_newf) {
+            int cap = 2 * (n_newf + lna + lnb) + 64;
+            int32_t *q = (int32_t *)SF_REALLOC(newf, sizeof(int32_t) * 3 * (size_t)cap);
+            if (!q) { r = sf_error(ctx, SF_ERR_NOMEM, "glue: out of memory"); goto done; }
+            newf = q; cap_newf = cap;
+        }
+        while (ia < lna || jb < lnb) {
+            int32_t ai = la[ia % lna], an = la[(ia + 1) % lna], bj = lb[((j0 - jb) % lnb + lnb) % lnb], bp = lb[((j0 - jb - 1) % lnb + lnb) % lnb];
+            int advance_a = jb >= lnb || (ia < lna && sf__dist3f(m->positions + 3 * (size_t)an, m->positions + 3 * (size_t)bj) <=
+                                                       sf__dist3f(m->positions + 3 * (size_t)ai, m->positions + 3 * (size_t)bp));
+            int32_t *t = newf + 3 * (size_t)n_newf++;
+            if (advance_a) { t[0] = an; t[1] = ai; t[2] = bj; ia++; }
+            else { t[0] = bj; t[1] = bp; t[2] = ai; jb++; }
+        }
+        for (k = 0; k < na; k++) face_used[da[k]] = 1;
+        for (k = 0; k < nb; k++) face_used[db[k]] = 1;
+        for (k = 0; k < lna; k++) vert_used[la[k]] = 1;
+        for (k = 0; k < lnb; k++) vert_used[lb[k]] = 1;
+        if (n_chosen < 64) { memcpy(chosen[n_chosen++], pu, 3 * sizeof(float)); }
+        if (n_chosen < 64) { memcpy(chosen[n_chosen++], pv, 3 * sizeof(float)); }
+        n_bridges++;
+    }
+    if (n_bridges) {
+        int nf = 0, f;
+        int32_t *faces = (int32_t *)sf__alloc(ctx, 3 * ((size_t)m->n_faces + n_newf), sizeof(int32_t));
+        if (!faces) { r = SF_ERR_NOMEM; goto done; }
+        for (f = 0; f < m->n_faces; f++) if (!face_used[f]) { memcpy(faces + 3 * (size_t)nf, m->faces + 3 * (size_t)f, 3 * sizeof(int32_t)); nf++; }
+        memcpy(faces + 3 * (size_t)nf, newf, 3 * sizeof(int32_t) * (size_t)n_newf);
+        SF_FREE(m->faces);
+        m->faces = faces;
+        m->n_faces = nf + n_newf;
+        SF_FREE(m->normals); m->normals = NULL;
+        if ((r = sf_mesh_compute_normals(ctx, m)) != SF_OK) goto done;
+    }
+    if (report) report->bridges = n_bridges;
+    r = SF_OK;
+done:
+    sf_graph_free(&g);
+    SF_FREE(keys); SF_FREE(order); SF_FREE(dist); SF_FREE(touched); SF_FREE(con); SF_FREE(off); SF_FREE(vf);
+    SF_FREE(face_used); SF_FREE(vert_used); SF_FREE(in_disk); SF_FREE(newf);
+    return r;
+}
+
+static int sf__float_cmp(const void *a, const void *b)
+{
+    float x = *(const float *)a, y = *(const float *)b;
+    return (x > y) - (x < y);
+}
+
+SFDEF sf_result sf_range_mesh(sf_context *ctx, const sf_bvh *bvh, const sf_mesh *m, const sf_scan_options *opts,
+                              float max_edge, sf_mesh *out, sf_surface_locs *locs)
+{
+    sf_scan s;
+    sf_result r;
+    int W, H, st, gw, gh, i, nt = 0, x, y, *grid = NULL;
+    int32_t *tris = NULL, *comp = NULL, *newid = NULL;
+    float *nd = NULL;
+    sf_mesh tmp;
+    const float *cam;
+    if (!bvh || !m || !opts || !out || !locs) return sf_error(ctx, SF_ERR_INVALID, "sf_range_mesh: NULL argument");
+    memset(&s, 0, sizeof s);
+    memset(&tmp, 0, sizeof tmp);
+    memset(out, 0, sizeof *out);
+    memset(locs, 0, sizeof *locs);
+    if ((r = sf_depth_scan(ctx, bvh, m, opts, &s)) != SF_OK) return r;
+    W = opts->camera.width ? opts->camera.width : 640;
+    H = opts->camera.height ? opts->camera.height : 480;
+    st = opts->stride > 1 ? opts->stride : 1;
+    gw = (W + st - 1) / st; gh = (H + st - 1) / st;
+    cam = opts->camera.position;
+    if (s.n_points < 3) { sf_scan_free(&s); return sf_error(ctx, SF_ERR_INVALID, "range mesh: the camera sees %d points", s.n_points); }
+    grid = (int *)sf__alloc(ctx, (size_t)gw * gh, sizeof(int));
+    nd = (float *)sf__alloc(ctx, (size_t)s.n_points + 1, sizeof(float));
+    tris = (int32_t *)sf__alloc(ctx, (size_t)gw * gh * 6 + 6, sizeof(int32_t));
+    if (!grid || !nd || !tris) { r = SF_ERR_NOMEM; goto done; }
+    for (i = 0; i < gw * gh; i++) grid[i] = -1;
+    for (i = 0; i < s.n_points; i++) { int px = s.pixel[i] % W, py = s.pixel[i] / W; grid[(py / st) * gw + px / st] = i; }
+    if (!(max_edge > 0)) {   /* 4 x the median distance between horizontal neighbors */
+        int n = 0;
+        for (y = 0; y < gh; y++)
+            for (x = 0; x + 1 < gw; x++) {
+                int a = grid[y * gw + x], b = grid[y * gw + x + 1];
+                if (a >= 0 && b >= 0) nd[n++] = (float)sf__dist3f(s.points + 3 * (size_t)a, s.points + 3 * (size_t)b);
+            }
+        if (!n) { r = sf_error(ctx, SF_ERR_INVALID, "range mesh: no two neighboring pixels see the shape"); goto done; }
+        qsort(nd, (size_t)n, sizeof *nd, sf__float_cmp);
+        max_edge = 4 * nd[n / 2];
+    }
+    for (y = 0; y + 1 < gh; y++)
+        for (x = 0; x + 1 < gw; x++) {
+            int q[4], c, t;
+            static const int split[2][2][3] = {{{0, 2, 1}, {1, 2, 3}}, {{0, 2, 3}, {0, 3, 1}}};
+            q[0] = grid[y * gw + x]; q[1] = grid[y * gw + x + 1]; q[2] = grid[(y + 1) * gw + x]; q[3] = grid[(y + 1) * gw + x + 1];
+            for (t = 0; t < 2; t++) {
+                const int *sp = split[0][t];
+                int a = q[sp[0]], b = q[sp[1]], cc = q[sp[2]];
+                double n3[3], view[3];
+                if (a < 0 || b < 0 || cc < 0) continue;
+                if (sf__dist3f(s.points + 3 * (size_t)a, s.points + 3 * (size_t)b) > max_edge ||
+                    sf__dist3f(s.points + 3 * (size_t)b, s.points + 3 * (size_t)cc) > max_edge ||
+                    sf__dist3f(s.points + 3 * (size_t)cc, s.points + 3 * (size_t)a) > max_edge) continue;
+                sf__rm_normal(s.points + 3 * (size_t)a, s.points + 3 * (size_t)b, s.points + 3 * (size_t)cc, n3);
+                for (c = 0; c < 3; c++) view[c] = cam[c] - s.points[3 * (size_t)a + c];
+                if (n3[0] * view[0] + n3[1] * view[1] + n3[2] * view[2] < 0) { int tmpv = b; b = cc; cc = tmpv; }
+                tris[3 * nt] = a; tris[3 * nt + 1] = b; tris[3 * nt + 2] = cc; nt++;
+            }
+        }
+    if (!nt) { r = sf_error(ctx, SF_ERR_INVALID, "range mesh: no triangle survives the depth discontinuities"); goto done; }
+    tmp.n_vertices = s.n_points; tmp.positions = s.points; tmp.n_faces = nt; tmp.faces = tris;
+    comp = (int32_t *)sf__alloc(ctx, (size_t)s.n_points, sizeof(int32_t));
+    newid = (int32_t *)sf__alloc(ctx, (size_t)s.n_points, sizeof(int32_t));
+    if (!comp || !newid) { r = SF_ERR_NOMEM; goto done; }
+    {
+        sf_graph g;
+        int nc = 0, best = -1, *size_of, nv = 0, nf = 0, f;
+        memset(&g, 0, sizeof g);
+        if ((r = sf_mesh_graph(ctx, &tmp, &g)) != SF_OK) goto done;
+        r = sf_graph_components(ctx, &g, comp, &nc);
+        sf_graph_free(&g);
+        if (r != SF_OK) goto done;
+        size_of = (int *)sf__calloc(ctx, (size_t)nc + 1, sizeof(int));
+        if (!size_of) { r = SF_ERR_NOMEM; goto done; }
+        for (f = 0; f < nt; f++) size_of[comp[tris[3 * f]]]++;
+        for (i = 0; i < nc; i++) if (best < 0 || size_of[i] > size_of[best]) best = i;
+        SF_FREE(size_of);
+        for (i = 0; i < s.n_points; i++) newid[i] = -1;
+        for (f = 0; f < nt; f++) if (comp[tris[3 * f]] == best) { int k; for (k = 0; k < 3; k++) newid[tris[3 * f + k]] = 0; }
+        for (i = 0; i < s.n_points; i++) if (newid[i] == 0) newid[i] = nv++;
+        for (f = 0; f < nt; f++) if (comp[tris[3 * f]] == best) nf++;
+        if ((r = sf_mesh_alloc(ctx, out, nv, nf, 0, 0)) != SF_OK) goto done;
+        if ((r = sf_surface_locs_alloc(ctx, locs, nv)) != SF_OK) goto done;
+        for (i = 0; i < s.n_points; i++)
+            if (newid[i] >= 0) {
+                memcpy(out->positions + 3 * (size_t)newid[i], s.points + 3 * (size_t)i, 3 * sizeof(float));
+                locs->face[newid[i]] = s.face[i];
+                memcpy(locs->bary + 3 * (size_t)newid[i], s.bary + 3 * (size_t)i, 3 * sizeof(float));
+            }
+        nf = 0;
+        for (f = 0; f < nt; f++)
+            if (comp[tris[3 * f]] == best) { int k; for (k = 0; k < 3; k++) out->faces[3 * nf + k] = newid[tris[3 * f + k]]; nf++; }
+        r = sf_mesh_compute_normals(ctx, out);
+    }
+done:
+    if (r != SF_OK) { sf_mesh_free(out); sf_surface_locs_free(locs); }
+    SF_FREE(grid); SF_FREE(nd); SF_FREE(tris); SF_FREE(comp); SF_FREE(newid);
+    sf_scan_free(&s);
+    return r;
+}
+
+#define SF__MATCH_POOL 1000
+SFDEF int sf_match_split_of(uint64_t seed, int body_class, int id)
+{
+    /* the rank of id in a seeded permutation of the pool: the first 20% test, the next 10% validation */
+    int32_t perm[SF__MATCH_POOL];
+    sf_rng rng;
+    int i;
+    if (id < 0 || id >= SF__MATCH_POOL) return -1;
+    sf_rng_seed(&rng, seed, 0x73706c6974ULL + (uint64_t)body_class);
+    for (i = 0; i < SF__MATCH_POOL; i++) perm[i] = i;
+    for (i = SF__MATCH_POOL - 1; i > 0; i--) { int j = (int)sf_rng_below(&rng, (uint32_t)i + 1); int32_t t = perm[i]; perm[i] = perm[j]; perm[j] = t; }
+    for (i = 0; i < SF__MATCH_POOL; i++)
+        if (perm[i] == id) return i < SF__MATCH_POOL / 5 ? SF_FLOW_SPLIT_TEST : i < 3 * SF__MATCH_POOL / 10 ? SF_FLOW_SPLIT_VAL : SF_FLOW_SPLIT_TRAIN;
+    return -1;
+}
+
+SFDEF void sf_match_pair_free(sf_match_pair *p)
+{
+    if (!p) return;
+    sf_mesh_free(&p->x); sf_mesh_free(&p->y); sf_mesh_free(&p->y_clean);
+    sf_surface_locs_free(&p->x_locs); sf_surface_locs_free(&p->y_locs);
+    SF_FREE(p->gt_xy); SF_FREE(p->gt_yx);
+    memset(p, 0, sizeof *p);
+}
+
+/* a random id of the pool in the given split */
+static int sf__pool_draw(uint64_t seed, int body_class, int split, sf_rng *rng)
+{
+    for (;;) {
+        int id = (int)sf_rng_below(rng, SF__MATCH_POOL);
+        if (sf_match_split_of(seed, body_class, id) == split) return id;
+    }
+}
+
+/* a posed remeshed shape: the dense shape (template topology) of identity and pose, its vertices
+   placed through the remeshing of the identity's rest shape */
+static sf_result sf__match_shape(sf_context *ctx, const sf_body_template *t, const sf_body_identity *id, int n_vertices, float density, uint64_t remesh_seed, sf_mesh *dense_posed, sf_mesh *out,
+                                 sf_surface_locs *locs)
+{
+    sf_mesh rest;
+    sf_remesh_options ro;
+    sf_result r;
+    int v;
+    memset(&rest, 0, sizeof rest);
+    if ((r = sf_body_build(ctx, t, id, NULL, &rest)) != SF_OK) return r;
+    memset(&ro, 0, sizeof ro);
+    ro.target_vertices = n_vertices;
+    ro.seed = remesh_seed;
+    ro.density_variation = density;
+    r = sf_mesh_remesh(ctx, &rest, &ro, out, locs, NULL);
+    sf_mesh_free(&rest);
+    if (r != SF_OK) return r;
+    for (v = 0; v < out->n_vertices; v++) sf__locs_point(dense_posed, locs->face[v], locs->bary + 3 * (size_t)v, out->positions + 3 * (size_t)v);
+    SF_FREE(out->normals); out->normals = NULL;
+    return sf_mesh_compute_normals(ctx, out);
+}
+
+/* a pose of the pool for this identity, free of self-intersections (the next draw otherwise) */
+static sf_result sf__match_pose(sf_context *ctx, const sf_body_template *t, const sf_body_identity *id, uint64_t seed, int split,
+                                int family, sf_rng *draw, sf_body_pose *pose, int *pose_id, sf_mesh *dense, int *attempts)
+{
+    int a;
+    sf_result r;
+    for (a = 0; a < 200; a++) {
+        sf_rng prng;
+        int crossings = 0;
+        *pose_id = sf__pool_draw(seed, t->body_class, split, draw);
+        sf_rng_seed(&prng, seed ^ 0x706f7365ULL, (uint64_t)t->body_class * 1000003ULL + (uint64_t)*pose_id * 2 + (uint64_t)family);
+        if ((r = sf_body_sample_pose(ctx, t->body_class, family, &prng, pose)) != SF_OK) return r;
+        if ((r = sf_body_build(ctx, t, id, pose, dense)) != SF_OK) return r;
+        if ((r = sf_mesh_self_intersections(ctx, dense, 1, &crossings)) != SF_OK) return r;
+        (*attempts)++;
+        if (!crossings) return SF_OK;
+    }
+    return sf_error(ctx, SF_ERR_INVALID, "match pair: 200 poses in a row intersect themselves");
+}
+
+static void sf__random_rotation(sf_rng *rng, float R[9])
+{
+    double q[4], n = 0, w, x, y, z;
+    int k;
+    do {
+        n = 0;
+        for (k = 0; k < 4; k++) { q[k] = sf_rng_normal(rng); n += q[k] * q[k]; }
+    } while (n < 1e-12);
+    n = sqrt(n);
+    w = q[0] / n; x = q[1] / n; y = q[2] / n; z = q[3] / n;
+    R[0] = (float)(1 - 2 * (y * y + z * z)); R[1] = (float)(2 * (x * y - w * z)); R[2] = (float)(2 * (x * z + w * y));
+    R[3] = (float)(2 * (x * y + w * z)); R[4] = (float)(1 - 2 * (x * x + z * z)); R[5] = (float)(2 * (y * z - w * x));
+    R[6] = (float)(2 * (x * z - w * y)); R[7] = (float)(2 * (y * z + w * x)); R[8] = (float)(1 - 2 * (x * x + y * y));
+}
+
+static void sf__mesh_rigid(sf_mesh *m, const float R[9], const float t[3])
+{
+    int v, k;
+    for (v = 0; v < m->n_vertices; v++) {
+        float *p = m->positions + 3 * (size_t)v, q[3];
+        for (k = 0; k < 3; k++) q[k] = R[3 * k] * p[0] + R[3 * k + 1] * p[1] + R[3 * k + 2] * p[2] + t[k];
+        memcpy(p, q, sizeof q);
+        if (m->normals) {
+            float *n = m->normals + 3 * (size_t)v, r3[3];
+            for (k = 0; k < 3; k++) r3[k] = R[3 * k] * n[0] + R[3 * k + 1] * n[1] + R[3 * k + 2] * n[2];
+            memcpy(n, r3, sizeof r3);
+        }
+    }
+}
+
+SFDEF sf_result sf_match_pair_generate(sf_context *ctx, const sf_body_template *t, const sf_match_pair_options *opts,
+                                       int index, sf_match_pair *out)
+{
+    sf_match_pair_options o;
+    sf_body_identity idx, idy;
+    sf_body_pose px, py;
+    sf_mesh dx, dy;
+    sf_rng draw;
+    sf_result r;
+    uint64_t base;
+    int k, attempts = 0;
+    double gap_edges = 2.5;
+    if (!t || !out || !t->mesh.n_vertices || index < 0) return sf_error(ctx, SF_ERR_INVALID, "sf_match_pair_generate: bad arguments");
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (!o.n_vertices) o.n_vertices = 5000;
+    if (o.n_vertices < 1000 || o.n_vertices > 15000) return sf_error(ctx, SF_ERR_RANGE, "match pair: %d vertices is outside [1000, 15000]", o.n_vertices);
+    if (o.split < 0 || o.split > 2) return sf_error(ctx, SF_ERR_RANGE, "match pair: split %d is not train, val or test", o.split);
+    if (!(o.noise >= 0 && o.noise <= 2)) return sf_error(ctx, SF_ERR_RANGE, "match pair: noise %g is outside [0, 2] mean edges", o.noise);
+    memset(out, 0, sizeof *out);
+    memset(&dx, 0, sizeof dx);
+    memset(&dy, 0, sizeof dy);
+    base = o.seed * 0x9E3779B97F4A7C15ULL + (uint64_t)t->body_class * 7919 + (uint64_t)o.split * 104729;
+    sf_rng_seed(&draw, base, (uint64_t)index);
+    out->identity[0] = sf__pool_draw(o.seed, t->body_class, o.split, &draw);
+    do out->identity[1] = o.same_identity ? out->identity[0] : sf__pool_draw(o.seed, t->body_class, o.split, &draw);
+    while (!o.same_identity && out->identity[1] == out->identity[0]);
+    for (k = 0; k < 2; k++) {   /* an identity whose rest shape crosses itself (extreme girths) is drawn again */
+        int tries;
+        for (tries = 0; ; tries++) {
+            sf_rng irng;
+            int crossings = 0;
+            sf_rng_seed(&irng, o.seed ^ 0x6964656eULL, (uint64_t)t->body_class * 1000003ULL + (uint64_t)out->identity[k]);
+            if ((r = sf_body_sample_identity(ctx, t->body_class, &irng, k ? &idy : &idx)) != SF_OK) return r;
+            if (k == 1 && o.same_identity) { idy = idx; break; }
+            if ((r = sf_body_build(ctx, t, k ? &idy : &idx, NULL, &dx)) != SF_OK) goto fail;
+            if ((r = sf_mesh_self_intersections(ctx, &dx, 1, &crossings)) != SF_OK) goto fail;
+            if (!crossings) break;
+            if (tries == 100) { r = sf_error(ctx, SF_ERR_INVALID, "match pair: 100 identities in a row cross themselves"); goto fail; }
+            do out->identity[k] = sf__pool_draw(o.seed, t->body_class, o.split, &draw);
+            while (k == 1 && out->identity[1] == out->identity[0]);
+        }
+    }
+    if ((r = sf__match_pose(ctx, t, &idx, o.seed, o.split, SF_POSE_ANY, &draw, &px, &out->pose[0], &dx, &attempts)) != SF_OK) goto fail;
+    if ((r = sf__match_shape(ctx, t, &idx, o.n_vertices, o.density_variation, base ^ ((uint64_t)index << 1), &dx, &out->x, &out->x_locs)) != SF_OK) goto fail;
+    for (;;) {
+        if ((r = sf__match_pose(ctx, t, &idy, o.seed, o.split, o.topo ? SF_POSE_CONTACT : SF_POSE_ANY, &draw, &py, &out->pose[1], &dy, &attempts)) != SF_OK) goto fail;
+        sf_mesh_free(&out->y); sf_surface_locs_free(&out->y_locs);
+        if (o.partial) {
+            sf_bvh bvh;
+            sf_scan_options so;
+            sf_cube cube;
+            sf_mesh probe;
+            sf_surface_locs pl;
+            float lo[3], hi[3];
+            double pixels;
+            memset(&bvh, 0, sizeof bvh);
+            memset(&so, 0, sizeof so);
+            memset(&probe, 0, sizeof probe);
+            sf_mesh_bounds(&dy, lo, hi);
+            for (k = 0; k < 3; k++) { float c = 0.5f * (lo[k] + hi[k]), hside = 0.5f * (hi[k] - lo[k]); cube.lo[k] = c - hside; cube.hi[k] = c + hside; }
+            {   /* a view from around the body, between 10 degrees below and 35 above the horizon */
+                sf_rng crng;
+                float az, el, dist, c[3], diag = sqrtf((hi[0] - lo[0]) * (hi[0] - lo[0]) + (hi[1] - lo[1]) * (hi[1] - lo[1]) + (hi[2] - lo[2]) * (hi[2] - lo[2]));
+                sf_rng_seed(&crng, base ^ 0x63616dULL, (uint64_t)index);
+                /* humans from any side; animals (long along x) from within 50 degrees of a side view */
+                az = t->body_class == SF_BODY_HUMAN ? 6.2831853f * sf_rng_uniform(&crng)
+                                                   : (sf_rng_u32(&crng) & 1 ? 1.5707963f : -1.5707963f) + 0.87f * (2 * sf_rng_uniform(&crng) - 1);
+                el = (-10 + 45 * sf_rng_uniform(&crng)) * 3.14159265f / 180;
+                dist = 0.5f * diag / tanf(0.5f * 45 * 3.14159265f / 180) * 1.05f;
+                for (k = 0; k < 3; k++) c[k] = 0.5f * (cube.lo[k] + cube.hi[k]);
+                so.camera.target[0] = c[0]; so.camera.target[1] = c[1]; so.camera.target[2] = c[2];
+                so.camera.position[0] = c[0] + dist * cosf(el) * cosf(az);
+                so.camera.position[1] = c[1] + dist * sinf(el);
+                so.camera.position[2] = c[2] + dist * cosf(el) * sinf(az);
+                so.camera.fov_y_degrees = 45;
+            }
+            if ((r = sf_bvh_build(ctx, &dy, &bvh)) != SF_OK) goto fail;
+            so.camera.width = 160; so.camera.height = 120;
+            r = sf_range_mesh(ctx, &bvh, &dy, &so, 0, &probe, &pl);
+            if (r == SF_OK) {   /* the sensor size that sees about n_vertices points */
+                pixels = 160.0 * 120.0 * o.n_vertices / (probe.n_vertices > 0 ? probe.n_vertices : 1);
+                so.camera.height = (int)sqrt(pixels * 0.75);
+                so.camera.width = (int)(so.camera.height / 0.75);
+                sf_mesh_free(&probe); sf_surface_locs_free(&pl);
+                if (so.camera.width > 8192 || so.camera.height < 8) r = sf_error(ctx, SF_ERR_INVALID, "match pair: the range scan cannot reach %d points", o.n_vertices);
+                else r = sf_range_mesh(ctx, &bvh, &dy, &so, 0, &out->y, &out->y_locs);
+            }
+            sf_bvh_free(&bvh);
+            if (r != SF_OK) goto fail;
+        } else if ((r = sf__match_shape(ctx, t, &idy, o.n_vertices, o.density_variation, base ^ ((uint64_t)index << 1) ^ 1, &dy, &out->y, &out->y_locs)) != SF_OK)
+            goto fail;
+        if (!o.topo) break;
+        {   /* parts within 2.5 mean edges glue; after each pose without any, the reach grows by 20% (to 6 edges) */
+            sf_glue_report gr;
+            sf_glue_options go;
+            memset(&go, 0, sizeof go);
+            go.gap = (float)(gap_edges * sf_mesh_mean_edge_length(ctx, &out->y));
+            sf_mesh_free(&out->y_clean);
+            if ((r = sf_mesh_copy(ctx, &out->y, &out->y_clean)) != SF_OK) goto fail;
+            if ((r = sf_mesh_glue_contacts(ctx, &out->y, &go, &gr)) != SF_OK) goto fail;
+            out->bridges = gr.bridges;
+            if (gr.bridges > 0) break;
+            if (gap_edges < 6) gap_edges *= 1.2;
+            if (attempts > 400) { r = sf_error(ctx, SF_ERR_INVALID, "match pair: no contact pose found in %d poses", attempts); goto fail; }
+        }
+    }
+    out->pose_attempts = attempts;
+    out->identity_params[0] = idx; out->identity_params[1] = idy;
+    out->pose_params[0] = px; out->pose_params[1] = py;
+    out->gt_xy = (int32_t *)sf__alloc(ctx, (size_t)out->x.n_vertices, sizeof(int32_t));
+    out->gt_yx = (int32_t *)sf__alloc(ctx, (size_t)out->y.n_vertices, sizeof(int32_t));
+    if (!out->gt_xy || !out->gt_yx) { r = SF_ERR_NOMEM; goto fail; }
+    {
+        double gap = o.partial ? 3 * sf_mesh_mean_edge_length(ctx, &out->y) : 0;
+        if ((r = sf_body_ground_truth(ctx, &dy, &out->x_locs, &out->y_locs, (float)gap, out->gt_xy)) != SF_OK) goto fail;
+        if ((r = sf_body_ground_truth(ctx, &dx, &out->y_locs, &out->x_locs, 0, out->gt_yx)) != SF_OK) goto fail;
+    }
+    for (k = 0; k < 9; k++) out->rotation[k] = (k % 4 == 0);
+    if (o.noise > 0 || o.rotate) {
+        sf_rng nrng;
+        sf_rng_seed(&nrng, base ^ 0x6e6f6973ULL, (uint64_t)index);
+        if (o.noise > 0) {
+            float sigma = (float)(o.noise * sf_mesh_mean_edge_length(ctx, &out->y));
+            int v;
+            for (v = 0; v < 3 * out->y.n_vertices; v++) out->y.positions[v] += sigma * sf_rng_normal(&nrng);
+            SF_FREE(out->y.normals); out->y.normals = NULL;
+            if ((r = sf_mesh_compute_normals(ctx, &out->y)) != SF_OK) goto fail;
+        }
+        if (o.rotate) {
+            sf__random_rotation(&nrng, out->rotation);
+            for (k = 0; k < 3; k++) out->translation[k] = 2 * sf_rng_uniform(&nrng) - 1;
+            sf__mesh_rigid(&out->y, out->rotation, out->translation);
+            if (out->y_clean.n_vertices) sf__mesh_rigid(&out->y_clean, out->rotation, out->translation);
+        }
+    }
+    r = SF_OK;
+    goto done;
+fail:
+    sf_match_pair_free(out);
+done:
+    sf_mesh_free(&dx); sf_mesh_free(&dy);
+    return r;
+}
+
 #endif /* SF_NO_DATASETS */
 
 /* ============================================================================================== */
@@ -15276,55 +17785,6 @@ done:
 }
 
 /* --- kNN ----------------------------------------------------------------------------------------- */
-/* Orders pts[lo, hi) as an implicit k-d tree: the median (by the widest axis) at mid = (lo + hi) / 2,
-   the smaller half before it, recursively. Quickselect by nth-element partitioning. */
-static void sf__kd_build(float *pts, unsigned char *axis, int lo, int hi)
-{
-    while (hi - lo > 1) {
-        int mid = (lo + hi) / 2, ax = 0, k, i, a = lo, b = hi - 1;
-        float mn[3] = {FLT_MAX, FLT_MAX, FLT_MAX}, mx[3] = {-FLT_MAX, -FLT_MAX, -FLT_MAX};
-        for (i = lo; i < hi; i++)
-            for (k = 0; k < 3; k++) { float v = pts[3 * i + k]; if (v < mn[k]) mn[k] = v; if (v > mx[k]) mx[k] = v; }
-        for (k = 1; k < 3; k++) if (mx[k] - mn[k] > mx[ax] - mn[ax]) ax = k;
-        axis[mid] = (unsigned char)ax;
-        while (b > a) {            /* Hoare-style selection of the mid-th smallest along ax */
-            float pivot = pts[3 * ((a + b) / 2) + ax];
-            int l = a, r = b;
-            while (l <= r) {
-                while (pts[3 * l + ax] < pivot) l++;
-                while (pts[3 * r + ax] > pivot) r--;
-                if (l <= r) {
-                    for (k = 0; k < 3; k++) { float t = pts[3 * l + k]; pts[3 * l + k] = pts[3 * r + k]; pts[3 * r + k] = t; }
-                    l++; r--;
-                }
-            }
-            if (mid <= r) b = r;
-            else if (mid >= l) a = l;
-            else break;
-        }
-        sf__kd_build(pts, axis, lo, mid);
-        lo = mid + 1;              /* the upper half by the loop */
-    }
-    if (hi - lo == 1) axis[lo] = 0;
-}
-
-static void sf__kd_nearest(const float *pts, const unsigned char *axis, int lo, int hi, const float q[3], float *best2)
-{
-    while (hi > lo) {
-        int mid = (lo + hi) / 2, ax = axis[mid];
-        const float *p = pts + 3 * (size_t)mid;
-        float dx = p[0] - q[0], dy = p[1] - q[1], dz = p[2] - q[2], d2 = dx * dx + dy * dy + dz * dz, diff = q[ax] - p[ax];
-        if (d2 < *best2) *best2 = d2;
-        if (diff < 0) {            /* near side first, the far side only if the plane is nearer than the best */
-            if (diff * diff < *best2) sf__kd_nearest(pts, axis, mid + 1, hi, q, best2);
-            hi = mid;
-        } else {
-            if (diff * diff < *best2) sf__kd_nearest(pts, axis, lo, mid, q, best2);
-            lo = mid + 1;
-        }
-    }
-}
-
 SFDEF sf_result sf_flow_knn_add(sf_context *ctx, sf_flow_knn *db, const float *points, int n,
                                 const float intention[SF_FLOW_ATTRIBUTES], int64_t id)
 {
@@ -15370,7 +17830,7 @@ SFDEF sf_result sf_flow_knn_add(sf_context *ctx, sf_flow_knn *db, const float *p
     }
     o = db->n_points;
     memcpy(db->points + 3 * o, points, sizeof(float) * 3 * (size_t)n);
-    sf__kd_build(db->points + 3 * o, db->axis + o, 0, n);
+    sf__kd_build(db->points + 3 * o, NULL, db->axis + o, 0, n);
     for (i = 0; i < n; i++) for (k = 0; k < 3; k++) c[k] += points[3 * i + k];
     for (k = 0; k < 3; k++) db->centroid[3 * (size_t)db->n_entries + k] = (float)(c[k] / n);
     {
@@ -15464,7 +17924,7 @@ SFDEF sf_result sf_flow_knn_query(sf_context *ctx, const sf_flow_knn *db, const 
         }
         for (j = 0; j < n; j++) {
             float b2 = FLT_MAX;
-            sf__kd_nearest(ep, ea, 0, ne, points + 3 * (size_t)j, &b2);
+            sf__kd_nearest(ep, NULL, ea, 0, ne, points + 3 * (size_t)j, &b2, NULL);
             sum += sqrt((double)b2);
             if (sum > bound) { cut = 1; break; }
         }
@@ -15497,6 +17957,1140 @@ SFDEF void sf_flow_knn_free(sf_flow_knn *db)
 }
 
 #endif /* !SF_NO_FLOW && !SF_NO_DATASETS */
+
+/* ============================================================================================== */
+/* === matching: rulers and classical baselines ================================================= */
+/* ============================================================================================== */
+#if !defined(SF_NO_MATCHING) && !defined(SF_NO_DATASETS)
+
+SFDEF sf_result sf_correspondence_parse(sf_context *ctx, const void *data, size_t size, const char *name, int n_source,
+                                        int n_target, int allow_none, int32_t *out)
+{
+    const char *p = (const char *)data, *end = p ? p + size : p;   /* NULL + 0 is undefined */
+    int line = 0, n = 0;
+    if (!name) name = "correspondence";
+    if ((!data && size) || !out || n_source < 0 || n_target < 0) return sf_error(ctx, SF_ERR_INVALID, "%s: bad arguments", name);
+    while (p < end) {
+        const char *eol = (const char *)memchr(p, '\n', (size_t)(end - p)), *q;
+        long long v = 0;
+        int digits = 0, neg = 0;
+        if (!eol) eol = end;
+        line++;
+        q = p;
+        while (q < eol && (*q == ' ' || *q == '\t' || *q == '\r')) q++;
+        if (q == eol || *q == '#') { p = eol + 1; continue; }
+        if (*q == '-') { neg = 1; q++; }
+        while (q < eol && *q >= '0' && *q <= '9') { if (v < 1000000000LL) v = v * 10 + (*q - '0'); q++; digits++; }
+        while (q < eol && (*q == ' ' || *q == '\t' || *q == '\r')) q++;
+        if (!digits || q != eol) return sf_error(ctx, SF_ERR_FORMAT, "%s:%d: expected one vertex index", name, line);
+        if (neg) v = -v;
+        if (n >= n_source) return sf_error(ctx, SF_ERR_FORMAT, "%s:%d: more lines than the %d source vertices", name, line, n_source);
+        if (v == -1 && allow_none) out[n++] = -1;
+        else if (v < 0 || v >= n_target)
+            return sf_error(ctx, SF_ERR_RANGE, "%s:%d: index %lld is outside [%d, %d)", name, line, v, allow_none ? -1 : 0, n_target);
+        else out[n++] = (int32_t)v;
+        p = eol + 1;
+    }
+    if (n != n_source) return sf_error(ctx, SF_ERR_FORMAT, "%s: %d lines for %d source vertices", name, n, n_source);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_correspondence_save_to_func(sf_context *ctx, const int32_t *corr, int n, sf_write_fn fn, void *user)
+{
+    char buf[4096];
+    size_t len = 0;
+    int i;
+    if (!fn || (n && !corr) || n < 0) return sf_error(ctx, SF_ERR_INVALID, "correspondence save: bad arguments");
+    for (i = 0; i < n; i++) {
+        len += (size_t)snprintf(buf + len, sizeof buf - len, "%d\n", (int)corr[i]);
+        if (len > sizeof buf - 16 || i == n - 1) {
+            if (fn(user, buf, len)) return sf_error(ctx, SF_ERR_IO, "correspondence save: the writer failed");
+            len = 0;
+        }
+    }
+    return SF_OK;
+}
+
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_correspondence_load(sf_context *ctx, const char *path, int n_source, int n_target, int allow_none, int32_t *out)
+{
+    unsigned char *data;
+    size_t size;
+    sf_result r = sf_read_file(ctx, path, &data, &size);
+    if (r != SF_OK) return r;
+    r = sf_correspondence_parse(ctx, data, size, path, n_source, n_target, allow_none, out);
+    SF_FREE(data);
+    return r;
+}
+
+typedef struct sf__corr_save_job { const int32_t *corr; int n; } sf__corr_save_job;
+static sf_result sf__corr_produce(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    const sf__corr_save_job *J = (const sf__corr_save_job *)user;
+    return sf_correspondence_save_to_func(ctx, J->corr, J->n, fn, fn_user);
+}
+SFDEF sf_result sf_correspondence_save(sf_context *ctx, const char *path, const int32_t *corr, int n)
+{
+    sf__corr_save_job J;
+    J.corr = corr; J.n = n;
+    return sf_write_file_atomic(ctx, path, sf__corr_produce, &J);
+}
+#endif
+
+SFDEF sf_result sf_match_check_input(sf_context *ctx, const sf_mesh *m, const char *name, int min_vertices)
+{
+    sf_graph g;
+    int32_t *comp;
+    unsigned char *used;
+    int nc = 0, i;
+    sf_result r;
+    if (!name) name = "mesh";
+    if (!m || m->n_vertices < 1) return sf_error(ctx, SF_ERR_INVALID, "%s: the mesh is empty", name);
+    if (m->n_faces < 1 || !m->faces) return sf_error(ctx, SF_ERR_INVALID, "%s: a point set without faces (matching needs a triangle mesh)", name);
+    if ((r = sf_mesh_validate(ctx, m)) != SF_OK) { char msg[256]; memcpy(msg, ctx->message, sizeof msg); return sf_error(ctx, r, "%s: %s", name, msg); }
+    if (m->n_vertices < min_vertices)
+        return sf_error(ctx, SF_ERR_INVALID, "%s: %d vertices, fewer than the %d the patch hierarchy needs", name, m->n_vertices, min_vertices);
+    used = (unsigned char *)sf__calloc(ctx, (size_t)m->n_vertices, 1);
+    if (!used) return SF_ERR_NOMEM;
+    for (i = 0; i < 3 * m->n_faces; i++) used[m->faces[i]] = 1;
+    for (i = 0; i < m->n_vertices; i++) if (!used[i]) break;
+    SF_FREE(used);
+    if (i < m->n_vertices) return sf_error(ctx, SF_ERR_INVALID, "%s: vertex %d is in no face (repair: 'shapeflow info --clean')", name, i);
+    memset(&g, 0, sizeof g);
+    if ((r = sf_mesh_graph(ctx, m, &g)) != SF_OK) return r;
+    comp = (int32_t *)sf__alloc(ctx, (size_t)m->n_vertices, sizeof(int32_t));
+    if (!comp) { sf_graph_free(&g); return SF_ERR_NOMEM; }
+    r = sf_graph_components(ctx, &g, comp, &nc);
+    sf_graph_free(&g);
+    SF_FREE(comp);
+    if (r != SF_OK) return r;
+    if (nc > 1) return sf_error(ctx, SF_ERR_INVALID, "%s: %d connected pieces (repair: --largest-component)", name, nc);
+    return SF_OK;
+}
+
+/* --- geodesic pairs ------------------------------------------------------------------------------- */
+typedef struct sf__gpair_job {
+    const sf_graph *g;
+    const int32_t *order, *a, *b;     /* pairs sorted by source */
+    const int32_t *group;             /* (n_groups + 1) starts in order */
+    int n_groups, groups_per_task;
+    double *out;
+    int failed;
+} sf__gpair_job;
+
+static void sf__gpair_task(void *arg, int task)
+{
+    sf__gpair_job *J = (sf__gpair_job *)arg;
+    const sf_graph *g = J->g;
+    int n = g->n_nodes, gi, g0 = task * J->groups_per_task, g1 = g0 + J->groups_per_task < J->n_groups ? g0 + J->groups_per_task : J->n_groups;
+    double *dist = (double *)SF_MALLOC(sizeof(double) * (size_t)n);
+    int32_t *want = (int32_t *)SF_MALLOC(sizeof(int32_t) * (size_t)n), *touched = (int32_t *)SF_MALLOC(sizeof(int32_t) * (size_t)n);
+    unsigned char *done = (unsigned char *)SF_MALLOC((size_t)n);
+    sf__lheap h;
+    int i;
+    memset(&h, 0, sizeof h);
+    if (!dist || !want || !touched || !done) { J->failed = 1; goto out; }
+    for (i = 0; i < n; i++) { dist[i] = INFINITY; want[i] = -1; done[i] = 0; }
+    for (gi = g0; gi < g1; gi++) {
+        int s = J->a[J->order[J->group[gi]]], left = 0, nt = 0, k;
+        for (k = J->group[gi]; k < J->group[gi + 1]; k++) { int t = J->b[J->order[k]]; if (want[t] != gi) { want[t] = gi; left++; } }
+        dist[s] = 0; touched[nt++] = s;
+        h.size = 0;
+        if (!sf__lheap_push(&h, 0, s)) { J->failed = 1; goto out; }
+        while (h.size && left > 0) {
+            sf__lheap_entry e = sf__lheap_pop(&h);
+            int j;
+            if (done[e.v] || e.key > dist[e.v]) continue;
+            done[e.v] = 1;
+            if (want[e.v] == gi) left--;
+            for (j = g->offsets[e.v]; j < g->offsets[e.v + 1]; j++) {
+                int32_t w = g->adj[j];
+                double nd = e.key + g->weights[j];
+                if (nd < dist[w]) {
+                    if (dist[w] == INFINITY) touched[nt++] = w;
+                    dist[w] = nd;
+                    if (!sf__lheap_push(&h, nd, w)) { J->failed = 1; goto out; }
+                }
+            }
+        }
+        for (k = J->group[gi]; k < J->group[gi + 1]; k++) {
+            int t = J->b[J->order[k]];
+            J->out[J->order[k]] = done[t] ? dist[t] : INFINITY;
+        }
+        while (nt) { int v = touched[--nt]; dist[v] = INFINITY; done[v] = 0; }
+    }
+out:
+    SF_FREE(dist); SF_FREE(want); SF_FREE(touched); SF_FREE(done); SF_FREE(h.e);
+}
+
+SFDEF sf_result sf_mesh_geodesic_pairs(sf_context *ctx, const sf_mesh *m, const int32_t *a, const int32_t *b, int n, double *out)
+{
+    sf_graph g;
+    sf__gpair_job J;
+    int32_t *order = NULL, *group = NULL, *count = NULL;
+    int i, ng = 0, nv;
+    sf_result r;
+    if (!m || n < 0 || (n && (!a || !b || !out))) return sf_error(ctx, SF_ERR_INVALID, "sf_mesh_geodesic_pairs: bad arguments");
+    nv = m->n_vertices;
+    for (i = 0; i < n; i++)
+        if (a[i] < 0 || a[i] >= nv || b[i] < 0 || b[i] >= nv) return sf_error(ctx, SF_ERR_RANGE, "geodesic pairs: pair %d (%d, %d) is outside [0, %d)", i, a[i], b[i], nv);
+    if (!n) return SF_OK;
+    memset(&g, 0, sizeof g);
+    if ((r = sf_mesh_graph(ctx, m, &g)) != SF_OK) return r;
+    order = (int32_t *)sf__alloc(ctx, (size_t)n, sizeof(int32_t));
+    group = (int32_t *)sf__alloc(ctx, (size_t)n + 1, sizeof(int32_t));
+    count = (int32_t *)sf__calloc(ctx, (size_t)nv + 1, sizeof(int32_t));
+    if (!order || !group || !count) { r = SF_ERR_NOMEM; goto done; }
+    for (i = 0; i < n; i++) count[a[i] + 1]++;          /* counting sort by source */
+    for (i = 0; i < nv; i++) count[i + 1] += count[i];
+    for (i = 0; i < nv; i++) if (count[i + 1] > count[i]) group[ng++] = count[i];
+    group[ng] = n;
+    for (i = 0; i < n; i++) order[count[a[i]]++] = i;
+    J.g = &g; J.order = order; J.a = a; J.b = b; J.group = group; J.n_groups = ng; J.out = out; J.failed = 0;
+    J.groups_per_task = ng / 64 + 1;
+    sf_parallel_run(ctx, (ng + J.groups_per_task - 1) / J.groups_per_task, sf__gpair_task, &J);
+    r = J.failed ? sf_error(ctx, SF_ERR_NOMEM, "geodesic pairs: out of memory") : SF_OK;
+done:
+    sf_graph_free(&g);
+    SF_FREE(order); SF_FREE(group); SF_FREE(count);
+    return r;
+}
+
+SFDEF sf_result sf_mesh_geodesic_diameter(sf_context *ctx, const sf_mesh *m, double *diameter)
+{
+    sf_graph g;
+    double *dist, best = 0;
+    int32_t src = 0;
+    int sweep, v;
+    sf_result r;
+    if (!m || !diameter || m->n_vertices < 1) return sf_error(ctx, SF_ERR_INVALID, "sf_mesh_geodesic_diameter: bad arguments");
+    memset(&g, 0, sizeof g);
+    if ((r = sf_mesh_graph(ctx, m, &g)) != SF_OK) return r;
+    dist = (double *)sf__alloc(ctx, (size_t)m->n_vertices, sizeof(double));
+    if (!dist) { sf_graph_free(&g); return SF_ERR_NOMEM; }
+    for (sweep = 0; sweep < 16; sweep++) {   /* double sweeps from vertex 0 and the six extreme vertices along x, y, z */
+        int32_t far = src;
+        if (sweep % 2 == 0 && sweep > 0) {
+            int axis = (sweep / 2 - 1) / 2, hi = (sweep / 2 - 1) % 2;
+            src = 0;
+            for (v = 1; v < m->n_vertices; v++)
+                if (hi ? m->positions[3 * v + axis] > m->positions[3 * src + axis] : m->positions[3 * v + axis] < m->positions[3 * src + axis]) src = v;
+            far = src;
+        }
+        if ((r = sf_dijkstra(ctx, &g, &src, 1, dist, NULL)) != SF_OK) break;
+        for (v = 0; v < m->n_vertices; v++) if (dist[v] < INFINITY && dist[v] > dist[far]) far = v;
+        if (dist[far] > best) best = dist[far];
+        src = far;
+    }
+    SF_FREE(dist);
+    sf_graph_free(&g);
+    *diameter = best;
+    return r;
+}
+
+SFDEF sf_result sf_match_evaluate(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const int32_t *corr_xy,
+                                  const int32_t *gt_xy, const int32_t *corr_yx, const sf_match_eval_options *opts,
+                                  sf_match_eval *out, double *errors)
+{
+    sf_match_eval_options o;
+    const sf_mesh *ym, *xm;
+    int32_t *pa = NULL, *pb = NULL;
+    double *d = NULL, t0 = sf__train_clock_default(), sum = 0;
+    int i, n = 0, nx, k;
+    sf_result r;
+    if (!x || !y || !corr_xy || !gt_xy || !out) return sf_error(ctx, SF_ERR_INVALID, "sf_match_evaluate: NULL argument");
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (o.pck_points <= 0) o.pck_points = 101;
+    if (o.pck_points > SF_MATCH_PCK_MAX) o.pck_points = SF_MATCH_PCK_MAX;
+    if (!(o.pck_max > 0)) o.pck_max = 0.25f;
+    ym = o.y_geodesic ? o.y_geodesic : y;
+    xm = o.x_geodesic ? o.x_geodesic : x;
+    if (ym->n_vertices != y->n_vertices || xm->n_vertices != x->n_vertices) return sf_error(ctx, SF_ERR_SHAPE, "evaluate: the geodesic meshes must have the vertices of X and Y");
+    nx = x->n_vertices;
+    for (i = 0; i < nx; i++) {
+        if (corr_xy[i] < -1 || corr_xy[i] >= y->n_vertices) return sf_error(ctx, SF_ERR_RANGE, "evaluate: correspondence of X vertex %d is %d, outside [-1, %d)", i, corr_xy[i], y->n_vertices);
+        if (gt_xy[i] < -1 || gt_xy[i] >= y->n_vertices) return sf_error(ctx, SF_ERR_RANGE, "evaluate: ground truth of X vertex %d is %d, outside [-1, %d)", i, gt_xy[i], y->n_vertices);
+    }
+    if (corr_yx) for (i = 0; i < y->n_vertices; i++)
+        if (corr_yx[i] < -1 || corr_yx[i] >= nx) return sf_error(ctx, SF_ERR_RANGE, "evaluate: reverse correspondence of Y vertex %d is %d, outside [-1, %d)", i, corr_yx[i], nx);
+    memset(out, 0, sizeof *out);
+    out->sqrt_area_y = sqrt(sf_mesh_area(ym));
+    out->sqrt_area_x = sqrt(sf_mesh_area(xm));
+    if (!(out->sqrt_area_y > 0) || !(out->sqrt_area_x > 0)) return sf_error(ctx, SF_ERR_INVALID, "evaluate: a mesh without area");
+    if ((r = sf_mesh_geodesic_diameter(ctx, ym, &out->diameter_y)) != SF_OK) return r;
+    pa = (int32_t *)sf__alloc(ctx, (size_t)nx + 1, sizeof(int32_t));
+    pb = (int32_t *)sf__alloc(ctx, (size_t)nx + 1, sizeof(int32_t));
+    d = (double *)sf__alloc(ctx, (size_t)nx + 1, sizeof(double));
+    if (!pa || !pb || !d) { r = SF_ERR_NOMEM; goto done; }
+    for (i = 0; i < nx; i++) if (gt_xy[i] >= 0 && corr_xy[i] >= 0) { pa[n] = corr_xy[i]; pb[n] = gt_xy[i]; n++; }
+    if ((r = sf_mesh_geodesic_pairs(ctx, ym, pa, pb, n, d)) != SF_OK) goto done;
+    out->n_pck = o.pck_points;
+    for (k = 0; k < o.pck_points; k++) out->pck_t[k] = o.pck_max * k / (o.pck_points - 1);
+    {
+        int j = 0, evaluated = 0;
+        for (i = 0; i < nx; i++) {
+            double e;
+            if (gt_xy[i] < 0) { if (errors) errors[i] = NAN; continue; }
+            evaluated++;
+            if (corr_xy[i] < 0) { out->n_unmatched++; e = out->diameter_y; }
+            else { e = d[j++]; if (!(e < INFINITY)) e = out->diameter_y; }   /* another piece: one diameter */
+            if (errors) errors[i] = e / out->sqrt_area_y;
+            sum += e;
+            for (k = 0; k < o.pck_points; k++) if (e <= out->pck_t[k] * out->diameter_y) out->pck[k] += 1;
+        }
+        out->n_evaluated = evaluated;
+        if (evaluated) {
+            out->mean_error = sum / evaluated / out->sqrt_area_y;
+            out->mean_error_diameter = out->diameter_y > 0 ? sum / evaluated / out->diameter_y : 0;
+            for (k = 0; k < o.pck_points; k++) out->pck[k] /= evaluated;
+            for (k = 0; k < o.pck_points; k++) out->auc += out->pck[k];
+            out->auc /= o.pck_points;
+        } else out->mean_error = out->mean_error_diameter = NAN;
+    }
+    out->cycle_error = NAN;
+    if (corr_yx) {
+        int m2 = 0;
+        double cs = 0, dx = 0;
+        for (i = 0; i < nx; i++) if (corr_xy[i] >= 0 && corr_yx[corr_xy[i]] >= 0) { pa[m2] = i; pb[m2] = corr_yx[corr_xy[i]]; m2++; }
+        if ((r = sf_mesh_geodesic_pairs(ctx, xm, pa, pb, m2, d)) != SF_OK) goto done;
+        if ((r = sf_mesh_geodesic_diameter(ctx, xm, &dx)) != SF_OK) goto done;
+        for (i = 0; i < m2; i++) cs += d[i] < INFINITY ? d[i] : dx;
+        out->cycle_error = m2 ? cs / m2 / out->sqrt_area_x : NAN;
+    }
+    out->seconds = sf__train_clock_default() - t0;
+done:
+    SF_FREE(pa); SF_FREE(pb); SF_FREE(d);
+    return r;
+}
+
+/* --- rigid baseline ------------------------------------------------------------------------------- */
+/* Cyclic Jacobi on a symmetric n x n matrix (n <= a few hundred): eigenvalues w descending, the
+   eigenvectors as the columns of V. A is destroyed. */
+static void sf__jacobi_eigen(double *A, int n, double *V, double *w)
+{
+    int i, j, p, q, sweep;
+    for (i = 0; i < n * n; i++) V[i] = (i % (n + 1) == 0);
+    for (sweep = 0; sweep < 100; sweep++) {
+        double off = 0, diag = 0;
+        for (p = 0; p < n; p++) for (q = 0; q < n; q++) { if (p != q) off += A[p * n + q] * A[p * n + q]; else diag += A[p * n + q] * A[p * n + q]; }
+        if (off <= 1e-30 * (diag > 0 ? diag : 1)) break;
+        for (p = 0; p < n; p++)
+            for (q = p + 1; q < n; q++) {
+                double apq = A[p * n + q], theta, t, c, s;
+                if (fabs(apq) < 1e-300) continue;
+                theta = (A[q * n + q] - A[p * n + p]) / (2 * apq);
+                t = (theta >= 0 ? 1 : -1) / (fabs(theta) + sqrt(theta * theta + 1));
+                c = 1 / sqrt(t * t + 1); s = t * c;
+                for (i = 0; i < n; i++) {   /* columns p, q */
+                    double aip = A[i * n + p], aiq = A[i * n + q];
+                    A[i * n + p] = c * aip - s * aiq; A[i * n + q] = s * aip + c * aiq;
+                }
+                for (i = 0; i < n; i++) {   /* rows p, q */
+                    double api = A[p * n + i], aqi = A[q * n + i];
+                    A[p * n + i] = c * api - s * aqi; A[q * n + i] = s * api + c * aqi;
+                }
+                for (i = 0; i < n; i++) {
+                    double vip = V[i * n + p], viq = V[i * n + q];
+                    V[i * n + p] = c * vip - s * viq; V[i * n + q] = s * vip + c * viq;
+                }
+            }
+    }
+    for (i = 0; i < n; i++) w[i] = A[i * n + i];
+    for (i = 0; i < n; i++) {   /* selection sort, descending, moving the columns along */
+        int best = i;
+        for (j = i + 1; j < n; j++) if (w[j] > w[best]) best = j;
+        if (best != i) {
+            double t = w[i]; w[i] = w[best]; w[best] = t;
+            for (p = 0; p < n; p++) { t = V[p * n + i]; V[p * n + i] = V[p * n + best]; V[p * n + best] = t; }
+        }
+    }
+}
+
+/* Eigenvalues and eigenvectors of a symmetric tridiagonal matrix (diagonal d, off-diagonal e[0..n-2])
+   by implicit QL with Wilkinson shifts; z (n, n) starts as the identity and ends with the
+   eigenvectors as columns; then sorted, eigenvalues descending. e is destroyed. */
+static void sf__tridiag_ql(double *d, double *e, int n, double *z)
+{
+    int l, m, i, k, iter;
+    for (i = 0; i < n * n; i++) z[i] = (i % (n + 1) == 0);
+    if (n > 0) e[n - 1] = 0;
+    for (l = 0; l < n; l++) {
+        for (iter = 0; iter < 60; iter++) {
+            double g, r, s, c, p, f, b;
+            for (m = l; m < n - 1; m++) {
+                double dd = fabs(d[m]) + fabs(d[m + 1]);
+                if (fabs(e[m]) <= 1e-15 * dd) break;
+            }
+            if (m == l) break;
+            g = (d[l + 1] - d[l]) / (2 * e[l]);
+            r = sqrt(g * g + 1);
+            g = d[m] - d[l] + e[l] / (g + (g >= 0 ? r : -r));
+            s = c = 1; p = 0;
+            for (i = m - 1; i >= l; i--) {
+                f = s * e[i]; b = c * e[i];
+                r = sqrt(f * f + g * g);
+                e[i + 1] = r;
+                if (r == 0) { d[i + 1] -= p; e[m] = 0; break; }
+                s = f / r; c = g / r;
+                g = d[i + 1] - p;
+                r = (d[i] - g) * s + 2 * c * b;
+                p = s * r;
+                d[i + 1] = g + p;
+                g = c * r - b;
+                for (k = 0; k < n; k++) {
+                    double zk1 = z[(size_t)k * n + i + 1], zk = z[(size_t)k * n + i];
+                    z[(size_t)k * n + i + 1] = s * zk + c * zk1;
+                    z[(size_t)k * n + i] = c * zk - s * zk1;
+                }
+            }
+            if (r == 0 && i >= l) continue;
+            d[l] -= p; e[l] = g; e[m] = 0;
+        }
+    }
+    for (i = 0; i < n; i++) {   /* descending, the columns along */
+        int best = i, j;
+        for (j = i + 1; j < n; j++) if (d[j] > d[best]) best = j;
+        if (best != i) {
+            double t = d[i]; d[i] = d[best]; d[best] = t;
+            for (k = 0; k < n; k++) { t = z[(size_t)k * n + i]; z[(size_t)k * n + i] = z[(size_t)k * n + best]; z[(size_t)k * n + best] = t; }
+        }
+    }
+}
+
+/* area-weighted centroid and covariance of a surface (by triangles) */
+static void sf__surface_moments(const sf_mesh *m, double c[3], double C[9], double *area)
+{
+    int f, i, j;
+    double A = 0;
+    for (i = 0; i < 3; i++) c[i] = 0;
+    for (i = 0; i < 9; i++) C[i] = 0;
+    for (f = 0; f < m->n_faces; f++) {
+        const int32_t *t = m->faces + 3 * (size_t)f;
+        double n[3], a, g[3];
+        sf__rm_normal(m->positions + 3 * t[0], m->positions + 3 * t[1], m->positions + 3 * t[2], n);
+        a = 0.5 * sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+        for (i = 0; i < 3; i++) g[i] = (m->positions[3 * t[0] + i] + m->positions[3 * t[1] + i] + m->positions[3 * t[2] + i]) / 3.0;
+        for (i = 0; i < 3; i++) c[i] += a * g[i];
+        for (i = 0; i < 3; i++) for (j = 0; j < 3; j++) C[3 * i + j] += a * g[i] * g[j];
+        A += a;
+    }
+    if (A > 0) {
+        for (i = 0; i < 3; i++) c[i] /= A;
+        for (i = 0; i < 3; i++) for (j = 0; j < 3; j++) C[3 * i + j] = C[3 * i + j] / A - c[i] * c[j];
+    }
+    *area = A;
+}
+
+/* the rotation R minimizing sum |R p_i - q_i|^2 over centered pairs (Horn's quaternion method) */
+static void sf__horn_rotation(const double S[9], double R[9])
+{
+    double N[16], V[16], w[4], q0, q1, q2, q3;
+    double sxx = S[0], sxy = S[1], sxz = S[2], syx = S[3], syy = S[4], syz = S[5], szx = S[6], szy = S[7], szz = S[8];
+    N[0] = sxx + syy + szz; N[1] = syz - szy; N[2] = szx - sxz; N[3] = sxy - syx;
+    N[5] = sxx - syy - szz; N[6] = sxy + syx; N[7] = szx + sxz;
+    N[10] = -sxx + syy - szz; N[11] = syz + szy;
+    N[15] = -sxx - syy + szz;
+    N[4] = N[1]; N[8] = N[2]; N[12] = N[3]; N[9] = N[6]; N[13] = N[7]; N[14] = N[11];
+    sf__jacobi_eigen(N, 4, V, w);
+    q0 = V[0]; q1 = V[4]; q2 = V[8]; q3 = V[12];
+    R[0] = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3; R[1] = 2 * (q1 * q2 - q0 * q3); R[2] = 2 * (q1 * q3 + q0 * q2);
+    R[3] = 2 * (q1 * q2 + q0 * q3); R[4] = q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3; R[5] = 2 * (q2 * q3 - q0 * q1);
+    R[6] = 2 * (q1 * q3 - q0 * q2); R[7] = 2 * (q2 * q3 + q0 * q1); R[8] = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3;
+}
+
+typedef struct sf__pair_d { double d; int i; } sf__pair_d;
+static int sf__pair_d_cmp(const void *a, const void *b)
+{
+    const sf__pair_d *x = (const sf__pair_d *)a, *y = (const sf__pair_d *)b;
+    if (x->d != y->d) return x->d < y->d ? -1 : 1;
+    return (x->i > y->i) - (x->i < y->i);
+}
+
+SFDEF sf_result sf_match_rigid(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const sf_rigid_options *opts,
+                               sf_rigid_result *result, int32_t *corr_xy)
+{
+    sf_rigid_options o;
+    sf_kdtree tree;
+    double cx[3], cy[3], Cx[9], Cy[9], ax, ay, Ex[9], Ey[9], wx[3], wy[3], best = INFINITY;
+    int32_t *sub = NULL;
+    sf__pair_d *pd = NULL;
+    float *moved = NULL;
+    int n_sub, i, k, choice;
+    sf_rigid_result res;
+    sf_result r;
+    if (!x || !y || !result) return sf_error(ctx, SF_ERR_INVALID, "sf_match_rigid: NULL argument");
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (o.icp_iterations <= 0) o.icp_iterations = 40;
+    if (!(o.trim > 0)) o.trim = 0.1f;
+    if (o.trim > 0.9f) o.trim = 0.9f;
+    if (o.max_points <= 0) o.max_points = 3000;
+    if (x->n_faces < 1 || y->n_faces < 1) return sf_error(ctx, SF_ERR_INVALID, "rigid: both meshes need faces");
+    sf__surface_moments(x, cx, Cx, &ax);
+    sf__surface_moments(y, cy, Cy, &ay);
+    if (!(ax > 0) || !(ay > 0)) return sf_error(ctx, SF_ERR_INVALID, "rigid: a mesh without area");
+    sf__jacobi_eigen(Cx, 3, Ex, wx);
+    sf__jacobi_eigen(Cy, 3, Ey, wy);
+    memset(&tree, 0, sizeof tree);
+    if ((r = sf_kdtree_build(ctx, y->positions, y->n_vertices, &tree)) != SF_OK) return r;
+    n_sub = x->n_vertices < o.max_points ? x->n_vertices : o.max_points;
+    sub = (int32_t *)sf__alloc(ctx, (size_t)n_sub, sizeof(int32_t));
+    pd = (sf__pair_d *)sf__alloc(ctx, (size_t)n_sub, sizeof(sf__pair_d));
+    moved = (float *)sf__alloc(ctx, 3 * (size_t)n_sub, sizeof(float));
+    if (!sub || !pd || !moved) { r = SF_ERR_NOMEM; goto done; }
+    for (i = 0; i < n_sub; i++) sub[i] = (int32_t)((int64_t)i * x->n_vertices / n_sub);   /* evenly strided */
+    memset(&res, 0, sizeof res);
+    for (choice = 0; choice < 8; choice++) {
+        double D[3], R[9], s = sqrt(ay / ax), t[3], det, resid = 0;
+        int it, a, b;
+        for (k = 0; k < 3; k++) D[k] = (choice >> k) & 1 ? -1 : 1;
+        for (a = 0; a < 3; a++)   /* R = Ey D Ex^T */
+            for (b = 0; b < 3; b++) { R[3 * a + b] = 0; for (k = 0; k < 3; k++) R[3 * a + b] += Ey[3 * a + k] * D[k] * Ex[3 * b + k]; }
+        det = R[0] * (R[4] * R[8] - R[5] * R[7]) - R[1] * (R[3] * R[8] - R[5] * R[6]) + R[2] * (R[3] * R[7] - R[4] * R[6]);
+        if (det < 0) continue;   /* a reflection is no rigid motion */
+        for (a = 0; a < 3; a++) t[a] = cy[a] - s * (R[3 * a] * cx[0] + R[3 * a + 1] * cx[1] + R[3 * a + 2] * cx[2]);
+        for (it = 0; it <= o.icp_iterations; it++) {
+            double mp[3] = {0, 0, 0}, mq[3] = {0, 0, 0}, S[9] = {0};
+            int keep, j;
+            for (i = 0; i < n_sub; i++) {
+                const float *p = x->positions + 3 * (size_t)sub[i];
+                float q[3], d2;
+                for (a = 0; a < 3; a++) q[a] = (float)(s * (R[3 * a] * p[0] + R[3 * a + 1] * p[1] + R[3 * a + 2] * p[2]) + t[a]);
+                memcpy(moved + 3 * (size_t)i, q, sizeof q);
+                pd[i].i = sf_kdtree_nearest(&tree, q, &d2);
+                pd[i].d = d2;
+            }
+            {   /* trim: keep the (1 - trim) nearest pairs; sort a copy by distance */
+                sf__pair_d *srt = (sf__pair_d *)SF_MALLOC(sizeof *srt * (size_t)n_sub);
+                double cut;
+                if (!srt) { r = sf_error(ctx, SF_ERR_NOMEM, "rigid: out of memory"); goto done; }
+                for (i = 0; i < n_sub; i++) { srt[i].d = pd[i].d; srt[i].i = i; }
+                qsort(srt, (size_t)n_sub, sizeof *srt, sf__pair_d_cmp);
+                keep = (int)((1 - o.trim) * n_sub);
+                if (keep < 3) keep = n_sub < 3 ? n_sub : 3;
+                cut = srt[keep - 1].d;
+                SF_FREE(srt);
+                resid = 0;
+                j = 0;
+                for (i = 0; i < n_sub; i++) if (pd[i].d <= cut && j < keep) { resid += pd[i].d; j++; }
+                resid = sqrt(resid / (j ? j : 1));
+                if (it == o.icp_iterations) break;
+                /* Procrustes on the kept pairs: X point p (scaled) to its nearest Y vertex */
+                j = 0;
+                for (i = 0; i < n_sub; i++) {
+                    const float *p = x->positions + 3 * (size_t)sub[i], *q = y->positions + 3 * (size_t)pd[i].i;
+                    if (pd[i].d > cut) continue;
+                    for (a = 0; a < 3; a++) { mp[a] += p[a]; mq[a] += q[a]; }
+                    j++;
+                }
+                for (a = 0; a < 3; a++) { mp[a] /= j; mq[a] /= j; }
+                for (i = 0; i < n_sub; i++) {
+                    const float *p = x->positions + 3 * (size_t)sub[i], *q = y->positions + 3 * (size_t)pd[i].i;
+                    if (pd[i].d > cut) continue;
+                    for (a = 0; a < 3; a++) for (b = 0; b < 3; b++) S[3 * a + b] += (p[a] - mp[a]) * (q[b] - mq[b]);
+                }
+                sf__horn_rotation(S, R);
+                for (a = 0; a < 3; a++) t[a] = mq[a] - s * (R[3 * a] * mp[0] + R[3 * a + 1] * mp[1] + R[3 * a + 2] * mp[2]);
+            }
+        }
+        if (resid < best) {
+            best = resid;
+            for (a = 0; a < 9; a++) res.rotation[a] = (float)R[a];
+            for (a = 0; a < 3; a++) res.translation[a] = (float)t[a];
+            res.scale = (float)s;
+            res.residual = resid;
+            res.sign_choice = choice;
+        }
+    }
+    *result = res;
+    if (corr_xy)
+        for (i = 0; i < x->n_vertices; i++) {
+            const float *p = x->positions + 3 * (size_t)i;
+            float q[3];
+            int a;
+            for (a = 0; a < 3; a++) q[a] = res.scale * (res.rotation[3 * a] * p[0] + res.rotation[3 * a + 1] * p[1] + res.rotation[3 * a + 2] * p[2]) + res.translation[a];
+            corr_xy[i] = sf_kdtree_nearest(&tree, q, NULL);
+        }
+    r = SF_OK;
+done:
+    sf_kdtree_free(&tree);
+    SF_FREE(sub); SF_FREE(pd); SF_FREE(moved);
+    return r;
+}
+
+/* --- spectral baseline ---------------------------------------------------------------------------- */
+SFDEF void sf_laplacian_free(sf_laplacian *L)
+{
+    if (!L) return;
+    SF_FREE(L->offsets); SF_FREE(L->cols); SF_FREE(L->values); SF_FREE(L->mass);
+    memset(L, 0, sizeof *L);
+}
+
+typedef struct sf__triplet { int64_t key; double v; } sf__triplet;
+static int sf__triplet_cmp(const void *a, const void *b)
+{
+    int64_t x = ((const sf__triplet *)a)->key, y = ((const sf__triplet *)b)->key;
+    return (x > y) - (x < y);
+}
+
+SFDEF sf_result sf_mesh_cotan_laplacian(sf_context *ctx, const sf_mesh *m, sf_laplacian *out)
+{
+    sf__triplet *t;
+    int n, f, i, nt = 0, nnz = 0;
+    if (!m || !out || m->n_faces < 1) return sf_error(ctx, SF_ERR_INVALID, "cotangent Laplacian: a mesh with faces is needed");
+    n = m->n_vertices;
+    memset(out, 0, sizeof *out);
+    t = (sf__triplet *)sf__alloc(ctx, 12 * (size_t)m->n_faces, sizeof(sf__triplet));
+    out->mass = (double *)sf__calloc(ctx, (size_t)n, sizeof(double));
+    if (!t || !out->mass) { SF_FREE(t); sf_laplacian_free(out); return SF_ERR_NOMEM; }
+    for (f = 0; f < m->n_faces; f++) {
+        const int32_t *v = m->faces + 3 * (size_t)f;
+        double nn[3], area;
+        int k;
+        sf__rm_normal(m->positions + 3 * v[0], m->positions + 3 * v[1], m->positions + 3 * v[2], nn);
+        area = 0.5 * sqrt(nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]);
+        for (k = 0; k < 3; k++) out->mass[v[k]] += area / 3;
+        if (!(area > 1e-30)) continue;
+        for (k = 0; k < 3; k++) {   /* the angle at corner k faces edge (i, j) */
+            int32_t a = v[(k + 1) % 3], b = v[(k + 2) % 3], c = v[k];
+            double e1[3], e2[3], dot = 0, w;
+            int q;
+            for (q = 0; q < 3; q++) { e1[q] = m->positions[3 * a + q] - m->positions[3 * c + q]; e2[q] = m->positions[3 * b + q] - m->positions[3 * c + q]; dot += e1[q] * e2[q]; }
+            w = 0.5 * dot / (2 * area);   /* cot = dot / |cross|, |cross| = 2 area */
+            t[nt].key = (int64_t)a * n + b; t[nt++].v = -w;
+            t[nt].key = (int64_t)b * n + a; t[nt++].v = -w;
+            t[nt].key = (int64_t)a * n + a; t[nt++].v = w;
+            t[nt].key = (int64_t)b * n + b; t[nt++].v = w;
+        }
+    }
+    qsort(t, (size_t)nt, sizeof *t, sf__triplet_cmp);
+    for (i = 0; i < nt; i++) if (i == 0 || t[i].key != t[i - 1].key) nnz++;
+    out->offsets = (int32_t *)sf__calloc(ctx, (size_t)n + 1, sizeof(int32_t));
+    out->cols = (int32_t *)sf__alloc(ctx, (size_t)nnz + 1, sizeof(int32_t));
+    out->values = (double *)sf__alloc(ctx, (size_t)nnz + 1, sizeof(double));
+    if (!out->offsets || !out->cols || !out->values) { SF_FREE(t); sf_laplacian_free(out); return SF_ERR_NOMEM; }
+    nnz = 0;
+    for (i = 0; i < nt; i++) {
+        if (i == 0 || t[i].key != t[i - 1].key) {
+            out->cols[nnz] = (int32_t)(t[i].key % n);
+            out->values[nnz] = 0;
+            out->offsets[t[i].key / n + 1]++;
+            nnz++;
+        }
+        out->values[nnz - 1] += t[i].v;
+    }
+    for (i = 0; i < n; i++) out->offsets[i + 1] += out->offsets[i];
+    out->n = n;
+    SF_FREE(t);
+    return SF_OK;
+}
+
+/* Envelope Cholesky of K = L - sigma M in reverse Cuthill-McKee order. */
+typedef struct sf__envchol { int n; int32_t *perm, *first; int64_t *start; double *val; } sf__envchol;
+static void sf__envchol_free(sf__envchol *c) { SF_FREE(c->perm); SF_FREE(c->first); SF_FREE(c->start); SF_FREE(c->val); memset(c, 0, sizeof *c); }
+
+static sf_result sf__envchol_factor(sf_context *ctx, const sf_laplacian *L, double sigma, sf__envchol *c)
+{
+    int n = L->n, i, j, head = 0, tail = 0, nord = 0;
+    int32_t *inv = NULL, *queue = NULL, *deg = NULL;
+    unsigned char *seen = NULL;
+    int64_t total = 0;
+    memset(c, 0, sizeof *c);
+    c->n = n;
+    c->perm = (int32_t *)sf__alloc(ctx, (size_t)n, sizeof(int32_t));
+    c->first = (int32_t *)sf__alloc(ctx, (size_t)n, sizeof(int32_t));
+    c->start = (int64_t *)sf__alloc(ctx, (size_t)n + 1, sizeof(int64_t));
+    inv = (int32_t *)sf__alloc(ctx, (size_t)n, sizeof(int32_t));
+    queue = (int32_t *)sf__alloc(ctx, (size_t)n, sizeof(int32_t));
+    deg = (int32_t *)sf__alloc(ctx, (size_t)n, sizeof(int32_t));
+    seen = (unsigned char *)sf__calloc(ctx, (size_t)n, 1);
+    if (!c->perm || !c->first || !c->start || !inv || !queue || !deg || !seen) goto nomem;
+    for (i = 0; i < n; i++) deg[i] = L->offsets[i + 1] - L->offsets[i];
+    while (nord < n) {   /* Cuthill-McKee per component, from a pseudo-peripheral node */
+        int root = -1, pass;
+        for (i = 0; i < n; i++) if (!seen[i] && (root < 0 || deg[i] < deg[root])) root = i;
+        for (pass = 0; pass < 2; pass++) {   /* the last node of a BFS is nearly peripheral */
+            int last = root;
+            head = tail = 0;
+            queue[tail++] = root; seen[root] = 2;
+            while (head < tail) {
+                int u = queue[head++];
+                last = u;
+                for (j = L->offsets[u]; j < L->offsets[u + 1]; j++) { int w = L->cols[j]; if (!seen[w]) { seen[w] = 2; queue[tail++] = w; } }
+            }
+            for (i = 0; i < tail; i++) seen[queue[i]] = 0;
+            root = last;
+        }
+        head = tail = 0;
+        queue[tail++] = root; seen[root] = 1;
+        while (head < tail) {
+            int u = queue[head++], s0 = tail, a, b;
+            c->perm[nord++] = u;
+            for (j = L->offsets[u]; j < L->offsets[u + 1]; j++) { int w = L->cols[j]; if (!seen[w]) { seen[w] = 1; queue[tail++] = w; } }
+            for (a = s0 + 1; a < tail; a++)   /* neighbors by increasing degree */
+                for (b = a; b > s0 && deg[queue[b]] < deg[queue[b - 1]]; b--) { int32_t tq = queue[b]; queue[b] = queue[b - 1]; queue[b - 1] = tq; }
+        }
+    }
+    for (i = 0; i < n / 2; i++) { int32_t t = c->perm[i]; c->perm[i] = c->perm[n - 1 - i]; c->perm[n - 1 - i] = t; }
+    for (i = 0; i < n; i++) inv[c->perm[i]] = i;
+    for (i = 0; i < n; i++) {
+        int u = c->perm[i], f = i;
+        for (j = L->offsets[u]; j < L->offsets[u + 1]; j++) if (inv[L->cols[j]] < f) f = inv[L->cols[j]];
+        c->first[i] = f;
+        c->start[i] = total;
+        total += i - f + 1;
+    }
+    c->start[n] = total;
+    c->val = (double *)sf__calloc(ctx, (size_t)total, sizeof(double));
+    if (!c->val) goto nomem;
+    for (i = 0; i < n; i++) {
+        int u = c->perm[i];
+        for (j = L->offsets[u]; j < L->offsets[u + 1]; j++) {
+            int col = inv[L->cols[j]];
+            if (col <= i) c->val[c->start[i] + (col - c->first[i])] += L->values[j];
+        }
+        c->val[c->start[i] + (i - c->first[i])] -= sigma * L->mass[u];
+    }
+    for (i = 0; i < n; i++) {   /* row by row: L_ij = (K_ij - sum_k L_ik L_jk) / L_jj */
+        double *ri = c->val + c->start[i];
+        int fi = c->first[i];
+        for (j = fi; j <= i; j++) {
+            const double *rj = c->val + c->start[j];
+            int fj = c->first[j], k0 = fi > fj ? fi : fj, k;
+            double s = ri[j - fi];
+            for (k = k0; k < j; k++) s -= ri[k - fi] * rj[k - fj];
+            if (j < i) ri[j - fi] = s / rj[j - fj];
+            else {
+                if (!(s > 0)) { sf_error(ctx, SF_ERR_INVALID, "eigensolver: the shifted Laplacian is not positive definite (pivot %d)", i); goto fail; }
+                ri[j - fi] = sqrt(s);
+            }
+        }
+    }
+    SF_FREE(inv); SF_FREE(queue); SF_FREE(deg); SF_FREE(seen);
+    return SF_OK;
+nomem:
+    sf_error(ctx, SF_ERR_NOMEM, "eigensolver: out of memory");
+fail:
+    SF_FREE(inv); SF_FREE(queue); SF_FREE(deg); SF_FREE(seen);
+    sf__envchol_free(c);
+    return ctx->result ? ctx->result : SF_ERR_NOMEM;
+}
+
+/* x = K^-1 b (b, x in the original order; tmp (n)) */
+static void sf__envchol_solve(const sf__envchol *c, const double *b, double *x, double *tmp)
+{
+    int n = c->n, i, k;
+    for (i = 0; i < n; i++) {
+        const double *ri = c->val + c->start[i];
+        int fi = c->first[i];
+        double s = b[c->perm[i]];
+        for (k = fi; k < i; k++) s -= ri[k - fi] * tmp[k];
+        tmp[i] = s / ri[i - fi];
+    }
+    for (i = n - 1; i >= 0; i--) {
+        const double *ri = c->val + c->start[i];
+        int fi = c->first[i];
+        double xi = tmp[i] / ri[i - fi];
+        tmp[i] = xi;
+        for (k = fi; k < i; k++) tmp[k] -= ri[k - fi] * xi;
+    }
+    for (i = 0; i < n; i++) x[c->perm[i]] = tmp[i];
+}
+
+SFDEF sf_result sf_laplacian_eigs(sf_context *ctx, const sf_laplacian *L, const sf_eigen_options *opts, double *values,
+                                  double *vectors, sf_eigen_report *report)
+{
+    sf_eigen_options o;
+    sf__envchol ch;
+    double sigma, t0 = sf__train_clock_default(), tr_l = 0, tr_m = 0;
+    double *V = NULL, *w = NULL, *mw = NULL, *tmp = NULL, *T = NULL, *Y = NULL, *theta = NULL, *alpha = NULL, *beta = NULL;
+    int n, k, m, i, j, attempt, converged = 0;
+    sf_rng rng;
+    sf_result r;
+    if (!L || !values || !vectors || L->n < 2) return sf_error(ctx, SF_ERR_INVALID, "sf_laplacian_eigs: bad arguments");
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    n = L->n;
+    k = o.k > 0 ? o.k : 50;
+    if (k > n) return sf_error(ctx, SF_ERR_RANGE, "eigensolver: %d eigenpairs of a %d-vertex mesh", k, n);
+    if (!(o.tolerance > 0)) o.tolerance = 1e-8;
+    if (report) memset(report, 0, sizeof *report);
+    for (i = 0; i < n; i++) {
+        for (j = L->offsets[i]; j < L->offsets[i + 1]; j++) if (L->cols[j] == i) tr_l += L->values[j];
+        tr_m += L->mass[i];
+        if (!(L->mass[i] > 0)) return sf_error(ctx, SF_ERR_INVALID, "eigensolver: vertex %d has no area (an isolated vertex or degenerate faces)", i);
+    }
+    sigma = -1e-5 * tr_l / tr_m;   /* just below 0: K = L - sigma M is positive definite */
+    if ((r = sf__envchol_factor(ctx, L, sigma, &ch)) != SF_OK) return r;
+    if (report) report->factor_seconds = sf__train_clock_default() - t0;
+    m = 2 * k + 40 < n ? 2 * k + 40 : n;
+    for (attempt = 0; attempt < 4 && !converged; attempt++) {
+        int steps = 0;
+        SF_FREE(V); SF_FREE(w); SF_FREE(mw); SF_FREE(tmp); SF_FREE(T); SF_FREE(Y); SF_FREE(theta); SF_FREE(alpha); SF_FREE(beta);
+        V = (double *)sf__alloc(ctx, (size_t)n * (m + 1), sizeof(double));
+        w = (double *)sf__alloc(ctx, (size_t)n, sizeof(double));
+        mw = (double *)sf__alloc(ctx, (size_t)n, sizeof(double));
+        tmp = (double *)sf__alloc(ctx, (size_t)n, sizeof(double));
+        T = (double *)sf__calloc(ctx, (size_t)m * m, sizeof(double));
+        Y = (double *)sf__alloc(ctx, (size_t)m * m, sizeof(double));
+        theta = (double *)sf__alloc(ctx, (size_t)m, sizeof(double));
+        alpha = (double *)sf__alloc(ctx, (size_t)m, sizeof(double));
+        beta = (double *)sf__alloc(ctx, (size_t)m + 1, sizeof(double));
+        if (!V || !w || !mw || !tmp || !T || !Y || !theta || !alpha || !beta) { r = SF_ERR_NOMEM; goto done; }
+        sf_rng_seed(&rng, 12345, (uint64_t)attempt);
+        {   /* a random start, M-normalized */
+            double nrm = 0;
+            for (i = 0; i < n; i++) V[i] = sf_rng_uniform_double(&rng) - 0.5;
+            for (i = 0; i < n; i++) nrm += V[i] * V[i] * L->mass[i];
+            nrm = sqrt(nrm);
+            for (i = 0; i < n; i++) V[i] /= nrm;
+        }
+        for (j = 0; j < m; j++) {
+            double *vj = V + (size_t)j * n, a = 0, b = 0;
+            int pass, q;
+            for (i = 0; i < n; i++) mw[i] = L->mass[i] * vj[i];
+            sf__envchol_solve(&ch, mw, w, tmp);
+            for (i = 0; i < n; i++) a += w[i] * mw[i];
+            alpha[j] = a;
+            for (pass = 0; pass < 2; pass++)   /* full M-orthogonalization, twice */
+                for (q = 0; q <= j; q++) {
+                    const double *vq = V + (size_t)q * n;
+                    double dot = 0;
+                    for (i = 0; i < n; i++) dot += vq[i] * L->mass[i] * w[i];
+                    for (i = 0; i < n; i++) w[i] -= dot * vq[i];
+                }
+            for (i = 0; i < n; i++) b += w[i] * w[i] * L->mass[i];
+            beta[j] = sqrt(b);
+            steps = j + 1;
+            if (j + 1 < m) {
+                double *vn = V + (size_t)(j + 1) * n;
+                if (beta[j] < 1e-14 * fabs(a)) {   /* an invariant subspace: restart from a fresh vector */
+                    double nrm = 0;
+                    for (i = 0; i < n; i++) w[i] = sf_rng_uniform_double(&rng) - 0.5;
+                    for (pass = 0; pass < 2; pass++)
+                        for (q = 0; q <= j; q++) {
+                            const double *vq = V + (size_t)q * n;
+                            double dot = 0;
+                            for (i = 0; i < n; i++) dot += vq[i] * L->mass[i] * w[i];
+                            for (i = 0; i < n; i++) w[i] -= dot * vq[i];
+                        }
+                    for (i = 0; i < n; i++) nrm += w[i] * w[i] * L->mass[i];
+                    nrm = sqrt(nrm);
+                    for (i = 0; i < n; i++) vn[i] = w[i] / nrm;
+                    beta[j] = 0;
+                } else for (i = 0; i < n; i++) vn[i] = w[i] / beta[j];
+            }
+        }
+        for (i = 0; i < steps; i++) { theta[i] = alpha[i]; T[i] = beta[i]; }
+        sf__tridiag_ql(theta, T, steps, Y);
+        converged = 1;
+        for (i = 0; i < k; i++)   /* residual of Ritz pair i: beta_m |last component| */
+            if (beta[steps - 1] * fabs(Y[(size_t)(steps - 1) * steps + i]) > o.tolerance * fabs(theta[i])) converged = 0;
+        if (report) { report->lanczos_steps = steps; report->restarts = attempt; }
+        if (!converged && m < n) { m = m * 3 / 2 < n ? m * 3 / 2 : n; continue; }
+        {   /* Ritz vectors (n, k) = V^T Y[:, :k], in blocks of 64 rows that stay in cache */
+            int p0, p;
+            for (p = 0; p < n * k; p++) vectors[p] = 0;
+            for (p0 = 0; p0 < n; p0 += 64) {
+                int p1 = p0 + 64 < n ? p0 + 64 : n;
+                for (j = 0; j < steps; j++) {
+                    const double *vj = V + (size_t)j * n, *yj = Y + (size_t)j * steps;
+                    for (p = p0; p < p1; p++) {
+                        double vp = vj[p], *out = vectors + (size_t)p * k;
+                        for (i = 0; i < k; i++) out[i] += vp * yj[i];
+                    }
+                }
+            }
+        }
+        for (i = 0; i < k; i++) {
+            double big = 0;
+            int p, sgn = 1;
+            values[i] = sigma + 1 / theta[i];
+            for (p = 0; p < n; p++) { double s = vectors[(size_t)p * k + i]; if (fabs(s) > big + 1e-12) { big = fabs(s); sgn = s < 0 ? -1 : 1; } }
+            for (p = 0; p < n; p++) vectors[(size_t)p * k + i] *= sgn;   /* the largest component positive */
+        }
+        if (!converged) converged = -1;
+    }
+    if (report) { report->converged = converged > 0; report->seconds = sf__train_clock_default() - t0; }
+    r = SF_OK;
+done:
+    sf__envchol_free(&ch);
+    SF_FREE(V); SF_FREE(w); SF_FREE(mw); SF_FREE(tmp); SF_FREE(T); SF_FREE(Y); SF_FREE(theta); SF_FREE(alpha); SF_FREE(beta);
+    return r;
+}
+
+SFDEF sf_result sf_wks(sf_context *ctx, const double *values, const double *vectors, int n, int k, const double *mass,
+                       int n_energies, float *out)
+{
+    double emin, emax, sigma, *le, *coef;
+    int e, i, p;
+    if (!values || !vectors || !mass || !out || n < 1 || k < 3 || n_energies < 1) return sf_error(ctx, SF_ERR_INVALID, "sf_wks: bad arguments");
+    for (i = 1; i < k; i++) if (!(values[i] > 0)) return sf_error(ctx, SF_ERR_INVALID, "wks: eigenvalue %d is %g, not positive", i, values[i]);
+    le = (double *)sf__alloc(ctx, (size_t)k, sizeof(double));
+    coef = (double *)sf__alloc(ctx, (size_t)k, sizeof(double));
+    if (!le || !coef) { SF_FREE(le); SF_FREE(coef); return SF_ERR_NOMEM; }
+    for (i = 1; i < k; i++) le[i] = log(values[i]);
+    emin = le[1]; emax = le[k - 1];
+    sigma = 7 * (emax - emin) / n_energies;
+    if (!(sigma > 0)) sigma = 1;
+    for (e = 0; e < n_energies; e++) {
+        double en = emin + (emax - emin) * e / (n_energies > 1 ? n_energies - 1 : 1), cs = 0, nrm = 0;
+        for (i = 1; i < k; i++) { coef[i] = exp(-(en - le[i]) * (en - le[i]) / (2 * sigma * sigma)); cs += coef[i]; }
+        for (p = 0; p < n; p++) {
+            double s = 0;
+            for (i = 1; i < k; i++) { double v = vectors[(size_t)p * k + i]; s += coef[i] * v * v; }
+            s /= cs;
+            out[(size_t)p * n_energies + e] = (float)s;
+            nrm += mass[p] * s * s;
+        }
+        nrm = sqrt(nrm);
+        if (nrm > 0) for (p = 0; p < n; p++) out[(size_t)p * n_energies + e] = (float)(out[(size_t)p * n_energies + e] / nrm);
+    }
+    SF_FREE(le); SF_FREE(coef);
+    return SF_OK;
+}
+
+SFDEF sf_result sf_nearest_rows(sf_context *ctx, const float *a, int n_a, const float *b, int n_b, int dim, int32_t *corr)
+{
+    enum { BLOCK = 256 };
+    float *bn, *D;
+    int i, j, r0;
+    sf_result r = SF_OK;
+    if (!a || !b || !corr || n_a < 0 || n_b < 1 || dim < 1) return sf_error(ctx, SF_ERR_INVALID, "sf_nearest_rows: bad arguments");
+    bn = (float *)sf__alloc(ctx, (size_t)n_b, sizeof(float));
+    D = (float *)sf__alloc(ctx, (size_t)BLOCK * n_b, sizeof(float));
+    if (!bn || !D) { SF_FREE(bn); SF_FREE(D); return SF_ERR_NOMEM; }
+    for (j = 0; j < n_b; j++) { double s = 0; int q; for (q = 0; q < dim; q++) s += (double)b[(size_t)j * dim + q] * b[(size_t)j * dim + q]; bn[j] = (float)s; }
+    for (r0 = 0; r0 < n_a && r == SF_OK; r0 += BLOCK) {
+        int rows = n_a - r0 < BLOCK ? n_a - r0 : BLOCK;
+        r = sf_sgemm(ctx, 0, 1, rows, n_b, dim, 1.0f, a + (size_t)r0 * dim, dim, b, dim, 0.0f, D, n_b);
+        for (i = 0; i < rows && r == SF_OK; i++) {   /* |a|^2 is the same along the row */
+            const float *d = D + (size_t)i * n_b;
+            float best = FLT_MAX;
+            int bj = 0;
+            for (j = 0; j < n_b; j++) { float s = bn[j] - 2 * d[j]; if (s < best) { best = s; bj = j; } }
+            corr[r0 + i] = bj;
+        }
+    }
+    SF_FREE(bn); SF_FREE(D);
+    return r;
+}
+
+SFDEF sf_result sf_zoomout(sf_context *ctx, const double *phi_x, int nx, const double *mass_x, const double *phi_y, int ny,
+                           int k_total, const sf_zoomout_options *opts, int32_t *corr_xy)
+{
+    sf_zoomout_options o;
+    float *A = NULL, *B = NULL;
+    double *C = NULL;
+    int k, i, a, b;
+    sf_result r = SF_OK;
+    if (!phi_x || !phi_y || !mass_x || !corr_xy || nx < 1 || ny < 1 || k_total < 1) return sf_error(ctx, SF_ERR_INVALID, "sf_zoomout: bad arguments");
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (o.k_start <= 0) o.k_start = 20;
+    if (o.k_end <= 0) o.k_end = 100;
+    if (o.k_step <= 0) o.k_step = 5;
+    if (o.k_end > k_total) o.k_end = k_total;
+    if (o.k_start > o.k_end) o.k_start = o.k_end;
+    for (i = 0; i < nx; i++) if (corr_xy[i] < 0 || corr_xy[i] >= ny) return sf_error(ctx, SF_ERR_RANGE, "zoomout: the initial map sends %d to %d, outside [0, %d)", i, corr_xy[i], ny);
+    A = (float *)sf__alloc(ctx, (size_t)nx * o.k_end, sizeof(float));
+    B = (float *)sf__alloc(ctx, (size_t)ny * o.k_end, sizeof(float));
+    C = (double *)sf__alloc(ctx, (size_t)o.k_end * o.k_end, sizeof(double));
+    if (!A || !B || !C) { r = SF_ERR_NOMEM; goto done; }
+    for (k = o.k_start; ; k += o.k_step) {
+        if (k > o.k_end) k = o.k_end;
+        for (a = 0; a < k * k; a++) C[a] = 0;   /* C = Phi_X^T M_X Pi Phi_Y, (k, k) */
+        for (i = 0; i < nx; i++) {
+            const double *px = phi_x + (size_t)i * k_total, *py = phi_y + (size_t)corr_xy[i] * k_total;
+            double mi = mass_x[i];
+            for (a = 0; a < k; a++) { double s = mi * px[a]; for (b = 0; b < k; b++) C[a * k + b] += s * py[b]; }
+        }
+        for (i = 0; i < nx; i++) for (a = 0; a < k; a++) A[(size_t)i * k + a] = (float)phi_x[(size_t)i * k_total + a];
+        for (i = 0; i < ny; i++) {   /* rows Phi_Y[y] C^T */
+            const double *py = phi_y + (size_t)i * k_total;
+            for (a = 0; a < k; a++) { double s = 0; for (b = 0; b < k; b++) s += C[a * k + b] * py[b]; B[(size_t)i * k + a] = (float)s; }
+        }
+        if ((r = sf_nearest_rows(ctx, A, nx, B, ny, k, corr_xy)) != SF_OK) goto done;
+        if (k == o.k_end) break;
+    }
+done:
+    SF_FREE(A); SF_FREE(B); SF_FREE(C);
+    return r;
+}
+
+SFDEF sf_result sf_match_spectral(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const sf_spectral_options *opts,
+                                  int32_t *corr_xy)
+{
+    sf_spectral_options o;
+    const sf_mesh *ms[2];
+    sf_laplacian L[2];
+    double *val[2] = {NULL, NULL}, *vec[2] = {NULL, NULL};
+    float *wks[2] = {NULL, NULL};
+    int s, k, ne;
+    sf_result r = SF_OK;
+    if (!x || !y || !corr_xy) return sf_error(ctx, SF_ERR_INVALID, "sf_match_spectral: NULL argument");
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    k = o.zoom.k_end > 0 ? o.zoom.k_end : 100;
+    if (o.eigen.k > k) k = o.eigen.k;
+    o.eigen.k = k;
+    ne = o.n_energies > 0 ? o.n_energies : 100;
+    ms[0] = x; ms[1] = y;
+    memset(L, 0, sizeof L);
+    for (s = 0; s < 2 && r == SF_OK; s++) {
+        sf_mesh unit;
+        float c[3], sc;
+        int kk = k < ms[s]->n_vertices - 1 ? k : ms[s]->n_vertices - 1;
+        if (kk < k) { r = sf_error(ctx, SF_ERR_INVALID, "spectral: %d vertices are too few for %d eigenpairs", ms[s]->n_vertices, k); break; }
+        memset(&unit, 0, sizeof unit);
+        if ((r = sf_mesh_copy(ctx, ms[s], &unit)) != SF_OK) break;
+        if ((r = sf_mesh_normalize(ctx, &unit, c, &sc)) == SF_OK) r = sf_mesh_cotan_laplacian(ctx, &unit, &L[s]);   /* unit area: comparable spectra */
+        sf_mesh_free(&unit);
+        if (r != SF_OK) break;
+        val[s] = (double *)sf__alloc(ctx, (size_t)k, sizeof(double));
+        vec[s] = (double *)sf__alloc(ctx, (size_t)ms[s]->n_vertices * k, sizeof(double));
+        wks[s] = (float *)sf__alloc(ctx, (size_t)ms[s]->n_vertices * ne, sizeof(float));
+        if (!val[s] || !vec[s] || !wks[s]) { r = SF_ERR_NOMEM; break; }
+        if ((r = sf_laplacian_eigs(ctx, &L[s], &o.eigen, val[s], vec[s], NULL)) != SF_OK) break;
+        r = sf_wks(ctx, val[s], vec[s], ms[s]->n_vertices, k, L[s].mass, ne, wks[s]);
+    }
+    if (r == SF_OK) r = sf_nearest_rows(ctx, wks[0], x->n_vertices, wks[1], y->n_vertices, ne, corr_xy);
+    if (r == SF_OK && o.zoomout) r = sf_zoomout(ctx, vec[0], x->n_vertices, L[0].mass, vec[1], y->n_vertices, k, &o.zoom, corr_xy);
+    for (s = 0; s < 2; s++) { sf_laplacian_free(&L[s]); SF_FREE(val[s]); SF_FREE(vec[s]); SF_FREE(wks[s]); }
+    return r;
+}
+
+
+/* --- real shapes bent at a joint ------------------------------------------------------------------ */
+/* the level set {d = s} over the faces: its length, and the centroid of its crossing points */
+static double sf__level_set(const sf_mesh *m, const double *d, double s, double c[3])
+{
+    double len = 0, w = 0;
+    int f, k;
+    c[0] = c[1] = c[2] = 0;
+    for (f = 0; f < m->n_faces; f++) {
+        const int32_t *t = m->faces + 3 * (size_t)f;
+        double p[2][3];
+        int np = 0;
+        for (k = 0; k < 3 && np < 2; k++) {
+            int32_t a = t[k], b = t[(k + 1) % 3];
+            double da = d[a] - s, db = d[b] - s;
+            if ((da < 0) != (db < 0) && da != db) {
+                double u = da / (da - db);
+                int q;
+                for (q = 0; q < 3; q++) p[np][q] = m->positions[3 * a + q] + u * (m->positions[3 * b + q] - m->positions[3 * a + q]);
+                np++;
+            }
+        }
+        if (np == 2) {
+            double l = sqrt((p[0][0] - p[1][0]) * (p[0][0] - p[1][0]) + (p[0][1] - p[1][1]) * (p[0][1] - p[1][1]) + (p[0][2] - p[1][2]) * (p[0][2] - p[1][2]));
+            int q;
+            len += l;
+            for (q = 0; q < 3; q++) c[q] += l * 0.5 * (p[0][q] + p[1][q]);
+            w += l;
+        }
+    }
+    if (w > 0) for (k = 0; k < 3; k++) c[k] /= w;
+    return len;
+}
+
+SFDEF sf_result sf_mesh_bend_limb(sf_context *ctx, const sf_mesh *m, const sf_bend_options *opts, sf_mesh *out,
+                                  sf_bend_report *report)
+{
+    sf_bend_options o;
+    sf_graph g;
+    double *d = NULL, cen[3] = {0, 0, 0}, dmax = 0, best = INFINITY, sj = 0, jc[3] = {0, 0, 0}, tipc[3] = {0, 0, 0}, a[3], u[3], r3[3], nrm;
+    int32_t centers[8], start = 0;
+    float lo[3], hi[3];
+    double area = 0, delta;
+    int v, k, step, tip, n_limb = 0;
+    sf_rng rng;
+    sf_result r;
+    if (!m || !out || m->n_faces < 1) return sf_error(ctx, SF_ERR_INVALID, "sf_mesh_bend_limb: a mesh with faces is needed");
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    if (o.limb < 0 || o.limb > 6) return sf_error(ctx, SF_ERR_RANGE, "bend: limb %d is outside [0, 6]", o.limb);
+    memset(&g, 0, sizeof g);
+    if ((r = sf_mesh_graph(ctx, m, &g)) != SF_OK) return r;
+    d = (double *)sf__alloc(ctx, (size_t)m->n_vertices, sizeof(double));
+    if (!d) { sf_graph_free(&g); return SF_ERR_NOMEM; }
+    {   /* the vertex nearest the area centroid starts the farthest-point sampling */
+        double c3[3], C[9];
+        float bestd = FLT_MAX;
+        sf__surface_moments(m, c3, C, &area);
+        for (k = 0; k < 3; k++) cen[k] = c3[k];
+        for (v = 0; v < m->n_vertices; v++) {
+            float q[3], dd;
+            for (k = 0; k < 3; k++) q[k] = (float)cen[k];
+            dd = (float)sf__dist3f(q, m->positions + 3 * (size_t)v);
+            if (dd < bestd) { bestd = dd; start = v; }
+        }
+    }
+    if ((r = sf_farthest_point_sampling(ctx, &g, o.limb + 2, start, centers, NULL, NULL)) != SF_OK) goto done;
+    tip = centers[o.limb + 1];
+    if ((r = sf_dijkstra(ctx, &g, &centers[o.limb + 1], 1, d, NULL)) != SF_OK) goto done;
+    for (v = 0; v < m->n_vertices; v++) if (d[v] < INFINITY && d[v] > dmax) dmax = d[v];
+    for (step = 0; step <= 30; step++) {   /* the narrowest cross-section between 15% and 45% */
+        double s = dmax * (0.15 + 0.30 * step / 30.0), c[3], len = sf__level_set(m, d, s, c);
+        if (len > 0 && len < best) { best = len; sj = s; for (k = 0; k < 3; k++) jc[k] = c[k]; }
+    }
+    if (!(best < INFINITY)) { r = sf_error(ctx, SF_ERR_INVALID, "bend: no joint found from tip %d", tip); goto done; }
+    {
+        double w = 0;
+        for (v = 0; v < m->n_vertices; v++)
+            if (d[v] < sj) { for (k = 0; k < 3; k++) tipc[k] += m->positions[3 * v + k]; w += 1; }
+        for (k = 0; k < 3; k++) { tipc[k] /= w > 0 ? w : 1; a[k] = tipc[k] - jc[k]; }
+    }
+    nrm = sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]);
+    if (!(nrm > 0)) { r = sf_error(ctx, SF_ERR_INVALID, "bend: the limb has no direction"); goto done; }
+    for (k = 0; k < 3; k++) a[k] /= nrm;
+    sf_rng_seed(&rng, o.seed, 0x62656e64ULL + (uint64_t)o.limb);
+    do {   /* a random direction perpendicular to the limb: the rotation axis */
+        double dot = 0;
+        for (k = 0; k < 3; k++) u[k] = sf_rng_normal(&rng);
+        for (k = 0; k < 3; k++) dot += u[k] * a[k];
+        for (k = 0; k < 3; k++) u[k] -= dot * a[k];
+        nrm = sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]);
+    } while (nrm < 1e-6);
+    for (k = 0; k < 3; k++) r3[k] = u[k] / nrm;
+    if (!(o.angle_degrees != 0)) o.angle_degrees = (sf_rng_u32(&rng) & 1 ? 1.0f : -1.0f) * (30 + 30 * sf_rng_uniform(&rng));
+    delta = best / (2 * 3.14159265358979) * 0.8;   /* about the joint's radius: the bend fades over it */
+    memset(out, 0, sizeof *out);
+    if ((r = sf_mesh_copy(ctx, m, out)) != SF_OK) goto done;
+    for (v = 0; v < m->n_vertices; v++) {
+        double t = (sj + delta - d[v]) / (2 * delta), w, th, R[9];
+        float wv[3], Rf[9], p[3];
+        int q;
+        t = t < 0 ? 0 : t > 1 ? 1 : t;
+        w = t * t * (3 - 2 * t);
+        if (w <= 0) continue;
+        if (w >= 1) n_limb++;
+        th = w * o.angle_degrees * 3.14159265358979 / 180;
+        for (q = 0; q < 3; q++) wv[q] = (float)(th * r3[q]);
+        sf__rotvec_matrix(wv, Rf);
+        for (q = 0; q < 9; q++) R[q] = Rf[q];
+        for (q = 0; q < 3; q++) p[q] = (float)(m->positions[3 * v + q] - jc[q]);
+        for (q = 0; q < 3; q++) out->positions[3 * v + q] = (float)(R[3 * q] * p[0] + R[3 * q + 1] * p[1] + R[3 * q + 2] * p[2] + jc[q]);
+    }
+    SF_FREE(out->normals); out->normals = NULL;
+    if ((r = sf_mesh_compute_normals(ctx, out)) != SF_OK) { sf_mesh_free(out); goto done; }
+    if (report) {
+        memset(report, 0, sizeof *report);
+        report->tip = tip;
+        for (k = 0; k < 3; k++) { report->center[k] = (float)jc[k]; report->axis[k] = (float)r3[k]; }
+        report->angle_degrees = o.angle_degrees;
+        report->joint_level = sj; report->joint_perimeter = best;
+        report->limb_vertices = n_limb;
+    }
+    (void)lo; (void)hi;
+done:
+    SF_FREE(d);
+    sf_graph_free(&g);
+    return r;
+}
+
+#endif /* !SF_NO_MATCHING && !SF_NO_DATASETS */
 
 /* ============================================================================================== */
 /* === pictures ================================================================================= */

@@ -157,6 +157,27 @@ else echo "FAIL cli_plot_xmllint (xmllint is not installed: .ci/run installs lib
 grep -q "no line has both 'step' and 'accuracy'" "$dir/err.txt"; check plot_no_column_message $? 0
 "$sf" plot "$dir/t.csv" --y nope -o "$dir/q.svg" 2>/dev/null; check plot_csv_no_column $? 1
 
+# --- matching: generated pairs, the rulers, a classical method, bad input
+"$sf" match data --class human --pairs 1 --verts 1000 --topo --seed 2 --preview -o "$dir/md" > "$dir/md.out" 2>&1; check match_data_ok $? 0
+[ -f "$dir/md/pair_0000/x.ply" ] && [ -f "$dir/md/pair_0000/y_clean.ply" ] && [ -f "$dir/md/pair_0000/preview.png" ]; check match_data_files $? 0
+grep -q '"shared_vertices":{"vertices":[0-9]*,"shared":0' "$dir/md/manifest.json" && grep -q '"bridges":[1-9]' "$dir/md/manifest.json"; check match_data_manifest $? 0
+nx=$(grep -c . "$dir/md/pair_0000/gt.txt"); check match_data_gt_lines "$nx" "$(sed -n 's/^element vertex //p' "$dir/md/pair_0000/x.ply" | head -1)"
+p="$dir/md/pair_0000"
+"$sf" match eval "$p/x.ply" "$p/y.ply" "$p/gt.txt" "$p/gt.txt" --y-geodesic "$p/y_clean.ply" --json > "$dir/me.json"; check match_eval_gt $? 0
+grep -q '"mean_geodesic_error":0.000000' "$dir/me.json" && grep -q '"auc":1.000000' "$dir/me.json"; check match_eval_gt_zero $? 0
+"$sf" match "$p/x.ply" "$p/y_clean.ply" --method rigid -o "$dir/rigid.txt" 2>/dev/null; check match_rigid_ok $? 0
+"$sf" match eval "$p/x.ply" "$p/y.ply" "$dir/rigid.txt" "$p/gt.txt" --y-geodesic "$p/y_clean.ply" --svg "$dir/pck.svg" > /dev/null; check match_eval_rigid $? 0
+grep -q '<svg' "$dir/pck.svg"; check match_eval_svg $? 0
+head -n 5 "$p/gt.txt" > "$dir/short.txt"
+"$sf" match eval "$p/x.ply" "$p/y.ply" "$dir/short.txt" "$p/gt.txt" 2> "$dir/short.err"; check match_eval_short_file $? 1
+grep -q 'short.txt: 5 lines for' "$dir/short.err"; check match_eval_short_message $? 0
+cp "$dir/rigid.txt" "$dir/keep.txt"
+"$sf" match "$dir/a.obj" "$dir/bad.obj" --method rigid -o "$dir/keep.txt" 2>/dev/null; check match_bad_mesh $? 1
+cmp -s "$dir/rigid.txt" "$dir/keep.txt"; check match_keeps_file $? 0
+"$sf" match "$p/x.ply" "$p/y.ply" --method magic -o "$dir/m.txt" 2>/dev/null; check match_bad_method $? 2
+"$sf" match data --class robot --pairs 1 -o "$dir/mr" 2>/dev/null; check match_data_bad_class $? 2
+"$sf" match eigs "$p/x.ply" --k 10 --json | grep -q '"converged":1'; check match_eigs $? 0
+
 # progress: a bar with ETA redrawn in place under a terminal, plain lines (or none) otherwise,
 # never on stdout
 if command -v script >/dev/null 2>&1; then

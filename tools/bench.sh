@@ -147,3 +147,25 @@ echo
 # 300 ms), and the training loop's step rate against the bare step of bench conv3d (goal >= 95%)
 echo
 "$build/shapeflow" bench deform --threads 2 --repeat 9
+
+# matching: on a generated 5k-vertex human, the first 100 cotangent-Laplacian eigenpairs (shift-
+# invert Lanczos) next to SciPy's eigsh (ARPACK + SuperLU) on the same matrices, medians of 5; and
+# the rulers on 5k x 5k (goal: under 1 s) for the ground truth, the rigid baseline and a random map
+echo
+md="$build/bench_match"
+[ -f "$md/pair_0000/x.ply" ] || "$build/shapeflow" match data --class human --pairs 1 --verts 5000 --seed 1 -o "$md" > /dev/null 2>&1
+x="$md/pair_0000/x.ply"; y="$md/pair_0000/y.ply"; gt="$md/pair_0000/gt.txt"
+ours=$(for i in 1 2 3 4 5; do "$build/shapeflow" match eigs "$x" --k 100 --json | sed 's/.*"seconds":\([0-9.]*\).*/\1/'; done | sort -n | sed -n 3p)
+if /usr/bin/python3 -c "import scipy" 2>/dev/null; then
+  theirs=$(OPENBLAS_NUM_THREADS=2 OMP_NUM_THREADS=2 /usr/bin/python3 tools/eigs_scipy.py "$x" 100 --time 5)
+  echo "eigs k=100 on $(sed -n 's/^element vertex //p' "$x" | head -1) vertices: shapeflow ${ours} s, scipy eigsh ${theirs} s, ratio $(echo "$theirs $ours" | awk '{ printf "%.2f", $1 / $2 }')x"
+else
+  echo "eigs k=100: shapeflow ${ours} s (python3-scipy not found for the peer)"
+fi
+"$build/shapeflow" match "$x" "$y" --method rigid -o "$md/rigid.txt" 2>/dev/null
+awk -v n="$(sed -n 's/^element vertex //p' "$y" | head -1)" 'BEGIN { srand(1) } { print int(rand() * n) }' "$gt" > "$md/random.txt"
+for c in gt rigid random; do
+  f="$md/$c.txt"; [ "$c" = gt ] && f="$gt"
+  t=$(for i in 1 2 3 4 5; do "$build/shapeflow" match eval "$x" "$y" "$f" "$gt" --json | sed 's/.*"seconds":\([0-9.]*\).*/\1/'; done | sort -n | sed -n 3p)
+  echo "match eval 5k x 5k, $c map: median ${t} s"
+done

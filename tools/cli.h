@@ -46,6 +46,7 @@ int cmd_flow_eval(int argc, char **argv);
 int cmd_deform(int argc, char **argv);
 int cmd_flow_shape(int argc, char **argv);
 int bench_deform(int argc, char **argv);
+int cmd_match(int argc, char **argv);
 
 /* The samples of one category and split of a flow dataset, every shard in memory (tools/cli_flow_train.c). */
 #define FLOW_SET_MAX_SHARDS 4096

@@ -1897,6 +1897,10 @@ static const char *main_help =
     "  flow data          generate the flow dataset: procedural shapes, attributes, fitted flows, shards\n"
     "  flow stats DIR     a dataset's step sizes and the errors of the trivial baselines\n"
     "  flow attributes    the semantic attributes and the parameters each one moves\n"
+    "  match X Y          dense correspondence by a classical method (rigid, wks, zoomout)\n"
+    "  match data|real    matching pairs with exact ground truth: generated bodies, or real meshes bent at a joint\n"
+    "  match eval         geodesic, PCK and cycle errors of a correspondence, or of every pair of a directory\n"
+    "  match eigs MESH    cotangent-Laplacian eigenvalues (shift-invert Lanczos)\n"
     "  render SHAPE       a picture of a mesh or point set (PNG): shading, colors, panels, grids, flows\n"
     "  plot LOG|TABLE     an SVG chart of a JSON-lines training log or a CSV table\n"
     "  bench matmul       time the library's matrix multiply\n"
@@ -1928,5 +1932,6 @@ int main(int argc, char **argv)
     if (strcmp(argv[1], "render") == 0) return cmd_render(argc - 1, argv + 1);
     if (strcmp(argv[1], "plot") == 0) return cmd_plot(argc - 1, argv + 1);
     if (strcmp(argv[1], "deform") == 0) return cmd_deform(argc - 1, argv + 1);
+    if (strcmp(argv[1], "match") == 0) return cmd_match(argc - 1, argv + 1);
     return usage_error("unknown command '%s'", argv[1]);
 }

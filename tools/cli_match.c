@@ -1,0 +1,747 @@
+/* shapeflow match: the matching data (procedural articulated bodies, real meshes bent at a joint),
+   the rulers (geodesic, cycle and PCK errors) and the classical baselines (rigid, WKS, ZoomOut). */
+#define _POSIX_C_SOURCE 200809L
+#define SF_THREADS   /* the pool's declarations; its code is in tools/shapeflow.c */
+#include "cli.h"
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/stat.h>
+#include <sys/types.h>
+
+static const char *match_help =
+    "usage: shapeflow match X Y --method rigid|wks|zoomout -o CORR.txt [--reverse-out CORR_YX.txt] [--threads T]\n"
+    "       shapeflow match data --class human|animal --pairs N [--verts 5000] [--topo] [--partial] [--rotate]\n"
+    "                            [--noise S] [--density D] [--split train|val|test] [--same-identity] [--seed S]\n"
+    "                            [--preview] [--format ply|off] -o DIR\n"
+    "       shapeflow match real MESH [MESH ...] [--pairs-per-mesh 2] [--verts 5000] [--seed S] [--preview] -o DIR\n"
+    "       shapeflow match eval X Y CORR.txt GT.txt [--reverse CORR_YX.txt] [--y-geodesic MESH] [--json] [--svg PCK.svg]\n"
+    "       shapeflow match eval --dir DIR [--methods rigid,wks,zoomout] [--md TABLE.md] [--svg PCK.svg] [--json]\n"
+    "       shapeflow match eigs MESH [--k 50] [--json]\n"
+    "\n"
+    "Dense correspondence between two shapes, and the data and rulers to judge it.\n"
+    "  match X Y        a correspondence X -> Y (one Y vertex a line) by a classical method: rigid (PCA\n"
+    "                   axes + trimmed ICP + nearest vertex), wks (wave kernel signatures, nearest in\n"
+    "                   descriptor space), zoomout (WKS refined by ZoomOut). The networks come with 'net'.\n"
+    "  match data       pairs of generated bodies with exact ground truth: two identities and poses of a\n"
+    "                   split, each remeshed on its own. --topo glues parts of Y that nearly touch,\n"
+    "                   --partial makes Y a single-view range mesh, --rotate moves Y rigidly, --noise\n"
+    "                   jitters Y (S mean edges). Writes DIR/pair_NNNN/{x,y}.ply, gt.txt (X -> Y, -1:\n"
+    "                   none), gt_yx.txt, y_clean.ply (topo: Y before gluing), preview.png, and\n"
+    "                   DIR/manifest.json with the pairs, the shared-vertex count of two remeshings of\n"
+    "                   one shape, and the geodesic shortcuts of the topo pairs.\n"
+    "  match real       pairs from real meshes: a limb found on the mesh (a geodesic extremity and its\n"
+    "                   narrowest cross-section) bent by a smooth rotation, X and Y remeshed on their own.\n"
+    "  match eval       mean geodesic error / sqrt(area Y), / diameter, PCK curve and AUC, cycle error;\n"
+    "                   --dir scores every pair of a directory for each method (running the classical\n"
+    "                   ones where corr_METHOD.txt is missing) and writes a Markdown table and PCK curves.\n"
+    "  match eigs       the first k cotangent-Laplacian eigenvalues (shift-invert Lanczos) and the time.\n";
+
+static int parse_split(const char *s)
+{
+    if (strcmp(s, "train") == 0) return SF_FLOW_SPLIT_TRAIN;
+    if (strcmp(s, "val") == 0) return SF_FLOW_SPLIT_VAL;
+    if (strcmp(s, "test") == 0) return SF_FLOW_SPLIT_TEST;
+    return -1;
+}
+
+static int make_dir(const char *path)
+{
+    struct stat st;
+    if (stat(path, &st) == 0) return S_ISDIR(st.st_mode) ? 0 : -1;
+    return mkdir(path, 0777);
+}
+
+static int file_exists(const char *path)
+{
+    struct stat st;
+    return stat(path, &st) == 0;
+}
+
+static sf_thread_pool *attach_threads(sf_context *ctx, int threads)
+{
+    sf_thread_pool *pool = NULL;
+    if (threads <= 0) threads = 2;
+    if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(ctx, pool); }
+    return pool;
+}
+
+static int load_mesh(sf_context *ctx, const char *path, sf_mesh *m)
+{
+    memset(m, 0, sizeof *m);
+    if (sf_mesh_load(ctx, path, NULL, m, NULL) != SF_OK) return 0;
+    if (!m->normals && sf_mesh_compute_normals(ctx, m) != SF_OK) return 0;
+    return 1;
+}
+
+/* X colored by its positions, Y by the colors of its true partners (gray where none), side by side,
+   each framed on its own (a rotated Y sits elsewhere). */
+static int write_preview(sf_context *ctx, const char *path, sf_mesh *x, sf_mesh *y, const int32_t *gt_yx, int up_z)
+{
+    sf_render_options ro;
+    sf_image a, b, out;
+    int v, row, ok = 0;
+    memset(&ro, 0, sizeof ro);
+    memset(&a, 0, sizeof a); memset(&b, 0, sizeof b); memset(&out, 0, sizeof out);
+    ro.width = 420; ro.height = 480; ro.azimuth = 20; ro.elevation = 12;
+    (void)up_z;
+    if (sf_mesh_color_by_xyz(ctx, x, NULL) != SF_OK) return 0;
+    if (!y->colors) { y->colors = (unsigned char *)calloc((size_t)y->n_vertices, 4); if (!y->colors) return 0; }
+    for (v = 0; v < y->n_vertices; v++) {
+        int s = gt_yx[v], k;
+        for (k = 0; k < 3; k++) y->colors[4 * v + k] = s >= 0 ? x->colors[4 * s + k] : 150;
+        y->colors[4 * v + 3] = 255;
+    }
+    if (sf_render(ctx, x, &ro, &a) != SF_OK || sf_render(ctx, y, &ro, &b) != SF_OK) goto done;
+    if (sf_image_alloc(ctx, &out, a.width + b.width, a.height, 3) != SF_OK) goto done;
+    for (row = 0; row < a.height; row++) {
+        memcpy(out.pixels + (size_t)row * out.width * 3, a.pixels + (size_t)row * a.width * 3, (size_t)a.width * 3);
+        memcpy(out.pixels + ((size_t)row * out.width + a.width) * 3, b.pixels + (size_t)row * b.width * 3, (size_t)b.width * 3);
+    }
+    ok = sf_image_save_png(ctx, path, &out) == SF_OK;
+done:
+    sf_image_free(&a); sf_image_free(&b); sf_image_free(&out);
+    return ok;
+}
+
+static int save_locs(const char *path, const sf_surface_locs *l)
+{
+    char tmp[1100];
+    FILE *f;
+    int i;
+    snprintf(tmp, sizeof tmp, "%s.tmp", path);
+    f = fopen(tmp, "w");
+    if (!f) return 0;
+    fprintf(f, "# template face, barycentric coordinates (one line a vertex)\n");
+    for (i = 0; i < l->n; i++) fprintf(f, "%d %.7g %.7g %.7g\n", l->face[i], l->bary[3 * i], l->bary[3 * i + 1], l->bary[3 * i + 2]);
+    if (fclose(f) != 0) return 0;
+    return rename(tmp, path) == 0;
+}
+
+/* relative shortening of geodesics by the gluing, over n random vertex pairs */
+static int topo_shortcuts(sf_context *ctx, const sf_mesh *clean, const sf_mesh *glued, int n, uint64_t seed, double *mean_rel,
+                          double *frac10, double *max_rel)
+{
+    int32_t *a = (int32_t *)malloc(sizeof(int32_t) * (size_t)n), *b = (int32_t *)malloc(sizeof(int32_t) * (size_t)n);
+    double *d0 = (double *)malloc(sizeof(double) * (size_t)n), *d1 = (double *)malloc(sizeof(double) * (size_t)n);
+    sf_rng rng;
+    int i, ok = 0, cnt = 0;
+    *mean_rel = *frac10 = *max_rel = 0;
+    if (!a || !b || !d0 || !d1) goto done;
+    sf_rng_seed(&rng, seed, 77);
+    for (i = 0; i < n; i++) { a[i] = (int32_t)sf_rng_below(&rng, (uint32_t)clean->n_vertices); b[i] = (int32_t)sf_rng_below(&rng, (uint32_t)clean->n_vertices); }
+    if (sf_mesh_geodesic_pairs(ctx, clean, a, b, n, d0) != SF_OK || sf_mesh_geodesic_pairs(ctx, glued, a, b, n, d1) != SF_OK) goto done;
+    for (i = 0; i < n; i++) {
+        double rel;
+        if (!(d0[i] > 0 && d0[i] < INFINITY)) continue;
+        rel = (d0[i] - d1[i]) / d0[i];
+        *mean_rel += rel;
+        if (rel > 0.1) *frac10 += 1;
+        if (rel > *max_rel) *max_rel = rel;
+        cnt++;
+    }
+    if (cnt) { *mean_rel /= cnt; *frac10 /= cnt; }
+    ok = 1;
+done:
+    free(a); free(b); free(d0); free(d1);
+    return ok;
+}
+
+/* how many vertices of two remeshings (other seeds) of one shape coincide within tol */
+static int shared_vertices(sf_context *ctx, const sf_body_template *t, const sf_body_identity *id, int verts, uint64_t seed,
+                           int *n_a, int *shared)
+{
+    sf_mesh rest, m[2];
+    sf_surface_locs l[2];
+    sf_kdtree tree;
+    int k, v, ok = 0;
+    memset(&rest, 0, sizeof rest); memset(m, 0, sizeof m); memset(l, 0, sizeof l); memset(&tree, 0, sizeof tree);
+    *shared = 0;
+    if (sf_body_build(ctx, t, id, NULL, &rest) != SF_OK) return 0;
+    for (k = 0; k < 2; k++) {
+        sf_remesh_options ro;
+        memset(&ro, 0, sizeof ro);
+        ro.target_vertices = verts;
+        ro.seed = seed * 2 + (uint64_t)k + 1;
+        if (sf_mesh_remesh(ctx, &rest, &ro, &m[k], &l[k], NULL) != SF_OK) goto done;
+    }
+    if (sf_kdtree_build(ctx, m[1].positions, m[1].n_vertices, &tree) != SF_OK) goto done;
+    for (v = 0; v < m[0].n_vertices; v++) {
+        float d2;
+        sf_kdtree_nearest(&tree, m[0].positions + 3 * (size_t)v, &d2);
+        if (d2 <= 1e-12f) (*shared)++;   /* within 1 micrometer */
+    }
+    *n_a = m[0].n_vertices;
+    ok = 1;
+done:
+    sf_mesh_free(&rest);
+    for (k = 0; k < 2; k++) { sf_mesh_free(&m[k]); sf_surface_locs_free(&l[k]); }
+    sf_kdtree_free(&tree);
+    return ok;
+}
+
+static int cmd_match_data(int argc, char **argv)
+{
+    const char *out_dir = NULL, *cls_name = NULL, *fmt = "ply";
+    int pairs = 0, verts = 5000, topo = 0, partial = 0, rotate = 0, split = SF_FLOW_SPLIT_TEST, same = 0, preview = 0, threads = 2, i;
+    double noise = 0, density = 0;
+    uint64_t seed = 1;
+    sf_context ctx;
+    sf_thread_pool *pool;
+    sf_body_template tmpl;
+    FILE *man = NULL;
+    char path[1200], tmp[1300];
+    cli_progress prog;
+    double sum_rel = 0, sum_f10 = 0, max_rel = 0, t_start = now_seconds();
+    int n_topo = 0, total_bridges = 0, rc = EXIT_FAILED, cls, shared_n = 0, shared_k = 0;
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(match_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--class") == 0 && i + 1 < argc) cls_name = argv[++i];
+        else if (strcmp(argv[i], "--pairs") == 0 && i + 1 < argc) { if ((pairs = parse_count(argv[++i])) < 1) return usage_error("match data: --pairs wants a positive count, not '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--verts") == 0 && i + 1 < argc) { verts = parse_count(argv[++i]); if (verts < 1000 || verts > 15000) return usage_error("match data: --verts must be in [1000, 15000], not '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--topo") == 0) topo = 1;
+        else if (strcmp(argv[i], "--partial") == 0) partial = 1;
+        else if (strcmp(argv[i], "--rotate") == 0) rotate = 1;
+        else if (strcmp(argv[i], "--same-identity") == 0) same = 1;
+        else if (strcmp(argv[i], "--preview") == 0) preview = 1;
+        else if (strcmp(argv[i], "--noise") == 0 && i + 1 < argc) { noise = atof(argv[++i]); if (!(noise >= 0 && noise <= 2)) return usage_error("match data: --noise must be in [0, 2] mean edges, not '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--density") == 0 && i + 1 < argc) { density = atof(argv[++i]); if (!(density >= 0 && density <= 3)) return usage_error("match data: --density must be in [0, 3], not '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--split") == 0 && i + 1 < argc) { if ((split = parse_split(argv[++i])) < 0) return usage_error("match data: --split is train, val or test, not '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--seed") == 0 && i + 1 < argc) seed = strtoull(argv[++i], NULL, 10);
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) threads = atoi(argv[++i]);
+        else if (strcmp(argv[i], "--format") == 0 && i + 1 < argc) { fmt = argv[++i]; if (strcmp(fmt, "ply") && strcmp(fmt, "off")) return usage_error("match data: --format is ply or off, not '%s'", fmt); }
+        else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out_dir = argv[++i];
+        else return usage_error("match data: unknown option '%s'", argv[i]);
+    }
+    if (!cls_name || (cls = sf_body_class_from_name(cls_name)) < 0) return usage_error("match data: --class human|animal is required%s", "");
+    if (!pairs) return usage_error("match data: --pairs N is required%s", "");
+    if (!out_dir) return usage_error("match data: -o DIR is required%s", "");
+    if (topo && partial) return usage_error("match data: --topo and --partial do not combine (a range mesh has no contacts to glue)%s", "");
+    if (make_dir(out_dir) != 0) { fprintf(stderr, "shapeflow: match data: cannot create directory %s\n", out_dir); return EXIT_FAILED; }
+    memset(&ctx, 0, sizeof ctx);
+    pool = attach_threads(&ctx, threads);
+    memset(&tmpl, 0, sizeof tmpl);
+    fprintf(stderr, "shapeflow: building the %s template...\n", cls_name);
+    if (sf_body_template_build(&ctx, cls, NULL, &tmpl) != SF_OK) { fail_ctx(&ctx); goto out; }
+    snprintf(path, sizeof path, "%s/manifest.json", out_dir);
+    snprintf(tmp, sizeof tmp, "%s.tmp", path);
+    man = fopen(tmp, "w");
+    if (!man) { fprintf(stderr, "shapeflow: match data: cannot write %s\n", tmp); goto out; }
+    fprintf(man, "{\"format\":\"shapeflow-match-pairs/1\",\"class\":\"%s\",\"split\":\"%s\",\"seed\":%llu,\"verts\":%d,"
+                 "\"topo\":%d,\"partial\":%d,\"rotate\":%d,\"noise\":%g,\"density\":%g,\"same_identity\":%d,"
+                 "\"template_vertices\":%d,\"mesh_format\":\"%s\",\"pairs\":[",
+            cls_name, sf_flow_split_name(split), (unsigned long long)seed, verts, topo, partial, rotate, noise, density, same,
+            tmpl.mesh.n_vertices, fmt);
+    cli_progress_start(&prog, "match data", pairs, "pairs");
+    for (i = 0; i < pairs; i++) {
+        sf_match_pair_options po;
+        sf_match_pair P;
+        char dir[1100], f[1200];
+        double t0 = now_seconds(), rel = 0, f10 = 0, mx = 0;
+        int none = 0, v, k;
+        memset(&po, 0, sizeof po);
+        po.n_vertices = verts; po.split = split; po.seed = seed; po.topo = topo; po.partial = partial;
+        po.noise = (float)noise; po.rotate = rotate; po.density_variation = (float)density; po.same_identity = same;
+        if (sf_match_pair_generate(&ctx, &tmpl, &po, i, &P) != SF_OK) { fail_ctx(&ctx); goto out; }
+        snprintf(dir, sizeof dir, "%s/pair_%04d", out_dir, i);
+        if (make_dir(dir) != 0) { fprintf(stderr, "shapeflow: match data: cannot create %s\n", dir); sf_match_pair_free(&P); goto out; }
+        snprintf(f, sizeof f, "%s/x.%s", dir, fmt);
+        if (sf_mesh_save(&ctx, f, &P.x, NULL) != SF_OK) { fail_ctx(&ctx); sf_match_pair_free(&P); goto out; }
+        snprintf(f, sizeof f, "%s/y.%s", dir, fmt);
+        if (sf_mesh_save(&ctx, f, &P.y, NULL) != SF_OK) { fail_ctx(&ctx); sf_match_pair_free(&P); goto out; }
+        if (topo) {
+            snprintf(f, sizeof f, "%s/y_clean.%s", dir, fmt);
+            if (sf_mesh_save(&ctx, f, &P.y_clean, NULL) != SF_OK) { fail_ctx(&ctx); sf_match_pair_free(&P); goto out; }
+            topo_shortcuts(&ctx, &P.y_clean, &P.y, 2000, seed + (uint64_t)i, &rel, &f10, &mx);
+            sum_rel += rel; sum_f10 += f10; if (mx > max_rel) max_rel = mx;
+            n_topo++; total_bridges += P.bridges;
+        }
+        snprintf(f, sizeof f, "%s/gt.txt", dir);
+        if (sf_correspondence_save(&ctx, f, P.gt_xy, P.x.n_vertices) != SF_OK) { fail_ctx(&ctx); sf_match_pair_free(&P); goto out; }
+        snprintf(f, sizeof f, "%s/gt_yx.txt", dir);
+        if (sf_correspondence_save(&ctx, f, P.gt_yx, P.y.n_vertices) != SF_OK) { fail_ctx(&ctx); sf_match_pair_free(&P); goto out; }
+        snprintf(f, sizeof f, "%s/x_template.txt", dir);
+        if (!save_locs(f, &P.x_locs)) { fprintf(stderr, "shapeflow: cannot write %s\n", f); sf_match_pair_free(&P); goto out; }
+        snprintf(f, sizeof f, "%s/y_template.txt", dir);
+        if (!save_locs(f, &P.y_locs)) { fprintf(stderr, "shapeflow: cannot write %s\n", f); sf_match_pair_free(&P); goto out; }
+        if (preview) {
+            snprintf(f, sizeof f, "%s/preview.png", dir);
+            if (!write_preview(&ctx, f, &P.x, &P.y, P.gt_yx, 0)) { fail_ctx(&ctx); sf_match_pair_free(&P); goto out; }
+        }
+        for (v = 0; v < P.x.n_vertices; v++) none += P.gt_xy[v] < 0;
+        fprintf(man, "%s\n{\"dir\":\"pair_%04d\",\"identity\":[%d,%d],\"pose\":[%d,%d],\"x_vertices\":%d,\"y_vertices\":%d,"
+                     "\"gt_none\":%d,\"bridges\":%d,\"pose_attempts\":%d,\"rotation\":[",
+                i ? "," : "", i, P.identity[0], P.identity[1], P.pose[0], P.pose[1], P.x.n_vertices, P.y.n_vertices, none,
+                P.bridges, P.pose_attempts);
+        for (k = 0; k < 9; k++) fprintf(man, "%s%.7g", k ? "," : "", P.rotation[k]);
+        fprintf(man, "],\"translation\":[%.7g,%.7g,%.7g]", P.translation[0], P.translation[1], P.translation[2]);
+        if (topo) fprintf(man, ",\"y_clean\":\"y_clean.%s\",\"shortcut_mean\":%.5f,\"shortcut_over_10pct\":%.5f,\"shortcut_max\":%.5f", fmt, rel, f10, mx);
+        fprintf(man, ",\"seconds\":%.3f}", now_seconds() - t0);
+        if (i == 0 && !partial) {   /* two more remeshings of X's rest shape: how many vertices coincide */
+            if (shared_vertices(&ctx, &tmpl, &P.identity_params[0], verts, seed, &shared_n, &shared_k))
+                fprintf(stderr, "shapeflow: two remeshings of one shape share %d of %d vertices\n", shared_k, shared_n);
+        }
+        sf_match_pair_free(&P);
+        cli_progress_update(&prog, i + 1, NULL);
+    }
+    fprintf(man, "]");
+    if (shared_n) fprintf(man, ",\"shared_vertices\":{\"vertices\":%d,\"shared\":%d,\"tolerance_m\":1e-6}", shared_n, shared_k);
+    if (n_topo) fprintf(man, ",\"topo_summary\":{\"pairs\":%d,\"bridges\":%d,\"shortcut_mean\":%.5f,\"shortcut_over_10pct\":%.5f,\"shortcut_max\":%.5f}",
+                        n_topo, total_bridges, sum_rel / n_topo, sum_f10 / n_topo, max_rel);
+    fprintf(man, ",\"seconds\":%.2f}\n", now_seconds() - t_start);
+    cli_progress_end(&prog, pairs, NULL);
+    if (fclose(man) != 0 || rename(tmp, path) != 0) { man = NULL; fprintf(stderr, "shapeflow: match data: cannot write %s\n", path); goto out; }
+    man = NULL;
+    if (n_topo)
+        printf("%d topo pairs, %d bridges: geodesics shorter by %.1f%% on average, %.1f%% of them by more than 10%%, at most %.1f%%\n",
+               n_topo, total_bridges, 100 * sum_rel / n_topo, 100 * sum_f10 / n_topo, 100 * max_rel);
+    printf("%d pairs in %s (%.1f s)\n", pairs, out_dir, now_seconds() - t_start);
+    rc = EXIT_OK;
+out:
+    if (man) fclose(man);
+    sf_body_template_free(&tmpl);
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&ctx);
+    return rc;
+}
+
+/* one classical method: the correspondence X -> Y */
+static int run_method(sf_context *ctx, const char *method, const sf_mesh *x, const sf_mesh *y, int32_t *corr)
+{
+    if (strcmp(method, "rigid") == 0) {
+        sf_rigid_result rr;
+        return sf_match_rigid(ctx, x, y, NULL, &rr, corr) == SF_OK;
+    }
+    if (strcmp(method, "wks") == 0 || strcmp(method, "zoomout") == 0) {
+        sf_spectral_options so;
+        memset(&so, 0, sizeof so);
+        so.zoomout = strcmp(method, "zoomout") == 0;
+        return sf_match_spectral(ctx, x, y, &so, corr) == SF_OK;
+    }
+    sf_error(ctx, SF_ERR_INVALID, "unknown method '%s' (have rigid, wks, zoomout)", method);
+    return 0;
+}
+
+static int check_pair_inputs(sf_context *ctx, const sf_mesh *x, const char *xn, const sf_mesh *y, const char *yn)
+{
+    return sf_match_check_input(ctx, x, xn, 4) == SF_OK && sf_match_check_input(ctx, y, yn, 4) == SF_OK;
+}
+
+static int cmd_match_run(int argc, char **argv)
+{
+    const char *xp = NULL, *yp = NULL, *method = NULL, *out = NULL, *rev = NULL;
+    int threads = 2, i, rc = EXIT_FAILED;
+    sf_context ctx;
+    sf_thread_pool *pool;
+    sf_mesh x, y;
+    int32_t *c = NULL, *cr = NULL;
+    double t0;
+    for (i = 1; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(match_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--method") == 0 && i + 1 < argc) method = argv[++i];
+        else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out = argv[++i];
+        else if (strcmp(argv[i], "--reverse-out") == 0 && i + 1 < argc) rev = argv[++i];
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) threads = atoi(argv[++i]);
+        else if (argv[i][0] == '-') return usage_error("match: unknown option '%s'", argv[i]);
+        else if (!xp) xp = argv[i];
+        else if (!yp) yp = argv[i];
+        else return usage_error("match: one X and one Y, not also '%s'", argv[i]);
+    }
+    if (!xp || !yp) return usage_error("match: X and Y meshes are required%s", "");
+    if (!method) return usage_error("match: --method rigid|wks|zoomout is required (the networks: 'net', coming)%s", "");
+    if (strcmp(method, "rigid") && strcmp(method, "wks") && strcmp(method, "zoomout")) return usage_error("match: unknown method '%s' (have rigid, wks, zoomout)", method);
+    if (!out) return usage_error("match: -o CORR.txt is required%s", "");
+    memset(&ctx, 0, sizeof ctx);
+    pool = attach_threads(&ctx, threads);
+    if (!load_mesh(&ctx, xp, &x) || !load_mesh(&ctx, yp, &y)) { fail_ctx(&ctx); goto done; }
+    if (!check_pair_inputs(&ctx, &x, xp, &y, yp)) { fail_ctx(&ctx); goto done; }
+    c = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
+    cr = (int32_t *)malloc(sizeof(int32_t) * (size_t)y.n_vertices);
+    if (!c || !cr) { fprintf(stderr, "shapeflow: out of memory\n"); goto done; }
+    t0 = now_seconds();
+    if (!run_method(&ctx, method, &x, &y, c)) { fail_ctx(&ctx); goto done; }
+    if (rev && !run_method(&ctx, method, &y, &x, cr)) { fail_ctx(&ctx); goto done; }
+    if (sf_correspondence_save(&ctx, out, c, x.n_vertices) != SF_OK || (rev && sf_correspondence_save(&ctx, rev, cr, y.n_vertices) != SF_OK)) { fail_ctx(&ctx); goto done; }
+    fprintf(stderr, "shapeflow: %s: %d -> %d vertices in %.2f s\n", method, x.n_vertices, y.n_vertices, now_seconds() - t0);
+    rc = EXIT_OK;
+done:
+    free(c); free(cr);
+    sf_mesh_free(&x); sf_mesh_free(&y);
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&ctx);
+    return rc;
+}
+
+static void print_eval_json(FILE *f, const sf_match_eval *e)
+{
+    int k;
+    fprintf(f, "{\"evaluated\":%d,\"unmatched\":%d,\"mean_geodesic_error\":%.6f,\"mean_error_over_diameter\":%.6f,\"auc\":%.6f,"
+               "\"cycle_error\":", e->n_evaluated, e->n_unmatched, e->mean_error, e->mean_error_diameter, e->auc);
+    if (e->cycle_error == e->cycle_error) fprintf(f, "%.6f", e->cycle_error); else fprintf(f, "null");
+    fprintf(f, ",\"sqrt_area_y\":%.6g,\"diameter_y\":%.6g,\"seconds\":%.4f,\"pck_t\":[", e->sqrt_area_y, e->diameter_y, e->seconds);
+    for (k = 0; k < e->n_pck; k++) fprintf(f, "%s%.4g", k ? "," : "", e->pck_t[k]);
+    fprintf(f, "],\"pck\":[");
+    for (k = 0; k < e->n_pck; k++) fprintf(f, "%s%.5f", k ? "," : "", e->pck[k]);
+    fprintf(f, "]}");
+}
+
+static int write_pck_svg(sf_context *ctx, const char *path, const char *title, const char *const *names, const sf_match_eval *evals, int n)
+{
+    sf_plot_series s[16];
+    double xs[16][SF_MATCH_PCK_MAX];
+    sf_plot p;
+    int i, k;
+    if (n > 16) n = 16;
+    for (i = 0; i < n; i++) {
+        for (k = 0; k < evals[i].n_pck; k++) xs[i][k] = evals[i].pck_t[k];
+        s[i].name = names[i]; s[i].x = xs[i]; s[i].y = evals[i].pck; s[i].n = evals[i].n_pck; s[i].dashed = 0;
+    }
+    memset(&p, 0, sizeof p);
+    p.title = title; p.xlabel = "geodesic error / diameter"; p.ylabel = "fraction of vertices";
+    p.series = s; p.n_series = n; p.fixed_y = 1; p.ymin = 0; p.ymax = 1;
+    return sf_svg_plot(ctx, path, &p) == SF_OK;
+}
+
+static int eval_dir(int argc, char **argv, const char *dir)
+{
+    const char *methods = "rigid,wks,zoomout", *md = NULL, *svg = NULL;
+    char names[8][32], path[1400], mf[1400];
+    const char *name_ptr[8];
+    int json = 0, n_methods = 0, i, p, m, n_pairs = 0, threads = 2, rc = EXIT_FAILED;
+    sf_context ctx;
+    sf_thread_pool *pool;
+    sf_match_eval mean[8];
+    double sums[8][4], times[8];
+    FILE *f;
+    memset(sums, 0, sizeof sums); memset(times, 0, sizeof times); memset(mean, 0, sizeof mean);
+    for (i = 2; i < argc; i++) {
+        if (strcmp(argv[i], "--dir") == 0) { i++; continue; }
+        if (strcmp(argv[i], "--methods") == 0 && i + 1 < argc) methods = argv[++i];
+        else if (strcmp(argv[i], "--md") == 0 && i + 1 < argc) md = argv[++i];
+        else if (strcmp(argv[i], "--svg") == 0 && i + 1 < argc) svg = argv[++i];
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) threads = atoi(argv[++i]);
+        else return usage_error("match eval --dir: unknown option '%s'", argv[i]);
+    }
+    {
+        const char *s = methods;
+        while (*s && n_methods < 8) {
+            size_t len = strcspn(s, ",");
+            if (len == 0 || len >= sizeof names[0]) return usage_error("match eval: bad --methods list '%s'", methods);
+            memcpy(names[n_methods], s, len); names[n_methods][len] = 0;
+            name_ptr[n_methods] = names[n_methods];
+            n_methods++;
+            s += len + (s[len] == ',');
+        }
+    }
+    memset(&ctx, 0, sizeof ctx);
+    pool = attach_threads(&ctx, threads);
+    for (p = 0; ; p++) {
+        char pd[1000];
+        sf_mesh x, y, yc;
+        int32_t *gt = NULL, *c = NULL;
+        int have_clean;
+        if (strlen(dir) > 900) { fprintf(stderr, "shapeflow: match eval: directory name too long\n"); goto out; }
+        snprintf(pd, sizeof pd, "%s/pair_%04d", dir, p);
+        snprintf(path, sizeof path, "%s/gt.txt", pd);
+        if (!file_exists(path)) break;
+        memset(&yc, 0, sizeof yc);
+        snprintf(mf, sizeof mf, "%s/x.ply", pd); if (!file_exists(mf)) snprintf(mf, sizeof mf, "%s/x.off", pd);
+        if (!load_mesh(&ctx, mf, &x)) { fail_ctx(&ctx); goto out; }
+        snprintf(mf, sizeof mf, "%s/y.ply", pd); if (!file_exists(mf)) snprintf(mf, sizeof mf, "%s/y.off", pd);
+        if (!load_mesh(&ctx, mf, &y)) { fail_ctx(&ctx); goto out; }
+        snprintf(mf, sizeof mf, "%s/y_clean.ply", pd); if (!file_exists(mf)) snprintf(mf, sizeof mf, "%s/y_clean.off", pd);
+        have_clean = file_exists(mf) && load_mesh(&ctx, mf, &yc);
+        gt = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
+        c = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
+        if (!gt || !c || sf_correspondence_load(&ctx, path, x.n_vertices, y.n_vertices, 1, gt) != SF_OK) { fail_ctx(&ctx); goto out; }
+        for (m = 0; m < n_methods; m++) {
+            sf_match_eval e;
+            sf_match_eval_options eo;
+            double t = 0;
+            int k;
+            snprintf(path, sizeof path, "%s/corr_%s.txt", pd, names[m]);
+            if (!file_exists(path)) {   /* run the classical method, keep its answer and its time */
+                char tp[1500];
+                double t0 = now_seconds();
+                if (!run_method(&ctx, names[m], &x, &y, c)) { fail_ctx(&ctx); goto out; }
+                t = now_seconds() - t0;
+                if (sf_correspondence_save(&ctx, path, c, x.n_vertices) != SF_OK) { fail_ctx(&ctx); goto out; }
+                snprintf(tp, sizeof tp, "%s/corr_%s.seconds", pd, names[m]);
+                f = fopen(tp, "w");
+                if (f) { fprintf(f, "%.4f\n", t); fclose(f); }
+            } else {
+                char tp[1500], buf[64];
+                if (sf_correspondence_load(&ctx, path, x.n_vertices, y.n_vertices, 1, c) != SF_OK) { fail_ctx(&ctx); goto out; }
+                snprintf(tp, sizeof tp, "%s/corr_%s.seconds", pd, names[m]);
+                if (read_text_file(tp, buf, sizeof buf)) t = atof(buf);
+            }
+            memset(&eo, 0, sizeof eo);
+            if (have_clean) eo.y_geodesic = &yc;
+            if (sf_match_evaluate(&ctx, &x, &y, c, gt, NULL, &eo, &e, NULL) != SF_OK) { fail_ctx(&ctx); goto out; }
+            sums[m][0] += e.mean_error; sums[m][1] += e.mean_error_diameter; sums[m][2] += e.auc; times[m] += t;
+            if (p == 0) mean[m] = e;
+            else for (k = 0; k < e.n_pck; k++) mean[m].pck[k] += e.pck[k];
+        }
+        free(gt); free(c);
+        sf_mesh_free(&x); sf_mesh_free(&y); sf_mesh_free(&yc);
+        n_pairs++;
+        fprintf(stderr, "\rshapeflow: match eval: %d pairs", n_pairs);
+    }
+    fprintf(stderr, "\n");
+    if (!n_pairs) { fprintf(stderr, "shapeflow: match eval: no pair_NNNN/gt.txt in %s\n", dir); goto out; }
+    for (m = 0; m < n_methods; m++) {
+        int k;
+        for (k = 0; k < mean[m].n_pck; k++) mean[m].pck[k] /= n_pairs;
+        mean[m].mean_error = sums[m][0] / n_pairs; mean[m].mean_error_diameter = sums[m][1] / n_pairs; mean[m].auc = sums[m][2] / n_pairs;
+    }
+    if (json) {
+        printf("{\"dir\":"); json_string(stdout, dir); printf(",\"pairs\":%d,\"methods\":[", n_pairs);
+        for (m = 0; m < n_methods; m++)
+            printf("%s{\"method\":\"%s\",\"mean_geodesic_error\":%.5f,\"mean_error_over_diameter\":%.5f,\"auc\":%.4f,\"seconds_per_pair\":%.3f}",
+                   m ? "," : "", names[m], mean[m].mean_error, mean[m].mean_error_diameter, mean[m].auc, times[m] / n_pairs);
+        printf("]}\n");
+    } else {
+        printf("| method | mean geodesic error | / diameter | AUC | s / pair |\n|---|---|---|---|---|\n");
+        for (m = 0; m < n_methods; m++)
+            printf("| %s | %.4f | %.4f | %.3f | %.2f |\n", names[m], mean[m].mean_error, mean[m].mean_error_diameter, mean[m].auc, times[m] / n_pairs);
+    }
+    if (md) {
+        f = fopen(md, "w");
+        if (!f) { fprintf(stderr, "shapeflow: cannot write %s\n", md); goto out; }
+        fprintf(f, "%d pairs of %s\n\n| method | mean geodesic error | / diameter | AUC | s / pair |\n|---|---|---|---|---|\n", n_pairs, dir);
+        for (m = 0; m < n_methods; m++)
+            fprintf(f, "| %s | %.4f | %.4f | %.3f | %.2f |\n", names[m], mean[m].mean_error, mean[m].mean_error_diameter, mean[m].auc, times[m] / n_pairs);
+        fclose(f);
+    }
+    if (svg && !write_pck_svg(&ctx, svg, dir, name_ptr, mean, n_methods)) { fail_ctx(&ctx); goto out; }
+    rc = EXIT_OK;
+out:
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&ctx);
+    return rc;
+}
+
+static int cmd_match_eval(int argc, char **argv)
+{
+    const char *pos[4] = {NULL, NULL, NULL, NULL}, *rev = NULL, *yg = NULL, *svg = NULL;
+    int np = 0, json = 0, i, threads = 2, rc = EXIT_FAILED;
+    sf_context ctx;
+    sf_thread_pool *pool;
+    sf_mesh x, y, ygm;
+    int32_t *c = NULL, *gt = NULL, *cr = NULL;
+    sf_match_eval e;
+    sf_match_eval_options eo;
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(match_help, stdout); return EXIT_OK; }
+        if (strcmp(argv[i], "--dir") == 0 && i + 1 < argc) return eval_dir(argc, argv, argv[i + 1]);
+    }
+    for (i = 2; i < argc; i++) {
+        if (strcmp(argv[i], "--reverse") == 0 && i + 1 < argc) rev = argv[++i];
+        else if (strcmp(argv[i], "--y-geodesic") == 0 && i + 1 < argc) yg = argv[++i];
+        else if (strcmp(argv[i], "--svg") == 0 && i + 1 < argc) svg = argv[++i];
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) threads = atoi(argv[++i]);
+        else if (argv[i][0] == '-' && argv[i][1]) return usage_error("match eval: unknown option '%s'", argv[i]);
+        else if (np < 4) pos[np++] = argv[i];
+        else return usage_error("match eval: too many arguments ('%s')", argv[i]);
+    }
+    if (np != 4) return usage_error("match eval: X Y CORR.txt GT.txt are required (or --dir DIR)%s", "");
+    memset(&ctx, 0, sizeof ctx);
+    memset(&ygm, 0, sizeof ygm);
+    memset(&x, 0, sizeof x); memset(&y, 0, sizeof y);
+    pool = attach_threads(&ctx, threads);
+    if (!load_mesh(&ctx, pos[0], &x) || !load_mesh(&ctx, pos[1], &y)) { fail_ctx(&ctx); goto done; }
+    if (!check_pair_inputs(&ctx, &x, pos[0], &y, pos[1])) { fail_ctx(&ctx); goto done; }
+    if (yg && !load_mesh(&ctx, yg, &ygm)) { fail_ctx(&ctx); goto done; }
+    if (yg && ygm.n_vertices != y.n_vertices) { fprintf(stderr, "shapeflow: %s has %d vertices, Y (%s) has %d: the geodesic mesh must be Y before gluing\n", yg, ygm.n_vertices, pos[1], y.n_vertices); goto done; }
+    c = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
+    gt = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
+    cr = (int32_t *)malloc(sizeof(int32_t) * (size_t)y.n_vertices);
+    if (!c || !gt || !cr) { fprintf(stderr, "shapeflow: out of memory\n"); goto done; }
+    if (sf_correspondence_load(&ctx, pos[2], x.n_vertices, y.n_vertices, 1, c) != SF_OK ||
+        sf_correspondence_load(&ctx, pos[3], x.n_vertices, y.n_vertices, 1, gt) != SF_OK ||
+        (rev && sf_correspondence_load(&ctx, rev, y.n_vertices, x.n_vertices, 1, cr) != SF_OK)) { fail_ctx(&ctx); goto done; }
+    memset(&eo, 0, sizeof eo);
+    if (yg) eo.y_geodesic = &ygm;
+    if (sf_match_evaluate(&ctx, &x, &y, c, gt, rev ? cr : NULL, &eo, &e, NULL) != SF_OK) { fail_ctx(&ctx); goto done; }
+    if (json) { print_eval_json(stdout, &e); printf("\n"); }
+    else {
+        printf("vertices with ground truth  %d (%d unmatched)\n", e.n_evaluated, e.n_unmatched);
+        printf("mean geodesic error         %.4f x sqrt(area Y)   %.4f x diameter\n", e.mean_error, e.mean_error_diameter);
+        printf("PCK AUC (t <= %.2f)          %.3f\n", e.pck_t[e.n_pck - 1], e.auc);
+        if (rev) printf("cycle error X->Y->X         %.4f x sqrt(area X)\n", e.cycle_error);
+        printf("time                        %.3f s\n", e.seconds);
+    }
+    if (svg) {
+        const char *nm[1];
+        nm[0] = pos[2];
+        if (!write_pck_svg(&ctx, svg, "PCK", nm, &e, 1)) { fail_ctx(&ctx); goto done; }
+    }
+    rc = EXIT_OK;
+done:
+    free(c); free(gt); free(cr);
+    sf_mesh_free(&x); sf_mesh_free(&y); sf_mesh_free(&ygm);
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&ctx);
+    return rc;
+}
+
+static int cmd_match_eigs(int argc, char **argv)
+{
+    const char *path = NULL;
+    int k = 50, json = 0, i, rc = EXIT_FAILED;
+    sf_context ctx;
+    sf_mesh m;
+    sf_laplacian L;
+    sf_eigen_options eo;
+    sf_eigen_report er;
+    double *val = NULL, *vec = NULL, t0;
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(match_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--k") == 0 && i + 1 < argc) { if ((k = parse_count(argv[++i])) < 1) return usage_error("match eigs: --k wants a positive count, not '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
+        else if (argv[i][0] == '-') return usage_error("match eigs: unknown option '%s'", argv[i]);
+        else path = argv[i];
+    }
+    if (!path) return usage_error("match eigs: MESH is required%s", "");
+    memset(&ctx, 0, sizeof ctx);
+    memset(&L, 0, sizeof L);
+    if (!load_mesh(&ctx, path, &m)) { fail_ctx(&ctx); return EXIT_FAILED; }
+    if (sf_match_check_input(&ctx, &m, path, k + 1) != SF_OK) { fail_ctx(&ctx); goto done; }
+    val = (double *)malloc(sizeof(double) * (size_t)k);
+    vec = (double *)malloc(sizeof(double) * (size_t)k * m.n_vertices);
+    if (!val || !vec) { fprintf(stderr, "shapeflow: out of memory\n"); goto done; }
+    t0 = now_seconds();
+    memset(&eo, 0, sizeof eo);
+    eo.k = k;
+    if (sf_mesh_cotan_laplacian(&ctx, &m, &L) != SF_OK || sf_laplacian_eigs(&ctx, &L, &eo, val, vec, &er) != SF_OK) { fail_ctx(&ctx); goto done; }
+    if (json) {
+        printf("{\"mesh\":"); json_string(stdout, path);
+        printf(",\"vertices\":%d,\"k\":%d,\"seconds\":%.4f,\"factor_seconds\":%.4f,\"lanczos_steps\":%d,\"converged\":%d,\"values\":[",
+               m.n_vertices, k, now_seconds() - t0, er.factor_seconds, er.lanczos_steps, er.converged);
+        for (i = 0; i < k; i++) printf("%s%.10g", i ? "," : "", val[i]);
+        printf("]}\n");
+    } else {
+        for (i = 0; i < k; i++) printf("%d %.10g\n", i, val[i]);
+        fprintf(stderr, "shapeflow: %d eigenpairs of %d vertices in %.3f s (%d Lanczos steps)\n", k, m.n_vertices, now_seconds() - t0, er.lanczos_steps);
+    }
+    rc = EXIT_OK;
+done:
+    free(val); free(vec);
+    sf_laplacian_free(&L);
+    sf_mesh_free(&m);
+    sf_context_release(&ctx);
+    return rc;
+}
+
+static int cmd_match_real(int argc, char **argv)
+{
+    const char *meshes[32], *out_dir = NULL;
+    int n_meshes = 0, per = 2, verts = 5000, preview = 0, threads = 2, i, p, n_pairs = 0, rc = EXIT_FAILED;
+    uint64_t seed = 1;
+    sf_context ctx;
+    sf_thread_pool *pool;
+    FILE *man = NULL;
+    char path[1200], tmp[1300];
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(match_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--pairs-per-mesh") == 0 && i + 1 < argc) { if ((per = parse_count(argv[++i])) < 1 || per > 7) return usage_error("match real: --pairs-per-mesh must be in [1, 7], not '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--verts") == 0 && i + 1 < argc) { verts = parse_count(argv[++i]); if (verts < 1000 || verts > 15000) return usage_error("match real: --verts must be in [1000, 15000], not '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--seed") == 0 && i + 1 < argc) seed = strtoull(argv[++i], NULL, 10);
+        else if (strcmp(argv[i], "--preview") == 0) preview = 1;
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) threads = atoi(argv[++i]);
+        else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out_dir = argv[++i];
+        else if (argv[i][0] == '-') return usage_error("match real: unknown option '%s'", argv[i]);
+        else if (n_meshes < 32) meshes[n_meshes++] = argv[i];
+    }
+    if (!n_meshes || !out_dir) return usage_error("match real: MESH ... and -o DIR are required%s", "");
+    if (make_dir(out_dir) != 0) { fprintf(stderr, "shapeflow: match real: cannot create %s\n", out_dir); return EXIT_FAILED; }
+    memset(&ctx, 0, sizeof ctx);
+    pool = attach_threads(&ctx, threads);
+    snprintf(path, sizeof path, "%s/manifest.json", out_dir);
+    snprintf(tmp, sizeof tmp, "%s.tmp", path);
+    man = fopen(tmp, "w");
+    if (!man) { fprintf(stderr, "shapeflow: cannot write %s\n", tmp); goto out; }
+    fprintf(man, "{\"format\":\"shapeflow-match-pairs/1\",\"class\":\"real\",\"split\":\"test\",\"seed\":%llu,\"verts\":%d,\"pairs\":[", (unsigned long long)seed, verts);
+    for (i = 0; i < n_meshes; i++) {
+        sf_mesh m, dense;
+        memset(&m, 0, sizeof m); memset(&dense, 0, sizeof dense);
+        if (!load_mesh(&ctx, meshes[i], &m)) { fail_ctx(&ctx); goto out; }
+        if (sf_mesh_check_closed_manifold(&ctx, &m, NULL) != SF_OK) {
+            fprintf(stderr, "shapeflow: match real: skipping %s: %s\n", meshes[i], ctx.message);
+            sf_mesh_free(&m);
+            continue;
+        }
+        {   /* a fine reference, so that the bend is smooth and remeshing has detail to follow */
+            float c[3], s;
+            sf_mesh_normalize(&ctx, &m, c, &s);
+            while (m.n_vertices < 20000 && sf_mesh_subdivide(&ctx, &m) == SF_OK) {}
+        }
+        for (p = 0; p < per; p++) {
+            sf_bend_options bo;
+            sf_bend_report br;
+            sf_mesh bent, x, y;
+            sf_surface_locs xl, yl;
+            sf_remesh_options ro;
+            int32_t *gt = NULL, *gy = NULL;
+            char pd[1200], f[1300];
+            memset(&bo, 0, sizeof bo); memset(&bent, 0, sizeof bent); memset(&ro, 0, sizeof ro);
+            bo.limb = p; bo.seed = seed * 131 + (uint64_t)i * 17 + (uint64_t)p;
+            if (sf_mesh_bend_limb(&ctx, &m, &bo, &bent, &br) != SF_OK) { fail_ctx(&ctx); sf_mesh_free(&m); goto out; }
+            ro.target_vertices = verts; ro.seed = bo.seed * 2 + 1;
+            if (sf_mesh_remesh(&ctx, &m, &ro, &x, &xl, NULL) != SF_OK) { fail_ctx(&ctx); goto out; }
+            ro.seed = bo.seed * 2 + 2;
+            {   /* Y: the bent shape remeshed; its places on the bent mesh are places on the original too */
+                sf_mesh yr;
+                if (sf_mesh_remesh(&ctx, &bent, &ro, &yr, &yl, NULL) != SF_OK) { fail_ctx(&ctx); goto out; }
+                y = yr;
+            }
+            gt = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
+            gy = (int32_t *)malloc(sizeof(int32_t) * (size_t)y.n_vertices);
+            if (!gt || !gy || sf_body_ground_truth(&ctx, &bent, &xl, &yl, 0, gt) != SF_OK || sf_body_ground_truth(&ctx, &m, &yl, &xl, 0, gy) != SF_OK) { fail_ctx(&ctx); goto out; }
+            snprintf(pd, sizeof pd, "%s/pair_%04d", out_dir, n_pairs);
+            if (make_dir(pd) != 0) { fprintf(stderr, "shapeflow: cannot create %s\n", pd); goto out; }
+            snprintf(f, sizeof f, "%s/x.ply", pd);
+            if (sf_mesh_save(&ctx, f, &x, NULL) != SF_OK) { fail_ctx(&ctx); goto out; }
+            snprintf(f, sizeof f, "%s/y.ply", pd);
+            if (sf_mesh_save(&ctx, f, &y, NULL) != SF_OK) { fail_ctx(&ctx); goto out; }
+            snprintf(f, sizeof f, "%s/gt.txt", pd);
+            if (sf_correspondence_save(&ctx, f, gt, x.n_vertices) != SF_OK) { fail_ctx(&ctx); goto out; }
+            snprintf(f, sizeof f, "%s/gt_yx.txt", pd);
+            if (sf_correspondence_save(&ctx, f, gy, y.n_vertices) != SF_OK) { fail_ctx(&ctx); goto out; }
+            if (preview) { snprintf(f, sizeof f, "%s/preview.png", pd); if (!write_preview(&ctx, f, &x, &y, gy, 0)) { fail_ctx(&ctx); goto out; } }
+            fprintf(man, "%s\n{\"dir\":\"pair_%04d\",\"mesh\":", n_pairs ? "," : "", n_pairs);
+            json_string(man, meshes[i]);
+            fprintf(man, ",\"limb\":%d,\"tip\":%d,\"angle_degrees\":%.2f,\"joint_perimeter\":%.5f,\"limb_vertices\":%d,\"x_vertices\":%d,\"y_vertices\":%d}",
+                    p, br.tip, br.angle_degrees, br.joint_perimeter, br.limb_vertices, x.n_vertices, y.n_vertices);
+            fprintf(stderr, "shapeflow: %s limb %d: %.0f degrees at a %.3f-long cross-section (%d vertices turn)\n", meshes[i], p, br.angle_degrees, br.joint_perimeter, br.limb_vertices);
+            n_pairs++;
+            free(gt); free(gy);
+            sf_mesh_free(&bent); sf_mesh_free(&x); sf_mesh_free(&y);
+            sf_surface_locs_free(&xl); sf_surface_locs_free(&yl);
+        }
+        sf_mesh_free(&m);
+        sf_mesh_free(&dense);
+    }
+    fprintf(man, "]}\n");
+    if (fclose(man) != 0 || rename(tmp, path) != 0) { man = NULL; fprintf(stderr, "shapeflow: cannot write %s\n", path); goto out; }
+    man = NULL;
+    printf("%d pairs in %s\n", n_pairs, out_dir);
+    rc = n_pairs ? EXIT_OK : EXIT_FAILED;
+out:
+    if (man) fclose(man);
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&ctx);
+    return rc;
+}
+
+int cmd_match(int argc, char **argv)
+{
+    if (argc < 2 || is_help(argv[1])) { fputs(match_help, argc < 2 ? stderr : stdout); return argc < 2 ? EXIT_USAGE : EXIT_OK; }
+    if (strcmp(argv[1], "data") == 0) return cmd_match_data(argc, argv);
+    if (strcmp(argv[1], "eval") == 0) return cmd_match_eval(argc, argv);
+    if (strcmp(argv[1], "eigs") == 0) return cmd_match_eigs(argc, argv);
+    if (strcmp(argv[1], "real") == 0) return cmd_match_real(argc, argv);
+    return cmd_match_run(argc, argv);
+}
