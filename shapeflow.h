@@ -1888,7 +1888,9 @@ SFDEF sf_result sf_mesh_geodesic_pairs(sf_context *ctx, const sf_mesh *m, const 
 SFDEF sf_result sf_mesh_geodesic_diameter(sf_context *ctx, const sf_mesh *m, double *diameter);
 
 /* Inputs of matching: a mesh with faces, finite coordinates, one connected piece, no
-   unreferenced vertex, at least min_vertices vertices. The message names the file. */
+   unreferenced vertex, no edge in more than two faces, at least min_vertices vertices. The
+   message names the file and, where one applies, the repair (`shapeflow match --clean`,
+   `--largest-component`). */
 SFDEF sf_result sf_match_check_input(sf_context *ctx, const sf_mesh *m, const char *name, int min_vertices);
 
 /* --- rigid baseline -----------------------------------------------------------------------------
@@ -2098,6 +2100,7 @@ SFDEF sf_result sf_svg_plot(sf_context *ctx, const char *path, const sf_plot *pl
 #include <string.h>
 #include <float.h>
 #include <limits.h>
+#include <time.h>   /* clock_gettime / timespec_get: the timings reports give */
 
 #include <stdlib.h> /* qsort, strtoll; malloc unless overridden */
 #ifndef SF_MALLOC
@@ -2174,6 +2177,23 @@ static int sf__mul_size(size_t a, size_t b, size_t *out)
     *out = a * b;
     return 1;
 }
+/* Monotonic seconds: clock_gettime where the compilation unit has POSIX, C11's timespec_get,
+   else time() (whole seconds; pass opts.clock for better). */
+static double sf__clock_seconds(void)
+{
+#if defined(CLOCK_MONOTONIC) && !defined(_WIN32)
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+#elif defined(TIME_UTC)
+    struct timespec ts;
+    timespec_get(&ts, TIME_UTC);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+#else
+    return (double)time(NULL);
+#endif
+}
+
 static int sf__add_size(size_t a, size_t b, size_t *out)
 {
     if (b > SIZE_MAX - a) return 0;
@@ -12581,21 +12601,28 @@ done:
     return r;
 }
 
-static double sf__tri_angle_min(const float *a, const float *b, const float *c)
+/* the three angles of a triangle in degrees (0 at a corner with a zero-length side); the
+   squared length of the side leaving each corner toward the next in len2 (may be NULL) */
+static void sf__tri_angles(const float *a, const float *b, const float *c, double ang[3], double len2[3])
 {
     const float *p[3];
-    double best = 180;
     int k;
     p[0] = a; p[1] = b; p[2] = c;
     for (k = 0; k < 3; k++) {
         const float *o = p[k], *u = p[(k + 1) % 3], *w = p[(k + 2) % 3];
-        double e1[3], e2[3], d = 0, n1 = 0, n2 = 0, ang;
+        double e1[3], e2[3], d = 0, n1 = 0, n2 = 0;
         int j;
         for (j = 0; j < 3; j++) { e1[j] = u[j] - o[j]; e2[j] = w[j] - o[j]; d += e1[j] * e2[j]; n1 += e1[j] * e1[j]; n2 += e2[j] * e2[j]; }
-        ang = (n1 > 0 && n2 > 0) ? acos(fmax(-1.0, fmin(1.0, d / sqrt(n1 * n2)))) * 180.0 / 3.14159265358979323846 : 0;
-        if (ang < best) best = ang;
+        ang[k] = (n1 > 0 && n2 > 0) ? acos(fmax(-1.0, fmin(1.0, d / sqrt(n1 * n2)))) * 180.0 / 3.14159265358979323846 : 0;
+        if (len2) len2[k] = n1;
     }
-    return best;
+}
+
+static double sf__tri_angle_min(const float *a, const float *b, const float *c)
+{
+    double ang[3];
+    sf__tri_angles(a, b, c, ang, NULL);
+    return fmin(ang[0], fmin(ang[1], ang[2]));
 }
 
 SFDEF void sf_mesh_quality(const sf_mesh *m, sf_remesh_report *rep)
@@ -12610,18 +12637,14 @@ SFDEF void sf_mesh_quality(const sf_mesh *m, sf_remesh_report *rep)
     if (m->n_faces < 1) return;
     for (f = 0; f < m->n_faces; f++) {
         const int32_t *t = m->faces + 3 * (size_t)f;
+        double ang[3], len2[3];
         int k;
+        sf__tri_angles(m->positions + 3 * (size_t)t[0], m->positions + 3 * (size_t)t[1], m->positions + 3 * (size_t)t[2], ang, len2);
         for (k = 0; k < 3; k++) {
-            const float *o = m->positions + 3 * (size_t)t[k], *u = m->positions + 3 * (size_t)t[(k + 1) % 3],
-                        *w = m->positions + 3 * (size_t)t[(k + 2) % 3];
-            double e1[3], e2[3], d = 0, n1 = 0, n2 = 0, ang;
-            int j;
-            for (j = 0; j < 3; j++) { e1[j] = u[j] - o[j]; e2[j] = w[j] - o[j]; d += e1[j] * e2[j]; n1 += e1[j] * e1[j]; n2 += e2[j] * e2[j]; }
-            ang = (n1 > 0 && n2 > 0) ? acos(fmax(-1.0, fmin(1.0, d / sqrt(n1 * n2)))) * 180.0 / 3.14159265358979323846 : 0;
-            if (ang < amin) amin = ang;
-            if (ang < 20) small++;
+            if (ang[k] < amin) amin = ang[k];
+            if (ang[k] < 20) small++;
             angles++;
-            esum += sqrt(n1);
+            esum += sqrt(len2[k]);
         }
     }
     rep->mean_edge = esum / angles;
@@ -13493,7 +13516,6 @@ SFDEF sf_tensor *sf_flownet_loss(sf_tape *t, const sf_flownet *net, const sf_flo
 /* === training ================================================================================= */
 /* ============================================================================================== */
 #ifndef SF_NO_TRAINING
-#include <time.h>
 
 SFDEF void sf_train_metric(sf_train_metrics *m, const char *name, double value)
 {
@@ -13519,26 +13541,9 @@ SFDEF const char *sf_train_stop_name(sf_train_stop s)
     return "unknown";
 }
 
-/* Monotonic seconds: clock_gettime where the compilation unit has POSIX, C11's timespec_get,
-   else time() (whole seconds; pass opts.clock for better). */
-static double sf__train_clock_default(void)
-{
-#if defined(CLOCK_MONOTONIC) && !defined(_WIN32)
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-#elif defined(TIME_UTC)
-    struct timespec ts;
-    timespec_get(&ts, TIME_UTC);
-    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-#else
-    return (double)time(NULL);
-#endif
-}
-
 static double sf__train_now(const sf_trainer *tr)
 {
-    return tr->opts.clock ? tr->opts.clock(tr->opts.user) : sf__train_clock_default();
+    return tr->opts.clock ? tr->opts.clock(tr->opts.user) : sf__clock_seconds();
 }
 
 /* splitmix64 finalizer: well-mixed seeds from (run seed, step, shard) */
@@ -17357,11 +17362,7 @@ done:
 /* ============================================================================================== */
 #if !defined(SF_NO_FLOW) && !defined(SF_NO_DATASETS)
 
-#ifndef SF_NO_TRAINING
-#define SF__FLOW_NOW() sf__train_clock_default()
-#else
-#define SF__FLOW_NOW() 0.0
-#endif
+#define SF__FLOW_NOW() sf__clock_seconds()
 
 #define SF__FLOW_MODEL_FORMAT "shapeflow-flow-model/1"
 #define SF__FLOW_CONVENTION "+y up, +x forward, z width; grid (R,R,R) x slowest; flow channels (3,R,R,R) x,y,z"
@@ -18055,7 +18056,20 @@ SFDEF sf_result sf_match_check_input(sf_context *ctx, const sf_mesh *m, const ch
     for (i = 0; i < 3 * m->n_faces; i++) used[m->faces[i]] = 1;
     for (i = 0; i < m->n_vertices; i++) if (!used[i]) break;
     SF_FREE(used);
-    if (i < m->n_vertices) return sf_error(ctx, SF_ERR_INVALID, "%s: vertex %d is in no face (repair: 'shapeflow info --clean')", name, i);
+    if (i < m->n_vertices) return sf_error(ctx, SF_ERR_INVALID, "%s: vertex %d is in no face (repair: --clean)", name, i);
+    {   /* an edge of more than two faces: the Laplacian and the patch graphs assume a surface */
+        sf_mesh_edges e;
+        int bad = -1;
+        memset(&e, 0, sizeof e);
+        if ((r = sf_mesh_edges_build(ctx, m, &e)) != SF_OK) return r;
+        for (i = 0; i < e.n_edges && bad < 0; i++) if (e.face_count[i] > 2) bad = i;
+        if (bad >= 0) {
+            int u = e.vertices[2 * bad], w = e.vertices[2 * bad + 1], c = e.face_count[bad];
+            sf_mesh_edges_free(&e);
+            return sf_error(ctx, SF_ERR_INVALID, "%s: edge %d-%d is in %d faces (non-manifold)", name, u, w, c);
+        }
+        sf_mesh_edges_free(&e);
+    }
     memset(&g, 0, sizeof g);
     if ((r = sf_mesh_graph(ctx, m, &g)) != SF_OK) return r;
     comp = (int32_t *)sf__alloc(ctx, (size_t)m->n_vertices, sizeof(int32_t));
@@ -18195,7 +18209,7 @@ SFDEF sf_result sf_match_evaluate(sf_context *ctx, const sf_mesh *x, const sf_me
     sf_match_eval_options o;
     const sf_mesh *ym, *xm;
     int32_t *pa = NULL, *pb = NULL;
-    double *d = NULL, t0 = sf__train_clock_default(), sum = 0;
+    double *d = NULL, t0 = sf__clock_seconds(), sum = 0;
     int i, n = 0, nx, k;
     sf_result r;
     if (!x || !y || !corr_xy || !gt_xy || !out) return sf_error(ctx, SF_ERR_INVALID, "sf_match_evaluate: NULL argument");
@@ -18258,7 +18272,7 @@ SFDEF sf_result sf_match_evaluate(sf_context *ctx, const sf_mesh *x, const sf_me
         for (i = 0; i < m2; i++) cs += d[i] < INFINITY ? d[i] : dx;
         out->cycle_error = m2 ? cs / m2 / out->sqrt_area_x : NAN;
     }
-    out->seconds = sf__train_clock_default() - t0;
+    out->seconds = sf__clock_seconds() - t0;
 done:
     SF_FREE(pa); SF_FREE(pb); SF_FREE(d);
     return r;
@@ -18703,7 +18717,7 @@ SFDEF sf_result sf_laplacian_eigs(sf_context *ctx, const sf_laplacian *L, const 
 {
     sf_eigen_options o;
     sf__envchol ch;
-    double sigma, t0 = sf__train_clock_default(), tr_l = 0, tr_m = 0;
+    double sigma, t0 = sf__clock_seconds(), tr_l = 0, tr_m = 0;
     double *V = NULL, *w = NULL, *mw = NULL, *tmp = NULL, *T = NULL, *Y = NULL, *theta = NULL, *alpha = NULL, *beta = NULL;
     int n, k, m, i, j, attempt, converged = 0;
     sf_rng rng;
@@ -18723,7 +18737,7 @@ SFDEF sf_result sf_laplacian_eigs(sf_context *ctx, const sf_laplacian *L, const 
     }
     sigma = -1e-5 * tr_l / tr_m;   /* just below 0: K = L - sigma M is positive definite */
     if ((r = sf__envchol_factor(ctx, L, sigma, &ch)) != SF_OK) return r;
-    if (report) report->factor_seconds = sf__train_clock_default() - t0;
+    if (report) report->factor_seconds = sf__clock_seconds() - t0;
     m = 2 * k + 40 < n ? 2 * k + 40 : n;
     for (attempt = 0; attempt < 4 && !converged; attempt++) {
         int steps = 0;
@@ -18812,7 +18826,7 @@ SFDEF sf_result sf_laplacian_eigs(sf_context *ctx, const sf_laplacian *L, const 
         }
         if (!converged) converged = -1;
     }
-    if (report) { report->converged = converged > 0; report->seconds = sf__train_clock_default() - t0; }
+    if (report) { report->converged = converged > 0; report->seconds = sf__clock_seconds() - t0; }
     r = SF_OK;
 done:
     sf__envchol_free(&ch);

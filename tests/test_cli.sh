@@ -177,6 +177,15 @@ cmp -s "$dir/rigid.txt" "$dir/keep.txt"; check match_keeps_file $? 0
 "$sf" match "$p/x.ply" "$p/y.ply" --method magic -o "$dir/m.txt" 2>/dev/null; check match_bad_method $? 2
 "$sf" match data --class robot --pairs 1 -o "$dir/mr" 2>/dev/null; check match_data_bad_class $? 2
 "$sf" match eigs "$p/x.ply" --k 10 --json | grep -q '"converged":1'; check match_eigs $? 0
+# two pieces and an unreferenced vertex: refused with the reason, then repaired by option, the
+# answer in the file's own numbering (-1 for what the repairs dropped)
+printf 'OFF\n9 5 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n5 5 5\n6 5 5\n5 6 5\n5 5 6\n9 9 9\n3 0 2 1\n3 0 1 3\n3 0 3 2\n3 1 2 3\n3 4 5 6\n' > "$dir/two.off"
+"$sf" match "$dir/two.off" "$dir/two.off" --method rigid -o "$dir/two.txt" 2> "$dir/two.err"; check match_unreferenced $? 1
+grep -q 'vertex 7 is in no face (repair: --clean)' "$dir/two.err"; check match_unreferenced_message $? 0
+"$sf" match "$dir/two.off" "$dir/two.off" --method rigid --clean -o "$dir/two.txt" 2> "$dir/two.err"; check match_two_pieces $? 1
+grep -q '2 connected pieces (repair: --largest-component)' "$dir/two.err"; check match_two_pieces_message $? 0
+"$sf" match "$dir/two.off" "$dir/two.off" --method rigid --clean --largest-component -o "$dir/two.txt" 2>/dev/null; check match_repaired $? 0
+check match_repaired_map "$(tr '\n' ' ' < "$dir/two.txt")" "0 1 2 3 -1 -1 -1 -1 -1 "
 
 # progress: a bar with ETA redrawn in place under a terminal, plain lines (or none) otherwise,
 # never on stdout

@@ -10,7 +10,8 @@
 #include <sys/types.h>
 
 static const char *match_help =
-    "usage: shapeflow match X Y --method rigid|wks|zoomout -o CORR.txt [--reverse-out CORR_YX.txt] [--threads T]\n"
+    "usage: shapeflow match X Y --method rigid|wks|zoomout -o CORR.txt [--reverse-out CORR_YX.txt] [--clean]\n"
+    "                            [--largest-component] [--threads T]\n"
     "       shapeflow match data --class human|animal --pairs N [--verts 5000] [--topo] [--partial] [--rotate]\n"
     "                            [--noise S] [--density D] [--split train|val|test] [--same-identity] [--seed S]\n"
     "                            [--preview] [--format ply|off] -o DIR\n"
@@ -23,6 +24,9 @@ static const char *match_help =
     "  match X Y        a correspondence X -> Y (one Y vertex a line) by a classical method: rigid (PCA\n"
     "                   axes + trimmed ICP + nearest vertex), wks (wave kernel signatures, nearest in\n"
     "                   descriptor space), zoomout (WKS refined by ZoomOut). The networks come with 'net'.\n"
+    "                   Bad inputs are refused with the reason; the repairs are options: --clean drops\n"
+    "                   degenerate faces and unreferenced vertices, --largest-component keeps the\n"
+    "                   largest piece. Indices stay the files' own; a dropped vertex maps to -1.\n"
     "  match data       pairs of generated bodies with exact ground truth: two identities and poses of a\n"
     "                   split, each remeshed on its own. --topo glues parts of Y that nearly touch,\n"
     "                   --partial makes Y a single-view range mesh, --rotate moves Y rigidly, --noise\n"
@@ -322,6 +326,53 @@ static int run_method(sf_context *ctx, const char *method, const sf_mesh *x, con
     return 0;
 }
 
+/* The documented repairs, asked for by option: cleaning (degenerate faces, unreferenced vertices)
+   and keeping the largest connected piece. keep (old vertex count) gets each original vertex's
+   index in the repaired mesh, or -1. */
+static int repair_mesh(sf_context *ctx, sf_mesh *m, int clean, int largest, int32_t **keep_out, const char *name)
+{
+    int n0 = m->n_vertices, v;
+    int32_t *keep = (int32_t *)malloc(sizeof(int32_t) * (size_t)(n0 ? n0 : 1));
+    if (!keep) return 0;
+    for (v = 0; v < n0; v++) keep[v] = v;
+    if (clean) {
+        sf_mesh_clean_report rep;
+        int32_t *map = (int32_t *)malloc(sizeof(int32_t) * (size_t)(n0 ? n0 : 1));
+        if (!map || sf_mesh_clean(ctx, m, 0, map, &rep) != SF_OK) { free(map); free(keep); return 0; }
+        for (v = 0; v < n0; v++) keep[v] = map[v];
+        fprintf(stderr, "shapeflow: %s cleaned: %d degenerate faces and %d unreferenced vertices dropped\n", name,
+                rep.faces_repeated_vertex + rep.faces_zero_area + rep.faces_out_of_range, rep.vertices_unreferenced);
+        free(map);
+    }
+    if (largest && m->n_faces > 0) {
+        sf_graph g;
+        int32_t *comp = (int32_t *)malloc(sizeof(int32_t) * (size_t)m->n_vertices), *newid = (int32_t *)malloc(sizeof(int32_t) * (size_t)m->n_vertices);
+        int nc = 0, best = 0, *size = NULL, f, nv = 0, nf = 0;
+        memset(&g, 0, sizeof g);
+        if (!comp || !newid || sf_mesh_graph(ctx, m, &g) != SF_OK || sf_graph_components(ctx, &g, comp, &nc) != SF_OK) { free(comp); free(newid); free(keep); sf_graph_free(&g); return 0; }
+        sf_graph_free(&g);
+        size = (int *)calloc((size_t)nc, sizeof(int));
+        if (!size) { free(comp); free(newid); free(keep); return 0; }
+        for (v = 0; v < m->n_vertices; v++) size[comp[v]]++;
+        for (v = 1; v < nc; v++) if (size[v] > size[best]) best = v;
+        for (v = 0; v < m->n_vertices; v++) newid[v] = comp[v] == best ? nv++ : -1;
+        for (f = 0; f < m->n_faces; f++)
+            if (newid[m->faces[3 * f]] >= 0) { int k; for (k = 0; k < 3; k++) m->faces[3 * nf + k] = newid[m->faces[3 * f + k]]; nf++; }
+        for (v = 0; v < m->n_vertices; v++)
+            if (newid[v] >= 0) {
+                memmove(m->positions + 3 * (size_t)newid[v], m->positions + 3 * (size_t)v, 3 * sizeof(float));
+                if (m->normals) memmove(m->normals + 3 * (size_t)newid[v], m->normals + 3 * (size_t)v, 3 * sizeof(float));
+                if (m->colors) memmove(m->colors + 4 * (size_t)newid[v], m->colors + 4 * (size_t)v, 4);
+            }
+        fprintf(stderr, "shapeflow: %s: kept the largest of %d pieces (%d of %d vertices)\n", name, nc, nv, m->n_vertices);
+        m->n_vertices = nv; m->n_faces = nf;
+        for (v = 0; v < n0; v++) if (keep[v] >= 0) keep[v] = newid[keep[v]];
+        free(comp); free(newid); free(size);
+    }
+    *keep_out = keep;
+    return 1;
+}
+
 static int check_pair_inputs(sf_context *ctx, const sf_mesh *x, const char *xn, const sf_mesh *y, const char *yn)
 {
     return sf_match_check_input(ctx, x, xn, 4) == SF_OK && sf_match_check_input(ctx, y, yn, 4) == SF_OK;
@@ -334,10 +385,14 @@ static int cmd_match_run(int argc, char **argv)
     sf_context ctx;
     sf_thread_pool *pool;
     sf_mesh x, y;
-    int32_t *c = NULL, *cr = NULL;
+    int32_t *c = NULL, *cr = NULL, *kx = NULL, *ky = NULL, *oc = NULL;
+    int clean = 0, largest = 0, nx0, ny0;
     double t0;
+    memset(&x, 0, sizeof x); memset(&y, 0, sizeof y);
     for (i = 1; i < argc; i++) {
         if (is_help(argv[i])) { fputs(match_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "--clean") == 0) clean = 1;
+        else if (strcmp(argv[i], "--largest-component") == 0) largest = 1;
         else if (strcmp(argv[i], "--method") == 0 && i + 1 < argc) method = argv[++i];
         else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out = argv[++i];
         else if (strcmp(argv[i], "--reverse-out") == 0 && i + 1 < argc) rev = argv[++i];
@@ -354,18 +409,34 @@ static int cmd_match_run(int argc, char **argv)
     memset(&ctx, 0, sizeof ctx);
     pool = attach_threads(&ctx, threads);
     if (!load_mesh(&ctx, xp, &x) || !load_mesh(&ctx, yp, &y)) { fail_ctx(&ctx); goto done; }
+    nx0 = x.n_vertices; ny0 = y.n_vertices;
+    if (!repair_mesh(&ctx, &x, clean, largest, &kx, xp) || !repair_mesh(&ctx, &y, clean, largest, &ky, yp)) { fail_ctx(&ctx); goto done; }
     if (!check_pair_inputs(&ctx, &x, xp, &y, yp)) { fail_ctx(&ctx); goto done; }
     c = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
     cr = (int32_t *)malloc(sizeof(int32_t) * (size_t)y.n_vertices);
-    if (!c || !cr) { fprintf(stderr, "shapeflow: out of memory\n"); goto done; }
+    oc = (int32_t *)malloc(sizeof(int32_t) * (size_t)(nx0 > ny0 ? nx0 : ny0));
+    if (!c || !cr || !oc) { fprintf(stderr, "shapeflow: out of memory\n"); goto done; }
     t0 = now_seconds();
     if (!run_method(&ctx, method, &x, &y, c)) { fail_ctx(&ctx); goto done; }
     if (rev && !run_method(&ctx, method, &y, &x, cr)) { fail_ctx(&ctx); goto done; }
-    if (sf_correspondence_save(&ctx, out, c, x.n_vertices) != SF_OK || (rev && sf_correspondence_save(&ctx, rev, cr, y.n_vertices) != SF_OK)) { fail_ctx(&ctx); goto done; }
+    {   /* written in the files' own vertex numbering: a vertex a repair dropped gets -1 */
+        int32_t *back_y = (int32_t *)malloc(sizeof(int32_t) * (size_t)(y.n_vertices + 1)), *back_x = (int32_t *)malloc(sizeof(int32_t) * (size_t)(x.n_vertices + 1));
+        int v;
+        if (!back_x || !back_y) { free(back_x); free(back_y); fprintf(stderr, "shapeflow: out of memory\n"); goto done; }
+        for (v = 0; v < ny0; v++) if (ky[v] >= 0) back_y[ky[v]] = v;
+        for (v = 0; v < nx0; v++) if (kx[v] >= 0) back_x[kx[v]] = v;
+        for (v = 0; v < nx0; v++) oc[v] = kx[v] >= 0 ? back_y[c[kx[v]]] : -1;
+        if (sf_correspondence_save(&ctx, out, oc, nx0) != SF_OK) { free(back_x); free(back_y); fail_ctx(&ctx); goto done; }
+        if (rev) {
+            for (v = 0; v < ny0; v++) oc[v] = ky[v] >= 0 ? back_x[cr[ky[v]]] : -1;
+            if (sf_correspondence_save(&ctx, rev, oc, ny0) != SF_OK) { free(back_x); free(back_y); fail_ctx(&ctx); goto done; }
+        }
+        free(back_x); free(back_y);
+    }
     fprintf(stderr, "shapeflow: %s: %d -> %d vertices in %.2f s\n", method, x.n_vertices, y.n_vertices, now_seconds() - t0);
     rc = EXIT_OK;
 done:
-    free(c); free(cr);
+    free(c); free(cr); free(kx); free(ky); free(oc);
     sf_mesh_free(&x); sf_mesh_free(&y);
     sf_thread_pool_destroy(pool);
     sf_context_release(&ctx);
