@@ -28,17 +28,25 @@ $(BUILD)/shapeflow: $(CLI_SRC) tools/cli.h shapeflow.h
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $(CLI_SRC) $(LIBS)
 
+# The tests of the core sections leave out the sections they do not use (datasets, flow
+# networks, pictures, matching): each then compiles in about 60% of the time. Every
+# configuration still compiles in tests/run.sh's checks.
+LEAN_TESTS = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_voxel test_ffd test_scan
+LEAN = -DSF_NO_DATASETS -DSF_NO_FLOW -DSF_NO_PICTURES -DSF_NO_MATCHING
+CONFIG =
+$(LEAN_TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/tests/%): CONFIG = $(LEAN)
+
 $(BUILD)/tests/%: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
 	@mkdir -p $(dir $@)
-	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $< $(LIBS)
+	$(CC) $(WARN) $(CFLAGS) $(CONFIG) $(SAN) -o $@ $< $(LIBS)
 
 $(BUILD)/tests/%_avx2: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
 	@mkdir -p $(dir $@)
-	$(CC) $(WARN) $(CFLAGS) -mno-avx512f $(SAN) -o $@ $< $(LIBS)
+	$(CC) $(WARN) $(CFLAGS) $(CONFIG) -mno-avx512f $(SAN) -o $@ $< $(LIBS)
 
 $(BUILD)/tests/%_scalar: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
 	@mkdir -p $(dir $@)
-	$(CC) $(WARN) $(CFLAGS) -DSF_NO_SIMD $(SAN) -o $@ $< $(LIBS)
+	$(CC) $(WARN) $(CFLAGS) $(CONFIG) -DSF_NO_SIMD $(SAN) -o $@ $< $(LIBS)
 
 $(BUILD)/examples/%: examples/%.c shapeflow.h examples/example_shapes.h
 	@mkdir -p $(dir $@)
