@@ -15929,7 +15929,7 @@ done:
 
 /* --- articulated bodies: the matching data ------------------------------------------------------ */
 typedef struct sf__joint_def {
-    const char *name;
+    char name[24];
     int parent;
     float pos[3];                /* rest position of the template identity (meters) */
     float r0, r1;                /* the bone's radius at the parent and at this joint */
@@ -15995,7 +15995,7 @@ static const sf__joint_def sf__animal_joints[] = {
 /* How a proportion acts on the bone ending at a joint: its length, its width component (x for
    humans, z for animals), or its radii at both ends (R) or at the parent end only (R0). */
 enum { SF__BP_LEN = 0, SF__BP_WIDTH, SF__BP_R, SF__BP_R0 };
-typedef struct sf__body_param_def { const char *name; float lo, hi; } sf__body_param_def;
+typedef struct sf__body_param_def { char name[16]; float lo, hi; } sf__body_param_def;
 typedef struct sf__body_effect { int param, joint, kind; } sf__body_effect;
 
 static const sf__body_param_def sf__human_params[] = {
@@ -16083,32 +16083,49 @@ typedef struct sf__body_class_def {
 } sf__body_class_def;
 
 #define SF__COUNT(a) ((int)(sizeof(a) / sizeof((a)[0])))
-static const sf__body_class_def sf__body_classes[SF_BODY_CLASS_COUNT] = {
-    {"human", sf__human_joints, SF__COUNT(sf__human_joints), sf__human_params, SF__COUNT(sf__human_params),
-     sf__human_effects, SF__COUNT(sf__human_effects), sf__human_dofs, SF__COUNT(sf__human_dofs),
-     sf__human_contact_dofs, SF__COUNT(sf__human_contact_dofs), 0, 0.035f, 0.018f},
-    {"animal", sf__animal_joints, SF__COUNT(sf__animal_joints), sf__animal_params, SF__COUNT(sf__animal_params),
-     sf__animal_effects, SF__COUNT(sf__animal_effects), sf__animal_dofs, SF__COUNT(sf__animal_dofs),
-     sf__animal_contact_dofs, SF__COUNT(sf__animal_contact_dofs), 2, 0.03f, 0.016f},
-};
+/* A class's tables, filled at run time (a static table of pointers would be relocated, writable
+   data in a position-independent build). c must be a valid class. */
+static sf__body_class_def sf__body_class(int c)
+{
+    sf__body_class_def d;
+    memset(&d, 0, sizeof d);
+    if (c == SF_BODY_HUMAN) {
+        d.name = "human";
+        d.joints = sf__human_joints; d.n_joints = SF__COUNT(sf__human_joints);
+        d.params = sf__human_params; d.n_params = SF__COUNT(sf__human_params);
+        d.effects = sf__human_effects; d.n_effects = SF__COUNT(sf__human_effects);
+        d.dofs = sf__human_dofs; d.n_dofs = SF__COUNT(sf__human_dofs);
+        d.contact = sf__human_contact_dofs; d.n_contact = SF__COUNT(sf__human_contact_dofs);
+        d.width_axis = 0; d.blend = 0.035f; d.skin_sigma = 0.018f;
+    } else {
+        d.name = "animal";
+        d.joints = sf__animal_joints; d.n_joints = SF__COUNT(sf__animal_joints);
+        d.params = sf__animal_params; d.n_params = SF__COUNT(sf__animal_params);
+        d.effects = sf__animal_effects; d.n_effects = SF__COUNT(sf__animal_effects);
+        d.dofs = sf__animal_dofs; d.n_dofs = SF__COUNT(sf__animal_dofs);
+        d.contact = sf__animal_contact_dofs; d.n_contact = SF__COUNT(sf__animal_contact_dofs);
+        d.width_axis = 2; d.blend = 0.03f; d.skin_sigma = 0.016f;
+    }
+    return d;
+}
 
-SFDEF const char *sf_body_class_name(int c) { return c >= 0 && c < SF_BODY_CLASS_COUNT ? sf__body_classes[c].name : NULL; }
+SFDEF const char *sf_body_class_name(int c) { return c == SF_BODY_HUMAN ? "human" : c == SF_BODY_ANIMAL ? "animal" : NULL; }
 SFDEF int sf_body_class_from_name(const char *name)
 {
     int c;
     if (!name) return -1;
-    for (c = 0; c < SF_BODY_CLASS_COUNT; c++) if (strcmp(name, sf__body_classes[c].name) == 0) return c;
+    for (c = 0; c < SF_BODY_CLASS_COUNT; c++) if (strcmp(name, sf_body_class_name(c)) == 0) return c;
     return -1;
 }
-SFDEF int sf_body_n_params(int c) { return c >= 0 && c < SF_BODY_CLASS_COUNT ? sf__body_classes[c].n_params : 0; }
+SFDEF int sf_body_n_params(int c) { return c >= 0 && c < SF_BODY_CLASS_COUNT ? sf__body_class(c).n_params : 0; }
 SFDEF const char *sf_body_param_name(int c, int p)
 {
-    return p >= 0 && p < sf_body_n_params(c) ? sf__body_classes[c].params[p].name : NULL;
+    return p >= 0 && p < sf_body_n_params(c) ? (c == SF_BODY_HUMAN ? sf__human_params : sf__animal_params)[p].name : NULL;
 }
-SFDEF int sf_body_n_joints(int c) { return c >= 0 && c < SF_BODY_CLASS_COUNT ? sf__body_classes[c].n_joints : 0; }
+SFDEF int sf_body_n_joints(int c) { return c >= 0 && c < SF_BODY_CLASS_COUNT ? sf__body_class(c).n_joints : 0; }
 SFDEF const char *sf_body_joint_name(int c, int j)
 {
-    return j >= 0 && j < sf_body_n_joints(c) ? sf__body_classes[c].joints[j].name : NULL;
+    return j >= 0 && j < sf_body_n_joints(c) ? (c == SF_BODY_HUMAN ? sf__human_joints : sf__animal_joints)[j].name : NULL;
 }
 
 /* A side's joint: on the left of the width axis (left > 0), or on the right (< 0), 0 central. */
@@ -16213,6 +16230,7 @@ static float sf__body_field(const sf__body_class_def *d, float (*J)[3], const fl
 
 typedef struct sf__body_mc_job {
     const sf__body_class_def *d;
+    sf__body_class_def dd;
     float (*J)[3];
     const float *r0, *r1;
     float *values, origin[3], h;
@@ -16272,6 +16290,7 @@ static void sf__body_skin_vertex(const sf__body_class_def *d, float (*J)[3], con
 
 typedef struct sf__body_skin_job {
     const sf__body_class_def *d;
+    sf__body_class_def dd;
     float (*J)[3];
     const float *r0, *r1;
     sf_body_template *t;
@@ -16290,6 +16309,7 @@ SFDEF sf_result sf_body_template_build(sf_context *ctx, int body_class, const sf
                                        sf_body_template *out)
 {
     const sf__body_class_def *d;
+    sf__body_class_def dd;
     sf_body_template_options o;
     float r0[SF_BODY_MAX_JOINTS], r1[SF_BODY_MAX_JOINTS], lo[3] = {FLT_MAX, FLT_MAX, FLT_MAX}, hi[3] = {-FLT_MAX, -FLT_MAX, -FLT_MAX};
     sf__body_mc_job B;
@@ -16306,7 +16326,8 @@ SFDEF sf_result sf_body_template_build(sf_context *ctx, int body_class, const sf
     if (!(o.grid_spacing > 0)) o.grid_spacing = 0.007f;
     if (o.target_vertices < 1000 || o.target_vertices > 200000) return sf_error(ctx, SF_ERR_RANGE, "body template: %d vertices is outside [1000, 200000]", o.target_vertices);
     if (o.grid_spacing < 0.002f || o.grid_spacing > 0.05f) return sf_error(ctx, SF_ERR_RANGE, "body template: grid spacing %g is outside [0.002, 0.05] m", o.grid_spacing);
-    d = sf__body_classes + body_class;
+    dd = sf__body_class(body_class);
+    d = &dd;
     memset(out, 0, sizeof *out);
     memset(&mc, 0, sizeof mc);
     out->body_class = body_class;
@@ -16365,9 +16386,11 @@ SFDEF sf_result sf_body_template_build(sf_context *ctx, int body_class, const sf
 SFDEF sf_result sf_body_sample_identity(sf_context *ctx, int body_class, sf_rng *rng, sf_body_identity *out)
 {
     const sf__body_class_def *d;
+    sf__body_class_def dd;
     int p;
     if (!rng || !out || body_class < 0 || body_class >= SF_BODY_CLASS_COUNT) return sf_error(ctx, SF_ERR_INVALID, "sf_body_sample_identity: bad arguments");
-    d = sf__body_classes + body_class;
+    dd = sf__body_class(body_class);
+    d = &dd;
     memset(out, 0, sizeof *out);
     out->body_class = body_class;
     for (p = 0; p < SF_BODY_MAX_PARAMS; p++) out->value[p] = 1;
@@ -16389,11 +16412,13 @@ static void sf__pose_add(const sf__body_class_def *d, sf_body_pose *out, const s
 SFDEF sf_result sf_body_sample_pose(sf_context *ctx, int body_class, int family, sf_rng *rng, sf_body_pose *out)
 {
     const sf__body_class_def *d;
+    sf__body_class_def dd;
     const sf__pose_dof *dofs;
     int n, i, style = 0;
     if (!rng || !out || body_class < 0 || body_class >= SF_BODY_CLASS_COUNT || (family != SF_POSE_ANY && family != SF_POSE_CONTACT))
         return sf_error(ctx, SF_ERR_INVALID, "sf_body_sample_pose: bad arguments");
-    d = sf__body_classes + body_class;
+    dd = sf__body_class(body_class);
+    d = &dd;
     memset(out, 0, sizeof *out);
     out->body_class = body_class;
     dofs = family == SF_POSE_CONTACT ? d->contact : d->dofs;
@@ -16436,7 +16461,10 @@ SFDEF sf_result sf_body_joints(sf_context *ctx, const sf_body_template *t, const
     float r0[SF_BODY_MAX_JOINTS], r1[SF_BODY_MAX_JOINTS];
     if (!t || !joints || t->body_class < 0 || t->body_class >= SF_BODY_CLASS_COUNT) return sf_error(ctx, SF_ERR_INVALID, "sf_body_joints: bad arguments");
     if (id && id->body_class != t->body_class) return sf_error(ctx, SF_ERR_INVALID, "sf_body_joints: an identity of class %d for a template of class %d", id->body_class, t->body_class);
-    sf__body_skeleton(sf__body_classes + t->body_class, id ? id->value : NULL, joints, r0, r1);
+    {
+        sf__body_class_def dd = sf__body_class(t->body_class);
+        sf__body_skeleton(&dd, id ? id->value : NULL, joints, r0, r1);
+    }
     return SF_OK;
 }
 
@@ -16473,6 +16501,7 @@ SFDEF sf_result sf_body_build(sf_context *ctx, const sf_body_template *t, const 
                               sf_mesh *out)
 {
     const sf__body_class_def *d;
+    sf__body_class_def dd;
     float J[SF_BODY_MAX_JOINTS][3], r0[SF_BODY_MAX_JOINTS], r1[SF_BODY_MAX_JOINTS], tr0[SF_BODY_MAX_JOINTS], tr1[SF_BODY_MAX_JOINTS];
     float TJ[SF_BODY_MAX_JOINTS][3], align[SF_BODY_MAX_JOINTS][9], G[SF_BODY_MAX_JOINTS][12];
     int j, v, k, nv;
@@ -16481,7 +16510,8 @@ SFDEF sf_result sf_body_build(sf_context *ctx, const sf_body_template *t, const 
         return sf_error(ctx, SF_ERR_INVALID, "sf_body_build: bad arguments");
     if ((id && id->body_class != t->body_class) || (pose && pose->body_class != t->body_class))
         return sf_error(ctx, SF_ERR_INVALID, "sf_body_build: identity or pose of another class");
-    d = sf__body_classes + t->body_class;
+    dd = sf__body_class(t->body_class);
+    d = &dd;
     nv = t->mesh.n_vertices;
     if (id) for (k = 0; k < d->n_params; k++)
         if (!(id->value[k] > 0.2f && id->value[k] < 5)) return sf_error(ctx, SF_ERR_RANGE, "body: proportion '%s' = %g is outside (0.2, 5)", d->params[k].name, id->value[k]);
