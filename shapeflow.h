@@ -16857,7 +16857,7 @@ SFDEF sf_result sf_mesh_glue_contacts(sf_context *ctx, sf_mesh *m, const sf_glue
     sf_graph g;
     double L;
     int64_t *keys = NULL;
-    int32_t *order = NULL, *off = NULL, *vf = NULL, *touched = NULL, *newf = NULL;
+    int32_t *off = NULL, *vf = NULL, *touched = NULL, *newf = NULL;
     double *dist = NULL;
     sf__contact *con = NULL;
     unsigned char *face_used = NULL, *vert_used = NULL, *in_disk = NULL;
@@ -16883,10 +16883,9 @@ SFDEF sf_result sf_mesh_glue_contacts(sf_context *ctx, sf_mesh *m, const sf_glue
     nrm = m->normals;
     if ((r = sf_mesh_graph(ctx, m, &g)) != SF_OK) return r;
     keys = (int64_t *)sf__alloc(ctx, (size_t)nv, sizeof(int64_t));
-    order = (int32_t *)sf__alloc(ctx, (size_t)nv, sizeof(int32_t));
     dist = (double *)sf__alloc(ctx, (size_t)nv, sizeof(double));
     touched = (int32_t *)sf__alloc(ctx, (size_t)nv, sizeof(int32_t));
-    if (!keys || !order || !dist || !touched) { r = SF_ERR_NOMEM; goto done; }
+    if (!keys || !dist || !touched) { r = SF_ERR_NOMEM; goto done; }
     {   /* vertices sorted by grid cell (cell = gap), so close pairs come from 27 cells */
         float lo[3], hi[3];
         int64_t dim[3];
@@ -17022,7 +17021,7 @@ SFDEF sf_result sf_mesh_glue_contacts(sf_context *ctx, sf_mesh *m, const sf_glue
     r = SF_OK;
 done:
     sf_graph_free(&g);
-    SF_FREE(keys); SF_FREE(order); SF_FREE(dist); SF_FREE(touched); SF_FREE(con); SF_FREE(off); SF_FREE(vf);
+    SF_FREE(keys); SF_FREE(dist); SF_FREE(touched); SF_FREE(con); SF_FREE(off); SF_FREE(vf);
     SF_FREE(face_used); SF_FREE(vert_used); SF_FREE(in_disk); SF_FREE(newf);
     return r;
 }
@@ -17075,10 +17074,10 @@ SFDEF sf_result sf_range_mesh(sf_context *ctx, const sf_bvh *bvh, const sf_mesh 
     for (y = 0; y + 1 < gh; y++)
         for (x = 0; x + 1 < gw; x++) {
             int q[4], c, t;
-            static const int split[2][2][3] = {{{0, 2, 1}, {1, 2, 3}}, {{0, 2, 3}, {0, 3, 1}}};
+            static const int split[2][3] = {{0, 2, 1}, {1, 2, 3}};   /* the block's two triangles */
             q[0] = grid[y * gw + x]; q[1] = grid[y * gw + x + 1]; q[2] = grid[(y + 1) * gw + x]; q[3] = grid[(y + 1) * gw + x + 1];
             for (t = 0; t < 2; t++) {
-                const int *sp = split[0][t];
+                const int *sp = split[t];
                 int a = q[sp[0]], b = q[sp[1]], cc = q[sp[2]];
                 double n3[3], view[3];
                 if (a < 0 || b < 0 || cc < 0) continue;
@@ -18459,7 +18458,6 @@ SFDEF sf_result sf_match_rigid(sf_context *ctx, const sf_mesh *x, const sf_mesh 
     double cx[3], cy[3], Cx[9], Cy[9], ax, ay, Ex[9], Ey[9], wx[3], wy[3], best = INFINITY;
     int32_t *sub = NULL;
     sf__pair_d *pd = NULL;
-    float *moved = NULL;
     int n_sub, i, k, choice;
     sf_rigid_result res;
     sf_result r;
@@ -18481,8 +18479,7 @@ SFDEF sf_result sf_match_rigid(sf_context *ctx, const sf_mesh *x, const sf_mesh 
     n_sub = x->n_vertices < o.max_points ? x->n_vertices : o.max_points;
     sub = (int32_t *)sf__alloc(ctx, (size_t)n_sub, sizeof(int32_t));
     pd = (sf__pair_d *)sf__alloc(ctx, (size_t)n_sub, sizeof(sf__pair_d));
-    moved = (float *)sf__alloc(ctx, 3 * (size_t)n_sub, sizeof(float));
-    if (!sub || !pd || !moved) { r = SF_ERR_NOMEM; goto done; }
+    if (!sub || !pd) { r = SF_ERR_NOMEM; goto done; }
     for (i = 0; i < n_sub; i++) sub[i] = (int32_t)((int64_t)i * x->n_vertices / n_sub);   /* evenly strided */
     memset(&res, 0, sizeof res);
     for (choice = 0; choice < 8; choice++) {
@@ -18501,7 +18498,6 @@ SFDEF sf_result sf_match_rigid(sf_context *ctx, const sf_mesh *x, const sf_mesh 
                 const float *p = x->positions + 3 * (size_t)sub[i];
                 float q[3], d2;
                 for (a = 0; a < 3; a++) q[a] = (float)(s * (R[3 * a] * p[0] + R[3 * a + 1] * p[1] + R[3 * a + 2] * p[2]) + t[a]);
-                memcpy(moved + 3 * (size_t)i, q, sizeof q);
                 pd[i].i = sf_kdtree_nearest(&tree, q, &d2);
                 pd[i].d = d2;
             }
@@ -18559,7 +18555,7 @@ SFDEF sf_result sf_match_rigid(sf_context *ctx, const sf_mesh *x, const sf_mesh 
     r = SF_OK;
 done:
     sf_kdtree_free(&tree);
-    SF_FREE(sub); SF_FREE(pd); SF_FREE(moved);
+    SF_FREE(sub); SF_FREE(pd);
     return r;
 }
 
@@ -19046,7 +19042,6 @@ SFDEF sf_result sf_mesh_bend_limb(sf_context *ctx, const sf_mesh *m, const sf_be
     sf_graph g;
     double *d = NULL, cen[3] = {0, 0, 0}, dmax = 0, best = INFINITY, sj = 0, jc[3] = {0, 0, 0}, tipc[3] = {0, 0, 0}, a[3], u[3], r3[3], nrm;
     int32_t centers[8], start = 0;
-    float lo[3], hi[3];
     double area = 0, delta;
     int v, k, step, tip, n_limb = 0;
     sf_rng rng;
@@ -19127,7 +19122,6 @@ SFDEF sf_result sf_mesh_bend_limb(sf_context *ctx, const sf_mesh *m, const sf_be
         report->joint_level = sj; report->joint_perimeter = best;
         report->limb_vertices = n_limb;
     }
-    (void)lo; (void)hi;
 done:
     SF_FREE(d);
     sf_graph_free(&g);

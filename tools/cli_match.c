@@ -80,7 +80,7 @@ static int load_mesh(sf_context *ctx, const char *path, sf_mesh *m)
 
 /* X colored by its positions, Y by the colors of its true partners (gray where none), side by side,
    each framed on its own (a rotated Y sits elsewhere). */
-static int write_preview(sf_context *ctx, const char *path, sf_mesh *x, sf_mesh *y, const int32_t *gt_yx, int up_z)
+static int write_preview(sf_context *ctx, const char *path, sf_mesh *x, sf_mesh *y, const int32_t *gt_yx)
 {
     sf_render_options ro;
     sf_image a, b, out;
@@ -88,7 +88,6 @@ static int write_preview(sf_context *ctx, const char *path, sf_mesh *x, sf_mesh 
     memset(&ro, 0, sizeof ro);
     memset(&a, 0, sizeof a); memset(&b, 0, sizeof b); memset(&out, 0, sizeof out);
     ro.width = 420; ro.height = 480; ro.azimuth = 20; ro.elevation = 12;
-    (void)up_z;
     if (sf_mesh_color_by_xyz(ctx, x, NULL) != SF_OK) return 0;
     if (!y->colors) { y->colors = (unsigned char *)calloc((size_t)y->n_vertices, 4); if (!y->colors) return 0; }
     for (v = 0; v < y->n_vertices; v++) {
@@ -270,7 +269,7 @@ static int cmd_match_data(int argc, char **argv)
         if (!save_locs(f, &P.y_locs)) { fprintf(stderr, "shapeflow: cannot write %s\n", f); sf_match_pair_free(&P); goto out; }
         if (preview) {
             snprintf(f, sizeof f, "%s/preview.png", dir);
-            if (!write_preview(&ctx, f, &P.x, &P.y, P.gt_yx, 0)) { fail_ctx(&ctx); sf_match_pair_free(&P); goto out; }
+            if (!write_preview(&ctx, f, &P.x, &P.y, P.gt_yx)) { fail_ctx(&ctx); sf_match_pair_free(&P); goto out; }
         }
         for (v = 0; v < P.x.n_vertices; v++) none += P.gt_xy[v] < 0;
         fprintf(man, "%s\n{\"dir\":\"pair_%04d\",\"identity\":[%d,%d],\"pose\":[%d,%d],\"x_vertices\":%d,\"y_vertices\":%d,"
@@ -736,8 +735,8 @@ static int cmd_match_real(int argc, char **argv)
     if (!man) { fprintf(stderr, "shapeflow: cannot write %s\n", tmp); goto out; }
     fprintf(man, "{\"format\":\"shapeflow-match-pairs/1\",\"class\":\"real\",\"split\":\"test\",\"seed\":%llu,\"verts\":%d,\"pairs\":[", (unsigned long long)seed, verts);
     for (i = 0; i < n_meshes; i++) {
-        sf_mesh m, dense;
-        memset(&m, 0, sizeof m); memset(&dense, 0, sizeof dense);
+        sf_mesh m;
+        memset(&m, 0, sizeof m);
         if (!load_mesh(&ctx, meshes[i], &m)) { fail_ctx(&ctx); goto out; }
         if (sf_mesh_check_closed_manifold(&ctx, &m, NULL) != SF_OK) {
             fprintf(stderr, "shapeflow: match real: skipping %s: %s\n", meshes[i], ctx.message);
@@ -781,7 +780,7 @@ static int cmd_match_real(int argc, char **argv)
             if (sf_correspondence_save(&ctx, f, gt, x.n_vertices) != SF_OK) { fail_ctx(&ctx); goto out; }
             snprintf(f, sizeof f, "%s/gt_yx.txt", pd);
             if (sf_correspondence_save(&ctx, f, gy, y.n_vertices) != SF_OK) { fail_ctx(&ctx); goto out; }
-            if (preview) { snprintf(f, sizeof f, "%s/preview.png", pd); if (!write_preview(&ctx, f, &x, &y, gy, 0)) { fail_ctx(&ctx); goto out; } }
+            if (preview) { snprintf(f, sizeof f, "%s/preview.png", pd); if (!write_preview(&ctx, f, &x, &y, gy)) { fail_ctx(&ctx); goto out; } }
             fprintf(man, "%s\n{\"dir\":\"pair_%04d\",\"mesh\":", n_pairs ? "," : "", n_pairs);
             json_string(man, meshes[i]);
             fprintf(man, ",\"limb\":%d,\"tip\":%d,\"angle_degrees\":%.2f,\"joint_perimeter\":%.5f,\"limb_vertices\":%d,\"x_vertices\":%d,\"y_vertices\":%d}",
@@ -793,7 +792,6 @@ static int cmd_match_real(int argc, char **argv)
             sf_surface_locs_free(&xl); sf_surface_locs_free(&yl);
         }
         sf_mesh_free(&m);
-        sf_mesh_free(&dense);
     }
     fprintf(man, "]}\n");
     if (fclose(man) != 0 || rename(tmp, path) != 0) { man = NULL; fprintf(stderr, "shapeflow: cannot write %s\n", path); goto out; }
