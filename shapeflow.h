@@ -21,8 +21,8 @@
      SF_NO_TRAINING     drop optimizers, the gradient checker and the training loop (inference-only builds)
      SF_NO_FLOW         drop the deformation-flow networks (F1/F2/S1/S2)
      SF_NO_DATASETS     drop the procedural shapes and the flow dataset generator
-     SF_NO_MATCHING     drop the matching rulers and classical baselines (rigid, spectral, ZoomOut);
-                        SF_NO_DATASETS drops them too
+     SF_NO_MATCHING     drop the matching networks, rulers and classical baselines (rigid, spectral,
+                        ZoomOut); SF_NO_DATASETS drops the rulers and baselines too
      SF_NO_PICTURES     drop the PNG writer, the rasterizer, the SVG plots and the color maps
 
    CONVENTIONS
@@ -1190,6 +1190,175 @@ SFDEF sf_result sf_flownet_state(sf_context *ctx, const sf_flownet *net, sf_para
 SFDEF void sf_flownet_state_release(sf_params *view);
 
 #endif /* SF_NO_FLOW */
+
+/* ============================================================================================== */
+/* === matching networks ======================================================================== */
+/* ============================================================================================== */
+#ifndef SF_NO_MATCHING
+
+/* Seed 000's networks (SPEC.md "Matching networks and losses"): a hierarchical FeaStConv feature
+   extractor, an association network (siamese extractor + coarse-to-fine decoder) giving soft maps
+   between the patches of two shapes at every level, a deformation network giving a rotation and
+   a translation per patch at every level, composed coarse to fine, and the five self-supervised
+   losses. Parameter names follow the PyTorch module names of tools/match_models.py. */
+
+/* --- sparse soft maps ---------------------------------------------------------------------------
+   A sparsity pattern: row r has candidates cols[offsets[r] .. offsets[r+1]) (distinct columns);
+   the transpose lists, for column c, the entry indices t_index[t_offsets[c] .. t_offsets[c+1])
+   in increasing row order, so that gradients into the columns are summed without races and in
+   a fixed order (the same bits for any thread count). */
+typedef struct sf_sparse_pattern {
+    int n_rows, n_cols, nnz;
+    const int32_t *offsets;      /* (n_rows + 1) */
+    const int32_t *cols;         /* (nnz) */
+    const int32_t *t_offsets;    /* (n_cols + 1) */
+    const int32_t *t_index;      /* (nnz) */
+    const int32_t *rows;         /* (nnz) row of each entry */
+} sf_sparse_pattern;
+/* Copies offsets/cols into the tape's arena and builds the transpose (the pattern lives until
+   sf_tape_reset, as the ops that use it must). */
+SFDEF sf_result sf_sparse_pattern_build(sf_tape *t, int n_rows, int n_cols, const int32_t *offsets, const int32_t *cols,
+                                        sf_sparse_pattern *out);
+/* The row-wise softmax of <a_r, b_c> / temperature over each row's candidates: a (n_rows, C),
+   b (n_cols, C) -> (nnz). Exponents below -87 (e^-87 ~ 1.6e-38, the smallest normal float) give
+   exactly 0 instead of a subnormal, which this kind of CPU computes 30 times slower. With every
+   column a candidate of every row this is softmax(a b^T / temperature) (tested). */
+SFDEF sf_tensor *sf_sparse_softmax_dot(sf_tape *t, sf_tensor *a, sf_tensor *b, const sf_sparse_pattern *p, float temperature);
+/* out_r = sum over the row's entries k of w_k v[cols[k]]: w (nnz), v (n_cols, D) -> (n_rows, D). */
+SFDEF sf_tensor *sf_sparse_matmul(sf_tape *t, sf_tensor *w, const sf_sparse_pattern *p, sf_tensor *v);
+
+/* --- rotations ----------------------------------------------------------------------------------
+   Rotation matrices row-major (N, 9). From the 6-D representation (Zhou et al. 2019: two columns
+   a1, a2, Gram-Schmidt: b1 = a1/|a1|, b2 = normalized a2 - (b1.a2) b1, b3 = b1 x b2; R = [b1 b2
+   b3] as columns): (N, 6) -> (N, 9). From axis-angle (Rodrigues, w = angle * axis, exact series
+   near 0): (N, 3) -> (N, 9). */
+SFDEF sf_tensor *sf_rotation_from_6d(sf_tape *t, sf_tensor *a);
+SFDEF sf_tensor *sf_rotation_from_axis_angle(sf_tape *t, sf_tensor *w);
+/* y_i = R_i v_i: R (N, 9) row-major, v (N, 3) -> (N, 3). */
+SFDEF sf_tensor *sf_rotate_rows(sf_tape *t, sf_tensor *r, sf_tensor *v);
+
+/* --- a shape ready for the networks -------------------------------------------------------------
+   Positions normalized (area-weighted centroid at the origin, total area 1, so every length is in
+   units of sqrt(area) and geodesic errors read as the evaluation's), vertex normals, the edge
+   graph and the patch hierarchy with its center positions and geodesic center distances. */
+typedef struct sf_match_shape_options {
+    int n_levels;                /* levels including the vertices, 1..4; 0: 4 */
+    int counts[3];               /* patches of levels 1..3; 0: 800, 200, 50 */
+    uint64_t seed;               /* of the farthest point sampling's start */
+    const float *transform;      /* optional (12): y = R x + t (R row-major, then t), applied
+                                    before the normalization (a rigid pre-alignment) */
+} sf_match_shape_options;
+typedef struct sf_match_shape {
+    int n_vertices, n_faces;
+    int n_levels;                /* used by the networks (may be fewer than asked: clamped) */
+    float *pos;                  /* (V, 3) normalized */
+    float *normals;              /* (V, 3) */
+    int32_t *faces;              /* (F, 3) */
+    sf_graph graph;              /* mesh edges */
+    sf_patch_hierarchy h;
+    float *centers[4];           /* (n_l, 3) center positions of levels 1..3; [0] = pos */
+    float *center_dist[4];       /* (n_l, n_l) geodesic distances (normalized) of levels 1..3 */
+    int32_t *members[4];         /* vertices of each patch, grouped: members[l][member_start[l][p] ..] */
+    int32_t *member_start[4];    /* (n_l + 1) */
+    float shift[3], scale;       /* pos = scale * (transformed input - shift) */
+    int clamped;                 /* 1: the mesh has fewer vertices than the levels asked */
+} sf_match_shape;
+SFDEF sf_result sf_match_shape_prepare(sf_context *ctx, const sf_mesh *m, const sf_match_shape_options *opts,
+                                       sf_match_shape *out);
+SFDEF void sf_match_shape_free(sf_match_shape *s);
+
+/* --- the networks -------------------------------------------------------------------------------- */
+typedef enum sf_rotation_kind { SF_ROTATION_6D = 0, SF_ROTATION_AXIS_ANGLE = 1 } sf_rotation_kind;
+#define SF_MATCH_MAX_LEVELS 4
+typedef struct sf_matchnet_options {
+    int n_levels;                /* 1..4 (vertices, 800, 200, 50 patches); 0: 4 */
+    int widths[SF_MATCH_MAX_LEVELS + 1];   /* level 0's two convolutions, then one a level; 0: 32, 32, 64, 128, 256 */
+    int heads;                   /* FeaStConv heads; 0: 9 */
+    float temperature;           /* association softmax; 0: 1e-2 */
+    int no_deformation;          /* 1: the association network alone (ablation) */
+    sf_rotation_kind rotation;   /* 0: 6-D */
+    int topk;                    /* level 0: each vertex's candidates are the vertices of the top-k
+                                    target patches of its level-1 association; 0: 16; negative: dense */
+    uint64_t seed;               /* initialization */
+    int inference;               /* 1: no gradient buffers (to be loaded) */
+} sf_matchnet_options;
+
+/* One FeaStConv's parameters (PyG names: NAME.lin.weight (M*out, in), NAME.u.weight (M, in),
+   NAME.c (M), NAME.bias (out)). */
+typedef struct sf_feast_params { sf_tensor *w, *u, *c, *b; int in, out; } sf_feast_params;
+typedef struct sf_linear_params { sf_tensor *w, *b; int in, out; } sf_linear_params;
+typedef struct sf_match_extractor {
+    sf_feast_params conv0a, conv0b;              /* level 0 */
+    sf_feast_params conv[SF_MATCH_MAX_LEVELS];   /* [l] for levels 1..n_levels-1 */
+} sf_match_extractor;
+typedef struct sf_matchnet {
+    sf_matchnet_options o;       /* with the defaults filled in */
+    int n_levels;
+    sf_match_extractor assoc_enc, deform_enc;
+    sf_feast_params assoc_dec[SF_MATCH_MAX_LEVELS];     /* per level */
+    sf_feast_params deform_conv[SF_MATCH_MAX_LEVELS];   /* per level */
+    sf_linear_params deform_mlp1[SF_MATCH_MAX_LEVELS], deform_mlp2[SF_MATCH_MAX_LEVELS];
+    sf_params params;
+} sf_matchnet;
+SFDEF sf_result sf_matchnet_init(sf_context *ctx, sf_matchnet *net, const sf_matchnet_options *opts);
+SFDEF void sf_matchnet_free(sf_matchnet *net);
+/* Width of level l's features (level 0: widths[1]). */
+SFDEF int sf_matchnet_width(const sf_matchnet *net, int level);
+
+/* A soft map between the patches (rows) of one shape and those (columns) of another, at one
+   level: dense (rows, cols), or sparse (pattern + weights (nnz)). */
+typedef struct sf_assoc_map {
+    int n_rows, n_cols;
+    sf_tensor *dense;
+    sf_tensor *w;
+    sf_sparse_pattern pattern;
+} sf_assoc_map;
+/* A map applied to per-column values: (n_cols, D) -> (n_rows, D). */
+SFDEF sf_tensor *sf_assoc_apply(sf_tape *t, const sf_assoc_map *m, sf_tensor *v);
+/* The column of each row's largest weight (ties: the first). */
+SFDEF void sf_assoc_argmax(const sf_assoc_map *m, int32_t *out);
+
+/* One direction's deformation at one level: patches moved from their positions `start`
+   (n_l, 3: the centers after the coarser levels) by rotation (n_l, 9) and translation (n_l, 3). */
+typedef struct sf_match_deformation {
+    sf_tensor *start, *rotation, *translation;
+    sf_tensor *moved;            /* (V, 3) every vertex after this level */
+} sf_match_deformation;
+typedef struct sf_matchnet_output {
+    int n_levels;
+    sf_tensor *fx[SF_MATCH_MAX_LEVELS], *fy[SF_MATCH_MAX_LEVELS];   /* normalized features */
+    sf_assoc_map xy[SF_MATCH_MAX_LEVELS], yx[SF_MATCH_MAX_LEVELS];
+    sf_assoc_map xx[SF_MATCH_MAX_LEVELS], yy[SF_MATCH_MAX_LEVELS];  /* self maps (training only) */
+    sf_match_deformation dx[SF_MATCH_MAX_LEVELS], dy[SF_MATCH_MAX_LEVELS];  /* X toward Y, Y toward X */
+} sf_matchnet_output;
+/* with_self: also the self maps the reconstruction loss needs. */
+SFDEF sf_result sf_matchnet_forward(sf_tape *t, const sf_matchnet *net, const sf_match_shape *x, const sf_match_shape *y,
+                                    int with_self, sf_matchnet_output *out);
+
+/* The five losses (SPEC.md), each a mean, both directions summed, weighted per level; a weight
+   left 0 takes Table 1's value, a negative weight means 0 (geodesic 0/1/1/1, cycle 10,
+   reconstruction 10, matching 2, rigidity 200/100/50/10 for levels 0..3). */
+typedef struct sf_match_loss_weights {
+    float geodesic[SF_MATCH_MAX_LEVELS], cycle[SF_MATCH_MAX_LEVELS], reconstruction[SF_MATCH_MAX_LEVELS];
+    float matching[SF_MATCH_MAX_LEVELS], rigidity[SF_MATCH_MAX_LEVELS];
+} sf_match_loss_weights;
+typedef struct sf_match_loss_terms {
+    double geodesic[SF_MATCH_MAX_LEVELS], cycle[SF_MATCH_MAX_LEVELS], reconstruction[SF_MATCH_MAX_LEVELS];
+    double matching[SF_MATCH_MAX_LEVELS], rigidity[SF_MATCH_MAX_LEVELS];   /* unweighted */
+} sf_match_loss_terms;
+/* Single terms, for tests and tools. Positions c (n, 3). */
+SFDEF sf_tensor *sf_match_loss_geodesic(sf_tape *t, const sf_assoc_map *pxy, const float *dist_x, const float *dist_y);
+SFDEF sf_tensor *sf_match_loss_cycle(sf_tape *t, const sf_assoc_map *pxy, const sf_assoc_map *pyx, sf_tensor *cx);
+SFDEF sf_tensor *sf_match_loss_reconstruction(sf_tape *t, const sf_assoc_map *pxx, sf_tensor *cx);
+SFDEF sf_tensor *sf_match_loss_matching(sf_tape *t, sf_tensor *moved_centers, const sf_assoc_map *pxy, sf_tensor *cy);
+SFDEF sf_tensor *sf_match_loss_rigidity(sf_tape *t, const sf_graph *patch_graph, sf_tensor *start, sf_tensor *rotation,
+                                        sf_tensor *translation);
+/* The weighted sum of every term at every level; terms may be NULL. */
+SFDEF sf_tensor *sf_matchnet_loss(sf_tape *t, const sf_matchnet *net, const sf_match_shape *x, const sf_match_shape *y,
+                                  const sf_matchnet_output *out, const sf_match_loss_weights *weights,
+                                  sf_match_loss_terms *terms);
+
+#endif /* SF_NO_MATCHING */
 
 /* ============================================================================================== */
 /* === training ================================================================================= */
@@ -13511,6 +13680,989 @@ SFDEF sf_tensor *sf_flownet_loss(sf_tape *t, const sf_flownet *net, const sf_flo
 }
 
 #endif /* SF_NO_FLOW */
+
+/* ============================================================================================== */
+/* === matching networks ======================================================================== */
+/* ============================================================================================== */
+#ifndef SF_NO_MATCHING
+
+/* --- sparse soft maps --------------------------------------------------------------------------- */
+SFDEF sf_result sf_sparse_pattern_build(sf_tape *t, int n_rows, int n_cols, const int32_t *offsets, const int32_t *cols,
+                                        sf_sparse_pattern *out)
+{
+    int32_t *off, *cl, *toff, *tix, *rows, *fill;
+    int r, k, nnz;
+    memset(out, 0, sizeof *out);
+    if (n_rows < 0 || n_cols < 0 || !offsets || offsets[0] != 0)
+        return sf_error(t->ctx, SF_ERR_INVALID, "sf_sparse_pattern_build: bad offsets");
+    for (r = 0; r < n_rows; r++)
+        if (offsets[r + 1] < offsets[r]) return sf_error(t->ctx, SF_ERR_INVALID, "sf_sparse_pattern_build: offsets decrease at row %d", r);
+    nnz = offsets[n_rows];
+    for (k = 0; k < nnz; k++)
+        if (cols[k] < 0 || cols[k] >= n_cols)
+            return sf_error(t->ctx, SF_ERR_RANGE, "sf_sparse_pattern_build: column %d outside [0, %d)", cols[k], n_cols);
+    off = sf_tape_ints(t, (size_t)n_rows + 1);
+    cl = sf_tape_ints(t, (size_t)nnz);
+    toff = sf_tape_ints(t, (size_t)n_cols + 1);
+    tix = sf_tape_ints(t, (size_t)nnz);
+    rows = sf_tape_ints(t, (size_t)nnz);
+    fill = sf_tape_ints(t, (size_t)n_cols + 1);
+    if (!off || !cl || !toff || !tix || !rows || !fill) return t->ctx->result ? t->ctx->result : SF_ERR_NOMEM;
+    memcpy(off, offsets, sizeof(int32_t) * ((size_t)n_rows + 1));
+    if (nnz) memcpy(cl, cols, sizeof(int32_t) * (size_t)nnz);
+    memset(toff, 0, sizeof(int32_t) * ((size_t)n_cols + 1));
+    for (k = 0; k < nnz; k++) toff[cl[k] + 1]++;
+    for (r = 0; r < n_cols; r++) toff[r + 1] += toff[r];
+    memcpy(fill, toff, sizeof(int32_t) * ((size_t)n_cols + 1));
+    for (r = 0; r < n_rows; r++)
+        for (k = off[r]; k < off[r + 1]; k++) { rows[k] = r; tix[fill[cl[k]]++] = k; }
+    out->n_rows = n_rows; out->n_cols = n_cols; out->nnz = nnz;
+    out->offsets = off; out->cols = cl; out->t_offsets = toff; out->t_index = tix; out->rows = rows;
+    return SF_OK;
+}
+
+/* e^x for a softmax exponent x <= 0, exactly 0 below -87 (see sf_sparse_softmax_dot). */
+static float sf__exp_clamped(float x) { return x < -87.0f ? 0.0f : expf(x); }
+
+#define SF__SPARSE_BLOCK 256   /* rows (or columns) a task */
+typedef struct sf__sparse_job {
+    const sf_sparse_pattern *p;
+    const float *a, *b, *w, *g, *v;
+    float *out, *ga, *gb, *ds;
+    int dim;
+    float scale;
+} sf__sparse_job;
+
+static void sf__softmax_dot_rows(void *arg, int task)
+{
+    sf__sparse_job *J = (sf__sparse_job *)arg;
+    const sf_sparse_pattern *p = J->p;
+    int r, k, c, end = task * SF__SPARSE_BLOCK + SF__SPARSE_BLOCK, d = J->dim;
+    if (end > p->n_rows) end = p->n_rows;
+    for (r = task * SF__SPARSE_BLOCK; r < end; r++) {
+        const float *ar = J->a + (size_t)r * d;
+        float m = -INFINITY;
+        double sum = 0;
+        for (k = p->offsets[r]; k < p->offsets[r + 1]; k++) {
+            const float *bc = J->b + (size_t)p->cols[k] * d;
+            float s = 0;
+            for (c = 0; c < d; c++) s += ar[c] * bc[c];
+            s *= J->scale;
+            J->out[k] = s;
+            if (s > m) m = s;
+        }
+        for (k = p->offsets[r]; k < p->offsets[r + 1]; k++) { J->out[k] = sf__exp_clamped(J->out[k] - m); sum += J->out[k]; }
+        for (k = p->offsets[r]; k < p->offsets[r + 1]; k++) J->out[k] = (float)(J->out[k] / sum);
+    }
+}
+
+/* ds = d loss / d logit (times 1/temperature), and the gradient into a, by rows. */
+static void sf__softmax_dot_back_rows(void *arg, int task)
+{
+    sf__sparse_job *J = (sf__sparse_job *)arg;
+    const sf_sparse_pattern *p = J->p;
+    int r, k, c, end = task * SF__SPARSE_BLOCK + SF__SPARSE_BLOCK, d = J->dim;
+    if (end > p->n_rows) end = p->n_rows;
+    for (r = task * SF__SPARSE_BLOCK; r < end; r++) {
+        double dot = 0;
+        for (k = p->offsets[r]; k < p->offsets[r + 1]; k++) dot += (double)J->w[k] * J->g[k];
+        for (k = p->offsets[r]; k < p->offsets[r + 1]; k++) J->ds[k] = J->w[k] * (J->g[k] - (float)dot) * J->scale;
+        if (J->ga) {
+            float *gr = J->ga + (size_t)r * d;
+            for (k = p->offsets[r]; k < p->offsets[r + 1]; k++) {
+                const float *bc = J->b + (size_t)p->cols[k] * d;
+                float s = J->ds[k];
+                for (c = 0; c < d; c++) gr[c] += s * bc[c];
+            }
+        }
+    }
+}
+
+/* gb[col] += sum over the column's entries of s_k a[row_k] (s = ds, or w for sparse_matmul). */
+static void sf__sparse_back_cols(void *arg, int task)
+{
+    sf__sparse_job *J = (sf__sparse_job *)arg;
+    const sf_sparse_pattern *p = J->p;
+    const float *s = J->ds, *src = J->a;
+    int col, e, c, end = task * SF__SPARSE_BLOCK + SF__SPARSE_BLOCK, d = J->dim;
+    if (end > p->n_cols) end = p->n_cols;
+    for (col = task * SF__SPARSE_BLOCK; col < end; col++) {
+        float *gc = J->gb + (size_t)col * d;
+        for (e = p->t_offsets[col]; e < p->t_offsets[col + 1]; e++) {
+            int k = p->t_index[e];
+            const float *ar = src + (size_t)p->rows[k] * d;
+            float sk = s[k];
+            for (c = 0; c < d; c++) gc[c] += sk * ar[c];
+        }
+    }
+}
+
+static int sf__blocks(int n) { return (n + SF__SPARSE_BLOCK - 1) / SF__SPARSE_BLOCK; }
+
+static void sf__sparse_softmax_dot_backward(sf_tape *t, sf__node *nd)
+{
+    sf__sparse_job J;
+    sf_tensor *a = nd->in[0], *b = nd->in[1];
+    const sf_sparse_pattern *p = (const sf_sparse_pattern *)nd->aux;
+    memset(&J, 0, sizeof J);
+    J.p = p; J.a = a->data; J.b = b->data; J.w = nd->out->data; J.g = nd->out->grad; J.dim = a->shape[1]; J.scale = nd->f[0];
+    J.ga = sf__grad(t, a);
+    J.ds = (float *)sf__talloc(t, p->nnz ? (size_t)p->nnz : 1, sizeof(float));
+    if (!J.ds) return;
+    sf_parallel_run(t->ctx, sf__blocks(p->n_rows), sf__softmax_dot_back_rows, &J);
+    J.gb = sf__grad(t, b);
+    if (J.gb) sf_parallel_run(t->ctx, sf__blocks(p->n_cols), sf__sparse_back_cols, &J);
+}
+
+SFDEF sf_tensor *sf_sparse_softmax_dot(sf_tape *t, sf_tensor *a, sf_tensor *b, const sf_sparse_pattern *p, float temperature)
+{
+    sf__sparse_job J;
+    sf_tensor *y;
+    sf_sparse_pattern *pc;
+    sf__node *nd;
+    int shape[1];
+    if (!a || !b || !p) return NULL;
+    if (a->ndim != 2 || b->ndim != 2 || a->shape[1] != b->shape[1] || a->shape[0] != p->n_rows || b->shape[0] != p->n_cols)
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_sparse_softmax_dot: a (%d rows), b (%d rows) and the pattern (%d x %d) do not fit",
+                                     a->ndim ? a->shape[0] : -1, b->ndim ? b->shape[0] : -1, p->n_rows, p->n_cols);
+    if (!(temperature > 0)) temperature = 1;
+    shape[0] = p->nnz;
+    y = sf__new(t, 1, shape);
+    pc = (sf_sparse_pattern *)sf__talloc(t, 1, sizeof *pc);
+    if (!y || !pc) return NULL;
+    *pc = *p;
+    memset(&J, 0, sizeof J);
+    J.p = pc; J.a = a->data; J.b = b->data; J.out = y->data; J.dim = a->shape[1]; J.scale = 1.0f / temperature;
+    sf_parallel_run(t->ctx, sf__blocks(p->n_rows), sf__softmax_dot_rows, &J);
+    nd = sf__record(t, y, sf__sparse_softmax_dot_backward, a, b, NULL);
+    if (nd) { nd->aux = pc; nd->f[0] = J.scale; }
+    return t->error ? NULL : y;
+}
+
+static void sf__sparse_matmul_rows(void *arg, int task)
+{
+    sf__sparse_job *J = (sf__sparse_job *)arg;
+    const sf_sparse_pattern *p = J->p;
+    int r, k, c, end = task * SF__SPARSE_BLOCK + SF__SPARSE_BLOCK, d = J->dim;
+    if (end > p->n_rows) end = p->n_rows;
+    for (r = task * SF__SPARSE_BLOCK; r < end; r++) {
+        float *o = J->out + (size_t)r * d;
+        for (c = 0; c < d; c++) o[c] = 0;
+        for (k = p->offsets[r]; k < p->offsets[r + 1]; k++) {
+            const float *vc = J->v + (size_t)p->cols[k] * d;
+            float wk = J->w[k];
+            for (c = 0; c < d; c++) o[c] += wk * vc[c];
+        }
+    }
+}
+
+/* gw_k += <g_row, v_col> by rows. */
+static void sf__sparse_matmul_back_w(void *arg, int task)
+{
+    sf__sparse_job *J = (sf__sparse_job *)arg;
+    const sf_sparse_pattern *p = J->p;
+    int r, k, c, end = task * SF__SPARSE_BLOCK + SF__SPARSE_BLOCK, d = J->dim;
+    if (end > p->n_rows) end = p->n_rows;
+    for (r = task * SF__SPARSE_BLOCK; r < end; r++) {
+        const float *gr = J->g + (size_t)r * d;
+        for (k = p->offsets[r]; k < p->offsets[r + 1]; k++) {
+            const float *vc = J->v + (size_t)p->cols[k] * d;
+            float s = 0;
+            for (c = 0; c < d; c++) s += gr[c] * vc[c];
+            J->ga[k] += s;
+        }
+    }
+}
+
+static void sf__sparse_matmul_backward(sf_tape *t, sf__node *nd)
+{
+    sf__sparse_job J;
+    sf_tensor *w = nd->in[0], *v = nd->in[1];
+    const sf_sparse_pattern *p = (const sf_sparse_pattern *)nd->aux;
+    memset(&J, 0, sizeof J);
+    J.p = p; J.w = w->data; J.v = v->data; J.g = nd->out->grad; J.dim = v->shape[1];
+    J.ga = sf__grad(t, w);
+    if (J.ga) sf_parallel_run(t->ctx, sf__blocks(p->n_rows), sf__sparse_matmul_back_w, &J);
+    J.gb = sf__grad(t, v);
+    if (J.gb) {
+        J.ds = w->data;           /* the column pass sums w_k g[row_k] */
+        J.a = nd->out->grad;
+        sf_parallel_run(t->ctx, sf__blocks(p->n_cols), sf__sparse_back_cols, &J);
+    }
+}
+
+SFDEF sf_tensor *sf_sparse_matmul(sf_tape *t, sf_tensor *w, const sf_sparse_pattern *p, sf_tensor *v)
+{
+    sf__sparse_job J;
+    sf_tensor *y;
+    sf_sparse_pattern *pc;
+    sf__node *nd;
+    int shape[2];
+    if (!w || !v || !p) return NULL;
+    if (w->size != (size_t)p->nnz || v->ndim != 2 || v->shape[0] != p->n_cols)
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_sparse_matmul: %lu weights for %d entries, v with %d rows for %d columns",
+                                     (unsigned long)w->size, p->nnz, v->ndim ? v->shape[0] : -1, p->n_cols);
+    shape[0] = p->n_rows; shape[1] = v->shape[1];
+    y = sf__new(t, 2, shape);
+    pc = (sf_sparse_pattern *)sf__talloc(t, 1, sizeof *pc);
+    if (!y || !pc) return NULL;
+    *pc = *p;
+    memset(&J, 0, sizeof J);
+    J.p = pc; J.w = w->data; J.v = v->data; J.out = y->data; J.dim = v->shape[1];
+    sf_parallel_run(t->ctx, sf__blocks(p->n_rows), sf__sparse_matmul_rows, &J);
+    nd = sf__record(t, y, sf__sparse_matmul_backward, w, v, NULL);
+    if (nd) nd->aux = pc;
+    return t->error ? NULL : y;
+}
+
+/* --- rotations ----------------------------------------------------------------------------------- */
+static void sf__rot6d_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *a = nd->in[0];
+    float *ga = sf__grad(t, a);
+    int n = a->shape[0], i, r;
+    if (!ga) return;
+    for (i = 0; i < n; i++) {
+        const float *ai = a->data + (size_t)i * 6, *R = nd->out->data + (size_t)i * 9, *G = nd->out->grad + (size_t)i * 9;
+        double a1[3], a2[3], b1[3], b2[3], g1[3], g2[3], g3[3], u[3], gu[3], n1 = 0, n2, d = 0, s;
+        for (r = 0; r < 3; r++) { a1[r] = ai[r]; a2[r] = ai[3 + r]; b1[r] = R[r * 3]; b2[r] = R[r * 3 + 1];
+                                  g1[r] = G[r * 3]; g2[r] = G[r * 3 + 1]; g3[r] = G[r * 3 + 2]; n1 += a1[r] * a1[r]; }
+        n1 = sqrt(n1);
+        for (r = 0; r < 3; r++) d += b1[r] * a2[r];
+        for (r = 0; r < 3; r++) u[r] = a2[r] - d * b1[r];
+        n2 = sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]);
+        /* b3 = b1 x b2 */
+        g1[0] += b2[1] * g3[2] - b2[2] * g3[1]; g1[1] += b2[2] * g3[0] - b2[0] * g3[2]; g1[2] += b2[0] * g3[1] - b2[1] * g3[0];
+        g2[0] += g3[1] * b1[2] - g3[2] * b1[1]; g2[1] += g3[2] * b1[0] - g3[0] * b1[2]; g2[2] += g3[0] * b1[1] - g3[1] * b1[0];
+        /* b2 = u / |u| */
+        s = b2[0] * g2[0] + b2[1] * g2[1] + b2[2] * g2[2];
+        for (r = 0; r < 3; r++) gu[r] = n2 > 0 ? (g2[r] - b2[r] * s) / n2 : 0;
+        /* u = a2 - (b1 . a2) b1 */
+        s = gu[0] * b1[0] + gu[1] * b1[1] + gu[2] * b1[2];   /* = -d loss / d d */
+        for (r = 0; r < 3; r++) {
+            g1[r] += -d * gu[r] - s * a2[r];
+            ga[(size_t)i * 6 + 3 + r] += (float)(gu[r] - s * b1[r]);
+        }
+        /* b1 = a1 / |a1| */
+        s = b1[0] * g1[0] + b1[1] * g1[1] + b1[2] * g1[2];
+        for (r = 0; r < 3; r++) ga[(size_t)i * 6 + r] += (float)(n1 > 0 ? (g1[r] - b1[r] * s) / n1 : 0);
+    }
+}
+
+SFDEF sf_tensor *sf_rotation_from_6d(sf_tape *t, sf_tensor *a)
+{
+    sf_tensor *y;
+    int shape[2], i, r;
+    if (!a) return NULL;
+    if (a->ndim != 2 || a->shape[1] != 6) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_rotation_from_6d: needs (N, 6)");
+    shape[0] = a->shape[0]; shape[1] = 9;
+    y = sf__new(t, 2, shape);
+    if (!y) return NULL;
+    for (i = 0; i < a->shape[0]; i++) {
+        const float *ai = a->data + (size_t)i * 6;
+        float *R = y->data + (size_t)i * 9;
+        double b1[3], b2[3], n1 = 0, n2 = 0, d = 0;
+        for (r = 0; r < 3; r++) n1 += (double)ai[r] * ai[r];
+        n1 = sqrt(n1);
+        for (r = 0; r < 3; r++) b1[r] = n1 > 0 ? ai[r] / n1 : (r == 0);
+        for (r = 0; r < 3; r++) d += b1[r] * ai[3 + r];
+        for (r = 0; r < 3; r++) { b2[r] = ai[3 + r] - d * b1[r]; n2 += b2[r] * b2[r]; }
+        n2 = sqrt(n2);
+        if (n2 > 0) for (r = 0; r < 3; r++) b2[r] /= n2;
+        else { /* a2 parallel to a1: any unit vector orthogonal to b1 */
+            double e[3] = {0, 0, 0}, dd;
+            e[fabs(b1[0]) < 0.9 ? 0 : 1] = 1;
+            dd = e[0] * b1[0] + e[1] * b1[1] + e[2] * b1[2];
+            for (r = 0; r < 3; r++) b2[r] = e[r] - dd * b1[r];
+            dd = sqrt(b2[0] * b2[0] + b2[1] * b2[1] + b2[2] * b2[2]);
+            for (r = 0; r < 3; r++) b2[r] /= dd;
+        }
+        for (r = 0; r < 3; r++) { R[r * 3] = (float)b1[r]; R[r * 3 + 1] = (float)b2[r]; }
+        R[2] = (float)(b1[1] * b2[2] - b1[2] * b2[1]);
+        R[5] = (float)(b1[2] * b2[0] - b1[0] * b2[2]);
+        R[8] = (float)(b1[0] * b2[1] - b1[1] * b2[0]);
+    }
+    sf__record(t, y, sf__rot6d_backward, a, NULL, NULL);
+    return t->error ? NULL : y;
+}
+
+/* R = cos(th) I + A K + B w w^T with K = [w]x, A = sin(th)/th, B = (1 - cos th)/th^2; also
+   A' = A'(th)/th and B' = B'(th)/th, each by its series near 0. */
+static void sf__rodrigues_coeffs(double th2, double *C, double *A, double *B, double *Ad, double *Bd)
+{
+    if (th2 < 1e-4) {
+        *A = 1 - th2 / 6 + th2 * th2 / 120;
+        *B = 0.5 - th2 / 24 + th2 * th2 / 720;
+        *Ad = -1.0 / 3 + th2 / 30 - th2 * th2 / 840;
+        *Bd = -1.0 / 12 + th2 / 180 - th2 * th2 / 6720;
+        *C = 1 - th2 * *B;
+    } else {
+        double th = sqrt(th2), s = sin(th), c = cos(th);
+        *A = s / th;
+        *B = (1 - c) / th2;
+        *Ad = (th * c - s) / (th2 * th);
+        *Bd = (th * s - 2 * (1 - c)) / (th2 * th2);
+        *C = c;
+    }
+}
+
+static void sf__axis_angle_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *w = nd->in[0];
+    float *gw = sf__grad(t, w);
+    int i, r, c;
+    if (!gw) return;
+    for (i = 0; i < w->shape[0]; i++) {
+        const float *wi = w->data + (size_t)i * 3, *G = nd->out->grad + (size_t)i * 9;
+        double v[3], x[3], C, A, B, Ad, Bd, tr, vw, wGw = 0, th2;
+        for (r = 0; r < 3; r++) x[r] = wi[r];
+        th2 = x[0] * x[0] + x[1] * x[1] + x[2] * x[2];
+        sf__rodrigues_coeffs(th2, &C, &A, &B, &Ad, &Bd);
+        tr = G[0] + G[4] + G[8];
+        v[0] = G[7] - G[5]; v[1] = G[2] - G[6]; v[2] = G[3] - G[1];
+        vw = v[0] * x[0] + v[1] * x[1] + v[2] * x[2];
+        for (r = 0; r < 3; r++) for (c = 0; c < 3; c++) wGw += x[r] * G[r * 3 + c] * x[c];
+        for (r = 0; r < 3; r++) {
+            double s = x[r] * (-A * tr + Ad * vw + Bd * wGw) + A * v[r];
+            for (c = 0; c < 3; c++) s += B * (G[r * 3 + c] + G[c * 3 + r]) * x[c];
+            gw[(size_t)i * 3 + r] += (float)s;
+        }
+    }
+}
+
+SFDEF sf_tensor *sf_rotation_from_axis_angle(sf_tape *t, sf_tensor *w)
+{
+    sf_tensor *y;
+    int shape[2], i, r, c;
+    if (!w) return NULL;
+    if (w->ndim != 2 || w->shape[1] != 3) return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_rotation_from_axis_angle: needs (N, 3)");
+    shape[0] = w->shape[0]; shape[1] = 9;
+    y = sf__new(t, 2, shape);
+    if (!y) return NULL;
+    for (i = 0; i < w->shape[0]; i++) {
+        const float *wi = w->data + (size_t)i * 3;
+        float *R = y->data + (size_t)i * 9;
+        double x[3] = {wi[0], wi[1], wi[2]}, C, A, B, Ad, Bd;
+        sf__rodrigues_coeffs(x[0] * x[0] + x[1] * x[1] + x[2] * x[2], &C, &A, &B, &Ad, &Bd);
+        for (r = 0; r < 3; r++) for (c = 0; c < 3; c++) R[r * 3 + c] = (float)((r == c ? C : 0) + B * x[r] * x[c]);
+        R[1] += (float)(-A * x[2]); R[2] += (float)(A * x[1]);
+        R[3] += (float)(A * x[2]);  R[5] += (float)(-A * x[0]);
+        R[6] += (float)(-A * x[1]); R[7] += (float)(A * x[0]);
+    }
+    sf__record(t, y, sf__axis_angle_backward, w, NULL, NULL);
+    return t->error ? NULL : y;
+}
+
+static void sf__rotate_rows_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *R = nd->in[0], *v = nd->in[1];
+    float *gR = sf__grad(t, R), *gv = sf__grad(t, v);
+    int i, r, c;
+    for (i = 0; i < v->shape[0]; i++) {
+        const float *Ri = R->data + (size_t)i * 9, *vi = v->data + (size_t)i * 3, *g = nd->out->grad + (size_t)i * 3;
+        if (gR) for (r = 0; r < 3; r++) for (c = 0; c < 3; c++) gR[(size_t)i * 9 + r * 3 + c] += g[r] * vi[c];
+        if (gv) for (c = 0; c < 3; c++) gv[(size_t)i * 3 + c] += Ri[c] * g[0] + Ri[3 + c] * g[1] + Ri[6 + c] * g[2];
+    }
+}
+
+SFDEF sf_tensor *sf_rotate_rows(sf_tape *t, sf_tensor *R, sf_tensor *v)
+{
+    sf_tensor *y;
+    int i;
+    if (!R || !v) return NULL;
+    if (R->ndim != 2 || R->shape[1] != 9 || v->ndim != 2 || v->shape[1] != 3 || R->shape[0] != v->shape[0])
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_rotate_rows: needs R (N, 9) and v (N, 3)");
+    y = sf__new_like(t, v);
+    if (!y) return NULL;
+    for (i = 0; i < v->shape[0]; i++) {
+        const float *Ri = R->data + (size_t)i * 9, *vi = v->data + (size_t)i * 3;
+        float *yi = y->data + (size_t)i * 3;
+        yi[0] = Ri[0] * vi[0] + Ri[1] * vi[1] + Ri[2] * vi[2];
+        yi[1] = Ri[3] * vi[0] + Ri[4] * vi[1] + Ri[5] * vi[2];
+        yi[2] = Ri[6] * vi[0] + Ri[7] * vi[1] + Ri[8] * vi[2];
+    }
+    sf__record(t, y, sf__rotate_rows_backward, R, v, NULL);
+    return t->error ? NULL : y;
+}
+
+/* --- a shape ready for the networks ------------------------------------------------------------- */
+SFDEF void sf_match_shape_free(sf_match_shape *s)
+{
+    int l;
+    if (!s) return;
+    SF_FREE(s->pos); SF_FREE(s->normals); SF_FREE(s->faces);
+    sf_graph_free(&s->graph);
+    sf_patch_hierarchy_free(&s->h);
+    for (l = 1; l < 4; l++) { SF_FREE(s->centers[l]); SF_FREE(s->center_dist[l]); }
+    for (l = 0; l < 4; l++) { SF_FREE(s->members[l]); SF_FREE(s->member_start[l]); }
+    memset(s, 0, sizeof *s);
+}
+
+SFDEF sf_result sf_match_shape_prepare(sf_context *ctx, const sf_mesh *m, const sf_match_shape_options *opts,
+                                       sf_match_shape *s)
+{
+    sf_match_shape_options z;
+    sf_patch_options po;
+    sf_mesh tmp;
+    sf_result r;
+    double area = 0, cen[3] = {0, 0, 0};
+    int i, l, f, n_levels, V;
+    memset(s, 0, sizeof *s);
+    memset(&z, 0, sizeof z);
+    if (!opts) opts = &z;
+    if (!m || m->n_vertices < 3 || m->n_faces < 1 || !m->positions || !m->faces)
+        return sf_error(ctx, SF_ERR_INVALID, "match: a triangle mesh is needed");
+    n_levels = opts->n_levels ? opts->n_levels : 4;
+    if (n_levels < 1 || n_levels > SF_MATCH_MAX_LEVELS) return sf_error(ctx, SF_ERR_RANGE, "match: %d levels (1 to 4)", n_levels);
+    V = m->n_vertices;
+    s->n_vertices = V; s->n_faces = m->n_faces; s->n_levels = n_levels;
+    s->pos = (float *)SF_MALLOC(sizeof(float) * 3 * (size_t)V);
+    s->faces = (int32_t *)SF_MALLOC(sizeof(int32_t) * 3 * (size_t)m->n_faces);
+    if (!s->pos || !s->faces) { sf_match_shape_free(s); return sf_error(ctx, SF_ERR_NOMEM, "match: out of memory"); }
+    memcpy(s->faces, m->faces, sizeof(int32_t) * 3 * (size_t)m->n_faces);
+    for (i = 0; i < V; i++) {
+        const float *p = m->positions + (size_t)i * 3;
+        float *q = s->pos + (size_t)i * 3;
+        if (opts->transform) {
+            const float *T = opts->transform;
+            q[0] = T[0] * p[0] + T[1] * p[1] + T[2] * p[2] + T[9];
+            q[1] = T[3] * p[0] + T[4] * p[1] + T[5] * p[2] + T[10];
+            q[2] = T[6] * p[0] + T[7] * p[1] + T[8] * p[2] + T[11];
+        } else memcpy(q, p, sizeof(float) * 3);
+    }
+    /* normalization: area-weighted centroid to the origin, total area 1 */
+    for (f = 0; f < m->n_faces; f++) {
+        const int32_t *t3 = s->faces + (size_t)f * 3;
+        const float *a, *b, *c;
+        double e1[3], e2[3], cr[3], A;
+        int k;
+        if (t3[0] < 0 || t3[0] >= V || t3[1] < 0 || t3[1] >= V || t3[2] < 0 || t3[2] >= V) {
+            sf_match_shape_free(s); return sf_error(ctx, SF_ERR_RANGE, "match: face %d has a vertex out of range", f);
+        }
+        a = s->pos + (size_t)t3[0] * 3; b = s->pos + (size_t)t3[1] * 3; c = s->pos + (size_t)t3[2] * 3;
+        for (k = 0; k < 3; k++) { e1[k] = (double)b[k] - a[k]; e2[k] = (double)c[k] - a[k]; }
+        cr[0] = e1[1] * e2[2] - e1[2] * e2[1]; cr[1] = e1[2] * e2[0] - e1[0] * e2[2]; cr[2] = e1[0] * e2[1] - e1[1] * e2[0];
+        A = 0.5 * sqrt(cr[0] * cr[0] + cr[1] * cr[1] + cr[2] * cr[2]);
+        area += A;
+        for (k = 0; k < 3; k++) cen[k] += A * ((double)a[k] + b[k] + c[k]) / 3;
+    }
+    if (!(area > 0) || !isfinite(area)) { sf_match_shape_free(s); return sf_error(ctx, SF_ERR_INVALID, "match: the mesh has no area"); }
+    for (i = 0; i < 3; i++) s->shift[i] = (float)(cen[i] / area);
+    s->scale = (float)(1.0 / sqrt(area));
+    for (i = 0; i < V * 3; i++) s->pos[i] = (s->pos[i] - s->shift[i % 3]) * s->scale;
+    /* normals and the edge graph on the normalized mesh */
+    memset(&tmp, 0, sizeof tmp);
+    tmp.n_vertices = V; tmp.n_faces = m->n_faces; tmp.positions = s->pos; tmp.faces = s->faces;
+    tmp.normals = s->normals = (float *)SF_MALLOC(sizeof(float) * 3 * (size_t)V);
+    if (!s->normals) { sf_match_shape_free(s); return sf_error(ctx, SF_ERR_NOMEM, "match: out of memory"); }
+    if ((r = sf_mesh_compute_normals(ctx, &tmp)) != SF_OK || (r = sf_mesh_graph(ctx, &tmp, &s->graph)) != SF_OK) {
+        sf_match_shape_free(s); return r;
+    }
+    /* the hierarchy: at least one coarse level (level 1 also gives level 0 its candidates) */
+    memset(&po, 0, sizeof po);
+    po.n_levels = n_levels > 1 ? n_levels - 1 : 1;
+    for (l = 0; l < po.n_levels; l++) {
+        static const int defaults[3] = {800, 200, 50};
+        po.counts[l] = opts->counts[l] > 0 ? opts->counts[l] : defaults[l];
+    }
+    po.seed = opts->seed;
+    if ((r = sf_patch_hierarchy_build(ctx, &s->graph, &po, &s->h)) != SF_OK) { sf_match_shape_free(s); return r; }
+    s->clamped = s->h.clamped;
+    s->centers[0] = s->pos;
+    for (l = 0; l < s->h.n_levels && l < 4; l++) {
+        int n = l ? s->h.levels[l].n_patches : V, p;
+        int32_t *fill;
+        s->member_start[l] = (int32_t *)SF_MALLOC(sizeof(int32_t) * ((size_t)n + 1));
+        s->members[l] = (int32_t *)SF_MALLOC(sizeof(int32_t) * (size_t)V);
+        fill = (int32_t *)SF_MALLOC(sizeof(int32_t) * ((size_t)n + 1));
+        if (!s->member_start[l] || !s->members[l] || !fill) { SF_FREE(fill); sf_match_shape_free(s); return sf_error(ctx, SF_ERR_NOMEM, "match: out of memory"); }
+        memset(s->member_start[l], 0, sizeof(int32_t) * ((size_t)n + 1));
+        for (i = 0; i < V; i++) s->member_start[l][(l ? s->h.levels[l].patch_of_vertex[i] : i) + 1]++;
+        for (p = 0; p < n; p++) s->member_start[l][p + 1] += s->member_start[l][p];
+        memcpy(fill, s->member_start[l], sizeof(int32_t) * ((size_t)n + 1));
+        for (i = 0; i < V; i++) s->members[l][fill[l ? s->h.levels[l].patch_of_vertex[i] : i]++] = i;
+        SF_FREE(fill);
+        if (l == 0) continue;
+        s->centers[l] = (float *)SF_MALLOC(sizeof(float) * 3 * (size_t)n);
+        s->center_dist[l] = (float *)SF_MALLOC(sizeof(float) * (size_t)n * (size_t)n);
+        if (!s->centers[l] || !s->center_dist[l]) { sf_match_shape_free(s); return sf_error(ctx, SF_ERR_NOMEM, "match: out of memory"); }
+        for (p = 0; p < n; p++) memcpy(s->centers[l] + (size_t)p * 3, s->pos + (size_t)s->h.levels[l].centers[p] * 3, sizeof(float) * 3);
+        for (i = 0; i < n * n; i++) s->center_dist[l][i] = (float)s->h.levels[l].center_dist[i];
+    }
+    return SF_OK;
+}
+
+/* --- the networks --------------------------------------------------------------------------------- */
+static void sf__matchnet_defaults(const sf_matchnet_options *in, sf_matchnet_options *o)
+{
+    static const int widths[SF_MATCH_MAX_LEVELS + 1] = {32, 32, 64, 128, 256};
+    int i;
+    if (in) *o = *in; else memset(o, 0, sizeof *o);
+    if (!o->n_levels) o->n_levels = 4;
+    for (i = 0; i <= SF_MATCH_MAX_LEVELS; i++) if (!o->widths[i]) o->widths[i] = widths[i];
+    if (!o->heads) o->heads = 9;
+    if (!(o->temperature > 0)) o->temperature = 1e-2f;
+    if (!o->topk) o->topk = 16;
+}
+
+SFDEF int sf_matchnet_width(const sf_matchnet *net, int level) { return net->o.widths[level + 1]; }
+
+static sf_result sf__feast_params_add(sf_context *ctx, sf_params *ps, const char *prefix, const char *name, int in, int out,
+                                      int heads, int with_grad, sf_rng *rng, sf_feast_params *f)
+{
+    char nm[96];
+    int sh[2];
+    float bound = 1.0f / sqrtf((float)in);
+    f->in = in; f->out = out;
+    snprintf(nm, sizeof nm, "%s.%s.lin.weight", prefix, name); sh[0] = heads * out; sh[1] = in;
+    if (!(f->w = sf__params_add(ctx, ps, nm, 2, sh, with_grad))) return ctx->result;
+    snprintf(nm, sizeof nm, "%s.%s.u.weight", prefix, name); sh[0] = heads; sh[1] = in;
+    if (!(f->u = sf__params_add(ctx, ps, nm, 2, sh, with_grad))) return ctx->result;
+    snprintf(nm, sizeof nm, "%s.%s.c", prefix, name); sh[0] = heads;
+    if (!(f->c = sf__params_add(ctx, ps, nm, 1, sh, with_grad))) return ctx->result;
+    snprintf(nm, sizeof nm, "%s.%s.bias", prefix, name); sh[0] = out;
+    if (!(f->b = sf__params_add(ctx, ps, nm, 1, sh, with_grad))) return ctx->result;
+    /* PyG's initialization: the linear maps uniform in +-1/sqrt(in), c and the bias N(0, 0.1^2) */
+    sf_init_uniform(f->w, rng, -bound, bound);
+    sf_init_uniform(f->u, rng, -bound, bound);
+    sf_init_normal(f->c, rng, 0, 0.1f);
+    sf_init_normal(f->b, rng, 0, 0.1f);
+    return SF_OK;
+}
+
+static sf_result sf__linear_params_add(sf_context *ctx, sf_params *ps, const char *prefix, int in, int out, int with_grad,
+                                       sf_rng *rng, sf_linear_params *f)
+{
+    char nm[96];
+    int sh[2];
+    float bound = 1.0f / sqrtf((float)in);
+    f->in = in; f->out = out;
+    snprintf(nm, sizeof nm, "%s.weight", prefix); sh[0] = out; sh[1] = in;
+    if (!(f->w = sf__params_add(ctx, ps, nm, 2, sh, with_grad))) return ctx->result;
+    snprintf(nm, sizeof nm, "%s.bias", prefix); sh[0] = out;
+    if (!(f->b = sf__params_add(ctx, ps, nm, 1, sh, with_grad))) return ctx->result;
+    sf_init_uniform(f->w, rng, -bound, bound);   /* torch.nn.Linear's default */
+    sf_init_uniform(f->b, rng, -bound, bound);
+    return SF_OK;
+}
+
+static sf_result sf__extractor_add(sf_context *ctx, sf_matchnet *net, const char *prefix, int in0, int extra, int with_grad,
+                                   sf_rng *rng, sf_match_extractor *e)
+{
+    const sf_matchnet_options *o = &net->o;
+    sf_result r;
+    int l;
+    char nm[16];
+    if ((r = sf__feast_params_add(ctx, &net->params, prefix, "conv0a", in0, o->widths[0], o->heads, with_grad, rng, &e->conv0a)) != SF_OK) return r;
+    if ((r = sf__feast_params_add(ctx, &net->params, prefix, "conv0b", o->widths[0], o->widths[1], o->heads, with_grad, rng, &e->conv0b)) != SF_OK) return r;
+    for (l = 1; l < net->n_levels; l++) {
+        snprintf(nm, sizeof nm, "conv%d", l);
+        r = sf__feast_params_add(ctx, &net->params, prefix, nm, sf_matchnet_width(net, l - 1) + extra, sf_matchnet_width(net, l),
+                                 o->heads, with_grad, rng, &e->conv[l]);
+        if (r != SF_OK) return r;
+    }
+    return SF_OK;
+}
+
+SFDEF void sf_matchnet_free(sf_matchnet *net)
+{
+    if (!net) return;
+    sf_params_free(&net->params);
+    memset(net, 0, sizeof *net);
+}
+
+SFDEF sf_result sf_matchnet_init(sf_context *ctx, sf_matchnet *net, const sf_matchnet_options *opts)
+{
+    sf_rng rng;
+    sf_result r;
+    int l, g, rd;
+    char nm[48];
+    memset(net, 0, sizeof *net);
+    sf__matchnet_defaults(opts, &net->o);
+    net->n_levels = net->o.n_levels;
+    if (net->n_levels < 1 || net->n_levels > SF_MATCH_MAX_LEVELS) return sf_error(ctx, SF_ERR_RANGE, "matchnet: %d levels (1 to 4)", net->n_levels);
+    for (l = 0; l <= SF_MATCH_MAX_LEVELS; l++)
+        if (net->o.widths[l] < 1 || net->o.widths[l] > 4096) return sf_error(ctx, SF_ERR_RANGE, "matchnet: width %d is %d (1 to 4096)", l, net->o.widths[l]);
+    if (net->o.heads < 1 || net->o.heads > 32) return sf_error(ctx, SF_ERR_RANGE, "matchnet: %d heads (1 to 32)", net->o.heads);
+    if (net->o.rotation != SF_ROTATION_6D && net->o.rotation != SF_ROTATION_AXIS_ANGLE) return sf_error(ctx, SF_ERR_RANGE, "matchnet: unknown rotation kind");
+    g = !net->o.inference;
+    sf_rng_seed(&rng, net->o.seed, 0x6d61746368ULL);
+    rd = net->o.rotation == SF_ROTATION_6D ? 6 : 3;
+    /* association: extractor (xyz, normal), decoder coarse to fine */
+    if ((r = sf__extractor_add(ctx, net, "assoc.enc", 6, 0, g, &rng, &net->assoc_enc)) != SF_OK) goto fail;
+    for (l = net->n_levels - 1; l >= 0; l--) {
+        int in = sf_matchnet_width(net, l) + (l < net->n_levels - 1 ? sf_matchnet_width(net, l + 1) : 0);
+        snprintf(nm, sizeof nm, "dec%d", l);
+        if ((r = sf__feast_params_add(ctx, &net->params, "assoc", nm, in, sf_matchnet_width(net, l), net->o.heads, g, &rng, &net->assoc_dec[l])) != SF_OK) goto fail;
+    }
+    if (net->o.no_deformation) return SF_OK;
+    /* deformation: extractor (xyz, normal, mapped target; + center and mapped center a level), decoders */
+    if ((r = sf__extractor_add(ctx, net, "deform.enc", 9, 6, g, &rng, &net->deform_enc)) != SF_OK) goto fail;
+    for (l = net->n_levels - 1; l >= 0; l--) {
+        int w = sf_matchnet_width(net, l), in = w + 6 + (l < net->n_levels - 1 ? sf_matchnet_width(net, l + 1) : 0), k;
+        int out = l == 0 ? 3 : rd + 3;
+        snprintf(nm, sizeof nm, "dec%d", l);
+        if ((r = sf__feast_params_add(ctx, &net->params, "deform", nm, in, w, net->o.heads, g, &rng, &net->deform_conv[l])) != SF_OK) goto fail;
+        snprintf(nm, sizeof nm, "deform.mlp%d.0", l);
+        if ((r = sf__linear_params_add(ctx, &net->params, nm, w, w, g, &rng, &net->deform_mlp1[l])) != SF_OK) goto fail;
+        snprintf(nm, sizeof nm, "deform.mlp%d.2", l);
+        if ((r = sf__linear_params_add(ctx, &net->params, nm, w, out, g, &rng, &net->deform_mlp2[l])) != SF_OK) goto fail;
+        /* the last layer starts at the identity motion: zero weights, the bias of no rotation */
+        sf_init_constant(net->deform_mlp2[l].w, 0);
+        sf_init_constant(net->deform_mlp2[l].b, 0);
+        if (l > 0 && rd == 6) { net->deform_mlp2[l].b->data[0] = 1; net->deform_mlp2[l].b->data[4] = 1; }
+        (void)k;
+    }
+    return SF_OK;
+fail:
+    sf_matchnet_free(net);
+    return r;
+}
+
+/* --- forward -------------------------------------------------------------------------------------- */
+static sf_tensor *sf__feast_apply(sf_tape *t, const sf_feast_params *f, sf_tensor *x, const sf_graph *g)
+{
+    return sf_feastconv(t, x, g, f->w, f->u, f->c, f->b);
+}
+
+static const sf_graph *sf__shape_graph(const sf_match_shape *s, int l) { return l ? &s->h.levels[l].graph : &s->graph; }
+
+/* Level l-1 -> l pooling and l+1 -> l unpooling of the hierarchy. */
+static sf_tensor *sf__pool_to(sf_tape *t, sf_tensor *x, const sf_match_shape *s, int l)
+{
+    return l == 1 ? sf_pool_vertices(t, x, &s->h, 1) : sf_patch_pool(t, x, &s->h, l);
+}
+static sf_tensor *sf__unpool_to(sf_tape *t, sf_tensor *x, const sf_match_shape *s, int l)
+{
+    return l == 0 ? sf_unpool_vertices(t, x, &s->h, 1) : sf_patch_unpool(t, x, &s->h, l + 1);
+}
+
+static sf_tensor *sf__const(sf_tape *t, int rows, int cols, const float *data)
+{
+    int sh[2];
+    sh[0] = rows; sh[1] = cols;
+    return sf_tape_from(t, 2, sh, data);
+}
+static int sf__n_at(const sf_match_shape *s, int l) { return l ? s->h.levels[l].n_patches : s->n_vertices; }
+
+/* The extractor: e[l] for every level. in0 (V, cin); extra[l] (n_l, 6) joins the pooled
+   features of level l >= 1 (or NULL). */
+static void sf__extract(sf_tape *t, const sf_matchnet *net, const sf_match_extractor *e, const sf_match_shape *s,
+                        sf_tensor *in0, sf_tensor **extra, sf_tensor **out)
+{
+    sf_tensor *h;
+    int l;
+    h = sf_elu(t, sf__feast_apply(t, &e->conv0a, in0, &s->graph), 1);
+    h = sf_elu(t, sf__feast_apply(t, &e->conv0b, h, &s->graph), 1);
+    out[0] = h;
+    for (l = 1; l < net->n_levels; l++) {
+        sf_tensor *p = sf__pool_to(t, h, s, l);
+        if (extra) { sf_tensor *parts[2]; parts[0] = p; parts[1] = extra[l]; p = sf_concat(t, parts, 2, 1); }
+        h = sf_elu(t, sf__feast_apply(t, &e->conv[l], p, sf__shape_graph(s, l)), 1);
+        out[l] = h;
+    }
+}
+
+/* The association features of one shape, normalized, at every level. */
+static void sf__assoc_features(sf_tape *t, const sf_matchnet *net, const sf_match_shape *s, sf_tensor **f)
+{
+    sf_tensor *e[SF_MATCH_MAX_LEVELS], *in0, *parts[2], *F = NULL;
+    int l, L = net->n_levels;
+    parts[0] = sf__const(t, s->n_vertices, 3, s->pos);
+    parts[1] = sf__const(t, s->n_vertices, 3, s->normals);
+    in0 = sf_concat(t, parts, 2, 1);
+    sf__extract(t, net, &net->assoc_enc, s, in0, NULL, e);
+    for (l = L - 1; l >= 0; l--) {
+        sf_tensor *x = e[l];
+        if (l < L - 1) { parts[0] = sf__unpool_to(t, sf_elu(t, F, 1), s, l); parts[1] = e[l]; x = sf_concat(t, parts, 2, 1); }
+        F = sf__feast_apply(t, &net->assoc_dec[l], x, sf__shape_graph(s, l));
+        f[l] = sf_l2_normalize_rows(t, F, 0);
+    }
+}
+
+/* A dense map softmax_rows(a b^T / tau); its transpose map too when at is not NULL. */
+static void sf__dense_maps(sf_tape *t, sf_tensor *a, sf_tensor *b, float tau, sf_assoc_map *ab, sf_assoc_map *ba)
+{
+    sf_tensor *S = sf_matmul(t, a, b, 0, 1);
+    memset(ab, 0, sizeof *ab);
+    ab->dense = sf_softmax(t, S, 1, tau);
+    ab->n_rows = a ? a->shape[0] : 0; ab->n_cols = b ? b->shape[0] : 0;
+    if (ba) {
+        memset(ba, 0, sizeof *ba);
+        ba->dense = sf_softmax(t, sf_transpose(t, S), 1, tau);
+        ba->n_rows = ab->n_cols; ba->n_cols = ab->n_rows;
+    }
+}
+
+/* The sparse level-0 map from the rows of a (shape ra) to the vertices of shape rb: the
+   candidates of vertex v are the vertices of the top-k patches of row patch_of_vertex(v) of
+   the level-1 map p1 (data only: the choice is not differentiated). */
+static void sf__sparse_map(sf_tape *t, sf_tensor *a, sf_tensor *b, const sf_match_shape *ra, const sf_match_shape *rb,
+                           const sf_assoc_map *p1, int topk, float tau, sf_assoc_map *out)
+{
+    int n1 = ra->h.levels[1].n_patches, m1 = rb->h.levels[1].n_patches, k = topk < m1 ? topk : m1, p, q, i, j;
+    int32_t *top, *cand_start, *cand, *offsets, *cols;
+    int64_t total = 0, nnz = 0;
+    const float *P;
+    memset(out, 0, sizeof *out);
+    if (!a || !b || !p1->dense || t->error) return;
+    P = p1->dense->data;
+    top = sf_tape_ints(t, (size_t)n1 * (size_t)k);
+    cand_start = sf_tape_ints(t, (size_t)n1 + 1);
+    if (!top || !cand_start) return;
+    for (p = 0; p < n1; p++) {
+        int32_t *tp = top + (size_t)p * k;
+        const float *row = P + (size_t)p * m1;
+        int have = 0;
+        for (q = 0; q < m1; q++) {          /* insertion into the k best, larger first, ties to the smaller index */
+            float v = row[q];
+            if (have == k && !(v > row[tp[k - 1]])) continue;
+            j = have < k ? have++ : k - 1;
+            while (j > 0 && v > row[tp[j - 1]]) { tp[j] = tp[j - 1]; j--; }
+            tp[j] = q;
+        }
+        cand_start[p] = (int32_t)total;
+        for (j = 0; j < k; j++) total += rb->member_start[1][tp[j] + 1] - rb->member_start[1][tp[j]];
+    }
+    cand_start[n1] = (int32_t)total;
+    if (total > INT32_MAX) { sf__fail(t, SF_ERR_NOMEM, "match: too many level-0 candidates"); return; }
+    cand = sf_tape_ints(t, (size_t)total);
+    if (!cand) return;
+    for (p = 0; p < n1; p++) {
+        int32_t *c = cand + cand_start[p];
+        for (j = 0; j < k; j++) {
+            int qq = top[(size_t)p * k + j], s0 = rb->member_start[1][qq], s1 = rb->member_start[1][qq + 1];
+            memcpy(c, rb->members[1] + s0, sizeof(int32_t) * (size_t)(s1 - s0));
+            c += s1 - s0;
+        }
+    }
+    for (i = 0; i < ra->n_vertices; i++) { p = ra->h.levels[1].patch_of_vertex[i]; nnz += cand_start[p + 1] - cand_start[p]; }
+    if (nnz > INT32_MAX) { sf__fail(t, SF_ERR_NOMEM, "match: too many level-0 candidates"); return; }
+    offsets = sf_tape_ints(t, (size_t)ra->n_vertices + 1);
+    cols = sf_tape_ints(t, (size_t)nnz);
+    if (!offsets || !cols) return;
+    offsets[0] = 0;
+    for (i = 0; i < ra->n_vertices; i++) {
+        int len;
+        p = ra->h.levels[1].patch_of_vertex[i];
+        len = cand_start[p + 1] - cand_start[p];
+        memcpy(cols + offsets[i], cand + cand_start[p], sizeof(int32_t) * (size_t)len);
+        offsets[i + 1] = offsets[i] + len;
+    }
+    if (sf_sparse_pattern_build(t, ra->n_vertices, rb->n_vertices, offsets, cols, &out->pattern) != SF_OK) {
+        sf__fail(t, t->ctx->result, "%s", t->ctx->message); return;
+    }
+    out->n_rows = ra->n_vertices; out->n_cols = rb->n_vertices;
+    out->w = sf_sparse_softmax_dot(t, a, b, &out->pattern, tau);
+}
+
+SFDEF sf_tensor *sf_assoc_apply(sf_tape *t, const sf_assoc_map *m, sf_tensor *v)
+{
+    if (!m) return NULL;
+    if (m->dense) return sf_matmul(t, m->dense, v, 0, 0);
+    if (m->w) return sf_sparse_matmul(t, m->w, &m->pattern, v);
+    return NULL;
+}
+
+SFDEF void sf_assoc_argmax(const sf_assoc_map *m, int32_t *out)
+{
+    int r, k;
+    for (r = 0; r < m->n_rows; r++) {
+        int best = -1;
+        float bv = -1;
+        if (m->dense) {
+            const float *row = m->dense->data + (size_t)r * m->n_cols;
+            for (k = 0; k < m->n_cols; k++) if (row[k] > bv) { bv = row[k]; best = k; }
+        } else if (m->w) {
+            for (k = m->pattern.offsets[r]; k < m->pattern.offsets[r + 1]; k++)
+                if (m->w->data[k] > bv || (m->w->data[k] == bv && m->pattern.cols[k] < best)) { bv = m->w->data[k]; best = m->pattern.cols[k]; }
+        }
+        out[r] = best;
+    }
+}
+
+/* The maps of one level between feature sets a (shape ra) and b (shape rb). */
+static void sf__level_maps(sf_tape *t, const sf_matchnet *net, int l, sf_tensor *a, sf_tensor *b, const sf_match_shape *ra,
+                           const sf_match_shape *rb, const sf_assoc_map *ab1, const sf_assoc_map *ba1, sf_assoc_map *ab,
+                           sf_assoc_map *ba)
+{
+    if (l > 0 || net->o.topk < 0 || net->n_levels == 1) { sf__dense_maps(t, a, b, net->o.temperature, ab, ba); return; }
+    sf__sparse_map(t, a, b, ra, rb, ab1, net->o.topk, net->o.temperature, ab);
+    if (ba) sf__sparse_map(t, b, a, rb, ra, ba1, net->o.topk, net->o.temperature, ba);
+}
+
+/* Moves one shape (s) toward the other (o) through maps m[l] (s -> o), coarse to fine. */
+static void sf__deform(sf_tape *t, const sf_matchnet *net, const sf_match_shape *s, const sf_match_shape *o,
+                       const sf_assoc_map *m, sf_match_deformation *d)
+{
+    sf_tensor *target[SF_MATCH_MAX_LEVELS], *extra[SF_MATCH_MAX_LEVELS], *g[SF_MATCH_MAX_LEVELS], *parts[4], *P, *hid = NULL;
+    int l, L = net->n_levels, rd = net->o.rotation == SF_ROTATION_6D ? 6 : 3;
+    for (l = 0; l < L; l++) {
+        target[l] = sf_assoc_apply(t, &m[l], sf__const(t, sf__n_at(o, l), 3, o->centers[l]));
+        if (l > 0) { parts[0] = sf__const(t, sf__n_at(s, l), 3, s->centers[l]); parts[1] = target[l]; extra[l] = sf_concat(t, parts, 2, 1); }
+    }
+    parts[0] = sf__const(t, s->n_vertices, 3, s->pos);
+    parts[1] = sf__const(t, s->n_vertices, 3, s->normals);
+    parts[2] = target[0];
+    sf__extract(t, net, &net->deform_enc, s, sf_concat(t, parts, 3, 1), extra, g);
+    P = sf__const(t, s->n_vertices, 3, s->pos);
+    for (l = L - 1; l >= 0; l--) {
+        int n = 0, np = sf__n_at(s, l);
+        sf_tensor *start = l ? sf_gather_rows(t, P, s->h.levels[l].centers, np) : P, *out;
+        parts[n++] = g[l];
+        if (hid) parts[n++] = sf__unpool_to(t, hid, s, l);
+        parts[n++] = start;
+        parts[n++] = sf_sub(t, target[l], start);
+        hid = sf_elu(t, sf__feast_apply(t, &net->deform_conv[l], sf_concat(t, parts, n, 1), sf__shape_graph(s, l)), 1);
+        out = sf_linear(t, sf_elu(t, sf_linear(t, hid, net->deform_mlp1[l].w, net->deform_mlp1[l].b), 1),
+                        net->deform_mlp2[l].w, net->deform_mlp2[l].b);
+        memset(&d[l], 0, sizeof d[l]);
+        d[l].start = start;
+        if (l == 0) {
+            d[l].translation = out;
+            P = sf_add(t, P, out);
+        } else {
+            const int32_t *pov = s->h.levels[l].patch_of_vertex;
+            sf_tensor *R, *tr, *Rg, *cg, *tg;
+            R = rd == 6 ? sf_rotation_from_6d(t, sf_slice(t, out, 1, 0, 6)) : sf_rotation_from_axis_angle(t, sf_slice(t, out, 1, 0, 3));
+            tr = sf_slice(t, out, 1, rd, 3);
+            Rg = sf_gather_rows(t, R, pov, s->n_vertices);
+            cg = sf_gather_rows(t, start, pov, s->n_vertices);
+            tg = sf_gather_rows(t, tr, pov, s->n_vertices);
+            P = sf_add(t, sf_add(t, sf_rotate_rows(t, Rg, sf_sub(t, P, cg)), cg), tg);
+            d[l].rotation = R;
+            d[l].translation = tr;
+        }
+        d[l].moved = P;
+    }
+}
+
+SFDEF sf_result sf_matchnet_forward(sf_tape *t, const sf_matchnet *net, const sf_match_shape *x, const sf_match_shape *y,
+                                    int with_self, sf_matchnet_output *out)
+{
+    int l, L = net->n_levels;
+    memset(out, 0, sizeof *out);
+    out->n_levels = L;
+    if (x->n_levels < L || y->n_levels < L)
+        return sf_error(t->ctx, SF_ERR_INVALID, "matchnet: the shapes were prepared with %d and %d levels, the network has %d",
+                        x->n_levels, y->n_levels, L);
+    sf__assoc_features(t, net, x, out->fx);
+    sf__assoc_features(t, net, y, out->fy);
+    for (l = L - 1; l >= 0; l--) {
+        sf__level_maps(t, net, l, out->fx[l], out->fy[l], x, y, &out->xy[1], &out->yx[1], &out->xy[l], &out->yx[l]);
+        if (with_self) {
+            sf__level_maps(t, net, l, out->fx[l], out->fx[l], x, x, &out->xx[1], NULL, &out->xx[l], NULL);
+            sf__level_maps(t, net, l, out->fy[l], out->fy[l], y, y, &out->yy[1], NULL, &out->yy[l], NULL);
+        }
+    }
+    if (!net->o.no_deformation && !t->error) {
+        sf__deform(t, net, x, y, out->xy, out->dx);
+        sf__deform(t, net, y, x, out->yx, out->dy);
+    }
+    return t->error ? t->error : SF_OK;
+}
+
+/* --- losses ---------------------------------------------------------------------------------------- */
+/* mean over rows of the squared distance between two (n, 3) position sets */
+static sf_tensor *sf__mean_sq_dist(sf_tape *t, sf_tensor *a, sf_tensor *b) { return sf_scale(t, sf_mse(t, a, b), 3.0f); }
+
+SFDEF sf_tensor *sf_match_loss_geodesic(sf_tape *t, const sf_assoc_map *pxy, const float *dist_x, const float *dist_y)
+{
+    sf_tensor *Dx, *Dy, *M;
+    if (!pxy || !pxy->dense) return (sf_tensor *)sf__fail(t, SF_ERR_INVALID, "sf_match_loss_geodesic: needs a dense map");
+    Dx = sf__const(t, pxy->n_rows, pxy->n_rows, dist_x);
+    Dy = sf__const(t, pxy->n_cols, pxy->n_cols, dist_y);
+    M = sf_matmul(t, sf_matmul(t, pxy->dense, Dy, 0, 0), pxy->dense, 0, 1);   /* Pi D_Y Pi^T (n_x, n_x) */
+    return sf_mse(t, M, Dx);
+}
+
+SFDEF sf_tensor *sf_match_loss_cycle(sf_tape *t, const sf_assoc_map *pxy, const sf_assoc_map *pyx, sf_tensor *cx)
+{
+    return sf__mean_sq_dist(t, sf_assoc_apply(t, pxy, sf_assoc_apply(t, pyx, cx)), cx);
+}
+
+SFDEF sf_tensor *sf_match_loss_reconstruction(sf_tape *t, const sf_assoc_map *pxx, sf_tensor *cx)
+{
+    return sf__mean_sq_dist(t, sf_assoc_apply(t, pxx, cx), cx);
+}
+
+SFDEF sf_tensor *sf_match_loss_matching(sf_tape *t, sf_tensor *moved_centers, const sf_assoc_map *pxy, sf_tensor *cy)
+{
+    return sf__mean_sq_dist(t, moved_centers, sf_assoc_apply(t, pxy, cy));
+}
+
+/* Over the directed edges (p, q) of the patch graph:
+   R_p (c_q - c_p) + c_p + t_p - (c_q + t_q); rotation NULL means none (level 0). */
+SFDEF sf_tensor *sf_match_loss_rigidity(sf_tape *t, const sf_graph *g, sf_tensor *start, sf_tensor *rotation, sf_tensor *translation)
+{
+    int32_t *src, *dst;
+    int v, k, E;
+    sf_tensor *cp, *cq, *tp, *tq, *e;
+    if (!g || !start || !translation) return NULL;
+    E = g->offsets[g->n_nodes];
+    if (E == 0) return sf_tape_zeros(t, 0, NULL);
+    src = sf_tape_ints(t, (size_t)E);
+    dst = sf_tape_ints(t, (size_t)E);
+    if (!src || !dst) return NULL;
+    for (v = 0; v < g->n_nodes; v++)
+        for (k = g->offsets[v]; k < g->offsets[v + 1]; k++) { src[k] = v; dst[k] = g->adj[k]; }
+    cp = sf_gather_rows(t, start, src, E);
+    cq = sf_gather_rows(t, start, dst, E);
+    tp = sf_gather_rows(t, translation, src, E);
+    tq = sf_gather_rows(t, translation, dst, E);
+    e = sf_sub(t, cq, cp);
+    if (rotation) e = sf_rotate_rows(t, sf_gather_rows(t, rotation, src, E), e);
+    e = sf_sub(t, sf_add(t, sf_add(t, e, cp), tp), sf_add(t, cq, tq));
+    return sf_scale(t, sf_mean(t, sf_square(t, e)), 3.0f);
+}
+
+static float sf__loss_weight(float w, float table) { return w > 0 ? w : (w < 0 ? 0 : table); }
+
+SFDEF sf_tensor *sf_matchnet_loss(sf_tape *t, const sf_matchnet *net, const sf_match_shape *x, const sf_match_shape *y,
+                                  const sf_matchnet_output *out, const sf_match_loss_weights *weights, sf_match_loss_terms *terms)
+{
+    static const float table_g[4] = {0, 1, 1, 1}, table_ri[4] = {200, 100, 50, 10};
+    sf_match_loss_weights z;
+    sf_tensor *total = NULL;
+    int l;
+    memset(&z, 0, sizeof z);
+    if (!weights) weights = &z;
+    if (terms) memset(terms, 0, sizeof *terms);
+    for (l = 0; l < out->n_levels; l++) {
+        float wg = sf__loss_weight(weights->geodesic[l], table_g[l]), wc = sf__loss_weight(weights->cycle[l], 10);
+        float wr = sf__loss_weight(weights->reconstruction[l], 10), wm = sf__loss_weight(weights->matching[l], 2);
+        float wri = sf__loss_weight(weights->rigidity[l], table_ri[l]);
+        sf_tensor *cx = sf__const(t, sf__n_at(x, l), 3, x->centers[l]), *cy = sf__const(t, sf__n_at(y, l), 3, y->centers[l]);
+        sf_tensor *term;
+#define SF__ADD_TERM(field, weight, expr) do { \
+            if ((weight) > 0) { term = (expr); if (!term) return NULL; \
+                if (terms) terms->field[l] += term->data[0]; \
+                term = sf_scale(t, term, (weight)); total = total ? sf_add(t, total, term) : term; } } while (0)
+        if (l > 0 && x->center_dist[l] && y->center_dist[l]) {
+            SF__ADD_TERM(geodesic, wg, sf_match_loss_geodesic(t, &out->xy[l], x->center_dist[l], y->center_dist[l]));
+            SF__ADD_TERM(geodesic, wg, sf_match_loss_geodesic(t, &out->yx[l], y->center_dist[l], x->center_dist[l]));
+        }
+        SF__ADD_TERM(cycle, wc, sf_match_loss_cycle(t, &out->xy[l], &out->yx[l], cx));
+        SF__ADD_TERM(cycle, wc, sf_match_loss_cycle(t, &out->yx[l], &out->xy[l], cy));
+        if (out->xx[l].dense || out->xx[l].w) {
+            SF__ADD_TERM(reconstruction, wr, sf_match_loss_reconstruction(t, &out->xx[l], cx));
+            SF__ADD_TERM(reconstruction, wr, sf_match_loss_reconstruction(t, &out->yy[l], cy));
+        }
+        if (out->dx[l].moved) {
+            const sf_graph *gx = sf__shape_graph(x, l), *gy = sf__shape_graph(y, l);
+            SF__ADD_TERM(matching, wm, sf_match_loss_matching(t, sf_add(t, out->dx[l].start, out->dx[l].translation), &out->xy[l], cy));
+            SF__ADD_TERM(matching, wm, sf_match_loss_matching(t, sf_add(t, out->dy[l].start, out->dy[l].translation), &out->yx[l], cx));
+            SF__ADD_TERM(rigidity, wri, sf_match_loss_rigidity(t, gx, out->dx[l].start, out->dx[l].rotation, out->dx[l].translation));
+            SF__ADD_TERM(rigidity, wri, sf_match_loss_rigidity(t, gy, out->dy[l].start, out->dy[l].rotation, out->dy[l].translation));
+        }
+#undef SF__ADD_TERM
+    }
+    (void)net;
+    if (!total) total = sf_tape_zeros(t, 0, NULL);
+    return total;
+}
+
+#endif /* SF_NO_MATCHING */
 
 /* ============================================================================================== */
 /* === training ================================================================================= */
