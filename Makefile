@@ -23,7 +23,7 @@ BINS = $(BUILD)/shapeflow $(TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/test
 all: $(BINS)
 
 CLI_SRC = tools/shapeflow.c tools/cli_pictures.c tools/cli_progress.c tools/cli_flow_data.c tools/cli_flow_train.c \
-          tools/cli_flow_eval.c tools/cli_deform.c tools/cli_mpi.c tools/cli_match.c
+          tools/cli_flow_eval.c tools/cli_deform.c tools/cli_mpi.c tools/cli_match.c tools/cli_match_train.c
 $(BUILD)/shapeflow: $(CLI_SRC) tools/cli.h shapeflow.h
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $(CLI_SRC) $(LIBS)

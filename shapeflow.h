@@ -2142,6 +2142,96 @@ SFDEF sf_result sf_mesh_bend_limb(sf_context *ctx, const sf_mesh *m, const sf_be
 #endif /* !SF_NO_MATCHING && !SF_NO_DATASETS */
 
 /* ============================================================================================== */
+/* === matching system: models, training, sf_match ============================================== */
+/* ============================================================================================== */
+#if !defined(SF_NO_MATCHING) && !defined(SF_NO_DATASETS)
+
+/* What seed 000 delivers, as a user calls it: a trained matching network with what it needs at
+   inference (sf_match_model), and one call that matches two meshes (sf_match): rigid
+   pre-alignment, the network, per-pair fine-tuning, the read-out.
+
+   Orientation. The networks see positions and normals, so they are not rotation invariant; the
+   pipeline makes their input canonical instead. X is aligned rigidly to Y (sf_match_rigid: PCA
+   axes with the proper sign choices, trimmed ICP), then both are moved by the rigid motion that
+   aligns Y with the model's reference shape of its class (the class with the smallest residual),
+   so the pair arrives in the frame the model was trained in whatever its files' frames. Scale
+   and position are removed by sf_match_shape_prepare (unit area, centroid at the origin). */
+
+/* --- models --------------------------------------------------------------------------------------
+   A safetensors file: the network's parameters (tools/match_models.py's names), float32 or
+   float16, "reference.CLASS.positions" (n, 3) and "reference.CLASS.faces" (m, 3) for each class,
+   and the metadata "format" "shapeflow-match-model/1", "levels", "widths", "heads",
+   "temperature", "rotation" ("6d" or "axis-angle"), "topk", "deformation" ("rigid" or "none"),
+   "counts" (the patches of levels 1..3), "classes", "steps", and what training adds (the command,
+   the seed, the best validation error). */
+#define SF_MATCH_MAX_CLASSES 4
+typedef struct sf_match_model {
+    sf_matchnet net;
+    int counts[3];                       /* patches of levels 1..3 */
+    int n_classes;
+    char class_name[SF_MATCH_MAX_CLASSES][16];
+    sf_mesh reference[SF_MATCH_MAX_CLASSES];   /* in the training frame, normalized */
+    long long steps;
+} sf_match_model;
+SFDEF sf_result sf_match_model_init(sf_context *ctx, sf_match_model *m, const sf_matchnet_options *opts, const int counts[3]);
+/* Adds a class with its reference shape (copied; normalized by area and centroid). */
+SFDEF sf_result sf_match_model_add_class(sf_context *ctx, sf_match_model *m, const char *name, const sf_mesh *reference);
+SFDEF void sf_match_model_free(sf_match_model *m);
+/* half: 1 stores the parameters as float16 (half the size; they load back as float32). */
+SFDEF sf_result sf_match_model_save_to_func(sf_context *ctx, const sf_match_model *m, int half, const char *const *extra,
+                                            int n_extra, sf_write_fn fn, void *user);
+SFDEF sf_result sf_match_model_load_memory(sf_context *ctx, const void *data, size_t size, const char *name, int for_training,
+                                           sf_match_model *out);
+#ifndef SF_NO_STDIO
+SFDEF sf_result sf_match_model_save(sf_context *ctx, const char *path, const sf_match_model *m, int half,
+                                    const char *const *extra, int n_extra);   /* atomic */
+SFDEF sf_result sf_match_model_load(sf_context *ctx, const char *path, int for_training, sf_match_model *out);
+#endif
+
+/* The rigid pre-alignment of a pair (see above): transforms (12: R row-major, then t) for X and Y
+   into the model's frame (identity for Y when the model has no reference); *class_index the
+   class whose reference fits Y best (-1: none). */
+SFDEF sf_result sf_match_prealign(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
+                                  float tx[12], float ty[12], int *class_index, double *residual);
+
+/* --- a training pair's loss ------------------------------------------------------------------------
+   Both shapes turned by their own random rotation of at most augment_degrees (0: none) about a
+   random axis (seeded), then the networks and the weighted losses. */
+SFDEF sf_tensor *sf_match_pair_loss(sf_tape *t, const sf_matchnet *net, const sf_match_shape *x, const sf_match_shape *y,
+                                    const sf_match_loss_weights *w, float augment_degrees, uint64_t seed,
+                                    sf_match_loss_terms *terms);
+
+/* --- one call ------------------------------------------------------------------------------------ */
+typedef enum sf_match_method { SF_MATCH_NET = 0, SF_MATCH_METHOD_RIGID, SF_MATCH_METHOD_ZOOMOUT } sf_match_method;
+typedef enum sf_match_readout { SF_MATCH_READ_ASSOCIATION = 0, SF_MATCH_READ_DEFORMATION } sf_match_readout;
+typedef struct sf_match_progress { const char *stage; int done, total; double loss; } sf_match_progress;
+typedef int (*sf_match_progress_fn)(void *user, const sf_match_progress *p);   /* non-zero stops */
+typedef struct sf_match_options {
+    sf_match_method method;      /* 0: the network */
+    int finetune_epochs;         /* per-pair fine-tuning; 0: 50; negative: none */
+    float finetune_lr;           /* 0: 2.5e-4 (the training schedule's last rate) */
+    sf_match_readout readout;    /* 0: argmax of the finest association */
+    int no_prealign;             /* 1: the inputs are already in the model's frame */
+    uint64_t seed;               /* of the patch sampling */
+    sf_match_progress_fn progress;
+    void *progress_user;
+} sf_match_options;
+typedef struct sf_match_report {
+    float scale_x, scale_y;      /* the normalization (unit area): input lengths times these */
+    int class_index;             /* reference class chosen for the orientation (-1: none) */
+    double prealign_residual;    /* trimmed RMS distance of Y to the reference, normalized */
+    int clamped;                 /* 1: a mesh had fewer vertices than the levels ask */
+    double loss_before, loss_after;   /* of the fine-tuning */
+    double seconds_prealign, seconds_prepare, seconds_finetune, seconds_inference;
+} sf_match_report;
+/* corr_xy (x->n_vertices) gets a Y vertex for every X vertex; corr_yx (may be NULL) the reverse.
+   The model is not changed (fine-tuning works on a copy). */
+SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
+                         const sf_match_options *opts, int32_t *corr_xy, int32_t *corr_yx, sf_match_report *report);
+
+#endif /* !SF_NO_MATCHING && !SF_NO_DATASETS */
+
+/* ============================================================================================== */
 /* === pictures ================================================================================= */
 /* ============================================================================================== */
 #ifndef SF_NO_PICTURES
@@ -20277,6 +20367,516 @@ SFDEF sf_result sf_mesh_bend_limb(sf_context *ctx, const sf_mesh *m, const sf_be
 done:
     SF_FREE(d);
     sf_graph_free(&g);
+    return r;
+}
+
+#endif /* !SF_NO_MATCHING && !SF_NO_DATASETS */
+
+/* ============================================================================================== */
+/* === matching system: models, training, sf_match ============================================== */
+/* ============================================================================================== */
+#if !defined(SF_NO_MATCHING) && !defined(SF_NO_DATASETS)
+
+#define SF__MATCH_MODEL_FORMAT "shapeflow-match-model/1"
+
+SFDEF void sf_match_model_free(sf_match_model *m)
+{
+    int c;
+    if (!m) return;
+    sf_matchnet_free(&m->net);
+    for (c = 0; c < SF_MATCH_MAX_CLASSES; c++) sf_mesh_free(&m->reference[c]);
+    memset(m, 0, sizeof *m);
+}
+
+SFDEF sf_result sf_match_model_init(sf_context *ctx, sf_match_model *m, const sf_matchnet_options *opts, const int counts[3])
+{
+    static const int defaults[3] = {800, 200, 50};
+    int l;
+    memset(m, 0, sizeof *m);
+    for (l = 0; l < 3; l++) m->counts[l] = counts && counts[l] > 0 ? counts[l] : defaults[l];
+    return sf_matchnet_init(ctx, &m->net, opts);
+}
+
+SFDEF sf_result sf_match_model_add_class(sf_context *ctx, sf_match_model *m, const char *name, const sf_mesh *ref)
+{
+    sf_match_shape s;
+    sf_match_shape_options so;
+    sf_mesh *r;
+    sf_result res;
+    size_t len = name ? strlen(name) : 0;
+    if (len < 1 || len >= sizeof m->class_name[0] || strchr(name, ',')) return sf_error(ctx, SF_ERR_INVALID, "match model: bad class name");
+    if (m->n_classes >= SF_MATCH_MAX_CLASSES) return sf_error(ctx, SF_ERR_RANGE, "match model: at most %d classes", SF_MATCH_MAX_CLASSES);
+    memset(&so, 0, sizeof so);
+    so.n_levels = 1; so.counts[0] = 1;
+    if ((res = sf_match_shape_prepare(ctx, ref, &so, &s)) != SF_OK) return res;
+    r = &m->reference[m->n_classes];
+    if ((res = sf_mesh_alloc(ctx, r, s.n_vertices, s.n_faces, 0, 0)) == SF_OK) {
+        memcpy(r->positions, s.pos, sizeof(float) * 3 * (size_t)s.n_vertices);
+        memcpy(r->faces, s.faces, sizeof(int32_t) * 3 * (size_t)s.n_faces);
+        memcpy(m->class_name[m->n_classes], name, len + 1);
+        m->n_classes++;
+    }
+    sf_match_shape_free(&s);
+    return res;
+}
+
+SFDEF sf_result sf_match_model_save_to_func(sf_context *ctx, const sf_match_model *m, int half, const char *const *extra,
+                                            int n_extra, sf_write_fn fn, void *user)
+{
+    const sf_matchnet_options *o = &m->net.o;
+    const sf_params *ps = &m->net.params;
+    sf_st_write_typed *items;
+    uint16_t *h16 = NULL;
+    const char **kv;
+    char levels[8], widths[64], heads[8], temp[32], topk[16], counts[48], classes[96], steps[32];
+    char (*names)[48];
+    int shp[SF_MATCH_MAX_CLASSES][2][2];
+    int n = 0, k, c, n_items = 0;
+    size_t total = 0, at = 0;
+    sf_result r;
+    if (n_extra < 0 || (n_extra && !extra)) return sf_error(ctx, SF_ERR_INVALID, "match model save: bad extra metadata");
+    items = (sf_st_write_typed *)sf__alloc(ctx, (size_t)ps->count + 2 * SF_MATCH_MAX_CLASSES, sizeof *items);
+    names = (char (*)[48])sf__alloc(ctx, 2 * SF_MATCH_MAX_CLASSES, sizeof *names);
+    kv = (const char **)sf__alloc(ctx, 2 * ((size_t)n_extra + 16), sizeof(char *));
+    if (half) {
+        for (k = 0; k < ps->count; k++) total += ps->tensors[k]->size;
+        h16 = (uint16_t *)sf__alloc(ctx, total ? total : 1, sizeof(uint16_t));
+    }
+    if (!items || !names || !kv || (half && !h16)) { SF_FREE(items); SF_FREE(names); SF_FREE((void *)kv); SF_FREE(h16); return SF_ERR_NOMEM; }
+    for (k = 0; k < ps->count; k++) {
+        sf_tensor *t = ps->tensors[k];
+        items[n_items].name = ps->names[k];
+        items[n_items].ndim = t->ndim;
+        items[n_items].shape = t->shape;
+        if (half) {
+            size_t i;
+            for (i = 0; i < t->size; i++) h16[at + i] = sf__float_to_half(t->data[i]);
+            items[n_items].dtype = SF_DTYPE_F16;
+            items[n_items].data = h16 + at;
+            at += t->size;
+        } else { items[n_items].dtype = SF_DTYPE_F32; items[n_items].data = t->data; }
+        n_items++;
+    }
+    classes[0] = 0;
+    for (c = 0; c < m->n_classes; c++) {
+        const sf_mesh *ref = &m->reference[c];
+        snprintf(names[2 * c], sizeof names[0], "reference.%s.positions", m->class_name[c]);
+        snprintf(names[2 * c + 1], sizeof names[0], "reference.%s.faces", m->class_name[c]);
+        shp[c][0][0] = ref->n_vertices; shp[c][0][1] = 3; shp[c][1][0] = ref->n_faces; shp[c][1][1] = 3;
+        items[n_items].name = names[2 * c]; items[n_items].dtype = SF_DTYPE_F32; items[n_items].data = ref->positions;
+        items[n_items].ndim = 2; items[n_items].shape = shp[c][0]; n_items++;
+        items[n_items].name = names[2 * c + 1]; items[n_items].dtype = SF_DTYPE_I32; items[n_items].data = ref->faces;
+        items[n_items].ndim = 2; items[n_items].shape = shp[c][1]; n_items++;
+        snprintf(classes + strlen(classes), sizeof classes - strlen(classes), "%s%s", c ? "," : "", m->class_name[c]);
+    }
+    snprintf(levels, sizeof levels, "%d", m->net.n_levels);
+    snprintf(widths, sizeof widths, "%d,%d,%d,%d,%d", o->widths[0], o->widths[1], o->widths[2], o->widths[3], o->widths[4]);
+    snprintf(heads, sizeof heads, "%d", o->heads);
+    sf__format_float(temp, sizeof temp, o->temperature);
+    snprintf(topk, sizeof topk, "%d", o->topk);
+    snprintf(counts, sizeof counts, "%d,%d,%d", m->counts[0], m->counts[1], m->counts[2]);
+    snprintf(steps, sizeof steps, "%lld", m->steps);
+#define SF__KV(key, value) do { kv[2 * n] = (key); kv[2 * n + 1] = (value); n++; } while (0)
+    SF__KV("format", SF__MATCH_MODEL_FORMAT);
+    SF__KV("levels", levels);
+    SF__KV("widths", widths);
+    SF__KV("heads", heads);
+    SF__KV("temperature", temp);
+    SF__KV("rotation", o->rotation == SF_ROTATION_6D ? "6d" : "axis-angle");
+    SF__KV("topk", topk);
+    SF__KV("deformation", o->no_deformation ? "none" : "rigid");
+    SF__KV("counts", counts);
+    SF__KV("classes", classes);
+    SF__KV("steps", steps);
+#undef SF__KV
+    for (k = 0; k < n_extra; k++) { kv[2 * n] = extra[2 * k]; kv[2 * n + 1] = extra[2 * k + 1]; n++; }
+    r = sf_safetensors_write_typed_to_func(ctx, fn, user, items, n_items, kv, n);
+    SF_FREE(items); SF_FREE(names); SF_FREE((void *)kv); SF_FREE(h16);
+    return r;
+}
+
+static int sf__parse_ints(const char *s, int *out, int n)
+{
+    int k;
+    char *end;
+    for (k = 0; k < n; k++) {
+        long v;
+        if (!s) return 0;
+        v = strtol(s, &end, 10);
+        if (end == s || v < -1000000 || v > 1000000) return 0;
+        out[k] = (int)v;
+        s = end;
+        if (k < n - 1) { if (*s != ',') return 0; s++; }
+    }
+    return *s == 0;
+}
+
+SFDEF sf_result sf_match_model_load_memory(sf_context *ctx, const void *data, size_t size, const char *name, int for_training,
+                                           sf_match_model *out)
+{
+    sf_safetensors st;
+    sf_matchnet_options o;
+    const char *fmt, *rot, *def, *cls, *s;
+    int levels = 0, counts[3], k, j;
+    sf_result r;
+    memset(out, 0, sizeof *out);
+    if (!name) name = "model";
+    if ((r = sf_safetensors_parse(ctx, data, size, &st)) != SF_OK) {
+        char msg[sizeof ctx->message];
+        memcpy(msg, ctx->message, sizeof msg);
+        return sf_error(ctx, r, "%s: %s", name, msg);
+    }
+    memset(&o, 0, sizeof o);
+    fmt = sf_safetensors_meta(&st, "format");
+    rot = sf_safetensors_meta(&st, "rotation");
+    def = sf_safetensors_meta(&st, "deformation");
+    cls = sf_safetensors_meta(&st, "classes");
+    if (!fmt || strcmp(fmt, SF__MATCH_MODEL_FORMAT) != 0)
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: not a matching model (metadata \"format\" is %.40s, not " SF__MATCH_MODEL_FORMAT ")",
+                     name, fmt ? fmt : "missing");
+    else if (!sf__parse_ints(sf_safetensors_meta(&st, "levels"), &levels, 1) || levels < 1 || levels > SF_MATCH_MAX_LEVELS)
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: bad \"levels\" (1 to 4)", name);
+    else if (!sf__parse_ints(sf_safetensors_meta(&st, "widths"), o.widths, 5) || !sf__parse_ints(sf_safetensors_meta(&st, "heads"), &o.heads, 1) ||
+             !sf__parse_ints(sf_safetensors_meta(&st, "topk"), &o.topk, 1) || !sf__parse_ints(sf_safetensors_meta(&st, "counts"), counts, 3))
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: bad \"widths\", \"heads\", \"topk\" or \"counts\"", name);
+    else if (!rot || (strcmp(rot, "6d") != 0 && strcmp(rot, "axis-angle") != 0))
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: \"rotation\" must be 6d or axis-angle", name);
+    else if (!def || (strcmp(def, "rigid") != 0 && strcmp(def, "none") != 0))
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: \"deformation\" must be rigid or none", name);
+    else if (!(s = sf_safetensors_meta(&st, "temperature")) || !((o.temperature = (float)atof(s)) > 0) || !(o.temperature < 100))
+        r = sf_error(ctx, SF_ERR_FORMAT, "%s: bad \"temperature\"", name);
+    for (k = 0; r == SF_OK && k < 3; k++)
+        if (counts[k] < 1 || (k && counts[k] > counts[k - 1])) r = sf_error(ctx, SF_ERR_FORMAT, "%s: \"counts\" must be positive, non-increasing", name);
+    if (r == SF_OK) {
+        o.n_levels = levels;
+        o.rotation = strcmp(rot, "6d") == 0 ? SF_ROTATION_6D : SF_ROTATION_AXIS_ANGLE;
+        o.no_deformation = strcmp(def, "none") == 0;
+        o.inference = !for_training;
+        r = sf_match_model_init(ctx, out, &o, counts);
+    }
+    /* every parameter by name and shape, any float dtype */
+    for (k = 0; r == SF_OK && k < out->net.params.count; k++) {
+        sf_tensor *t = out->net.params.tensors[k];
+        const sf_st_tensor *f = sf_safetensors_find(&st, out->net.params.names[k]);
+        if (!f) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: no tensor \"%s\" (this configuration needs it)", name, out->net.params.names[k]); break; }
+        if (f->ndim != t->ndim) { r = sf_error(ctx, SF_ERR_SHAPE, "%s: \"%s\" has %d dimensions, not %d", name, f->name, f->ndim, t->ndim); break; }
+        for (j = 0; j < t->ndim; j++)
+            if (f->shape[j] != t->shape[j]) { r = sf_error(ctx, SF_ERR_SHAPE, "%s: \"%s\" has the wrong shape", name, f->name); break; }
+        if (r == SF_OK) r = sf_safetensors_read_f32(ctx, f, t->data, t->size);
+    }
+    /* the reference shapes of the classes */
+    if (r == SF_OK && cls && *cls) {
+        const char *p = cls;
+        while (*p && r == SF_OK) {
+            char cname[16], tn[48];
+            const sf_st_tensor *tp, *tf;
+            int len = 0, c = out->n_classes, i;
+            while (p[len] && p[len] != ',') len++;
+            if (len < 1 || len >= (int)sizeof cname || c >= SF_MATCH_MAX_CLASSES) { r = sf_error(ctx, SF_ERR_FORMAT, "%s: bad \"classes\"", name); break; }
+            memcpy(cname, p, (size_t)len); cname[len] = 0;
+            snprintf(tn, sizeof tn, "reference.%s.positions", cname); tp = sf_safetensors_find(&st, tn);
+            snprintf(tn, sizeof tn, "reference.%s.faces", cname); tf = sf_safetensors_find(&st, tn);
+            if (!tp || !tf || tp->ndim != 2 || tf->ndim != 2 || tp->shape[1] != 3 || tf->shape[1] != 3 || tf->dtype != SF_DTYPE_I32 ||
+                tp->shape[0] < 3 || tf->shape[0] < 1 || tp->shape[0] > 10000000 || tf->shape[0] > 20000000) {
+                r = sf_error(ctx, SF_ERR_FORMAT, "%s: the reference of class \"%s\" is missing or malformed", name, cname); break;
+            }
+            if ((r = sf_mesh_alloc(ctx, &out->reference[c], (int)tp->shape[0], (int)tf->shape[0], 0, 0)) != SF_OK) break;
+            if ((r = sf_safetensors_read_f32(ctx, tp, out->reference[c].positions, (size_t)tp->shape[0] * 3)) != SF_OK) break;
+            for (i = 0; i < (int)tf->shape[0] * 3; i++) {
+                int32_t v = (int32_t)(uint32_t)sf__le(tf->data + 4 * (size_t)i, 4);
+                if (v < 0 || v >= (int)tp->shape[0]) { r = sf_error(ctx, SF_ERR_RANGE, "%s: a face of reference \"%s\" is out of range", name, cname); break; }
+                out->reference[c].faces[i] = v;
+            }
+            memcpy(out->class_name[c], cname, (size_t)len + 1);
+            out->n_classes++;
+            p += len;
+            if (*p == ',') p++;
+        }
+    }
+    if (r == SF_OK && (s = sf_safetensors_meta(&st, "steps"))) out->steps = atoll(s);
+    sf_safetensors_free(&st);
+    if (r != SF_OK) sf_match_model_free(out);
+    return r;
+}
+
+#ifndef SF_NO_STDIO
+typedef struct sf__match_save_job { const sf_match_model *m; int half; const char *const *extra; int n_extra; } sf__match_save_job;
+static sf_result sf__match_model_produce(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    sf__match_save_job *j = (sf__match_save_job *)user;
+    return sf_match_model_save_to_func(ctx, j->m, j->half, j->extra, j->n_extra, fn, fn_user);
+}
+SFDEF sf_result sf_match_model_save(sf_context *ctx, const char *path, const sf_match_model *m, int half, const char *const *extra, int n_extra)
+{
+    sf__match_save_job j;
+    j.m = m; j.half = half; j.extra = extra; j.n_extra = n_extra;
+    return sf_write_file_atomic(ctx, path, sf__match_model_produce, &j);
+}
+SFDEF sf_result sf_match_model_load(sf_context *ctx, const char *path, int for_training, sf_match_model *out)
+{
+    unsigned char *data;
+    size_t size;
+    sf_result r = sf_read_file(ctx, path, &data, &size);
+    memset(out, 0, sizeof *out);
+    if (r != SF_OK) return r;
+    r = sf_match_model_load_memory(ctx, data, size, path, for_training, out);
+    SF_FREE(data);
+    return r;
+}
+#endif
+
+/* --- pre-alignment --------------------------------------------------------------------------------- */
+/* t = a o b (apply b, then a), both (12: R row-major, t) */
+static void sf__compose_rigid(const float a[12], const float b[12], float out[12])
+{
+    float R[9], t[3];
+    int i, j, k;
+    for (i = 0; i < 3; i++) for (j = 0; j < 3; j++) { R[i * 3 + j] = 0; for (k = 0; k < 3; k++) R[i * 3 + j] += a[i * 3 + k] * b[k * 3 + j]; }
+    for (i = 0; i < 3; i++) t[i] = a[9 + i] + a[i * 3] * b[9] + a[i * 3 + 1] * b[10] + a[i * 3 + 2] * b[11];
+    memcpy(out, R, sizeof R); memcpy(out + 9, t, sizeof t);
+}
+static void sf__rigid_to12(const sf_rigid_result *r, float out[12])
+{
+    int i;
+    for (i = 0; i < 9; i++) out[i] = r->scale * r->rotation[i];
+    for (i = 0; i < 3; i++) out[9 + i] = r->translation[i];
+}
+
+SFDEF sf_result sf_match_prealign(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
+                                  float tx[12], float ty[12], int *class_index, double *residual)
+{
+    sf_rigid_result rr, best;
+    float txy[12];
+    sf_result r;
+    int c, bc = -1;
+    static const float identity[12] = {1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0};
+    memcpy(ty, identity, sizeof identity);
+    memset(&best, 0, sizeof best);
+    best.residual = INFINITY;
+    for (c = 0; m && c < m->n_classes; c++) {
+        if ((r = sf_match_rigid(ctx, y, &m->reference[c], NULL, &rr, NULL)) != SF_OK) return r;
+        if (rr.residual < best.residual) { best = rr; bc = c; }
+    }
+    if (bc >= 0) sf__rigid_to12(&best, ty);
+    if ((r = sf_match_rigid(ctx, x, y, NULL, &rr, NULL)) != SF_OK) return r;
+    sf__rigid_to12(&rr, txy);
+    sf__compose_rigid(ty, txy, tx);
+    if (class_index) *class_index = bc;
+    if (residual) *residual = bc >= 0 ? best.residual : 0;
+    return SF_OK;
+}
+
+/* --- a training pair's loss --------------------------------------------------------------------------- */
+/* a uniformly random axis and an angle uniform in [0, max] degrees */
+static void sf__random_small_rotation(sf_rng *rng, float max_degrees, float R[9])
+{
+    double a[3], n, th = sf_rng_uniform_double(rng) * max_degrees * 3.14159265358979 / 180, c, s;
+    int i, j;
+    do { for (i = 0; i < 3; i++) a[i] = 2 * sf_rng_uniform_double(rng) - 1; n = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]; } while (n > 1 || n < 1e-6);
+    n = sqrt(n);
+    for (i = 0; i < 3; i++) a[i] /= n;
+    c = cos(th); s = sin(th);
+    for (i = 0; i < 3; i++) for (j = 0; j < 3; j++) R[i * 3 + j] = (float)((1 - c) * a[i] * a[j] + (i == j ? c : 0));
+    R[1] -= (float)(s * a[2]); R[2] += (float)(s * a[1]); R[3] += (float)(s * a[2]);
+    R[5] -= (float)(s * a[0]); R[6] -= (float)(s * a[1]); R[7] += (float)(s * a[0]);
+}
+
+static void sf__rotate_points(const float R[9], const float *src, float *dst, int n)
+{
+    int i;
+    for (i = 0; i < n; i++) {
+        const float *p = src + (size_t)i * 3;
+        float *q = dst + (size_t)i * 3, a = p[0], b = p[1], c = p[2];
+        q[0] = R[0] * a + R[1] * b + R[2] * c; q[1] = R[3] * a + R[4] * b + R[5] * c; q[2] = R[6] * a + R[7] * b + R[8] * c;
+    }
+}
+
+/* A view of s turned by R: positions, normals and centers in the tape's arena, the rest shared. */
+static int sf__rotated_view(sf_tape *t, const sf_match_shape *s, const float R[9], sf_match_shape *v)
+{
+    int l;
+    *v = *s;
+    v->pos = (float *)sf__talloc(t, 3 * (size_t)s->n_vertices, sizeof(float));
+    v->normals = (float *)sf__talloc(t, 3 * (size_t)s->n_vertices, sizeof(float));
+    if (!v->pos || !v->normals) return 0;
+    sf__rotate_points(R, s->pos, v->pos, s->n_vertices);
+    sf__rotate_points(R, s->normals, v->normals, s->n_vertices);
+    v->centers[0] = v->pos;
+    for (l = 1; l < 4; l++)
+        if (s->centers[l]) {
+            int n = s->h.levels[l].n_patches;
+            v->centers[l] = (float *)sf__talloc(t, 3 * (size_t)n, sizeof(float));
+            if (!v->centers[l]) return 0;
+            sf__rotate_points(R, s->centers[l], v->centers[l], n);
+        }
+    return 1;
+}
+
+SFDEF sf_tensor *sf_match_pair_loss(sf_tape *t, const sf_matchnet *net, const sf_match_shape *x, const sf_match_shape *y,
+                                    const sf_match_loss_weights *w, float augment_degrees, uint64_t seed, sf_match_loss_terms *terms)
+{
+    sf_matchnet_output out;
+    sf_match_shape vx, vy;
+    if (augment_degrees > 0) {
+        sf_rng rng;
+        float R[9];
+        sf_rng_seed(&rng, seed, 0x617567ULL);
+        sf__random_small_rotation(&rng, augment_degrees, R);
+        if (!sf__rotated_view(t, x, R, &vx)) return NULL;
+        sf__random_small_rotation(&rng, augment_degrees, R);
+        if (!sf__rotated_view(t, y, R, &vy)) return NULL;
+        x = &vx; y = &vy;
+    }
+    if (sf_matchnet_forward(t, net, x, y, 1, &out) != SF_OK) return NULL;
+    return sf_matchnet_loss(t, net, x, y, &out, w, terms);
+}
+
+/* --- one call --------------------------------------------------------------------------------------- */
+static int sf__match_report_progress(const sf_match_options *o, const char *stage, int done, int total, double loss)
+{
+    sf_match_progress p;
+    if (!o->progress) return 0;
+    p.stage = stage; p.done = done; p.total = total; p.loss = loss;
+    return o->progress(o->progress_user, &p);
+}
+
+/* The per-pair fine-tuning: Adam on the pair alone (one step an epoch), gradients clipped at 1. */
+#ifndef SF_NO_TRAINING
+static sf_result sf__match_finetune(sf_context *ctx, sf_matchnet *net, const sf_match_shape *x, const sf_match_shape *y, int epochs,
+                                    float lr, const sf_match_options *o, sf_match_report *rep)
+{
+    sf_optimizer opt;
+    sf_adam_options ao;
+    sf_tape t;
+    sf_result r;
+    int e;
+    memset(&ao, 0, sizeof ao);
+    ao.lr = lr;
+    if ((r = sf_optimizer_init_adam(ctx, &opt, &net->params, &ao)) != SF_OK) return r;
+    sf_tape_init(&t, ctx);
+    for (e = 0; e < epochs; e++) {
+        sf_tensor *loss;
+        sf_tape_reset(&t);
+        sf_params_clear_grad(&net->params);
+        loss = sf_match_pair_loss(&t, net, x, y, NULL, 0, 0, NULL);
+        if (!loss) { r = t.error ? t.error : SF_ERR_INVALID; break; }
+        if (!isfinite(loss->data[0])) { r = sf_error(ctx, SF_ERR_INVALID, "match: the fine-tuning loss is not finite"); break; }
+        if (e == 0) rep->loss_before = loss->data[0];
+        rep->loss_after = loss->data[0];
+        if ((r = sf_backward(&t, loss)) != SF_OK) break;
+        sf_clip_grad_norm(&net->params, 1.0f);
+        sf_optimizer_step(&opt);
+        if (sf__match_report_progress(o, "fine-tune", e + 1, epochs, loss->data[0])) break;
+    }
+    sf_tape_release(&t);
+    sf_optimizer_release(&opt);
+    return r;
+}
+#endif
+
+SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y, const sf_match_options *opts,
+                         int32_t *corr_xy, int32_t *corr_yx, sf_match_report *report)
+{
+    sf_match_options o;
+    sf_match_report rep;
+    sf_match_shape_options so;
+    sf_match_shape sx, sy;
+    sf_matchnet tuned, *net;
+    sf_matchnet_output out;
+    sf_tape t;
+    float tx[12], ty[12];
+    double t0;
+    int epochs, k, l;
+    sf_result r;
+    memset(&o, 0, sizeof o);
+    if (opts) o = *opts;
+    memset(&rep, 0, sizeof rep);
+    rep.class_index = -1;
+    if (!x || !y || !corr_xy) return sf_error(ctx, SF_ERR_INVALID, "sf_match: NULL argument");
+    if ((r = sf_match_check_input(ctx, x, "X", 10)) != SF_OK || (r = sf_match_check_input(ctx, y, "Y", 10)) != SF_OK) return r;
+    if (o.method == SF_MATCH_METHOD_RIGID || o.method == SF_MATCH_METHOD_ZOOMOUT) {
+        sf_rigid_result rr;
+        sf_spectral_options sp;
+        memset(&sp, 0, sizeof sp);
+        sp.zoomout = 1;
+        r = o.method == SF_MATCH_METHOD_RIGID ? sf_match_rigid(ctx, x, y, NULL, &rr, corr_xy) : sf_match_spectral(ctx, x, y, &sp, corr_xy);
+        if (r == SF_OK && corr_yx)
+            r = o.method == SF_MATCH_METHOD_RIGID ? sf_match_rigid(ctx, y, x, NULL, &rr, corr_yx) : sf_match_spectral(ctx, y, x, &sp, corr_yx);
+        if (report) *report = rep;
+        return r;
+    }
+    if (!m) return sf_error(ctx, SF_ERR_INVALID, "sf_match: the network method needs a model");
+    epochs = o.finetune_epochs == 0 ? 50 : (o.finetune_epochs < 0 ? 0 : o.finetune_epochs);
+    /* 1. orientation */
+    t0 = sf__clock_seconds();
+    if (o.no_prealign) {
+        static const float identity[12] = {1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0};
+        memcpy(tx, identity, sizeof tx); memcpy(ty, identity, sizeof ty);
+    } else if ((r = sf_match_prealign(ctx, m, x, y, tx, ty, &rep.class_index, &rep.prealign_residual)) != SF_OK) return r;
+    rep.seconds_prealign = sf__clock_seconds() - t0;
+    sf__match_report_progress(&o, "align", 1, 1, 0);
+    /* 2. the shapes */
+    t0 = sf__clock_seconds();
+    memset(&so, 0, sizeof so);
+    so.n_levels = m->net.n_levels;
+    for (l = 0; l < 3; l++) so.counts[l] = m->counts[l];
+    so.seed = o.seed;
+    so.transform = tx;
+    if ((r = sf_match_shape_prepare(ctx, x, &so, &sx)) != SF_OK) return r;
+    so.transform = ty;
+    if ((r = sf_match_shape_prepare(ctx, y, &so, &sy)) != SF_OK) { sf_match_shape_free(&sx); return r; }
+    {   /* the scale of each input: the transform's scale times the normalization */
+        float sxs = sqrtf(tx[0] * tx[0] + tx[3] * tx[3] + tx[6] * tx[6]), sys = sqrtf(ty[0] * ty[0] + ty[3] * ty[3] + ty[6] * ty[6]);
+        rep.scale_x = sx.scale * sxs; rep.scale_y = sy.scale * sys;
+    }
+    rep.clamped = sx.clamped || sy.clamped;
+    rep.seconds_prepare = sf__clock_seconds() - t0;
+    sf__match_report_progress(&o, "patches", 1, 1, 0);
+    /* 3. fine-tuning on a copy */
+    net = (sf_matchnet *)&m->net;
+    memset(&tuned, 0, sizeof tuned);
+    t0 = sf__clock_seconds();
+#ifndef SF_NO_TRAINING
+    if (epochs > 0) {
+        sf_matchnet_options no = m->net.o;
+        no.inference = 0;
+        if ((r = sf_matchnet_init(ctx, &tuned, &no)) != SF_OK) goto done;
+        for (k = 0; k < tuned.params.count; k++)
+            memcpy(tuned.params.tensors[k]->data, m->net.params.tensors[k]->data, sizeof(float) * tuned.params.tensors[k]->size);
+        net = &tuned;
+        if ((r = sf__match_finetune(ctx, net, &sx, &sy, epochs, o.finetune_lr > 0 ? o.finetune_lr : 2.5e-4f, &o, &rep)) != SF_OK) goto done;
+    }
+#endif
+    rep.seconds_finetune = sf__clock_seconds() - t0;
+    /* 4. the read-out */
+    t0 = sf__clock_seconds();
+    sf_tape_init(&t, ctx);
+    t.no_grad = 1;
+    r = sf_matchnet_forward(&t, net, &sx, &sy, 0, &out);
+    if (r == SF_OK) {
+        if (o.readout == SF_MATCH_READ_DEFORMATION && out.dx[0].moved) {
+            sf_kdtree tree;
+            if ((r = sf_kdtree_build(ctx, sy.pos, sy.n_vertices, &tree)) == SF_OK) {
+                for (k = 0; k < sx.n_vertices; k++) corr_xy[k] = sf_kdtree_nearest(&tree, out.dx[0].moved->data + 3 * (size_t)k, NULL);
+                sf_kdtree_free(&tree);
+            }
+            if (r == SF_OK && corr_yx && (r = sf_kdtree_build(ctx, sx.pos, sx.n_vertices, &tree)) == SF_OK) {
+                for (k = 0; k < sy.n_vertices; k++) corr_yx[k] = sf_kdtree_nearest(&tree, out.dy[0].moved->data + 3 * (size_t)k, NULL);
+                sf_kdtree_free(&tree);
+            }
+        } else {
+            sf_assoc_argmax(&out.xy[0], corr_xy);
+            if (corr_yx) sf_assoc_argmax(&out.yx[0], corr_yx);
+        }
+    }
+    sf_tape_release(&t);
+    rep.seconds_inference = sf__clock_seconds() - t0;
+    sf__match_report_progress(&o, "read-out", 1, 1, 0);
+done:
+    sf_matchnet_free(&tuned);
+    sf_match_shape_free(&sx);
+    sf_match_shape_free(&sy);
+    if (report) *report = rep;
     return r;
 }
 

@@ -440,6 +440,154 @@ static void test_bad_input(void)
     sf_mesh_free(&m); sf_mesh_free(&two);
 }
 
+
+/* --- the matching system: model files, sf_match, invariance --------------------------------------- */
+typedef struct { unsigned char *data; size_t size, cap; } membuf;
+static int mem_write(void *user, const void *data, size_t size)
+{
+    membuf *b = (membuf *)user;
+    if (b->size + size > b->cap) {
+        size_t cap = (b->size + size) * 2;
+        unsigned char *n = (unsigned char *)realloc(b->data, cap);
+        if (!n) return 1;
+        b->data = n; b->cap = cap;
+    }
+    memcpy(b->data + b->size, data, size);
+    b->size += size;
+    return 0;
+}
+
+static void tiny_model(sf_match_model *m, const sf_mesh *ref)
+{
+    sf_matchnet_options o;
+    int counts[3] = {60, 20, 6};
+    memset(&o, 0, sizeof o);
+    o.widths[0] = 8; o.widths[1] = 8; o.widths[2] = 12; o.widths[3] = 16; o.widths[4] = 16; o.heads = 3; o.seed = 5;
+    CHECK(sf_match_model_init(&ctx, m, &o, counts) == SF_OK);
+    CHECK(sf_match_model_add_class(&ctx, m, "blob", ref) == SF_OK);
+}
+
+static void test_match_model_files(void)
+{
+    sf_mesh ref;
+    sf_match_model m, back, half;
+    membuf b32, b16, bad;
+    sf_flow_model fm;
+    int k, ok = 1;
+    double worst = 0;
+    memset(&ref, 0, sizeof ref);
+    make_blob(&ref, 20, 30);
+    tiny_model(&m, &ref);
+    memset(&b32, 0, sizeof b32); memset(&b16, 0, sizeof b16); memset(&bad, 0, sizeof bad);
+    CHECK(sf_match_model_save_to_func(&ctx, &m, 0, NULL, 0, mem_write, &b32) == SF_OK);
+    CHECK(sf_match_model_save_to_func(&ctx, &m, 1, NULL, 0, mem_write, &b16) == SF_OK);
+    CHECK(b16.size < b32.size * 0.75);   /* the parameters dominate; the reference stays float32 */
+    CHECK(sf_match_model_load_memory(&ctx, b32.data, b32.size, "m32", 0, &back) == SF_OK);
+    CHECK(back.net.params.count == m.net.params.count && back.n_classes == 1 && strcmp(back.class_name[0], "blob") == 0);
+    CHECK(back.counts[0] == 60 && back.counts[2] == 6 && back.net.o.heads == 3 && back.net.o.widths[4] == 16);
+    for (k = 0; k < m.net.params.count && k < back.net.params.count; k++)
+        if (memcmp(m.net.params.tensors[k]->data, back.net.params.tensors[k]->data, sizeof(float) * m.net.params.tensors[k]->size)) ok = 0;
+    CHECK(ok);   /* float32: bit for bit */
+    CHECK(back.reference[0].n_vertices == m.reference[0].n_vertices &&
+          memcmp(back.reference[0].faces, m.reference[0].faces, sizeof(int32_t) * 3 * (size_t)m.reference[0].n_faces) == 0);
+    CHECK(sf_match_model_load_memory(&ctx, b16.data, b16.size, "m16", 1, &half) == SF_OK);
+    for (k = 0; k < m.net.params.count && k < half.net.params.count; k++) {
+        size_t i;
+        for (i = 0; i < m.net.params.tensors[k]->size; i++) {
+            float a = m.net.params.tensors[k]->data[i], h = half.net.params.tensors[k]->data[i];
+            double e = fabs(a - h) / (fabs(a) + 6.2e-5);   /* half: 11 bits, subnormal below 6.1e-5 */
+            if (e > worst) worst = e;
+        }
+    }
+    CHECK(worst < 1.0 / 2048 + 1e-6);   /* round to nearest: half an ulp of 2^-10 */
+    sf_match_model_free(&back); sf_match_model_free(&half);
+    /* another kind of file, a truncated one, a missing tensor */
+    CHECK(sf_flow_model_init(&ctx, &fm, SF_FLOW_F1_16, 0, SF_FFD_BSPLINE, NULL) == SF_OK);
+    CHECK(sf_flow_model_save_to_func(&ctx, &fm, NULL, 0, mem_write, &bad) == SF_OK);
+    sf_flow_model_free(&fm);
+    CHECK(sf_match_model_load_memory(&ctx, bad.data, bad.size, "flow.safetensors", 0, &back) == SF_ERR_FORMAT);
+    CHECK(strstr(ctx.message, "not a matching model") != NULL);
+    CHECK(sf_match_model_load_memory(&ctx, b32.data, b32.size / 2, "cut", 0, &back) != SF_OK);
+    {   /* a configuration the file does not hold: rename one tensor in the header */
+        unsigned char *c = (unsigned char *)malloc(b32.size);
+        char *hit;
+        memcpy(c, b32.data, b32.size);
+        hit = strstr((char *)c + 8, "assoc.dec0.bias");
+        CHECK(hit != NULL);
+        if (hit) hit[6] = 'X';
+        CHECK(sf_match_model_load_memory(&ctx, c, b32.size, "renamed", 0, &back) == SF_ERR_FORMAT);
+        CHECK(strstr(ctx.message, "assoc.dec0.bias") != NULL);
+        free(c);
+    }
+    free(b32.data); free(b16.data); free(bad.data);
+    sf_match_model_free(&m);
+    sf_mesh_free(&ref);
+}
+
+/* sf_match is invariant to a rigid motion and a uniform scale of Y (pre-alignment + the
+   normalization), and a mesh too small for the levels is clamped, not refused */
+static void test_match_invariance(void)
+{
+    sf_mesh x, y, y2;
+    sf_match_model m;
+    sf_match_options o;
+    sf_match_report rep, rep2;
+    int32_t *c1, *c2;
+    const float R[9] = {0.36f, 0.48f, -0.80f, -0.80f, 0.60f, 0.00f, 0.48f, 0.64f, 0.60f};   /* a proper rotation */
+    int v, same = 0;
+    memset(&x, 0, sizeof x); memset(&y, 0, sizeof y);
+    make_blob(&x, 24, 36);
+    make_blob(&y, 26, 33);
+    for (v = 0; v < y.n_vertices; v++) y.positions[3 * v + 2] += 0.2f * y.positions[3 * v] * y.positions[3 * v];   /* bent */
+    sf_mesh_compute_normals(&ctx, &y);
+    tiny_model(&m, &x);
+    CHECK(sf_mesh_copy(&ctx, &y, &y2) == SF_OK);
+    for (v = 0; v < y.n_vertices; v++) {
+        const float *p = y.positions + 3 * v;
+        float *q = y2.positions + 3 * v, a = p[0], b = p[1], c = p[2];
+        q[0] = 37 * (R[0] * a + R[1] * b + R[2] * c) + 100;
+        q[1] = 37 * (R[3] * a + R[4] * b + R[5] * c) - 20;
+        q[2] = 37 * (R[6] * a + R[7] * b + R[8] * c) + 3;
+    }
+    sf_mesh_compute_normals(&ctx, &y2);
+    c1 = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
+    c2 = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
+    memset(&o, 0, sizeof o);
+    o.finetune_epochs = -1;
+    CHECK(sf_match(&ctx, &m, &x, &y, &o, c1, NULL, &rep) == SF_OK);
+    CHECK(sf_match(&ctx, &m, &x, &y2, &o, c2, NULL, &rep2) == SF_OK);
+    for (v = 0; v < x.n_vertices; v++) same += c1[v] == c2[v];
+    /* the same map but for float rounding in the alignment (measured: all but a few vertices) */
+    CHECK(same > 0.97 * x.n_vertices);
+    CHECK_NEAR(rep2.scale_y * 37, rep.scale_y, 1e-3 * rep.scale_y);
+    CHECK(rep.class_index == 0 && rep.clamped == 0);
+    /* fine-tuning runs and lowers the pair's loss */
+    o.finetune_epochs = 4;
+    o.finetune_lr = 1e-3f;
+    CHECK(sf_match(&ctx, &m, &x, &y, &o, c1, c2, &rep) == SF_OK);
+    CHECK(rep.loss_after < rep.loss_before);
+    for (v = 0; v < x.n_vertices; v++) CHECK(c1[v] >= 0 && c1[v] < y.n_vertices);
+    sf_match_model_free(&m);
+    /* the default counts (800, 200, 50) on ~200-vertex meshes: clamped with the flag */
+    {
+        sf_matchnet_options no;
+        memset(&no, 0, sizeof no);
+        no.widths[0] = 8; no.widths[1] = 8; no.widths[2] = 8; no.widths[3] = 8; no.widths[4] = 8; no.heads = 2;
+        sf_mesh sx, sy;
+        memset(&sx, 0, sizeof sx); memset(&sy, 0, sizeof sy);
+        make_blob(&sx, 12, 18);
+        make_blob(&sy, 13, 16);
+        CHECK(sf_match_model_init(&ctx, &m, &no, NULL) == SF_OK);
+        o.finetune_epochs = -1;
+        CHECK(sf_match(&ctx, &m, &sx, &sy, &o, c1, NULL, &rep) == SF_OK);
+        CHECK(rep.clamped == 1 && rep.class_index == -1);
+        sf_match_model_free(&m);
+        sf_mesh_free(&sx); sf_mesh_free(&sy);
+    }
+    free(c1); free(c2);
+    sf_mesh_free(&x); sf_mesh_free(&y); sf_mesh_free(&y2);
+}
+
 int main(void)
 {
     sf_thread_pool *pool = sf_thread_pool_create(2);
@@ -452,6 +600,8 @@ int main(void)
     RUN(test_rigid_spectral);
     RUN(test_bend);
     RUN(test_bad_input);
+    RUN(test_match_model_files);
+    RUN(test_match_invariance);
     if (sf_body_template_build(&ctx, SF_BODY_HUMAN, NULL, &human) != SF_OK) { fprintf(stderr, "template: %s\n", ctx.message); return 1; }
     RUN(test_templates);
     RUN(test_pairs);

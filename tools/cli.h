@@ -47,6 +47,11 @@ int cmd_deform(int argc, char **argv);
 int cmd_flow_shape(int argc, char **argv);
 int bench_deform(int argc, char **argv);
 int cmd_match(int argc, char **argv);
+int cmd_match_train(int argc, char **argv);
+/* shared by the match family (tools/cli_match.c) */
+int match_file_exists(const char *path);
+struct sf_thread_pool *match_attach_threads(sf_context *ctx, int threads);
+int match_load_mesh(sf_context *ctx, const char *path, sf_mesh *m);   /* with normals */
 
 /* The samples of one category and split of a flow dataset, every shard in memory (tools/cli_flow_train.c). */
 #define FLOW_SET_MAX_SHARDS 4096

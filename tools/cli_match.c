@@ -8,10 +8,14 @@
 #include <string.h>
 #include <sys/stat.h>
 #include <sys/types.h>
+#include <unistd.h>
 
 static const char *match_help =
-    "usage: shapeflow match X Y --method rigid|wks|zoomout -o CORR.txt [--reverse-out CORR_YX.txt] [--clean]\n"
+    "usage: shapeflow match X Y [--method net|rigid|wks|zoomout] [--model M] [--finetune 50]\n"
+    "                            [--readout association|deformation] -o CORR.txt [--reverse CORR_YX.txt]\n"
+    "                            [--png TRANSFER.png] [--ply-colors PREFIX] [--json] [--clean]\n"
     "                            [--largest-component] [--threads T]\n"
+    "       shapeflow match train --data DIR[,DIR...] ... -o MODEL.safetensors   (see match train --help)\n"
     "       shapeflow match data --class human|animal --pairs N [--verts 5000] [--topo] [--partial] [--rotate]\n"
     "                            [--noise S] [--density D] [--split train|val|test] [--same-identity] [--seed S]\n"
     "                            [--preview] [--format ply|off] -o DIR\n"
@@ -21,9 +25,13 @@ static const char *match_help =
     "       shapeflow match eigs MESH [--k 50] [--json]\n"
     "\n"
     "Dense correspondence between two shapes, and the data and rulers to judge it.\n"
-    "  match X Y        a correspondence X -> Y (one Y vertex a line) by a classical method: rigid (PCA\n"
-    "                   axes + trimmed ICP + nearest vertex), wks (wave kernel signatures, nearest in\n"
-    "                   descriptor space), zoomout (WKS refined by ZoomOut). The networks come with 'net'.\n"
+    "  match X Y        a correspondence X -> Y (one Y vertex a line). net (default): the deformation-guided\n"
+    "                   networks of the model (default: the shipped tools/models/match.safetensors) after\n"
+    "                   a rigid pre-alignment, fine-tuned on the pair for --finetune epochs (0: none), read\n"
+    "                   from the finest association or the deformed X's nearest Y vertex (--readout).\n"
+    "                   Classical: rigid (PCA axes + trimmed ICP + nearest vertex), wks (wave kernel\n"
+    "                   signatures), zoomout (WKS refined by ZoomOut). --png draws X colored by position\n"
+    "                   beside Y colored through the map; --ply-colors writes both as colored PLYs.\n"
     "                   Bad inputs are refused with the reason; the repairs are options: --clean drops\n"
     "                   degenerate faces and unreferenced vertices, --largest-component keeps the\n"
     "                   largest piece. Indices stay the files' own; a dropped vertex maps to -1.\n"
@@ -56,13 +64,13 @@ static int make_dir(const char *path)
     return mkdir(path, 0777);
 }
 
-static int file_exists(const char *path)
+int match_file_exists(const char *path)
 {
     struct stat st;
     return stat(path, &st) == 0;
 }
 
-static sf_thread_pool *attach_threads(sf_context *ctx, int threads)
+sf_thread_pool *match_attach_threads(sf_context *ctx, int threads)
 {
     sf_thread_pool *pool = NULL;
     if (threads <= 0) threads = 2;
@@ -70,7 +78,7 @@ static sf_thread_pool *attach_threads(sf_context *ctx, int threads)
     return pool;
 }
 
-static int load_mesh(sf_context *ctx, const char *path, sf_mesh *m)
+int match_load_mesh(sf_context *ctx, const char *path, sf_mesh *m)
 {
     memset(m, 0, sizeof *m);
     if (sf_mesh_load(ctx, path, NULL, m, NULL) != SF_OK) return 0;
@@ -222,7 +230,7 @@ static int cmd_match_data(int argc, char **argv)
     if (topo && partial) return usage_error("match data: --topo and --partial do not combine (a range mesh has no contacts to glue)%s", "");
     if (make_dir(out_dir) != 0) { fprintf(stderr, "shapeflow: match data: cannot create directory %s\n", out_dir); return EXIT_FAILED; }
     memset(&ctx, 0, sizeof ctx);
-    pool = attach_threads(&ctx, threads);
+    pool = match_attach_threads(&ctx, threads);
     memset(&tmpl, 0, sizeof tmpl);
     fprintf(stderr, "shapeflow: building the %s template...\n", cls_name);
     if (sf_body_template_build(&ctx, cls, NULL, &tmpl) != SF_OK) { fail_ctx(&ctx); goto out; }
@@ -377,24 +385,96 @@ static int check_pair_inputs(sf_context *ctx, const sf_mesh *x, const char *xn, 
     return sf_match_check_input(ctx, x, xn, 4) == SF_OK && sf_match_check_input(ctx, y, yn, 4) == SF_OK;
 }
 
+/* The shipped model: tools/models/match.safetensors under the working directory, else next to
+   the executable's ../tools/models (a build/shapeflow of a clone finds its own). */
+static int default_model_path(char *out, size_t cap)
+{
+    char exe[1024];
+    ssize_t n;
+    snprintf(out, cap, "tools/models/match.safetensors");
+    if (match_file_exists(out)) return 1;
+    n = readlink("/proc/self/exe", exe, sizeof exe - 1);
+    if (n > 0) {
+        char *slash;
+        exe[n] = 0;
+        slash = strrchr(exe, '/');
+        if (slash) {
+            *slash = 0;
+            snprintf(out, cap, "%s/../tools/models/match.safetensors", exe);
+            if (match_file_exists(out)) return 1;
+        }
+    }
+    return 0;
+}
+
+static int match_progress(void *user, const sf_match_progress *p)
+{
+    cli_progress *bar = (cli_progress *)user;
+    char note[96];
+    if (strcmp(p->stage, "fine-tune") == 0) {
+        snprintf(note, sizeof note, "fine-tune, loss %.4f", p->loss);
+        if (bar->total != 2 + p->total) bar->total = 2 + p->total;
+        cli_progress_update(bar, 2 + p->done, note);
+    } else if (strcmp(p->stage, "align") == 0) cli_progress_update(bar, 1, "aligned");
+    else if (strcmp(p->stage, "patches") == 0) cli_progress_update(bar, 2, "patches");
+    return 0;
+}
+
+/* X colored by position (PREFIX_x.ply), Y by the colors of its partners through the map (PREFIX_y.ply) */
+static int write_color_plys(sf_context *ctx, const char *prefix, sf_mesh *x, sf_mesh *y, const int32_t *corr_yx)
+{
+    char path[1100];
+    int v, k;
+    if (sf_mesh_color_by_xyz(ctx, x, NULL) != SF_OK) return 0;
+    if (!y->colors) { y->colors = (unsigned char *)calloc((size_t)y->n_vertices, 4); if (!y->colors) return 0; }
+    for (v = 0; v < y->n_vertices; v++) {
+        int s = corr_yx[v];
+        for (k = 0; k < 3; k++) y->colors[4 * v + k] = s >= 0 ? x->colors[4 * s + k] : 150;
+        y->colors[4 * v + 3] = 255;
+    }
+    snprintf(path, sizeof path, "%s_x.ply", prefix);
+    if (sf_mesh_save(ctx, path, x, NULL) != SF_OK) return 0;
+    snprintf(path, sizeof path, "%s_y.ply", prefix);
+    return sf_mesh_save(ctx, path, y, NULL) == SF_OK;
+}
+
 static int cmd_match_run(int argc, char **argv)
 {
-    const char *xp = NULL, *yp = NULL, *method = NULL, *out = NULL, *rev = NULL;
-    int threads = 2, i, rc = EXIT_FAILED;
+    const char *xp = NULL, *yp = NULL, *method = "net", *out = NULL, *rev = NULL, *model_path = NULL, *png = NULL, *plys = NULL;
+    int threads = 2, i, rc = EXIT_FAILED, finetune = 50, json = 0, readout = SF_MATCH_READ_ASSOCIATION;
+    char model_buf[1100];
     sf_context ctx;
     sf_thread_pool *pool;
     sf_mesh x, y;
+    sf_match_model model;
+    sf_match_report rep;
     int32_t *c = NULL, *cr = NULL, *kx = NULL, *ky = NULL, *oc = NULL;
-    int clean = 0, largest = 0, nx0, ny0;
+    int clean = 0, largest = 0, nx0, ny0, have_model = 0;
     double t0;
-    memset(&x, 0, sizeof x); memset(&y, 0, sizeof y);
+    memset(&x, 0, sizeof x); memset(&y, 0, sizeof y); memset(&model, 0, sizeof model); memset(&rep, 0, sizeof rep);
     for (i = 1; i < argc; i++) {
         if (is_help(argv[i])) { fputs(match_help, stdout); return EXIT_OK; }
         else if (strcmp(argv[i], "--clean") == 0) clean = 1;
         else if (strcmp(argv[i], "--largest-component") == 0) largest = 1;
         else if (strcmp(argv[i], "--method") == 0 && i + 1 < argc) method = argv[++i];
+        else if (strcmp(argv[i], "--model") == 0 && i + 1 < argc) model_path = argv[++i];
+        else if (strcmp(argv[i], "--finetune") == 0 && i + 1 < argc) {
+            char *end;
+            long v = strtol(argv[++i], &end, 10);
+            if (*end || v < 0 || v > 100000) return usage_error("match: bad --finetune '%s' (epochs, 0: none)", argv[i]);
+            finetune = (int)v;
+        }
+        else if (strcmp(argv[i], "--readout") == 0 && i + 1 < argc) {
+            i++;
+            if (strcmp(argv[i], "association") == 0) readout = SF_MATCH_READ_ASSOCIATION;
+            else if (strcmp(argv[i], "deformation") == 0) readout = SF_MATCH_READ_DEFORMATION;
+            else return usage_error("match: --readout is association or deformation, not '%s'", argv[i]);
+        }
         else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out = argv[++i];
-        else if (strcmp(argv[i], "--reverse-out") == 0 && i + 1 < argc) rev = argv[++i];
+        else if ((strcmp(argv[i], "--reverse-out") == 0 || strcmp(argv[i], "--reverse") == 0) && i + 1 < argc) rev = argv[++i];
+        else if (strcmp(argv[i], "--png") == 0 && i + 1 < argc) png = argv[++i];
+        else if (strcmp(argv[i], "--ply-colors") == 0 && i + 1 < argc) plys = argv[++i];
+        else if (strcmp(argv[i], "--json") == 0) json = 1;
         else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) threads = atoi(argv[++i]);
         else if (argv[i][0] == '-') return usage_error("match: unknown option '%s'", argv[i]);
         else if (!xp) xp = argv[i];
@@ -402,12 +482,23 @@ static int cmd_match_run(int argc, char **argv)
         else return usage_error("match: one X and one Y, not also '%s'", argv[i]);
     }
     if (!xp || !yp) return usage_error("match: X and Y meshes are required%s", "");
-    if (!method) return usage_error("match: --method rigid|wks|zoomout is required (the networks: 'net', coming)%s", "");
-    if (strcmp(method, "rigid") && strcmp(method, "wks") && strcmp(method, "zoomout")) return usage_error("match: unknown method '%s' (have rigid, wks, zoomout)", method);
+    if (strcmp(method, "net") && strcmp(method, "rigid") && strcmp(method, "wks") && strcmp(method, "zoomout"))
+        return usage_error("match: unknown method '%s' (have net, rigid, wks, zoomout)", method);
     if (!out) return usage_error("match: -o CORR.txt is required%s", "");
     memset(&ctx, 0, sizeof ctx);
-    pool = attach_threads(&ctx, threads);
-    if (!load_mesh(&ctx, xp, &x) || !load_mesh(&ctx, yp, &y)) { fail_ctx(&ctx); goto done; }
+    pool = match_attach_threads(&ctx, threads);
+    if (strcmp(method, "net") == 0) {
+        if (!model_path) {
+            if (!default_model_path(model_buf, sizeof model_buf)) {
+                fprintf(stderr, "shapeflow: match: no model: the shipped tools/models/match.safetensors is not found; pass --model M\n");
+                goto done;
+            }
+            model_path = model_buf;
+        }
+        if (sf_match_model_load(&ctx, model_path, 0, &model) != SF_OK) { fail_ctx(&ctx); goto done; }
+        have_model = 1;
+    }
+    if (!match_load_mesh(&ctx, xp, &x) || !match_load_mesh(&ctx, yp, &y)) { fail_ctx(&ctx); goto done; }
     nx0 = x.n_vertices; ny0 = y.n_vertices;
     if (!repair_mesh(&ctx, &x, clean, largest, &kx, xp) || !repair_mesh(&ctx, &y, clean, largest, &ky, yp)) { fail_ctx(&ctx); goto done; }
     if (!check_pair_inputs(&ctx, &x, xp, &y, yp)) { fail_ctx(&ctx); goto done; }
@@ -416,8 +507,27 @@ static int cmd_match_run(int argc, char **argv)
     oc = (int32_t *)malloc(sizeof(int32_t) * (size_t)(nx0 > ny0 ? nx0 : ny0));
     if (!c || !cr || !oc) { fprintf(stderr, "shapeflow: out of memory\n"); goto done; }
     t0 = now_seconds();
-    if (!run_method(&ctx, method, &x, &y, c)) { fail_ctx(&ctx); goto done; }
-    if (rev && !run_method(&ctx, method, &y, &x, cr)) { fail_ctx(&ctx); goto done; }
+    if (have_model) {
+        sf_match_options mo;
+        cli_progress bar;
+        memset(&mo, 0, sizeof mo);
+        mo.finetune_epochs = finetune > 0 ? finetune : -1;
+        mo.readout = (sf_match_readout)readout;
+        mo.progress = match_progress;
+        mo.progress_user = &bar;
+        cli_progress_start(&bar, "match", 2 + (finetune > 0 ? finetune : 0), "stages");
+        if (sf_match(&ctx, &model, &x, &y, &mo, c, cr, &rep) != SF_OK) { cli_progress_end(&bar, 0, "failed"); fail_ctx(&ctx); goto done; }
+        cli_progress_end(&bar, bar.total, "done");
+        if (rep.clamped)
+            fprintf(stderr, "shapeflow: match: warning: a mesh has fewer vertices than the model's %d, %d, %d patches: the levels are clamped\n",
+                    model.counts[0], model.counts[1], model.counts[2]);
+        if (rep.scale_x > 0 && rep.scale_y > 0 && (rep.scale_x / rep.scale_y > 10 || rep.scale_y / rep.scale_x > 10))
+            fprintf(stderr, "shapeflow: match: note: the inputs' scales differ by %.0fx (normalized)\n",
+                    rep.scale_x > rep.scale_y ? rep.scale_x / rep.scale_y : rep.scale_y / rep.scale_x);
+    } else {
+        if (!run_method(&ctx, method, &x, &y, c)) { fail_ctx(&ctx); goto done; }
+        if ((rev || png || plys) && !run_method(&ctx, method, &y, &x, cr)) { fail_ctx(&ctx); goto done; }
+    }
     {   /* written in the files' own vertex numbering: a vertex a repair dropped gets -1 */
         int32_t *back_y = (int32_t *)malloc(sizeof(int32_t) * (size_t)(y.n_vertices + 1)), *back_x = (int32_t *)malloc(sizeof(int32_t) * (size_t)(x.n_vertices + 1));
         int v;
@@ -432,11 +542,25 @@ static int cmd_match_run(int argc, char **argv)
         }
         free(back_x); free(back_y);
     }
+    if (png && !write_preview(&ctx, png, &x, &y, cr)) { fail_ctx(&ctx); goto done; }
+    if (plys && !write_color_plys(&ctx, plys, &x, &y, cr)) { fail_ctx(&ctx); goto done; }
     fprintf(stderr, "shapeflow: %s: %d -> %d vertices in %.2f s\n", method, x.n_vertices, y.n_vertices, now_seconds() - t0);
+    if (json) {
+        printf("{\"method\":\"%s\",\"x_vertices\":%d,\"y_vertices\":%d,\"seconds\":%.3f", method, x.n_vertices, y.n_vertices, now_seconds() - t0);
+        if (have_model)
+            printf(",\"model\":\"%s\",\"finetune_epochs\":%d,\"readout\":\"%s\",\"scale_x\":%.6g,\"scale_y\":%.6g,\"class\":\"%s\","
+                   "\"prealign_residual\":%.6g,\"clamped\":%d,\"loss_before\":%.6g,\"loss_after\":%.6g,"
+                   "\"seconds_prealign\":%.3f,\"seconds_prepare\":%.3f,\"seconds_finetune\":%.3f,\"seconds_inference\":%.3f",
+                   model_path, finetune, readout == SF_MATCH_READ_DEFORMATION ? "deformation" : "association", rep.scale_x, rep.scale_y,
+                   rep.class_index >= 0 ? model.class_name[rep.class_index] : "", rep.prealign_residual, rep.clamped, rep.loss_before,
+                   rep.loss_after, rep.seconds_prealign, rep.seconds_prepare, rep.seconds_finetune, rep.seconds_inference);
+        printf("}\n");
+    }
     rc = EXIT_OK;
 done:
     free(c); free(cr); free(kx); free(ky); free(oc);
     sf_mesh_free(&x); sf_mesh_free(&y);
+    if (have_model) sf_match_model_free(&model);
     sf_thread_pool_destroy(pool);
     sf_context_release(&ctx);
     return rc;
@@ -505,7 +629,7 @@ static int eval_dir(int argc, char **argv, const char *dir)
         }
     }
     memset(&ctx, 0, sizeof ctx);
-    pool = attach_threads(&ctx, threads);
+    pool = match_attach_threads(&ctx, threads);
     for (p = 0; ; p++) {
         char pd[1000];
         sf_mesh x, y, yc;
@@ -514,14 +638,14 @@ static int eval_dir(int argc, char **argv, const char *dir)
         if (strlen(dir) > 900) { fprintf(stderr, "shapeflow: match eval: directory name too long\n"); goto out; }
         snprintf(pd, sizeof pd, "%s/pair_%04d", dir, p);
         snprintf(path, sizeof path, "%s/gt.txt", pd);
-        if (!file_exists(path)) break;
+        if (!match_file_exists(path)) break;
         memset(&yc, 0, sizeof yc);
-        snprintf(mf, sizeof mf, "%s/x.ply", pd); if (!file_exists(mf)) snprintf(mf, sizeof mf, "%s/x.off", pd);
-        if (!load_mesh(&ctx, mf, &x)) { fail_ctx(&ctx); goto out; }
-        snprintf(mf, sizeof mf, "%s/y.ply", pd); if (!file_exists(mf)) snprintf(mf, sizeof mf, "%s/y.off", pd);
-        if (!load_mesh(&ctx, mf, &y)) { fail_ctx(&ctx); goto out; }
-        snprintf(mf, sizeof mf, "%s/y_clean.ply", pd); if (!file_exists(mf)) snprintf(mf, sizeof mf, "%s/y_clean.off", pd);
-        have_clean = file_exists(mf) && load_mesh(&ctx, mf, &yc);
+        snprintf(mf, sizeof mf, "%s/x.ply", pd); if (!match_file_exists(mf)) snprintf(mf, sizeof mf, "%s/x.off", pd);
+        if (!match_load_mesh(&ctx, mf, &x)) { fail_ctx(&ctx); goto out; }
+        snprintf(mf, sizeof mf, "%s/y.ply", pd); if (!match_file_exists(mf)) snprintf(mf, sizeof mf, "%s/y.off", pd);
+        if (!match_load_mesh(&ctx, mf, &y)) { fail_ctx(&ctx); goto out; }
+        snprintf(mf, sizeof mf, "%s/y_clean.ply", pd); if (!match_file_exists(mf)) snprintf(mf, sizeof mf, "%s/y_clean.off", pd);
+        have_clean = match_file_exists(mf) && match_load_mesh(&ctx, mf, &yc);
         gt = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
         c = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
         if (!gt || !c || sf_correspondence_load(&ctx, path, x.n_vertices, y.n_vertices, 1, gt) != SF_OK) { fail_ctx(&ctx); goto out; }
@@ -531,7 +655,7 @@ static int eval_dir(int argc, char **argv, const char *dir)
             double t = 0;
             int k;
             snprintf(path, sizeof path, "%s/corr_%s.txt", pd, names[m]);
-            if (!file_exists(path)) {   /* run the classical method, keep its answer and its time */
+            if (!match_file_exists(path)) {   /* run the classical method, keep its answer and its time */
                 char tp[1500];
                 double t0 = now_seconds();
                 if (!run_method(&ctx, names[m], &x, &y, c)) { fail_ctx(&ctx); goto out; }
@@ -620,10 +744,10 @@ static int cmd_match_eval(int argc, char **argv)
     memset(&ctx, 0, sizeof ctx);
     memset(&ygm, 0, sizeof ygm);
     memset(&x, 0, sizeof x); memset(&y, 0, sizeof y);
-    pool = attach_threads(&ctx, threads);
-    if (!load_mesh(&ctx, pos[0], &x) || !load_mesh(&ctx, pos[1], &y)) { fail_ctx(&ctx); goto done; }
+    pool = match_attach_threads(&ctx, threads);
+    if (!match_load_mesh(&ctx, pos[0], &x) || !match_load_mesh(&ctx, pos[1], &y)) { fail_ctx(&ctx); goto done; }
     if (!check_pair_inputs(&ctx, &x, pos[0], &y, pos[1])) { fail_ctx(&ctx); goto done; }
-    if (yg && !load_mesh(&ctx, yg, &ygm)) { fail_ctx(&ctx); goto done; }
+    if (yg && !match_load_mesh(&ctx, yg, &ygm)) { fail_ctx(&ctx); goto done; }
     if (yg && ygm.n_vertices != y.n_vertices) { fprintf(stderr, "shapeflow: %s has %d vertices, Y (%s) has %d: the geodesic mesh must be Y before gluing\n", yg, ygm.n_vertices, pos[1], y.n_vertices); goto done; }
     c = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
     gt = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
@@ -677,7 +801,7 @@ static int cmd_match_eigs(int argc, char **argv)
     if (!path) return usage_error("match eigs: MESH is required%s", "");
     memset(&ctx, 0, sizeof ctx);
     memset(&L, 0, sizeof L);
-    if (!load_mesh(&ctx, path, &m)) { fail_ctx(&ctx); return EXIT_FAILED; }
+    if (!match_load_mesh(&ctx, path, &m)) { fail_ctx(&ctx); return EXIT_FAILED; }
     if (sf_match_check_input(&ctx, &m, path, k + 1) != SF_OK) { fail_ctx(&ctx); goto done; }
     val = (double *)malloc(sizeof(double) * (size_t)k);
     vec = (double *)malloc(sizeof(double) * (size_t)k * m.n_vertices);
@@ -728,7 +852,7 @@ static int cmd_match_real(int argc, char **argv)
     if (!n_meshes || !out_dir) return usage_error("match real: MESH ... and -o DIR are required%s", "");
     if (make_dir(out_dir) != 0) { fprintf(stderr, "shapeflow: match real: cannot create %s\n", out_dir); return EXIT_FAILED; }
     memset(&ctx, 0, sizeof ctx);
-    pool = attach_threads(&ctx, threads);
+    pool = match_attach_threads(&ctx, threads);
     snprintf(path, sizeof path, "%s/manifest.json", out_dir);
     snprintf(tmp, sizeof tmp, "%s.tmp", path);
     man = fopen(tmp, "w");
@@ -737,7 +861,7 @@ static int cmd_match_real(int argc, char **argv)
     for (i = 0; i < n_meshes; i++) {
         sf_mesh m;
         memset(&m, 0, sizeof m);
-        if (!load_mesh(&ctx, meshes[i], &m)) { fail_ctx(&ctx); goto out; }
+        if (!match_load_mesh(&ctx, meshes[i], &m)) { fail_ctx(&ctx); goto out; }
         if (sf_mesh_check_closed_manifold(&ctx, &m, NULL) != SF_OK) {
             fprintf(stderr, "shapeflow: match real: skipping %s: %s\n", meshes[i], ctx.message);
             sf_mesh_free(&m);
@@ -812,5 +936,6 @@ int cmd_match(int argc, char **argv)
     if (strcmp(argv[1], "eval") == 0) return cmd_match_eval(argc, argv);
     if (strcmp(argv[1], "eigs") == 0) return cmd_match_eigs(argc, argv);
     if (strcmp(argv[1], "real") == 0) return cmd_match_real(argc, argv);
+    if (strcmp(argv[1], "train") == 0) return cmd_match_train(argc, argv);
     return cmd_match_run(argc, argv);
 }
