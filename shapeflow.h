@@ -20847,6 +20847,8 @@ SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh
         if ((r = sf__match_finetune(ctx, net, &sx, &sy, epochs, o.finetune_lr > 0 ? o.finetune_lr : 2.5e-4f, &o, &rep)) != SF_OK) goto done;
     }
 #endif
+    (void)epochs;   /* without the training section there is no fine-tuning */
+    if (r != SF_OK) goto done;
     rep.seconds_finetune = sf__clock_seconds() - t0;
     /* 4. the read-out */
     t0 = sf__clock_seconds();
