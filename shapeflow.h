@@ -1358,6 +1358,15 @@ SFDEF sf_tensor *sf_matchnet_loss(sf_tape *t, const sf_matchnet *net, const sf_m
                                   const sf_matchnet_output *out, const sf_match_loss_weights *weights,
                                   sf_match_loss_terms *terms);
 
+/* Writes a pair as the networks see it, and the network's parameters, as one safetensors file for
+   another framework (tools/match_models.py reads it: the PyTorch parity fixture and the speed
+   peer): for S in {x, y}: S.pos, S.normals (V, 3), S.graph.offsets, S.graph.adj, and for each
+   level l >= 1 S.l.patch_of_vertex, S.l.centers, S.l.graph.offsets, S.l.graph.adj,
+   S.l.overlap_fine, S.l.overlap_coarse (int32), S.l.center_dist (n, n); the parameters under their
+   names; metadata with the network's options. */
+SFDEF sf_result sf_match_pair_export_to_func(sf_context *ctx, const sf_matchnet *net, const sf_match_shape *x,
+                                             const sf_match_shape *y, sf_write_fn fn, void *user);
+
 #endif /* SF_NO_MATCHING */
 
 /* ============================================================================================== */
@@ -14750,6 +14759,64 @@ SFDEF sf_tensor *sf_matchnet_loss(sf_tape *t, const sf_matchnet *net, const sf_m
     (void)net;
     if (!total) total = sf_tape_zeros(t, 0, NULL);
     return total;
+}
+
+
+SFDEF sf_result sf_match_pair_export_to_func(sf_context *ctx, const sf_matchnet *net, const sf_match_shape *x,
+                                             const sf_match_shape *y, sf_write_fn fn, void *user)
+{
+    enum { PER_LEVEL = 7, MAXI = 2 * (4 + 3 * PER_LEVEL) + 1024 };
+    sf_st_write_typed *items;
+    char (*names)[64];
+    int (*shapes)[2];
+    int n = 0, k, l, L = net->n_levels;
+    const sf_match_shape *ss[2];
+    const char *const tags[2] = {"x", "y"};
+    char levels[8], widths[64], heads[8], temp[32], rot[16];
+    const char *meta[10];
+    sf_result r;
+    ss[0] = x; ss[1] = y;
+    items = (sf_st_write_typed *)sf__alloc(ctx, (size_t)MAXI + (size_t)net->params.count, sizeof *items);
+    names = (char (*)[64])sf__alloc(ctx, (size_t)MAXI, sizeof *names);
+    shapes = (int (*)[2])sf__alloc(ctx, (size_t)MAXI, sizeof *shapes);
+    if (!items || !names || !shapes) { SF_FREE(items); SF_FREE(names); SF_FREE(shapes); return SF_ERR_NOMEM; }
+#define SF__EXP(nm_fmt, lvl, dt, ptr, d0, d1) do { \
+        snprintf(names[n], sizeof names[0], nm_fmt, tags[k], lvl); \
+        shapes[n][0] = (d0); shapes[n][1] = (d1); \
+        items[n].name = names[n]; items[n].dtype = (dt); items[n].data = (ptr); \
+        items[n].ndim = (d1) > 0 ? 2 : 1; items[n].shape = shapes[n]; n++; } while (0)
+    for (k = 0; k < 2; k++) {
+        const sf_match_shape *s = ss[k];
+        SF__EXP("%s.pos%.0d", 0, SF_DTYPE_F32, s->pos, s->n_vertices, 3);
+        SF__EXP("%s.normals%.0d", 0, SF_DTYPE_F32, s->normals, s->n_vertices, 3);
+        SF__EXP("%s.graph.offsets%.0d", 0, SF_DTYPE_I32, s->graph.offsets, s->n_vertices + 1, 0);
+        SF__EXP("%s.graph.adj%.0d", 0, SF_DTYPE_I32, s->graph.adj, s->graph.offsets[s->n_vertices], 0);
+        for (l = 1; l < L; l++) {
+            const sf_patch_level *pl = &s->h.levels[l];
+            SF__EXP("%s.%d.patch_of_vertex", l, SF_DTYPE_I32, pl->patch_of_vertex, s->n_vertices, 0);
+            SF__EXP("%s.%d.centers", l, SF_DTYPE_I32, pl->centers, pl->n_patches, 0);
+            SF__EXP("%s.%d.graph.offsets", l, SF_DTYPE_I32, pl->graph.offsets, pl->n_patches + 1, 0);
+            SF__EXP("%s.%d.graph.adj", l, SF_DTYPE_I32, pl->graph.adj, pl->graph.offsets[pl->n_patches], 0);
+            SF__EXP("%s.%d.overlap_fine", l, SF_DTYPE_I32, pl->overlap_fine, pl->n_overlap, 0);
+            SF__EXP("%s.%d.overlap_coarse", l, SF_DTYPE_I32, pl->overlap_coarse, pl->n_overlap, 0);
+            SF__EXP("%s.%d.center_dist", l, SF_DTYPE_F32, s->center_dist[l], pl->n_patches, pl->n_patches);
+        }
+    }
+#undef SF__EXP
+    for (k = 0; k < net->params.count; k++) {
+        items[n].name = net->params.names[k]; items[n].dtype = SF_DTYPE_F32; items[n].data = net->params.tensors[k]->data;
+        items[n].ndim = net->params.tensors[k]->ndim; items[n].shape = net->params.tensors[k]->shape; n++;
+    }
+    snprintf(levels, sizeof levels, "%d", L);
+    snprintf(widths, sizeof widths, "%d,%d,%d,%d,%d", net->o.widths[0], net->o.widths[1], net->o.widths[2], net->o.widths[3], net->o.widths[4]);
+    snprintf(heads, sizeof heads, "%d", net->o.heads);
+    sf__format_float(temp, sizeof temp, net->o.temperature);
+    snprintf(rot, sizeof rot, "%s", net->o.rotation == SF_ROTATION_6D ? "6d" : "axis-angle");
+    meta[0] = "levels"; meta[1] = levels; meta[2] = "widths"; meta[3] = widths; meta[4] = "heads"; meta[5] = heads;
+    meta[6] = "temperature"; meta[7] = temp; meta[8] = "rotation"; meta[9] = rot;
+    r = sf_safetensors_write_typed_to_func(ctx, fn, user, items, n, meta, 5);
+    SF_FREE(items); SF_FREE(names); SF_FREE(shapes);
+    return r;
 }
 
 #endif /* SF_NO_MATCHING */

@@ -369,16 +369,130 @@ static void test_network(void)
     sf_mesh_free(&x); sf_mesh_free(&y);
 }
 
-int main(void)
+/* --- PyTorch parity (tools/match_models.py; fixtures by tools/gen_matchnet_fixture.sh) -------------- */
+/* the parity network: dense level 0, small widths, the last layers non-zero so the deformation moves */
+static void parity_setup(sf_matchnet *net, sf_match_shape *sx, sf_match_shape *sy)
+{
+    sf_mesh x, y;
+    sf_matchnet_options o;
+    sf_rng rng;
+    int k;
+    make_pair(&x, &y);
+    prepare(&x, sx, 1); prepare(&y, sy, 2);
+    memset(&o, 0, sizeof o);
+    o.widths[0] = 8; o.widths[1] = 8; o.widths[2] = 12; o.widths[3] = 16; o.widths[4] = 16; o.heads = 3;
+    o.temperature = 0.2f; o.topk = -1; o.seed = 11;
+    CHECK(sf_matchnet_init(&ctx, net, &o) == SF_OK);
+    sf_rng_seed(&rng, 12, 12);
+    for (k = 0; k < net->params.count; k++)
+        if (strstr(net->params.names[k], ".2.weight")) sf_init_uniform(net->params.tensors[k], &rng, -0.05f, 0.05f);
+    sf_mesh_free(&x); sf_mesh_free(&y);
+}
+
+static int file_write(void *user, const void *data, size_t size) { return fwrite(data, 1, size, (FILE *)user) != size; }
+
+static int export_pair(const char *path)
+{
+    sf_matchnet net;
+    sf_match_shape sx, sy;
+    FILE *f = fopen(path, "wb");
+    int ok;
+    if (!f) return 1;
+    parity_setup(&net, &sx, &sy);
+    ok = sf_match_pair_export_to_func(&ctx, &net, &sx, &sy, file_write, f) == SF_OK;
+    fclose(f);
+    printf("%s: %d + %d vertices, %lu parameters\n", path, sx.n_vertices, sy.n_vertices, (unsigned long)sf_params_num_values(&net.params));
+    sf_matchnet_free(&net); sf_match_shape_free(&sx); sf_match_shape_free(&sy);
+    return ok ? 0 : 1;
+}
+
+/* |a - b| <= atol + rtol * max|b| over a tensor */
+static int close_to(const char *what, const float *a, const sf_st_tensor *b, size_t n, double atol, double rtol)
+{
+    float *ref = (float *)malloc(sizeof(float) * (n ? n : 1));
+    double mx = 0, worst = 0;
+    size_t i, at = 0;
+    int ok;
+    if (!ref || !b || b->numel != n || sf_safetensors_read_f32(&ctx, b, ref, n) != SF_OK) { printf("  %s: missing or wrong size in the fixture\n", what); free(ref); return 0; }
+    for (i = 0; i < n; i++) if (fabs(ref[i]) > mx) mx = fabs(ref[i]);
+    for (i = 0; i < n; i++) if (fabs(a[i] - ref[i]) > worst) { worst = fabs(a[i] - ref[i]); at = i; }
+    ok = worst <= atol + rtol * mx;
+    if (!ok) printf("  %s: [%lu] %g vs torch %g (max |torch| %g)\n", what, (unsigned long)at, a[at], ref[at], mx);
+    free(ref);
+    return ok;
+}
+
+static void test_torch_parity(void)
+{
+    sf_matchnet net;
+    sf_match_shape sx, sy;
+    sf_safetensors st, in;
+    sf_matchnet_output out;
+    sf_match_loss_terms terms;
+    sf_tape t;
+    sf_tensor *loss;
+    const sf_st_tensor *e;
+    int k, ok = 1;
+    if (sf_safetensors_load_file(&ctx, "tests/fixtures/matchnet_torch.safetensors", &st) != SF_OK ||
+        sf_safetensors_load_file(&ctx, "tests/fixtures/matchnet_pair.safetensors", &in) != SF_OK) {
+        printf("  %s\n", ctx.message); CHECK(0); return;
+    }
+    parity_setup(&net, &sx, &sy);
+    /* the fixture was made from this very preparation (same patches, same parameters) */
+    e = sf_safetensors_find(&in, "x.1.patch_of_vertex");
+    CHECK(e && e->numel == (uint64_t)sx.n_vertices && memcmp(e->data, sx.h.levels[1].patch_of_vertex, 4 * (size_t)sx.n_vertices) == 0);
+    CHECK(close_to("x.pos", sx.pos, sf_safetensors_find(&in, "x.pos"), 3 * (size_t)sx.n_vertices, 0, 0));
+    CHECK(close_to("assoc.dec1.lin.weight", sf_params_find(&net.params, "assoc.dec1.lin.weight")->data,
+                   sf_safetensors_find(&in, "assoc.dec1.lin.weight"), sf_params_find(&net.params, "assoc.dec1.lin.weight")->size, 0, 0));
+    sf_tape_init(&t, &ctx);
+    CHECK(sf_matchnet_forward(&t, &net, &sx, &sy, 1, &out) == SF_OK);
+    loss = sf_matchnet_loss(&t, &net, &sx, &sy, &out, NULL, &terms);
+    CHECK(loss != NULL);
+    if (loss) {
+        sf_params_zero_grad(&net.params);
+        CHECK(sf_backward(&t, loss) == SF_OK);
+        /* float32 against float32 in another order of summation: relative 1e-4 on the values,
+           1e-3 of each tensor's largest gradient (the gradients pass through ~40 layers) */
+        CHECK(close_to("loss", loss->data, sf_safetensors_find(&st, "loss"), 1, 0, 1e-4));
+        CHECK(close_to("xy1", out.xy[1].dense->data, sf_safetensors_find(&st, "xy1"), out.xy[1].dense->size, 1e-6, 1e-4));
+        CHECK(close_to("yx0", out.yx[0].dense->data, sf_safetensors_find(&st, "yx0"), out.yx[0].dense->size, 1e-6, 1e-4));
+        CHECK(close_to("dx0.moved", out.dx[0].moved->data, sf_safetensors_find(&st, "dx0.moved"), out.dx[0].moved->size, 1e-6, 1e-4));
+        CHECK(close_to("dy1.moved", out.dy[1].moved->data, sf_safetensors_find(&st, "dy1.moved"), out.dy[1].moved->size, 1e-6, 1e-4));
+        CHECK(close_to("dx2.rotation", out.dx[2].rotation->data, sf_safetensors_find(&st, "dx2.rotation"), out.dx[2].rotation->size, 1e-6, 1e-4));
+        {
+            float tv[4];
+            int l;
+            for (l = 0; l < 4; l++) tv[l] = (float)terms.cycle[l];
+            CHECK(close_to("terms.cycle", tv, sf_safetensors_find(&st, "terms.cycle"), 4, 1e-7, 1e-4));
+            for (l = 0; l < 4; l++) tv[l] = (float)terms.rigidity[l];
+            CHECK(close_to("terms.rigidity", tv, sf_safetensors_find(&st, "terms.rigidity"), 4, 1e-9, 1e-4));
+            for (l = 0; l < 4; l++) tv[l] = (float)terms.geodesic[l];
+            CHECK(close_to("terms.geodesic", tv, sf_safetensors_find(&st, "terms.geodesic"), 4, 1e-7, 1e-4));
+        }
+        for (k = 0; k < net.params.count; k++) {
+            char name[128];
+            snprintf(name, sizeof name, "grad.%s", net.params.names[k]);
+            if (!close_to(name, net.params.tensors[k]->grad, sf_safetensors_find(&st, name), net.params.tensors[k]->size, 1e-7, 1e-3)) ok = 0;
+        }
+        CHECK(ok);
+    }
+    sf_tape_release(&t);
+    sf_safetensors_free(&st); sf_safetensors_free(&in);
+    sf_matchnet_free(&net); sf_match_shape_free(&sx); sf_match_shape_free(&sy);
+}
+
+int main(int argc, char **argv)
 {
     sf_thread_pool *pool = sf_thread_pool_create(2);
     sf_context_set_thread_pool(&ctx, pool);
+    if (argc == 3 && strcmp(argv[1], "--export") == 0) return export_pair(argv[2]);
     RUN(test_sparse_gradients);
     RUN(test_sparse_equals_dense);
     RUN(test_rotations);
     RUN(test_loss_gradients);
     RUN(test_shape_prepare);
     RUN(test_network);
+    RUN(test_torch_parity);
     sf_context_release(&ctx);
     sf_thread_pool_destroy(pool);
     TEST_MAIN_END();
