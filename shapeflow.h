@@ -334,7 +334,11 @@ SFDEF sf_tensor *sf_log(sf_tape *t, sf_tensor *x);
 SFDEF sf_tensor *sf_sqrt(sf_tape *t, sf_tensor *x);
 SFDEF sf_tensor *sf_square(sf_tape *t, sf_tensor *x);
 
-/* softmax(x / temperature) along axis (temperature 0 means 1). */
+/* softmax(x / temperature) along axis (temperature 0 means 1). An exponent (x - max) / temperature
+   below -75 gives exactly 0: such a term is below 3e-33 of the largest, and the exponentials of
+   the sharp maps of the matching networks (temperature 0.01) would otherwise be subnormal floats,
+   which this kind of CPU multiplies 30 times slower (the values after normalization stay normal
+   for rows of up to 100,000 entries). log_softmax is not clamped. */
 SFDEF sf_tensor *sf_softmax(sf_tape *t, sf_tensor *x, int axis, float temperature);
 SFDEF sf_tensor *sf_log_softmax(sf_tape *t, sf_tensor *x, int axis, float temperature);
 /* Each row (last axis) divided by max(||row||_2, eps), as torch.nn.functional.normalize;
@@ -1220,9 +1224,9 @@ typedef struct sf_sparse_pattern {
 SFDEF sf_result sf_sparse_pattern_build(sf_tape *t, int n_rows, int n_cols, const int32_t *offsets, const int32_t *cols,
                                         sf_sparse_pattern *out);
 /* The row-wise softmax of <a_r, b_c> / temperature over each row's candidates: a (n_rows, C),
-   b (n_cols, C) -> (nnz). Exponents below -87 (e^-87 ~ 1.6e-38, the smallest normal float) give
-   exactly 0 instead of a subnormal, which this kind of CPU computes 30 times slower. With every
-   column a candidate of every row this is softmax(a b^T / temperature) (tested). */
+   b (n_cols, C) -> (nnz). As sf_softmax, exponents below -75 give exactly 0 (no subnormal
+   floats). With every column a candidate of every row this is softmax(a b^T / temperature)
+   (tested). */
 SFDEF sf_tensor *sf_sparse_softmax_dot(sf_tape *t, sf_tensor *a, sf_tensor *b, const sf_sparse_pattern *p, float temperature);
 /* out_r = sum over the row's entries k of w_k v[cols[k]]: w (nnz), v (n_cols, D) -> (n_rows, D). */
 SFDEF sf_tensor *sf_sparse_matmul(sf_tape *t, sf_tensor *w, const sf_sparse_pattern *p, sf_tensor *v);
@@ -1257,7 +1261,8 @@ typedef struct sf_match_shape {
     sf_graph graph;              /* mesh edges */
     sf_patch_hierarchy h;
     float *centers[4];           /* (n_l, 3) center positions of levels 1..3; [0] = pos */
-    float *center_dist[4];       /* (n_l, n_l) geodesic distances (normalized) of levels 1..3 */
+    float *center_dist[4];       /* (n_l, n_l) geodesic distances (normalized) of levels 1..3
+                                    (h's double matrices are freed once copied) */
     int32_t *members[4];         /* vertices of each patch, grouped: members[l][member_start[l][p] ..] */
     int32_t *member_start[4];    /* (n_l + 1) */
     float shift[3], scale;       /* pos = scale * (transformed input - shift) */
@@ -4777,60 +4782,104 @@ SFDEF sf_tensor *sf_sqrt(sf_tape *t, sf_tensor *x) { return sf__unary(t, x, SF__
 SFDEF sf_tensor *sf_square(sf_tape *t, sf_tensor *x) { return sf__unary(t, x, SF__SQUARE, 0.0f); }
 
 /* softmax / log_softmax over axis of (outer, len, inner); i[1] = 1 for log_softmax. */
+/* e^z for a softmax exponent z <= 0, exactly 0 below -75 (see sf_softmax) */
+static float sf__exp_clamped(float z) { return z < -75.0f ? 0.0f : expf(z); }
+
+typedef struct sf__softmax_job {
+    const float *x, *y, *dy;
+    float *out, *gx;
+    size_t outer, len, inner, rows_per_task;
+    float inv_t;
+    int is_log;
+} sf__softmax_job;
+
+/* one task: rows [task * rows_per_task, ...) of the (outer, inner) lines along the axis */
+static void sf__softmax_task(void *arg, int task)
+{
+    const sf__softmax_job *J = (const sf__softmax_job *)arg;
+    size_t r0 = (size_t)task * J->rows_per_task, r1 = r0 + J->rows_per_task, r, l, len = J->len, inner = J->inner;
+    if (r1 > J->outer * inner) r1 = J->outer * inner;
+    for (r = r0; r < r1; r++) {
+        size_t o = r / inner, j = r % inner, base = o * len * inner + j;
+        const float *px = J->x + base;
+        float *py = J->out + base, mx = -FLT_MAX;
+        double s = 0;
+        for (l = 0; l < len; l++) if (px[l * inner] > mx) mx = px[l * inner];
+        if (J->is_log) {
+            float ls;
+            for (l = 0; l < len; l++) { float z = (px[l * inner] - mx) * J->inv_t; py[l * inner] = z; s += expf(z); }
+            ls = (float)log(s);
+            for (l = 0; l < len; l++) py[l * inner] -= ls;
+        } else {
+            float is;
+            for (l = 0; l < len; l++) { float e = sf__exp_clamped((px[l * inner] - mx) * J->inv_t); py[l * inner] = e; s += e; }
+            is = (float)(1.0 / s);
+            for (l = 0; l < len; l++) py[l * inner] *= is;
+        }
+    }
+}
+
+static void sf__softmax_back_task(void *arg, int task)
+{
+    const sf__softmax_job *J = (const sf__softmax_job *)arg;
+    size_t r0 = (size_t)task * J->rows_per_task, r1 = r0 + J->rows_per_task, r, l, len = J->len, inner = J->inner;
+    if (r1 > J->outer * inner) r1 = J->outer * inner;
+    for (r = r0; r < r1; r++) {
+        size_t o = r / inner, j = r % inner, base = o * len * inner + j;
+        const float *py = J->y + base, *pd = J->dy + base;
+        float *pg = J->gx + base;
+        double s = 0;
+        if (J->is_log) {
+            /* dx = (dy - softmax * sum(dy)) / T */
+            for (l = 0; l < len; l++) s += pd[l * inner];
+            for (l = 0; l < len; l++) pg[l * inner] += (pd[l * inner] - expf(py[l * inner]) * (float)s) * J->inv_t;
+        } else {
+            /* dx = y * (dy - sum(dy * y)) / T */
+            for (l = 0; l < len; l++) s += (double)pd[l * inner] * py[l * inner];
+            for (l = 0; l < len; l++) pg[l * inner] += py[l * inner] * (pd[l * inner] - (float)s) * J->inv_t;
+        }
+    }
+}
+
+/* tasks of about 64k elements, by the problem size only */
+static int sf__softmax_split(sf__softmax_job *J)
+{
+    size_t lines = J->outer * J->inner, per = (65536 + J->len - 1) / (J->len ? J->len : 1);
+    if (per < 1) per = 1;
+    J->rows_per_task = per;
+    return (int)((lines + per - 1) / per);
+}
+
 static void sf__softmax_backward(sf_tape *t, sf__node *nd)
 {
     sf_tensor *x = nd->in[0], *y = nd->out;
-    float *gx = sf__grad(t, x), inv_t = nd->f[0];
-    int is_log = nd->i[1];
-    size_t outer, len, inner, o, l, j;
-    if (!gx) return;
-    sf__axis_split(t, x, nd->i[0], "softmax", &outer, &len, &inner);
-    for (o = 0; o < outer; o++)
-        for (j = 0; j < inner; j++) {
-            const float *py = y->data + o * len * inner + j, *pd = y->grad + o * len * inner + j;
-            float *pg = gx + o * len * inner + j;
-            double s = 0;
-            if (is_log) {
-                /* dx = (dy - softmax * sum(dy)) / T */
-                for (l = 0; l < len; l++) s += pd[l * inner];
-                for (l = 0; l < len; l++) pg[l * inner] += (pd[l * inner] - expf(py[l * inner]) * (float)s) * inv_t;
-            } else {
-                /* dx = y * (dy - sum(dy * y)) / T */
-                for (l = 0; l < len; l++) s += (double)pd[l * inner] * py[l * inner];
-                for (l = 0; l < len; l++) pg[l * inner] += py[l * inner] * (pd[l * inner] - (float)s) * inv_t;
-            }
-        }
+    sf__softmax_job J;
+    memset(&J, 0, sizeof J);
+    J.gx = sf__grad(t, x);
+    if (!J.gx) return;
+    sf__axis_split(t, x, nd->i[0], "softmax", &J.outer, &J.len, &J.inner);
+    J.y = y->data; J.dy = y->grad; J.inv_t = nd->f[0]; J.is_log = nd->i[1];
+    sf_parallel_run(t->ctx, sf__softmax_split(&J), sf__softmax_back_task, &J);
 }
 
 static sf_tensor *sf__softmax(sf_tape *t, sf_tensor *x, int axis, float temperature, int is_log, const char *who)
 {
     sf_tensor *y;
     sf__node *nd;
-    size_t outer, len, inner, o, l, j;
+    sf__softmax_job J;
     float inv_t;
     if (!x) return NULL;
     if (temperature == 0.0f) temperature = 1.0f;
     if (!(temperature > 0.0f) || temperature > FLT_MAX)
         return (sf_tensor *)sf__fail(t, SF_ERR_RANGE, "%s: temperature must be positive and finite", who);
     inv_t = 1.0f / temperature;
-    axis = sf__axis_split(t, x, axis, who, &outer, &len, &inner);
+    memset(&J, 0, sizeof J);
+    axis = sf__axis_split(t, x, axis, who, &J.outer, &J.len, &J.inner);
     if (axis < 0) return NULL;
     y = sf__new_like(t, x);
     if (!y) return NULL;
-    for (o = 0; o < outer; o++)
-        for (j = 0; j < inner; j++) {
-            const float *px = x->data + o * len * inner + j;
-            float *py = y->data + o * len * inner + j, mx = -FLT_MAX;
-            double s = 0;
-            for (l = 0; l < len; l++) if (px[l * inner] > mx) mx = px[l * inner];
-            for (l = 0; l < len; l++) {
-                float z = (px[l * inner] - mx) * inv_t;
-                py[l * inner] = is_log ? z : expf(z);
-                s += expf(z);
-            }
-            if (is_log) { float ls = (float)log(s); for (l = 0; l < len; l++) py[l * inner] -= ls; }
-            else { float is = (float)(1.0 / s); for (l = 0; l < len; l++) py[l * inner] *= is; }
-        }
+    J.x = x->data; J.out = y->data; J.inv_t = inv_t; J.is_log = is_log;
+    sf_parallel_run(t->ctx, sf__softmax_split(&J), sf__softmax_task, &J);
     nd = sf__record(t, y, sf__softmax_backward, x, NULL, NULL);
     if (nd) { nd->i[0] = axis; nd->i[1] = is_log; nd->f[0] = inv_t; }
     return t->error ? NULL : y;
@@ -13820,8 +13869,6 @@ SFDEF sf_result sf_sparse_pattern_build(sf_tape *t, int n_rows, int n_cols, cons
     return SF_OK;
 }
 
-/* e^x for a softmax exponent x <= 0, exactly 0 below -87 (see sf_sparse_softmax_dot). */
-static float sf__exp_clamped(float x) { return x < -87.0f ? 0.0f : expf(x); }
 
 #define SF__SPARSE_BLOCK 256   /* rows (or columns) a task */
 typedef struct sf__sparse_job {
@@ -14287,6 +14334,8 @@ SFDEF sf_result sf_match_shape_prepare(sf_context *ctx, const sf_mesh *m, const 
         if (!s->centers[l] || !s->center_dist[l]) { sf_match_shape_free(s); return sf_error(ctx, SF_ERR_NOMEM, "match: out of memory"); }
         for (p = 0; p < n; p++) memcpy(s->centers[l] + (size_t)p * 3, s->pos + (size_t)s->h.levels[l].centers[p] * 3, sizeof(float) * 3);
         for (i = 0; i < n * n; i++) s->center_dist[l][i] = (float)s->h.levels[l].center_dist[i];
+        SF_FREE(s->h.levels[l].center_dist);   /* the float copy is what the losses read */
+        s->h.levels[l].center_dist = NULL;
     }
     return SF_OK;
 }
