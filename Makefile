@@ -82,7 +82,7 @@ bench: $(BUILD)/shapeflow
 # libFuzzer over every parser (clang with its fuzzer runtime: libclang-rt-14-dev on Debian),
 # FUZZ_SECONDS each; any crash, leak, timeout or sanitizer report fails.
 FUZZ_SECONDS ?= 30
-FUZZERS = obj off ply xyz auto safetensors binvox flow_shard flow_model correspondence
+FUZZERS = obj off ply xyz auto safetensors binvox flow_shard flow_model correspondence match_model
 fuzz:
 	@mkdir -p build/fuzz
 	@n=0; for f in $(FUZZERS); do \

@@ -20627,6 +20627,34 @@ static int sf__parse_ints(const char *s, int *out, int n)
     return *s == 0;
 }
 
+/* The parameter count sf_matchnet_init would allocate for o (defaults filled), from the layer list
+   of sf_matchnet_init in closed form: the loader compares it with the file before allocating, so
+   a corrupt header cannot ask for gigabytes (tests check it equals sf_params_num_values). */
+static double sf__matchnet_count(const sf_matchnet_options *o)
+{
+    double n = 0, M = o->heads;
+    int l, L = o->n_levels, rd = o->rotation == SF_ROTATION_6D ? 6 : 3;
+#define SF__W(l) ((double)o->widths[(l) + 1])
+#define SF__FEAST(in, out) (M * (out) * (in) + M * (in) + M + (out))
+    for (l = 0; l < 2; l++) {   /* the two extractors */
+        double in0 = l ? 9 : 6, extra = l ? 6 : 0;
+        int k;
+        if (l && o->no_deformation) break;
+        n += SF__FEAST(in0, o->widths[0]) + SF__FEAST(o->widths[0], o->widths[1]);
+        for (k = 1; k < L; k++) n += SF__FEAST(SF__W(k - 1) + extra, SF__W(k));
+    }
+    for (l = 0; l < L; l++) {
+        double up = l < L - 1 ? SF__W(l + 1) : 0, out = l == 0 ? 3 : rd + 3;
+        n += SF__FEAST(SF__W(l) + up, SF__W(l));                     /* association decoder */
+        if (o->no_deformation) continue;
+        n += SF__FEAST(SF__W(l) + 6 + up, SF__W(l));                 /* deformation decoder */
+        n += SF__W(l) * SF__W(l) + SF__W(l) + out * SF__W(l) + out;  /* its MLP */
+    }
+#undef SF__W
+#undef SF__FEAST
+    return n;
+}
+
 SFDEF sf_result sf_match_model_load_memory(sf_context *ctx, const void *data, size_t size, const char *name, int for_training,
                                            sf_match_model *out)
 {
@@ -20664,11 +20692,20 @@ SFDEF sf_result sf_match_model_load_memory(sf_context *ctx, const void *data, si
     for (k = 0; r == SF_OK && k < 3; k++)
         if (counts[k] < 1 || (k && counts[k] > counts[k - 1])) r = sf_error(ctx, SF_ERR_FORMAT, "%s: \"counts\" must be positive, non-increasing", name);
     if (r == SF_OK) {
+        double want = 0, have = 0;
         o.n_levels = levels;
         o.rotation = strcmp(rot, "6d") == 0 ? SF_ROTATION_6D : SF_ROTATION_AXIS_ANGLE;
         o.no_deformation = strcmp(def, "none") == 0;
         o.inference = !for_training;
-        r = sf_match_model_init(ctx, out, &o, counts);
+        for (k = 0; k < 5; k++) if (o.widths[k] < 1 || o.widths[k] > 4096) r = sf_error(ctx, SF_ERR_FORMAT, "%s: bad \"widths\"", name);
+        if (o.heads < 1 || o.heads > 32) r = sf_error(ctx, SF_ERR_FORMAT, "%s: bad \"heads\"", name);
+        if (r == SF_OK) {
+            want = sf__matchnet_count(&o);
+            for (k = 0; k < st.n_tensors; k++) if (strncmp(st.tensors[k].name, "reference.", 10) != 0) have += (double)st.tensors[k].numel;
+            if (have != want)
+                r = sf_error(ctx, SF_ERR_FORMAT, "%s: %.0f parameter values, the configuration in its metadata needs %.0f", name, have, want);
+        }
+        if (r == SF_OK) r = sf_match_model_init(ctx, out, &o, counts);
     }
     /* every parameter by name and shape, any float dtype */
     for (k = 0; r == SF_OK && k < out->net.params.count; k++) {

@@ -485,6 +485,19 @@ static void test_match_model_files(void)
     CHECK(sf_match_model_load_memory(&ctx, b32.data, b32.size, "m32", 0, &back) == SF_OK);
     CHECK(back.net.params.count == m.net.params.count && back.n_classes == 1 && strcmp(back.class_name[0], "blob") == 0);
     CHECK(back.counts[0] == 60 && back.counts[2] == 6 && back.net.o.heads == 3 && back.net.o.widths[4] == 16);
+    CHECK(sf__matchnet_count(&m.net.o) == (double)sf_params_num_values(&m.net.params));   /* the loader's closed form */
+    {
+        sf_matchnet_options ao = m.net.o;
+        sf_matchnet an;
+        ao.no_deformation = 1; ao.rotation = SF_ROTATION_AXIS_ANGLE; ao.n_levels = 2;
+        CHECK(sf_matchnet_init(&ctx, &an, &ao) == SF_OK);
+        CHECK(sf__matchnet_count(&an.o) == (double)sf_params_num_values(&an.params));
+        sf_matchnet_free(&an);
+        ao.no_deformation = 0;
+        CHECK(sf_matchnet_init(&ctx, &an, &ao) == SF_OK);
+        CHECK(sf__matchnet_count(&an.o) == (double)sf_params_num_values(&an.params));
+        sf_matchnet_free(&an);
+    }
     for (k = 0; k < m.net.params.count && k < back.net.params.count; k++)
         if (memcmp(m.net.params.tensors[k]->data, back.net.params.tensors[k]->data, sizeof(float) * m.net.params.tensors[k]->size)) ok = 0;
     CHECK(ok);   /* float32: bit for bit */

@@ -48,6 +48,8 @@ int cmd_flow_shape(int argc, char **argv);
 int bench_deform(int argc, char **argv);
 int cmd_match(int argc, char **argv);
 int cmd_match_train(int argc, char **argv);
+int cmd_match_export(int argc, char **argv);
+int cmd_match_bench(int argc, char **argv);
 /* shared by the match family (tools/cli_match.c) */
 int match_file_exists(const char *path);
 struct sf_thread_pool *match_attach_threads(sf_context *ctx, int threads);

@@ -21,7 +21,8 @@ static const char *match_help =
     "                            [--preview] [--format ply|off] -o DIR\n"
     "       shapeflow match real MESH [MESH ...] [--pairs-per-mesh 2] [--verts 5000] [--seed S] [--preview] -o DIR\n"
     "       shapeflow match eval X Y CORR.txt GT.txt [--reverse CORR_YX.txt] [--y-geodesic MESH] [--json] [--svg PCK.svg]\n"
-    "       shapeflow match eval --dir DIR [--methods rigid,wks,zoomout] [--md TABLE.md] [--svg PCK.svg] [--json]\n"
+    "       shapeflow match eval --dir DIR [--methods rigid,wks,zoomout,net] [--model M] [--finetune 50] [--net-name net]\n"
+    "                            [--readout association|deformation] [--md TABLE.md] [--svg PCK.svg] [--json]\n"
     "       shapeflow match eigs MESH [--k 50] [--json]\n"
     "\n"
     "Dense correspondence between two shapes, and the data and rulers to judge it.\n"
@@ -596,18 +597,34 @@ static int write_pck_svg(sf_context *ctx, const char *path, const char *title, c
     return sf_svg_plot(ctx, path, &p) == SF_OK;
 }
 
+static void print_eval_table(FILE *f, char names[][32], const sf_match_eval *mean, const double *times, const double *cycle,
+                             const int *n_cycle, int n_methods, int n_pairs)
+{
+    int m;
+    fprintf(f, "| method | mean geodesic error | / diameter | AUC | cycle error | s / pair |\n|---|---|---|---|---|---|\n");
+    for (m = 0; m < n_methods; m++) {
+        char cy[32];
+        if (n_cycle[m]) snprintf(cy, sizeof cy, "%.4f", cycle[m] / n_cycle[m]); else snprintf(cy, sizeof cy, "-");
+        fprintf(f, "| %s | %.4f | %.4f | %.3f | %s | %.2f |\n", names[m], mean[m].mean_error, mean[m].mean_error_diameter, mean[m].auc, cy,
+                times[m] / n_pairs);
+    }
+}
+
 static int eval_dir(int argc, char **argv, const char *dir)
 {
-    const char *methods = "rigid,wks,zoomout", *md = NULL, *svg = NULL;
-    char names[8][32], path[1400], mf[1400];
+    const char *methods = "rigid,wks,zoomout", *md = NULL, *svg = NULL, *model_path = NULL, *net_name = "net";
+    char names[8][32], path[1400], mf[1400], model_buf[1100];
     const char *name_ptr[8];
-    int json = 0, n_methods = 0, i, p, m, n_pairs = 0, threads = 2, rc = EXIT_FAILED;
+    int json = 0, n_methods = 0, i, p, m, n_pairs = 0, threads = 2, rc = EXIT_FAILED, finetune = 50, readout = 0, have_model = 0;
+    int n_cycle[8];
     sf_context ctx;
     sf_thread_pool *pool;
+    sf_match_model model;
     sf_match_eval mean[8];
-    double sums[8][4], times[8];
+    double sums[8][4], times[8], cycle[8];
     FILE *f;
     memset(sums, 0, sizeof sums); memset(times, 0, sizeof times); memset(mean, 0, sizeof mean);
+    memset(cycle, 0, sizeof cycle); memset(n_cycle, 0, sizeof n_cycle); memset(&model, 0, sizeof model);
     for (i = 2; i < argc; i++) {
         if (strcmp(argv[i], "--dir") == 0) { i++; continue; }
         if (strcmp(argv[i], "--methods") == 0 && i + 1 < argc) methods = argv[++i];
@@ -615,6 +632,15 @@ static int eval_dir(int argc, char **argv, const char *dir)
         else if (strcmp(argv[i], "--svg") == 0 && i + 1 < argc) svg = argv[++i];
         else if (strcmp(argv[i], "--json") == 0) json = 1;
         else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) threads = atoi(argv[++i]);
+        else if (strcmp(argv[i], "--model") == 0 && i + 1 < argc) model_path = argv[++i];
+        else if (strcmp(argv[i], "--net-name") == 0 && i + 1 < argc) net_name = argv[++i];
+        else if (strcmp(argv[i], "--finetune") == 0 && i + 1 < argc) { finetune = atoi(argv[++i]); if (finetune < 0) return usage_error("match eval: bad --finetune '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--readout") == 0 && i + 1 < argc) {
+            i++;
+            if (strcmp(argv[i], "association") == 0) readout = SF_MATCH_READ_ASSOCIATION;
+            else if (strcmp(argv[i], "deformation") == 0) readout = SF_MATCH_READ_DEFORMATION;
+            else return usage_error("match eval: --readout is association or deformation, not '%s'", argv[i]);
+        }
         else return usage_error("match eval --dir: unknown option '%s'", argv[i]);
     }
     {
@@ -631,7 +657,7 @@ static int eval_dir(int argc, char **argv, const char *dir)
     memset(&ctx, 0, sizeof ctx);
     pool = match_attach_threads(&ctx, threads);
     for (p = 0; ; p++) {
-        char pd[1000];
+        char pd[1000], rp[1400];
         sf_mesh x, y, yc;
         int32_t *gt = NULL, *c = NULL;
         int have_clean;
@@ -655,10 +681,26 @@ static int eval_dir(int argc, char **argv, const char *dir)
             double t = 0;
             int k;
             snprintf(path, sizeof path, "%s/corr_%s.txt", pd, names[m]);
-            if (!match_file_exists(path)) {   /* run the classical method, keep its answer and its time */
+            snprintf(rp, sizeof rp, "%s/corr_%s_yx.txt", pd, names[m]);
+            if (!match_file_exists(path)) {   /* run the method, keep its answer and its time */
                 char tp[1500];
                 double t0 = now_seconds();
-                if (!run_method(&ctx, names[m], &x, &y, c)) { fail_ctx(&ctx); goto out; }
+                if (strcmp(names[m], net_name) == 0) {
+                    sf_match_options mo;
+                    int32_t *cr = (int32_t *)malloc(sizeof(int32_t) * (size_t)y.n_vertices);
+                    if (!have_model) {
+                        if (!model_path && !default_model_path(model_buf, sizeof model_buf)) { fprintf(stderr, "shapeflow: match eval: no model (pass --model M)\n"); free(cr); goto out; }
+                        if (!model_path) model_path = model_buf;
+                        if (sf_match_model_load(&ctx, model_path, 0, &model) != SF_OK) { free(cr); fail_ctx(&ctx); goto out; }
+                        have_model = 1;
+                    }
+                    memset(&mo, 0, sizeof mo);
+                    mo.finetune_epochs = finetune > 0 ? finetune : -1;
+                    mo.readout = (sf_match_readout)readout;
+                    if (!cr || sf_match(&ctx, &model, &x, &y, &mo, c, cr, NULL) != SF_OK) { free(cr); fail_ctx(&ctx); goto out; }
+                    if (sf_correspondence_save(&ctx, rp, cr, y.n_vertices) != SF_OK) { free(cr); fail_ctx(&ctx); goto out; }
+                    free(cr);
+                } else if (!run_method(&ctx, names[m], &x, &y, c)) { fail_ctx(&ctx); goto out; }
                 t = now_seconds() - t0;
                 if (sf_correspondence_save(&ctx, path, c, x.n_vertices) != SF_OK) { fail_ctx(&ctx); goto out; }
                 snprintf(tp, sizeof tp, "%s/corr_%s.seconds", pd, names[m]);
@@ -672,7 +714,16 @@ static int eval_dir(int argc, char **argv, const char *dir)
             }
             memset(&eo, 0, sizeof eo);
             if (have_clean) eo.y_geodesic = &yc;
-            if (sf_match_evaluate(&ctx, &x, &y, c, gt, NULL, &eo, &e, NULL) != SF_OK) { fail_ctx(&ctx); goto out; }
+            {   /* the reverse map, where the method wrote one, gives the cycle error */
+                int32_t *cr = NULL;
+                if (match_file_exists(rp)) {
+                    cr = (int32_t *)malloc(sizeof(int32_t) * (size_t)y.n_vertices);
+                    if (!cr || sf_correspondence_load(&ctx, rp, y.n_vertices, x.n_vertices, 1, cr) != SF_OK) { free(cr); fail_ctx(&ctx); goto out; }
+                }
+                if (sf_match_evaluate(&ctx, &x, &y, c, gt, cr, &eo, &e, NULL) != SF_OK) { free(cr); fail_ctx(&ctx); goto out; }
+                if (cr && isfinite(e.cycle_error)) { cycle[m] += e.cycle_error; n_cycle[m]++; }
+                free(cr);
+            }
             sums[m][0] += e.mean_error; sums[m][1] += e.mean_error_diameter; sums[m][2] += e.auc; times[m] += t;
             if (p == 0) mean[m] = e;
             else for (k = 0; k < e.n_pck; k++) mean[m].pck[k] += e.pck[k];
@@ -692,25 +743,24 @@ static int eval_dir(int argc, char **argv, const char *dir)
     if (json) {
         printf("{\"dir\":"); json_string(stdout, dir); printf(",\"pairs\":%d,\"methods\":[", n_pairs);
         for (m = 0; m < n_methods; m++)
-            printf("%s{\"method\":\"%s\",\"mean_geodesic_error\":%.5f,\"mean_error_over_diameter\":%.5f,\"auc\":%.4f,\"seconds_per_pair\":%.3f}",
-                   m ? "," : "", names[m], mean[m].mean_error, mean[m].mean_error_diameter, mean[m].auc, times[m] / n_pairs);
+            printf("%s{\"method\":\"%s\",\"mean_geodesic_error\":%.5f,\"mean_error_over_diameter\":%.5f,\"auc\":%.4f,\"seconds_per_pair\":%.3f,\"cycle_error\":%.5f}",
+                   m ? "," : "", names[m], mean[m].mean_error, mean[m].mean_error_diameter, mean[m].auc, times[m] / n_pairs,
+                   n_cycle[m] ? cycle[m] / n_cycle[m] : -1.0);
         printf("]}\n");
     } else {
-        printf("| method | mean geodesic error | / diameter | AUC | s / pair |\n|---|---|---|---|---|\n");
-        for (m = 0; m < n_methods; m++)
-            printf("| %s | %.4f | %.4f | %.3f | %.2f |\n", names[m], mean[m].mean_error, mean[m].mean_error_diameter, mean[m].auc, times[m] / n_pairs);
+        print_eval_table(stdout, names, mean, times, cycle, n_cycle, n_methods, n_pairs);
     }
     if (md) {
         f = fopen(md, "w");
         if (!f) { fprintf(stderr, "shapeflow: cannot write %s\n", md); goto out; }
-        fprintf(f, "%d pairs of %s\n\n| method | mean geodesic error | / diameter | AUC | s / pair |\n|---|---|---|---|---|\n", n_pairs, dir);
-        for (m = 0; m < n_methods; m++)
-            fprintf(f, "| %s | %.4f | %.4f | %.3f | %.2f |\n", names[m], mean[m].mean_error, mean[m].mean_error_diameter, mean[m].auc, times[m] / n_pairs);
+        fprintf(f, "%d pairs of %s\n\n", n_pairs, dir);
+        print_eval_table(f, names, mean, times, cycle, n_cycle, n_methods, n_pairs);
         fclose(f);
     }
     if (svg && !write_pck_svg(&ctx, svg, dir, name_ptr, mean, n_methods)) { fail_ctx(&ctx); goto out; }
     rc = EXIT_OK;
 out:
+    if (have_model) sf_match_model_free(&model);
     sf_thread_pool_destroy(pool);
     sf_context_release(&ctx);
     return rc;
@@ -937,5 +987,7 @@ int cmd_match(int argc, char **argv)
     if (strcmp(argv[1], "eigs") == 0) return cmd_match_eigs(argc, argv);
     if (strcmp(argv[1], "real") == 0) return cmd_match_real(argc, argv);
     if (strcmp(argv[1], "train") == 0) return cmd_match_train(argc, argv);
+    if (strcmp(argv[1], "export") == 0) return cmd_match_export(argc, argv);
+    if (strcmp(argv[1], "bench") == 0) return cmd_match_bench(argc, argv);
     return cmd_match_run(argc, argv);
 }

@@ -453,3 +453,131 @@ done:
     sf_context_release(&ctx);
     return rc;
 }
+
+/* --- shapeflow match export / match bench: the speed peer's input and our side of the race ------- */
+static int file_write_fn(void *user, const void *data, size_t size) { return fwrite(data, 1, size, (FILE *)user) != size; }
+
+/* X Y [--model M] [--dense] : the prepared pair (no pre-alignment: files in one frame) and a network */
+static int load_pair_and_net(sf_context *ctx, int argc, char **argv, sf_match_model *model, sf_match_shape *sx, sf_match_shape *sy,
+                             int *steps, int *threads, const char **out)
+{
+    const char *xp = NULL, *yp = NULL, *mp = NULL;
+    int dense = 0, i, l;
+    sf_mesh x, y;
+    sf_match_shape_options so;
+    for (i = 2; i < argc; i++) {
+        if (strcmp(argv[i], "--model") == 0 && i + 1 < argc) mp = argv[++i];
+        else if (strcmp(argv[i], "--dense") == 0) dense = 1;
+        else if (strcmp(argv[i], "--steps") == 0 && i + 1 < argc) *steps = atoi(argv[++i]);
+        else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) *threads = atoi(argv[++i]);
+        else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) *out = argv[++i];
+        else if (argv[i][0] == '-') { usage_error("match: unknown option '%s'", argv[i]); return 0; }
+        else if (!xp) xp = argv[i];
+        else if (!yp) yp = argv[i];
+    }
+    if (!xp || !yp) { usage_error("match export/bench: X and Y meshes are required%s", ""); return 0; }
+    if (mp) { if (sf_match_model_load(ctx, mp, 1, model) != SF_OK) { fail_ctx(ctx); return 0; } }
+    else if (sf_match_model_init(ctx, model, NULL, NULL) != SF_OK) { fail_ctx(ctx); return 0; }
+    if (dense) model->net.o.topk = -1;
+    if (!match_load_mesh(ctx, xp, &x) || !match_load_mesh(ctx, yp, &y)) { fail_ctx(ctx); return 0; }
+    memset(&so, 0, sizeof so);
+    so.n_levels = model->net.n_levels;
+    for (l = 0; l < 3; l++) so.counts[l] = model->counts[l];
+    so.seed = 1;
+    i = sf_match_shape_prepare(ctx, &x, &so, sx) == SF_OK && sf_match_shape_prepare(ctx, &y, &so, sy) == SF_OK;
+    sf_mesh_free(&x); sf_mesh_free(&y);
+    if (!i) { fail_ctx(ctx); return 0; }
+    return 1;
+}
+
+int cmd_match_export(int argc, char **argv)
+{
+    sf_context ctx;
+    sf_match_model model;
+    sf_match_shape sx, sy;
+    const char *out = NULL;
+    int steps = 0, threads = 2, rc = EXIT_FAILED;
+    FILE *f;
+    memset(&ctx, 0, sizeof ctx); memset(&model, 0, sizeof model); memset(&sx, 0, sizeof sx); memset(&sy, 0, sizeof sy);
+    if (!load_pair_and_net(&ctx, argc, argv, &model, &sx, &sy, &steps, &threads, &out)) goto done;
+    if (!out) { rc = usage_error("match export: -o PAIR.safetensors is required%s", ""); goto done; }
+    f = fopen(out, "wb");
+    if (!f) { fprintf(stderr, "shapeflow: cannot write %s\n", out); goto done; }
+    if (sf_match_pair_export_to_func(&ctx, &model.net, &sx, &sy, file_write_fn, f) != SF_OK) { fclose(f); fail_ctx(&ctx); goto done; }
+    if (fclose(f) != 0) { fprintf(stderr, "shapeflow: cannot write %s\n", out); goto done; }
+    rc = EXIT_OK;
+done:
+    sf_match_shape_free(&sx); sf_match_shape_free(&sy); sf_match_model_free(&model);
+    sf_context_release(&ctx);
+    return rc;
+}
+
+static long peak_rss_kb(void)
+{
+    char buf[4096];
+    const char *p;
+    long kb = -1;
+    FILE *f = fopen("/proc/self/status", "r");
+    size_t n;
+    if (!f) return -1;
+    n = fread(buf, 1, sizeof buf - 1, f);
+    fclose(f);
+    buf[n] = 0;
+    p = strstr(buf, "VmHWM:");
+    if (p) kb = atol(p + 6);
+    return kb;
+}
+
+/* training steps (forward, both losses' backward, clipping, Adam) on one pair: median seconds */
+int cmd_match_bench(int argc, char **argv)
+{
+    sf_context ctx;
+    sf_match_model model;
+    sf_match_shape sx, sy;
+    sf_optimizer opt;
+    sf_adam_options ao;
+    sf_tape t;
+    struct sf_thread_pool *pool;
+    const char *out = NULL;
+    int steps = 5, threads = 1, rc = EXIT_FAILED, i, j;
+    double times[64], sorted[64], loss = 0;
+    memset(&ctx, 0, sizeof ctx); memset(&model, 0, sizeof model); memset(&sx, 0, sizeof sx); memset(&sy, 0, sizeof sy);
+    for (i = 2; i < argc; i++) if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) threads = atoi(argv[i + 1]);
+    pool = match_attach_threads(&ctx, threads);
+    if (!load_pair_and_net(&ctx, argc, argv, &model, &sx, &sy, &steps, &threads, &out)) goto done;
+    if (steps < 2 || steps > 64) { rc = usage_error("match bench: --steps 2 to 64%s", ""); goto done; }
+    memset(&ao, 0, sizeof ao);
+    ao.lr = 1e-4f;
+    if (sf_optimizer_init_adam(&ctx, &opt, &model.net.params, &ao) != SF_OK) { fail_ctx(&ctx); goto done; }
+    sf_tape_init(&t, &ctx);
+    for (i = 0; i < steps; i++) {
+        double t0 = now_seconds();
+        sf_tensor *l;
+        sf_tape_reset(&t);
+        sf_params_clear_grad(&model.net.params);
+        l = sf_match_pair_loss(&t, &model.net, &sx, &sy, NULL, 0, 0, NULL);
+        if (!l || sf_backward(&t, l) != SF_OK) { fail_ctx(&ctx); sf_tape_release(&t); sf_optimizer_release(&opt); goto done; }
+        sf_clip_grad_norm(&model.net.params, 1.0f);
+        sf_optimizer_step(&opt);
+        times[i] = now_seconds() - t0;
+        loss = l->data[0];
+    }
+    for (i = 1; i < steps; i++) {   /* the first step pays for fresh pages: left out of the median */
+        double v = times[i];
+        for (j = i - 1; j > 0 && sorted[j - 1] > v; j--) sorted[j] = sorted[j - 1];
+        sorted[j] = v;
+    }   /* sorted[0 .. steps-2] */
+    printf("{\"peer\":\"shapeflow\",\"threads\":%d,\"vertices\":[%d,%d],\"params\":%lu,\"level0\":\"%s\",\"step_seconds_median\":%.4f,"
+           "\"first_step_seconds\":%.4f,\"tape_peak_mb\":%.1f,\"max_rss_mb\":%.1f,\"loss\":%.6g}\n",
+           threads, sx.n_vertices, sy.n_vertices, (unsigned long)sf_params_num_values(&model.net.params),
+           model.net.o.topk < 0 ? "dense" : "sparse", sorted[(steps - 2) / 2], times[0],
+           t.arena.peak / 1048576.0, peak_rss_kb() / 1024.0, loss);
+    sf_tape_release(&t);
+    sf_optimizer_release(&opt);
+    rc = EXIT_OK;
+done:
+    sf_match_shape_free(&sx); sf_match_shape_free(&sy); sf_match_model_free(&model);
+    sf_thread_pool_destroy(pool);
+    sf_context_release(&ctx);
+    return rc;
+}
