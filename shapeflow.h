@@ -18324,7 +18324,7 @@ SFDEF sf_result sf_mesh_glue_contacts(sf_context *ctx, sf_mesh *m, const sf_glue
     if (!face_used || !vert_used || !in_disk) { r = SF_ERR_NOMEM; goto done; }
     for (i = 0; i < n_con && n_bridges < o.max_bridges; i++) {
         int32_t da[24], db[24], la[32], lb[32];
-        int na, nb, lna, lnb, c, k, ok = 1, j0 = 0, ia = 0, jb = 0;
+        int na, nb, lna, lnb, c, k, ok = 1, j0 = 0, ia = 0, jb = 0, n_before;
         const float *pu = m->positions + 3 * (size_t)con[i].u, *pv = m->positions + 3 * (size_t)con[i].v;
         for (c = 0; c < n_chosen; c++) if (sf__dist3f(chosen[c], pu) < o.bridge_spacing || sf__dist3f(chosen[c], pv) < o.bridge_spacing) ok = 0;
         if (!ok) continue;
@@ -18347,13 +18347,44 @@ SFDEF sf_result sf_mesh_glue_contacts(sf_context *ctx, sf_mesh *m, const sf_glue
             if (!q) { r = sf_error(ctx, SF_ERR_NOMEM, "glue: out of memory"); goto done; }
             newf = q; cap_newf = cap;
         }
+        {   /* a tube needs two disjoint simple loops (a disk pinched at a vertex, possible at coarse
+               resolutions, has a boundary that passes it twice) */
+            int a2, shared = 0;
+            for (k = 0; k < lna; k++) for (a2 = 0; a2 < lnb; a2++) shared |= la[k] == lb[a2];
+            for (k = 0; k < lna; k++) for (a2 = k + 1; a2 < lna; a2++) shared |= la[k] == la[a2];
+            for (k = 0; k < lnb; k++) for (a2 = k + 1; a2 < lnb; a2++) shared |= lb[k] == lb[a2];
+            if (shared) continue;
+        }
+        n_before = n_newf;
         while (ia < lna || jb < lnb) {
             int32_t ai = la[ia % lna], an = la[(ia + 1) % lna], bj = lb[((j0 - jb) % lnb + lnb) % lnb], bp = lb[((j0 - jb - 1) % lnb + lnb) % lnb];
             int advance_a = jb >= lnb || (ia < lna && sf__dist3f(m->positions + 3 * (size_t)an, m->positions + 3 * (size_t)bj) <=
                                                        sf__dist3f(m->positions + 3 * (size_t)ai, m->positions + 3 * (size_t)bp));
             int32_t *t = newf + 3 * (size_t)n_newf++;
+            /* one loop must not come full circle while the other has not moved: the pairing of the
+               two start vertices would come back, an edge in four faces */
+            if (advance_a && ia == lna - 1 && jb == 0) advance_a = 0;
+            else if (!advance_a && jb == lnb - 1 && ia == 0) advance_a = 1;
             if (advance_a) { t[0] = an; t[1] = ai; t[2] = bj; ia++; }
             else { t[0] = bj; t[1] = bp; t[2] = ai; jb++; }
+        }
+        {   /* an edge across the tube that the mesh already has would be in four faces: no bridge here
+               (at coarse resolutions the two disks can be neighbors on the mesh) */
+            int f2, bad = 0;
+            for (f2 = n_before; f2 < n_newf && !bad; f2++) {
+                const int32_t *t = newf + 3 * (size_t)f2;
+                int e;
+                for (e = 0; e < 3 && !bad; e++) {
+                    int32_t p0 = t[e], p1 = t[(e + 1) % 3], q;
+                    for (q = g.offsets[p0]; q < g.offsets[p0 + 1]; q++) if (g.adj[q] == p1) break;
+                    if (q < g.offsets[p0 + 1]) {   /* an existing edge: fine only along a loop */
+                        int in_a0 = 0, in_a1 = 0, a3;
+                        for (a3 = 0; a3 < lna; a3++) { in_a0 |= la[a3] == p0; in_a1 |= la[a3] == p1; }
+                        if (in_a0 != in_a1) bad = 1;
+                    }
+                }
+            }
+            if (bad) { n_newf = n_before; continue; }
         }
         for (k = 0; k < na; k++) face_used[da[k]] = 1;
         for (k = 0; k < nb; k++) face_used[db[k]] = 1;
