@@ -20,16 +20,20 @@ static sf_tensor *leaf(int rows, int cols, sf_rng *rng, float lo, float hi)
     return x;
 }
 
-static int gradcheck(sf_gradcheck_fn fn, void *user, sf_tensor **in, int n, double atol, double rtol)
+static int gradcheck_n(sf_gradcheck_fn fn, void *user, sf_tensor **in, int n, double atol, double rtol, int per_input)
 {
     sf_gradcheck_options o;
     sf_gradcheck_report rep;
     memset(&o, 0, sizeof o);
-    o.max_per_input = 80; o.atol = atol; o.rtol = rtol; o.seed = 7;
+    o.max_per_input = per_input; o.atol = atol; o.rtol = rtol; o.seed = 7;
     if (sf_gradcheck(&ctx, fn, user, in, n, &o, &rep) != SF_OK) { printf("  gradcheck: %s\n", ctx.message); return 0; }
     if (rep.failed) printf("  %d of %d failed: input %d [%lu] analytic %g numeric %g\n", rep.failed, rep.checked, rep.worst_input,
                            (unsigned long)rep.worst_index, rep.worst_analytic, rep.worst_numeric);
     return rep.failed == 0 && rep.checked > 0;
+}
+static int gradcheck(sf_gradcheck_fn fn, void *user, sf_tensor **in, int n, double atol, double rtol)
+{
+    return gradcheck_n(fn, user, in, n, atol, rtol, 80);
 }
 
 /* a random pattern: 13 rows, 11 columns, 0..7 distinct candidates a row (some rows empty) */
@@ -363,7 +367,8 @@ static void test_network(void)
     in[3] = sf_params_find(&net.params, "deform.mlp1.2.bias");
     CHECK(in[0] && in[1] && in[2] && in[3]);
     /* a deep composition of float ops summed over ~1000 terms: looser atol than single ops */
-    if (in[0] && in[1] && in[2] && in[3]) CHECK(gradcheck(build_net_loss, &D, in, 4, 5e-3, 3e-2));
+    /* 24 sampled entries each: every forward pass runs both networks on the pair */
+    if (in[0] && in[1] && in[2] && in[3]) CHECK(gradcheck_n(build_net_loss, &D, in, 4, 5e-3, 3e-2, 24));
     sf_matchnet_free(&net); sf_matchnet_free(&dense);
     sf_match_shape_free(&sx); sf_match_shape_free(&sy);
     sf_mesh_free(&x); sf_mesh_free(&y);
