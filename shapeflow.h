@@ -59,9 +59,17 @@
      base (results, allocation, RNG, threads) -> tensor & autograd -> layers (linear and
      activations; conv3d, pooling, un-pooling, batchnorm; FeaStConv and patch pooling) ->
      optimizers & checkpoints -> mesh -> geodesics & patches -> voxels, FFD, flow fitting, ray
-     casting, marching cubes -> flow networks -> training (sf_trainer) -> datasets (procedural
-     shapes with semantic attributes, the flow dataset and its shards, corruptions) -> pictures
-     (PNG, rasterizer, SVG plots, color maps). The matching networks come next, before training.
+     casting, marching cubes -> flow networks -> matching networks -> training (sf_trainer) ->
+     datasets (procedural shapes with semantic attributes, the flow dataset and its shards,
+     corruptions, articulated bodies and matching pairs) -> flow system -> matching: rulers and
+     classical baselines -> matching system (models, sf_match) -> pictures (PNG, rasterizer, SVG
+     plots, color maps).
+
+   MATCHING TWO SHAPES (a rig, texture or colors from one character to another)
+     sf_match_model model; sf_match_model_load(&ctx, "tools/models/match.safetensors", 0, &model);
+     sf_match_options mo = {0};                  // network, 50 epochs of per-pair fine-tuning
+     int32_t *corr = malloc(sizeof(int32_t) * x.n_vertices);     // X vertex -> Y vertex
+     sf_match(&ctx, &model, &x, &y, &mo, corr, NULL, &report);   // any pose, frame, unit
 
    VOXELS AND FREE-FORM DEFORMATION
      sf_voxelize_options vo = {0}; vo.res = 32; vo.fill = 1;

@@ -1,0 +1,34 @@
+#!/bin/sh
+# The matching network against the classical baselines on the test sets of tools/match_testsets.sh:
+#   sh tools/match_results.sh SETS [MODEL] [NAME] [FINETUNE]
+# For every set of SETS: the network (MODEL, default the shipped tools/models/match.safetensors,
+# fine-tuned FINETUNE epochs on each pair, default 50) under the method name NAME (default net),
+# and without fine-tuning as NAME0; then every method's row (rigid, wks, zoomout, the network) and
+# one PCK plot with all of them. Writes SETS/results_NAME.md and SETS/<set>/pck_NAME.svg. Answers
+# already in a pair's directory (corr_METHOD.txt) are reused, so an interrupted run resumes.
+set -e
+SETS=${1:?usage: match_results.sh SETS [MODEL] [NAME] [FINETUNE]}
+MODEL=${2:-tools/models/match.safetensors}
+NAME=${3:-net}
+FT=${4:-50}
+SF=${SHAPEFLOW:-build/shapeflow}
+THREADS=${THREADS:-2}
+md="$SETS/results_$NAME.md"
+echo "| test set | pairs | method | mean geodesic error | / diameter | AUC | cycle error | s / pair |" > "$md"
+echo "|---|---|---|---|---|---|---|---|" >> "$md"
+for d in "$SETS"/*/; do
+  d=${d%/}; set_name=$(basename "$d")
+  [ -f "$d/manifest.json" ] || continue
+  $SF match eval --dir "$d" --methods "${NAME}0" --net-name "${NAME}0" --model "$MODEL" --finetune 0 --threads "$THREADS" --json > /dev/null
+  $SF match eval --dir "$d" --methods "rigid,wks,zoomout,${NAME}0,$NAME" --net-name "$NAME" --model "$MODEL" --finetune "$FT" \
+    --threads "$THREADS" --svg "$d/pck_$NAME.svg" --json > "$d/eval_$NAME.json"
+  python3 - "$d/eval_$NAME.json" "$set_name" >> "$md" <<'PY'
+import json, sys
+r = json.load(open(sys.argv[1]))
+for m in r["methods"]:
+    cy = "%.4f" % m["cycle_error"] if m["cycle_error"] >= 0 else "-"
+    print("| %s | %d | %s | %.4f | %.4f | %.3f | %s | %.2f |" % (sys.argv[2], r["pairs"], m["method"], m["mean_geodesic_error"],
+          m["mean_error_over_diameter"], m["auc"], cy, m["seconds_per_pair"]))
+PY
+done
+cat "$md"
