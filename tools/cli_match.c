@@ -443,6 +443,7 @@ static int cmd_match_run(int argc, char **argv)
 {
     const char *xp = NULL, *yp = NULL, *method = "net", *out = NULL, *rev = NULL, *model_path = NULL, *png = NULL, *plys = NULL;
     int threads = 2, i, rc = EXIT_FAILED, finetune = 50, json = 0, readout = SF_MATCH_READ_ASSOCIATION;
+    float finetune_lr = 0;
     char model_buf[1100];
     sf_context ctx;
     sf_thread_pool *pool;
@@ -470,6 +471,10 @@ static int cmd_match_run(int argc, char **argv)
             if (strcmp(argv[i], "association") == 0) readout = SF_MATCH_READ_ASSOCIATION;
             else if (strcmp(argv[i], "deformation") == 0) readout = SF_MATCH_READ_DEFORMATION;
             else return usage_error("match: --readout is association or deformation, not '%s'", argv[i]);
+        }
+        else if (strcmp(argv[i], "--finetune-lr") == 0 && i + 1 < argc) {
+            finetune_lr = (float)atof(argv[++i]);
+            if (!(finetune_lr > 0 && finetune_lr < 1)) return usage_error("match: bad --finetune-lr '%s'", argv[i]);
         }
         else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out = argv[++i];
         else if ((strcmp(argv[i], "--reverse-out") == 0 || strcmp(argv[i], "--reverse") == 0) && i + 1 < argc) rev = argv[++i];
@@ -513,6 +518,7 @@ static int cmd_match_run(int argc, char **argv)
         cli_progress bar;
         memset(&mo, 0, sizeof mo);
         mo.finetune_epochs = finetune > 0 ? finetune : -1;
+        mo.finetune_lr = finetune_lr;
         mo.readout = (sf_match_readout)readout;
         mo.progress = match_progress;
         mo.progress_user = &bar;
@@ -615,7 +621,8 @@ static int eval_dir(int argc, char **argv, const char *dir)
     const char *methods = "rigid,wks,zoomout", *md = NULL, *svg = NULL, *model_path = NULL, *net_name = "net";
     char names[8][32], path[1400], mf[1400], model_buf[1100];
     const char *name_ptr[8];
-    int json = 0, n_methods = 0, i, p, m, n_pairs = 0, threads = 2, rc = EXIT_FAILED, finetune = 50, readout = 0, have_model = 0;
+    int json = 0, n_methods = 0, i, p, m, n_pairs = 0, threads = 2, rc = EXIT_FAILED, finetune = 50, readout = 0, have_model = 0, max_pairs = 1 << 30;
+    float finetune_lr = 0;
     int n_cycle[8];
     sf_context ctx;
     sf_thread_pool *pool;
@@ -634,6 +641,8 @@ static int eval_dir(int argc, char **argv, const char *dir)
         else if (strcmp(argv[i], "--threads") == 0 && i + 1 < argc) threads = atoi(argv[++i]);
         else if (strcmp(argv[i], "--model") == 0 && i + 1 < argc) model_path = argv[++i];
         else if (strcmp(argv[i], "--net-name") == 0 && i + 1 < argc) net_name = argv[++i];
+        else if (strcmp(argv[i], "--finetune-lr") == 0 && i + 1 < argc) { finetune_lr = (float)atof(argv[++i]); if (!(finetune_lr > 0 && finetune_lr < 1)) return usage_error("match eval: bad --finetune-lr '%s'", argv[i]); }
+        else if (strcmp(argv[i], "--pairs") == 0 && i + 1 < argc) { max_pairs = atoi(argv[++i]); if (max_pairs < 1) return usage_error("match eval: bad --pairs '%s'", argv[i]); }
         else if (strcmp(argv[i], "--finetune") == 0 && i + 1 < argc) { finetune = atoi(argv[++i]); if (finetune < 0) return usage_error("match eval: bad --finetune '%s'", argv[i]); }
         else if (strcmp(argv[i], "--readout") == 0 && i + 1 < argc) {
             i++;
@@ -656,7 +665,7 @@ static int eval_dir(int argc, char **argv, const char *dir)
     }
     memset(&ctx, 0, sizeof ctx);
     pool = match_attach_threads(&ctx, threads);
-    for (p = 0; ; p++) {
+    for (p = 0; p < max_pairs; p++) {
         char pd[1000], rp[1400];
         sf_mesh x, y, yc;
         int32_t *gt = NULL, *c = NULL;
@@ -696,6 +705,7 @@ static int eval_dir(int argc, char **argv, const char *dir)
                     }
                     memset(&mo, 0, sizeof mo);
                     mo.finetune_epochs = finetune > 0 ? finetune : -1;
+                    mo.finetune_lr = finetune_lr;
                     mo.readout = (sf_match_readout)readout;
                     if (!cr || sf_match(&ctx, &model, &x, &y, &mo, c, cr, NULL) != SF_OK) { free(cr); fail_ctx(&ctx); goto out; }
                     if (sf_correspondence_save(&ctx, rp, cr, y.n_vertices) != SF_OK) { free(cr); fail_ctx(&ctx); goto out; }
