@@ -187,6 +187,25 @@ grep -q '2 connected pieces (repair: --largest-component)' "$dir/two.err"; check
 "$sf" match "$dir/two.off" "$dir/two.off" --method rigid --clean --largest-component -o "$dir/two.txt" 2>/dev/null; check match_repaired $? 0
 check match_repaired_map "$(tr '\n' ' ' < "$dir/two.txt")" "0 1 2 3 -1 -1 -1 -1 -1 "
 
+# --- the matching networks: train (tiny widths, 2 steps), match with the model, the shipped model
+"$sf" match train --data "$dir/md" --val "$dir/md" --val-pairs 1 --steps 2 --widths 8,8,8,8,8 -o "$dir/mm.safetensors" 2> "$dir/mt.err"; check match_train_ok $? 0
+[ -f "$dir/mm.safetensors" ] && [ -f "$dir/mm.last.safetensors" ] && grep -q '"val_geodesic_error"' "$dir/mm.log.jsonl"; check match_train_files $? 0
+"$sf" match train --data "$dir/md" --steps 2 --widths 8,8,8,8,8 -o "$dir/mm.safetensors" 2> "$dir/mt2.err"; check match_train_refuses_overwrite $? 1
+grep -q 'pass --resume' "$dir/mt2.err"; check match_train_refuses_message $? 0
+"$sf" match train --data "$dir/md" --steps 4 --widths 8,8,8,8,8 --resume -o "$dir/mm.safetensors" 2> "$dir/mt3.err"; check match_train_resume $? 0
+grep -q '(resumed)' "$dir/mt3.err"; check match_train_resumed $? 0
+"$sf" match "$p/x.ply" "$p/y.ply" --model "$dir/mm.safetensors" --finetune 2 -o "$dir/net.txt" --reverse "$dir/net_yx.txt" --png "$dir/net.png" --ply-colors "$dir/netc" --json > "$dir/net.json" 2> "$dir/net.err"; check match_net_ok $? 0
+grep -q '"scale_x":' "$dir/net.json" && grep -q '"class":"human"' "$dir/net.json" && [ -f "$dir/net.png" ] && [ -f "$dir/netc_y.ply" ]; check match_net_outputs $? 0
+check match_net_lines "$(grep -c . "$dir/net.txt")" "$nx"
+"$sf" match eval "$p/x.ply" "$p/y.ply" "$dir/net.txt" "$p/gt.txt" --reverse "$dir/net_yx.txt" --json | grep -q '"cycle_error":'; check match_net_eval $? 0
+"$sf" match "$p/x.ply" "$p/y.ply" --model "$dir/f.safetensors" -o "$dir/net2.txt" 2> "$dir/net2.err"; check match_net_wrong_model $? 1
+grep -q 'not a matching model' "$dir/net2.err"; check match_net_wrong_model_message $? 0
+"$sf" match eval --dir "$dir/md" --methods rigid,net --model "$dir/mm.safetensors" --finetune 0 --json > "$dir/mev.json"; check match_eval_dir_net $? 0
+grep -q '"method":"net".*"cycle_error":0' "$dir/mev.json"; check match_eval_dir_cycle $? 0
+if [ -f tools/models/match.safetensors ]; then
+  "$sf" match "$p/x.ply" "$p/y.ply" --finetune 0 -o "$dir/ship.txt" 2> "$dir/ship.err"; check match_shipped_model $? 0
+fi
+
 # progress: a bar with ETA redrawn in place under a terminal, plain lines (or none) otherwise,
 # never on stdout
 if command -v script >/dev/null 2>&1; then

@@ -123,8 +123,9 @@ static sf_result mt_validate(void *user, sf_tape *t, const sf_train_batch *b, do
         n++;
     }
     J->last_err = n ? err_sum / n : 0;
-    sf_train_metric(metrics, "val_loss", n ? loss_sum / n : 0);
-    sf_train_metric(metrics, "val_error", J->last_err);
+    /* logged with the trainer's "val_" prefix: val_total_loss, val_geodesic_error */
+    sf_train_metric(metrics, "total_loss", n ? loss_sum / n : 0);
+    sf_train_metric(metrics, "geodesic_error", J->last_err);
     *val_loss = J->select_error ? J->last_err : (n ? loss_sum / n : 0);
     return SF_OK;
 }
