@@ -4,7 +4,7 @@
 # 1. the training data: `match data`, 160 pairs of each class from the training split (640
 #    shapes) and 8 validation pairs of each class, 5,000 vertices (about 10 minutes on 2 cores);
 # 2. `match train`, seed 1, MINUTES of training (default 110) on 2 threads, float16 weights.
-# Everything is resumable: finished data sets are skipped, and an interrupted training continues
+# DATA_ONLY=1 stops after step 1. Everything is resumable: finished data sets are skipped, and an interrupted training continues
 # from WORK_DIR/match.last.safetensors. The model file records the command, the seed and the data.
 set -e
 W=${1:-build/match-model}
@@ -19,6 +19,7 @@ for spec in "human train 160 11" "animal train 160 12" "human val 8 13" "animal 
   rm -rf "$d"
   $SF match data --class "$1" --pairs "$3" --split "$2" --seed "$4" --threads "$THREADS" -o "$d"
 done
+[ -n "$DATA_ONLY" ] && exit 0   # DATA_ONLY=1: the training data alone (tools/match_ablations.sh)
 R=""
 [ -f "$W/match.last.safetensors" ] && R=--resume
 if [ ! -f "$W/match.safetensors" ] || [ -n "$R" ]; then
