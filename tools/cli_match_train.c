@@ -13,7 +13,8 @@ static const char *train_help =
 "usage: shapeflow match train --data DIR[,DIR...] [--val DIR[,DIR...]] [--epochs N | --minutes M | --steps N]\n"
 "                             [--threads T] [--resume] [--seed S] [--levels 4] [--widths 32,32,64,128,256]\n"
 "                             [--rotation 6d|axis-angle] [--no-deformation] [--no-reconstruction] [--augment DEG]\n"
-"                             [--select loss|error] [--lr LR] [--val-pairs N] [--float16] -o MODEL.safetensors\n"
+"                             [--select loss|error] [--lr LR] [--val-pairs N] [--checkpoint-every N] [--float16]\n"
+"                             -o MODEL.safetensors\n"
 "\n"
 "Trains the matching networks (association + deformation) on the shapes of generated pairs\n"
 "(`shapeflow match data`), unsupervised: the loss never sees the ground truth. Each step draws two\n"
@@ -24,6 +25,8 @@ static const char *train_help =
 "gt.txt for that alone. The model keeps the weights of the best validation (--select: the loss, as\n"
 "the paper, or the error). MODEL.last.safetensors holds the last state for --resume; MODEL.log.jsonl\n"
 "the steps and validations. Ctrl-C stops at the next step with the state saved.\n"
+"  --checkpoint-every N  steps between saves of the last state (default 100: a crash loses at most\n"
+"                    that many; Ctrl-C loses none)\n"
 "  --augment DEG     turn each shape by its own random rotation of at most DEG degrees (default 10):\n"
 "                    the slack the rigid pre-alignment of `shapeflow match` leaves\n"
 "  --no-deformation, --no-reconstruction, --levels: the ablations of the supplementary's Tables 2, 3\n";
@@ -287,7 +290,7 @@ static int parse_widths(const char *s, int *w)
 int cmd_match_train(int argc, char **argv)
 {
     const char *data = NULL, *val = NULL, *out = NULL;
-    int epochs = 0, resume = 0, threads = 2, val_pairs = 16, half = 0, no_recon = 0, i, c, l, rc = EXIT_FAILED, trainer_ok = 0;
+    int epochs = 0, resume = 0, threads = 2, val_pairs = 16, half = 0, no_recon = 0, i, c, l, rc = EXIT_FAILED, trainer_ok = 0, ckpt_every = 100;
     long long max_steps = 0;
     double minutes = 0, t_start = now_seconds();
     float lr_scale = 1;
@@ -334,6 +337,7 @@ int cmd_match_train(int argc, char **argv)
         else if (strcmp(a, "--lr") == 0 && v) { lr_scale = (float)(atof(v) / 1e-3); if (!(lr_scale > 0) || lr_scale > 100) return usage_error("match train: bad --lr '%s'", v); i++; }
         else if (strcmp(a, "--val-pairs") == 0 && v) { if ((val_pairs = parse_count(v)) < 1 || val_pairs > MT_MAX_VAL) return usage_error("match train: bad --val-pairs '%s' (1 to 64)", v); i++; }
         else if (strcmp(a, "--float16") == 0) half = 1;
+        else if (strcmp(a, "--checkpoint-every") == 0 && v) { if ((ckpt_every = parse_count(v)) < 1) return usage_error("match train: bad --checkpoint-every '%s'", v); i++; }
         else if (strcmp(a, "--resume") == 0) resume = 1;
         else return usage_error("match train: unknown option '%s' (see shapeflow match train --help)", a);
     }
@@ -393,7 +397,7 @@ int cmd_match_train(int argc, char **argv)
     sf_lr_schedule_add(&ctx, &o.schedule, 10, 2.5e-4f * lr_scale);
     o.checkpoint_path = last_path;
     o.best_path = best_path;
-    o.checkpoint_every = 100;
+    o.checkpoint_every = ckpt_every;
     o.resume = resume;
     o.stop = cli_catch_stop();
     o.seed = seed;
