@@ -131,6 +131,7 @@ fixtures:
 	/usr/bin/python3 tools/gen_conv3d_fixtures.py
 	/usr/bin/python3 tools/gen_flownet_fixture.py
 	python3 tools/gen_safetensors_fixture.py
+	sh tools/gen_matchnet_fixture.sh
 
 clean:
 	rm -rf build

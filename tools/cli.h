@@ -28,6 +28,8 @@ typedef struct cli_progress {
 void cli_progress_start(cli_progress *p, const char *label, double total, const char *unit);
 void cli_progress_update(cli_progress *p, double done, const char *note);
 void cli_progress_end(cli_progress *p, double done, const char *note);
+/* An sf_write_fn into a FILE * (a training log), flushed after each write. */
+int cli_log_write(void *user, const void *data, size_t size);
 
 /* Ctrl-C and SIGTERM set the returned flag instead of ending the program, so a long command
    stops at its next boundary with its work saved or reported (a training run passes it to

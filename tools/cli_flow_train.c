@@ -272,14 +272,6 @@ static sf_result train_validate(void *user, sf_tape *t, const sf_train_batch *b,
     return SF_OK;
 }
 
-static int train_log_write(void *user, const void *data, size_t size)
-{
-    FILE *f = (FILE *)user;
-    if (fwrite(data, 1, size, f) != size) return 1;
-    fflush(f);
-    return 0;
-}
-
 static int train_progress(void *user, const sf_train_progress *p)
 {
     train_job *J = (train_job *)user;
@@ -477,7 +469,7 @@ int cmd_flow_train(int argc, char **argv)
     if (ctx.replica == 0) {
         J.log = fopen(log_path, resume ? "a" : "w");
         if (!J.log) { fprintf(stderr, "shapeflow: flow train: cannot write %s: %s\n", log_path, strerror(errno)); goto done; }
-        o.log = train_log_write;
+        o.log = cli_log_write;
         o.log_user = J.log;
     }
     if (sf_trainer_init(&ctx, &tr, &o) != SF_OK) { rc = fail_ctx(&ctx); goto done; }

@@ -133,14 +133,6 @@ static sf_result mt_validate(void *user, sf_tape *t, const sf_train_batch *b, do
     return SF_OK;
 }
 
-static int mt_log_write(void *user, const void *data, size_t size)
-{
-    FILE *f = (FILE *)user;
-    if (fwrite(data, 1, size, f) != size) return 1;
-    fflush(f);
-    return 0;
-}
-
 static int mt_progress(void *user, const sf_train_progress *p)
 {
     mt_job *J = (mt_job *)user;
@@ -403,7 +395,7 @@ int cmd_match_train(int argc, char **argv)
     o.seed = seed;
     J.log = fopen(log_path, resume ? "a" : "w");
     if (!J.log) { fprintf(stderr, "shapeflow: match train: cannot write %s: %s\n", log_path, strerror(errno)); goto done; }
-    o.log = mt_log_write;
+    o.log = cli_log_write;
     o.log_user = J.log;
     if (sf_trainer_init(&ctx, &tr, &o) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
     trainer_ok = 1;

@@ -89,3 +89,11 @@ void cli_progress_end(cli_progress *p, double done, const char *note)
     p->done = 1;
     draw(p, done, note, 1);
 }
+
+int cli_log_write(void *user, const void *data, size_t size)
+{
+    FILE *f = (FILE *)user;
+    if (fwrite(data, 1, size, f) != size) return 1;
+    fflush(f);   /* a log read while the run goes on is complete up to its last line */
+    return 0;
+}

@@ -36,22 +36,11 @@ def read_safetensors(path):
 
 
 def write_safetensors(path, tensors, meta=None):
-    header, blobs, at = {}, [], 0
-    for name, t in tensors.items():
-        t = t.detach().contiguous().to(torch.float32)
-        b = t.numpy().tobytes()
-        header[name] = {"dtype": "F32", "shape": list(t.shape), "data_offsets": [at, at + len(b)]}
-        blobs.append(b)
-        at += len(b)
-    if meta:
-        header["__metadata__"] = meta
-    h = json.dumps(header).encode()
-    h += b" " * ((8 - len(h) % 8) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(h)))
-        f.write(h)
-        for b in blobs:
-            f.write(b)
+    """float32 tensors through tools/st_writer.py (the project's independent writer)"""
+    import os
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import st_writer
+    st_writer.write(path, {k: ("F32", list(t.shape), t.detach().reshape(-1).tolist()) for k, t in tensors.items()}, meta)
 
 
 class Shape:
