@@ -169,3 +169,26 @@ for c in gt rigid random; do
   t=$(for i in 1 2 3 4 5; do "$build/shapeflow" match eval "$x" "$y" "$f" "$gt" --json | sed 's/.*"seconds":\([0-9.]*\).*/\1/'; done | sort -n | sed -n 3p)
   echo "match eval 5k x 5k, $c map: median ${t} s"
 done
+
+# the matching networks: a training step on the 5k/5k pair (forward, the five losses, backward,
+# clipping, Adam) next to the PyTorch twin (tools/match_models.py, dense maps at the vertices) at
+# the same thread counts, both in the shipped model's state (its sharp maps are where exp()
+# would give subnormal floats); ours with the sparse level 0 (the default) and dense (the twin's
+# math). Then the whole `shapeflow match` (pre-alignment, 50 fine-tuning epochs, read-out).
+# Debian's torch calls the reference BLAS unless OpenBLAS is installed (libopenblas0-pthread).
+echo
+model=tools/models/match.safetensors
+if [ -f "$model" ]; then
+  "$build/shapeflow" match export "$x" "$y" --model "$model" -o "$md/pair_export.safetensors"
+  for th in 1 2; do
+    "$build/shapeflow" match bench "$x" "$y" --model "$model" --steps 6 --threads $th
+    "$build/shapeflow" match bench "$x" "$y" --model "$model" --steps 6 --threads $th --dense
+    if /usr/bin/python3 -c "import torch" 2>/dev/null; then
+      MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=1000000000000 OPENBLAS_NUM_THREADS=$th OMP_NUM_THREADS=$th \
+        /usr/bin/python3 tools/match_models.py bench "$md/pair_export.safetensors" --threads $th --steps 4 2>/dev/null
+    fi
+  done
+  "$build/shapeflow" match "$x" "$y" --finetune 50 --threads 2 -o "$md/net.txt" --json 2>/dev/null
+else
+  echo "matching networks: no $model"
+fi
