@@ -7,22 +7,29 @@ runner=${RUNNER:-}
 passed=0; failed=0
 pass() { passed=$((passed + 1)); }
 fail() { failed=$((failed + 1)); echo "FAIL $1"; }
-log=$(mktemp); trap 'rm -f "$log"' EXIT
+log=$(mktemp)
 
+checks=$(mktemp -d); trap 'rm -rf "$log" "$checks"' EXIT
 if [ "$mode" = test ] && [ -z "$runner" ]; then
-  # The header must build cleanly as C99 (gcc, clang) and as C++, in every configuration.
-  tu=$(mktemp --suffix=.c)
+  # The header must build cleanly as C99 (gcc, clang) and as C++, in every configuration. The
+  # twelve syntax checks run in the background, beside the CLI test (they use one core); their
+  # results are counted at the end.
+  tu="$checks/tu.c"
   printf '#define SHAPEFLOW_IMPLEMENTATION\n#include "shapeflow.h"\nint main(void) { return 0; }\n' > "$tu"
-  for cc in "gcc -std=c99" "clang -std=c99" "g++ -x c++ -std=c++11"; do
-    set -- $cc
-    if ! command -v "$1" >/dev/null 2>&1; then fail "compile[$cc]: $1 is not installed"; continue; fi
-    for cfg in "-DSF_THREADS" "-DSHAPEFLOW_STATIC -DSF_NO_PICTURES -DSF_NO_DATASETS" "-DSF_NO_SIMD -DSF_NO_STDIO -DSF_NO_TRAINING -DSF_NO_FLOW" "-march=native"; do
-      if $cc -I. -Wall -Wextra -Wpedantic -Werror $cfg -fsyntax-only "$tu" > "$log" 2>&1; then
-        pass; echo "PASS compile[$cc $cfg]"
-      else fail "compile[$cc $cfg]"; head -20 "$log"; fi
+  (
+    k=0
+    for cc in "gcc -std=c99" "clang -std=c99" "g++ -x c++ -std=c++11"; do
+      set -- $cc
+      for cfg in "-DSF_THREADS" "-DSHAPEFLOW_STATIC -DSF_NO_PICTURES -DSF_NO_DATASETS" "-DSF_NO_SIMD -DSF_NO_STDIO -DSF_NO_TRAINING -DSF_NO_FLOW" "-march=native"; do
+        k=$((k + 1))
+        if ! command -v "$1" >/dev/null 2>&1; then echo "FAIL compile[$cc]: $1 is not installed" > "$checks/$k.out"; continue; fi
+        if $cc -I. -Wall -Wextra -Wpedantic -Werror $cfg -fsyntax-only "$tu" > "$checks/$k.log" 2>&1; then
+          echo "PASS compile[$cc $cfg]" > "$checks/$k.out"
+        else { echo "FAIL compile[$cc $cfg]"; head -20 "$checks/$k.log"; } > "$checks/$k.out"; fi
+      done
     done
-  done
-  rm -f "$tu"
+  ) &
+  checks_pid=$!
 fi
 if [ "$mode" = test ] && [ -z "$runner" ] && [ -x "$build/shapeflow" ]; then
   echo "== cli"
@@ -45,5 +52,12 @@ for e in $examples; do
   echo "== example $e"
   if $runner "$build/examples/$e"; then pass; echo "PASS example $e"; else fail "example $e"; fi
 done
+if [ -n "$checks_pid" ]; then
+  wait "$checks_pid"
+  for o in "$checks"/*.out; do
+    cat "$o"
+    if grep -q '^PASS ' "$o"; then pass; else failed=$((failed + 1)); fi
+  done
+fi
 echo "$passed passed, $failed failed"
 [ "$failed" -eq 0 ]
