@@ -2231,7 +2231,8 @@ typedef int (*sf_match_progress_fn)(void *user, const sf_match_progress *p);   /
 typedef struct sf_match_options {
     sf_match_method method;      /* 0: the network */
     int finetune_epochs;         /* per-pair fine-tuning; 0: 50; negative: none */
-    float finetune_lr;           /* 0: 2.5e-4 (the training schedule's last rate) */
+    float finetune_lr;           /* 0: 1e-3 (chosen on validation pairs over 2.5e-4, the training
+                                    schedule's last rate: 0.167 vs 0.170 on humans, 0.028 vs 0.029 on animals) */
     sf_match_readout readout;    /* 0: argmax of the finest association */
     int no_prealign;             /* 1: the inputs are already in the model's frame */
     uint64_t seed;               /* of the patch sampling */
@@ -21036,7 +21037,7 @@ SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh
         for (k = 0; k < tuned.params.count; k++)
             memcpy(tuned.params.tensors[k]->data, m->net.params.tensors[k]->data, sizeof(float) * tuned.params.tensors[k]->size);
         net = &tuned;
-        if ((r = sf__match_finetune(ctx, net, &sx, &sy, epochs, o.finetune_lr > 0 ? o.finetune_lr : 2.5e-4f, &o, &rep)) != SF_OK) goto done;
+        if ((r = sf__match_finetune(ctx, net, &sx, &sy, epochs, o.finetune_lr > 0 ? o.finetune_lr : 1e-3f, &o, &rep)) != SF_OK) goto done;
     }
 #endif
     (void)epochs;   /* without the training section there is no fine-tuning */
