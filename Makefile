@@ -13,7 +13,7 @@ LIBS    = -lm -lpthread
 MAKEFLAGS += -j$(shell nproc 2>/dev/null || echo 2)
 
 TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_flownet test_voxel test_ffd test_scan test_train test_pictures test_datasets test_flowsys test_match test_matchnet
-EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv 04_conv3d 05_ffd_bend 07_deform
+EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv 04_conv3d 05_ffd_bend 07_deform 08_match
 # the kernel-heavy tests again on the other code paths: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
 VARIANTS = test_tensor_avx2 test_tensor_scalar test_feastconv_avx2 test_feastconv_scalar test_conv3d_avx2 test_conv3d_scalar
 

@@ -2175,8 +2175,10 @@ SFDEF sf_result sf_mesh_bend_limb(sf_context *ctx, const sf_mesh *m, const sf_be
    Orientation. The networks see positions and normals, so they are not rotation invariant; the
    pipeline makes their input canonical instead. X is aligned rigidly to Y (sf_match_rigid: PCA
    axes with the proper sign choices, trimmed ICP), then both are moved by the rigid motion that
-   aligns Y with the model's reference shape of its class (the class with the smallest residual),
-   so the pair arrives in the frame the model was trained in whatever its files' frames. Scale
+   aligns Y with the model's reference shape of its class, so the pair arrives in the frame the
+   model was trained in whatever its files' frames. The class is the one whose orientation gives
+   the smallest loss of the networks on the pair (sf_match_prealign alone takes the smallest
+   rigid residual, which a crouching human can get from the quadruped). Scale
    and position are removed by sf_match_shape_prepare (unit area, centroid at the origin). */
 
 /* --- models --------------------------------------------------------------------------------------
@@ -2215,6 +2217,14 @@ SFDEF sf_result sf_match_model_load(sf_context *ctx, const char *path, int for_t
    class whose reference fits Y best (-1: none). */
 SFDEF sf_result sf_match_prealign(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
                                   float tx[12], float ty[12], int *class_index, double *residual);
+/* The candidates, one a class (tx, ty, residual: row c; one identity row without classes): X
+   aligned to Y, both moved by Y's alignment to the class's reference (each by the sign choice of
+   the smallest residual). sf_match chooses the class by the networks' own loss on the pair,
+   which tells a crouching human from a quadruped where the residuals do not (measured; the loss
+   does not judge the sign choices better than ICP's residual: a flip is nearly an isometry). */
+#define SF_MATCH_MAX_CANDIDATES SF_MATCH_MAX_CLASSES
+SFDEF sf_result sf_match_prealign_candidates(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
+                                             float tx[][12], float ty[][12], double *residual, int *n_out);
 
 /* --- a training pair's loss ------------------------------------------------------------------------
    Both shapes turned by their own random rotation of at most augment_degrees (0: none) about a
@@ -2245,7 +2255,10 @@ typedef struct sf_match_report {
     double prealign_residual;    /* trimmed RMS distance of Y to the reference, normalized */
     int clamped;                 /* 1: a mesh had fewer vertices than the levels ask */
     double loss_before, loss_after;   /* of the fine-tuning */
-    double seconds_prealign, seconds_prepare, seconds_finetune, seconds_inference;
+    double seconds_prealign;     /* the rigid candidates and the networks' choice among them */
+    double seconds_prepare;      /* the patch hierarchies (again if the choice moved the frame) */
+    double seconds_finetune, seconds_inference;
+    int candidates;              /* frames tried (one a class) */
 } sf_match_report;
 /* corr_xy (x->n_vertices) gets a Y vertex for every X vertex; corr_yx (may be NULL) the reverse.
    The model is not changed (fine-tuning works on a copy). */
@@ -20835,27 +20848,44 @@ static void sf__rigid_to12(const sf_rigid_result *r, float out[12])
     for (i = 0; i < 3; i++) out[9 + i] = r->translation[i];
 }
 
+SFDEF sf_result sf_match_prealign_candidates(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
+                                             float tx[][12], float ty[][12], double *residual, int *n_out)
+{
+    sf_rigid_result rr;
+    float txy[12];
+    sf_result r;
+    int c, n_cls = m && m->n_classes > 0 ? m->n_classes : 1;
+    static const float identity[12] = {1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0};
+    if ((r = sf_match_rigid(ctx, x, y, NULL, &rr, NULL)) != SF_OK) return r;
+    sf__rigid_to12(&rr, txy);
+    for (c = 0; c < n_cls; c++) {
+        if (m && m->n_classes > 0) {
+            if ((r = sf_match_rigid(ctx, y, &m->reference[c], NULL, &rr, NULL)) != SF_OK) return r;
+            sf__rigid_to12(&rr, ty[c]);
+            if (residual) residual[c] = rr.residual;
+        } else {
+            memcpy(ty[c], identity, sizeof identity);
+            if (residual) residual[c] = 0;
+        }
+        sf__compose_rigid(ty[c], txy, tx[c]);
+    }
+    *n_out = n_cls;
+    return SF_OK;
+}
+
 SFDEF sf_result sf_match_prealign(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
                                   float tx[12], float ty[12], int *class_index, double *residual)
 {
-    sf_rigid_result rr, best;
-    float txy[12];
-    sf_result r;
-    int c, bc = -1;
-    static const float identity[12] = {1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0};
-    memcpy(ty, identity, sizeof identity);
-    memset(&best, 0, sizeof best);
-    best.residual = INFINITY;
-    for (c = 0; m && c < m->n_classes; c++) {
-        if ((r = sf_match_rigid(ctx, y, &m->reference[c], NULL, &rr, NULL)) != SF_OK) return r;
-        if (rr.residual < best.residual) { best = rr; bc = c; }
-    }
-    if (bc >= 0) sf__rigid_to12(&best, ty);
-    if ((r = sf_match_rigid(ctx, x, y, NULL, &rr, NULL)) != SF_OK) return r;
-    sf__rigid_to12(&rr, txy);
-    sf__compose_rigid(ty, txy, tx);
-    if (class_index) *class_index = bc;
-    if (residual) *residual = bc >= 0 ? best.residual : 0;
+    float ax[SF_MATCH_MAX_CANDIDATES][12], ay[SF_MATCH_MAX_CANDIDATES][12];
+    double res[SF_MATCH_MAX_CANDIDATES];
+    int c, best = 0, n = 0;
+    sf_result r = sf_match_prealign_candidates(ctx, m, x, y, ax, ay, res, &n);
+    if (r != SF_OK) return r;
+    for (c = 1; c < n; c++) if (res[c] < res[best]) best = c;
+    memcpy(tx, ax[best], sizeof ax[0]);
+    memcpy(ty, ay[best], sizeof ay[0]);
+    if (class_index) *class_index = m && m->n_classes > 0 ? best : -1;
+    if (residual) *residual = res[best];
     return SF_OK;
 }
 
@@ -20925,6 +20955,22 @@ SFDEF sf_tensor *sf_match_pair_loss(sf_tape *t, const sf_matchnet *net, const sf
 }
 
 /* --- one call --------------------------------------------------------------------------------------- */
+/* the rotation of a transform s R x + t (12 floats): R */
+static void sf__rotation_of(const float T[12], float R[9])
+{
+    float sc = sqrtf(T[0] * T[0] + T[3] * T[3] + T[6] * T[6]);
+    int i;
+    for (i = 0; i < 9; i++) R[i] = sc > 0 ? T[i] / sc : (i % 4 == 0);
+}
+/* Q = R(T) Rb^T: what turns a shape normalized in Rb's frame into T's */
+static void sf__relative_rotation(const float T[12], const float Rb[9], float Q[9])
+{
+    float R[9];
+    int a, b, c;
+    sf__rotation_of(T, R);
+    for (a = 0; a < 3; a++) for (b = 0; b < 3; b++) { Q[a * 3 + b] = 0; for (c = 0; c < 3; c++) Q[a * 3 + b] += R[a * 3 + c] * Rb[b * 3 + c]; }
+}
+
 static int sf__match_report_progress(const sf_match_options *o, const char *stage, int done, int total, double loss)
 {
     sf_match_progress p;
@@ -20977,10 +21023,10 @@ SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh
     sf_matchnet tuned, *net;
     sf_matchnet_output out;
     sf_tape t;
-    float tx[12], ty[12];
-    double t0;
-    int epochs, k, l;
-    sf_result r;
+    float tx[12], ty[12], cand_x[SF_MATCH_MAX_CANDIDATES][12], cand_y[SF_MATCH_MAX_CANDIDATES][12];
+    double t0, t_prep, cand_res[SF_MATCH_MAX_CANDIDATES];
+    int epochs, k, l, n_cand, best;
+    sf_result r = SF_OK;
     memset(&o, 0, sizeof o);
     if (opts) o = *opts;
     memset(&rep, 0, sizeof rep);
@@ -21000,24 +21046,66 @@ SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh
     }
     if (!m) return sf_error(ctx, SF_ERR_INVALID, "sf_match: the network method needs a model");
     epochs = o.finetune_epochs == 0 ? 50 : (o.finetune_epochs < 0 ? 0 : o.finetune_epochs);
-    /* 1. orientation */
+    /* 1. orientation: the rigid candidates, one a class */
     t0 = sf__clock_seconds();
+    n_cand = 1;
     if (o.no_prealign) {
         static const float identity[12] = {1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0};
-        memcpy(tx, identity, sizeof tx); memcpy(ty, identity, sizeof ty);
-    } else if ((r = sf_match_prealign(ctx, m, x, y, tx, ty, &rep.class_index, &rep.prealign_residual)) != SF_OK) return r;
-    rep.seconds_prealign = sf__clock_seconds() - t0;
-    sf__match_report_progress(&o, "align", 1, 1, 0);
-    /* 2. the shapes */
-    t0 = sf__clock_seconds();
+        memcpy(cand_x[0], identity, sizeof identity); memcpy(cand_y[0], identity, sizeof identity);
+        cand_res[0] = 0;
+    } else if ((r = sf_match_prealign_candidates(ctx, m, x, y, cand_x, cand_y, cand_res, &n_cand)) != SF_OK) return r;
+    for (k = 1, best = 0; k < n_cand; k++) if (cand_res[k] < cand_res[best]) best = k;
+    /* 2. the shapes, in the smallest residual's frame first */
     memset(&so, 0, sizeof so);
     so.n_levels = m->net.n_levels;
     for (l = 0; l < 3; l++) so.counts[l] = m->counts[l];
     so.seed = o.seed;
-    so.transform = tx;
+    so.transform = cand_x[best];
+    t_prep = sf__clock_seconds();
     if ((r = sf_match_shape_prepare(ctx, x, &so, &sx)) != SF_OK) return r;
-    so.transform = ty;
+    so.transform = cand_y[best];
     if ((r = sf_match_shape_prepare(ctx, y, &so, &sy)) != SF_OK) { sf_match_shape_free(&sx); return r; }
+    t_prep = sf__clock_seconds() - t_prep;
+    if (n_cand > 1) {
+        /* every other frame differs from this one by a rotation of each normalized shape only
+           (unit area and centroid remove the rest): the networks' loss in each frame */
+        double loss_best = INFINITY;
+        int chosen = best;
+        float Rbx[9], Rby[9];
+        sf__rotation_of(cand_x[best], Rbx);
+        sf__rotation_of(cand_y[best], Rby);
+        sf_tape_init(&t, ctx);
+        t.no_grad = 1;
+        for (k = 0; k < n_cand && r == SF_OK; k++) {
+            float Qx[9], Qy[9];
+            sf_match_shape vx, vy;
+            sf_tensor *loss;
+            sf__relative_rotation(cand_x[k], Rbx, Qx);
+            sf__relative_rotation(cand_y[k], Rby, Qy);
+            sf_tape_reset(&t);
+            if (!sf__rotated_view(&t, &sx, Qx, &vx) || !sf__rotated_view(&t, &sy, Qy, &vy)) { r = t.error ? t.error : SF_ERR_NOMEM; break; }
+            loss = sf_match_pair_loss(&t, &m->net, &vx, &vy, NULL, 0, 0, NULL);
+            if (!loss) { r = t.error ? t.error : SF_ERR_INVALID; break; }
+            if (loss->data[0] < loss_best) { loss_best = loss->data[0]; chosen = k; }
+        }
+        sf_tape_release(&t);
+        if (r != SF_OK) { sf_match_shape_free(&sx); sf_match_shape_free(&sy); return r; }
+        if (chosen != best) {
+            best = chosen;
+            sf_match_shape_free(&sx); sf_match_shape_free(&sy);
+            so.transform = cand_x[best];
+            if ((r = sf_match_shape_prepare(ctx, x, &so, &sx)) != SF_OK) return r;
+            so.transform = cand_y[best];
+            if ((r = sf_match_shape_prepare(ctx, y, &so, &sy)) != SF_OK) { sf_match_shape_free(&sx); return r; }
+        }
+    }
+    rep.seconds_prealign = sf__clock_seconds() - t0 - t_prep;
+    sf__match_report_progress(&o, "align", 1, 1, 0);
+    t0 = sf__clock_seconds() - t_prep;
+    memcpy(tx, cand_x[best], sizeof tx); memcpy(ty, cand_y[best], sizeof ty);
+    rep.class_index = !o.no_prealign && m->n_classes > 0 ? best : -1;
+    rep.candidates = n_cand;
+    rep.prealign_residual = cand_res[best];
     {   /* the scale of each input: the transform's scale times the normalization */
         float sxs = sqrtf(tx[0] * tx[0] + tx[3] * tx[3] + tx[6] * tx[6]), sys = sqrtf(ty[0] * ty[0] + ty[3] * ty[3] + ty[6] * ty[6]);
         rep.scale_x = sx.scale * sxs; rep.scale_y = sy.scale * sys;
