@@ -67,7 +67,7 @@ int main(int argc, char **argv)
     if (generated) {
         sf_match_pair_options po;
         memset(&po, 0, sizeof po);
-        po.n_vertices = 2500; po.split = SF_FLOW_SPLIT_TEST; po.seed = 8; po.topo = 1; po.rotate = 1;
+        po.n_vertices = 2500; po.split = SF_FLOW_SPLIT_TEST; po.seed = 1; po.topo = 1; po.rotate = 1;   /* seed 1, as the test sets */
         printf("08_match: generating a human pair with topological noise and a rotated Y ...\n");
         if (sf_body_template_build(&ctx, SF_BODY_HUMAN, NULL, &human) != SF_OK ||
             sf_match_pair_generate(&ctx, &human, &po, 0, &pair) != SF_OK) return fail(&ctx);
