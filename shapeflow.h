@@ -2261,7 +2261,8 @@ typedef struct sf_match_report {
     int candidates;              /* frames tried (one a class) */
 } sf_match_report;
 /* corr_xy (x->n_vertices) gets a Y vertex for every X vertex; corr_yx (may be NULL) the reverse.
-   The model is not changed (fine-tuning works on a copy). */
+   The model is not changed (fine-tuning works on a copy). Inputs are checked as
+   sf_match_check_input does, except that the networks accept edges of more than two faces. */
 SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
                          const sf_match_options *opts, int32_t *corr_xy, int32_t *corr_yx, sf_match_report *report);
 
@@ -19478,7 +19479,13 @@ SFDEF sf_result sf_correspondence_save(sf_context *ctx, const char *path, const 
 }
 #endif
 
+static sf_result sf__match_check(sf_context *ctx, const sf_mesh *m, const char *name, int min_vertices, int allow_nonmanifold);
 SFDEF sf_result sf_match_check_input(sf_context *ctx, const sf_mesh *m, const char *name, int min_vertices)
+{
+    return sf__match_check(ctx, m, name, min_vertices, 0);
+}
+
+static sf_result sf__match_check(sf_context *ctx, const sf_mesh *m, const char *name, int min_vertices, int allow_nonmanifold)
 {
     sf_graph g;
     int32_t *comp;
@@ -19497,7 +19504,7 @@ SFDEF sf_result sf_match_check_input(sf_context *ctx, const sf_mesh *m, const ch
     for (i = 0; i < m->n_vertices; i++) if (!used[i]) break;
     SF_FREE(used);
     if (i < m->n_vertices) return sf_error(ctx, SF_ERR_INVALID, "%s: vertex %d is in no face (repair: --clean)", name, i);
-    {   /* an edge of more than two faces: the Laplacian and the patch graphs assume a surface */
+    if (!allow_nonmanifold) {   /* an edge of more than two faces: the Laplacian assumes a surface */
         sf_mesh_edges e;
         int bad = -1;
         memset(&e, 0, sizeof e);
@@ -21032,7 +21039,10 @@ SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh
     memset(&rep, 0, sizeof rep);
     rep.class_index = -1;
     if (!x || !y || !corr_xy) return sf_error(ctx, SF_ERR_INVALID, "sf_match: NULL argument");
-    if ((r = sf_match_check_input(ctx, x, "X", 10)) != SF_OK || (r = sf_match_check_input(ctx, y, "Y", 10)) != SF_OK) return r;
+    {   /* the networks need a graph, not a surface: edges of more than two faces (glued scans) pass */
+        int lenient = o.method == SF_MATCH_NET;
+        if ((r = sf__match_check(ctx, x, "X", 10, lenient)) != SF_OK || (r = sf__match_check(ctx, y, "Y", 10, lenient)) != SF_OK) return r;
+    }
     if (o.method == SF_MATCH_METHOD_RIGID || o.method == SF_MATCH_METHOD_ZOOMOUT) {
         sf_rigid_result rr;
         sf_spectral_options sp;

@@ -507,7 +507,7 @@ static int cmd_match_run(int argc, char **argv)
     if (!match_load_mesh(&ctx, xp, &x) || !match_load_mesh(&ctx, yp, &y)) { fail_ctx(&ctx); goto done; }
     nx0 = x.n_vertices; ny0 = y.n_vertices;
     if (!repair_mesh(&ctx, &x, clean, largest, &kx, xp) || !repair_mesh(&ctx, &y, clean, largest, &ky, yp)) { fail_ctx(&ctx); goto done; }
-    if (!check_pair_inputs(&ctx, &x, xp, &y, yp)) { fail_ctx(&ctx); goto done; }
+    if (!have_model && !check_pair_inputs(&ctx, &x, xp, &y, yp)) { fail_ctx(&ctx); goto done; }   /* sf_match checks its own */
     c = (int32_t *)malloc(sizeof(int32_t) * (size_t)x.n_vertices);
     cr = (int32_t *)malloc(sizeof(int32_t) * (size_t)y.n_vertices);
     oc = (int32_t *)malloc(sizeof(int32_t) * (size_t)(nx0 > ny0 ? nx0 : ny0));
