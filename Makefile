@@ -36,6 +36,10 @@ LEAN = -DSF_NO_DATASETS -DSF_NO_FLOW -DSF_NO_PICTURES -DSF_NO_MATCHING
 CONFIG =
 $(LEAN_TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/tests/%): CONFIG = $(LEAN)
 $(BUILD)/tests/test_matchnet: CONFIG = -DSF_NO_DATASETS -DSF_NO_FLOW -DSF_NO_PICTURES
+# The examples that use only the core (and pictures) build the same way in make test; their
+# one-line compile commands (the full header) still work, as tests/run.sh's checks show.
+$(BUILD)/examples/02_geodesic_patches $(BUILD)/examples/03_feastconv $(BUILD)/examples/04_conv3d: CONFIG = $(LEAN)
+$(BUILD)/examples/01_autograd_mlp $(BUILD)/examples/05_ffd_bend: CONFIG = -DSF_NO_DATASETS -DSF_NO_FLOW -DSF_NO_MATCHING
 
 $(BUILD)/tests/%: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
 	@mkdir -p $(dir $@)
@@ -51,7 +55,7 @@ $(BUILD)/tests/%_scalar: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes
 
 $(BUILD)/examples/%: examples/%.c shapeflow.h examples/example_shapes.h
 	@mkdir -p $(dir $@)
-	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $< $(LIBS)
+	$(CC) $(WARN) $(CFLAGS) $(CONFIG) $(SAN) -o $@ $< $(LIBS)
 
 # Runs every test and example and the compiler checks; ends with "N passed, N failed".
 test: all

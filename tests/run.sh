@@ -12,7 +12,7 @@ log=$(mktemp)
 checks=$(mktemp -d); trap 'rm -rf "$log" "$checks"' EXIT
 if [ "$mode" = test ] && [ -z "$runner" ]; then
   # The header must build cleanly as C99 (gcc, clang) and as C++, in every configuration. The
-  # twelve syntax checks run in the background, beside the CLI test (they use one core); their
+  # twelve syntax checks run in the background, beside the tests (they use one core); their
   # results are counted at the end.
   tu="$checks/tu.c"
   printf '#define SHAPEFLOW_IMPLEMENTATION\n#include "shapeflow.h"\nint main(void) { return 0; }\n' > "$tu"
@@ -32,11 +32,9 @@ if [ "$mode" = test ] && [ -z "$runner" ]; then
   checks_pid=$!
 fi
 if [ "$mode" = test ] && [ -z "$runner" ] && [ -x "$build/shapeflow" ]; then
-  echo "== cli"
-  sh tests/test_cli.sh "$build" > "$log" 2>&1
-  cat "$log"
-  p=$(grep -c '^PASS ' "$log"); f=$(grep -c '^FAIL ' "$log")
-  passed=$((passed + p)); failed=$((failed + f))
+  # the CLI test (mostly one core) runs beside the test programs; counted at the end
+  sh tests/test_cli.sh "$build" > "$checks/cli.log" 2>&1 &
+  cli_pid=$!
 fi
 if [ "$mode" = test ]; then
   for t in $tests; do
@@ -52,6 +50,13 @@ for e in $examples; do
   echo "== example $e"
   if $runner "$build/examples/$e"; then pass; echo "PASS example $e"; else fail "example $e"; fi
 done
+if [ -n "$cli_pid" ]; then
+  wait "$cli_pid"
+  echo "== cli"
+  cat "$checks/cli.log"
+  p=$(grep -c '^PASS ' "$checks/cli.log"); f=$(grep -c '^FAIL ' "$checks/cli.log")
+  passed=$((passed + p)); failed=$((failed + f))
+fi
 if [ -n "$checks_pid" ]; then
   wait "$checks_pid"
   for o in "$checks"/*.out; do
