@@ -14470,7 +14470,7 @@ SFDEF sf_result sf_matchnet_init(sf_context *ctx, sf_matchnet *net, const sf_mat
     /* deformation: extractor (xyz, normal, mapped target; + center and mapped center a level), decoders */
     if ((r = sf__extractor_add(ctx, net, "deform.enc", 9, 6, g, &rng, &net->deform_enc)) != SF_OK) goto fail;
     for (l = net->n_levels - 1; l >= 0; l--) {
-        int w = sf_matchnet_width(net, l), in = w + 6 + (l < net->n_levels - 1 ? sf_matchnet_width(net, l + 1) : 0), k;
+        int w = sf_matchnet_width(net, l), in = w + 6 + (l < net->n_levels - 1 ? sf_matchnet_width(net, l + 1) : 0);
         int out = l == 0 ? 3 : rd + 3;
         snprintf(nm, sizeof nm, "dec%d", l);
         if ((r = sf__feast_params_add(ctx, &net->params, "deform", nm, in, w, net->o.heads, g, &rng, &net->deform_conv[l])) != SF_OK) goto fail;
@@ -14482,7 +14482,6 @@ SFDEF sf_result sf_matchnet_init(sf_context *ctx, sf_matchnet *net, const sf_mat
         sf_init_constant(net->deform_mlp2[l].w, 0);
         sf_init_constant(net->deform_mlp2[l].b, 0);
         if (l > 0 && rd == 6) { net->deform_mlp2[l].b->data[0] = 1; net->deform_mlp2[l].b->data[4] = 1; }
-        (void)k;
     }
     return SF_OK;
 fail:

@@ -59,7 +59,6 @@ typedef struct mt_job {
     FILE *log;
 } mt_job;
 
-static int mt_batch_unused;
 static sf_result mt_batch(void *user, sf_context *ctx, const sf_train_batch *b)
 {
     mt_job *J = (mt_job *)user;
@@ -294,7 +293,6 @@ int cmd_match_train(int argc, char **argv)
     sf_trainer tr;
     sf_trainer_options o;
     mt_job J;
-    (void)mt_batch_unused;
     memset(&no, 0, sizeof no);
     memset(&J, 0, sizeof J);
     J.augment = 10;
