@@ -18231,6 +18231,15 @@ static int sf__disk_loop(const sf_mesh *m, const int32_t *faces, int n, int32_t 
     return len;
 }
 
+typedef struct { int64_t edge; int32_t face; } sf__edge_face;
+
+static int sf__edge_face_cmp(const void *a, const void *b)
+{
+    const sf__edge_face *x = (const sf__edge_face *)a, *y = (const sf__edge_face *)b;
+    if (x->edge != y->edge) return (x->edge > y->edge) - (x->edge < y->edge);
+    return (x->face > y->face) - (x->face < y->face);
+}
+
 SFDEF sf_result sf_mesh_glue_contacts(sf_context *ctx, sf_mesh *m, const sf_glue_options *opts, sf_glue_report *report)
 {
     sf_glue_options o;
@@ -18243,6 +18252,7 @@ SFDEF sf_result sf_mesh_glue_contacts(sf_context *ctx, sf_mesh *m, const sf_glue
     unsigned char *face_used = NULL, *vert_used = NULL, *in_disk = NULL;
     const float *nrm;
     float chosen[64][3];
+    struct { int32_t disk[24]; int n_disk, first_face, end_face, alive; } bridge[64];
     int nv, i, n_con = 0, cap_con = 0, n_chosen = 0, n_newf = 0, cap_newf = 0, n_bridges = 0;
     sf_result r;
     if (!m || !m->faces || m->n_faces < 4) return sf_error(ctx, SF_ERR_INVALID, "sf_mesh_glue_contacts: a mesh with faces is needed");
@@ -18414,19 +18424,62 @@ SFDEF sf_result sf_mesh_glue_contacts(sf_context *ctx, sf_mesh *m, const sf_glue
         for (k = 0; k < lnb; k++) vert_used[lb[k]] = 1;
         if (n_chosen < 64) { memcpy(chosen[n_chosen++], pu, 3 * sizeof(float)); }
         if (n_chosen < 64) { memcpy(chosen[n_chosen++], pv, 3 * sizeof(float)); }
+        bridge[n_bridges].first_face = n_before; bridge[n_bridges].end_face = n_newf;
+        bridge[n_bridges].n_disk = na + nb;
+        memcpy(bridge[n_bridges].disk, da, sizeof(int32_t) * (size_t)na);
+        memcpy(bridge[n_bridges].disk + na, db, sizeof(int32_t) * (size_t)nb);
+        bridge[n_bridges].alive = 1;
         n_bridges++;
     }
     if (n_bridges) {
-        int nf = 0, f;
+        int nf = 0, f, b, pass, n_alive = n_bridges;
         int32_t *faces = (int32_t *)sf__alloc(ctx, 3 * ((size_t)m->n_faces + n_newf), sizeof(int32_t));
-        if (!faces) { r = SF_ERR_NOMEM; goto done; }
-        for (f = 0; f < m->n_faces; f++) if (!face_used[f]) { memcpy(faces + 3 * (size_t)nf, m->faces + 3 * (size_t)f, 3 * sizeof(int32_t)); nf++; }
-        memcpy(faces + 3 * (size_t)nf, newf, 3 * sizeof(int32_t) * (size_t)n_newf);
+        int32_t *owner = (int32_t *)sf__alloc(ctx, (size_t)m->n_faces + n_newf, sizeof(int32_t));
+        sf__edge_face *ek = (sf__edge_face *)sf__alloc(ctx, 3 * ((size_t)m->n_faces + n_newf), sizeof(sf__edge_face));
+        if (!faces || !owner || !ek) { SF_FREE(faces); SF_FREE(owner); SF_FREE(ek); r = SF_ERR_NOMEM; goto done; }
+        /* The guards above see one tube at a time. The whole result is checked once more: a bridge
+           whose faces put an edge in more than two faces is taken back (its disks restored) until
+           every edge is manifold, so a glued mesh is always one the Laplacian methods accept. */
+        for (pass = 0; pass <= n_bridges; pass++) {
+            int n_ek = 0, bad = 0, k;
+            nf = 0;
+            for (f = 0; f < m->n_faces; f++)
+                if (!face_used[f]) { memcpy(faces + 3 * (size_t)nf, m->faces + 3 * (size_t)f, 3 * sizeof(int32_t)); owner[nf++] = -1; }
+            for (b = 0; b < n_bridges; b++) {
+                if (!bridge[b].alive) continue;
+                for (f = bridge[b].first_face; f < bridge[b].end_face; f++) {
+                    memcpy(faces + 3 * (size_t)nf, newf + 3 * (size_t)f, 3 * sizeof(int32_t));
+                    owner[nf++] = b;
+                }
+            }
+            for (f = 0; f < nf; f++)
+                for (k = 0; k < 3; k++) {
+                    int64_t p0 = faces[3 * f + k], p1 = faces[3 * f + (k + 1) % 3];
+                    if (p0 > p1) { int64_t t = p0; p0 = p1; p1 = t; }
+                    ek[n_ek].edge = p0 * nv + p1; ek[n_ek++].face = f;
+                }
+            qsort(ek, (size_t)n_ek, sizeof *ek, sf__edge_face_cmp);
+            for (k = 0; k < n_ek;) {
+                int k2 = k;
+                while (k2 < n_ek && ek[k2].edge == ek[k].edge) k2++;
+                if (k2 - k > 2)
+                    for (; k < k2; k++) {
+                        int32_t ob = owner[ek[k].face];
+                        if (ob >= 0 && bridge[ob].alive) { bridge[ob].alive = 0; n_alive--; bad = 1; }
+                    }
+                k = k2;
+            }
+            if (!bad) break;
+            for (b = 0; b < n_bridges; b++)
+                if (!bridge[b].alive) for (k = 0; k < bridge[b].n_disk; k++) face_used[bridge[b].disk[k]] = 0;
+        }
+        SF_FREE(owner); SF_FREE(ek);
         SF_FREE(m->faces);
         m->faces = faces;
-        m->n_faces = nf + n_newf;
+        m->n_faces = nf;
         SF_FREE(m->normals); m->normals = NULL;
         if ((r = sf_mesh_compute_normals(ctx, m)) != SF_OK) goto done;
+        n_bridges = n_alive;
     }
     if (report) report->bridges = n_bridges;
     r = SF_OK;

@@ -213,6 +213,11 @@ static void test_topo_partial(void)
     sf_rng rng;
     memset(&o, 0, sizeof o);
     o.n_vertices = 2000; o.split = SF_FLOW_SPLIT_TEST; o.seed = 3; o.topo = 1;
+    /* pair 0 of this seed had two tubes that, each fine alone, shared an edge (in four faces):
+       the whole glued mesh is now checked and such a bridge taken back */
+    CHECK(sf_match_pair_generate(&ctx, &human, &o, 0, &P) == SF_OK);
+    CHECK(P.bridges > 0 && sf_mesh_check_closed_manifold(&ctx, &P.y, &genus) == SF_OK && genus == P.bridges);
+    sf_match_pair_free(&P);
     CHECK(sf_match_pair_generate(&ctx, &human, &o, 1, &P) == SF_OK);
     CHECK(P.bridges > 0);
     CHECK(P.y_clean.n_vertices == P.y.n_vertices);
