@@ -2103,6 +2103,11 @@ typedef struct sf_rigid_result {
 } sf_rigid_result;
 SFDEF sf_result sf_match_rigid(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const sf_rigid_options *opts,
                                sf_rigid_result *result, int32_t *corr_xy);
+/* All four proper sign choices, each refined by ICP, by residual (out[0] is sf_match_rigid's
+   answer). The residual cannot always tell a body from its flip (front/back, head/feet of two
+   different poses fit about as well); sf_match judges them by its networks instead. */
+SFDEF sf_result sf_match_rigid_candidates(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const sf_rigid_options *opts,
+                                          sf_rigid_result out[4], int *n_out);
 
 /* --- spectral baseline: cotangent Laplacian, eigenpairs, WKS, ZoomOut ---------------------------
    L (the cotangent Laplacian, positive semi-definite) and the lumped mass M (a third of the
@@ -2173,13 +2178,14 @@ SFDEF sf_result sf_mesh_bend_limb(sf_context *ctx, const sf_mesh *m, const sf_be
    pre-alignment, the network, per-pair fine-tuning, the read-out.
 
    Orientation. The networks see positions and normals, so they are not rotation invariant; the
-   pipeline makes their input canonical instead. X is aligned rigidly to Y (sf_match_rigid: PCA
-   axes with the proper sign choices, trimmed ICP), then both are moved by the rigid motion that
-   aligns Y with the model's reference shape of its class, so the pair arrives in the frame the
-   model was trained in whatever its files' frames. The class is the one whose orientation gives
-   the smallest loss of the networks on the pair (sf_match_prealign alone takes the smallest
-   rigid residual, which a crouching human can get from the quadruped). Scale
-   and position are removed by sf_match_shape_prepare (unit area, centroid at the origin). */
+   pipeline makes their input canonical instead. X is aligned rigidly to Y (PCA axes under the
+   four proper sign choices, each refined by trimmed ICP: sf_match_rigid_candidates), then both
+   are moved by the rigid motion that aligns Y with the model's reference shape of its class, so
+   the pair arrives in the frame the model was trained in whatever its files' frames. Of these
+   candidates (classes x sign choices) the networks' own loss on the pair picks one: ICP's
+   residual alone flips a body on a third of the human pairs (two poses fit about as well front
+   to back or head to feet), and takes a crouching human for a quadruped. Scale and position are
+   removed by sf_match_shape_prepare (unit area, centroid at the origin). */
 
 /* --- models --------------------------------------------------------------------------------------
    A safetensors file: the network's parameters (tools/match_models.py's names), float32 or
@@ -2217,14 +2223,16 @@ SFDEF sf_result sf_match_model_load(sf_context *ctx, const char *path, int for_t
    class whose reference fits Y best (-1: none). */
 SFDEF sf_result sf_match_prealign(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
                                   float tx[12], float ty[12], int *class_index, double *residual);
-/* The candidates, one a class (tx, ty, residual: row c; one identity row without classes): X
-   aligned to Y, both moved by Y's alignment to the class's reference (each by the sign choice of
-   the smallest residual). sf_match chooses the class by the networks' own loss on the pair,
-   which tells a crouching human from a quadruped where the residuals do not (measured; the loss
-   does not judge the sign choices better than ICP's residual: a flip is nearly an isometry). */
-#define SF_MATCH_MAX_CANDIDATES SF_MATCH_MAX_CLASSES
+/* The candidates (rows of tx, ty, residual, class_of; any of the last two may be NULL), one for
+   each class and each of the four sign choices of X onto Y (sf_match_rigid_candidates): X
+   aligned to Y, both moved by Y's alignment to the class's reference. residual: the two ICP
+   residuals per unit area, summed. Without classes, Y stays put (class -1). sf_match takes the
+   candidate of the smallest network loss on the pair: the loss tells a crouching human from a
+   quadruped, and a body from its flip, where the residuals do not (measured on validation pairs,
+   README "Matching system"). */
+#define SF_MATCH_MAX_CANDIDATES (4 * SF_MATCH_MAX_CLASSES)
 SFDEF sf_result sf_match_prealign_candidates(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
-                                             float tx[][12], float ty[][12], double *residual, int *n_out);
+                                             float tx[][12], float ty[][12], double *residual, int *class_of, int *n_out);
 
 /* --- a training pair's loss ------------------------------------------------------------------------
    Both shapes turned by their own random rotation of at most augment_degrees (0: none) about a
@@ -2245,6 +2253,9 @@ typedef struct sf_match_options {
                                     schedule's last rate: 0.167 vs 0.170 on humans, 0.028 vs 0.029 on animals) */
     sf_match_readout readout;    /* 0: argmax of the finest association */
     int no_prealign;             /* 1: the inputs are already in the model's frame */
+    float race_ratio;            /* the runner-up orientation of X is fine-tuned too (30% of the
+                                    epochs, the lower loss goes on) when its loss is within this
+                                    factor of the best; 0: 1.5; negative: never (see sf_match) */
     uint64_t seed;               /* of the patch sampling */
     sf_match_progress_fn progress;
     void *progress_user;
@@ -2258,7 +2269,12 @@ typedef struct sf_match_report {
     double seconds_prealign;     /* the rigid candidates and the networks' choice among them */
     double seconds_prepare;      /* the patch hierarchies (again if the choice moved the frame) */
     double seconds_finetune, seconds_inference;
-    int candidates;              /* frames tried (one a class) */
+    int candidates;              /* frames tried (classes x sign choices of X onto Y) */
+    double initial_losses[2];    /* the networks' loss in the best frame and in the best frame
+                                    of another orientation of X (0: none) */
+    int raced;                   /* 1: both were fine-tuned for 30% of the epochs, the lower
+                                    loss went on (the runner-up was within 1.5x) */
+    double race_losses[2];       /* their losses at the end of the race */
 } sf_match_report;
 /* corr_xy (x->n_vertices) gets a Y vertex for every X vertex; corr_yx (may be NULL) the reverse.
    The model is not changed (fine-tuning works on a copy). Inputs are checked as
@@ -19920,18 +19936,19 @@ static int sf__pair_d_cmp(const void *a, const void *b)
     return (x->i > y->i) - (x->i < y->i);
 }
 
-SFDEF sf_result sf_match_rigid(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const sf_rigid_options *opts,
-                               sf_rigid_result *result, int32_t *corr_xy)
+/* all proper sign choices, each refined by ICP, sorted by residual (cand[0] the smallest) */
+static sf_result sf__rigid_run(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const sf_rigid_options *opts,
+                               sf_rigid_result cand[4], int *n_cand, int32_t *corr_xy)
 {
     sf_rigid_options o;
     sf_kdtree tree;
-    double cx[3], cy[3], Cx[9], Cy[9], ax, ay, Ex[9], Ey[9], wx[3], wy[3], best = INFINITY;
+    double cx[3], cy[3], Cx[9], Cy[9], ax, ay, Ex[9], Ey[9], wx[3], wy[3];
     int32_t *sub = NULL;
     sf__pair_d *pd = NULL;
     int n_sub, i, k, choice;
     sf_rigid_result res;
     sf_result r;
-    if (!x || !y || !result) return sf_error(ctx, SF_ERR_INVALID, "sf_match_rigid: NULL argument");
+    *n_cand = 0;
     memset(&o, 0, sizeof o);
     if (opts) o = *opts;
     if (o.icp_iterations <= 0) o.icp_iterations = 40;
@@ -20004,16 +20021,20 @@ SFDEF sf_result sf_match_rigid(sf_context *ctx, const sf_mesh *x, const sf_mesh 
                 for (a = 0; a < 3; a++) t[a] = mq[a] - s * (R[3 * a] * mp[0] + R[3 * a + 1] * mp[1] + R[3 * a + 2] * mp[2]);
             }
         }
-        if (resid < best) {
-            best = resid;
+        {   /* insertion by residual */
+            int at = *n_cand;
+            memset(&res, 0, sizeof res);
             for (a = 0; a < 9; a++) res.rotation[a] = (float)R[a];
             for (a = 0; a < 3; a++) res.translation[a] = (float)t[a];
             res.scale = (float)s;
             res.residual = resid;
             res.sign_choice = choice;
+            while (at > 0 && cand[at - 1].residual > resid) { cand[at] = cand[at - 1]; at--; }
+            cand[at] = res;
+            (*n_cand)++;
         }
     }
-    *result = res;
+    res = cand[0];
     if (corr_xy)
         for (i = 0; i < x->n_vertices; i++) {
             const float *p = x->positions + 3 * (size_t)i;
@@ -20027,6 +20048,26 @@ done:
     sf_kdtree_free(&tree);
     SF_FREE(sub); SF_FREE(pd);
     return r;
+}
+
+SFDEF sf_result sf_match_rigid(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const sf_rigid_options *opts,
+                               sf_rigid_result *result, int32_t *corr_xy)
+{
+    sf_rigid_result cand[4];
+    int n = 0;
+    sf_result r;
+    if (!x || !y || !result) return sf_error(ctx, SF_ERR_INVALID, "sf_match_rigid: NULL argument");
+    if ((r = sf__rigid_run(ctx, x, y, opts, cand, &n, corr_xy)) != SF_OK) return r;
+    *result = cand[0];
+    return SF_OK;
+}
+
+SFDEF sf_result sf_match_rigid_candidates(sf_context *ctx, const sf_mesh *x, const sf_mesh *y, const sf_rigid_options *opts,
+                                          sf_rigid_result out[4], int *n_out)
+{
+    if (!x || !y || !out || !n_out) return sf_error(ctx, SF_ERR_INVALID, "sf_match_rigid_candidates: NULL argument");
+    *n_out = 0;
+    return sf__rigid_run(ctx, x, y, opts, out, n_out, NULL);
 }
 
 /* --- spectral baseline ---------------------------------------------------------------------------- */
@@ -20908,27 +20949,35 @@ static void sf__rigid_to12(const sf_rigid_result *r, float out[12])
 }
 
 SFDEF sf_result sf_match_prealign_candidates(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
-                                             float tx[][12], float ty[][12], double *residual, int *n_out)
+                                             float tx[][12], float ty[][12], double *residual, int *class_of, int *n_out)
 {
-    sf_rigid_result rr;
-    float txy[12];
+    sf_rigid_result rxy[4], rr;
+    float txy[4][12];
+    double area_y;
     sf_result r;
-    int c, n_cls = m && m->n_classes > 0 ? m->n_classes : 1;
+    int c, k, n_xy = 0, n = 0, n_cls = m && m->n_classes > 0 ? m->n_classes : 1;
     static const float identity[12] = {1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0};
-    if ((r = sf_match_rigid(ctx, x, y, NULL, &rr, NULL)) != SF_OK) return r;
-    sf__rigid_to12(&rr, txy);
+    if ((r = sf_match_rigid_candidates(ctx, x, y, NULL, rxy, &n_xy)) != SF_OK) return r;
+    if (n_xy < 1) return sf_error(ctx, SF_ERR_INVALID, "pre-alignment: no rigid candidate");
+    area_y = sqrt(sf_mesh_area(y));
+    if (!(area_y > 0)) area_y = 1;
+    for (k = 0; k < n_xy; k++) sf__rigid_to12(&rxy[k], txy[k]);
     for (c = 0; c < n_cls; c++) {
+        float tyc[12];
+        double ryc = 0;
         if (m && m->n_classes > 0) {
             if ((r = sf_match_rigid(ctx, y, &m->reference[c], NULL, &rr, NULL)) != SF_OK) return r;
-            sf__rigid_to12(&rr, ty[c]);
-            if (residual) residual[c] = rr.residual;
-        } else {
-            memcpy(ty[c], identity, sizeof identity);
-            if (residual) residual[c] = 0;
+            sf__rigid_to12(&rr, tyc);
+            ryc = rr.residual;
+        } else memcpy(tyc, identity, sizeof identity);
+        for (k = 0; k < n_xy; k++, n++) {
+            memcpy(ty[n], tyc, sizeof tyc);
+            sf__compose_rigid(tyc, txy[k], tx[n]);
+            if (residual) residual[n] = ryc + rxy[k].residual / area_y;   /* both per unit area */
+            if (class_of) class_of[n] = m && m->n_classes > 0 ? c : -1;
         }
-        sf__compose_rigid(ty[c], txy, tx[c]);
     }
-    *n_out = n_cls;
+    *n_out = n;
     return SF_OK;
 }
 
@@ -20937,13 +20986,13 @@ SFDEF sf_result sf_match_prealign(sf_context *ctx, const sf_match_model *m, cons
 {
     float ax[SF_MATCH_MAX_CANDIDATES][12], ay[SF_MATCH_MAX_CANDIDATES][12];
     double res[SF_MATCH_MAX_CANDIDATES];
-    int c, best = 0, n = 0;
-    sf_result r = sf_match_prealign_candidates(ctx, m, x, y, ax, ay, res, &n);
+    int c, best = 0, n = 0, cls[SF_MATCH_MAX_CANDIDATES];
+    sf_result r = sf_match_prealign_candidates(ctx, m, x, y, ax, ay, res, cls, &n);
     if (r != SF_OK) return r;
     for (c = 1; c < n; c++) if (res[c] < res[best]) best = c;
     memcpy(tx, ax[best], sizeof ax[0]);
     memcpy(ty, ay[best], sizeof ay[0]);
-    if (class_index) *class_index = m && m->n_classes > 0 ? best : -1;
+    if (class_index) *class_index = cls[best];
     if (residual) *residual = res[best];
     return SF_OK;
 }
@@ -21040,34 +21089,59 @@ static int sf__match_report_progress(const sf_match_options *o, const char *stag
 
 /* The per-pair fine-tuning: Adam on the pair alone (one step an epoch), gradients clipped at 1. */
 #ifndef SF_NO_TRAINING
-static sf_result sf__match_finetune(sf_context *ctx, sf_matchnet *net, const sf_match_shape *x, const sf_match_shape *y, int epochs,
-                                    float lr, const sf_match_options *o, sf_match_report *rep)
-{
+/* a fine-tuning run: a copy of the model's networks and its Adam state */
+typedef struct sf__match_tune {
+    sf_matchnet net;
     sf_optimizer opt;
+    int has_opt;
+} sf__match_tune;
+static void sf__match_tune_free(sf__match_tune *u)
+{
+    if (u->has_opt) sf_optimizer_release(&u->opt);
+    sf_matchnet_free(&u->net);
+    memset(u, 0, sizeof *u);
+}
+static sf_result sf__match_tune_begin(sf_context *ctx, const sf_match_model *m, float lr, sf__match_tune *u)
+{
+    sf_matchnet_options no = m->net.o;
     sf_adam_options ao;
-    sf_tape t;
     sf_result r;
-    int e;
+    int k;
+    memset(u, 0, sizeof *u);
+    no.inference = 0;
+    if ((r = sf_matchnet_init(ctx, &u->net, &no)) != SF_OK) return r;
+    for (k = 0; k < u->net.params.count; k++)
+        memcpy(u->net.params.tensors[k]->data, m->net.params.tensors[k]->data, sizeof(float) * u->net.params.tensors[k]->size);
     memset(&ao, 0, sizeof ao);
     ao.lr = lr;
-    if ((r = sf_optimizer_init_adam(ctx, &opt, &net->params, &ao)) != SF_OK) return r;
+    if ((r = sf_optimizer_init_adam(ctx, &u->opt, &u->net.params, &ao)) != SF_OK) { sf_matchnet_free(&u->net); return r; }
+    u->has_opt = 1;
+    return SF_OK;
+}
+/* epochs steps of Adam on the pair (gradient clipped at norm 1); the loss of the first and the
+   last step's forward; progress counts from done0 of total */
+static sf_result sf__match_finetune(sf_context *ctx, sf__match_tune *u, const sf_match_shape *x, const sf_match_shape *y, int epochs,
+                                    int done0, int total, const sf_match_options *o, double *loss_first, double *loss_last)
+{
+    sf_tape t;
+    sf_result r = SF_OK;
+    int e;
     sf_tape_init(&t, ctx);
     for (e = 0; e < epochs; e++) {
         sf_tensor *loss;
         sf_tape_reset(&t);
-        sf_params_clear_grad(&net->params);
-        loss = sf_match_pair_loss(&t, net, x, y, NULL, 0, 0, NULL);
+        sf_params_clear_grad(&u->net.params);
+        loss = sf_match_pair_loss(&t, &u->net, x, y, NULL, 0, 0, NULL);
         if (!loss) { r = t.error ? t.error : SF_ERR_INVALID; break; }
         if (!isfinite(loss->data[0])) { r = sf_error(ctx, SF_ERR_INVALID, "match: the fine-tuning loss is not finite"); break; }
-        if (e == 0) rep->loss_before = loss->data[0];
-        rep->loss_after = loss->data[0];
+        if (e == 0) *loss_first = loss->data[0];
+        *loss_last = loss->data[0];
         if ((r = sf_backward(&t, loss)) != SF_OK) break;
-        sf_clip_grad_norm(&net->params, 1.0f);
-        sf_optimizer_step(&opt);
-        if (sf__match_report_progress(o, "fine-tune", e + 1, epochs, loss->data[0])) break;
+        sf_clip_grad_norm(&u->net.params, 1.0f);
+        sf_optimizer_step(&u->opt);
+        if (sf__match_report_progress(o, "fine-tune", done0 + e + 1, total, loss->data[0])) break;
     }
     sf_tape_release(&t);
-    sf_optimizer_release(&opt);
     return r;
 }
 #endif
@@ -21078,17 +21152,26 @@ SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh
     sf_match_options o;
     sf_match_report rep;
     sf_match_shape_options so;
-    sf_match_shape sx, sy;
-    sf_matchnet tuned, *net;
+    sf_match_shape sx, sy, rx, ry;
+#ifndef SF_NO_TRAINING
+    sf__match_tune tuned, rival;
+#endif
+    const sf_matchnet *net;
     sf_matchnet_output out;
     sf_tape t;
     float tx[12], ty[12], cand_x[SF_MATCH_MAX_CANDIDATES][12], cand_y[SF_MATCH_MAX_CANDIDATES][12];
-    double t0, t_prep, cand_res[SF_MATCH_MAX_CANDIDATES];
-    int epochs, k, l, n_cand, best;
+    double t0, t_prep, cand_res[SF_MATCH_MAX_CANDIDATES], cand_loss[SF_MATCH_MAX_CANDIDATES];
+    int epochs, k, l, n_cand, best, first = 0, second = -1, cand_class[SF_MATCH_MAX_CANDIDATES];
     sf_result r = SF_OK;
     memset(&o, 0, sizeof o);
     if (opts) o = *opts;
     memset(&rep, 0, sizeof rep);
+    memset(&rx, 0, sizeof rx);
+    memset(&ry, 0, sizeof ry);
+#ifndef SF_NO_TRAINING
+    memset(&tuned, 0, sizeof tuned);
+    memset(&rival, 0, sizeof rival);
+#endif
     rep.class_index = -1;
     if (!x || !y || !corr_xy) return sf_error(ctx, SF_ERR_INVALID, "sf_match: NULL argument");
     {   /* the networks need a graph, not a surface: edges of more than two faces (glued scans) pass */
@@ -21108,14 +21191,15 @@ SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh
     }
     if (!m) return sf_error(ctx, SF_ERR_INVALID, "sf_match: the network method needs a model");
     epochs = o.finetune_epochs == 0 ? 50 : (o.finetune_epochs < 0 ? 0 : o.finetune_epochs);
-    /* 1. orientation: the rigid candidates, one a class */
+    /* 1. orientation: the rigid candidates, one for each class and sign choice of X onto Y */
     t0 = sf__clock_seconds();
     n_cand = 1;
     if (o.no_prealign) {
         static const float identity[12] = {1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0};
         memcpy(cand_x[0], identity, sizeof identity); memcpy(cand_y[0], identity, sizeof identity);
         cand_res[0] = 0;
-    } else if ((r = sf_match_prealign_candidates(ctx, m, x, y, cand_x, cand_y, cand_res, &n_cand)) != SF_OK) return r;
+        cand_class[0] = -1;
+    } else if ((r = sf_match_prealign_candidates(ctx, m, x, y, cand_x, cand_y, cand_res, cand_class, &n_cand)) != SF_OK) return r;
     for (k = 1, best = 0; k < n_cand; k++) if (cand_res[k] < cand_res[best]) best = k;
     /* 2. the shapes, in the smallest residual's frame first */
     memset(&so, 0, sizeof so);
@@ -21131,8 +21215,6 @@ SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh
     if (n_cand > 1) {
         /* every other frame differs from this one by a rotation of each normalized shape only
            (unit area and centroid remove the rest): the networks' loss in each frame */
-        double loss_best = INFINITY;
-        int chosen = best;
         float Rbx[9], Rby[9];
         sf__rotation_of(cand_x[best], Rbx);
         sf__rotation_of(cand_y[best], Rby);
@@ -21148,12 +21230,24 @@ SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh
             if (!sf__rotated_view(&t, &sx, Qx, &vx) || !sf__rotated_view(&t, &sy, Qy, &vy)) { r = t.error ? t.error : SF_ERR_NOMEM; break; }
             loss = sf_match_pair_loss(&t, &m->net, &vx, &vy, NULL, 0, 0, NULL);
             if (!loss) { r = t.error ? t.error : SF_ERR_INVALID; break; }
-            if (loss->data[0] < loss_best) { loss_best = loss->data[0]; chosen = k; }
+            cand_loss[k] = loss->data[0];
         }
         sf_tape_release(&t);
         if (r != SF_OK) { sf_match_shape_free(&sx); sf_match_shape_free(&sy); return r; }
-        if (chosen != best) {
-            best = chosen;
+        {   /* the two best relative orientations of X to Y (rows class-major, one a sign choice) */
+            int n_sign = n_cand / (m->n_classes > 0 ? m->n_classes : 1), g;
+            first = second = -1;
+            for (g = 0; g < n_sign; g++) {
+                int c, row = g;
+                for (c = g; c < n_cand; c += n_sign) if (cand_loss[c] < cand_loss[row]) row = c;
+                if (first < 0 || cand_loss[row] < cand_loss[first]) { second = first; first = row; }
+                else if (second < 0 || cand_loss[row] < cand_loss[second]) second = row;
+            }
+        }
+        rep.initial_losses[0] = cand_loss[first];
+        if (second >= 0) rep.initial_losses[1] = cand_loss[second];
+        if (first != best) {
+            best = first;
             sf_match_shape_free(&sx); sf_match_shape_free(&sy);
             so.transform = cand_x[best];
             if ((r = sf_match_shape_prepare(ctx, x, &so, &sx)) != SF_OK) return r;
@@ -21164,35 +21258,63 @@ SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh
     rep.seconds_prealign = sf__clock_seconds() - t0 - t_prep;
     sf__match_report_progress(&o, "align", 1, 1, 0);
     t0 = sf__clock_seconds() - t_prep;
-    memcpy(tx, cand_x[best], sizeof tx); memcpy(ty, cand_y[best], sizeof ty);
-    rep.class_index = !o.no_prealign && m->n_classes > 0 ? best : -1;
     rep.candidates = n_cand;
-    rep.prealign_residual = cand_res[best];
-    {   /* the scale of each input: the transform's scale times the normalization */
-        float sxs = sqrtf(tx[0] * tx[0] + tx[3] * tx[3] + tx[6] * tx[6]), sys = sqrtf(ty[0] * ty[0] + ty[3] * ty[3] + ty[6] * ty[6]);
-        rep.scale_x = sx.scale * sxs; rep.scale_y = sy.scale * sys;
-    }
     rep.clamped = sx.clamped || sy.clamped;
     rep.seconds_prepare = sf__clock_seconds() - t0;
     sf__match_report_progress(&o, "patches", 1, 1, 0);
-    /* 3. fine-tuning on a copy */
-    net = (sf_matchnet *)&m->net;
-    memset(&tuned, 0, sizeof tuned);
+    /* 3. fine-tuning on a copy; when the runner-up orientation's loss is close, both are tuned
+       for a part of the epochs and the lower loss goes on */
+    net = &m->net;
     t0 = sf__clock_seconds();
 #ifndef SF_NO_TRAINING
     if (epochs > 0) {
-        sf_matchnet_options no = m->net.o;
-        no.inference = 0;
-        if ((r = sf_matchnet_init(ctx, &tuned, &no)) != SF_OK) goto done;
-        for (k = 0; k < tuned.params.count; k++)
-            memcpy(tuned.params.tensors[k]->data, m->net.params.tensors[k]->data, sizeof(float) * tuned.params.tensors[k]->size);
-        net = &tuned;
-        if ((r = sf__match_finetune(ctx, net, &sx, &sy, epochs, o.finetune_lr > 0 ? o.finetune_lr : 1e-3f, &o, &rep)) != SF_OK) goto done;
+        float lr = o.finetune_lr > 0 ? o.finetune_lr : 1e-3f;
+        double ratio = o.race_ratio > 0 ? o.race_ratio : (o.race_ratio < 0 ? 0 : 1.5);
+        int race_epochs = epochs * 3 / 10, race = second >= 0 && race_epochs >= 5 && cand_loss[second] < ratio * cand_loss[first];
+        int total = epochs + (race ? race_epochs : 0);
+        double loss_first = 0, loss_last = 0;
+        sf__match_tune *cur = &tuned, *other = &rival;
+        if ((r = sf__match_tune_begin(ctx, m, lr, &tuned)) != SF_OK) goto done;
+        net = &tuned.net;
+        if (race) {
+            double rival_first = 0, rival_last = 0;
+            rep.raced = 1;
+            if ((r = sf__match_finetune(ctx, &tuned, &sx, &sy, race_epochs, 0, total, &o, &loss_first, &loss_last)) != SF_OK) goto done;
+            so.transform = cand_x[second];
+            if ((r = sf_match_shape_prepare(ctx, x, &so, &rx)) != SF_OK) goto done;
+            so.transform = cand_y[second];
+            if ((r = sf_match_shape_prepare(ctx, y, &so, &ry)) != SF_OK) goto done;
+            if ((r = sf__match_tune_begin(ctx, m, lr, &rival)) != SF_OK) goto done;
+            if ((r = sf__match_finetune(ctx, &rival, &rx, &ry, race_epochs, race_epochs, total, &o, &rival_first, &rival_last)) != SF_OK) goto done;
+            rep.race_losses[0] = loss_last; rep.race_losses[1] = rival_last;
+            if (rival_last < loss_last) {   /* the runner-up wins: it goes on in its frame (the
+                                               optimizer points into its run, so runs stay put) */
+                cur = &rival; other = &tuned;
+                { sf_match_shape ts = sx; sx = rx; rx = ts; ts = sy; sy = ry; ry = ts; }
+                best = second;
+                loss_first = rival_first;
+            }
+            sf__match_tune_free(other);
+            sf_match_shape_free(&rx); sf_match_shape_free(&ry);
+            net = &cur->net;
+            {   double keep = loss_first;
+                if ((r = sf__match_finetune(ctx, cur, &sx, &sy, epochs - race_epochs, 2 * race_epochs, total, &o, &loss_first, &loss_last)) != SF_OK) goto done;
+                loss_first = keep; }
+        } else if ((r = sf__match_finetune(ctx, cur, &sx, &sy, epochs, 0, total, &o, &loss_first, &loss_last)) != SF_OK) goto done;
+        rep.loss_before = loss_first;
+        rep.loss_after = loss_last;
     }
 #endif
     (void)epochs;   /* without the training section there is no fine-tuning */
     if (r != SF_OK) goto done;
     rep.seconds_finetune = sf__clock_seconds() - t0;
+    memcpy(tx, cand_x[best], sizeof tx); memcpy(ty, cand_y[best], sizeof ty);
+    rep.class_index = cand_class[best];
+    rep.prealign_residual = cand_res[best];
+    {   /* the scale of each input: the transform's scale times the normalization */
+        float sxs = sqrtf(tx[0] * tx[0] + tx[3] * tx[3] + tx[6] * tx[6]), sys = sqrtf(ty[0] * ty[0] + ty[3] * ty[3] + ty[6] * ty[6]);
+        rep.scale_x = sx.scale * sxs; rep.scale_y = sy.scale * sys;
+    }
     /* 4. the read-out */
     t0 = sf__clock_seconds();
     sf_tape_init(&t, ctx);
@@ -21218,7 +21340,12 @@ SFDEF sf_result sf_match(sf_context *ctx, const sf_match_model *m, const sf_mesh
     rep.seconds_inference = sf__clock_seconds() - t0;
     sf__match_report_progress(&o, "read-out", 1, 1, 0);
 done:
-    sf_matchnet_free(&tuned);
+#ifndef SF_NO_TRAINING
+    sf__match_tune_free(&tuned);
+    sf__match_tune_free(&rival);
+#endif
+    sf_match_shape_free(&rx);
+    sf_match_shape_free(&ry);
     sf_match_shape_free(&sx);
     sf_match_shape_free(&sy);
     if (report) *report = rep;

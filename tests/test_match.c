@@ -372,6 +372,19 @@ static void test_rigid_spectral(void)
     for (v = 0; v < x.n_vertices; v++) exact += c[v] == v;
     CHECK(exact == x.n_vertices);   /* the blob has no symmetry: every vertex found */
     CHECK(fabs(rr.scale - 2.5) < 1e-3);
+    {   /* the four proper sign choices, by residual; the first is sf_match_rigid's answer */
+        sf_rigid_result cand[4];
+        int n = 0, i, a;
+        CHECK(sf_match_rigid_candidates(&ctx, &x, &y, NULL, cand, &n) == SF_OK && n == 4);
+        for (i = 0; i < n; i++) {
+            const float *Q = cand[i].rotation;
+            double det = Q[0] * (Q[4] * Q[8] - Q[5] * Q[7]) - Q[1] * (Q[3] * Q[8] - Q[5] * Q[6]) + Q[2] * (Q[3] * Q[7] - Q[4] * Q[6]);
+            CHECK(fabs(det - 1) < 1e-4);   /* a rotation, never a reflection (float rounding) */
+            if (i) CHECK(cand[i].residual >= cand[i - 1].residual && cand[i].sign_choice != cand[i - 1].sign_choice);
+        }
+        for (a = 0; a < 9; a++) CHECK(cand[0].rotation[a] == rr.rotation[a]);
+        CHECK(cand[0].residual < 1e-3 && cand[1].residual > 10 * cand[0].residual);   /* exact fit vs a wrong frame */
+    }
     {   /* spectral: intrinsic, so the same mesh moved matches well too */
         sf_spectral_options so;
         memset(&so, 0, sizeof so);
@@ -585,6 +598,17 @@ static void test_match_invariance(void)
     CHECK(sf_match(&ctx, &m, &x, &y, &o, c1, c2, &rep) == SF_OK);
     CHECK(rep.loss_after < rep.loss_before);
     for (v = 0; v < x.n_vertices; v++) CHECK(c1[v] >= 0 && c1[v] < y.n_vertices);
+    /* the candidates: one class x four sign choices; the two best orientations raced when asked */
+    CHECK(rep.candidates == 4);
+    CHECK(rep.initial_losses[0] > 0 && rep.initial_losses[1] >= rep.initial_losses[0]);
+    o.finetune_epochs = 20;
+    o.race_ratio = 1e9f;   /* always race */
+    CHECK(sf_match(&ctx, &m, &x, &y, &o, c1, NULL, &rep) == SF_OK);
+    CHECK(rep.raced == 1 && rep.race_losses[0] > 0 && rep.race_losses[1] > 0);
+    CHECK(rep.loss_after < rep.loss_before);   /* the winner's run went on and kept learning */
+    o.race_ratio = -1;     /* never */
+    CHECK(sf_match(&ctx, &m, &x, &y, &o, c2, NULL, &rep2) == SF_OK);
+    CHECK(rep2.raced == 0);
     sf_match_model_free(&m);
     /* the default counts (800, 200, 50) on ~200-vertex meshes: clamped with the flag */
     {

@@ -11,7 +11,7 @@
 #include <unistd.h>
 
 static const char *match_help =
-    "usage: shapeflow match X Y [--method net|rigid|wks|zoomout] [--model M] [--finetune 50]\n"
+    "usage: shapeflow match X Y [--method net|rigid|wks|zoomout] [--model M] [--finetune 50] [--no-race]\n"
     "                            [--readout association|deformation] -o CORR.txt [--reverse CORR_YX.txt]\n"
     "                            [--png TRANSFER.png] [--ply-colors PREFIX] [--json] [--clean]\n"
     "                            [--largest-component] [--threads T]\n"
@@ -30,6 +30,9 @@ static const char *match_help =
     "                   networks of the model (default: the shipped tools/models/match.safetensors) after\n"
     "                   a rigid pre-alignment, fine-tuned on the pair for --finetune epochs (0: none), read\n"
     "                   from the finest association or the deformed X's nearest Y vertex (--readout).\n"
+    "                   The pre-alignment tries every class and sign choice and keeps the networks' lowest\n"
+    "                   loss; when the runner-up orientation of X is close (within 1.5x), both are\n"
+    "                   fine-tuned for 30% of the epochs and the lower loss goes on (--no-race: never).\n"
     "                   Classical: rigid (PCA axes + trimmed ICP + nearest vertex), wks (wave kernel\n"
     "                   signatures), zoomout (WKS refined by ZoomOut). --png draws X colored by position\n"
     "                   beside Y colored through the map; --ply-colors writes both as colored PLYs.\n"
@@ -442,7 +445,7 @@ static int write_color_plys(sf_context *ctx, const char *prefix, sf_mesh *x, sf_
 static int cmd_match_run(int argc, char **argv)
 {
     const char *xp = NULL, *yp = NULL, *method = "net", *out = NULL, *rev = NULL, *model_path = NULL, *png = NULL, *plys = NULL;
-    int threads = 2, i, rc = EXIT_FAILED, finetune = 50, json = 0, readout = SF_MATCH_READ_ASSOCIATION;
+    int threads = 2, i, rc = EXIT_FAILED, finetune = 50, json = 0, readout = SF_MATCH_READ_ASSOCIATION, no_race = 0;
     float finetune_lr = 0;
     char model_buf[1100];
     sf_context ctx;
@@ -476,6 +479,7 @@ static int cmd_match_run(int argc, char **argv)
             finetune_lr = (float)atof(argv[++i]);
             if (!(finetune_lr > 0 && finetune_lr < 1)) return usage_error("match: bad --finetune-lr '%s'", argv[i]);
         }
+        else if (strcmp(argv[i], "--no-race") == 0) no_race = 1;
         else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out = argv[++i];
         else if ((strcmp(argv[i], "--reverse-out") == 0 || strcmp(argv[i], "--reverse") == 0) && i + 1 < argc) rev = argv[++i];
         else if (strcmp(argv[i], "--png") == 0 && i + 1 < argc) png = argv[++i];
@@ -519,6 +523,7 @@ static int cmd_match_run(int argc, char **argv)
         memset(&mo, 0, sizeof mo);
         mo.finetune_epochs = finetune > 0 ? finetune : -1;
         mo.finetune_lr = finetune_lr;
+        mo.race_ratio = no_race ? -1.0f : 0.0f;
         mo.readout = (sf_match_readout)readout;
         mo.progress = match_progress;
         mo.progress_user = &bar;
@@ -557,10 +562,12 @@ static int cmd_match_run(int argc, char **argv)
         if (have_model)
             printf(",\"model\":\"%s\",\"finetune_epochs\":%d,\"readout\":\"%s\",\"scale_x\":%.6g,\"scale_y\":%.6g,\"class\":\"%s\","
                    "\"prealign_residual\":%.6g,\"clamped\":%d,\"loss_before\":%.6g,\"loss_after\":%.6g,"
-                   "\"seconds_prealign\":%.3f,\"seconds_prepare\":%.3f,\"seconds_finetune\":%.3f,\"seconds_inference\":%.3f",
+                   "\"seconds_prealign\":%.3f,\"seconds_prepare\":%.3f,\"seconds_finetune\":%.3f,\"seconds_inference\":%.3f,"
+                   "\"candidates\":%d,\"initial_losses\":[%.6g,%.6g],\"raced\":%d,\"race_losses\":[%.6g,%.6g]",
                    model_path, finetune, readout == SF_MATCH_READ_DEFORMATION ? "deformation" : "association", rep.scale_x, rep.scale_y,
                    rep.class_index >= 0 ? model.class_name[rep.class_index] : "", rep.prealign_residual, rep.clamped, rep.loss_before,
-                   rep.loss_after, rep.seconds_prealign, rep.seconds_prepare, rep.seconds_finetune, rep.seconds_inference);
+                   rep.loss_after, rep.seconds_prealign, rep.seconds_prepare, rep.seconds_finetune, rep.seconds_inference,
+                   rep.candidates, rep.initial_losses[0], rep.initial_losses[1], rep.raced, rep.race_losses[0], rep.race_losses[1]);
         printf("}\n");
     }
     rc = EXIT_OK;

@@ -231,7 +231,9 @@ static int load_train(mt_job *J, const char *dirs)
     return J->n_shapes > 0;
 }
 
-/* Validation pairs: pre-aligned as `shapeflow match` would, once. */
+/* Validation pairs, in the generator's frame as the training pairs are: the error chooses the
+   weights, so it measures the networks alone (the pre-alignment, which the weights do not
+   change, would add the noise of its flips; the test sets measure the whole pipeline). */
 static int load_val(mt_job *J, const char *dirs, int max_pairs)
 {
     const char *s = dirs;
@@ -244,7 +246,6 @@ static int load_val(mt_job *J, const char *dirs, int max_pairs)
         s += len + (s[len] == ',');
         for (p = 0; J->n_val < max_pairs; p++) {
             mt_val *v = &J->val[J->n_val];
-            float tx[12], ty[12];
             memset(v, 0, sizeof *v);
             snprintf(path, sizeof path, "%s/pair_%04d/gt.txt", dir, p);
             if (!match_file_exists(path)) break;
@@ -256,8 +257,7 @@ static int load_val(mt_job *J, const char *dirs, int max_pairs)
             v->corr = (int32_t *)malloc(sizeof(int32_t) * (size_t)v->x.n_vertices);
             snprintf(path, sizeof path, "%s/pair_%04d/gt.txt", dir, p);
             if (!v->gt || !v->corr || sf_correspondence_load(J->ctx, path, v->x.n_vertices, v->y.n_vertices, 1, v->gt) != SF_OK) { fail_ctx(J->ctx); return 0; }
-            if (sf_match_prealign(J->ctx, &J->model, &v->x, &v->y, tx, ty, NULL, NULL) != SF_OK ||
-                !prepare_shape(J, &v->x, tx, 1, &v->sx) || !prepare_shape(J, &v->y, ty, 1, &v->sy)) { fail_ctx(J->ctx); return 0; }
+            if (!prepare_shape(J, &v->x, NULL, 1, &v->sx) || !prepare_shape(J, &v->y, NULL, 1, &v->sy)) { fail_ctx(J->ctx); return 0; }
             J->n_val++;
         }
     }
