@@ -1,13 +1,15 @@
 #!/bin/sh
 # The ablations of the supplementary's Tables 2 and 3 on our data, each variant trained with the
-# same budget, data and seed, then scored with and without per-pair fine-tuning:
+# same budget, data and seed, then scored by `match eval --dir` (the whole sf_match pipeline):
 #   sh tools/match_ablations.sh WORK SETS [MINUTES] [VARIANTS]
 # WORK holds the training data of tools/match_model.sh (made there if missing) and the models;
 # SETS the test sets of tools/match_testsets.sh. VARIANTS (default all): full (4 levels), levels3,
 # levels2, levels1 (the vertices alone, dense maps), nodeform (the association network alone),
 # norecon (no self-reconstruction loss), axisangle (rotations as axis-angle instead of 6-D).
-# Writes SETS/ablations.md (one row a variant and set: errors without and with fine-tuning, AUC,
-# cycle error). Resumable: trained models and answers already on disk are reused.
+# Every variant is scored without fine-tuning; FT=N (default 0) also scores it after N epochs of
+# per-pair fine-tuning (about 4x the time; the fine-tuning ablation itself is the results table's
+# pair of columns). Writes SETS/ablations.md. Resumable: a variant whose training finished
+# (WORK/ablations/VARIANT.done) is not trained again, answers already on disk are reused.
 set -e
 W=${1:?usage: match_ablations.sh WORK SETS [MINUTES] [VARIANTS]}
 SETS=${2:?usage: match_ablations.sh WORK SETS [MINUTES] [VARIANTS]}
@@ -16,7 +18,7 @@ VARIANTS=${4:-full levels3 levels2 levels1 nodeform norecon axisangle}
 SF=${SHAPEFLOW:-build/shapeflow}
 THREADS=${THREADS:-2}
 EVAL_SETS=${EVAL_SETS:-human_clean human_topo animal_clean real}
-FT=${FT:-50}
+FT=${FT:-0}
 mkdir -p "$W/ablations"
 DATA_ONLY=1 sh tools/match_model.sh "$W"
 for v in $VARIANTS; do
@@ -26,22 +28,29 @@ for v in $VARIANTS; do
     *) echo "unknown variant $v"; exit 2;;
   esac
   m="$W/ablations/$v.safetensors"
-  R=""
-  [ -f "$W/ablations/$v.last.safetensors" ] && R=--resume
-  if [ ! -f "$m" ] || [ -n "$R" ]; then
+  if [ ! -f "$W/ablations/$v.done" ]; then
+    R=""
+    [ -f "$W/ablations/$v.last.safetensors" ] && R=--resume
     $SF match train --data "$W/human_train,$W/animal_train" --val "$W/human_val,$W/animal_val" --val-pairs 16 \
       --minutes "$MIN" --threads "$THREADS" --seed 1 $f $R -o "$m"
+    touch "$W/ablations/$v.done"
   fi
   for s in $EVAL_SETS; do
     [ -f "$SETS/$s/manifest.json" ] || continue
-    $SF match eval --dir "$SETS/$s" --methods "abl_${v}_0" --net-name "abl_${v}_0" --model "$m" --finetune 0 --threads "$THREADS" --json > /dev/null
-    $SF match eval --dir "$SETS/$s" --methods "abl_${v}_0,abl_${v}" --net-name "abl_$v" --model "$m" --finetune "$FT" \
-      --threads "$THREADS" --json > "$SETS/$s/ablation_$v.json"
+    methods="abl_${v}_0"
+    if [ "$FT" -gt 0 ]; then
+      $SF match eval --dir "$SETS/$s" --methods "abl_${v}_0" --net-name "abl_${v}_0" --model "$m" --finetune 0 --threads "$THREADS" --json > /dev/null
+      $SF match eval --dir "$SETS/$s" --methods "abl_${v}_0,abl_${v}" --net-name "abl_$v" --model "$m" --finetune "$FT" \
+        --threads "$THREADS" --json > "$SETS/$s/ablation_$v.json"
+    else
+      $SF match eval --dir "$SETS/$s" --methods "abl_${v}_0" --net-name "abl_${v}_0" --model "$m" --finetune 0 \
+        --threads "$THREADS" --json > "$SETS/$s/ablation_$v.json"
+    fi
   done
 done
 md="$SETS/ablations.md"
-echo "| variant | test set | error, no fine-tuning | error, $FT epochs | AUC, $FT epochs | cycle error, $FT epochs |" > "$md"
-echo "|---|---|---|---|---|---|" >> "$md"
+echo "| variant | test set | error, no fine-tuning | AUC | cycle error | error, $FT epochs | AUC, $FT epochs |" > "$md"
+echo "|---|---|---|---|---|---|---|" >> "$md"
 for v in $VARIANTS; do
   for s in $EVAL_SETS; do
     [ -f "$SETS/$s/ablation_$v.json" ] || continue
@@ -49,8 +58,9 @@ for v in $VARIANTS; do
 import json, sys
 r = {m["method"]: m for m in json.load(open(sys.argv[1]))["methods"]}
 v = sys.argv[2]
-a, b = r["abl_%s_0" % v], r["abl_%s" % v]
-print("| %s | %s | %.4f | %.4f | %.3f | %.4f |" % (v, sys.argv[3], a["mean_geodesic_error"], b["mean_geodesic_error"], b["auc"], b["cycle_error"]))
+a, b = r["abl_%s_0" % v], r.get("abl_%s" % v)
+ft = "| %.4f | %.3f |" % (b["mean_geodesic_error"], b["auc"]) if b else "| - | - |"
+print("| %s | %s | %.4f | %.3f | %.4f %s" % (v, sys.argv[3], a["mean_geodesic_error"], a["auc"], a["cycle_error"], ft))
 PY
   done
 done
