@@ -2182,10 +2182,12 @@ SFDEF sf_result sf_mesh_bend_limb(sf_context *ctx, const sf_mesh *m, const sf_be
    four proper sign choices, each refined by trimmed ICP: sf_match_rigid_candidates), then both
    are moved by the rigid motion that aligns Y with the model's reference shape of its class, so
    the pair arrives in the frame the model was trained in whatever its files' frames. Of these
-   candidates (classes x sign choices) the networks' own loss on the pair picks one: ICP's
-   residual alone flips a body on a third of the human pairs (two poses fit about as well front
-   to back or head to feet), and takes a crouching human for a quadruped. Scale and position are
-   removed by sf_match_shape_prepare (unit area, centroid at the origin). */
+   candidates (classes x sign choices) the networks' own loss on the pair ranks them: ICP's
+   residual alone turns the body around on 5 of 19 validation human pairs (two poses fit about as
+   well front to back), and takes a crouching human for a quadruped. The loss alone is no better
+   at the turn (6 of 19), so sf_match fine-tunes the two best orientations of X for 30% of the
+   epochs and goes on with the lower loss (3 of 19; race_ratio). Scale and position are removed
+   by sf_match_shape_prepare (unit area, centroid at the origin). */
 
 /* --- models --------------------------------------------------------------------------------------
    A safetensors file: the network's parameters (tools/match_models.py's names), float32 or
@@ -2226,10 +2228,9 @@ SFDEF sf_result sf_match_prealign(sf_context *ctx, const sf_match_model *m, cons
 /* The candidates (rows of tx, ty, residual, class_of; any of the last two may be NULL), one for
    each class and each of the four sign choices of X onto Y (sf_match_rigid_candidates): X
    aligned to Y, both moved by Y's alignment to the class's reference. residual: the two ICP
-   residuals per unit area, summed. Without classes, Y stays put (class -1). sf_match takes the
-   candidate of the smallest network loss on the pair: the loss tells a crouching human from a
-   quadruped, and a body from its flip, where the residuals do not (measured on validation pairs,
-   README "Matching system"). */
+   residuals per unit area, summed. Without classes, Y stays put (class -1). Rows are class-major:
+   row c * (n / classes) + k is class c with the k-th smallest X-onto-Y residual. sf_match ranks
+   them by the networks' loss and races the two best orientations of X (see above). */
 #define SF_MATCH_MAX_CANDIDATES (4 * SF_MATCH_MAX_CLASSES)
 SFDEF sf_result sf_match_prealign_candidates(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
                                              float tx[][12], float ty[][12], double *residual, int *class_of, int *n_out);
