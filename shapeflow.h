@@ -2220,11 +2220,6 @@ SFDEF sf_result sf_match_model_save(sf_context *ctx, const char *path, const sf_
 SFDEF sf_result sf_match_model_load(sf_context *ctx, const char *path, int for_training, sf_match_model *out);
 #endif
 
-/* The rigid pre-alignment of a pair (see above): transforms (12: R row-major, then t) for X and Y
-   into the model's frame (identity for Y when the model has no reference); *class_index the
-   class whose reference fits Y best (-1: none). */
-SFDEF sf_result sf_match_prealign(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
-                                  float tx[12], float ty[12], int *class_index, double *residual);
 /* The candidates (rows of tx, ty, residual, class_of; any of the last two may be NULL), one for
    each class and each of the four sign choices of X onto Y (sf_match_rigid_candidates): X
    aligned to Y, both moved by Y's alignment to the class's reference. residual: the two ICP
@@ -20979,22 +20974,6 @@ SFDEF sf_result sf_match_prealign_candidates(sf_context *ctx, const sf_match_mod
         }
     }
     *n_out = n;
-    return SF_OK;
-}
-
-SFDEF sf_result sf_match_prealign(sf_context *ctx, const sf_match_model *m, const sf_mesh *x, const sf_mesh *y,
-                                  float tx[12], float ty[12], int *class_index, double *residual)
-{
-    float ax[SF_MATCH_MAX_CANDIDATES][12], ay[SF_MATCH_MAX_CANDIDATES][12];
-    double res[SF_MATCH_MAX_CANDIDATES];
-    int c, best = 0, n = 0, cls[SF_MATCH_MAX_CANDIDATES];
-    sf_result r = sf_match_prealign_candidates(ctx, m, x, y, ax, ay, res, cls, &n);
-    if (r != SF_OK) return r;
-    for (c = 1; c < n; c++) if (res[c] < res[best]) best = c;
-    memcpy(tx, ax[best], sizeof ax[0]);
-    memcpy(ty, ay[best], sizeof ay[0]);
-    if (class_index) *class_index = cls[best];
-    if (residual) *residual = res[best];
     return SF_OK;
 }
 
