@@ -4217,7 +4217,10 @@ static void sf__gemm_rows(sf_context *ctx, sf__gemm_job *g)
    per task (n_ic <= SF__MCHUNK <= the task count, always) */
 static sf_result sf__gemm_scratch(sf_context *ctx, sf__gemm_job *g, int n, int k)
 {
-    int n_panels_max = ((n < SF__NC ? n : SF__NC) + SF__NR - 1) / SF__NR, kc_max = k <= SF__KC_MAX ? k : SF__KC;
+    /* a depth over SF__KC_MAX runs in blocks of SF__KC and a last one of up to SF__KC_MAX
+       (sf_sgemm's loop): the scratch holds the largest (sized for SF__KC, depths of 2049..2304,
+       3073..3328, ... overran it and gave wrong products) */
+    int n_panels_max = ((n < SF__NC ? n : SF__NC) + SF__NR - 1) / SF__NR, kc_max = k <= SF__KC_MAX ? k : SF__KC_MAX;
     int max_tasks = ctx->parallel_for ? SF__MCHUNK + 2 * SF__MIN_TASKS : SF__MCHUNK;
     size_t bfloats = (size_t)n_panels_max * SF__NR * (size_t)kc_max;
     float *scratch = sf__scratch(ctx, bfloats + (size_t)max_tasks * SF__MC * (size_t)kc_max + 16);

@@ -77,6 +77,10 @@ static void test_sgemm_matches_reference(void)
             check_gemm(ta, tb, 29, 65, 401, 0.5f, 1.0f, 0);   /* four B-packing tasks of 128 rows */
             check_gemm(ta, tb, 45, 70, 1400, 0.5f, 1.0f, 2);  /* two KC blocks: C = alpha AB + beta C, then += */
             check_gemm(ta, tb, 45, 70, 1200, 0.5f, 1.0f, 0);  /* one block a little deeper than KC */
+            /* a KC block, then a last one deeper than KC (up to KC_MAX): the scratch was sized
+               for KC and these depths (FeaStConv's 9 heads x 256 channels = 2304) came out wrong */
+            check_gemm(ta, tb, 100, 200, 2304, 1.0f, 0.0f, 0);
+            check_gemm(ta, tb, 100, 200, 2049, 0.5f, 1.0f, 1);
             check_gemm(ta, tb, 170, 33, 7, -2.0f, 0.25f, 1);  /* m spans two MC blocks */
             check_gemm(ta, tb, 3, 100, 2, 1.0f, 0.0f, 0);
         }
