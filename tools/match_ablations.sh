@@ -64,4 +64,31 @@ print("| %s | %s | %.4f | %.3f | %.4f %s" % (v, sys.argv[3], a["mean_geodesic_er
 PY
   done
 done
-cat "$md"
+# The same figures as one row a variant (the README's layout), with the steps each variant's
+# training reached (the model file's metadata): SETS/ablations_table.md
+python3 - "$W/ablations" "$SETS" "$FT" "$EVAL_SETS" $VARIANTS > "$SETS/ablations_table.md" <<'PY'
+import json, os, struct, sys
+models, sets, ft, eval_sets, variants = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4].split(), sys.argv[5:]
+def steps(path):
+    try:
+        with open(path, "rb") as f:
+            n = struct.unpack("<Q", f.read(8))[0]
+            return json.loads(f.read(n)).get("__metadata__", {}).get("steps", "-")
+    except (OSError, ValueError, struct.error):
+        return "-"
+print("| variant | " + " | ".join(s.replace("_", " ") for s in eval_sets) + " | steps |")
+print("|---|" + "---|" * len(eval_sets) + "---|")
+for v in variants:
+    cells = []
+    for s in eval_sets:
+        p = os.path.join(sets, s, "ablation_%s.json" % v)
+        if not os.path.isfile(p):
+            cells.append("-")
+            continue
+        r = {m["method"]: m for m in json.load(open(p))["methods"]}
+        m = r.get("abl_%s" % v) if ft > 0 else None
+        m = m or r["abl_%s_0" % v]
+        cells.append("%.4f / %.3f" % (m["mean_geodesic_error"], m["auc"]))
+    print("| %s | %s | %s |" % (v, " | ".join(cells), steps(os.path.join(models, v + ".safetensors"))))
+PY
+cat "$md" "$SETS/ablations_table.md"
