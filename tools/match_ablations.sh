@@ -76,8 +76,23 @@ def steps(path):
             return json.loads(f.read(n)).get("__metadata__", {}).get("steps", "-")
     except (OSError, ValueError, struct.error):
         return "-"
-print("| variant | " + " | ".join(s.replace("_", " ") for s in eval_sets) + " | steps |")
-print("|---|" + "---|" * len(eval_sets) + "---|")
+def validations(v):   # (step, validation geodesic error) of each validation of the variant's training
+    try:
+        rows = [json.loads(l) for l in open(os.path.join(models, v + ".log.jsonl"))]
+    except (OSError, ValueError):
+        return []
+    return [(r["step"], r["val_geodesic_error"]) for r in rows if r.get("event") == "validation" and "val_geodesic_error" in r]
+# The validation error at the last step every variant reached: the variants compared at equal
+# steps, where the test columns compare them at equal time (a cheaper step buys more steps).
+logs = {v: validations(v) for v in variants}
+common = min((max(s for s, _ in l) for l in logs.values() if l), default=0)
+def val_at(v):
+    e = [err for s, err in logs[v] if s <= common]
+    return "%.4f" % e[-1] if e else "-"
+def val_last(v):
+    return "%.4f (%d)" % (logs[v][-1][1], logs[v][-1][0]) if logs[v] else "-"
+print("| variant | " + " | ".join(s.replace("_", " ") for s in eval_sets) + " | steps | validation error at step %d | at the last validation (step) |" % common)
+print("|---|" + "---|" * len(eval_sets) + "---|---|---|")
 for v in variants:
     cells = []
     for s in eval_sets:
@@ -89,6 +104,6 @@ for v in variants:
         m = r.get("abl_%s" % v) if ft > 0 else None
         m = m or r["abl_%s_0" % v]
         cells.append("%.4f / %.3f" % (m["mean_geodesic_error"], m["auc"]))
-    print("| %s | %s | %s |" % (v, " | ".join(cells), steps(os.path.join(models, v + ".safetensors"))))
+    print("| %s | %s | %s | %s | %s |" % (v, " | ".join(cells), steps(os.path.join(models, v + ".safetensors")), val_at(v), val_last(v)))
 PY
 cat "$md" "$SETS/ablations_table.md"

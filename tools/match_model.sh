@@ -3,12 +3,13 @@
 #   sh tools/match_model.sh [WORK_DIR] [MINUTES]
 # 1. the training data: `match data`, 160 pairs of each class from the training split (640
 #    shapes) and 8 validation pairs of each class, 5,000 vertices (about 10 minutes on 2 cores);
-# 2. `match train`, seed 1, MINUTES of training (default 110) on 2 threads, float16 weights.
+# 2. `match train`, seed 1, MINUTES of training (default 45, as the shipped model) on THREADS threads
+#    (default 2; the shipped model used 1, beside the ablation runs on the other core), float16 weights.
 # DATA_ONLY=1 stops after step 1. Everything is resumable: finished data sets are skipped, and an interrupted training continues
 # from WORK_DIR/match.last.safetensors. The model file records the command, the seed and the data.
 set -e
 W=${1:-build/match-model}
-MIN=${2:-110}
+MIN=${2:-45}
 SF=${SHAPEFLOW:-build/shapeflow}
 THREADS=${THREADS:-2}
 mkdir -p "$W"
