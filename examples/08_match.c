@@ -2,7 +2,8 @@
    transfer a rig, a texture or colors between two characters. Without arguments it generates a
    test pair of humans (two identities, two poses, each remeshed on its own to 2,500 vertices; Y's
    hands glued to its hips, the topological noise of scans; Y turned and moved at random), loads the
-   shipped model (tools/models/match.safetensors) and matches with 10 epochs of per-pair fine-tuning.
+   shipped model (tools/models/match.safetensors) and matches with 20 epochs of per-pair fine-tuning
+   (the fewest that let the two best orientations race: 30% of the epochs, at least 5).
    It prints the mean geodesic error next to the rigid baseline's (the exact ground truth comes with
    generated pairs) and checks that the network does better, then writes build/08_match.png (X
    colored by position, Y colored through the map) and build/08_corr.txt (one Y vertex a line).
@@ -79,9 +80,9 @@ int main(int argc, char **argv)
     corr = (int32_t *)malloc(sizeof(int32_t) * (size_t)x->n_vertices);
     corr_yx = (int32_t *)malloc(sizeof(int32_t) * (size_t)y->n_vertices);
     if (!corr || !corr_yx) return 1;
-    /* the whole system: pre-alignment, patches, 10 epochs of fine-tuning, the read-out */
+    /* the whole system: pre-alignment, patches, 20 epochs of fine-tuning, the read-out */
     memset(&o, 0, sizeof o);
-    o.finetune_epochs = 10;
+    o.finetune_epochs = 20;
     if (sf_match(&ctx, &model, x, y, &o, corr, corr_yx, &rep) != SF_OK) return fail(&ctx);
     printf("08_match: %d -> %d vertices: aligned %.2f s, patches %.2f s, fine-tuned %.2f s (loss %.3f -> %.3f), read %.2f s\n",
            x->n_vertices, y->n_vertices, rep.seconds_prealign, rep.seconds_prepare, rep.seconds_finetune, rep.loss_before,
