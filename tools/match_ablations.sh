@@ -8,7 +8,8 @@
 # norecon (no self-reconstruction loss), axisangle (rotations as axis-angle instead of 6-D).
 # Every variant is scored without fine-tuning; FT=N (default 0) also scores it after N epochs of
 # per-pair fine-tuning (about 4x the time; the fine-tuning ablation itself is the results table's
-# pair of columns). Writes SETS/ablations.md. Resumable: a variant whose training finished
+# pair of columns). Writes SETS/ablations.md (a row a variant and set) and SETS/ablations_table.md (a
+# row a variant, with its steps and its validation error at equal steps). Resumable: a variant whose training finished
 # (WORK/ablations/VARIANT.done) is not trained again, answers already on disk are reused.
 set -e
 W=${1:?usage: match_ablations.sh WORK SETS [MINUTES] [VARIANTS]}
