@@ -84,7 +84,7 @@
      to.steps_per_epoch = 100; to.max_epochs = 20; to.adam.lr = 1e-3f; to.clip_norm = 1.0f;
      to.checkpoint_path = "last.safetensors"; to.best_path = "best.safetensors"; to.resume = 1;
      sf_trainer tr; sf_trainer_init(&ctx, &tr, &to); sf_trainer_run(&tr); sf_trainer_release(&tr);
-     // data-parallel: set ctx.allreduce (examples/06_data_parallel_mpi.c does it on MPI)
+     // data-parallel: set ctx.allreduce (examples/08_data_parallel_mpi.c does it on MPI)
 
    THE FLOW DATASET (procedural shapes, five semantic attributes a category, fitted targets)
      sf_shape_params base, more; sf_mesh m = {0};
@@ -156,7 +156,7 @@ typedef void (*sf_parallel_for_fn)(void *user, int n_tasks, sf_task_fn fn, void 
 
 /* Data-parallel hook: sums n floats element-wise across all replicas, in place, so that every
    replica ends with the same bits (an adapter that adds in rank order, 0 + 1 + 2 ..., makes the
-   sum independent of the network, see examples/06_data_parallel_mpi.c). Returns 0 on success.
+   sum independent of the network, see examples/08_data_parallel_mpi.c). Returns 0 on success.
    Every replica must make the same calls in the same order. */
 typedef int (*sf_allreduce_fn)(void *user, float *data, size_t n);
 
@@ -561,6 +561,9 @@ SFDEF sf_result sf_safetensors_parse(sf_context *ctx, const void *buf, size_t si
 SFDEF void sf_safetensors_free(sf_safetensors *st);
 SFDEF const sf_st_tensor *sf_safetensors_find(const sf_safetensors *st, const char *name);
 SFDEF const char *sf_safetensors_meta(const sf_safetensors *st, const char *key);
+/* IEEE binary16 <-> float32: to half rounds to nearest even (beyond the range: infinity). */
+SFDEF uint16_t sf_float_to_half(float f);
+SFDEF float sf_half_to_float(uint16_t h);
 /* Converts any floating or integer dtype into float32 (count must equal numel). */
 SFDEF sf_result sf_safetensors_read_f32(sf_context *ctx, const sf_st_tensor *t, float *dst,
                                         size_t count);
@@ -1116,7 +1119,11 @@ SFDEF sf_result sf_mesh_check_closed_manifold(sf_context *ctx, const sf_mesh *m,
    state_dict keys of tools/flow_models.py ("enc1.weight", "enc1_bn.running_var", ...), so
    weights trained there load here and back. */
 typedef enum sf_flow_arch {
-    SF_FLOW_F1_16 = 0, SF_FLOW_F2_16, SF_FLOW_F1_32, SF_FLOW_F2_32, SF_FLOW_S1_32, SF_FLOW_S2_32, SF_FLOW_ARCH_COUNT
+    SF_FLOW_F1_16 = 0, SF_FLOW_F2_16, SF_FLOW_F1_32, SF_FLOW_F2_32, SF_FLOW_S1_32, SF_FLOW_S2_32,
+    SF_FLOW_E1_16,       /* embedded F1-16: the same encoder and decoder, a fully connected part of
+                            128 + 32 -> 256 -> 128 -> 8192 (4.27M parameters instead of 39.9M) for a
+                            web page or a device that cannot hold 160 MB */
+    SF_FLOW_ARCH_COUNT
 } sf_flow_arch;
 SFDEF const char *sf_flow_arch_name(sf_flow_arch arch);   /* "F2-32" */
 SFDEF int sf_flow_arch_from_name(const char *name);       /* case-insensitive; -1 if unknown */
@@ -1193,6 +1200,21 @@ SFDEF sf_result sf_flownet_forward(sf_tape *t, sf_flownet *net, sf_tensor *voxel
    logits against the target occupancy in [0, 1] (S2's coarse branches are not supervised).
    target (N, out_channels, R, R, R) -> scalar. */
 SFDEF sf_tensor *sf_flownet_loss(sf_tape *t, const sf_flownet *net, const sf_flownet_output *out, sf_tensor *target);
+/* The flow's error where the shape is: each point moved by free-form deformation with the
+   predicted lattice against its true place, the tables' measure squared. Training on it weighs
+   each lattice vertex by how much it moves the shape's points, where the dense loss weighs every
+   vertex alike (a vertex the surface only grazes can hold a large fitted value that no point
+   depends on). flow (N, 3, R, R, R) in any unit; targets are displacements in that unit. The
+   arrays must stay valid until the backward pass. */
+typedef struct sf_flow_points {
+    int n_samples;               /* N */
+    const int32_t *offset;       /* (N + 1): sample s owns points offset[s] .. offset[s + 1] - 1 */
+    const int32_t *idx;          /* (P, 64) lattice vertex of each weight (sf_ffd_weights) */
+    const float *w;              /* (P, 64) B-spline (or Bernstein) weights */
+    const float *target;         /* (P, 3) the displacement each point should get */
+} sf_flow_points;
+/* -> scalar: the mean over the points of |sum_k w_k flow[idx_k] - target|^2 */
+SFDEF sf_tensor *sf_flow_point_loss(sf_tape *t, sf_tensor *flow, const sf_flow_points *pts);
 /* Parameters (trained values) of one layer, and of a whole network, from the layer list. */
 SFDEF size_t sf_flow_layer_num_params(const sf_flow_layer *l);
 SFDEF size_t sf_flownet_num_params(const sf_flownet *net);
@@ -1482,6 +1504,10 @@ typedef struct sf_trainer_options {
     sf_sgd_options sgd;
     sf_lr_schedule schedule;         /* by epoch; n == 0: the optimizer's lr throughout */
     int warmup_steps;                /* the rate rises linearly over the first steps (0: none) */
+    int cosine_decay;                /* 1: the rate falls as (1 + cos(pi p)) / 2 to 0 at the end of
+                                        the budget, p its fraction spent (steps, epochs or minutes,
+                                        whichever is furthest): short runs end at a low rate
+                                        instead of Adam's noise floor at the full one */
     float clip_norm;                 /* max global gradient norm; 0: no clipping */
     /* validation, checkpoints */
     int val_every;                   /* steps between validations; 0: at the end of each epoch */
@@ -8519,6 +8545,31 @@ static uint64_t sf__le(const unsigned char *p, int bytes)
     return v;
 }
 
+static uint16_t sf__float_to_half(float f)   /* round to nearest even; overflow to infinity */
+{
+    uint32_t u, sign, e, m;
+    memcpy(&u, &f, 4);
+    sign = (u >> 16) & 0x8000u;
+    e = (u >> 23) & 0xFF;
+    m = u & 0x7FFFFFu;
+    if (e == 0xFF) return (uint16_t)(sign | 0x7C00u | (m ? 0x200u : 0));
+    if (e > 142) return (uint16_t)(sign | 0x7C00u);
+    if (e < 113) {                                     /* subnormal half, or zero */
+        uint32_t shift, hm, rest, half;
+        if (e < 102) return (uint16_t)sign;
+        m |= 0x800000u;
+        shift = 126 - e;                               /* 14 .. 24 */
+        hm = m >> shift; rest = m & ((1u << shift) - 1); half = 1u << (shift - 1);
+        if (rest > half || (rest == half && (hm & 1))) hm++;
+        return (uint16_t)(sign | hm);
+    }
+    {
+        uint32_t h = ((e - 112) << 10) | (m >> 13), rest = m & 0x1FFFu;
+        if (rest > 0x1000u || (rest == 0x1000u && (h & 1))) h++;   /* may carry into the exponent: right */
+        return (uint16_t)(sign | h);
+    }
+}
+
 static float sf__half_to_float(unsigned h)
 {
     unsigned sign = (h >> 15) & 1, e = (h >> 10) & 31, m = h & 1023;
@@ -8528,6 +8579,9 @@ static float sf__half_to_float(unsigned h)
     else v = ldexpf((float)(m | 1024), (int)e - 25);
     return sign ? -v : v;
 }
+
+SFDEF uint16_t sf_float_to_half(float f) { return sf__float_to_half(f); }
+SFDEF float sf_half_to_float(uint16_t h) { return sf__half_to_float(h); }
 
 static float sf__bits_to_float(uint32_t u)
 {
@@ -13534,6 +13588,7 @@ SFDEF const char *sf_flow_arch_name(sf_flow_arch arch)
     case SF_FLOW_F2_32: return "F2-32";
     case SF_FLOW_S1_32: return "S1-32";
     case SF_FLOW_S2_32: return "S2-32";
+    case SF_FLOW_E1_16: return "E1-16";
     default: return "?";
     }
 }
@@ -13592,7 +13647,7 @@ static void sf__flow_layers(sf_flownet *net)
 {
     sf__flow_builder fb;
     int big = net->res == 32, two = net->arch == SF_FLOW_F2_16 || net->arch == SF_FLOW_F2_32 || net->arch == SF_FLOW_S2_32;
-    int e32 = -1, e16, e8, x, shape, intent, p8, p16, c;
+    int e32 = -1, e16, e8, x, shape, intent, p8, p16, c, small = net->arch == SF_FLOW_E1_16;
     memset(&fb, 0, sizeof fb);
     fb.net = net;
     net->n_layers = 0;
@@ -13611,11 +13666,11 @@ static void sf__flow_layers(sf_flownet *net)
     e8 = sf__flow_add(&fb, SF_FLOW_CONV, "enc8", x, -1, -1, 128, 1, 0);
     x = sf__flow_add(&fb, SF_FLOW_POOL, "pool8", e8, -1, -1, 0, 0, 0);
     /* fully connected part */
-    shape = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc_shape", x, -1, -1, 1536, 1, 0);
-    intent = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc_intent", 1, -1, -1, 512, 1, 0);
+    shape = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc_shape", x, -1, -1, small ? 128 : 1536, 1, 0);
+    intent = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc_intent", 1, -1, -1, small ? 32 : 512, 1, 0);
     x = sf__flow_add(&fb, SF_FLOW_CONCAT, "fc_cat", shape, intent, -1, 0, 0, 0);
-    x = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc1", x, -1, -1, 2048, 1, 0);
-    x = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc2", x, -1, -1, 2048, 1, 0);
+    x = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc1", x, -1, -1, small ? 256 : 2048, 1, 0);
+    x = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc2", x, -1, -1, small ? 128 : 2048, 1, 0);
     x = sf__flow_add(&fb, SF_FLOW_LINEAR, "fc3", x, -1, -1, 8192, 1, 0);
     x = sf__flow_add(&fb, SF_FLOW_RESHAPE, "x4", x, -1, -1, 0, 0, 0);
     /* decoder */
@@ -13664,7 +13719,7 @@ SFDEF sf_result sf_flownet_layout(sf_context *ctx, sf_flownet *net, sf_flow_arch
     memset(net, 0, sizeof *net);
     if ((int)arch < 0 || arch >= SF_FLOW_ARCH_COUNT) return sf_error(ctx, SF_ERR_INVALID, "unknown flow network architecture %d", (int)arch);
     net->arch = arch;
-    net->res = arch == SF_FLOW_F1_16 || arch == SF_FLOW_F2_16 ? 16 : 32;
+    net->res = arch == SF_FLOW_F1_16 || arch == SF_FLOW_F2_16 || arch == SF_FLOW_E1_16 ? 16 : 32;
     net->n_intentions = 5;
     net->out_channels = arch == SF_FLOW_S1_32 || arch == SF_FLOW_S2_32 ? 1 : 3;
     net->bn_momentum = 0.1f;
@@ -13863,6 +13918,68 @@ SFDEF sf_tensor *sf_flownet_loss(sf_tape *t, const sf_flownet *net, const sf_flo
     if (out->p16) loss = sf_add(t, loss, sf_mse(t, out->p16, sf__flow_downsample(t, target, net->res / 16)));
     if (out->p8) loss = sf_add(t, loss, sf_mse(t, out->p8, sf__flow_downsample(t, target, net->res / 8)));
     return loss;
+}
+
+/* residual r_p = sum_k w_pk f[idx_pk] - target_p, kept on the tape for the backward pass */
+static void sf__flow_point_backward(sf_tape *t, sf__node *nd)
+{
+    sf_tensor *flow = nd->in[0];
+    const sf_flow_points *pts = (const sf_flow_points *)nd->aux;
+    const float *res = (const float *)nd->aux + (sizeof(sf_flow_points) + sizeof(float) - 1) / sizeof(float);
+    float *g = sf__grad(t, flow), scale = nd->out->grad[0] * nd->f[0];
+    size_t nv = (size_t)flow->shape[2] * flow->shape[3] * flow->shape[4];
+    int s, p, k, c;
+    if (!g) return;
+    for (s = 0; s < pts->n_samples; s++)
+        for (p = pts->offset[s]; p < pts->offset[s + 1]; p++) {
+            const int32_t *ix = pts->idx + 64 * (size_t)p;
+            const float *w = pts->w + 64 * (size_t)p;
+            for (c = 0; c < 3; c++) {
+                float *gc = g + (3 * (size_t)s + (size_t)c) * nv, r2 = 2.0f * scale * res[3 * (size_t)p + c];
+                for (k = 0; k < 64; k++) gc[ix[k]] += w[k] * r2;
+            }
+        }
+}
+
+SFDEF sf_tensor *sf_flow_point_loss(sf_tape *t, sf_tensor *flow, const sf_flow_points *pts)
+{
+    sf_tensor *y;
+    sf__node *nd;
+    size_t nv, P, head = (sizeof(sf_flow_points) + sizeof(float) - 1) / sizeof(float);
+    float *aux;
+    double sum = 0;
+    int s, p, k, c;
+    if (!flow || !pts) return NULL;
+    if (flow->ndim != 5 || flow->shape[1] != 3 || flow->shape[0] != pts->n_samples || !pts->offset || pts->offset[0] != 0)
+        return (sf_tensor *)sf__fail(t, SF_ERR_SHAPE, "sf_flow_point_loss: flow must be (N, 3, R, R, R) with N the points' samples");
+    nv = (size_t)flow->shape[2] * flow->shape[3] * flow->shape[4];
+    for (s = 0; s < pts->n_samples; s++)
+        if (pts->offset[s + 1] < pts->offset[s]) return (sf_tensor *)sf__fail(t, SF_ERR_INVALID, "sf_flow_point_loss: offsets decrease at sample %d", s);
+    P = (size_t)pts->offset[pts->n_samples];
+    y = sf__new(t, 0, NULL);
+    aux = (float *)sf__talloc(t, head + 3 * (P ? P : 1), sizeof(float));
+    if (!y || !aux) return NULL;
+    memcpy(aux, pts, sizeof *pts);
+    for (s = 0; s < pts->n_samples; s++)
+        for (p = pts->offset[s]; p < pts->offset[s + 1]; p++) {
+            const int32_t *ix = pts->idx + 64 * (size_t)p;
+            const float *w = pts->w + 64 * (size_t)p;
+            for (c = 0; c < 3; c++) {
+                const float *fc = flow->data + (3 * (size_t)s + (size_t)c) * nv;
+                double d = 0;
+                for (k = 0; k < 64; k++) {
+                    if (ix[k] < 0 || (size_t)ix[k] >= nv) return (sf_tensor *)sf__fail(t, SF_ERR_RANGE, "sf_flow_point_loss: point %d has lattice index %d outside the %zu vertices", p, (int)ix[k], nv);
+                    d += (double)w[k] * fc[ix[k]];
+                }
+                d -= pts->target[3 * (size_t)p + c];
+                aux[head + 3 * (size_t)p + c] = (float)d;
+                sum += d * d;
+            }
+        }
+    y->data[0] = P ? (float)(sum / (double)P) : 0.0f;
+    nd = sf__record(t, y, sf__flow_point_backward, flow, NULL, NULL);
+    if (nd) { nd->aux = aux; nd->f[0] = P ? 1.0f / (float)P : 0.0f; }
+    return t->error ? NULL : y;
 }
 
 #endif /* SF_NO_FLOW */
@@ -15104,6 +15221,9 @@ SFDEF sf_result sf_trainer_init(sf_context *ctx, sf_trainer *tr, const sf_traine
         return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: a negative budget");
     if (o->max_epochs == 0 && o->max_steps == 0 && o->max_minutes == 0.0)
         return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: no budget (set max_epochs, max_steps or max_minutes)");
+    /* each replica's clock differs a little: a rate read from it would make the replicas diverge */
+    if (o->cosine_decay && o->max_minutes > 0.0 && ctx->allreduce && ctx->n_replicas > 1)
+        return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: a cosine decay over a time budget needs one replica (budget steps or epochs instead)");
     if (o->accumulate < 0 || o->batch_size < 0 || o->val_every < 0 || o->patience < 0 || o->checkpoint_every < 0 || o->log_every < 0)
         return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: a negative count in the options");
     if (!(o->clip_norm >= 0.0f)) return sf_error(ctx, SF_ERR_INVALID, "sf_trainer_init: clip_norm must be >= 0");
@@ -15248,6 +15368,17 @@ static int64_t sf__train_total_steps(const sf_trainer *tr)
     return total;
 }
 
+/* The fraction of the budget spent after `elapsed` seconds of training: the furthest of the step,
+   epoch and time budgets that are set (the first to end ends the run), in [0, 1]. */
+static double sf__train_budget_spent(const sf_trainer *tr, double elapsed)
+{
+    int64_t total = sf__train_total_steps(tr);
+    double p = 0.0;
+    if (total > 0) p = (double)tr->step / (double)total;
+    if (tr->opts.max_minutes > 0.0 && elapsed / (60.0 * tr->opts.max_minutes) > p) p = elapsed / (60.0 * tr->opts.max_minutes);
+    return p < 0.0 ? 0.0 : p > 1.0 ? 1.0 : p;
+}
+
 /* One validation: every replica evaluates its share, the results are averaged. */
 static sf_result sf__train_validate(sf_trainer *tr, sf_train_progress *pr, int *stop_early)
 {
@@ -15350,6 +15481,7 @@ SFDEF sf_result sf_trainer_run(sf_trainer *tr)
         /* warm-up: step s (from 0) at (s + 1) / warmup of the rate, so that Adam's first steps,
            which move every parameter by about lr whatever its gradient, stay small */
         if (o->warmup_steps > 0 && tr->step < o->warmup_steps) lr *= (float)(tr->step + 1) / (float)o->warmup_steps;
+        if (o->cosine_decay) lr *= (float)(0.5 * (1.0 + cos(3.14159265358979323846 * sf__train_budget_spent(tr, elapsed0 + (sf__train_now(tr) - t0)))));
         tr->opt.lr = lr;
         memset(&metrics, 0, sizeof metrics);
         memset(&b, 0, sizeof b);
@@ -16279,31 +16411,6 @@ SFDEF sf_result sf_flow_base_shape(sf_context *ctx, uint64_t seed, int category,
     sf_rng rng;
     sf_rng_seed(&rng, sf__mix64(seed ^ sf__mix64((uint64_t)category * 1000003u + (uint64_t)shape_id)), 17);
     return sf_shape_sample(ctx, category, &rng, out);
-}
-
-static uint16_t sf__float_to_half(float f)   /* round to nearest even; overflow to infinity */
-{
-    uint32_t u, sign, e, m;
-    memcpy(&u, &f, 4);
-    sign = (u >> 16) & 0x8000u;
-    e = (u >> 23) & 0xFF;
-    m = u & 0x7FFFFFu;
-    if (e == 0xFF) return (uint16_t)(sign | 0x7C00u | (m ? 0x200u : 0));
-    if (e > 142) return (uint16_t)(sign | 0x7C00u);
-    if (e < 113) {                                     /* subnormal half, or zero */
-        uint32_t shift, hm, rest, half;
-        if (e < 102) return (uint16_t)sign;
-        m |= 0x800000u;
-        shift = 126 - e;                               /* 14 .. 24 */
-        hm = m >> shift; rest = m & ((1u << shift) - 1); half = 1u << (shift - 1);
-        if (rest > half || (rest == half && (hm & 1))) hm++;
-        return (uint16_t)(sign | hm);
-    }
-    {
-        uint32_t h = ((e - 112) << 10) | (m >> 13), rest = m & 0x1FFFu;
-        if (rest > 0x1000u || (rest == 0x1000u && (h & 1))) h++;   /* may carry into the exponent: right */
-        return (uint16_t)(sign | h);
-    }
 }
 
 static void sf__pack_bits(const unsigned char *occ, size_t n, unsigned char *bits)

@@ -116,6 +116,17 @@ grep -q 'occupies no voxel' "$dir/dw.err" && grep -q 'outside the cube' "$dir/dw
 head -1 "$dir/ev/table_scan.csv" | grep -qx 'row,identity,kNN,F1-16,fit floor,samples' && grep -q '^mean,' "$dir/ev/table_mesh.csv" && [ -f "$dir/ev/knn_sweep.csv" ]; check flow_eval_tables $? 0
 awk -F, 'NR > 1 && $1 != "mean" && $3 > 0 && $3 < $2 { n++ } END { exit !(n == 5) }' "$dir/ev/table_mesh.csv"; check flow_eval_knn_beats_identity $? 0
 if command -v pngcheck >/dev/null 2>&1; then pngcheck -q "$dir/ba.png" > /dev/null; check deform_png $? 0; fi
+# each attribute in turn, every step kept, one grid; one step at a time equals --steps 2 to the byte
+mkdir -p "$dir/all"
+"$sf" deform "$dir/m.safetensors" "$dir/chair.obj" --attr all --steps 2 --every-step --grid "$dir/grid.png" -o "$dir/all/c.obj" 2> "$dir/dall.err"; check deform_all_ok $? 0
+n=0; for a in comfortable ergonomic elegant antique sturdy; do for k in 1 2; do [ -f "$dir/all/c-$a-$k.obj" ] && n=$((n + 1)); done; done; [ $n -eq 10 ] && [ ! -f "$dir/all/c.obj" ]; check deform_all_every_step_files $? 0
+"$sf" deform "$dir/m.safetensors" "$dir/chair.obj" --attr elegant+ --steps 2 -o "$dir/el2.obj" 2>/dev/null && cmp -s "$dir/el2.obj" "$dir/all/c-elegant-2.obj"; check deform_all_equals_single $? 0
+if command -v pngcheck >/dev/null 2>&1; then pngcheck -q "$dir/grid.png" > /dev/null; check deform_grid_png $? 0; fi
+"$sf" flow shape --category chair --id 1 --seed 1 --points 500 -o "$dir/pts.xyz" && [ "$(wc -l < "$dir/pts.xyz")" -eq 500 ]; check flow_shape_points $? 0
+# float16 model: half the file, the same metadata, deforms within float16's rounding of float32
+"$sf" ckpt half "$dir/m.safetensors" -o "$dir/mh.safetensors" 2>/dev/null; check ckpt_half_ok $? 0
+[ $(wc -c < "$dir/mh.safetensors") -lt $(( $(wc -c < "$dir/m.safetensors") * 6 / 10 )) ] && "$sf" flow info "$dir/mh.safetensors" | grep -q '^arch  *F1-16$'; check ckpt_half_smaller_and_loads $? 0
+"$sf" ckpt half "$dir/m.safetensors" -o "$dir/m.safetensors" 2>/dev/null; check ckpt_half_refuses_in_place $? 2
 
 # --- pictures: PNG read back pixel-exactly by independent decoders, render, plot, progress
 mkdir -p "$dir/png"

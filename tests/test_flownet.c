@@ -5,6 +5,10 @@
 #define SF_THREADS
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
 #include "sf_test.h"
 
 static sf_context ctx;
@@ -26,8 +30,9 @@ static uint32_t fnv1a(const char *s)
 
 static void test_param_counts(void)
 {
-    /* SPEC.md / issue 5: weights, biases and BatchNorm gamma/beta, not running statistics */
-    static const size_t want[SF_FLOW_ARCH_COUNT] = {39875075, 43068587, 40371267, 43869907, 40363265, 43853155};
+    /* SPEC.md / issue 5: weights, biases and BatchNorm gamma/beta, not running statistics; the
+       counts are tools/flow_models.py's (PyTorch), E1-16's included */
+    static const size_t want[SF_FLOW_ARCH_COUNT] = {39875075, 43068587, 40371267, 43869907, 40363265, 43853155, 4278019};
     int a;
     for (a = 0; a < SF_FLOW_ARCH_COUNT; a++) {
         sf_flownet net;
@@ -38,7 +43,7 @@ static void test_param_counts(void)
         CHECK(sf_flownet_num_params(&net) == want[a]);
         for (i = 0; i < net.n_layers; i++)
             if (net.layers[i].kind == SF_FLOW_LINEAR) fc += sf_flow_layer_num_params(&net.layers[i]);
-        CHECK(fc == 37794304);   /* the FC part with its BatchNorm1d */
+        CHECK(fc == (a == SF_FLOW_E1_16 ? 2197248u : 37794304u));   /* the FC part with its BatchNorm1d (E1-16: the embedded one) */
         CHECK(sf_flow_arch_from_name(sf_flow_arch_name((sf_flow_arch)a)) == a);
     }
     CHECK(sf_flow_arch_from_name("f2-32") == SF_FLOW_F2_32);

@@ -1,9 +1,14 @@
 /* The flow system: the nearest point of a mesh against brute force, the kNN database against a
    brute-force scan, flow models through a file and back (and refused when corrupt), intentions by
    name, the voxels deform sees against the dataset's own, and sf_flow_deform end to end with
-   networks whose flow is known exactly (zero, a constant, NaN). */
+   networks whose flow is known exactly (zero, a constant, NaN), and the point loss against the
+   evaluation's FFD and central differences. */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
 #include "sf_test.h"
 #include "mesh_shapes.h"
 
@@ -377,6 +382,77 @@ static void test_deform_known_flows(void)
     sf_context_release(&ctx);
 }
 
+/* sf_flow_point_loss: its value is the mean squared distance of the points moved by sf_ffd_apply
+   with the same lattice from their targets (the evaluation's own FFD), and its gradient matches
+   central differences. Two samples on a 4^3 lattice, points inside the cube and near its faces
+   (where the stencil reaches ghost vertices, which carry no displacement). */
+typedef struct point_loss_case { sf_flow_points pts; } point_loss_case;
+static sf_tensor *build_point_loss(sf_tape *t, sf_tensor **in, void *user)
+{
+    return sf_flow_point_loss(t, in[0], &((point_loss_case *)user)->pts);
+}
+
+static void test_flow_point_loss(void)
+{
+    sf_context ctx = ctx0();
+    enum { R = 4, P0 = 7, P1 = 5, P = P0 + P1 };
+    int shape[5] = {2, 3, R, R, R}, i, k, c, s;
+    int32_t offset[3] = {0, P0, P}, idx[P * 64];
+    float w[P * 64], pts[P * 3], target[P * 3], moved[P * 3];
+    double want = 0;
+    sf_cube cube = {{-0.5f, -0.5f, -0.5f}, {0.5f, 0.5f, 0.5f}};
+    sf_flow_field field;
+    sf_tensor *flow = sf_tensor_create(&ctx, 5, shape, 1), *in[1];
+    sf_rng rng;
+    sf_tape t;
+    point_loss_case pc;
+    sf_gradcheck_options go;
+    sf_gradcheck_report rep;
+    memset(&field, 0, sizeof field);
+    CHECK(flow != NULL && sf_flow_field_alloc(&ctx, &field, R, &cube, SF_FFD_BSPLINE) == SF_OK);
+    sf_rng_seed(&rng, 9, 0);
+    for (i = 0; i < (int)flow->size; i++) flow->data[i] = sf_rng_uniform(&rng) - 0.5f;
+    for (i = 0; i < P; i++)
+        for (c = 0; c < 3; c++) {
+            pts[3 * i + c] = 0.96f * (sf_rng_uniform(&rng) - 0.5f);   /* up to 0.02 from the faces */
+            target[3 * i + c] = 0.2f * (sf_rng_uniform(&rng) - 0.5f);
+        }
+    for (i = 0; i < P; i++) {
+        sf_ffd_weights(&field, pts + 3 * i, idx + 64 * i, w + 64 * i);
+        for (k = 0; k < 64; k++) if (idx[64 * i + k] < 0) { idx[64 * i + k] = 0; w[64 * i + k] = 0; }
+    }
+    /* the brute-force value: each sample's lattice as a flow field, its points moved by FFD */
+    for (s = 0; s < 2; s++) {
+        sf_flow_field_from_channels(&field, flow->data + (size_t)s * 3 * R * R * R);
+        CHECK(sf_ffd_apply(&ctx, &field, pts + 3 * offset[s], offset[s + 1] - offset[s], moved + 3 * offset[s]) == SF_OK);
+    }
+    for (i = 0; i < P; i++)
+        for (c = 0; c < 3; c++) { double d = moved[3 * i + c] - pts[3 * i + c] - target[3 * i + c]; want += d * d; }
+    want /= P;
+    pc.pts.n_samples = 2; pc.pts.offset = offset; pc.pts.idx = idx; pc.pts.w = w; pc.pts.target = target;
+    sf_tape_init(&t, &ctx);
+    {
+        sf_tensor *y = sf_flow_point_loss(&t, flow, &pc.pts);
+        CHECK(y != NULL);
+        /* float sums of 64 products against a double reference: relative 1e-5 is float rounding */
+        if (y) CHECK(fabs(y->data[0] - want) <= 1e-5 * want + 1e-7);
+    }
+    sf_tape_release(&t);
+    in[0] = flow;
+    memset(&go, 0, sizeof go);
+    go.max_per_input = 384;   /* every element: 2 x 3 x 64 */
+    CHECK(sf_gradcheck(&ctx, build_point_loss, &pc, in, 1, &go, &rep) == SF_OK);
+    CHECK(rep.failed == 0 && rep.checked == 384);
+    /* a lattice of the wrong batch size is refused */
+    offset[2] = P; pc.pts.n_samples = 1;
+    sf_tape_init(&t, &ctx);
+    CHECK(sf_flow_point_loss(&t, flow, &pc.pts) == NULL && ctx.result == SF_ERR_SHAPE);
+    sf_tape_release(&t);
+    sf_flow_field_free(&field);
+    sf_tensor_destroy(flow);
+    sf_context_release(&ctx);
+}
+
 int main(void)
 {
     RUN(test_bvh_nearest);
@@ -385,5 +461,6 @@ int main(void)
     RUN(test_model_file);
     RUN(test_deform_sees_the_dataset_voxels);
     RUN(test_deform_known_flows);
+    RUN(test_flow_point_loss);
     TEST_MAIN_END();
 }

@@ -4,6 +4,10 @@
    the best checkpoint, the JSON-lines log, and bad input. */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
 #include "sf_test.h"
 #include <pthread.h>
 #include <unistd.h>
@@ -27,6 +31,7 @@ typedef struct model {
     int raise_signal;         /* at stop_at_step, raise SIGINT (its handler sets the flag) */
     int constant_val;         /* validation returns 1.0 always (for early stopping) */
     int progress_calls, val_calls;
+    float lr_at[64];          /* the rate of each step (1-based), as progress reports it */
 } model;
 
 static void model_init(sf_context *ctx, model *md, uint64_t seed)
@@ -105,6 +110,7 @@ static int src_progress(void *user, const sf_train_progress *p)
 {
     model *md = (model *)user;
     md->progress_calls++;
+    if (p->event == SF_TRAIN_EVENT_STEP && p->step >= 1 && p->step < 64) md->lr_at[p->step] = p->lr;
     if (p->event == SF_TRAIN_EVENT_STEP && md->stop_at_step && p->step == md->stop_at_step) {
         if (md->raise_signal) { raise(SIGINT); return 0; }
         return 1;
@@ -496,6 +502,44 @@ static void test_trainer_budgets_and_early_stop(void)
     sf_context_release(&ctx);
 }
 
+/* The cosine decay: step s (from 0) of a 40-step run at lr (1 + cos(pi s / 40)) / 2 times the
+   base rate, after the warm-up's ramp, down to 0 at the end; over a time budget, by the time spent
+   (a clock of one second a reading); refused over a time budget with replicas. */
+static void test_trainer_cosine_decay(void)
+{
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
+    model md;
+    sf_trainer tr;
+    sf_trainer_options o;
+    int s, ok = 1;
+    model_init(&ctx, &md, 1);
+    base_options(&md, &o);
+    o.schedule.n = 0;                  /* the optimizer's rate throughout */
+    o.adam.lr = 1e-2f;
+    o.max_steps = 40; o.warmup_steps = 4; o.cosine_decay = 1;
+    CHECK(sf_trainer_init(&ctx, &tr, &o) == SF_OK && sf_trainer_run(&tr) == SF_OK);
+    for (s = 0; s < 40; s++) {
+        double want = 1e-2 * 0.5 * (1.0 + cos(3.14159265358979 * s / 40.0)) * (s < 4 ? (s + 1) / 4.0 : 1.0);
+        if (fabs(md.lr_at[s + 1] - want) > 1e-7 + 1e-5 * want) ok = 0;   /* a float rate */
+    }
+    CHECK(ok);
+    CHECK(md.lr_at[40] < 2e-3f * 1e-2f);   /* the last step runs at 0.15% of the base rate */
+    sf_trainer_release(&tr);
+    /* time: 20 readings a step-ish; the rate only falls, and ends below a tenth of the base */
+    base_options(&md, &o);
+    o.schedule.n = 0; o.adam.lr = 1e-2f; o.cosine_decay = 1;
+    o.max_steps = 1000000; o.max_minutes = 0.5; o.clock = fake_clock;
+    fake_clock_value = 0;
+    memset(md.lr_at, 0, sizeof md.lr_at);
+    CHECK(sf_trainer_init(&ctx, &tr, &o) == SF_OK && sf_trainer_run(&tr) == SF_OK);
+    CHECK(tr.stop_reason == SF_TRAIN_STOP_TIME && tr.step > 2 && tr.step < 60);
+    for (s = 2; s <= tr.step && s < 64; s++) if (md.lr_at[s] > md.lr_at[s - 1]) ok = 0;
+    CHECK(ok && md.lr_at[1] > 0.9e-2f && md.lr_at[tr.step < 64 ? tr.step : 63] < 1e-3f);
+    sf_trainer_release(&tr);
+    sf_params_free(&md.ps);
+    sf_context_release(&ctx);
+}
+
 /* A checkpoint of this model's layout with l2.weight named `l2_name`, and with one extra
    tensor when `extra`: another model's file for the resume checks. */
 static int save_variant(sf_context *ctx, model *md, const char *path, const char *l2_name, int extra)
@@ -650,6 +694,7 @@ int main(void)
     RUN(test_trainer_replicas_equal_microbatches);
     RUN(test_trainer_nan_keeps_checkpoint);
     RUN(test_trainer_budgets_and_early_stop);
+    RUN(test_trainer_cosine_decay);
     RUN(test_trainer_bad_input);
     {
         char cmd[300];

@@ -36,6 +36,7 @@ int cli_log_write(void *user, const void *data, size_t size);
    sf_trainer_options.stop); a second signal ends the program at once. */
 const volatile sig_atomic_t *cli_catch_stop(void);
 
+int cli_stack_images(sf_context *ctx, const sf_image *rows, int n, sf_image *out);   /* rows of one width, top to bottom */
 int cmd_render(int argc, char **argv);
 int cmd_plot(int argc, char **argv);
 int cmd_flow_data(int argc, char **argv);

@@ -1,16 +1,16 @@
 /* shapeflow deform: a trained flow model deforms a mesh, a point set or a depth scan by named
    intentions, through sf_flow_deform. */
 #define _POSIX_C_SOURCE 200809L
-#define SF_THREADS   /* the pool's declarations; its code is in tools/shapeflow.c */
+#define SF_THREADS   /* the pool's declarations (its code: the implementation, tools/shapeflow.c or build/obj/shapeflow.o) */
 #include "cli.h"
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
 
 static const char *deform_help =
-    "usage: shapeflow deform MODEL INPUT --attr NAME[+|-][,NAME[+|-]...] [--steps K] [--type mesh|points|scan]\n"
-    "                        -o OUTPUT [--flow FLOW.safetensors] [--png BEFORE_AFTER.png] [--lattice]\n"
-    "                        [--threads T] [--json]\n"
+    "usage: shapeflow deform MODEL INPUT --attr NAME[+|-][,NAME[+|-]...]|all|all- [--steps K] [--every-step]\n"
+    "                        [--type mesh|points|scan] -o OUTPUT [--grid GRID.png] [--flow FLOW.safetensors]\n"
+    "                        [--png BEFORE_AFTER.png] [--lattice] [--threads T] [--json]\n"
     "\n"
     "Deforms INPUT (a mesh: OBJ, OFF or PLY; a point set: PLY or XYZ; a depth scan: PLY points) with a\n"
     "flow model of its category (shapeflow flow train): the input is voxelized in the model's cube\n"
@@ -18,39 +18,95 @@ static const char *deform_help =
     "intention, and free-form deformation moves every vertex of the full-detail input. NAME+ asks for\n"
     "more of an attribute, NAME- for less (a bare NAME is +); several at once share one intention\n"
     "vector, e.g. --attr sporty+,compact-. K steps feed each output back in (the paper's Fig. 5).\n"
-    "OUTPUT is written atomically (an existing file is replaced whole, never half-written).\n"
+    "--attr all deforms by each attribute in turn (all-: less of each), writing OUTPUT with the\n"
+    "attribute's name before the extension (chair.ply: chair-antique.ply, ...).\n"
+    "Every file is written atomically (an existing file is replaced whole, never half-written).\n"
     "  --type T     how the network sees the input: mesh (its surface; default when it has faces),\n"
     "               points or scan (its vertices as a point set; default without faces)\n"
+    "  --every-step every step's shape, OUTPUT with -1, -2, ... -K before the extension\n"
+    "  --grid G     one picture: a row per intention (the input, then each step), labeled\n"
     "  --flow F     the predicted flow of each step: F, then F-2, F-3, ... before the extension\n"
     "  --png P      before, after, and after colored by how far each vertex moved (cube units, viridis)\n"
     "               side by side (--lattice: with the first step's flow as arrows)\n"
-    "  --json       one JSON line on stdout: timings, occupancy, warnings, largest displacement\n";
+    "  --json       one JSON line on stdout per intention: timings, occupancy, warnings, largest displacement\n";
 
-/* path with "-k" before its extension */
-static void step_path(const char *path, int k, char *out, size_t cap)
+/* path with "-tag" (when given) and "-k" (when k > 0) before its extension */
+static void variant_path(const char *path, const char *tag, int k, char *out, size_t cap)
 {
     const char *dot = strrchr(path, '.'), *slash = strrchr(path, '/');
-    if (k == 1) { snprintf(out, cap, "%s", path); return; }
-    if (!dot || (slash && dot < slash)) { snprintf(out, cap, "%s-%d", path, k); return; }
-    snprintf(out, cap, "%.*s-%d%s", (int)(dot - path), path, k, dot);
+    char suffix[96];
+    int stem;
+    if (!dot || (slash && dot < slash)) dot = path + strlen(path);
+    stem = (int)(dot - path);
+    snprintf(suffix, sizeof suffix, "%s%s", tag ? "-" : "", tag ? tag : "");
+    if (k > 0) snprintf(suffix + strlen(suffix), sizeof suffix - strlen(suffix), "-%d", k);
+    snprintf(out, cap, "%.*s%s%s", stem, path, suffix, dot);
 }
+
+/* before, after, and after colored by how far each vertex moved (viridis, 0 to the largest
+   move): a flow's seams show there as sharp color steps */
+static int before_after_png(sf_context *ctx, const sf_flow_model *m, const sf_mesh *before, const sf_mesh *after,
+                            int as_points, const sf_flow_field *lattice, const char *path)
+{
+    const sf_mesh *panels[3];
+    sf_render_options ro;
+    sf_image img;
+    sf_mesh heat;
+    float *moved = (float *)malloc(sizeof(float) * (size_t)(after->n_vertices > 0 ? after->n_vertices : 1));
+    float top = 0;
+    int v, ok = 0;
+    memset(&ro, 0, sizeof ro);
+    memset(&img, 0, sizeof img);
+    memset(&heat, 0, sizeof heat);
+    if (!moved) return sf_error(ctx, SF_ERR_NOMEM, "deform: out of memory"), 0;
+    if (sf_mesh_copy(ctx, after, &heat) != SF_OK) goto done;
+    for (v = 0; v < after->n_vertices; v++) {
+        const float *a = before->positions + 3 * (size_t)v, *b = after->positions + 3 * (size_t)v;
+        moved[v] = sqrtf((a[0] - b[0]) * (a[0] - b[0]) + (a[1] - b[1]) * (a[1] - b[1]) + (a[2] - b[2]) * (a[2] - b[2]));
+        if (moved[v] > top) top = moved[v];
+    }
+    ro.width = 480; ro.height = 400;
+    ro.frame = &m->cube;
+    ro.point_cloud = as_points;
+    ro.flow = lattice;
+    panels[0] = before; panels[1] = after; panels[2] = &heat;
+    if (sf_mesh_color_by_values(ctx, &heat, moved, 0.0f, top > 0 ? top : 1.0f) != SF_OK ||
+        sf_render_panels(ctx, panels, 3, &ro, &img) != SF_OK) goto done;
+    sf_image_colorbar(&img, 3 * 480 - 90, 40, 14, 200, 0.0f, top);
+    ok = sf_image_save_png(ctx, path, &img) == SF_OK;
+done:
+    free(moved);
+    sf_mesh_free(&heat);
+    sf_image_free(&img);
+    return ok;
+}
+
+#define GRID_PANEL_W 240
+#define GRID_PANEL_H 200
 
 int cmd_deform(int argc, char **argv)
 {
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
-    const char *model_path = NULL, *input_path = NULL, *attr = NULL, *out = NULL, *flow_path = NULL, *png = NULL, *type_s = NULL;
-    int steps = 1, threads = 2, json = 0, lattice = 0, i, rc = EXIT_FAILED, k;
+    const char *model_path = NULL, *input_path = NULL, *attr = NULL, *out = NULL, *flow_path = NULL, *png = NULL, *type_s = NULL, *grid = NULL;
+    int steps = 1, threads = 2, json = 0, lattice = 0, every_step = 0, i, rc = EXIT_FAILED, k, n_intent = 1, row;
     sf_thread_pool *pool = NULL;
     sf_flow_model m;
-    sf_mesh mesh, before;
+    sf_mesh input, mesh, shots[SF_FLOW_MAX_STEPS + 1];
     sf_flow_deform_options o;
     sf_flow_deform_report rep;
     sf_flow_field flows[SF_FLOW_MAX_STEPS];
+    sf_image rows[SF_FLOW_ATTRIBUTES], picture;
+    sf_cube frame;
+    float intentions[SF_FLOW_ATTRIBUTES][SF_FLOW_ATTRIBUTES];
+    char names[SF_FLOW_ATTRIBUTES][48];
     double t0, t_load, t_deform;
     memset(&m, 0, sizeof m);
+    memset(&input, 0, sizeof input);
     memset(&mesh, 0, sizeof mesh);
-    memset(&before, 0, sizeof before);
+    memset(shots, 0, sizeof shots);
     memset(flows, 0, sizeof flows);
+    memset(rows, 0, sizeof rows);
+    memset(&picture, 0, sizeof picture);
     memset(&o, 0, sizeof o);
     for (i = 1; i < argc; i++) {
         const char *a = argv[i];
@@ -61,6 +117,8 @@ int cmd_deform(int argc, char **argv)
         else if (strcmp(a, "--type") == 0 && more) type_s = argv[++i];
         else if (strcmp(a, "--flow") == 0 && more) flow_path = argv[++i];
         else if (strcmp(a, "--png") == 0 && more) png = argv[++i];
+        else if (strcmp(a, "--grid") == 0 && more) grid = argv[++i];
+        else if (strcmp(a, "--every-step") == 0) every_step = 1;
         else if (strcmp(a, "--lattice") == 0) lattice = 1;
         else if (strcmp(a, "--json") == 0) json = 1;
         else if (strcmp(a, "--threads") == 0 && more) { if ((threads = parse_count(argv[++i])) < 0 || threads > 256) return usage_error("deform: bad --threads '%s'", argv[i]); }
@@ -71,88 +129,119 @@ int cmd_deform(int argc, char **argv)
         else return usage_error("deform: one MODEL and one INPUT ('%s')", a);
     }
     if (!model_path || !input_path || !attr || !out) { fputs(deform_help, stderr); return EXIT_USAGE; }
+    if (steps == 0) return usage_error("deform: --steps '%s' (1 to 64)", "0");
     if (type_s && strcmp(type_s, "mesh") && strcmp(type_s, "points") && strcmp(type_s, "scan"))
         return usage_error("deform: --type '%s' (mesh, points or scan)", type_s);
+    if (grid && (steps + 1) * GRID_PANEL_W > SF_IMAGE_MAX_SIDE) return usage_error("deform: --grid with --steps '%s': at most 67 steps a row", "K");
     if (threads > 1) { pool = sf_thread_pool_create(threads); sf_context_set_thread_pool(&ctx, pool); }
     t0 = now_seconds();
     if (sf_flow_model_load(&ctx, model_path, 0, &m) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
-    if (sf_flow_intention_parse(&ctx, m.category, attr, o.intention) != SF_OK) {
+    if (strcmp(attr, "all") == 0 || strcmp(attr, "all+") == 0 || strcmp(attr, "all-") == 0) {
+        n_intent = SF_FLOW_ATTRIBUTES;
+        for (k = 0; k < n_intent; k++) {
+            char spec[256];
+            snprintf(names[k], sizeof names[k], "%s", sf_shape_attribute_name(m.category, k));
+            snprintf(spec, sizeof spec, "%s%s", names[k], attr[3] == '-' ? "-" : "+");
+            if (sf_flow_intention_parse(&ctx, m.category, spec, intentions[k]) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
+        }
+    } else if (sf_flow_intention_parse(&ctx, m.category, attr, intentions[0]) != SF_OK) {
         fprintf(stderr, "shapeflow: deform: %s (%s is a %s model)\n", ctx.message, model_path, sf_shape_category_name(m.category));
         rc = EXIT_USAGE;
         goto done;
     }
     if (m.net.out_channels != 3) { fprintf(stderr, "shapeflow: deform: %s is a synthesis network (%s): it predicts occupancy, not a flow\n", model_path, sf_flow_arch_name(m.net.arch)); goto done; }
-    if (sf_mesh_load(&ctx, input_path, NULL, &mesh, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
-    if (type_s && strcmp(type_s, "mesh") == 0 && mesh.n_faces == 0) { fprintf(stderr, "shapeflow: deform: %s has no faces: use --type points\n", input_path); goto done; }
-    o.as_points = type_s ? strcmp(type_s, "mesh") != 0 : mesh.n_faces == 0;
-    o.steps = steps;
-    o.flows = flows;
-    if (png && sf_mesh_copy(&ctx, &mesh, &before) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
+    if (sf_mesh_load(&ctx, input_path, NULL, &input, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
+    if (type_s && strcmp(type_s, "mesh") == 0 && input.n_faces == 0) { fprintf(stderr, "shapeflow: deform: %s has no faces: use --type points\n", input_path); goto done; }
+    o.as_points = type_s ? strcmp(type_s, "mesh") != 0 : input.n_faces == 0;
+    /* the grid frames the input with room to grow, the same for every panel, so that the steps compare */
+    if (grid && sf_shape_cube(&ctx, input.positions, input.n_vertices, 0.08f, &frame) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
     t_load = now_seconds() - t0;
-    t0 = now_seconds();
-    if (sf_flow_deform(&ctx, &m, &mesh, &o, &rep) != SF_OK) { fprintf(stderr, "shapeflow: deform: %s\n", ctx.message); goto done; }
-    t_deform = now_seconds() - t0;
-    if (rep.warnings & SF_FLOW_WARN_EMPTY)
-        fprintf(stderr, "shapeflow: deform: warning: the input occupies no voxel of the %s cube [%g, %g]^3: is it in the category's frame (+y up, +x forward, centered, about unit size)?\n",
-                sf_shape_category_name(m.category), (double)m.cube.lo[0], (double)m.cube.hi[0]);
-    if (rep.warnings & SF_FLOW_WARN_FULL)
-        fprintf(stderr, "shapeflow: deform: warning: the input fills %.0f%% of the cube: far from any training shape, the flow means little\n", 100.0 * rep.occupancy);
-    if (rep.warnings & SF_FLOW_WARN_OUTSIDE)
-        fprintf(stderr, "shapeflow: deform: warning: %d of %d points lie outside the cube [%g, %g]^3: the network does not see them and they do not move\n",
-                rep.n_outside, mesh.n_vertices, (double)m.cube.lo[0], (double)m.cube.hi[0]);
-    if (sf_mesh_save(&ctx, out, &mesh, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
-    if (flow_path)
+    for (row = 0; row < n_intent; row++) {
+        const char *tag = n_intent > 1 ? names[row] : NULL;
+        char path[1200];
+        double largest = 0;
+        memcpy(o.intention, intentions[row], sizeof o.intention);
+        /* one step at a time (the same as o.steps = K, which feeds each output back in), so that
+           every step's shape is at hand for --every-step and the grid */
+        sf_mesh_free(&mesh);
+        if (sf_mesh_copy(&ctx, &input, &mesh) != SF_OK || sf_mesh_copy(&ctx, &input, &shots[0]) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
+        o.steps = 1;
+        t_deform = 0;
         for (k = 0; k < steps; k++) {
+            o.flows = &flows[k];
+            t0 = now_seconds();
+            if (sf_flow_deform(&ctx, &m, &mesh, &o, &rep) != SF_OK) { fprintf(stderr, "shapeflow: deform: %s\n", ctx.message); goto done; }
+            t_deform += now_seconds() - t0;
+            if (rep.max_displacement > largest) largest = rep.max_displacement;
+            if (k == 0 && (rep.warnings & SF_FLOW_WARN_EMPTY))
+                fprintf(stderr, "shapeflow: deform: warning: the input occupies no voxel of the %s cube [%g, %g]^3: is it in the category's frame (+y up, +x forward, centered, about unit size)?\n",
+                        sf_shape_category_name(m.category), (double)m.cube.lo[0], (double)m.cube.hi[0]);
+            if (k == 0 && (rep.warnings & SF_FLOW_WARN_FULL))
+                fprintf(stderr, "shapeflow: deform: warning: the input fills %.0f%% of the cube: far from any training shape, the flow means little\n", 100.0 * rep.occupancy);
+            if (k == 0 && (rep.warnings & SF_FLOW_WARN_OUTSIDE))
+                fprintf(stderr, "shapeflow: deform: warning: %d of %d points lie outside the cube [%g, %g]^3: the network does not see them and they do not move\n",
+                        rep.n_outside, mesh.n_vertices, (double)m.cube.lo[0], (double)m.cube.hi[0]);
+            if (every_step) {
+                variant_path(out, tag, k + 1, path, sizeof path);
+                if (sf_mesh_save(&ctx, path, &mesh, NULL) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
+            }
+            if (grid || k + 1 == steps) {
+                sf_mesh_free(&shots[k + 1]);
+                if (sf_mesh_copy(&ctx, &mesh, &shots[k + 1]) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
+            }
+        }
+        variant_path(out, tag, 0, path, sizeof path);
+        if (!every_step && sf_mesh_save(&ctx, path, &mesh, NULL) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
+        if (flow_path)
+            for (k = 0; k < steps; k++) {
+                char p[1200];
+                variant_path(flow_path, tag, k > 0 ? k + 1 : 0, p, sizeof p);
+                if (sf_flow_field_save(&ctx, p, &flows[k]) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
+            }
+        if (png) {
             char p[1200];
-            step_path(flow_path, k + 1, p, sizeof p);
-            if (sf_flow_field_save(&ctx, p, &flows[k]) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); goto done; }
+            variant_path(png, tag, 0, p, sizeof p);
+            if (!before_after_png(&ctx, &m, &input, &mesh, o.as_points, lattice ? &flows[0] : NULL, p)) { rc = fail_ctx(&ctx); goto done; }
         }
-    if (png) {
-        /* before, after, and after colored by how far each vertex moved (viridis, 0 to the
-           largest move): a flow's seams show there as sharp color steps */
-        const sf_mesh *panels[3];
-        sf_render_options ro;
-        sf_image img;
-        sf_mesh heat;
-        float *moved = (float *)malloc(sizeof(float) * (size_t)(mesh.n_vertices > 0 ? mesh.n_vertices : 1));
-        float top = 0;
-        int v;
-        memset(&ro, 0, sizeof ro);
-        memset(&img, 0, sizeof img);
-        memset(&heat, 0, sizeof heat);
-        if (!moved || sf_mesh_copy(&ctx, &mesh, &heat) != SF_OK) { free(moved); fprintf(stderr, "shapeflow: out of memory\n"); goto done; }
-        for (v = 0; v < mesh.n_vertices; v++) {
-            const float *a = before.positions + 3 * (size_t)v, *b = mesh.positions + 3 * (size_t)v;
-            moved[v] = sqrtf((a[0] - b[0]) * (a[0] - b[0]) + (a[1] - b[1]) * (a[1] - b[1]) + (a[2] - b[2]) * (a[2] - b[2]));
-            if (moved[v] > top) top = moved[v];
+        if (grid) {
+            const sf_mesh *pp[SF_FLOW_MAX_STEPS + 1];
+            sf_render_options ro;
+            static const unsigned char ink[3] = {40, 40, 40};
+            memset(&ro, 0, sizeof ro);
+            ro.width = GRID_PANEL_W; ro.height = GRID_PANEL_H;
+            ro.frame = &frame;
+            ro.point_cloud = o.as_points;
+            for (k = 0; k <= steps; k++) pp[k] = &shots[k];
+            if (sf_render_panels(&ctx, pp, steps + 1, &ro, &rows[row]) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
+            for (k = 0; k <= steps; k++) {
+                char label[320];
+                if (k == 0) snprintf(label, sizeof label, "input");
+                else snprintf(label, sizeof label, "%s%s %d", n_intent > 1 ? names[row] : attr, n_intent > 1 ? (attr[3] == '-' ? "-" : "+") : "", k);
+                sf_image_text(&rows[row], GRID_PANEL_W * k + 5, 5, 2, label, ink);
+            }
         }
-        ro.width = 480; ro.height = 400;
-        ro.frame = &m.cube;
-        ro.point_cloud = o.as_points;
-        if (lattice) ro.flow = &flows[0];
-        panels[0] = &before; panels[1] = &mesh; panels[2] = &heat;
-        if (sf_mesh_color_by_values(&ctx, &heat, moved, 0.0f, top > 0 ? top : 1.0f) != SF_OK ||
-            sf_render_panels(&ctx, panels, 3, &ro, &img) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); free(moved); sf_mesh_free(&heat); sf_image_free(&img); goto done; }
-        sf_image_colorbar(&img, 3 * 480 - 90, 40, 14, 200, 0.0f, top);
-        if (sf_image_save_png(&ctx, png, &img) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); free(moved); sf_mesh_free(&heat); sf_image_free(&img); goto done; }
-        free(moved);
-        sf_mesh_free(&heat);
-        sf_image_free(&img);
+        if (json)
+            printf("{\"model\":\"%s\",\"category\":\"%s\",\"intention\":\"%s\",\"output\":\"%s\",\"vertices\":%d,\"faces\":%d,\"steps\":%d,\"load_s\":%.4f,\"deform_s\":%.4f,"
+                   "\"voxelize_s\":%.4f,\"network_s\":%.4f,\"ffd_s\":%.4f,\"occupancy\":%.4f,\"outside\":%d,\"warnings\":%d,\"max_displacement\":%.5f}\n",
+                   sf_flow_arch_name(m.net.arch), sf_shape_category_name(m.category), tag ? tag : attr, path, mesh.n_vertices, mesh.n_faces, steps, t_load, t_deform,
+                   rep.seconds_voxelize, rep.seconds_network, rep.seconds_ffd, rep.occupancy, rep.n_outside, rep.warnings, largest);
+        else
+            fprintf(stderr, "deform: %s -> %s: %d steps of %s%s, largest move %.4f (cube units); %.1f ms (last step: voxelize %.1f, network %.1f, FFD %.1f), model load %.0f ms\n",
+                    input_path, every_step ? "every step" : path, steps, tag ? tag : attr, tag ? (attr[3] == '-' ? "-" : "+") : "", largest, 1e3 * t_deform,
+                    1e3 * rep.seconds_voxelize, 1e3 * rep.seconds_network, 1e3 * rep.seconds_ffd, 1e3 * t_load);
     }
-    if (json)
-        printf("{\"model\":\"%s\",\"category\":\"%s\",\"vertices\":%d,\"faces\":%d,\"steps\":%d,\"load_s\":%.4f,\"deform_s\":%.4f,"
-               "\"voxelize_s\":%.4f,\"network_s\":%.4f,\"ffd_s\":%.4f,\"occupancy\":%.4f,\"outside\":%d,\"warnings\":%d,\"max_displacement\":%.5f}\n",
-               sf_flow_arch_name(m.net.arch), sf_shape_category_name(m.category), mesh.n_vertices, mesh.n_faces, steps, t_load, t_deform,
-               rep.seconds_voxelize, rep.seconds_network, rep.seconds_ffd, rep.occupancy, rep.n_outside, rep.warnings, rep.max_displacement);
-    else
-        fprintf(stderr, "deform: %s -> %s: %d steps of %s, largest move %.4f (cube units); %.1f ms (voxelize %.1f, network %.1f, FFD %.1f), model load %.0f ms\n",
-                input_path, out, steps, attr, rep.max_displacement, 1e3 * t_deform, 1e3 * rep.seconds_voxelize, 1e3 * rep.seconds_network,
-                1e3 * rep.seconds_ffd, 1e3 * t_load);
+    if (grid) {
+        if (!cli_stack_images(&ctx, rows, n_intent, &picture) || sf_image_save_png(&ctx, grid, &picture) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
+        fprintf(stderr, "deform: %s: %d row%s of the input and %d step%s\n", grid, n_intent, n_intent > 1 ? "s" : "", steps, steps > 1 ? "s" : "");
+    }
     rc = EXIT_OK;
 done:
     for (k = 0; k < SF_FLOW_MAX_STEPS; k++) sf_flow_field_free(&flows[k]);
+    for (k = 0; k <= SF_FLOW_MAX_STEPS; k++) sf_mesh_free(&shots[k]);
+    for (k = 0; k < SF_FLOW_ATTRIBUTES; k++) sf_image_free(&rows[k]);
+    sf_image_free(&picture);
+    sf_mesh_free(&input);
     sf_mesh_free(&mesh);
-    sf_mesh_free(&before);
     sf_flow_model_free(&m);
     sf_context_release(&ctx);
     if (pool) sf_thread_pool_destroy(pool);
@@ -161,18 +250,19 @@ done:
 
 static const char *flow_shape_help =
     "usage: shapeflow flow shape --category C [--id N] [--seed S] [--split] [--attr NAME --level L] [--subdivide K]\n"
-    "                            -o OUT.obj|.ply|.off\n"
+    "                            [--points N] -o OUT.obj|.ply|.off|.xyz\n"
     "\n"
     "A procedural shape of the flow dataset as a mesh: shape N of category C with dataset seed S (the\n"
     "same shape flow data makes), optionally at level L (0..5) of one attribute. --split prints which\n"
     "split (train, val, test of a 400-shape dataset: pass --shapes N for another size) it belongs to.\n"
-    "--subdivide K splits every triangle into 4, K times (a chair's 7k triangles become 113k at K = 2).\n";
+    "--subdivide K splits every triangle into 4, K times (a chair's 7k triangles become 113k at K = 2).\n"
+    "--points N writes N uniform surface samples instead, a point set as the dataset's (2,048 there).\n";
 
 int cmd_flow_shape(int argc, char **argv)
 {
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     const char *cat_s = NULL, *out = NULL, *attr = NULL;
-    int id = 0, i, category, a = -1, split = 0, shapes = 400, subdiv = 0, k;
+    int id = 0, i, category, a = -1, split = 0, shapes = 400, subdiv = 0, k, n_points = 0;
     double level = -1;
     unsigned long long seed = 1;
     sf_shape_params p, q;
@@ -189,6 +279,7 @@ int cmd_flow_shape(int argc, char **argv)
         else if (strcmp(s, "--attr") == 0 && more) attr = argv[++i];
         else if (strcmp(s, "--level") == 0 && more) { char *e; level = strtod(argv[++i], &e); if (*e || !(level >= 0 && level <= 5)) return usage_error("flow shape: --level '%s' (0 to 5)", argv[i]); }
         else if (strcmp(s, "--split") == 0) split = 1;
+        else if (strcmp(s, "--points") == 0 && more) { if ((n_points = parse_count(argv[++i])) <= 0) return usage_error("flow shape: --points '%s' (1 to 2^20)", argv[i]); }
         else if (strcmp(s, "--subdivide") == 0 && more) { subdiv = atoi(argv[++i]); if (subdiv < 0 || subdiv > 4) return usage_error("flow shape: --subdivide '%s' (0 to 4)", argv[i]); }
         else if (strcmp(s, "-o") == 0 && more) out = argv[++i];
         else return usage_error("flow shape: unknown option '%s'", s);
@@ -210,6 +301,21 @@ int cmd_flow_shape(int argc, char **argv)
     if (sf_shape_build(&ctx, &q, &mesh, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); sf_mesh_free(&mesh); return EXIT_FAILED; }
     for (k = 0; k < subdiv; k++)
         if (sf_mesh_subdivide(&ctx, &mesh) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); sf_mesh_free(&mesh); return EXIT_FAILED; }
+    if (n_points > 0) {
+        /* a point set as the dataset's: uniform surface samples (seeded by the shape) */
+        sf_surface_sample *smp = (sf_surface_sample *)malloc(sizeof *smp * (size_t)n_points);
+        sf_mesh pts;
+        sf_rng rng;
+        memset(&pts, 0, sizeof pts);
+        sf_rng_seed(&rng, seed, 0x9e3779b97f4a7c15ull ^ (unsigned long long)id);
+        if (!smp || sf_mesh_sample_surface(&ctx, &mesh, n_points, &rng, smp) != SF_OK || sf_mesh_alloc(&ctx, &pts, n_points, 0, 0, 0) != SF_OK) {
+            fprintf(stderr, "shapeflow: %s\n", smp ? ctx.message : "out of memory"); free(smp); sf_mesh_free(&pts); sf_mesh_free(&mesh); return EXIT_FAILED;
+        }
+        for (k = 0; k < n_points; k++) memcpy(pts.positions + 3 * (size_t)k, smp[k].point, sizeof smp[k].point);
+        free(smp);
+        sf_mesh_free(&mesh);
+        mesh = pts;
+    }
     if (sf_mesh_save(&ctx, out, &mesh, NULL) != SF_OK) { fprintf(stderr, "shapeflow: %s\n", ctx.message); sf_mesh_free(&mesh); return EXIT_FAILED; }
     if (split) printf("%s\n", id < shapes ? sf_flow_split_name(sf_flow_split_of(seed, category, shapes, id)) : "none");
     sf_mesh_free(&mesh);

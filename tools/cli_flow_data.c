@@ -1,6 +1,6 @@
 /* shapeflow flow data | flow stats | flow attributes, and bench dataset: the flow system's data. */
 #define _POSIX_C_SOURCE 200809L
-#define SF_THREADS   /* the pool's declarations; its code is in tools/shapeflow.c */
+#define SF_THREADS   /* the pool's declarations (its code: the implementation, tools/shapeflow.c or build/obj/shapeflow.o) */
 #include "cli.h"
 #include <errno.h>
 #include <math.h>
@@ -12,7 +12,7 @@
 
 static const char *flow_data_help =
     "usage: shapeflow flow data [--category car|shoe|chair|airplane|all] [--res 16|32|64] [--shapes N]\n"
-    "                           [--types mesh,points,scan] [--augment K] [--seed S] [--basis bspline|bernstein]\n"
+    "                           [--types mesh,points,scan] [--augment K] [--train-points N] [--seed S] [--basis bspline|bernstein]\n"
     "                           [--per-shard K] [--threads T] [--preview] [--preview-only] -o DIR\n"
     "\n"
     "Generates the deformation-flow dataset of the procedural categories: for each of N shapes a\n"
@@ -24,6 +24,8 @@ static const char *flow_data_help =
     "and refuses a DIR made with other options. Ctrl-C stops after the shard in hand.\n"
     "  --shapes N     shapes a category (default 400)       --res R       lattice and grid (default 32)\n"
     "  --augment K    augmented copies (default 7)          --per-shard K shapes a shard (default 4)\n"
+    "  --train-points N  evaluation points of a training sample (default 256): kNN's entries are made\n"
+    "                 of them, and flow train --point-loss learns from them\n"
     "  --preview      also DIR/preview-CATEGORY.png (16 random shapes), DIR/attributes-CATEGORY.png\n"
     "                 (one shape at levels 0..5 of each attribute) and DIR/pairs-CATEGORY.png (for each\n"
     "                 attribute the step 2 -> 3: the source, the source deformed by the stored target\n"
@@ -292,6 +294,7 @@ int cmd_flow_data(int argc, char **argv)
         else if (strcmp(a, "--augment") == 0 && has) { char *e; long v = strtol(argv[++i], &e, 10); if (*e || v < 0 || v > 64) return usage_error("flow data: --augment '%s' (0..64)", argv[i]); o.augment = (int)v; }
         else if (strcmp(a, "--seed") == 0 && has) { char *e; o.seed = strtoull(argv[++i], &e, 10); if (*e || !*argv[i]) return usage_error("flow data: bad --seed '%s'", argv[i]); }
         else if (strcmp(a, "--basis") == 0 && has) { int b = sf_ffd_basis_from_name(argv[++i]); if (b < 0) return usage_error("flow data: --basis '%s' (bspline, bernstein)", argv[i]); o.basis = (sf_ffd_basis)b; }
+        else if (strcmp(a, "--train-points") == 0 && has) { if ((o.n_train_eval = parse_count(argv[++i])) < 1 || o.n_train_eval > 4096) return usage_error("flow data: --train-points '%s' (1..4096)", argv[i]); }
         else if (strcmp(a, "--per-shard") == 0 && has) { if ((per_shard = parse_count(argv[++i])) < 1 || per_shard > 64) return usage_error("flow data: --per-shard '%s' (1..64)", argv[i]); }
         else if (strcmp(a, "--threads") == 0 && has) { if ((threads = parse_count(argv[++i])) < 1 || threads > 256) return usage_error("flow data: bad --threads '%s'", argv[i]); }
         else if (strcmp(a, "--preview") == 0) preview = 1;

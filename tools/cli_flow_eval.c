@@ -1,7 +1,7 @@
 /* shapeflow flow eval: the paper's Tables 2-4 (mesh, point set, depth scan), the kNN baseline and
    its k sweep, the robustness curves of Fig. 6 d, e and the step-by-step grid of Fig. 5. */
 #define _POSIX_C_SOURCE 200809L
-#define SF_THREADS   /* the pool's declarations; its code is in tools/shapeflow.c */
+#define SF_THREADS   /* the pool's declarations (its code: the implementation, tools/shapeflow.c or build/obj/shapeflow.o) */
 #include "cli.h"
 #include <errno.h>
 #include <math.h>
@@ -388,18 +388,6 @@ static int corrupt_input(sf_context *ctx, const sf_mesh *mesh, const float *pts,
 }
 
 /* one image under another (same width) */
-static int stack_images(sf_context *ctx, sf_image *rows, int n, sf_image *out)
-{
-    int i, y = 0, H = 0;
-    for (i = 0; i < n; i++) H += rows[i].height;
-    if (sf_image_alloc(ctx, out, rows[0].width, H, 3) != SF_OK) return 0;
-    for (i = 0; i < n; i++) {
-        memcpy(out->pixels + (size_t)y * rows[0].width * 3, rows[i].pixels, (size_t)rows[i].width * rows[i].height * 3);
-        y += rows[i].height;
-    }
-    return 1;
-}
-
 int cmd_flow_eval(int argc, char **argv)
 {
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
@@ -807,7 +795,7 @@ int cmd_flow_eval(int argc, char **argv)
                 if (have) {
                     sf_image grid;
                     memset(&grid, 0, sizeof grid);
-                    if (!stack_images(&ctx, rows, have, &grid)) { rc = fail_ctx(&ctx); goto done; }
+                    if (!cli_stack_images(&ctx, rows, have, &grid)) { rc = fail_ctx(&ctx); goto done; }
                     snprintf(path, sizeof path, "%s/fig5_%s.png", out, cname);
                     if (sf_image_save_png(&ctx, path, &grid) != SF_OK) { rc = fail_ctx(&ctx); sf_image_free(&grid); goto done; }
                     fprintf(stderr, "flow eval: %s (%s, %s+ from level %d, steps 0..3)\n", path, fm->label, sf_shape_attribute_name(c, pick_attr), pick_level);

@@ -1,6 +1,6 @@
 /* shapeflow flow train | flow info: training the deformation-flow networks on the flow dataset. */
 #define _POSIX_C_SOURCE 200809L
-#define SF_THREADS   /* the pool's declarations; its code is in tools/shapeflow.c */
+#define SF_THREADS   /* the pool's declarations (its code: the implementation, tools/shapeflow.c or build/obj/shapeflow.o) */
 #include "cli.h"
 #include <errno.h>
 #include <math.h>
@@ -13,7 +13,7 @@ static const char *flow_train_help =
     "usage: shapeflow flow train --arch F1-16|F2-16|F1-32|F2-32|S1-32|S2-32 --data DIR --category C\n"
     "                            [--types mesh,points,scan] [--epochs N | --minutes M | --steps N]\n"
     "                            [--batch 8] [--lr 2e-4] [--he-init] [--zero-output] [--seed S] [--threads T]\n"
-    "                            [--val-every N] [--val-samples N] [--checkpoint-every N] [--clip-norm C] [--warmup N]\n"
+    "                            [--val-every N] [--val-samples N] [--checkpoint-every N] [--clip-norm C] [--warmup N] [--cosine] [--point-loss] [--beta1 B] [--bn-momentum M]\n"
     "                            [--finetune-from MODEL] [--resume] -o MODEL.safetensors\n"
     "\n"
     "Trains a network on the training shards of one category of a flow dataset (shapeflow flow data):\n"
@@ -35,7 +35,17 @@ static const char *flow_train_help =
     "  --clip-norm C      clip the global gradient norm to C (default none): Adam's step is\n"
     "                     m / sqrt(v), so a gradient far above its running scale takes a huge step\n"
     "  --warmup N         the learning rate rises linearly over the first N steps (default 0): Adam's\n"
-    "                     first steps move every weight by about lr, coherently in a layer\n";
+    "                     first steps move every weight by about lr, coherently in a layer\n"
+    "  --point-loss       learn the flow by where it moves the sample's points (FFD with the predicted\n"
+    "                     lattice against their true places, the tables' measure squared), not by the\n"
+    "                     paper's dense loss on the lattice (flow networks; augmented copies have no\n"
+    "                     points and add nothing)\n"
+    "  --beta1 B          Adam's first-moment decay (default the paper's 0.5)\n"
+    "  --bn-momentum M    the weight of each batch in BatchNorm's running statistics (default 0.1,\n"
+    "                     PyTorch's; smaller: the statistics average more batches)\n"
+    "  --cosine           the learning rate falls as (1 + cos(pi p)) / 2 to 0 at the end of the budget,\n"
+    "                     p the fraction of it spent (steps, epochs or minutes): a short run ends at a\n"
+    "                     low rate instead of at Adam's noise floor at the full one\n";
 
 static const char *flow_info_help =
     "usage: shapeflow flow info MODEL.safetensors [--json]\n"
@@ -173,7 +183,30 @@ typedef struct train_job {
     FILE *log;
     double last_val;
     int64_t last_step;
+    /* --point-loss: the batch's evaluation points with their FFD stencils */
+    int point_loss, max_points;
+    int32_t *pt_offset, *pt_idx;
+    float *pt_w, *pt_target;
 } train_job;
+
+/* The stencils and wanted displacements (in the network's unit) of sample j's evaluation points;
+   a sample without them (an augmented copy) adds none. */
+static void batch_points(train_job *J, int j, const flow_ref *r)
+{
+    const sf_flow_shard *sh = &J->train.shards[r->shard];
+    int64_t e0 = sh->eval_offset[r->index], e1 = sh->eval_offset[r->index + 1], e;
+    int at = J->pt_offset[j], k, c;
+    float inv = 1.0f / J->model.flow_unit;
+    if (e1 - e0 > J->max_points) e1 = e0 + J->max_points;
+    for (e = e0; e < e1; e++, at++) {
+        int32_t *ix = J->pt_idx + 64 * (size_t)at;
+        float *w = J->pt_w + 64 * (size_t)at;
+        sf_ffd_weights(&J->field, sh->eval_src + 3 * e, ix, w);
+        for (k = 0; k < 64; k++) if (ix[k] < 0) { ix[k] = 0; w[k] = 0.0f; }   /* a ghost vertex: no displacement */
+        for (c = 0; c < 3; c++) J->pt_target[3 * (size_t)at + c] = (sh->eval_dst[3 * e + c] - sh->eval_src[3 * e + c]) * inv;
+    }
+    J->pt_offset[j + 1] = at;
+}
 
 static sf_result train_batch(void *user, sf_context *ctx, const sf_train_batch *b)
 {
@@ -187,6 +220,7 @@ static sf_result train_batch(void *user, sf_context *ctx, const sf_train_batch *
         if (!flow_set_sample(ctx, &J->train, r, J->synthesis, J->vox->data + nv * j, J->intent->data + SF_FLOW_ATTRIBUTES * j,
                              J->target->data + (size_t)C * nv * j, J->scratch))
             return ctx->result != SF_OK ? ctx->result : sf_error(ctx, SF_ERR_FORMAT, "flow train: a sample without its synthesis target");
+        if (J->point_loss) batch_points(J, j, r);
     }
     if (!J->synthesis && J->model.flow_unit != 1.0f) {   /* the network learns the flow in its unit (voxels) */
         size_t q;
@@ -201,8 +235,14 @@ static sf_tensor *train_loss(void *user, sf_tape *t, const sf_train_batch *b, sf
     train_job *J = (train_job *)user;
     (void)b; (void)m;
     if (sf_flownet_forward(t, &J->model.net, J->vox, J->intent, 1, &J->out) != SF_OK) return NULL;
+    if (J->point_loss) {
+        sf_flow_points pts;
+        pts.n_samples = J->micro; pts.offset = J->pt_offset; pts.idx = J->pt_idx; pts.w = J->pt_w; pts.target = J->pt_target;
+        return sf_flow_point_loss(t, J->out.out, &pts);
+    }
     return sf_flownet_loss(t, &J->model.net, &J->out, J->target);
 }
+
 
 /* Mean distance of the evaluation points, moved by a flow in the network's layout, to their true
    places, in cube edges x 10^-2 (the tables' unit). */
@@ -328,10 +368,10 @@ int cmd_flow_train(int argc, char **argv)
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     const char *arch_s = NULL, *data = NULL, *cat_s = NULL, *out = NULL, *finetune = NULL;
     int types = 0, epochs = 0, batch = 8, threads = 1, resume = 0, he = 0, i, arch = -1, category, rc = EXIT_FAILED;
-    int val_every = 250, val_samples = 240, ckpt_every = 100, lr_set = 0, zero_out = 0, warmup = 0;
+    int val_every = 250, val_samples = 240, ckpt_every = 100, lr_set = 0, zero_out = 0, warmup = 0, cosine = 0, point_loss = 0;
     long long max_steps = 0;
     double minutes = 0, clip = 0;
-    float lr = 2e-4f;
+    float lr = 2e-4f, beta1 = 0.5f, bn_momentum = 0;
     uint64_t seed = 1;
     char base[1024], last_path[1100], best_path[1100], log_path[1100], manifest[1024], dataset_path[1100];
     sf_thread_pool *pool = NULL;
@@ -364,6 +404,10 @@ int cmd_flow_train(int argc, char **argv)
         else if (strcmp(a, "--finetune-from") == 0 && more) finetune = argv[++i];
         else if (strcmp(a, "--he-init") == 0) he = 1;
         else if (strcmp(a, "--zero-output") == 0) zero_out = 1;
+        else if (strcmp(a, "--cosine") == 0) cosine = 1;
+        else if (strcmp(a, "--point-loss") == 0) point_loss = 1;
+        else if (strcmp(a, "--bn-momentum") == 0 && more) { char *e; double v = strtod(argv[++i], &e); if (*e || !(v > 0 && v <= 1)) return usage_error("flow train: --bn-momentum '%s' (0 to 1)", argv[i]); bn_momentum = (float)v; }
+        else if (strcmp(a, "--beta1") == 0 && more) { char *e; double v = strtod(argv[++i], &e); if (*e || !(v >= 0 && v < 1)) return usage_error("flow train: --beta1 '%s' (0 to 1)", argv[i]); beta1 = (float)v; }
         else if (strcmp(a, "--warmup") == 0 && more) { if ((warmup = parse_count(argv[++i])) < 0) return usage_error("flow train: bad --warmup '%s'", argv[i]); }
         else if (strcmp(a, "--clip-norm") == 0 && more) { char *e; clip = strtod(argv[++i], &e); if (*e || !(clip >= 0 && clip < 1e6)) return usage_error("flow train: bad --clip-norm '%s'", argv[i]); }
         else if (strcmp(a, "--resume") == 0) resume = 1;
@@ -421,6 +465,7 @@ int cmd_flow_train(int argc, char **argv)
                 sf_flow_arch_name(J.model.net.arch), J.model.net.res, data, cat_s, J.train.res, J.model.net.res);
         goto done;
     }
+    if (bn_momentum > 0) J.model.net.bn_momentum = bn_momentum;
     J.model.types = J.train.types_seen;
     snprintf(J.model.dataset, sizeof J.model.dataset, "%s", manifest);
     J.n_val = val_samples < J.val.n ? val_samples : J.val.n;
@@ -436,6 +481,22 @@ int cmd_flow_train(int argc, char **argv)
     J.moved = (float *)malloc(sizeof(float) * 3 * 65536);
     if (!J.vox || !J.intent || !J.target || !J.perm || !J.scratch || !J.moved ||
         sf_flow_field_alloc(&ctx, &J.field, J.train.res, &J.train.cube, J.train.basis) != SF_OK) { fprintf(stderr, "shapeflow: out of memory\n"); goto done; }
+    if (point_loss && !J.synthesis) {
+        int sh, q;
+        J.point_loss = 1;
+        J.max_points = 0;
+        for (sh = 0; sh < J.train.n_shards; sh++)
+            for (q = 0; q < J.train.shards[sh].n; q++) {
+                int64_t np = J.train.shards[sh].eval_offset[q + 1] - J.train.shards[sh].eval_offset[q];
+                if (np > J.max_points) J.max_points = (int)(np < 65536 ? np : 65536);
+            }
+        J.pt_offset = (int32_t *)calloc((size_t)J.micro + 1, sizeof(int32_t));
+        J.pt_idx = (int32_t *)malloc(sizeof(int32_t) * 64 * (size_t)J.micro * (size_t)(J.max_points + 1));
+        J.pt_w = (float *)malloc(sizeof(float) * 64 * (size_t)J.micro * (size_t)(J.max_points + 1));
+        J.pt_target = (float *)malloc(sizeof(float) * 3 * (size_t)J.micro * (size_t)(J.max_points + 1));
+        if (!J.pt_offset || !J.pt_idx || !J.pt_w || !J.pt_target) { fprintf(stderr, "shapeflow: out of memory\n"); goto done; }
+        if (J.max_points == 0) { fprintf(stderr, "shapeflow: flow train: --point-loss: the training samples have no evaluation points\n"); goto done; }
+    }
     if (J.train.n < batch) { fprintf(stderr, "shapeflow: flow train: %d training samples, fewer than a batch of %d\n", J.train.n, batch); goto done; }
     memset(&o, 0, sizeof o);
     o.params = &J.model.net.params;
@@ -451,10 +512,11 @@ int cmd_flow_train(int argc, char **argv)
     o.max_steps = max_steps;
     o.max_minutes = minutes;
     o.adam.lr = lr;
-    o.adam.beta1 = 0.5f;
+    o.adam.beta1 = beta1;
     o.adam.beta2 = 0.999f;
     o.clip_norm = (float)clip;
     o.warmup_steps = warmup;
+    o.cosine_decay = cosine;
     o.val_every = val_every;
     o.checkpoint_path = last_path;
     o.best_path = best_path;
@@ -501,8 +563,8 @@ int cmd_flow_train(int argc, char **argv)
         goto done;
     }
     if (ctx.replica == 0) {
-        char best_step[32], val[64], lr_s[32], batch_s[16], secs[32], seed_s[32], clip_s[32], warm_s[16];
-        const char *extra[24];
+        char best_step[32], val[64], lr_s[32], beta1_s[32], batch_s[16], secs[32], seed_s[32], clip_s[32], warm_s[16];
+        const char *extra[32];
         int ne = 0;
         sf_params view;
         cli_progress_end(&J.bar, (double)tr.step, sf_train_stop_name(tr.stop_reason));
@@ -523,11 +585,15 @@ int cmd_flow_train(int argc, char **argv)
         extra[ne++] = "best_step"; extra[ne++] = best_step;
         extra[ne++] = J.synthesis ? "val_bce" : "val_error"; extra[ne++] = val;
         extra[ne++] = "lr"; extra[ne++] = lr_s;
+        snprintf(beta1_s, sizeof beta1_s, "%g", (double)beta1);
+        extra[ne++] = "beta1"; extra[ne++] = beta1_s;
         extra[ne++] = "batch"; extra[ne++] = batch_s;
         snprintf(clip_s, sizeof clip_s, "%g", clip);
         extra[ne++] = "clip_norm"; extra[ne++] = clip_s;
         snprintf(warm_s, sizeof warm_s, "%d", warmup);
         extra[ne++] = "warmup"; extra[ne++] = warm_s;
+        extra[ne++] = "lr_decay"; extra[ne++] = cosine ? "cosine" : "none";
+        extra[ne++] = "loss"; extra[ne++] = J.synthesis ? "bce" : point_loss ? "points" : "dense";
         extra[ne++] = "train_seconds"; extra[ne++] = secs;
         extra[ne++] = "seed"; extra[ne++] = seed_s;
         extra[ne++] = "init"; extra[ne++] = finetune ? "finetuned" : he ? (zero_out ? "he,zero-output" : "he") : (zero_out ? "normal(0,0.015),zero-output" : "normal(0,0.015)");
@@ -548,6 +614,7 @@ done:
     sf_tensor_destroy(J.vox); sf_tensor_destroy(J.intent); sf_tensor_destroy(J.target);
     free(J.perm); free(J.scratch); free(J.moved);
     sf_flow_field_free(&J.field);
+    free(J.pt_offset); free(J.pt_idx); free(J.pt_w); free(J.pt_target);
     sf_flow_model_free(&J.model);
     flow_set_free(&J.train); flow_set_free(&J.val);
     flow_mpi_detach(&ctx);
@@ -566,7 +633,7 @@ int cmd_flow_info(int argc, char **argv)
     size_t size;
     sf_flow_model m;
     static const char *keys[] = {"arch", "res", "category", "attributes", "basis", "lo", "hi", "convention", "types", "steps",
-                                 "best_step", "val_error", "val_bce", "lr", "batch", "clip_norm", "warmup", "flow_unit", "init", "seed", "train_seconds",
+                                 "best_step", "val_error", "val_bce", "lr", "beta1", "batch", "clip_norm", "warmup", "lr_decay", "loss", "flow_unit", "init", "seed", "train_seconds",
                                  "finetuned_from", "dataset"};
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(flow_info_help, stdout); return EXIT_OK; }

@@ -5,6 +5,23 @@
 #include <string.h>
 #include <math.h>
 
+/* Pictures of equal width one under the other (a grid from its rows); 0 on failure (reported). */
+int cli_stack_images(sf_context *ctx, const sf_image *rows, int n, sf_image *out)
+{
+    int i, y = 0, H = 0;
+    for (i = 0; i < n; i++) {
+        if (rows[i].width != rows[0].width || rows[i].channels != 3)
+            return sf_error(ctx, SF_ERR_INVALID, "stacking pictures: row %d is %d wide, row 0 %d", i, rows[i].width, rows[0].width), 0;
+        H += rows[i].height;
+    }
+    if (sf_image_alloc(ctx, out, rows[0].width, H, 3) != SF_OK) return 0;
+    for (i = 0; i < n; i++) {
+        memcpy(out->pixels + (size_t)y * rows[0].width * 3, rows[i].pixels, (size_t)rows[i].width * rows[i].height * 3);
+        y += rows[i].height;
+    }
+    return 1;
+}
+
 /* ------------------------------------------------------------------------------ render */
 static const char *render_help =
     "usage: shapeflow render SHAPE [--beside SHAPE2 ...] [--colors FILE | --color-by xyz|normal]\n"

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""The six deformation-flow networks (F1-16, F2-16, F1-32, F2-32, S1-32, S2-32) of SPEC.md in
+"""The six deformation-flow networks (F1-16, F2-16, F1-32, F2-32, S1-32, S2-32) of SPEC.md and the
+embedded E1-16 (F1-16 with a narrow fully connected part) in
 PyTorch, with the parameter names of shapeflow.h (state_dict keys "enc32.weight",
 "enc32_bn.running_var", ...), so weights move between the two. Used by the fixture generator
 and the benchmark peer. Run alone it prints the parameter count of every network:
@@ -10,7 +11,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-ARCHS = ["F1-16", "F2-16", "F1-32", "F2-32", "S1-32", "S2-32"]
+ARCHS = ["F1-16", "F2-16", "F1-32", "F2-32", "S1-32", "S2-32", "E1-16"]
 
 
 def unpool(x):
@@ -41,11 +42,12 @@ def layer_list(arch):
     x = add("pool", "pool16", [e16])
     e8 = add("conv", "enc8", [x], 128, True)
     x = add("pool", "pool8", [e8])
-    s = add("linear", "fc_shape", [x], 1536, True)
-    i = add("linear", "fc_intent", [1], 512, True)
+    small = arch == "E1-16"
+    s = add("linear", "fc_shape", [x], 128 if small else 1536, True)
+    i = add("linear", "fc_intent", [1], 32 if small else 512, True)
     x = add("concat", "fc_cat", [s, i])
-    x = add("linear", "fc1", [x], 2048, True)
-    x = add("linear", "fc2", [x], 2048, True)
+    x = add("linear", "fc1", [x], 256 if small else 2048, True)
+    x = add("linear", "fc2", [x], 128 if small else 2048, True)
     x = add("linear", "fc3", [x], 8192, True)
     x = add("reshape", "x4", [x])
     if not two:

@@ -1,8 +1,10 @@
 /* shapeflow: the command-line tool. Exit codes: 0 ok, 1 failed, 2 bad usage. */
 #define _POSIX_C_SOURCE 199309L
 #define SF_THREADS
-#define SHAPEFLOW_IMPLEMENTATION
+#define SHAPEFLOW_IMPLEMENTATION   /* the header's code, unless -DSHAPEFLOW_IMPLEMENTATION_DONE (make links build/obj/shapeflow.o) */
 #include "cli.h"
+#include <float.h>
+#include <math.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
@@ -50,10 +52,87 @@ void json_string(FILE *f, const char *s)
 /* ------------------------------------------------------------------------------ ckpt info */
 static const char *ckpt_help =
     "usage: shapeflow ckpt info FILE [--json]\n"
+    "       shapeflow ckpt half FILE -o OUT\n"
     "\n"
-    "Lists the tensors of a safetensors file (a shapeflow checkpoint or any other): name, dtype,\n"
+    "info lists the tensors of a safetensors file (a shapeflow checkpoint or any other): name, dtype,\n"
     "shape and the sum of the values, then the metadata. The file is fully validated first.\n"
-    "  --json   one JSON object: {\"file\", \"tensors\": [{\"name\", \"dtype\", \"shape\", \"sum\"}], \"metadata\"}\n";
+    "  --json   one JSON object: {\"file\", \"tensors\": [{\"name\", \"dtype\", \"shape\", \"sum\"}], \"metadata\"}\n"
+    "half writes OUT with every float32 tensor as float16 (half the size; a model loads back as\n"
+    "float32; values beyond 65504 become infinite and are refused), the other tensors and the\n"
+    "metadata as they were. OUT is written atomically and must not be FILE.\n";
+
+/* ckpt half: the tensors of st, float32 ones rounded to float16 */
+typedef struct half_job { const sf_safetensors *st; uint16_t *h16; } half_job;
+static sf_result half_produce(sf_context *ctx, sf_write_fn fn, void *fn_user, void *user)
+{
+    half_job *J = (half_job *)user;
+    const sf_safetensors *st = J->st;
+    sf_st_write_typed *items = (sf_st_write_typed *)calloc((size_t)st->n_tensors + 1, sizeof *items);
+    int (*shapes)[SF_ST_MAX_DIMS] = (int (*)[SF_ST_MAX_DIMS])calloc((size_t)st->n_tensors + 1, sizeof *shapes);
+    const char **meta = (const char **)calloc(2 * (size_t)st->n_meta + 2, sizeof *meta);
+    size_t at = 0;
+    int i, d;
+    sf_result r;
+    if (!items || !shapes || !meta) { free(items); free(shapes); free(meta); return sf_error(ctx, SF_ERR_NOMEM, "ckpt half: out of memory"); }
+    for (i = 0; i < st->n_tensors; i++) {
+        const sf_st_tensor *t = &st->tensors[i];
+        items[i].name = t->name;
+        items[i].ndim = t->ndim;
+        for (d = 0; d < t->ndim; d++) shapes[i][d] = (int)t->shape[d];
+        items[i].shape = shapes[i];
+        if (t->dtype == SF_DTYPE_F32) {
+            uint64_t q;
+            for (q = 0; q < t->numel; q++) {
+                float v;
+                memcpy(&v, t->data + 4 * q, 4);   /* little-endian files on a little-endian host */
+                J->h16[at + q] = sf_float_to_half(v);
+                if (isfinite(v) && !isfinite(sf_half_to_float(J->h16[at + q]))) {
+                    free(items); free(shapes); free(meta);
+                    return sf_error(ctx, SF_ERR_RANGE, "ckpt half: tensor '%s' holds %g, beyond float16's range", t->name, (double)v);
+                }
+            }
+            items[i].dtype = SF_DTYPE_F16;
+            items[i].data = J->h16 + at;
+            at += t->numel;
+        } else {
+            items[i].dtype = t->dtype;
+            items[i].data = t->data;
+        }
+    }
+    for (i = 0; i < st->n_meta; i++) { meta[2 * i] = st->meta_keys[i]; meta[2 * i + 1] = st->meta_values[i]; }
+    r = sf_safetensors_write_typed_to_func(ctx, fn, fn_user, items, st->n_tensors, meta, st->n_meta);
+    free(items); free(shapes); free(meta);
+    return r;
+}
+
+static int cmd_ckpt_half(int argc, char **argv)
+{
+    const char *in = NULL, *out = NULL;
+    sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
+    sf_safetensors st;
+    half_job J;
+    uint64_t n16 = 0;
+    int i, rc = EXIT_FAILED;
+    for (i = 2; i < argc; i++) {
+        if (is_help(argv[i])) { fputs(ckpt_help, stdout); return EXIT_OK; }
+        else if (strcmp(argv[i], "-o") == 0 && i + 1 < argc) out = argv[++i];
+        else if (argv[i][0] == '-') return usage_error("ckpt half: unknown option '%s'", argv[i]);
+        else if (!in) in = argv[i];
+        else return usage_error("ckpt half: more than one file ('%s')", argv[i]);
+    }
+    if (!in || !out) return usage_error("ckpt half: %s", "FILE and -o OUT are needed");
+    if (strcmp(in, out) == 0) return usage_error("ckpt half: OUT must not be FILE ('%s'): write elsewhere, then move it", out);
+    if (sf_safetensors_load_file(&ctx, in, &st) != SF_OK) return fail_ctx(&ctx);
+    for (i = 0; i < st.n_tensors; i++) if (st.tensors[i].dtype == SF_DTYPE_F32) n16 += st.tensors[i].numel;
+    J.st = &st;
+    J.h16 = (uint16_t *)malloc(sizeof(uint16_t) * (size_t)(n16 ? n16 : 1));
+    if (!J.h16) { fprintf(stderr, "shapeflow: ckpt half: out of memory\n"); sf_safetensors_free(&st); return EXIT_FAILED; }
+    if (sf_write_file_atomic(&ctx, out, half_produce, &J) != SF_OK) rc = fail_ctx(&ctx);
+    else { fprintf(stderr, "ckpt half: %s -> %s: %llu float32 values now float16\n", in, out, (unsigned long long)n16); rc = EXIT_OK; }
+    free(J.h16);
+    sf_safetensors_free(&st);
+    return rc;
+}
 
 static int cmd_ckpt(int argc, char **argv)
 {
@@ -62,6 +141,7 @@ static int cmd_ckpt(int argc, char **argv)
     sf_context ctx = {SF_OK, {0}, NULL, NULL, NULL, 0, NULL, NULL, 0, 0};
     sf_safetensors st;
     if (argc < 2 || is_help(argv[1])) { fputs(ckpt_help, argc < 2 ? stderr : stdout); return argc < 2 ? EXIT_USAGE : EXIT_OK; }
+    if (strcmp(argv[1], "half") == 0) return cmd_ckpt_half(argc, argv);
     if (strcmp(argv[1], "info") != 0) return usage_error("ckpt: unknown action '%s'", argv[1]);
     for (i = 2; i < argc; i++) {
         if (is_help(argv[i])) { fputs(ckpt_help, stdout); return EXIT_OK; }
@@ -1885,7 +1965,7 @@ static const char *main_help =
     "  info MESH          counts, components, bounding box, area, edges, what cleaning would do\n"
     "  geodesic MESH      geodesic distances from a vertex (Dijkstra over the edges)\n"
     "  patches MESH       the geodesic patch hierarchy (FPS + Voronoi cells), as PLY and JSON\n"
-    "  ckpt info FILE     list the tensors and metadata of a safetensors checkpoint\n"
+    "  ckpt info|half    list the tensors and metadata of a safetensors file; store its floats as float16\n"
     "  voxelize SHAPE     a mesh or point set as an R^3 voxel grid (surface or solid), binvox\n"
     "  scan MESH          a simulated single-view depth scan (pinhole camera), as a PLY point set\n"
     "  ffd apply|fit      deform a shape by a flow, or fit the flow between two shapes\n"
