@@ -9,41 +9,55 @@ CFLAGS  ?= $(OPT) -g
 SAN     =
 BUILD   ?= build
 LIBS    = -lm -lpthread
-# build in parallel on every core (each program compiles the whole header: about 10 s apiece)
+# build in parallel on every core
 MAKEFLAGS += -j$(shell nproc 2>/dev/null || echo 2)
 
 TESTS    = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_flownet test_voxel test_ffd test_scan test_train test_pictures test_datasets test_flowsys test_match test_matchnet
-EXAMPLES = 01_autograd_mlp 02_geodesic_patches 03_feastconv 04_conv3d 05_ffd_bend 07_deform 08_match
+EXAMPLES = 01_autograd_mlp 02_trainer 03_render 04_geodesic_patches 05_feastconv 06_conv3d 07_ffd_bend 09_deform 10_match
 # the kernel-heavy tests again on the other code paths: AVX2 (no AVX-512) and scalar (SF_NO_SIMD)
 VARIANTS = test_tensor_avx2 test_tensor_scalar test_feastconv_avx2 test_feastconv_scalar test_conv3d_avx2 test_conv3d_scalar
 
 BINS = $(BUILD)/shapeflow $(TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/tests/%) $(EXAMPLES:%=$(BUILD)/examples/%)
 
-.PHONY: all test demo bench sanitize valgrind clean fixtures fuzz mpi-test mpi
+.PHONY: all test demo bench sanitize valgrind clean fixtures fuzz mpi-test mpi wasm browser-test
 all: $(BINS)
+
+# The implementation is compiled once, into an object that the CLI, the examples and most tests
+# link: each of them is compiled with -DSHAPEFLOW_IMPLEMENTATION_DONE, so its own
+# "#define SHAPEFLOW_IMPLEMENTATION" includes only the declarations (their one-line compile
+# commands, the whole header in one file, still work: tests/run.sh checks one). The object has
+# the thread pool and POSIX's monotonic clock, as the CLI always had.
+IMPL   = $(BUILD)/obj/shapeflow.o
+LINKED = -DSHAPEFLOW_IMPLEMENTATION_DONE
+$(IMPL): shapeflow.h
+	@mkdir -p $(dir $@)
+	$(CC) $(WARN) $(CFLAGS) $(SAN) -D_POSIX_C_SOURCE=200809L -DSF_THREADS -DSHAPEFLOW_IMPLEMENTATION -x c -c shapeflow.h -o $@
 
 CLI_SRC = tools/shapeflow.c tools/cli_pictures.c tools/cli_progress.c tools/cli_flow_data.c tools/cli_flow_train.c \
           tools/cli_flow_eval.c tools/cli_deform.c tools/cli_mpi.c tools/cli_match.c tools/cli_match_train.c
-$(BUILD)/shapeflow: $(CLI_SRC) tools/cli.h shapeflow.h
+CLI_OBJ = $(CLI_SRC:tools/%.c=$(BUILD)/obj/cli/%.o)
+$(BUILD)/obj/cli/%.o: tools/%.c tools/cli.h shapeflow.h
 	@mkdir -p $(dir $@)
-	$(CC) $(WARN) $(CFLAGS) $(SAN) -o $@ $(CLI_SRC) $(LIBS)
+	$(CC) $(WARN) $(CFLAGS) $(LINKED) $(SAN) -c -o $@ $<
+$(BUILD)/shapeflow: $(CLI_OBJ) $(IMPL)
+	$(CC) $(CFLAGS) $(SAN) -o $@ $(CLI_OBJ) $(IMPL) $(LIBS)
 
-# The tests of the core sections leave out the sections they do not use (datasets, flow
-# networks, pictures, matching): each then compiles in about 60% of the time. Every
-# configuration still compiles in tests/run.sh's checks.
-LEAN_TESTS = test_base test_tensor test_layers test_optim test_mesh test_geodesic test_feastconv test_conv3d test_voxel test_ffd test_scan
+# Tests that reach into the implementation's static sf__ helpers compile it themselves, in one
+# translation unit; those of the core sections leave out the sections they do not use
+# (datasets, flow networks, pictures, matching), which compiles in about 60% of the time.
+# Every configuration still compiles in tests/run.sh's checks.
+STATIC_TESTS = test_base test_tensor test_scan test_pictures test_datasets test_match
 LEAN = -DSF_NO_DATASETS -DSF_NO_FLOW -DSF_NO_PICTURES -DSF_NO_MATCHING
 CONFIG =
-$(LEAN_TESTS:%=$(BUILD)/tests/%) $(VARIANTS:%=$(BUILD)/tests/%): CONFIG = $(LEAN)
-$(BUILD)/tests/test_matchnet: CONFIG = -DSF_NO_DATASETS -DSF_NO_FLOW -DSF_NO_PICTURES
-# The examples that use only the core (and pictures) build the same way in make test; their
-# one-line compile commands (the full header) still work, as tests/run.sh's checks show.
-$(BUILD)/examples/02_geodesic_patches $(BUILD)/examples/03_feastconv $(BUILD)/examples/04_conv3d: CONFIG = $(LEAN)
-$(BUILD)/examples/01_autograd_mlp $(BUILD)/examples/05_ffd_bend: CONFIG = -DSF_NO_DATASETS -DSF_NO_FLOW -DSF_NO_MATCHING
+$(BUILD)/tests/test_base $(BUILD)/tests/test_tensor $(BUILD)/tests/test_scan $(VARIANTS:%=$(BUILD)/tests/%): CONFIG = $(LEAN)
 
-$(BUILD)/tests/%: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
+$(STATIC_TESTS:%=$(BUILD)/tests/%): $(BUILD)/tests/%: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) $(CONFIG) $(SAN) -o $@ $< $(LIBS)
+
+$(filter-out $(STATIC_TESTS:%=$(BUILD)/tests/%),$(TESTS:%=$(BUILD)/tests/%)): $(BUILD)/tests/%: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h $(IMPL)
+	@mkdir -p $(dir $@)
+	$(CC) $(WARN) $(CFLAGS) $(LINKED) $(SAN) -o $@ $< $(IMPL) $(LIBS)
 
 $(BUILD)/tests/%_avx2: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes.h
 	@mkdir -p $(dir $@)
@@ -53,13 +67,27 @@ $(BUILD)/tests/%_scalar: tests/%.c shapeflow.h tests/sf_test.h tests/mesh_shapes
 	@mkdir -p $(dir $@)
 	$(CC) $(WARN) $(CFLAGS) $(CONFIG) -DSF_NO_SIMD $(SAN) -o $@ $< $(LIBS)
 
-$(BUILD)/examples/%: examples/%.c shapeflow.h examples/example_shapes.h
+$(BUILD)/examples/%: examples/%.c shapeflow.h examples/example_shapes.h $(IMPL)
 	@mkdir -p $(dir $@)
-	$(CC) $(WARN) $(CFLAGS) $(CONFIG) $(SAN) -o $@ $< $(LIBS)
+	$(CC) $(WARN) $(CFLAGS) $(LINKED) $(SAN) -o $@ $< $(IMPL) $(LIBS)
 
-# Runs every test and example and the compiler checks; ends with "N passed, N failed".
-test: all
-	@sh tests/run.sh $(BUILD) "$(TESTS) $(VARIANTS)" "$(EXAMPLES)"
+# The browser demo (examples/web/): the header as WebAssembly, through clang's wasm32-wasi target
+# and Debian's wasi-libc (apt-get install clang lld wasi-libc libclang-rt-14-dev-wasm32). The page
+# loads build/web/shapeflow.wasm, whatever BUILD is.
+WASM_OK := $(shell [ -f /usr/lib/wasm32-wasi/libc.a ] && command -v wasm-ld >/dev/null 2>&1 && command -v clang >/dev/null 2>&1 && echo yes)
+wasm: build/web/shapeflow.wasm
+build/web/shapeflow.wasm: examples/web/shapeflow_web.c shapeflow.h
+	@mkdir -p $(dir $@)
+	clang --target=wasm32-wasi --sysroot=/usr -O3 -msimd128 -mexec-model=reactor -D_WASI_EMULATED_SIGNAL -Wall -Wextra -Werror \
+	  -o $@ examples/web/shapeflow_web.c -lm -lwasi-emulated-signal
+# The page in headless Chromium: a slider moves the shape, the match tab beats rigid, screenshots.
+browser-test: wasm
+	@node --experimental-websocket tests/test_browser.js
+
+# Runs every test and example and the compiler checks (and, with the WebAssembly toolchain,
+# Chromium and node, the browser test); ends with "N passed, N failed".
+test: all $(if $(WASM_OK),build/web/shapeflow.wasm)
+	@BROWSER_TEST=$(if $(and $(WASM_OK),$(if $(SAN),,yes)),yes) sh tests/run.sh $(BUILD) "$(TESTS) $(VARIANTS)" "$(EXAMPLES)"
 
 # The whole suite again under AddressSanitizer + UndefinedBehaviorSanitizer.
 sanitize:
@@ -76,8 +104,10 @@ valgrind:
 	@RUNNER="valgrind -q --error-exitcode=99 --leak-check=full --errors-for-leak-kinds=definite --show-leak-kinds=definite" \
 	  sh tests/run.sh build/valgrind "$(filter-out test_flownet,$(TESTS))" ""
 
-demo: all
-	@sh tests/run.sh $(BUILD) "" "$(EXAMPLES)" demo
+# Both systems end to end on embedded defaults (about 10 minutes on 2 cores; resumable; fails when
+# something did not learn): builds only the CLI and the examples it runs.
+demo: $(BUILD)/shapeflow $(EXAMPLES:%=$(BUILD)/examples/%)
+	@sh tools/demo.sh $(BUILD) "$(EXAMPLES)"
 
 # Benchmarks with their peers side by side (peers are built only when their library exists).
 bench: $(BUILD)/shapeflow
@@ -104,7 +134,7 @@ fuzz:
 	  n=$$((n + 1)); echo "PASS fuzz $$f"; \
 	done; echo "$$n passed, 0 failed"
 
-# Data-parallel training over MPI (examples/06_data_parallel_mpi.c): installs OpenMPI when mpicc is
+# Data-parallel training over MPI (examples/08_data_parallel_mpi.c): installs OpenMPI when mpicc is
 # missing (Debian, as root), then checks on 2 and 3 ranks, loopback only, that every rank ends with
 # the bits of one process taking the same global batch as micro-batches.
 MPIRUN = OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 mpirun --oversubscribe \
@@ -112,9 +142,9 @@ MPIRUN = OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1 mpirun --over
 mpi-test:
 	@command -v mpicc >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openmpi-bin libopenmpi-dev; }
 	@mkdir -p $(BUILD)/examples
-	mpicc $(WARN) $(CFLAGS) -o $(BUILD)/examples/06_data_parallel_mpi examples/06_data_parallel_mpi.c $(LIBS)
-	$(MPIRUN) -np 2 $(BUILD)/examples/06_data_parallel_mpi
-	$(MPIRUN) -np 3 $(BUILD)/examples/06_data_parallel_mpi
+	mpicc $(WARN) $(CFLAGS) -o $(BUILD)/examples/08_data_parallel_mpi examples/08_data_parallel_mpi.c $(LIBS)
+	$(MPIRUN) -np 2 $(BUILD)/examples/08_data_parallel_mpi
+	$(MPIRUN) -np 3 $(BUILD)/examples/08_data_parallel_mpi
 	@$(MAKE) --no-print-directory $(BUILD)/shapeflow-mpi
 	@rm -rf $(BUILD)/mpi-flow && $(BUILD)/shapeflow-mpi flow data --category chair --res 16 --shapes 4 --types mesh --augment 0 -o $(BUILD)/mpi-flow > /dev/null 2>&1
 	$(MPIRUN) -np 2 $(BUILD)/shapeflow-mpi flow train --arch F1-16 --data $(BUILD)/mpi-flow --category chair --steps 3 --val-every 3 \

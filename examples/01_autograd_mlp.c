@@ -7,6 +7,9 @@
 #define _POSIX_C_SOURCE 200809L    /* clock_gettime under -std=c99: the log's times and rates */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
 #include <stdio.h>
 
 #define N_TRAIN 512

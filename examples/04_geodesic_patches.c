@@ -1,11 +1,14 @@
-/* 02_geodesic_patches: the patch hierarchy of the matching system on a shape built in code.
+/* 04_geodesic_patches: the patch hierarchy of the matching system on a shape built in code.
    A capsule-like "peanut" (a sphere squeezed in the middle) is sampled with farthest point
    sampling along its edges; each level keeps the first n centers and their Voronoi cells.
-   Writes build/02_geodesic_patches.ply (vertices colored by their coarsest patch) and checks
+   Writes build/04_geodesic_patches.ply (vertices colored by their coarsest patch) and checks
    its own result: every vertex is in the cell of its geodesically nearest center.
-       cc -std=c99 -O2 examples/02_geodesic_patches.c -lm -o patches && ./patches            */
+       cc -std=c99 -O2 examples/04_geodesic_patches.c -lm -o patches && ./patches            */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
 #include <stdio.h>
 
 #define RINGS 40
@@ -29,7 +32,7 @@ int main(void)
         fprintf(stderr, "failed: %s\n", ctx.message);
         return 1;
     }
-    printf("02_geodesic_patches: a peanut of %d vertices, %d triangles, area %.3f\n", m.n_vertices, m.n_faces, sf_mesh_area(&m));
+    printf("04_geodesic_patches: a peanut of %d vertices, %d triangles, area %.3f\n", m.n_vertices, m.n_faces, sf_mesh_area(&m));
     printf("  one farthest point sampling run from vertex %d; levels keep its first n centers\n", h.levels[1].centers[0]);
     for (l = 1; l < h.n_levels; l++)
         printf("  level %d: %3d patches, %4d patch-graph edges, %4d (fine, coarse) overlap pairs\n", l, h.levels[l].n_patches,
@@ -75,8 +78,8 @@ int main(void)
         m.colors[4 * i + 3] = 255;
     }
     memset(&so, 0, sizeof so);
-    if (sf_mesh_save(&ctx, "build/02_geodesic_patches.ply", &m, &so) == SF_OK)
-        printf("  wrote build/02_geodesic_patches.ply (open it in MeshLab or Blender)\n");
+    if (sf_mesh_save(&ctx, "build/04_geodesic_patches.ply", &m, &so) == SF_OK)
+        printf("  wrote build/04_geodesic_patches.ply (open it in MeshLab or Blender)\n");
     else { printf("  could not write the PLY: %s\n", ctx.message); failures++; }
     free(d); free(best);
     sf_patch_hierarchy_free(&h);

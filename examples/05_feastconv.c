@@ -1,11 +1,14 @@
-/* 03_feastconv: a small FeaStConv network (9 attention heads, as in the matching paper)
+/* 05_feastconv: a small FeaStConv network (9 attention heads, as in the matching paper)
    segments a shape into its parts. The shape is a "peanut" built in code; the labels are its
    two lobes and the neck between them. Inputs per vertex: position and normal (6 channels).
    Trains with Adam, reports the accuracy on every vertex, writes the predicted segmentation
-   as build/03_feastconv.ply, and fails unless it learned (accuracy above 95%).
-       cc -std=c99 -O2 examples/03_feastconv.c -lm -o feast && ./feast                        */
+   as build/05_feastconv.ply, and fails unless it learned (accuracy above 95%).
+       cc -std=c99 -O2 examples/05_feastconv.c -lm -o feast && ./feast                        */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
 #include <stdio.h>
 
 #define RINGS 36
@@ -81,7 +84,7 @@ int main(void)
     sf_optimizer_init_adam(&ctx, &opt, &ps, &ao);
     sf_tape_init(&tape, &ctx);
     sx[0] = nv; sx[1] = 6; sy[0] = nv; sy[1] = 3;
-    printf("03_feastconv: 3 FeaStConv layers (%d heads, width %d) segment a %d-vertex peanut into lobe / neck / lobe\n",
+    printf("05_feastconv: 3 FeaStConv layers (%d heads, width %d) segment a %d-vertex peanut into lobe / neck / lobe\n",
            HEADS, WIDTH, nv);
     printf("  %lu parameters, inputs: position and normal per vertex\n", (unsigned long)sf_params_num_values(&ps));
     for (step = 1; step <= STEPS; step++) {
@@ -111,7 +114,7 @@ int main(void)
         }
     }
     printf("  accuracy %.1f%% (%d of %d vertices)\n", 100.0 * correct / nv, correct, nv);
-    if (sf_mesh_save(&ctx, "build/03_feastconv.ply", &m, NULL) == SF_OK) printf("  wrote build/03_feastconv.ply (predicted parts as colors)\n");
+    if (sf_mesh_save(&ctx, "build/05_feastconv.ply", &m, NULL) == SF_OK) printf("  wrote build/05_feastconv.ply (predicted parts as colors)\n");
     sf_tape_release(&tape);
     sf_optimizer_release(&opt);
     sf_params_free(&ps);

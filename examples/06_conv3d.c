@@ -1,12 +1,15 @@
-/* 04_conv3d: a tiny 3D convolutional network tells three kinds of blobs apart in 16^3 voxel
+/* 06_conv3d: a tiny 3D convolutional network tells three kinds of blobs apart in 16^3 voxel
    grids made in code: a ball, a box and a rod (random size, position and axis). Two 3^3
    convolutions with BatchNorm and LeakyReLU(0.2), 2x2x2 max pooling after each, a linear
    layer to 3 logits, cross-entropy, Adam. Reports the accuracy on 300 fresh grids, writes
-   the first test grid's voxels colored by the predicted class to build/04_conv3d.ply, and
+   the first test grid's voxels colored by the predicted class to build/06_conv3d.ply, and
    fails unless it learned (accuracy at least 90%).
-       cc -std=c99 -O2 examples/04_conv3d.c -lm -o conv3d && ./conv3d                            */
+       cc -std=c99 -O2 examples/06_conv3d.c -lm -o conv3d && ./conv3d                            */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
 #include <stdio.h>
 
 #define R 16
@@ -100,7 +103,7 @@ int main(void)
     ao.lr = 3e-3f;
     if (ctx.result != SF_OK || sf_optimizer_init_adam(&ctx, &opt, &m.ps, &ao) != SF_OK) { printf("setup failed: %s\n", ctx.message); return 1; }
     sf_tape_init(&t, &ctx);
-    printf("04_conv3d: a 3D CNN tells balls, boxes and rods apart in %d^3 voxel grids (%lu parameters)\n",
+    printf("06_conv3d: a 3D CNN tells balls, boxes and rods apart in %d^3 voxel grids (%lu parameters)\n",
            R, (unsigned long)sf_params_num_values(&m.ps));
     for (step = 1; step <= STEPS; step++) {
         sf_tensor *x, *y, *loss;
@@ -146,8 +149,8 @@ int main(void)
                     pts.colors[4 * j + 3] = 255;
                     j++;
                 }
-            if (sf_mesh_save(&ctx, "build/04_conv3d.ply", &pts, NULL) == SF_OK)
-                printf("  wrote build/04_conv3d.ply (a %s, predicted %s)\n", names[label[0]], names[c]);
+            if (sf_mesh_save(&ctx, "build/06_conv3d.ply", &pts, NULL) == SF_OK)
+                printf("  wrote build/06_conv3d.ply (a %s, predicted %s)\n", names[label[0]], names[c]);
             sf_mesh_free(&pts);
         }
     }

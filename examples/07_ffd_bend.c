@@ -1,13 +1,15 @@
-/* 05_ffd_bend: free-form deformation and flow fitting. A bar (a tube with caps, built in code)
+/* 07_ffd_bend: free-form deformation and flow fitting. A bar (a tube with caps, built in code)
    is bent into an arc by a flow on the 16^3 lattice of its shape cube: every lattice vertex
    gets the displacement of an analytic bend at its position. The FFD carries the bend to the
    mesh; then the flow is fitted back from the (rest, bent) vertex pairs alone, as the paper's
    Eq. 2 does for training pairs, and the refitted flow must bend the bar the same way again.
-   Writes build/05_ffd_rest.ply, build/05_ffd_bent.ply, build/05_ffd_refit.ply, a picture of
-   both (build/05_ffd_bend.png), and fails if the round trip is off by more than 0.01% of the cube.
-       cc -std=c99 -O2 examples/05_ffd_bend.c -lm -o ffd_bend && ./ffd_bend                        */
+   Writes build/07_ffd_rest.ply, build/07_ffd_bent.ply, build/07_ffd_refit.ply, a picture of
+   both (build/07_ffd_bend.png), and fails if the round trip is off by more than 0.01% of the cube.
+       cc -std=c99 -O2 examples/07_ffd_bend.c -lm -o ffd_bend && ./ffd_bend                        */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdlib.h>
 #include <stdio.h>
 #include <string.h>
 
@@ -82,7 +84,7 @@ int main(void)
         bend(v, w);
         for (k = 0; k < 3; k++) flow.v[3 * i + k] = w[k] - v[k];
     }
-    printf("05_ffd_bend: a bar of %d vertices, %d^3 %s lattice over a cube of side %.2f\n", rest.n_vertices, RES,
+    printf("07_ffd_bend: a bar of %d vertices, %d^3 %s lattice over a cube of side %.2f\n", rest.n_vertices, RES,
            sf_ffd_basis_name(flow.basis), side);
     if (sf_mesh_alloc(&ctx, &bent, rest.n_vertices, rest.n_faces, 0, 0) != SF_OK) return 1;
     memcpy(bent.positions, rest.positions, sizeof(float) * 3 * (size_t)rest.n_vertices);
@@ -119,9 +121,9 @@ int main(void)
     }
     printf("  the refitted flow bends the bar to within %.2e of the original bend (%.1e of the cube side)\n", worst, worst / side);
     if (!(worst <= 1e-4 * side)) { printf("FAILED: the round trip is off by more than 0.01%% of the cube\n"); ok = 0; }
-    if (sf_mesh_save(&ctx, "build/05_ffd_rest.ply", &rest, NULL) == SF_OK && sf_mesh_save(&ctx, "build/05_ffd_bent.ply", &bent, NULL) == SF_OK &&
-        sf_mesh_save(&ctx, "build/05_ffd_refit.ply", &refit, NULL) == SF_OK)
-        printf("  wrote build/05_ffd_rest.ply, build/05_ffd_bent.ply, build/05_ffd_refit.ply\n");
+    if (sf_mesh_save(&ctx, "build/07_ffd_rest.ply", &rest, NULL) == SF_OK && sf_mesh_save(&ctx, "build/07_ffd_bent.ply", &bent, NULL) == SF_OK &&
+        sf_mesh_save(&ctx, "build/07_ffd_refit.ply", &refit, NULL) == SF_OK)
+        printf("  wrote build/07_ffd_rest.ply, build/07_ffd_bent.ply, build/07_ffd_refit.ply\n");
     {
         /* before and after side by side, framed alike by the lattice's cube */
         const sf_mesh *panels[2];
@@ -133,7 +135,7 @@ int main(void)
         ro.grid_res = 4;
         panels[0] = &rest; panels[1] = &bent;
         if (sf_render_panels(&ctx, panels, 2, &ro, &img) == SF_OK) {
-            if (sf_image_save_png(&ctx, "build/05_ffd_bend.png", &img) == SF_OK) printf("  wrote build/05_ffd_bend.png (rest | bent)\n");
+            if (sf_image_save_png(&ctx, "build/07_ffd_bend.png", &img) == SF_OK) printf("  wrote build/07_ffd_bend.png (rest | bent)\n");
             sf_image_free(&img);
         }
     }

@@ -1,15 +1,17 @@
-/* 06_data_parallel_mpi: data-parallel training over MPI. Each process (rank) trains a replica of
+/* 08_data_parallel_mpi: data-parallel training over MPI. Each process (rank) trains a replica of
    the model on its share of every global batch; the trainer sums the gradients through the
    context's allreduce hook, which this file implements on MPI in a few lines. It checks that R
    ranks end with the same bits as one process that takes the same global batch as R
    micro-batches, then (with --flownet) times F1-16 training steps for the scaling figures.
-       mpicc -std=c99 -O2 examples/06_data_parallel_mpi.c -lm -lpthread -o dp && mpirun -np 2 ./dp
+       mpicc -std=c99 -O2 examples/08_data_parallel_mpi.c -lm -lpthread -o dp && mpirun -np 2 ./dp
        mpirun -np 2 ./dp --flownet --global-batch 8 --steps 6 --threads 1                  */
 #define _POSIX_C_SOURCE 200809L
 #include <mpi.h>
 #define SF_THREADS
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <string.h>
 #include <stdio.h>
 #include <stdlib.h>
 
@@ -105,7 +107,7 @@ static int check_bits(sf_mpi *mpi, int steps)
         bad += memcmp(td.opt.state.tensors[i]->data, tref.opt.state.tensors[i]->data, td.opt.state.tensors[i]->size * sizeof(float)) != 0;
     MPI_Allreduce(&bad, &any_bad, 1, MPI_INT, MPI_SUM, MPI_COMM_WORLD);
     if (mpi->rank == 0) {
-        printf("06_data_parallel_mpi: %d ranks x %d samples = a global batch of %d, %d steps of Adam with clipping\n",
+        printf("08_data_parallel_mpi: %d ranks x %d samples = a global batch of %d, %d steps of Adam with clipping\n",
                mpi->size, SHARD, SHARD * mpi->size, steps);
         printf("  loss at the end: %.6f (%d ranks), %.6f (one process, %d micro-batches)\n", td.last_loss, mpi->size, tref.last_loss, mpi->size);
         printf("  parameters and Adam moments on every rank equal the one-process run's: %s\n", any_bad ? "NO" : "bit for bit");

@@ -1,4 +1,4 @@
-/* 07_deform: a game engine's view of the flow system. Deforming an asset by an intention is one
+/* 09_deform: a game engine's view of the flow system. Deforming an asset by an intention is one
    call, sf_flow_deform: the model voxelizes the shape in its category cube, its network predicts
    a deformation flow for "more comfortable", and free-form deformation moves every vertex of the
    full-detail mesh. With a model file (shapeflow flow train makes one) it loads it; without, it
@@ -6,16 +6,17 @@
    which is enough to move a chair the right way, if far from well.
    Checks that the deformed chair is nearer to the true "more comfortable" chair than the input is
    (mean vertex distance: the procedural chairs share their topology), writes
-   build/07_before.obj, build/07_after.obj and build/07_deform.png.
-       cc -std=c99 -O2 examples/07_deform.c -lm -lpthread -o deform && ./deform [MODEL.safetensors] */
+   build/09_before.obj, build/09_after.obj and build/09_deform.png.
+       cc -std=c99 -O2 examples/09_deform.c -lm -lpthread -o deform && ./deform [MODEL.safetensors] */
 #define _POSIX_C_SOURCE 200809L   /* clock_gettime: the report's timings */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
-static int fail(const sf_context *ctx) { fprintf(stderr, "07_deform: %s\n", ctx->message); return 1; }
+static int fail(const sf_context *ctx) { fprintf(stderr, "09_deform: %s\n", ctx->message); return 1; }
 
 /* a growing buffer behind the shard writer */
 typedef struct membuf { unsigned char *p; size_t len, cap; } membuf;
@@ -121,7 +122,7 @@ int main(int argc, char **argv)
     int rc;
     if (argc > 1) { if (sf_flow_model_load(&ctx, argv[1], 0, &model) != SF_OK) return fail(&ctx); }
     else if (!train_tiny(&ctx, &model)) return fail(&ctx);
-    if (model.category != SF_SHAPE_CHAIR) { fprintf(stderr, "07_deform: %s is a %s model; this example deforms a chair\n", argv[1], sf_shape_category_name(model.category)); return 1; }
+    if (model.category != SF_SHAPE_CHAIR) { fprintf(stderr, "09_deform: %s is a %s model; this example deforms a chair\n", argv[1], sf_shape_category_name(model.category)); return 1; }
     /* a chair no training saw (a test shape of the 8-shape dataset), and the same chair one step
        more comfortable: what a perfect model would make of it */
     if (sf_flow_base_shape(&ctx, 1, SF_SHAPE_CHAIR, 7, &base) != SF_OK) return fail(&ctx);
@@ -142,7 +143,7 @@ int main(int argc, char **argv)
            1e3 * (rep.seconds_voxelize + rep.seconds_network + rep.seconds_ffd), 1e3 * rep.seconds_network, rep.max_displacement);
     printf("mean distance to the true more-comfortable chair: %.4f before, %.4f after (cube edges)\n", e_before, e_after);
     rc = e_after < e_before ? 0 : 1;
-    if (sf_mesh_save(&ctx, "build/07_before.obj", &before, NULL) != SF_OK || sf_mesh_save(&ctx, "build/07_after.obj", &chair, NULL) != SF_OK) rc = fail(&ctx);
+    if (sf_mesh_save(&ctx, "build/09_before.obj", &before, NULL) != SF_OK || sf_mesh_save(&ctx, "build/09_after.obj", &chair, NULL) != SF_OK) rc = fail(&ctx);
     {
         const sf_mesh *pair[2];
         sf_render_options ro;
@@ -151,11 +152,11 @@ int main(int argc, char **argv)
         memset(&img, 0, sizeof img);
         ro.width = 400; ro.height = 340; ro.frame = &model.cube;
         pair[0] = &before; pair[1] = &chair;
-        if (sf_render_panels(&ctx, pair, 2, &ro, &img) != SF_OK || sf_image_save_png(&ctx, "build/07_deform.png", &img) != SF_OK) rc = fail(&ctx);
+        if (sf_render_panels(&ctx, pair, 2, &ro, &img) != SF_OK || sf_image_save_png(&ctx, "build/09_deform.png", &img) != SF_OK) rc = fail(&ctx);
         sf_image_free(&img);
     }
     if (rc == 0) printf("ok: the deformed chair moved toward the target\n");
-    else fprintf(stderr, "07_deform: the deformed chair is not nearer to the target\n");
+    else fprintf(stderr, "09_deform: the deformed chair is not nearer to the target\n");
     sf_mesh_free(&chair); sf_mesh_free(&truth); sf_mesh_free(&before);
     sf_flow_model_free(&model);
     sf_context_release(&ctx);

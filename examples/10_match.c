@@ -1,23 +1,24 @@
-/* 08_match: dense correspondence between two shapes in one call, sf_match, as an engine would
+/* 10_match: dense correspondence between two shapes in one call, sf_match, as an engine would
    transfer a rig, a texture or colors between two characters. Without arguments it generates a
    test pair of humans (two identities, two poses, each remeshed on its own to 2,500 vertices; Y's
    hands glued to its hips, the topological noise of scans; Y turned and moved at random), loads the
    shipped model (tools/models/match.safetensors) and matches with 20 epochs of per-pair fine-tuning
    (the fewest that let the two best orientations race: 30% of the epochs, at least 5).
    It prints the mean geodesic error next to the rigid baseline's (the exact ground truth comes with
-   generated pairs) and checks that the network does better, then writes build/08_match.png (X
-   colored by position, Y colored through the map) and build/08_corr.txt (one Y vertex a line).
+   generated pairs) and checks that the network does better, then writes build/10_match.png (X
+   colored by position, Y colored through the map) and build/10_corr.txt (one Y vertex a line).
    With X Y [MODEL] it matches those meshes instead.
-       cc -std=c99 -O2 examples/08_match.c -lm -lpthread -o match && ./match [X Y [MODEL]] */
+       cc -std=c99 -O2 examples/10_match.c -lm -lpthread -o match && ./match [X Y [MODEL]] */
 #define _POSIX_C_SOURCE 200809L   /* clock_gettime: the report's timings */
 #define SF_THREADS
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
-static int fail(const sf_context *ctx) { fprintf(stderr, "08_match: %s\n", ctx->message); return 1; }
+static int fail(const sf_context *ctx) { fprintf(stderr, "10_match: %s\n", ctx->message); return 1; }
 
 /* X colored by its position, Y by the color of its partner through the map, side by side */
 static sf_result transfer_picture(sf_context *ctx, sf_mesh *x, sf_mesh *y, const int32_t *corr_yx, const char *path)
@@ -69,7 +70,7 @@ int main(int argc, char **argv)
         sf_match_pair_options po;
         memset(&po, 0, sizeof po);
         po.n_vertices = 2500; po.split = SF_FLOW_SPLIT_TEST; po.seed = 1; po.topo = 1; po.rotate = 1;   /* seed 1, as the test sets */
-        printf("08_match: generating a human pair with topological noise and a rotated Y ...\n");
+        printf("10_match: generating a human pair with topological noise and a rotated Y ...\n");
         if (sf_body_template_build(&ctx, SF_BODY_HUMAN, NULL, &human) != SF_OK ||
             sf_match_pair_generate(&ctx, &human, &po, 0, &pair) != SF_OK) return fail(&ctx);
         x = &pair.x; y = &pair.y;
@@ -84,10 +85,10 @@ int main(int argc, char **argv)
     memset(&o, 0, sizeof o);
     o.finetune_epochs = 20;
     if (sf_match(&ctx, &model, x, y, &o, corr, corr_yx, &rep) != SF_OK) return fail(&ctx);
-    printf("08_match: %d -> %d vertices: aligned %.2f s, patches %.2f s, fine-tuned %.2f s (loss %.3f -> %.3f), read %.2f s\n",
+    printf("10_match: %d -> %d vertices: aligned %.2f s, patches %.2f s, fine-tuned %.2f s (loss %.3f -> %.3f), read %.2f s\n",
            x->n_vertices, y->n_vertices, rep.seconds_prealign, rep.seconds_prepare, rep.seconds_finetune, rep.loss_before,
            rep.loss_after, rep.seconds_inference);
-    if (sf_correspondence_save(&ctx, "build/08_corr.txt", corr, x->n_vertices) != SF_OK) return fail(&ctx);
+    if (sf_correspondence_save(&ctx, "build/10_corr.txt", corr, x->n_vertices) != SF_OK) return fail(&ctx);
     if (generated) {
         sf_match_eval e_net, e_rigid;
         sf_match_eval_options eo;
@@ -98,12 +99,12 @@ int main(int argc, char **argv)
         if (!rigid || sf_match_rigid(&ctx, x, y, NULL, &rr, rigid) != SF_OK ||
             sf_match_evaluate(&ctx, x, y, corr, pair.gt_xy, corr_yx, &eo, &e_net, NULL) != SF_OK ||
             sf_match_evaluate(&ctx, x, y, rigid, pair.gt_xy, NULL, &eo, &e_rigid, NULL) != SF_OK) return fail(&ctx);
-        printf("08_match: mean geodesic error %.3f (rigid baseline %.3f), PCK AUC %.3f (%.3f), cycle error %.3f, x sqrt(area)\n",
+        printf("10_match: mean geodesic error %.3f (rigid baseline %.3f), PCK AUC %.3f (%.3f), cycle error %.3f, x sqrt(area)\n",
                e_net.mean_error, e_rigid.mean_error, e_net.auc, e_rigid.auc, e_net.cycle_error);
-        if (!(e_net.mean_error < e_rigid.mean_error)) { fprintf(stderr, "08_match: the network did not beat the rigid baseline\n"); goto done; }
+        if (!(e_net.mean_error < e_rigid.mean_error)) { fprintf(stderr, "10_match: the network did not beat the rigid baseline\n"); goto done; }
     }
-    if (transfer_picture(&ctx, x, y, corr_yx, "build/08_match.png") != SF_OK) return fail(&ctx);
-    printf("08_match: wrote build/08_match.png and build/08_corr.txt\n");
+    if (transfer_picture(&ctx, x, y, corr_yx, "build/10_match.png") != SF_OK) return fail(&ctx);
+    printf("10_match: wrote build/10_match.png and build/10_corr.txt\n");
     rc = 0;
 done:
     free(corr); free(corr_yx); free(rigid);

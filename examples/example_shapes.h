@@ -1,6 +1,10 @@
 /* Shapes built in code for the examples (they need no files). */
 #ifndef SF_EXAMPLE_SHAPES_H
 #define SF_EXAMPLE_SHAPES_H
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
 
 /* A "peanut": a UV sphere of rings x segs stretched along x and pinched at x = 0 (two lobes and
    a neck), closed, counter-clockwise outward. */

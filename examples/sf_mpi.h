@@ -1,4 +1,4 @@
-/* sf_mpi.h: the context's allreduce hook on MPI, shared by examples/06_data_parallel_mpi.c and the
+/* sf_mpi.h: the context's allreduce hook on MPI, shared by examples/08_data_parallel_mpi.c and the
    CLI's MPI build (build/shapeflow-mpi). Include after <mpi.h> and shapeflow.h. */
 #ifndef SF_MPI_ADAPTER_H
 #define SF_MPI_ADAPTER_H

@@ -1,6 +1,10 @@
 /* Shapes built in code for the tests and examples (no files needed). */
 #ifndef SF_TEST_MESH_SHAPES_H
 #define SF_TEST_MESH_SHAPES_H
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
 #if defined(__GNUC__) || defined(__clang__)
 #define SFT_UNUSED __attribute__((unused))
 #else

@@ -28,6 +28,14 @@ if [ "$mode" = test ] && [ -z "$runner" ]; then
         else { echo "FAIL compile[$cc $cfg]"; head -20 "$checks/$k.log"; } > "$checks/$k.out"; fi
       done
     done
+    # each example also builds as its comment says, with the implementation in its own file
+    # (make links the shared object instead)
+    for e in $examples; do
+      k=$((k + 1))
+      if gcc -std=c99 -Wall -Wextra -Wpedantic -Werror -fsyntax-only "examples/$e.c" > "$checks/$k.log" 2>&1; then
+        echo "PASS compile[examples/$e.c, one file]" > "$checks/$k.out"
+      else { echo "FAIL compile[examples/$e.c, one file]"; head -20 "$checks/$k.log"; } > "$checks/$k.out"; fi
+    done
   ) &
   checks_pid=$!
 fi
@@ -35,6 +43,16 @@ if [ "$mode" = test ] && [ -z "$runner" ] && [ -x "$build/shapeflow" ]; then
   # the CLI test (mostly one core) runs beside the test programs; counted at the end
   sh tests/test_cli.sh "$build" > "$checks/cli.log" 2>&1 &
   cli_pid=$!
+fi
+if [ "$mode" = test ] && [ -z "$runner" ] && [ "${BROWSER_TEST:-}" = yes ]; then
+  # the teaching page in headless Chromium (beside the test programs too), when there is one
+  browser=$(command -v chromium || command -v chromium-browser || true)
+  # node 20.10+ has a WebSocket client behind this flag: the DevTools protocol needs one
+  if [ -n "$browser" ] && node --experimental-websocket -e 'new WebSocket("ws://127.0.0.1:9")' >/dev/null 2>&1 &&
+     command -v python3 >/dev/null 2>&1; then
+    node --experimental-websocket tests/test_browser.js "$browser" > "$checks/browser.log" 2>&1 &
+    browser_pid=$!
+  else echo "SKIP browser test: no chromium, node 20.10+ or python3"; fi
 fi
 if [ "$mode" = test ]; then
   for t in $tests; do
@@ -56,6 +74,14 @@ if [ -n "$cli_pid" ]; then
   cat "$checks/cli.log"
   p=$(grep -c '^PASS ' "$checks/cli.log"); f=$(grep -c '^FAIL ' "$checks/cli.log")
   passed=$((passed + p)); failed=$((failed + f))
+fi
+if [ -n "${browser_pid:-}" ]; then
+  wait "$browser_pid"
+  echo "== browser"
+  cat "$checks/browser.log"
+  p=$(grep -c '^PASS ' "$checks/browser.log"); f=$(grep -c '^FAIL ' "$checks/browser.log")
+  passed=$((passed + p)); failed=$((failed + f))
+  [ "$p" -gt 0 ] || [ "$f" -gt 0 ] || fail "browser test printed no result"
 fi
 if [ -n "$checks_pid" ]; then
   wait "$checks_pid"

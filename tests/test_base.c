@@ -2,6 +2,10 @@
 #define SF_THREADS
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+#include <limits.h>
 #include "sf_test.h"
 #include <stdlib.h>
 

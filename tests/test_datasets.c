@@ -3,6 +3,10 @@
    percentages, shard round trips and corrupt shards, and fitted flows against their residuals. */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
 #include "sf_test.h"
 #include "mesh_shapes.h"
 

@@ -2,6 +2,10 @@
    tools/gen_torch_fixtures.py (tests/fixtures/torch_core.safetensors). */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
 #include "sf_test.h"
 
 static sf_context ctx;

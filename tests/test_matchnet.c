@@ -4,6 +4,9 @@
 #define SF_THREADS
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
 #include "sf_test.h"
 #include "mesh_shapes.h"
 #include <stdlib.h>

@@ -2,6 +2,9 @@
    malformed inputs with the error each must give, cleaning, and the geometry helpers. */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
 #include "sf_test.h"
 #include "mesh_shapes.h"
 #include <stdlib.h>

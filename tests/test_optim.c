@@ -3,6 +3,9 @@
    reading (an independent writer's file, corrupt files), checkpoint round trips and resume. */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
 #include "sf_test.h"
 #include <stdlib.h>
 #if defined(__unix__) || defined(__APPLE__)

@@ -6,6 +6,10 @@
    pixels for the independent readers. */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
 #include "sf_test.h"
 
 static sf_context ctx;

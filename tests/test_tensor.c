@@ -2,6 +2,10 @@
    differences, sgemm against a double-precision reference. */
 #define SHAPEFLOW_IMPLEMENTATION
 #include "../shapeflow.h"
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+#include <float.h>
 #include "sf_test.h"
 #include <stdlib.h>
 

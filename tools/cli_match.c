@@ -1,7 +1,7 @@
 /* shapeflow match: the matching data (procedural articulated bodies, real meshes bent at a joint),
    the rulers (geodesic, cycle and PCK errors) and the classical baselines (rigid, WKS, ZoomOut). */
 #define _POSIX_C_SOURCE 200809L
-#define SF_THREADS   /* the pool's declarations; its code is in tools/shapeflow.c */
+#define SF_THREADS   /* the pool's declarations (its code: the implementation, tools/shapeflow.c or build/obj/shapeflow.o) */
 #include "cli.h"
 #include <math.h>
 #include <stdlib.h>

@@ -2,7 +2,7 @@
    (the shapes of every pair of the --data directories, paired anew across identities and poses of
    a class), on the trainer: Adam, gradient clipping, the paper's schedule, validation loss and
    validation geodesic error an epoch, the best-by-validation weights kept, exact resume. */
-#define SF_THREADS   /* the pool's declarations; its code is in tools/shapeflow.c */
+#define SF_THREADS   /* the pool's declarations (its code: the implementation, tools/shapeflow.c or build/obj/shapeflow.o) */
 #include "cli.h"
 #include <errno.h>
 #include <math.h>
