@@ -68,21 +68,17 @@ for e in $examples; do
   echo "== example $e"
   if $runner "$build/examples/$e"; then pass; echo "PASS example $e"; else fail "example $e"; fi
 done
-if [ -n "$cli_pid" ]; then
-  wait "$cli_pid"
-  echo "== cli"
-  cat "$checks/cli.log"
-  p=$(grep -c '^PASS ' "$checks/cli.log"); f=$(grep -c '^FAIL ' "$checks/cli.log")
+# collect NAME PID: waits for a background suite and counts its PASS and FAIL lines
+collect() {
+  wait "$2"
+  echo "== $1"
+  cat "$checks/$1.log"
+  p=$(grep -c '^PASS ' "$checks/$1.log"); f=$(grep -c '^FAIL ' "$checks/$1.log")
   passed=$((passed + p)); failed=$((failed + f))
-fi
-if [ -n "${browser_pid:-}" ]; then
-  wait "$browser_pid"
-  echo "== browser"
-  cat "$checks/browser.log"
-  p=$(grep -c '^PASS ' "$checks/browser.log"); f=$(grep -c '^FAIL ' "$checks/browser.log")
-  passed=$((passed + p)); failed=$((failed + f))
-  [ "$p" -gt 0 ] || [ "$f" -gt 0 ] || fail "browser test printed no result"
-fi
+  [ "$p" -gt 0 ] || [ "$f" -gt 0 ] || fail "$1 test printed no result"
+}
+[ -z "$cli_pid" ] || collect cli "$cli_pid"
+[ -z "${browser_pid:-}" ] || collect browser "$browser_pid"
 if [ -n "$checks_pid" ]; then
   wait "$checks_pid"
   for o in "$checks"/*.out; do
