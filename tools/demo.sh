@@ -42,7 +42,7 @@ mean_of() { awk -F, -v col="$2" 'NR == 1 { for (i = 1; i <= NF; i++) if ($i == c
 
 # --- 1. deformation flows ------------------------------------------------------------------------
 F=$OUT/flow
-stage "1/3 deformation flows: 40 procedural chairs (mesh, point set and depth scan inputs; 30 train, 3 val, 8 test)"
+stage "1/3 deformation flows: 40 procedural chairs (mesh, point set and depth scan inputs; 29 train, 3 val, 8 test)"
 $SF flow data --category chair --res 16 --shapes 40 --augment 0 --seed 1 --threads "$T" -o "$F/data"
 took "flow: dataset"
 
@@ -149,5 +149,6 @@ Going further:
   the matching tables:                      sh tools/match_testsets.sh SETS 10 && sh tools/match_results.sh SETS
   deform your own mesh:  $SF deform MODEL your.obj --attr comfortable+ --steps 2 -o out.obj
   match your own meshes: $SF match a.obj b.obj --png transfer.png -o corr.txt
-  the API in an engine:  README.md, "Using the header"; examples/ are one-file programs
+  the API in an engine:  README.md, "Use it in your program"; examples/ are one-file programs
+  the teaching page:     make wasm && python3 -m http.server, then open http://localhost:8000/examples/web/
 EOF

@@ -74,7 +74,7 @@
     const ms = performance.now() - t0;
     renderFlow();
     document.getElementById("flow-status").textContent =
-      "steps " + JSON.stringify(steps) + ": deformed in " + ms.toFixed(0) + " ms\nvertex checksum " + wasm.web_flow_checksum(state).toString(16);
+      "steps " + JSON.stringify(steps) + ": deformed in " + ms.toFixed(0) + " ms\nvertex checksum " + (wasm.web_flow_checksum(state) >>> 0).toString(16);
   }
   function setShape(id) {
     if (wasm.web_flow_shape(state, id) < 0) throw new Error(message());
