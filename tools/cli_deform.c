@@ -164,6 +164,7 @@ int cmd_deform(int argc, char **argv)
         /* one step at a time (the same as o.steps = K, which feeds each output back in), so that
            every step's shape is at hand for --every-step and the grid */
         sf_mesh_free(&mesh);
+        sf_mesh_free(&shots[0]);
         if (sf_mesh_copy(&ctx, &input, &mesh) != SF_OK || sf_mesh_copy(&ctx, &input, &shots[0]) != SF_OK) { rc = fail_ctx(&ctx); goto done; }
         o.steps = 1;
         t_deform = 0;
